@@ -1,0 +1,196 @@
+"""PettingZoo ParallelEnv adapter over the batched ``Swarm`` core: dicts in, dicts out.
+
+Agents stay for the whole episode (a fixed agent set, as SuperSuit, RLlib and TorchRL expect);
+``terminations`` are always False and every agent is truncated together at ``max_steps``.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import gymnasium
+import numpy as np
+from pettingzoo import ParallelEnv
+from pettingzoo.utils import parallel_to_aec, wrappers
+
+from .swarm import Swarm, SwarmConfig
+
+__all__ = ["MAICBFParallelEnv", "parallel_env", "env", "raw_env"]
+
+
+class MAICBFParallelEnv(ParallelEnv):
+    """Quadrotor (or double-integrator) swarm in an empty or maze world.
+
+    Keyword options are those of :class:`maicbf_env.swarm.SwarmConfig` (``n_agents``, ``world``,
+    ``dynamics``, ``max_steps``, ``area_size``, ``agent_radius``, ``sensing_radius``,
+    ``n_neighbors``, ``clip_actions``, ``scenario`` ...) plus ``render_mode``.
+    The batched core is ``env.swarm`` (also reachable as ``env.unwrapped.swarm``).
+    """
+
+    metadata = {"render_modes": ["human", "rgb_array"], "name": "maicbf_swarm_v0", "is_parallelizable": True,
+                "render_fps": 20}
+
+    def __init__(self, render_mode: str | None = None, **kwargs):
+        if render_mode not in (None, "human", "rgb_array"):
+            raise ValueError(f"render_mode must be None, 'human' or 'rgb_array', got {render_mode!r}")
+        self.swarm = Swarm(SwarmConfig(**kwargs))
+        self.render_mode = render_mode
+        self.possible_agents = [f"agent_{i}" for i in range(self.swarm.n)]
+        self._index = {a: i for i, a in enumerate(self.possible_agents)}
+        self.agents: list[str] = []
+        lo, hi = self.swarm.action_bounds()
+        self._action_space = gymnasium.spaces.Box(lo.astype(np.float32), hi.astype(np.float32), dtype=np.float32)
+        self._observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (self.swarm.obs_dim,), dtype=np.float32)
+        self._renderer = None
+        self._last_info = None
+
+    @property
+    def config(self) -> SwarmConfig:
+        return self.swarm.config
+
+    @functools.lru_cache(maxsize=None)
+    def observation_space(self, agent: str) -> gymnasium.spaces.Box:
+        return self._observation_space
+
+    @functools.lru_cache(maxsize=None)
+    def action_space(self, agent: str) -> gymnasium.spaces.Box:
+        return self._action_space
+
+    # ------------------------------------------------------------------ dict <-> array edge
+    def actions_to_array(self, actions: dict) -> np.ndarray:
+        """Dict of per-agent actions -> (N, m) array; ValueError naming unknown or missing agents."""
+        if not isinstance(actions, dict):
+            raise ValueError(f"actions must be a dict keyed by agent name, got {type(actions).__name__}")
+        unknown = [a for a in actions if a not in self._index]
+        if unknown:
+            raise ValueError(f"unknown agent(s) in actions: {unknown[:5]}")
+        missing = [a for a in self.agents if a not in actions]
+        if missing:
+            raise ValueError(f"missing action(s) for agent(s): {missing[:5]}"
+                             + (f" and {len(missing) - 5} more" if len(missing) > 5 else ""))
+        m = self.swarm.n_input
+        arr = np.empty((self.swarm.n, m))
+        for a, v in actions.items():
+            v = np.asarray(v, dtype=float)
+            if v.shape != (m,):
+                raise ValueError(f"action for {a} must have shape ({m},), got {v.shape}")
+            if not np.all(np.isfinite(v)):
+                raise ValueError(f"action for {a} is not finite: {v}")
+            arr[self._index[a]] = v
+        return arr
+
+    def _dicts(self, obs: np.ndarray, info: dict[str, np.ndarray]):
+        names = self.possible_agents
+        obs_d = dict(zip(names, obs))
+        cols = {k: v.tolist() for k, v in info.items()}
+        infos = {a: {k: cols[k][i] for k in cols} for i, a in enumerate(names)}
+        return obs_d, infos
+
+    # ------------------------------------------------------------------ API
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        obs, info = self.swarm.reset(seed=seed, options=options)
+        self.agents = list(self.possible_agents)
+        self._last_info = info
+        obs_d, infos = self._dicts(obs, info)
+        if self.render_mode == "human":
+            self.render()
+        return obs_d, infos
+
+    def step(self, actions: dict):
+        if not self.agents:
+            raise RuntimeError("episode is over: call reset() before step()")
+        res = self.swarm.step(self.actions_to_array(actions))
+        return self._finish_step(res)
+
+    def step_array(self, actions: np.ndarray):
+        """Batch API: (N, m) actions -> the Swarm's StepResult (arrays), no dicts."""
+        if not self.agents:
+            raise RuntimeError("episode is over: call reset() before step()")
+        res = self.swarm.step(actions)
+        self._last_info = res.info
+        if res.truncated.any() or res.terminated.any():
+            self.agents = []
+        return res
+
+    def _finish_step(self, res):
+        self._last_info = res.info
+        obs_d, infos = self._dicts(res.obs, res.info)
+        names = self.possible_agents
+        rewards = dict(zip(names, res.reward.tolist()))
+        terms = dict(zip(names, res.terminated.tolist()))
+        truncs = dict(zip(names, res.truncated.tolist()))
+        if res.truncated.any() or res.terminated.any():
+            self.agents = []
+        if self.render_mode == "human":
+            self.render()
+        return obs_d, rewards, terms, truncs, infos
+
+    def episode_metrics(self) -> dict:
+        return self.swarm.episode_metrics()
+
+    def render(self):
+        if self.render_mode is None:
+            gymnasium.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
+            return None
+        from .render import SwarmRenderer
+
+        data = self.swarm.render_data()
+        if self._renderer is None:
+            self._renderer = SwarmRenderer(data["area"], data["walls"], self.config.agent_radius,
+                                           title=f"{self.config.world}, N={self.swarm.n}")
+        info = self._last_info or {}
+        collided = None
+        if "collision_agent" in info:
+            collided = np.asarray(info["collision_agent"]) | np.asarray(info["collision_wall"])
+        frame = self._renderer.frame(data["positions"], data["goals"], collided=collided,
+                                     reached=info.get("reached"), step=self.swarm.t)
+        if self.render_mode == "rgb_array":
+            return frame
+        self._show(frame)
+        return None
+
+    def _show(self, frame: np.ndarray) -> None:
+        import matplotlib.pyplot as plt
+
+        if getattr(self, "_fig", None) is None:
+            plt.ion()
+            self._fig, ax = plt.subplots()
+            ax.set_axis_off()
+            self._im = ax.imshow(frame)
+        else:
+            self._im.set_data(frame)
+        self._fig.canvas.draw_idle()
+        plt.pause(0.001)
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        if getattr(self, "_fig", None) is not None:
+            import matplotlib.pyplot as plt
+
+            plt.close(self._fig)
+            self._fig = None
+
+    def __getstate__(self):
+        # the renderer and the cached spaces do not pickle; everything else is plain arrays
+        state = self.__dict__.copy()
+        state["_renderer"] = None
+        state["_fig"] = None
+        state.pop("_im", None)
+        return state
+
+
+def parallel_env(**kwargs) -> MAICBFParallelEnv:
+    """The PettingZoo ParallelEnv: ``maicbf_env.parallel_env(n_agents=256, world='maze')``."""
+    return MAICBFParallelEnv(**kwargs)
+
+
+def raw_env(**kwargs):
+    """The AEC version (PettingZoo's ``parallel_to_aec`` of the parallel env)."""
+    return parallel_to_aec(parallel_env(**kwargs))
+
+
+def env(**kwargs):
+    """The AEC version with PettingZoo's standard order-enforcing wrapper."""
+    return wrappers.OrderEnforcingWrapper(raw_env(**kwargs))

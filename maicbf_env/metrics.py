@@ -1,0 +1,391 @@
+"""Episode metrics for multi-agent quadrotor swarms (MA-ICBF evaluation).
+
+These definitions are the project's single source of truth. Both the online
+accumulator :class:`EpisodeMetrics` (fed once per environment step) and the
+offline :func:`summarize_trajectory` (recorded trajectories) use them; the
+offline path feeds :class:`EpisodeMetrics` so there is only one implementation.
+
+Definitions
+-----------
+Collision
+    Agent ``i`` is in collision at a step if its distance to another agent's
+    centre is ``< 2r`` (agent-agent) or its distance to a wall box is ``< r``
+    (agent-wall), where ``r`` is the agent radius. Wall boxes are axis-aligned
+    ``[xmin, ymin, xmax, ymax]`` in the xy plane and full height, so the wall
+    distance uses the x and y coordinates only (0 inside a box).
+    **Collision avoidance %** = 100 * fraction of agents that NEVER collided
+    (with an agent or a wall) during the episode.
+Input-constraint violations
+    Number of agents whose applied command left the input limits at least once:
+    componentwise ``|u_k| > limit_k * (1 + tol)`` with a relative tolerance
+    ``tol = 1e-9`` (``MetricConfig.input_tolerance``). A non-finite command
+    component (nan/inf) also counts as a violation.
+Stopped
+    An agent is stopped at a step when its speed is below ``stop_speed``
+    (default 0.01 m/s, the paper's deadlock threshold 0.01).
+Deadlocked
+    An agent that is not at its goal and has been stopped for at least
+    ``deadlock_window`` consecutive steps (default 40 steps = 2 s at
+    dt = 0.05). The MA-ICBF authors' code used 6 steps at dt = 0.05 (0.3 s),
+    which we find too short for input-limited quadrotors that take seconds to
+    brake: a quadrotor slowing down before an obstacle would be miscounted.
+    The window is counted in steps, so pick it for your ``dt``.
+    **Deadlocks** (the headline number) = number of agents deadlocked at the
+    END of the episode; ``ever_deadlocked`` = number of agents that were
+    deadlocked at any step.
+Reached
+    Agent's distance to its goal ``<= reach_tolerance`` (default ``2r``,
+    GCBF's convention; the caller passes the value).
+    **Reach rate** = fraction of agents reached at the END of the episode;
+    **success rate** = fraction reached at the end AND never collided.
+Min distance
+    The smallest agent-agent centre distance seen during the episode (over all
+    agents and steps), and the smallest agent-wall distance (``inf`` if never
+    reported).
+Computation time
+    Controller (policy + safety filter) wall time per step and per agent per
+    step, when the caller reports it (median over steps; ``nan`` if none).
+MPC-ICBF triggers
+    Number of agent-steps on which the safety filter's MPC-ICBF was triggered,
+    when the caller reports it (0 if none).
+
+Everything is batched over agents with numpy arrays.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "MetricConfig",
+    "EpisodeMetrics",
+    "summarize_trajectory",
+    "point_box_distance",
+    "nearest_neighbor_distance",
+    "input_violations",
+]
+
+# Upper bound on the number of float64 elements in one temporary array
+# (about 32 MiB) for the chunked pairwise computations.
+_CHUNK_ELEMENTS = 1 << 22
+
+
+@dataclass(frozen=True)
+class MetricConfig:
+    """Thresholds of the metric definitions (see the module docstring)."""
+
+    stop_speed: float = 0.01
+    deadlock_window: int = 40
+    input_tolerance: float = 1e-9
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.stop_speed) and self.stop_speed >= 0):
+            raise ValueError(f"stop_speed must be finite and >= 0, got {self.stop_speed!r}")
+        if isinstance(self.deadlock_window, bool) or int(self.deadlock_window) != self.deadlock_window \
+                or self.deadlock_window < 1:
+            raise ValueError(f"deadlock_window must be an integer >= 1, got {self.deadlock_window!r}")
+        if not (math.isfinite(self.input_tolerance) and self.input_tolerance >= 0):
+            raise ValueError(f"input_tolerance must be finite and >= 0, got {self.input_tolerance!r}")
+
+
+def _per_agent(name: str, value, n: int, dtype) -> np.ndarray:
+    arr = np.asarray(value)
+    if arr.shape != (n,):
+        raise ValueError(f"{name} must have shape ({n},), got {arr.shape}")
+    return arr.astype(dtype, copy=False)
+
+
+def _min_of(name: str, value, n: int) -> float | None:
+    """Smallest non-nan entry of a scalar or (N,) distance report (None if nothing)."""
+    if value is None:
+        return None
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim != 0 and arr.shape != (n,):
+        raise ValueError(f"{name} must be a scalar or have shape ({n},), got {arr.shape}")
+    arr = np.atleast_1d(arr)
+    arr = arr[~np.isnan(arr)]
+    if arr.size == 0:
+        return None
+    return float(arr.min())
+
+
+class EpisodeMetrics:
+    """Online accumulator fed once per environment step.
+
+    Call :meth:`update` after every environment step with the per-agent flags
+    of the new state, optionally :meth:`record_controller_time` and
+    :meth:`record_filter_report`, and :meth:`summary` at the end.
+    """
+
+    def __init__(self, n_agents: int, config: MetricConfig = MetricConfig()):
+        if isinstance(n_agents, bool) or int(n_agents) != n_agents or n_agents < 1:
+            raise ValueError(f"n_agents must be an integer >= 1, got {n_agents!r}")
+        if not isinstance(config, MetricConfig):
+            raise TypeError(f"config must be a MetricConfig, got {type(config).__name__}")
+        self.n_agents = int(n_agents)
+        self.config = config
+        self.reset()
+
+    def reset(self) -> None:
+        n = self.n_agents
+        self._steps = 0
+        self._ever_collided_agent = np.zeros(n, dtype=bool)
+        self._ever_collided_wall = np.zeros(n, dtype=bool)
+        self._ever_input_violation = np.zeros(n, dtype=bool)
+        self._stopped_steps = np.zeros(n, dtype=np.int64)
+        self._deadlocked = np.zeros(n, dtype=bool)
+        self._ever_deadlocked = np.zeros(n, dtype=bool)
+        self._reached = np.zeros(n, dtype=bool)
+        self._min_agent_distance = math.inf
+        self._min_wall_distance = math.inf
+        self._controller_times: list[float] = []
+        self._mpc_icbf_triggers = 0
+
+    def update(self, *, collided_agent: np.ndarray, collided_wall: np.ndarray, input_violation: np.ndarray,
+               reached: np.ndarray, speed: np.ndarray, min_agent_distance: np.ndarray | float | None = None,
+               min_wall_distance: np.ndarray | float | None = None) -> np.ndarray:
+        """Accumulate one step; returns the bool (N,) array ``deadlocked`` for this step.
+
+        All per-agent arrays have shape (N,) (bool or float; nonzero means True
+        for the flags). ``min_agent_distance`` / ``min_wall_distance`` are the
+        per-agent (N,) or overall scalar smallest distances at this step.
+        """
+        n = self.n_agents
+        collided_agent = _per_agent("collided_agent", collided_agent, n, bool)
+        collided_wall = _per_agent("collided_wall", collided_wall, n, bool)
+        input_violation = _per_agent("input_violation", input_violation, n, bool)
+        reached = _per_agent("reached", reached, n, bool)
+        speed = _per_agent("speed", speed, n, float)
+        dmin_agent = _min_of("min_agent_distance", min_agent_distance, n)
+        dmin_wall = _min_of("min_wall_distance", min_wall_distance, n)
+
+        self._steps += 1
+        self._ever_collided_agent |= collided_agent
+        self._ever_collided_wall |= collided_wall
+        self._ever_input_violation |= input_violation
+        # nan speed compares False: not stopped.
+        stopped = speed < self.config.stop_speed
+        self._stopped_steps = np.where(stopped, self._stopped_steps + 1, 0)
+        self._deadlocked = ~reached & (self._stopped_steps >= self.config.deadlock_window)
+        self._ever_deadlocked |= self._deadlocked
+        self._reached = reached.copy()
+        if dmin_agent is not None:
+            self._min_agent_distance = min(self._min_agent_distance, dmin_agent)
+        if dmin_wall is not None:
+            self._min_wall_distance = min(self._min_wall_distance, dmin_wall)
+        return self._deadlocked.copy()
+
+    def record_controller_time(self, seconds: float) -> None:
+        """Record the wall time (s) of policy + safety filter for one step (all agents)."""
+        seconds = float(seconds)
+        if not (math.isfinite(seconds) and seconds >= 0):
+            raise ValueError(f"seconds must be finite and >= 0, got {seconds!r}")
+        self._controller_times.append(seconds)
+
+    def record_filter_report(self, triggered: np.ndarray) -> None:
+        """Record which agents' MPC-ICBF was triggered at this step (bool (N,))."""
+        triggered = _per_agent("triggered", triggered, self.n_agents, bool)
+        self._mpc_icbf_triggers += int(np.count_nonzero(triggered))
+
+    @property
+    def steps(self) -> int:
+        return self._steps
+
+    @property
+    def stopped_steps(self) -> np.ndarray:
+        """Current consecutive stopped-step counter, int (N,)."""
+        return self._stopped_steps.copy()
+
+    @property
+    def ever_collided(self) -> np.ndarray:
+        """Agents that collided (agent-agent or agent-wall) at least once, bool (N,)."""
+        return self._ever_collided_agent | self._ever_collided_wall
+
+    @property
+    def deadlocked(self) -> np.ndarray:
+        """Agents deadlocked at the latest step, bool (N,)."""
+        return self._deadlocked.copy()
+
+    def summary(self) -> dict[str, float | int]:
+        """The episode's metrics as plain Python floats/ints (json-serialisable)."""
+        n = self.n_agents
+        ever_collided = self.ever_collided
+        n_collided = int(np.count_nonzero(ever_collided))
+        n_reached = int(np.count_nonzero(self._reached))
+        n_success = int(np.count_nonzero(self._reached & ~ever_collided))
+        if self._controller_times:
+            ms = float(np.median(np.asarray(self._controller_times))) * 1000.0
+            ms_agent = ms / n
+        else:
+            ms = ms_agent = math.nan
+        return {
+            "n_agents": n,
+            "steps": int(self._steps),
+            "collision_avoidance_pct": 100.0 * (n - n_collided) / n,
+            "n_collided": n_collided,
+            "n_collided_agent": int(np.count_nonzero(self._ever_collided_agent)),
+            "n_collided_wall": int(np.count_nonzero(self._ever_collided_wall)),
+            "deadlocks": int(np.count_nonzero(self._deadlocked)),
+            "ever_deadlocked": int(np.count_nonzero(self._ever_deadlocked)),
+            "input_violations": int(np.count_nonzero(self._ever_input_violation)),
+            "reach_rate": n_reached / n,
+            "success_rate": n_success / n,
+            "n_reached": n_reached,
+            "min_agent_distance": float(self._min_agent_distance),
+            "min_wall_distance": float(self._min_wall_distance),
+            "controller_ms_per_step": float(ms),
+            "controller_ms_per_agent_step": float(ms_agent),
+            "mpc_icbf_triggers": int(self._mpc_icbf_triggers),
+        }
+
+
+def point_box_distance(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """(P, 2) x (W, 4) -> (P, W) Euclidean distance from each point to each box (0 inside).
+
+    Boxes are axis-aligned ``[xmin, ymin, xmax, ymax]``.
+    """
+    points = np.asarray(points, dtype=float)
+    boxes = np.asarray(boxes, dtype=float)
+    if points.ndim != 2 or points.shape[1] != 2:
+        raise ValueError(f"points must have shape (P, 2), got {points.shape}")
+    if boxes.ndim != 2 or boxes.shape[1] != 4:
+        raise ValueError(f"boxes must have shape (W, 4), got {boxes.shape}")
+    if np.any(boxes[:, 0] > boxes[:, 2]) or np.any(boxes[:, 1] > boxes[:, 3]):
+        raise ValueError("boxes must satisfy xmin <= xmax and ymin <= ymax")
+    x = points[:, 0:1]
+    y = points[:, 1:2]
+    dx = np.maximum(np.maximum(boxes[None, :, 0] - x, x - boxes[None, :, 2]), 0.0)
+    dy = np.maximum(np.maximum(boxes[None, :, 1] - y, y - boxes[None, :, 3]), 0.0)
+    return np.hypot(dx, dy)
+
+
+def nearest_neighbor_distance(positions: np.ndarray) -> np.ndarray:
+    """(..., N, d) -> (..., N): each agent's distance to the nearest other agent's centre.
+
+    ``inf`` for a single agent. Exact O(N^2) differences, chunked over the
+    leading dimensions and over agents so temporaries stay bounded.
+    """
+    positions = np.asarray(positions, dtype=float)
+    if positions.ndim < 2:
+        raise ValueError(f"positions must have shape (..., N, d), got {positions.shape}")
+    lead = positions.shape[:-2]
+    n, d = positions.shape[-2:]
+    flat = positions.reshape((-1, n, d))
+    b_total = flat.shape[0]
+    out = np.full((b_total, n), np.inf)
+    if n < 2 or b_total == 0:
+        return out.reshape(lead + (n,))
+    per_row = n * max(d, 1)
+    rows = max(1, min(n, _CHUNK_ELEMENTS // per_row))
+    batch = max(1, _CHUNK_ELEMENTS // (rows * per_row)) if rows == n else 1
+    for b0 in range(0, b_total, batch):
+        b1 = min(b_total, b0 + batch)
+        block = flat[b0:b1]
+        for i0 in range(0, n, rows):
+            i1 = min(n, i0 + rows)
+            diff = block[:, i0:i1, None, :] - block[:, None, :, :]  # (b, c, N, d)
+            dist = np.sqrt(np.einsum("bcnd,bcnd->bcn", diff, diff))
+            idx = np.arange(i1 - i0)
+            dist[:, idx, idx + i0] = np.inf
+            out[b0:b1, i0:i1] = dist.min(axis=2)
+    return out.reshape(lead + (n,))
+
+
+def input_violations(commands: np.ndarray, limits: np.ndarray, tolerance: float = 1e-9) -> np.ndarray:
+    """(..., m) commands, (m,) symmetric limits -> (...) bool: some component out of limits.
+
+    A component violates when ``|u_k| > limit_k * (1 + tolerance)`` or is non-finite.
+    """
+    commands = np.asarray(commands, dtype=float)
+    limits = np.asarray(limits, dtype=float)
+    if limits.ndim != 1:
+        raise ValueError(f"limits must have shape (m,), got {limits.shape}")
+    if commands.ndim < 1 or commands.shape[-1] != limits.shape[0]:
+        raise ValueError(f"commands must have shape (..., {limits.shape[0]}), got {commands.shape}")
+    if np.any(np.isnan(limits)) or np.any(limits < 0):
+        raise ValueError("limits must be >= 0 (symmetric bounds)")
+    bad = ~np.isfinite(commands) | (np.abs(commands) > limits * (1.0 + tolerance))
+    return bad.any(axis=-1)
+
+
+def summarize_trajectory(positions: np.ndarray, goals: np.ndarray, commands: np.ndarray, limits: np.ndarray,
+                         agent_radius: float, *, walls: np.ndarray | None = None, dt: float = 0.05,
+                         reach_tolerance: float | None = None, config: MetricConfig = MetricConfig()) -> dict:
+    """Metrics of a recorded trajectory (same definitions as :class:`EpisodeMetrics`).
+
+    positions (T+1, N, d) with d = 2 or 3 (positions[0] is the start, T >= 1),
+    goals (N, d), commands (T, N, m) applied commands, limits (m,) symmetric
+    bounds, walls (W, 4) boxes ``[xmin, ymin, xmax, ymax]`` (full height; the
+    distance uses columns 0, 1 of the positions). Step t = 1..T is the
+    transition positions[t-1] -> positions[t] under commands[t-1]; its speed is
+    ``||positions[t] - positions[t-1]|| / dt`` and its reached / collision
+    flags are evaluated at positions[t]. Collisions at positions[0] are also
+    counted (merged into step 1). ``reach_tolerance`` defaults to 2 *
+    agent_radius. Returns :meth:`EpisodeMetrics.summary`.
+    """
+    positions = np.asarray(positions, dtype=float)
+    if positions.ndim != 3 or positions.shape[2] not in (2, 3):
+        raise ValueError(f"positions must have shape (T+1, N, d) with d in (2, 3), got {positions.shape}")
+    t1, n, d = positions.shape
+    if t1 < 2:
+        raise ValueError(f"positions must hold at least 2 time steps (T >= 1), got {positions.shape}")
+    if n < 1:
+        raise ValueError(f"positions must hold at least one agent, got {positions.shape}")
+    steps = t1 - 1
+    goals = np.asarray(goals, dtype=float)
+    if goals.shape != (n, d):
+        raise ValueError(f"goals must have shape ({n}, {d}), got {goals.shape}")
+    limits = np.asarray(limits, dtype=float)
+    if limits.ndim != 1:
+        raise ValueError(f"limits must have shape (m,), got {limits.shape}")
+    m = limits.shape[0]
+    commands = np.asarray(commands, dtype=float)
+    if commands.shape != (steps, n, m):
+        raise ValueError(f"commands must have shape ({steps}, {n}, {m}), got {commands.shape}")
+    agent_radius = float(agent_radius)
+    if not (math.isfinite(agent_radius) and agent_radius > 0):
+        raise ValueError(f"agent_radius must be finite and > 0, got {agent_radius!r}")
+    dt = float(dt)
+    if not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be finite and > 0, got {dt!r}")
+    tol = 2.0 * agent_radius if reach_tolerance is None else float(reach_tolerance)
+    if not tol >= 0:
+        raise ValueError(f"reach_tolerance must be >= 0, got {reach_tolerance!r}")
+
+    # Per-time quantities, vectorised over time and agents: (T+1, N).
+    nn_dist = nearest_neighbor_distance(positions)
+    coll_agent = nn_dist < 2.0 * agent_radius
+    if walls is not None and np.asarray(walls).size > 0:
+        walls = np.asarray(walls, dtype=float)
+        if walls.ndim != 2 or walls.shape[1] != 4:
+            raise ValueError(f"walls must have shape (W, 4), got {walls.shape}")
+        xy = positions[..., :2].reshape(-1, 2)
+        wall_dist = np.empty(xy.shape[0])
+        chunk = max(1, _CHUNK_ELEMENTS // max(1, walls.shape[0]))
+        for p0 in range(0, xy.shape[0], chunk):
+            wall_dist[p0:p0 + chunk] = point_box_distance(xy[p0:p0 + chunk], walls).min(axis=1)
+        wall_dist = wall_dist.reshape(t1, n)
+        coll_wall = wall_dist < agent_radius
+    else:
+        wall_dist = None
+        coll_wall = np.zeros((t1, n), dtype=bool)
+    reached = np.linalg.norm(positions - goals[None], axis=-1) <= tol
+    speed = np.linalg.norm(np.diff(positions, axis=0), axis=-1) / dt  # (T, N)
+    violation = input_violations(commands, limits, config.input_tolerance)  # (T, N)
+
+    # Fold the initial state (t = 0) into step 1.
+    coll_agent[1] |= coll_agent[0]
+    coll_wall[1] |= coll_wall[0]
+    nn_dist[1] = np.fmin(nn_dist[1], nn_dist[0])
+    if wall_dist is not None:
+        wall_dist[1] = np.fmin(wall_dist[1], wall_dist[0])
+
+    acc = EpisodeMetrics(n, config)
+    for t in range(1, t1):
+        acc.update(collided_agent=coll_agent[t], collided_wall=coll_wall[t], input_violation=violation[t - 1],
+                   reached=reached[t], speed=speed[t - 1], min_agent_distance=nn_dist[t],
+                   min_wall_distance=None if wall_dist is None else wall_dist[t])
+    return acc.summary()

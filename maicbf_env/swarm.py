@@ -1,0 +1,363 @@
+"""The batched simulator core: arrays in, arrays out.
+
+``Swarm`` holds every agent's state, goal and bookkeeping as arrays and steps them all at once.
+The PettingZoo adapter (``env.py``), the safety filter and fast policies all talk to it in arrays;
+dicts exist only at the PettingZoo edge.
+
+Observation layout (per agent, flat float32; ``n`` = state dim, ``d`` = position dim, K neighbours,
+Kw walls)::
+
+    [ own (n):         x - [goal, 0...]   own state with the position made relative to the goal
+      waypoint (d):    next waypoint on the maze path minus own position (the goal in the empty world)
+      neighbours K x (n + 1): x_j - x_i for the K nearest agents within the sensing radius
+                       (nearest first), then a mask (1 = present); zero rows when absent
+      walls Kw x 3:    nearest point of each of the Kw nearest walls (within wall_sensing_radius)
+                       minus own xy, then a mask ]
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .dynamics import LinearModel, make_model
+from .metrics import EpisodeMetrics, MetricConfig
+from .worlds import World, make_world
+
+__all__ = ["SwarmConfig", "Swarm", "StepResult"]
+
+
+@dataclass(frozen=True)
+class SwarmConfig:
+    """Every option of the simulator.  ``None`` fields get a derived default (see ``resolved``)."""
+
+    n_agents: int = 64
+    world: str = "maze"
+    dynamics: str = "quadrotor"
+    dt: float = 0.05
+    max_steps: int | None = None  # default: 4 * side / (v_max dt) steps
+    area_size: float | None = None  # default: 10 m up to 64 agents, then 10 * sqrt(N / 64)
+    agent_radius: float = 0.1
+    sensing_radius: float | None = None  # default: what the safety filter's argument needs
+    n_neighbors: int = 8
+    n_wall_obs: int = 4
+    wall_sensing_radius: float = 1.5
+    clip_actions: bool = False
+    scenario: str = "random"  # "random" | "antipodal"
+    z_band: tuple[float, float] = (0.5, 1.5)  # quadrotors: starts and goals are sampled in this band
+    reach_tolerance: float | None = None  # default 2r
+    action_scale: float = 3.0  # action Box = +- action_scale * input limits
+    # rewards
+    progress_weight: float = 10.0
+    goal_bonus: float = 1.0
+    collision_penalty: float = 1.0
+    violation_penalty: float = 0.1
+    deadlock_window: int = 40
+    stop_speed: float = 0.01
+    model_kwargs: dict = field(default_factory=dict)
+
+    def resolved(self, model: LinearModel) -> "SwarmConfig":
+        """Fill derived defaults and validate."""
+        if not isinstance(self.n_agents, (int, np.integer)) or self.n_agents < 1:
+            raise ValueError(f"n_agents must be a positive integer, got {self.n_agents!r}")
+        if self.world not in ("empty", "maze"):
+            raise ValueError(f"unknown world {self.world!r}; expected 'empty' or 'maze'")
+        if self.scenario not in ("random", "antipodal"):
+            raise ValueError(f"unknown scenario {self.scenario!r}; expected 'random' or 'antipodal'")
+        if self.agent_radius <= 0 or not np.isfinite(self.agent_radius):
+            raise ValueError(f"agent_radius must be positive, got {self.agent_radius}")
+        size = self.area_size
+        if size is None:
+            size = 10.0 * float(np.sqrt(max(1.0, self.n_agents / 64.0)))
+        sensing = self.sensing_radius
+        if sensing is None:
+            need = model.min_sensing_radius(self.agent_radius, margin=2 * model.max_step_motion())
+            sensing = float(np.ceil(need * 10.0) / 10.0)
+        if sensing <= 0:
+            raise ValueError(f"sensing_radius must be positive, got {sensing}")
+        steps = self.max_steps
+        if steps is None:
+            steps = int(np.ceil(4.0 * size / (model.v_max * self.dt)))
+        if steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {steps}")
+        reach = self.reach_tolerance if self.reach_tolerance is not None else 2.0 * self.agent_radius
+        return replace(self, area_size=float(size), sensing_radius=float(sensing), max_steps=int(steps),
+                       reach_tolerance=float(reach), n_agents=int(self.n_agents))
+
+
+@dataclass
+class StepResult:
+    """What ``Swarm.step`` returns: arrays over agents."""
+
+    obs: np.ndarray
+    reward: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    info: dict[str, np.ndarray]
+
+
+class Swarm:
+    """Batched multi-agent simulator over a world and a dynamics model."""
+
+    def __init__(self, config: SwarmConfig | None = None, **kwargs):
+        config = config if config is not None else SwarmConfig(**kwargs)
+        self.model: LinearModel = make_model(config.dynamics, dt=config.dt, **config.model_kwargs)
+        self.config = config.resolved(self.model)
+        c = self.config
+        self.n = c.n_agents
+        self.n_state = self.model.state_dim
+        self.n_input = self.model.input_dim
+        self.pos_dim = self.model.pos_dim
+        self.obs_dim = self.n_state + self.pos_dim + c.n_neighbors * (self.n_state + 1) + c.n_wall_obs * 3
+        self.metrics = EpisodeMetrics(self.n, MetricConfig(stop_speed=c.stop_speed, deadlock_window=c.deadlock_window))
+        self.world: World | None = None
+        self.state = np.zeros((self.n, self.n_state))
+        self.goals = np.zeros((self.n, self.pos_dim))
+        self.t = 0
+        self._rng = np.random.default_rng()
+        self._world_rng_seed = None
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def positions(self) -> np.ndarray:
+        return self.state[:, self.model.pos_idx]
+
+    @property
+    def velocities(self) -> np.ndarray:
+        return self.state[:, self.model.vel_idx]
+
+    def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        lim = self.model.u_limit * self.config.action_scale
+        return -lim, lim
+
+    # ------------------------------------------------------------------ reset
+    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Start a new episode; returns (obs, info arrays).  ``options`` may hold ``starts`` and
+        ``goals`` arrays (N, d) or (N, 2), and ``scenario`` ('random' | 'antipodal')."""
+        c = self.config
+        options = dict(options or {})
+        # unknown keys are ignored (PettingZoo's API test passes arbitrary options)
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        rng = self._rng
+        self.world = make_world(c.world, c.area_size, rng, query_radius=max(c.wall_sensing_radius, 1.5))
+        scenario = options.get("scenario", c.scenario)
+        if ("starts" in options) != ("goals" in options):
+            raise ValueError("reset options 'starts' and 'goals' must be given together")
+        if "starts" in options:
+            starts = self._validate_points(options["starts"], "starts")
+            goals = self._validate_points(options["goals"], "goals")
+        elif scenario == "antipodal":
+            starts, goals = self._antipodal()
+        elif scenario == "random":
+            s_xy, g_xy = self.world.sample_starts_goals(self.n, c.agent_radius, rng)
+            starts, goals = self._lift(s_xy, rng), self._lift(g_xy, rng)
+        else:
+            raise ValueError(f"unknown scenario {scenario!r}; expected 'random' or 'antipodal'")
+        self.state = np.zeros((self.n, self.n_state))
+        self.state[:, self.model.pos_idx] = starts
+        self.goals = goals.astype(float).copy()
+        self.t = 0
+        self.metrics.reset()
+        self._reached_once = np.zeros(self.n, dtype=bool)
+        self._last_u = np.zeros((self.n, self.n_input))
+        obs, geo = self._observe()
+        self._remaining = geo["remaining"]
+        info = self._info(geo, np.zeros(self.n, dtype=bool), first=True)
+        return obs, info
+
+    def _lift(self, xy: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        if self.pos_dim == 2:
+            return xy
+        lo, hi = self.config.z_band
+        return np.concatenate([xy, rng.uniform(lo, hi, (len(xy), 1))], axis=1)
+
+    def _antipodal(self) -> tuple[np.ndarray, np.ndarray]:
+        c = self.config
+        if c.world != "empty":
+            raise ValueError("the antipodal-swap scenario needs world='empty' (a circle crosses maze walls)")
+        size = c.area_size
+        spacing = 4.0 * c.agent_radius + 0.1
+        radius = max(0.4 * size, self.n * spacing / (2 * np.pi))
+        if radius > 0.5 * size - 2 * c.agent_radius:
+            raise ValueError(
+                f"antipodal swap of {self.n} agents needs a circle of radius {radius:.2f} m, which does not "
+                f"fit in a world of side {size:.2f} m (set area_size >= {2 * radius + 4 * c.agent_radius:.2f})")
+        ang = 2 * np.pi * np.arange(self.n) / self.n
+        centre = np.array([size / 2, size / 2])
+        s = centre + radius * np.stack([np.cos(ang), np.sin(ang)], 1)
+        g = centre - (s - centre)
+        if self.pos_dim == 3:
+            z = np.full((self.n, 1), float(np.mean(c.z_band)))
+            s, g = np.concatenate([s, z], 1), np.concatenate([g, z], 1)
+        return s, g
+
+    def _validate_points(self, pts, name: str) -> np.ndarray:
+        c = self.config
+        pts = np.asarray(pts, dtype=float)
+        if pts.ndim != 2 or pts.shape[0] != self.n or pts.shape[1] not in (2, self.pos_dim):
+            raise ValueError(f"{name} must have shape ({self.n}, {self.pos_dim}) or ({self.n}, 2), got {pts.shape}")
+        if not np.all(np.isfinite(pts)):
+            bad = int(np.argwhere(~np.isfinite(pts))[0, 0])
+            raise ValueError(f"{name}[{bad}] (agent_{bad}) is not finite: {pts[bad]}")
+        if pts.shape[1] == 2 and self.pos_dim == 3:
+            pts = np.concatenate([pts, np.full((self.n, 1), float(np.mean(c.z_band)))], 1)
+        xy = pts[:, :2]
+        outside = ~self.world.inside_area(xy)
+        if outside.any():
+            i = int(np.argmax(outside))
+            raise ValueError(f"{name}[{i}] (agent_{i}) at {xy[i]} is outside the world [0, {c.area_size:.2f}]^2")
+        wd = self.world.wall_distance(xy)
+        inwall = wd < c.agent_radius
+        if inwall.any():
+            i = int(np.argmax(inwall))
+            raise ValueError(f"{name}[{i}] (agent_{i}) at {xy[i]} is within the agent radius of a wall "
+                             f"(distance {wd[i]:.3f} < r = {c.agent_radius})")
+        pairs = cKDTree(pts).query_pairs(2 * c.agent_radius, output_type="ndarray")
+        if len(pairs):
+            i, j = pairs[0]
+            raise ValueError(f"{name}: agents agent_{i} and agent_{j} overlap (distance "
+                             f"{np.linalg.norm(pts[i] - pts[j]):.3f} < 2r = {2 * c.agent_radius})")
+        return pts
+
+    # ------------------------------------------------------------------ step
+    def validate_actions(self, actions) -> np.ndarray:
+        """(N, m) finite float array or ValueError naming the first bad agent; never mutates state."""
+        a = np.asarray(actions, dtype=float)
+        if a.shape != (self.n, self.n_input):
+            raise ValueError(f"actions must have shape ({self.n}, {self.n_input}), got {a.shape}")
+        finite = np.isfinite(a).all(axis=1)
+        if not finite.all():
+            i = int(np.argmin(finite))
+            raise ValueError(f"action for agent_{i} is not finite: {a[i]}")
+        return a
+
+    def step(self, actions) -> StepResult:
+        """Apply (N, m) commands to every agent at once with the exact discrete map."""
+        if self.world is None:
+            raise RuntimeError("call reset() before step()")
+        u = self.validate_actions(actions)
+        c = self.config
+        if c.clip_actions:
+            u = np.clip(u, -self.model.u_limit, self.model.u_limit)
+        violation = self.model.input_violation(u)
+        self.state = self.model.step(self.state, u)
+        self._last_u = u
+        self.t += 1
+        obs, geo = self._observe()
+        progress = self._remaining - geo["remaining"]
+        self._remaining = geo["remaining"]
+        info = self._info(geo, violation)
+        reached = info["reached"]
+        arrived = reached & ~self._reached_once
+        self._reached_once |= reached
+        collided = info["collision_agent"] | info["collision_wall"]
+        reward = (c.progress_weight * progress + c.goal_bonus * arrived
+                  - c.collision_penalty * collided - c.violation_penalty * violation)
+        truncated = np.full(self.n, self.t >= c.max_steps)
+        terminated = np.zeros(self.n, dtype=bool)
+        return StepResult(obs, reward.astype(np.float32), terminated, truncated, info)
+
+    def _info(self, geo: dict, violation: np.ndarray, first: bool = False) -> dict[str, np.ndarray]:
+        c = self.config
+        r = c.agent_radius
+        nn = geo["nn_dist"]
+        wd = geo["wall_dist"]
+        col_a = nn < 2 * r
+        col_w = wd < r
+        dist_goal = np.linalg.norm(self.positions - self.goals, axis=1)
+        reached = dist_goal <= c.reach_tolerance
+        speed = np.linalg.norm(self.velocities, axis=1)
+        deadlocked = self.metrics.update(collided_agent=col_a, collided_wall=col_w, input_violation=violation,
+                                         reached=reached, speed=speed, min_agent_distance=nn, min_wall_distance=wd)
+        return {
+            "cost": (col_a | col_w).astype(np.float64),
+            "collision_agent": col_a,
+            "collision_wall": col_w,
+            "input_violation": violation,
+            "reached": reached,
+            "deadlocked": deadlocked,
+            "min_distance": nn,
+            "min_wall_distance": wd,
+        }
+
+    # ------------------------------------------------------------------ sensing
+    def neighbors(self, k: int | None = None, radius: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """k nearest agents within radius: (distance (N, k), index (N, k)); inf / N when absent."""
+        k = self.config.n_neighbors if k is None else k
+        radius = self.config.sensing_radius if radius is None else radius
+        pos = self.positions
+        tree = cKDTree(pos)
+        kk = min(k + 1, self.n)
+        d, idx = tree.query(pos, k=kk, distance_upper_bound=radius, workers=-1)
+        d, idx = d.reshape(self.n, kk), idx.reshape(self.n, kk)
+        d, idx = d[:, 1:], idx[:, 1:]  # drop self (distance 0, always first)
+        if k + 1 > kk:
+            pad = k + 1 - kk
+            d = np.concatenate([d, np.full((self.n, pad), np.inf)], 1)
+            idx = np.concatenate([idx, np.full((self.n, pad), self.n)], 1)
+        self._tree = tree
+        return d, idx
+
+    def neighbor_states(self) -> dict[str, np.ndarray]:
+        """Structured neighbour data for graph policies: indices (N, K) (-1 pad), relative states
+        (N, K, n), mask (N, K), plus the wall points (N, Kw, 2) and their mask."""
+        d, idx = self.neighbors()
+        mask = np.isfinite(d)
+        safe = np.where(mask, idx, 0)
+        rel = np.where(mask[..., None], self.state[safe] - self.state[:, None, :], 0.0)
+        wd, wp, _ = self.world.nearest_walls(self.positions[:, :2], self.config.n_wall_obs, self.config.wall_sensing_radius)
+        wmask = np.isfinite(wd)
+        wrel = np.where(wmask[..., None], wp - self.positions[:, None, :2], 0.0)
+        return {"index": np.where(mask, idx, -1), "relative_state": rel, "mask": mask,
+                "wall_points": wrel, "wall_mask": wmask}
+
+    def _observe(self) -> tuple[np.ndarray, dict]:
+        c = self.config
+        N, n, dpos = self.n, self.n_state, self.pos_dim
+        pos = self.positions
+        d, idx = self.neighbors()
+        mask = np.isfinite(d)
+        safe = np.where(mask, idx, 0)
+        obs = np.zeros((N, self.obs_dim), dtype=np.float32)
+        own = self.state.copy()
+        own[:, self.model.pos_idx] -= self.goals
+        obs[:, :n] = own
+        wp, rem = self.world.next_waypoint(pos[:, :2], self.goals[:, :2])
+        if dpos == 3:
+            dz = self.goals[:, 2] - pos[:, 2]
+            wp_rel = np.concatenate([wp - pos[:, :2], dz[:, None]], 1)
+            rem = rem + np.abs(dz)
+        else:
+            wp_rel = wp - pos
+        obs[:, n:n + dpos] = wp_rel
+        o = n + dpos
+        K = c.n_neighbors
+        rel = self.state[safe] - self.state[:, None, :]
+        rel *= mask[..., None]
+        block = np.concatenate([rel, mask[..., None]], axis=2).reshape(N, K * (n + 1))
+        obs[:, o:o + K * (n + 1)] = block
+        o += K * (n + 1)
+        wd, wpts, _ = self.world.nearest_walls(pos[:, :2], c.n_wall_obs, c.wall_sensing_radius)
+        wmask = np.isfinite(wd)
+        wrel = (wpts - pos[:, None, :2]) * wmask[..., None]
+        obs[:, o:] = np.concatenate([wrel, wmask[..., None]], axis=2).reshape(N, c.n_wall_obs * 3)
+        nn = d[:, 0] if K > 0 else self.neighbors(1)[0][:, 0]
+        wall = wd[:, 0] if c.n_wall_obs > 0 else self.world.wall_distance(pos[:, :2])
+        # collisions need the nearest wall even beyond the sensing radius of the observation
+        wall = np.where(np.isfinite(wall), wall, self.world.wall_distance(pos[:, :2]))
+        return obs, {"nn_dist": nn, "wall_dist": wall, "remaining": rem, "waypoint_rel": wp_rel}
+
+    def observe(self) -> np.ndarray:
+        return self._observe()[0]
+
+    def episode_metrics(self) -> dict:
+        """The metric summary of the episode so far (definitions in ``maicbf_env.metrics``)."""
+        return self.metrics.summary()
+
+    # ------------------------------------------------------------------ rendering support
+    def render_data(self) -> dict:
+        return {"positions": self.positions, "goals": self.goals, "walls": self.world.walls,
+                "area": (0.0, 0.0, self.config.area_size, self.config.area_size)}
