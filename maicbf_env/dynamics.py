@@ -233,6 +233,17 @@ class LinearModel:
         per_axis = dA @ self.state_bound + dB @ self.u_limit
         return float(np.linalg.norm(per_axis))
 
+    def max_plan_displacement(self) -> float:
+        """Largest distance an agent can travel, at any future step, under 'any command in the
+        limits now, then the backup', from any envelope state."""
+        return float(np.linalg.norm(self.disp_env_gain @ self.envelope_bound + self.disp_input_gain @ (2 * self.u_limit)))
+
+    def required_sensing_radius(self, agent_radius: float) -> float:
+        """Sensing radius the safety filter's argument needs (docs/safety.md): two agents farther
+        apart than this can't come within 2r (+ the per-step margins) under their plans."""
+        step = self.max_step_motion()
+        return 2.0 * self.max_plan_displacement() + 2.0 * agent_radius + 4.0 * step
+
     def min_sensing_radius(self, agent_radius: float, margin: float) -> float:
         """Sensing radius the filter's argument needs: two agents entering range cannot close the
         gap under their backups (plus one step of motion each) before both have sensed each other."""

@@ -1,0 +1,1 @@
+"""Reference and baseline policies (installed as maicbf_env.baselines)."""

@@ -1,0 +1,620 @@
+"""The batched MPC-ICBF safety filter: (state, proposed actions) -> (safe actions, report).
+
+The construction and the argument are in ``docs/safety.md``.  In short, per agent and step:
+
+1. Plan = "apply u now, then the backup law".  For the linear models the plan's positions at the
+   sample steps tau are affine in u: ``p(tau) = c(tau) + G(tau) (u - u_b)`` with ``c`` the pure
+   backup prediction.  The state envelope and the input limits are a box on u (``envelope_input_box``),
+   which contains the backup input, so input limits hold for every command this filter returns.
+2. Collision prediction: a pair (or agent-wall pair) is considered only if the agents' displacement
+   bounds (valid for every future step and every u in the box) can bring them within reach; the
+   others cannot collide whatever the policy does.  Considered pairs give one half-constraint per
+   sample, linear in u because distance is convex (its linearisation is a global lower bound).
+3. If the backup-backup plan of a pair does not meet its own (margin-inflated) requirement at some
+   sample, both agents of the pair apply the backup (they compute the same predicate from the same
+   sensed states); this keeps the invariant "everyone braking from now on is collision-free".
+4. ``mpc-icbf``: the per-agent constraints are aggregated into ONE smooth constraint
+   ``softmin_beta(g) = -(1/beta) log sum exp(-beta g) >= 0`` (which implies every ``g_k >= 0``),
+   solved in closed form (projection onto a half-space intersected with the box) after
+   linearising 1-3 times; every original constraint is then checked exactly and the few agents that
+   fail go to an exact QP.  ``nn+mpc`` solves the exact per-neighbour QP for every triggered agent.
+5. Deadlock momentum (paper eq. deadlock_resolve): a stuck agent accumulates
+   ``w_t = gamma w_{t-1} + eta grad``, its proposal becomes ``u - K_v w``, and the projection above
+   is the minimum-norm correction Delta* that restores the constraints.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+__all__ = ["FilterConfig", "SafetyFilter", "project_halfspace_box", "default_samples", "solve_qp_exact"]
+
+
+# --------------------------------------------------------------------------- closed form
+def project_halfspace_box(d: np.ndarray, a: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray):
+    """Batched exact solution of  min ||x - d||^2  s.t.  a.x >= b,  lo <= x <= hi.
+
+    d, a, lo, hi: (N, m); b: (N,).  KKT: x(lam) = clip(d + lam a, lo, hi) with lam >= 0, and
+    phi(lam) = a.x(lam) is non-decreasing and piecewise linear with at most 2m kinks: sort the kinks,
+    find the segment where phi crosses b, interpolate.  Exact, no iterations.
+    Returns (x (N, m), feasible (N,) bool); where infeasible, x maximises a.x over the box.
+    """
+    x0 = np.clip(d, lo, hi)
+    phi0 = np.einsum("ij,ij->i", a, x0)
+    ok0 = phi0 >= b
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k1 = (lo - d) / a
+        k2 = (hi - d) / a
+    kinks = np.concatenate([k1, k2], axis=1)
+    kinks = np.where(np.isfinite(kinks) & (kinks > 0), kinks, np.nan)
+    # the largest kink saturates every moving component: phi is constant after it
+    last = np.nanmax(np.where(np.isnan(kinks), -np.inf, kinks), axis=1)
+    last = np.where(np.isfinite(last), last, 0.0)
+    kinks = np.where(np.isnan(kinks), last[:, None], kinks)
+    kinks.sort(axis=1)
+    lam = np.concatenate([np.zeros((len(d), 1)), kinks], axis=1)  # (N, 2m+1)
+    xs = np.clip(d[:, None, :] + lam[..., None] * a[:, None, :], lo[:, None, :], hi[:, None, :])
+    phi = np.einsum("ikj,ij->ik", xs, a)
+    reach = phi >= b[:, None]
+    feasible = reach[:, -1]
+    j = np.argmax(reach, axis=1)  # first kink index where phi >= b
+    j = np.where(feasible, np.maximum(j, 1), 1)
+    rows = np.arange(len(d))
+    l0, l1 = lam[rows, j - 1], lam[rows, j]
+    p0, p1 = phi[rows, j - 1], phi[rows, j]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(p1 > p0, (b - p0) / (p1 - p0), 1.0)
+    lam_star = l0 + np.clip(t, 0.0, 1.0) * (l1 - l0)
+    x = np.clip(d + lam_star[:, None] * a, lo, hi)
+    x = np.where(ok0[:, None], x0, x)
+    best = np.where(a > 0, hi, np.where(a < 0, lo, x0))  # argmax of a.x over the box
+    x = np.where((ok0 | feasible)[:, None], x, best)
+    return x, ok0 | feasible
+
+
+def default_samples(horizon: int) -> np.ndarray:
+    """Relative sample steps: every step for the first 8, then roughly geometric up to horizon."""
+    s = list(range(1, 9))
+    while s[-1] < horizon:
+        s.append(min(horizon, int(np.ceil(s[-1] * 1.35))))
+    return np.array(sorted(set(s)), dtype=np.int64)
+
+
+def solve_qp_exact(delta_des, A, b, lo, hi, solver: str = "proxsuite"):
+    """min ||x - delta_des||^2 s.t. A x >= b, lo <= x <= hi, with a real QP solver (qpsolvers).
+
+    proxsuite is asked to check its duality gap: with default settings it reports SOLVED for wrong
+    answers on a fraction of these tiny problems.  Returns x or None."""
+    import qpsolvers
+
+    m = len(delta_des)
+    kwargs = {}
+    if solver == "proxsuite":
+        kwargs = dict(eps_abs=1e-11, eps_rel=0.0, check_duality_gap=True, eps_duality_gap_abs=1e-11,
+                      eps_duality_gap_rel=0.0, max_iter=10000)
+    try:
+        x = qpsolvers.solve_qp(np.eye(m), -np.asarray(delta_des, float), G=-A, h=-b, lb=lo, ub=hi,
+                               solver=solver, **kwargs)
+    except Exception:  # a solver error is reported as "no solution"; the caller falls back
+        return None
+    return x
+
+
+# --------------------------------------------------------------------------- configuration
+@dataclass(frozen=True)
+class FilterConfig:
+    """Options of the safety filter.  Defaults follow the MA-ICBF paper where it gives values."""
+
+    mode: str = "mpc-icbf"  # "mpc-icbf" | "nn+mpc" | "off"
+    beta: float = 50.0  # log-sum-exp sharpness (paper: 50)
+    sqp_iterations: int = 3  # linearisations of the aggregated constraint
+    collision_prediction: bool = True  # prune pairs that cannot interact (paper's trigger)
+    input_mode: str = "box"  # "box": project onto limits; "icbf": discrete integral CBF on the command
+    icbf_alpha: float = 0.5  # "icbf": |u_t| <= u_max - (1 - alpha)(u_max - |u_{t-1}|)
+    deadlock_momentum: bool = True
+    momentum_gamma: float = 0.99  # paper
+    momentum_eta: float = 0.01  # paper
+    momentum_eps: float = 0.01  # paper's threshold; here on the agent's speed (m/s)
+    momentum_window: int = 20  # steps an agent must be stuck before momentum starts
+    horizon: int | None = None  # backup horizon (steps); default: until the tail bound < tail_tolerance
+    tail_tolerance: float = 0.01  # metres
+    qp_solver: str = "proxsuite"
+    feasibility_tolerance: float = 1e-9
+    allow_short_sensing: bool = False  # accept a sensing radius below what the argument needs (warns)
+
+    def __post_init__(self):
+        if self.mode not in ("mpc-icbf", "nn+mpc", "off"):
+            raise ValueError(f"mode must be 'mpc-icbf', 'nn+mpc' or 'off', got {self.mode!r}")
+        if self.input_mode not in ("box", "icbf"):
+            raise ValueError(f"input_mode must be 'box' or 'icbf', got {self.input_mode!r}")
+        if not 0.0 < self.icbf_alpha <= 1.0:
+            raise ValueError("icbf_alpha must be in (0, 1]")
+        if self.beta <= 0:
+            raise ValueError("beta must be positive")
+
+
+REPORT_KEYS = ("modified", "triggered", "momentum_active", "exact_qp", "backup", "assumption_violated",
+               "min_barrier", "correction", "n_constraints")
+
+
+class SafetyFilter:
+    """Batched safety filter for a swarm of identical linear agents among box walls.
+
+    ``filter(state, u_des, goals=None)`` returns ``(u_safe, report)``; ``report`` holds per-agent
+    arrays (see ``REPORT_KEYS``).  The filter keeps a little state between steps (previous
+    command for the ICBF input mode, deadlock momentum), so call ``reset()`` at episode start.
+    """
+
+    def __init__(self, model, world, agent_radius: float, sensing_radius: float,
+                 config: FilterConfig | None = None, reach_tolerance: float | None = None):
+        self.model, self.world = model, world
+        self.r = float(agent_radius)
+        self.sensing_radius = float(sensing_radius)
+        self.config = config or FilterConfig()
+        self.reach_tolerance = 2 * self.r if reach_tolerance is None else reach_tolerance
+        m = model
+        # continuous-time motion within one step, per agent
+        self.step_margin = m.max_step_motion()
+        H = self.config.horizon
+        if H is None:
+            H = 8
+            while m.tail_bound(H) > self.config.tail_tolerance and H < 5000:
+                H = int(H * 1.25) + 1
+        self.horizon = H
+        self.samples = default_samples(H)
+        self._precompute()
+        need = self.required_sensing_radius()
+        if self.sensing_radius < need:
+            msg = (f"sensing_radius {self.sensing_radius:.3f} m is below the {need:.3f} m the safety argument "
+                   f"needs for this model and agent radius (docs/safety.md)")
+            if not self.config.allow_short_sensing:
+                raise ValueError(msg + "; raise it or pass FilterConfig(allow_short_sensing=True)")
+            warnings.warn(msg + ": the no-collision guarantee does NOT hold", stacklevel=2)
+        self.short_sensing = self.sensing_radius < need
+        if world.query_radius < self._wall_reach_max:
+            raise ValueError(f"world wall index radius {world.query_radius} < {self._wall_reach_max:.3f} m needed")
+        self.reset(0)
+
+    # ------------------------------------------------------------------ precomputation
+    def _precompute(self) -> None:
+        m = self.model
+        n, d = m.state_dim, m.pos_dim
+        P = np.zeros((d, n))
+        P[np.arange(d), m.pos_idx] = 1.0
+        E = m.envelope_matrix
+        S = self.samples
+        Mc, G, EA, EB = [], [], [], []
+        for tau in S:
+            Ak = np.linalg.matrix_power(m.A_cl, int(tau))
+            Ak1 = np.linalg.matrix_power(m.A_cl, int(tau) - 1)
+            Mc.append(P @ Ak)  # backup-predicted position
+            G.append(P @ Ak1 @ m.B)  # effect of the first-step deviation
+            EA.append(E @ Ak)
+            EB.append(np.abs(E @ Ak1 @ m.B))
+        self._Mc = np.concatenate(Mc, axis=0).T  # (n, S*d)
+        self._G = np.stack(G)  # (S, d, m)
+        self._EA = np.concatenate(EA, axis=0).T  # (n, S*q)
+        self._EB = np.stack(EB)  # (S, q, m)
+        gaps = np.diff(S)
+        self._gap_motion = (gaps - 1) * m.max_step_motion()  # per agent, between consecutive samples
+        self._D_max = m.max_plan_displacement()
+        self._wall_reach_max = self._D_max + self.r + self.step_margin
+
+    def required_sensing_radius(self) -> float:
+        """Two agents farther apart than this cannot interact before the next step, whatever they do."""
+        return self.model.required_sensing_radius(self.r)
+
+    def reset(self, n_agents: int) -> None:
+        self._u_prev = np.zeros((n_agents, self.model.input_dim))
+        self._w = np.zeros((n_agents, self.model.pos_dim))
+        self._stuck = np.zeros(n_agents, dtype=np.int64)
+        self._last_dir = np.zeros((n_agents, self.model.pos_dim))
+        self.counters = {"steps": 0, "mpc_icbf_triggers": 0, "exact_qp": 0, "backup": 0, "momentum": 0,
+                         "assumption_violated": 0}
+        self.last_timing = {}
+
+    # ------------------------------------------------------------------ main entry
+    def filter(self, state: np.ndarray, u_des: np.ndarray, goals: np.ndarray | None = None):
+        """Safe commands for every agent.  state (N, n), u_des (N, m) finite; goals (N, d) optional
+        (used by deadlock momentum to tell stuck agents from agents resting at their goal)."""
+        t0 = time.perf_counter()
+        model, cfg = self.model, self.config
+        x = np.asarray(state, dtype=float)
+        u_des = np.asarray(u_des, dtype=float)
+        N, m = u_des.shape
+        if x.shape != (N, model.state_dim):
+            raise ValueError(f"state must have shape ({N}, {model.state_dim}), got {x.shape}")
+        if not np.all(np.isfinite(u_des)):
+            i = int(np.argmin(np.isfinite(u_des).all(axis=1)))
+            raise ValueError(f"proposed action of agent_{i} is not finite: {u_des[i]}")
+        if self._u_prev.shape[0] != N:
+            self.reset(N)
+        rep = {k: np.zeros(N, dtype=bool) for k in REPORT_KEYS}
+        rep["min_barrier"] = np.full(N, np.inf)
+        rep["correction"] = np.zeros(N)
+        rep["n_constraints"] = np.zeros(N, dtype=np.int64)
+        if cfg.mode == "off":
+            self.counters["steps"] += 1
+            return u_des.copy(), rep
+
+        u_b = model.backup(x)
+        lo, hi = model.envelope_input_box(x)
+        bad_env = ~model.in_envelope(x) | np.any(lo > hi + 1e-12, axis=1)
+        if cfg.input_mode == "icbf":
+            lo, hi = self._icbf_box(lo, hi, u_b)
+        # outside the envelope the guarantee does not hold: brake as hard as the limits allow
+        lo = np.where(bad_env[:, None], -model.u_limit, lo)
+        hi = np.where(bad_env[:, None], model.u_limit, hi)
+        u_b_safe = np.clip(u_b, lo, hi)
+        L, U = lo - u_b_safe, hi - u_b_safe
+
+        delta_des = u_des - u_b_safe
+        if cfg.deadlock_momentum:
+            delta_des = delta_des + self._momentum_offset(x)
+
+        t1 = time.perf_counter()
+        rows, scale, brake, unsafe_now, min_h = self._constraints(x, L, U)
+        # trust region: the margins were sized for |delta| <= scale * du_full
+        du_full = np.maximum(np.abs(L), np.abs(U))
+        L = np.maximum(L, -scale[:, None] * du_full)
+        U = np.minimum(U, scale[:, None] * du_full)
+        t2 = time.perf_counter()
+        brake |= bad_env
+        rep["assumption_violated"] = bad_env | unsafe_now
+        rep["min_barrier"] = min_h
+
+        delta = np.clip(delta_des, L, U)
+        ra, rA, rb = rows
+        counts = np.bincount(ra, minlength=N)
+        rep["n_constraints"] = counts
+        has = counts > 0
+        trig = np.zeros(N, dtype=bool)
+        exact = np.zeros(N, dtype=bool)
+        if len(ra):
+            g = np.einsum("ij,ij->i", rA, delta[ra]) - rb
+            viol = np.bincount(ra, weights=(g < -cfg.feasibility_tolerance), minlength=N) > 0
+            trig = viol & ~brake
+            if trig.any():
+                if cfg.mode == "mpc-icbf":
+                    delta, exact = self._solve_aggregated(delta, delta_des, L, U, rows, trig)
+                else:
+                    delta, exact = self._solve_exact(delta, delta_des, L, U, rows, trig, exact_for_all=True)
+        delta = np.where(brake[:, None], 0.0, delta)
+        # final exact check of every constraint (belt and braces): any failure -> backup
+        if len(ra):
+            g = np.einsum("ij,ij->i", rA, delta[ra]) - rb
+            fail = np.bincount(ra, weights=(g < -cfg.feasibility_tolerance), minlength=N) > 0
+            if fail.any():
+                delta[fail] = 0.0
+                brake |= fail
+        u = u_b_safe + np.clip(delta, L, U)
+        t3 = time.perf_counter()
+
+        self._u_prev = u.copy()
+        corr = np.linalg.norm(u - u_des, axis=1)
+        rep["correction"] = corr
+        rep["modified"] = corr > 1e-9
+        rep["triggered"] = trig
+        rep["exact_qp"] = exact
+        rep["backup"] = brake & (has | bad_env)
+        if cfg.deadlock_momentum:
+            rep["momentum_active"] = self._update_momentum(x, rep, goals, rows, delta)
+        c = self.counters
+        c["steps"] += 1
+        c["mpc_icbf_triggers"] += int(trig.sum())
+        c["exact_qp"] += int(exact.sum())
+        c["backup"] += int(rep["backup"].sum())
+        c["momentum"] += int(rep["momentum_active"].sum())
+        c["assumption_violated"] += int(rep["assumption_violated"].sum())
+        self.last_timing = {"setup": t1 - t0, "constraints": t2 - t1, "solve": t3 - t2,
+                            "total": time.perf_counter() - t0}
+        return u, rep
+
+    # ------------------------------------------------------------------ input ICBF
+    def _icbf_box(self, lo, hi, u_b):
+        """Discrete integral CBF on each command component: h = u_max - |u| decays at most by
+        (1 - alpha) per step, so commands approach the limits gradually.  The backup input is kept
+        admissible (safety first): the box is widened to contain it when needed."""
+        a = self.config.icbf_alpha
+        umax = self.model.u_limit
+        bound = umax - (1.0 - a) * (umax - np.abs(self._u_prev))
+        lo2 = np.maximum(lo, -bound)
+        hi2 = np.minimum(hi, bound)
+        lo2 = np.minimum(lo2, np.maximum(u_b, lo))
+        hi2 = np.maximum(hi2, np.minimum(u_b, hi))
+        return lo2, hi2
+
+    # ------------------------------------------------------------------ constraints
+    # trust-region scales tried for each agent's deviation from the backup (largest feasible wins)
+    SCALES = np.array([1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125, 0.0])
+
+    def _margins(self, x, du_full):
+        """Backup-predicted positions C (N, S, d) and per-sample margins (N, S, n_scales).
+
+        margin[i, s, c] bounds how far agent i's plan can move between sample s and the next one
+        (after the last sample: for ever) when its deviation from the backup is within
+        SCALES[c] * du_full: min(uniform speed bound x gap, motion bound from the state at s)."""
+        model = self.model
+        N = len(x)
+        S, d = len(self.samples), model.pos_dim
+        q = model.envelope_matrix.shape[0]
+        C = (x @ self._Mc).reshape(N, S, d)
+        Y0 = np.abs(x @ self._EA).reshape(N, S, q)
+        slack = np.einsum("sqm,im->isq", self._EB, du_full)  # (N, S, q)
+        Y = Y0[..., None, :] + self.SCALES[None, None, :, None] * slack[..., None, :]  # (N, S, c, q)
+        per_axis = Y @ model.disp_env_gain.T  # (N, S, c, d)
+        D_from = np.sqrt(np.einsum("iscd,iscd->isc", per_axis, per_axis))
+        marg = D_from
+        marg[:, :-1] = np.minimum(D_from[:, :-1], self._gap_motion[None, :, None])
+        return C, marg
+
+    def _constraints(self, x, L, U):
+        """Constraint rows (agent, a, b) meaning a . delta >= b (b <= 0: delta = 0 satisfies them),
+        the per-agent trust region scale, the brake set, agents whose current state is already
+        unsafe, and each agent's smallest barrier value (slack of its rows at delta = 0)."""
+        model, world = self.model, self.world
+        N = len(x)
+        r, mc = self.r, self.step_margin
+        du_full = np.maximum(np.abs(L), np.abs(U))
+        C, marg = self._margins(x, du_full)
+        n_sc = len(self.SCALES)
+        full = model.displacement_bound(x, du_full)
+        reach = full + marg[:, :, 0].max(axis=1)
+        pos = x[:, model.pos_idx]
+        brake = np.zeros(N, dtype=bool)
+        unsafe_now = np.zeros(N, dtype=bool)
+        min_h = np.full(N, np.inf)
+        need = np.full((N, n_sc), -np.inf)  # max over the agent's rows of b, per scale
+        Gs = self._G  # (S, d, m)
+        S = len(self.samples)
+        parts = []  # (agent idx (R,), a (R, m), b per scale (R, n_sc))
+
+        # ---- agent-agent: agent i takes r + mc + its own margin and half the predicted distance
+        radius = min(2.0 * float(reach.max(initial=0.0)) + 2 * r + 2 * mc, self.sensing_radius)
+        if not self.config.collision_prediction:
+            radius = self.sensing_radius
+        pairs = cKDTree(pos).query_pairs(radius, output_type="ndarray") if N > 1 else np.zeros((0, 2), int)
+        if len(pairs):
+            i, j = pairs[:, 0], pairs[:, 1]
+            dist0 = np.linalg.norm(pos[i] - pos[j], axis=1)
+            unsafe = dist0 < 2 * r
+            unsafe_now[i[unsafe]] = True
+            unsafe_now[j[unsafe]] = True
+            if self.config.collision_prediction:
+                keep = dist0 <= reach[i] + reach[j] + 2 * r + 2 * mc
+                i, j = i[keep], j[keep]
+            if len(i):
+                dvec = C[i] - C[j]  # (P, S, d)
+                dist = np.sqrt(np.einsum("psd,psd->ps", dvec, dvec))
+                nvec = dvec / np.maximum(dist, 1e-12)[..., None]
+                nvec[dist < 1e-12] = 0.0
+                # certified at the backup point (symmetric: both agents compute the same)
+                m0 = np.maximum(marg[i, :, -1], marg[j, :, -1])
+                h0 = dist - (2 * r + 2 * mc + 2 * m0)
+                pair_brake = (h0 < 0).any(axis=1)
+                brake[i[pair_brake]] = True
+                brake[j[pair_brake]] = True
+                hmin = h0.min(axis=1)
+                np.minimum.at(min_h, i, hmin)
+                np.minimum.at(min_h, j, hmin)
+                a = np.einsum("sdm,psd->psm", Gs, nvec).reshape(-1, Gs.shape[2])  # (P*S, m)
+                half = (r + mc - 0.5 * dist)[..., None]  # (P, S, 1)
+                bi = (half + marg[i]).reshape(-1, n_sc)
+                bj = (half + marg[j]).reshape(-1, n_sc)
+                parts.append((np.repeat(i, S), a, bi))
+                parts.append((np.repeat(j, S), -a, bj))
+
+        # ---- walls (static: full responsibility)
+        if len(world.walls):
+            from maicbf_env.worlds import point_box_closest, point_box_distance_pairs
+
+            cand = world.candidate_walls(pos[:, :2])  # (N, K)
+            walls = world._walls_padded[cand]
+            d0 = point_box_distance_pairs(pos[:, None, :2], walls)
+            valid = cand >= 0
+            unsafe_now |= np.any(valid & (d0 < r), axis=1)
+            near = valid & (d0 <= (reach + r + mc)[:, None]) if self.config.collision_prediction else valid
+            ai, ki = np.nonzero(near)
+            if len(ai):
+                wb = walls[ai, ki]  # (Q, 4)
+                cxy = C[ai][:, :, :2]  # (Q, S, 2)
+                qpt = point_box_closest(cxy, wb[:, None, :])
+                dvec = cxy - qpt
+                dist = np.sqrt(np.einsum("qsd,qsd->qs", dvec, dvec))
+                nvec = dvec / np.maximum(dist, 1e-12)[..., None]
+                nvec[dist < 1e-12] = 0.0
+                h0 = dist - (r + mc + marg[ai, :, -1])
+                brake[ai[(h0 < 0).any(axis=1)]] = True
+                np.minimum.at(min_h, ai, h0.min(axis=1))
+                a = np.einsum("sdm,qsd->qsm", Gs[:, :2, :], nvec).reshape(-1, Gs.shape[2])
+                b = ((r + mc - dist)[..., None] + marg[ai]).reshape(-1, n_sc)
+                parts.append((np.repeat(ai, S), a, b))
+        m = model.input_dim
+        if parts:
+            ra = np.concatenate([p[0] for p in parts])
+            rA = np.concatenate([p[1] for p in parts])
+            rB = np.concatenate([p[2] for p in parts])
+            for c in range(n_sc):
+                np.maximum.at(need[:, c], ra, rB[:, c]) if len(ra) < 256 else None
+            if len(ra) >= 256:
+                order = np.argsort(ra, kind="stable")
+                ra_s = ra[order]
+                uniq, starts = np.unique(ra_s, return_index=True)
+                need[uniq] = np.maximum.reduceat(rB[order], starts, axis=0)
+            ok = need <= 0.0
+            ok[:, -1] = True  # scale 0 (delta = 0): only the brake rule decides
+            scale_idx = np.argmax(ok, axis=1)  # largest scale whose rows all admit delta = 0
+            # Rows use the full-scale requirement, clipped at "no worse than the backup plan" (b <= 0).
+            # That is stricter than the chosen scale needs (b(scale) <= min(b(1), 0)), so it is sound,
+            # keeps delta = 0 feasible, and stops agents from pushing into the smaller-scale margins
+            # (which would shrink their trust region step after step until they freeze).
+            rb = np.minimum(rB[:, 0], 0.0)
+            keep = np.any(np.abs(rA) > 0, axis=1) | (rb > 0)
+            ra, rA, rb = ra[keep], rA[keep], rb[keep]
+        else:
+            ra, rA, rb = np.zeros(0, np.int64), np.zeros((0, m)), np.zeros(0)
+            scale_idx = np.zeros(N, dtype=np.int64)
+        scale = self.SCALES[scale_idx]
+        return (ra, rA, rb), scale, brake, unsafe_now, min_h
+
+    # ------------------------------------------------------------------ solvers
+    def _solve_aggregated(self, delta, delta_des, L, U, rows, trig):
+        """Closed-form MPC-ICBF on the log-sum-exp aggregate, then the exact check; the few agents
+        that still violate an original constraint get the exact QP."""
+        cfg = self.config
+        ra, rA, rb = rows
+        sel = trig[ra]
+        ra_t, rA_t, rb_t = ra[sel], rA[sel], rb[sel]
+        agents = np.nonzero(trig)[0]
+        local = np.full(len(delta), -1)
+        local[agents] = np.arange(len(agents))
+        li = local[ra_t]
+        order = np.argsort(li, kind="stable")
+        li, rA_t, rb_t = li[order], rA_t[order], rb_t[order]
+        starts = np.searchsorted(li, np.arange(len(agents)))
+        dk = delta[agents].copy()
+        dd, Lk, Uk = delta_des[agents], L[agents], U[agents]
+        beta = cfg.beta
+        for _ in range(max(1, cfg.sqp_iterations)):
+            g = np.einsum("ij,ij->i", rA_t, dk[li]) - rb_t
+            gmin = np.minimum.reduceat(g, starts)
+            e = np.exp(-beta * (g - gmin[li]))
+            ssum = np.add.reduceat(e, starts)
+            soft = gmin - np.log(ssum) / beta
+            w = e / ssum[li]
+            grad = np.add.reduceat(w[:, None] * rA_t, starts)
+            # softmin(delta) ~ soft + grad.(delta - dk) >= 0
+            bb = np.einsum("ij,ij->i", grad, dk) - soft
+            dk, _ = project_halfspace_box(dd, grad, bb, Lk, Uk)
+        g = np.einsum("ij,ij->i", rA_t, dk[li]) - rb_t
+        fail = np.minimum.reduceat(g, starts) < -cfg.feasibility_tolerance
+        delta = delta.copy()
+        delta[agents] = dk
+        exact = np.zeros(len(delta), dtype=bool)
+        if fail.any():
+            delta, exact = self._solve_exact(delta, delta_des, L, U, rows, np.isin(np.arange(len(delta)), agents[fail]))
+        return delta, exact
+
+    def _solve_exact(self, delta, delta_des, L, U, rows, which, exact_for_all: bool = False):
+        """Exact per-constraint QP (qpsolvers) for the agents in ``which``; a Python loop, used for
+        the few agents that need it (or for every triggered agent in 'nn+mpc' mode)."""
+        cfg = self.config
+        ra, rA, rb = rows
+        agents = np.nonzero(which)[0]
+        order = np.argsort(ra, kind="stable")
+        ra_s, rA_s, rb_s = ra[order], rA[order], rb[order]
+        lo_idx = np.searchsorted(ra_s, agents, side="left")
+        hi_idx = np.searchsorted(ra_s, agents, side="right")
+        delta = delta.copy()
+        exact = np.zeros(len(delta), dtype=bool)
+        for k, i in enumerate(agents):
+            A = rA_s[lo_idx[k]:hi_idx[k]]
+            b = rb_s[lo_idx[k]:hi_idx[k]]
+            x = solve_qp_exact(delta_des[i], A, b, L[i], U[i], cfg.qp_solver)
+            ok = x is not None and np.all(np.isfinite(x))
+            if ok:
+                x = np.clip(x, L[i], U[i])
+                ok = bool(np.all(A @ x - b >= -cfg.feasibility_tolerance))
+            if not ok:
+                # solver failed or returned an infeasible point: scale the best point towards
+                # delta = 0 (always feasible) until every constraint holds
+                x = self._scale_to_feasible(np.clip(delta_des[i], L[i], U[i]), A, b)
+            delta[i] = x
+            exact[i] = True
+        return delta, exact
+
+    @staticmethod
+    def _scale_to_feasible(x, A, b):
+        """Largest theta in [0, 1] with A (theta x) >= b (b <= 0 so theta = 0 always works)."""
+        ax = A @ x
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lim = np.where(ax < b, b / ax, np.inf)
+        theta = float(np.clip(np.min(lim, initial=1.0), 0.0, 1.0))
+        return theta * x * (1 - 1e-12)
+
+    # ------------------------------------------------------------------ deadlock momentum
+    def _momentum_offset(self, x):
+        """Input offset from the momentum state: the agent is steered along -w (K_v (-w))."""
+        model = self.model
+        if not np.any(self._w):
+            return 0.0
+        v_ref = -self._w
+        zero = np.zeros_like(v_ref)
+        return model.velocity_command(v_ref, x) - model.velocity_command(zero, x)
+
+    def _update_momentum(self, x, rep, goals, rows, delta):
+        """w_t = gamma w_{t-1} + eta grad_x c for agents stuck away from their goal (speed below eps
+        for momentum_window steps while the filter modifies their command); w decays otherwise.
+
+        grad_x c is taken as minus the unit direction that lets the agent progress: the component of
+        its goal direction tangent to the blocking constraint, or, when the blockage is head-on
+        (tangent ~ 0), the blocking normal turned by +90 degrees about z (everyone turns the same
+        way, which breaks symmetric deadlocks).
+        """
+        cfg, model = self.config, self.model
+        N = len(x)
+        d = model.pos_dim
+        speed = np.linalg.norm(model.velocity(x), axis=1)
+        pos = model.position(x)
+        if goals is not None:
+            far = np.linalg.norm(pos - goals, axis=1) > self.reach_tolerance
+        else:
+            far = np.ones(N, dtype=bool)
+        stuck_now = (speed < cfg.momentum_eps) & far & rep["modified"]
+        self._stuck = np.where(stuck_now, self._stuck + 1, 0)
+        active = self._stuck >= cfg.momentum_window
+        self._w *= cfg.momentum_gamma
+        if active.any() and goals is not None:
+            # blocking normal in the plane: the constraint-weighted mean of the rows' position normals,
+            # approximated by the correction direction projected on the xy plane
+            goal_dir = goals - pos
+            if d == 3:
+                goal_dir[:, 2] = 0.0
+            gn = np.linalg.norm(goal_dir, axis=1, keepdims=True)
+            goal_dir = goal_dir / np.maximum(gn, 1e-12)
+            nrm = self._blocking_normal(x, active)
+            tang = goal_dir - np.einsum("ij,ij->i", goal_dir, nrm)[:, None] * nrm
+            tn = np.linalg.norm(tang, axis=1, keepdims=True)
+            turn = np.zeros_like(nrm)
+            turn[:, 0], turn[:, 1] = -nrm[:, 1], nrm[:, 0]
+            direction = np.where(tn > 0.3, tang / np.maximum(tn, 1e-12), turn)
+            grad = -direction
+            self._w[active] += cfg.momentum_eta * grad[active]
+        # keep the momentum within the speed envelope
+        wn = np.linalg.norm(self._w, axis=1, keepdims=True)
+        self._w *= np.minimum(1.0, model.v_max / np.maximum(wn, 1e-12))
+        return active
+
+    def _blocking_normal(self, x, active):
+        """Unit xy direction from the nearest neighbouring agent or wall towards the agent."""
+        model, world = self.model, self.world
+        pos = model.position(x)
+        N, d = pos.shape
+        nrm = np.zeros((N, d))
+        idx = np.nonzero(active)[0]
+        if len(idx) == 0:
+            return nrm
+        tree = cKDTree(pos)
+        dd, jj = tree.query(pos[idx], k=min(2, N))
+        dd = np.atleast_2d(dd)
+        jj = np.atleast_2d(jj)
+        away = np.zeros((len(idx), d))
+        if N > 1:
+            away = pos[idx] - pos[jj[:, 1]]
+            dist_a = dd[:, 1]
+        else:
+            dist_a = np.full(len(idx), np.inf)
+        wd, wp, _ = world.nearest_walls(pos[idx, :2], 1)
+        wall_closer = wd[:, 0] < dist_a
+        away_w = np.zeros_like(away)
+        away_w[:, :2] = pos[idx, :2] - wp[:, 0]
+        away = np.where(wall_closer[:, None], away_w, away)
+        if d == 3:
+            away[:, 2] = 0.0
+        nrm[idx] = away / np.maximum(np.linalg.norm(away, axis=1, keepdims=True), 1e-12)
+        return nrm
