@@ -77,32 +77,56 @@ def project_halfspace_box(d: np.ndarray, a: np.ndarray, b: np.ndarray, lo: np.nd
     return x, ok0 | feasible
 
 
-def default_samples(horizon: int) -> np.ndarray:
-    """Relative sample steps: every step for the first 8, then roughly geometric up to horizon."""
-    s = list(range(1, 9))
+def default_samples(horizon: int, dense: int = 4, growth: float = 1.5) -> np.ndarray:
+    """Relative sample steps: every step for the first ``dense``, then geometric up to horizon.
+    Sparse samples cost margins (motion between samples); dense ones cost time."""
+    s = list(range(1, dense + 1))
     while s[-1] < horizon:
-        s.append(min(horizon, int(np.ceil(s[-1] * 1.35))))
+        s.append(min(horizon, int(np.ceil(s[-1] * growth))))
     return np.array(sorted(set(s)), dtype=np.int64)
 
 
-def solve_qp_exact(delta_des, A, b, lo, hi, solver: str = "proxsuite"):
+PROXQP_SETTINGS = dict(eps_abs=1e-11, eps_rel=0.0, check_duality_gap=True, eps_duality_gap_abs=1e-11,
+                       eps_duality_gap_rel=0.0, max_iter=100000)
+
+
+def solve_qp_exact(delta_des, A, b, lo, hi, solver: str = "proxqp", backup_solver: str | None = "daqp"):
     """min ||x - delta_des||^2 s.t. A x >= b, lo <= x <= hi, with a real QP solver (qpsolvers).
 
-    proxsuite is asked to check its duality gap: with default settings it reports SOLVED for wrong
-    answers on a fraction of these tiny problems.  Returns x or None."""
+    proxsuite's ProxQP is asked for tight tolerances AND a duality-gap check: with its default
+    settings it reports SOLVED for wrong answers on a fraction of these tiny problems.  When it
+    does not converge (about 2% of random instances at these tolerances) ``backup_solver`` answers.
+    Returns x or None."""
     import qpsolvers
 
     m = len(delta_des)
-    kwargs = {}
-    if solver == "proxsuite":
-        kwargs = dict(eps_abs=1e-11, eps_rel=0.0, check_duality_gap=True, eps_duality_gap_abs=1e-11,
-                      eps_duality_gap_rel=0.0, max_iter=10000)
-    try:
-        x = qpsolvers.solve_qp(np.eye(m), -np.asarray(delta_des, float), G=-A, h=-b, lb=lo, ub=hi,
-                               solver=solver, **kwargs)
-    except Exception:  # a solver error is reported as "no solution"; the caller falls back
-        return None
-    return x
+    q = -np.asarray(delta_des, dtype=float)
+    for name in (solver, backup_solver):
+        if name is None:
+            continue
+        if name == "daqp":
+            x = _daqp_direct(q, A, b, lo, hi)
+        else:
+            kwargs = PROXQP_SETTINGS if name == "proxqp" else {}
+            x = qpsolvers.solve_qp(np.eye(m), q, G=-A, h=-b, lb=lo, ub=hi, solver=name, **kwargs)
+        if x is not None and np.all(np.isfinite(x)):
+            return x
+    return None
+
+
+def _daqp_direct(f, A, b, lo, hi):
+    """DAQP called directly (qpsolvers adds ~10-40 us per call, which dominates problems this
+    small): simple bounds first, then the rows b <= A x."""
+    import daqp
+
+    m = len(f)
+    H = np.eye(m)
+    bu = np.concatenate([hi, np.full(len(b), 1e30)])
+    bl = np.concatenate([lo, b])
+    sense = np.zeros(len(bu), dtype=np.int32)
+    x, _, flag, _ = daqp.solve(H, np.ascontiguousarray(f, dtype=float), np.ascontiguousarray(A, dtype=float),
+                               bu, bl, sense)
+    return np.asarray(x) if flag == 1 else None
 
 
 # --------------------------------------------------------------------------- configuration
@@ -112,7 +136,7 @@ class FilterConfig:
 
     mode: str = "mpc-icbf"  # "mpc-icbf" | "nn+mpc" | "off"
     beta: float = 50.0  # log-sum-exp sharpness (paper: 50)
-    sqp_iterations: int = 3  # linearisations of the aggregated constraint
+    sqp_iterations: int = 5  # linearisations of the aggregated constraint
     collision_prediction: bool = True  # prune pairs that cannot interact (paper's trigger)
     input_mode: str = "box"  # "box": project onto limits; "icbf": discrete integral CBF on the command
     icbf_alpha: float = 0.5  # "icbf": |u_t| <= u_max - (1 - alpha)(u_max - |u_{t-1}|)
@@ -123,7 +147,8 @@ class FilterConfig:
     momentum_window: int = 20  # steps an agent must be stuck before momentum starts
     horizon: int | None = None  # backup horizon (steps); default: until the tail bound < tail_tolerance
     tail_tolerance: float = 0.01  # metres
-    qp_solver: str = "proxsuite"
+    qp_solver: str = "proxqp"  # qpsolvers name of proxsuite's ProxQP; used by "nn+mpc"
+    fallback_qp_solver: str = "daqp"  # "mpc-icbf"'s exact fallback (3 variables: an active-set solver is ~40x faster)
     feasibility_tolerance: float = 1e-9
     allow_short_sensing: bool = False  # accept a sensing radius below what the argument needs (warns)
 
@@ -136,6 +161,11 @@ class FilterConfig:
             raise ValueError("icbf_alpha must be in (0, 1]")
         if self.beta <= 0:
             raise ValueError("beta must be positive")
+        import qpsolvers
+
+        for name in (self.qp_solver, self.fallback_qp_solver):
+            if name not in qpsolvers.available_solvers:
+                raise ValueError(f"QP solver {name!r} is not available; installed: {qpsolvers.available_solvers}")
 
 
 REPORT_KEYS = ("modified", "triggered", "momentum_active", "exact_qp", "backup", "assumption_violated",
@@ -200,6 +230,8 @@ class SafetyFilter:
         self._G = np.stack(G)  # (S, d, m)
         self._EA = np.concatenate(EA, axis=0).T  # (n, S*q)
         self._EB = np.stack(EB)  # (S, q, m)
+        self._EBt = self._EB.transpose(2, 0, 1).reshape(m.input_dim, -1)  # (m, S*q)
+        self._Gnorm = np.linalg.norm(self._G, ord=2, axis=(1, 2))  # (S,) spectral norms
         gaps = np.diff(S)
         self._gap_motion = (gaps - 1) * m.max_step_motion()  # per agent, between consecutive samples
         self._D_max = m.max_plan_displacement()
@@ -283,7 +315,7 @@ class SafetyFilter:
                 if cfg.mode == "mpc-icbf":
                     delta, exact = self._solve_aggregated(delta, delta_des, L, U, rows, trig)
                 else:
-                    delta, exact = self._solve_exact(delta, delta_des, L, U, rows, trig, exact_for_all=True)
+                    delta, exact = self._solve_exact(delta, delta_des, L, U, rows, trig, cfg.qp_solver)
         delta = np.where(brake[:, None], 0.0, delta)
         # final exact check of every constraint (belt and braces): any failure -> backup
         if len(ra):
@@ -312,7 +344,7 @@ class SafetyFilter:
         c["momentum"] += int(rep["momentum_active"].sum())
         c["assumption_violated"] += int(rep["assumption_violated"].sum())
         self.last_timing = {"setup": t1 - t0, "constraints": t2 - t1, "solve": t3 - t2,
-                            "total": time.perf_counter() - t0}
+                            "total": time.perf_counter() - t0, **getattr(self, "_section_times", {})}
         return u, rep
 
     # ------------------------------------------------------------------ input ICBF
@@ -344,72 +376,98 @@ class SafetyFilter:
         S, d = len(self.samples), model.pos_dim
         q = model.envelope_matrix.shape[0]
         C = (x @ self._Mc).reshape(N, S, d)
-        Y0 = np.abs(x @ self._EA).reshape(N, S, q)
-        slack = np.einsum("sqm,im->isq", self._EB, du_full)  # (N, S, q)
-        Y = Y0[..., None, :] + self.SCALES[None, None, :, None] * slack[..., None, :]  # (N, S, c, q)
-        per_axis = Y @ model.disp_env_gain.T  # (N, S, c, d)
-        D_from = np.sqrt(np.einsum("iscd,iscd->isc", per_axis, per_axis))
-        marg = D_from
-        marg[:, :-1] = np.minimum(D_from[:, :-1], self._gap_motion[None, :, None])
+        Y0 = np.abs(x @ self._EA).reshape(N * S, q)
+        slack = (du_full @ self._EBt).reshape(N * S, q)  # |E A^(tau-1) B| du
+        g = model.disp_env_gain.T
+        D0 = np.sqrt(((Y0 @ g) ** 2).sum(axis=1)).reshape(N, S)  # motion bound after each sample, delta = 0
+        Ds = np.sqrt(((slack @ g) ** 2).sum(axis=1)).reshape(N, S)  # extra for a full-box deviation
+        marg = D0[..., None] + Ds[..., None] * self.SCALES[None, None, :]  # (N, S, n_scales)
+        marg[:, :-1] = np.minimum(marg[:, :-1], self._gap_motion[None, :, None])
         return C, marg
 
     def _constraints(self, x, L, U):
         """Constraint rows (agent, a, b) meaning a . delta >= b (b <= 0: delta = 0 satisfies them),
         the per-agent trust region scale, the brake set, agents whose current state is already
-        unsafe, and each agent's smallest barrier value (slack of its rows at delta = 0)."""
+        unsafe, and each agent's smallest barrier value (slack at delta = 0 over its pairs/walls).
+
+        Work is pruned in three sound steps: pairs whose relative displacement bound keeps them
+        apart (collision prediction), walls the agent cannot reach, and rows that no command in the
+        box can violate (b <= -|a| . du)."""
         model, world = self.model, self.world
         N = len(x)
         r, mc = self.r, self.step_margin
+        tt = [time.perf_counter()]
         du_full = np.maximum(np.abs(L), np.abs(U))
         C, marg = self._margins(x, du_full)
+        tt.append(time.perf_counter())
         n_sc = len(self.SCALES)
+        marg0 = marg[:, :, -1]
+        margmax = marg[:, :, 0].max(axis=1)
         full = model.displacement_bound(x, du_full)
-        reach = full + marg[:, :, 0].max(axis=1)
         pos = x[:, model.pos_idx]
         brake = np.zeros(N, dtype=bool)
         unsafe_now = np.zeros(N, dtype=bool)
         min_h = np.full(N, np.inf)
-        need = np.full((N, n_sc), -np.inf)  # max over the agent's rows of b, per scale
         Gs = self._G  # (S, d, m)
         S = len(self.samples)
-        parts = []  # (agent idx (R,), a (R, m), b per scale (R, n_sc))
+        Wg, Gg = model.disp_env_gain, model.disp_input_gain
+        E = model.envelope_matrix
+        parts = []  # (agent (R,), sample (R,), a (R, m), half (R,))
+
+        dun = np.linalg.norm(du_full, axis=1)
+
+        def add_rows(agent, nvec_rows, half, sign, dims):
+            """Rows that some command in the trust box could violate (|a . delta| <= |G| |du|);
+            a = sign * G(s)^T n is computed only for those."""
+            b1 = half + marg[agent, :, 0]  # (P, S)
+            cand = b1 > -(self._Gnorm[None, :] * dun[agent][:, None])
+            p, sm = np.nonzero(cand)
+            if len(p) == 0:
+                return
+            n = nvec_rows[p, sm]  # (R, dims)
+            G = Gs[sm]  # (R, d, m)
+            a = n[:, 0, None] * G[:, 0, :]
+            for k in range(1, dims):
+                a = a + n[:, k, None] * G[:, k, :]
+            parts.append((agent[p], sm, sign * a, half[p, sm]))
 
         # ---- agent-agent: agent i takes r + mc + its own margin and half the predicted distance
+        reach = full + margmax
         radius = min(2.0 * float(reach.max(initial=0.0)) + 2 * r + 2 * mc, self.sensing_radius)
         if not self.config.collision_prediction:
             radius = self.sensing_radius
         pairs = cKDTree(pos).query_pairs(radius, output_type="ndarray") if N > 1 else np.zeros((0, 2), int)
         if len(pairs):
             i, j = pairs[:, 0], pairs[:, 1]
-            dist0 = np.linalg.norm(pos[i] - pos[j], axis=1)
+            dp = pos[i] - pos[j]
+            dist0 = np.sqrt((dp * dp).sum(axis=1))
             unsafe = dist0 < 2 * r
             unsafe_now[i[unsafe]] = True
             unsafe_now[j[unsafe]] = True
             if self.config.collision_prediction:
-                keep = dist0 <= reach[i] + reach[j] + 2 * r + 2 * mc
+                # relative motion bound: the pair's relative plan is linear in (x_i - x_j, delta_i - delta_j)
+                rel = np.abs((x[i] - x[j]) @ E.T) @ Wg.T + (du_full[i] + du_full[j]) @ Gg.T
+                relb = np.sqrt((rel * rel).sum(axis=1))
+                keep = dist0 - relb <= 2 * r + 2 * mc + margmax[i] + margmax[j]
                 i, j = i[keep], j[keep]
             if len(i):
                 dvec = C[i] - C[j]  # (P, S, d)
-                dist = np.sqrt(np.einsum("psd,psd->ps", dvec, dvec))
+                dist = np.sqrt((dvec * dvec).sum(axis=2))
                 nvec = dvec / np.maximum(dist, 1e-12)[..., None]
-                nvec[dist < 1e-12] = 0.0
                 # certified at the backup point (symmetric: both agents compute the same)
-                m0 = np.maximum(marg[i, :, -1], marg[j, :, -1])
-                h0 = dist - (2 * r + 2 * mc + 2 * m0)
-                pair_brake = (h0 < 0).any(axis=1)
+                h0 = dist - (2 * r + 2 * mc + 2 * np.maximum(marg0[i], marg0[j]))
+                hmin = h0.min(axis=1)
+                pair_brake = hmin < 0
                 brake[i[pair_brake]] = True
                 brake[j[pair_brake]] = True
-                hmin = h0.min(axis=1)
                 np.minimum.at(min_h, i, hmin)
                 np.minimum.at(min_h, j, hmin)
-                a = np.einsum("sdm,psd->psm", Gs, nvec).reshape(-1, Gs.shape[2])  # (P*S, m)
-                half = (r + mc - 0.5 * dist)[..., None]  # (P, S, 1)
-                bi = (half + marg[i]).reshape(-1, n_sc)
-                bj = (half + marg[j]).reshape(-1, n_sc)
-                parts.append((np.repeat(i, S), a, bi))
-                parts.append((np.repeat(j, S), -a, bj))
+                half = r + mc - 0.5 * dist  # (P, S)
+                add_rows(i, nvec, half, 1.0, nvec.shape[2])
+                add_rows(j, nvec, half, -1.0, nvec.shape[2])
 
-        # ---- walls (static: full responsibility)
+        tt.append(time.perf_counter())
+        # ---- walls (static: the agent takes the whole requirement)
         if len(world.walls):
             from maicbf_env.worlds import point_box_closest, point_box_distance_pairs
 
@@ -418,48 +476,54 @@ class SafetyFilter:
             d0 = point_box_distance_pairs(pos[:, None, :2], walls)
             valid = cand >= 0
             unsafe_now |= np.any(valid & (d0 < r), axis=1)
-            near = valid & (d0 <= (reach + r + mc)[:, None]) if self.config.collision_prediction else valid
+            if self.config.collision_prediction:
+                near = valid & (d0 - full[:, None] <= (r + mc + margmax)[:, None])
+            else:
+                near = valid
             ai, ki = np.nonzero(near)
             if len(ai):
                 wb = walls[ai, ki]  # (Q, 4)
                 cxy = C[ai][:, :, :2]  # (Q, S, 2)
                 qpt = point_box_closest(cxy, wb[:, None, :])
                 dvec = cxy - qpt
-                dist = np.sqrt(np.einsum("qsd,qsd->qs", dvec, dvec))
+                dist = np.sqrt((dvec * dvec).sum(axis=2))
                 nvec = dvec / np.maximum(dist, 1e-12)[..., None]
-                nvec[dist < 1e-12] = 0.0
-                h0 = dist - (r + mc + marg[ai, :, -1])
-                brake[ai[(h0 < 0).any(axis=1)]] = True
-                np.minimum.at(min_h, ai, h0.min(axis=1))
-                a = np.einsum("sdm,qsd->qsm", Gs[:, :2, :], nvec).reshape(-1, Gs.shape[2])
-                b = ((r + mc - dist)[..., None] + marg[ai]).reshape(-1, n_sc)
-                parts.append((np.repeat(ai, S), a, b))
+                h0 = dist - (r + mc + marg0[ai])
+                hmin = h0.min(axis=1)
+                brake[ai[hmin < 0]] = True
+                np.minimum.at(min_h, ai, hmin)
+                # full responsibility: "half" is the whole (r + mc) - distance
+                add_rows(ai, nvec, r + mc - dist, 1.0, 2)
+        tt.append(time.perf_counter())
         m = model.input_dim
+        scale_idx = np.zeros(N, dtype=np.int64)
         if parts:
             ra = np.concatenate([p[0] for p in parts])
-            rA = np.concatenate([p[1] for p in parts])
-            rB = np.concatenate([p[2] for p in parts])
-            for c in range(n_sc):
-                np.maximum.at(need[:, c], ra, rB[:, c]) if len(ra) < 256 else None
-            if len(ra) >= 256:
-                order = np.argsort(ra, kind="stable")
-                ra_s = ra[order]
-                uniq, starts = np.unique(ra_s, return_index=True)
-                need[uniq] = np.maximum.reduceat(rB[order], starts, axis=0)
-            ok = need <= 0.0
-            ok[:, -1] = True  # scale 0 (delta = 0): only the brake rule decides
-            scale_idx = np.argmax(ok, axis=1)  # largest scale whose rows all admit delta = 0
-            # Rows use the full-scale requirement, clipped at "no worse than the backup plan" (b <= 0).
-            # That is stricter than the chosen scale needs (b(scale) <= min(b(1), 0)), so it is sound,
-            # keeps delta = 0 feasible, and stops agents from pushing into the smaller-scale margins
-            # (which would shrink their trust region step after step until they freeze).
-            rb = np.minimum(rB[:, 0], 0.0)
-            keep = np.any(np.abs(rA) > 0, axis=1) | (rb > 0)
-            ra, rA, rb = ra[keep], rA[keep], rb[keep]
+            rs = np.concatenate([p[1] for p in parts])
+            rA = np.concatenate([p[2] for p in parts])
+            rh = np.concatenate([p[3] for p in parts])
+            if len(ra):
+                # trust region: the largest scale whose rows all admit delta = 0, i.e. for every row
+                # half + margin(scale) <= 0.  Reduce rows to (agent, sample) maxima first.
+                key = ra * S + rs
+                hmax = np.full(N * S, -np.inf)
+                np.maximum.at(hmax, key, rh)
+                need = (hmax.reshape(N, S)[..., None] + marg).max(axis=1)  # (N, n_sc)
+                ok = need <= 0.0
+                ok[:, -1] = True  # scale 0 (delta = 0): only the brake rule decides
+                scale_idx = np.argmax(ok, axis=1)
+                # Rows use the full-scale requirement clipped at "no worse than the backup plan"
+                # (b <= 0).  That is stricter than the chosen scale needs (b(scale) <= min(b(1), 0)),
+                # so it is sound, keeps delta = 0 feasible, and stops agents from pushing into the
+                # smaller-scale margins (which would shrink their trust region until they freeze).
+                rb = np.minimum(rh + marg[ra, rs, 0], 0.0)
+            else:
+                rb = np.zeros(0)
         else:
             ra, rA, rb = np.zeros(0, np.int64), np.zeros((0, m)), np.zeros(0)
-            scale_idx = np.zeros(N, dtype=np.int64)
         scale = self.SCALES[scale_idx]
+        tt.append(time.perf_counter())
+        self._section_times = dict(zip(("margins", "pairs", "walls", "rows"), np.diff(tt)))
         return (ra, rA, rb), scale, brake, unsafe_now, min_h
 
     # ------------------------------------------------------------------ solvers
@@ -497,10 +561,12 @@ class SafetyFilter:
         delta[agents] = dk
         exact = np.zeros(len(delta), dtype=bool)
         if fail.any():
-            delta, exact = self._solve_exact(delta, delta_des, L, U, rows, np.isin(np.arange(len(delta)), agents[fail]))
+            which = np.zeros(len(delta), dtype=bool)
+            which[agents[fail]] = True
+            delta, exact = self._solve_exact(delta, delta_des, L, U, rows, which, cfg.fallback_qp_solver)
         return delta, exact
 
-    def _solve_exact(self, delta, delta_des, L, U, rows, which, exact_for_all: bool = False):
+    def _solve_exact(self, delta, delta_des, L, U, rows, which, solver: str):
         """Exact per-constraint QP (qpsolvers) for the agents in ``which``; a Python loop, used for
         the few agents that need it (or for every triggered agent in 'nn+mpc' mode)."""
         cfg = self.config
@@ -515,7 +581,7 @@ class SafetyFilter:
         for k, i in enumerate(agents):
             A = rA_s[lo_idx[k]:hi_idx[k]]
             b = rb_s[lo_idx[k]:hi_idx[k]]
-            x = solve_qp_exact(delta_des[i], A, b, L[i], U[i], cfg.qp_solver)
+            x = solve_qp_exact(delta_des[i], A, b, L[i], U[i], solver)
             ok = x is not None and np.all(np.isfinite(x))
             if ok:
                 x = np.clip(x, L[i], U[i])
