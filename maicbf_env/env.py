@@ -71,7 +71,10 @@ class MAICBFParallelEnv(ParallelEnv):
         m = self.swarm.n_input
         arr = np.empty((self.swarm.n, m))
         for a, v in actions.items():
-            v = np.asarray(v, dtype=float)
+            try:
+                v = np.asarray(v, dtype=float)
+            except (ValueError, TypeError):
+                raise ValueError(f"action for {a} must be a numeric vector of shape ({m},), got {v!r:.80}") from None
             if v.shape != (m,):
                 raise ValueError(f"action for {a} must have shape ({m},), got {v.shape}")
             if not np.all(np.isfinite(v)):

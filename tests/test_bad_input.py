@@ -128,10 +128,6 @@ def test_dict_api_non_dict_actions(bad):
     check_error_then_recover(lambda env: env.step(bad), r"dict")
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: a non-numeric per-agent action (str / dict / object) in the dict API "
-                                        "raises numpy's 'could not convert string to float' ValueError or a "
-                                        "TypeError that does not name the agent (env.actions_to_array calls "
-                                        "np.asarray(v, dtype=float) outside its checks)")
 @pytest.mark.parametrize("value", ["abc", {}, object(), [0.0, 0.0, "x"]], ids=["str", "dict", "object", "mixed"])
 def test_dict_api_non_numeric_action_names_agent(value):
     check_error_then_recover(lambda env: env.step(_with(env, "agent_3", value)), r"agent_3\b")
@@ -187,10 +183,6 @@ def test_batch_api_ragged_row_raises_value_error():
     check_error_then_recover(call, r".")
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: Swarm.validate_actions promises 'ValueError naming the first bad "
-                                        "agent', but a ragged per-agent row raises numpy's 'inhomogeneous shape' "
-                                        "ValueError without the agent, a str row 'could not convert', and a dict "
-                                        "raises TypeError")
 @pytest.mark.parametrize("case", ["ragged", "dict", "str_row"])
 def test_batch_api_per_agent_bad_row_names_agent(case):
     def call(env):
@@ -260,10 +252,6 @@ def test_bad_config_via_aec_env():
         maicbf_env.parallel_env(n_agents=0)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: SwarmConfig.resolved does not validate area_size: 0 or -5 give the "
-                                        "misleading 'max_steps must be >= 1, got 0/-1999', NaN gives numpy's "
-                                        "'cannot convert float NaN to integer'; make_world's 'area_size must be a "
-                                        "positive number' check is never reached")
 @pytest.mark.parametrize("size", [0.0, -5.0, float("nan")])
 def test_bad_area_size_raises(size):
     with pytest.raises(ValueError, match="area_size"):

@@ -304,10 +304,6 @@ def test_episode_metrics():
     assert m["min_agent_distance"] >= 2 * 0.1 + 0.05 - 1e-9
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: Swarm.reset feeds the initial state to EpisodeMetrics.update, so "
-                                        "'steps' is T+1 after T env steps and the deadlock counter starts at 1 "
-                                        "(agents at rest flagged deadlocked after deadlock_window-1 steps), "
-                                        "unlike summarize_trajectory which folds t=0 into step 1")
 def test_metrics_step_count_and_deadlock_window_match_offline():
     W = 3
     env = maicbf_env.parallel_env(n_agents=4, world="empty", dynamics="double_integrator", max_steps=20,

@@ -143,8 +143,11 @@ class FilterConfig:
     deadlock_momentum: bool = True
     momentum_gamma: float = 0.99  # paper
     momentum_eta: float = 0.01  # paper
-    momentum_eps: float = 0.01  # paper's threshold; here on the agent's speed (m/s)
-    momentum_window: int = 20  # steps an agent must be stuck before momentum starts
+    # The paper's threshold is 0.01 on ||u*||; here it is on the agent's speed (m/s).  Measured on
+    # the 16-agent antipodal swap (docs/safety.md): 0.01 m/s and a 20-step window left 0% reached,
+    # 0.03 m/s and 5 steps reached 100% with no collision.
+    momentum_eps: float = 0.03
+    momentum_window: int = 5  # steps an agent must be slow and modified before momentum starts
     horizon: int | None = None  # backup horizon (steps); default: until the tail bound < tail_tolerance
     tail_tolerance: float = 0.01  # metres
     qp_solver: str = "proxqp"  # qpsolvers name of proxsuite's ProxQP; used by "nn+mpc"
@@ -648,7 +651,10 @@ class SafetyFilter:
             tn = np.linalg.norm(tang, axis=1, keepdims=True)
             turn = np.zeros_like(nrm)
             turn[:, 0], turn[:, 1] = -nrm[:, 1], nrm[:, 0]
-            direction = np.where(tn > 0.3, tang / np.maximum(tn, 1e-12), turn)
+            # right-hand rule blended with the tangential progress direction: symmetric jams
+            # (head-on pairs, antipodal swaps) turn into a roundabout instead of a standoff
+            direction = tang + turn
+            direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-12)
             grad = -direction
             self._w[active] += cfg.momentum_eta * grad[active]
         # keep the momentum within the speed envelope
