@@ -69,11 +69,13 @@ class SwarmConfig:
         if self.agent_radius <= 0 or not np.isfinite(self.agent_radius):
             raise ValueError(f"agent_radius must be positive, got {self.agent_radius}")
         size = self.area_size
+        if size is not None and not (isinstance(size, (int, float, np.floating, np.integer)) and np.isfinite(size) and size > 0):
+            raise ValueError(f"area_size must be a positive finite number of metres, got {size!r}")
         if size is None:
             size = 10.0 * float(np.sqrt(max(1.0, self.n_agents / 64.0)))
         sensing = self.sensing_radius
         if sensing is None:
-            need = model.min_sensing_radius(self.agent_radius, margin=2 * model.max_step_motion())
+            need = model.required_sensing_radius(self.agent_radius)
             sensing = float(np.ceil(need * 10.0) / 10.0)
         if sensing <= 0:
             raise ValueError(f"sensing_radius must be positive, got {sensing}")
@@ -98,6 +100,20 @@ class StepResult:
     info: dict[str, np.ndarray]
 
 
+def _first_bad_row(actions, m: int):
+    """Index of the first row that is not a numeric length-m vector (for error messages)."""
+    try:
+        for i, row in enumerate(actions):
+            try:
+                if np.asarray(row, dtype=float).shape != (m,):
+                    return i
+            except (ValueError, TypeError):
+                return i
+    except TypeError:
+        return None
+    return None
+
+
 class Swarm:
     """Batched multi-agent simulator over a world and a dynamics model."""
 
@@ -117,7 +133,7 @@ class Swarm:
         self.goals = np.zeros((self.n, self.pos_dim))
         self.t = 0
         self._rng = np.random.default_rng()
-        self._world_rng_seed = None
+        self._initial = None
 
     # ------------------------------------------------------------------ properties
     @property
@@ -225,7 +241,14 @@ class Swarm:
     # ------------------------------------------------------------------ step
     def validate_actions(self, actions) -> np.ndarray:
         """(N, m) finite float array or ValueError naming the first bad agent; never mutates state."""
-        a = np.asarray(actions, dtype=float)
+        if isinstance(actions, dict):
+            raise ValueError("the batch API takes an (N, m) array; use the env's dict API for dicts")
+        try:
+            a = np.asarray(actions, dtype=float)
+        except (ValueError, TypeError) as err:
+            bad = _first_bad_row(actions, self.n_input)
+            where = f" (first bad row: agent_{bad})" if bad is not None else ""
+            raise ValueError(f"actions must be a numeric ({self.n}, {self.n_input}) array{where}: {err}") from None
         if a.shape != (self.n, self.n_input):
             raise ValueError(f"actions must have shape ({self.n}, {self.n_input}), got {a.shape}")
         finite = np.isfinite(a).all(axis=1)
@@ -270,8 +293,22 @@ class Swarm:
         dist_goal = np.linalg.norm(self.positions - self.goals, axis=1)
         reached = dist_goal <= c.reach_tolerance
         speed = np.linalg.norm(self.velocities, axis=1)
-        deadlocked = self.metrics.update(collided_agent=col_a, collided_wall=col_w, input_violation=violation,
-                                         reached=reached, speed=speed, min_agent_distance=nn, min_wall_distance=wd)
+        if first:
+            # the start state is not a step: its collisions and distances are folded into step 1
+            # (as metrics.summarize_trajectory does), so step counts and deadlock windows agree
+            self._initial = (col_a, col_w, nn, wd)
+            deadlocked = np.zeros(self.n, dtype=bool)
+        else:
+            if self._initial is not None:
+                ia, iw, inn, iwd = self._initial
+                self._initial = None
+                col_a_m, col_w_m = col_a | ia, col_w | iw
+                nn_m, wd_m = np.minimum(nn, inn), np.minimum(wd, iwd)
+            else:
+                col_a_m, col_w_m, nn_m, wd_m = col_a, col_w, nn, wd
+            deadlocked = self.metrics.update(collided_agent=col_a_m, collided_wall=col_w_m, input_violation=violation,
+                                             reached=reached, speed=speed, min_agent_distance=nn_m,
+                                             min_wall_distance=wd_m)
         return {
             "cost": (col_a | col_w).astype(np.float64),
             "collision_agent": col_a,

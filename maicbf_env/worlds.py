@@ -107,24 +107,107 @@ class World:
         """The k nearest walls (within ``radius`` <= query_radius) of each point.
 
         Returns (distance (N, k) with inf padding, closest point (N, k, 2), wall index (N, k), -1 pad).
+        Walls at exactly the same distance (e.g. two walls sharing the closest corner) come in their
+        ``candidate_walls`` order (ascending wall index).
+
+        Fast path: the k + 1 nearest candidates are picked on squared distances packed with the
+        candidate's column into one int64 key (one SIMD partition + sort per row), then only their
+        distances are computed exactly, with the same expression as ``point_box_distance_pairs``.
+        Rows where rounding could make that pick differ from the exact one (two distinct distances
+        within 1e-9 relative, or one within 1e-9 of ``radius``) are redone exactly on all candidates.
         """
         radius = self.query_radius if radius is None else radius
-        cand = self.candidate_walls(xy)
-        boxes = self._walls_padded[cand]  # -1 -> pad row (far away)
-        dist = point_box_distance_pairs(xy[:, None, :], boxes)
-        dist = np.where((cand >= 0) & (dist <= radius), dist, np.inf)
-        kk = min(k, dist.shape[1])
-        if dist.shape[1] > kk:
-            part = np.argpartition(dist, kk - 1, axis=1)[:, :kk]
+        n_cand = self._index.shape[1]
+        kk = min(k, n_cand)
+        wpad = self._walls_padded
+
+        def exact(pts_xy, cells):
+            """Reference: exact distances to all candidates, stable order (ties by column)."""
+            cand = self._index[cells]
+            dist = point_box_distance_pairs(pts_xy[:, None, :], wpad[cand])
+            dist = np.where((cand >= 0) & (dist <= radius), dist, np.inf)
+            part = np.argsort(dist, axis=1, kind="stable")[:, :kk]
+            dd = np.take_along_axis(dist, part, 1)
+            return dd, np.where(np.isfinite(dd), np.take_along_axis(cand, part, 1), -1)
+
+        n = len(xy)
+        pts = None
+        if not (kk >= 1 and n > 0 and isinstance(xy, np.ndarray) and xy.dtype == np.float64 and xy.ndim == 2
+                and xy.shape[1] == 2 and n_cand < (1 << 16)):
+            xy = np.asarray(xy)
+            d, idx = exact(xy, self.cell_of(xy))
         else:
-            part = np.broadcast_to(np.arange(dist.shape[1]), dist.shape).copy()
-        d = np.take_along_axis(dist, part, 1)
-        order = np.argsort(d, axis=1)
-        part = np.take_along_axis(part, order, 1)
-        d = np.take_along_axis(d, order, 1)
-        idx = np.take_along_axis(cand, part, 1)
-        idx = np.where(np.isfinite(d), idx, -1)
-        pts = point_box_closest(xy[:, None, :], self._walls_padded[idx])
+            cache = self.__dict__.get("_nw_tables")
+            if cache is None or cache[0] is not self._index or cache[1] is not wpad:
+                boxes = wpad[self._index]  # (G, C, 4); pad columns -> a box infinitely far away
+                pad = self._index < 0
+                cache = (self._index, wpad, tuple(np.where(pad, np.inf, boxes[..., q]) for q in range(4)),
+                         tuple(np.ascontiguousarray(wpad[:, q]) for q in range(4)))
+                self._nw_tables = cache
+            (x0t, y0t, x1t, y1t), (wx0, wy0, wx1, wy1) = cache[2], cache[3]
+            cells = self.cell_of(xy)
+            S = min(kk + 2, n_cand)  # picks: kk, and two more to see past exact ties at the boundary
+            bits = max(1, (n_cand - 1).bit_length())
+            low = np.int64((1 << bits) - 1)
+            col = np.arange(n_cand, dtype=np.int64)
+            sel = np.empty((n, S), dtype=np.int64)
+            block = 2048  # rows per block, so that the (block, C) temporaries stay in cache
+            for s0 in range(0, n, block):
+                cb = cells[s0:s0 + block]
+                px = xy[s0:s0 + block, 0:1]
+                py = xy[s0:s0 + block, 1:2]
+                dx = x0t[cb]
+                dx -= px
+                t = x1t[cb]
+                np.subtract(px, t, out=t)
+                np.maximum(dx, t, out=dx)
+                np.maximum(dx, 0.0, out=dx)
+                dy = y0t[cb]
+                dy -= py
+                t = y1t[cb]
+                np.subtract(py, t, out=t)
+                np.maximum(dy, t, out=dy)
+                np.maximum(dy, 0.0, out=dy)
+                dx *= dx
+                dy *= dy
+                dx += dy
+                key = dx.view(np.int64)  # non-negative doubles order like their bit patterns
+                key &= ~low
+                key |= col
+                if S < n_cand:
+                    key = np.partition(key, S - 1, axis=1)[:, :S]
+                key.sort(axis=1)
+                sel[s0:s0 + block] = key
+            sel &= low
+            widx = self._index[cells[:, None], sel]  # (N, S) wall indices of the picks, -1 pad
+            px, py = xy[:, 0:1], xy[:, 1:2]
+            h = np.hypot(np.maximum(np.maximum(wx0[widx] - px, px - wx1[widx]), 0.0),
+                         np.maximum(np.maximum(wy0[widx] - py, py - wy1[widx]), 0.0))
+            h[widx < 0] = np.inf
+            # The picks are in exact (distance, column) order, and hold the exact first kk, unless
+            # rounding could have swapped two distances: consecutive picks must be separated by a
+            # relative gap (or be exact ties in column order, or lie beyond the radius), and after
+            # pick kk - 1 a gap must separate the picks from every candidate not picked.
+            lim = radius * (1.0 + 1e-9) if radius > 0 else radius
+            hl, hr = h[:, :-1], h[:, 1:]
+            cut = (hr > hl * (1.0 + 1e-9)) | ~(hl <= lim)  # everything after is farther / beyond
+            fine = cut | ((hr == hl) & (sel[:, 1:] > sel[:, :-1]))
+            bad = ~fine[:, :kk - 1].all(axis=1)
+            tail_cut, tail_fine = cut[:, kk - 1:], fine[:, kk - 1:]
+            bad |= (~tail_fine & (np.cumsum(tail_cut, axis=1) == 0)).any(axis=1)
+            if S < n_cand:
+                bad |= ~tail_cut.any(axis=1)
+            bad |= ((h > radius) & (h <= lim)).any(axis=1)
+            d = h[:, :kk]
+            d = np.where(d <= radius, d, np.inf)
+            idx = np.where(np.isfinite(d), widx[:, :kk], -1)
+            if bad.any():
+                rows = np.flatnonzero(bad)
+                d[rows], idx[rows] = exact(xy[rows], cells[rows])
+            # point_box_closest(xy[:, None, :], wpad[idx]) from contiguous coordinate gathers
+            pts = np.stack((np.clip(px, wx0[idx], wx1[idx]), np.clip(py, wy0[idx], wy1[idx])), axis=-1)
+        if pts is None:
+            pts = point_box_closest(xy[:, None, :], wpad[idx])
         if kk < k:  # pad to k columns
             pad = k - kk
             d = np.concatenate([d, np.full((len(xy), pad), np.inf)], 1)
