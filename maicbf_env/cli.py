@@ -1,0 +1,116 @@
+"""``maicbf`` command line: the demo (the project's main job until the full comparison lands).
+
+    maicbf demo                       # 256 agents, maze, nominal controller, with and without the filter
+    maicbf demo --n-agents 64 --world empty --steps 1500 --out outputs/demo
+
+This module sits at the top of the import graph (like ``examples/``): it may import everything.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def run_episode(n_agents: int, world: str, steps: int, seed: int, filtered: bool, gif: Path | None,
+                frame_every: int, dynamics: str = "quadrotor", policy: str = "nominal", progress: bool = True):
+    """Run one episode of a batch policy, optionally through the safety filter; returns metrics."""
+    import maicbf_env
+    from maicbf_env.baselines import simple_policies
+    from maicbf_env.wrappers import ICBFSafetyWrapper
+
+    env = maicbf_env.parallel_env(n_agents=n_agents, world=world, dynamics=dynamics, max_steps=steps,
+                                  render_mode="rgb_array" if gif else None)
+    if filtered:
+        env = ICBFSafetyWrapper(env)
+    obs, _ = env.reset(seed=seed)
+    obs = np.stack([obs[a] for a in env.unwrapped.possible_agents])
+    pol_cls = {"nominal": simple_policies.NominalPolicy,
+               # asks for twice the input limits, straight at the goal: violations become visible
+               "greedy": lambda e: simple_policies.GoalGreedyPolicy(e, scale=2.0),
+               "random": simple_policies.RandomPolicy}[policy]
+    pol = pol_cls(env)
+    metrics = env.unwrapped.swarm.metrics
+    frames = []
+    label = "filtered" if filtered else "unfiltered"
+    iterator = range(steps)
+    if progress:
+        from tqdm import tqdm
+
+        iterator = tqdm(iterator, desc=f"{label:>10} N={n_agents} {world}", unit="step", file=sys.stderr)
+    for t in iterator:
+        t0 = time.perf_counter()
+        u = pol(obs)
+        if filtered:
+            u, _ = env.filter_actions(u)
+        metrics.record_controller_time(time.perf_counter() - t0)
+        res = env.unwrapped.step_array(u)
+        obs = res.obs
+        if gif and t % frame_every == 0:
+            frames.append(env.unwrapped.render())
+        if res.truncated.all():
+            break
+    summary = env.unwrapped.episode_metrics()
+    summary["filtered"] = filtered
+    if filtered:
+        summary["filter_counters"] = env.filter_counters
+    if gif and frames:
+        from maicbf_env.render import write_gif
+
+        write_gif(frames, gif, fps=10)
+        summary["gif"] = str(gif)
+    env.close()
+    return summary
+
+
+def cmd_demo(args) -> int:
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = []
+    for filtered in (False, True):
+        name = "filtered" if filtered else "unfiltered"
+        gif = None if args.no_gif else out / f"demo_{args.world}_{args.n_agents}_{name}.gif"
+        results.append(run_episode(args.n_agents, args.world, args.steps, args.seed, filtered, gif,
+                                   args.frame_every, dynamics=args.dynamics, policy=args.policy,
+                                   progress=not args.quiet))
+    keys = ["collision_avoidance_pct", "n_collided", "input_violations", "deadlocks", "reach_rate",
+            "success_rate", "min_agent_distance", "min_wall_distance", "controller_ms_per_step",
+            "mpc_icbf_triggers"]
+    print(f"\n{args.policy} controller, N={args.n_agents}, {args.world} world, {args.dynamics}, "
+          f"{args.steps} steps (dt 0.05 s), seed {args.seed}")
+    print(f"| metric | without filter | with ICBFSafetyWrapper |\n|---|---|---|")
+    for k in keys:
+        a, b = results[0][k], results[1][k]
+        fmt = (lambda v: f"{v:.3f}" if isinstance(v, float) else str(v))
+        print(f"| {k} | {fmt(a)} | {fmt(b)} |")
+    (out / "demo_metrics.json").write_text(json.dumps(results, indent=2))
+    print(f"\nwrote {out / 'demo_metrics.json'}" + ("" if args.no_gif else f" and GIFs in {out}/"))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="maicbf", description="maicbf_env command line")
+    sub = parser.add_subparsers(dest="command", required=True)
+    demo = sub.add_parser("demo", help="nominal controller with and without the safety filter")
+    demo.add_argument("--n-agents", type=int, default=256)
+    demo.add_argument("--world", choices=["empty", "maze"], default="maze")
+    demo.add_argument("--dynamics", choices=["quadrotor", "double_integrator"], default="quadrotor")
+    demo.add_argument("--policy", choices=["nominal", "greedy", "random"], default="nominal")
+    demo.add_argument("--steps", type=int, default=2000, help="episode length in steps (dt = 0.05 s)")
+    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--out", default="outputs/demo", help="folder for the GIFs and the metrics JSON")
+    demo.add_argument("--frame-every", type=int, default=20, help="GIF frame every k steps")
+    demo.add_argument("--no-gif", action="store_true")
+    demo.add_argument("--quiet", action="store_true", help="no progress bars")
+    demo.set_defaults(func=cmd_demo)
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
