@@ -237,6 +237,26 @@ class SafetyFilter:
         self._Gnorm = np.linalg.norm(self._G, ord=2, axis=(1, 2))  # (S,) spectral norms
         gaps = np.diff(S)
         self._gap_motion = (gaps - 1) * m.max_step_motion()  # per agent, between consecutive samples
+        # State-dependent gap bounds: within the gap after sample s the plan moves from its sample
+        # point by (P (A_cl^tau - A_cl^tau_s)) x + (G(tau) - G(tau_s)) delta; take elementwise sups
+        # over the gap, in envelope coordinates for the state part.
+        Wg, dG = [], []
+        Tinv, nonpos = m._env_inv, m._nonpos
+        for k in range(len(S) - 1):
+            A_s = np.linalg.matrix_power(m.A_cl, int(S[k]))
+            G_s = P @ np.linalg.matrix_power(m.A_cl, int(S[k]) - 1) @ m.B
+            w = np.zeros((d, len(m.envelope_bound)))
+            g = np.zeros((d, m.input_dim))
+            A_t, A_t1 = A_s.copy(), np.linalg.matrix_power(m.A_cl, int(S[k]) - 1)
+            for _ in range(int(S[k + 1] - S[k]) - 1):
+                A_t1 = A_t
+                A_t = m.A_cl @ A_t
+                w = np.maximum(w, np.abs(P @ (A_t - A_s)[:, nonpos] @ Tinv))
+                g = np.maximum(g, np.abs(P @ A_t1 @ m.B - G_s))
+            Wg.append(w)
+            dG.append(g)
+        self._Wgap = np.concatenate(Wg, axis=0).T if Wg else np.zeros((len(m.envelope_bound), 0))  # (q, (S-1)*d)
+        self._dGgap = np.concatenate(dG, axis=0).T if dG else np.zeros((m.input_dim, 0))  # (m, (S-1)*d)
         self._D_max = m.max_plan_displacement()
         self._wall_reach_max = self._D_max + self.r + self.step_margin
 
@@ -385,7 +405,13 @@ class SafetyFilter:
         D0 = np.sqrt(((Y0 @ g) ** 2).sum(axis=1)).reshape(N, S)  # motion bound after each sample, delta = 0
         Ds = np.sqrt(((slack @ g) ** 2).sum(axis=1)).reshape(N, S)  # extra for a full-box deviation
         marg = D0[..., None] + Ds[..., None] * self.SCALES[None, None, :]  # (N, S, n_scales)
-        marg[:, :-1] = np.minimum(marg[:, :-1], self._gap_motion[None, :, None])
+        # between samples: the tightest of the uniform speed bound, the state-dependent gap bound and
+        # the motion bound from the sample on
+        y = np.abs(x @ model.envelope_matrix.T)
+        gs = np.sqrt((((y @ self._Wgap).reshape(N, S - 1, d)) ** 2).sum(axis=2))  # (N, S-1)
+        gd = np.sqrt((((du_full @ self._dGgap).reshape(N, S - 1, d)) ** 2).sum(axis=2))
+        gap = np.minimum(self._gap_motion[None, :, None], gs[..., None] + gd[..., None] * self.SCALES[None, None, :])
+        marg[:, :-1] = np.minimum(marg[:, :-1], gap)
         return C, marg
 
     def _constraints(self, x, L, U):
