@@ -158,7 +158,9 @@ class Swarm:
         if seed is not None:
             self._rng = np.random.default_rng(seed)
         rng = self._rng
-        self.world = make_world(c.world, c.area_size, rng, query_radius=max(c.wall_sensing_radius, 1.5))
+        # the wall index must reach every wall the safety filter may need (plan displacement + margins)
+        filter_reach = self.model.max_plan_displacement() + c.agent_radius + 2.0 * self.model.max_step_motion()
+        self.world = make_world(c.world, c.area_size, rng, query_radius=max(c.wall_sensing_radius, filter_reach, 1.5))
         scenario = options.get("scenario", c.scenario)
         if ("starts" in options) != ("goals" in options):
             raise ValueError("reset options 'starts' and 'goals' must be given together")
@@ -290,9 +292,24 @@ class Swarm:
         wd = geo["wall_dist"]
         col_a = nn < 2 * r
         col_w = wd < r
-        dist_goal = np.linalg.norm(self.positions - self.goals, axis=1)
+        st, goals = self.state, self.goals
+        pi, vi = self.model.pos_idx, self.model.vel_idx
+        if len(pi) <= 3:
+            # == np.linalg.norm(axis=1) bit for bit (numpy sums 2 or 3 squares in order)
+            e = st[:, pi[0]] - goals[:, 0]
+            acc = e * e
+            v = st[:, vi[0]]
+            sp = v * v
+            for j in range(1, len(pi)):
+                e = st[:, pi[j]] - goals[:, j]
+                acc += e * e
+                v = st[:, vi[j]]
+                sp += v * v
+            dist_goal, speed = np.sqrt(acc), np.sqrt(sp)
+        else:
+            dist_goal = np.linalg.norm(self.positions - goals, axis=1)
+            speed = np.linalg.norm(self.velocities, axis=1)
         reached = dist_goal <= c.reach_tolerance
-        speed = np.linalg.norm(self.velocities, axis=1)
         if first:
             # the start state is not a step: its collisions and distances are folded into step 1
             # (as metrics.summarize_trajectory does), so step counts and deadlock windows agree
@@ -322,20 +339,101 @@ class Swarm:
 
     # ------------------------------------------------------------------ sensing
     def neighbors(self, k: int | None = None, radius: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """k nearest agents within radius: (distance (N, k), index (N, k)); inf / N when absent."""
+        """k nearest agents within radius: (distance (N, k), index (N, k)); inf / N when absent.
+
+        Exactly ``cKDTree(positions).query(positions, k + 1, distance_upper_bound=radius)`` without
+        the self column, computed from Verlet lists: every agent's neighbours within
+        ``radius + skin`` (skin = 0.1 radius) are listed with one tree query, and reused while no
+        agent has moved more than skin / 2 since, so that they contain every agent within
+        ``radius``.  The distances to the listed agents are computed with cKDTree's own expression
+        (bit for bit); rows whose k nearest are not unambiguous (equal distances, a distance
+        within 1e-12 of ``radius``) are answered by the tree query itself.
+        """
         k = self.config.n_neighbors if k is None else k
         radius = self.config.sensing_radius if radius is None else radius
         pos = self.positions
-        tree = cKDTree(pos)
-        kk = min(k + 1, self.n)
-        d, idx = tree.query(pos, k=kk, distance_upper_bound=radius, workers=-1)
-        d, idx = d.reshape(self.n, kk), idx.reshape(self.n, kk)
+        N, dpos = self.n, self.pos_dim
+        kk = min(k + 1, N)
+        # threads pay off only for large swarms (2 cores: ~1.4x at 10k; a loss below ~2k agents)
+        workers = 1 if N < 2048 else -1
+        tree = None
+        if N >= 128 and kk >= 2 and 0.0 < radius < np.inf and np.isfinite(pos).all():
+            skin = 0.1 * radius
+            cache = self.__dict__.get("_verlet")
+            if cache is not None and cache[0] == (kk, radius) and cache[1].shape == pos.shape:
+                disp = pos - cache[1]
+                disp *= disp
+                if not disp.sum(axis=1).max() < (0.45 * skin) ** 2:
+                    cache = None
+            else:
+                cache = None
+            if cache is None:  # (re)build the lists: everything within radius + skin
+                tree = cKDTree(pos)
+                cap = 32
+                while True:
+                    _, lst = tree.query(pos, k=min(cap, N), distance_upper_bound=radius + skin, workers=workers)
+                    if cap >= N or (lst[:, -1] == N).all():
+                        break
+                    cap *= 2
+                lst = np.ascontiguousarray(lst[:, :int((lst < N).sum(axis=1).max())])
+                cache = ((kk, radius), pos.copy(), lst)
+                self._verlet = cache
+            lst = cache[2]
+            L = lst.shape[1]
+            # squared distances to the listed agents, summed in cKDTree's order (index N -> inf)
+            ext = np.empty((dpos, N + 1))
+            ext[:, :N] = pos.T
+            ext[:, N] = np.inf
+            d2 = None
+            for c in range(dpos):
+                t = np.take(ext[c], lst)
+                t -= pos[:, c:c + 1]
+                t *= t
+                if d2 is None:
+                    d2 = t
+                else:
+                    d2 += t
+            # the kk + 1 nearest: one int64 key per entry (squared distance bits, column in the low
+            # bits); a full sort of these short rows is cheaper than a partition
+            S = min(kk + 1, L)
+            bits = max(1, (L - 1).bit_length())
+            low = np.int64((1 << bits) - 1)
+            key = d2.view(np.int64).copy()
+            key &= ~low
+            key |= np.arange(L, dtype=np.int64)
+            key.sort(axis=1)
+            flat = key[:, :S] & low
+            flat += np.arange(0, N * L, L)[:, None]
+            dsel = np.sqrt(np.take(d2, flat))
+            isel = np.take(lst, flat)
+            lo, hi = radius * (1.0 - 1e-12), radius * (1.0 + 1e-12)
+            dl, dr = dsel[:, :-1], dsel[:, 1:]
+            ok = ((dr > dl * (1.0 + 1e-12)) | (dl > hi)).all(axis=1)
+            ok &= ~((dsel >= lo) & (dsel <= hi)).any(axis=1)
+            m = min(S, kk)
+            within = dsel[:, :m] < radius
+            d = np.where(within, dsel[:, :m], np.inf)
+            idx = np.where(within, isel[:, :m], N)
+            if m < kk:
+                d = np.concatenate([d, np.full((N, kk - m), np.inf)], 1)
+                idx = np.concatenate([idx, np.full((N, kk - m), N, dtype=idx.dtype)], 1)
+            if not ok.all():  # ambiguous rows: the tree query itself (per-point results, same tree)
+                rows = np.flatnonzero(~ok)
+                if tree is None:
+                    tree = cKDTree(pos)
+                df, jf = tree.query(pos[rows], k=kk, distance_upper_bound=radius, workers=workers)
+                d[rows], idx[rows] = df.reshape(len(rows), kk), jf.reshape(len(rows), kk)
+        else:
+            tree = cKDTree(pos)
+            d, idx = tree.query(pos, k=kk, distance_upper_bound=radius, workers=workers)
+            d, idx = d.reshape(self.n, kk), idx.reshape(self.n, kk)
         d, idx = d[:, 1:], idx[:, 1:]  # drop self (distance 0, always first)
         if k + 1 > kk:
             pad = k + 1 - kk
             d = np.concatenate([d, np.full((self.n, pad), np.inf)], 1)
             idx = np.concatenate([idx, np.full((self.n, pad), self.n)], 1)
-        self._tree = tree
+        if tree is not None:  # the latest tree built (not every call builds one)
+            self._tree = tree
         return d, idx
 
     def neighbor_states(self) -> dict[str, np.ndarray]:
@@ -352,39 +450,62 @@ class Swarm:
                 "wall_points": wrel, "wall_mask": wmask}
 
     def _observe(self) -> tuple[np.ndarray, dict]:
+        # Every block is computed in float64 and rounded once into the float32 obs (the values of
+        # the straightforward concatenation, bit for bit); the neighbour and wall blocks are
+        # written through (N, K, n + 1) / (N, Kw, 3) views of obs, in row blocks that keep the
+        # (rows, K, n) temporaries in cache, and absent entries are patched afterwards.
         c = self.config
         N, n, dpos = self.n, self.n_state, self.pos_dim
+        state, goals, world = self.state, self.goals, self.world
         pos = self.positions
+        xy = pos[:, :2]
         d, idx = self.neighbors()
-        mask = np.isfinite(d)
-        safe = np.where(mask, idx, 0)
-        obs = np.zeros((N, self.obs_dim), dtype=np.float32)
-        own = self.state.copy()
-        own[:, self.model.pos_idx] -= self.goals
-        obs[:, :n] = own
-        wp, rem = self.world.next_waypoint(pos[:, :2], self.goals[:, :2])
+        K, Kw = c.n_neighbors, c.n_wall_obs
+        obs = np.empty((N, self.obs_dim), dtype=np.float32)  # every column is written below
+        obs[:, :n] = state
+        obs[:, self.model.pos_idx] = pos - goals
+        wp, rem = world.next_waypoint(xy, goals[:, :2])
         if dpos == 3:
-            dz = self.goals[:, 2] - pos[:, 2]
-            wp_rel = np.concatenate([wp - pos[:, :2], dz[:, None]], 1)
+            dz = goals[:, 2] - pos[:, 2]
+            wp_rel = np.empty((N, 3))
+            np.subtract(wp, xy, out=wp_rel[:, :2])
+            wp_rel[:, 2] = dz
             rem = rem + np.abs(dz)
         else:
             wp_rel = wp - pos
         obs[:, n:n + dpos] = wp_rel
         o = n + dpos
-        K = c.n_neighbors
-        rel = self.state[safe] - self.state[:, None, :]
-        rel *= mask[..., None]
-        block = np.concatenate([rel, mask[..., None]], axis=2).reshape(N, K * (n + 1))
-        obs[:, o:o + K * (n + 1)] = block
+        if K > 0:
+            mask = np.isfinite(d)
+            safe = np.where(mask, idx, 0)
+            nb = obs[:, o:o + K * (n + 1)].reshape(N, K, n + 1)  # a view (splits the last axis)
+            rows = 1024
+            for r0 in range(0, N, rows):
+                r1 = min(N, r0 + rows)
+                # x_j - x_i in float64, rounded once into obs (the float32 cast of the float64 block)
+                np.subtract(state[safe[r0:r1]], state[r0:r1, None, :], out=nb[r0:r1, :, :n], casting="unsafe")
+            nb[:, :, n] = mask
+            ai, aj = np.nonzero(~mask)
+            if len(ai):  # absent neighbours: (x_0 - x_i) * 0, zeros with those signs
+                nb[ai, aj, :n] = (state[0] - state[ai]) * 0.0
         o += K * (n + 1)
-        wd, wpts, _ = self.world.nearest_walls(pos[:, :2], c.n_wall_obs, c.wall_sensing_radius)
-        wmask = np.isfinite(wd)
-        wrel = (wpts - pos[:, None, :2]) * wmask[..., None]
-        obs[:, o:] = np.concatenate([wrel, wmask[..., None]], axis=2).reshape(N, c.n_wall_obs * 3)
+        if Kw > 0:
+            wd, wpts, _ = world.nearest_walls(xy, Kw, c.wall_sensing_radius)
+            wmask = np.isfinite(wd)
+            wv = obs[:, o:].reshape(N, Kw, 3)
+            np.subtract(wpts, xy[:, None, :], out=wv[:, :, :2], casting="unsafe")
+            wv[:, :, 2] = wmask
+            ai, aj = np.nonzero(~wmask)
+            if len(ai):  # no wall in range: (pad point - x) * 0
+                wv[ai, aj, :2] = (wpts[ai, aj] - xy[ai]) * 0.0
+            # collisions need the nearest wall even beyond the sensing radius of the observation
+            wall = wd[:, 0].copy()
+            far = ~np.isfinite(wall)
+            if far.any():
+                wall[far] = world.wall_distance(xy[far])
+        else:
+            wall = world.wall_distance(xy)
         nn = d[:, 0] if K > 0 else self.neighbors(1)[0][:, 0]
-        wall = wd[:, 0] if c.n_wall_obs > 0 else self.world.wall_distance(pos[:, :2])
-        # collisions need the nearest wall even beyond the sensing radius of the observation
-        wall = np.where(np.isfinite(wall), wall, self.world.wall_distance(pos[:, :2]))
         return obs, {"nn_dist": nn, "wall_dist": wall, "remaining": rem, "waypoint_rel": wp_rel}
 
     def observe(self) -> np.ndarray:

@@ -40,10 +40,63 @@ def project_halfspace_box(d: np.ndarray, a: np.ndarray, b: np.ndarray, lo: np.nd
     """Batched exact solution of  min ||x - d||^2  s.t.  a.x >= b,  lo <= x <= hi.
 
     d, a, lo, hi: (N, m); b: (N,).  KKT: x(lam) = clip(d + lam a, lo, hi) with lam >= 0, and
-    phi(lam) = a.x(lam) is non-decreasing and piecewise linear with at most 2m kinks: sort the kinks,
-    find the segment where phi crosses b, interpolate.  Exact, no iterations.
+    phi(lam) = a.x(lam) is non-decreasing and piecewise linear with at most 2m kinks: find the
+    segment between kinks where phi crosses b, interpolate.  Exact, no iterations.
     Returns (x (N, m), feasible (N,) bool); where infeasible, x maximises a.x over the box.
+
+    float64 inputs take ``_project_core`` (component-major arrays, no sort; the same values).
     """
+    d, a, b, lo, hi = (np.asarray(v) for v in (d, a, b, lo, hi))
+    if not (d.ndim == 2 and a.shape == lo.shape == hi.shape == d.shape and b.shape == d.shape[:1]
+            and all(v.dtype == np.float64 for v in (d, a, b, lo, hi)) and _einsum_lanes_match(d.shape[1])):
+        return _project_halfspace_box_rows(d, a, b, lo, hi)
+    dT, aT, loT, hiT = (np.ascontiguousarray(v.T) for v in (d, a, lo, hi))
+    x0T = np.clip(dT, loT, hiT)
+    xT, feasible = _project_core(dT, loT, hiT, x0T, np.stack([loT - dT, hiT - dT]), aT, b)
+    return np.ascontiguousarray(xT.T), feasible
+
+
+def _project_core(dT, loT, hiT, x0T, kc, aT, b):
+    """``project_halfspace_box`` on component-major data: dT, loT, hiT, aT (m, N),
+    x0T = clip(dT, loT, hiT), kc = [loT - dT, hiT - dT] (2, m, N) (the parts that an iterative
+    caller can keep between calls), b (N,).  Returns (xT (m, N), feasible (N,)).
+
+    Same values as ``_project_halfspace_box_rows``, without sorting the kinks: phi is computed at
+    every kink, and as it is non-decreasing in lam (also in floating point: each term is a monotone
+    function of lam, and rounded sums are monotone), the crossing segment [l0, l1] is bounded by the
+    largest kink (or 0) where phi < b and the smallest where phi >= b."""
+    m, N = dT.shape
+    phi0 = _dot_lanes(list(aT * x0T))
+    ok0 = phi0 >= b
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        kinks = (kc / aT).reshape(2 * m, N)
+        valid = np.isfinite(kinks) & (kinks > 0)
+        # the largest kink saturates every moving component: phi is constant after it
+        last = np.where(valid, kinks, -np.inf).max(axis=0)
+        last = np.where(np.isfinite(last), last, 0.0)
+        kinks = np.where(valid, kinks, last)  # (2m, N)
+        xs = kinks * aT[:, None, :]  # x(kink), per component: (m, 2m, N)
+        xs += dT[:, None, :]
+        np.maximum(xs, loT[:, None, :], out=xs)  # = np.clip (values), at less call overhead
+        np.minimum(xs, hiT[:, None, :], out=xs)
+        xs *= aT[:, None, :]
+        phi = _dot_lanes(list(xs))  # (2m, N)
+        reach = phi >= b
+        feasible = reach.any(axis=0)  # phi at the largest kink >= b
+        l1 = np.where(reach, kinks, np.inf).min(axis=0)
+        p1 = np.where(reach, phi, np.inf).min(axis=0)
+        l0 = np.maximum(np.where(reach, -np.inf, kinks).max(axis=0), 0.0)
+        p0 = np.maximum(np.where(reach, -np.inf, phi).max(axis=0), phi0)
+        t = np.where(p1 > p0, (b - p0) / (p1 - p0), 1.0)
+        lam_star = l0 + np.clip(t, 0.0, 1.0) * (l1 - l0)  # (not finite where unused below)
+        xT = np.clip(dT + lam_star * aT, loT, hiT)
+    xT = np.where(ok0, x0T, xT)
+    best = np.where(aT > 0, hiT, np.where(aT < 0, loT, x0T))  # argmax of a.x over the box
+    return np.where(ok0 | feasible, xT, best), ok0 | feasible
+
+
+def _project_halfspace_box_rows(d, a, b, lo, hi):
+    """``project_halfspace_box`` in the row-major formulation (any dtype or layout)."""
     x0 = np.clip(d, lo, hi)
     phi0 = np.einsum("ij,ij->i", a, x0)
     ok0 = phi0 >= b
@@ -77,13 +130,35 @@ def project_halfspace_box(d: np.ndarray, a: np.ndarray, b: np.ndarray, lo: np.nd
     return x, ok0 | feasible
 
 
-def default_samples(horizon: int, dense: int = 4, growth: float = 1.5) -> np.ndarray:
-    """Relative sample steps: every step for the first ``dense``, then geometric up to horizon.
-    Sparse samples cost margins (motion between samples); dense ones cost time."""
-    s = list(range(1, dense + 1))
-    while s[-1] < horizon:
-        s.append(min(horizon, int(np.ceil(s[-1] * growth))))
-    return np.array(sorted(set(s)), dtype=np.int64)
+def _dot_lanes(products: list) -> np.ndarray:
+    """Sum of the m arrays ``products`` in the order np.einsum uses for a short contraction (two
+    lanes, even and odd terms, added last), so results match einsum's bit for bit."""
+    even = products[0]
+    for p in products[2::2]:
+        even = even + p
+    if len(products) == 1:
+        return even
+    odd = products[1]
+    for p in products[3::2]:
+        odd = odd + p
+    return even + odd
+
+
+_EINSUM_LANES: dict = {}
+
+
+def _einsum_lanes_match(m: int) -> bool:
+    """Whether ``_dot_lanes`` reproduces np.einsum('ij,ij->i') and ('ikj,ij->ik') for m terms on
+    this numpy build (checked once per m on random data)."""
+    ok = _EINSUM_LANES.get(m)
+    if ok is None:
+        rng = np.random.default_rng(m)
+        a, x, xs = rng.standard_normal((64, m)), rng.standard_normal((64, m)), rng.standard_normal((64, 5, m))
+        ok = (m >= 1 and np.array_equal(np.einsum("ij,ij->i", a, x), _dot_lanes([a[:, c] * x[:, c] for c in range(m)]))
+              and np.array_equal(np.einsum("ikj,ij->ik", xs, a),
+                                 _dot_lanes([xs[:, :, c] * a[:, None, c] for c in range(m)])))
+        _EINSUM_LANES[m] = bool(ok)
+    return _EINSUM_LANES[m]
 
 
 PROXQP_SETTINGS = dict(eps_abs=1e-11, eps_rel=0.0, check_duality_gap=True, eps_duality_gap_abs=1e-11,
@@ -127,6 +202,37 @@ def _daqp_direct(f, A, b, lo, hi):
     x, _, flag, _ = daqp.solve(H, np.ascontiguousarray(f, dtype=float), np.ascontiguousarray(A, dtype=float),
                                bu, bl, sense)
     return np.asarray(x) if flag == 1 else None
+
+
+# --------------------------------------------------------------------------- small dense helpers
+# OpenBLAS runs a product on several threads above about 2^18 multiply-adds.  The filter's products
+# are thin (N x 8 times 8 x 70 and the like): threads gain little, and when the cores are shared
+# every threaded call waits for the other threads' time slices (milliseconds).  So products are
+# issued in row blocks below that size; each row's result is the same as in one call.
+_SERIAL_BLAS_WORK = 1 << 17
+
+
+def _matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a @ b for 2-D a (n, k) and b (k, c), in row blocks that OpenBLAS runs on the calling thread."""
+    n, k = a.shape
+    c = b.shape[1]
+    rows = max(1, _SERIAL_BLAS_WORK // max(1, k * c))
+    if n <= rows:
+        return a @ b
+    out = np.empty((n, c), dtype=np.result_type(a, b))
+    for s in range(0, n, rows):
+        np.matmul(a[s:s + rows], b, out=out[s:s + rows])
+    return out
+
+
+def _norm_groups(Z: np.ndarray, d: int) -> np.ndarray:
+    """Euclidean norms of consecutive groups of d columns: (M, G*d) -> (M, G); the same sums, in the
+    same order, as ``np.sqrt((Z.reshape(M, G, d) ** 2).sum(axis=2))`` without a short-axis reduce."""
+    Z2 = Z * Z
+    ss = Z2[:, 0::d] + Z2[:, 1::d] if d > 1 else Z2.copy()
+    for k in range(2, d):
+        ss += Z2[:, k::d]
+    return np.sqrt(ss)
 
 
 # --------------------------------------------------------------------------- configuration
@@ -195,9 +301,15 @@ class SafetyFilter:
         self.step_margin = m.max_step_motion()
         H = self.config.horizon
         if H is None:
-            H = 8
-            while m.tail_bound(H) > self.config.tail_tolerance and H < 5000:
-                H = int(H * 1.25) + 1
+            # the horizon depends only on the model and the tolerance: cache it on the model, so that
+            # the wrapper's per-reset rebuild is cheap
+            cache = m.__dict__.setdefault("_filter_horizon_cache", {})
+            H = cache.get(self.config.tail_tolerance)
+            if H is None:
+                H = 8
+                while m.tail_bound(H) > self.config.tail_tolerance and H < 5000:
+                    H = int(H * 1.25) + 1
+                cache[self.config.tail_tolerance] = H
         self.horizon = H
         self.samples = default_samples(H)
         self._precompute()
@@ -389,30 +501,57 @@ class SafetyFilter:
     SCALES = np.array([1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125, 0.0])
 
     def _margins(self, x, du_full):
-        """Backup-predicted positions C (N, S, d) and per-sample margins (N, S, n_scales).
+        """Backup-predicted sample positions and per-sample margins.
 
         margin[i, s, c] bounds how far agent i's plan can move between sample s and the next one
         (after the last sample: for ever) when its deviation from the backup is within
-        SCALES[c] * du_full: min(uniform speed bound x gap, motion bound from the state at s)."""
+        SCALES[c] * du_full: the tightest of the uniform speed bound x gap, the state-dependent gap
+        bound and the motion bound from the state at s.
+
+        Returns ``(Cd, marg1, marg0, marg_at)``, sample-major: the sample positions per axis (d arrays
+        (S, N)), the margins at scale 1 and at scale 0 (S, N), and ``marg_at(agents)`` -> those agents'
+        margins at every scale, (n_scales, S, n).  Only agents with constraint rows need every scale,
+        so the (N, S, n_scales) array is never built."""
         model = self.model
         N = len(x)
         S, d = len(self.samples), model.pos_dim
         q = model.envelope_matrix.shape[0]
-        C = (x @ self._Mc).reshape(N, S, d)
-        Y0 = np.abs(x @ self._EA).reshape(N * S, q)
-        slack = (du_full @ self._EBt).reshape(N * S, q)  # |E A^(tau-1) B| du
-        g = model.disp_env_gain.T
-        D0 = np.sqrt(((Y0 @ g) ** 2).sum(axis=1)).reshape(N, S)  # motion bound after each sample, delta = 0
-        Ds = np.sqrt(((slack @ g) ** 2).sum(axis=1)).reshape(N, S)  # extra for a full-box deviation
-        marg = D0[..., None] + Ds[..., None] * self.SCALES[None, None, :]  # (N, S, n_scales)
+        tab = self.__dict__.get("_margin_tables")
+        if tab is None:
+            # C's columns regrouped axis-major (one (N, S) block per axis); disp_env_gain^T contiguous
+            perm = (np.arange(S)[None, :] * d + np.arange(d)[:, None]).ravel()
+            tab = self._margin_tables = (np.ascontiguousarray(self._Mc[:, perm]),
+                                         np.ascontiguousarray(model.disp_env_gain.T))
+        Mc_axis, g = tab
+        Call = np.ascontiguousarray(_matmul(x, Mc_axis).T)  # (d * S, N)
+        Cd = [Call[k * S:(k + 1) * S] for k in range(d)]
+        Y0 = np.abs(_matmul(x, self._EA)).reshape(N * S, q)
+        slack = _matmul(du_full, self._EBt).reshape(N * S, q)  # |E A^(tau-1) B| du
+        D0 = _norm_groups(_matmul(Y0, g), d).reshape(N, S)  # motion bound after each sample, delta = 0
+        Ds = _norm_groups(_matmul(slack, g), d).reshape(N, S)  # extra for a full-box deviation
         # between samples: the tightest of the uniform speed bound, the state-dependent gap bound and
         # the motion bound from the sample on
-        y = np.abs(x @ model.envelope_matrix.T)
-        gs = np.sqrt((((y @ self._Wgap).reshape(N, S - 1, d)) ** 2).sum(axis=2))  # (N, S-1)
-        gd = np.sqrt((((du_full @ self._dGgap).reshape(N, S - 1, d)) ** 2).sum(axis=2))
-        gap = np.minimum(self._gap_motion[None, :, None], gs[..., None] + gd[..., None] * self.SCALES[None, None, :])
-        marg[:, :-1] = np.minimum(marg[:, :-1], gap)
-        return C, marg
+        y = np.abs(_matmul(x, model.envelope_matrix.T))
+        gs = _norm_groups(_matmul(y, self._Wgap), d)  # (N, S-1)
+        gd = _norm_groups(_matmul(du_full, self._dGgap), d)
+        gm = self._gap_motion
+        SC = self.SCALES
+        # scale 1 and scale 0 (D + Ds * 0 = D): min(D0 + Ds SC, min(gap motion, gs + gd SC))
+        marg1 = D0 + Ds
+        marg1[:, :-1] = np.minimum(marg1[:, :-1], np.minimum(gm[None, :], gs + gd))
+        marg0 = D0.copy()
+        marg0[:, :-1] = np.minimum(marg0[:, :-1], np.minimum(gm[None, :], gs))
+
+        def marg_at(idx):
+            # scale-major (n_scales, S, n): the agent axis innermost, so the broadcasts run long loops
+            D0i, Dsi, gsi, gdi = (np.ascontiguousarray(v[idx].T) for v in (D0, Ds, gs, gd))
+            sc = SC[:, None, None]
+            mm = D0i + Dsi * sc
+            gap = np.minimum(gm[:, None], gsi + gdi * sc)
+            mm[:, :-1] = np.minimum(mm[:, :-1], gap)
+            return mm
+
+        return Cd, np.ascontiguousarray(marg1.T), np.ascontiguousarray(marg0.T), marg_at
 
     def _constraints(self, x, L, U):
         """Constraint rows (agent, a, b) meaning a . delta >= b (b <= 0: delta = 0 satisfies them),
@@ -427,102 +566,154 @@ class SafetyFilter:
         r, mc = self.r, self.step_margin
         tt = [time.perf_counter()]
         du_full = np.maximum(np.abs(L), np.abs(U))
-        C, marg = self._margins(x, du_full)
+        Cd, marg1, marg0, marg_at = self._margins(x, du_full)  # sample-major (S, N) arrays
         tt.append(time.perf_counter())
-        n_sc = len(self.SCALES)
-        marg0 = marg[:, :, -1]
-        margmax = marg[:, :, 0].max(axis=1)
+        margmax = marg1.max(axis=0)
         full = model.displacement_bound(x, du_full)
         pos = x[:, model.pos_idx]
         brake = np.zeros(N, dtype=bool)
         unsafe_now = np.zeros(N, dtype=bool)
         min_h = np.full(N, np.inf)
-        Gs = self._G  # (S, d, m)
-        S = len(self.samples)
+        S, d = len(self.samples), model.pos_dim
+        Gk = [np.ascontiguousarray(self._G[:, k, :]) for k in range(d)]  # (S, m) per position axis
         Wg, Gg = model.disp_env_gain, model.disp_input_gain
         E = model.envelope_matrix
         parts = []  # (agent (R,), sample (R,), a (R, m), half (R,))
 
         dun = np.linalg.norm(du_full, axis=1)
+        negthr = -(self._Gnorm[:, None] * dun[None, :])  # (S, N): -|G(s)| |du|
+        # Per-pair and per-wall arrays below are sample-major, (S, P): gathers take whole columns and
+        # the minimum over the samples is a reduction over rows.
 
-        def add_rows(agent, nvec_rows, half, sign, dims):
+        # over the samples, the most a row's requirement can exceed its "half" (margin + |G| |du|)
+        row_slack = (marg1 - negthr).max(axis=0)  # (N,)
+
+        def add_rows(agent, comps, dist, half, sign, half_max):
             """Rows that some command in the trust box could violate (|a . delta| <= |G| |du|);
-            a = sign * G(s)^T n is computed only for those."""
-            b1 = half + marg[agent, :, 0]  # (P, S)
-            cand = b1 > -(self._Gnorm[None, :] * dun[agent][:, None])
-            p, sm = np.nonzero(cand)
-            if len(p) == 0:
+            the unit normal (``comps`` / ``dist``, per axis, (S, P) each) and a = sign * G(s)^T n
+            are computed only for those.  Rows come pair-major, sample-minor.  ``half_max`` (P,)
+            bounds ``half`` over the samples: columns with half_max + row_slack < 0 (with a rounding
+            allowance) have no row at any sample and are skipped before the per-sample test."""
+            cols = np.flatnonzero(half_max + row_slack[agent] >= -1e-9)
+            if len(cols) == 0:
                 return
-            n = nvec_rows[p, sm]  # (R, dims)
-            G = Gs[sm]  # (R, d, m)
-            a = n[:, 0, None] * G[:, 0, :]
-            for k in range(1, dims):
-                a = a + n[:, k, None] * G[:, k, :]
-            parts.append((agent[p], sm, sign * a, half[p, sm]))
+            if len(cols) < len(agent):
+                agent, comps = agent[cols], [c[:, cols] for c in comps]
+                dist, half = dist[:, cols], half[:, cols]
+            cand = half + np.take(marg1, agent, axis=1) > np.take(negthr, agent, axis=1)  # (S, P)
+            if not cand.any():
+                return
+            p, sm = np.divmod(np.flatnonzero(cand.T), S)
+            nrm = np.maximum(dist[sm, p], 1e-12)
+            a = (comps[0][sm, p] / nrm)[:, None] * Gk[0][sm]
+            for k in range(1, len(comps)):
+                a = a + (comps[k][sm, p] / nrm)[:, None] * Gk[k][sm]
+            parts.append((agent[p], sm, sign * a, half[sm, p]))
 
         # ---- agent-agent: agent i takes r + mc + its own margin and half the predicted distance
         reach = full + margmax
         radius = min(2.0 * float(reach.max(initial=0.0)) + 2 * r + 2 * mc, self.sensing_radius)
         if not self.config.collision_prediction:
             radius = self.sensing_radius
-        pairs = cKDTree(pos).query_pairs(radius, output_type="ndarray") if N > 1 else np.zeros((0, 2), int)
+        if N > 1:
+            tree = cKDTree(pos)
+            self._pos_tree = (pos, tree)  # reused by _blocking_normal for the same positions
+            pairs = tree.query_pairs(radius, output_type="ndarray")
+        else:
+            self._pos_tree = None
+            pairs = np.zeros((0, 2), int)
         if len(pairs):
             i, j = pairs[:, 0], pairs[:, 1]
-            dp = pos[i] - pos[j]
-            dist0 = np.sqrt((dp * dp).sum(axis=1))
+            pc = [np.ascontiguousarray(pos[:, k]) for k in range(d)]
+            dp = pc[0][i] - pc[0][j]
+            ss = dp * dp
+            for k in range(1, d):
+                dp = pc[k][i] - pc[k][j]
+                ss += dp * dp
+            dist0 = np.sqrt(ss)
             unsafe = dist0 < 2 * r
             unsafe_now[i[unsafe]] = True
             unsafe_now[j[unsafe]] = True
             if self.config.collision_prediction:
+                # The relative motion bound below is at most full_i + full_j (triangle inequality),
+                # so pairs farther apart than reach_i + reach_j + 2r + 2mc cannot pass its test:
+                # drop them first (with a rounding allowance), then apply the test itself.
+                lim = reach[i] + reach[j] + (2 * r + 2 * mc)
+                pre = np.flatnonzero(dist0 <= lim * (1.0 + 1e-9) + 1e-12)
+                i, j, dist0 = i[pre], j[pre], dist0[pre]
                 # relative motion bound: the pair's relative plan is linear in (x_i - x_j, delta_i - delta_j)
-                rel = np.abs((x[i] - x[j]) @ E.T) @ Wg.T + (du_full[i] + du_full[j]) @ Gg.T
-                relb = np.sqrt((rel * rel).sum(axis=1))
-                keep = dist0 - relb <= 2 * r + 2 * mc + margmax[i] + margmax[j]
+                rel = np.abs(_matmul(x[i] - x[j], E.T)) @ Wg.T + (du_full[i] + du_full[j]) @ Gg.T
+                relb = _norm_groups(rel, rel.shape[1])[:, 0]
+                keep = np.flatnonzero(dist0 - relb <= 2 * r + 2 * mc + margmax[i] + margmax[j])
                 i, j = i[keep], j[keep]
             if len(i):
-                dvec = C[i] - C[j]  # (P, S, d)
-                dist = np.sqrt((dvec * dvec).sum(axis=2))
-                nvec = dvec / np.maximum(dist, 1e-12)[..., None]
+                dk = [np.take(c, i, axis=1) - np.take(c, j, axis=1) for c in Cd]  # (S, P) per axis
+                ss = dk[0] * dk[0]
+                for k in range(1, d):
+                    ss += dk[k] * dk[k]
+                dist = np.sqrt(ss)
                 # certified at the backup point (symmetric: both agents compute the same)
-                h0 = dist - (2 * r + 2 * mc + 2 * np.maximum(marg0[i], marg0[j]))
-                hmin = h0.min(axis=1)
+                h0 = dist - (2 * r + 2 * mc + 2 * np.maximum(np.take(marg0, i, axis=1), np.take(marg0, j, axis=1)))
+                hmin = h0.min(axis=0)
                 pair_brake = hmin < 0
                 brake[i[pair_brake]] = True
                 brake[j[pair_brake]] = True
                 np.minimum.at(min_h, i, hmin)
                 np.minimum.at(min_h, j, hmin)
-                half = r + mc - 0.5 * dist  # (P, S)
-                add_rows(i, nvec, half, 1.0, nvec.shape[2])
-                add_rows(j, nvec, half, -1.0, nvec.shape[2])
+                half = r + mc - 0.5 * dist  # (S, P)
+                half_max = r + mc - 0.5 * dist.min(axis=0)
+                add_rows(i, dk, dist, half, 1.0, half_max)
+                add_rows(j, dk, dist, half, -1.0, half_max)
 
         tt.append(time.perf_counter())
         # ---- walls (static: the agent takes the whole requirement)
         if len(world.walls):
-            from maicbf_env.worlds import point_box_closest, point_box_distance_pairs
-
             cand = world.candidate_walls(pos[:, :2])  # (N, K)
-            walls = world._walls_padded[cand]
-            d0 = point_box_distance_pairs(pos[:, None, :2], walls)
-            valid = cand >= 0
-            unsafe_now |= np.any(valid & (d0 < r), axis=1)
+            K = cand.shape[1]
+            wpad = world._walls_padded
+            tabs = self.__dict__.get("_wall_tables")
+            if tabs is None or tabs[0] is not wpad:
+                tabs = (wpad, tuple(np.ascontiguousarray(wpad[:, q]) for q in range(4)))
+                self._wall_tables = tabs
+            bx0, by0, bx1, by1 = (t[cand] for t in tabs[1])  # (N, K) box coordinates
             if self.config.collision_prediction:
-                near = valid & (d0 - full[:, None] <= (r + mc + margmax)[:, None])
+                # Superset of the walls kept below (and of those closer than r): the box distance is
+                # at least its gap along each axis, so every axis gap must be within the agent's
+                # threshold (with a rounding allowance).  The exact test runs on the survivors.
+                thr = ((full + (r + mc + margmax)) * (1.0 + 1e-9) + 1e-12)[:, None]
+                px, py = pos[:, 0:1], pos[:, 1:2]
+                ok = bx0 <= px + thr
+                ok &= bx1 >= px - thr
+                ok &= by0 <= py + thr
+                ok &= by1 >= py - thr
+                fi = np.flatnonzero(ok)
             else:
-                near = valid
-            ai, ki = np.nonzero(near)
+                fi = np.flatnonzero(cand >= 0)
+            ai = fi // K
+            b0x, b0y, b1x, b1y = bx0.ravel()[fi], by0.ravel()[fi], bx1.ravel()[fi], by1.ravel()[fi]
+            pxa, pya = pos[ai, 0], pos[ai, 1]
+            # point_box_distance_pairs
+            d0 = np.hypot(np.maximum(np.maximum(b0x - pxa, pxa - b1x), 0.0),
+                          np.maximum(np.maximum(b0y - pya, pya - b1y), 0.0))
+            valid = cand.ravel()[fi] >= 0
+            unsafe_now[ai[valid & (d0 < r)]] = True
+            if self.config.collision_prediction:
+                near = np.flatnonzero(valid & (d0 - full[ai] <= (r + mc + margmax)[ai]))
+            else:
+                near = np.flatnonzero(valid)
+            ai, b0x, b0y, b1x, b1y = ai[near], b0x[near], b0y[near], b1x[near], b1y[near]
             if len(ai):
-                wb = walls[ai, ki]  # (Q, 4)
-                cxy = C[ai][:, :, :2]  # (Q, S, 2)
-                qpt = point_box_closest(cxy, wb[:, None, :])
-                dvec = cxy - qpt
-                dist = np.sqrt((dvec * dvec).sum(axis=2))
-                nvec = dvec / np.maximum(dist, 1e-12)[..., None]
-                h0 = dist - (r + mc + marg0[ai])
-                hmin = h0.min(axis=1)
+                cx, cy = np.take(Cd[0], ai, axis=1), np.take(Cd[1], ai, axis=1)  # (S, Q)
+                # offset from the closest box point (point_box_closest), per axis
+                ddx = cx - np.clip(cx, b0x, b1x)
+                ddy = cy - np.clip(cy, b0y, b1y)
+                dist = np.sqrt(ddx * ddx + ddy * ddy)
+                h0 = dist - (r + mc + np.take(marg0, ai, axis=1))
+                hmin = h0.min(axis=0)
                 brake[ai[hmin < 0]] = True
                 np.minimum.at(min_h, ai, hmin)
                 # full responsibility: "half" is the whole (r + mc) - distance
-                add_rows(ai, nvec, r + mc - dist, 1.0, 2)
+                add_rows(ai, (ddx, ddy), dist, r + mc - dist, 1.0, r + mc - dist.min(axis=0))
         tt.append(time.perf_counter())
         m = model.input_dim
         scale_idx = np.zeros(N, dtype=np.int64)
@@ -534,18 +725,20 @@ class SafetyFilter:
             if len(ra):
                 # trust region: the largest scale whose rows all admit delta = 0, i.e. for every row
                 # half + margin(scale) <= 0.  Reduce rows to (agent, sample) maxima first.
-                key = ra * S + rs
-                hmax = np.full(N * S, -np.inf)
+                key = rs * N + ra  # sample-major
+                hmax = np.full(S * N, -np.inf)
                 np.maximum.at(hmax, key, rh)
-                need = (hmax.reshape(N, S)[..., None] + marg).max(axis=1)  # (N, n_sc)
+                # only agents with rows can need a scale below 1 (elsewhere hmax = -inf)
+                ua = np.flatnonzero(np.bincount(ra, minlength=N))
+                need = (hmax.reshape(S, N)[:, ua] + marg_at(ua)).max(axis=1)  # (n_sc, n_ua)
                 ok = need <= 0.0
-                ok[:, -1] = True  # scale 0 (delta = 0): only the brake rule decides
-                scale_idx = np.argmax(ok, axis=1)
+                ok[-1] = True  # scale 0 (delta = 0): only the brake rule decides
+                scale_idx[ua] = np.argmax(ok, axis=0)
                 # Rows use the full-scale requirement clipped at "no worse than the backup plan"
                 # (b <= 0).  That is stricter than the chosen scale needs (b(scale) <= min(b(1), 0)),
                 # so it is sound, keeps delta = 0 feasible, and stops agents from pushing into the
                 # smaller-scale margins (which would shrink their trust region until they freeze).
-                rb = np.minimum(rh + marg[ra, rs, 0], 0.0)
+                rb = np.minimum(rh + marg1[rs, ra], 0.0)
             else:
                 rb = np.zeros(0)
         else:
@@ -596,31 +789,74 @@ class SafetyFilter:
         return delta, exact
 
     def _solve_exact(self, delta, delta_des, L, U, rows, which, solver: str):
-        """Exact per-constraint QP (qpsolvers) for the agents in ``which``; a Python loop, used for
-        the few agents that need it (or for every triggered agent in 'nn+mpc' mode)."""
+        """Exact per-constraint QP for the agents in ``which``: one solver call per agent (a Python
+        loop, used for the few agents that need it, or for every triggered agent in 'nn+mpc' mode).
+
+        The loop body is only the solver call: the rows are gathered agent-major once (each call
+        gets contiguous slices), DAQP is called directly with its bound arrays built in one batch,
+        and the check of the answers (clip to the box, every row within the tolerance) is batched.
+        Same decisions as ``solve_qp_exact`` + per-agent check; the rare failures take that path."""
         cfg = self.config
         ra, rA, rb = rows
         agents = np.nonzero(which)[0]
-        order = np.argsort(ra, kind="stable")
-        ra_s, rA_s, rb_s = ra[order], rA[order], rb[order]
-        lo_idx = np.searchsorted(ra_s, agents, side="left")
-        hi_idx = np.searchsorted(ra_s, agents, side="right")
         delta = delta.copy()
         exact = np.zeros(len(delta), dtype=bool)
-        for k, i in enumerate(agents):
-            A = rA_s[lo_idx[k]:hi_idx[k]]
-            b = rb_s[lo_idx[k]:hi_idx[k]]
-            x = solve_qp_exact(delta_des[i], A, b, L[i], U[i], solver)
-            ok = x is not None and np.all(np.isfinite(x))
-            if ok:
-                x = np.clip(x, L[i], U[i])
-                ok = bool(np.all(A @ x - b >= -cfg.feasibility_tolerance))
-            if not ok:
-                # solver failed or returned an infeasible point: scale the best point towards
-                # delta = 0 (always feasible) until every constraint holds
-                x = self._scale_to_feasible(np.clip(delta_des[i], L[i], U[i]), A, b)
-            delta[i] = x
-            exact[i] = True
+        T = len(agents)
+        if T == 0:
+            return delta, exact
+        m = delta.shape[1]
+        local = np.full(len(delta), -1, dtype=np.int64)
+        local[agents] = np.arange(T)
+        li = local[ra]
+        sel = li >= 0
+        li = li[sel]
+        order = np.argsort(li, kind="stable")  # agent-major, original row order within an agent
+        li = li[order]
+        rA_s = np.ascontiguousarray(rA[sel][order], dtype=float)
+        rb_s = np.ascontiguousarray(rb[sel][order], dtype=float)
+        cnt = np.bincount(li, minlength=T)
+        starts = np.zeros(T + 1, dtype=np.int64)
+        np.cumsum(cnt, out=starts[1:])
+        dd = np.ascontiguousarray(delta_des[agents], dtype=float)
+        Lk, Uk = np.ascontiguousarray(L[agents], dtype=float), np.ascontiguousarray(U[agents], dtype=float)
+        X = np.full((T, m), np.nan)
+        if solver == "daqp":
+            import daqp
+
+            # per agent: [simple bounds (m), rows (k)] laid out back to back, as _daqp_direct builds them
+            off = starts + m * np.arange(T + 1)
+            bl = np.empty(off[-1])
+            bu = np.empty(off[-1])
+            bpos = off[:-1, None] + np.arange(m)
+            bl[bpos], bu[bpos] = Lk, Uk
+            rpos = off[li] + m + (np.arange(len(li)) - starts[li])
+            bl[rpos], bu[rpos] = rb_s, 1e30
+            f = -dd
+            H = np.eye(m)
+            sense = np.zeros(m + int(cnt.max(initial=0)), dtype=np.int32)
+            solve = daqp.solve
+            for t in range(T):
+                o0, o1 = off[t], off[t + 1]
+                x, _, flag, _ = solve(H, f[t], rA_s[starts[t]:starts[t + 1]], bu[o0:o1], bl[o0:o1], sense[:o1 - o0])
+                if flag == 1:
+                    X[t] = x
+        ok = np.isfinite(X).all(axis=1)
+        for t in np.nonzero(~ok)[0]:  # other solvers, and DAQP failures: the general path
+            s0, s1 = starts[t], starts[t + 1]
+            x = solve_qp_exact(dd[t], rA_s[s0:s1], rb_s[s0:s1], Lk[t], Uk[t], solver)
+            if x is not None and np.all(np.isfinite(x)):
+                X[t] = x
+                ok[t] = True
+        X = np.clip(np.where(ok[:, None], X, 0.0), Lk, Uk)
+        g = np.einsum("ij,ij->i", rA_s, X[li]) - rb_s
+        ok &= np.bincount(li, weights=~(g >= -cfg.feasibility_tolerance), minlength=T) == 0
+        for t in np.nonzero(~ok)[0]:
+            # solver failed or returned an infeasible point: scale the best point towards
+            # delta = 0 (always feasible) until every constraint holds
+            s0, s1 = starts[t], starts[t + 1]
+            X[t] = self._scale_to_feasible(np.clip(dd[t], Lk[t], Uk[t]), rA_s[s0:s1], rb_s[s0:s1])
+        delta[agents] = X
+        exact[agents] = True
         return delta, exact
 
     @staticmethod
@@ -697,7 +933,11 @@ class SafetyFilter:
         idx = np.nonzero(active)[0]
         if len(idx) == 0:
             return nrm
-        tree = cKDTree(pos)
+        cached = self.__dict__.get("_pos_tree")
+        if cached is not None and cached[0].shape == pos.shape and np.array_equal(cached[0], pos):
+            tree = cached[1]  # built by _constraints this step
+        else:
+            tree = cKDTree(pos)
         dd, jj = tree.query(pos[idx], k=min(2, N))
         dd = np.atleast_2d(dd)
         jj = np.atleast_2d(jj)
