@@ -21,6 +21,14 @@ The construction and the argument are in ``docs/safety.md``.  In short, per agen
 5. Deadlock momentum (paper eq. deadlock_resolve): a stuck agent accumulates
    ``w_t = gamma w_{t-1} + eta grad``, its proposal becomes ``u - K_v w``, and the projection above
    is the minimum-norm correction Delta* that restores the constraints.
+
+Implementation notes (speed; the arithmetic is unchanged, results are the same bit for bit): per-pair
+and per-wall arrays are sample-major (S, P), so gathers copy whole rows and minima over the samples
+are row reductions; the per-agent margins are computed in agent blocks that stay in cache; BLAS
+products are issued in row blocks small enough to run on the calling thread (``_matmul``); every
+pruning test is preceded by a cheaper necessary condition (a superset, with rounding allowance);
+the aggregated SQP and ``project_halfspace_box`` work component-major, with np.einsum's summation
+order reproduced (``_dot_lanes``); the exact fallback calls DAQP directly and checks in one batch.
 """
 
 from __future__ import annotations
@@ -52,14 +60,17 @@ def project_halfspace_box(d: np.ndarray, a: np.ndarray, b: np.ndarray, lo: np.nd
         return _project_halfspace_box_rows(d, a, b, lo, hi)
     dT, aT, loT, hiT = (np.ascontiguousarray(v.T) for v in (d, a, lo, hi))
     x0T = np.clip(dT, loT, hiT)
-    xT, feasible = _project_core(dT, loT, hiT, x0T, np.stack([loT - dT, hiT - dT]), aT, b)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        xT, feasible = _project_core(dT, loT, hiT, x0T, np.stack([loT - dT, hiT - dT]), aT, b)
     return np.ascontiguousarray(xT.T), feasible
 
 
 def _project_core(dT, loT, hiT, x0T, kc, aT, b):
     """``project_halfspace_box`` on component-major data: dT, loT, hiT, aT (m, N),
     x0T = clip(dT, loT, hiT), kc = [loT - dT, hiT - dT] (2, m, N) (the parts that an iterative
-    caller can keep between calls), b (N,).  Returns (xT (m, N), feasible (N,)).
+    caller can keep between calls), b (N,).  Returns (xT (m, N), feasible (N,)).  Call it under
+    np.errstate(divide="ignore", invalid="ignore", over="ignore"): zero components of a give
+    infinite kinks, and the segment ends are not finite where no crossing exists.
 
     Same values as ``_project_halfspace_box_rows``, without sorting the kinks: phi is computed at
     every kink, and as it is non-decreasing in lam (also in floating point: each term is a monotone
@@ -68,31 +79,32 @@ def _project_core(dT, loT, hiT, x0T, kc, aT, b):
     m, N = dT.shape
     phi0 = _dot_lanes(list(aT * x0T))
     ok0 = phi0 >= b
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        kinks = (kc / aT).reshape(2 * m, N)
-        valid = np.isfinite(kinks) & (kinks > 0)
-        # the largest kink saturates every moving component: phi is constant after it
-        last = np.where(valid, kinks, -np.inf).max(axis=0)
-        last = np.where(np.isfinite(last), last, 0.0)
-        kinks = np.where(valid, kinks, last)  # (2m, N)
-        xs = kinks * aT[:, None, :]  # x(kink), per component: (m, 2m, N)
-        xs += dT[:, None, :]
-        np.maximum(xs, loT[:, None, :], out=xs)  # = np.clip (values), at less call overhead
-        np.minimum(xs, hiT[:, None, :], out=xs)
-        xs *= aT[:, None, :]
-        phi = _dot_lanes(list(xs))  # (2m, N)
-        reach = phi >= b
-        feasible = reach.any(axis=0)  # phi at the largest kink >= b
-        l1 = np.where(reach, kinks, np.inf).min(axis=0)
-        p1 = np.where(reach, phi, np.inf).min(axis=0)
-        l0 = np.maximum(np.where(reach, -np.inf, kinks).max(axis=0), 0.0)
-        p0 = np.maximum(np.where(reach, -np.inf, phi).max(axis=0), phi0)
-        t = np.where(p1 > p0, (b - p0) / (p1 - p0), 1.0)
-        lam_star = l0 + np.clip(t, 0.0, 1.0) * (l1 - l0)  # (not finite where unused below)
-        xT = np.clip(dT + lam_star * aT, loT, hiT)
+    kinks = (kc / aT).reshape(2 * m, N)
+    valid = np.isfinite(kinks) & (kinks > 0)
+    # the largest kink saturates every moving component: phi is constant after it (0 if none)
+    last = np.where(valid, kinks, 0.0).max(axis=0)
+    kinks = np.where(valid, kinks, last)  # (2m, N)
+    xs = kinks * aT[:, None, :]  # x(kink), per component: (m, 2m, N)
+    xs += dT[:, None, :]
+    np.maximum(xs, loT[:, None, :], out=xs)  # = np.clip (values), at less call overhead
+    np.minimum(xs, hiT[:, None, :], out=xs)
+    xs *= aT[:, None, :]
+    phi = _dot_lanes(list(xs))  # (2m, N)
+    reach = phi >= b
+    feasible = reach.any(axis=0)  # phi at the largest kink >= b
+    l1 = np.where(reach, kinks, np.inf).min(axis=0)
+    p1 = np.where(reach, phi, np.inf).min(axis=0)
+    l0 = np.maximum(np.where(reach, -np.inf, kinks).max(axis=0), 0.0)
+    p0 = np.maximum(np.where(reach, -np.inf, phi).max(axis=0), phi0)
+    t = np.where(p1 > p0, (b - p0) / (p1 - p0), 1.0)
+    lam_star = l0 + np.clip(t, 0.0, 1.0) * (l1 - l0)  # (not finite where unused below)
+    xT = np.clip(dT + lam_star * aT, loT, hiT)
     xT = np.where(ok0, x0T, xT)
+    ok = ok0 | feasible
+    if ok.all():
+        return xT, ok
     best = np.where(aT > 0, hiT, np.where(aT < 0, loT, x0T))  # argmax of a.x over the box
-    return np.where(ok0 | feasible, xT, best), ok0 | feasible
+    return np.where(ok, xT, best), ok
 
 
 def _project_halfspace_box_rows(d, a, b, lo, hi):
@@ -159,6 +171,15 @@ def _einsum_lanes_match(m: int) -> bool:
                                  _dot_lanes([xs[:, :, c] * a[:, None, c] for c in range(m)])))
         _EINSUM_LANES[m] = bool(ok)
     return _EINSUM_LANES[m]
+
+
+def default_samples(horizon: int, dense: int = 4, growth: float = 1.5) -> np.ndarray:
+    """Relative sample steps: every step for the first ``dense``, then geometric up to horizon.
+    Sparse samples cost margins (motion between samples); dense ones cost time."""
+    s = list(range(1, dense + 1))
+    while s[-1] < horizon:
+        s.append(min(horizon, int(np.ceil(s[-1] * growth))))
+    return np.array(sorted(set(s)), dtype=np.int64)
 
 
 PROXQP_SETTINGS = dict(eps_abs=1e-11, eps_rel=0.0, check_duality_gap=True, eps_duality_gap_abs=1e-11,
@@ -463,7 +484,7 @@ class SafetyFilter:
         t3 = time.perf_counter()
 
         self._u_prev = u.copy()
-        corr = np.linalg.norm(u - u_des, axis=1)
+        corr = _norm_groups(u - u_des, m)[:, 0]  # = np.linalg.norm(u - u_des, axis=1)
         rep["correction"] = corr
         rep["modified"] = corr > 1e-9
         rep["triggered"] = trig
@@ -499,6 +520,9 @@ class SafetyFilter:
     # ------------------------------------------------------------------ constraints
     # trust-region scales tried for each agent's deviation from the backup (largest feasible wins)
     SCALES = np.array([1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125, 0.0])
+    _BLOCK = 256  # agents per block in _margins
+    _WALL_CHUNK = 2048  # agent-wall pairs per chunk in _constraints
+    _SCALES_DECREASING = bool(np.all(np.diff(SCALES) <= 0) and SCALES[-1] == 0.0)
 
     def _margins(self, x, du_full):
         """Backup-predicted sample positions and per-sample margins.
@@ -509,9 +533,9 @@ class SafetyFilter:
         bound and the motion bound from the state at s.
 
         Returns ``(Cd, marg1, marg0, marg_at)``, sample-major: the sample positions per axis (d arrays
-        (S, N)), the margins at scale 1 and at scale 0 (S, N), and ``marg_at(agents)`` -> those agents'
-        margins at every scale, (n_scales, S, n).  Only agents with constraint rows need every scale,
-        so the (N, S, n_scales) array is never built."""
+        (S, N)), the margins at scale 1 and at scale 0 (S, N), and ``marg_at(agents, samples)`` -> the
+        margins of those (agent, sample) pairs at every scale, (n_scales, K).  Only the samples where
+        an agent has constraint rows need every scale, so the (N, S, n_scales) array is never built."""
         model = self.model
         N = len(x)
         S, d = len(self.samples), model.pos_dim
@@ -523,35 +547,49 @@ class SafetyFilter:
             tab = self._margin_tables = (np.ascontiguousarray(self._Mc[:, perm]),
                                          np.ascontiguousarray(model.disp_env_gain.T))
         Mc_axis, g = tab
-        Call = np.ascontiguousarray(_matmul(x, Mc_axis).T)  # (d * S, N)
-        Cd = [Call[k * S:(k + 1) * S] for k in range(d)]
-        Y0 = np.abs(_matmul(x, self._EA)).reshape(N * S, q)
-        slack = _matmul(du_full, self._EBt).reshape(N * S, q)  # |E A^(tau-1) B| du
-        D0 = _norm_groups(_matmul(Y0, g), d).reshape(N, S)  # motion bound after each sample, delta = 0
-        Ds = _norm_groups(_matmul(slack, g), d).reshape(N, S)  # extra for a full-box deviation
-        # between samples: the tightest of the uniform speed bound, the state-dependent gap bound and
-        # the motion bound from the sample on
-        y = np.abs(_matmul(x, model.envelope_matrix.T))
-        gs = _norm_groups(_matmul(y, self._Wgap), d)  # (N, S-1)
-        gd = _norm_groups(_matmul(du_full, self._dGgap), d)
         gm = self._gap_motion
         SC = self.SCALES
-        # scale 1 and scale 0 (D + Ds * 0 = D): min(D0 + Ds SC, min(gap motion, gs + gd SC))
-        marg1 = D0 + Ds
-        marg1[:, :-1] = np.minimum(marg1[:, :-1], np.minimum(gm[None, :], gs + gd))
-        marg0 = D0.copy()
-        marg0[:, :-1] = np.minimum(marg0[:, :-1], np.minimum(gm[None, :], gs))
+        E = model.envelope_matrix
+        Call = np.empty((d * S, N))  # sample positions, axis-major rows
+        D0, Ds = np.empty((N, S)), np.empty((N, S))
+        # gap bounds, with a last column (the last sample has none) that makes gs + gd SC = +inf
+        gs, gd = np.full((N, S), np.inf), np.zeros((N, S))
+        marg1, marg0 = np.empty((S, N)), np.empty((S, N))
+        # Agent blocks: every quantity here is per agent, and a block's temporaries stay in cache
+        # (whole-swarm temporaries are megabytes at a few thousand agents).
+        for s0 in range(0, N, self._BLOCK):
+            xb, db = x[s0:s0 + self._BLOCK], du_full[s0:s0 + self._BLOCK]
+            nb, blk = len(xb), slice(s0, s0 + self._BLOCK)
+            Call[:, blk] = _matmul(xb, Mc_axis).T
+            Y0 = np.abs(_matmul(xb, self._EA)).reshape(nb * S, q)
+            slack = _matmul(db, self._EBt).reshape(nb * S, q)  # |E A^(tau-1) B| du
+            D0b = D0[blk] = _norm_groups(_matmul(Y0, g), d).reshape(nb, S)  # motion bound after each sample, delta = 0
+            Dsb = Ds[blk] = _norm_groups(_matmul(slack, g), d).reshape(nb, S)  # extra for a full-box deviation
+            # between samples: the tightest of the uniform speed bound, the state-dependent gap bound
+            # and the motion bound from the sample on
+            y = np.abs(_matmul(xb, E.T))
+            gsb = gs[blk, :-1] = _norm_groups(_matmul(y, self._Wgap), d)  # (nb, S-1)
+            gdb = gd[blk, :-1] = _norm_groups(_matmul(db, self._dGgap), d)
+            # scale 1 and scale 0 (D + Ds * 0 = D): min(D0 + Ds SC, min(gap motion, gs + gd SC))
+            m1 = D0b + Dsb
+            m1[:, :-1] = np.minimum(m1[:, :-1], np.minimum(gm[None, :], gsb + gdb))
+            marg1[:, blk] = m1.T
+            m0 = D0b.copy()
+            m0[:, :-1] = np.minimum(m0[:, :-1], np.minimum(gm[None, :], gsb))
+            marg0[:, blk] = m0.T
+        Cd = [Call[k * S:(k + 1) * S] for k in range(d)]
 
-        def marg_at(idx):
-            # scale-major (n_scales, S, n): the agent axis innermost, so the broadcasts run long loops
-            D0i, Dsi, gsi, gdi = (np.ascontiguousarray(v[idx].T) for v in (D0, Ds, gs, gd))
-            sc = SC[:, None, None]
-            mm = D0i + Dsi * sc
-            gap = np.minimum(gm[:, None], gsi + gdi * sc)
-            mm[:, :-1] = np.minimum(mm[:, :-1], gap)
+        gmx = np.append(gm, np.inf)
+
+        def marg_at(n_idx, s_idx):
+            # (n_scales, K) for K (agent, sample) pairs; at the last sample the gap term is +inf
+            k = n_idx * S + s_idx
+            sc = SC[:, None]
+            mm = np.take(D0, k) + np.take(Ds, k) * sc
+            np.minimum(mm, np.minimum(gmx[s_idx], np.take(gs, k) + np.take(gd, k) * sc), out=mm)
             return mm
 
-        return Cd, np.ascontiguousarray(marg1.T), np.ascontiguousarray(marg0.T), marg_at
+        return Cd, marg1, marg0, marg_at
 
     def _constraints(self, x, L, U):
         """Constraint rows (agent, a, b) meaning a . delta >= b (b <= 0: delta = 0 satisfies them),
@@ -580,7 +618,7 @@ class SafetyFilter:
         E = model.envelope_matrix
         parts = []  # (agent (R,), sample (R,), a (R, m), half (R,))
 
-        dun = np.linalg.norm(du_full, axis=1)
+        dun = _norm_groups(du_full, du_full.shape[1])[:, 0]  # = np.linalg.norm(du_full, axis=1)
         negthr = -(self._Gnorm[:, None] * dun[None, :])  # (S, N): -|G(s)| |du|
         # Per-pair and per-wall arrays below are sample-major, (S, P): gathers take whole columns and
         # the minimum over the samples is a reduction over rows.
@@ -588,19 +626,23 @@ class SafetyFilter:
         # over the samples, the most a row's requirement can exceed its "half" (margin + |G| |du|)
         row_slack = (marg1 - negthr).max(axis=0)  # (N,)
 
-        def add_rows(agent, comps, dist, half, sign, half_max):
-            """Rows that some command in the trust box could violate (|a . delta| <= |G| |du|);
-            the unit normal (``comps`` / ``dist``, per axis, (S, P) each) and a = sign * G(s)^T n
-            are computed only for those.  Rows come pair-major, sample-minor.  ``half_max`` (P,)
-            bounds ``half`` over the samples: columns with half_max + row_slack < 0 (with a rounding
-            allowance) have no row at any sample and are skipped before the per-sample test."""
-            cols = np.flatnonzero(half_max + row_slack[agent] >= -1e-9)
+        def add_rows(out, agent, comps, dist, c0, c1, sign):
+            """Rows that some command in the trust box could violate (|a . delta| <= |G| |du|),
+            appended to ``out``, with half = c0 - c1 * dist; the unit normal (``comps`` / ``dist``,
+            per axis, (S, P) each) and a = sign * G(s)^T n are computed only for those.  Rows come
+            pair-major, sample-minor.  Columns whose largest half (at the smallest distance) plus
+            row_slack is < 0 (with a rounding allowance) have no row at any sample: they are
+            skipped before the per-sample test."""
+            cols = np.flatnonzero(c0 - c1 * dist.min(axis=0) + row_slack[agent] >= -1e-9)
             if len(cols) == 0:
                 return
             if len(cols) < len(agent):
-                agent, comps = agent[cols], [c[:, cols] for c in comps]
-                dist, half = dist[:, cols], half[:, cols]
-            cand = half + np.take(marg1, agent, axis=1) > np.take(negthr, agent, axis=1)  # (S, P)
+                agent, comps, dist = agent[cols], [c[:, cols] for c in comps], dist[:, cols]
+            half = np.multiply(dist, c1)
+            np.subtract(c0, half, out=half)  # c0 - c1 dist
+            cand = np.take(marg1, agent, axis=1)
+            cand += half
+            cand = cand > np.take(negthr, agent, axis=1)  # half + marg1 > -|G| |du|, (S, P)
             if not cand.any():
                 return
             p, sm = np.divmod(np.flatnonzero(cand.T), S)
@@ -608,7 +650,7 @@ class SafetyFilter:
             a = (comps[0][sm, p] / nrm)[:, None] * Gk[0][sm]
             for k in range(1, len(comps)):
                 a = a + (comps[k][sm, p] / nrm)[:, None] * Gk[k][sm]
-            parts.append((agent[p], sm, sign * a, half[sm, p]))
+            out.append((agent[p], sm, sign * a, half[sm, p]))
 
         # ---- agent-agent: agent i takes r + mc + its own margin and half the predicted distance
         reach = full + margmax
@@ -647,35 +689,44 @@ class SafetyFilter:
                 keep = np.flatnonzero(dist0 - relb <= 2 * r + 2 * mc + margmax[i] + margmax[j])
                 i, j = i[keep], j[keep]
             if len(i):
-                dk = [np.take(c, i, axis=1) - np.take(c, j, axis=1) for c in Cd]  # (S, P) per axis
-                ss = dk[0] * dk[0]
+                # (in-place operations below: fewer fresh temporaries, the same arithmetic)
+                dk = []  # (S, P) per axis
+                for c in Cd:
+                    t = np.take(c, i, axis=1)
+                    dk.append(np.subtract(t, np.take(c, j, axis=1), out=t))
+                dist = dk[0] * dk[0]
+                tmp = np.empty_like(dist)
                 for k in range(1, d):
-                    ss += dk[k] * dk[k]
-                dist = np.sqrt(ss)
-                # certified at the backup point (symmetric: both agents compute the same)
-                h0 = dist - (2 * r + 2 * mc + 2 * np.maximum(np.take(marg0, i, axis=1), np.take(marg0, j, axis=1)))
-                hmin = h0.min(axis=0)
+                    dist += np.multiply(dk[k], dk[k], out=tmp)
+                np.sqrt(dist, out=dist)
+                # certified at the backup point (symmetric: both agents compute the same):
+                # h0 = dist - (2r + 2mc + 2 max(marg0_i, marg0_j))
+                h0 = np.maximum(np.take(marg0, i, axis=1), np.take(marg0, j, axis=1), out=tmp)
+                h0 *= 2
+                h0 += 2 * r + 2 * mc
+                hmin = np.subtract(dist, h0, out=h0).min(axis=0)
                 pair_brake = hmin < 0
                 brake[i[pair_brake]] = True
                 brake[j[pair_brake]] = True
                 np.minimum.at(min_h, i, hmin)
                 np.minimum.at(min_h, j, hmin)
-                half = r + mc - 0.5 * dist  # (S, P)
-                half_max = r + mc - 0.5 * dist.min(axis=0)
-                add_rows(i, dk, dist, half, 1.0, half_max)
-                add_rows(j, dk, dist, half, -1.0, half_max)
+                # half = r + mc - 0.5 * dist for both agents
+                add_rows(parts, i, dk, dist, r + mc, 0.5, 1.0)
+                add_rows(parts, j, dk, dist, r + mc, 0.5, -1.0)
 
         tt.append(time.perf_counter())
         # ---- walls (static: the agent takes the whole requirement)
         if len(world.walls):
-            cand = world.candidate_walls(pos[:, :2])  # (N, K)
+            tabs = self._wall_tables()
+            if tabs is None:
+                cand = world.candidate_walls(pos[:, :2])  # (N, K)
+                wpad = world._walls_padded
+                bx0, by0, bx1, by1 = (wpad[:, q][cand] for q in range(4))  # (N, K) box coordinates
+            else:  # the same arrays, as rows of per-cell tables
+                cells = world.cell_of(pos[:, :2])
+                cand = np.take(tabs[2], cells, axis=0)
+                bx0, by0, bx1, by1 = (np.take(t, cells, axis=0) for t in tabs[3])
             K = cand.shape[1]
-            wpad = world._walls_padded
-            tabs = self.__dict__.get("_wall_tables")
-            if tabs is None or tabs[0] is not wpad:
-                tabs = (wpad, tuple(np.ascontiguousarray(wpad[:, q]) for q in range(4)))
-                self._wall_tables = tabs
-            bx0, by0, bx1, by1 = (t[cand] for t in tabs[1])  # (N, K) box coordinates
             if self.config.collision_prediction:
                 # Superset of the walls kept below (and of those closer than r): the box distance is
                 # at least its gap along each axis, so every axis gap must be within the agent's
@@ -702,18 +753,27 @@ class SafetyFilter:
             else:
                 near = np.flatnonzero(valid)
             ai, b0x, b0y, b1x, b1y = ai[near], b0x[near], b0y[near], b1x[near], b1y[near]
-            if len(ai):
-                cx, cy = np.take(Cd[0], ai, axis=1), np.take(Cd[1], ai, axis=1)  # (S, Q)
-                # offset from the closest box point (point_box_closest), per axis
-                ddx = cx - np.clip(cx, b0x, b1x)
-                ddy = cy - np.clip(cy, b0y, b1y)
-                dist = np.sqrt(ddx * ddx + ddy * ddy)
-                h0 = dist - (r + mc + np.take(marg0, ai, axis=1))
-                hmin = h0.min(axis=0)
-                brake[ai[hmin < 0]] = True
-                np.minimum.at(min_h, ai, hmin)
+            # per-sample work in chunks of agent-wall pairs, in order (the chunk's (S, Q) arrays stay
+            # in cache at any swarm size)
+            for q0 in range(0, len(ai), self._WALL_CHUNK):
+                qs = slice(q0, q0 + self._WALL_CHUNK)
+                aq = ai[qs]
+                cx, cy = np.take(Cd[0], aq, axis=1), np.take(Cd[1], aq, axis=1)  # (S, Q)
+                # offset from the closest box point (point_box_closest), per axis; in place
+                ddx = np.clip(cx, b0x[qs], b1x[qs])
+                np.subtract(cx, ddx, out=ddx)
+                ddy = np.clip(cy, b0y[qs], b1y[qs])
+                np.subtract(cy, ddy, out=ddy)
+                dist = np.multiply(ddx, ddx, out=cx)
+                dist += np.multiply(ddy, ddy, out=cy)
+                np.sqrt(dist, out=dist)
+                h0 = np.take(marg0, aq, axis=1)
+                h0 += r + mc
+                hmin = np.subtract(dist, h0, out=h0).min(axis=0)  # dist - (r + mc + marg0)
+                brake[aq[hmin < 0]] = True
+                np.minimum.at(min_h, aq, hmin)
                 # full responsibility: "half" is the whole (r + mc) - distance
-                add_rows(ai, (ddx, ddy), dist, r + mc - dist, 1.0, r + mc - dist.min(axis=0))
+                add_rows(parts, aq, (ddx, ddy), dist, r + mc, 1.0, 1.0)
         tt.append(time.perf_counter())
         m = model.input_dim
         scale_idx = np.zeros(N, dtype=np.int64)
@@ -725,15 +785,24 @@ class SafetyFilter:
             if len(ra):
                 # trust region: the largest scale whose rows all admit delta = 0, i.e. for every row
                 # half + margin(scale) <= 0.  Reduce rows to (agent, sample) maxima first.
-                key = rs * N + ra  # sample-major
-                hmax = np.full(S * N, -np.inf)
+                key = ra * S + rs
+                hmax = np.full(N * S, -np.inf)
                 np.maximum.at(hmax, key, rh)
-                # only agents with rows can need a scale below 1 (elsewhere hmax = -inf)
-                ua = np.flatnonzero(np.bincount(ra, minlength=N))
-                need = (hmax.reshape(S, N)[:, ua] + marg_at(ua)).max(axis=1)  # (n_sc, n_ua)
-                ok = need <= 0.0
-                ok[-1] = True  # scale 0 (delta = 0): only the brake rule decides
-                scale_idx[ua] = np.argmax(ok, axis=0)
+                # Only (agent, sample) pairs with rows enter the maximum (elsewhere hmax = -inf), and
+                # only agents with rows can need a scale below 1.
+                uk = np.flatnonzero(hmax > -np.inf)  # agent-major
+                ka, ks = np.divmod(uk, S)
+                need = hmax[uk] + marg_at(ka, ks)  # (n_sc, K): per (agent, sample), max over rows
+                if self._SCALES_DECREASING:
+                    # margins shrink with the scale, so the scales that fail form a leading run: the
+                    # agent's index is the longest run over its samples (argmax of "all samples ok")
+                    run = np.minimum(np.count_nonzero(~(need <= 0.0), axis=0), len(self.SCALES) - 1)
+                    np.maximum.at(scale_idx, ka, run)
+                else:
+                    first = np.flatnonzero(np.concatenate(([True], ka[1:] != ka[:-1])))
+                    ok = np.maximum.reduceat(need, first, axis=1) <= 0.0  # (n_sc, n_ua)
+                    ok[-1] = True  # scale 0 (delta = 0): only the brake rule decides
+                    scale_idx[ka[first]] = np.argmax(ok, axis=0)
                 # Rows use the full-scale requirement clipped at "no worse than the backup plan"
                 # (b <= 0).  That is stricter than the chosen scale needs (b(scale) <= min(b(1), 0)),
                 # so it is sound, keeps delta = 0 feasible, and stops agents from pushing into the
@@ -747,6 +816,30 @@ class SafetyFilter:
         tt.append(time.perf_counter())
         self._section_times = dict(zip(("margins", "pairs", "walls", "rows"), np.diff(tt)))
         return (ra, rA, rb), scale, brake, unsafe_now, min_h
+
+    def _wall_tables(self):
+        """Per grid cell of the world's wall index, the candidate walls and their box coordinates
+        ((G, K) arrays: ``world._walls_padded[world._index]``), so that a swarm's candidates are
+        row gathers.  Valid while ``candidate_walls(xy)`` is ``_index[cell_of(xy)]``, which is
+        checked once per world on the cell centres and random points; None otherwise."""
+        world = self.world
+        index, wpad = getattr(world, "_index", None), getattr(world, "_walls_padded", None)
+        tabs = self.__dict__.get("_wall_tab_cache")
+        if tabs is not None and tabs[0] is index and tabs[1] is wpad:
+            return tabs if tabs[2] is not None else None
+        tabs = (index, wpad, None, None)
+        if isinstance(index, np.ndarray) and isinstance(wpad, np.ndarray) and hasattr(world, "cell_of"):
+            rng = np.random.default_rng(0)
+            pts = rng.uniform(-0.1 * world.size, 1.1 * world.size, (256, 2))
+            pts = np.concatenate([pts, np.asarray(getattr(world, "cell_centres", np.zeros((0, 2))), dtype=float)])
+            try:
+                same = np.array_equal(world.candidate_walls(pts), index[world.cell_of(pts)])
+            except Exception:  # pragma: no cover - a world without this structure
+                same = False
+            if same:
+                tabs = (index, wpad, index, tuple(np.ascontiguousarray(wpad[index, q]) for q in range(4)))
+        self._wall_tab_cache = tabs
+        return tabs if tabs[2] is not None else None
 
     # ------------------------------------------------------------------ solvers
     def _solve_aggregated(self, delta, delta_des, L, U, rows, trig):
@@ -766,18 +859,47 @@ class SafetyFilter:
         dk = delta[agents].copy()
         dd, Lk, Uk = delta_des[agents], L[agents], U[agents]
         beta = cfg.beta
-        for _ in range(max(1, cfg.sqp_iterations)):
+        m = dk.shape[1]
+        if all(v.dtype == np.float64 for v in (dk, dd, Lk, Uk, rA_t, rb_t)) and _einsum_lanes_match(m):
+            # Component-major iterate xk (m, T): the same operations as the loop in the else branch
+            # (np.einsum's products and summation order, see _dot_lanes; project_halfspace_box's
+            # constant parts computed once), without (R, m) gathers and 3-element inner loops.
+            rAT = np.ascontiguousarray(rA_t.T)
+            dT, loT, hiT = (np.ascontiguousarray(v.T) for v in (dd, Lk, Uk))
+            x0T = np.clip(dT, loT, hiT)
+            kc = np.stack([loT - dT, hiT - dT])
+            xk = np.ascontiguousarray(dk.T)
+
+            def gval(xk):  # np.einsum("ij,ij->i", rA_t, dk[li]) - rb_t
+                return _dot_lanes(list(rAT * xk[:, li])) - rb_t
+
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                for _ in range(max(1, cfg.sqp_iterations)):
+                    g = gval(xk)
+                    gmin = np.minimum.reduceat(g, starts)
+                    e = np.exp(-beta * (g - gmin[li]))
+                    ssum = np.add.reduceat(e, starts)
+                    soft = gmin - np.log(ssum) / beta
+                    w = e / ssum[li]
+                    aT = np.add.reduceat(rAT * w, starts, axis=1)  # grad, (m, T)
+                    # softmin(delta) ~ soft + grad.(delta - dk) >= 0
+                    bb = _dot_lanes(list(aT * xk)) - soft
+                    xk, _ = _project_core(dT, loT, hiT, x0T, kc, aT, bb)
+            dk = np.ascontiguousarray(xk.T)
+            g = gval(xk)
+        else:
+            for _ in range(max(1, cfg.sqp_iterations)):
+                g = np.einsum("ij,ij->i", rA_t, dk[li]) - rb_t
+                gmin = np.minimum.reduceat(g, starts)
+                e = np.exp(-beta * (g - gmin[li]))
+                ssum = np.add.reduceat(e, starts)
+                soft = gmin - np.log(ssum) / beta
+                w = e / ssum[li]
+                grad = np.add.reduceat(w[:, None] * rA_t, starts)
+                # softmin(delta) ~ soft + grad.(delta - dk) >= 0
+                bb = np.einsum("ij,ij->i", grad, dk) - soft
+                dk, _ = project_halfspace_box(dd, grad, bb, Lk, Uk)
             g = np.einsum("ij,ij->i", rA_t, dk[li]) - rb_t
-            gmin = np.minimum.reduceat(g, starts)
-            e = np.exp(-beta * (g - gmin[li]))
-            ssum = np.add.reduceat(e, starts)
-            soft = gmin - np.log(ssum) / beta
-            w = e / ssum[li]
-            grad = np.add.reduceat(w[:, None] * rA_t, starts)
-            # softmin(delta) ~ soft + grad.(delta - dk) >= 0
-            bb = np.einsum("ij,ij->i", grad, dk) - soft
-            dk, _ = project_halfspace_box(dd, grad, bb, Lk, Uk)
-        g = np.einsum("ij,ij->i", rA_t, dk[li]) - rb_t
         fail = np.minimum.reduceat(g, starts) < -cfg.feasibility_tolerance
         delta = delta.copy()
         delta[agents] = dk

@@ -1,0 +1,217 @@
+"""Per-step cost of the safety filter: ``mpc-icbf`` against ``nn+mpc`` on the same inputs.
+
+For each swarm size N this builds ``ICBFSafetyWrapper(maicbf_env.parallel_env(n_agents=N, ...))``,
+resets it with ``--seed`` and runs the policy through the wrapper for ``--warmup`` steps, so that
+agents are moving and interacting.  It then records ``--steps`` consecutive (state, proposed
+actions, goals) snapshots, together with the wrapper filter's per-agent internal state (previous
+command, deadlock momentum), while the run goes on.  Two filters on the same model and world,
+``FilterConfig(mode="mpc-icbf")`` and ``FilterConfig(mode="nn+mpc")``, are then timed side by side
+on the SAME snapshots: before every call the filter's internal state is set to the one recorded,
+and the two modes alternate, ``--repeats`` calls each per snapshot.  Reported: the MEDIAN wall
+time of ``SafetyFilter.filter`` (and the median thread CPU time, which other processes on the
+machine disturb less), the median number of triggered agents and of agents that needed the exact
+QP (``mpc-icbf``'s fallback; in ``nn+mpc`` every triggered agent gets one).
+
+``nn+mpc`` (one QP per triggered agent, ProxQP) is timed only where the estimated total, from one
+call, stays under ``--nn-budget`` seconds; larger sizes print 'skipped' with the reason.
+
+    python benchmarks/bench_filter.py                        # maze, quadrotor, N = 64 ... 4096
+    python benchmarks/bench_filter.py --sizes 1024 --policy nominal --steps 50
+
+Each ``mpc-icbf`` call follows an ``nn+mpc`` call (and vice versa), so neither finds its data in the
+caches from a previous identical call, as in a real step loop.  On a machine shared with other
+processes, compare the CPU-time column of the JSON, or runs made at the same time.
+
+Prints a markdown table and the ``mpc-icbf`` per-agent cost ratio, 4096 vs 256 agents, and writes
+everything as JSON to ``benchmarks/results/bench_filter.json`` (``--out`` to change).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+import maicbf_env
+from maicbf_env.baselines.simple_policies import GoalGreedyPolicy, NominalPolicy
+from maicbf_env.wrappers import FilterConfig, ICBFSafetyWrapper, SafetyFilter
+
+POLICIES = {"greedy": GoalGreedyPolicy, "nominal": NominalPolicy}
+
+
+def _agent_state(filt: SafetyFilter, n: int) -> dict:
+    """The filter's per-agent internal arrays (previous command, momentum, stuck counters ...)."""
+    return {k: v.copy() for k, v in vars(filt).items() if isinstance(v, np.ndarray) and v.shape[:1] == (n,)}
+
+
+def _set_agent_state(filt: SafetyFilter, st: dict) -> None:
+    for k, v in st.items():
+        cur = getattr(filt, k, None)
+        if isinstance(cur, np.ndarray) and cur.shape == v.shape:
+            cur[...] = v
+
+
+def record(n_agents: int, world: str, dynamics: str, policy: str, warmup: int, steps: int, seed: int):
+    """Run the policy through the wrapper; return the env and `steps` snapshots after `warmup`."""
+    env = ICBFSafetyWrapper(maicbf_env.parallel_env(n_agents=n_agents, world=world, dynamics=dynamics,
+                                                    max_steps=10**6))
+    obs_d, _ = env.reset(seed=seed)
+    names = env.unwrapped.possible_agents
+    obs = np.stack([obs_d[a] for a in names])
+    pol = POLICIES[policy](env)
+    sw = env.swarm
+    snaps = []
+    for k in range(warmup + steps):
+        u = np.asarray(pol(obs), dtype=float)
+        if k >= warmup:
+            snaps.append(dict(state=sw.state.copy(), u_des=u.copy(), goals=sw.goals.copy(),
+                              internal=_agent_state(env.safety_filter, sw.n)))
+        obs = env.step_array(u).obs
+    return env, snaps
+
+
+def time_call(filt: SafetyFilter, snap: dict):
+    filt.reset(len(snap["state"]))
+    _set_agent_state(filt, snap["internal"])
+    c0, t0 = time.thread_time(), time.perf_counter()
+    _, rep = filt.filter(snap["state"], snap["u_des"], goals=snap["goals"])
+    t1, c1 = time.perf_counter(), time.thread_time()
+    return t1 - t0, c1 - c0, rep, dict(filt.last_timing)
+
+
+def bench_size(n_agents: int, args) -> dict:
+    t_rec = time.perf_counter()
+    env, snaps = record(n_agents, args.world, args.dynamics, args.policy, args.warmup, args.steps, args.seed)
+    t_rec = time.perf_counter() - t_rec
+    sw = env.swarm
+    c = sw.config
+
+    def make(mode):
+        return SafetyFilter(sw.model, sw.world, c.agent_radius, c.sensing_radius, FilterConfig(mode=mode),
+                            reach_tolerance=c.reach_tolerance)
+
+    filters = {"mpc-icbf": make("mpc-icbf"), "nn+mpc": make("nn+mpc")}
+    for f in filters.values():  # first calls (imports, caches) untimed
+        time_call(f, snaps[0])
+    # nn+mpc budget: estimate the total from one call
+    w, _, _, _ = time_call(filters["nn+mpc"], snaps[0])
+    est = w * len(snaps) * args.repeats
+    modes = ["mpc-icbf"]
+    skipped = None
+    if est <= args.nn_budget:
+        modes.append("nn+mpc")
+    else:
+        skipped = (f"one nn+mpc call took {w:.2f} s: {len(snaps)} steps x {args.repeats} repeats would take "
+                   f"~{est:.0f} s > --nn-budget {args.nn_budget:g} s")
+    res = {m: {"wall": [], "cpu": [], "triggered": [], "exact_qp": [], "rows": [], "sections": []} for m in modes}
+    for snap in snaps:
+        for _ in range(args.repeats):
+            for m in modes:
+                wt, ct, rep, sec = time_call(filters[m], snap)
+                r = res[m]
+                r["wall"].append(wt)
+                r["cpu"].append(ct)
+                r["triggered"].append(int(rep["triggered"].sum()))
+                r["exact_qp"].append(int(rep["exact_qp"].sum()))
+                r["rows"].append(int(rep["n_constraints"].sum()))
+                r["sections"].append(sec)
+    env.close()
+    out = {"n_agents": n_agents, "record_s": t_rec, "snapshots": len(snaps), "repeats": args.repeats,
+           "nn_mpc_skipped": skipped}
+    for m in modes:
+        r = res[m]
+        ms = float(np.median(r["wall"])) * 1e3
+        keys = r["sections"][0].keys() if r["sections"] else []
+        out[m] = {
+            "ms": ms,
+            "us_per_agent": ms * 1e3 / n_agents,
+            "cpu_ms": float(np.median(r["cpu"])) * 1e3,
+            "p90_ms": float(np.quantile(r["wall"], 0.9)) * 1e3,
+            "triggered": float(np.median(r["triggered"])),
+            "exact_qp": float(np.median(r["exact_qp"])),
+            "rows": float(np.median(r["rows"])),
+            "sections_ms": {k: float(np.median([s.get(k, np.nan) for s in r["sections"]])) * 1e3 for k in keys},
+        }
+    if "nn+mpc" in out:
+        out["speedup"] = out["nn+mpc"]["ms"] / out["mpc-icbf"]["ms"]
+    return out
+
+
+def markdown(rows: list[dict]) -> str:
+    lines = ["| N | mpc-icbf ms (median) | us/agent | nn+mpc ms | us/agent | speed-up | triggered agents (median) "
+             "| exact-QP agents (median) |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        a = r["mpc-icbf"]
+        if "nn+mpc" in r:
+            b = r["nn+mpc"]
+            nn = f"{b['ms']:.2f} | {b['us_per_agent']:.2f} | {r['speedup']:.1f}x"
+        else:
+            nn = "skipped | - | -"
+        lines.append(f"| {r['n_agents']} | {a['ms']:.2f} | {a['us_per_agent']:.2f} | {nn} | {a['triggered']:.0f} "
+                     f"| {a['exact_qp']:.0f} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[64, 256, 1024, 4096])
+    ap.add_argument("--steps", type=int, default=20, help="snapshots timed per size")
+    ap.add_argument("--warmup", type=int, default=100, help="policy steps through the wrapper before recording")
+    ap.add_argument("--repeats", type=int, default=3, help="timed calls per snapshot and mode")
+    ap.add_argument("--world", default="maze", choices=["maze", "empty"])
+    ap.add_argument("--dynamics", default="quadrotor", choices=["quadrotor", "double_integrator"])
+    ap.add_argument("--policy", default="greedy", choices=sorted(POLICIES))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--nn-budget", type=float, default=20.0,
+                    help="seconds: time nn+mpc only where steps x repeats calls are estimated to fit")
+    ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results" / "bench_filter.json")
+    args = ap.parse_args(argv)
+    if args.steps < 1 or args.repeats < 1 or args.warmup < 0:
+        ap.error("--steps and --repeats must be >= 1 and --warmup >= 0")
+
+    rows = []
+    for n in args.sizes:
+        r = bench_size(n, args)
+        rows.append(r)
+        a = r["mpc-icbf"]
+        msg = f"N={n}: mpc-icbf {a['ms']:.2f} ms"
+        msg += f", nn+mpc {r['nn+mpc']['ms']:.2f} ms" if "nn+mpc" in r else f", nn+mpc skipped ({r['nn_mpc_skipped']})"
+        print(msg, flush=True)
+    table = markdown(rows)
+    print()
+    print(f"Safety filter per step, {args.world} world, {args.dynamics}, {args.policy} policy, "
+          f"{args.steps} snapshots after {args.warmup} warm-up steps, {args.repeats} calls each (wall time):")
+    print()
+    print(table)
+    for r in rows:
+        if r["nn_mpc_skipped"]:
+            print(f"\nN={r['n_agents']}: nn+mpc skipped: {r['nn_mpc_skipped']}")
+    by_n = {r["n_agents"]: r for r in rows}
+    ratio = None
+    if 256 in by_n and 4096 in by_n:
+        ratio = by_n[4096]["mpc-icbf"]["us_per_agent"] / by_n[256]["mpc-icbf"]["us_per_agent"]
+        print(f"\nmpc-icbf per-agent cost, 4096 vs 256 agents: {ratio:.2f}x")
+    result = {
+        "benchmark": "safety filter per step (SafetyFilter.filter), mpc-icbf vs nn+mpc on the same snapshots",
+        "world": args.world, "dynamics": args.dynamics, "policy": args.policy, "seed": args.seed,
+        "steps": args.steps, "warmup": args.warmup, "repeats": args.repeats, "nn_budget_s": args.nn_budget,
+        "timer": "median wall time (time.perf_counter) per call; cpu_ms = median thread CPU time",
+        "machine": {"python": platform.python_version(), "numpy": np.__version__, "platform": platform.platform(),
+                    "processor": platform.processor() or platform.machine()},
+        "per_agent_ratio_4096_vs_256": ratio,
+        "results": rows,
+        "table": table,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2))
+    print(f"\nwrote {args.out}")
+    return result
+
+
+if __name__ == "__main__":
+    main()
