@@ -343,9 +343,9 @@ class Swarm:
 
         Exactly ``cKDTree(positions).query(positions, k + 1, distance_upper_bound=radius)`` without
         the self column, computed from Verlet lists: every agent's neighbours within
-        ``radius + skin`` (skin = 0.1 radius) are listed with one tree query, and reused while no
-        agent has moved more than skin / 2 since, so that they contain every agent within
-        ``radius``.  The distances to the listed agents are computed with cKDTree's own expression
+        ``min(radius, d_k+1 + skin) + skin`` (skin = 0.1 radius, d_k+1 its (k+1)-th distance) are
+        listed with one tree query and reused while no agent has moved more than skin / 2 since,
+        so that they contain its k + 1 nearest within ``radius``.  The distances to the listed agents are computed with cKDTree's own expression
         (bit for bit); rows whose k nearest are not unambiguous (equal distances, a distance
         within 1e-12 of ``radius``) are answered by the tree query itself.
         """
@@ -357,7 +357,10 @@ class Swarm:
         # threads pay off only for large swarms (2 cores: ~1.4x at 10k; a loss below ~2k agents)
         workers = 1 if N < 2048 else -1
         tree = None
-        if N >= 128 and kk >= 2 and 0.0 < radius < np.inf and np.isfinite(pos).all():
+        # Verlet lists for swarm-sized queries (a radius that covers much of the world or a large k
+        # would make the lists as long as the swarm: the tree query is then the better tool)
+        if (N >= 128 and 2 <= kk <= 64 and 0.0 < radius <= 0.25 * self.config.area_size
+                and (np.abs(pos) < 1e100).all()):
             skin = 0.1 * radius
             cache = self.__dict__.get("_verlet")
             if cache is not None and cache[0] == (kk, radius) and cache[1].shape == pos.shape:
@@ -367,56 +370,77 @@ class Swarm:
                     cache = None
             else:
                 cache = None
-            if cache is None:  # (re)build the lists: everything within radius + skin
+            rebuilt = cache is None
+            if rebuilt:  # (re)build the lists: every pair within radius + skin, and self
                 tree = cKDTree(pos)
-                cap = 32
-                while True:
-                    _, lst = tree.query(pos, k=min(cap, N), distance_upper_bound=radius + skin, workers=workers)
-                    if cap >= N or (lst[:, -1] == N).all():
-                        break
-                    cap *= 2
-                lst = np.ascontiguousarray(lst[:, :int((lst < N).sum(axis=1).max())])
+                pairs = tree.query_pairs(radius + skin, output_type="ndarray")
+                src = np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(N)])
+                dst = np.concatenate([pairs[:, 1], pairs[:, 0], np.arange(N)])
+                order = np.argsort(src.astype(np.uint16) if N <= 65535 else src, kind="stable")
+                src, dst = src[order], dst[order]
+                cnt = np.bincount(src, minlength=N)
+                slot = np.arange(len(src)) - (np.cumsum(cnt) - cnt)[src]
+                lst = np.full((int(cnt.max()), N), N, dtype=np.intp)  # (L, N): rows of N agents
+                lst[slot, src] = dst
                 cache = ((kk, radius), pos.copy(), lst)
-                self._verlet = cache
             lst = cache[2]
-            L = lst.shape[1]
-            # squared distances to the listed agents, summed in cKDTree's order (index N -> inf)
+            L = lst.shape[0]
+            # squared distances to the listed agents, summed in cKDTree's order (index N -> a point
+            # 1e150 away: finite keys, so the float sort below never meets a NaN bit pattern)
             ext = np.empty((dpos, N + 1))
             ext[:, :N] = pos.T
-            ext[:, N] = np.inf
+            ext[:, N] = 1e150
             d2 = None
             for c in range(dpos):
                 t = np.take(ext[c], lst)
-                t -= pos[:, c:c + 1]
+                t -= ext[c, :N]
                 t *= t
                 if d2 is None:
                     d2 = t
                 else:
                     d2 += t
-            # the kk + 1 nearest: one int64 key per entry (squared distance bits, column in the low
-            # bits); a full sort of these short rows is cheaper than a partition
+            # the kk + 1 nearest: one key per entry, the squared distance with the list row in its
+            # lowest mantissa bits (non-negative doubles order like their bit patterns), sorted as
+            # doubles along contiguous rows (a full sort of short rows beats a partition)
             S = min(kk + 1, L)
             bits = max(1, (L - 1).bit_length())
             low = np.int64((1 << bits) - 1)
-            key = d2.view(np.int64).copy()
-            key &= ~low
-            key |= np.arange(L, dtype=np.int64)
+            key = d2.view(np.int64) & ~low
+            key |= np.arange(L, dtype=np.int64)[:, None]
+            key = np.ascontiguousarray(key.T).view(np.float64)
             key.sort(axis=1)
-            flat = key[:, :S] & low
-            flat += np.arange(0, N * L, L)[:, None]
-            dsel = np.sqrt(np.take(d2, flat))
+            if rebuilt:
+                # While every agent stays within skin / 2 of here, distances change by < skin: an
+                # agent farther than min(radius + skin, d_kk + 2 skin) now (d_kk: the kk-th
+                # nearest, self included) can't be among the kk nearest within radius then.
+                order = np.ascontiguousarray(key.T).view(np.int64) & low
+                order *= N
+                order += np.arange(N)
+                d2s = np.take(d2, order)  # (L, N), each column sorted
+                dkk = d2s[kk - 1] if L >= kk else np.full(N, np.inf)
+                thr = np.minimum(radius + skin, np.sqrt(dkk) + 2.0 * skin) * (1.0 + 1e-9)
+                keep = d2s <= thr * thr  # a prefix of each column
+                width = max(1, int(keep.sum(axis=0).max()))
+                trimmed = np.where(keep[:width], np.take(lst, order[:width]), N)
+                self._verlet = ((kk, radius), cache[1], trimmed)
+            flat = np.ascontiguousarray(key[:, :S].T).view(np.int64) & low  # (S, N) list rows of the picks
+            flat *= N
+            flat += np.arange(N)
+            dsel = np.sqrt(np.take(d2, flat))  # cKDTree's distances of the picks, (S, N)
             isel = np.take(lst, flat)
             lo, hi = radius * (1.0 - 1e-12), radius * (1.0 + 1e-12)
-            dl, dr = dsel[:, :-1], dsel[:, 1:]
-            ok = ((dr > dl * (1.0 + 1e-12)) | (dl > hi)).all(axis=1)
-            ok &= ~((dsel >= lo) & (dsel <= hi)).any(axis=1)
+            dl, dr = dsel[:-1], dsel[1:]
+            ok = ((dr > dl * (1.0 + 1e-12)) | (dl > hi)).all(axis=0)
+            ok &= ~((dsel >= lo) & (dsel <= hi)).any(axis=0)
             m = min(S, kk)
-            within = dsel[:, :m] < radius
-            d = np.where(within, dsel[:, :m], np.inf)
-            idx = np.where(within, isel[:, :m], N)
+            within = dsel[:m] < radius
+            d = np.empty((N, kk))
+            idx = np.empty((N, kk), dtype=np.intp)
+            np.copyto(d.T[:m], np.where(within, dsel[:m], np.inf))
+            np.copyto(idx.T[:m], np.where(within, isel[:m], N))
             if m < kk:
-                d = np.concatenate([d, np.full((N, kk - m), np.inf)], 1)
-                idx = np.concatenate([idx, np.full((N, kk - m), N, dtype=idx.dtype)], 1)
+                d[:, m:] = np.inf
+                idx[:, m:] = N
             if not ok.all():  # ambiguous rows: the tree query itself (per-point results, same tree)
                 rows = np.flatnonzero(~ok)
                 if tree is None:
@@ -483,7 +507,8 @@ class Swarm:
             for r0 in range(0, N, rows):
                 r1 = min(N, r0 + rows)
                 # x_j - x_i in float64, rounded once into obs (the float32 cast of the float64 block)
-                np.subtract(state[safe[r0:r1]], state[r0:r1, None, :], out=nb[r0:r1, :, :n], casting="unsafe")
+                np.subtract(np.take(state, safe[r0:r1], axis=0), state[r0:r1, None, :], out=nb[r0:r1, :, :n],
+                            casting="unsafe")
             nb[:, :, n] = mask
             ai, aj = np.nonzero(~mask)
             if len(ai):  # absent neighbours: (x_0 - x_i) * 0, zeros with those signs

@@ -110,11 +110,18 @@ class World:
         Walls at exactly the same distance (e.g. two walls sharing the closest corner) come in their
         ``candidate_walls`` order (ascending wall index).
 
-        Fast path: the k + 1 nearest candidates are picked on squared distances packed with the
-        candidate's column into one int64 key (one SIMD partition + sort per row), then only their
-        distances are computed exactly, with the same expression as ``point_box_distance_pairs``.
-        Rows where rounding could make that pick differ from the exact one (two distinct distances
-        within 1e-9 relative, or one within 1e-9 of ``radius``) are redone exactly on all candidates.
+        The result is the exact one above (every candidate's distance by ``point_box_distance_pairs``,
+        stable order); it is computed faster:
+
+        * the k + 2 nearest candidates are picked on squared distances packed with the candidate's
+          column into one sort key, and only the k kept get their exact distance; rows where the
+          pick could differ from the exact order (two picks that are neither an exact tie, i.e. the
+          same offsets to their walls, nor 4e-9 apart in squared distance) are redone exactly;
+        * for a caller that asks again for the same rows (the environment, every step), each row
+          keeps the short list of candidates that can still be among its k nearest while the point
+          stays in its cell and within ``skin`` of where the list was made (walls farther than
+          ``min(radius + skin, d_k + 2 skin)`` then, d_k the k-th distance, cannot be), so that
+          only those are scanned; rows that moved are listed again.
         """
         radius = self.query_radius if radius is None else radius
         n_cand = self._index.shape[1]
@@ -131,83 +138,211 @@ class World:
             return dd, np.where(np.isfinite(dd), np.take_along_axis(cand, part, 1), -1)
 
         n = len(xy)
-        pts = None
         if not (kk >= 1 and n > 0 and isinstance(xy, np.ndarray) and xy.dtype == np.float64 and xy.ndim == 2
-                and xy.shape[1] == 2 and n_cand < (1 << 16)):
+                and xy.shape[1] == 2 and n_cand < (1 << 16) and (np.abs(xy) < 1e8).all()):
             xy = np.asarray(xy)
             d, idx = exact(xy, self.cell_of(xy))
+            pts = point_box_closest(xy[:, None, :], wpad[idx])
         else:
             cache = self.__dict__.get("_nw_tables")
             if cache is None or cache[0] is not self._index or cache[1] is not wpad:
                 boxes = wpad[self._index]  # (G, C, 4); pad columns -> a box infinitely far away
                 pad = self._index < 0
                 cache = (self._index, wpad, tuple(np.where(pad, np.inf, boxes[..., q]) for q in range(4)),
-                         tuple(np.ascontiguousarray(wpad[:, q]) for q in range(4)))
+                         tuple(np.ascontiguousarray(wpad[:, q]) for q in range(4)), self._index.ravel(), {})
                 self._nw_tables = cache
-            (x0t, y0t, x1t, y1t), (wx0, wy0, wx1, wy1) = cache[2], cache[3]
-            cells = self.cell_of(xy)
-            S = min(kk + 2, n_cand)  # picks: kk, and two more to see past exact ties at the boundary
-            bits = max(1, (n_cand - 1).bit_length())
-            low = np.int64((1 << bits) - 1)
-            col = np.arange(n_cand, dtype=np.int64)
-            sel = np.empty((n, S), dtype=np.int64)
-            block = 2048  # rows per block, so that the (block, C) temporaries stay in cache
-            for s0 in range(0, n, block):
-                cb = cells[s0:s0 + block]
-                px = xy[s0:s0 + block, 0:1]
-                py = xy[s0:s0 + block, 1:2]
-                dx = x0t[cb]
-                dx -= px
-                t = x1t[cb]
-                np.subtract(px, t, out=t)
+            (x0t, y0t, x1t, y1t), (wx0, wy0, wx1, wy1), index_flat, lists = cache[2:]
+            xr, yr = np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1])
+            skin = 0.08 * self.cell_size
+
+            def all_candidates(rows_cells, rows_xy):
+                """(dx, dy) to every candidate of each row's cell (pad: inf), (r, C) each."""
+                qx, qy = rows_xy[:, 0:1], rows_xy[:, 1:2]
+                dx = x0t[rows_cells]
+                dx -= qx
+                t = x1t[rows_cells]
+                np.subtract(qx, t, out=t)
                 np.maximum(dx, t, out=dx)
                 np.maximum(dx, 0.0, out=dx)
-                dy = y0t[cb]
-                dy -= py
-                t = y1t[cb]
-                np.subtract(py, t, out=t)
+                dy = y0t[rows_cells]
+                dy -= qy
+                t = y1t[rows_cells]
+                np.subtract(qy, t, out=t)
                 np.maximum(dy, t, out=dy)
                 np.maximum(dy, 0.0, out=dy)
-                dx *= dx
-                dy *= dy
-                dx += dy
-                key = dx.view(np.int64)  # non-negative doubles order like their bit patterns
-                key &= ~low
-                key |= col
-                if S < n_cand:
-                    key = np.partition(key, S - 1, axis=1)[:, :S]
+                return dx, dy
+
+            def low_mask(width):
+                return np.int64((1 << max(1, (width - 1).bit_length())) - 1)
+
+            # ---- the rows' short candidate lists, (W, N), when this caller repeats itself.  A row's
+            # list stays valid while its point is within vmax of where it was made: vmax <= skin,
+            # and <= the distance from there to its cell's edges (so the cell is the same).
+            lkey = (kk, float(radius), n)
+            ent = lists.get(lkey)
+            lst = redo = None
+            if ent is not None:
+                e = xy - ent[0]
+                e *= e
+                e2 = e[:, 0] + e[:, 1]
+                if ent[2] is None:  # seen once: lists pay off if the caller repeats its rows
+                    if np.count_nonzero(e2 < (0.99 * skin) ** 2) >= n / 2:
+                        p0, vmax2 = xy.copy(), np.zeros(n)
+                        lst, coords = np.full((1, n), -1), tuple(np.full((1, n), c[-1]) for c in (wx0, wx1, wy0, wy1))
+                        redo = np.arange(n)
+                else:
+                    p0, vmax2, lst, coords = ent
+                    valid = e2 < vmax2
+                    if np.count_nonzero(valid) >= n / 10:  # still mostly the same rows
+                        redo = np.flatnonzero(~valid)
+                    else:
+                        lst = None
+            if lst is None:  # first call, or other rows than last time: remember, no lists yet
+                if ent is None and len(lists) >= 4:
+                    lists.pop(next(iter(lists)))
+                lists[lkey] = (xy.copy(), None, None, None)
+                cells = self.cell_of(xy)
+            else:
+                cells = None
+                if len(redo):
+                    rxy = xy[redo]
+                    rc = self.cell_of(rxy)
+                    dx, dy = all_candidates(rc, rxy)
+                    d2 = dx * dx
+                    d2 += dy * dy
+                    dk = np.sqrt(np.partition(d2, kk - 1, axis=1)[:, kk - 1])
+                    thr = np.minimum(radius + skin, dk + 2.0 * skin) * (1.0 + 1e-9) + 1e-12
+                    keep = d2 <= (thr * thr)[:, None]
+                    w = max(1, int(keep.sum(axis=1).max()))
+                    order = np.argsort(~keep, axis=1, kind="stable")[:, :w]  # kept, in column order
+                    new = np.take_along_axis(self._index[rc], order, 1)
+                    new[~np.take_along_axis(keep, order, 1)] = -1
+                    new = new.T
+                    W = lst.shape[0]
+                    if w > W:  # widen (pad: -1, the far box)
+                        lst = np.concatenate([lst, np.full((w - W, n), -1)], 0)
+                        coords = tuple(np.concatenate([c, np.full((w - W, n), wc[-1])], 0)
+                                       for c, wc in zip(coords, (wx0, wx1, wy0, wy1)))
+                    elif w < W:
+                        new = np.concatenate([new, np.full((W - w, len(redo)), -1)], 0)
+                    lst[:, redo] = new
+                    for c, wc in zip(coords, (wx0, wx1, wy0, wy1)):
+                        c[:, redo] = np.take(wc, new)
+                    # distance to the cell's edges (an outer edge of the index clips: no limit)
+                    g, cs = self.n_cells_side, self._index_cell
+                    ci, cj = np.divmod(rc, g)
+                    m = np.minimum(np.where(ci > 0, rxy[:, 0] - ci * cs, np.inf),
+                                   np.where(ci < g - 1, (ci + 1) * cs - rxy[:, 0], np.inf))
+                    m = np.minimum(m, np.where(cj > 0, rxy[:, 1] - cj * cs, np.inf))
+                    m = np.minimum(m, np.where(cj < g - 1, (cj + 1) * cs - rxy[:, 1], np.inf))
+                    m -= 1e-9 * (1.0 + np.abs(rxy).max(axis=1))
+                    v = np.clip(np.minimum(m, 0.99 * skin), 0.0, None)
+                    p0[redo], vmax2[redo] = rxy, v * v
+                    lists[lkey] = (p0, vmax2, lst, coords)
+
+            # ---- the picks, (S, N): wall index, offsets (dx, dy) and the box of the first kk
+            if lst is None:
+                width = n_cand
+                S = min(kk + 2, width)  # kk, and two more to see past exact ties at the end
+                low = low_mask(width)
+                col = np.arange(width, dtype=np.int64)
+                sel = np.empty((n, S), dtype=np.int64)
+                block = 2048  # rows per block, so that the (block, C) temporaries stay in cache
+                for s0 in range(0, n, block):
+                    dx, dy = all_candidates(cells[s0:s0 + block], xy[s0:s0 + block])
+                    dx *= dx
+                    dy *= dy
+                    dx += dy
+                    key = dx.view(np.int64)  # non-negative doubles order like their bit patterns
+                    key &= ~low
+                    key |= col
+                    key.sort(axis=1)
+                    sel[s0:s0 + block] = key[:, :S]
+                sel &= low
+                sel = np.ascontiguousarray(sel.T)
+                widx = np.take(index_flat, sel + cells * n_cand)
+                bx0, bx1 = np.take(wx0, widx), np.take(wx1, widx)
+                by0, by1 = np.take(wy0, widx), np.take(wy1, widx)
+                pdx = bx0 - xr
+                np.maximum(pdx, xr - bx1, out=pdx)
+                np.maximum(pdx, 0.0, out=pdx)
+                pdy = by0 - yr
+                np.maximum(pdy, yr - by1, out=pdy)
+                np.maximum(pdy, 0.0, out=pdy)
+                pd2 = pdx * pdx
+                pd2 += pdy * pdy
+                bx0, bx1, by0, by1 = bx0[:kk], bx1[:kk], by0[:kk], by1[:kk]
+            else:
+                width = lst.shape[0]
+                S = min(kk + 2, width)
+                low = low_mask(width)
+                lx0, lx1, ly0, ly1 = coords  # the listed walls' boxes (pad -1: the far box)
+                ldx = lx0 - xr
+                np.maximum(ldx, xr - lx1, out=ldx)
+                np.maximum(ldx, 0.0, out=ldx)
+                ldy = ly0 - yr
+                np.maximum(ldy, yr - ly1, out=ldy)
+                np.maximum(ldy, 0.0, out=ldy)
+                d2 = ldx * ldx
+                d2 += ldy * ldy
+                # key: the squared distance with the list row in its lowest mantissa bits (finite
+                # and non-negative, so doubles order like their bit patterns), sorted along rows
+                key = d2.view(np.int64) & ~low
+                key |= np.arange(width, dtype=np.int64)[:, None]
+                key = np.ascontiguousarray(key.T).view(np.float64)
                 key.sort(axis=1)
-                sel[s0:s0 + block] = key
-            sel &= low
-            widx = self._index[cells[:, None], sel]  # (N, S) wall indices of the picks, -1 pad
-            px, py = xy[:, 0:1], xy[:, 1:2]
-            h = np.hypot(np.maximum(np.maximum(wx0[widx] - px, px - wx1[widx]), 0.0),
-                         np.maximum(np.maximum(wy0[widx] - py, py - wy1[widx]), 0.0))
-            h[widx < 0] = np.inf
-            # The picks are in exact (distance, column) order, and hold the exact first kk, unless
-            # rounding could have swapped two distances: consecutive picks must be separated by a
-            # relative gap (or be exact ties in column order, or lie beyond the radius), and after
-            # pick kk - 1 a gap must separate the picks from every candidate not picked.
-            lim = radius * (1.0 + 1e-9) if radius > 0 else radius
-            hl, hr = h[:, :-1], h[:, 1:]
-            cut = (hr > hl * (1.0 + 1e-9)) | ~(hl <= lim)  # everything after is farther / beyond
-            fine = cut | ((hr == hl) & (sel[:, 1:] > sel[:, :-1]))
-            bad = ~fine[:, :kk - 1].all(axis=1)
-            tail_cut, tail_fine = cut[:, kk - 1:], fine[:, kk - 1:]
-            bad |= (~tail_fine & (np.cumsum(tail_cut, axis=1) == 0)).any(axis=1)
-            if S < n_cand:
-                bad |= ~tail_cut.any(axis=1)
-            bad |= ((h > radius) & (h <= lim)).any(axis=1)
-            d = h[:, :kk]
-            d = np.where(d <= radius, d, np.inf)
-            idx = np.where(np.isfinite(d), widx[:, :kk], -1)
-            if bad.any():
-                rows = np.flatnonzero(bad)
-                d[rows], idx[rows] = exact(xy[rows], cells[rows])
-            # point_box_closest(xy[:, None, :], wpad[idx]) from contiguous coordinate gathers
-            pts = np.stack((np.clip(px, wx0[idx], wx1[idx]), np.clip(py, wy0[idx], wy1[idx])), axis=-1)
-        if pts is None:
-            pts = point_box_closest(xy[:, None, :], wpad[idx])
+                sel = np.ascontiguousarray(key[:, :S].T).view(np.int64) & low
+                flat = sel * n
+                flat += np.arange(n)
+                widx = np.take(lst, flat)
+                pdx, pdy, pd2 = np.take(ldx, flat), np.take(ldy, flat), np.take(d2, flat)
+                fk = flat[:kk]
+                bx0, bx1, by0, by1 = np.take(lx0, fk), np.take(lx1, fk), np.take(ly0, fk), np.take(ly1, fk)
+            # The picks are in exact (distance, column) order and hold the exact first kk unless
+            # rounding could have swapped two distances.  Consecutive picks must be 4e-9 apart in
+            # squared distance (or lie beyond the radius), or be exact ties (the same offsets to
+            # their boxes) in column order; after pick kk - 1 a gap must come before the picks
+            # run out (it separates them from every candidate not picked).
+            lim2 = (radius * (1.0 + 1e-9)) ** 2 if radius > 0 else -1.0
+            gap = pd2[1:] > pd2[:-1] * (1.0 + 4e-9)
+            gap |= pd2[:-1] > lim2
+            xl, xh, yl, yh = pdx[:-1], pdx[1:], pdy[:-1], pdy[1:]
+            tie = ((xh == xl) & (yh == yl)) | ((xh == yl) & (yh == xl))
+            tie &= sel[1:] > sel[:-1]
+            fine = tie | gap
+            ok = fine[:kk - 1].all(axis=0)
+            if S < width:  # S == kk + 2: a gap right after pick kk - 1, or a tie then a gap
+                ok &= gap[kk - 1] | (tie[kk - 1] & gap[kk])
+            else:  # every candidate was picked: nothing to separate from
+                ok &= fine[kk - 1:].all(axis=0)
+            # exact distances of the first kk: the expression of point_box_distance_pairs
+            m = min(kk, S)
+            h = np.hypot(pdx[:m], pdy[:m])
+            wk = widx[:m]
+            h[wk < 0] = np.inf
+            dT = np.where(h <= radius, h, np.inf)
+            fin = np.isfinite(dT)
+            iT = np.where(fin, wk, -1)
+            # point_box_closest(xy[:, None, :], wpad[idx]) from the boxes gathered above
+            ex0, ex1, ey0, ey1 = bx0[:m], bx1[:m], by0[:m], by1[:m]
+            if not fin.all():  # index -1: the pad box
+                ex0, ex1 = np.where(fin, ex0, wx0[-1]), np.where(fin, ex1, wx1[-1])
+                ey0, ey1 = np.where(fin, ey0, wy0[-1]), np.where(fin, ey1, wy1[-1])
+            d = np.ascontiguousarray(dT.T)
+            idx = np.ascontiguousarray(iT.T)
+            pts = np.empty((n, m, 2))
+            np.clip(xr, ex0, ex1, out=pts[:, :, 0].T)
+            np.clip(yr, ey0, ey1, out=pts[:, :, 1].T)
+            if m < kk:  # short lists: the rest are absent (index -1, the pad box)
+                r = kk - m
+                d = np.concatenate([d, np.full((n, r), np.inf)], 1)
+                idx = np.concatenate([idx, np.full((n, r), -1)], 1)
+                far = np.stack((np.clip(xr, wx0[-1], wx1[-1]), np.clip(yr, wy0[-1], wy1[-1])), axis=-1)
+                pts = np.concatenate([pts, np.broadcast_to(far[:, None, :], (n, r, 2))], 1)
+            if not ok.all():
+                rows = np.flatnonzero(~ok)
+                d[rows], idx[rows] = exact(xy[rows], self.cell_of(xy[rows]) if cells is None else cells[rows])
+                pts[rows] = point_box_closest(xy[rows, None, :], wpad[idx[rows]])
         if kk < k:  # pad to k columns
             pad = k - kk
             d = np.concatenate([d, np.full((len(xy), pad), np.inf)], 1)
@@ -241,22 +376,53 @@ class World:
             return goal_xy.copy(), d
         t = self.tree
         a = self.cell_of(xy)
-        b = self.cell_of(goal_xy)
-        depth, tin, tout, up = t["depth"], t["tin"], t["tout"], t["up"]
-        is_anc = (tin[a] <= tin[b]) & (tin[b] < tout[a])
-        # ancestor of b at depth[a] + 1 (valid where is_anc and a != b)
-        steps = np.where(is_anc & (a != b), depth[b] - depth[a] - 1, 0)
-        node = b.copy()
-        for j in range(up.shape[0]):
-            sel = (steps >> j) & 1 == 1
-            node = np.where(sel, up[j][node], node)
-        nxt = np.where(a == b, b, np.where(is_anc, node, t["parent"][a]))
-        centre = self.cell_centres[nxt]
-        wp = np.where((a == b)[:, None], goal_xy, centre)
-        # hops from nxt to b: depth[nxt] + depth[b] - 2 depth[lca]
-        hops = self._tree_distance(nxt, b)
-        rem = np.linalg.norm(wp - xy, axis=-1) + np.where(a == b, 0.0, hops * self.cell_size
-                                                           + np.linalg.norm(goal_xy - self.cell_centres[b], axis=-1))
+
+        def next_cell(a, b):
+            depth, tin, tout, up = t["depth"], t["tin"], t["tout"], t["up"]
+            is_anc = (tin[a] <= tin[b]) & (tin[b] < tout[a])
+            # ancestor of b at depth[a] + 1 (valid where is_anc and a != b)
+            steps = np.where(is_anc & (a != b), depth[b] - depth[a] - 1, 0)
+            node = b.copy()
+            for j in range(up.shape[0]):
+                sel = (steps >> j) & 1 == 1
+                node = np.where(sel, up[j][node], node)
+            nxt = np.where(a == b, b, np.where(is_anc, node, t["parent"][a]))
+            # hops from nxt to b: depth[nxt] + depth[b] - 2 depth[lca]
+            return nxt, self._tree_distance(nxt, b)
+
+        # Everything but the last leg depends only on (cell, goal): cached between calls with the
+        # same goals, and only rows whose cell changed are recomputed (agents change cell once
+        # every many steps).
+        centres = self.cell_centres
+        cache = self.__dict__.get("_wp_cache")
+        if (cache is not None and a.ndim == 1 and cache[0] is t and cache[1] is centres
+                and cache[2].shape == a.shape and isinstance(goal_xy, np.ndarray)
+                and goal_xy.dtype == cache[3].dtype and goal_xy.shape == cache[3].shape
+                and np.array_equal(goal_xy, cache[3])):
+            _, _, ca, goal_copy, b, nxt, hops, same, centre, extra = cache
+            changed = a != ca
+            if changed.any():
+                rows = np.flatnonzero(changed)
+                nxt, hops = nxt.copy(), hops.copy()
+                nxt[rows], hops[rows] = next_cell(a[rows], b[rows])
+                extra = None
+        else:
+            b = self.cell_of(goal_xy)
+            nxt, hops = next_cell(a, b)
+            goal_copy = np.array(goal_xy, copy=True)
+            extra = None
+        if extra is None:
+            same = a == b
+            centre = centres[nxt]
+            g = goal_xy - centres[b]
+            extra = np.where(same, 0.0, hops * self.cell_size + np.sqrt(g[..., 0] * g[..., 0] + g[..., 1] * g[..., 1]))
+            if a.ndim == 1:
+                self._wp_cache = (t, centres, a, goal_copy, b, nxt, hops, same, centre, extra)
+        wp = np.where(same[:, None], goal_xy, centre)
+        v = wp - xy
+        # == np.linalg.norm(v, axis=-1) + extra, bit for bit (a two-term sum of squares)
+        rem = np.sqrt(v[..., 0] * v[..., 0] + v[..., 1] * v[..., 1])
+        rem += extra
         return wp, rem
 
     def _tree_distance(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:

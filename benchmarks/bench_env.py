@@ -1,0 +1,130 @@
+"""Step-time benchmark of the batched core and the PettingZoo dict API.
+
+For each swarm size N this builds ``maicbf_env.parallel_env(n_agents=N, ...)``, resets it with a
+seed and times, side by side in the same run, the MEDIAN wall time of
+
+* the batch API ``env.unwrapped.swarm.step(actions)`` with an (N, m) array, and
+* the dict API ``env.step(actions_dict)``.
+
+Actions come from the nominal (saturated LQR) controller towards each agent's waypoint,
+``swarm.model.nominal(-obs[:, n:n+d], swarm.state)``; they are recomputed before every step
+OUTSIDE the timed region, so only the environment step is timed.
+
+    python benchmarks/bench_env.py                          # maze, quadrotor, N = 64 ... 10000
+    python benchmarks/bench_env.py --sizes 1024 10000 --steps 100 --repeats 3
+
+Prints a markdown table and writes it as JSON to ``benchmarks/results/bench_env.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+import maicbf_env
+
+try:  # progress over sizes, only if tqdm is installed
+    from tqdm import tqdm
+except ImportError:  # pragma: no cover
+    def tqdm(it, **_):
+        return it
+
+
+def nominal_actions(swarm, obs: np.ndarray) -> np.ndarray:
+    """Nominal controller towards the waypoint block of the observation: a fixed (N, m) array."""
+    n, d = swarm.n_state, swarm.pos_dim
+    return np.ascontiguousarray(swarm.model.nominal(-obs[:, n:n + d].astype(float), swarm.state))
+
+
+def bench_size(n_agents: int, world: str, dynamics: str, steps: int, warmup: int, repeats: int,
+               seed: int) -> dict:
+    """Median step times of both APIs on one environment (one episode per repeat and API)."""
+    env = maicbf_env.parallel_env(n_agents=n_agents, world=world, dynamics=dynamics, max_steps=10**6)
+    swarm = env.unwrapped.swarm
+    names = env.possible_agents
+    times = {"batch": [], "dict": []}
+    for rep in range(repeats):
+        for api in ("batch", "dict"):
+            # the same episode (seed) for both APIs, one after the other in this run: interleaving
+            # them step by step would charge the dict API's garbage to the batch steps
+            obs_d, _ = env.reset(seed=seed + rep)
+            obs = np.stack([obs_d[a] for a in names])
+            gc.collect()
+            for k in range(warmup + steps):
+                u = nominal_actions(swarm, obs)  # outside the timed region
+                if api == "batch":
+                    t0 = time.perf_counter()
+                    res = swarm.step(u)
+                    t1 = time.perf_counter()
+                    obs = res.obs
+                else:
+                    act = dict(zip(names, u))
+                    t0 = time.perf_counter()
+                    obs_d, _, _, _, _ = env.step(act)
+                    t1 = time.perf_counter()
+                    obs = np.stack([obs_d[a] for a in names])
+                if k >= warmup:
+                    times[api].append(t1 - t0)
+    env.close()
+    b = float(np.median(times["batch"])) * 1e3
+    dct = float(np.median(times["dict"])) * 1e3
+    return {
+        "n_agents": n_agents,
+        "batch_ms": b,
+        "batch_us_per_agent": b * 1e3 / n_agents,
+        "dict_ms": dct,
+        "dict_over_batch": dct / b,
+        "batch_ms_mean": float(np.mean(times["batch"])) * 1e3,
+        "batch_ms_min": float(np.min(times["batch"])) * 1e3,
+        "dict_ms_min": float(np.min(times["dict"])) * 1e3,
+        "samples": len(times["batch"]),
+    }
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--sizes", type=int, nargs="+", default=[64, 256, 1024, 4096, 10000])
+    p.add_argument("--world", default="maze", choices=["maze", "empty"])
+    p.add_argument("--dynamics", default="quadrotor", choices=["quadrotor", "double_integrator"])
+    p.add_argument("--steps", type=int, default=50, help="timed steps per repeat and API")
+    p.add_argument("--warmup", type=int, default=5, help="untimed steps before timing (per repeat)")
+    p.add_argument("--repeats", type=int, default=1, help="episodes (resets) per size; medians pool all")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "bench_env.json"))
+    args = p.parse_args(argv)
+
+    rows = [bench_size(n, args.world, args.dynamics, args.steps, args.warmup, args.repeats, args.seed)
+            for n in tqdm(args.sizes, desc="sizes", leave=False)]
+
+    print(f"\nworld={args.world} dynamics={args.dynamics} steps={args.steps} repeats={args.repeats}\n")
+    print("| N | batch step ms (median) | batch us per agent | dict step ms (median) | dict/batch ratio |")
+    print("|---:|---:|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r['n_agents']} | {r['batch_ms']:.3f} | {r['batch_us_per_agent']:.3f} | {r['dict_ms']:.3f} "
+              f"| {r['dict_over_batch']:.2f} |")
+    by_n = {r["n_agents"]: r for r in rows}
+    ratio = None
+    if 10000 in by_n and 1024 in by_n:
+        ratio = by_n[10000]["batch_us_per_agent"] / by_n[1024]["batch_us_per_agent"]
+        print(f"\nper-agent cost ratio, batch, N=10000 vs N=1024: {ratio:.3f}")
+    result = {
+        "world": args.world, "dynamics": args.dynamics, "steps": args.steps, "warmup": args.warmup,
+        "repeats": args.repeats, "seed": args.seed, "rows": rows, "per_agent_ratio_10000_vs_1024": ratio,
+        "machine": {"python": platform.python_version(), "numpy": np.__version__,
+                    "processor": platform.processor() or platform.machine()},
+    }
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2))
+    print(f"wrote {out}")
+    return result
+
+
+if __name__ == "__main__":
+    main()
