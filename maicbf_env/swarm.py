@@ -342,12 +342,14 @@ class Swarm:
         """k nearest agents within radius: (distance (N, k), index (N, k)); inf / N when absent.
 
         Exactly ``cKDTree(positions).query(positions, k + 1, distance_upper_bound=radius)`` without
-        the self column, computed from Verlet lists: every agent's neighbours within
-        ``min(radius, d_k+1 + skin) + skin`` (skin = 0.1 radius, d_k+1 its (k+1)-th distance) are
-        listed with one tree query and reused while no agent has moved more than skin / 2 since,
-        so that they contain its k + 1 nearest within ``radius``.  The distances to the listed agents are computed with cKDTree's own expression
-        (bit for bit); rows whose k nearest are not unambiguous (equal distances, a distance
-        within 1e-12 of ``radius``) are answered by the tree query itself.
+        the self column, computed from Verlet lists: each agent lists the agents within
+        ``min(radius, d + skin) + skin`` of it (skin = 0.1 radius, d its (k+1)-th nearest distance,
+        self included), found with one pair query of the tree, and the lists are reused while no
+        agent has moved more than skin / 2 since: they then hold its k + 1 nearest within
+        ``radius``.  Distances to the listed agents use cKDTree's own expression (bit for bit);
+        rows whose k nearest are not unambiguous (equal distances, a distance within 1e-12 of
+        ``radius``) are answered by the tree query itself, as are small swarms, large k or radius,
+        and crowds (the lists would be long).
         """
         k = self.config.n_neighbors if k is None else k
         radius = self.config.sensing_radius if radius is None else radius
@@ -357,19 +359,24 @@ class Swarm:
         # threads pay off only for large swarms (2 cores: ~1.4x at 10k; a loss below ~2k agents)
         workers = 1 if N < 2048 else -1
         tree = None
-        # Verlet lists for swarm-sized queries (a radius that covers much of the world or a large k
-        # would make the lists as long as the swarm: the tree query is then the better tool)
-        if (N >= 128 and 2 <= kk <= 64 and 0.0 < radius <= 0.25 * self.config.area_size
-                and (np.abs(pos) < 1e100).all()):
-            skin = 0.1 * radius
-            cache = self.__dict__.get("_verlet")
-            if cache is not None and cache[0] == (kk, radius) and cache[1].shape == pos.shape:
-                disp = pos - cache[1]
-                disp *= disp
-                if not disp.sum(axis=1).max() < (0.45 * skin) ** 2:
-                    cache = None
-            else:
+        skin = 0.1 * radius
+        use_lists = (N >= 128 and 2 <= kk <= 64 and 0.0 < radius <= 0.25 * self.config.area_size
+                     and (np.abs(pos) < 1e100).all())
+        cache = self.__dict__.get("_verlet") if use_lists else None
+        if cache is not None and cache[0] == (kk, radius) and cache[1].shape == pos.shape:
+            disp = pos - cache[1]
+            disp *= disp
+            if not disp.sum(axis=1).max() < (0.45 * skin) ** 2:
                 cache = None
+        else:
+            cache = None
+        if use_lists and cache is None:
+            # no lists for a crowd: at most 64 agents per (radius + skin)-wide square
+            h = radius + skin
+            cid = np.clip(np.floor(pos[:, :2] / h), -1e6, 1e6).astype(np.int64)
+            _, occupancy = np.unique(cid[:, 0] * 2000003 + cid[:, 1], return_counts=True)
+            use_lists = occupancy.max() <= 64
+        if use_lists:
             rebuilt = cache is None
             if rebuilt:  # (re)build the lists: every pair within radius + skin, and self
                 tree = cKDTree(pos)
@@ -510,8 +517,10 @@ class Swarm:
                 np.subtract(np.take(state, safe[r0:r1], axis=0), state[r0:r1, None, :], out=nb[r0:r1, :, :n],
                             casting="unsafe")
             nb[:, :, n] = mask
-            ai, aj = np.nonzero(~mask)
-            if len(ai):  # absent neighbours: (x_0 - x_i) * 0, zeros with those signs
+            rows = np.flatnonzero(~mask[:, -1])  # nearest first: a row with an absent one ends with it
+            if len(rows):  # absent neighbours: (x_0 - x_i) * 0, zeros with those signs
+                ai, aj = np.nonzero(~mask[rows])
+                ai = rows[ai]
                 nb[ai, aj, :n] = (state[0] - state[ai]) * 0.0
         o += K * (n + 1)
         if Kw > 0:
@@ -520,8 +529,10 @@ class Swarm:
             wv = obs[:, o:].reshape(N, Kw, 3)
             np.subtract(wpts, xy[:, None, :], out=wv[:, :, :2], casting="unsafe")
             wv[:, :, 2] = wmask
-            ai, aj = np.nonzero(~wmask)
-            if len(ai):  # no wall in range: (pad point - x) * 0
+            rows = np.flatnonzero(~wmask[:, -1])  # nearest first
+            if len(rows):  # no wall in range: (pad point - x) * 0
+                ai, aj = np.nonzero(~wmask[rows])
+                ai = rows[ai]
                 wv[ai, aj, :2] = (wpts[ai, aj] - xy[ai]) * 0.0
             # collisions need the nearest wall even beyond the sensing radius of the observation
             wall = wd[:, 0].copy()

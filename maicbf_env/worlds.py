@@ -218,13 +218,17 @@ class World:
                     new = np.take_along_axis(self._index[rc], order, 1)
                     new[~np.take_along_axis(keep, order, 1)] = -1
                     new = new.T
+                    # new arrays, not in-place updates: a concurrent caller may be reading the old
                     W = lst.shape[0]
                     if w > W:  # widen (pad: -1, the far box)
                         lst = np.concatenate([lst, np.full((w - W, n), -1)], 0)
                         coords = tuple(np.concatenate([c, np.full((w - W, n), wc[-1])], 0)
                                        for c, wc in zip(coords, (wx0, wx1, wy0, wy1)))
-                    elif w < W:
-                        new = np.concatenate([new, np.full((W - w, len(redo)), -1)], 0)
+                    else:
+                        lst, coords = lst.copy(), tuple(c.copy() for c in coords)
+                        if w < W:
+                            new = np.concatenate([new, np.full((W - w, len(redo)), -1)], 0)
+                    p0, vmax2 = p0.copy(), vmax2.copy()
                     lst[:, redo] = new
                     for c, wc in zip(coords, (wx0, wx1, wy0, wy1)):
                         c[:, redo] = np.take(wc, new)
@@ -375,7 +379,6 @@ class World:
             d = np.linalg.norm(goal_xy - xy, axis=-1)
             return goal_xy.copy(), d
         t = self.tree
-        a = self.cell_of(xy)
 
         def next_cell(a, b):
             depth, tin, tout, up = t["depth"], t["tin"], t["tout"], t["up"]
@@ -390,34 +393,61 @@ class World:
             # hops from nxt to b: depth[nxt] + depth[b] - 2 depth[lca]
             return nxt, self._tree_distance(nxt, b)
 
+        def cell_margin(pts, cells):
+            """Distance from each point to its cell's edges (outer edges of the grid clip: inf),
+            less a rounding allowance: a point closer than that to it is in the same cell."""
+            g, cs = self.n_cells_side, self._index_cell
+            ci, cj = np.divmod(cells, g)
+            m = np.minimum(np.where(ci > 0, pts[:, 0] - ci * cs, np.inf),
+                           np.where(ci < g - 1, (ci + 1) * cs - pts[:, 0], np.inf))
+            m = np.minimum(m, np.where(cj > 0, pts[:, 1] - cj * cs, np.inf))
+            m = np.minimum(m, np.where(cj < g - 1, (cj + 1) * cs - pts[:, 1], np.inf))
+            m -= 1e-9 * (1.0 + np.abs(pts).max(axis=1))
+            return np.where(m > 0, m * m, -1.0)
+
         # Everything but the last leg depends only on (cell, goal): cached between calls with the
         # same goals, and only rows whose cell changed are recomputed (agents change cell once
-        # every many steps).
+        # every many steps).  A row keeps its cell while it stays closer to where its cell was
+        # computed than that point was to the cell's edges (no cell_of needed for it).
         centres = self.cell_centres
         cache = self.__dict__.get("_wp_cache")
-        if (cache is not None and a.ndim == 1 and cache[0] is t and cache[1] is centres
-                and cache[2].shape == a.shape and isinstance(goal_xy, np.ndarray)
-                and goal_xy.dtype == cache[3].dtype and goal_xy.shape == cache[3].shape
-                and np.array_equal(goal_xy, cache[3])):
-            _, _, ca, goal_copy, b, nxt, hops, same, centre, extra = cache
-            changed = a != ca
-            if changed.any():
-                rows = np.flatnonzero(changed)
-                nxt, hops = nxt.copy(), hops.copy()
-                nxt[rows], hops[rows] = next_cell(a[rows], b[rows])
-                extra = None
+        if (cache is not None and isinstance(xy, np.ndarray) and xy.dtype == np.float64 and cache[0] is t
+                and cache[1] is centres and cache[2].shape == xy.shape and isinstance(goal_xy, np.ndarray)
+                and goal_xy.dtype == cache[5].dtype and goal_xy.shape == cache[5].shape
+                and np.array_equal(goal_xy, cache[5])):
+            _, _, p0, m2, ca, goal_copy, b, nxt, hops, same, centre, extra = cache
+            e = xy - p0
+            e *= e
+            moved = np.flatnonzero(~(e[:, 0] + e[:, 1] < m2))  # nan-safe: nan counts as moved
+            a = ca
+            if len(moved):
+                a, p0, m2 = ca.copy(), p0.copy(), m2.copy()
+                a[moved] = self.cell_of(xy[moved])
+                p0[moved] = xy[moved]
+                m2[moved] = cell_margin(xy[moved], a[moved])
+                changed = moved[a[moved] != ca[moved]]
+                if len(changed):
+                    nxt, hops = nxt.copy(), hops.copy()
+                    nxt[changed], hops[changed] = next_cell(a[changed], b[changed])
+                    extra = None
+                self._wp_cache = (t, centres, p0, m2, a, goal_copy, b, nxt, hops, same, centre, extra)
         else:
+            a = self.cell_of(xy)
             b = self.cell_of(goal_xy)
             nxt, hops = next_cell(a, b)
             goal_copy = np.array(goal_xy, copy=True)
+            p0 = m2 = None
+            if a.ndim == 1:
+                p0 = np.array(xy, dtype=float, copy=True)
+                m2 = cell_margin(p0, a)
             extra = None
         if extra is None:
             same = a == b
             centre = centres[nxt]
             g = goal_xy - centres[b]
             extra = np.where(same, 0.0, hops * self.cell_size + np.sqrt(g[..., 0] * g[..., 0] + g[..., 1] * g[..., 1]))
-            if a.ndim == 1:
-                self._wp_cache = (t, centres, a, goal_copy, b, nxt, hops, same, centre, extra)
+            if p0 is not None:
+                self._wp_cache = (t, centres, p0, m2, a, goal_copy, b, nxt, hops, same, centre, extra)
         wp = np.where(same[:, None], goal_xy, centre)
         v = wp - xy
         # == np.linalg.norm(v, axis=-1) + extra, bit for bit (a two-term sum of squares)
