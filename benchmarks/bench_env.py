@@ -1,19 +1,26 @@
 """Step-time benchmark of the batched core and the PettingZoo dict API.
 
-For each swarm size N this builds ``maicbf_env.parallel_env(n_agents=N, ...)``, resets it with a
-seed and times, side by side in the same run, the MEDIAN wall time of
+For each swarm size N this builds ``maicbf_env.parallel_env(n_agents=N, ...)`` and times, side by
+side in the same run, the MEDIAN wall time (``time.perf_counter``) of
 
 * the batch API ``env.unwrapped.swarm.step(actions)`` with an (N, m) array, and
 * the dict API ``env.step(actions_dict)``.
 
-Actions come from the nominal (saturated LQR) controller towards each agent's waypoint,
-``swarm.model.nominal(-obs[:, n:n+d], swarm.state)``; they are recomputed before every step
-OUTSIDE the timed region, so only the environment step is timed.
+Per repeat, the environment is reset with the same seed for each API, stepped ``--warmup``
+untimed steps and then ``--steps`` timed ones (the batch API first, then the dict API: stepping
+them alternately would charge the dict API's garbage to the batch steps).  Actions come from the
+nominal (saturated LQR) controller towards each agent's waypoint,
+``swarm.model.nominal(-obs[:, n:n+d], swarm.state)``, recomputed before every step OUTSIDE the
+timed region, so only the environment step is timed.  Agents start at rest and reach cruise speed
+after ~100 steps; ``--warmup 100`` times that steady state (the simulator keeps per-agent caches
+that are refreshed as agents move, so its cost depends a little on how fast they move).
 
     python benchmarks/bench_env.py                          # maze, quadrotor, N = 64 ... 10000
     python benchmarks/bench_env.py --sizes 1024 10000 --steps 100 --repeats 3
+    python benchmarks/bench_env.py --sizes 1024 10000 --warmup 100   # agents at cruise speed
 
-Prints a markdown table and writes it as JSON to ``benchmarks/results/bench_env.json``.
+Prints a markdown table and writes it as JSON to ``benchmarks/results/bench_env.json``.  The
+machine's load average is recorded too: timings on a shared machine are only as quiet as it is.
 """
 
 from __future__ import annotations
@@ -21,6 +28,7 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import os
 import platform
 import time
 from pathlib import Path
@@ -99,10 +107,14 @@ def main(argv=None) -> dict:
     p.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "bench_env.json"))
     args = p.parse_args(argv)
 
+    load_before = os.getloadavg()
     rows = [bench_size(n, args.world, args.dynamics, args.steps, args.warmup, args.repeats, args.seed)
             for n in tqdm(args.sizes, desc="sizes", leave=False)]
+    load_after = os.getloadavg()
 
-    print(f"\nworld={args.world} dynamics={args.dynamics} steps={args.steps} repeats={args.repeats}\n")
+    print(f"\nworld={args.world} dynamics={args.dynamics} steps={args.steps} warmup={args.warmup} "
+          f"repeats={args.repeats} (load average {load_before[0]:.2f} -> {load_after[0]:.2f}, "
+          f"{os.cpu_count()} CPUs)\n")
     print("| N | batch step ms (median) | batch us per agent | dict step ms (median) | dict/batch ratio |")
     print("|---:|---:|---:|---:|---:|")
     for r in rows:
@@ -117,7 +129,8 @@ def main(argv=None) -> dict:
         "world": args.world, "dynamics": args.dynamics, "steps": args.steps, "warmup": args.warmup,
         "repeats": args.repeats, "seed": args.seed, "rows": rows, "per_agent_ratio_10000_vs_1024": ratio,
         "machine": {"python": platform.python_version(), "numpy": np.__version__,
-                    "processor": platform.processor() or platform.machine()},
+                    "processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+                    "load_average_before": load_before, "load_average_after": load_after},
     }
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
