@@ -33,6 +33,19 @@ def point_box_distance_pairs(points: np.ndarray, boxes: np.ndarray) -> np.ndarra
     return np.hypot(dx, dy)
 
 
+def _box_dist2(x0, x1, y0, y1, px, py):
+    """Per-axis gaps and squared distance from points (px, py) to boxes [x0, x1] x [y0, y1]."""
+    dx = x0 - px
+    np.maximum(dx, px - x1, out=dx)
+    np.maximum(dx, 0.0, out=dx)
+    dy = y0 - py
+    np.maximum(dy, py - y1, out=dy)
+    np.maximum(dy, 0.0, out=dy)
+    d2 = dx * dx
+    d2 += dy * dy
+    return dx, dy, d2
+
+
 @dataclass
 class World:
     """A floor plan with box walls and a grid index over them."""
@@ -267,28 +280,14 @@ class World:
                 widx = np.take(index_flat, sel + cells * n_cand)
                 bx0, bx1 = np.take(wx0, widx), np.take(wx1, widx)
                 by0, by1 = np.take(wy0, widx), np.take(wy1, widx)
-                pdx = bx0 - xr
-                np.maximum(pdx, xr - bx1, out=pdx)
-                np.maximum(pdx, 0.0, out=pdx)
-                pdy = by0 - yr
-                np.maximum(pdy, yr - by1, out=pdy)
-                np.maximum(pdy, 0.0, out=pdy)
-                pd2 = pdx * pdx
-                pd2 += pdy * pdy
+                pdx, pdy, pd2 = _box_dist2(bx0, bx1, by0, by1, xr, yr)
                 bx0, bx1, by0, by1 = bx0[:kk], bx1[:kk], by0[:kk], by1[:kk]
             else:
                 width = lst.shape[0]
                 S = min(kk + 2, width)
                 low = low_mask(width)
                 lx0, lx1, ly0, ly1 = coords  # the listed walls' boxes (pad -1: the far box)
-                ldx = lx0 - xr
-                np.maximum(ldx, xr - lx1, out=ldx)
-                np.maximum(ldx, 0.0, out=ldx)
-                ldy = ly0 - yr
-                np.maximum(ldy, yr - ly1, out=ldy)
-                np.maximum(ldy, 0.0, out=ldy)
-                d2 = ldx * ldx
-                d2 += ldy * ldy
+                ldx, ldy, d2 = _box_dist2(lx0, lx1, ly0, ly1, xr, yr)
                 # key: the squared distance with the list row in its lowest mantissa bits (finite
                 # and non-negative, so doubles order like their bit patterns), sorted along rows
                 key = d2.view(np.int64) & ~low

@@ -491,7 +491,7 @@ class SafetyFilter:
         rep["exact_qp"] = exact
         rep["backup"] = brake & (has | bad_env)
         if cfg.deadlock_momentum:
-            rep["momentum_active"] = self._update_momentum(x, rep, goals, rows, delta)
+            rep["momentum_active"] = self._update_momentum(x, rep, goals)
         c = self.counters
         c["steps"] += 1
         c["mpc_icbf_triggers"] += int(trig.sum())
@@ -1000,7 +1000,7 @@ class SafetyFilter:
         zero = np.zeros_like(v_ref)
         return model.velocity_command(v_ref, x) - model.velocity_command(zero, x)
 
-    def _update_momentum(self, x, rep, goals, rows, delta):
+    def _update_momentum(self, x, rep, goals):
         """w_t = gamma w_{t-1} + eta grad_x c for agents stuck away from their goal (speed below eps
         for momentum_window steps while the filter modifies their command); w decays otherwise.
 
