@@ -12,6 +12,8 @@ Per agent sample (x, u) with x the flat local observation (``docs/learning.md`` 
                                             limits (sampled on purpose: one component beyond its limit)
     goal        ||delta / u_max||^2         stay near the nominal k(x) (MA-CBF's action loss)
     input       sum_k (|u_k| / u_max,k - 1)_+   one-sided per-agent bound on the controller's command
+    filter      ||(pi(x) - u_f) / u_max||^2 where the safety filter changed the proposal (u_f = the
+                                            applied action, filter in the loop; ours, off by default)
 
 Shared: any CBF-style learner (MA-CBF, GCBF) can reuse ``state_labels``, the samplers and hinges.
 """
@@ -28,7 +30,7 @@ from .torch_dynamics import obs_derivative
 
 __all__ = ["ICBFLossConfig", "state_labels", "place_unsafe_states", "unsafe_inputs", "box_inputs",
            "derivative_terms", "derivative_hinge", "safe_hinge", "unsafe_hinge", "goal_term",
-           "input_bound_term", "icbf_loss"]
+           "input_bound_term", "filter_term", "icbf_loss"]
 
 
 @dataclass(frozen=True)
@@ -42,6 +44,13 @@ class ICBFLossConfig:
     w_unsafe: float = 1.0
     w_goal: float = 0.05
     w_input: float = 1.0
+    # filter term (ours, beyond eq. loss_h): pull the proposal towards the action the safety filter
+    # applied on the samples where it changed the proposal (collected with the filter in the loop);
+    # 0 = off (the paper's loss plus the goal and input terms only)
+    w_filter: float = 0.0
+    # and where the filter let the proposal pass: an extra goal term there (stay at k(x), which
+    # keeps the speed towards the goal, where no correction is needed)
+    w_goal_free: float = 0.0
     unsafe_frac: float = 0.5  # placed-unsafe states and unsafe inputs, each this fraction of the batch
     # "mean": the derivative hinge averaged over all safe samples; "active": over the violating ones
     # only (the paper's sum, normalised by the count, so rare violations are not diluted)
@@ -168,6 +177,13 @@ def goal_term(delta: torch.Tensor, u_limit: torch.Tensor) -> torch.Tensor:
     return ((delta / u_limit) ** 2).sum(-1)
 
 
+def filter_term(u: torch.Tensor, u_filtered: torch.Tensor, modified: torch.Tensor,
+                u_limit: torch.Tensor) -> torch.Tensor:
+    """||(pi(x) - u_f) / u_max||^2 where the filter modified the proposal, 0 elsewhere (per sample):
+    the proposal is pulled into the set the filter certifies, so the filter needs fewer corrections."""
+    return (((u - u_filtered) / u_limit) ** 2).sum(-1) * modified.to(u.dtype)
+
+
 def input_bound_term(u: torch.Tensor, u_limit: torch.Tensor) -> torch.Tensor:
     """One-sided, per agent: how far each command component lies beyond its limit (relative)."""
     return torch.relu(u.abs() / u_limit - 1.0).sum(-1)
@@ -179,8 +195,13 @@ def _mean(x: torch.Tensor) -> torch.Tensor:
 
 def icbf_loss(ctrl, cert, nominal, obs: torch.Tensor, u_nb: torch.Tensor | None, layout: ObsLayout,
               A_c: torch.Tensor, B_c: torch.Tensor, agent_radius: float, cfg: ICBFLossConfig,
-              gen: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, float]]:
-    """Total loss on a batch of real samples (obs (B, D), neighbours' inputs (B, K, m)) and its terms."""
+              gen: torch.Generator | None = None, u_filtered: torch.Tensor | None = None,
+              modified: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+    """Total loss on a batch of real samples (obs (B, D), neighbours' inputs (B, K, m)) and its terms.
+
+    ``u_filtered`` (B, m) and ``modified`` (B,) bool: the action the safety filter applied at the
+    sample and whether it differed from the proposal (filter-in-the-loop collection); needed when
+    ``cfg.w_filter > 0``."""
     u_lim = ctrl.u_limit
     unsafe, _, _ = state_labels(obs, layout, agent_radius)
     safe = ~unsafe
@@ -211,12 +232,23 @@ def icbf_loss(ctrl, cert, nominal, obs: torch.Tensor, u_nb: torch.Tensor | None,
                                 unsafe_hinge(h_us_input, cfg.margin_unsafe)]))
     l_goal = _mean(goal_term(t["delta"], u_lim))
     l_input = _mean(input_bound_term(u, u_lim))
+    if cfg.w_filter > 0:
+        if u_filtered is None or modified is None:
+            raise ValueError("w_filter > 0 needs u_filtered and modified (collect with the filter in the loop)")
+        if u_filtered.shape != u.shape or modified.shape != u.shape[:1]:
+            raise ValueError(f"u_filtered must be {tuple(u.shape)} and modified {tuple(u.shape[:1])}, got "
+                             f"{tuple(u_filtered.shape)} and {tuple(modified.shape)}")
+        l_filter = _mean(filter_term(u, u_filtered, modified.bool(), u_lim))
+        l_free = _mean(goal_term(t["delta"], u_lim) * (~modified.bool()).to(u.dtype))
+    else:
+        l_filter = l_free = torch.zeros((), dtype=u.dtype)
     total = (cfg.w_deriv * l_deriv + cfg.w_safe * l_safe + cfg.w_unsafe * l_unsafe + cfg.w_goal * l_goal
-             + cfg.w_input * l_input)
+             + cfg.w_input * l_input + cfg.w_filter * l_filter + cfg.w_goal_free * l_free)
     with torch.no_grad():
         hs = h[safe]
         stats = {"loss": float(total), "loss_deriv": float(l_deriv), "loss_safe": float(l_safe),
                  "loss_unsafe": float(l_unsafe), "loss_goal": float(l_goal), "loss_input": float(l_input),
+                 "loss_filter": float(l_filter),
                  "frac_real_unsafe": float(unsafe.float().mean()),
                  "acc_safe": float((hs >= 0).float().mean()) if hs.numel() else float("nan"),
                  "acc_unsafe": float(torch.cat([h_us_state, h_us_input]).lt(0).float().mean()),

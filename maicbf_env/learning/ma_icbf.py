@@ -64,6 +64,11 @@ class MAICBFConfig:
     hidden: tuple = (64, 64)
     pos_scale: float = 1.0  # metres
     area_size: float | None = None  # training world side (None: the env's default, 10 m up to 64 agents)
+    # filter in the loop: collect with the learned controller + ICBFSafetyWrapper in this mode (the
+    # applied = filtered action goes to the env and the buffer; the loss's filter term imitates it)
+    collect_safety: str | None = None
+    zero_init: bool = False  # start the controller at delta = 0 (u = k(x)): its last layer zeroed
+    init_certificate: str | None = None  # start the certificate from this ma-icbf checkpoint
     loss: ICBFLossConfig = field(default_factory=ICBFLossConfig)
 
     def as_dict(self) -> dict:
@@ -229,7 +234,11 @@ def _unflat_adam(opt: torch.optim.Optimizer, flat: dict[str, torch.Tensor]) -> N
 def _neighbour_inputs(swarm, u: np.ndarray) -> np.ndarray:
     """(N, K, m) inputs applied by each agent's observed neighbours, in the observation's slot order
     (``Swarm.neighbors`` is what the observation was written from); zeros where absent."""
-    _, idx = swarm.neighbors()
+    return _neighbour_inputs_at(swarm, u, swarm.neighbors()[1])
+
+
+def _neighbour_inputs_at(swarm, u: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """(N, K, m) ``u`` of the neighbours ``idx`` (N, K) (index N where absent -> zeros)."""
     upad = np.concatenate([u, np.zeros((1, u.shape[1]))], 0)
     return upad[np.minimum(idx, swarm.n)].astype(np.float32)
 
@@ -249,6 +258,16 @@ def train(cfg: MAICBFConfig, out: str | Path, resume: bool = False, progress: bo
     opt = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
     start, wall0 = 0, 0.0
     log = TrainLog(out, resume=resume)
+    if start == 0 and not resume:
+        if cfg.zero_init:
+            with torch.no_grad():
+                last_layer = policy.controller.head[-1]
+                last_layer.weight.zero_()
+                last_layer.bias.zero_()
+        if cfg.init_certificate:
+            ck = load_checkpoint(cfg.init_certificate, method=METHOD)
+            check_layout(cfg.init_certificate, ck["config"]["layout"], sw.layout)
+            load_state(policy.certificate, ck["state"].get("certificate"), cfg.init_certificate, "certificate")
     if resume:
         last = out / "last.pt"
         if not last.is_file():
@@ -265,7 +284,24 @@ def train(cfg: MAICBFConfig, out: str | Path, resume: bool = False, progress: bo
     rng = np.random.default_rng(cfg.seed + start)
     gen = torch.Generator().manual_seed(cfg.seed + start)
     lay = sw.layout
-    buf = RingBuffer(cfg.buffer, obs=(lay.dim,), u_nb=(lay.n_neighbors, sw.n_input))
+    fields_ = {"obs": (lay.dim,), "u_nb": (lay.n_neighbors, sw.n_input)}
+    applied: dict[str, np.ndarray] = {}
+    if cfg.collect_safety:
+        from maicbf_env.wrappers import FilterConfig, ICBFSafetyWrapper
+
+        wrapper = ICBFSafetyWrapper(env, config=FilterConfig(mode=cfg.collect_safety))
+        hook = base.command_filter
+
+        def capture(a):  # the wrapper's hook, keeping the applied action (the env step filters once)
+            safe, extra = hook(a)
+            # the imitation target: where the filter corrected the proposal, not where it fell back to
+            # its braking backup law (a last resort, not counted as a trigger, and no action to learn)
+            applied["u"], applied["modified"] = safe, extra["filter_modified"] & ~extra["filter_backup"]
+            return safe, extra
+
+        base.command_filter = capture
+        fields_.update(u_f=(sw.n_input,), modified=())
+    buf = RingBuffer(cfg.buffer, **fields_)
     ep = int(rng.integers(1 << 30))
     obs, _ = base.reset(seed=ep)
     obs = np.stack([obs[a] for a in base.possible_agents])
@@ -291,9 +327,14 @@ def train(cfg: MAICBFConfig, out: str | Path, resume: bool = False, progress: bo
         row.update({k: float(np.mean(v)) for k, v in stats_acc.items()})
         stats_acc.clear()
         row.update(evaluate(policy, eval_kwargs, seeds=eval_seeds))
+        if cfg.collect_safety:  # the controller as it is used: under the filter
+            ev = evaluate(policy, eval_kwargs, seeds=eval_seeds, safety=cfg.collect_safety,
+                          extra_keys=("mpc_icbf_triggers",))
+            row.update({k.replace("eval_", "evalf_", 1): v for k, v in ev.items()})
         log.append(**row)
         log.plot(["loss", "loss_deriv", "loss_safe", "loss_unsafe", "eval_reach_rate",
-                  "eval_collision_avoidance_pct"], title=f"ma-icbf, {cfg.agents} agents, {cfg.world}")
+                  "eval_collision_avoidance_pct"] + (["loss_filter", "evalf_mpc_icbf_triggers", "evalf_reach_rate"]
+                                                     if cfg.collect_safety else []), title=f"ma-icbf, {cfg.agents} agents, {cfg.world}")
         save("last.pt")
         if bar is not None:
             bar.write(f"step {step_done}: loss {row.get('loss', float('nan')):.4f} "
@@ -313,8 +354,15 @@ def train(cfg: MAICBFConfig, out: str | Path, resume: bool = False, progress: bo
     for step in iterator:
         with torch.no_grad():
             u = policy.act(obs) + rng.normal(0.0, 1.0, (sw.n, sw.n_input)) * noise
-        buf.add(obs=obs, u_nb=_neighbour_inputs(sw, u))
+        o_prev, nb_idx = obs, sw.neighbors()[1]  # the neighbours the observation was written from
         res = base.step_array(u)
+        if cfg.collect_safety:  # the neighbours' APPLIED inputs are the filtered ones
+            u_app = applied["u"]
+            buf.add(obs=o_prev, u_nb=_neighbour_inputs_at(sw, u_app, nb_idx), u_f=u_app,
+                    modified=applied["modified"].astype(np.float32))
+            stats_acc.setdefault("frac_filter_modified", []).append(float(applied["modified"].mean()))
+        else:
+            buf.add(obs=o_prev, u_nb=_neighbour_inputs_at(sw, u, nb_idx))
         obs = res.obs
         if res.truncated.all():
             ep = int(rng.integers(1 << 30))
@@ -325,7 +373,9 @@ def train(cfg: MAICBFConfig, out: str | Path, resume: bool = False, progress: bo
             b = buf.sample(cfg.batch, rng)
             loss, st = icbf_loss(policy.controller, policy.certificate, policy.nominal,
                                  torch.from_numpy(b["obs"]), torch.from_numpy(b["u_nb"]), lay,
-                                 policy.A_c, policy.B_c, policy.agent_radius, cfg.loss, gen)
+                                 policy.A_c, policy.B_c, policy.agent_radius, cfg.loss, gen,
+                                 u_filtered=torch.from_numpy(b["u_f"]) if "u_f" in b else None,
+                                 modified=torch.from_numpy(b["modified"]) > 0.5 if "modified" in b else None)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
@@ -359,7 +409,24 @@ def train_cli(argv: list[str]) -> int:
     p.add_argument("--point-hidden", type=positive_int, nargs="+", default=list(d.point_hidden))
     p.add_argument("--deriv-reduction", choices=["mean", "active"], default=d.loss.deriv_reduction)
     p.add_argument("--margin-deriv", type=float, default=d.loss.margin_deriv)
+    p.add_argument("--w-deriv", type=float, default=d.loss.w_deriv, help="weight of the derivative hinge")
+    p.add_argument("--w-goal", type=float, default=d.loss.w_goal, help="weight of the goal term ||delta/u_max||^2")
+    p.add_argument("--w-filter", type=float, default=d.loss.w_filter,
+                   help="weight of the filter term (needs --collect-safety)")
+    p.add_argument("--w-goal-free", type=float, default=d.loss.w_goal_free,
+                   help="extra goal-term weight where the filter let the proposal pass (needs --collect-safety)")
+    p.add_argument("--collect-safety", choices=["mpc-icbf", "nn+mpc"], default=None,
+                   help="collect with the learned controller + ICBFSafetyWrapper in this mode (filter in the loop)")
+    p.add_argument("--area-size", type=positive_float, default=None, help="training world side in metres")
+    p.add_argument("--zero-init", action="store_true", help="start the controller at delta = 0 (u = k(x))")
+    p.add_argument("--init-certificate", default=None, help="start the certificate from this ma-icbf checkpoint")
     a = p.parse_args(argv)
+    if a.w_filter > 0 and not a.collect_safety:
+        p.error("--w-filter > 0 needs --collect-safety (the filter's actions are its target)")
+    if a.w_goal_free > 0 and not a.collect_safety:
+        p.error("--w-goal-free > 0 needs --collect-safety")
+    if min(a.w_deriv, a.w_goal, a.w_filter, a.w_goal_free) < 0:
+        p.error("loss weights must be >= 0")
     if a.explore_noise < 0:
         p.error("--explore-noise must be >= 0")
     set_torch_threads(a.threads)
@@ -368,7 +435,11 @@ def train_cli(argv: list[str]) -> int:
                        explore_noise=a.explore_noise,
                        eval_every=a.eval_every or max(1, a.steps // 14), eval_steps=a.eval_steps,
                        eval_seeds=a.eval_seeds, hidden=tuple(a.hidden), point_hidden=tuple(a.point_hidden),
-                       loss=ICBFLossConfig(deriv_reduction=a.deriv_reduction, margin_deriv=a.margin_deriv))
+                       area_size=a.area_size, collect_safety=a.collect_safety, zero_init=a.zero_init,
+                       init_certificate=a.init_certificate,
+                       loss=ICBFLossConfig(deriv_reduction=a.deriv_reduction, margin_deriv=a.margin_deriv,
+                                           w_deriv=a.w_deriv, w_goal=a.w_goal, w_filter=a.w_filter,
+                                           w_goal_free=a.w_goal_free))
     command = "maicbf train ma-icbf " + " ".join(shlex.quote(x) for x in argv)
     t0 = time.perf_counter()
     train(cfg, a.out, resume=a.resume, progress=not a.quiet, command=command)

@@ -93,9 +93,11 @@ def _finite(v) -> bool:
         return False
 
 
-def evaluate(policy, env_kwargs: dict, seeds=(0,), safety=None, steps: int | None = None) -> dict[str, float]:
+def evaluate(policy, env_kwargs: dict, seeds=(0,), safety=None, steps: int | None = None,
+             extra_keys: tuple = ()) -> dict[str, float]:
     """Mean (and worst) of the experiments' metrics over seeds, through ``rollout``; ``eval_return``
-    is the episode return per agent (the env's reward summed over steps, averaged over agents)."""
+    is the episode return per agent (the env's reward summed over steps, averaged over agents).
+    ``extra_keys``: more metrics to average (e.g. ``mpc_icbf_triggers`` under a filter)."""
     rows, returns = [], []
     for s in seeds:
         ret = [0.0]
@@ -103,7 +105,7 @@ def evaluate(policy, env_kwargs: dict, seeds=(0,), safety=None, steps: int | Non
                             on_step=lambda t, res: ret.__setitem__(0, ret[0] + float(np.mean(res.reward)))).metrics)
         returns.append(ret[0])
     out: dict[str, float] = {}
-    for k in EVAL_KEYS:
+    for k in (*EVAL_KEYS, *extra_keys):
         vals = np.array([r[k] for r in rows], dtype=float)
         out[f"eval_{k}"] = float(vals.mean())
     out["eval_worst_reach_rate"] = float(min(r["reach_rate"] for r in rows))

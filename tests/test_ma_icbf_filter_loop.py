@@ -1,0 +1,87 @@
+"""MA-ICBF with the safety filter in the training loop: the filter term, the collection, the CLI checks."""
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from maicbf_env.learning.losses import ICBFLossConfig, filter_term, icbf_loss  # noqa: E402
+from maicbf_env.learning.ma_icbf import MAICBFConfig, MAICBFPolicy, train, train_cli  # noqa: E402
+from maicbf_env.learning.training import TrainLog  # noqa: E402
+
+torch.set_num_threads(1)
+
+
+def test_filter_term_pulls_only_where_the_filter_modified():
+    lim = torch.tensor([0.5, 0.5, 1.0])
+    u = torch.tensor([[0.5, 0.0, 0.0], [0.5, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    uf = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    mod = torch.tensor([True, False, True])
+    # relative to the limits: (0.5/0.5)^2 = 1 where modified, 0 where the filter let the proposal pass
+    assert filter_term(u, uf, mod, lim).tolist() == pytest.approx([1.0, 0.0, 1.0])
+    assert filter_term(uf, uf, mod, lim).tolist() == pytest.approx([0.0, 0.0, 0.0])
+
+
+def _small_policy(n=8):
+    import maicbf_env
+
+    env = maicbf_env.parallel_env(n_agents=n, world="empty", area_size=3.0)
+    obs, _ = env.reset(seed=1)
+    sw = env.unwrapped.swarm
+    cfg = MAICBFConfig(point_hidden=(8, 16), hidden=(16,))
+    pol = MAICBFPolicy(sw.layout, sw.model, cfg, sw.config.agent_radius)
+    return pol, torch.from_numpy(np.stack([obs[a] for a in env.possible_agents])), sw
+
+
+def test_filter_term_in_the_loss_and_its_gradient_moves_the_proposal_towards_the_filtered_action():
+    pol, obs, sw = _small_policy()
+    u_nb = torch.zeros(obs.shape[0], sw.layout.n_neighbors, sw.n_input)
+    with torch.no_grad():
+        u0 = pol.control(obs)
+    uf = torch.zeros_like(u0)
+    mod = torch.ones(obs.shape[0], dtype=torch.bool)
+    cfg = ICBFLossConfig(w_deriv=0, w_safe=0, w_unsafe=0, w_goal=0, w_input=0, w_filter=1.0)
+    with pytest.raises(ValueError, match="u_filtered"):
+        icbf_loss(pol.controller, pol.certificate, pol.nominal, obs, u_nb, sw.layout, pol.A_c, pol.B_c, 0.1, cfg)
+    opt = torch.optim.SGD(pol.controller.parameters(), lr=0.05)
+    first = None
+    for _ in range(30):
+        loss, st = icbf_loss(pol.controller, pol.certificate, pol.nominal, obs, u_nb, sw.layout, pol.A_c, pol.B_c,
+                             0.1, cfg, u_filtered=uf, modified=mod)
+        first = st["loss_filter"] if first is None else first
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert st["loss_filter"] < 0.5 * first  # the proposal came closer to the (here: zero) filtered action
+
+
+def test_training_with_the_filter_in_the_loop_logs_filtered_evaluations(tmp_path):
+    cfg = MAICBFConfig(agents=6, world="empty", area_size=3.0, steps=60, episode_steps=60, eval_every=60,
+                       eval_steps=15, eval_seeds=1, batch=32, update_every=4, point_hidden=(8, 16), hidden=(16,),
+                       collect_safety="mpc-icbf", zero_init=True, loss=ICBFLossConfig(w_filter=1.0))
+    pol = train(cfg, tmp_path, progress=False)
+    rows = TrainLog(tmp_path, resume=True).rows
+    assert [r["step"] for r in rows] == [0, 60]
+    last = rows[-1]
+    assert last["evalf_collision_avoidance_pct"] == 100.0  # evaluated under the filter it trains with
+    assert "evalf_mpc_icbf_triggers" in last and 0.0 <= last["frac_filter_modified"] <= 1.0
+    assert "loss_filter" in last
+    back = MAICBFPolicy.from_checkpoint(tmp_path / "final.pt")
+    assert back.cfg.collect_safety == "mpc-icbf" and back.cfg.loss.w_filter == 1.0
+    assert isinstance(pol, MAICBFPolicy)
+
+
+def test_zero_init_starts_at_the_nominal(tmp_path):
+    cfg = MAICBFConfig(agents=4, world="empty", area_size=3.0, steps=1, episode_steps=10, eval_every=1,
+                       eval_steps=5, eval_seeds=1, batch=512, point_hidden=(8, 16), hidden=(16,), zero_init=True)
+    pol = train(cfg, tmp_path, progress=False)  # batch > samples: no update, the controller stays at zero
+    _, obs, _ = _small_policy(4)
+    with torch.no_grad():
+        assert torch.equal(pol.controller(obs), torch.zeros(4, 3))
+
+
+def test_cli_rejects_a_filter_weight_without_the_filter_in_the_loop(tmp_path):
+    with pytest.raises(SystemExit):
+        train_cli(["--steps", "2", "--w-filter", "1", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit):
+        train_cli(["--steps", "2", "--w-goal", "-1", "--out", str(tmp_path)])
