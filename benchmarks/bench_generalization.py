@@ -74,43 +74,50 @@ def _fmt(mean, worst, key):
 
 def part_gen(args, out):
     rows = []
-    for m in args.train_m:
-        pol = load_policy(m=m)
-        for n in args.n:
-            for safety in ("mpc-icbf", None):
-                for s in args.seeds:
-                    t0 = time.perf_counter()
-                    r = _episode(n, "maze", pol, safety, s, args.steps)
-                    r.update(train_m=m, method="MA-ICBF" if safety else "learned alone")
-                    rows.append(r)
-                    print(f"  m={m} n={n} {r['method']:<13} seed {s}: {time.perf_counter() - t0:.1f} s", file=sys.stderr)
-    # rows of other m from an earlier run with the same protocol are kept (train m = 4 later, say)
-    prev = [r for r in out.get("gen", []) if r["train_m"] not in args.train_m and r["steps"] == args.steps
+    for world in args.gen_worlds:
+        for m in args.train_m:
+            pol = load_policy(m=m)  # the maze checkpoints (the paper's table is a maze table)
+            for n in args.n:
+                for safety in ("mpc-icbf", None):
+                    for s in args.seeds:
+                        t0 = time.perf_counter()
+                        r = _episode(n, world, pol, safety, s, args.steps)
+                        r.update(train_m=m, world=world, method="MA-ICBF" if safety else "learned alone")
+                        rows.append(r)
+                        print(f"  {world} m={m} n={n} {r['method']:<13} seed {s}: {time.perf_counter() - t0:.1f} s",
+                              file=sys.stderr)
+    # rows of other (world, m) from an earlier run with the same protocol are kept
+    prev = [r for r in out.get("gen", []) if (r.get("world", "maze"), r["train_m"]) not in
+            {(w, m) for w in args.gen_worlds for m in args.train_m} and r["steps"] == args.steps
             and r["seed"] in args.seeds]
     rows = prev + rows
     out["gen"] = rows
-    ms = sorted({r["train_m"] for r in rows})
-    print(f"\n### Generalization (maze, {args.steps} steps, seeds {args.seeds}): mean (worst)\n")
-    print("| trained m | method | metric | " + " | ".join(f"n={n}" for n in args.n) + " |")
-    print("|---|---|---|" + "---|" * len(args.n))
-    for m in ms:
-        for method in ("MA-ICBF", "learned alone"):
-            for key in KEYS:
-                if method == "learned alone" and key == "mpc_icbf_triggers":
-                    continue
-                cells = [_fmt(*_agg([r for r in rows if r["train_m"] == m and r["method"] == method
-                                     and r["n_agents"] == n], key), key) for n in args.n]
-                print(f"| {m} | {method} | {key} | " + " | ".join(cells) + " |")
+    for world in sorted({r.get("world", "maze") for r in rows}):
+        wrows = [r for r in rows if r.get("world", "maze") == world]
+        ms = sorted({r["train_m"] for r in wrows})
+        print(f"\n### Generalization ({world}, {args.steps} steps, seeds {args.seeds}): mean (worst)\n")
+        print("| trained m | method | metric | " + " | ".join(f"n={n}" for n in args.n) + " |")
+        print("|---|---|---|" + "---|" * len(args.n))
+        for m in ms:
+            for method in ("MA-ICBF", "learned alone"):
+                for key in KEYS:
+                    if method == "learned alone" and key == "mpc_icbf_triggers":
+                        continue
+                    cells = [_fmt(*_agg([r for r in wrows if r["train_m"] == m and r["method"] == method
+                                         and r["n_agents"] == n], key), key) for n in args.n]
+                    print(f"| {m} | {method} | {key} | " + " | ".join(cells) + " |")
 
 
 def part_nominal(args, out):
     rows = []
-    pols = [("MA-ICBF (m=16)", load_policy(m=16))]
-    if args.path:  # another checkpoint beside the shipped one (an experiment)
-        pols.append((f"MA-ICBF ({Path(args.path).parent.name})", load_policy(path=args.path)))
-    pols.append(("nominal + wrapper", "nominal"))
-    names = [n for n, _ in pols]
+    names = ["MA-ICBF (m=16)"] + ([f"MA-ICBF ({Path(args.path).parent.name})"] if args.path else []) + \
+        ["nominal + wrapper"]
     for world in ("maze", "empty"):
+        # the shipped m = 16 checkpoint for this world (load_policy falls back to the maze one)
+        pols = [(names[0], load_policy(m=16, world=world))]
+        if args.path:  # another checkpoint beside the shipped one (an experiment)
+            pols.append((names[1], load_policy(path=args.path)))
+        pols.append(("nominal + wrapper", "nominal"))
         for n in args.n_nominal:
             for name, p in pols:
                 for s in args.seeds:
@@ -211,6 +218,8 @@ def main(argv=None) -> int:
     p.add_argument("--train-m", type=int, nargs="+", default=[4, 8, 16])
     p.add_argument("--n", type=int, nargs="+", default=[256, 512, 1024])
     p.add_argument("--n-nominal", type=int, nargs="+", default=[256, 1024])
+    p.add_argument("--gen-worlds", nargs="+", choices=["maze", "paper_maze"], default=["maze"],
+                   help="worlds of the generalization table")
     p.add_argument("--cert-n", type=int, default=256)
     p.add_argument("--path", default=None, help="nominal part: also run this ma-icbf checkpoint")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1])

@@ -85,3 +85,15 @@ def test_cli_rejects_a_filter_weight_without_the_filter_in_the_loop(tmp_path):
         train_cli(["--steps", "2", "--w-filter", "1", "--out", str(tmp_path)])
     with pytest.raises(SystemExit):
         train_cli(["--steps", "2", "--w-goal", "-1", "--out", str(tmp_path)])
+
+
+def test_load_policy_world_picks_the_empty_checkpoint_where_one_ships():
+    from maicbf_env.learning.ma_icbf import CHECKPOINT_DIR, load_policy
+
+    empty = CHECKPOINT_DIR / "ma-icbf_empty_m16.pt"
+    if not empty.is_file():
+        pytest.skip("no empty-world checkpoint shipped")
+    pe, pm = load_policy(m=16, world="empty"), load_policy(m=16)
+    assert pe.cfg.world == "empty" and pm.cfg.world == "maze"
+    assert load_policy(m=4, world="empty").cfg.world == "maze"  # no empty m=4: the maze one
+    assert empty.stat().st_size < 1_000_000

@@ -195,8 +195,8 @@ class MAICBFPolicy(PolicyBase):
 def load_policy(env=None, *, m: int = 16, world: str = "maze", path=None, **kw) -> MAICBFPolicy:
     """The shipped MA-ICBF controller trained with ``m`` agents (or the checkpoint at ``path``).
 
-    One maze checkpoint per m serves both worlds (the maze has open rooms; docs/learning.md
-    measures it in the empty world); ``world="empty"`` uses an empty-world checkpoint if one ships."""
+    ``world="empty"`` takes ``ma-icbf_empty_m{m}.pt`` where one ships (m = 16), else the maze
+    checkpoint of that m (docs/learning.md measures both in the empty world)."""
     if kw:
         raise TypeError(f"load_policy got unexpected options {sorted(kw)}; it takes env, m, world, path")
     if world not in ("maze", "empty"):
@@ -336,6 +336,7 @@ def train(cfg: MAICBFConfig, out: str | Path, resume: bool = False, progress: bo
                   "eval_collision_avoidance_pct"] + (["loss_filter", "evalf_mpc_icbf_triggers", "evalf_reach_rate"]
                                                      if cfg.collect_safety else []), title=f"ma-icbf, {cfg.agents} agents, {cfg.world}")
         save("last.pt")
+        save(f"step_{step_done}.pt")  # every evaluated controller (weights only, ~150 KB): for selection
         if bar is not None:
             bar.write(f"step {step_done}: loss {row.get('loss', float('nan')):.4f} "
                       f"reach {row['eval_reach_rate']:.3f} safe% {row['eval_collision_avoidance_pct']:.1f}")

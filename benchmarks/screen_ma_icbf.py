@@ -1,0 +1,51 @@
+"""Quick screening of MA-ICBF training variants: checkpoints vs the nominal k(x), both under the wrapper.
+
+    python benchmarks/screen_ma_icbf.py --n 256 --steps 600 --seeds 0 --worlds maze empty \\
+        --paths nominal runs/expH/final.pt
+
+One line per (world, checkpoint, seed), through ``rollout`` (``bench_generalization._episode``):
+MPC-ICBF triggers, agent-steps the filter modified, the sum of its corrections, reach rate,
+deadlocks, collision avoidance %, input violations.  ``nominal`` stands for k(x).  Used to pick
+a training scheme at small scale before the long runs (docs/learning.md, "Making the learned
+controller beat k(x)") and to select among a run's evaluated checkpoints on held-out seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from bench_generalization import _episode  # noqa: E402
+
+from maicbf_env.learning.ma_icbf import load_policy  # noqa: E402
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--paths", nargs="+", required=True, help="ma-icbf checkpoints, or 'nominal'")
+    p.add_argument("--n", type=int, default=256)
+    p.add_argument("--steps", type=int, default=600)
+    p.add_argument("--seeds", type=int, nargs="+", default=[0])
+    p.add_argument("--worlds", nargs="+", choices=["maze", "empty", "paper_maze"], default=["maze", "empty"])
+    a = p.parse_args(argv)
+    torch.set_num_threads(1)
+    for world in a.worlds:
+        for c in a.paths:
+            pol = "nominal" if c == "nominal" else load_policy(path=c)
+            for s in a.seeds:
+                t0 = time.perf_counter()
+                r = _episode(a.n, world, pol, "mpc-icbf", s, a.steps)
+                print(f"{world} n={a.n} {c[-40:]:>40} s{s}: trig {r['mpc_icbf_triggers']:6d} "
+                      f"mod {r['filter_modified']:6d} corr {r['filter_correction_sum']:8.1f} "
+                      f"reach {r['reach_rate']:.3f} dl {r['deadlocks']} ca {r['collision_avoidance_pct']:.2f} "
+                      f"iv {r['input_violations']} ({time.perf_counter() - t0:.0f}s)", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
