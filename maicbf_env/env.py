@@ -92,6 +92,15 @@ class MAICBFParallelEnv(ParallelEnv):
             raise ValueError(f"missing action(s) for agent(s): {missing[:5]}"
                              + (f" and {len(missing) - 5} more" if len(missing) > 5 else ""))
         m = self.swarm.n_input
+        if len(actions) == self.swarm.n and list(actions) == self.possible_agents:
+            # the usual case (every agent, in agent order): one conversion and one check for the
+            # whole swarm; anything unusual falls through to the per-agent path and its messages
+            try:
+                arr = np.array(list(actions.values()), dtype=float)
+            except (ValueError, TypeError):
+                arr = None
+            if arr is not None and arr.shape == (self.swarm.n, m) and np.isfinite(arr).all():
+                return arr
         arr = np.empty((self.swarm.n, m))
         for a, v in actions.items():
             try:
@@ -108,8 +117,13 @@ class MAICBFParallelEnv(ParallelEnv):
     def _dicts(self, obs: np.ndarray, info: dict[str, np.ndarray]):
         names = self.possible_agents
         obs_d = dict(zip(names, obs))
-        cols = {k: v.tolist() for k, v in info.items()}
-        infos = {a: {k: cols[k][i] for k in cols} for i, a in enumerate(names)}
+        # one dict per agent, built by C-level zips over the per-key lists (the same keys, order and
+        # Python scalars as a comprehension, at about half its cost)
+        keys = tuple(info)
+        rows = zip(*[np.asarray(v).tolist() for v in info.values()])
+        if not keys:
+            return obs_d, {a: {} for a in names}
+        infos = dict(zip(names, map(dict, map(zip, [keys] * len(names), rows))))
         return obs_d, infos
 
     # ------------------------------------------------------------------ API
