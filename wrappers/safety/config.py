@@ -42,12 +42,18 @@ class FilterConfig:
     # row is raised by the same amount, so accepting it costs no clearance (docs/safety.md)
     feasibility_tolerance: float = 1e-9
     allow_short_sensing: bool = False  # accept a sensing radius below what the argument needs (warns)
+    # per-sample pair / wall loops and the SQP: "numba" compiled kernels, "numpy" whole-array code
+    # (the same answers to rounding, tests/test_kernels.py), "auto": numba unless it is missing or
+    # the environment variable MAICBF_KERNELS=numpy (docs/performance.md)
+    kernels: str = "auto"
 
     def __post_init__(self):
         if self.mode not in ("mpc-icbf", "nn+mpc", "off"):
             raise ValueError(f"mode must be 'mpc-icbf', 'nn+mpc' or 'off', got {self.mode!r}")
         if self.momentum not in ("geometric", "paper"):
             raise ValueError(f"momentum must be 'geometric' or 'paper', got {self.momentum!r}")
+        if self.kernels not in ("auto", "numba", "numpy"):
+            raise ValueError(f"kernels must be 'auto', 'numba' or 'numpy', got {self.kernels!r}")
         if self.input_mode not in ("box", "icbf"):
             raise ValueError(f"input_mode must be 'box' or 'icbf', got {self.input_mode!r}")
         for name in ("collision_prediction", "deadlock_momentum", "allow_short_sensing"):

@@ -22,6 +22,7 @@ import warnings
 import numpy as np
 from scipy.spatial import cKDTree
 
+from . import kernels
 from .config import REPORT_KEYS, FilterConfig
 from .momentum import DeadlockMomentum
 from .numerics import group_norms
@@ -66,8 +67,11 @@ class SafetyFilter:
                 raise ValueError(msg + "; raise it or pass FilterConfig(allow_short_sensing=True)")
             warnings.warn(msg + ": the no-collision guarantee does NOT hold", stacklevel=2)
         self.short_sensing = self.sensing_radius < need
+        self.use_kernels = kernels.resolve(cfg.kernels)
+        if self.use_kernels:
+            kernels.warm_up()  # compile / load the kernels here, not inside the first filtered step
         self.rows = ConstraintBuilder(model, self.plan, self.agent_radius, self.sensing_radius,
-                                      cfg.collision_prediction, cfg.feasibility_tolerance)
+                                      cfg.collision_prediction, cfg.feasibility_tolerance, self.use_kernels)
         self.momentum = DeadlockMomentum(model, cfg.momentum_gamma, cfg.momentum_eta, cfg.momentum_eps,
                                          cfg.momentum_window, self.reach_tolerance, kind=cfg.momentum)
         self.world = None
@@ -173,7 +177,8 @@ class SafetyFilter:
                     delta, exact = solve_aggregated(delta, delta_des, L, U, rows, trig, beta=cfg.beta,
                                                     iterations=cfg.sqp_iterations,
                                                     tolerance=cfg.feasibility_tolerance,
-                                                    fallback_solver=cfg.fallback_qp_solver)
+                                                    fallback_solver=cfg.fallback_qp_solver,
+                                                    compiled=self.use_kernels)
                 else:
                     delta, exact = solve_exact(delta, delta_des, L, U, rows, trig, cfg.qp_solver,
                                                cfg.feasibility_tolerance)

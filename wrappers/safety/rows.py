@@ -23,6 +23,7 @@ from scipy.spatial import cKDTree
 
 from maicbf_env.worlds import point_box_distance_pairs
 
+from . import kernels
 from .numerics import group_norms, serial_matmul
 from .plan import TRUST_SCALES, BackupPlan, PlanMargins
 from .protocols import FilterModel, FilterWorld
@@ -81,6 +82,19 @@ class WallTables:
     def of(cls, world: FilterWorld) -> "WallTables":
         grid, boxes = world.wall_grid, world.walls_padded
         return cls(grid, *(np.ascontiguousarray(boxes[grid, q]) for q in range(4)))
+
+
+def _stacked_positions(margins: PlanMargins) -> np.ndarray:
+    """The sample positions as one (d, S, N) array: a view of the block ``BackupPlan.margins``
+    fills (its axis arrays are consecutive row blocks of it), else a copy."""
+    ps = margins.positions
+    base = ps[0].base
+    d, (S, N) = len(ps), ps[0].shape
+    if (isinstance(base, np.ndarray) and base.shape == (d * S, N) and base.flags.c_contiguous
+            and base.dtype == np.float64
+            and all(p.base is base and p.ctypes.data == base[k * S:].ctypes.data for k, p in enumerate(ps))):
+        return base.reshape(d, S, N)
+    return np.ascontiguousarray(np.stack(ps), dtype=np.float64)
 
 
 class _RowCollector:
@@ -143,8 +157,12 @@ class ConstraintBuilder:
     """Builds the rows, the brake set and the trust region of one step (see the module notes)."""
 
     def __init__(self, model: FilterModel, plan: BackupPlan, agent_radius: float, sensing_radius: float,
-                 collision_prediction: bool = True, tolerance: float = 0.0):
+                 collision_prediction: bool = True, tolerance: float = 0.0, compiled: bool = False):
         self.model, self.plan = model, plan
+        # compiled: the per-sample pair and wall loops run in kernels.py (the same rows, in the same
+        # order, to rounding); else the whole-array numpy code below
+        self.compiled = bool(compiled)
+        self._gain = np.ascontiguousarray(np.stack(plan.deviation_gain_axis))  # (d, S, m) for the kernels
         self.agent_radius = float(agent_radius)
         # the solvers accept a row violated by up to ``tolerance``: every row's requirement is raised
         # by it, so an accepted point still meets the unraised one (docs/safety.md)
@@ -243,6 +261,14 @@ class ConstraintBuilder:
             i, j = i[keep], j[keep]
         if not len(i):
             return
+        if self.compiled:
+            tol = self.tolerance
+            parts = kernels.pair_rows(np.ascontiguousarray(i, dtype=np.int64), np.ascontiguousarray(j, dtype=np.int64),
+                                      _stacked_positions(margins), margins.zero_scale, margins.full_scale,
+                                      rows.neg_reach, rows.row_slack, self._gain, r, mc, tol, out.brake,
+                                      out.min_barrier)
+            rows.parts.extend(p for p in parts if len(p[0]))
+            return
         # (in-place operations below: fewer fresh temporaries, the same arithmetic)
         offsets = []  # (S, P) per axis
         for c in margins.positions:
@@ -275,6 +301,19 @@ class ConstraintBuilder:
         r, mc = self.agent_radius, self.step_motion
         tabs = self.walls
         cells = self._world.cell_of(pos[:, :2])
+        if self.compiled:
+            predict = bool(self.collision_prediction)
+            # the same thresholds as below, computed by the same expressions
+            thr = (reach + (r + mc + widest_margin)) * (1.0 + 1e-9) + 1e-12
+            near_lim = np.stack([reach, r + mc + widest_margin], axis=1)
+            part = kernels.wall_rows(np.ascontiguousarray(pos[:, 0]), np.ascontiguousarray(pos[:, 1]),
+                                     np.ascontiguousarray(cells, dtype=np.int64), tabs, thr, near_lim, predict, r, mc,
+                                     self.tolerance, _stacked_positions(margins), margins.zero_scale,
+                                     margins.full_scale, rows.neg_reach, rows.row_slack, self._gain, out.brake,
+                                     out.unsafe_now, out.min_barrier)
+            if len(part[0]):
+                rows.parts.append(part)
+            return
         cand = np.take(tabs.grid, cells, axis=0)  # (N, K)
         bx0, by0, bx1, by1 = (np.take(t, cells, axis=0) for t in (tabs.x0, tabs.y0, tabs.x1, tabs.y1))
         K = cand.shape[1]

@@ -113,12 +113,20 @@ class _AgentMajorRows:
 
 # --------------------------------------------------------------------------- aggregated SQP
 def solve_aggregated(delta, delta_des, L, U, rows: ConstraintRows, which, *, beta: float, iterations: int,
-                     tolerance: float, fallback_solver: str):
+                     tolerance: float, fallback_solver: str, compiled: bool = False):
     """Closed-form MPC-ICBF on the log-sum-exp aggregate for the agents in ``which``, then the
-    exact check; the few that still violate an original row get the exact QP.
+    exact check; the few that still violate an original row get the exact QP.  ``compiled``: the
+    SQP runs agent by agent in ``kernels.sqp_aggregated`` (the same arithmetic).
     Returns (delta, exact (N,) bool)."""
     agents = np.nonzero(which)[0]
     sub = _AgentMajorRows(rows, agents, len(delta))
+    if compiled:
+        from .kernels import sqp_aggregated
+
+        x, gfin = sqp_aggregated(sub.normal, sub.bound, sub.starts, delta_des[agents], L[agents], U[agents],
+                                 delta[agents], beta, iterations)
+        return _finish_aggregated(delta, delta_des, L, U, rows, agents, x, gfin < -tolerance, fallback_solver,
+                                  tolerance)
     li, starts = sub.local, sub.starts[:-1]
     normalT = np.ascontiguousarray(sub.normal.T)
     bound = sub.bound
@@ -139,8 +147,13 @@ def solve_aggregated(delta, delta_des, L, U, rows: ConstraintRows, which, *, bet
         # softmin(delta) ~ soft + grad.(delta - dk) >= 0
         xk, _ = box.project(gradT, sum_lanes(list(gradT * xk)) - soft)
     fail = np.minimum.reduceat(row_values(xk), starts) < -tolerance
+    return _finish_aggregated(delta, delta_des, L, U, rows, agents, xk.T, fail, fallback_solver, tolerance)
+
+
+def _finish_aggregated(delta, delta_des, L, U, rows, agents, x, fail, fallback_solver, tolerance):
+    """Write the SQP answers x (T, m) of ``agents``; the exact QP for those that ``fail``."""
     delta = delta.copy()
-    delta[agents] = xk.T
+    delta[agents] = x
     exact = np.zeros(len(delta), dtype=bool)
     if fail.any():
         redo = np.zeros(len(delta), dtype=bool)

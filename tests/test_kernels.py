@@ -1,0 +1,155 @@
+"""The compiled kernels (wrappers/safety/kernels.py) give the numpy path's answers, and the switch.
+
+Scenes: both worlds, a few hundred agents driven towards their goals by the greedy policy through
+the wrapper (so the filter is active: pairs, walls, triggers, exact-QP fallbacks), and a dense
+crowded arena (close encounters, braking).  At every step both filters start from the same
+internal state and must return the same commands, the same report and the same rows, to 1e-12.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import maicbf_env
+from maicbf_env.baselines.simple_policies import GoalGreedyPolicy
+from maicbf_env.wrappers import FilterConfig, ICBFSafetyWrapper, SafetyFilter
+from maicbf_env.wrappers.safety import kernels
+
+pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba is not installed")
+
+TOL = 1e-12
+
+
+def _filters(sw, **cfg):
+    c = sw.config
+    return [SafetyFilter(sw.model, sw.world, c.agent_radius, c.sensing_radius, FilterConfig(kernels=k, **cfg),
+                         reach_tolerance=c.reach_tolerance) for k in ("numpy", "numba")]
+
+
+def _compare_run(env_kwargs, steps, seed=0, **cfg):
+    env = ICBFSafetyWrapper(maicbf_env.parallel_env(max_steps=10**6, **env_kwargs))
+    obs_d, _ = env.reset(seed=seed)
+    obs = np.stack([obs_d[a] for a in env.unwrapped.possible_agents])
+    pol = GoalGreedyPolicy(env)
+    sw = env.swarm
+    fn, fk = _filters(sw, **cfg)
+    assert not fn.use_kernels and fk.use_kernels
+    seen = {"triggered": 0, "backup": 0, "exact_qp": 0, "rows": 0}
+    for _ in range(steps):
+        u = np.asarray(pol(obs), dtype=float)
+        internal = env.safety_filter.agent_state()
+        outs = []
+        for f in (fn, fk):
+            f.reset(None, sw.n)
+            f.set_agent_state(internal)
+            con = f.constraints(sw.state, *_box(f, sw.state))
+            outs.append((*f.filter(sw.state, u, goals=sw.goals), con))
+        (ua, ra, ca), (ub, rb, cb) = outs
+        np.testing.assert_allclose(ub, ua, rtol=0, atol=TOL)
+        for key in ra:
+            if ra[key].dtype.kind in "bi":
+                np.testing.assert_array_equal(rb[key], ra[key], err_msg=key)
+            else:
+                np.testing.assert_allclose(rb[key], ra[key], rtol=0, atol=TOL, err_msg=key)
+        np.testing.assert_array_equal(cb.rows.agent, ca.rows.agent)
+        np.testing.assert_allclose(cb.rows.normal, ca.rows.normal, rtol=0, atol=TOL)
+        np.testing.assert_allclose(cb.rows.bound, ca.rows.bound, rtol=0, atol=TOL)
+        for name in ("scale", "brake", "unsafe_now"):
+            np.testing.assert_array_equal(getattr(cb, name), getattr(ca, name), err_msg=name)
+        np.testing.assert_allclose(cb.min_barrier, ca.min_barrier, rtol=0, atol=TOL)
+        for key in ("triggered", "backup", "exact_qp"):
+            seen[key] += int(ra[key].sum())
+        seen["rows"] += len(ca.rows.agent)
+        obs = env.step_array(u).obs
+    env.close()
+    return seen
+
+
+def _box(f, x):
+    lo, hi = f.model.envelope_input_box(x)
+    ub = np.clip(f.model.backup(x), lo, hi)
+    return lo - ub, hi - ub
+
+
+@pytest.mark.parametrize("world,n", [("maze", 300), ("empty", 256)])
+def test_kernels_match_numpy(world, n):
+    seen = _compare_run(dict(n_agents=n, world=world), steps=25)
+    # the scenes exercise what they are meant to: rows, triggered agents
+    assert seen["rows"] > 0 and seen["triggered"] > 0, seen
+
+
+@pytest.mark.parametrize("world", ["maze", "empty"])
+def test_kernels_match_numpy_close_encounters(world):
+    """Synthetic close encounters: half the agents moved to 0.15-0.45 m of another one (some
+    closer than 2r: flagged unsafe), random velocities, random proposals; several seeds."""
+    env = ICBFSafetyWrapper(maicbf_env.parallel_env(n_agents=400, world=world, max_steps=10**6))
+    env.reset(seed=0)
+    sw = env.swarm
+    fn, fk = _filters(sw)
+    vi, pi = sw.model.vel_idx, sw.model.pos_idx
+    seen = {"backup": 0, "unsafe": 0, "triggered": 0}
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        x = sw.state.copy()
+        movers = rng.permutation(sw.n)[: sw.n // 2]
+        anchors = (movers + 1) % sw.n
+        direction = rng.normal(size=(len(movers), len(pi)))
+        direction[:, 2:] = 0.0  # side by side, at the anchor's height
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        x[np.ix_(movers, pi)] = x[np.ix_(anchors, pi)] + rng.uniform(0.15, 0.45, (len(movers), 1)) * direction
+        x[:, vi] = rng.uniform(-0.15, 0.15, (sw.n, len(vi)))
+        u = rng.uniform(-1, 1, (sw.n, sw.model.input_dim)) * sw.model.u_limit
+        outs = []
+        for f in (fn, fk):
+            f.reset(None, sw.n)
+            outs.append(f.filter(x, u, goals=sw.goals))
+        (ua, ra), (ub, rb) = outs
+        np.testing.assert_allclose(ub, ua, rtol=0, atol=TOL)
+        for key in ra:
+            if ra[key].dtype.kind in "bi":
+                np.testing.assert_array_equal(rb[key], ra[key], err_msg=key)
+            else:
+                np.testing.assert_allclose(rb[key], ra[key], rtol=0, atol=TOL, err_msg=key)
+        seen["backup"] += int(ra["backup"].sum())
+        seen["unsafe"] += int(ra["assumption_violated"].sum())
+        seen["triggered"] += int(ra["triggered"].sum())
+    env.close()
+    assert all(v > 0 for v in seen.values()), seen
+
+
+def test_kernels_match_numpy_without_collision_prediction():
+    seen = _compare_run(dict(n_agents=128, world="maze"), steps=8, collision_prediction=False)
+    assert seen["rows"] > 0, seen
+
+
+def test_projection_kernel_matches_closed_form():
+    """The per-agent projection inside the SQP kernel = project_halfspace_box (also infeasible)."""
+    from maicbf_env.wrappers.safety.solvers import project_halfspace_box
+
+    rng = np.random.default_rng(3)
+    T, m = 400, 3
+    d = rng.normal(size=(T, m))
+    a = rng.normal(size=(T, m))
+    a[::7, 1] = 0.0  # zero components: infinite kinks
+    lo = -rng.random((T, m))
+    hi = rng.random((T, m))
+    b = rng.normal(size=T)
+    x_ref, ok_ref = project_halfspace_box(d, a, b, lo, hi)
+    # one SQP iteration on a single row per agent is that projection (log-sum-exp of one row = the row)
+    starts = np.arange(T + 1, dtype=np.int64)
+    x0 = np.clip(d, lo, hi)  # any start: the linearisation of one linear row is the row (to rounding)
+    x, gfin = kernels.sqp_aggregated(a, b, starts, d, lo, hi, x0, 50.0, 1)
+    np.testing.assert_allclose(x, x_ref, rtol=0, atol=1e-12)
+    assert not ok_ref.all() and ok_ref.any()
+
+
+def test_kernel_choice(monkeypatch):
+    with pytest.raises(ValueError, match="kernels"):
+        FilterConfig(kernels="fortran")
+    monkeypatch.setenv("MAICBF_KERNELS", "numpy")
+    assert kernels.resolve("auto") is False
+    assert kernels.resolve("numba") is True
+    monkeypatch.setenv("MAICBF_KERNELS", "")
+    assert kernels.resolve("auto") is True
+    assert kernels.resolve("numpy") is False

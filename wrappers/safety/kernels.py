@@ -1,0 +1,418 @@
+"""Compiled (numba) kernels for the filter's per-sample loops, and the switch between them and numpy.
+
+The numpy path (``rows.py``, ``solvers.py``) works on whole (S, P) arrays: a few dozen array calls
+per section, each with its temporaries.  These kernels do the same arithmetic one pair (or
+agent-wall pair, or triggered agent) at a time, in the same order of operations, so the rows,
+barriers and commands agree with the numpy path to rounding (tests/test_kernels.py checks 1e-12;
+the pruning tests are the same inequalities, evaluated on the same numbers).
+
+Selection: ``FilterConfig(kernels="auto" | "numba" | "numpy")``; "auto" uses numba when it imports
+and the environment variable ``MAICBF_KERNELS`` is not ``numpy``.  The kernels run on the calling
+thread (no ``parallel=True``: the machine's cores are shared, and a serial loop is deterministic).
+They are compiled on first use and cached on disk (``cache=True``), so only the first process
+after an install pays the compile (a few seconds); ``warm_up()`` triggers it explicitly.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+
+try:  # numba is a core dependency, but the numpy path must work (and be testable) without it
+    import numba as _nb
+except ImportError:  # pragma: no cover - exercised only where numba is missing
+    _nb = None
+
+__all__ = ["available", "resolve", "pair_rows", "wall_rows", "sqp_aggregated", "warm_up"]
+
+KERNEL_CHOICES = ("auto", "numba", "numpy")
+
+
+def available() -> bool:
+    return _nb is not None
+
+
+def resolve(choice: str) -> bool:
+    """True when the compiled kernels are to be used for ``FilterConfig.kernels == choice``."""
+    if choice == "numpy":
+        return False
+    if choice == "numba":
+        if _nb is None:
+            raise ValueError("FilterConfig(kernels='numba'): numba is not installed (pip install numba)")
+        return True
+    return _nb is not None and os.environ.get("MAICBF_KERNELS", "").strip().lower() != "numpy"
+
+
+def _jit(fn):
+    if _nb is None:
+        return fn
+    # error_model="numpy": x / 0 gives inf/nan as in numpy (the projection relies on it), no exception
+    return _nb.njit(cache=True, nogil=True, error_model="numpy")(fn)
+
+
+# ---------------------------------------------------------------------------------- agent pairs
+@_jit
+def _pair_kernel(ii, jj, pos, zero, full, neg_reach, row_slack, gain, r2mc, c0, brake, min_barrier,
+                 ra, rs, rn, rh, na, ns, nn, nh):
+    """Rows of the pairs (ii[p], jj[p]); ``pos`` (d, S, N) sample positions, ``gain`` (d, S, m).
+
+    For each pair and sample: dist = |p_i - p_j|, certified barrier dist - (2r + 2mc + 2 max(zero
+    margins)) (brake if < 0 anywhere), and a row for each agent where half = c0 - dist / 2 plus the
+    margin can exceed the least a . delta in the box (the numpy path's ``_RowCollector.add``).
+    Rows of agent i go to (ra, rs, rn, rh), of agent j to (na, ns, nn, nh); returns both counts."""
+    d, S, _ = pos.shape
+    m = gain.shape[2]
+    P = len(ii)
+    off = np.empty((d, S))
+    dist = np.empty(S)
+    ki = 0
+    kj = 0
+    for p in range(P):
+        i = ii[p]
+        j = jj[p]
+        hmin = np.inf
+        dmin = np.inf
+        for s in range(S):
+            o = pos[0, s, i] - pos[0, s, j]
+            off[0, s] = o
+            ss = o * o
+            for k in range(1, d):
+                o = pos[k, s, i] - pos[k, s, j]
+                off[k, s] = o
+                ss += o * o
+            dd = math.sqrt(ss)
+            dist[s] = dd
+            if dd < dmin:
+                dmin = dd
+            zi = zero[s, i]
+            zj = zero[s, j]
+            h0 = (zi if zi >= zj else zj) * 2.0 + r2mc
+            h = dd - h0
+            if h < hmin:
+                hmin = h
+        if hmin < 0:
+            brake[i] = True
+            brake[j] = True
+        if hmin < min_barrier[i]:
+            min_barrier[i] = hmin
+        if hmin < min_barrier[j]:
+            min_barrier[j] = hmin
+        base = c0 - 0.5 * dmin
+        take_i = base + row_slack[i] >= -1e-9
+        take_j = base + row_slack[j] >= -1e-9
+        if not (take_i or take_j):
+            continue
+        for s in range(S):
+            half = c0 - dist[s] * 0.5
+            ci = take_i and (full[s, i] + half > neg_reach[s, i])
+            cj = take_j and (full[s, j] + half > neg_reach[s, j])
+            if not (ci or cj):
+                continue
+            nrm = max(dist[s], 1e-12)
+            for c in range(m):
+                a = (off[0, s] / nrm) * gain[0, s, c]
+                for k in range(1, d):
+                    a = a + (off[k, s] / nrm) * gain[k, s, c]
+                if ci:
+                    rn[ki, c] = a
+                if cj:
+                    nn[kj, c] = -a
+            if ci:
+                ra[ki] = i
+                rs[ki] = s
+                rh[ki] = half
+                ki += 1
+            if cj:
+                na[kj] = j
+                ns[kj] = s
+                nh[kj] = half
+                kj += 1
+    return ki, kj
+
+
+def pair_rows(i, j, positions, zero, full, neg_reach, row_slack, gain, r, mc, tol, brake, min_barrier):
+    """Pair rows (the numpy path's ``_pair_rows`` from the pair list on): updates ``brake`` and
+    ``min_barrier`` in place and returns the two row parts (agent i's, then agent j's), each
+    (agent, sample, normal, half), in the numpy path's order (pair-major, sample-minor)."""
+    P, S = len(i), zero.shape[0]
+    m = gain.shape[2]
+    bufs = [(np.empty(P * S, np.int64), np.empty(P * S, np.int64), np.empty((P * S, m)), np.empty(P * S))
+            for _ in range(2)]
+    ki, kj = _pair_kernel(i, j, positions, zero, full, neg_reach, row_slack, gain, 2 * r + 2 * mc, r + mc + tol,
+                          brake, min_barrier, *bufs[0], *bufs[1])
+    return [tuple(b[:k] for b in buf) for buf, k in zip(bufs, (ki, kj))]
+
+
+# ---------------------------------------------------------------------------------- walls
+@_jit
+def _wall_kernel(px, py, cells, grid, x0, y0, x1, y1, thr, near_lim, predict, r, pos, zero, full, neg_reach,
+                 row_slack, gain, rmc, c0, brake, unsafe, min_barrier, ra, rs, rn, rh):
+    """Rows of every agent against its candidate walls (the numpy path's ``_wall_rows``): per
+    candidate the axis-gap superset test, the exact point-box distance and the reach test, then per
+    sample the clearance to the box, the certified barrier and the rows (half = c0 - distance)."""
+    N = len(px)
+    K = grid.shape[1]
+    S = zero.shape[0]
+    m = gain.shape[2]
+    ddx = np.empty(S)
+    ddy = np.empty(S)
+    dist = np.empty(S)
+    kr = 0
+    for a in range(N):
+        cell = cells[a]
+        pxa = px[a]
+        pya = py[a]
+        for q in range(K):
+            w = grid[cell, q]
+            bx0 = x0[cell, q]
+            by0 = y0[cell, q]
+            bx1 = x1[cell, q]
+            by1 = y1[cell, q]
+            if predict:
+                t = thr[a]
+                if not (bx0 <= pxa + t and bx1 >= pxa - t and by0 <= pya + t and by1 >= pya - t):
+                    continue
+            elif w < 0:
+                continue
+            if w < 0:
+                continue
+            gx = max(max(bx0 - pxa, pxa - bx1), 0.0)
+            gy = max(max(by0 - pya, pya - by1), 0.0)
+            d0 = math.hypot(gx, gy)
+            if d0 < r:
+                unsafe[a] = True
+            if predict and not (d0 - near_lim[a, 0] <= near_lim[a, 1]):
+                continue
+            hmin = np.inf
+            dmin = np.inf
+            for s in range(S):
+                cx = pos[0, s, a]
+                cy = pos[1, s, a]
+                ex = cx - min(max(cx, bx0), bx1)
+                ey = cy - min(max(cy, by0), by1)
+                ddx[s] = ex
+                ddy[s] = ey
+                dd = math.sqrt(ex * ex + ey * ey)
+                dist[s] = dd
+                if dd < dmin:
+                    dmin = dd
+                h = dd - (zero[s, a] + rmc)
+                if h < hmin:
+                    hmin = h
+            if hmin < 0:
+                brake[a] = True
+            if hmin < min_barrier[a]:
+                min_barrier[a] = hmin
+            if not (c0 - dmin + row_slack[a] >= -1e-9):
+                continue
+            for s in range(S):
+                half = c0 - dist[s]
+                if not (full[s, a] + half > neg_reach[s, a]):
+                    continue
+                nrm = max(dist[s], 1e-12)
+                for c in range(m):
+                    rn[kr, c] = (ddx[s] / nrm) * gain[0, s, c] + (ddy[s] / nrm) * gain[1, s, c]
+                ra[kr] = a
+                rs[kr] = s
+                rh[kr] = half
+                kr += 1
+                if kr == len(ra):  # buffer full: the caller grows it and calls again
+                    return kr, a, q
+    return kr, N, 0
+
+
+def wall_rows(px, py, cells, tabs, thr, near_lim, predict, r, mc, tol, positions, zero, full, neg_reach,
+              row_slack, gain, brake, unsafe, min_barrier):
+    """Wall rows for every agent: updates brake / unsafe / min_barrier in place, returns the row
+    part (agent, sample, normal, half) in the numpy path's order (agent-major, wall, sample)."""
+    N, S, m = len(px), zero.shape[0], gain.shape[2]
+    cap = max(1024, 4 * N * S)
+    while True:
+        ra, rs, rh = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap)
+        rn = np.empty((cap, m))
+        # work on copies of the flags: a call stopped by a full buffer is redone from scratch
+        b, u, mb = brake.copy(), unsafe.copy(), min_barrier.copy()
+        k, stop, _ = _wall_kernel(px, py, cells, tabs.grid, tabs.x0, tabs.y0, tabs.x1, tabs.y1, thr, near_lim,
+                                  predict, r, positions, zero, full, neg_reach, row_slack, gain, r + mc, r + mc + tol,
+                                  b, u, mb, ra, rs, rn, rh)
+        if stop == N:
+            brake[:], unsafe[:], min_barrier[:] = b, u, mb
+            return ra[:k], rs[:k], rn[:k], rh[:k]
+        cap *= 4
+
+
+# ---------------------------------------------------------------------------------- the SQP
+@_jit
+def _lanes(v):
+    """Sum of v's entries in two lanes (even and odd terms, added last): ``numerics.sum_lanes``."""
+    ev = v[0]
+    for k in range(2, len(v), 2):
+        ev = ev + v[k]
+    if len(v) == 1:
+        return ev
+    od = v[1]
+    for k in range(3, len(v), 2):
+        od = od + v[k]
+    return ev + od
+
+
+@_jit
+def _project(dv, lo, hi, a, b, out, prod, kinks, phis):
+    """min ||x - dv||^2 s.t. a.x >= b, lo <= x <= hi, into ``out`` (``_ComponentBox.project`` for
+    one agent: phi at every kink, the crossing segment, linear interpolation).  Returns feasible."""
+    m = len(dv)
+    for c in range(m):
+        out[c] = min(max(dv[c], lo[c]), hi[c])
+        prod[c] = a[c] * out[c]
+    phi0 = _lanes(prod)
+    if phi0 >= b:
+        return True
+    last = 0.0
+    first = True
+    for q in range(2 * m):
+        c = q % m
+        num = (lo[c] - dv[c]) if q < m else (hi[c] - dv[c])
+        kk = num / a[c]
+        if np.isfinite(kk) and kk > 0:
+            kinks[q] = kk
+            if first or kk > last:
+                last = kk
+                first = False
+        else:
+            kinks[q] = np.nan
+    feasible = False
+    l1 = np.inf
+    p1 = np.inf
+    l0 = -np.inf
+    p0 = -np.inf
+    for q in range(2 * m):
+        kk = kinks[q]
+        if not (kk == kk):  # invalid kink: the largest valid one (or 0)
+            kk = last
+            kinks[q] = kk
+        for c in range(m):
+            xc = kk * a[c] + dv[c]
+            xc = min(max(xc, lo[c]), hi[c])
+            prod[c] = xc * a[c]
+        ph = _lanes(prod)
+        phis[q] = ph
+        if ph >= b:
+            feasible = True
+            if kk < l1:
+                l1 = kk
+            if ph < p1:
+                p1 = ph
+        else:
+            if kk > l0:
+                l0 = kk
+            if ph > p0:
+                p0 = ph
+    if not feasible:
+        for c in range(m):
+            if a[c] > 0:
+                out[c] = hi[c]
+            elif a[c] < 0:
+                out[c] = lo[c]
+        return False
+    l0 = max(l0, 0.0)
+    p0 = max(p0, phi0)
+    t = (b - p0) / (p1 - p0) if p1 > p0 else 1.0
+    lam = l0 + min(max(t, 0.0), 1.0) * (l1 - l0)
+    for c in range(m):
+        out[c] = min(max(dv[c] + lam * a[c], lo[c]), hi[c])
+    return True
+
+
+@_jit
+def _sqp_kernel(normal, bound, starts, dd, lo, hi, x, beta, iterations, gfin):
+    """The log-sum-exp SQP of ``solvers.solve_aggregated`` for each agent t (rows starts[t] ..
+    starts[t+1], agent-major); x (T, m) is the start point and is overwritten with the answer;
+    gfin[t] = the smallest row value a.x - b at the answer."""
+    T, m = x.shape
+    prod = np.empty(m)
+    grad = np.empty(m)
+    xn = np.empty(m)
+    kinks = np.empty(2 * m)
+    phis = np.empty(2 * m)
+    nmax = 0
+    for t in range(T):
+        nmax = max(nmax, starts[t + 1] - starts[t])
+    g = np.empty(nmax)
+    e = np.empty(nmax)
+    for t in range(T):
+        s0 = starts[t]
+        n = starts[t + 1] - s0
+        xt = x[t]
+        for _ in range(max(1, iterations)):
+            gmin = np.inf
+            for k in range(n):
+                for c in range(m):
+                    prod[c] = normal[s0 + k, c] * xt[c]
+                gk = _lanes(prod) - bound[s0 + k]
+                g[k] = gk
+                if gk < gmin:
+                    gmin = gk
+            ssum = 0.0
+            for k in range(n):
+                e[k] = math.exp(-beta * (g[k] - gmin))
+                ssum += e[k]
+            soft = gmin - math.log(ssum) / beta
+            for c in range(m):
+                grad[c] = 0.0
+            for k in range(n):
+                w = e[k] / ssum
+                for c in range(m):
+                    grad[c] += normal[s0 + k, c] * w
+            for c in range(m):
+                prod[c] = grad[c] * xt[c]
+            rhs = _lanes(prod) - soft
+            _project(dd[t], lo[t], hi[t], grad, rhs, xn, prod, kinks, phis)
+            for c in range(m):
+                xt[c] = xn[c]
+        gmin = np.inf
+        for k in range(n):
+            for c in range(m):
+                prod[c] = normal[s0 + k, c] * xt[c]
+            gk = _lanes(prod) - bound[s0 + k]
+            if gk < gmin:
+                gmin = gk
+        gfin[t] = gmin
+
+
+def sqp_aggregated(normal, bound, starts, dd, lo, hi, x0, beta, iterations):
+    """(x (T, m), smallest row value per agent) of the aggregated SQP; inputs agent-major."""
+    x = np.array(x0, dtype=float, order="C")
+    gfin = np.empty(len(x))
+    _sqp_kernel(np.ascontiguousarray(normal, dtype=float), np.ascontiguousarray(bound, dtype=float),
+                np.ascontiguousarray(starts, dtype=np.int64), np.ascontiguousarray(dd, dtype=float),
+                np.ascontiguousarray(lo, dtype=float), np.ascontiguousarray(hi, dtype=float), x, float(beta),
+                int(iterations), gfin)
+    return x, gfin
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel now, on tiny inputs, so that no timed loop
+    pays it.  A no-op without numba."""
+    if _nb is None:
+        return
+    S, N, m, d = 2, 3, 3, 3
+    pos = np.zeros((d, S, N))
+    pos[0, :, 1] = 1.0
+    z = np.zeros((S, N))
+    g = np.ones((d, S, m))
+    pair_rows(np.array([0], np.int64), np.array([1], np.int64), pos, z, z, z - 1, np.ones(N), g, 0.1, 0.0, 0.0,
+              np.zeros(N, bool), np.full(N, np.inf))
+
+    class _T:
+        grid = np.array([[0, -1]], np.int64)
+        x0 = np.array([[0.5, np.inf]])
+        y0 = np.array([[0.5, np.inf]])
+        x1 = np.array([[1.0, np.inf]])
+        y1 = np.array([[1.0, np.inf]])
+
+    wall_rows(np.zeros(N), np.zeros(N), np.zeros(N, np.int64), _T, np.ones(N), np.ones((N, 2)), True, 0.1, 0.0,
+              0.0, pos, z, z, z - 1, np.ones(N), g, np.zeros(N, bool), np.zeros(N, bool), np.full(N, np.inf))
+    sqp_aggregated(np.ones((1, m)), np.array([-0.5]), np.array([0, 1], np.int64), -np.ones((1, m)),
+                   -np.ones((1, m)), np.ones((1, m)), np.zeros((1, m)), 50.0, 2)
