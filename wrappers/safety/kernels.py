@@ -54,24 +54,63 @@ def _jit(fn):
 
 # ---------------------------------------------------------------------------------- agent pairs
 @_jit
-def _pair_kernel(ii, jj, pos, zero, full, neg_reach, row_slack, gain, r2mc, c0, brake, min_barrier,
-                 ra, rs, rn, rh, na, ns, nn, nh):
-    """Rows of the pairs (ii[p], jj[p]); ``pos`` (d, S, N) sample positions, ``gain`` (d, S, m).
+def _pair_kernel(ii, jj, pnow, x, du, reach_w, widest, E, Wenv, Ginp, predict, r, r2mc, pos, zero, full, neg_reach,
+                 row_slack, gain, c0, brake, unsafe, min_barrier, ra, rs, rn, rh, na, ns, nn, nh):
+    """Rows of the candidate pairs (ii[p], jj[p]) (the numpy path's ``_pair_rows`` from the pair
+    list on); ``pnow`` (N, d) positions now, ``pos`` (d, S, N) sample positions, ``gain`` (d, S, m).
 
-    For each pair and sample: dist = |p_i - p_j|, certified barrier dist - (2r + 2mc + 2 max(zero
-    margins)) (brake if < 0 anywhere), and a row for each agent where half = c0 - dist / 2 plus the
-    margin can exceed the least a . delta in the box (the numpy path's ``_RowCollector.add``).
-    Rows of agent i go to (ra, rs, rn, rh), of agent j to (na, ns, nn, nh); returns both counts."""
+    Per pair: the distance now (closer than 2r: unsafe), and with ``predict`` the two pruning tests
+    (the triangle-inequality superset, then the relative motion bound |(x_i - x_j) E^T| Wenv^T +
+    (du_i + du_j) Ginp^T).  For each kept pair and sample: dist = |p_i - p_j|, the certified
+    barrier dist - (2r + 2mc + 2 max(zero margins)) (brake if < 0 anywhere), and a row for each
+    agent where half = c0 - dist / 2 plus the margin can exceed the least a . delta in the box
+    (``_RowCollector.add``).  Rows of agent i go to (ra, rs, rn, rh), of agent j to (na, ns, nn,
+    nh); returns both counts."""
     d, S, _ = pos.shape
     m = gain.shape[2]
+    n = x.shape[1]
+    q = E.shape[0]
     P = len(ii)
     off = np.empty((d, S))
     dist = np.empty(S)
+    y = np.empty(q)
+    rel = np.empty(d)
     ki = 0
     kj = 0
     for p in range(P):
         i = ii[p]
         j = jj[p]
+        o = pnow[i, 0] - pnow[j, 0]
+        ss = o * o
+        for k in range(1, d):
+            o = pnow[i, k] - pnow[j, k]
+            ss += o * o
+        dist0 = math.sqrt(ss)
+        if dist0 < 2 * r:
+            unsafe[i] = True
+            unsafe[j] = True
+        if predict:
+            lim = reach_w[i] + reach_w[j] + r2mc
+            if not (dist0 <= lim * (1.0 + 1e-9) + 1e-12):
+                continue
+            for e in range(q):
+                acc = 0.0
+                for c in range(n):
+                    acc += (x[i, c] - x[j, c]) * E[e, c]
+                y[e] = abs(acc)
+            for k in range(d):
+                acc = 0.0
+                for e in range(q):
+                    acc += y[e] * Wenv[k, e]
+                acc2 = 0.0
+                for c in range(du.shape[1]):
+                    acc2 += (du[i, c] + du[j, c]) * Ginp[k, c]
+                rel[k] = acc + acc2
+            ss = rel[0] * rel[0]
+            for k in range(1, d):
+                ss += rel[k] * rel[k]
+            if not (dist0 - math.sqrt(ss) <= r2mc + widest[i] + widest[j]):
+                continue
         hmin = np.inf
         dmin = np.inf
         for s in range(S):
@@ -132,16 +171,20 @@ def _pair_kernel(ii, jj, pos, zero, full, neg_reach, row_slack, gain, r2mc, c0, 
     return ki, kj
 
 
-def pair_rows(i, j, positions, zero, full, neg_reach, row_slack, gain, r, mc, tol, brake, min_barrier):
-    """Pair rows (the numpy path's ``_pair_rows`` from the pair list on): updates ``brake`` and
-    ``min_barrier`` in place and returns the two row parts (agent i's, then agent j's), each
-    (agent, sample, normal, half), in the numpy path's order (pair-major, sample-minor)."""
+def pair_rows(i, j, pnow, x, du, reach_w, widest, model, predict, r, mc, tol, positions, zero, full, neg_reach,
+              row_slack, gain, brake, unsafe, min_barrier):
+    """Pair rows for the candidate pairs (i, j): updates ``brake``, ``unsafe`` and ``min_barrier``
+    in place and returns the two row parts (agent i's, then agent j's), each (agent, sample,
+    normal, half), in the numpy path's order (pair-major, sample-minor)."""
     P, S = len(i), zero.shape[0]
     m = gain.shape[2]
-    bufs = [(np.empty(P * S, np.int64), np.empty(P * S, np.int64), np.empty((P * S, m)), np.empty(P * S))
-            for _ in range(2)]
-    ki, kj = _pair_kernel(i, j, positions, zero, full, neg_reach, row_slack, gain, 2 * r + 2 * mc, r + mc + tol,
-                          brake, min_barrier, *bufs[0], *bufs[1])
+    # rows need a pair that survives pruning: at most P S per side, usually far fewer
+    cap = P * S
+    bufs = [(np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty((cap, m)), np.empty(cap)) for _ in range(2)]
+    E, W, G = (np.ascontiguousarray(v, dtype=np.float64) for v in (model.envelope_matrix, model.disp_env_gain,
+                                                                     model.disp_input_gain))
+    ki, kj = _pair_kernel(i, j, pnow, x, du, reach_w, widest, E, W, G, predict, r, 2 * r + 2 * mc, positions, zero, full, neg_reach,
+                          row_slack, gain, r + mc + tol, brake, unsafe, min_barrier, *bufs[0], *bufs[1])
     return [tuple(b[:k] for b in buf) for buf, k in zip(bufs, (ki, kj))]
 
 
@@ -369,8 +412,12 @@ def _sqp_kernel(normal, bound, starts, dd, lo, hi, x, beta, iterations, gfin):
                 prod[c] = grad[c] * xt[c]
             rhs = _lanes(prod) - soft
             _project(dd[t], lo[t], hi[t], grad, rhs, xn, prod, kinks, phis)
+            same = True
             for c in range(m):
+                same = same and xt[c] == xn[c]
                 xt[c] = xn[c]
+            if same:  # a fixed point, bit for bit: the remaining iterations would repeat it
+                break
         gmin = np.inf
         for k in range(n):
             for c in range(m):
@@ -402,8 +449,16 @@ def warm_up() -> None:
     pos[0, :, 1] = 1.0
     z = np.zeros((S, N))
     g = np.ones((d, S, m))
-    pair_rows(np.array([0], np.int64), np.array([1], np.int64), pos, z, z, z - 1, np.ones(N), g, 0.1, 0.0, 0.0,
-              np.zeros(N, bool), np.full(N, np.inf))
+
+    class _M:
+        envelope_matrix = np.eye(2, 8)
+        disp_env_gain = np.ones((d, 2))
+        disp_input_gain = np.ones((d, m))
+
+    for predict in (True, False):
+        pair_rows(np.array([0], np.int64), np.array([1], np.int64), np.zeros((N, d)), np.zeros((N, 8)),
+                  np.zeros((N, m)), np.ones(N), np.ones(N), _M, predict, 0.1, 0.0, 0.0, pos, z, z, z - 1, np.ones(N),
+                  g, np.zeros(N, bool), np.zeros(N, bool), np.full(N, np.inf))
 
     class _T:
         grid = np.array([[0, -1]], np.int64)
@@ -416,3 +471,4 @@ def warm_up() -> None:
               0.0, pos, z, z, z - 1, np.ones(N), g, np.zeros(N, bool), np.zeros(N, bool), np.full(N, np.inf))
     sqp_aggregated(np.ones((1, m)), np.array([-0.5]), np.array([0, 1], np.int64), -np.ones((1, m)),
                    -np.ones((1, m)), np.ones((1, m)), np.zeros((1, m)), 50.0, 2)
+

@@ -235,6 +235,17 @@ class ConstraintBuilder:
         if not len(pairs):
             return
         i, j = pairs[:, 0], pairs[:, 1]
+        if self.compiled:
+            model = self.model
+            parts = kernels.pair_rows(np.ascontiguousarray(i, dtype=np.int64), np.ascontiguousarray(j, dtype=np.int64),
+                                      np.ascontiguousarray(pos, dtype=float), np.ascontiguousarray(x, dtype=float),
+                                      np.ascontiguousarray(du_full, dtype=float), reach + widest_margin,
+                                      np.ascontiguousarray(widest_margin), model, bool(self.collision_prediction),
+                                      r, mc, self.tolerance, _stacked_positions(margins), margins.zero_scale,
+                                      margins.full_scale, rows.neg_reach, rows.row_slack, self._gain, out.brake,
+                                      out.unsafe_now, out.min_barrier)
+            rows.parts.extend(p for p in parts if len(p[0]))
+            return
         pc = [np.ascontiguousarray(pos[:, k]) for k in range(d)]
         dp = pc[0][i] - pc[0][j]
         ss = dp * dp
@@ -260,14 +271,6 @@ class ConstraintBuilder:
             keep = np.flatnonzero(dist0 - rel_bound <= 2 * r + 2 * mc + widest_margin[i] + widest_margin[j])
             i, j = i[keep], j[keep]
         if not len(i):
-            return
-        if self.compiled:
-            tol = self.tolerance
-            parts = kernels.pair_rows(np.ascontiguousarray(i, dtype=np.int64), np.ascontiguousarray(j, dtype=np.int64),
-                                      _stacked_positions(margins), margins.zero_scale, margins.full_scale,
-                                      rows.neg_reach, rows.row_slack, self._gain, r, mc, tol, out.brake,
-                                      out.min_barrier)
-            rows.parts.extend(p for p in parts if len(p[0]))
             return
         # (in-place operations below: fewer fresh temporaries, the same arithmetic)
         offsets = []  # (S, P) per axis
