@@ -57,7 +57,8 @@ def _jit(fn):
 def _pair_kernel(ii, jj, pnow, x, du, reach_w, widest, E, Wenv, Ginp, predict, r, r2mc, pos, zero, full, neg_reach,
                  row_slack, gain, c0, brake, unsafe, min_barrier, ra, rs, rn, rh, na, ns, nn, nh):
     """Rows of the candidate pairs (ii[p], jj[p]) (the numpy path's ``_pair_rows`` from the pair
-    list on); ``pnow`` (N, d) positions now, ``pos`` (d, S, N) sample positions, ``gain`` (d, S, m).
+    list on); ``pnow`` (N, d) positions now; agent-major plan arrays: ``pos`` (N, d S) sample
+    positions (axis-major columns), ``zero`` / ``full`` / ``neg_reach`` (N, S); ``gain`` (d, S, m).
 
     Per pair: the distance now (closer than 2r: unsafe), and with ``predict`` the two pruning tests
     (the triangle-inequality superset, then the relative motion bound |(x_i - x_j) E^T| Wenv^T +
@@ -66,8 +67,7 @@ def _pair_kernel(ii, jj, pnow, x, du, reach_w, widest, E, Wenv, Ginp, predict, r
     agent where half = c0 - dist / 2 plus the margin can exceed the least a . delta in the box
     (``_RowCollector.add``).  Rows of agent i go to (ra, rs, rn, rh), of agent j to (na, ns, nn,
     nh); returns both counts."""
-    d, S, _ = pos.shape
-    m = gain.shape[2]
+    d, S, m = gain.shape
     n = x.shape[1]
     q = E.shape[0]
     P = len(ii)
@@ -114,19 +114,19 @@ def _pair_kernel(ii, jj, pnow, x, du, reach_w, widest, E, Wenv, Ginp, predict, r
         hmin = np.inf
         dmin = np.inf
         for s in range(S):
-            o = pos[0, s, i] - pos[0, s, j]
+            o = pos[i, s] - pos[j, s]
             off[0, s] = o
             ss = o * o
             for k in range(1, d):
-                o = pos[k, s, i] - pos[k, s, j]
+                o = pos[i, k * S + s] - pos[j, k * S + s]
                 off[k, s] = o
                 ss += o * o
             dd = math.sqrt(ss)
             dist[s] = dd
             if dd < dmin:
                 dmin = dd
-            zi = zero[s, i]
-            zj = zero[s, j]
+            zi = zero[i, s]
+            zj = zero[j, s]
             h0 = (zi if zi >= zj else zj) * 2.0 + r2mc
             h = dd - h0
             if h < hmin:
@@ -145,8 +145,8 @@ def _pair_kernel(ii, jj, pnow, x, du, reach_w, widest, E, Wenv, Ginp, predict, r
             continue
         for s in range(S):
             half = c0 - dist[s] * 0.5
-            ci = take_i and (full[s, i] + half > neg_reach[s, i])
-            cj = take_j and (full[s, j] + half > neg_reach[s, j])
+            ci = take_i and (full[i, s] + half > neg_reach[i, s])
+            cj = take_j and (full[j, s] + half > neg_reach[j, s])
             if not (ci or cj):
                 continue
             nrm = max(dist[s], 1e-12)
@@ -176,7 +176,7 @@ def pair_rows(i, j, pnow, x, du, reach_w, widest, model, predict, r, mc, tol, po
     """Pair rows for the candidate pairs (i, j): updates ``brake``, ``unsafe`` and ``min_barrier``
     in place and returns the two row parts (agent i's, then agent j's), each (agent, sample,
     normal, half), in the numpy path's order (pair-major, sample-minor)."""
-    P, S = len(i), zero.shape[0]
+    P, S = len(i), zero.shape[1]
     m = gain.shape[2]
     # rows need a pair that survives pruning: at most P S per side, usually far fewer
     cap = P * S
@@ -197,7 +197,7 @@ def _wall_kernel(px, py, cells, grid, x0, y0, x1, y1, thr, near_lim, predict, r,
     sample the clearance to the box, the certified barrier and the rows (half = c0 - distance)."""
     N = len(px)
     K = grid.shape[1]
-    S = zero.shape[0]
+    S = zero.shape[1]
     m = gain.shape[2]
     ddx = np.empty(S)
     ddy = np.empty(S)
@@ -231,8 +231,8 @@ def _wall_kernel(px, py, cells, grid, x0, y0, x1, y1, thr, near_lim, predict, r,
             hmin = np.inf
             dmin = np.inf
             for s in range(S):
-                cx = pos[0, s, a]
-                cy = pos[1, s, a]
+                cx = pos[a, s]
+                cy = pos[a, S + s]
                 ex = cx - min(max(cx, bx0), bx1)
                 ey = cy - min(max(cy, by0), by1)
                 ddx[s] = ex
@@ -241,7 +241,7 @@ def _wall_kernel(px, py, cells, grid, x0, y0, x1, y1, thr, near_lim, predict, r,
                 dist[s] = dd
                 if dd < dmin:
                     dmin = dd
-                h = dd - (zero[s, a] + rmc)
+                h = dd - (zero[a, s] + rmc)
                 if h < hmin:
                     hmin = h
             if hmin < 0:
@@ -252,7 +252,7 @@ def _wall_kernel(px, py, cells, grid, x0, y0, x1, y1, thr, near_lim, predict, r,
                 continue
             for s in range(S):
                 half = c0 - dist[s]
-                if not (full[s, a] + half > neg_reach[s, a]):
+                if not (full[a, s] + half > neg_reach[a, s]):
                     continue
                 nrm = max(dist[s], 1e-12)
                 for c in range(m):
@@ -270,7 +270,7 @@ def wall_rows(px, py, cells, tabs, thr, near_lim, predict, r, mc, tol, positions
               row_slack, gain, brake, unsafe, min_barrier):
     """Wall rows for every agent: updates brake / unsafe / min_barrier in place, returns the row
     part (agent, sample, normal, half) in the numpy path's order (agent-major, wall, sample)."""
-    N, S, m = len(px), zero.shape[0], gain.shape[2]
+    N, S, m = len(px), zero.shape[1], gain.shape[2]
     cap = max(1024, 4 * N * S)
     while True:
         ra, rs, rh = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap)
@@ -284,6 +284,99 @@ def wall_rows(px, py, cells, tabs, thr, near_lim, predict, r, mc, tol, positions
             brake[:], unsafe[:], min_barrier[:] = b, u, mb
             return ra[:k], rs[:k], rn[:k], rh[:k]
         cap *= 4
+
+
+# ---------------------------------------------------------------------------------- floor / ceiling
+@_jit
+def _plane_kernel(ai, pos, axis, height, sign, zero, full, neg_reach, row_slack, gain, rmc, c0, brake, min_barrier,
+                  ra, rs, rn, rh):
+    """Rows for the plane z = 0 (sign +1: distance = z(s)) or z = height (sign -1: height - z(s))
+    for the agents ``ai`` (the numpy path's ``_altitude_rows`` / ``_RowCollector.add_plane``)."""
+    S = zero.shape[1]
+    m = gain.shape[2]
+    kr = 0
+    for p in range(len(ai)):
+        a = ai[p]
+        hmin = np.inf
+        dmin = np.inf
+        for s in range(S):
+            zs = pos[a, axis * S + s]
+            dd = zs if sign > 0 else height - zs
+            if dd < dmin:
+                dmin = dd
+            h = dd - (zero[a, s] + rmc)
+            if h < hmin:
+                hmin = h
+        if hmin < 0:
+            brake[a] = True
+        if hmin < min_barrier[a]:
+            min_barrier[a] = hmin
+        if not (c0 - dmin + row_slack[a] >= -1e-9):
+            continue
+        for s in range(S):
+            zs = pos[a, axis * S + s]
+            dd = zs if sign > 0 else height - zs
+            half = c0 - dd
+            if not (full[a, s] + half > neg_reach[a, s]):
+                continue
+            for c in range(m):
+                rn[kr, c] = sign * gain[axis, s, c]
+            ra[kr] = a
+            rs[kr] = s
+            rh[kr] = half
+            kr += 1
+    return kr
+
+
+def plane_rows(ai, positions, axis, height, sign, zero, full, neg_reach, row_slack, gain, rmc, c0, brake,
+               min_barrier):
+    """Floor (sign +1) or ceiling (sign -1) rows of the agents ``ai``: (agent, sample, normal, half)."""
+    cap, m = len(ai) * zero.shape[1], gain.shape[2]
+    ra, rs, rh, rn = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap), np.empty((cap, m))
+    k = _plane_kernel(ai, positions, axis, float(height), float(sign), zero, full, neg_reach, row_slack, gain, rmc, c0,
+                      brake, min_barrier, ra, rs, rn, rh)
+    return ra[:k], rs[:k], rn[:k], rh[:k]
+
+
+# ---------------------------------------------------------------------------------- trust region
+@_jit
+def _trust_kernel(agent, sample, half, full, mz, md, gs, gd, gap_all, scales, half_max, scale_idx, bound):
+    """``ConstraintBuilder._trust_region`` after the concatenation: per (agent, sample) the largest
+    half; per agent the number of trust scales whose margins fail some of its (agent, sample)
+    maxima (capped at the last scale); the rows' bounds min(half + full-scale margin, 0)."""
+    N, S = full.shape
+    C = len(scales)
+    for r in range(len(agent)):
+        k = agent[r] * S + sample[r]
+        if half[r] > half_max[k]:
+            half_max[k] = half[r]
+    for a in range(N):
+        for s in range(S):
+            hm = half_max[a * S + s]
+            if hm == -np.inf:
+                continue
+            cnt = 0
+            for c in range(C):
+                sc = scales[c]
+                mm = mz[a, s] + md[a, s] * sc
+                mm = min(mm, min(gap_all[s], gs[a, s] + gd[a, s] * sc))
+                if not (hm + mm <= 0.0):
+                    cnt += 1
+            run = min(cnt, C - 1)
+            if run > scale_idx[a]:
+                scale_idx[a] = run
+    for r in range(len(agent)):
+        bound[r] = min(half[r] + full[agent[r], sample[r]], 0.0)
+
+
+def trust_region(agent, sample, half, full, mz, md, gs, gd, gap_all, scales):
+    """(bound (R,), scale index (N,)) of the rows; plan arrays agent-major (N, S)."""
+    N, S = full.shape
+    half_max = np.full(N * S, -np.inf)
+    scale_idx = np.zeros(N, np.int64)
+    bound = np.empty(len(agent))
+    _trust_kernel(agent, sample, half, full, mz, md, gs, gd, gap_all, scales, half_max, scale_idx, bound)
+    return bound, scale_idx
 
 
 # ---------------------------------------------------------------------------------- the SQP
@@ -445,9 +538,9 @@ def warm_up() -> None:
     if _nb is None:
         return
     S, N, m, d = 2, 3, 3, 3
-    pos = np.zeros((d, S, N))
-    pos[0, :, 1] = 1.0
-    z = np.zeros((S, N))
+    pos = np.zeros((N, d * S))
+    pos[1, :S] = 1.0
+    z = np.zeros((N, S))
     g = np.ones((d, S, m))
 
     class _M:
@@ -469,6 +562,10 @@ def warm_up() -> None:
 
     wall_rows(np.zeros(N), np.zeros(N), np.zeros(N, np.int64), _T, np.ones(N), np.ones((N, 2)), True, 0.1, 0.0,
               0.0, pos, z, z, z - 1, np.ones(N), g, np.zeros(N, bool), np.zeros(N, bool), np.full(N, np.inf))
+    for sign in (1.0, -1.0):
+        plane_rows(np.arange(N, dtype=np.int64), pos, 2, 1.0, sign, z, z, z - 1, np.ones(N), g, 0.1, 0.1,
+                   np.zeros(N, bool), np.full(N, np.inf))
+    trust_region(np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros(1), z, z, z, z, z, np.zeros(S),
+                 np.array([1.0, 0.0]))
     sqp_aggregated(np.ones((1, m)), np.array([-0.5]), np.array([0, 1], np.int64), -np.ones((1, m)),
                    -np.ones((1, m)), np.ones((1, m)), np.zeros((1, m)), 50.0, 2)
-

@@ -84,17 +84,51 @@ class WallTables:
         return cls(grid, *(np.ascontiguousarray(boxes[grid, q]) for q in range(4)))
 
 
-def _stacked_positions(margins: PlanMargins) -> np.ndarray:
-    """The sample positions as one (d, S, N) array: a view of the block ``BackupPlan.margins``
-    fills (its axis arrays are consecutive row blocks of it), else a copy."""
-    ps = margins.positions
-    base = ps[0].base
-    d, (S, N) = len(ps), ps[0].shape
-    if (isinstance(base, np.ndarray) and base.shape == (d * S, N) and base.flags.c_contiguous
-            and base.dtype == np.float64
-            and all(p.base is base and p.ctypes.data == base[k * S:].ctypes.data for k, p in enumerate(ps))):
-        return base.reshape(d, S, N)
-    return np.ascontiguousarray(np.stack(ps), dtype=np.float64)
+@dataclass
+class _AgentMajorMargins:
+    pos: np.ndarray  # (N, d S): sample positions, axis-major columns (k S + s)
+    full: np.ndarray  # (N, S) full-scale margin
+    zero: np.ndarray  # (N, S) zero-scale margin
+    mz: np.ndarray  # (N, S) motion bound after the sample at delta = 0
+    md: np.ndarray  # (N, S) its extra for a full-box deviation
+    gs: np.ndarray  # (N, S) state part of the gap bound (+inf after the last sample)
+    gd: np.ndarray  # (N, S) deviation part of the gap bound (0 after the last sample)
+    gap_all: np.ndarray  # (S,) uniform gap motion (+inf after the last sample)
+
+
+def _agent_major_margins(plan: BackupPlan, x: np.ndarray, du_full: np.ndarray) -> _AgentMajorMargins:
+    """``BackupPlan.margins`` with agent-major outputs, for the kernels: the same products on the
+    same agent blocks (so the same values, bit for bit), without the transposes to (S, N)."""
+    model = plan.model
+    N = len(x)
+    S, d = len(plan.samples), model.pos_dim
+    q = model.envelope_matrix.shape[0]
+    E = model.envelope_matrix
+    env_gain = plan.disp_env_gain_t
+    gap_motion = plan.gap_motion
+    pos = np.empty((N, d * S))
+    mz_all, md_all = np.empty((N, S)), np.empty((N, S))
+    gs_all, gd_all = np.full((N, S), np.inf), np.zeros((N, S))
+    full, zero = np.empty((N, S)), np.empty((N, S))
+    B = plan.BLOCK
+    for s0 in range(0, N, B):
+        xb, db = x[s0:s0 + B], du_full[s0:s0 + B]
+        nb, blk = len(xb), slice(s0, s0 + B)
+        pos[blk] = serial_matmul(xb, plan.pos_from_state_axis)
+        env_now = np.abs(serial_matmul(xb, plan.env_from_state)).reshape(nb * S, q)
+        env_slack = serial_matmul(db, plan.env_deviation_gain).reshape(nb * S, q)
+        mz = mz_all[blk] = group_norms(serial_matmul(env_now, env_gain), d).reshape(nb, S)
+        md = md_all[blk] = group_norms(serial_matmul(env_slack, env_gain), d).reshape(nb, S)
+        y = np.abs(serial_matmul(xb, E.T))
+        gs = gs_all[blk, :-1] = group_norms(serial_matmul(y, plan.gap_state_gain), d)
+        gd = gd_all[blk, :-1] = group_norms(serial_matmul(db, plan.gap_deviation_gain), d)
+        m1 = full[blk]
+        np.add(mz, md, out=m1)
+        m1[:, :-1] = np.minimum(m1[:, :-1], np.minimum(gap_motion[None, :], gs + gd))
+        m0 = zero[blk]
+        m0[:] = mz
+        m0[:, :-1] = np.minimum(m0[:, :-1], np.minimum(gap_motion[None, :], gs))
+    return _AgentMajorMargins(pos, full, zero, mz_all, md_all, gs_all, gd_all, np.append(gap_motion, np.inf))
 
 
 class _RowCollector:
@@ -188,6 +222,8 @@ class ConstraintBuilder:
     def build(self, x: np.ndarray, L: np.ndarray, U: np.ndarray, tree: cKDTree | None = None) -> Constraints:
         """Rows for states x (N, n) and deviation box [L, U] (N, m); ``tree``: a cKDTree of the
         positions (built here when not given)."""
+        if self.compiled:
+            return self._build_compiled(x, L, U, tree)
         model = self.model
         N = len(x)
         times = [time.perf_counter()]
@@ -214,6 +250,74 @@ class ConstraintBuilder:
         out.section_times = dict(zip(("margins", "pairs", "walls", "rows"), np.diff(times)))
         return out
 
+    def _build_compiled(self, x, L, U, tree):
+        """``build`` with the compiled kernels (kernels.py) on agent-major plan arrays: the same
+        rows in the same order, the same brake / unsafe / barrier / scale decisions (to rounding).
+        Agent-major: a pair or agent-wall kernel reads each agent's samples from a few consecutive
+        cache lines instead of one line per sample (what keeps the cost per agent flat at 10^4)."""
+        model, plan = self.model, self.plan
+        N = len(x)
+        r, mc, tol = self.agent_radius, self.step_motion, self.tolerance
+        times = [time.perf_counter()]
+        du_full = np.maximum(np.abs(L), np.abs(U))
+        mg = _agent_major_margins(plan, x, du_full)
+        times.append(time.perf_counter())
+        widest_margin = mg.full.max(axis=1)
+        reach = model.displacement_bound(x, du_full)
+        pos = x[:, model.pos_idx]
+        out = Constraints(None, None, np.zeros(N, dtype=bool), np.zeros(N, dtype=bool), np.full(N, np.inf))
+        du_norm = group_norms(du_full, du_full.shape[1])[:, 0]
+        neg_reach = -(du_norm[:, None] * plan.deviation_gain_norm[None, :])  # (N, S)
+        row_slack = (mg.full - neg_reach).max(axis=1)
+        gain = self._gain
+        parts = []
+        predict = bool(self.collision_prediction)
+        if N >= 2:
+            if tree is None:
+                tree = cKDTree(pos)
+            pairs = tree.query_pairs(self.pair_query_radius(reach, widest_margin), output_type="ndarray")
+            if len(pairs):
+                parts += kernels.pair_rows(
+                    np.ascontiguousarray(pairs[:, 0], dtype=np.int64), np.ascontiguousarray(pairs[:, 1], dtype=np.int64),
+                    np.ascontiguousarray(pos, dtype=float), np.ascontiguousarray(x, dtype=float), du_full,
+                    reach + widest_margin, widest_margin, model, predict, r, mc, tol, mg.pos, mg.zero, mg.full,
+                    neg_reach, row_slack, gain, out.brake, out.unsafe_now, out.min_barrier)
+        times.append(time.perf_counter())
+        if self.walls is not None:
+            cells = self._world.cell_of(pos[:, :2])
+            thr = (reach + (r + mc + widest_margin)) * (1.0 + 1e-9) + 1e-12
+            near_lim = np.stack([reach, r + mc + widest_margin], axis=1)
+            parts.append(kernels.wall_rows(
+                np.ascontiguousarray(pos[:, 0]), np.ascontiguousarray(pos[:, 1]), np.ascontiguousarray(cells, dtype=np.int64),
+                self.walls, thr, near_lim, predict, r, mc, tol, mg.pos, mg.zero, mg.full, neg_reach, row_slack, gain,
+                out.brake, out.unsafe_now, out.min_barrier))
+        if self.height is not None:
+            H = self.height
+            z = pos[:, 2]
+            out.unsafe_now |= (z < r) | (z > H - r)
+            for sign, gap in ((1.0, z), (-1.0, H - z)):  # floor, ceiling
+                ai = np.flatnonzero(gap - reach <= r + mc + widest_margin) if predict else np.arange(N)
+                if len(ai):
+                    parts.append(kernels.plane_rows(ai.astype(np.int64), mg.pos, 2, H, sign, mg.zero, mg.full, neg_reach,
+                                                    row_slack, gain, r + mc, r + mc + tol, out.brake, out.min_barrier))
+        times.append(time.perf_counter())
+        parts = [p for p in parts if len(p[0])]
+        m = model.input_dim
+        if parts:
+            agent = np.concatenate([p[0] for p in parts])
+            sample = np.concatenate([p[1] for p in parts])
+            normal = np.concatenate([p[2] for p in parts])
+            half = np.concatenate([p[3] for p in parts])
+            bound, scale_idx = kernels.trust_region(agent, sample, half, mg.full, mg.mz, mg.md, mg.gs, mg.gd,
+                                                    mg.gap_all, TRUST_SCALES)
+            out.rows = ConstraintRows(agent, normal, bound)
+        else:
+            out.rows, scale_idx = ConstraintRows.empty(m), np.zeros(N, dtype=np.int64)
+        out.scale = TRUST_SCALES[scale_idx]
+        times.append(time.perf_counter())
+        out.section_times = dict(zip(("margins", "pairs", "walls", "rows"), np.diff(times)))
+        return out
+
     def pair_query_radius(self, reach: np.ndarray, widest_margin: np.ndarray) -> float:
         """Pairs farther apart than this cannot interact (capped at the sensing radius)."""
         if not self.collision_prediction:
@@ -235,17 +339,6 @@ class ConstraintBuilder:
         if not len(pairs):
             return
         i, j = pairs[:, 0], pairs[:, 1]
-        if self.compiled:
-            model = self.model
-            parts = kernels.pair_rows(np.ascontiguousarray(i, dtype=np.int64), np.ascontiguousarray(j, dtype=np.int64),
-                                      np.ascontiguousarray(pos, dtype=float), np.ascontiguousarray(x, dtype=float),
-                                      np.ascontiguousarray(du_full, dtype=float), reach + widest_margin,
-                                      np.ascontiguousarray(widest_margin), model, bool(self.collision_prediction),
-                                      r, mc, self.tolerance, _stacked_positions(margins), margins.zero_scale,
-                                      margins.full_scale, rows.neg_reach, rows.row_slack, self._gain, out.brake,
-                                      out.unsafe_now, out.min_barrier)
-            rows.parts.extend(p for p in parts if len(p[0]))
-            return
         pc = [np.ascontiguousarray(pos[:, k]) for k in range(d)]
         dp = pc[0][i] - pc[0][j]
         ss = dp * dp
@@ -304,19 +397,6 @@ class ConstraintBuilder:
         r, mc = self.agent_radius, self.step_motion
         tabs = self.walls
         cells = self._world.cell_of(pos[:, :2])
-        if self.compiled:
-            predict = bool(self.collision_prediction)
-            # the same thresholds as below, computed by the same expressions
-            thr = (reach + (r + mc + widest_margin)) * (1.0 + 1e-9) + 1e-12
-            near_lim = np.stack([reach, r + mc + widest_margin], axis=1)
-            part = kernels.wall_rows(np.ascontiguousarray(pos[:, 0]), np.ascontiguousarray(pos[:, 1]),
-                                     np.ascontiguousarray(cells, dtype=np.int64), tabs, thr, near_lim, predict, r, mc,
-                                     self.tolerance, _stacked_positions(margins), margins.zero_scale,
-                                     margins.full_scale, rows.neg_reach, rows.row_slack, self._gain, out.brake,
-                                     out.unsafe_now, out.min_barrier)
-            if len(part[0]):
-                rows.parts.append(part)
-            return
         cand = np.take(tabs.grid, cells, axis=0)  # (N, K)
         bx0, by0, bx1, by1 = (np.take(t, cells, axis=0) for t in (tabs.x0, tabs.y0, tabs.x1, tabs.y1))
         K = cand.shape[1]
