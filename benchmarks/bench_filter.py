@@ -15,22 +15,34 @@ QP (``mpc-icbf``'s fallback; in ``nn+mpc`` every triggered agent gets one).
 ``nn+mpc`` (one QP per triggered agent, ProxQP) is timed only where the estimated total, from one
 call, stays under ``--nn-budget`` seconds; larger sizes print 'skipped' with the reason.
 
-    python benchmarks/bench_filter.py                        # maze, quadrotor, N = 64 ... 4096
+    python benchmarks/bench_filter.py                        # maze, quadrotor, N = 256 ... 10000
     python benchmarks/bench_filter.py --sizes 1024 --policy nominal --steps 50
 
 Each ``mpc-icbf`` call follows an ``nn+mpc`` call (and vice versa), so neither finds its data in the
 caches from a previous identical call, as in a real step loop.  On a machine shared with other
 processes, compare the CPU-time column of the JSON, or runs made at the same time.
 
-Prints a markdown table and the ``mpc-icbf`` per-agent cost ratio, 4096 vs 256 agents, and writes
-everything as JSON to ``benchmarks/results/bench_filter.json`` (``--out`` to change).
+Before / after: ``mpc-icbf`` runs twice, with the compiled kernels (``FilterConfig(kernels="numba")``,
+the default) and with the pure-numpy path (``kernels="numpy"``, the code before the kernels, kept
+selectable and tested to give the same answers), side by side on the same snapshots.  ``nn+mpc``
+(the honest per-row QP reference: the same rows, built by the same compiled code, one exact QP per
+triggered agent) is timed with the kernels too, so its ratio to ``mpc-icbf`` measures the solver.
+The wrapper's whole step (env + filter, what a user's loop pays) is timed while recording.
+The kernels' compile time (cold cache) and load time (warm cache) are measured in subprocesses.
+
+Prints a markdown table, the per-agent cost ratios (10000 vs 1024 agents) and writes everything
+as JSON to ``benchmarks/results/bench_filter.json`` (``--out`` to change), with the load average.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -52,14 +64,17 @@ def record(n_agents: int, world: str, dynamics: str, policy: str, warmup: int, s
     obs = np.stack([obs_d[a] for a in names])
     pol = POLICIES[policy](env)
     sw = env.swarm
-    snaps = []
+    snaps, step_s = [], []
     for k in range(warmup + steps):
         u = np.asarray(pol(obs), dtype=float)
         if k >= warmup:
             snaps.append(dict(state=sw.state.copy(), u_des=u.copy(), goals=sw.goals.copy(),
                               internal=env.safety_filter.agent_state()))
-        obs = env.step_array(u).obs
-    return env, snaps
+        t0 = time.perf_counter()
+        obs = env.step_array(u).obs  # env + filter (default kernels), as a user's loop runs it
+        if k >= warmup:
+            step_s.append(time.perf_counter() - t0)
+    return env, snaps, step_s
 
 
 def time_call(filt: SafetyFilter, snap: dict):
@@ -73,22 +88,22 @@ def time_call(filt: SafetyFilter, snap: dict):
 
 def bench_size(n_agents: int, args) -> dict:
     t_rec = time.perf_counter()
-    env, snaps = record(n_agents, args.world, args.dynamics, args.policy, args.warmup, args.steps, args.seed)
+    env, snaps, step_s = record(n_agents, args.world, args.dynamics, args.policy, args.warmup, args.steps, args.seed)
     t_rec = time.perf_counter() - t_rec
     sw = env.swarm
     c = sw.config
 
-    def make(mode):
-        return SafetyFilter(sw.model, sw.world, c.agent_radius, c.sensing_radius, FilterConfig(mode=mode),
-                            reach_tolerance=c.reach_tolerance)
+    def make(mode, kernels="numba"):
+        return SafetyFilter(sw.model, sw.world, c.agent_radius, c.sensing_radius,
+                            FilterConfig(mode=mode, kernels=kernels), reach_tolerance=c.reach_tolerance)
 
-    filters = {"mpc-icbf": make("mpc-icbf"), "nn+mpc": make("nn+mpc")}
+    filters = {"mpc-icbf": make("mpc-icbf"), "mpc-icbf numpy": make("mpc-icbf", "numpy"), "nn+mpc": make("nn+mpc")}
     for f in filters.values():  # first calls (imports, caches) untimed
         time_call(f, snaps[0])
     # nn+mpc budget: estimate the total from one call
     w, _, _, _ = time_call(filters["nn+mpc"], snaps[0])
     est = w * len(snaps) * args.repeats
-    modes = ["mpc-icbf"]
+    modes = ["mpc-icbf", "mpc-icbf numpy"]
     skipped = None
     if est <= args.nn_budget:
         modes.append("nn+mpc")
@@ -109,7 +124,7 @@ def bench_size(n_agents: int, args) -> dict:
                 r["sections"].append(sec)
     env.close()
     out = {"n_agents": n_agents, "record_s": t_rec, "snapshots": len(snaps), "repeats": args.repeats,
-           "nn_mpc_skipped": skipped}
+           "nn_mpc_skipped": skipped, "wrapper_step_ms": float(np.median(step_s)) * 1e3}
     for m in modes:
         r = res[m]
         ms = float(np.median(r["wall"])) * 1e3
@@ -124,30 +139,55 @@ def bench_size(n_agents: int, args) -> dict:
             "rows": float(np.median(r["rows"])),
             "sections_ms": {k: float(np.median([s.get(k, np.nan) for s in r["sections"]])) * 1e3 for k in keys},
         }
+    out["kernel_speedup"] = out["mpc-icbf numpy"]["ms"] / out["mpc-icbf"]["ms"]
+    out["kernel_speedup_cpu"] = out["mpc-icbf numpy"]["cpu_ms"] / out["mpc-icbf"]["cpu_ms"]
     if "nn+mpc" in out:
         out["speedup"] = out["nn+mpc"]["ms"] / out["mpc-icbf"]["ms"]
+        out["speedup_vs_numpy_path"] = out["nn+mpc"]["ms"] / out["mpc-icbf numpy"]["ms"]
+    return out
+
+
+def jit_times() -> dict:
+    """Seconds to import the filter and get every kernel ready in a fresh process: with an empty
+    numba cache (the compile, once per install) and again with that cache (every later process)."""
+    code = ("import time; t = time.perf_counter(); from maicbf_env.wrappers.safety import kernels; "
+            "kernels.warm_up(); print(time.perf_counter() - t)")
+    out = {}
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+        for key in ("cold_cache_s", "warm_cache_s"):
+            res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+            out[key] = float(res.stdout.strip().splitlines()[-1])
     return out
 
 
 def markdown(rows: list[dict]) -> str:
-    lines = ["| N | mpc-icbf ms (median) | us/agent | nn+mpc ms | us/agent | speed-up | triggered agents (median) "
-             "| exact-QP agents (median) |",
-             "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = ["| N | before: numpy path ms | after: kernels ms | speed-up | after us/agent | nn+mpc ms "
+             "| nn+mpc / mpc-icbf | env + filter step ms | triggered agents | exact-QP agents |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
-        a = r["mpc-icbf"]
-        if "nn+mpc" in r:
-            b = r["nn+mpc"]
-            nn = f"{b['ms']:.2f} | {b['us_per_agent']:.2f} | {r['speedup']:.1f}x"
-        else:
-            nn = "skipped | - | -"
-        lines.append(f"| {r['n_agents']} | {a['ms']:.2f} | {a['us_per_agent']:.2f} | {nn} | {a['triggered']:.0f} "
+        a, b = r["mpc-icbf"], r["mpc-icbf numpy"]
+        nn = f"{r['nn+mpc']['ms']:.1f} | {r['speedup']:.1f}x" if "nn+mpc" in r else "skipped | -"
+        lines.append(f"| {r['n_agents']} | {b['ms']:.2f} | {a['ms']:.2f} | {r['kernel_speedup']:.2f}x "
+                     f"| {a['us_per_agent']:.2f} | {nn} | {r['wrapper_step_ms']:.1f} | {a['triggered']:.0f} "
                      f"| {a['exact_qp']:.0f} |")
+    return "\n".join(lines)
+
+
+def sections_table(rows: list[dict]) -> str:
+    keys = ["setup", "margins", "pairs", "walls", "rows", "solve", "total"]
+    lines = ["| N | path | " + " | ".join(keys) + " |", "|---:|---|" + "---:|" * len(keys)]
+    for r in rows:
+        for m in ("mpc-icbf numpy", "mpc-icbf"):
+            sec = r[m]["sections_ms"]
+            lines.append(f"| {r['n_agents']} | {'numpy' if 'numpy' in m else 'kernels'} | "
+                         + " | ".join(f"{sec.get(k, float('nan')):.2f}" for k in keys) + " |")
     return "\n".join(lines)
 
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--sizes", type=int, nargs="+", default=[64, 256, 1024, 4096])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[256, 1024, 4096, 10000])
     ap.add_argument("--steps", type=int, default=20, help="snapshots timed per size")
     ap.add_argument("--warmup", type=int, default=100, help="policy steps through the wrapper before recording")
     ap.add_argument("--repeats", type=int, default=3, help="timed calls per snapshot and mode")
@@ -157,33 +197,46 @@ def main(argv=None) -> dict:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--nn-budget", type=float, default=20.0,
                     help="seconds: time nn+mpc only where steps x repeats calls are estimated to fit")
+    ap.add_argument("--no-jit-times", action="store_true", help="skip the compile-time subprocesses")
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results" / "bench_filter.json")
     args = ap.parse_args(argv)
     if args.steps < 1 or args.repeats < 1 or args.warmup < 0:
         ap.error("--steps and --repeats must be >= 1 and --warmup >= 0")
 
+    load_before = os.getloadavg()
+    jit = None if args.no_jit_times else jit_times()
     rows = []
     for n in args.sizes:
         r = bench_size(n, args)
         rows.append(r)
         a = r["mpc-icbf"]
-        msg = f"N={n}: mpc-icbf {a['ms']:.2f} ms"
+        msg = f"N={n}: mpc-icbf {a['ms']:.2f} ms (numpy path {r['mpc-icbf numpy']['ms']:.2f} ms)"
         msg += f", nn+mpc {r['nn+mpc']['ms']:.2f} ms" if "nn+mpc" in r else f", nn+mpc skipped ({r['nn_mpc_skipped']})"
         print(msg, flush=True)
+    load_after = os.getloadavg()
     table = markdown(rows)
     print()
     print(f"Safety filter per step, {args.world} world, {args.dynamics}, {args.policy} policy, "
-          f"{args.steps} snapshots after {args.warmup} warm-up steps, {args.repeats} calls each (wall time):")
+          f"{args.steps} snapshots after {args.warmup} warm-up steps, {args.repeats} calls each (median wall "
+          f"time; 1-min load average {load_before[0]:.2f} -> {load_after[0]:.2f} on {os.cpu_count()} CPUs):")
     print()
     print(table)
+    print("\nSections (median ms; setup = the command box, solve = triggers + SQP + exact QPs + final check):\n")
+    print(sections_table(rows))
+    if jit:
+        print(f"\nkernels ready in a fresh process: {jit['cold_cache_s']:.1f} s with an empty numba cache "
+              f"(compile), {jit['warm_cache_s']:.2f} s from the cache")
     for r in rows:
         if r["nn_mpc_skipped"]:
             print(f"\nN={r['n_agents']}: nn+mpc skipped: {r['nn_mpc_skipped']}")
     by_n = {r["n_agents"]: r for r in rows}
-    ratio = None
-    if 256 in by_n and 4096 in by_n:
-        ratio = by_n[4096]["mpc-icbf"]["us_per_agent"] / by_n[256]["mpc-icbf"]["us_per_agent"]
-        print(f"\nmpc-icbf per-agent cost, 4096 vs 256 agents: {ratio:.2f}x")
+    ratio = {}
+    for big, small in ((10000, 1024), (4096, 1024)):
+        if big in by_n and small in by_n:
+            for m in ("mpc-icbf", "mpc-icbf numpy"):
+                v = by_n[big][m]["us_per_agent"] / by_n[small][m]["us_per_agent"]
+                ratio[f"{m} {big} vs {small}"] = v
+                print(f"{m} per-agent cost, {big} vs {small} agents: {v:.2f}x")
     result = {
         "benchmark": "safety filter per step (SafetyFilter.filter), mpc-icbf vs nn+mpc on the same snapshots",
         "world": args.world, "dynamics": args.dynamics, "policy": args.policy, "seed": args.seed,
@@ -191,7 +244,9 @@ def main(argv=None) -> dict:
         "timer": "median wall time (time.perf_counter) per call; cpu_ms = median thread CPU time",
         "machine": {"python": platform.python_version(), "numpy": np.__version__, "platform": platform.platform(),
                     "processor": platform.processor() or platform.machine()},
-        "per_agent_ratio_4096_vs_256": ratio,
+        "per_agent_ratios": ratio,
+        "load_average_before": load_before, "load_average_after": load_after, "cpus": os.cpu_count(),
+        "jit": jit,
         "results": rows,
         "table": table,
     }

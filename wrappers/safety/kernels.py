@@ -532,10 +532,14 @@ def sqp_aggregated(normal, bound, starts, dd, lo, hi, x0, beta, iterations):
     return x, gfin
 
 
+_WARM = False
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel now, on tiny inputs, so that no timed loop
-    pays it.  A no-op without numba."""
-    if _nb is None:
+    pays it; once per process.  A no-op without numba."""
+    global _WARM
+    if _nb is None or _WARM:
         return
     S, N, m, d = 2, 3, 3, 3
     pos = np.zeros((N, d * S))
@@ -569,3 +573,4 @@ def warm_up() -> None:
                  np.array([1.0, 0.0]))
     sqp_aggregated(np.ones((1, m)), np.array([-0.5]), np.array([0, 1], np.int64), -np.ones((1, m)),
                    -np.ones((1, m)), np.ones((1, m)), np.zeros((1, m)), 50.0, 2)
+    _WARM = True
