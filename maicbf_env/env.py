@@ -84,6 +84,17 @@ class MAICBFParallelEnv(ParallelEnv):
         """Dict of per-agent actions -> (N, m) array; ValueError naming unknown or missing agents."""
         if not isinstance(actions, dict):
             raise ValueError(f"actions must be a dict keyed by agent name, got {type(actions).__name__}")
+        m = self.swarm.n_input
+        if len(actions) == self.swarm.n and list(actions) == self.possible_agents:
+            # the usual case (every agent, in agent order: none unknown, none missing): one
+            # conversion and one check for the whole swarm; anything unusual falls through to the
+            # per-agent path and its messages
+            try:
+                arr = np.array(list(actions.values()), dtype=float)
+            except (ValueError, TypeError):
+                arr = None
+            if arr is not None and arr.shape == (self.swarm.n, m) and np.isfinite(arr).all():
+                return arr
         unknown = [a for a in actions if a not in self._agent_index]
         if unknown:
             raise ValueError(f"unknown agent(s) in actions: {unknown[:5]}")
@@ -91,16 +102,6 @@ class MAICBFParallelEnv(ParallelEnv):
         if missing:
             raise ValueError(f"missing action(s) for agent(s): {missing[:5]}"
                              + (f" and {len(missing) - 5} more" if len(missing) > 5 else ""))
-        m = self.swarm.n_input
-        if len(actions) == self.swarm.n and list(actions) == self.possible_agents:
-            # the usual case (every agent, in agent order): one conversion and one check for the
-            # whole swarm; anything unusual falls through to the per-agent path and its messages
-            try:
-                arr = np.array(list(actions.values()), dtype=float)
-            except (ValueError, TypeError):
-                arr = None
-            if arr is not None and arr.shape == (self.swarm.n, m) and np.isfinite(arr).all():
-                return arr
         arr = np.empty((self.swarm.n, m))
         for a, v in actions.items():
             try:
