@@ -3,21 +3,24 @@
 For each swarm size N this builds ``maicbf_env.parallel_env(n_agents=N, ...)`` and times, side by
 side in the same run, the MEDIAN wall time (``time.perf_counter``) of
 
-* the batch API ``env.unwrapped.swarm.step(actions)`` with an (N, m) array, and
-* the dict API ``env.step(actions_dict)``.
+* the batch API ``env.unwrapped.swarm.step(actions)`` with an (N, m) array,
+* the dict API ``env.step(actions_dict)``, and
+* "before": the dict API as it was before its whole-swarm fast paths (``LegacyDictEnv`` below:
+  the previous per-agent action conversion and per-agent info comprehension, verbatim), on the
+  same core, so that the dict API's gain is measured side by side in the same run.
 
 Per repeat, the environment is reset with the same seed for each API, stepped ``--warmup``
-untimed steps and then ``--steps`` timed ones (the batch API first, then the dict API: stepping
+untimed steps and then ``--steps`` timed ones (the batch API first, then the dict APIs: stepping
 them alternately would charge the dict API's garbage to the batch steps).  Actions come from the
 nominal (saturated LQR) controller towards each agent's waypoint,
 ``swarm.model.nominal(-layout.waypoint_rel(obs), swarm.state)``, recomputed before every step OUTSIDE the
 timed region, so only the environment step is timed.  Agents start at rest and reach cruise speed
-after ~100 steps; ``--warmup 100`` times that steady state (the simulator keeps per-agent caches
+after ~100 steps; ``--warmup 100`` (the default) times that steady state (the simulator keeps per-agent caches
 that are refreshed as agents move, so its cost depends a little on how fast they move).
 
     python benchmarks/bench_env.py                          # maze, quadrotor, N = 64 ... 10000
     python benchmarks/bench_env.py --sizes 1024 10000 --steps 100 --repeats 3
-    python benchmarks/bench_env.py --sizes 1024 10000 --warmup 100   # agents at cruise speed
+    python benchmarks/bench_env.py --sizes 1024 10000 --warmup 0     # agents from rest
 
 Prints a markdown table and writes it as JSON to ``benchmarks/results/bench_env.json``.  The
 machine's load average is recorded too: timings on a shared machine are only as quiet as it is.
@@ -45,6 +48,36 @@ except ImportError:  # pragma: no cover
         return it
 
 
+class LegacyDictEnv(maicbf_env.MAICBFParallelEnv):
+    """The dict API before its fast paths (commit 83bb8bf's ``actions_to_array`` and ``_dicts``),
+    kept here only as the benchmark's "before"."""
+
+    def actions_to_array(self, actions: dict) -> np.ndarray:
+        unknown = [a for a in actions if a not in self._agent_index]
+        if unknown:
+            raise ValueError(f"unknown agent(s) in actions: {unknown[:5]}")
+        missing = [a for a in self.agents if a not in actions]
+        if missing:
+            raise ValueError(f"missing action(s) for agent(s): {missing[:5]}")
+        m = self.swarm.n_input
+        arr = np.empty((self.swarm.n, m))
+        for a, v in actions.items():
+            v = np.asarray(v, dtype=float)
+            if v.shape != (m,):
+                raise ValueError(f"action for {a} must have shape ({m},), got {v.shape}")
+            if not np.all(np.isfinite(v)):
+                raise ValueError(f"action for {a} is not finite: {v}")
+            arr[self._agent_index[a]] = v
+        return arr
+
+    def _dicts(self, obs: np.ndarray, info: dict):
+        names = self.possible_agents
+        obs_d = dict(zip(names, obs))
+        cols = {k: v.tolist() for k, v in info.items()}
+        infos = {a: {k: cols[k][i] for k in cols} for i, a in enumerate(names)}
+        return obs_d, infos
+
+
 def nominal_actions(swarm, obs: np.ndarray) -> np.ndarray:
     """Nominal controller towards the waypoint block of the observation: a fixed (N, m) array."""
     return np.ascontiguousarray(swarm.model.nominal(-swarm.layout.waypoint_rel(obs).astype(float), swarm.state))
@@ -53,12 +86,16 @@ def nominal_actions(swarm, obs: np.ndarray) -> np.ndarray:
 def bench_size(n_agents: int, world: str, dynamics: str, steps: int, warmup: int, repeats: int,
                seed: int) -> dict:
     """Median step times of both APIs on one environment (one episode per repeat and API)."""
-    env = maicbf_env.parallel_env(n_agents=n_agents, world=world, dynamics=dynamics, max_steps=10**6)
-    swarm = env.unwrapped.swarm
-    names = env.possible_agents
-    times = {"batch": [], "dict": []}
+    kw = dict(n_agents=n_agents, world=world, dynamics=dynamics, max_steps=10**6)
+    envs = {"batch": maicbf_env.parallel_env(**kw)}
+    envs["dict"] = envs["batch"]
+    envs["dict_before"] = LegacyDictEnv(**kw)
+    names = envs["batch"].possible_agents
+    times = {"batch": [], "dict": [], "dict_before": []}
     for rep in range(repeats):
-        for api in ("batch", "dict"):
+        for api in ("batch", "dict", "dict_before"):
+            env = envs[api]
+            swarm = env.unwrapped.swarm
             # the same episode (seed) for both APIs, one after the other in this run: interleaving
             # them step by step would charge the dict API's garbage to the batch steps
             obs_d, _ = env.reset(seed=seed + rep)
@@ -79,10 +116,14 @@ def bench_size(n_agents: int, world: str, dynamics: str, steps: int, warmup: int
                     obs = np.stack([obs_d[a] for a in names])
                 if k >= warmup:
                     times[api].append(t1 - t0)
-    env.close()
+    for e in envs.values():
+        e.close()
     b = float(np.median(times["batch"])) * 1e3
     dct = float(np.median(times["dict"])) * 1e3
+    old = float(np.median(times["dict_before"])) * 1e3
     return {
+        "dict_before_ms": old,
+        "dict_before_over_batch": old / b,
         "n_agents": n_agents,
         "batch_ms": b,
         "batch_us_per_agent": b * 1e3 / n_agents,
@@ -101,7 +142,8 @@ def main(argv=None) -> dict:
     p.add_argument("--world", default="maze", choices=["maze", "empty", "paper_maze"])
     p.add_argument("--dynamics", default="quadrotor", choices=["quadrotor", "double_integrator"])
     p.add_argument("--steps", type=int, default=50, help="timed steps per repeat and API")
-    p.add_argument("--warmup", type=int, default=5, help="untimed steps before timing (per repeat)")
+    p.add_argument("--warmup", type=int, default=100,
+                   help="untimed steps before timing (per repeat); 100: agents at cruise speed")
     p.add_argument("--repeats", type=int, default=1, help="episodes (resets) per size; medians pool all")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "bench_env.json"))
@@ -115,11 +157,12 @@ def main(argv=None) -> dict:
     print(f"\nworld={args.world} dynamics={args.dynamics} steps={args.steps} warmup={args.warmup} "
           f"repeats={args.repeats} (load average {load_before[0]:.2f} -> {load_after[0]:.2f}, "
           f"{os.cpu_count()} CPUs)\n")
-    print("| N | batch step ms (median) | batch us per agent | dict step ms (median) | dict/batch ratio |")
-    print("|---:|---:|---:|---:|---:|")
+    print("| N | batch step ms (median) | batch us per agent | dict step ms, before | dict/batch, before "
+          "| dict step ms, after | dict/batch, after |")
+    print("|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['n_agents']} | {r['batch_ms']:.3f} | {r['batch_us_per_agent']:.3f} | {r['dict_ms']:.3f} "
-              f"| {r['dict_over_batch']:.2f} |")
+        print(f"| {r['n_agents']} | {r['batch_ms']:.3f} | {r['batch_us_per_agent']:.3f} | {r['dict_before_ms']:.3f} "
+              f"| {r['dict_before_over_batch']:.2f} | {r['dict_ms']:.3f} | {r['dict_over_batch']:.2f} |")
     by_n = {r["n_agents"]: r for r in rows}
     ratio = None
     if 10000 in by_n and 1024 in by_n:
