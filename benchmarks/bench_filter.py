@@ -7,19 +7,20 @@ actions, goals) snapshots, together with the wrapper filter's per-agent internal
 command, deadlock momentum), while the run goes on.  Two filters on the same model and world,
 ``FilterConfig(mode="mpc-icbf")`` and ``FilterConfig(mode="nn+mpc")``, are then timed side by side
 on the SAME snapshots: before every call the filter's internal state is set to the one recorded,
-and the two modes alternate, ``--repeats`` calls each per snapshot.  Reported: the MEDIAN wall
+and the modes alternate, ``--repeats`` calls each per snapshot.  Reported: the MEDIAN wall
 time of ``SafetyFilter.filter`` (and the median thread CPU time, which other processes on the
 machine disturb less), the median number of triggered agents and of agents that needed the exact
 QP (``mpc-icbf``'s fallback; in ``nn+mpc`` every triggered agent gets one).
 
-``nn+mpc`` (one QP per triggered agent, ProxQP) is timed only where the estimated total, from one
-call, stays under ``--nn-budget`` seconds; larger sizes print 'skipped' with the reason.
+``nn+mpc`` (one QP per triggered agent: ProxQP, the filter's default exact solver, and DAQP called
+directly, the fastest exact per-agent QP found here) is timed only where the estimated total, from
+one call, stays under ``--nn-budget`` seconds; larger sizes print 'skipped' with the reason.
 
     python benchmarks/bench_filter.py                        # maze, quadrotor, N = 256 ... 10000
     python benchmarks/bench_filter.py --sizes 1024 --policy nominal --steps 50
 
-Each ``mpc-icbf`` call follows an ``nn+mpc`` call (and vice versa), so neither finds its data in the
-caches from a previous identical call, as in a real step loop.  On a machine shared with other
+Each call follows a call of another mode, so none finds its data in the caches from a previous
+identical call, as in a real step loop.  On a machine shared with other
 processes, compare the CPU-time column of the JSON, or runs made at the same time.
 
 Before / after: ``mpc-icbf`` runs twice, with the compiled kernels (``FilterConfig(kernels="numba")``,
@@ -93,23 +94,26 @@ def bench_size(n_agents: int, args) -> dict:
     sw = env.swarm
     c = sw.config
 
-    def make(mode, kernels="numba"):
+    def make(mode, kernels="numba", **kw):
         return SafetyFilter(sw.model, sw.world, c.agent_radius, c.sensing_radius,
-                            FilterConfig(mode=mode, kernels=kernels), reach_tolerance=c.reach_tolerance)
+                            FilterConfig(mode=mode, kernels=kernels, **kw), reach_tolerance=c.reach_tolerance)
 
-    filters = {"mpc-icbf": make("mpc-icbf"), "mpc-icbf numpy": make("mpc-icbf", "numpy"), "nn+mpc": make("nn+mpc")}
+    # nn+mpc: the filter's default exact QP (ProxQP through qpsolvers, tight tolerances, DAQP backup),
+    # and the fastest exact per-agent QP found here (DAQP called directly, batched bounds)
+    filters = {"mpc-icbf": make("mpc-icbf"), "mpc-icbf numpy": make("mpc-icbf", "numpy"), "nn+mpc": make("nn+mpc"),
+               "nn+mpc daqp": make("nn+mpc", qp_solver="daqp")}
     for f in filters.values():  # first calls (imports, caches) untimed
         time_call(f, snaps[0])
-    # nn+mpc budget: estimate the total from one call
-    w, _, _, _ = time_call(filters["nn+mpc"], snaps[0])
-    est = w * len(snaps) * args.repeats
     modes = ["mpc-icbf", "mpc-icbf numpy"]
     skipped = None
-    if est <= args.nn_budget:
-        modes.append("nn+mpc")
-    else:
-        skipped = (f"one nn+mpc call took {w:.2f} s: {len(snaps)} steps x {args.repeats} repeats would take "
-                   f"~{est:.0f} s > --nn-budget {args.nn_budget:g} s")
+    for nn in ("nn+mpc", "nn+mpc daqp"):  # budget: estimate the total from one call
+        w, _, _, _ = time_call(filters[nn], snaps[0])
+        est = w * len(snaps) * args.repeats
+        if est <= args.nn_budget:
+            modes.append(nn)
+        elif nn == "nn+mpc":
+            skipped = (f"one nn+mpc call took {w:.2f} s: {len(snaps)} steps x {args.repeats} repeats would take "
+                       f"~{est:.0f} s > --nn-budget {args.nn_budget:g} s")
     res = {m: {"wall": [], "cpu": [], "triggered": [], "exact_qp": [], "rows": [], "sections": []} for m in modes}
     for snap in snaps:
         for _ in range(args.repeats):
@@ -144,6 +148,8 @@ def bench_size(n_agents: int, args) -> dict:
     if "nn+mpc" in out:
         out["speedup"] = out["nn+mpc"]["ms"] / out["mpc-icbf"]["ms"]
         out["speedup_vs_numpy_path"] = out["nn+mpc"]["ms"] / out["mpc-icbf numpy"]["ms"]
+    if "nn+mpc daqp" in out:
+        out["speedup_daqp"] = out["nn+mpc daqp"]["ms"] / out["mpc-icbf"]["ms"]
     return out
 
 
@@ -162,15 +168,18 @@ def jit_times() -> dict:
 
 
 def markdown(rows: list[dict]) -> str:
-    lines = ["| N | before: numpy path ms | after: kernels ms | speed-up | after us/agent | nn+mpc ms "
-             "| nn+mpc / mpc-icbf | env + filter step ms | triggered agents | exact-QP agents |",
-             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = ["| N | before: numpy path ms (CPU ms) | after: kernels ms (CPU ms) | speed-up wall (CPU) "
+             "| after us/agent | nn+mpc ms | nn+mpc / mpc-icbf | nn+mpc (DAQP) ms | its ratio "
+             "| env + filter step ms | triggered agents | exact-QP agents |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         a, b = r["mpc-icbf"], r["mpc-icbf numpy"]
         nn = f"{r['nn+mpc']['ms']:.1f} | {r['speedup']:.1f}x" if "nn+mpc" in r else "skipped | -"
-        lines.append(f"| {r['n_agents']} | {b['ms']:.2f} | {a['ms']:.2f} | {r['kernel_speedup']:.2f}x "
-                     f"| {a['us_per_agent']:.2f} | {nn} | {r['wrapper_step_ms']:.1f} | {a['triggered']:.0f} "
-                     f"| {a['exact_qp']:.0f} |")
+        nn += (f" | {r['nn+mpc daqp']['ms']:.1f} | {r['speedup_daqp']:.1f}x" if "nn+mpc daqp" in r
+               else " | skipped | -")
+        lines.append(f"| {r['n_agents']} | {b['ms']:.2f} ({b['cpu_ms']:.2f}) | {a['ms']:.2f} ({a['cpu_ms']:.2f}) "
+                     f"| {r['kernel_speedup']:.2f}x ({r['kernel_speedup_cpu']:.2f}x) | {a['us_per_agent']:.2f} | {nn} "
+                     f"| {r['wrapper_step_ms']:.1f} | {a['triggered']:.0f} | {a['exact_qp']:.0f} |")
     return "\n".join(lines)
 
 

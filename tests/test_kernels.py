@@ -153,3 +153,31 @@ def test_kernel_choice(monkeypatch):
     monkeypatch.setenv("MAICBF_KERNELS", "")
     assert kernels.resolve("auto") is True
     assert kernels.resolve("numpy") is False
+
+
+def test_compiled_margins_match_plan_margins():
+    """The compiled path's agent-major margins = BackupPlan.margins (positions, both scales, and
+    the per-scale margins of PlanMargins.at), on a swarm state with random deviation boxes."""
+    from maicbf_env.wrappers.safety.plan import TRUST_SCALES
+    from maicbf_env.wrappers.safety.rows import _agent_major_margins
+
+    env = ICBFSafetyWrapper(maicbf_env.parallel_env(n_agents=300, world="maze", max_steps=10**6))
+    env.reset(seed=2)
+    sw = env.swarm
+    _, fk = _filters(sw)
+    rng = np.random.default_rng(0)
+    x = sw.state.copy()
+    x[:, sw.model.vel_idx] = rng.uniform(-0.2, 0.2, (sw.n, len(sw.model.vel_idx)))
+    du = rng.uniform(0, 1, (sw.n, sw.model.input_dim)) * sw.model.u_limit
+    ref = fk.plan.margins(x, du)
+    mg = _agent_major_margins(fk.rows._maps, x, du)
+    S = len(fk.plan.samples)
+    np.testing.assert_allclose(mg.pos.reshape(sw.n, -1, S).transpose(1, 2, 0), np.stack(ref.positions), rtol=0, atol=TOL)
+    np.testing.assert_allclose(mg.full.T, ref.full_scale, rtol=0, atol=TOL)
+    np.testing.assert_allclose(mg.zero.T, ref.zero_scale, rtol=0, atol=TOL)
+    agents, samples = np.repeat(np.arange(sw.n), S), np.tile(np.arange(S), sw.n)
+    sc = TRUST_SCALES[:, None]
+    k = agents * S + samples
+    at = np.minimum(mg.mz.ravel()[k] + mg.md.ravel()[k] * sc,
+                    np.minimum(mg.gap_all[samples], mg.gs.ravel()[k] + mg.gd.ravel()[k] * sc))
+    np.testing.assert_allclose(at, ref.at(agents, samples), rtol=0, atol=TOL)

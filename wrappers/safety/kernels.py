@@ -379,6 +379,76 @@ def trust_region(agent, sample, half, full, mz, md, gs, gd, gap_all, scales):
     return bound, scale_idx
 
 
+# ---------------------------------------------------------------------------------- plan margins
+@_jit
+def _margins_kernel(XA, DA, EG, GSG, gap_motion, d, S, q, pos, full, zero, mz_out, md_out, gs_out, gd_out):
+    """The margins of ``BackupPlan.margins`` from two products per agent, XA = x [P_axis | E_env | E^T]
+    and DA = du [|E A^(tau-1) B| | gap deviation gain]: per sample the motion bound after it at
+    delta = 0 (|E A^tau x| through the displacement gains) and its full-box extra, the gap bounds,
+    and their combinations at scale 1 and 0; the sample positions copied out agent-major."""
+    N = XA.shape[0]
+    dS = d * S
+    Sq = S * q
+    env = np.empty(q)
+    slack = np.empty(q)
+    y = np.empty(q)
+    for a in range(N):
+        for c in range(dS):
+            pos[a, c] = XA[a, c]
+        for e in range(q):
+            y[e] = abs(XA[a, dS + Sq + e])
+        for s in range(S):
+            for e in range(q):
+                env[e] = abs(XA[a, dS + s * q + e])
+                slack[e] = DA[a, s * q + e]
+            ss = 0.0
+            tt = 0.0
+            for k in range(d):
+                v = 0.0
+                w = 0.0
+                for e in range(q):
+                    v += env[e] * EG[e, k]
+                    w += slack[e] * EG[e, k]
+                ss += v * v
+                tt += w * w
+            mz = math.sqrt(ss)
+            md = math.sqrt(tt)
+            mz_out[a, s] = mz
+            md_out[a, s] = md
+            m1 = mz + md
+            m0 = mz
+            if s < S - 1:
+                ss = 0.0
+                tt = 0.0
+                for k in range(d):
+                    v = 0.0
+                    for e in range(q):
+                        v += y[e] * GSG[e, s * d + k]
+                    ss += v * v
+                    w = DA[a, Sq + s * d + k]
+                    tt += w * w
+                gs = math.sqrt(ss)
+                gd = math.sqrt(tt)
+                gs_out[a, s] = gs
+                gd_out[a, s] = gd
+                m1 = min(m1, min(gap_motion[s], gs + gd))
+                m0 = min(m0, min(gap_motion[s], gs))
+            else:
+                gs_out[a, s] = np.inf
+                gd_out[a, s] = 0.0
+            full[a, s] = m1
+            zero[a, s] = m0
+
+
+def margins(XA, DA, EG, GSG, gap_motion, d, S, q):
+    """(pos (N, d S), full, zero, mz, md, gs, gd (N, S) each) from the two products (see the kernel)."""
+    N = XA.shape[0]
+    pos = np.empty((N, d * S))
+    out = [np.empty((N, S)) for _ in range(6)]
+    _margins_kernel(XA, DA, EG, GSG, gap_motion, d, S, q, pos, *out)
+    return (pos, *out)
+
+
 # ---------------------------------------------------------------------------------- the SQP
 @_jit
 def _lanes(v):
@@ -573,4 +643,7 @@ def warm_up() -> None:
                  np.array([1.0, 0.0]))
     sqp_aggregated(np.ones((1, m)), np.array([-0.5]), np.array([0, 1], np.int64), -np.ones((1, m)),
                    -np.ones((1, m)), np.ones((1, m)), np.zeros((1, m)), 50.0, 2)
+    q = 2
+    margins(np.ones((N, d * S + S * q + q)), np.ones((N, S * q + (S - 1) * d)), np.ones((q, d)),
+            np.ones((q, (S - 1) * d)), np.ones(S - 1), d, S, q)
     _WARM = True

@@ -96,39 +96,31 @@ class _AgentMajorMargins:
     gap_all: np.ndarray  # (S,) uniform gap motion (+inf after the last sample)
 
 
-def _agent_major_margins(plan: BackupPlan, x: np.ndarray, du_full: np.ndarray) -> _AgentMajorMargins:
-    """``BackupPlan.margins`` with agent-major outputs, for the kernels: the same products on the
-    same agent blocks (so the same values, bit for bit), without the transposes to (S, N)."""
-    model = plan.model
-    N = len(x)
-    S, d = len(plan.samples), model.pos_dim
-    q = model.envelope_matrix.shape[0]
-    E = model.envelope_matrix
-    env_gain = plan.disp_env_gain_t
-    gap_motion = plan.gap_motion
-    pos = np.empty((N, d * S))
-    mz_all, md_all = np.empty((N, S)), np.empty((N, S))
-    gs_all, gd_all = np.full((N, S), np.inf), np.zeros((N, S))
-    full, zero = np.empty((N, S)), np.empty((N, S))
-    B = plan.BLOCK
-    for s0 in range(0, N, B):
-        xb, db = x[s0:s0 + B], du_full[s0:s0 + B]
-        nb, blk = len(xb), slice(s0, s0 + B)
-        pos[blk] = serial_matmul(xb, plan.pos_from_state_axis)
-        env_now = np.abs(serial_matmul(xb, plan.env_from_state)).reshape(nb * S, q)
-        env_slack = serial_matmul(db, plan.env_deviation_gain).reshape(nb * S, q)
-        mz = mz_all[blk] = group_norms(serial_matmul(env_now, env_gain), d).reshape(nb, S)
-        md = md_all[blk] = group_norms(serial_matmul(env_slack, env_gain), d).reshape(nb, S)
-        y = np.abs(serial_matmul(xb, E.T))
-        gs = gs_all[blk, :-1] = group_norms(serial_matmul(y, plan.gap_state_gain), d)
-        gd = gd_all[blk, :-1] = group_norms(serial_matmul(db, plan.gap_deviation_gain), d)
-        m1 = full[blk]
-        np.add(mz, md, out=m1)
-        m1[:, :-1] = np.minimum(m1[:, :-1], np.minimum(gap_motion[None, :], gs + gd))
-        m0 = zero[blk]
-        m0[:] = mz
-        m0[:, :-1] = np.minimum(m0[:, :-1], np.minimum(gap_motion[None, :], gs))
-    return _AgentMajorMargins(pos, full, zero, mz_all, md_all, gs_all, gd_all, np.append(gap_motion, np.inf))
+class _CompiledPlanMaps:
+    """The plan's linear maps side by side, so that the compiled margins need two products per
+    agent block: x [P_axis | E_env | E^T] and du [|E A^(tau-1) B| | gap deviation gain]."""
+
+    def __init__(self, plan: BackupPlan):
+        model = plan.model
+        self.S, self.d, self.q = len(plan.samples), model.pos_dim, model.envelope_matrix.shape[0]
+        self.Mx = np.ascontiguousarray(np.hstack([plan.pos_from_state_axis, plan.env_from_state,
+                                                  np.asarray(model.envelope_matrix).T]), dtype=np.float64)
+        self.Md = np.ascontiguousarray(np.hstack([plan.env_deviation_gain, plan.gap_deviation_gain]), dtype=np.float64)
+        self.EG = np.ascontiguousarray(plan.disp_env_gain_t, dtype=np.float64)
+        self.GSG = np.ascontiguousarray(plan.gap_state_gain, dtype=np.float64)
+        self.gap_motion = np.ascontiguousarray(plan.gap_motion, dtype=np.float64)
+        self.gap_all = np.append(self.gap_motion, np.inf)
+
+
+def _agent_major_margins(maps: _CompiledPlanMaps, x: np.ndarray, du_full: np.ndarray) -> _AgentMajorMargins:
+    """``BackupPlan.margins`` for the kernels, agent-major: the same quantities (to rounding: the
+    products are grouped differently), from two BLAS products and one kernel, without the
+    transposes to (S, N)."""
+    XA = serial_matmul(np.ascontiguousarray(x, dtype=np.float64), maps.Mx)
+    DA = serial_matmul(np.ascontiguousarray(du_full, dtype=np.float64), maps.Md)
+    pos, full, zero, mz, md, gs, gd = kernels.margins(XA, DA, maps.EG, maps.GSG, maps.gap_motion, maps.d, maps.S,
+                                                      maps.q)
+    return _AgentMajorMargins(pos, full, zero, mz, md, gs, gd, maps.gap_all)
 
 
 class _RowCollector:
@@ -197,6 +189,7 @@ class ConstraintBuilder:
         # order, to rounding); else the whole-array numpy code below
         self.compiled = bool(compiled)
         self._gain = np.ascontiguousarray(np.stack(plan.deviation_gain_axis))  # (d, S, m) for the kernels
+        self._maps = _CompiledPlanMaps(plan) if self.compiled else None
         self.agent_radius = float(agent_radius)
         # the solvers accept a row violated by up to ``tolerance``: every row's requirement is raised
         # by it, so an accepted point still meets the unraised one (docs/safety.md)
@@ -260,7 +253,7 @@ class ConstraintBuilder:
         r, mc, tol = self.agent_radius, self.step_motion, self.tolerance
         times = [time.perf_counter()]
         du_full = np.maximum(np.abs(L), np.abs(U))
-        mg = _agent_major_margins(plan, x, du_full)
+        mg = _agent_major_margins(self._maps, x, du_full)
         times.append(time.perf_counter())
         widest_margin = mg.full.max(axis=1)
         reach = model.displacement_bound(x, du_full)
