@@ -171,7 +171,7 @@ class SafetyFilter:
         trig = np.zeros(N, dtype=bool)
         exact = np.zeros(N, dtype=bool)
         if len(rows.agent):
-            trig = rows.violated(delta, cfg.feasibility_tolerance) & ~brake
+            trig = self._violated(rows, delta) & ~brake
             if trig.any():
                 if cfg.mode == "mpc-icbf":
                     delta, exact = solve_aggregated(delta, delta_des, L, U, rows, trig, beta=cfg.beta,
@@ -187,7 +187,7 @@ class SafetyFilter:
         # (the rows' comparisons are False for nan), -> backup
         fail = ~np.isfinite(delta).all(axis=1)
         if len(rows.agent):
-            fail |= rows.violated(delta, cfg.feasibility_tolerance)
+            fail |= self._violated(rows, delta)
         if fail.any():
             delta[fail] = 0.0
             brake |= fail
@@ -215,6 +215,11 @@ class SafetyFilter:
         self.last_timing = {"setup": t1 - t0, "constraints": t2 - t1, "solve": t3 - t2,
                             "total": time.perf_counter() - t0, **con.section_times}
         return u, rep
+
+    def _violated(self, rows, delta):
+        """Agents with a row violated by more than the tolerance (kernels: one pass, no temporaries)."""
+        tol = self.config.feasibility_tolerance
+        return kernels.rows_violated(rows, delta, tol) if self.use_kernels else rows.violated(delta, tol)
 
     def constraints(self, x: np.ndarray, L: np.ndarray, U: np.ndarray, tree: cKDTree | None = None) -> Constraints:
         """The rows, trust scale, brake set, unsafe agents and barrier values for states x and the

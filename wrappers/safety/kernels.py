@@ -449,6 +449,28 @@ def margins(XA, DA, EG, GSG, gap_motion, d, S, q):
     return (pos, *out)
 
 
+# ---------------------------------------------------------------------------------- row check
+@_jit
+def _violated_kernel(agent, normal, bound, delta, tol, out):
+    m = normal.shape[1]
+    prod = np.empty(m)
+    for r in range(len(agent)):
+        a = agent[r]
+        for c in range(m):
+            prod[c] = normal[r, c] * delta[a, c]
+        if _lanes(prod) - bound[r] < -tol:
+            out[a] = True
+
+
+def rows_violated(rows, delta, tolerance):
+    """``ConstraintRows.violated``: (N,) bool, agents with a row a . delta - b < -tolerance (the
+    same products and sums, in the same order, as its einsum)."""
+    out = np.zeros(len(delta), dtype=bool)
+    _violated_kernel(rows.agent, rows.normal, rows.bound, np.ascontiguousarray(delta, dtype=np.float64),
+                     float(tolerance), out)
+    return out
+
+
 # ---------------------------------------------------------------------------------- the SQP
 @_jit
 def _lanes(v):
@@ -643,6 +665,9 @@ def warm_up() -> None:
                  np.array([1.0, 0.0]))
     sqp_aggregated(np.ones((1, m)), np.array([-0.5]), np.array([0, 1], np.int64), -np.ones((1, m)),
                    -np.ones((1, m)), np.ones((1, m)), np.zeros((1, m)), 50.0, 2)
+    from .rows import ConstraintRows
+
+    rows_violated(ConstraintRows(np.zeros(1, np.int64), np.ones((1, m)), np.zeros(1)), np.zeros((N, m)), 0.0)
     q = 2
     margins(np.ones((N, d * S + S * q + q)), np.ones((N, S * q + (S - 1) * d)), np.ones((q, d)),
             np.ones((q, (S - 1) * d)), np.ones(S - 1), d, S, q)
