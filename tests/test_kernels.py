@@ -181,3 +181,18 @@ def test_compiled_margins_match_plan_margins():
     at = np.minimum(mg.mz.ravel()[k] + mg.md.ravel()[k] * sc,
                     np.minimum(mg.gap_all[samples], mg.gs.ravel()[k] + mg.gd.ravel()[k] * sc))
     np.testing.assert_allclose(at, ref.at(agents, samples), rtol=0, atol=TOL)
+
+
+def test_agent_major_gather_matches_stable_sort():
+    from maicbf_env.wrappers.safety.rows import ConstraintRows
+    from maicbf_env.wrappers.safety.solvers import _AgentMajorRows
+
+    rng = np.random.default_rng(5)
+    N, R = 50, 400
+    rows = ConstraintRows(rng.integers(0, N, R), rng.normal(size=(R, 3)), -rng.random(R))
+    agents = np.sort(rng.choice(N, 20, replace=False))
+    ref = _AgentMajorRows(rows, agents, N)
+    normal, bound, starts = kernels.agent_major_rows(rows, agents, N)
+    np.testing.assert_array_equal(normal, ref.normal)
+    np.testing.assert_array_equal(bound, ref.bound)
+    np.testing.assert_array_equal(starts, ref.starts)

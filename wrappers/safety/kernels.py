@@ -613,6 +613,42 @@ def _sqp_kernel(normal, bound, starts, dd, lo, hi, x, beta, iterations, gfin):
         gfin[t] = gmin
 
 
+@_jit
+def _gather_kernel(agent, normal, bound, local, T, starts, nout, bout):
+    """Counting sort of the rows of the agents with local[agent] >= 0 into agent-major order
+    (rows keep their order within an agent, as a stable argsort would)."""
+    m = normal.shape[1]
+    for t in range(T + 1):
+        starts[t] = 0
+    for r in range(len(agent)):
+        li = local[agent[r]]
+        if li >= 0:
+            starts[li + 1] += 1
+    for t in range(T):
+        starts[t + 1] += starts[t]
+    fill = starts[:T].copy()
+    for r in range(len(agent)):
+        li = local[agent[r]]
+        if li >= 0:
+            k = fill[li]
+            for c in range(m):
+                nout[k, c] = normal[r, c]
+            bout[k] = bound[r]
+            fill[li] = k + 1
+
+
+def agent_major_rows(rows, agents, n_total):
+    """(normal, bound, starts) of the rows of ``agents``, agent-major (``solvers._AgentMajorRows``)."""
+    local = np.full(n_total, -1, dtype=np.int64)
+    local[agents] = np.arange(len(agents))
+    counts = np.bincount(rows.agent, minlength=n_total)[agents]
+    R = int(counts.sum())
+    nout, bout = np.empty((R, rows.normal.shape[1])), np.empty(R)
+    starts = np.empty(len(agents) + 1, dtype=np.int64)
+    _gather_kernel(rows.agent, rows.normal, rows.bound, local, len(agents), starts, nout, bout)
+    return nout, bout, starts
+
+
 def sqp_aggregated(normal, bound, starts, dd, lo, hi, x0, beta, iterations):
     """(x (T, m), smallest row value per agent) of the aggregated SQP; inputs agent-major."""
     x = np.array(x0, dtype=float, order="C")
@@ -667,7 +703,9 @@ def warm_up() -> None:
                    -np.ones((1, m)), np.ones((1, m)), np.zeros((1, m)), 50.0, 2)
     from .rows import ConstraintRows
 
-    rows_violated(ConstraintRows(np.zeros(1, np.int64), np.ones((1, m)), np.zeros(1)), np.zeros((N, m)), 0.0)
+    crow = ConstraintRows(np.zeros(1, np.int64), np.ones((1, m)), np.zeros(1))
+    rows_violated(crow, np.zeros((N, m)), 0.0)
+    agent_major_rows(crow, np.array([0], np.int64), N)
     q = 2
     margins(np.ones((N, d * S + S * q + q)), np.ones((N, S * q + (S - 1) * d)), np.ones((q, d)),
             np.ones((q, (S - 1) * d)), np.ones(S - 1), d, S, q)

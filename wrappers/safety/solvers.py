@@ -119,14 +119,15 @@ def solve_aggregated(delta, delta_des, L, U, rows: ConstraintRows, which, *, bet
     SQP runs agent by agent in ``kernels.sqp_aggregated`` (the same arithmetic).
     Returns (delta, exact (N,) bool)."""
     agents = np.nonzero(which)[0]
-    sub = _AgentMajorRows(rows, agents, len(delta))
     if compiled:
-        from .kernels import sqp_aggregated
+        from .kernels import agent_major_rows, sqp_aggregated
 
-        x, gfin = sqp_aggregated(sub.normal, sub.bound, sub.starts, delta_des[agents], L[agents], U[agents],
-                                 delta[agents], beta, iterations)
+        normal, bound, starts = agent_major_rows(rows, agents, len(delta))
+        x, gfin = sqp_aggregated(normal, bound, starts, delta_des[agents], L[agents], U[agents], delta[agents], beta,
+                                 iterations)
         return _finish_aggregated(delta, delta_des, L, U, rows, agents, x, gfin < -tolerance, fallback_solver,
                                   tolerance)
+    sub = _AgentMajorRows(rows, agents, len(delta))
     li, starts = sub.local, sub.starts[:-1]
     normalT = np.ascontiguousarray(sub.normal.T)
     bound = sub.bound
