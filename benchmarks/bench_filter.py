@@ -20,7 +20,8 @@ one call, stays under ``--nn-budget`` seconds; larger sizes print 'skipped' with
     python benchmarks/bench_filter.py --sizes 1024 --policy nominal --steps 50
 
 Each call follows a call of another mode, so none finds its data in the caches from a previous
-identical call, as in a real step loop.  On a machine shared with other
+identical call, as in a real step loop.  All sizes are recorded first and then timed interleaved,
+snapshot by snapshot, so that a change in the machine's load does not bias one size against another.  On a machine shared with other
 processes, compare the CPU-time column of the JSON, or runs made at the same time.
 
 Before / after: ``mpc-icbf`` runs twice, with the compiled kernels (``FilterConfig(kernels="numba")``,
@@ -84,10 +85,15 @@ def time_call(filt: SafetyFilter, snap: dict):
     c0, t0 = time.thread_time(), time.perf_counter()
     _, rep = filt.filter(snap["state"], snap["u_des"], goals=snap["goals"])
     t1, c1 = time.perf_counter(), time.thread_time()
-    return t1 - t0, c1 - c0, rep, dict(filt.last_timing)
+    sec = dict(filt.last_timing)
+    if "margins" in sec:  # what the named sections leave: the pair tree, the trust box; momentum, report
+        sec["tree_trust"] = sec["constraints"] - sum(sec[k] for k in ("margins", "pairs", "walls", "rows"))
+        sec["after"] = sec["total"] - sec["setup"] - sec["constraints"] - sec["solve"]
+    return t1 - t0, c1 - c0, rep, sec
 
 
-def bench_size(n_agents: int, args) -> dict:
+def prepare(n_agents: int, args) -> dict:
+    """Record the snapshots of one swarm size and build its filters (nothing timed but the recording)."""
     t_rec = time.perf_counter()
     env, snaps, step_s = record(n_agents, args.world, args.dynamics, args.policy, args.warmup, args.steps, args.seed)
     t_rec = time.perf_counter() - t_rec
@@ -114,21 +120,30 @@ def bench_size(n_agents: int, args) -> dict:
         elif nn == "nn+mpc":
             skipped = (f"one nn+mpc call took {w:.2f} s: {len(snaps)} steps x {args.repeats} repeats would take "
                        f"~{est:.0f} s > --nn-budget {args.nn_budget:g} s")
-    res = {m: {"wall": [], "cpu": [], "triggered": [], "exact_qp": [], "rows": [], "sections": []} for m in modes}
-    for snap in snaps:
-        for _ in range(args.repeats):
-            for m in modes:
-                wt, ct, rep, sec = time_call(filters[m], snap)
-                r = res[m]
-                r["wall"].append(wt)
-                r["cpu"].append(ct)
-                r["triggered"].append(int(rep["triggered"].sum()))
-                r["exact_qp"].append(int(rep["exact_qp"].sum()))
-                r["rows"].append(int(rep["n_constraints"].sum()))
-                r["sections"].append(sec)
     env.close()
-    out = {"n_agents": n_agents, "record_s": t_rec, "snapshots": len(snaps), "repeats": args.repeats,
-           "nn_mpc_skipped": skipped, "wrapper_step_ms": float(np.median(step_s)) * 1e3}
+    res = {m: {"wall": [], "cpu": [], "triggered": [], "exact_qp": [], "rows": [], "sections": []} for m in modes}
+    return dict(n_agents=n_agents, snaps=snaps, filters=filters, modes=modes, res=res, skipped=skipped,
+                t_rec=t_rec, step_s=step_s)
+
+
+def time_snapshot(prep: dict, k: int, repeats: int) -> None:
+    """Time every mode on snapshot k of one size (modes alternate)."""
+    for _ in range(repeats):
+        for m in prep["modes"]:
+            wt, ct, rep, sec = time_call(prep["filters"][m], prep["snaps"][k])
+            r = prep["res"][m]
+            r["wall"].append(wt)
+            r["cpu"].append(ct)
+            r["triggered"].append(int(rep["triggered"].sum()))
+            r["exact_qp"].append(int(rep["exact_qp"].sum()))
+            r["rows"].append(int(rep["n_constraints"].sum()))
+            r["sections"].append(sec)
+
+
+def summarize(prep: dict, args) -> dict:
+    n_agents, res, modes, skipped = prep["n_agents"], prep["res"], prep["modes"], prep["skipped"]
+    out = {"n_agents": n_agents, "record_s": prep["t_rec"], "snapshots": len(prep["snaps"]), "repeats": args.repeats,
+           "nn_mpc_skipped": skipped, "wrapper_step_ms": float(np.median(prep["step_s"])) * 1e3}
     for m in modes:
         r = res[m]
         ms = float(np.median(r["wall"])) * 1e3
@@ -184,7 +199,7 @@ def markdown(rows: list[dict]) -> str:
 
 
 def sections_table(rows: list[dict]) -> str:
-    keys = ["setup", "margins", "pairs", "walls", "rows", "solve", "total"]
+    keys = ["setup", "margins", "pairs", "walls", "rows", "tree_trust", "solve", "after", "total"]
     lines = ["| N | path | " + " | ".join(keys) + " |", "|---:|---|" + "---:|" * len(keys)]
     for r in rows:
         for m in ("mpc-icbf numpy", "mpc-icbf"):
@@ -214,9 +229,16 @@ def main(argv=None) -> dict:
 
     load_before = os.getloadavg()
     jit = None if args.no_jit_times else jit_times()
+    preps = [prepare(n, args) for n in args.sizes]
+    # sizes interleaved snapshot by snapshot: every size is timed under the same machine load, so
+    # that the per-agent ratios between sizes are not a load change between their turns
+    for k in range(args.steps):
+        for prep in preps:
+            time_snapshot(prep, k, args.repeats)
     rows = []
-    for n in args.sizes:
-        r = bench_size(n, args)
+    for prep in preps:
+        r = summarize(prep, args)
+        n = r["n_agents"]
         rows.append(r)
         a = r["mpc-icbf"]
         msg = f"N={n}: mpc-icbf {a['ms']:.2f} ms (numpy path {r['mpc-icbf numpy']['ms']:.2f} ms)"
@@ -230,7 +252,9 @@ def main(argv=None) -> dict:
           f"time; 1-min load average {load_before[0]:.2f} -> {load_after[0]:.2f} on {os.cpu_count()} CPUs):")
     print()
     print(table)
-    print("\nSections (median ms; setup = the command box, solve = triggers + SQP + exact QPs + final check):\n")
+    print("\nSections (median ms; setup = the command box; rows = the trust region and row bounds; tree_trust = "
+          "the pair tree and the trust box; solve = triggers + SQP + exact QPs + final check; after = momentum "
+          "update + report):\n")
     print(sections_table(rows))
     if jit:
         print(f"\nkernels ready in a fresh process: {jit['cold_cache_s']:.1f} s with an empty numba cache "
