@@ -9,9 +9,10 @@ side in the same run, the MEDIAN wall time (``time.perf_counter``) of
   the previous per-agent action conversion and per-agent info comprehension, verbatim), on the
   same core, so that the dict API's gain is measured side by side in the same run.
 
-Per repeat, the environment is reset with the same seed for each API, stepped ``--warmup``
-untimed steps and then ``--steps`` timed ones (the batch API first, then the dict APIs: stepping
-them alternately would charge the dict API's garbage to the batch steps).  Actions come from the
+Each API steps its own environment; per repeat the three are reset with the same seed (so they
+follow the same trajectory), stepped ``--warmup`` untimed steps and then ``--steps`` timed ones,
+interleaved in chunks of 5 steps with the order rotating, so that a change of the machine's load
+(it is shared) hits the three alike.  Actions come from the
 nominal (saturated LQR) controller towards each agent's waypoint,
 ``swarm.model.nominal(-layout.waypoint_rel(obs), swarm.state)``, recomputed before every step OUTSIDE the
 timed region, so only the environment step is timed.  Agents start at rest and reach cruise speed
@@ -84,38 +85,47 @@ def nominal_actions(swarm, obs: np.ndarray) -> np.ndarray:
 
 
 def bench_size(n_agents: int, world: str, dynamics: str, steps: int, warmup: int, repeats: int,
-               seed: int) -> dict:
-    """Median step times of both APIs on one environment (one episode per repeat and API)."""
+               seed: int, chunk: int = 5) -> dict:
+    """Median step times of the three APIs, each on its own environment (the same seed, so the same
+    trajectory), timed interleaved in chunks of ``chunk`` steps (the order rotating every chunk), so
+    that a change of the machine's load hits the three alike."""
     kw = dict(n_agents=n_agents, world=world, dynamics=dynamics, max_steps=10**6)
-    envs = {"batch": maicbf_env.parallel_env(**kw)}
-    envs["dict"] = envs["batch"]
-    envs["dict_before"] = LegacyDictEnv(**kw)
+    apis = ("batch", "dict", "dict_before")
+    envs = {"batch": maicbf_env.parallel_env(**kw), "dict": maicbf_env.parallel_env(**kw),
+            "dict_before": LegacyDictEnv(**kw)}
     names = envs["batch"].possible_agents
-    times = {"batch": [], "dict": [], "dict_before": []}
-    for rep in range(repeats):
-        for api in ("batch", "dict", "dict_before"):
-            env = envs[api]
-            swarm = env.unwrapped.swarm
-            # the same episode (seed) for both APIs, one after the other in this run: interleaving
-            # them step by step would charge the dict API's garbage to the batch steps
-            obs_d, _ = env.reset(seed=seed + rep)
+    times = {a: [] for a in apis}
+
+    def step(api, obs, timed):
+        env = envs[api]
+        swarm = env.unwrapped.swarm
+        u = nominal_actions(swarm, obs)  # outside the timed region
+        if api == "batch":
+            t0 = time.perf_counter()
+            obs = swarm.step(u).obs
+            t1 = time.perf_counter()
+        else:
+            act = dict(zip(names, u))
+            t0 = time.perf_counter()
+            obs_d = env.step(act)[0]
+            t1 = time.perf_counter()
             obs = np.stack([obs_d[a] for a in names])
-            gc.collect()
-            for k in range(warmup + steps):
-                u = nominal_actions(swarm, obs)  # outside the timed region
-                if api == "batch":
-                    t0 = time.perf_counter()
-                    res = swarm.step(u)
-                    t1 = time.perf_counter()
-                    obs = res.obs
-                else:
-                    act = dict(zip(names, u))
-                    t0 = time.perf_counter()
-                    obs_d, _, _, _, _ = env.step(act)
-                    t1 = time.perf_counter()
-                    obs = np.stack([obs_d[a] for a in names])
-                if k >= warmup:
-                    times[api].append(t1 - t0)
+        if timed:
+            times[api].append(t1 - t0)
+        return obs
+
+    for rep in range(repeats):
+        obs = {}
+        for api in apis:
+            obs_d, _ = envs[api].reset(seed=seed + rep)
+            obs[api] = np.stack([obs_d[a] for a in names])
+            for _ in range(warmup):
+                obs[api] = step(api, obs[api], False)
+        gc.collect()
+        for c, k0 in enumerate(range(0, steps, chunk)):
+            for api in apis[c % 3:] + apis[:c % 3]:
+                for _ in range(min(chunk, steps - k0)):
+                    obs[api] = step(api, obs[api], True)
     for e in envs.values():
         e.close()
     b = float(np.median(times["batch"])) * 1e3
