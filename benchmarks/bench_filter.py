@@ -21,7 +21,8 @@ one call, stays under ``--nn-budget`` seconds; larger sizes print 'skipped' with
 
 Each call follows a call of another mode, so none finds its data in the caches from a previous
 identical call, as in a real step loop.  All sizes are recorded first and then timed interleaved,
-snapshot by snapshot, so that a change in the machine's load does not bias one size against another.  On a machine shared with other
+snapshot by snapshot, so that a change in the machine's load does not bias one size against
+another.  On a machine shared with other
 processes, compare the CPU-time column of the JSON, or runs made at the same time.
 
 Before / after: ``mpc-icbf`` runs twice, with the compiled kernels (``FilterConfig(kernels="numba")``,
@@ -222,11 +223,22 @@ def main(argv=None) -> dict:
     ap.add_argument("--nn-budget", type=float, default=20.0,
                     help="seconds: time nn+mpc only where steps x repeats calls are estimated to fit")
     ap.add_argument("--no-jit-times", action="store_true", help="skip the compile-time subprocesses")
+    ap.add_argument("--section-clock", choices=["cpu", "wall"], default="cpu",
+                    help="clock of the per-section times: the thread's CPU time (default: what the sections "
+                         "cost, without the time the process waited for a core) or wall time")
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results" / "bench_filter.json")
     args = ap.parse_args(argv)
     if args.steps < 1 or args.repeats < 1 or args.warmup < 0:
         ap.error("--steps and --repeats must be >= 1 and --warmup >= 0")
 
+    if args.section_clock == "cpu":
+        # the filter's section timer (filter.py, rows.py read time.perf_counter) reads the thread's CPU
+        # clock instead; the benchmark's own wall and CPU totals are unaffected
+        import types
+
+        from maicbf_env.wrappers.safety import filter as filter_module, rows as rows_module
+
+        filter_module.time = rows_module.time = types.SimpleNamespace(perf_counter=time.thread_time)
     load_before = os.getloadavg()
     jit = None if args.no_jit_times else jit_times()
     preps = [prepare(n, args) for n in args.sizes]
@@ -252,7 +264,8 @@ def main(argv=None) -> dict:
           f"time; 1-min load average {load_before[0]:.2f} -> {load_after[0]:.2f} on {os.cpu_count()} CPUs):")
     print()
     print(table)
-    print("\nSections (median ms; setup = the command box; rows = the trust region and row bounds; tree_trust = "
+    print(f"\nSections ({args.section_clock} time, median ms; setup = the command box; rows = the trust region and "
+          "row bounds; tree_trust = "
           "the pair tree and the trust box; solve = triggers + SQP + exact QPs + final check; after = momentum "
           "update + report):\n")
     print(sections_table(rows))
@@ -274,6 +287,7 @@ def main(argv=None) -> dict:
         "benchmark": "safety filter per step (SafetyFilter.filter), mpc-icbf vs nn+mpc on the same snapshots",
         "world": args.world, "dynamics": args.dynamics, "policy": args.policy, "seed": args.seed,
         "steps": args.steps, "warmup": args.warmup, "repeats": args.repeats, "nn_budget_s": args.nn_budget,
+        "section_clock": args.section_clock,
         "timer": "median wall time (time.perf_counter) per call; cpu_ms = median thread CPU time",
         "machine": {"python": platform.python_version(), "numpy": np.__version__, "platform": platform.platform(),
                     "processor": platform.processor() or platform.machine()},

@@ -172,7 +172,8 @@ def test_compiled_margins_match_plan_margins():
     ref = fk.plan.margins(x, du)
     mg = _agent_major_margins(fk.rows._maps, x, du)
     S = len(fk.plan.samples)
-    np.testing.assert_allclose(mg.pos.reshape(sw.n, -1, S).transpose(1, 2, 0), np.stack(ref.positions), rtol=0, atol=TOL)
+    pos = mg.pos.reshape(sw.n, -1, S).transpose(1, 2, 0)  # (d, S, N) like ref.positions
+    np.testing.assert_allclose(pos, np.stack(ref.positions), rtol=0, atol=TOL)
     np.testing.assert_allclose(mg.full.T, ref.full_scale, rtol=0, atol=TOL)
     np.testing.assert_allclose(mg.zero.T, ref.zero_scale, rtol=0, atol=TOL)
     agents, samples = np.repeat(np.arange(sw.n), S), np.tile(np.arange(S), sw.n)

@@ -183,7 +183,8 @@ def pair_rows(i, j, pnow, x, du, reach_w, widest, model, predict, r, mc, tol, po
     bufs = [(np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty((cap, m)), np.empty(cap)) for _ in range(2)]
     E, W, G = (np.ascontiguousarray(v, dtype=np.float64) for v in (model.envelope_matrix, model.disp_env_gain,
                                                                      model.disp_input_gain))
-    ki, kj = _pair_kernel(i, j, pnow, x, du, reach_w, widest, E, W, G, predict, r, 2 * r + 2 * mc, positions, zero, full, neg_reach,
+    ki, kj = _pair_kernel(i, j, pnow, x, du, reach_w, widest, E, W, G, predict, r, 2 * r + 2 * mc, positions, zero,
+                          full, neg_reach,
                           row_slack, gain, r + mc + tol, brake, unsafe, min_barrier, *bufs[0], *bufs[1])
     return [tuple(b[:k] for b in buf) for buf, k in zip(bufs, (ki, kj))]
 

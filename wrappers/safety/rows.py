@@ -270,9 +270,9 @@ class ConstraintBuilder:
                 tree = cKDTree(pos)
             pairs = tree.query_pairs(self.pair_query_radius(reach, widest_margin), output_type="ndarray")
             if len(pairs):
+                i, j = (np.ascontiguousarray(pairs[:, k], dtype=np.int64) for k in (0, 1))
                 parts += kernels.pair_rows(
-                    np.ascontiguousarray(pairs[:, 0], dtype=np.int64), np.ascontiguousarray(pairs[:, 1], dtype=np.int64),
-                    np.ascontiguousarray(pos, dtype=float), np.ascontiguousarray(x, dtype=float), du_full,
+                    i, j, np.ascontiguousarray(pos, dtype=float), np.ascontiguousarray(x, dtype=float), du_full,
                     reach + widest_margin, widest_margin, model, predict, r, mc, tol, mg.pos, mg.zero, mg.full,
                     neg_reach, row_slack, gain, out.brake, out.unsafe_now, out.min_barrier)
         times.append(time.perf_counter())
@@ -280,10 +280,10 @@ class ConstraintBuilder:
             cells = self._world.cell_of(pos[:, :2])
             thr = (reach + (r + mc + widest_margin)) * (1.0 + 1e-9) + 1e-12
             near_lim = np.stack([reach, r + mc + widest_margin], axis=1)
+            px, py = np.ascontiguousarray(pos[:, 0]), np.ascontiguousarray(pos[:, 1])
             parts.append(kernels.wall_rows(
-                np.ascontiguousarray(pos[:, 0]), np.ascontiguousarray(pos[:, 1]), np.ascontiguousarray(cells, dtype=np.int64),
-                self.walls, thr, near_lim, predict, r, mc, tol, mg.pos, mg.zero, mg.full, neg_reach, row_slack, gain,
-                out.brake, out.unsafe_now, out.min_barrier))
+                px, py, np.ascontiguousarray(cells, dtype=np.int64), self.walls, thr, near_lim, predict, r, mc, tol,
+                mg.pos, mg.zero, mg.full, neg_reach, row_slack, gain, out.brake, out.unsafe_now, out.min_barrier))
         if self.height is not None:
             H = self.height
             z = pos[:, 2]
@@ -291,8 +291,9 @@ class ConstraintBuilder:
             for sign, gap in ((1.0, z), (-1.0, H - z)):  # floor, ceiling
                 ai = np.flatnonzero(gap - reach <= r + mc + widest_margin) if predict else np.arange(N)
                 if len(ai):
-                    parts.append(kernels.plane_rows(ai.astype(np.int64), mg.pos, 2, H, sign, mg.zero, mg.full, neg_reach,
-                                                    row_slack, gain, r + mc, r + mc + tol, out.brake, out.min_barrier))
+                    parts.append(kernels.plane_rows(ai.astype(np.int64), mg.pos, 2, H, sign, mg.zero, mg.full,
+                                                    neg_reach, row_slack, gain, r + mc, r + mc + tol, out.brake,
+                                                    out.min_barrier))
         times.append(time.perf_counter())
         parts = [p for p in parts if len(p[0])]
         m = model.input_dim
