@@ -142,6 +142,7 @@ def bench_size(n_agents: int, world: str, dynamics: str, steps: int, warmup: int
         "batch_ms_mean": float(np.mean(times["batch"])) * 1e3,
         "batch_ms_min": float(np.min(times["batch"])) * 1e3,
         "dict_ms_min": float(np.min(times["dict"])) * 1e3,
+        "dict_before_ms_min": float(np.min(times["dict_before"])) * 1e3,
         "samples": len(times["batch"]),
     }
 
@@ -173,6 +174,13 @@ def main(argv=None) -> dict:
     for r in rows:
         print(f"| {r['n_agents']} | {r['batch_ms']:.3f} | {r['batch_us_per_agent']:.3f} | {r['dict_before_ms']:.3f} "
               f"| {r['dict_before_over_batch']:.2f} | {r['dict_ms']:.3f} | {r['dict_over_batch']:.2f} |")
+    # on a loaded machine the median includes waits for a core; the fastest step is the least disturbed
+    print("\nFastest step of each (ms):\n")
+    print("| N | batch | dict before | dict after | dict/batch before | dict/batch after |")
+    print("|---:|---:|---:|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r['n_agents']} | {r['batch_ms_min']:.3f} | {r['dict_before_ms_min']:.3f} | {r['dict_ms_min']:.3f} "
+              f"| {r['dict_before_ms_min'] / r['batch_ms_min']:.2f} | {r['dict_ms_min'] / r['batch_ms_min']:.2f} |")
     by_n = {r["n_agents"]: r for r in rows}
     ratio = None
     if 10000 in by_n and 1024 in by_n:
