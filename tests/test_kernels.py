@@ -118,6 +118,12 @@ def test_kernels_match_numpy_close_encounters(world):
     assert all(v > 0 for v in seen.values()), seen
 
 
+def test_kernels_match_numpy_double_integrator():
+    """2-D agents (no floor or ceiling rows), maze."""
+    seen = _compare_run(dict(n_agents=200, world="maze", dynamics="double_integrator"), steps=15)
+    assert seen["rows"] > 0 and seen["triggered"] > 0, seen
+
+
 def test_kernels_match_numpy_without_collision_prediction():
     seen = _compare_run(dict(n_agents=128, world="maze"), steps=8, collision_prediction=False)
     assert seen["rows"] > 0, seen
