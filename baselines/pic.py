@@ -57,6 +57,7 @@ from maicbf_env.learning.checkpoint import (CheckpointError, check_layout, load_
                                             save_checkpoint)
 from maicbf_env.learning.encoders import mlp
 from maicbf_env.learning.training import TrainLog, base_parser, evaluate, positive_float, positive_int
+from maicbf_env.learning.train_reward import TrainReward
 from maicbf_env.obs import ObsLayout
 from maicbf_env.policies import PolicyBase
 
@@ -132,6 +133,11 @@ class PICConfig:
     keep_best: bool = False
     eval_seeds: tuple[int, ...] = (1000, 1001)
     out: str = "runs/pic"
+    # ours: the training env's penalty per agent-step in collision (the env's own is 1; evaluation and
+    # the logged eval_return use the env's).  At 1 a maze corner cut through a wall pays for itself
+    # in progress; see docs/baselines.md ("Training reward and schedules")
+    train_collision_penalty: float = 1.0
+    cap_progress: bool = False  # ours: progress capped at the distance flown (maicbf_env/learning/train_reward.py)
 
     def __post_init__(self):
         if self.world not in ("empty", "maze"):
@@ -156,6 +162,8 @@ class PICConfig:
             raise ValueError(f"gamma must be in [0, 1), got {self.gamma}")
         if self.noise_scale < 0 or self.action_reg < 0 or self.actor_delay < 0:
             raise ValueError("noise_scale, action_reg and actor_delay must be >= 0")
+        if not (np.isfinite(self.train_collision_penalty) and self.train_collision_penalty >= 0):
+            raise ValueError(f"train_collision_penalty must be >= 0, got {self.train_collision_penalty!r}")
         self.eval_seeds = tuple(int(s) for s in self.eval_seeds)
 
     def env_kwargs(self, **over) -> dict:
@@ -614,6 +622,7 @@ def train(config: PICConfig, *, resume: bool = False, progress: bool = True, sav
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     env = parallel_env(**cfg.env_kwargs())
+    train_reward = TrainReward(env, float(cfg.train_collision_penalty), bool(cfg.cap_progress))
     swarm = env.unwrapped.swarm
     layout, n, m = swarm.layout, cfg.n_agents, swarm.n_input
     act_high = swarm.action_bounds()[1].astype(float)
@@ -657,7 +666,9 @@ def train(config: PICConfig, *, resume: bool = False, progress: bool = True, sav
 
     def reset_env():
         obs_d, _ = env.reset(seed=int(cfg.seed * 1_000_003 + episode))
-        return np.stack([obs_d[a] for a in env.possible_agents]), env.state().reshape(n, -1)
+        o = np.stack([obs_d[a] for a in env.possible_agents])
+        train_reward.reset(o)
+        return o, env.state().reshape(n, -1)
 
     obs, state = reset_env()
     pending = None  # the decision being held: its transition is stored when the next one starts
@@ -681,8 +692,10 @@ def train(config: PICConfig, *, resume: bool = False, progress: bool = True, sav
                 pending = {"obs": obs, "state": state, "act": a, "rew": np.zeros(n), "nom": behaviour.nominal(obs)}
             res = env.step_array(behaviour.to_input(obs, pending["act"]))
             next_state = env.state().reshape(n, -1)
-            pending["rew"] = pending["rew"] + res.reward  # each agent's reward summed over the held steps
-            ep_ret += float(res.reward.mean())
+            r_train, r_env = train_reward(res)
+            pending["rew"] = pending["rew"] + r_train  # each agent's training reward summed over the held steps
+            # train_return: the env's own reward, comparable across runs and with eval_return
+            ep_ret += float(r_env.mean())
             ep_cols |= res.info["collision_agent"] | res.info["collision_wall"]
             ep_viol |= res.info["input_violation"]
             ep_len += 1
@@ -798,6 +811,10 @@ def train_cli(argv: list[str] | None = None) -> int:
                    help="env steps each decision is held")
     p.add_argument("--v-scale", type=positive_float, default=d.v_scale,
                    help="velocity references up to this x the speed envelope")
+    p.add_argument("--collision-penalty", type=float, default=d.train_collision_penalty,
+                   help="training-only penalty per agent-step in collision (the env's is 1; evaluation uses the env's)")
+    p.add_argument("--cap-progress", action="store_true",
+                   help="training-only: progress reward capped at the distance flown (no reward for wall tunnelling)")
     p.add_argument("--keep-best", action="store_true",
                    help="final checkpoint = the actor of the best evaluation return (default: the last)")
     p.add_argument("--export", choices=["last", "best"], default=None,
@@ -813,7 +830,7 @@ def train_cli(argv: list[str] | None = None) -> int:
                         total_steps=a.steps, seed=a.seed, batch_size=a.batch_size, update_every=a.update_every,
                         actor_updates=a.updates, critic_updates=a.critic_updates, actor_lr=a.actor_lr,
                         critic_lr=a.critic_lr, gamma=a.gamma, noise_scale=a.noise, pool=a.pool, critic_readout=a.critic_readout,
-                        buffer_size=a.buffer_size, keep_best=a.keep_best, actor_delay=a.actor_delay, action=a.action, action_repeat=a.action_repeat, v_scale=a.v_scale, residual_scale=a.residual_scale, eval_every=a.eval_every or 0, out=a.out)
+                        buffer_size=a.buffer_size, keep_best=a.keep_best, actor_delay=a.actor_delay, action=a.action, action_repeat=a.action_repeat, v_scale=a.v_scale, residual_scale=a.residual_scale, train_collision_penalty=a.collision_penalty, cap_progress=a.cap_progress, eval_every=a.eval_every or 0, out=a.out)
     except ValueError as err:
         p.error(str(err))
     ship = None

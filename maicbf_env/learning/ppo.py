@@ -14,6 +14,7 @@ and ``forward(critic_input) -> value``.  Rollouts step E envs of N agents throug
 
 from __future__ import annotations
 
+import argparse
 import importlib.resources
 import math
 import shlex
@@ -32,6 +33,7 @@ from maicbf_env.obs import ObsLayout
 from maicbf_env.policies import PolicyBase
 
 from .checkpoint import CheckpointError, check_layout, load_checkpoint, load_state, save_checkpoint
+from .train_reward import TrainReward
 from .training import TrainLog, base_parser, evaluate, positive_float, positive_int, set_torch_threads
 
 __all__ = ["RunningNorm", "ObsScale", "ValueNorm", "PPOConfig", "compute_gae", "ppo_update", "PPOTrainer", "PPOPolicy",
@@ -165,6 +167,16 @@ class PPOConfig:
     # the structure of the MA-CBF anchor's controller and of MA-ICBF's; "direct" learns the tilt-rate
     # commands from scratch (measured: no usable controller within this machine's budget, docs/baselines.md)
     residual: bool = True
+    # ---- training-only reward changes (maicbf_env/learning/train_reward.py has the why and the
+    # measurements; docs/baselines.md, "Training reward and schedules"): the penalty per agent-step in
+    # collision (the env's is 1) and the progress term capped at the distance flown (in the maze an
+    # unfiltered agent earns whole cells of progress by flying through a wall).  Evaluation, the
+    # logged ``episode_return`` and every table use the env's own reward.
+    train_collision_penalty: float = 1.0
+    cap_progress: bool = False
+    # MAPPO's use_linear_lr_decay: lr linearly to 0 over the run (a curve that settles, not one that
+    # keeps moving at full step size)
+    lr_decay: bool = False
 
 
 def compute_gae(rewards: torch.Tensor, values: torch.Tensor, next_values: torch.Tensor, ends: torch.Tensor,
@@ -310,6 +322,9 @@ class PPOTrainer:
         torch.manual_seed(cfg.seed)
         self.envs = [parallel_env(n_agents=cfg.n_agents, world=cfg.world, dynamics=cfg.dynamics,
                                   max_steps=cfg.episode_steps) for _ in range(cfg.n_envs)]
+        # the training reward: the env's with the training-only changes of the config
+        self.train_rewards = [TrainReward(env, float(getattr(cfg, "train_collision_penalty", 1.0)),
+                                          bool(getattr(cfg, "cap_progress", False))) for env in self.envs]
         base = self.envs[0].unwrapped
         self.layout = base.layout
         self.model = base.swarm.model
@@ -332,6 +347,7 @@ class PPOTrainer:
         for e, env in enumerate(self.envs):
             o, _ = env.reset(seed=int(self.cfg.seed * 100_003 + self.episodes * len(self.envs) + e))
             obs.append(np.stack([o[a] for a in env.unwrapped.possible_agents]))
+            self.train_rewards[e].reset(obs[-1])
         self.episodes += 1
         return np.stack(obs).astype(np.float32)
 
@@ -345,7 +361,8 @@ class PPOTrainer:
         obs = torch.from_numpy(self._reset_envs())
         keys = ("obs", "critic_in", "act", "logp", "values", "rewards", "next_values", "ends", "offset")
         buf: dict[str, list] = {k: [] for k in keys}
-        ep_ret = torch.zeros(E, N)
+        ep_ret = torch.zeros(E, N)  # the training reward
+        env_ret = torch.zeros(E, N)  # the env's own reward
         info_sums = {"collision": 0.0, "violation": 0.0}
         reached = None
         for t in range(T):
@@ -359,7 +376,8 @@ class PPOTrainer:
             u = (act.clamp(-self.scale, self.scale) * self.u_limit).double().numpy()
             results = [env.step_array(u[e]) for e, env in enumerate(self.envs)]
             nobs = torch.from_numpy(np.stack([r.obs for r in results]).astype(np.float32))
-            rew = torch.from_numpy(np.stack([r.reward for r in results]).astype(np.float32))
+            rews = [tr(r) for tr, r in zip(self.train_rewards, results)]
+            rew = torch.from_numpy(np.stack([tr for tr, _ in rews]))
             done = bool(results[0].truncated.all()) or t == T - 1
             for k, x in zip(("obs", "critic_in", "act", "logp", "values", "rewards"), (obs, cin, act, logp, v, rew)):
                 buf[k].append(x)
@@ -367,8 +385,9 @@ class PPOTrainer:
             if offset is not None:
                 buf["offset"].append(offset)
             ep_ret += rew
-            info_sums["collision"] += float(np.mean([(r.info["collision_agent"] | r.info["collision_wall"]).mean()
-                                                     for r in results]))
+            env_ret += torch.from_numpy(np.stack([er for _, er in rews]))
+            col = np.stack([r.info["collision_agent"] | r.info["collision_wall"] for r in results])
+            info_sums["collision"] += float(col.mean())
             info_sums["violation"] += float(np.mean([r.info["input_violation"].mean() for r in results]))
             reached = np.mean([r.info["reached"].mean() for r in results])
             obs = nobs
@@ -391,7 +410,8 @@ class PPOTrainer:
         flat["adv"] = adv.reshape(steps * E, N)
         flat["returns"] = ret.reshape(steps * E, N)
         self.step += steps * E
-        roll = {"episode_return": float(ep_ret.mean()), "collision_rate": info_sums["collision"] / steps,
+        roll = {"episode_return": float(env_ret.mean()), "train_return": float(ep_ret.mean()),
+                "collision_rate": info_sums["collision"] / steps,
                 "violation_rate": info_sums["violation"] / steps, "train_reach_rate": float(reached),
                 "action_std": float(self.actor.log_std.detach().exp().mean())}
         return flat, roll
@@ -456,6 +476,9 @@ class PPOTrainer:
         next_eval = (self.step // eval_every + 1) * eval_every
         while self.step < cfg.total_steps:
             t0 = time.perf_counter()
+            if getattr(cfg, "lr_decay", False):  # MAPPO's linear decay, by env steps done
+                for g in self.opt.param_groups:
+                    g["lr"] = cfg.lr * max(0.0, 1.0 - self.step / cfg.total_steps)
             batch, roll = self.collect()
             t1 = time.perf_counter()
             stats = ppo_update(self.actor, self.critic, self.opt, batch, cfg, self.value_norm, self.rng)
@@ -468,6 +491,7 @@ class PPOTrainer:
             row: dict[str, Any] = {"step": self.step, "iteration": self.iteration, "wall_s": round(self.wall, 1),
                                    **{k: round(v, 5) for k, v in roll.items()},
                                    **{k: round(v, 5) for k, v in stats.items()},
+                                   "lr": round(self.opt.param_groups[0]["lr"], 7),
                                    "collect_s": round(t1 - t0, 2), "update_s": round(time.perf_counter() - t1, 2)}
             if self.step >= next_eval or self.step >= cfg.total_steps:
                 next_eval = (self.step // eval_every + 1) * eval_every
@@ -484,8 +508,8 @@ class PPOTrainer:
             log.append(**row)
             self.save(last, best_score=self.best)
             if "eval_s" in row:  # the PNG costs a matplotlib figure: redraw it with each evaluation
-                log.plot(["episode_return", "train_reach_rate", "eval_reach_rate", "collision_rate", "violation_rate",
-                          "value_loss"], title=f"{self.method} {cfg.world} N={cfg.n_agents}")
+                log.plot(["episode_return", "train_return", "eval_return", "eval_reach_rate",
+                          "eval_collision_avoidance_pct", "collision_rate", "action_std"], title=f"{self.method} {cfg.world} N={cfg.n_agents}")
             if bar is not None:
                 bar.update(min(per_iter, cfg.total_steps - bar.n))
                 bar.set_postfix(ret=f"{roll['episode_return']:.2f}", reach=f"{roll['train_reach_rate']:.2f}")
@@ -511,7 +535,8 @@ def _check_config(cfg) -> None:
             raise ValueError(f"{k} must be a positive integer, got {v!r}")
     checks = {"lr": cfg.lr > 0, "clip": 0 < cfg.clip < 1, "gamma": 0 < cfg.gamma <= 1,
               "gae_lambda": 0 <= cfg.gae_lambda <= 1, "entropy_coef": cfg.entropy_coef >= 0,
-              "max_grad_norm": cfg.max_grad_norm > 0, "eval_every": cfg.eval_every >= 0}
+              "max_grad_norm": cfg.max_grad_norm > 0, "eval_every": cfg.eval_every >= 0,
+              "train_collision_penalty": cfg.train_collision_penalty >= 0}
     for k, ok in checks.items():
         if not (ok and math.isfinite(getattr(cfg, k))):
             raise ValueError(f"{k}={getattr(cfg, k)!r} is out of range")
@@ -567,6 +592,13 @@ def add_ppo_options(p, cfg) -> None:
     p.add_argument("--eval-seeds", type=positive_int, default=cfg.eval_seeds)
     p.add_argument("--action", choices=["residual", "direct"], default="residual" if cfg.residual else "direct",
                    help="residual: Gaussian centred on k(x) + network (default); direct: the network alone")
+    p.add_argument("--entropy", type=float, default=cfg.entropy_coef, help="entropy bonus coefficient (>= 0)")
+    p.add_argument("--collision-penalty", type=float, default=cfg.train_collision_penalty,
+                   help="training-only penalty per agent-step in collision (the env's is 1; evaluation uses the env's)")
+    p.add_argument("--cap-progress", action=argparse.BooleanOptionalAction, default=cfg.cap_progress,
+                   help="training-only: progress reward capped at the distance flown (no reward for wall tunnelling)")
+    p.add_argument("--lr-decay", action=argparse.BooleanOptionalAction, default=cfg.lr_decay,
+                   help="linear learning-rate decay to 0 over the run (MAPPO's use_linear_lr_decay)")
     p.add_argument("--ship", default=None, help="also copy the final checkpoint (+ .json) to this path")
 
 
@@ -575,7 +607,9 @@ def config_from_args(cls, args):
                seed=args.seed, eval_every=args.eval_every or 0, n_envs=args.envs,
                episode_steps=args.episode_steps, hidden=args.hidden, lr=args.lr, epochs=args.epochs,
                minibatches=args.minibatches, eval_agents=args.eval_agents or args.agents,
-               eval_steps=args.eval_steps, eval_seeds=args.eval_seeds, residual=args.action == "residual")
+               eval_steps=args.eval_steps, eval_seeds=args.eval_seeds, residual=args.action == "residual",
+               entropy_coef=args.entropy, train_collision_penalty=args.collision_penalty, lr_decay=args.lr_decay,
+               cap_progress=args.cap_progress)
 
 
 def run_cli(method: str, cls, train_fn, argv: list[str], default_steps: int) -> int:

@@ -1,0 +1,80 @@
+"""The training reward of the MARL baselines (MAPPO, InforMARL, PIC): the env's reward with two
+training-only changes, each measured on the first-pass checkpoints (docs/baselines.md, "Training
+reward and schedules").  Evaluation, the logged ``episode_return`` and every table use the env's
+own reward.
+
+- ``collision_penalty``: charged per agent-step in collision (agent or wall) instead of the env's 1.
+  The env pays 10 per metre of progress, so at 1 per step a pass through a neighbour costs less
+  than the speed that caused it buys (MPE's and InforMARL's navigation tasks make a collision cost
+  several goal-distances of reward).
+- ``cap_progress``: the progress term is capped at the distance the agent actually flew that step (in the env's path
+  metric: horizontal distance + |dz|).
+  In the maze the env's progress is the drop of the remaining maze-path length (distance to the next
+  cell centre + one cell per remaining hop), which falls by whole cells when an unfiltered agent
+  flies through a wall into a cell further along its path (walls are not physical for an unfiltered
+  policy).  Measured on the first-pass ``mappo_maze.pt`` (8 agents, seeds 10000-10001, 600 steps):
+  44.4 of its 84.0 m of progress were more progress than distance flown.  In the empty world progress
+  is the drop of the straight distance to the goal, never more than the distance flown, so the cap
+  changes nothing there.
+
+The tracker works on the batch API: ``reset(obs)`` after ``env.reset``, then ``__call__(res)`` after
+each ``env.step_array`` -> (training reward, env reward), arrays of shape (N,).  Per agent, batched.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["TrainReward"]
+
+
+@dataclass
+class TrainReward:
+    """Rewrites one env's step rewards into the training reward (see the module docstring)."""
+
+    env: object  # a maicbf_env ParallelEnv (or its unwrapped env)
+    collision_penalty: float = 1.0
+    cap_progress: bool = False
+
+    def __post_init__(self):
+        if not (np.isfinite(self.collision_penalty) and self.collision_penalty >= 0):
+            raise ValueError(f"collision_penalty must be a finite number >= 0, got {self.collision_penalty!r}")
+        base = getattr(self.env, "unwrapped", self.env)
+        self.layout = base.layout
+        self.config = base.swarm.config  # the env's reward weights
+        self._pos = list(self.layout.pos_idx)
+        self._prev = None
+        self._reached = None
+
+    def reset(self, obs: np.ndarray) -> None:
+        """obs (N, obs_dim) of the episode's first step."""
+        self._prev = self.layout.own_state(np.asarray(obs, dtype=np.float64))[:, self._pos]
+        self._reached = np.zeros(len(obs), dtype=bool)
+
+    def __call__(self, res) -> tuple[np.ndarray, np.ndarray]:
+        """A ``StepResult`` -> (training reward, env reward), float32 (N,)."""
+        if self._prev is None:
+            raise RuntimeError("TrainReward: call reset(obs) after env.reset first")
+        c, info = self.config, res.info
+        r = np.asarray(res.reward, dtype=np.float64)
+        col = (np.asarray(info["collision_agent"]) | np.asarray(info["collision_wall"])).astype(np.float64)
+        pos = self.layout.own_state(np.asarray(res.obs, dtype=np.float64))[:, self._pos]  # p - goal: deltas are dp
+        train = r - (self.collision_penalty - c.collision_penalty) * col
+        if self.cap_progress and c.progress_weight > 0:
+            reached = np.asarray(info["reached"], dtype=bool)
+            arrived = reached & ~self._reached
+            # the env's reward, term by term (swarm.py): recover the progress term
+            progress = (r - c.goal_bonus * arrived + c.collision_penalty * col
+                        + c.violation_penalty * np.asarray(info["input_violation"], dtype=np.float64)
+                        + c.out_of_bounds_penalty * np.asarray(info["out_of_bounds"], dtype=np.float64)
+                        ) / c.progress_weight
+            # in the env's path metric: horizontal length + |dz| (remaining = xy path + |z - goal_z|)
+            dp = pos - self._prev
+            flown = np.linalg.norm(dp[:, :2], axis=1) + np.abs(dp[:, 2:]).sum(axis=1)
+            # 0.1 mm of slack: float32 observations round positions by ~1e-6 m; a wall crossing is ~1 m
+            train = train - c.progress_weight * np.clip(progress - flown - 1e-4, 0.0, None)
+            self._reached |= reached
+        self._prev = pos
+        return train.astype(np.float32), r.astype(np.float32)

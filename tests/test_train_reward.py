@@ -1,0 +1,62 @@
+"""The MARL baselines' training reward (maicbf_env/learning/train_reward.py)."""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+import maicbf_env
+from maicbf_env.learning.train_reward import TrainReward
+from maicbf_env.policies import make
+
+
+def _info(n, col=None, reached=None):
+    z = np.zeros(n, dtype=bool)
+    return {"collision_agent": z.copy() if col is None else col, "collision_wall": z.copy(), "input_violation": z.copy(),
+            "out_of_bounds": z.copy(), "reached": z.copy() if reached is None else reached}
+
+
+def test_collision_penalty_and_progress_cap_on_a_synthetic_step():
+    env = maicbf_env.parallel_env(n_agents=3, world="maze")
+    obs, _ = env.reset(seed=0)
+    obs = np.stack([obs[a] for a in env.possible_agents])
+    lay = env.unwrapped.layout
+    pos = list(lay.own.start + i for i in lay.pos_idx)
+    tr = TrainReward(env, collision_penalty=10.0, cap_progress=True)
+    tr.reset(obs)
+    nxt = obs.copy()
+    nxt[:, pos[0]] += 0.1  # every agent flew 0.1 m
+    progress = np.array([0.05, 0.5, 0.1])  # agent 1: 0.5 m of path progress (a wall crossed)
+    col = np.array([False, False, True])
+    env_r = (10.0 * progress - 1.0 * col).astype(np.float32)
+    train, env_out = tr(SimpleNamespace(obs=nxt, reward=env_r, info=_info(3, col=col)))
+    np.testing.assert_allclose(env_out, env_r, atol=1e-6)
+    # agent 0 unchanged; agent 1 paid only for the 0.1 m it flew; agent 2 pays 10 per collision step
+    np.testing.assert_allclose(train, [0.5, 1.0 + 1e-3, 1.0 - 10.0], atol=1e-4)
+
+
+def test_defaults_are_the_env_reward_and_empty_world_progress_is_never_capped():
+    env = maicbf_env.parallel_env(n_agents=4, world="empty", max_steps=50)
+    o, _ = env.reset(seed=1)
+    obs = np.stack([o[a] for a in env.possible_agents])
+    plain, capped = TrainReward(env), TrainReward(env, cap_progress=True)
+    plain.reset(obs)
+    capped.reset(obs)
+    pol = make("nominal", env)
+    pol.reset(4, 1)
+    for _ in range(50):
+        res = env.unwrapped.step_array(pol.act(obs))
+        obs = res.obs
+        a, e = plain(res)
+        b, _ = capped(res)
+        np.testing.assert_allclose(a, res.reward, atol=1e-6)
+        np.testing.assert_allclose(b, res.reward, atol=1e-5)  # straight-line progress <= distance flown
+        assert np.array_equal(e, res.reward)
+
+
+def test_bad_options_and_order():
+    env = maicbf_env.parallel_env(n_agents=2, world="empty")
+    with pytest.raises(ValueError, match="collision_penalty"):
+        TrainReward(env, collision_penalty=-1.0)
+    with pytest.raises(RuntimeError, match="reset"):
+        TrainReward(env)(SimpleNamespace(obs=np.zeros((2, 95)), reward=np.zeros(2), info=_info(2)))
