@@ -7,15 +7,19 @@ own reward.
   The env pays 10 per metre of progress, so at 1 per step a pass through a neighbour costs less
   than the speed that caused it buys (MPE's and InforMARL's navigation tasks make a collision cost
   several goal-distances of reward).
-- ``cap_progress``: the progress term is capped at the distance the agent actually flew that step (in the env's path
-  metric: horizontal distance + |dz|).
+- ``cap_progress``: the progress term is capped at the distance the agent actually flew that step (in
+  the env's path metric: horizontal distance + |dz|), and at ``v_max * dt``, what the model's speed
+  envelope (0.2 m/s for the quadrotor) allows in one step.
   In the maze the env's progress is the drop of the remaining maze-path length (distance to the next
   cell centre + one cell per remaining hop), which falls by whole cells when an unfiltered agent
   flies through a wall into a cell further along its path (walls are not physical for an unfiltered
   policy).  Measured on the first-pass ``mappo_maze.pt`` (8 agents, seeds 10000-10001, 600 steps):
   44.4 of its 84.0 m of progress were more progress than distance flown.  In the empty world progress
-  is the drop of the straight distance to the goal, never more than the distance flown, so the cap
-  changes nothing there.
+  is the drop of the straight distance to the goal, never more than the distance flown.  The speed
+  cap: with the distance cap alone (and the collision penalty 10), MAPPO in the maze still declined
+  (evaluation 100 -> 69 % collision-free over 84k env steps), its agents above 0.2 m/s on 29 % of
+  agent-steps against 0 % for k(x): immediate progress from speed is credited at once, the
+  collisions it causes later and noisily.  Above the envelope the extra progress now earns nothing.
 
 The tracker works on the batch API: ``reset(obs)`` after ``env.reset``, then ``__call__(res)`` after
 each ``env.step_array`` -> (training reward, env reward), arrays of shape (N,).  Per agent, batched.
@@ -45,6 +49,8 @@ class TrainReward:
         self.layout = base.layout
         self.config = base.swarm.config  # the env's reward weights
         self._pos = list(self.layout.pos_idx)
+        v_max = getattr(base.swarm.model, "v_max", None)
+        self._step_cap = float(v_max) * float(self.config.dt) if v_max else None
         self._prev = None
         self._reached = None
 
@@ -74,6 +80,10 @@ class TrainReward:
             dp = pos - self._prev
             flown = np.linalg.norm(dp[:, :2], axis=1) + np.abs(dp[:, 2:]).sum(axis=1)
             # 0.1 mm of slack: float32 observations round positions by ~1e-6 m; a wall crossing is ~1 m
+            # ... and at what an agent within the speed envelope can fly in one step: progress bought by
+            # flying faster than the envelope earns nothing more (it still risks collisions)
+            if self._step_cap is not None:
+                flown = np.minimum(flown, self._step_cap)
             train = train - c.progress_weight * np.clip(progress - flown - 1e-4, 0.0, None)
             self._reached |= reached
         self._prev = pos
