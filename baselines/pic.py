@@ -137,6 +137,7 @@ class PICConfig:
     # the logged eval_return use the env's).  At 1 a maze corner cut through a wall pays for itself
     # in progress; see docs/baselines.md ("Training reward and schedules")
     train_collision_penalty: float = 1.0
+    collision_margin: float = 0.0  # ours: the penalty applies this many metres outside a collision too
     cap_progress: bool = False  # ours: progress capped at the distance flown (maicbf_env/learning/train_reward.py)
 
     def __post_init__(self):
@@ -622,7 +623,8 @@ def train(config: PICConfig, *, resume: bool = False, progress: bool = True, sav
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     env = parallel_env(**cfg.env_kwargs())
-    train_reward = TrainReward(env, float(cfg.train_collision_penalty), bool(cfg.cap_progress))
+    train_reward = TrainReward(env, float(cfg.train_collision_penalty), bool(cfg.cap_progress),
+                               float(cfg.collision_margin))
     swarm = env.unwrapped.swarm
     layout, n, m = swarm.layout, cfg.n_agents, swarm.n_input
     act_high = swarm.action_bounds()[1].astype(float)
@@ -813,6 +815,8 @@ def train_cli(argv: list[str] | None = None) -> int:
                    help="velocity references up to this x the speed envelope")
     p.add_argument("--collision-penalty", type=float, default=d.train_collision_penalty,
                    help="training-only penalty per agent-step in collision (the env's is 1; evaluation uses the env's)")
+    p.add_argument("--collision-margin", type=float, default=d.collision_margin,
+                   help="training-only: metres outside a collision where the collision penalty already applies")
     p.add_argument("--cap-progress", action="store_true",
                    help="training-only: progress reward capped at the distance flown (no reward for wall tunnelling)")
     p.add_argument("--keep-best", action="store_true",
@@ -830,7 +834,7 @@ def train_cli(argv: list[str] | None = None) -> int:
                         total_steps=a.steps, seed=a.seed, batch_size=a.batch_size, update_every=a.update_every,
                         actor_updates=a.updates, critic_updates=a.critic_updates, actor_lr=a.actor_lr,
                         critic_lr=a.critic_lr, gamma=a.gamma, noise_scale=a.noise, pool=a.pool, critic_readout=a.critic_readout,
-                        buffer_size=a.buffer_size, keep_best=a.keep_best, actor_delay=a.actor_delay, action=a.action, action_repeat=a.action_repeat, v_scale=a.v_scale, residual_scale=a.residual_scale, train_collision_penalty=a.collision_penalty, cap_progress=a.cap_progress, eval_every=a.eval_every or 0, out=a.out)
+                        buffer_size=a.buffer_size, keep_best=a.keep_best, actor_delay=a.actor_delay, action=a.action, action_repeat=a.action_repeat, v_scale=a.v_scale, residual_scale=a.residual_scale, train_collision_penalty=a.collision_penalty, cap_progress=a.cap_progress, collision_margin=a.collision_margin, eval_every=a.eval_every or 0, out=a.out)
     except ValueError as err:
         p.error(str(err))
     ship = None

@@ -68,3 +68,20 @@ def test_bad_options_and_order():
         TrainReward(env, collision_penalty=-1.0)
     with pytest.raises(RuntimeError, match="reset"):
         TrainReward(env)(SimpleNamespace(obs=np.zeros((2, 95)), reward=np.zeros(2), info=_info(2)))
+
+
+def test_margin_charges_the_penalty_near_a_collision():
+    env = maicbf_env.parallel_env(n_agents=3, world="empty")
+    o, _ = env.reset(seed=0)
+    obs = np.stack([o[a] for a in env.possible_agents])
+    r = env.unwrapped.swarm.config.agent_radius
+    tr = TrainReward(env, collision_penalty=10.0, margin=0.1)
+    tr.reset(obs)
+    info = _info(3)
+    info["min_distance"] = np.array([2 * r + 0.05, 2 * r + 0.5, 2 * r + 0.5])  # agent 0 near a neighbour
+    info["min_wall_distance"] = np.array([5.0, r + 0.05, 5.0])  # agent 1 near a wall
+    train, env_r = tr(SimpleNamespace(obs=obs, reward=np.zeros(3, np.float32), info=info))
+    np.testing.assert_allclose(train, [-10.0, -10.0, 0.0])
+    np.testing.assert_allclose(env_r, 0.0)
+    with pytest.raises(ValueError, match="margin"):
+        TrainReward(env, margin=-0.1)

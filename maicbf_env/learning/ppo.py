@@ -174,6 +174,7 @@ class PPOConfig:
     # logged ``episode_return`` and every table use the env's own reward.
     train_collision_penalty: float = 1.0
     cap_progress: bool = False
+    collision_margin: float = 0.0  # metres: the penalty applies this far outside a collision too
     # MAPPO's use_linear_lr_decay: lr linearly to 0 over the run (a curve that settles, not one that
     # keeps moving at full step size)
     lr_decay: bool = False
@@ -324,7 +325,8 @@ class PPOTrainer:
                                   max_steps=cfg.episode_steps) for _ in range(cfg.n_envs)]
         # the training reward: the env's with the training-only changes of the config
         self.train_rewards = [TrainReward(env, float(getattr(cfg, "train_collision_penalty", 1.0)),
-                                          bool(getattr(cfg, "cap_progress", False))) for env in self.envs]
+                                          bool(getattr(cfg, "cap_progress", False)),
+                                          float(getattr(cfg, "collision_margin", 0.0))) for env in self.envs]
         base = self.envs[0].unwrapped
         self.layout = base.layout
         self.model = base.swarm.model
@@ -595,6 +597,8 @@ def add_ppo_options(p, cfg) -> None:
     p.add_argument("--entropy", type=float, default=cfg.entropy_coef, help="entropy bonus coefficient (>= 0)")
     p.add_argument("--collision-penalty", type=float, default=cfg.train_collision_penalty,
                    help="training-only penalty per agent-step in collision (the env's is 1; evaluation uses the env's)")
+    p.add_argument("--collision-margin", type=float, default=cfg.collision_margin,
+                   help="training-only: metres outside a collision where the collision penalty already applies")
     p.add_argument("--cap-progress", action=argparse.BooleanOptionalAction, default=cfg.cap_progress,
                    help="training-only: progress reward capped at the distance flown (no reward for wall tunnelling)")
     p.add_argument("--lr-decay", action=argparse.BooleanOptionalAction, default=cfg.lr_decay,
@@ -609,7 +613,7 @@ def config_from_args(cls, args):
                minibatches=args.minibatches, eval_agents=args.eval_agents or args.agents,
                eval_steps=args.eval_steps, eval_seeds=args.eval_seeds, residual=args.action == "residual",
                entropy_coef=args.entropy, train_collision_penalty=args.collision_penalty, lr_decay=args.lr_decay,
-               cap_progress=args.cap_progress)
+               cap_progress=args.cap_progress, collision_margin=args.collision_margin)
 
 
 def run_cli(method: str, cls, train_fn, argv: list[str], default_steps: int) -> int:

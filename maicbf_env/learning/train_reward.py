@@ -7,6 +7,12 @@ own reward.
   The env pays 10 per metre of progress, so at 1 per step a pass through a neighbour costs less
   than the speed that caused it buys (MPE's and InforMARL's navigation tasks make a collision cost
   several goal-distances of reward).
+- ``margin``: the penalty is charged within ``margin`` metres of a collision (agent distance below
+  2r + margin, wall distance below r + margin), a safety margin that gives the penalty some steps
+  of warning.  Without it (penalty 10, the caps below) MAPPO in the maze learned to stop hitting
+  agents (44 -> 0 agent-collision steps against k(x) in eight 300-step episodes) by swerving,
+  and hit walls instead (0 -> 351): k(x) itself passes maze corners 0.19 m from the walls (1 % of
+  its agent-steps within 0.2 m), 9 cm outside a collision.
 - ``cap_progress``: the progress term is capped at the distance the agent actually flew that step (in
   the env's path metric: horizontal distance + |dz|), and at ``v_max * dt``, what the model's speed
   envelope (0.2 m/s for the quadrotor) allows in one step.
@@ -41,10 +47,13 @@ class TrainReward:
     env: object  # a maicbf_env ParallelEnv (or its unwrapped env)
     collision_penalty: float = 1.0
     cap_progress: bool = False
+    margin: float = 0.0  # metres added to the collision distances (2r to agents, r to walls) for the penalty
 
     def __post_init__(self):
         if not (np.isfinite(self.collision_penalty) and self.collision_penalty >= 0):
             raise ValueError(f"collision_penalty must be a finite number >= 0, got {self.collision_penalty!r}")
+        if not (np.isfinite(self.margin) and self.margin >= 0):
+            raise ValueError(f"margin must be a finite number >= 0, got {self.margin!r}")
         base = getattr(self.env, "unwrapped", self.env)
         self.layout = base.layout
         self.config = base.swarm.config  # the env's reward weights
@@ -67,7 +76,13 @@ class TrainReward:
         r = np.asarray(res.reward, dtype=np.float64)
         col = (np.asarray(info["collision_agent"]) | np.asarray(info["collision_wall"])).astype(np.float64)
         pos = self.layout.own_state(np.asarray(res.obs, dtype=np.float64))[:, self._pos]  # p - goal: deltas are dp
-        train = r - (self.collision_penalty - c.collision_penalty) * col
+        # the penalty: the env's 1 per collision step replaced by collision_penalty per step within the
+        # collision distances + margin (a real collision always counts)
+        near = col.astype(bool)
+        if self.margin > 0:
+            near = near | (np.asarray(info["min_distance"]) < 2 * c.agent_radius + self.margin) \
+                | (np.asarray(info["min_wall_distance"]) < c.agent_radius + self.margin)
+        train = r + c.collision_penalty * col - self.collision_penalty * near
         if self.cap_progress and c.progress_weight > 0:
             reached = np.asarray(info["reached"], dtype=bool)
             arrived = reached & ~self._reached
