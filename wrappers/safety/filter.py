@@ -22,6 +22,7 @@ import warnings
 import numpy as np
 from scipy.spatial import cKDTree
 
+from . import kernels
 from .config import REPORT_KEYS, FilterConfig
 from .momentum import DeadlockMomentum
 from .numerics import group_norms
@@ -66,8 +67,11 @@ class SafetyFilter:
                 raise ValueError(msg + "; raise it or pass FilterConfig(allow_short_sensing=True)")
             warnings.warn(msg + ": the no-collision guarantee does NOT hold", stacklevel=2)
         self.short_sensing = self.sensing_radius < need
+        self.use_kernels = kernels.resolve(cfg.kernels)
+        if self.use_kernels:
+            kernels.warm_up()  # compile / load the kernels here, not inside the first filtered step
         self.rows = ConstraintBuilder(model, self.plan, self.agent_radius, self.sensing_radius,
-                                      cfg.collision_prediction, cfg.feasibility_tolerance)
+                                      cfg.collision_prediction, cfg.feasibility_tolerance, self.use_kernels)
         self.momentum = DeadlockMomentum(model, cfg.momentum_gamma, cfg.momentum_eta, cfg.momentum_eps,
                                          cfg.momentum_window, self.reach_tolerance, kind=cfg.momentum)
         self.world = None
@@ -167,13 +171,14 @@ class SafetyFilter:
         trig = np.zeros(N, dtype=bool)
         exact = np.zeros(N, dtype=bool)
         if len(rows.agent):
-            trig = rows.violated(delta, cfg.feasibility_tolerance) & ~brake
+            trig = self._violated(rows, delta) & ~brake
             if trig.any():
                 if cfg.mode == "mpc-icbf":
                     delta, exact = solve_aggregated(delta, delta_des, L, U, rows, trig, beta=cfg.beta,
                                                     iterations=cfg.sqp_iterations,
                                                     tolerance=cfg.feasibility_tolerance,
-                                                    fallback_solver=cfg.fallback_qp_solver)
+                                                    fallback_solver=cfg.fallback_qp_solver,
+                                                    compiled=self.use_kernels)
                 else:
                     delta, exact = solve_exact(delta, delta_des, L, U, rows, trig, cfg.qp_solver,
                                                cfg.feasibility_tolerance)
@@ -182,7 +187,7 @@ class SafetyFilter:
         # (the rows' comparisons are False for nan), -> backup
         fail = ~np.isfinite(delta).all(axis=1)
         if len(rows.agent):
-            fail |= rows.violated(delta, cfg.feasibility_tolerance)
+            fail |= self._violated(rows, delta)
         if fail.any():
             delta[fail] = 0.0
             brake |= fail
@@ -210,6 +215,11 @@ class SafetyFilter:
         self.last_timing = {"setup": t1 - t0, "constraints": t2 - t1, "solve": t3 - t2,
                             "total": time.perf_counter() - t0, **con.section_times}
         return u, rep
+
+    def _violated(self, rows, delta):
+        """Agents with a row violated by more than the tolerance (kernels: one pass, no temporaries)."""
+        tol = self.config.feasibility_tolerance
+        return kernels.rows_violated(rows, delta, tol) if self.use_kernels else rows.violated(delta, tol)
 
     def constraints(self, x: np.ndarray, L: np.ndarray, U: np.ndarray, tree: cKDTree | None = None) -> Constraints:
         """The rows, trust scale, brake set, unsafe agents and barrier values for states x and the

@@ -23,6 +23,7 @@ from scipy.spatial import cKDTree
 
 from maicbf_env.worlds import point_box_distance_pairs
 
+from . import kernels
 from .numerics import group_norms, serial_matmul
 from .plan import TRUST_SCALES, BackupPlan, PlanMargins
 from .protocols import FilterModel, FilterWorld
@@ -81,6 +82,45 @@ class WallTables:
     def of(cls, world: FilterWorld) -> "WallTables":
         grid, boxes = world.wall_grid, world.walls_padded
         return cls(grid, *(np.ascontiguousarray(boxes[grid, q]) for q in range(4)))
+
+
+@dataclass
+class _AgentMajorMargins:
+    pos: np.ndarray  # (N, d S): sample positions, axis-major columns (k S + s)
+    full: np.ndarray  # (N, S) full-scale margin
+    zero: np.ndarray  # (N, S) zero-scale margin
+    mz: np.ndarray  # (N, S) motion bound after the sample at delta = 0
+    md: np.ndarray  # (N, S) its extra for a full-box deviation
+    gs: np.ndarray  # (N, S) state part of the gap bound (+inf after the last sample)
+    gd: np.ndarray  # (N, S) deviation part of the gap bound (0 after the last sample)
+    gap_all: np.ndarray  # (S,) uniform gap motion (+inf after the last sample)
+
+
+class _CompiledPlanMaps:
+    """The plan's linear maps side by side, so that the compiled margins need two products per
+    agent block: x [P_axis | E_env | E^T] and du [|E A^(tau-1) B| | gap deviation gain]."""
+
+    def __init__(self, plan: BackupPlan):
+        model = plan.model
+        self.S, self.d, self.q = len(plan.samples), model.pos_dim, model.envelope_matrix.shape[0]
+        self.Mx = np.ascontiguousarray(np.hstack([plan.pos_from_state_axis, plan.env_from_state,
+                                                  np.asarray(model.envelope_matrix).T]), dtype=np.float64)
+        self.Md = np.ascontiguousarray(np.hstack([plan.env_deviation_gain, plan.gap_deviation_gain]), dtype=np.float64)
+        self.EG = np.ascontiguousarray(plan.disp_env_gain_t, dtype=np.float64)
+        self.GSG = np.ascontiguousarray(plan.gap_state_gain, dtype=np.float64)
+        self.gap_motion = np.ascontiguousarray(plan.gap_motion, dtype=np.float64)
+        self.gap_all = np.append(self.gap_motion, np.inf)
+
+
+def _agent_major_margins(maps: _CompiledPlanMaps, x: np.ndarray, du_full: np.ndarray) -> _AgentMajorMargins:
+    """``BackupPlan.margins`` for the kernels, agent-major: the same quantities (to rounding: the
+    products are grouped differently), from two BLAS products and one kernel, without the
+    transposes to (S, N)."""
+    XA = serial_matmul(np.ascontiguousarray(x, dtype=np.float64), maps.Mx)
+    DA = serial_matmul(np.ascontiguousarray(du_full, dtype=np.float64), maps.Md)
+    pos, full, zero, mz, md, gs, gd = kernels.margins(XA, DA, maps.EG, maps.GSG, maps.gap_motion, maps.d, maps.S,
+                                                      maps.q)
+    return _AgentMajorMargins(pos, full, zero, mz, md, gs, gd, maps.gap_all)
 
 
 class _RowCollector:
@@ -143,8 +183,13 @@ class ConstraintBuilder:
     """Builds the rows, the brake set and the trust region of one step (see the module notes)."""
 
     def __init__(self, model: FilterModel, plan: BackupPlan, agent_radius: float, sensing_radius: float,
-                 collision_prediction: bool = True, tolerance: float = 0.0):
+                 collision_prediction: bool = True, tolerance: float = 0.0, compiled: bool = False):
         self.model, self.plan = model, plan
+        # compiled: the per-sample pair and wall loops run in kernels.py (the same rows, in the same
+        # order, to rounding); else the whole-array numpy code below
+        self.compiled = bool(compiled)
+        self._gain = np.ascontiguousarray(np.stack(plan.deviation_gain_axis))  # (d, S, m) for the kernels
+        self._maps = _CompiledPlanMaps(plan) if self.compiled else None
         self.agent_radius = float(agent_radius)
         # the solvers accept a row violated by up to ``tolerance``: every row's requirement is raised
         # by it, so an accepted point still meets the unraised one (docs/safety.md)
@@ -170,6 +215,8 @@ class ConstraintBuilder:
     def build(self, x: np.ndarray, L: np.ndarray, U: np.ndarray, tree: cKDTree | None = None) -> Constraints:
         """Rows for states x (N, n) and deviation box [L, U] (N, m); ``tree``: a cKDTree of the
         positions (built here when not given)."""
+        if self.compiled:
+            return self._build_compiled(x, L, U, tree)
         model = self.model
         N = len(x)
         times = [time.perf_counter()]
@@ -192,6 +239,75 @@ class ConstraintBuilder:
             self._altitude_rows(pos, reach, widest_margin, margins, rows, out)
         times.append(time.perf_counter())
         out.rows, out.scale = self._trust_region(rows.parts, margins, N)
+        times.append(time.perf_counter())
+        out.section_times = dict(zip(("margins", "pairs", "walls", "rows"), np.diff(times)))
+        return out
+
+    def _build_compiled(self, x, L, U, tree):
+        """``build`` with the compiled kernels (kernels.py) on agent-major plan arrays: the same
+        rows in the same order, the same brake / unsafe / barrier / scale decisions (to rounding).
+        Agent-major: a pair or agent-wall kernel reads each agent's samples from a few consecutive
+        cache lines instead of one line per sample (what keeps the cost per agent flat at 10^4)."""
+        model, plan = self.model, self.plan
+        N = len(x)
+        r, mc, tol = self.agent_radius, self.step_motion, self.tolerance
+        times = [time.perf_counter()]
+        du_full = np.maximum(np.abs(L), np.abs(U))
+        mg = _agent_major_margins(self._maps, x, du_full)
+        times.append(time.perf_counter())
+        widest_margin = mg.full.max(axis=1)
+        reach = model.displacement_bound(x, du_full)
+        pos = x[:, model.pos_idx]
+        out = Constraints(None, None, np.zeros(N, dtype=bool), np.zeros(N, dtype=bool), np.full(N, np.inf))
+        du_norm = group_norms(du_full, du_full.shape[1])[:, 0]
+        neg_reach = -(du_norm[:, None] * plan.deviation_gain_norm[None, :])  # (N, S)
+        row_slack = (mg.full - neg_reach).max(axis=1)
+        gain = self._gain
+        parts = []
+        predict = bool(self.collision_prediction)
+        if N >= 2:
+            if tree is None:
+                tree = cKDTree(pos)
+            pairs = tree.query_pairs(self.pair_query_radius(reach, widest_margin), output_type="ndarray")
+            if len(pairs):
+                i, j = (np.ascontiguousarray(pairs[:, k], dtype=np.int64) for k in (0, 1))
+                parts += kernels.pair_rows(
+                    i, j, np.ascontiguousarray(pos, dtype=float), np.ascontiguousarray(x, dtype=float), du_full,
+                    reach + widest_margin, widest_margin, model, predict, r, mc, tol, mg.pos, mg.zero, mg.full,
+                    neg_reach, row_slack, gain, out.brake, out.unsafe_now, out.min_barrier)
+        times.append(time.perf_counter())
+        if self.walls is not None:
+            cells = self._world.cell_of(pos[:, :2])
+            thr = (reach + (r + mc + widest_margin)) * (1.0 + 1e-9) + 1e-12
+            near_lim = np.stack([reach, r + mc + widest_margin], axis=1)
+            px, py = np.ascontiguousarray(pos[:, 0]), np.ascontiguousarray(pos[:, 1])
+            parts.append(kernels.wall_rows(
+                px, py, np.ascontiguousarray(cells, dtype=np.int64), self.walls, thr, near_lim, predict, r, mc, tol,
+                mg.pos, mg.zero, mg.full, neg_reach, row_slack, gain, out.brake, out.unsafe_now, out.min_barrier))
+        if self.height is not None:
+            H = self.height
+            z = pos[:, 2]
+            out.unsafe_now |= (z < r) | (z > H - r)
+            for sign, gap in ((1.0, z), (-1.0, H - z)):  # floor, ceiling
+                ai = np.flatnonzero(gap - reach <= r + mc + widest_margin) if predict else np.arange(N)
+                if len(ai):
+                    parts.append(kernels.plane_rows(ai.astype(np.int64), mg.pos, 2, H, sign, mg.zero, mg.full,
+                                                    neg_reach, row_slack, gain, r + mc, r + mc + tol, out.brake,
+                                                    out.min_barrier))
+        times.append(time.perf_counter())
+        parts = [p for p in parts if len(p[0])]
+        m = model.input_dim
+        if parts:
+            agent = np.concatenate([p[0] for p in parts])
+            sample = np.concatenate([p[1] for p in parts])
+            normal = np.concatenate([p[2] for p in parts])
+            half = np.concatenate([p[3] for p in parts])
+            bound, scale_idx = kernels.trust_region(agent, sample, half, mg.full, mg.mz, mg.md, mg.gs, mg.gd,
+                                                    mg.gap_all, TRUST_SCALES)
+            out.rows = ConstraintRows(agent, normal, bound)
+        else:
+            out.rows, scale_idx = ConstraintRows.empty(m), np.zeros(N, dtype=np.int64)
+        out.scale = TRUST_SCALES[scale_idx]
         times.append(time.perf_counter())
         out.section_times = dict(zip(("margins", "pairs", "walls", "rows"), np.diff(times)))
         return out
