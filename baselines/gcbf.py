@@ -19,8 +19,8 @@ learned with a distributed controller, as the public code (MIT-REALM/gcbf-pytorc
 * Loss: ``relu(h + eps)`` on unsafe agents, ``relu(-h + eps)`` on safe ones, ``relu(-h_dot - alpha h
   + eps)`` on all (``h_dot = (h(x') - h(x)) / dt`` with the links kept, every agent under its
   current action), and ``||residual||^2``; weights 1, 1, 0.5, 0.05 (SimpleDrone), alpha 1, eps 0.02.
-  Both nets are updated together (Adam, 3e-4 / 1e-3, gradient norm clipped to 1e-3), 10 inner
-  iterations every 500 env steps on balanced samples from the current and the older data.
+  Both nets are updated together (Adam, gradient norm clipped to 1e-3), 10 inner iterations on
+  balanced samples from the current and the older data.
   Exploration: the residual is zeroed (the nominal acts) with a probability that decays from 1 to 0.
 * Test time: agents whose condition holds under the nominal input keep it; the others refine their
   residual with Adam (lr 0.1, at most 30 iterations, GCBF's random gradient noise x 30) on
@@ -38,8 +38,11 @@ What differs from the public code, and why:
   whole swarm's graph jointly) and each agent keeps the best residual it has seen, so refinement
   never increases its violation.
 * The one-step prediction uses the env's exact discrete map; network inputs are scaled as MA-CBF's.
+* Schedule for the budget: updates every 100 env steps (public 500), CBF learning rate 1e-3
+  (public 3e-4; the actor's 1e-3 kept), 400-step scenes of 16 agents in a 4 m arena (SimpleDrone's
+  2 m at half our agent radius); the residual penalty on the residual in units of the input limits.
 
-    maicbf train gcbf --world maze --steps 40000 --out runs/gcbf_maze
+    maicbf train gcbf --world maze --steps 24000 --out runs/gcbf_maze
     policy = maicbf_env.policies.load("gcbf", world="maze")
 """
 
@@ -82,9 +85,10 @@ class GcbfConfig:
     n_agents: int = 16
     world: str = "maze"
     dynamics: str = "quadrotor"
-    area_size: float = 5.0  # ours: the evaluation's densest agent density
-    episode_steps: int = 1500
-    steps: int = 40_000
+    # SimpleDrone: 16 agents in 2 m with 0.05 m drones = 16 in 4 m at our 0.1 m (1.0 agents per m^2)
+    area_size: float = 4.0
+    episode_steps: int = 400  # a new scene (new encounters) after this many env steps
+    steps: int = 24_000
     seed: int = 0
     sensing_radius: float = 1.0  # comm_radius = 10 drone radii
     # labels, in agent radii (collision 2r with agents, r with walls; warning / safe zone 4r, 3r)
@@ -98,11 +102,14 @@ class GcbfConfig:
     coef_safe: float = 1.0
     coef_h_dot: float = 0.5
     coef_action: float = 0.05
+    # units of ||residual||^2: "limits" (over the input limits) or "physical" (u_limit^2 ~ 1/23 as
+    # much); measured both, docs/baselines.md: "physical" let the residual wreck k(x)
+    action_units: str = "limits"
     # optimisation
-    lr_cbf: float = 3e-4
+    lr_cbf: float = 1e-3  # public 3e-4 over 500k env steps; ours ~24k
     lr_actor: float = 1e-3
     grad_clip: float = 1e-3
-    update_every: int = 500  # batch_size: env steps between updates
+    update_every: int = 100  # env steps between updates (public batch_size 500)
     inner_iter: int = 10
     batch_snapshots: int = 64  # ours (public: batch_size // 5 segments of 3 graphs)
     buffer_size: int = 10_000
@@ -136,6 +143,8 @@ class GcbfConfig:
                 raise ValueError(f"GcbfConfig.{f} must be a positive finite number, got {v!r}")
         if self.world not in ("empty", "maze"):
             raise ValueError(f"GcbfConfig.world must be 'empty' or 'maze', got {self.world!r}")
+        if self.action_units not in ("physical", "limits"):
+            raise ValueError(f"GcbfConfig.action_units must be 'physical' or 'limits', got {self.action_units!r}")
         if self.warn_agent <= 2.0 or self.warn_wall <= 1.0:
             raise ValueError("the warning zones must lie beyond the collision distances (2r agents, r walls)")
         return self
@@ -267,7 +276,8 @@ def gcbf_loss(net: GcbfModel, obs: torch.Tensor, idx: torch.Tensor, u_ref: torch
     l_safe = (torch.relu(-h + cfg.eps) * sf).sum() / sf.sum().clamp(min=1.0)
     viol = net.h_dot_violation(obs, g, h, u, u_nb, eps=cfg.eps)
     l_hdot = viol.mean()
-    l_act = (res * res).sum(-1).mean()
+    res_u = res * net.u_limit if cfg.action_units == "physical" else res
+    l_act = (res_u * res_u).sum(-1).mean()
     loss = (cfg.coef_unsafe * l_unsafe + cfg.coef_safe * l_safe + cfg.coef_h_dot * l_hdot
             + cfg.coef_action * l_act)
     with torch.no_grad():
@@ -522,6 +532,8 @@ def train_cli(argv: list[str] | None = None) -> int:
     p.add_argument("--lr-cbf", type=positive_float, default=d.lr_cbf)
     p.add_argument("--lr-actor", type=positive_float, default=d.lr_actor)
     p.add_argument("--batch-snapshots", type=positive_int, default=d.batch_snapshots)
+    p.add_argument("--action-units", choices=("physical", "limits"), default=d.action_units,
+                   help="units of the residual penalty (public code: physical)")
     p.add_argument("--log-every", type=positive_int, default=d.log_every)
     p.add_argument("--eval-agents", type=positive_int, default=d.eval_agents)
     p.add_argument("--eval-steps", type=positive_int, default=d.eval_steps)
@@ -529,7 +541,7 @@ def train_cli(argv: list[str] | None = None) -> int:
     cfg = GcbfConfig(n_agents=a.agents, world=a.world, dynamics=a.dynamics, area_size=a.area_size,
                      episode_steps=a.episode_steps, steps=a.steps, seed=a.seed, update_every=a.update_every,
                      inner_iter=a.inner_iter, lr_cbf=a.lr_cbf, lr_actor=a.lr_actor,
-                     batch_snapshots=a.batch_snapshots, log_every=a.log_every,
+                     batch_snapshots=a.batch_snapshots, action_units=a.action_units, log_every=a.log_every,
                      eval_every=a.eval_every if a.eval_every is not None else d.eval_every,
                      eval_agents=a.eval_agents, eval_steps=a.eval_steps)
     path = train(cfg, out=a.out, resume=a.resume, progress=not a.quiet, threads=a.threads,

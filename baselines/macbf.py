@@ -13,8 +13,8 @@ jointly with the controller, as the public code (MIT-REALM/macbf, ``drones/``) d
   dangerous / safe / medium members (weights 3, 1, 2), and ``min(|u - k|, (u - k)^2)`` on agents
   with only safe members (weight 0.5); total x 10 plus weight decay 1e-8.  ``s'`` is the one-step
   prediction of *all* agents under their current actions (the joint condition of the paper).
-* Training: on-policy; gradients accumulated over ``accum_steps`` = 40 env steps (``INNER_LOOPS``),
-  then applied to the barrier for 10 updates, to the controller for the next 10, and so on.
+* Training: on-policy; gradients accumulated over ``accum_steps`` env steps, then applied to the
+  barrier for 10 updates, to the controller for the next 10, and so on.
 * Test time: the action is refined by gradient steps (lr 1.0, 40 loops) on
   ``sum_j relu(-(h(s') - h(s) + dt * alpha * h))`` for agents that are not all-safe.
 
@@ -31,11 +31,12 @@ What differs from the public code, and why:
   held at zero (a BatchPolicy sees observations only); the public evaluation refines all agents
   jointly through the whole swarm's graph.  Each agent keeps the best action it has seen, so
   refinement never increases its violation.
-* The barrier's weights train on trajectories of ``accum_steps`` env steps per update in a smaller
-  arena at the evaluation's densest agent density (0.64 agents per m^2), not 70,000 full episodes:
-  see ``docs/baselines.md`` for the budget.
+* Training scenes: 16 agents in a 3 m arena (the public Cityscape's encounter density scaled to our
+  collision distance), a new scene every 400 steps; one update per ``accum_steps`` = 20 env steps
+  at learning rate 1e-3 (public: one per 480-step scene at 1e-4, for 70,000 scenes): see
+  ``docs/baselines.md`` for the budget and the measurements behind each choice.
 
-    maicbf train macbf --world maze --steps 150000 --out runs/macbf_maze
+    maicbf train macbf --world maze --steps 60000 --out runs/macbf_maze
     policy = maicbf_env.policies.load("macbf", world="maze")
 """
 
@@ -73,13 +74,15 @@ METHOD = "macbf"
 class MacbfConfig:
     """Defaults from MIT-REALM/macbf ``drones/config.py`` and ``train.py`` unless noted."""
 
-    # training scene (MA-CBF trains with 16 agents; the arena is ours: the densest eval density)
+    # training scene: 16 agents (train.py) in a 3 m arena, the public Cityscape's encounter density
+    # scaled to our collision distance (16 agents on a 1 m grid in 8 m with a 0.6 m collision
+    # check = 16 agents in 2.7 m at our 0.2 m); 1.8 agents per m^2, 2.8x the evaluation's densest
     n_agents: int = 16
     world: str = "maze"
     dynamics: str = "quadrotor"
-    area_size: float = 5.0
-    episode_steps: int = 1500  # a new scene after this many env steps
-    steps: int = 150_000  # env steps of training (the paper: 70,000 iterations of whole episodes)
+    area_size: float = 3.0
+    episode_steps: int = 400  # a new scene (new encounters) after this many env steps; public: 480
+    steps: int = 60_000  # env steps of training (the paper: 70,000 iterations of whole episodes)
     seed: int = 0
     # sensing (TOP_K = 8, OBS_RADIUS = 1.0)
     obs_radius: float = 1.0
@@ -94,9 +97,13 @@ class MacbfConfig:
     weights: tuple[float, ...] = (1.0, 1.0, 3.0, 1.0, 2.0, 0.5)  # dang, safe, d_dang, d_safe, d_med, action
     loss_scale: float = 10.0
     weight_decay: float = 1e-8
+    # units of the action hinge on u - k(x): "limits" (over the input limits, O(1) as the public
+    # code's u is in its own units) or "physical" (weighs it u_limit^2 ~ 1/23 as much); measured
+    # both, docs/baselines.md: "limits" refines to fewer collisions
+    action_units: str = "limits"
     # optimisation (LEARNING_RATE, INNER_LOOPS, the 10/10 alternation of train.py)
-    lr: float = 1e-4
-    accum_steps: int = 40
+    lr: float = 1e-3  # public 1e-4 for 70,000 updates; ours has ~3,000
+    accum_steps: int = 20  # public INNER_LOOPS = 40 per waypoint, one update per 480-step scene
     alternate_every: int = 10
     # test-time refinement (REFINE_LEARNING_RATE, REFINE_LOOPS)
     refine_lr: float = 1.0
@@ -107,9 +114,9 @@ class MacbfConfig:
     action_hidden: tuple[int, ...] = (64, 128, 64)
     # logging
     log_every: int = 2000  # env steps between log rows
-    eval_every: int = 30_000  # env steps between evaluations (0: none)
+    eval_every: int = 20_000  # env steps between evaluations
     eval_agents: int = 16
-    eval_steps: int = 1000
+    eval_steps: int = 600
 
     def validate(self) -> "MacbfConfig":
         for f in ("n_agents", "episode_steps", "steps", "accum_steps", "alternate_every", "refine_loops",
@@ -125,6 +132,8 @@ class MacbfConfig:
             raise ValueError("MacbfConfig.safe_ratio must exceed danger_ratio")
         if self.world not in ("empty", "maze"):
             raise ValueError(f"MacbfConfig.world must be 'empty' or 'maze', got {self.world!r}")
+        if self.action_units not in ("physical", "limits"):
+            raise ValueError(f"MacbfConfig.action_units must be 'physical' or 'limits', got {self.action_units!r}")
         if len(self.weights) != 6 or len(self.eps_deriv) != 3:
             raise ValueError("MacbfConfig.weights needs 6 numbers and eps_deriv 3")
         return self
@@ -250,7 +259,7 @@ def macbf_loss(net: MacbfModel, obs: torch.Tensor, idx: torch.Tensor, u_ref: tor
     l_ddang = _masked_mean(torch.relu(-deriv + e0), dang_f)
     l_dsafe = _masked_mean(torch.relu(-deriv + e1), safe_f)
     l_dmed = _masked_mean(torch.relu(-deriv + e2), med_f)
-    du = (u - u_ref) / net.u_limit
+    du = (u - u_ref) if cfg.action_units == "physical" else (u - u_ref) / net.u_limit
     all_safe = (~m.mask | safe).all(dim=-1).float()  # every present member is safe
     l_act = (((torch.minimum(du.abs(), du * du).sum(-1) * all_safe).sum(-1)) / (1e-4 + all_safe.sum(-1))).mean()
     parts = [l_dang, l_safe, l_ddang, l_dsafe, l_dmed, l_act]
@@ -470,12 +479,15 @@ def train_cli(argv: list[str] | None = None) -> int:
     p.add_argument("--episode-steps", type=positive_int, default=d.episode_steps)
     p.add_argument("--lr", type=positive_float, default=d.lr)
     p.add_argument("--accum-steps", type=positive_int, default=d.accum_steps)
+    p.add_argument("--action-units", choices=("physical", "limits"), default=d.action_units,
+                   help="units of the action hinge u - k(x) (public code: physical)")
     p.add_argument("--log-every", type=positive_int, default=d.log_every)
     p.add_argument("--eval-agents", type=positive_int, default=d.eval_agents)
     p.add_argument("--eval-steps", type=positive_int, default=d.eval_steps)
     a = p.parse_args(argv)
     cfg = MacbfConfig(n_agents=a.agents, world=a.world, dynamics=a.dynamics, area_size=a.area_size,
                       episode_steps=a.episode_steps, steps=a.steps, seed=a.seed, lr=a.lr, accum_steps=a.accum_steps,
+                      action_units=a.action_units,
                       log_every=a.log_every, eval_every=a.eval_every if a.eval_every is not None else d.eval_every,
                       eval_agents=a.eval_agents, eval_steps=a.eval_steps)
     path = train(cfg, out=a.out, resume=a.resume, progress=not a.quiet, threads=a.threads,

@@ -146,3 +146,30 @@ def test_labels_from_distances():
     obs = torch.from_numpy(sw._observe()[0])
     unsafe, _ = net.labels(obs, net.graph(obs))
     assert unsafe.tolist() == [True, False, False]
+
+
+def test_action_units_scale_the_residual_penalty():
+    torch.manual_seed(0)
+    env, o, i = snapshots(steps=3)
+    net = _net(env)
+    ref = torch.from_numpy(reference_action(net.model, net.layout, o).astype(np.float32))
+    o_t, i_t = torch.from_numpy(o), torch.from_numpy(i)
+    _, lim = gcbf.gcbf_loss(net, o_t, i_t, ref)
+    net.cfg = gcbf.GcbfConfig(action_units="physical")
+    _, phy = gcbf.gcbf_loss(net, o_t, i_t, ref)
+    ratio = phy["l_action"] / lim["l_action"]
+    u2 = net.model.u_limit ** 2
+    assert lim["l_action"] > 0 and u2.min() * 0.99 <= ratio <= u2.max() * 1.01
+    with pytest.raises(ValueError, match="action_units"):
+        gcbf.GcbfConfig(action_units="newtons").validate()
+
+
+@pytest.mark.parametrize("world", ["empty", "maze"])
+def test_each_world_loads_its_own_shipped_checkpoint(world):
+    from maicbf_env.learning.cbf_common import shipped_checkpoint
+
+    path = shipped_checkpoint("gcbf", world)
+    assert path.name == f"gcbf_{world}.pt" and path.is_file() and path.stat().st_size < 1_000_000
+    env = maicbf_env.parallel_env(n_agents=4, world=world, max_steps=3)
+    pol = maicbf_env.policies.load("gcbf", env, world=world)
+    assert pol.net.cfg.world == world

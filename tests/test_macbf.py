@@ -144,3 +144,33 @@ def test_bad_config_is_rejected():
         macbf.MacbfConfig(danger_ratio=2.0, safe_ratio=1.5).validate()
     with pytest.raises(ValueError, match="world"):
         macbf.MacbfConfig(world="city").validate()
+    with pytest.raises(ValueError, match="action_units"):
+        macbf.MacbfConfig(action_units="newtons").validate()
+
+
+def test_action_units_scale_the_action_hinge():
+    # "physical" penalises u - k(x) in input units, "limits" over the input limits: same snapshots,
+    # same weights, the physical hinge is smaller by about u_limit^2 (small deviations: quadratic)
+    torch.manual_seed(0)
+    env, o, i = snapshots(steps=3)
+    net = _net(env)
+    ref = torch.from_numpy(reference_action(net.model, net.layout, o).astype(np.float32))
+    o_t, i_t = torch.from_numpy(o), torch.from_numpy(i)
+    _, lim = macbf.macbf_loss(net, o_t, i_t, ref)
+    net.cfg = macbf.MacbfConfig(action_units="physical")
+    _, phy = macbf.macbf_loss(net, o_t, i_t, ref)
+    assert lim["l_action"] > 0
+    ratio = phy["l_action"] / lim["l_action"]
+    u2 = net.model.u_limit ** 2
+    assert u2.min() * 0.99 <= ratio <= u2.max() * 1.01
+
+
+@pytest.mark.parametrize("world", ["empty", "maze"])
+def test_each_world_loads_its_own_shipped_checkpoint(world):
+    from maicbf_env.learning.cbf_common import shipped_checkpoint
+
+    path = shipped_checkpoint("macbf", world)
+    assert path.name == f"macbf_{world}.pt" and path.is_file() and path.stat().st_size < 1_000_000
+    env = maicbf_env.parallel_env(n_agents=4, world=world, max_steps=3)
+    pol = maicbf_env.policies.load("macbf", env, world=world)
+    assert pol.net.cfg.world == world
