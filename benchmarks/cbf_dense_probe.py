@@ -5,7 +5,7 @@ three seeds (101, 102, 103), with and without the method's test-time refinement,
     python benchmarks/cbf_dense_probe.py macbf maicbf_env/checkpoints/macbf_maze.pt maze          # 16 agents, 3 m, 400 steps
     python benchmarks/cbf_dense_probe.py gcbf maicbf_env/checkpoints/gcbf_maze.pt maze 16 4       # 16 agents, 4 m
     python benchmarks/cbf_dense_probe.py nominal - maze 16 3                                       # k(x) alone
-    python benchmarks/cbf_dense_probe.py macbf PATH maze --diagnose   # + residual size and per-term actor gradients
+    python benchmarks/cbf_dense_probe.py macbf PATH maze --diagnose   # only: residual size, per-term actor gradients
 
 Every episode goes through ``rollout``; the numbers in docs/baselines.md ("second pass") come from it.
 """
@@ -102,6 +102,7 @@ def main(argv: list[str]) -> int:
         return 0
     if "--diagnose" in flags:
         diagnose(path, world, n, area)
+        return 0
     run(load(method, path=path, refine=False), f"{method} noref", n, world, area, steps)
     run(load(method, path=path), f"{method} refine", n, world, area, steps)
     return 0
