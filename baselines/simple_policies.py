@@ -25,13 +25,42 @@ __all__ = ["NominalPolicy", "GoalGreedyPolicy", "RandomPolicy", "MaxInputPolicy"
 
 
 class NominalPolicy(EnvPolicy):
-    """k(x): saturated LQR to the next waypoint; batched; ignores everyone else."""
+    """k(x): saturated LQR to the next waypoint; batched; ignores everyone else.
+
+    ``keep_right`` (metres, default 0: the plain waypoint): aim that far to the right of the
+    waypoint, across the direction of travel, so that opposite flows in a corridor use two lanes
+    and head-on pairs pass right-to-right instead of meeting nose to nose (docs/deadlocks.md).  On the
+    last leg (the waypoint is the goal) the offset fades out between 2 ``fade`` and ``fade`` metres
+    from the goal: near its goal an agent aims at the goal itself (an offset there steers it into
+    agents parked at their goals beside it).  Only the proposal changes: the safety filter's claim
+    holds for any proposal.
+    """
 
     name = "nominal"
 
+    def __init__(self, env, keep_right: float = 0.0, fade: float = 1.0):
+        super().__init__(env)
+        if not (np.isfinite(keep_right) and keep_right >= 0):
+            raise ValueError(f"keep_right must be a finite number >= 0 (metres), got {keep_right!r}")
+        if not (np.isfinite(fade) and fade > 0):
+            raise ValueError(f"fade must be a positive number (metres), got {fade!r}")
+        self.keep_right, self.fade = float(keep_right), float(fade)
+
     def act(self, obs):
         x = self.layout.own_state(obs).astype(float)
-        return self.model.nominal(-self.layout.waypoint_rel(obs).astype(float), x)
+        wp = self.layout.waypoint_rel(obs).astype(float)
+        if self.keep_right > 0:
+            wp = wp.copy()
+            xy = wp[:, :2]
+            dist = np.linalg.norm(xy, axis=1)
+            goal_xy = -self.layout.goal_error(obs)[:, :2].astype(float)
+            # the waypoint is the goal (last leg): fade the offset out towards it
+            last = np.linalg.norm(goal_xy - xy, axis=1) < 1e-4
+            scale = np.where(last, np.clip((dist - self.fade) / self.fade, 0.0, 1.0), 1.0) * self.keep_right
+            unit = xy / np.maximum(dist, 1e-9)[:, None]
+            wp[:, 0] += unit[:, 1] * scale  # right of the travel direction: (u_y, -u_x)
+            wp[:, 1] -= unit[:, 0] * scale
+        return self.model.nominal(-wp, x)
 
 
 class GoalGreedyPolicy(EnvPolicy):

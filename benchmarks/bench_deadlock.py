@@ -1,70 +1,232 @@
-"""Deadlocks, reach and safety of the nominal controller through ICBFSafetyWrapper, momentum on vs off.
+"""Deadlocks, reach and safety of the nominal controller through ICBFSafetyWrapper (the liveness table).
 
-Scenarios: antipodal swaps (the classic crossing deadlock test, empty world) and random starts/goals
-in the maze (corridors) and the empty world.  Prints a markdown table and writes
-benchmarks/results/bench_deadlock.json.
+Scenarios: ``antipodal`` swaps (the classic crossing deadlock test, empty world) and random starts and
+goals in the worlds ``empty``, ``maze`` (perfect maze) and ``paper_maze`` (MA-CBF's blocks).  Every
+cell (scenario, N, momentum, seed) is one episode; results are appended to a JSON-lines file as each
+episode ends, so an interrupted run resumes where it stopped (``--resume``, on by default).
 
-    python benchmarks/bench_deadlock.py                                  # default scenario set
-    python benchmarks/bench_deadlock.py --scenarios maze:1024:8000 empty:1024:8000
+Two deadlock counts, both "at the end of the episode" and "ever":
+* ``deadlocks``: the project's definition (``maicbf_env.metrics``): away from the goal and slower than
+  0.01 m/s for 40 consecutive steps;
+* ``deadlocks_authors``: the MA-ICBF authors' public code: away from the goal with ||u_xy|| < 0.01
+  (the applied horizontal command) for 6 consecutive steps; the paper's 7 and 22 were counted so.
+
+An episode stops early once every agent is at its goal (``--no-early-stop`` runs to max_steps): from
+then on the nominal controller holds every agent at its goal and nobody moves, so the metrics at the
+end equal those at that step (reach 1.0, no deadlock); ``steps`` records where it stopped.
+
+    python benchmarks/bench_deadlock.py --worlds maze empty paper_maze --agents 256 --seeds 0 1 2 3 4
+    python benchmarks/bench_deadlock.py --worlds antipodal --agents 64 256 --momentum on
+    python benchmarks/bench_deadlock.py --summary benchmarks/results/liveness.jsonl   # table only
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
 
-from maicbf_env.io import atomic_write_json
-from maicbf_env.runner import rollout
+from maicbf_env.runner import make_env, rollout
 
-DEFAULT = ["antipodal:16:3000", "antipodal:32:3000", "maze:64:3000", "empty:64:3000", "maze:256:6000"]
-
-
-def run(kind: str, n: int, steps: int, momentum: bool, seed: int) -> dict:
-    if kind == "antipodal":
-        side = max(10.0, 2 * (n * 0.5 / (2 * np.pi)) + 2.0)
-        env_kwargs = dict(n_agents=n, world="empty", scenario="antipodal", max_steps=steps, area_size=side)
-    else:
-        env_kwargs = dict(n_agents=n, world=kind, max_steps=steps)
-    res = rollout(env_kwargs, "nominal", safety={"deadlock_momentum": momentum}, seed=seed, progress=True,
-                  label=f"{kind} N={n} momentum={'on' if momentum else 'off'}")
-    m = res.metrics
-    return {"scenario": kind, "n_agents": n, "steps": steps, "momentum": momentum, "seed": seed,
-            "collision_avoidance_pct": m["collision_avoidance_pct"], "input_violations": m["input_violations"],
-            "deadlocks": m["deadlocks"], "ever_deadlocked": m["ever_deadlocked"], "reach_rate": m["reach_rate"],
-            "min_agent_distance": m["min_agent_distance"], "mpc_icbf_triggers": res.filter_counters["mpc_icbf_triggers"],
-            "backup_agent_steps": res.filter_counters["backup"], "wall_s": res.wall_s}
+RESULTS = Path(__file__).parent / "results"
+AUTHORS_U_EPS = 0.01  # ||u_xy|| threshold of the authors' code
+AUTHORS_WINDOW = 6  # consecutive steps
 
 
-def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--scenarios", nargs="+", default=DEFAULT, help="kind:N:steps with kind antipodal|maze|empty")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--momentum", choices=["both", "on", "off"], default="both")
-    p.add_argument("--out", default=str(Path(__file__).parent / "results" / "bench_deadlock.json"))
-    args = p.parse_args()
-    modes = {"both": [False, True], "on": [True], "off": [False]}[args.momentum]
+class _AllReached(Exception):
+    pass
+
+
+def antipodal_kwargs(n: int) -> dict:
+    """The swap on a circle whose circumference gives each agent 0.5 m (at least a 10 m square)."""
+    side = max(10.0, 2 * (n * 0.5 / (2 * np.pi)) + 2.0)
+    return dict(n_agents=n, world="empty", scenario="antipodal", area_size=side)
+
+
+def env_kwargs(kind: str, n: int, steps: int | None) -> dict:
+    kw = antipodal_kwargs(n) if kind == "antipodal" else dict(n_agents=n, world=kind)
+    if steps is not None:
+        kw["max_steps"] = steps
+    return kw
+
+
+class LivenessProbe:
+    """on_step hook: the authors' deadlock count (applied ||u_xy|| < 0.01 for 6 steps away from the
+    goal) and the early stop once every agent is at its goal."""
+
+    def __init__(self, env, early_stop: bool):
+        self.env, self.early_stop = env, early_stop
+        n = env.unwrapped.swarm.n
+        self.low_u = np.zeros(n, dtype=np.int64)
+        self.ever = np.zeros(n, dtype=bool)
+        self.now = np.zeros(n, dtype=bool)
+        self.first_all_reached = None
+
+    def __call__(self, t, res):
+        u = self.env.safety_filter.agent_state()["u_prev"]  # the command the filter applied
+        reached = np.asarray(res.info["reached"], dtype=bool)
+        low = np.linalg.norm(u[:, :2], axis=1) < AUTHORS_U_EPS
+        self.low_u = np.where(low, self.low_u + 1, 0)
+        self.now = ~reached & (self.low_u >= AUTHORS_WINDOW)
+        self.ever |= self.now
+        if reached.all():
+            self.first_all_reached = t + 1
+            if self.early_stop:
+                raise _AllReached
+
+
+def run_cell(kind: str, n: int, momentum: bool, seed: int, steps: int | None = None, early_stop: bool = True,
+             policy: str = "nominal", policy_kwargs: dict | None = None, filter_kwargs: dict | None = None,
+             progress: bool = True, keep_state: bool = False, env_overrides: dict | None = None,
+             options: dict | None = None) -> dict:
+    """One episode of the table; returns its row (and the final swarm state if ``keep_state``).
+    ``env_overrides``: more ``parallel_env`` options; ``options``: reset options (starts, goals...)."""
+    safety = {"deadlock_momentum": momentum, **(filter_kwargs or {})}
+    env, _ = make_env({**env_kwargs(kind, n, steps), **(env_overrides or {})}, safety)
+    probe = LivenessProbe(env, early_stop)
+    t0 = time.perf_counter()
+    try:
+        try:
+            res = rollout(env, policy, seed=seed, progress=progress, on_step=probe, policy_kwargs=policy_kwargs,
+                          options=options,
+                          label=f"{kind} N={n} momentum={'on' if momentum else 'off'} seed={seed}")
+            m, n_steps = res.metrics, res.steps
+        except _AllReached:
+            m = env.episode_metrics()
+            n_steps = m["steps"]
+        wall = time.perf_counter() - t0
+        sw = env.unwrapped.swarm
+        row = {"scenario": kind, "n_agents": n, "momentum": momentum, "seed": seed, "policy": policy,
+               "policy_kwargs": policy_kwargs or {}, "filter_kwargs": filter_kwargs or {},
+               "max_steps": sw.config.max_steps, "steps": n_steps, "all_reached_at": probe.first_all_reached,
+               "reach_rate": m["reach_rate"], "deadlocks": m["deadlocks"], "ever_deadlocked": m["ever_deadlocked"],
+               "deadlocks_authors": int(probe.now.sum()), "ever_deadlocked_authors": int(probe.ever.sum()),
+               "n_collided": m["n_collided"], "collision_avoidance_pct": m["collision_avoidance_pct"],
+               "input_violations": m["input_violations"], "min_agent_distance": m["min_agent_distance"],
+               "min_wall_distance": m["min_wall_distance"],
+               "mpc_icbf_triggers": env.filter_counters["mpc_icbf_triggers"],
+               "backup_agent_steps": env.filter_counters["backup"],
+               "momentum_agent_steps": env.filter_counters["momentum"], "wall_s": wall}
+        if keep_state:
+            wp, _ = sw.world.next_waypoint(np.ascontiguousarray(sw.positions[:, :2]), sw.goals[:, :2])
+            row["_state"] = dict(state=sw.state.copy(), goals=sw.goals.copy(), walls=sw.world.walls.copy(), waypoints=wp,
+                                 size=sw.world.size, deadlocked=np.asarray(sw.metrics.deadlocked),
+                                 deadlocked_authors=probe.now.copy())
+        return row
+    finally:
+        env.close()
+
+
+def cell_key(r: dict) -> tuple:
+    return (r["scenario"], r["n_agents"], bool(r["momentum"]), r["seed"], r.get("policy", "nominal"),
+            json.dumps(r.get("policy_kwargs", {}), sort_keys=True), json.dumps(r.get("filter_kwargs", {}), sort_keys=True),
+            r.get("max_steps_arg"))
+
+
+def load_rows(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
     rows = []
-    for spec in args.scenarios:
-        kind, n, steps = spec.split(":")
-        for mom in modes:
-            rows.append(run(kind, int(n), int(steps), mom, args.seed))
-            r = rows[-1]
-            print(f"{kind:9s} N={r['n_agents']:5d} momentum={'on ' if mom else 'off'} collision-free "
-                  f"{r['collision_avoidance_pct']:.1f}% deadlocks {r['deadlocks']} reach {r['reach_rate']:.3f} "
-                  f"({r['wall_s']:.0f} s)", flush=True)
-    print("\n| scenario | N | steps | momentum | collision avoidance % | input violations | deadlocks (end) | "
-          "ever deadlocked | reach rate | min distance (m) |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    for line in path.read_text().splitlines():
+        line = line.strip()
+        if line:
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:  # a line cut by an interruption: that cell reruns
+                pass
+    return rows
+
+
+def summary_table(rows: list[dict]) -> str:
+    """Markdown: one line per (scenario, N, momentum, variant): mean and worst over its seeds."""
+    groups: dict = {}
     for r in rows:
-        print(f"| {r['scenario']} | {r['n_agents']} | {r['steps']} | {'on' if r['momentum'] else 'off'} | "
-              f"{r['collision_avoidance_pct']:.1f} | {r['input_violations']} | {r['deadlocks']} | "
-              f"{r['ever_deadlocked']} | {r['reach_rate']:.3f} | {r['min_agent_distance']:.3f} |")
+        k = (r["scenario"], r["n_agents"], bool(r["momentum"]), json.dumps(r.get("policy_kwargs", {}), sort_keys=True),
+             json.dumps(r.get("filter_kwargs", {}), sort_keys=True))
+        groups.setdefault(k, []).append(r)
+    head = ("| world | N | momentum | variant | seeds | reach mean | reach worst | deadlocks end (40 steps) mean / worst "
+            "| deadlocks end (authors) mean / worst | ever deadlocked mean | collided (worst) | input violations (worst) "
+            "| min distance (m) | steps mean / max_steps | wall s mean |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for (sc, n, mom, pk, fk), rs in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1], kv[0][3], kv[0][4], kv[0][2])):
+        rs = sorted(rs, key=lambda r: r["seed"])
+        reach = np.array([r["reach_rate"] for r in rs])
+        dl = np.array([r["deadlocks"] for r in rs])
+        da = np.array([r["deadlocks_authors"] for r in rs])
+        ev = np.array([r["ever_deadlocked"] for r in rs])
+        variant = ", ".join(x for x in (_kw(pk), _kw(fk)) if x) or "default"
+        lines.append(
+            f"| {sc} | {n} | {'on' if mom else 'off'} | {variant} | {','.join(str(r['seed']) for r in rs)} | "
+            f"{reach.mean():.3f} | {reach.min():.3f} | {dl.mean():.1f} / {dl.max()} | {da.mean():.1f} / {da.max()} | "
+            f"{ev.mean():.1f} | {max(r['n_collided'] for r in rs)} | {max(r['input_violations'] for r in rs)} | "
+            f"{min(r['min_agent_distance'] for r in rs):.3f} | {np.mean([r['steps'] for r in rs]):.0f} / "
+            f"{rs[0]['max_steps']} | {np.mean([r['wall_s'] for r in rs]):.0f} |")
+    return "\n".join(lines)
+
+
+def _kw(js: str) -> str:
+    d = json.loads(js)
+    return " ".join(f"{k}={v}" for k, v in sorted(d.items()))
+
+
+def _kv(items: list[str]) -> dict:
+    out = {}
+    for it in items or []:
+        k, _, v = it.partition("=")
+        if not _:
+            raise SystemExit(f"expected key=value, got {it!r}")
+        out[k] = json.loads(v) if v not in ("geometric", "paper") else v
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--worlds", nargs="+", default=["empty", "maze", "paper_maze"],
+                   help="scenarios: antipodal | empty | maze | paper_maze")
+    p.add_argument("--agents", nargs="+", type=int, default=[256])
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
+    p.add_argument("--momentum", choices=["both", "on", "off"], default="both")
+    p.add_argument("--steps", type=int, default=None, help="max_steps (default: the env's default)")
+    p.add_argument("--no-early-stop", action="store_true", help="run to max_steps even once every agent arrived")
+    p.add_argument("--policy-kw", nargs="*", default=[], help="nominal controller options, key=json-value")
+    p.add_argument("--filter-kw", nargs="*", default=[], help="FilterConfig options, key=json-value")
+    p.add_argument("--out", default=str(RESULTS / "liveness.jsonl"), help="JSON-lines results (appended)")
+    p.add_argument("--no-resume", action="store_true", help="rerun cells already in --out")
+    p.add_argument("--summary", metavar="JSONL", help="print the table of a results file and exit")
+    p.add_argument("--quiet", action="store_true")
+    args = p.parse_args(argv)
+    if args.summary:
+        print(summary_table(load_rows(Path(args.summary))))
+        return 0
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(out, rows)
-    print(f"\nwrote {out}")
+    pk, fk = _kv(args.policy_kw), _kv(args.filter_kw)
+    modes = {"both": [True, False], "on": [True], "off": [False]}[args.momentum]
+    done = {cell_key(r) for r in load_rows(out)} if not args.no_resume else set()
+    cells = [(w, n, mom, s) for n in args.agents for w in args.worlds for mom in modes for s in args.seeds]
+    from tqdm import tqdm
+
+    bar = tqdm(cells, desc="liveness cells", unit="episode", file=sys.stderr, disable=args.quiet)
+    for w, n, mom, s in bar:
+        probe_row = {"scenario": w, "n_agents": n, "momentum": mom, "seed": s, "policy": "nominal",
+                     "policy_kwargs": pk, "filter_kwargs": fk, "max_steps_arg": args.steps}
+        if cell_key(probe_row) in done:
+            continue
+        r = run_cell(w, n, mom, s, steps=args.steps, early_stop=not args.no_early_stop, policy_kwargs=pk or None,
+                     filter_kwargs=fk or None, progress=not args.quiet)
+        r["max_steps_arg"] = args.steps
+        with out.open("a") as f:  # one line per finished episode: an interruption loses at most the current one
+            f.write(json.dumps(r) + "\n")
+        tqdm.write(f"{w:10s} N={n:5d} momentum={'on ' if mom else 'off'} seed={s} reach {r['reach_rate']:.3f} "
+                   f"deadlocks {r['deadlocks']} (authors {r['deadlocks_authors']}) collided {r['n_collided']} "
+                   f"violations {r['input_violations']} steps {r['steps']}/{r['max_steps']} ({r['wall_s']:.0f} s)",
+                   file=sys.stderr)
+    rows = [r for r in load_rows(out) if r["n_agents"] in args.agents and r["scenario"] in args.worlds]
+    print(summary_table(rows))
     return 0
 
 

@@ -90,7 +90,13 @@ class ICBFSafetyWrapper(BaseParallelWrapper):
                                               self.filter_config, reach_tolerance=c.reach_tolerance)
         self.safety_filter.reset(sw.world, sw.n)
         self.safety_filter.momentum.gradient = self._momentum_gradient
+        self.safety_filter.momentum.route = self._route if self.filter_config.momentum_route else None
         self._episode = sw.episode
+
+    def _route(self) -> np.ndarray:
+        """Each agent's next waypoint on its route (xy), the one its observation holds."""
+        sw = self.swarm
+        return sw.world.next_waypoint(np.ascontiguousarray(sw.positions[:, :2]), sw.goals[:, :2])[0]
 
     def reset(self, seed=None, options=None):
         obs, infos = self.env.reset(seed=seed, options=options)

@@ -34,6 +34,9 @@ class FilterConfig:
     # "paper": grad_x c(x; theta), c = ||u(x; theta_c) - k(x)||^2, from the learned controller
     # through a hook (ICBFSafetyWrapper.set_momentum_gradient; rollout sets it from the policy)
     momentum: str = "geometric"
+    # "geometric" momentum steers along the agent's maze route (its next waypoint) instead of the
+    # straight line to the goal (docs/deadlocks.md); False: the straight line, as before
+    momentum_route: bool = True
     horizon: int | None = None  # backup horizon (steps); default: until the tail bound < tail_tolerance
     tail_tolerance: float = 0.01  # metres
     qp_solver: str = "proxqp"  # qpsolvers name of proxsuite's ProxQP; used by "nn+mpc"
@@ -50,7 +53,7 @@ class FilterConfig:
             raise ValueError(f"momentum must be 'geometric' or 'paper', got {self.momentum!r}")
         if self.input_mode not in ("box", "icbf"):
             raise ValueError(f"input_mode must be 'box' or 'icbf', got {self.input_mode!r}")
-        for name in ("collision_prediction", "deadlock_momentum", "allow_short_sensing"):
+        for name in ("collision_prediction", "deadlock_momentum", "momentum_route", "allow_short_sensing"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         # (name, low, high, low inclusive, high inclusive): the valid range of each number

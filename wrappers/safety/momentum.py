@@ -11,6 +11,8 @@ from .protocols import FilterModel, FilterWorld
 
 __all__ = ["DeadlockMomentum"]
 
+AGENT_BLOCK_RANGE = 0.6  # metres: 2.5x the closest certified pair distance (2r + 2 m_c = 0.236 m)
+
 
 class DeadlockMomentum:
     """Per-agent momentum state and its update.
@@ -31,6 +33,10 @@ class DeadlockMomentum:
         # "paper": a callable () -> (N, d) array, grad of c(x; theta) w.r.t. each agent's position at
         # the current state (the policy computes it; the filter never imports torch)
         self.gradient = None
+        # route hook: a callable () -> (N, 2) array, each agent's next waypoint on its maze route
+        # (the wrapper sets it from the world).  The progress direction then follows the corridor
+        # instead of the straight line to the goal, which in a maze points into a wall.
+        self.route = None
         self.gamma, self.eta, self.eps, self.window = gamma, eta, eps, window
         self.reach_tolerance = reach_tolerance
         self.reset(0)
@@ -74,18 +80,31 @@ class DeadlockMomentum:
                                  f"shape {g.shape}")
             self.w[active] += self.eta * g[active]  # paper eq. deadlock_resolve, as written
         elif active.any() and goals is not None:
-            goal_dir = goals - pos
+            target = goals
+            if self.route is not None:
+                wp = np.asarray(self.route(), dtype=float)
+                if wp.shape != (N, 2) or not np.all(np.isfinite(wp)):
+                    raise ValueError(f"the momentum route hook must return a finite ({N}, 2) array, got "
+                                     f"shape {wp.shape}")
+                target = np.array(goals, dtype=float, copy=True)
+                target[:, :2] = wp
+            goal_dir = target - pos
             if d == 3:
                 goal_dir[:, 2] = 0.0
             gn = np.linalg.norm(goal_dir, axis=1, keepdims=True)
             goal_dir = goal_dir / np.maximum(gn, 1e-12)
-            nrm = _blocking_normal(pos, active, world, tree)
+            nrm, by_agent = _blocking_normal(pos, active, world, tree)
             tang = goal_dir - np.einsum("ij,ij->i", goal_dir, nrm)[:, None] * nrm
             turn = np.zeros_like(nrm)
             turn[:, 0], turn[:, 1] = -nrm[:, 1], nrm[:, 0]
             # right-hand rule blended with the tangential progress direction: symmetric jams
-            # (head-on pairs, antipodal swaps) turn into a roundabout instead of a standoff
-            direction = tang + turn
+            # (head-on pairs, antipodal swaps) turn into a roundabout instead of a standoff.  The
+            # turn only for a head-on block (the tangential part is small: the blocker sits within
+            # 30 degrees of the way ahead), else it can point away from an open way round; and only
+            # against an agent: turning about a wall's normal pushes along the wall, backwards for
+            # a wall on the right, and a wall alone never blocks progress along the route.
+            head_on = np.clip(1.0 - 2.0 * np.linalg.norm(tang, axis=1), 0.0, 1.0) * by_agent
+            direction = tang + turn * head_on[:, None]
             direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-12)
             self.w[active] += self.eta * -direction[active]
         # keep the momentum within the speed envelope
@@ -94,13 +113,15 @@ class DeadlockMomentum:
         return active
 
 
-def _blocking_normal(pos: np.ndarray, active: np.ndarray, world: FilterWorld, tree: cKDTree | None) -> np.ndarray:
-    """Unit xy direction from the nearest neighbouring agent or wall towards each active agent."""
+def _blocking_normal(pos: np.ndarray, active: np.ndarray, world: FilterWorld, tree: cKDTree | None):
+    """Unit xy direction from the nearest neighbouring agent or wall towards each active agent,
+    and whether that blocker is an agent (N,) bool."""
     N, d = pos.shape
     nrm = np.zeros((N, d))
+    by_agent = np.zeros(N, dtype=bool)
     idx = np.nonzero(active)[0]
     if len(idx) == 0:
-        return nrm
+        return nrm, by_agent
     if tree is None:
         tree = cKDTree(pos)
     dd, jj = tree.query(pos[idx], k=min(2, N))
@@ -113,11 +134,14 @@ def _blocking_normal(pos: np.ndarray, active: np.ndarray, world: FilterWorld, tr
     else:
         dist_a = np.full(len(idx), np.inf)
     wd, wp, _ = world.nearest_walls(pos[idx, :2], 1)
-    wall_closer = wd[:, 0] < dist_a
+    # an agent within AGENT_BLOCK_RANGE is the blocker even when a wall is closer: agents block a
+    # corridor, walls alone do not (the route runs along them)
+    wall_closer = (wd[:, 0] < dist_a) & (dist_a > AGENT_BLOCK_RANGE)
     away_w = np.zeros_like(away)
     away_w[:, :2] = pos[idx, :2] - wp[:, 0]
     away = np.where(wall_closer[:, None], away_w, away)
     if d == 3:
         away[:, 2] = 0.0
     nrm[idx] = away / np.maximum(np.linalg.norm(away, axis=1, keepdims=True), 1e-12)
-    return nrm
+    by_agent[idx] = ~wall_closer
+    return nrm, by_agent
