@@ -19,7 +19,7 @@ from bench_deadlock import run_cell  # noqa: E402
 
 import maicbf_env  # noqa: E402
 
-KEEP_RIGHT = {"keep_right": 0.25}
+KEEP_RIGHT = {"keep_right": 0.15}  # the lanes bench_deadlock uses (docs/deadlocks.md)
 
 
 def _check_resolved(row):
