@@ -98,13 +98,10 @@ class DeadlockMomentum:
             turn = np.zeros_like(nrm)
             turn[:, 0], turn[:, 1] = -nrm[:, 1], nrm[:, 0]
             # right-hand rule blended with the tangential progress direction: symmetric jams
-            # (head-on pairs, antipodal swaps) turn into a roundabout instead of a standoff.  The
-            # turn only for a head-on block (the tangential part is small: the blocker sits within
-            # 30 degrees of the way ahead), else it can point away from an open way round; and only
+            # (head-on pairs, antipodal swaps) turn into a roundabout instead of a standoff.  Only
             # against an agent: turning about a wall's normal pushes along the wall, backwards for
             # a wall on the right, and a wall alone never blocks progress along the route.
-            head_on = np.clip(1.0 - 2.0 * np.linalg.norm(tang, axis=1), 0.0, 1.0) * by_agent
-            direction = tang + turn * head_on[:, None]
+            direction = tang + turn * by_agent[:, None]
             direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-12)
             self.w[active] += self.eta * -direction[active]
         # keep the momentum within the speed envelope
