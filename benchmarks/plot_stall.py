@@ -34,10 +34,11 @@ def main(argv=None) -> int:
     fig = Figure(figsize=(13, 6.4), dpi=110)
     FigureCanvasAgg(fig)
     axes = fig.subplots(1, 2)
-    if dead.any():
-        # centre of the zoom: the deadlocked agent with the most deadlocked agents within zoom/2
-        d = np.linalg.norm(pos[dead][:, None] - pos[dead][None], axis=-1)
-        c = pos[dead][np.argmax((d < a.zoom / 2).sum(1))]
+    focus = dead if dead.any() else ~reached
+    if focus.any():
+        # centre of the zoom: the deadlocked (else not arrived) agent with the most such agents within zoom/2
+        d = np.linalg.norm(pos[focus][:, None] - pos[focus][None], axis=-1)
+        c = pos[focus][np.argmax((d < a.zoom / 2).sum(1))]
     else:
         c = np.array([size / 2, size / 2])
     for ax, (lo, hi) in zip(axes, [((0, 0), (size, size)), (c - a.zoom / 2, c + a.zoom / 2)]):
