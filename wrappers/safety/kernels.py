@@ -381,35 +381,56 @@ def trust_region(agent, sample, half, full, mz, md, gs, gd, gap_all, scales):
 
 
 # ---------------------------------------------------------------------------------- plan margins
+def sparse_columns(M):
+    """(ptr, rows, vals) of the exact non-zeros of each column of M (k, c): column c's entries are
+    rows[ptr[c]:ptr[c+1]] (ascending), vals likewise.  The plan maps of decoupled per-axis dynamics
+    are mostly zeros (2/3 to 3/4 of the entries); skipping exact zeros changes no sum."""
+    M = np.asarray(M, dtype=np.float64)
+    nz = M != 0.0
+    ptr = np.zeros(M.shape[1] + 1, dtype=np.int64)
+    np.cumsum(nz.sum(axis=0), out=ptr[1:])
+    cols, rows = np.nonzero(nz.T)  # column-major order, rows ascending within a column
+    return ptr, rows.astype(np.int64), np.ascontiguousarray(M[rows, cols])
+
+
 @_jit
-def _margins_kernel(XA, DA, EG, GSG, gap_motion, d, S, q, pos, full, zero, mz_out, md_out, gs_out, gd_out):
-    """The margins of ``BackupPlan.margins`` from two products per agent, XA = x [P_axis | E_env | E^T]
-    and DA = du [|E A^(tau-1) B| | gap deviation gain]: per sample the motion bound after it at
-    delta = 0 (|E A^tau x| through the displacement gains) and its full-box extra, the gap bounds,
-    and their combinations at scale 1 and 0; the sample positions copied out agent-major."""
-    N = XA.shape[0]
+def _spdot(v, ptr, rows, vals, c):
+    acc = 0.0
+    for t in range(ptr[c], ptr[c + 1]):
+        acc += v[rows[t]] * vals[t]
+    return acc
+
+
+@_jit
+def _margins_kernel(x, du, xp, xr, xv, dp, dr, dv, ep, er, ev, gp, gr, gv, gap_motion, d, S, q, pos, full, zero,
+                    mz_out, md_out, gs_out, gd_out):
+    """The margins of ``BackupPlan.margins``, agent by agent, straight from x (N, n) and du (N, m):
+    the columns of x [P_axis | E_env | E^T] and du [|E A^(tau-1) B| | gap deviation gain] (sparse,
+    ``sparse_columns``: no (N, 117) product is written and read back), per sample the motion bound
+    after it at delta = 0 (|E A^tau x| through the displacement gains, sparse too) and its full-box
+    extra, the gap bounds, and their combinations at scale 1 and 0; the sample positions agent-major."""
+    N = x.shape[0]
     dS = d * S
     Sq = S * q
     env = np.empty(q)
     slack = np.empty(q)
     y = np.empty(q)
     for a in range(N):
+        xa = x[a]
+        da = du[a]
         for c in range(dS):
-            pos[a, c] = XA[a, c]
+            pos[a, c] = _spdot(xa, xp, xr, xv, c)
         for e in range(q):
-            y[e] = abs(XA[a, dS + Sq + e])
+            y[e] = abs(_spdot(xa, xp, xr, xv, dS + Sq + e))
         for s in range(S):
             for e in range(q):
-                env[e] = abs(XA[a, dS + s * q + e])
-                slack[e] = DA[a, s * q + e]
+                env[e] = abs(_spdot(xa, xp, xr, xv, dS + s * q + e))
+                slack[e] = _spdot(da, dp, dr, dv, s * q + e)
             ss = 0.0
             tt = 0.0
             for k in range(d):
-                v = 0.0
-                w = 0.0
-                for e in range(q):
-                    v += env[e] * EG[e, k]
-                    w += slack[e] * EG[e, k]
+                v = _spdot(env, ep, er, ev, k)
+                w = _spdot(slack, ep, er, ev, k)
                 ss += v * v
                 tt += w * w
             mz = math.sqrt(ss)
@@ -422,11 +443,9 @@ def _margins_kernel(XA, DA, EG, GSG, gap_motion, d, S, q, pos, full, zero, mz_ou
                 ss = 0.0
                 tt = 0.0
                 for k in range(d):
-                    v = 0.0
-                    for e in range(q):
-                        v += y[e] * GSG[e, s * d + k]
+                    v = _spdot(y, gp, gr, gv, s * d + k)
                     ss += v * v
-                    w = DA[a, Sq + s * d + k]
+                    w = _spdot(da, dp, dr, dv, Sq + s * d + k)
                     tt += w * w
                 gs = math.sqrt(ss)
                 gd = math.sqrt(tt)
@@ -441,12 +460,14 @@ def _margins_kernel(XA, DA, EG, GSG, gap_motion, d, S, q, pos, full, zero, mz_ou
             zero[a, s] = m0
 
 
-def margins(XA, DA, EG, GSG, gap_motion, d, S, q):
-    """(pos (N, d S), full, zero, mz, md, gs, gd (N, S) each) from the two products (see the kernel)."""
-    N = XA.shape[0]
+def margins(x, du, Mx, Md, EG, GSG, gap_motion, d, S, q):
+    """(pos (N, d S), full, zero, mz, md, gs, gd (N, S) each) for states x (N, n) and deviation
+    boxes du (N, m); Mx, Md, EG, GSG: the maps as ``sparse_columns`` triples (see the kernel)."""
+    N = x.shape[0]
     pos = np.empty((N, d * S))
     out = [np.empty((N, S)) for _ in range(6)]
-    _margins_kernel(XA, DA, EG, GSG, gap_motion, d, S, q, pos, *out)
+    _margins_kernel(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(du, dtype=np.float64), *Mx, *Md,
+                    *EG, *GSG, gap_motion, d, S, q, pos, *out)
     return (pos, *out)
 
 
@@ -708,6 +729,7 @@ def warm_up() -> None:
     rows_violated(crow, np.zeros((N, m)), 0.0)
     agent_major_rows(crow, np.array([0], np.int64), N)
     q = 2
-    margins(np.ones((N, d * S + S * q + q)), np.ones((N, S * q + (S - 1) * d)), np.ones((q, d)),
-            np.ones((q, (S - 1) * d)), np.ones(S - 1), d, S, q)
+    margins(np.ones((N, 8)), np.ones((N, m)), sparse_columns(np.ones((8, d * S + S * q + q))),
+            sparse_columns(np.ones((m, S * q + (S - 1) * d))), sparse_columns(np.ones((q, d))),
+            sparse_columns(np.ones((q, (S - 1) * d))), np.ones(S - 1), d, S, q)
     _WARM = True

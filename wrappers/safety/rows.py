@@ -97,29 +97,28 @@ class _AgentMajorMargins:
 
 
 class _CompiledPlanMaps:
-    """The plan's linear maps side by side, so that the compiled margins need two products per
-    agent block: x [P_axis | E_env | E^T] and du [|E A^(tau-1) B| | gap deviation gain]."""
+    """The plan's linear maps side by side, x [P_axis | E_env | E^T] and du [|E A^(tau-1) B| | gap
+    deviation gain], and the displacement / gap-state gains, as sparse columns for the margins
+    kernel (the maps of per-axis decoupled dynamics are mostly zeros)."""
 
     def __init__(self, plan: BackupPlan):
         model = plan.model
         self.S, self.d, self.q = len(plan.samples), model.pos_dim, model.envelope_matrix.shape[0]
-        self.Mx = np.ascontiguousarray(np.hstack([plan.pos_from_state_axis, plan.env_from_state,
-                                                  np.asarray(model.envelope_matrix).T]), dtype=np.float64)
-        self.Md = np.ascontiguousarray(np.hstack([plan.env_deviation_gain, plan.gap_deviation_gain]), dtype=np.float64)
-        self.EG = np.ascontiguousarray(plan.disp_env_gain_t, dtype=np.float64)
-        self.GSG = np.ascontiguousarray(plan.gap_state_gain, dtype=np.float64)
+        Mx = np.hstack([plan.pos_from_state_axis, plan.env_from_state, np.asarray(model.envelope_matrix).T])
+        Md = np.hstack([plan.env_deviation_gain, plan.gap_deviation_gain])
+        self.Mx, self.Md = kernels.sparse_columns(Mx), kernels.sparse_columns(Md)
+        self.EG = kernels.sparse_columns(plan.disp_env_gain_t)
+        self.GSG = kernels.sparse_columns(plan.gap_state_gain)
         self.gap_motion = np.ascontiguousarray(plan.gap_motion, dtype=np.float64)
         self.gap_all = np.append(self.gap_motion, np.inf)
 
 
 def _agent_major_margins(maps: _CompiledPlanMaps, x: np.ndarray, du_full: np.ndarray) -> _AgentMajorMargins:
     """``BackupPlan.margins`` for the kernels, agent-major: the same quantities (to rounding: the
-    products are grouped differently), from two BLAS products and one kernel, without the
-    transposes to (S, N)."""
-    XA = serial_matmul(np.ascontiguousarray(x, dtype=np.float64), maps.Mx)
-    DA = serial_matmul(np.ascontiguousarray(du_full, dtype=np.float64), maps.Md)
-    pos, full, zero, mz, md, gs, gd = kernels.margins(XA, DA, maps.EG, maps.GSG, maps.gap_motion, maps.d, maps.S,
-                                                      maps.q)
+    sums are grouped differently), from one kernel on the sparse maps, without the transposes to
+    (S, N)."""
+    pos, full, zero, mz, md, gs, gd = kernels.margins(x, du_full, maps.Mx, maps.Md, maps.EG, maps.GSG, maps.gap_motion,
+                                                      maps.d, maps.S, maps.q)
     return _AgentMajorMargins(pos, full, zero, mz, md, gs, gd, maps.gap_all)
 
 
