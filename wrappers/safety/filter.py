@@ -70,6 +70,9 @@ class SafetyFilter:
         self.use_kernels = kernels.resolve(cfg.kernels)
         if self.use_kernels:
             kernels.warm_up()  # compile / load the kernels here, not inside the first filtered step
+        # the command box and the finish in one kernel pass each (a linear model that does not
+        # override its maps); else the numpy expressions below
+        self._box = kernels.LinearBox.of(model) if self.use_kernels else None
         self.rows = ConstraintBuilder(model, self.plan, self.agent_radius, self.sensing_radius,
                                       cfg.collision_prediction, cfg.feasibility_tolerance, self.use_kernels)
         self.momentum = DeadlockMomentum(model, cfg.momentum_gamma, cfg.momentum_eta, cfg.momentum_eps,
@@ -136,18 +139,21 @@ class SafetyFilter:
             self.counters["steps"] += 1
             return u_des.copy(), rep
 
-        u_b = model.backup(x)
-        lo, hi = model.envelope_input_box(x)
-        bad_env = ~model.in_envelope(x) | np.any(lo > hi + 1e-12, axis=1)
-        if cfg.input_mode == "icbf":
-            lo, hi = self._icbf_box(lo, hi, u_b)
-        # outside the envelope the guarantee does not hold: brake as hard as the limits allow
-        lo = np.where(bad_env[:, None], -model.u_limit, lo)
-        hi = np.where(bad_env[:, None], model.u_limit, hi)
-        u_b_safe = np.clip(u_b, lo, hi)
-        L, U = lo - u_b_safe, hi - u_b_safe
-
-        delta_des = u_des - u_b_safe
+        if self._box is not None:
+            lo, hi, bad_env, u_b_safe, L, U, delta_des = kernels.filter_setup(
+                self._box, x, u_des, self._u_prev, cfg.input_mode == "icbf", cfg.icbf_alpha)
+        else:
+            u_b = model.backup(x)
+            lo, hi = model.envelope_input_box(x)
+            bad_env = ~model.in_envelope(x) | np.any(lo > hi + 1e-12, axis=1)
+            if cfg.input_mode == "icbf":
+                lo, hi = self._icbf_box(lo, hi, u_b)
+            # outside the envelope the guarantee does not hold: brake as hard as the limits allow
+            lo = np.where(bad_env[:, None], -model.u_limit, lo)
+            hi = np.where(bad_env[:, None], model.u_limit, hi)
+            u_b_safe = np.clip(u_b, lo, hi)
+            L, U = lo - u_b_safe, hi - u_b_safe
+            delta_des = u_des - u_b_safe
         if cfg.deadlock_momentum:
             delta_des = delta_des + self.momentum.offset(x)
 
@@ -156,15 +162,18 @@ class SafetyFilter:
             tree = cKDTree(x[:, model.pos_idx])  # shared by the pair query and the momentum
         con = self.constraints(x, L, U, tree)
         # trust region: the margins were sized for |delta| <= scale * du_full
-        du_full = np.maximum(np.abs(L), np.abs(U))
-        L = np.maximum(L, -con.scale[:, None] * du_full)
-        U = np.minimum(U, con.scale[:, None] * du_full)
+        if self._box is not None:
+            L, U, delta = kernels.trust_box(L, U, con.scale, delta_des)
+        else:
+            du_full = np.maximum(np.abs(L), np.abs(U))
+            L = np.maximum(L, -con.scale[:, None] * du_full)
+            U = np.minimum(U, con.scale[:, None] * du_full)
+            delta = np.clip(delta_des, L, U)
         t2 = time.perf_counter()
         brake = con.brake | bad_env
         rep["assumption_violated"] = bad_env | con.unsafe_now
         rep["min_barrier"] = con.min_barrier
 
-        delta = np.clip(delta_des, L, U)
         rows = con.rows
         counts = np.bincount(rows.agent, minlength=N)
         rep["n_constraints"] = counts
@@ -182,25 +191,31 @@ class SafetyFilter:
                 else:
                     delta, exact = solve_exact(delta, delta_des, L, U, rows, trig, cfg.qp_solver,
                                                cfg.feasibility_tolerance)
-        delta = np.where(brake[:, None], 0.0, delta)
         # final exact check of every row (belt and braces): any failure, or a non-finite answer
-        # (the rows' comparisons are False for nan), -> backup
-        fail = ~np.isfinite(delta).all(axis=1)
-        if len(rows.agent):
-            fail |= self._violated(rows, delta)
-        if fail.any():
-            delta[fail] = 0.0
-            brake |= fail
-        # clip last: the box [lo, hi] lies within the limits, and rounding in u_b + delta must not
-        # step out of it (the limits are promised bit-exactly; the rows absorb one ulp: their
-        # requirements carry the feasibility tolerance)
-        u = np.clip(np.clip(u_b_safe + np.clip(delta, L, U), lo, hi), -model.u_limit, model.u_limit)
-        t3 = time.perf_counter()
+        # (the rows' comparisons are False for nan), -> backup.  Then clip last: the box [lo, hi]
+        # lies within the limits, and rounding in u_b + delta must not step out of it (the limits
+        # are promised bit-exactly; the rows absorb one ulp: their requirements carry the
+        # feasibility tolerance)
+        if self._box is not None:
+            u, delta, brake, corr, modified = kernels.filter_finish(delta, brake, rows, cfg.feasibility_tolerance,
+                                                                    L, U, lo, hi, model.u_limit, u_b_safe, u_des)
+            t3 = time.perf_counter()
+        else:
+            delta = np.where(brake[:, None], 0.0, delta)
+            fail = ~np.isfinite(delta).all(axis=1)
+            if len(rows.agent):
+                fail |= self._violated(rows, delta)
+            if fail.any():
+                delta[fail] = 0.0
+                brake |= fail
+            u = np.clip(np.clip(u_b_safe + np.clip(delta, L, U), lo, hi), -model.u_limit, model.u_limit)
+            t3 = time.perf_counter()
+            corr = group_norms(u - u_des, m)[:, 0]  # = np.linalg.norm(u - u_des, axis=1)
+            modified = corr > 1e-9
 
         self._u_prev = u.copy()
-        corr = group_norms(u - u_des, m)[:, 0]  # = np.linalg.norm(u - u_des, axis=1)
         rep["correction"] = corr
-        rep["modified"] = corr > 1e-9
+        rep["modified"] = modified
         rep["triggered"] = trig
         rep["exact_qp"] = exact
         rep["backup"] = brake  # every agent that was made to apply its backup law (delta = 0)

@@ -393,79 +393,146 @@ def sparse_columns(M):
     return ptr, rows.astype(np.int64), np.ascontiguousarray(M[rows, cols])
 
 
+_MARGIN_BLOCK = 64  # agents per block: the block's (columns, agents) temporaries stay in L1/L2
+
+
 @_jit
-def _spdot(v, ptr, rows, vals, c):
-    acc = 0.0
-    for t in range(ptr[c], ptr[c + 1]):
-        acc += v[rows[t]] * vals[t]
-    return acc
+def _spcols(vT, ptr, rows, vals, c0, c1, out, nb):
+    """out[c - c0, :nb] = sum over column c's non-zeros of vT[row, :nb] * val, for c in [c0, c1)
+    (agents innermost: contiguous, vectorised loops)."""
+    for c in range(c0, c1):
+        o = out[c - c0]
+        for b in range(nb):
+            o[b] = 0.0
+        for t in range(ptr[c], ptr[c + 1]):
+            r = vT[rows[t]]
+            v = vals[t]
+            for b in range(nb):
+                o[b] += r[b] * v
 
 
 @_jit
 def _margins_kernel(x, du, xp, xr, xv, dp, dr, dv, ep, er, ev, gp, gr, gv, gap_motion, d, S, q, pos, full, zero,
                     mz_out, md_out, gs_out, gd_out):
-    """The margins of ``BackupPlan.margins``, agent by agent, straight from x (N, n) and du (N, m):
-    the columns of x [P_axis | E_env | E^T] and du [|E A^(tau-1) B| | gap deviation gain] (sparse,
-    ``sparse_columns``: no (N, 117) product is written and read back), per sample the motion bound
-    after it at delta = 0 (|E A^tau x| through the displacement gains, sparse too) and its full-box
-    extra, the gap bounds, and their combinations at scale 1 and 0; the sample positions agent-major."""
-    N = x.shape[0]
+    """The margins of ``BackupPlan.margins`` straight from x (N, n) and du (N, m), a block of agents
+    at a time: the columns of x [P_axis | E_env | E^T] and du [|E A^(tau-1) B| | gap deviation gain]
+    (sparse, ``sparse_columns``; no (N, 117) product is written and read back), per sample the
+    motion bound after it at delta = 0 (|E A^tau x| through the displacement gains, sparse too) and
+    its full-box extra, the gap bounds, and their combinations at scale 1 and 0; outputs agent-major.
+    Every sum runs over a column's non-zeros in order, agents innermost (vectorised)."""
+    N, n = x.shape
+    m = du.shape[1]
+    B = _MARGIN_BLOCK
     dS = d * S
     Sq = S * q
-    env = np.empty(q)
-    slack = np.empty(q)
-    y = np.empty(q)
-    for a in range(N):
-        xa = x[a]
-        da = du[a]
-        for c in range(dS):
-            pos[a, c] = _spdot(xa, xp, xr, xv, c)
+    nX = dS + Sq + q
+    nD = Sq + (S - 1) * d
+    xT = np.empty((n, B))
+    dT = np.empty((m, B))
+    XA = np.empty((nX, B))
+    DA = np.empty((nD, B))
+    env = np.empty((q, B))
+    slack = np.empty((q, B))
+    y = np.empty((q, B))
+    v = np.empty((1, B))
+    w = np.empty((1, B))
+    ss = np.empty(B)
+    tt = np.empty(B)
+    # the block's outputs sample-major (S, B), written out agent-major (contiguous rows) at the end
+    o_full = np.empty((S, B))
+    o_zero = np.empty((S, B))
+    o_mz = np.empty((S, B))
+    o_md = np.empty((S, B))
+    o_gs = np.empty((S, B))
+    o_gd = np.empty((S, B))
+    for a0 in range(0, N, B):
+        nb = min(B, N - a0)
+        for b in range(nb):
+            for j in range(n):
+                xT[j, b] = x[a0 + b, j]
+            for j in range(m):
+                dT[j, b] = du[a0 + b, j]
+        _spcols(xT, xp, xr, xv, 0, nX, XA, nb)
+        _spcols(dT, dp, dr, dv, 0, nD, DA, nb)
         for e in range(q):
-            y[e] = abs(_spdot(xa, xp, xr, xv, dS + Sq + e))
+            for b in range(nb):
+                y[e, b] = abs(XA[dS + Sq + e, b])
         for s in range(S):
             for e in range(q):
-                env[e] = abs(_spdot(xa, xp, xr, xv, dS + s * q + e))
-                slack[e] = _spdot(da, dp, dr, dv, s * q + e)
-            ss = 0.0
-            tt = 0.0
+                for b in range(nb):
+                    env[e, b] = abs(XA[dS + s * q + e, b])
+                    slack[e, b] = DA[s * q + e, b]
+            for b in range(nb):
+                ss[b] = 0.0
+                tt[b] = 0.0
             for k in range(d):
-                v = _spdot(env, ep, er, ev, k)
-                w = _spdot(slack, ep, er, ev, k)
-                ss += v * v
-                tt += w * w
-            mz = math.sqrt(ss)
-            md = math.sqrt(tt)
-            mz_out[a, s] = mz
-            md_out[a, s] = md
-            m1 = mz + md
-            m0 = mz
-            if s < S - 1:
-                ss = 0.0
-                tt = 0.0
+                _spcols(env, ep, er, ev, k, k + 1, v, nb)
+                _spcols(slack, ep, er, ev, k, k + 1, w, nb)
+                for b in range(nb):
+                    ss[b] += v[0, b] * v[0, b]
+                    tt[b] += w[0, b] * w[0, b]
+            last = s == S - 1
+            if not last:
+                gm = gap_motion[s]
+                for b in range(nb):
+                    mz = math.sqrt(ss[b])
+                    md = math.sqrt(tt[b])
+                    o_mz[s, b] = mz
+                    o_md[s, b] = md
+                    ss[b] = mz
+                    tt[b] = md
+                for b in range(nb):
+                    v[0, b] = 0.0
+                mzv = ss.copy()
+                mdv = tt.copy()
+                for b in range(nb):
+                    ss[b] = 0.0
+                    tt[b] = 0.0
                 for k in range(d):
-                    v = _spdot(y, gp, gr, gv, s * d + k)
-                    ss += v * v
-                    w = _spdot(da, dp, dr, dv, Sq + s * d + k)
-                    tt += w * w
-                gs = math.sqrt(ss)
-                gd = math.sqrt(tt)
-                gs_out[a, s] = gs
-                gd_out[a, s] = gd
-                m1 = min(m1, min(gap_motion[s], gs + gd))
-                m0 = min(m0, min(gap_motion[s], gs))
+                    _spcols(y, gp, gr, gv, s * d + k, s * d + k + 1, v, nb)
+                    for b in range(nb):
+                        ss[b] += v[0, b] * v[0, b]
+                        g = DA[Sq + s * d + k, b]
+                        tt[b] += g * g
+                for b in range(nb):
+                    gs = math.sqrt(ss[b])
+                    gd = math.sqrt(tt[b])
+                    o_gs[s, b] = gs
+                    o_gd[s, b] = gd
+                    o_full[s, b] = min(mzv[b] + mdv[b], min(gm, gs + gd))
+                    o_zero[s, b] = min(mzv[b], min(gm, gs))
             else:
-                gs_out[a, s] = np.inf
-                gd_out[a, s] = 0.0
-            full[a, s] = m1
-            zero[a, s] = m0
+                for b in range(nb):
+                    mz = math.sqrt(ss[b])
+                    md = math.sqrt(tt[b])
+                    o_mz[s, b] = mz
+                    o_md[s, b] = md
+                    o_gs[s, b] = np.inf
+                    o_gd[s, b] = 0.0
+                    o_full[s, b] = mz + md
+                    o_zero[s, b] = mz
+        for b in range(nb):
+            a = a0 + b
+            for c in range(dS):
+                pos[a, c] = XA[c, b]
+            for s in range(S):
+                full[a, s] = o_full[s, b]
+                zero[a, s] = o_zero[s, b]
+                mz_out[a, s] = o_mz[s, b]
+                md_out[a, s] = o_md[s, b]
+                gs_out[a, s] = o_gs[s, b]
+                gd_out[a, s] = o_gd[s, b]
 
 
-def margins(x, du, Mx, Md, EG, GSG, gap_motion, d, S, q):
+def margins(x, du, Mx, Md, EG, GSG, gap_motion, d, S, q, out=None):
     """(pos (N, d S), full, zero, mz, md, gs, gd (N, S) each) for states x (N, n) and deviation
-    boxes du (N, m); Mx, Md, EG, GSG: the maps as ``sparse_columns`` triples (see the kernel)."""
+    boxes du (N, m); Mx, Md, EG, GSG: the maps as ``sparse_columns`` triples (see the kernel).
+    ``out``: these 7 arrays from an earlier call with the same N, overwritten (at 10^4 agents they
+    are 10 MB: fresh ones cost a page fault per 4 kB, as much as the kernel itself)."""
     N = x.shape[0]
-    pos = np.empty((N, d * S))
-    out = [np.empty((N, S)) for _ in range(6)]
+    if out is None or out[0].shape != (N, d * S):
+        out = [np.empty((N, d * S))] + [np.empty((N, S)) for _ in range(6)]
+    pos, out = out[0], out[1:]
     _margins_kernel(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(du, dtype=np.float64), *Mx, *Md,
                     *EG, *GSG, gap_motion, d, S, q, pos, *out)
     return (pos, *out)
@@ -491,6 +558,183 @@ def rows_violated(rows, delta, tolerance):
     _violated_kernel(rows.agent, rows.normal, rows.bound, np.ascontiguousarray(delta, dtype=np.float64),
                      float(tolerance), out)
     return out
+
+
+# ---------------------------------------------------------------------------------- the filter's box and finish
+class LinearBox:
+    """A linear model's arrays for ``filter_setup`` (``LinearModel.backup`` / ``in_envelope`` /
+    ``envelope_input_box`` in one pass); ``of(model)`` is None for a model that overrides them."""
+
+    def __init__(self, model):
+        E = np.asarray(model.envelope_matrix, dtype=np.float64)
+        self.F = np.ascontiguousarray(model.backup_gain, dtype=np.float64)
+        self.E = np.ascontiguousarray(E)
+        self.EA = np.ascontiguousarray(E @ model.A, dtype=np.float64)
+        self.bound = np.ascontiguousarray(model.envelope_bound, dtype=np.float64)
+        self.index = np.ascontiguousarray(model._env_input_index, dtype=np.int64)
+        self.gain = np.ascontiguousarray(model._env_input_gain, dtype=np.float64)
+        self.u_limit = np.ascontiguousarray(model.u_limit, dtype=np.float64)
+
+    @classmethod
+    def of(cls, model):
+        from maicbf_env.dynamics import LinearModel
+
+        if not isinstance(model, LinearModel):
+            return None
+        for name in ("backup", "in_envelope", "envelope_values", "envelope_input_box"):
+            if getattr(type(model), name) is not getattr(LinearModel, name):
+                return None
+        return cls(model)
+
+
+@_jit
+def _setup_kernel(x, u_des, u_prev, F, E, EA, ebound, eidx, egain, ulim, icbf, alpha, lo, hi, ubs, L, U, ddes, bad):
+    """Per agent: u_b = -F x, the envelope-and-limits box [lo, hi] (``envelope_input_box``), outside
+    the envelope (or an empty box) the whole limits, the ICBF box when ``icbf``; u_b clipped into
+    it, L, U = the box minus it, delta_des = u_des minus it (``SafetyFilter.filter``'s setup)."""
+    N, n = x.shape
+    m = F.shape[0]
+    q = E.shape[0]
+    ub = np.empty(m)
+    for a in range(N):
+        for c in range(m):
+            lo[a, c] = -ulim[c]
+            hi[a, c] = ulim[c]
+            acc = 0.0
+            for j in range(n):
+                acc += x[a, j] * F[c, j]
+            ub[c] = -acc
+        inside = True
+        for r in range(q):
+            ex = 0.0
+            ev = 0.0
+            for j in range(n):
+                ex += x[a, j] * EA[r, j]
+                ev += x[a, j] * E[r, j]
+            if not (abs(ev) / ebound[r] <= 1.0 + 1e-9):
+                inside = False
+            k = eidx[r]
+            v = (-ebound[r] - ex) / egain[r]
+            if v > lo[a, k] or v != v:
+                lo[a, k] = v
+            v = (ebound[r] - ex) / egain[r]
+            if v < hi[a, k] or v != v:
+                hi[a, k] = v
+        empty = False
+        for c in range(m):
+            if lo[a, c] > hi[a, c] + 1e-12:
+                empty = True
+        b = empty or not inside
+        bad[a] = b
+        for c in range(m):
+            l = lo[a, c]
+            h = hi[a, c]
+            if icbf:
+                bnd = ulim[c] - (1.0 - alpha) * (ulim[c] - abs(u_prev[a, c]))
+                l2 = max(l, -bnd)
+                h2 = min(h, bnd)
+                l2 = min(l2, max(ub[c], l))
+                h2 = max(h2, min(ub[c], h))
+                l, h = l2, h2
+            if b:
+                l = -ulim[c]
+                h = ulim[c]
+            lo[a, c] = l
+            hi[a, c] = h
+            u = min(max(ub[c], l), h)
+            ubs[a, c] = u
+            L[a, c] = l - u
+            U[a, c] = h - u
+            ddes[a, c] = u_des[a, c] - u
+
+
+def filter_setup(box, x, u_des, u_prev, icbf, alpha):
+    """(lo, hi, bad_env, u_b_safe, L, U, delta_des) of ``SafetyFilter.filter``'s setup in one pass."""
+    N, m = u_des.shape
+    lo, hi, ubs, L, U, dd = (np.empty((N, m)) for _ in range(6))
+    bad = np.empty(N, dtype=np.bool_)
+    _setup_kernel(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(u_des, dtype=np.float64),
+                  np.ascontiguousarray(u_prev, dtype=np.float64), box.F, box.E, box.EA, box.bound, box.index, box.gain,
+                  box.u_limit, bool(icbf), float(alpha), lo, hi, ubs, L, U, dd, bad)
+    return lo, hi, bad, ubs, L, U, dd
+
+
+@_jit
+def _trust_box_kernel(L, U, scale, ddes, delta):
+    """The trust region |delta| <= scale max(|L|, |U|) on [L, U] (in place) and delta = clip(delta_des)."""
+    N, m = L.shape
+    for a in range(N):
+        sc = scale[a]
+        for c in range(m):
+            l = L[a, c]
+            u = U[a, c]
+            du = max(abs(l), abs(u))
+            l = max(l, -sc * du)
+            u = min(u, sc * du)
+            L[a, c] = l
+            U[a, c] = u
+            delta[a, c] = min(max(ddes[a, c], l), u)
+
+
+def trust_box(L, U, scale, delta_des):
+    """(L, U, delta) after the trust region (new arrays)."""
+    L, U = np.array(L, dtype=np.float64), np.array(U, dtype=np.float64)
+    delta = np.empty_like(L)
+    _trust_box_kernel(L, U, np.ascontiguousarray(scale, dtype=np.float64),
+                      np.ascontiguousarray(delta_des, dtype=np.float64), delta)
+    return L, U, delta
+
+
+@_jit
+def _finish_kernel(delta, brake, agent, normal, bound, tol, L, U, lo, hi, ulim, ubs, u_des, u, corr, modified):
+    """``SafetyFilter.filter``'s end: braking agents get delta = 0; a non-finite delta or a row
+    violated by more than tol -> brake; u = clip(clip(u_b + clip(delta, L, U), lo, hi), limits);
+    the correction |u - u_des| and whether it exceeds 1e-9.  ``delta`` and ``brake`` in place."""
+    N, m = delta.shape
+    for a in range(N):
+        if brake[a]:
+            for c in range(m):
+                delta[a, c] = 0.0
+        else:
+            for c in range(m):
+                if not np.isfinite(delta[a, c]):
+                    brake[a] = True
+            if brake[a]:
+                for c in range(m):
+                    delta[a, c] = 0.0
+    prod = np.empty(m)
+    for r in range(len(agent)):
+        a = agent[r]
+        if brake[a]:
+            continue
+        for c in range(m):
+            prod[c] = normal[r, c] * delta[a, c]
+        if _lanes(prod) - bound[r] < -tol:
+            brake[a] = True
+            for c in range(m):
+                delta[a, c] = 0.0
+    for a in range(N):
+        ss = 0.0
+        for c in range(m):
+            v = min(max(ubs[a, c] + min(max(delta[a, c], L[a, c]), U[a, c]), lo[a, c]), hi[a, c])
+            v = min(max(v, -ulim[c]), ulim[c])
+            u[a, c] = v
+            e = v - u_des[a, c]
+            ss += e * e
+        cr = math.sqrt(ss)
+        corr[a] = cr
+        modified[a] = cr > 1e-9
+
+
+def filter_finish(delta, brake, rows, tol, L, U, lo, hi, u_limit, u_b_safe, u_des):
+    """(u, delta, brake, correction, modified) of ``SafetyFilter.filter``'s end (see the kernel)."""
+    delta = np.array(delta, dtype=np.float64)
+    brake = np.array(brake, dtype=np.bool_)
+    N, m = delta.shape
+    u, corr, modified = np.empty((N, m)), np.empty(N), np.empty(N, dtype=np.bool_)
+    _finish_kernel(delta, brake, rows.agent, rows.normal, rows.bound, float(tol), L, U, lo, hi, u_limit, u_b_safe,
+                   np.ascontiguousarray(u_des, dtype=np.float64), u, corr, modified)
+    return u, delta, brake, corr, modified
 
 
 # ---------------------------------------------------------------------------------- the SQP
@@ -727,6 +971,16 @@ def warm_up() -> None:
 
     crow = ConstraintRows(np.zeros(1, np.int64), np.ones((1, m)), np.zeros(1))
     rows_violated(crow, np.zeros((N, m)), 0.0)
+    ones, zN = np.ones((N, m)), np.zeros(N)
+
+    class _B:
+        F, E, EA = np.ones((m, 8)), np.ones((2, 8)), np.ones((2, 8))
+        bound, index, gain, u_limit = np.ones(2), np.zeros(2, np.int64), np.ones(2), np.ones(m)
+
+    for icbf in (True, False):
+        filter_setup(_B, np.zeros((N, 8)), ones, ones, icbf, 0.5)
+    L, U, _ = trust_box(-ones, ones, np.ones(N), ones)
+    filter_finish(ones, zN > 0, crow, 0.0, L, U, -ones, ones, np.ones(m), ones * 0, ones)
     agent_major_rows(crow, np.array([0], np.int64), N)
     q = 2
     margins(np.ones((N, 8)), np.ones((N, m)), sparse_columns(np.ones((8, d * S + S * q + q))),

@@ -111,14 +111,20 @@ class _CompiledPlanMaps:
         self.GSG = kernels.sparse_columns(plan.gap_state_gain)
         self.gap_motion = np.ascontiguousarray(plan.gap_motion, dtype=np.float64)
         self.gap_all = np.append(self.gap_motion, np.inf)
+        self.buffers = None  # the margins' output arrays, reused from step to step
 
 
-def _agent_major_margins(maps: _CompiledPlanMaps, x: np.ndarray, du_full: np.ndarray) -> _AgentMajorMargins:
+def _agent_major_margins(maps: _CompiledPlanMaps, x: np.ndarray, du_full: np.ndarray,
+                         reuse: bool = False) -> _AgentMajorMargins:
     """``BackupPlan.margins`` for the kernels, agent-major: the same quantities (to rounding: the
     sums are grouped differently), from one kernel on the sparse maps, without the transposes to
-    (S, N)."""
-    pos, full, zero, mz, md, gs, gd = kernels.margins(x, du_full, maps.Mx, maps.Md, maps.EG, maps.GSG, maps.gap_motion,
-                                                      maps.d, maps.S, maps.q)
+    (S, N).  ``reuse``: write into the arrays of the previous reusing call (the build's own
+    scratch: nothing it returns refers to them)."""
+    out = kernels.margins(x, du_full, maps.Mx, maps.Md, maps.EG, maps.GSG, maps.gap_motion, maps.d, maps.S, maps.q,
+                          out=maps.buffers)
+    if reuse:
+        maps.buffers = out
+    pos, full, zero, mz, md, gs, gd = out
     return _AgentMajorMargins(pos, full, zero, mz, md, gs, gd, maps.gap_all)
 
 
@@ -252,7 +258,7 @@ class ConstraintBuilder:
         r, mc, tol = self.agent_radius, self.step_motion, self.tolerance
         times = [time.perf_counter()]
         du_full = np.maximum(np.abs(L), np.abs(U))
-        mg = _agent_major_margins(self._maps, x, du_full)
+        mg = _agent_major_margins(self._maps, x, du_full, reuse=True)
         times.append(time.perf_counter())
         widest_margin = mg.full.max(axis=1)
         reach = model.displacement_bound(x, du_full)
