@@ -188,6 +188,15 @@ def test_compiled_margins_match_plan_margins():
     at = np.minimum(mg.mz.ravel()[k] + mg.md.ravel()[k] * sc,
                     np.minimum(mg.gap_all[samples], mg.gs.ravel()[k] + mg.gd.ravel()[k] * sc))
     np.testing.assert_allclose(at, ref.at(agents, samples), rtol=0, atol=TOL)
+    # the per-agent reductions the row builders read (the numpy path's expressions)
+    np.testing.assert_array_equal(mg.widest, mg.full.max(axis=1))  # exactly, from the same margins
+    np.testing.assert_allclose(mg.widest, ref.full_scale.max(axis=0), rtol=0, atol=TOL)
+    du_norm = np.linalg.norm(du, axis=1)
+    neg_reach = -(fk.plan.deviation_gain_norm[:, None] * du_norm[None, :])
+    np.testing.assert_allclose(mg.neg_reach, neg_reach.T, rtol=0, atol=TOL)
+    np.testing.assert_allclose(mg.row_slack, (ref.full_scale - neg_reach).max(axis=0), rtol=0, atol=TOL)
+    assert mg.reach is not None
+    np.testing.assert_allclose(mg.reach, sw.model.displacement_bound(x, du), rtol=0, atol=TOL)
 
 
 def test_agent_major_gather_matches_stable_sort():

@@ -412,13 +412,16 @@ def _spcols(vT, ptr, rows, vals, c0, c1, out, nb):
 
 
 @_jit
-def _margins_kernel(x, du, xp, xr, xv, dp, dr, dv, ep, er, ev, gp, gr, gv, gap_motion, d, S, q, pos, full, zero,
-                    mz_out, md_out, gs_out, gd_out):
+def _margins_kernel(x, du, xp, xr, xv, dp, dr, dv, ep, er, ev, gp, gr, gv, gap_motion, gain_norm, W, G, d, S, q,
+                    pos, full, zero, mz_out, md_out, gs_out, gd_out, widest, neg_reach, row_slack, reach):
     """The margins of ``BackupPlan.margins`` straight from x (N, n) and du (N, m), a block of agents
     at a time: the columns of x [P_axis | E_env | E^T] and du [|E A^(tau-1) B| | gap deviation gain]
     (sparse, ``sparse_columns``; no (N, 117) product is written and read back), per sample the
     motion bound after it at delta = 0 (|E A^tau x| through the displacement gains, sparse too) and
     its full-box extra, the gap bounds, and their combinations at scale 1 and 0; outputs agent-major.
+    Also per agent: the widest full-scale margin, -|G(s)| |du| per sample (neg_reach), the most a
+    row's requirement can exceed its half (row_slack = max_s full - neg_reach), and when W is not
+    empty the displacement bound |(|E x| W^T + du G^T)| (``LinearModel.displacement_bound``).
     Every sum runs over a column's non-zeros in order, agents innermost (vectorised)."""
     N, n = x.shape
     m = du.shape[1]
@@ -515,6 +518,34 @@ def _margins_kernel(x, du, xp, xr, xv, dp, dr, dv, ep, er, ev, gp, gr, gv, gap_m
             a = a0 + b
             for c in range(dS):
                 pos[a, c] = XA[c, b]
+            dn = 0.0
+            for c in range(m):
+                dn += dT[c, b] * dT[c, b]
+            dn = math.sqrt(dn)
+            wm = -np.inf
+            rs = -np.inf
+            for s in range(S):
+                f = o_full[s, b]
+                nr = -(dn * gain_norm[s])
+                neg_reach[a, s] = nr
+                if f > wm or f != f:
+                    wm = f
+                if f - nr > rs or f - nr != f - nr:
+                    rs = f - nr
+            widest[a] = wm
+            row_slack[a] = rs
+            if W.shape[1] > 0:
+                tot = 0.0
+                for k in range(d):
+                    acc = 0.0
+                    for e in range(q):
+                        acc += y[e, b] * W[k, e]
+                    acc2 = 0.0
+                    for c in range(m):
+                        acc2 += dT[c, b] * G[k, c]
+                    pa = acc + acc2
+                    tot += pa * pa
+                reach[a] = math.sqrt(tot)
             for s in range(S):
                 full[a, s] = o_full[s, b]
                 zero[a, s] = o_zero[s, b]
@@ -524,18 +555,20 @@ def _margins_kernel(x, du, xp, xr, xv, dp, dr, dv, ep, er, ev, gp, gr, gv, gap_m
                 gd_out[a, s] = o_gd[s, b]
 
 
-def margins(x, du, Mx, Md, EG, GSG, gap_motion, d, S, q, out=None):
-    """(pos (N, d S), full, zero, mz, md, gs, gd (N, S) each) for states x (N, n) and deviation
-    boxes du (N, m); Mx, Md, EG, GSG: the maps as ``sparse_columns`` triples (see the kernel).
-    ``out``: these 7 arrays from an earlier call with the same N, overwritten (at 10^4 agents they
-    are 10 MB: fresh ones cost a page fault per 4 kB, as much as the kernel itself)."""
+def margins(x, du, Mx, Md, EG, GSG, gap_motion, gain_norm, W, G, d, S, q, out=None):
+    """(pos (N, d S), full, zero, mz, md, gs, gd (N, S) each, widest (N,), neg_reach (N, S),
+    row_slack (N,), reach (N,)) for states x (N, n) and deviation boxes du (N, m); Mx, Md, EG, GSG:
+    the maps as ``sparse_columns`` triples; W, G: the displacement gains (d, q), (d, m), or W with
+    no columns to leave reach unset (see the kernel).  ``out``: the arrays of an earlier call with
+    the same N, overwritten (at 10^4 agents they are 10 MB: fresh ones cost a page fault per 4 kB,
+    as much as the kernel itself)."""
     N = x.shape[0]
     if out is None or out[0].shape != (N, d * S):
-        out = [np.empty((N, d * S))] + [np.empty((N, S)) for _ in range(6)]
-    pos, out = out[0], out[1:]
+        out = ([np.empty((N, d * S))] + [np.empty((N, S)) for _ in range(6)]
+               + [np.empty(N), np.empty((N, S)), np.empty(N), np.empty(N)])
     _margins_kernel(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(du, dtype=np.float64), *Mx, *Md,
-                    *EG, *GSG, gap_motion, d, S, q, pos, *out)
-    return (pos, *out)
+                    *EG, *GSG, gap_motion, gain_norm, W, G, d, S, q, *out)
+    return tuple(out)
 
 
 # ---------------------------------------------------------------------------------- row check
@@ -985,5 +1018,6 @@ def warm_up() -> None:
     q = 2
     margins(np.ones((N, 8)), np.ones((N, m)), sparse_columns(np.ones((8, d * S + S * q + q))),
             sparse_columns(np.ones((m, S * q + (S - 1) * d))), sparse_columns(np.ones((q, d))),
-            sparse_columns(np.ones((q, (S - 1) * d))), np.ones(S - 1), d, S, q)
+            sparse_columns(np.ones((q, (S - 1) * d))), np.ones(S - 1), np.ones(S), np.ones((d, q)), np.ones((d, m)),
+            d, S, q)
     _WARM = True

@@ -94,6 +94,10 @@ class _AgentMajorMargins:
     gs: np.ndarray  # (N, S) state part of the gap bound (+inf after the last sample)
     gd: np.ndarray  # (N, S) deviation part of the gap bound (0 after the last sample)
     gap_all: np.ndarray  # (S,) uniform gap motion (+inf after the last sample)
+    widest: np.ndarray  # (N,) largest full-scale margin
+    neg_reach: np.ndarray  # (N, S) -|G(s)| |du|: the least a . delta can be in the box
+    row_slack: np.ndarray  # (N,) max over samples of full - neg_reach
+    reach: np.ndarray | None  # (N,) model.displacement_bound(x, du) (None: not computed here)
 
 
 class _CompiledPlanMaps:
@@ -102,6 +106,8 @@ class _CompiledPlanMaps:
     kernel (the maps of per-axis decoupled dynamics are mostly zeros)."""
 
     def __init__(self, plan: BackupPlan):
+        from maicbf_env.dynamics import LinearModel
+
         model = plan.model
         self.S, self.d, self.q = len(plan.samples), model.pos_dim, model.envelope_matrix.shape[0]
         Mx = np.hstack([plan.pos_from_state_axis, plan.env_from_state, np.asarray(model.envelope_matrix).T])
@@ -111,6 +117,12 @@ class _CompiledPlanMaps:
         self.GSG = kernels.sparse_columns(plan.gap_state_gain)
         self.gap_motion = np.ascontiguousarray(plan.gap_motion, dtype=np.float64)
         self.gap_all = np.append(self.gap_motion, np.inf)
+        self.gain_norm = np.ascontiguousarray(plan.deviation_gain_norm, dtype=np.float64)
+        # the displacement bound in the kernel too, unless the model defines its own
+        own = isinstance(model, LinearModel) and type(model).displacement_bound is LinearModel.displacement_bound
+        self.W = np.ascontiguousarray(model.disp_env_gain if own else np.zeros((self.d, 0)), dtype=np.float64)
+        self.G = np.ascontiguousarray(model.disp_input_gain, dtype=np.float64)
+        self.reach_here = own
         self.buffers = None  # the margins' output arrays, reused from step to step
 
 
@@ -118,14 +130,15 @@ def _agent_major_margins(maps: _CompiledPlanMaps, x: np.ndarray, du_full: np.nda
                          reuse: bool = False) -> _AgentMajorMargins:
     """``BackupPlan.margins`` for the kernels, agent-major: the same quantities (to rounding: the
     sums are grouped differently), from one kernel on the sparse maps, without the transposes to
-    (S, N).  ``reuse``: write into the arrays of the previous reusing call (the build's own
-    scratch: nothing it returns refers to them)."""
-    out = kernels.margins(x, du_full, maps.Mx, maps.Md, maps.EG, maps.GSG, maps.gap_motion, maps.d, maps.S, maps.q,
-                          out=maps.buffers)
+    (S, N); with the per-agent reductions the row builders need.  ``reuse``: write into the arrays
+    of the previous reusing call (the build's own scratch: nothing it returns refers to them)."""
+    out = kernels.margins(x, du_full, maps.Mx, maps.Md, maps.EG, maps.GSG, maps.gap_motion, maps.gain_norm, maps.W,
+                          maps.G, maps.d, maps.S, maps.q, out=maps.buffers if reuse else None)
     if reuse:
         maps.buffers = out
-    pos, full, zero, mz, md, gs, gd = out
-    return _AgentMajorMargins(pos, full, zero, mz, md, gs, gd, maps.gap_all)
+    pos, full, zero, mz, md, gs, gd, widest, neg_reach, row_slack, reach = out
+    return _AgentMajorMargins(pos, full, zero, mz, md, gs, gd, maps.gap_all, widest, neg_reach, row_slack,
+                              reach if maps.reach_here else None)
 
 
 class _RowCollector:
@@ -260,13 +273,10 @@ class ConstraintBuilder:
         du_full = np.maximum(np.abs(L), np.abs(U))
         mg = _agent_major_margins(self._maps, x, du_full, reuse=True)
         times.append(time.perf_counter())
-        widest_margin = mg.full.max(axis=1)
-        reach = model.displacement_bound(x, du_full)
+        widest_margin, neg_reach, row_slack = mg.widest, mg.neg_reach, mg.row_slack
+        reach = mg.reach if mg.reach is not None else model.displacement_bound(x, du_full)
         pos = x[:, model.pos_idx]
         out = Constraints(None, None, np.zeros(N, dtype=bool), np.zeros(N, dtype=bool), np.full(N, np.inf))
-        du_norm = group_norms(du_full, du_full.shape[1])[:, 0]
-        neg_reach = -(du_norm[:, None] * plan.deviation_gain_norm[None, :])  # (N, S)
-        row_slack = (mg.full - neg_reach).max(axis=1)
         gain = self._gain
         parts = []
         predict = bool(self.collision_prediction)
