@@ -616,6 +616,14 @@ class Swarm:
             cached = self._kdtree = (pos, cKDTree(pos))
         return cached[1]
 
+    def cached_position_tree(self) -> cKDTree | None:
+        """The tree of the current positions if the latest neighbour search built one (no new
+        tree: for callers that can do without, like the safety filter's kernels)."""
+        cached = self.__dict__.get("_kdtree")
+        if cached is not None and cached[0].shape == self.positions.shape and np.array_equal(cached[0], self.positions):
+            return cached[1]
+        return None
+
     def _observe(self) -> tuple[np.ndarray, dict]:
         # Every block is computed in float64 and rounded once into the float32 obs (the values of
         # the straightforward concatenation, bit for bit); the neighbour and wall blocks are

@@ -212,3 +212,24 @@ def test_agent_major_gather_matches_stable_sort():
     np.testing.assert_array_equal(normal, ref.normal)
     np.testing.assert_array_equal(bound, ref.bound)
     np.testing.assert_array_equal(starts, ref.starts)
+
+
+@pytest.mark.parametrize("n, side, radius, dim", [(1024, 40.0, 1.86, 3), (500, 3.0, 1.0, 3), (400, 10.0, 0.5, 2)])
+def test_grid_pairs_match_the_tree(n, side, radius, dim):
+    """The compiled path's grid pair search = cKDTree.query_pairs, sorted (sparse, crowded, 2-D;
+    with pairs at exactly the radius and on cell edges)."""
+    from scipy.spatial import cKDTree
+
+    from maicbf_env.wrappers.safety.rows import _sorted_pairs
+
+    rng = np.random.default_rng(n)
+    p = rng.uniform(0, side, (n, dim))
+    p[:10] = np.round(p[:10])
+    p[10:20] = p[:10]
+    p[10:20, 0] += radius
+    i, j = kernels.grid_pairs(p, radius)
+    ri, rj = _sorted_pairs(cKDTree(p), radius)
+    assert len(ri) > 0
+    np.testing.assert_array_equal(i, ri)
+    np.testing.assert_array_equal(j, rj)
+    assert kernels.grid_pairs(np.full((3, dim), np.nan), radius) is None  # the caller falls back to the tree

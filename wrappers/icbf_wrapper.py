@@ -115,7 +115,10 @@ class ICBFSafetyWrapper(BaseParallelWrapper):
             self._bind()
         u = sw.validate_actions(actions)
         t0 = time.perf_counter()
-        safe, rep = self.safety_filter.filter(sw.state, u, goals=sw.goals, tree=sw.position_tree())
+        f = self.safety_filter
+        # the kernels find the pairs without a tree (the momentum builds one only for stuck agents)
+        tree = sw.cached_position_tree() if f.use_kernels else sw.position_tree()
+        safe, rep = f.filter(sw.state, u, goals=sw.goals, tree=tree)
         self.last_filter_time = time.perf_counter() - t0
         sw.record_filter_report(rep["triggered"])
         return safe, rep

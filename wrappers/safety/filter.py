@@ -158,8 +158,10 @@ class SafetyFilter:
             delta_des = delta_des + self.momentum.offset(x)
 
         t1 = time.perf_counter()
-        if tree is None and (N > 1 or cfg.deadlock_momentum):
-            tree = cKDTree(x[:, model.pos_idx])  # shared by the pair query and the momentum
+        if tree is None and not self.use_kernels and (N > 1 or cfg.deadlock_momentum):
+            # shared by the pair query and the momentum (the kernels find the pairs on a grid, and
+            # the momentum builds a tree only when an agent is stuck)
+            tree = cKDTree(x[:, model.pos_idx])
         con = self.constraints(x, L, U, tree)
         # trust region: the margins were sized for |delta| <= scale * du_full
         if self._box is not None:

@@ -54,6 +54,100 @@ def _jit(fn):
 
 # ---------------------------------------------------------------------------------- agent pairs
 @_jit
+def _grid_pairs_kernel(px, py, pz, radius, h, x0, y0, ncx, ncy, cell, start, order, sx, sy, sz, out_i, out_j, cand):
+    """Every pair (i, j), i < j, with |p_i - p_j|^2 <= radius^2 (the squared distance summed over
+    x, y, z in that order, as cKDTree does), sorted by i then j; cells of side h >= radius in xy,
+    so a pair lies in 3 x 3 neighbouring cells, and the positions are copied in cell order (the
+    candidate loops read contiguous memory, branch-free).  Returns the count, or -1 if a buffer is
+    too short."""
+    N = len(px)
+    r2 = radius * radius
+    ncell = ncx * ncy
+    for t in range(ncell + 1):
+        start[t] = 0
+    for a in range(N):
+        cx = min(max(int((px[a] - x0) / h), 0), ncx - 1)
+        cy = min(max(int((py[a] - y0) / h), 0), ncy - 1)
+        cell[a] = cx * ncy + cy
+        start[cell[a] + 1] += 1
+    for t in range(ncell):
+        start[t + 1] += start[t]
+    fill = start[:ncell].copy()
+    for a in range(N):  # agents in index order within each cell
+        t = fill[cell[a]]
+        order[t] = a
+        sx[t] = px[a]
+        sy[t] = py[a]
+        sz[t] = pz[a]
+        fill[cell[a]] = t + 1
+    k = 0
+    for i in range(N):
+        ci = cell[i]
+        cx, cy = ci // ncy, ci % ncy
+        xi, yi, zi = px[i], py[i], pz[i]
+        nc = 0
+        for gx in range(max(cx - 1, 0), min(cx + 2, ncx)):
+            g0 = gx * ncy + max(cy - 1, 0)
+            g1 = gx * ncy + min(cy + 1, ncy - 1)
+            t0, t1 = start[g0], start[g1 + 1]  # the column's cells are consecutive
+            if nc + (t1 - t0) > len(cand):
+                return -1
+            for t in range(t0, t1):  # branch-free: the tests are unpredictable
+                dx = xi - sx[t]
+                dy = yi - sy[t]
+                dz = zi - sz[t]
+                j = order[t]
+                cand[nc] = j
+                nc += (j > i) & (dx * dx + dy * dy + dz * dz <= r2)
+        if k + nc > len(out_i):
+            return -1
+        # sort the candidates of agent i: insertion sort for the usual few, else quicksort (crowds)
+        if nc > 24:
+            cand[:nc].sort()
+        for u in range(1, nc if nc <= 24 else 0):
+            v = cand[u]
+            w = u - 1
+            while w >= 0 and cand[w] > v:
+                cand[w + 1] = cand[w]
+                w -= 1
+            cand[w + 1] = v
+        for u in range(nc):
+            out_i[k] = i
+            out_j[k] = cand[u]
+            k += 1
+    return k
+
+
+def grid_pairs(pos, radius):
+    """(i, j) int64 arrays of the pairs within ``radius`` (``cKDTree.query_pairs``'s set), sorted
+    by i then j; None when the positions are not all finite (the caller uses the tree)."""
+    N, d = pos.shape
+    if N < 2 or not (radius > 0) or not np.isfinite(pos).all():
+        return None
+    px = np.ascontiguousarray(pos[:, 0], dtype=np.float64)
+    py = np.ascontiguousarray(pos[:, 1], dtype=np.float64)
+    pz = np.ascontiguousarray(pos[:, 2], dtype=np.float64) if d >= 3 else np.zeros(N)
+    if d > 3:
+        return None
+    x0, y0 = float(px.min()), float(py.min())
+    ex, ey = float(px.max()) - x0, float(py.max()) - y0
+    # cells of side >= radius, at most ~4 N of them
+    h = max(float(radius), np.sqrt(max(ex * ey, 1e-300) / (4.0 * N)), max(ex, ey) / 4096.0)
+    ncx, ncy = int(ex / h) + 1, int(ey / h) + 1
+    cell, order = np.empty(N, np.int64), np.empty(N, np.int64)
+    sx, sy, sz = np.empty(N), np.empty(N), np.empty(N)
+    start = np.empty(ncx * ncy + 1, np.int64)
+    cap, ccap = 16 * N, 256
+    while True:
+        out_i, out_j, cand = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(ccap, np.int64)
+        k = _grid_pairs_kernel(px, py, pz, float(radius), h, x0, y0, ncx, ncy, cell, start, order, sx, sy, sz, out_i,
+                               out_j, cand)
+        if k >= 0:
+            return out_i[:k], out_j[:k]
+        cap, ccap = cap * 4, min(ccap * 4, N)
+
+
+@_jit
 def _pair_kernel(ii, jj, pnow, x, du, reach_w, widest, E, Wenv, Ginp, predict, r, r2mc, pos, zero, full, neg_reach,
                  row_slack, gain, c0, brake, unsafe, min_barrier, ra, rs, rn, rh, na, ns, nn, nh):
     """Rows of the candidate pairs (ii[p], jj[p]) (the numpy path's ``_pair_rows`` from the pair
@@ -979,6 +1073,7 @@ def warm_up() -> None:
         disp_env_gain = np.ones((d, 2))
         disp_input_gain = np.ones((d, m))
 
+    grid_pairs(np.array([[0.0, 0, 0], [0.1, 0, 0], [5, 5, 0]]), 0.5)
     for predict in (True, False):
         pair_rows(np.array([0], np.int64), np.array([1], np.int64), np.zeros((N, d)), np.zeros((N, 8)),
                   np.zeros((N, m)), np.ones(N), np.ones(N), _M, predict, 0.1, 0.0, 0.0, pos, z, z, z - 1, np.ones(N),

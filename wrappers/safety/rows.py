@@ -197,6 +197,17 @@ class _RowCollector:
         self.parts.append((agent[p], sm, sign * self.gain_axis[axis][sm], half[sm, p]))
 
 
+def _sorted_pairs(tree: cKDTree, radius: float):
+    """The tree's pairs within radius (i < j), sorted by i then j: the rows' order does not depend
+    on the tree's traversal, and the compiled path's grid search gives the same list."""
+    pairs = tree.query_pairs(radius, output_type="ndarray")
+    if not len(pairs):
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    key = pairs[:, 0].astype(np.int64) * len(tree.data) + pairs[:, 1]
+    key.sort()
+    return key // len(tree.data), key % len(tree.data)
+
+
 class ConstraintBuilder:
     """Builds the rows, the brake set and the trust region of one step (see the module notes)."""
 
@@ -281,11 +292,14 @@ class ConstraintBuilder:
         parts = []
         predict = bool(self.collision_prediction)
         if N >= 2:
-            if tree is None:
-                tree = cKDTree(pos)
-            pairs = tree.query_pairs(self.pair_query_radius(reach, widest_margin), output_type="ndarray")
-            if len(pairs):
-                i, j = (np.ascontiguousarray(pairs[:, k], dtype=np.int64) for k in (0, 1))
+            # the pairs within the query radius, sorted (as the numpy path sorts the tree's): one
+            # grid pass in a kernel, the tree only for non-finite positions
+            radius = self.pair_query_radius(reach, widest_margin)
+            ij = kernels.grid_pairs(pos, radius)
+            if ij is None:
+                ij = _sorted_pairs(cKDTree(pos) if tree is None else tree, radius)
+            i, j = ij
+            if len(i):
                 parts += kernels.pair_rows(
                     i, j, np.ascontiguousarray(pos, dtype=float), np.ascontiguousarray(x, dtype=float), du_full,
                     reach + widest_margin, widest_margin, model, predict, r, mc, tol, mg.pos, mg.zero, mg.full,
@@ -344,10 +358,9 @@ class ConstraintBuilder:
             return
         if tree is None:
             tree = cKDTree(pos)
-        pairs = tree.query_pairs(radius, output_type="ndarray")
-        if not len(pairs):
+        i, j = _sorted_pairs(tree, radius)
+        if not len(i):
             return
-        i, j = pairs[:, 0], pairs[:, 1]
         pc = [np.ascontiguousarray(pos[:, k]) for k in range(d)]
         dp = pc[0][i] - pc[0][j]
         ss = dp * dp
