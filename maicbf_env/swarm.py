@@ -13,6 +13,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.spatial import cKDTree
 
+from . import _kernels
 from .dynamics import LinearModel, make_model
 from .metrics import EpisodeMetrics, MetricConfig, collisions, input_violations
 from .obs import ObsLayout
@@ -637,9 +638,6 @@ class Swarm:
         d, idx = self.neighbors()
         K, Kw = c.n_neighbors, c.n_wall_obs
         layout = self.layout
-        obs = np.empty((N, layout.dim), dtype=np.float32)  # every column is written below
-        obs[:, layout.own] = state
-        obs[:, self.model.pos_idx] = pos - goals
         wp, rem = world.next_waypoint(xy, goals[:, :2])
         if dpos == 3:
             dz = goals[:, 2] - pos[:, 2]
@@ -649,8 +647,16 @@ class Swarm:
             rem = rem + np.abs(dz)
         else:
             wp_rel = wp - pos
-        obs[:, layout.waypoint] = wp_rel
-        if K > 0:
+        fused = _kernels.enabled() and K > 0 and Kw > 0
+        if fused:  # one kernel pass writes every block (the same values as the numpy code below)
+            wd, wpts, _ = world.nearest_walls(xy, Kw, c.wall_sensing_radius)
+            obs = _kernels.assemble_obs(layout, state, goals, self.model.pos_idx, wp_rel, d, idx, wd, wpts, xy)
+        else:
+            obs = np.empty((N, layout.dim), dtype=np.float32)  # every column is written below
+            obs[:, layout.own] = state
+            obs[:, self.model.pos_idx] = pos - goals
+            obs[:, layout.waypoint] = wp_rel
+        if K > 0 and not fused:
             mask = np.isfinite(d)
             safe = np.where(mask, idx, 0)
             nb = layout.neighbour_block(obs)  # a view (splits the last axis)
@@ -667,16 +673,9 @@ class Swarm:
                 ai = rows[ai]
                 nb[ai, aj, :n] = (state[0] - state[ai]) * 0.0
         if Kw > 0:
-            wd, wpts, _ = world.nearest_walls(xy, Kw, c.wall_sensing_radius)
-            wmask = np.isfinite(wd)
-            wv = layout.wall_block(obs)
-            np.subtract(wpts, xy[:, None, :], out=wv[:, :, :2], casting="unsafe")
-            wv[:, :, 2] = wmask
-            rows = np.flatnonzero(~wmask[:, -1])  # nearest first
-            if len(rows):  # no wall in range: (pad point - x) * 0
-                ai, aj = np.nonzero(~wmask[rows])
-                ai = rows[ai]
-                wv[ai, aj, :2] = (wpts[ai, aj] - xy[ai]) * 0.0
+            if not fused:
+                wd, wpts, _ = world.nearest_walls(xy, Kw, c.wall_sensing_radius)
+                self._wall_block(obs, wd, wpts, xy)
             # collisions need the nearest wall even beyond the sensing radius of the observation
             wall = wd[:, 0].copy()
             far = ~np.isfinite(wall)
@@ -694,6 +693,18 @@ class Swarm:
             nn = nn.copy()
             nn[far] = self.position_tree().query(pos[far], k=2)[0][:, 1]
         return obs, {"nn_dist": nn, "wall_dist": wall, "remaining": rem, "waypoint_rel": wp_rel}
+
+    def _wall_block(self, obs, wd, wpts, xy) -> None:
+        """The numpy code of the wall block (nearest wall points minus own xy, and the mask)."""
+        wmask = np.isfinite(wd)
+        wv = self.layout.wall_block(obs)
+        np.subtract(wpts, xy[:, None, :], out=wv[:, :, :2], casting="unsafe")
+        wv[:, :, 2] = wmask
+        rows = np.flatnonzero(~wmask[:, -1])  # nearest first
+        if len(rows):  # no wall in range: (pad point - x) * 0
+            ai, aj = np.nonzero(~wmask[rows])
+            ai = rows[ai]
+            wv[ai, aj, :2] = (wpts[ai, aj] - xy[ai]) * 0.0
 
     @property
     def state_dim_global(self) -> int:

@@ -1,0 +1,42 @@
+"""The env's compiled observation assembly (maicbf_env/_kernels.py) writes the numpy code's
+observation bit for bit (signed zeros of absent entries included), on the same trajectory."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import maicbf_env
+from maicbf_env import _kernels
+
+pytestmark = pytest.mark.skipif(_kernels._nb is None, reason="numba is not installed")
+
+
+@pytest.mark.parametrize("kw", [dict(n_agents=300, world="maze"), dict(n_agents=64, world="empty"),
+                                dict(n_agents=200, world="maze", dynamics="double_integrator"),
+                                dict(n_agents=40, world="maze", sensing_radius=0.8)])
+def test_compiled_obs_match_numpy(kw, monkeypatch):
+    envs = [maicbf_env.parallel_env(max_steps=10**6, **kw) for _ in range(2)]
+    rng = np.random.default_rng(0)
+    outs = []
+    for e in envs:
+        o, _ = e.reset(seed=3)
+        outs.append(np.stack([o[a] for a in e.possible_agents]))
+    sws = [e.unwrapped.swarm for e in envs]
+    absent = 0
+    for t in range(25):
+        np.testing.assert_array_equal(outs[0].view(np.uint32), outs[1].view(np.uint32))
+        lim = sws[0].model.u_limit
+        u = rng.uniform(-1, 1, (sws[0].n, len(lim))) * lim * 2.0
+        res = []
+        for k, sw in enumerate(sws):
+            monkeypatch.setattr(_kernels, "enabled", (lambda: False) if k == 0 else (lambda: True))
+            res.append(sw.step(u))
+        outs = [r.obs for r in res]
+        for key in res[0].info:
+            np.testing.assert_array_equal(res[0].info[key], res[1].info[key], err_msg=key)
+        np.testing.assert_array_equal(res[0].reward, res[1].reward)
+        lay = sws[0].layout
+        absent += int((~lay.structured(outs[0]).neighbour_mask).sum() + (~lay.structured(outs[0]).wall_mask).sum())
+    np.testing.assert_array_equal(outs[0].view(np.uint32), outs[1].view(np.uint32))
+    assert absent > 0  # the absent-entry branches ran
