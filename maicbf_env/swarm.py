@@ -533,6 +533,17 @@ class Swarm:
                 cache = ((kk, radius), pos.copy(), lst)
             lst = cache[2]
             L = lst.shape[0]
+        if use_lists and _kernels.enabled():  # the picks below in one kernel pass (same answers)
+            d, idx, ok, trimmed = _kernels.neighbour_picks(pos, lst, kk, radius, rebuilt)
+            if rebuilt:
+                self._verlet = ((kk, radius), cache[1], trimmed)
+            if not ok.all():  # ambiguous rows: the tree query itself (per-point results, same tree)
+                rows = np.flatnonzero(~ok)
+                if tree is None:
+                    tree = cKDTree(pos)
+                df, jf = tree.query(pos[rows], k=kk, distance_upper_bound=radius, workers=workers)
+                d[rows], idx[rows] = df.reshape(len(rows), kk), jf.reshape(len(rows), kk)
+        elif use_lists:
             # squared distances to the listed agents, summed in cKDTree's order (index N -> a point
             # 1e150 away: finite keys, so the float sort below never meets a NaN bit pattern)
             ext = np.empty((dpos, N + 1))

@@ -40,3 +40,29 @@ def test_compiled_obs_match_numpy(kw, monkeypatch):
         absent += int((~lay.structured(outs[0]).neighbour_mask).sum() + (~lay.structured(outs[0]).wall_mask).sum())
     np.testing.assert_array_equal(outs[0].view(np.uint32), outs[1].view(np.uint32))
     assert absent > 0  # the absent-entry branches ran
+
+
+@pytest.mark.parametrize("use_kernel", [False, True])
+def test_neighbours_equal_the_tree_query(use_kernel, monkeypatch):
+    """Swarm.neighbors (Verlet lists, numpy or kernel picks) = cKDTree.query without the self
+    column, step after step (list rebuilds and reuses), and with exact ties (agents on a lattice)."""
+    from scipy.spatial import cKDTree
+
+    monkeypatch.setattr(_kernels, "enabled", lambda: use_kernel)
+    env = maicbf_env.parallel_env(n_agents=400, world="empty", max_steps=10**6)
+    env.reset(seed=1)
+    sw = env.unwrapped.swarm
+    rng = np.random.default_rng(2)
+    c = sw.config
+    for t in range(30):
+        if t == 20:  # a lattice: many equal distances (ambiguous rows take the tree query)
+            g = np.stack(np.meshgrid(np.arange(20), np.arange(20)), -1).reshape(-1, 2) * 0.4 + 1.0
+            sw.state[:, sw.model.pos_idx[:2]] = g
+        d, idx = sw.neighbors()
+        pos = sw.positions
+        rd, ri = cKDTree(pos).query(pos, k=c.n_neighbors + 1, distance_upper_bound=c.sensing_radius)
+        np.testing.assert_array_equal(d, rd[:, 1:])
+        fin = np.isfinite(rd[:, 1:])
+        np.testing.assert_array_equal(np.where(fin, idx, -1), np.where(fin, ri[:, 1:], -1))
+        lim = sw.model.u_limit
+        sw.step(rng.uniform(-1, 1, (sw.n, len(lim))) * lim)
