@@ -116,6 +116,8 @@ class LinearModel:
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Exact one-step (zero-order hold) map x+ = A x + B u, batched."""
+        if x.ndim == 2 and u.ndim == 2:
+            return _serial_matmul(x, self.A.T) + _serial_matmul(u, self.B.T)
         return x @ self.A.T + u @ self.B.T
 
     def position(self, x: np.ndarray) -> np.ndarray:
@@ -291,6 +293,25 @@ class LinearModel:
     def velocity_command(self, v_ref: np.ndarray, x: np.ndarray) -> np.ndarray:
         """Inputs that track the velocities v_ref (N, d) (used by deadlock momentum and policies)."""
         raise NotImplementedError
+
+
+# OpenBLAS threads a product above ~2^18 multiply-adds (10^4 agents x 8 x 8); on shared cores every
+# threaded call then waits for the other thread's time slice (a 0.5 ms step took 20 ms at a load
+# of 4 on 2 cores).  Row blocks below that size run on the calling thread; each row's result is
+# the same as in one call (the k-sum of a row does not depend on how the rows are split).
+_SERIAL_BLAS_WORK = 1 << 17
+
+
+def _serial_matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    n, k = a.shape
+    c = b.shape[1]
+    rows = max(1, _SERIAL_BLAS_WORK // max(1, k * c))
+    if n <= rows:
+        return a @ b
+    out = np.empty((n, c), dtype=np.result_type(a, b))
+    for s in range(0, n, rows):
+        np.matmul(a[s:s + rows], b, out=out[s:s + rows])
+    return out
 
 
 def _dlqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
