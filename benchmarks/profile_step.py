@@ -83,7 +83,8 @@ def profile_filter(n: int, warmup: int, steps: int, top: int) -> None:
     for _ in range(steps):
         u = np.asarray(pol(obs), dtype=float)
         prof.enable()
-        f.filter(sw.state, u, goals=sw.goals, tree=sw.position_tree())
+        # as the wrapper calls it (the kernels need no tree; the numpy path shares the env's)
+        f.filter(sw.state, u, goals=sw.goals, tree=sw.cached_position_tree() if f.use_kernels else sw.position_tree())
         prof.disable()
         sections.append(dict(f.last_timing))
         obs = env.step_array(u).obs

@@ -148,8 +148,8 @@ def grid_pairs(pos, radius):
 
 
 @_jit
-def _pair_kernel(ii, jj, pnow, x, du, reach_w, widest, E, Wenv, Ginp, predict, r, r2mc, pos, zero, full, neg_reach,
-                 row_slack, gain, c0, brake, unsafe, min_barrier, ra, rs, rn, rh, na, ns, nn, nh):
+def _pair_kernel(ii, jj, pnow, x, du, reach_w, widest, Ep, Er, Ev, Wp, Wr, Wv, Gp, Gr, Gv, predict, r, r2mc, pos,
+                 zero, full, neg_reach, row_slack, gain, c0, brake, unsafe, min_barrier, ra, rs, rn, rh, na, ns, nn, nh):
     """Rows of the candidate pairs (ii[p], jj[p]) (the numpy path's ``_pair_rows`` from the pair
     list on); ``pnow`` (N, d) positions now; agent-major plan arrays: ``pos`` (N, d S) sample
     positions (axis-major columns), ``zero`` / ``full`` / ``neg_reach`` (N, S); ``gain`` (d, S, m).
@@ -162,8 +162,7 @@ def _pair_kernel(ii, jj, pnow, x, du, reach_w, widest, E, Wenv, Ginp, predict, r
     (``_RowCollector.add``).  Rows of agent i go to (ra, rs, rn, rh), of agent j to (na, ns, nn,
     nh); returns both counts."""
     d, S, m = gain.shape
-    n = x.shape[1]
-    q = E.shape[0]
+    q = len(Ep) - 1
     P = len(ii)
     off = np.empty((d, S))
     dist = np.empty(S)
@@ -187,18 +186,21 @@ def _pair_kernel(ii, jj, pnow, x, du, reach_w, widest, E, Wenv, Ginp, predict, r
             lim = reach_w[i] + reach_w[j] + r2mc
             if not (dist0 <= lim * (1.0 + 1e-9) + 1e-12):
                 continue
+            # the same sums over the (exact) non-zeros only: E, Wenv and Ginp are mostly zeros
             for e in range(q):
                 acc = 0.0
-                for c in range(n):
-                    acc += (x[i, c] - x[j, c]) * E[e, c]
+                for t in range(Ep[e], Ep[e + 1]):
+                    c = Er[t]
+                    acc += (x[i, c] - x[j, c]) * Ev[t]
                 y[e] = abs(acc)
             for k in range(d):
                 acc = 0.0
-                for e in range(q):
-                    acc += y[e] * Wenv[k, e]
+                for t in range(Wp[k], Wp[k + 1]):
+                    acc += y[Wr[t]] * Wv[t]
                 acc2 = 0.0
-                for c in range(du.shape[1]):
-                    acc2 += (du[i, c] + du[j, c]) * Ginp[k, c]
+                for t in range(Gp[k], Gp[k + 1]):
+                    c = Gr[t]
+                    acc2 += (du[i, c] + du[j, c]) * Gv[t]
                 rel[k] = acc + acc2
             ss = rel[0] * rel[0]
             for k in range(1, d):
@@ -275,9 +277,10 @@ def pair_rows(i, j, pnow, x, du, reach_w, widest, model, predict, r, mc, tol, po
     # rows need a pair that survives pruning: at most P S per side, usually far fewer
     cap = P * S
     bufs = [(np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty((cap, m)), np.empty(cap)) for _ in range(2)]
-    E, W, G = (np.ascontiguousarray(v, dtype=np.float64) for v in (model.envelope_matrix, model.disp_env_gain,
-                                                                     model.disp_input_gain))
-    ki, kj = _pair_kernel(i, j, pnow, x, du, reach_w, widest, E, W, G, predict, r, 2 * r + 2 * mc, positions, zero,
+    # rows of E, Wenv, Ginp as sparse triples (the transposes' columns)
+    E, W, G = (sparse_columns(np.asarray(v, dtype=np.float64).T) for v in (model.envelope_matrix, model.disp_env_gain,
+                                                                            model.disp_input_gain))
+    ki, kj = _pair_kernel(i, j, pnow, x, du, reach_w, widest, *E, *W, *G, predict, r, 2 * r + 2 * mc, positions, zero,
                           full, neg_reach,
                           row_slack, gain, r + mc + tol, brake, unsafe, min_barrier, *bufs[0], *bufs[1])
     return [tuple(b[:k] for b in buf) for buf, k in zip(bufs, (ki, kj))]
@@ -318,6 +321,12 @@ def _wall_kernel(px, py, cells, grid, x0, y0, x1, y1, thr, near_lim, predict, r,
                 continue
             gx = max(max(bx0 - pxa, pxa - bx1), 0.0)
             gy = max(max(by0 - pya, pya - by1), 0.0)
+            if predict:
+                # clearly beyond reach (with a rounding allowance): the exact test below would fail,
+                # and d0 > r (near_lim[a, 1] >= r), so neither test needs hypot
+                lim = (near_lim[a, 0] + near_lim[a, 1]) * (1.0 + 1e-9) + 1e-12
+                if gx * gx + gy * gy > lim * lim:
+                    continue
             d0 = math.hypot(gx, gy)
             if d0 < r:
                 unsafe[a] = True
