@@ -8,24 +8,38 @@ tests/test_env_kernels.py checks.  Serial, on the calling thread, cached on disk
 
 from __future__ import annotations
 
+import importlib.util
 import os
 
 import numpy as np
 
-try:
-    import numba as _nb
-except ImportError:  # pragma: no cover - exercised only where numba is missing
-    _nb = None
+# numba is imported (and the kernels compiled or loaded from its cache) on the first step that
+# uses them, not on ``import maicbf_env``
+_AVAILABLE = importlib.util.find_spec("numba") is not None
+_compiled: dict = {}
+
+
+def available() -> bool:
+    return _AVAILABLE
 
 
 def enabled() -> bool:
-    return _nb is not None and os.environ.get("MAICBF_KERNELS", "").strip().lower() != "numpy"
+    return _AVAILABLE and os.environ.get("MAICBF_KERNELS", "").strip().lower() != "numpy"
 
 
 def _jit(fn):
-    if _nb is None:
-        return fn
-    return _nb.njit(cache=True, nogil=True, error_model="numpy")(fn)
+    """A stand-in that compiles ``fn`` with numba on its first call (cached on disk)."""
+    def call(*args):
+        f = _compiled.get(fn.__name__)
+        if f is None:
+            import numba
+
+            f = _compiled[fn.__name__] = numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
+        return f(*args)
+
+    call.__name__ = call.__qualname__ = fn.__name__ + "_lazy"
+    call.py_func = fn
+    return call
 
 
 @_jit

@@ -9,7 +9,7 @@ import pytest
 import maicbf_env
 from maicbf_env import _kernels
 
-pytestmark = pytest.mark.skipif(_kernels._nb is None, reason="numba is not installed")
+pytestmark = pytest.mark.skipif(not _kernels.available(), reason="numba is not installed")
 
 
 @pytest.mark.parametrize("kw", [dict(n_agents=300, world="maze"), dict(n_agents=64, world="empty"),
