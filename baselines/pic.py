@@ -70,6 +70,11 @@ if not CHECKPOINT_DIR.is_dir():  # installed non-editable: baselines/ lives insi
     CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "checkpoints"
 
 
+ACTION_MODES = ("velocity", "direct", "residual", "velocity_residual")
+VELOCITY_MODES = ("velocity", "velocity_residual")  # the actor's output is a velocity reference
+RESIDUAL_MODES = ("residual", "velocity_residual")  # ... added to k(x)'s (the critic judges the sum)
+
+
 @dataclass
 class PICConfig:
     # --- environment (ours: what the training env is)
@@ -117,6 +122,11 @@ class PICConfig:
     #   "residual": k(x) (saturated LQR to the waypoint) + residual_scale * tanh * Box: the critic's
     #       action-gradient pushed every agent the same way (a saturated constant residual) and
     #       the return collapsed once the actor trained.
+    #   "velocity_residual" (third pass): the velocity reference is k(x)'s own (the velocity that the
+    #       saturated LQR to the waypoint tracks, so a zero output IS k(x)) + residual_scale * tanh *
+    #       v_scale * envelope, the sum clipped to +-v_scale * envelope.  "velocity" starts from zero
+    #       velocity (hovering), and its warm-up data (hover + noise) taught the critic the
+    #       penalties of noise-driven drift into walls, not progress (measured: docs/baselines.md).
     action: str = "velocity"
     # ours: the actor decides every `action_repeat` env steps (0.5 s) and its command is held in
     # between (the velocity loop still runs every step).  At dt = 0.05 s one step of a command
@@ -125,7 +135,7 @@ class PICConfig:
     # action repeat is the usual cure for DDPG on small-dt control.  gamma is per decision.
     action_repeat: int = 10
     v_scale: float = 3.0  # velocity references up to 3x the speed envelope (as the Box is 3x the limits)
-    residual_scale: float = 1.0  # "residual": its range, in Box half-widths
+    residual_scale: float = 1.0  # "residual": its range, in Box half-widths ("velocity_residual": in v_scale x envelope)
     goal_clip: float = 2.0  # goal / waypoint vectors: norm clipped to this (m), then divided by it
     eval_every: int = 0  # env steps between evaluations (0: total_steps / 20)
     # ship the actor of the best evaluation return (PIC's agents_best.ckpt) instead of the last one.
@@ -143,8 +153,8 @@ class PICConfig:
     def __post_init__(self):
         if self.world not in ("empty", "maze"):
             raise ValueError(f"world must be 'empty' or 'maze', got {self.world!r}")
-        if self.action not in ("velocity", "direct", "residual"):
-            raise ValueError(f"action must be 'velocity', 'direct' or 'residual', got {self.action!r}")
+        if self.action not in ACTION_MODES:
+            raise ValueError(f"action must be one of {ACTION_MODES}, got {self.action!r}")
         if self.critic_readout not in ("agent", "team"):
             raise ValueError(f"critic_readout must be 'agent' or 'team', got {self.critic_readout!r}")
         if self.pool not in ("max", "mean"):
@@ -290,6 +300,18 @@ def critic_nodes(features: torch.Tensor, state: torch.Tensor, action: torch.Tens
 
 
 # --------------------------------------------------------------------------- policy
+def nominal_velocity(model, u_nom: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """The velocity reference v with ``model.velocity_command(v, x) == u_nom`` (per agent, batched).
+
+    Both models' velocity loops are affine and diagonal in v (u = velocity_command(0, x) + g * v),
+    and their LQR k(x) is such a loop on a saturated position error, so k(x)'s velocity reference is
+    (k(x) - velocity_command(0, x)) / g."""
+    zero = np.zeros((x.shape[0], u_nom.shape[1]))
+    base = model.velocity_command(zero, x)
+    g = model.velocity_command(np.ones((1, u_nom.shape[1])), x[:1]) - model.velocity_command(zero[:1], x[:1])
+    return (u_nom - base) / g
+
+
 class PICPolicy(PolicyBase):
     """The trained actor as a ``BatchPolicy``: (N, obs_dim) -> (N, m) physical units."""
 
@@ -312,11 +334,15 @@ class PICPolicy(PolicyBase):
         self._held, self._t = None, 0  # a new episode decides at its first step
 
     def nominal(self, obs: np.ndarray) -> np.ndarray:
-        """k(x) / Box half-width under the "residual" mode (zeros otherwise)."""
-        if self.mode != "residual":
+        """k(x) in critic units: / Box half-width ("residual"), its velocity reference / v_max
+        ("velocity_residual"); zeros otherwise."""
+        if self.mode not in RESIDUAL_MODES:
             return np.zeros((len(obs), len(self.act_high)))
         x = self.layout.own_state(obs).astype(float)
-        return self.model.nominal(-self.layout.waypoint_rel(obs).astype(float), x) / self.act_high
+        u_nom = self.model.nominal(-self.layout.waypoint_rel(obs).astype(float), x)
+        if self.mode == "residual":
+            return u_nom / self.act_high
+        return np.clip(nominal_velocity(self.model, u_nom, x) / self.v_max, -1.0, 1.0)
 
     def critic_action(self, obs: np.ndarray) -> np.ndarray:
         """The action the critic judges, in [-1, 1] (the actor's output; k(x) + it for "residual")."""
@@ -325,13 +351,13 @@ class PICPolicy(PolicyBase):
             raise ValueError(f"PIC acts on (N, {self.layout.dim}) observations, got shape {obs.shape}")
         with torch.no_grad():
             a = self.actor(torch.from_numpy(obs)).double().numpy()
-        if self.mode == "residual":
+        if self.mode in RESIDUAL_MODES:
             return np.clip(self.nominal(obs) + self.residual_scale * a, -1.0, 1.0)
         return a
 
     def to_input(self, obs: np.ndarray, a: np.ndarray) -> np.ndarray:
         """Critic-space action -> physical input in the action Box."""
-        if self.mode == "velocity":
+        if self.mode in VELOCITY_MODES:
             x = self.layout.own_state(np.asarray(obs)).astype(float)
             return np.clip(self.model.velocity_command(a * self.v_max, x), -self.act_high, self.act_high)
         return a * self.act_high
@@ -435,7 +461,7 @@ class Replay:
                      "act": np.zeros((capacity, n, m), np.float32), "rew": np.zeros((capacity, n), np.float32),
                      "next_obs": np.zeros((capacity, n, obs_dim), np.float32),
                      "next_state": np.zeros((capacity, n, state_dim), np.float32),
-                     # k(x) / Box half-width at obs and next_obs (zeros but for the "residual" mode)
+                     # k(x) in critic units at obs and next_obs (zeros but for the residual modes)
                      "nom": np.zeros((capacity, n, m), np.float32), "next_nom": np.zeros((capacity, n, m), np.float32)}
 
     def add(self, **row) -> None:
@@ -513,7 +539,7 @@ class PICLearner:
                                     swarm_config.wall_sensing_radius)
         self.actor = PICActor(feats(), m, cfg.hidden)
         self.actor_target = PICActor(feats(), m, cfg.hidden)
-        self.aligned = cfg.action == "velocity" and layout.pos_dim == 3 and m == 3
+        self.aligned = cfg.action in VELOCITY_MODES and layout.pos_dim == 3 and m == 3
         self.node_dim = layout.dim + layout.n_state + layout.pos_dim + m + (3 if self.aligned else 0)
         self.critic = PICCritic(cfg.n_agents, self.node_dim, cfg.hidden, cfg.pool, cfg.critic_readout)
         self.critic_target = PICCritic(cfg.n_agents, self.node_dim, cfg.hidden, cfg.pool, cfg.critic_readout)
@@ -569,7 +595,7 @@ class PICLearner:
         return loss.item(), q.mean().item()
 
     def critic_action(self, a: torch.Tensor, nom: torch.Tensor) -> torch.Tensor:
-        if self.cfg.action == "residual":  # the critic judges the total: k(x) + residual
+        if self.cfg.action in RESIDUAL_MODES:  # the critic judges the total: k(x) + residual
             return torch.clamp(nom + self.cfg.residual_scale * a, -1.0, 1.0)
         return a
 
@@ -803,11 +829,14 @@ def train_cli(argv: list[str] | None = None) -> int:
     p.add_argument("--noise", type=float, default=d.noise_scale, help="Gaussian exploration noise std (x Box half-width)")
     p.add_argument("--pool", choices=["max", "mean"], default=d.pool)
     p.add_argument("--critic-readout", choices=["agent", "team"], default=d.critic_readout)
+    p.add_argument("--action-reg", type=float, default=d.action_reg,
+                   help="penalty on the actor's pre-tanh output squared (PIC: 1e-3); with a residual mode it "
+                        "keeps the residual small unless the critic's gradient says otherwise")
     p.add_argument("--buffer-size", type=positive_int, default=d.buffer_size)
     p.add_argument("--actor-delay", type=int, default=d.actor_delay, help="env steps of critic-only updates first")
     p.add_argument("--residual-scale", type=positive_float, default=d.residual_scale,
                    help="range of the actor's residual, in action-Box half-widths")
-    p.add_argument("--action", choices=["velocity", "direct", "residual"], default=d.action,
+    p.add_argument("--action", choices=list(ACTION_MODES), default=d.action,
                    help="what the actor's output means (PICConfig.action)")
     p.add_argument("--action-repeat", type=positive_int, default=d.action_repeat,
                    help="env steps each decision is held")
@@ -833,7 +862,7 @@ def train_cli(argv: list[str] | None = None) -> int:
         cfg = PICConfig(n_agents=a.agents, world=a.world, dynamics=a.dynamics, max_steps=a.max_steps,
                         total_steps=a.steps, seed=a.seed, batch_size=a.batch_size, update_every=a.update_every,
                         actor_updates=a.updates, critic_updates=a.critic_updates, actor_lr=a.actor_lr,
-                        critic_lr=a.critic_lr, gamma=a.gamma, noise_scale=a.noise, pool=a.pool, critic_readout=a.critic_readout,
+                        critic_lr=a.critic_lr, gamma=a.gamma, noise_scale=a.noise, action_reg=a.action_reg, pool=a.pool, critic_readout=a.critic_readout,
                         buffer_size=a.buffer_size, keep_best=a.keep_best, actor_delay=a.actor_delay, action=a.action, action_repeat=a.action_repeat, v_scale=a.v_scale, residual_scale=a.residual_scale, train_collision_penalty=a.collision_penalty, cap_progress=a.cap_progress, collision_margin=a.collision_margin, eval_every=a.eval_every or 0, out=a.out)
     except ValueError as err:
         p.error(str(err))

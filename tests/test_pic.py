@@ -148,3 +148,28 @@ def test_shipped_checkpoint_acts_at_4_and_256(world):
     meta = json.loads(pic.CHECKPOINT_DIR.joinpath(f"pic_{world}.json").read_text())
     assert meta["config"]["train"]["n_agents"] == 8 and "critic" not in load_checkpoint(
         pic.CHECKPOINT_DIR / f"pic_{world}.pt")["state"]
+
+
+@pytest.mark.parametrize("dynamics", ["quadrotor", "double_integrator"])
+def test_velocity_residual_with_zero_residual_is_k_of_x(tmp_path, dynamics):
+    # "velocity_residual": the velocity reference is k(x)'s own plus the actor's residual, so a
+    # zero residual must reproduce the env's saturated LQR k(x) exactly, agent by agent
+    cfg = tiny_config(tmp_path, action="velocity_residual", dynamics=dynamics, residual_scale=0.5)
+    learner, env = make_learner(cfg)
+    with torch.no_grad():  # a zero actor output
+        learner.actor.net[-1].weight.zero_()
+        learner.actor.net[-1].bias.zero_()
+    policy = learner.policy()
+    sw, lay = env.unwrapped.swarm, env.unwrapped.layout
+    obs_d, _ = env.reset(seed=2)
+    obs = np.stack(list(obs_d.values()))
+    for _ in range(25):
+        policy.reset(cfg.n_agents)  # decide at every call
+        x = lay.own_state(obs).astype(float)
+        k = sw.model.nominal(-lay.waypoint_rel(obs).astype(float), x)
+        np.testing.assert_allclose(policy.act(obs), k, rtol=1e-6, atol=1e-9)
+        obs = env.step_array(k).obs
+    # the critic judges the sum, in [-1, 1]: a residual moves it, clipped to the range
+    zeros = torch.zeros(2, cfg.n_agents, sw.n_input)
+    assert torch.all(learner.critic_action(torch.ones_like(zeros), zeros) == 0.5)
+    assert torch.all(learner.critic_action(torch.ones_like(zeros), zeros + 0.8) == 1.0)
