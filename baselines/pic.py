@@ -110,6 +110,18 @@ class PICConfig:
     # has fitted Q of the near-k(x) behaviour; earlier, its action-gradient is noise that Adam turns
     # into a saturated residual within ~150 updates (measured: docs/baselines.md)
     actor_delay: int = 0
+    # ours (third pass): "joint" = every agent's action from the actor in the actor's update (PIC's
+    # code, the mean of the Q_i); "own" = MADDPG's per-agent update: in each sample one agent's
+    # action comes from the actor, the others' stay the buffer's, and the loss is that agent's -Q_k.
+    # With "joint" the gradient reaching every agent through the critic's pool over agents is the
+    # same for all of them, and the actor learned one agent-constant drift (docs/baselines.md)
+    actor_update: str = "joint"
+    # ours (third pass): > 0 makes the actor's loss -q_weight * Q / mean|Q| + action_reg * logit^2
+    # (TD3+BC's normalization, Fujimoto & Gu 2021, with its alpha 2.5), so with a residual mode and
+    # action_reg ~1 the residual leaves k(x) only as far as the critic's gradient, in units of its
+    # own scale, pays for.  0: PIC's plain -Q.  Why: every unregularized run here learned one
+    # agent-constant drift within ~2000 env steps of actor training (docs/baselines.md)
+    q_weight: float = 0.0
     # --- ours: observation scaling and evaluation
     # What the actor's output means (ours; docs/baselines.md has the measurements behind it):
     #   "velocity": a velocity reference, tanh * v_scale * the 0.2 m/s speed envelope, tracked by the
@@ -157,6 +169,8 @@ class PICConfig:
             raise ValueError(f"action must be one of {ACTION_MODES}, got {self.action!r}")
         if self.critic_readout not in ("agent", "team"):
             raise ValueError(f"critic_readout must be 'agent' or 'team', got {self.critic_readout!r}")
+        if self.actor_update not in ("joint", "own"):
+            raise ValueError(f"actor_update must be 'joint' or 'own', got {self.actor_update!r}")
         if self.pool not in ("max", "mean"):
             raise ValueError(f"pool must be 'max' or 'mean', got {self.pool!r}")
         for name in ("n_agents", "max_steps", "total_steps", "hidden", "batch_size", "buffer_size",
@@ -171,7 +185,7 @@ class PICConfig:
                 raise ValueError(f"PICConfig.{name} must be positive, got {getattr(self, name)!r}")
         if not 0.0 <= self.gamma < 1.0:
             raise ValueError(f"gamma must be in [0, 1), got {self.gamma}")
-        if self.noise_scale < 0 or self.action_reg < 0 or self.actor_delay < 0:
+        if self.noise_scale < 0 or self.action_reg < 0 or self.actor_delay < 0 or self.q_weight < 0:
             raise ValueError("noise_scale, action_reg and actor_delay must be >= 0")
         if not (np.isfinite(self.train_collision_penalty) and self.train_collision_penalty >= 0):
             raise ValueError(f"train_collision_penalty must be >= 0, got {self.train_collision_penalty!r}")
@@ -584,8 +598,18 @@ class PICLearner:
         c = self.cfg
         a, logits = self.actor(b["obs"], with_logits=True)
         a = self.critic_action(a, b["nom"])
+        if c.actor_update == "own":  # MADDPG: agent k's action from the actor, the others' from the buffer
+            bsz, n = a.shape[:2]
+            k = torch.randint(n, (bsz,))
+            own = torch.zeros(bsz, n, 1, dtype=torch.bool)
+            own[torch.arange(bsz), k] = True
+            a = torch.where(own, a, b["act"])
         q = self.critic(self.nodes(self.actor, b["obs"], b["state"], a))
-        loss = -q.mean() + c.action_reg * (logits ** 2).mean()
+        if c.actor_update == "own" and c.critic_readout == "agent":
+            q = q[torch.arange(a.shape[0]), k]  # -Q_k: the value of the agent whose action moved
+            logits = logits[torch.arange(a.shape[0]), k]
+        q_term = q.mean() if c.q_weight <= 0 else c.q_weight * q.mean() / q.abs().mean().detach().clamp(min=1e-6)
+        loss = -q_term + c.action_reg * (logits ** 2).mean()
         self.actor_opt.zero_grad()
         loss.backward()
         nn.utils.clip_grad_norm_(self.actor.parameters(), c.grad_clip)
@@ -829,6 +853,10 @@ def train_cli(argv: list[str] | None = None) -> int:
     p.add_argument("--noise", type=float, default=d.noise_scale, help="Gaussian exploration noise std (x Box half-width)")
     p.add_argument("--pool", choices=["max", "mean"], default=d.pool)
     p.add_argument("--critic-readout", choices=["agent", "team"], default=d.critic_readout)
+    p.add_argument("--q-weight", type=float, default=d.q_weight,
+                   help="> 0: actor loss -q_weight * Q / mean|Q| + action_reg * logit^2 (TD3+BC; 0: PIC's -Q)")
+    p.add_argument("--actor-update", choices=["joint", "own"], default=d.actor_update,
+                   help="joint: all agents' actions from the actor (PIC); own: one agent's per sample (MADDPG)")
     p.add_argument("--action-reg", type=float, default=d.action_reg,
                    help="penalty on the actor's pre-tanh output squared (PIC: 1e-3); with a residual mode it "
                         "keeps the residual small unless the critic's gradient says otherwise")
@@ -862,7 +890,7 @@ def train_cli(argv: list[str] | None = None) -> int:
         cfg = PICConfig(n_agents=a.agents, world=a.world, dynamics=a.dynamics, max_steps=a.max_steps,
                         total_steps=a.steps, seed=a.seed, batch_size=a.batch_size, update_every=a.update_every,
                         actor_updates=a.updates, critic_updates=a.critic_updates, actor_lr=a.actor_lr,
-                        critic_lr=a.critic_lr, gamma=a.gamma, noise_scale=a.noise, action_reg=a.action_reg, pool=a.pool, critic_readout=a.critic_readout,
+                        critic_lr=a.critic_lr, gamma=a.gamma, noise_scale=a.noise, action_reg=a.action_reg, actor_update=a.actor_update, q_weight=a.q_weight, pool=a.pool, critic_readout=a.critic_readout,
                         buffer_size=a.buffer_size, keep_best=a.keep_best, actor_delay=a.actor_delay, action=a.action, action_repeat=a.action_repeat, v_scale=a.v_scale, residual_scale=a.residual_scale, train_collision_penalty=a.collision_penalty, cap_progress=a.cap_progress, collision_margin=a.collision_margin, eval_every=a.eval_every or 0, out=a.out)
     except ValueError as err:
         p.error(str(err))

@@ -173,3 +173,19 @@ def test_velocity_residual_with_zero_residual_is_k_of_x(tmp_path, dynamics):
     zeros = torch.zeros(2, cfg.n_agents, sw.n_input)
     assert torch.all(learner.critic_action(torch.ones_like(zeros), zeros) == 0.5)
     assert torch.all(learner.critic_action(torch.ones_like(zeros), zeros + 0.8) == 1.0)
+
+
+@pytest.mark.parametrize("actor_update,q_weight", [("own", 0.0), ("joint", 2.5)])
+def test_actor_update_variants_move_the_actor(tmp_path, actor_update, q_weight):
+    torch.manual_seed(0)
+    cfg = tiny_config(tmp_path, actor_lr=1e-3, actor_update=actor_update, q_weight=q_weight, action_reg=1.0)
+    learner, env = make_learner(cfg)
+    batch = fill_replay(cfg, env).sample(36, np.random.default_rng(1))
+    for _ in range(5):
+        learner.update_critic(batch)
+    before = [p.detach().clone() for p in learner.actor.parameters()]
+    loss, q = learner.update_actor(batch)
+    assert np.isfinite(loss) and np.isfinite(q)
+    assert any(not torch.equal(b, p) for b, p in zip(before, learner.actor.parameters()))
+    with pytest.raises(ValueError, match="actor_update"):
+        tiny_config(tmp_path, actor_update="all")
