@@ -30,6 +30,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True, help="PNG to write")
     p.add_argument("--window", type=int, default=8, help="moving-average window, in log rows")
     p.add_argument("--title", default=None)
+    p.add_argument("--eval-steps", type=int, default=600, help="the evaluation episodes' length (legend)")
     a = p.parse_args(argv)
     rows = list(csv.DictReader(open(Path(a.run) / "log.csv")))
     if not rows:
@@ -57,7 +58,7 @@ def main(argv=None) -> int:
     ax[0].plot(x, y, alpha=0.3, label=f"{ret_key} (per log row)")
     ax[0].plot(x[w - 1:], ma, lw=2, label=f"moving average ({w})")
     if len(ey):
-        ax[0].plot(ex, ey, "o-", label="eval_return (600 steps)")
+        ax[0].plot(ex, ey, "o-", label=f"eval_return ({a.eval_steps} steps)")
     ax[0].set_title("return per agent (env reward)")
     ax[0].legend(fontsize=7)
     if len(cy):
