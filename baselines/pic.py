@@ -29,13 +29,17 @@ One readable file in the CleanRL manner.  What it is:
   (MADDPG; PIC's code uses the online one), no terminal masks (every episode ends by time limit, so
   we bootstrap through it), and the defaults marked "ours" below.
 
-The defaults below are PIC's (and ours where marked); the shipped checkpoints were trained with
-the overrides in docs/baselines.md (smaller batch, slower actor, critic warm-up: the CPU budget).
+The defaults below are PIC's (and ours where marked); the shipped (third-pass) checkpoints were
+trained with the overrides in docs/baselines.md: ``action="velocity_residual"`` (k(x)'s velocity
+reference + the actor's residual), TD3+BC's normalized actor loss (``q_weight=2.5, action_reg=1``),
+actor lr 1e-5, a smaller batch and a critic warm-up; every unregularized run collapsed into one
+agent-constant drift (the diagnosis: docs/baselines.md, ``benchmarks/pic_diagnose.py``).
 
     from maicbf_env.baselines.pic import PICConfig, train, load_policy
     ckpt = train(PICConfig(n_agents=8, world="maze", total_steps=12_000, batch_size=256, actor_lr=1e-4))
     policy = load_policy(world="maze")                     # the shipped checkpoint
-    maicbf train pic --agents 8 --world maze --steps 12000 --out runs/pic_maze   # --resume, --ship
+    maicbf train pic --agents 8 --world maze --steps 22000 --action velocity_residual --residual-scale 0.5 \
+        --q-weight 2.5 --action-reg 1.0 --actor-lr 1e-5 ... --out runs/pic_maze   # --resume, --ship
 """
 
 from __future__ import annotations
