@@ -36,10 +36,11 @@ actor lr 1e-5, a smaller batch and a critic warm-up; every unregularized run col
 agent-constant drift (the diagnosis: docs/baselines.md, ``benchmarks/pic_diagnose.py``).
 
     from maicbf_env.baselines.pic import PICConfig, train, load_policy
-    ckpt = train(PICConfig(n_agents=8, world="maze", total_steps=12_000, batch_size=256, actor_lr=1e-4))
+    ckpt = train(PICConfig(n_agents=8, world="maze", total_steps=22_000, batch_size=256, actor_lr=1e-5,
+                           action="velocity_residual", residual_scale=0.5, q_weight=2.5, action_reg=1.0))
     policy = load_policy(world="maze")                     # the shipped checkpoint
-    maicbf train pic --agents 8 --world maze --steps 22000 --action velocity_residual --residual-scale 0.5 \
-        --q-weight 2.5 --action-reg 1.0 --actor-lr 1e-5 ... --out runs/pic_maze   # --resume, --ship
+    maicbf train pic --agents 8 --world maze --steps 22000 --action velocity_residual --residual-scale 0.5
+        #   --q-weight 2.5 --action-reg 1.0 --actor-lr 1e-5 ... --out runs/pic_maze   # --resume, --ship
 """
 
 from __future__ import annotations
