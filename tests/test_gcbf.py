@@ -165,11 +165,15 @@ def test_action_units_scale_the_residual_penalty():
 
 
 @pytest.mark.parametrize("world", ["empty", "maze"])
-def test_each_world_loads_its_own_shipped_checkpoint(world):
+def test_both_worlds_load_the_maze_checkpoint(world):
+    # the maze checkpoint serves the empty world: it measured better there than the one trained in
+    # open 4 m arenas (docs/baselines.md, "Which checkpoint serves the empty world")
     from maicbf_env.learning.cbf_common import shipped_checkpoint
 
     path = shipped_checkpoint("gcbf", world)
-    assert path.name == f"gcbf_{world}.pt" and path.is_file() and path.stat().st_size < 1_000_000
+    assert path.name == "gcbf_maze.pt" and path.is_file() and path.stat().st_size < 1_000_000
     env = maicbf_env.parallel_env(n_agents=4, world=world, max_steps=3)
     pol = maicbf_env.policies.load("gcbf", env, world=world)
-    assert pol.net.cfg.world == world
+    assert pol.net.cfg.world == "maze"
+    obs, _ = env.unwrapped.swarm.reset(seed=0)
+    assert np.isfinite(pol.act(obs)).all()
