@@ -58,11 +58,11 @@ def main(argv: list[str]) -> int:
     rows: dict[str, dict] = {}
     for path in argv:
         with open(path, newline="") as fh:
-            if path.endswith(".jsonl"):  # a rerun cell's later record replaces the earlier one
+            if path.endswith(".jsonl"):  # a cell run again (here or in a later file) replaces the earlier record
                 for line in fh:
                     if line.strip():
                         rec = json.loads(line)
-                        rows[path + rec["key"]] = rec["row"]
+                        rows[rec["key"]] = rec["row"]
             else:
                 for i, r in enumerate(csv.DictReader(fh)):
                     rows[f"{path}#{i}"] = r
