@@ -97,3 +97,61 @@ def test_load_policy_world_picks_the_empty_checkpoint_where_one_ships():
     assert pe.cfg.world == "empty" and pm.cfg.world == "maze"
     assert load_policy(m=4, world="empty").cfg.world == "maze"  # no empty m=4: the maze one
     assert empty.stat().st_size < 1_000_000
+
+
+def test_velocity_gain_is_the_exact_constant_input_response():
+    from maicbf_env.dynamics import make_model
+    from maicbf_env.learning.losses import velocity_gain
+
+    model = make_model("quadrotor")
+    G = velocity_gain(model.A_c, model.B_c, model.vel_idx, 1.0)
+    # the horizontal input is a tilt rate (two integrations to the velocity: T^2/2), the vertical
+    # one an acceleration (one: T), from the continuous model
+    ax = float(model.A_c[3, 6])
+    assert G.shape == (3, 3)
+    assert G[0, 0].item() == pytest.approx(ax * 0.5) and G[2, 2].item() == pytest.approx(float(model.B_c[5, 2]))
+    assert G[0, 1].item() == 0.0
+
+
+def test_progress_term_penalises_only_slowing_along_the_route():
+    from maicbf_env.learning.losses import progress_term
+
+    G = torch.eye(2)
+    wp = torch.tensor([[2.0, 0.0], [2.0, 0.0], [2.0, 0.0], [0.0, 0.0]])  # waypoint ahead on +x (last: reached)
+    delta = torch.tensor([[-0.1, 0.0], [0.1, 0.0], [0.0, 0.3], [-0.1, 0.0]])
+    out = progress_term(delta, wp, G, speed=0.2)
+    # braking along the route costs |dv| / V; speeding up and steering sideways cost nothing; at the
+    # waypoint itself there is no direction to slow along
+    assert out.tolist() == pytest.approx([0.5, 0.0, 0.0, 0.0])
+
+
+def test_progress_term_in_the_loss_skips_modified_samples_and_needs_its_gain():
+    pol, obs, sw = _small_policy()
+    u_nb = torch.zeros(obs.shape[0], sw.layout.n_neighbors, sw.n_input)
+    cfg = ICBFLossConfig(w_deriv=0, w_safe=0, w_unsafe=0, w_goal=0, w_input=0, w_progress=1.0)
+    with pytest.raises(ValueError, match="progress_gain"):
+        icbf_loss(pol.controller, pol.certificate, pol.nominal, obs, u_nb, sw.layout, pol.A_c, pol.B_c, 0.1, cfg)
+    kw = dict(progress_gain=pol.progress_gain, progress_speed=pol.progress_speed)
+    with torch.no_grad():  # make the learned part brake hard against every agent's route
+        pol.controller.head[-1].weight.zero_()
+        pol.controller.head[-1].bias.copy_(torch.tensor([-1.0, -1.0, -1.0]))
+    _, free = icbf_loss(pol.controller, pol.certificate, pol.nominal, obs, u_nb, sw.layout, pol.A_c, pol.B_c,
+                        0.1, cfg, modified=torch.zeros(obs.shape[0], dtype=torch.bool), **kw)
+    _, mod = icbf_loss(pol.controller, pol.certificate, pol.nominal, obs, u_nb, sw.layout, pol.A_c, pol.B_c,
+                       0.1, cfg, modified=torch.ones(obs.shape[0], dtype=torch.bool), **kw)
+    assert free["loss_progress"] > 0.0 and mod["loss_progress"] == 0.0
+
+
+def test_init_from_continues_both_networks(tmp_path):
+    base = MAICBFConfig(agents=4, world="empty", area_size=3.0, steps=1, episode_steps=10, eval_every=1,
+                        eval_steps=5, eval_seeds=1, batch=512, point_hidden=(8, 16), hidden=(16,))
+    src = train(base, tmp_path / "a", progress=False)
+    cont = train(MAICBFConfig(**{**base.__dict__, "init_from": str(tmp_path / "a" / "final.pt")}),
+                 tmp_path / "b", progress=False)  # batch > samples: no update, the nets are the source's
+    for a, b in ((src.controller, cont.controller), (src.certificate, cont.certificate)):
+        for (ka, va), (kb, vb) in zip(a.state_dict().items(), b.state_dict().items()):
+            assert ka == kb and torch.equal(va, vb)
+    with pytest.raises(SystemExit):
+        train_cli(["--steps", "2", "--zero-init", "--init-from", "x.pt", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit):
+        train_cli(["--steps", "2", "--w-progress", "-1", "--out", str(tmp_path)])

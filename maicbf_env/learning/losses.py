@@ -14,6 +14,10 @@ Per agent sample (x, u) with x the flat local observation (``docs/learning.md`` 
     input       sum_k (|u_k| / u_max,k - 1)_+   one-sided per-agent bound on the controller's command
     filter      ||(pi(x) - u_f) / u_max||^2 where the safety filter changed the proposal (u_f = the
                                             applied action, filter in the loop; ours, off by default)
+    progress    (-w_hat . G delta / V)_+    where the filter let the proposal pass: the learned part must
+                                            not slow the agent along its route (w_hat = unit vector to
+                                            the next waypoint, G = velocity after a horizon per unit
+                                            constant input); ours, off by default
 
 Shared: any CBF-style learner (MA-CBF, GCBF) can reuse ``state_labels``, the samplers and hinges.
 """
@@ -30,7 +34,7 @@ from .torch_dynamics import obs_derivative
 
 __all__ = ["ICBFLossConfig", "state_labels", "place_unsafe_states", "unsafe_inputs", "box_inputs",
            "derivative_terms", "derivative_hinge", "safe_hinge", "unsafe_hinge", "goal_term",
-           "input_bound_term", "filter_term", "icbf_loss"]
+           "input_bound_term", "filter_term", "progress_term", "velocity_gain", "icbf_loss"]
 
 
 @dataclass(frozen=True)
@@ -51,6 +55,11 @@ class ICBFLossConfig:
     # and where the filter let the proposal pass: an extra goal term there (stay at k(x), which
     # keeps the speed towards the goal, where no correction is needed)
     w_goal_free: float = 0.0
+    # progress term (ours): one-sided, the along-route velocity the learned part removes, relative to
+    # k(x) after ``progress_horizon`` seconds of constant input, on the samples where the filter let
+    # the proposal pass (all samples without the filter in the loop); 0 = off
+    w_progress: float = 0.0
+    progress_horizon: float = 1.0  # seconds
     unsafe_frac: float = 0.5  # placed-unsafe states and unsafe inputs, each this fraction of the batch
     # "mean": the derivative hinge averaged over all safe samples; "active": over the violating ones
     # only (the paper's sum, normalised by the count, so rare violations are not diluted)
@@ -184,6 +193,30 @@ def filter_term(u: torch.Tensor, u_filtered: torch.Tensor, modified: torch.Tenso
     return (((u - u_filtered) / u_limit) ** 2).sum(-1) * modified.to(u.dtype)
 
 
+def velocity_gain(A_c, B_c, vel_idx, horizon: float) -> torch.Tensor:
+    """(d, m) G: the velocity change after ``horizon`` s of a constant input from rest,
+    v(T) = P_v int_0^T exp(A_c s) ds B_c u (exact, via the augmented matrix exponential)."""
+    import numpy as np
+    import scipy.linalg
+
+    A, B = np.asarray(A_c, dtype=float), np.asarray(B_c, dtype=float)
+    n, m = B.shape
+    M = np.zeros((n + m, n + m))
+    M[:n, :n], M[:n, n:] = A, B
+    gamma = scipy.linalg.expm(M * float(horizon))[:n, n:]
+    return torch.as_tensor(gamma[np.asarray(vel_idx)], dtype=torch.float32)
+
+
+def progress_term(delta: torch.Tensor, waypoint: torch.Tensor, gain: torch.Tensor,
+                  speed: float) -> torch.Tensor:
+    """(-w_hat . G delta / V)_+ per sample: how much the learned part delta slows the agent along the
+    direction to its next waypoint (relative to k(x), after the gain's horizon, in units of the speed
+    envelope V). One-sided: speeding up along the route or steering sideways costs nothing here."""
+    w_hat = waypoint / torch.clamp(waypoint.norm(dim=-1, keepdim=True), min=1e-6)
+    dv = delta @ gain.T  # (B, d)
+    return torch.relu(-(w_hat * dv).sum(-1) / float(speed))
+
+
 def input_bound_term(u: torch.Tensor, u_limit: torch.Tensor) -> torch.Tensor:
     """One-sided, per agent: how far each command component lies beyond its limit (relative)."""
     return torch.relu(u.abs() / u_limit - 1.0).sum(-1)
@@ -196,12 +229,14 @@ def _mean(x: torch.Tensor) -> torch.Tensor:
 def icbf_loss(ctrl, cert, nominal, obs: torch.Tensor, u_nb: torch.Tensor | None, layout: ObsLayout,
               A_c: torch.Tensor, B_c: torch.Tensor, agent_radius: float, cfg: ICBFLossConfig,
               gen: torch.Generator | None = None, u_filtered: torch.Tensor | None = None,
-              modified: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+              modified: torch.Tensor | None = None, progress_gain: torch.Tensor | None = None,
+              progress_speed: float | None = None) -> tuple[torch.Tensor, dict[str, float]]:
     """Total loss on a batch of real samples (obs (B, D), neighbours' inputs (B, K, m)) and its terms.
 
     ``u_filtered`` (B, m) and ``modified`` (B,) bool: the action the safety filter applied at the
     sample and whether it differed from the proposal (filter-in-the-loop collection); needed when
-    ``cfg.w_filter > 0``."""
+    ``cfg.w_filter > 0``; ``progress_gain`` (d, m) (``velocity_gain``) and ``progress_speed`` (the
+    speed envelope, m/s) when ``cfg.w_progress > 0``."""
     u_lim = ctrl.u_limit
     unsafe, _, _ = state_labels(obs, layout, agent_radius)
     safe = ~unsafe
@@ -242,13 +277,21 @@ def icbf_loss(ctrl, cert, nominal, obs: torch.Tensor, u_nb: torch.Tensor | None,
         l_free = _mean(goal_term(t["delta"], u_lim) * (~modified.bool()).to(u.dtype))
     else:
         l_filter = l_free = torch.zeros((), dtype=u.dtype)
+    if cfg.w_progress > 0:
+        if progress_gain is None or progress_speed is None:
+            raise ValueError("w_progress > 0 needs progress_gain and progress_speed")
+        prog = progress_term(t["delta"], obs[:, layout.waypoint], progress_gain, progress_speed)
+        l_progress = _mean(prog * (~modified.bool()).to(u.dtype)) if modified is not None else _mean(prog)
+    else:
+        l_progress = torch.zeros((), dtype=u.dtype)
     total = (cfg.w_deriv * l_deriv + cfg.w_safe * l_safe + cfg.w_unsafe * l_unsafe + cfg.w_goal * l_goal
-             + cfg.w_input * l_input + cfg.w_filter * l_filter + cfg.w_goal_free * l_free)
+             + cfg.w_input * l_input + cfg.w_filter * l_filter + cfg.w_goal_free * l_free
+             + cfg.w_progress * l_progress)
     with torch.no_grad():
         hs = h[safe]
         stats = {"loss": float(total), "loss_deriv": float(l_deriv), "loss_safe": float(l_safe),
                  "loss_unsafe": float(l_unsafe), "loss_goal": float(l_goal), "loss_input": float(l_input),
-                 "loss_filter": float(l_filter),
+                 "loss_filter": float(l_filter), "loss_progress": float(l_progress),
                  "frac_real_unsafe": float(unsafe.float().mean()),
                  "acc_safe": float((hs >= 0).float().mean()) if hs.numel() else float("nan"),
                  "acc_unsafe": float(torch.cat([h_us_state, h_us_input]).lt(0).float().mean()),

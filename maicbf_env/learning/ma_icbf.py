@@ -30,7 +30,7 @@ from maicbf_env.policies import PolicyBase
 
 from .buffer import RingBuffer
 from .checkpoint import CheckpointError, check_layout, load_checkpoint, load_state, save_checkpoint
-from .losses import ICBFLossConfig, icbf_loss
+from .losses import ICBFLossConfig, icbf_loss, velocity_gain
 from .nets import CertificateNet, ControllerNet, obs_scale
 from .torch_dynamics import TorchNominal, model_matrices
 from .training import TrainLog, base_parser, evaluate, positive_float, positive_int, set_torch_threads
@@ -69,6 +69,7 @@ class MAICBFConfig:
     collect_safety: str | None = None
     zero_init: bool = False  # start the controller at delta = 0 (u = k(x)): its last layer zeroed
     init_certificate: str | None = None  # start the certificate from this ma-icbf checkpoint
+    init_from: str | None = None  # start both networks from this ma-icbf checkpoint (continued training)
     loss: ICBFLossConfig = field(default_factory=ICBFLossConfig)
 
     def as_dict(self) -> dict:
@@ -109,6 +110,9 @@ class MAICBFPolicy(PolicyBase):
         self.nominal = TorchNominal(model)
         self.A_c, self.B_c = model_matrices(model)
         self.u_limit = np.asarray(model.u_limit, dtype=float)
+        # for the progress term: velocity after the horizon per unit constant input, and the envelope
+        self.progress_gain = velocity_gain(model.A_c, model.B_c, model.vel_idx, cfg.loss.progress_horizon)
+        self.progress_speed = float(getattr(model, "speed_limit", 1.0))
 
     def parameters(self):
         return list(self.controller.parameters()) + list(self.certificate.parameters())
@@ -264,6 +268,11 @@ def train(cfg: MAICBFConfig, out: str | Path, resume: bool = False, progress: bo
                 last_layer = policy.controller.head[-1]
                 last_layer.weight.zero_()
                 last_layer.bias.zero_()
+        if cfg.init_from:
+            ck = load_checkpoint(cfg.init_from, method=METHOD)
+            check_layout(cfg.init_from, ck["config"]["layout"], sw.layout)
+            load_state(policy.controller, ck["state"].get("controller"), cfg.init_from, "controller")
+            load_state(policy.certificate, ck["state"].get("certificate"), cfg.init_from, "certificate")
         if cfg.init_certificate:
             ck = load_checkpoint(cfg.init_certificate, method=METHOD)
             check_layout(cfg.init_certificate, ck["config"]["layout"], sw.layout)
@@ -376,7 +385,8 @@ def train(cfg: MAICBFConfig, out: str | Path, resume: bool = False, progress: bo
                                  torch.from_numpy(b["obs"]), torch.from_numpy(b["u_nb"]), lay,
                                  policy.A_c, policy.B_c, policy.agent_radius, cfg.loss, gen,
                                  u_filtered=torch.from_numpy(b["u_f"]) if "u_f" in b else None,
-                                 modified=torch.from_numpy(b["modified"]) > 0.5 if "modified" in b else None)
+                                 modified=torch.from_numpy(b["modified"]) > 0.5 if "modified" in b else None,
+                                 progress_gain=policy.progress_gain, progress_speed=policy.progress_speed)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
@@ -416,17 +426,26 @@ def train_cli(argv: list[str]) -> int:
                    help="weight of the filter term (needs --collect-safety)")
     p.add_argument("--w-goal-free", type=float, default=d.loss.w_goal_free,
                    help="extra goal-term weight where the filter let the proposal pass (needs --collect-safety)")
+    p.add_argument("--w-progress", type=float, default=d.loss.w_progress,
+                   help="weight of the progress term: the learned part must not slow the agent along its route "
+                        "where the filter lets the proposal pass")
+    p.add_argument("--progress-horizon", type=positive_float, default=d.loss.progress_horizon,
+                   help="seconds of constant input over which the progress term measures the velocity change")
     p.add_argument("--collect-safety", choices=["mpc-icbf", "nn+mpc"], default=None,
                    help="collect with the learned controller + ICBFSafetyWrapper in this mode (filter in the loop)")
     p.add_argument("--area-size", type=positive_float, default=None, help="training world side in metres")
     p.add_argument("--zero-init", action="store_true", help="start the controller at delta = 0 (u = k(x))")
     p.add_argument("--init-certificate", default=None, help="start the certificate from this ma-icbf checkpoint")
+    p.add_argument("--init-from", default=None,
+                   help="start both networks from this ma-icbf checkpoint (continue a shipped controller)")
     a = p.parse_args(argv)
     if a.w_filter > 0 and not a.collect_safety:
         p.error("--w-filter > 0 needs --collect-safety (the filter's actions are its target)")
     if a.w_goal_free > 0 and not a.collect_safety:
         p.error("--w-goal-free > 0 needs --collect-safety")
-    if min(a.w_deriv, a.w_goal, a.w_filter, a.w_goal_free) < 0:
+    if a.zero_init and a.init_from:
+        p.error("--zero-init and --init-from exclude each other")
+    if min(a.w_deriv, a.w_goal, a.w_filter, a.w_goal_free, a.w_progress) < 0:
         p.error("loss weights must be >= 0")
     if a.explore_noise < 0:
         p.error("--explore-noise must be >= 0")
@@ -437,10 +456,11 @@ def train_cli(argv: list[str]) -> int:
                        eval_every=a.eval_every or max(1, a.steps // 14), eval_steps=a.eval_steps,
                        eval_seeds=a.eval_seeds, hidden=tuple(a.hidden), point_hidden=tuple(a.point_hidden),
                        area_size=a.area_size, collect_safety=a.collect_safety, zero_init=a.zero_init,
-                       init_certificate=a.init_certificate,
+                       init_certificate=a.init_certificate, init_from=a.init_from,
                        loss=ICBFLossConfig(deriv_reduction=a.deriv_reduction, margin_deriv=a.margin_deriv,
                                            w_deriv=a.w_deriv, w_goal=a.w_goal, w_filter=a.w_filter,
-                                           w_goal_free=a.w_goal_free))
+                                           w_goal_free=a.w_goal_free, w_progress=a.w_progress,
+                                           progress_horizon=a.progress_horizon))
     command = "maicbf train ma-icbf " + " ".join(shlex.quote(x) for x in argv)
     t0 = time.perf_counter()
     train(cfg, a.out, resume=a.resume, progress=not a.quiet, command=command)
