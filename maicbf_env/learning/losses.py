@@ -34,7 +34,7 @@ from .torch_dynamics import obs_derivative
 
 __all__ = ["ICBFLossConfig", "state_labels", "place_unsafe_states", "unsafe_inputs", "box_inputs",
            "derivative_terms", "derivative_hinge", "safe_hinge", "unsafe_hinge", "goal_term",
-           "input_bound_term", "filter_term", "progress_term", "velocity_gain", "icbf_loss"]
+           "input_bound_term", "filter_term", "progress_term", "lateral_filter_term", "velocity_gain", "icbf_loss"]
 
 
 @dataclass(frozen=True)
@@ -60,6 +60,10 @@ class ICBFLossConfig:
     # the proposal pass (all samples without the filter in the loop); 0 = off
     w_progress: float = 0.0
     progress_horizon: float = 1.0  # seconds
+    # "full": the filter term pulls the whole proposal to the filtered action; "lateral": only the part
+    # of the correction that steers (across the route) or speeds up along it, not the braking, in
+    # velocity-change units after progress_horizon (needs progress_gain / progress_speed)
+    filter_mode: str = "full"
     unsafe_frac: float = 0.5  # placed-unsafe states and unsafe inputs, each this fraction of the batch
     # "mean": the derivative hinge averaged over all safe samples; "active": over the violating ones
     # only (the paper's sum, normalised by the count, so rare violations are not diluted)
@@ -68,6 +72,8 @@ class ICBFLossConfig:
     def __post_init__(self):
         if self.deriv_reduction not in ("mean", "active"):
             raise ValueError(f"deriv_reduction must be 'mean' or 'active', got {self.deriv_reduction!r}")
+        if self.filter_mode not in ("full", "lateral"):
+            raise ValueError(f"filter_mode must be 'full' or 'lateral', got {self.filter_mode!r}")
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -217,6 +223,19 @@ def progress_term(delta: torch.Tensor, waypoint: torch.Tensor, gain: torch.Tenso
     return torch.relu(-(w_hat * dv).sum(-1) / float(speed))
 
 
+def lateral_filter_term(u: torch.Tensor, u_filtered: torch.Tensor, modified: torch.Tensor,
+                        waypoint: torch.Tensor, gain: torch.Tensor, speed: float) -> torch.Tensor:
+    """The filter term without the braking: with e = G (pi(x) - u_f) / V (the velocity the proposal
+    adds over the filtered action after the gain's horizon) and w_hat the unit vector to the next
+    waypoint, |e - (e.w_hat) w_hat|^2 + ((-e.w_hat)_+)^2 where the filter modified the proposal: imitate
+    the filter's steering and its speeding up, leave its braking to the filter."""
+    w_hat = waypoint / torch.clamp(waypoint.norm(dim=-1, keepdim=True), min=1e-6)
+    e = (u - u_filtered) @ gain.T / float(speed)
+    along = (e * w_hat).sum(-1)
+    perp = e - along[:, None] * w_hat
+    return ((perp ** 2).sum(-1) + torch.relu(-along) ** 2) * modified.to(u.dtype)
+
+
 def input_bound_term(u: torch.Tensor, u_limit: torch.Tensor) -> torch.Tensor:
     """One-sided, per agent: how far each command component lies beyond its limit (relative)."""
     return torch.relu(u.abs() / u_limit - 1.0).sum(-1)
@@ -273,7 +292,13 @@ def icbf_loss(ctrl, cert, nominal, obs: torch.Tensor, u_nb: torch.Tensor | None,
         if u_filtered.shape != u.shape or modified.shape != u.shape[:1]:
             raise ValueError(f"u_filtered must be {tuple(u.shape)} and modified {tuple(u.shape[:1])}, got "
                              f"{tuple(u_filtered.shape)} and {tuple(modified.shape)}")
-        l_filter = _mean(filter_term(u, u_filtered, modified.bool(), u_lim))
+        if cfg.filter_mode == "lateral":
+            if progress_gain is None or progress_speed is None:
+                raise ValueError("filter_mode='lateral' needs progress_gain and progress_speed")
+            l_filter = _mean(lateral_filter_term(u, u_filtered, modified.bool(), obs[:, layout.waypoint],
+                                                 progress_gain, progress_speed))
+        else:
+            l_filter = _mean(filter_term(u, u_filtered, modified.bool(), u_lim))
         l_free = _mean(goal_term(t["delta"], u_lim) * (~modified.bool()).to(u.dtype))
     else:
         l_filter = l_free = torch.zeros((), dtype=u.dtype)

@@ -431,6 +431,8 @@ def train_cli(argv: list[str]) -> int:
                         "where the filter lets the proposal pass")
     p.add_argument("--progress-horizon", type=positive_float, default=d.loss.progress_horizon,
                    help="seconds of constant input over which the progress term measures the velocity change")
+    p.add_argument("--filter-mode", choices=["full", "lateral"], default=d.loss.filter_mode,
+                   help="filter term on the whole correction, or only on its steering / speeding-up part")
     p.add_argument("--collect-safety", choices=["mpc-icbf", "nn+mpc"], default=None,
                    help="collect with the learned controller + ICBFSafetyWrapper in this mode (filter in the loop)")
     p.add_argument("--area-size", type=positive_float, default=None, help="training world side in metres")
@@ -460,7 +462,7 @@ def train_cli(argv: list[str]) -> int:
                        loss=ICBFLossConfig(deriv_reduction=a.deriv_reduction, margin_deriv=a.margin_deriv,
                                            w_deriv=a.w_deriv, w_goal=a.w_goal, w_filter=a.w_filter,
                                            w_goal_free=a.w_goal_free, w_progress=a.w_progress,
-                                           progress_horizon=a.progress_horizon))
+                                           progress_horizon=a.progress_horizon, filter_mode=a.filter_mode))
     command = "maicbf train ma-icbf " + " ".join(shlex.quote(x) for x in argv)
     t0 = time.perf_counter()
     train(cfg, a.out, resume=a.resume, progress=not a.quiet, command=command)
