@@ -155,3 +155,17 @@ def test_init_from_continues_both_networks(tmp_path):
         train_cli(["--steps", "2", "--zero-init", "--init-from", "x.pt", "--out", str(tmp_path)])
     with pytest.raises(SystemExit):
         train_cli(["--steps", "2", "--w-progress", "-1", "--out", str(tmp_path)])
+
+
+def test_lateral_filter_term_imitates_steering_and_speeding_up_but_not_braking():
+    from maicbf_env.learning.losses import lateral_filter_term
+
+    G, wp = torch.eye(2), torch.tensor([[1.0, 0.0]] * 4)  # route along +x
+    u = torch.tensor([[0.1, 0.0], [-0.1, 0.0], [0.0, 0.1], [0.1, 0.0]])
+    uf = torch.zeros(4, 2)
+    mod = torch.tensor([True, True, True, False])
+    # the filter braked (proposal faster along the route): 0; it sped up: pulled; it steered: pulled;
+    # it let the proposal pass: 0.  Units: (dv / V)^2 with V = 0.1
+    assert lateral_filter_term(u, uf, mod, wp, G, 0.1).tolist() == pytest.approx([0.0, 1.0, 1.0, 0.0])
+    with pytest.raises(ValueError, match="filter_mode"):
+        ICBFLossConfig(filter_mode="sideways")
