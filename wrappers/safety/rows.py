@@ -94,33 +94,51 @@ class _AgentMajorMargins:
     gs: np.ndarray  # (N, S) state part of the gap bound (+inf after the last sample)
     gd: np.ndarray  # (N, S) deviation part of the gap bound (0 after the last sample)
     gap_all: np.ndarray  # (S,) uniform gap motion (+inf after the last sample)
+    widest: np.ndarray  # (N,) largest full-scale margin
+    neg_reach: np.ndarray  # (N, S) -|G(s)| |du|: the least a . delta can be in the box
+    row_slack: np.ndarray  # (N,) max over samples of full - neg_reach
+    reach: np.ndarray | None  # (N,) model.displacement_bound(x, du) (None: not computed here)
 
 
 class _CompiledPlanMaps:
-    """The plan's linear maps side by side, so that the compiled margins need two products per
-    agent block: x [P_axis | E_env | E^T] and du [|E A^(tau-1) B| | gap deviation gain]."""
+    """The plan's linear maps side by side, x [P_axis | E_env | E^T] and du [|E A^(tau-1) B| | gap
+    deviation gain], and the displacement / gap-state gains, as sparse columns for the margins
+    kernel (the maps of per-axis decoupled dynamics are mostly zeros)."""
 
     def __init__(self, plan: BackupPlan):
+        from maicbf_env.dynamics import LinearModel
+
         model = plan.model
         self.S, self.d, self.q = len(plan.samples), model.pos_dim, model.envelope_matrix.shape[0]
-        self.Mx = np.ascontiguousarray(np.hstack([plan.pos_from_state_axis, plan.env_from_state,
-                                                  np.asarray(model.envelope_matrix).T]), dtype=np.float64)
-        self.Md = np.ascontiguousarray(np.hstack([plan.env_deviation_gain, plan.gap_deviation_gain]), dtype=np.float64)
-        self.EG = np.ascontiguousarray(plan.disp_env_gain_t, dtype=np.float64)
-        self.GSG = np.ascontiguousarray(plan.gap_state_gain, dtype=np.float64)
+        Mx = np.hstack([plan.pos_from_state_axis, plan.env_from_state, np.asarray(model.envelope_matrix).T])
+        Md = np.hstack([plan.env_deviation_gain, plan.gap_deviation_gain])
+        self.Mx, self.Md = kernels.sparse_columns(Mx), kernels.sparse_columns(Md)
+        self.EG = kernels.sparse_columns(plan.disp_env_gain_t)
+        self.GSG = kernels.sparse_columns(plan.gap_state_gain)
         self.gap_motion = np.ascontiguousarray(plan.gap_motion, dtype=np.float64)
         self.gap_all = np.append(self.gap_motion, np.inf)
+        self.gain_norm = np.ascontiguousarray(plan.deviation_gain_norm, dtype=np.float64)
+        # the displacement bound in the kernel too, unless the model defines its own
+        own = isinstance(model, LinearModel) and type(model).displacement_bound is LinearModel.displacement_bound
+        self.W = np.ascontiguousarray(model.disp_env_gain if own else np.zeros((self.d, 0)), dtype=np.float64)
+        self.G = np.ascontiguousarray(model.disp_input_gain, dtype=np.float64)
+        self.reach_here = own
+        self.buffers = None  # the margins' output arrays, reused from step to step
 
 
-def _agent_major_margins(maps: _CompiledPlanMaps, x: np.ndarray, du_full: np.ndarray) -> _AgentMajorMargins:
+def _agent_major_margins(maps: _CompiledPlanMaps, x: np.ndarray, du_full: np.ndarray,
+                         reuse: bool = False) -> _AgentMajorMargins:
     """``BackupPlan.margins`` for the kernels, agent-major: the same quantities (to rounding: the
-    products are grouped differently), from two BLAS products and one kernel, without the
-    transposes to (S, N)."""
-    XA = serial_matmul(np.ascontiguousarray(x, dtype=np.float64), maps.Mx)
-    DA = serial_matmul(np.ascontiguousarray(du_full, dtype=np.float64), maps.Md)
-    pos, full, zero, mz, md, gs, gd = kernels.margins(XA, DA, maps.EG, maps.GSG, maps.gap_motion, maps.d, maps.S,
-                                                      maps.q)
-    return _AgentMajorMargins(pos, full, zero, mz, md, gs, gd, maps.gap_all)
+    sums are grouped differently), from one kernel on the sparse maps, without the transposes to
+    (S, N); with the per-agent reductions the row builders need.  ``reuse``: write into the arrays
+    of the previous reusing call (the build's own scratch: nothing it returns refers to them)."""
+    out = kernels.margins(x, du_full, maps.Mx, maps.Md, maps.EG, maps.GSG, maps.gap_motion, maps.gain_norm, maps.W,
+                          maps.G, maps.d, maps.S, maps.q, out=maps.buffers if reuse else None)
+    if reuse:
+        maps.buffers = out
+    pos, full, zero, mz, md, gs, gd, widest, neg_reach, row_slack, reach = out
+    return _AgentMajorMargins(pos, full, zero, mz, md, gs, gd, maps.gap_all, widest, neg_reach, row_slack,
+                              reach if maps.reach_here else None)
 
 
 class _RowCollector:
@@ -177,6 +195,17 @@ class _RowCollector:
             return
         p, sm = np.divmod(np.flatnonzero(cand.T), S)
         self.parts.append((agent[p], sm, sign * self.gain_axis[axis][sm], half[sm, p]))
+
+
+def _sorted_pairs(tree: cKDTree, radius: float):
+    """The tree's pairs within radius (i < j), sorted by i then j: the rows' order does not depend
+    on the tree's traversal, and the compiled path's grid search gives the same list."""
+    pairs = tree.query_pairs(radius, output_type="ndarray")
+    if not len(pairs):
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    key = pairs[:, 0].astype(np.int64) * len(tree.data) + pairs[:, 1]
+    key.sort()
+    return key // len(tree.data), key % len(tree.data)
 
 
 class ConstraintBuilder:
@@ -253,24 +282,24 @@ class ConstraintBuilder:
         r, mc, tol = self.agent_radius, self.step_motion, self.tolerance
         times = [time.perf_counter()]
         du_full = np.maximum(np.abs(L), np.abs(U))
-        mg = _agent_major_margins(self._maps, x, du_full)
+        mg = _agent_major_margins(self._maps, x, du_full, reuse=True)
         times.append(time.perf_counter())
-        widest_margin = mg.full.max(axis=1)
-        reach = model.displacement_bound(x, du_full)
+        widest_margin, neg_reach, row_slack = mg.widest, mg.neg_reach, mg.row_slack
+        reach = mg.reach if mg.reach is not None else model.displacement_bound(x, du_full)
         pos = x[:, model.pos_idx]
         out = Constraints(None, None, np.zeros(N, dtype=bool), np.zeros(N, dtype=bool), np.full(N, np.inf))
-        du_norm = group_norms(du_full, du_full.shape[1])[:, 0]
-        neg_reach = -(du_norm[:, None] * plan.deviation_gain_norm[None, :])  # (N, S)
-        row_slack = (mg.full - neg_reach).max(axis=1)
         gain = self._gain
         parts = []
         predict = bool(self.collision_prediction)
         if N >= 2:
-            if tree is None:
-                tree = cKDTree(pos)
-            pairs = tree.query_pairs(self.pair_query_radius(reach, widest_margin), output_type="ndarray")
-            if len(pairs):
-                i, j = (np.ascontiguousarray(pairs[:, k], dtype=np.int64) for k in (0, 1))
+            # the pairs within the query radius, sorted (as the numpy path sorts the tree's): one
+            # grid pass in a kernel, the tree only for non-finite positions
+            radius = self.pair_query_radius(reach, widest_margin)
+            ij = kernels.grid_pairs(pos, radius)
+            if ij is None:
+                ij = _sorted_pairs(cKDTree(pos) if tree is None else tree, radius)
+            i, j = ij
+            if len(i):
                 parts += kernels.pair_rows(
                     i, j, np.ascontiguousarray(pos, dtype=float), np.ascontiguousarray(x, dtype=float), du_full,
                     reach + widest_margin, widest_margin, model, predict, r, mc, tol, mg.pos, mg.zero, mg.full,
@@ -329,10 +358,9 @@ class ConstraintBuilder:
             return
         if tree is None:
             tree = cKDTree(pos)
-        pairs = tree.query_pairs(radius, output_type="ndarray")
-        if not len(pairs):
+        i, j = _sorted_pairs(tree, radius)
+        if not len(i):
             return
-        i, j = pairs[:, 0], pairs[:, 1]
         pc = [np.ascontiguousarray(pos[:, k]) for k in range(d)]
         dp = pc[0][i] - pc[0][j]
         ss = dp * dp

@@ -1,0 +1,68 @@
+"""The env's compiled observation assembly (maicbf_env/_kernels.py) writes the numpy code's
+observation bit for bit (signed zeros of absent entries included), on the same trajectory."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import maicbf_env
+from maicbf_env import _kernels
+
+pytestmark = pytest.mark.skipif(not _kernels.available(), reason="numba is not installed")
+
+
+@pytest.mark.parametrize("kw", [dict(n_agents=300, world="maze"), dict(n_agents=64, world="empty"),
+                                dict(n_agents=200, world="maze", dynamics="double_integrator"),
+                                dict(n_agents=40, world="maze", sensing_radius=0.8)])
+def test_compiled_obs_match_numpy(kw, monkeypatch):
+    envs = [maicbf_env.parallel_env(max_steps=10**6, **kw) for _ in range(2)]
+    rng = np.random.default_rng(0)
+    outs = []
+    for e in envs:
+        o, _ = e.reset(seed=3)
+        outs.append(np.stack([o[a] for a in e.possible_agents]))
+    sws = [e.unwrapped.swarm for e in envs]
+    absent = 0
+    for t in range(25):
+        np.testing.assert_array_equal(outs[0].view(np.uint32), outs[1].view(np.uint32))
+        lim = sws[0].model.u_limit
+        u = rng.uniform(-1, 1, (sws[0].n, len(lim))) * lim * 2.0
+        res = []
+        for k, sw in enumerate(sws):
+            monkeypatch.setattr(_kernels, "enabled", (lambda: False) if k == 0 else (lambda: True))
+            res.append(sw.step(u))
+        outs = [r.obs for r in res]
+        for key in res[0].info:
+            np.testing.assert_array_equal(res[0].info[key], res[1].info[key], err_msg=key)
+        np.testing.assert_array_equal(res[0].reward, res[1].reward)
+        lay = sws[0].layout
+        absent += int((~lay.structured(outs[0]).neighbour_mask).sum() + (~lay.structured(outs[0]).wall_mask).sum())
+    np.testing.assert_array_equal(outs[0].view(np.uint32), outs[1].view(np.uint32))
+    assert absent > 0  # the absent-entry branches ran
+
+
+@pytest.mark.parametrize("use_kernel", [False, True])
+def test_neighbours_equal_the_tree_query(use_kernel, monkeypatch):
+    """Swarm.neighbors (Verlet lists, numpy or kernel picks) = cKDTree.query without the self
+    column, step after step (list rebuilds and reuses), and with exact ties (agents on a lattice)."""
+    from scipy.spatial import cKDTree
+
+    monkeypatch.setattr(_kernels, "enabled", lambda: use_kernel)
+    env = maicbf_env.parallel_env(n_agents=400, world="empty", max_steps=10**6)
+    env.reset(seed=1)
+    sw = env.unwrapped.swarm
+    rng = np.random.default_rng(2)
+    c = sw.config
+    for t in range(30):
+        if t == 20:  # a lattice: many equal distances (ambiguous rows take the tree query)
+            g = np.stack(np.meshgrid(np.arange(20), np.arange(20)), -1).reshape(-1, 2) * 0.4 + 1.0
+            sw.state[:, sw.model.pos_idx[:2]] = g
+        d, idx = sw.neighbors()
+        pos = sw.positions
+        rd, ri = cKDTree(pos).query(pos, k=c.n_neighbors + 1, distance_upper_bound=c.sensing_radius)
+        np.testing.assert_array_equal(d, rd[:, 1:])
+        fin = np.isfinite(rd[:, 1:])
+        np.testing.assert_array_equal(np.where(fin, idx, -1), np.where(fin, ri[:, 1:], -1))
+        lim = sw.model.u_limit
+        sw.step(rng.uniform(-1, 1, (sw.n, len(lim))) * lim)
