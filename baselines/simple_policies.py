@@ -32,26 +32,14 @@ class NominalPolicy(EnvPolicy):
     and head-on pairs pass right-to-right instead of meeting nose to nose (docs/deadlocks.md).  On the
     last leg (the waypoint is the goal) the offset fades out between 2 ``fade`` and ``fade`` metres
     from the goal: near its goal an agent aims at the goal itself (an offset there steers it into
-    agents parked at their goals beside it).
-
-    ``cruise`` (default False: the plain LQR): while the waypoint is not the goal, aim at least
-    ``CRUISE_AIM`` metres ahead in its direction, so the saturated LQR keeps the cruise speed up to
-    the cell boundary where the waypoint moves on.  The plain LQR aims at the next cell's centre,
-    which is 0.6 to 1.9 m ahead, below its saturation distance (1.07 m for the quadrotor) over half
-    of every cell: it slows to ~0.1 m/s there and re-accelerates, ~0.14 m/s on average against the
-    0.18 m/s cruise (docs/deadlocks.md).  Only the proposal changes: the safety filter's claim holds
-    for any proposal.
+    agents parked at their goals beside it).  Only the proposal changes: the safety filter's claim
+    holds for any proposal.
     """
-
-    CRUISE_AIM = 3.0  # metres: beyond every model's saturation distance
 
     name = "nominal"
 
-    def __init__(self, env, keep_right: float = 0.0, fade: float = 1.0, cruise: bool = False):
+    def __init__(self, env, keep_right: float = 0.0, fade: float = 1.0):
         super().__init__(env)
-        if not isinstance(cruise, (bool, np.bool_)):
-            raise ValueError(f"cruise must be True or False, got {cruise!r}")
-        self.cruise = bool(cruise)
         if not (np.isfinite(keep_right) and keep_right >= 0):
             raise ValueError(f"keep_right must be a finite number >= 0 (metres), got {keep_right!r}")
         if not (np.isfinite(fade) and fade > 0):
@@ -61,22 +49,17 @@ class NominalPolicy(EnvPolicy):
     def act(self, obs):
         x = self.layout.own_state(obs).astype(float)
         wp = self.layout.waypoint_rel(obs).astype(float)
-        if self.keep_right > 0 or self.cruise:
+        if self.keep_right > 0:
             wp = wp.copy()
             xy = wp[:, :2]
             dist = np.linalg.norm(xy, axis=1)
             goal_xy = -self.layout.goal_error(obs)[:, :2].astype(float)
-            # the waypoint is the goal (last leg): fade the offset out towards it, no cruise aim
+            # the waypoint is the goal (last leg): fade the offset out towards it
             last = np.linalg.norm(goal_xy - xy, axis=1) < 1e-4
-        if self.keep_right > 0:
             scale = np.where(last, np.clip((dist - self.fade) / self.fade, 0.0, 1.0), 1.0) * self.keep_right
             unit = xy / np.maximum(dist, 1e-9)[:, None]
             wp[:, 0] += unit[:, 1] * scale  # right of the travel direction: (u_y, -u_x)
             wp[:, 1] -= unit[:, 0] * scale
-        if self.cruise:
-            aim = np.linalg.norm(wp[:, :2], axis=1)
-            stretch = np.where(last, 1.0, np.maximum(1.0, self.CRUISE_AIM / np.maximum(aim, 1e-9)))
-            wp[:, :2] *= stretch[:, None]  # same direction (lane offset included), saturated length
         return self.model.nominal(-wp, x)
 
 

@@ -192,9 +192,9 @@ def main(argv=None) -> int:
     p.add_argument("--momentum", choices=["both", "on", "off"], default="both")
     p.add_argument("--steps", type=int, default=None, help="max_steps (default: the env's default)")
     p.add_argument("--no-early-stop", action="store_true", help="run to max_steps even once every agent arrived")
-    p.add_argument("--policy-kw", nargs="*", default=["keep_right=0.15", "cruise=true"],
-                   help="nominal controller options, key=json-value (default: keep-right lanes of 0.15 m and "
-                        "the cruise aim, docs/deadlocks.md; pass --policy-kw alone for the plain nominal)")
+    p.add_argument("--policy-kw", nargs="*", default=["keep_right=0.15"],
+                   help="nominal controller options, key=json-value (default: keep-right lanes of 0.15 m, "
+                        "docs/deadlocks.md; pass --policy-kw alone for the plain nominal)")
     p.add_argument("--filter-kw", nargs="*", default=[], help="FilterConfig options, key=json-value")
     p.add_argument("--out", default=str(RESULTS / "liveness.jsonl"), help="JSON-lines results (appended)")
     p.add_argument("--no-resume", action="store_true", help="rerun cells already in --out")

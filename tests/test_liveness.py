@@ -19,7 +19,7 @@ from bench_deadlock import run_cell  # noqa: E402
 
 import maicbf_env  # noqa: E402
 
-KEEP_RIGHT = {"keep_right": 0.15, "cruise": True}  # the nominal options bench_deadlock uses (docs/deadlocks.md)
+KEEP_RIGHT = {"keep_right": 0.15}  # the lanes bench_deadlock uses (docs/deadlocks.md)
 
 
 def _check_resolved(row):
@@ -76,37 +76,3 @@ def test_dense_maze_corridor_resolves():
     row = run_cell("maze", 16, True, seed=0, policy_kwargs=KEEP_RIGHT, progress=False,
                    env_overrides={"world_seed": 3}, options={"starts": starts, "goals": goals})
     _check_resolved(row)
-
-
-def _mean_cruise_speed(policy_kwargs, steps=600):
-    """Mean horizontal speed over steps 200..steps of 8 agents in a 16-cell-wide perfect maze
-    (unfiltered: the nominal controller alone), over agents not yet on their last leg."""
-    from maicbf_env.runner import rollout
-
-    env = maicbf_env.parallel_env(n_agents=8, world="maze", area_size=20.0, max_steps=steps)
-    sw = env.unwrapped.swarm
-    speeds = []
-
-    def hook(t, res):
-        if t >= 200:
-            wp, _ = sw.world.next_waypoint(np.ascontiguousarray(sw.positions[:, :2]), sw.goals[:, :2])
-            en_route = np.linalg.norm(wp - sw.goals[:, :2], axis=1) > 1e-6
-            speeds.append(np.linalg.norm(sw.state[en_route, 3:5], axis=1))
-
-    rollout(env, "nominal", seed=1, policy_kwargs=policy_kwargs, on_step=hook)
-    env.close()
-    return float(np.concatenate(speeds).mean())
-
-
-def test_cruise_keeps_speed_between_waypoints():
-    plain, cruise = _mean_cruise_speed({}), _mean_cruise_speed({"cruise": True})
-    print(f"\nmean speed en route: plain {plain:.3f} m/s, cruise {cruise:.3f} m/s")
-    assert cruise > 1.05 * plain  # the plain LQR slows over the second half of every cell (measured 0.160 vs 0.173)
-    assert cruise <= 0.2 + 1e-6  # within the speed envelope (per axis 0.2; the cruise is 0.18)
-
-
-def test_cruise_rejects_non_bool():
-    env = maicbf_env.parallel_env(n_agents=4, world="maze")
-    with pytest.raises(ValueError, match="cruise must be True or False"):
-        maicbf_env.policies.make("nominal", env, cruise="yes")
-    env.close()
