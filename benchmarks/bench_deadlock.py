@@ -110,7 +110,10 @@ def run_cell(kind: str, n: int, momentum: bool, seed: int, steps: int | None = N
                "min_wall_distance": m["min_wall_distance"],
                "mpc_icbf_triggers": env.filter_counters["mpc_icbf_triggers"],
                "backup_agent_steps": env.filter_counters["backup"],
-               "momentum_agent_steps": env.filter_counters["momentum"], "wall_s": wall}
+               "momentum_agent_steps": env.filter_counters["momentum"], "wall_s": wall,
+               # numba kernels or the numpy code: the same answers to rounding, but a 1024-agent episode
+               # amplifies rounding into different outcomes (docs/deadlocks.md)
+               "kernels": "numba" if env.safety_filter.use_kernels else "numpy"}
         if keep_state:
             wp, _ = sw.world.next_waypoint(np.ascontiguousarray(sw.positions[:, :2]), sw.goals[:, :2])
             row["_state"] = dict(state=sw.state.copy(), goals=sw.goals.copy(), walls=sw.world.walls.copy(), waypoints=wp,
