@@ -117,7 +117,7 @@ class LinearModel:
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Exact one-step (zero-order hold) map x+ = A x + B u, batched."""
         if x.ndim == 2 and u.ndim == 2:
-            return _serial_matmul(x, self.A.T) + _serial_matmul(u, self.B.T)
+            return serial_matmul(x, self.A.T) + serial_matmul(u, self.B.T)
         return x @ self.A.T + u @ self.B.T
 
     def position(self, x: np.ndarray) -> np.ndarray:
@@ -298,11 +298,13 @@ class LinearModel:
 # OpenBLAS threads a product above ~2^18 multiply-adds (10^4 agents x 8 x 8); on shared cores every
 # threaded call then waits for the other thread's time slice (a 0.5 ms step took 20 ms at a load
 # of 4 on 2 cores).  Row blocks below that size run on the calling thread; each row's result is
-# the same as in one call (the k-sum of a row does not depend on how the rows are split).
+# the same as in one call (the k-sum of a row does not depend on how the rows are split).  The one
+# implementation: the safety filter's thin products use it too (wrappers/safety/numerics.py).
 _SERIAL_BLAS_WORK = 1 << 17
 
 
-def _serial_matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def serial_matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a @ b for 2-D a (n, k) and b (k, c), in row blocks that OpenBLAS runs on the calling thread."""
     n, k = a.shape
     c = b.shape[1]
     rows = max(1, _SERIAL_BLAS_WORK // max(1, k * c))

@@ -4,26 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 
+# serial_matmul (a @ b in row blocks that OpenBLAS runs on the calling thread): one implementation,
+# in the core, since the simulator's dynamics step uses it as well.  The filter's products are thin
+# (N x 8 times 8 x 70 and the like): threads gain little, and on shared cores every threaded call
+# waits for the other threads' time slices (milliseconds).
+from maicbf_env.dynamics import serial_matmul
+
 __all__ = ["serial_matmul", "group_norms", "sum_lanes"]
-
-# OpenBLAS runs a product on several threads above about 2^18 multiply-adds.  The filter's products
-# are thin (N x 8 times 8 x 70 and the like): threads gain little, and when the cores are shared
-# every threaded call waits for the other threads' time slices (milliseconds).  So products are
-# issued in row blocks below that size; each row's result is the same as in one call.
-_SERIAL_BLAS_WORK = 1 << 17
-
-
-def serial_matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a @ b for 2-D a (n, k) and b (k, c), in row blocks that OpenBLAS runs on the calling thread."""
-    n, k = a.shape
-    c = b.shape[1]
-    rows = max(1, _SERIAL_BLAS_WORK // max(1, k * c))
-    if n <= rows:
-        return a @ b
-    out = np.empty((n, c), dtype=np.result_type(a, b))
-    for s in range(0, n, rows):
-        np.matmul(a[s:s + rows], b, out=out[s:s + rows])
-    return out
 
 
 def group_norms(Z: np.ndarray, d: int) -> np.ndarray:
