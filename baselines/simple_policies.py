@@ -32,19 +32,37 @@ class NominalPolicy(EnvPolicy):
     and head-on pairs pass right-to-right instead of meeting nose to nose (docs/deadlocks.md).  On the
     last leg (the waypoint is the goal) the offset fades out between 2 ``fade`` and ``fade`` metres
     from the goal: near its goal an agent aims at the goal itself (an offset there steers it into
-    agents parked at their goals beside it).  Only the proposal changes: the safety filter's claim
-    holds for any proposal.
+    agents parked at their goals beside it).
+
+    ``park_aside`` (metres, default 0: hold the goal itself): within ``park_range`` of its goal an
+    agent aims that far from the goal towards its nearest sensed wall point (never closer to that
+    point than ``park_clear``), i.e. it parks at the kerb, inside its reach disc (the shift must be
+    below the env's reach tolerance, 2r = 0.2 m).  Goal slots sit 0.3125 m off a maze cell's centre
+    line, so an agent parked on one leaves a passing agent too little room beside it for the two
+    lanes (the certified pair distance is 0.236 m): every cell with a parked agent becomes a
+    one-lane corridor for both flows (docs/deadlocks.md).
+
+    Only the proposal changes: the safety filter's claim holds for any proposal.
     """
 
     name = "nominal"
 
-    def __init__(self, env, keep_right: float = 0.0, fade: float = 1.0):
+    def __init__(self, env, keep_right: float = 0.0, fade: float = 1.0, park_aside: float = 0.0,
+                 park_clear: float = 0.15, park_range: float = 0.6):
         super().__init__(env)
         if not (np.isfinite(keep_right) and keep_right >= 0):
             raise ValueError(f"keep_right must be a finite number >= 0 (metres), got {keep_right!r}")
         if not (np.isfinite(fade) and fade > 0):
             raise ValueError(f"fade must be a positive number (metres), got {fade!r}")
+        tol = env.unwrapped.swarm.config.reach_tolerance
+        if not (np.isfinite(park_aside) and 0 <= park_aside < tol):
+            raise ValueError(f"park_aside must be in [0, reach_tolerance = {tol}) metres (a parked agent must "
+                             f"stay at its goal), got {park_aside!r}")
+        for k, v in (("park_clear", park_clear), ("park_range", park_range)):
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"{k} must be a positive number (metres), got {v!r}")
         self.keep_right, self.fade = float(keep_right), float(fade)
+        self.park_aside, self.park_clear, self.park_range = float(park_aside), float(park_clear), float(park_range)
 
     def act(self, obs):
         x = self.layout.own_state(obs).astype(float)
@@ -60,7 +78,27 @@ class NominalPolicy(EnvPolicy):
             unit = xy / np.maximum(dist, 1e-9)[:, None]
             wp[:, 0] += unit[:, 1] * scale  # right of the travel direction: (u_y, -u_x)
             wp[:, 1] -= unit[:, 0] * scale
+        if self.park_aside > 0:
+            wp = self._park(obs, wp)
         return self.model.nominal(-wp, x)
+
+    def _park(self, obs, wp):
+        """Aim near the goal at the point ``park_aside`` towards the nearest sensed wall point."""
+        s = self.layout.structured(obs)
+        goal_err = self.layout.goal_error(obs).astype(float)  # p - goal
+        walls = np.asarray(s.walls, dtype=float)  # (N, Kw, 2) relative to the agent
+        d2 = np.where(np.asarray(s.wall_mask), (walls * walls).sum(-1), np.inf)
+        k = np.argmin(d2, axis=1)
+        rows = np.arange(len(obs))
+        w_goal = walls[rows, k] + goal_err[:, :2]  # nearest wall point relative to the goal
+        dw = np.linalg.norm(w_goal, axis=1)
+        near = (np.linalg.norm(goal_err[:, :2], axis=1) < self.park_range) & np.isfinite(d2[rows, k])
+        shift = np.where(near, np.clip(dw - self.park_clear, 0.0, self.park_aside), 0.0)
+        n = w_goal / np.maximum(dw, 1e-9)[:, None]
+        wp = wp.copy()
+        # the aim is the goal (minus own position) plus the shift; the last-leg waypoint is the goal
+        wp[:, :2] = np.where(near[:, None], -goal_err[:, :2] + n * shift[:, None], wp[:, :2])
+        return wp
 
 
 class GoalGreedyPolicy(EnvPolicy):
