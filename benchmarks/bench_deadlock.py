@@ -82,16 +82,32 @@ class LivenessProbe:
 def run_cell(kind: str, n: int, momentum: bool, seed: int, steps: int | None = None, early_stop: bool = True,
              policy: str = "nominal", policy_kwargs: dict | None = None, filter_kwargs: dict | None = None,
              progress: bool = True, keep_state: bool = False, env_overrides: dict | None = None,
-             options: dict | None = None) -> dict:
+             options: dict | None = None, snapshot: str | None = None, snapshot_every: int = 1000) -> dict:
     """One episode of the table; returns its row (and the final swarm state if ``keep_state``).
-    ``env_overrides``: more ``parallel_env`` options; ``options``: reset options (starts, goals...)."""
+    ``env_overrides``: more ``parallel_env`` options; ``options``: reset options (starts, goals...);
+    ``snapshot``: an .npz path for snapshots every ``snapshot_every`` steps in ``stall_timeline.py``'s
+    format (``plot_timeline.py`` draws them)."""
     safety = {"deadlock_momentum": momentum, **(filter_kwargs or {})}
     env, _ = make_env({**env_kwargs(kind, n, steps), **(env_overrides or {})}, safety)
     probe = LivenessProbe(env, early_stop)
+    snaps = {k: [] for k in ("t", "pos", "vel", "wp", "reached", "dead", "dead_authors")}
+    on_step = probe
+    if snapshot:
+        sw0 = env.unwrapped.swarm
+
+        def on_step(t, res):
+            if (t + 1) % snapshot_every == 0:
+                wp, _ = sw0.world.next_waypoint(np.ascontiguousarray(sw0.positions[:, :2]), sw0.goals[:, :2])
+                for k, v in (("t", t + 1), ("pos", sw0.positions[:, :2].astype(np.float32)),
+                             ("vel", sw0.state[:, 3:5].astype(np.float32)), ("wp", wp.astype(np.float32)),
+                             ("reached", np.asarray(res.info["reached"], bool)),
+                             ("dead", np.asarray(sw0.metrics.deadlocked, bool).copy()), ("dead_authors", probe.now.copy())):
+                    snaps[k].append(v)
+            probe(t, res)
     t0 = time.perf_counter()
     try:
         try:
-            res = rollout(env, policy, seed=seed, progress=progress, on_step=probe, policy_kwargs=policy_kwargs,
+            res = rollout(env, policy, seed=seed, progress=progress, on_step=on_step, policy_kwargs=policy_kwargs,
                           options=options,
                           label=f"{kind} N={n} momentum={'on' if momentum else 'off'} seed={seed}")
             m, n_steps = res.metrics, res.steps
@@ -114,6 +130,10 @@ def run_cell(kind: str, n: int, momentum: bool, seed: int, steps: int | None = N
                # numba kernels or the numpy code: the same answers to rounding, but a 1024-agent episode
                # amplifies rounding into different outcomes (docs/deadlocks.md)
                "kernels": "numba" if env.safety_filter.use_kernels else "numpy"}
+        if snapshot:
+            np.savez_compressed(snapshot, **{k: np.array(v) for k, v in snaps.items()}, goals=sw.goals[:, :2].copy(),
+                                walls=sw.world.walls.copy(), size=sw.world.size,
+                                row=json.dumps(dict(reach=row["reach_rate"], deadlocks=row["deadlocks"], steps=n_steps)))
         if keep_state:
             wp, _ = sw.world.next_waypoint(np.ascontiguousarray(sw.positions[:, :2]), sw.goals[:, :2])
             row["_state"] = dict(state=sw.state.copy(), goals=sw.goals.copy(), walls=sw.world.walls.copy(), waypoints=wp,
@@ -202,6 +222,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=str(RESULTS / "liveness.jsonl"), help="JSON-lines results (appended)")
     p.add_argument("--no-resume", action="store_true", help="rerun cells already in --out")
     p.add_argument("--summary", metavar="JSONL", help="print the table of a results file and exit")
+    p.add_argument("--snapshots", metavar="DIR", help="also save each episode's snapshots (stall_timeline format) here")
+    p.add_argument("--every", type=int, default=1000, help="steps between snapshots")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
     if args.summary:
@@ -209,6 +231,8 @@ def main(argv=None) -> int:
         return 0
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    if args.snapshots:
+        Path(args.snapshots).mkdir(parents=True, exist_ok=True)
     pk, fk = _kv(args.policy_kw), _kv(args.filter_kw)
     modes = {"both": [True, False], "on": [True], "off": [False]}[args.momentum]
     done = {cell_key(r) for r in load_rows(out)} if not args.no_resume else set()
@@ -222,7 +246,9 @@ def main(argv=None) -> int:
         if cell_key(probe_row) in done:
             continue
         r = run_cell(w, n, mom, s, steps=args.steps, early_stop=not args.no_early_stop, policy_kwargs=pk or None,
-                     filter_kwargs=fk or None, progress=not args.quiet)
+                     filter_kwargs=fk or None, progress=not args.quiet,
+                     snapshot=(str(Path(args.snapshots) / f"{w}_{n}_{'on' if mom else 'off'}_s{s}.npz")
+                               if args.snapshots else None), snapshot_every=args.every)
         r["max_steps_arg"] = args.steps
         with out.open("a") as f:  # one line per finished episode: an interruption loses at most the current one
             f.write(json.dumps(r) + "\n")

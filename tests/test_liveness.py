@@ -20,6 +20,9 @@ from bench_deadlock import run_cell  # noqa: E402
 import maicbf_env  # noqa: E402
 
 KEEP_RIGHT = {"keep_right": 0.15}  # the lanes bench_deadlock uses (docs/deadlocks.md)
+# the junction rules (docs/deadlocks.md): parked agents pull aside, momentum slides past them
+PARK = {"keep_right": 0.15, "park_aside": 0.12}
+PARKED_SLIDE = {"momentum_parked_turn": False}
 
 
 def _check_resolved(row):
@@ -76,3 +79,87 @@ def test_dense_maze_corridor_resolves():
     row = run_cell("maze", 16, True, seed=0, policy_kwargs=KEEP_RIGHT, progress=False,
                    env_overrides={"world_seed": 3}, options={"starts": starts, "goals": goals})
     _check_resolved(row)
+
+
+def junction_case(world_seed: int = 0, depth: int = 2):
+    """24 agents at a T-junction of an 8 x 8-cell perfect maze: the first cell with three open sides
+    whose three arms each continue for ``depth`` cells of 4 slots; 8 agents start on the slots of
+    each arm, 4 of them with goals on the next arm's slots and 4 on the one after (every turning
+    flow through the junction at once, goals filling the cells the others pass through)."""
+    env = maicbf_env.parallel_env(n_agents=24, world="maze", world_seed=world_seed)
+    sw = env.unwrapped.swarm
+    world = sw.build_world(world_seed)
+    slots, _ = world.slots(sw.config.agent_radius)
+    cell = world.cell_of(slots)
+    G = world.n_cells_side ** 2
+    dist = np.array([[world._tree_distance(np.array([a]), np.array([b]))[0] for b in range(G)] for a in range(G)])
+    env.close()
+    for j in range(G):
+        nb = np.flatnonzero(dist[j] == 1)
+        if len(nb) != 3:
+            continue
+        arms = []
+        for c in nb:
+            chain = [c]
+            while len(chain) < depth:
+                nxt = [d for d in np.flatnonzero(dist[chain[-1]] == 1) if dist[j, d] == len(chain) + 1]
+                if not nxt:
+                    break
+                chain.append(nxt[0])
+            if len(chain) == depth and all((cell == k).sum() == 4 for k in chain):
+                arms.append(np.concatenate([slots[cell == k] for k in chain]))
+        if len(arms) == 3:
+            xy_s = np.concatenate(arms)
+            xy_g = np.concatenate([np.concatenate([arms[(k + 1) % 3][:4], arms[(k + 2) % 3][4:]]) for k in range(3)])
+            z = np.full((len(xy_s), 1), 1.0)
+            return np.concatenate([xy_s, z], 1), np.concatenate([xy_g, z], 1)
+    raise AssertionError("no junction found")
+
+
+def test_dense_junction_resolves():
+    """Measured (docs/deadlocks.md): with lanes alone 18 of 24 arrive in 4,000 steps (2 deadlocked,
+    head-on beside agents parked on their goals); with the junction rules all 24 by step ~2,200."""
+    starts, goals = junction_case()
+    row = run_cell("maze", 24, True, seed=0, steps=4000, policy_kwargs=PARK, filter_kwargs=PARKED_SLIDE,
+                   progress=False, env_overrides={"world_seed": 0}, options={"starts": starts, "goals": goals})
+    _check_resolved(row)
+
+
+def test_park_aside_validated():
+    env = maicbf_env.parallel_env(n_agents=4, world="maze")
+    from maicbf_env.policies import make
+
+    for bad in (-0.1, 0.2, float("nan")):
+        with pytest.raises(ValueError, match="park_aside"):
+            make("nominal", env, park_aside=bad)
+    with pytest.raises(ValueError, match="park_clear"):
+        make("nominal", env, park_aside=0.1, park_clear=0.0)
+    env.close()
+
+
+def test_park_aside_holds_inside_reach_disc():
+    """An agent on its goal aims at most park_aside from it, straight at its nearest sensed wall
+    point, never nearer to that point than park_clear; agents away from their goals aim as before."""
+    from maicbf_env.policies import make
+
+    env = maicbf_env.parallel_env(n_agents=16, world="maze")
+    obs, _ = env.reset(seed=0)
+    o = np.stack([obs[a] for a in env.agents])
+    plain, park = make("nominal", env), make("nominal", env, park_aside=0.12)
+    far = np.linalg.norm(park.layout.goal_error(o)[:, :2], axis=1) >= 0.6
+    assert far.sum() > 8
+    np.testing.assert_array_equal(plain.act(o)[far], park.act(o)[far])
+    goals = env.unwrapped.swarm.goals.copy()
+    obs, _ = env.reset(seed=0, options={"starts": goals, "goals": goals})
+    o = np.stack([obs[a] for a in env.agents])
+    aim = park._park(o, park.layout.waypoint_rel(o).astype(float))[:, :2]  # relative to the goal (= own position)
+    s = park.layout.structured(o)
+    d2 = np.where(s.wall_mask, (s.walls ** 2).sum(-1), np.inf)
+    wall = s.walls[np.arange(16), d2.argmin(1)]
+    shift = np.linalg.norm(aim, axis=1)
+    assert np.all(shift <= 0.12 + 1e-9) and shift.max() > 0.05
+    moved = shift > 0
+    cos = (aim[moved] * wall[moved]).sum(1) / (shift[moved] * np.linalg.norm(wall[moved], axis=1))
+    assert np.all(cos > 1 - 1e-6)  # straight at the wall point
+    assert np.all(np.linalg.norm(wall - aim, axis=1) >= 0.15 - 1e-6)
+    env.close()

@@ -37,6 +37,9 @@ class FilterConfig:
     # "geometric" momentum steers along the agent's maze route (its next waypoint) instead of the
     # straight line to the goal (docs/deadlocks.md); False: the straight line, as before
     momentum_route: bool = True
+    # the +90 degree turn also about a blocker parked at its goal (False: only about agents on
+    # their way; about a parked one the agent slides along the tangent, docs/deadlocks.md)
+    momentum_parked_turn: bool = True
     horizon: int | None = None  # backup horizon (steps); default: until the tail bound < tail_tolerance
     tail_tolerance: float = 0.01  # metres
     qp_solver: str = "proxqp"  # qpsolvers name of proxsuite's ProxQP; used by "nn+mpc"
@@ -59,7 +62,8 @@ class FilterConfig:
             raise ValueError(f"kernels must be 'auto', 'numba' or 'numpy', got {self.kernels!r}")
         if self.input_mode not in ("box", "icbf"):
             raise ValueError(f"input_mode must be 'box' or 'icbf', got {self.input_mode!r}")
-        for name in ("collision_prediction", "deadlock_momentum", "momentum_route", "allow_short_sensing"):
+        for name in ("collision_prediction", "deadlock_momentum", "momentum_route", "momentum_parked_turn",
+                     "allow_short_sensing"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         # (name, low, high, low inclusive, high inclusive): the valid range of each number

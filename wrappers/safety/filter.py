@@ -76,7 +76,8 @@ class SafetyFilter:
         self.rows = ConstraintBuilder(model, self.plan, self.agent_radius, self.sensing_radius,
                                       cfg.collision_prediction, cfg.feasibility_tolerance, self.use_kernels)
         self.momentum = DeadlockMomentum(model, cfg.momentum_gamma, cfg.momentum_eta, cfg.momentum_eps,
-                                         cfg.momentum_window, self.reach_tolerance, kind=cfg.momentum)
+                                         cfg.momentum_window, self.reach_tolerance, kind=cfg.momentum,
+                                         parked_turn=cfg.momentum_parked_turn)
         self.world = None
         self.reset(world, 0)
 

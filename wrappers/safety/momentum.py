@@ -25,7 +25,7 @@ class DeadlockMomentum:
     """
 
     def __init__(self, model: FilterModel, gamma: float, eta: float, eps: float, window: int,
-                 reach_tolerance: float, kind: str = "geometric"):
+                 reach_tolerance: float, kind: str = "geometric", parked_turn: bool = True):
         if kind not in ("geometric", "paper"):
             raise ValueError(f"momentum must be 'geometric' or 'paper', got {kind!r}")
         self.model = model
@@ -39,6 +39,7 @@ class DeadlockMomentum:
         self.route = None
         self.gamma, self.eta, self.eps, self.window = gamma, eta, eps, window
         self.reach_tolerance = reach_tolerance
+        self.parked_turn = bool(parked_turn)
         self.reset(0)
 
     def reset(self, n_agents: int) -> None:
@@ -93,7 +94,7 @@ class DeadlockMomentum:
                 goal_dir[:, 2] = 0.0
             gn = np.linalg.norm(goal_dir, axis=1, keepdims=True)
             goal_dir = goal_dir / np.maximum(gn, 1e-12)
-            nrm, by_agent = _blocking_normal(pos, active, world, tree)
+            nrm, by_agent, blocker = _blocking_normal(pos, active, world, tree)
             tang = goal_dir - np.einsum("ij,ij->i", goal_dir, nrm)[:, None] * nrm
             turn = np.zeros_like(nrm)
             turn[:, 0], turn[:, 1] = -nrm[:, 1], nrm[:, 0]
@@ -101,7 +102,13 @@ class DeadlockMomentum:
             # (head-on pairs, antipodal swaps) turn into a roundabout instead of a standoff.  Only
             # against an agent: turning about a wall's normal pushes along the wall, backwards for
             # a wall on the right, and a wall alone never blocks progress along the route.
-            direction = tang + turn * by_agent[:, None]
+            turns = by_agent.copy()
+            if not self.parked_turn:
+                # a blocker parked at its goal will not move: turning about it (into the wall
+                # beside it, in a corridor) only pins the agent; slide past it instead
+                b = np.maximum(blocker, 0)
+                turns &= np.linalg.norm(pos[b] - goals[b], axis=1) > self.reach_tolerance
+            direction = tang + turn * turns[:, None]
             direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-12)
             self.w[active] += self.eta * -direction[active]
         # keep the momentum within the speed envelope
@@ -112,13 +119,14 @@ class DeadlockMomentum:
 
 def _blocking_normal(pos: np.ndarray, active: np.ndarray, world: FilterWorld, tree: cKDTree | None):
     """Unit xy direction from the nearest neighbouring agent or wall towards each active agent,
-    and whether that blocker is an agent (N,) bool."""
+    whether that blocker is an agent (N,) bool, and its index (N,) (-1: a wall or none)."""
     N, d = pos.shape
     nrm = np.zeros((N, d))
     by_agent = np.zeros(N, dtype=bool)
+    blocker = np.full(N, -1, dtype=np.int64)
     idx = np.nonzero(active)[0]
     if len(idx) == 0:
-        return nrm, by_agent
+        return nrm, by_agent, blocker
     if tree is None:
         tree = cKDTree(pos)
     dd, jj = tree.query(pos[idx], k=min(2, N))
@@ -141,4 +149,6 @@ def _blocking_normal(pos: np.ndarray, active: np.ndarray, world: FilterWorld, tr
         away[:, 2] = 0.0
     nrm[idx] = away / np.maximum(np.linalg.norm(away, axis=1, keepdims=True), 1e-12)
     by_agent[idx] = ~wall_closer
-    return nrm, by_agent
+    if N > 1:
+        blocker[idx] = np.where(wall_closer, -1, jj[:, 1])
+    return nrm, by_agent, blocker
