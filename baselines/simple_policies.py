@@ -42,13 +42,23 @@ class NominalPolicy(EnvPolicy):
     lanes (the certified pair distance is 0.236 m): every cell with a parked agent becomes a
     one-lane corridor for both flows (docs/deadlocks.md).
 
+    ``altitude_layers`` (default False; quadrotors): the semicircular rule of air traffic, by
+    heading.  While its waypoint is not its goal, an agent flies at the altitude of its heading's
+    layer: four layers (heading +x, +y, -x, -y, dominant axis of the direction to its waypoint)
+    evenly spaced between 2r + 5 cm above the top of the env's ``z_band`` (where goals and starts
+    are) and r + 12 cm below the arena's ceiling.  Opposite flows in a corridor and crossing flows
+    at a junction then pass above one another instead of meeting, and transit traffic passes over
+    the agents parked on their goals; on its last leg an agent aims at its goal's altitude.  An
+    agent's own altitude is its goal's altitude (which it knows) plus its goal error (the
+    observation holds positions relative to the goal).
+
     Only the proposal changes: the safety filter's claim holds for any proposal.
     """
 
     name = "nominal"
 
     def __init__(self, env, keep_right: float = 0.0, fade: float = 1.0, park_aside: float = 0.0,
-                 park_clear: float = 0.15, park_range: float = 0.6):
+                 park_clear: float = 0.15, park_range: float = 0.6, altitude_layers: bool = False):
         super().__init__(env)
         if not (np.isfinite(keep_right) and keep_right >= 0):
             raise ValueError(f"keep_right must be a finite number >= 0 (metres), got {keep_right!r}")
@@ -63,10 +73,24 @@ class NominalPolicy(EnvPolicy):
                 raise ValueError(f"{k} must be a positive number (metres), got {v!r}")
         self.keep_right, self.fade = float(keep_right), float(fade)
         self.park_aside, self.park_clear, self.park_range = float(park_aside), float(park_clear), float(park_range)
+        self.layers = None
+        if altitude_layers:
+            sw = env.unwrapped.swarm
+            c = sw.config
+            if sw.pos_dim != 3:
+                raise ValueError("altitude_layers needs 3-D agents (quadrotor dynamics)")
+            lo, hi = c.z_band[1] + 2 * c.agent_radius + 0.05, c.arena_height - c.agent_radius - 0.12
+            if hi - lo < 3 * (2 * c.agent_radius + 0.05):
+                raise ValueError(f"altitude_layers: no room for 4 layers between {lo:.2f} and {hi:.2f} m "
+                                 f"(raise arena_height above the z_band)")
+            self.layers = np.linspace(lo, hi, 4)
+            self._swarm = sw  # each agent's own goal altitude
 
     def act(self, obs):
         x = self.layout.own_state(obs).astype(float)
         wp = self.layout.waypoint_rel(obs).astype(float)
+        if self.layers is not None:
+            wp = self._layer(obs, wp)
         if self.keep_right > 0:
             wp = wp.copy()
             xy = wp[:, :2]
@@ -81,6 +105,20 @@ class NominalPolicy(EnvPolicy):
         if self.park_aside > 0:
             wp = self._park(obs, wp)
         return self.model.nominal(-wp, x)
+
+    def _layer(self, obs, wp):
+        """Aim at the altitude of the heading's layer while the waypoint is not the goal."""
+        goals_z = self._swarm.goals[:, 2]
+        if len(goals_z) != len(obs):
+            raise ValueError(f"altitude_layers: {len(obs)} observations for an env of {len(goals_z)} agents")
+        goal_err = self.layout.goal_error(obs).astype(float)
+        transit = np.linalg.norm(wp[:, :2] + goal_err[:, :2], axis=1) >= 1e-4  # waypoint != goal
+        hx, hy = wp[:, 0], wp[:, 1]
+        k = np.where(np.abs(hx) >= np.abs(hy), np.where(hx >= 0, 0, 2), np.where(hy >= 0, 1, 3))
+        own_z = goals_z + goal_err[:, 2]
+        wp = wp.copy()
+        wp[:, 2] = np.where(transit, self.layers[k] - own_z, wp[:, 2])
+        return wp
 
     def _park(self, obs, wp):
         """Aim near the goal at the point ``park_aside`` towards the nearest sensed wall point."""
