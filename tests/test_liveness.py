@@ -20,7 +20,9 @@ from bench_deadlock import run_cell  # noqa: E402
 import maicbf_env  # noqa: E402
 
 KEEP_RIGHT = {"keep_right": 0.15}  # the lanes bench_deadlock uses (docs/deadlocks.md)
-# the junction rules (docs/deadlocks.md): parked agents pull aside, momentum slides past them
+# the junction rules (docs/deadlocks.md): altitude layers by heading; for planar agents, parked
+# agents pull aside and momentum slides past them
+LAYERS = {"keep_right": 0.15, "altitude_layers": True}
 PARK = {"keep_right": 0.15, "park_aside": 0.12}
 PARKED_SLIDE = {"momentum_parked_turn": False}
 
@@ -116,13 +118,49 @@ def junction_case(world_seed: int = 0, depth: int = 2):
     raise AssertionError("no junction found")
 
 
-def test_dense_junction_resolves():
-    """Measured (docs/deadlocks.md): with lanes alone 18 of 24 arrive in 4,000 steps (2 deadlocked,
-    head-on beside agents parked on their goals); with the junction rules all 24 by step ~2,200."""
+@pytest.mark.parametrize("rules", ["layers", pytest.param("park+slide", marks=pytest.mark.slow)])
+def test_dense_junction_resolves(rules):
+    """Measured (docs/deadlocks.md, world seeds 0-2): with lanes alone 17-18 of 24 arrive in 4,000
+    steps (2-5 deadlocked, head-on beside agents parked on their goals); with the altitude layers
+    all 24 by step ~900-1,000; with parking + sliding past parked agents all 24 by ~2,000-2,700."""
     starts, goals = junction_case()
-    row = run_cell("maze", 24, True, seed=0, steps=4000, policy_kwargs=PARK, filter_kwargs=PARKED_SLIDE,
+    pk, fk = (LAYERS, None) if rules == "layers" else (PARK, PARKED_SLIDE)
+    row = run_cell("maze", 24, True, seed=0, steps=4000, policy_kwargs=pk, filter_kwargs=fk,
                    progress=False, env_overrides={"world_seed": 0}, options={"starts": starts, "goals": goals})
     _check_resolved(row)
+
+
+def test_altitude_layers_aim():
+    """In transit an agent aims at its heading's layer (above the goal band, below the ceiling);
+    on its last leg at its goal; and the layers need room and 3-D agents."""
+    from maicbf_env.policies import make
+
+    env = maicbf_env.parallel_env(n_agents=16, world="maze")
+    obs, _ = env.reset(seed=0)
+    sw = env.unwrapped.swarm
+    o = np.stack([obs[a] for a in env.agents])
+    pol = make("nominal", env, altitude_layers=True)
+    c = sw.config
+    assert pol.layers.min() > c.z_band[1] + 2 * c.agent_radius and pol.layers.max() < c.arena_height - c.agent_radius
+    wp = pol.layout.waypoint_rel(o).astype(float)
+    aim = pol._layer(o, wp)
+    transit = np.linalg.norm(wp[:, :2] + pol.layout.goal_error(o)[:, :2], axis=1) > 1e-4
+    assert transit.any()
+    k = np.where(np.abs(wp[:, 0]) >= np.abs(wp[:, 1]), np.where(wp[:, 0] >= 0, 0, 2), np.where(wp[:, 1] >= 0, 1, 3))
+    np.testing.assert_allclose((sw.positions[:, 2] + aim[:, 2])[transit], pol.layers[k][transit], atol=1e-5)
+    np.testing.assert_array_equal(aim[~transit], wp[~transit])
+    np.testing.assert_array_equal(aim[:, :2], wp[:, :2])
+    with pytest.raises(ValueError, match="observations"):
+        pol.act(o[:3])
+    env.close()
+    env = maicbf_env.parallel_env(n_agents=16, world="maze", arena_height=2.0)
+    with pytest.raises(ValueError, match="no room"):
+        make("nominal", env, altitude_layers=True)
+    env.close()
+    env = maicbf_env.parallel_env(n_agents=16, world="maze", dynamics="double_integrator")
+    with pytest.raises(ValueError, match="3-D"):
+        make("nominal", env, altitude_layers=True)
+    env.close()
 
 
 def test_park_aside_validated():
