@@ -16,6 +16,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from bench_deadlock import run_cell  # noqa: E402
+from junction_rules import junction_case  # noqa: E402
 
 import maicbf_env  # noqa: E402
 
@@ -81,41 +82,6 @@ def test_dense_maze_corridor_resolves():
     row = run_cell("maze", 16, True, seed=0, policy_kwargs=KEEP_RIGHT, progress=False,
                    env_overrides={"world_seed": 3}, options={"starts": starts, "goals": goals})
     _check_resolved(row)
-
-
-def junction_case(world_seed: int = 0, depth: int = 2):
-    """24 agents at a T-junction of an 8 x 8-cell perfect maze: the first cell with three open sides
-    whose three arms each continue for ``depth`` cells of 4 slots; 8 agents start on the slots of
-    each arm, 4 of them with goals on the next arm's slots and 4 on the one after (every turning
-    flow through the junction at once, goals filling the cells the others pass through)."""
-    env = maicbf_env.parallel_env(n_agents=24, world="maze", world_seed=world_seed)
-    sw = env.unwrapped.swarm
-    world = sw.build_world(world_seed)
-    slots, _ = world.slots(sw.config.agent_radius)
-    cell = world.cell_of(slots)
-    G = world.n_cells_side ** 2
-    dist = np.array([[world._tree_distance(np.array([a]), np.array([b]))[0] for b in range(G)] for a in range(G)])
-    env.close()
-    for j in range(G):
-        nb = np.flatnonzero(dist[j] == 1)
-        if len(nb) != 3:
-            continue
-        arms = []
-        for c in nb:
-            chain = [c]
-            while len(chain) < depth:
-                nxt = [d for d in np.flatnonzero(dist[chain[-1]] == 1) if dist[j, d] == len(chain) + 1]
-                if not nxt:
-                    break
-                chain.append(nxt[0])
-            if len(chain) == depth and all((cell == k).sum() == 4 for k in chain):
-                arms.append(np.concatenate([slots[cell == k] for k in chain]))
-        if len(arms) == 3:
-            xy_s = np.concatenate(arms)
-            xy_g = np.concatenate([np.concatenate([arms[(k + 1) % 3][:4], arms[(k + 2) % 3][4:]]) for k in range(3)])
-            z = np.full((len(xy_s), 1), 1.0)
-            return np.concatenate([xy_s, z], 1), np.concatenate([xy_g, z], 1)
-    raise AssertionError("no junction found")
 
 
 @pytest.mark.parametrize("rules", ["layers", pytest.param("park+slide", marks=pytest.mark.slow)])
