@@ -35,6 +35,11 @@ from maicbf_env.runner import make_env, rollout
 RESULTS = Path(__file__).parent / "results"
 AUTHORS_U_EPS = 0.01  # ||u_xy|| threshold of the authors' code
 AUTHORS_WINDOW = 6  # consecutive steps
+# the bench's nominal options per scenario (docs/deadlocks.md): lanes everywhere; the altitude layers
+# (fourth pass) in the perfect maze, where they were measured (they never act in the empty world,
+# where the waypoint is the goal; in the paper's maze they were not run)
+DEFAULT_POLICY_KW = {"maze": {"keep_right": 0.15, "altitude_layers": True}}
+LANES = {"keep_right": 0.15}
 
 
 class _AllReached(Exception):
@@ -215,8 +220,9 @@ def main(argv=None) -> int:
     p.add_argument("--momentum", choices=["both", "on", "off"], default="both")
     p.add_argument("--steps", type=int, default=None, help="max_steps (default: the env's default)")
     p.add_argument("--no-early-stop", action="store_true", help="run to max_steps even once every agent arrived")
-    p.add_argument("--policy-kw", nargs="*", default=["keep_right=0.15"],
-                   help="nominal controller options, key=json-value (default: keep-right lanes of 0.15 m, "
+    p.add_argument("--policy-kw", nargs="*", default=None,
+                   help="nominal controller options, key=json-value (default: per world, DEFAULT_POLICY_KW: "
+                        "keep-right lanes of 0.15 m, plus the altitude layers in the perfect maze, "
                         "docs/deadlocks.md; pass --policy-kw alone for the plain nominal)")
     p.add_argument("--filter-kw", nargs="*", default=[], help="FilterConfig options, key=json-value")
     p.add_argument("--out", default=str(RESULTS / "liveness.jsonl"), help="JSON-lines results (appended)")
@@ -233,7 +239,7 @@ def main(argv=None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     if args.snapshots:
         Path(args.snapshots).mkdir(parents=True, exist_ok=True)
-    pk, fk = _kv(args.policy_kw), _kv(args.filter_kw)
+    fk = _kv(args.filter_kw)
     modes = {"both": [True, False], "on": [True], "off": [False]}[args.momentum]
     done = {cell_key(r) for r in load_rows(out)} if not args.no_resume else set()
     cells = [(w, n, mom, s) for n in args.agents for w in args.worlds for mom in modes for s in args.seeds]
@@ -241,6 +247,7 @@ def main(argv=None) -> int:
 
     bar = tqdm(cells, desc="liveness cells", unit="episode", file=sys.stderr, disable=args.quiet)
     for w, n, mom, s in bar:
+        pk = _kv(args.policy_kw) if args.policy_kw is not None else DEFAULT_POLICY_KW.get(w, LANES)
         probe_row = {"scenario": w, "n_agents": n, "momentum": mom, "seed": s, "policy": "nominal",
                      "policy_kwargs": pk, "filter_kwargs": fk, "max_steps_arg": args.steps}
         if cell_key(probe_row) in done:
