@@ -34,7 +34,7 @@ BAD_FILTER_OPTIONS = [
     ("beta", 1e7), ("horizon", 0), ("horizon", -5), ("horizon", 2.5), ("sqp_iterations", 0),
     ("sqp_iterations", 1.5), ("tail_tolerance", 0.0), ("tail_tolerance", math.nan), ("icbf_alpha", math.nan),
     ("icbf_alpha", 0.0), ("icbf_alpha", 1.5), ("collision_prediction", "yes"), ("deadlock_momentum", None),
-    ("momentum_route", "yes"), ("allow_short_sensing", 1), ("beta", "50"), ("qp_solver", "no_such_solver"),
+    ("momentum_route", "yes"), ("momentum_parked_turn", "no"), ("allow_short_sensing", 1), ("beta", "50"), ("qp_solver", "no_such_solver"),
 ]
 
 
@@ -44,7 +44,8 @@ def test_filter_config_names_option_value_and_range(option, value):
         FilterConfig(**{option: value})
     msg = str(err.value)
     assert option in msg and repr(value) in msg, msg
-    if option not in ("collision_prediction", "deadlock_momentum", "momentum_route", "allow_short_sensing", "qp_solver"):
+    if option not in ("collision_prediction", "deadlock_momentum", "momentum_route", "momentum_parked_turn",
+                      "allow_short_sensing", "qp_solver"):
         assert "[" in msg or "(" in msg, msg  # the valid range
 
 
@@ -322,6 +323,7 @@ def configurations(draw):
                 deadlock_momentum=draw(st.booleans()), momentum_gamma=draw(st.floats(0.0, 1.0)),
                 momentum_eta=draw(st.floats(0.0, 0.2)), momentum_eps=draw(st.floats(0.0, 0.1)),
                 momentum_window=draw(st.integers(1, 20)), momentum_route=draw(st.booleans()),
+                momentum_parked_turn=draw(st.booleans()),
                 horizon=draw(st.one_of(st.none(), st.integers(1, 300))), tail_tolerance=draw(st.floats(1e-3, 0.1)),
                 feasibility_tolerance=draw(st.sampled_from([0.0, 1e-9, 1e-6, 1e-3, 0.01])))
     policy = draw(st.sampled_from(["max_input", "random", "chaser", "wall_chaser", "altitude_up", "altitude_down"]))
