@@ -227,13 +227,26 @@ def main(argv=None) -> int:
     p.add_argument("--filter-kw", nargs="*", default=[], help="FilterConfig options, key=json-value")
     p.add_argument("--out", default=str(RESULTS / "liveness.jsonl"), help="JSON-lines results (appended)")
     p.add_argument("--no-resume", action="store_true", help="rerun cells already in --out")
-    p.add_argument("--summary", metavar="JSONL", help="print the table of a results file and exit")
+    p.add_argument("--summary", metavar="JSONL", nargs="+",
+                   help="print the table of results files and exit (a cell in several files: the last file's row; "
+                        "--worlds/--agents filter only when given)")
     p.add_argument("--snapshots", metavar="DIR", help="also save each episode's snapshots (stall_timeline format) here")
     p.add_argument("--every", type=int, default=1000, help="steps between snapshots")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
+    argv_list = sys.argv[1:] if argv is None else list(argv)
+
+    def given(flag):
+        return flag in argv_list
+
     if args.summary:
-        print(summary_table(load_rows(Path(args.summary))))
+        cells = {}
+        for f in args.summary:
+            for r in load_rows(Path(f)):
+                cells[cell_key(r)] = r
+        rows = [r for r in cells.values() if (not given("--worlds") or r["scenario"] in args.worlds)
+                and (not given("--agents") or r["n_agents"] in args.agents)]
+        print(summary_table(rows))
         return 0
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
