@@ -232,6 +232,8 @@ def main(argv=None) -> int:
                         "--worlds/--agents filter only when given)")
     p.add_argument("--snapshots", metavar="DIR", help="also save each episode's snapshots (stall_timeline format) here")
     p.add_argument("--every", type=int, default=1000, help="steps between snapshots")
+    p.add_argument("--kernels", choices=["numba", "numpy"], default=None,
+                   help="--summary: only rows that ran this code path (rows before the field existed have none)")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
     argv_list = sys.argv[1:] if argv is None else list(argv)
@@ -245,7 +247,8 @@ def main(argv=None) -> int:
             for r in load_rows(Path(f)):
                 cells[cell_key(r)] = r
         rows = [r for r in cells.values() if (not given("--worlds") or r["scenario"] in args.worlds)
-                and (not given("--agents") or r["n_agents"] in args.agents)]
+                and (not given("--agents") or r["n_agents"] in args.agents)
+                and (args.kernels is None or r.get("kernels") == args.kernels)]
         print(summary_table(rows))
         return 0
     out = Path(args.out)
