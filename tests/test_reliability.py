@@ -323,11 +323,12 @@ def configurations(draw):
                 deadlock_momentum=draw(st.booleans()), momentum_gamma=draw(st.floats(0.0, 1.0)),
                 momentum_eta=draw(st.floats(0.0, 0.2)), momentum_eps=draw(st.floats(0.0, 0.1)),
                 momentum_window=draw(st.integers(1, 20)), momentum_route=draw(st.booleans()),
-                momentum_parked_turn=draw(st.booleans()),
                 horizon=draw(st.one_of(st.none(), st.integers(1, 300))), tail_tolerance=draw(st.floats(1e-3, 0.1)),
                 feasibility_tolerance=draw(st.sampled_from([0.0, 1e-9, 1e-6, 1e-3, 0.01])))
     policy = draw(st.sampled_from(["max_input", "random", "chaser", "wall_chaser", "altitude_up", "altitude_down"]))
-    return env, sensing, filt, policy, draw(st.integers(0, 2**31 - 1))
+    seed = draw(st.integers(0, 2**31 - 1))
+    filt["momentum_parked_turn"] = draw(st.booleans())  # drawn last: the earlier draws stay as they were
+    return env, sensing, filt, policy, seed
 
 
 def _run_configuration(env_kwargs, sensing, filt, policy, seed, steps=40):
