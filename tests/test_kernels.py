@@ -233,3 +233,58 @@ def test_grid_pairs_match_the_tree(n, side, radius, dim):
     np.testing.assert_array_equal(i, ri)
     np.testing.assert_array_equal(j, rj)
     assert kernels.grid_pairs(np.full((3, dim), np.nan), radius) is None  # the caller falls back to the tree
+
+
+@pytest.mark.parametrize("n, side, dim", [(1024, 40.0, 3), (300, 2.0, 3), (200, 10.0, 2), (2, 5.0, 3)])
+def test_nearest_other_matches_the_tree(n, side, dim):
+    """The momentum's compiled nearest-agent search = cKDTree.query(k=2)'s second column, bit for
+    bit (sparse, crowded, 2-D, two agents; with coincident agents and agents far outside the
+    crowd), and ties between different positions are flagged for the tree."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(n)
+    p = rng.uniform(0, side, (n, dim))
+    if n > 20:
+        p[1] = p[0]  # coincident: either of the two is the same answer
+        p[-1, :2] = 50.0 * side  # a lone agent far from the rest (its search widens ring by ring)
+    q = np.sort(rng.choice(n, max(1, n // 3), replace=False))
+    dd, jj = cKDTree(p).query(p[q], k=2)
+    d, j, ok = kernels.nearest_other(p, q)
+    assert ok.all()
+    np.testing.assert_array_equal(d, dd[:, 1])
+    np.testing.assert_array_equal(p[q] - p[j], p[q] - p[jj[:, 1]])
+    # a lattice: equal distances to agents at different positions -> not ok (the tree decides)
+    lat = np.stack(np.meshgrid(np.arange(6.0), np.arange(6.0), [1.0]), -1).reshape(-1, 3)[:, :dim]
+    assert not kernels.nearest_other(lat, np.arange(len(lat)))[2].any()
+    assert kernels.nearest_other(np.full((3, dim), np.nan), np.arange(3)) is None
+
+
+@pytest.mark.parametrize("world", ["maze", "empty"])
+def test_momentum_update_kernel_matches_tree(world):
+    """DeadlockMomentum.update with no tree (the compiled nearest-agent search) gives exactly the
+    momentum of the tree path, stuck agents, agent and wall blockers included."""
+    from scipy.spatial import cKDTree
+
+    env = maicbf_env.parallel_env(n_agents=400, world=world)
+    env.reset(seed=3)
+    sw = env.unwrapped.swarm
+    f = _filters(sw)[1]
+    rng = np.random.default_rng(1)
+    x = sw.state.copy()
+    x[:, sw.model.vel_idx] = 0.0  # everyone slow
+    pos = x[:, sw.model.pos_idx]
+    pos[50:100] = pos[:50] + rng.uniform(-0.2, 0.2, (50, pos.shape[1]))  # close pairs: agent blockers
+    x[:, sw.model.pos_idx] = pos
+    modified = rng.random(sw.n) < 0.7
+    w0 = rng.normal(0, 0.01, (sw.n, pos.shape[1]))
+    outs = []
+    for tree in (None, cKDTree(pos)):
+        m = f.momentum
+        m.reset(sw.n)
+        m.stuck_steps[:] = m.window
+        m.w[:] = w0
+        active = m.update(x, modified, sw.goals, f.world, tree)
+        outs.append((active, m.w.copy()))
+    assert outs[0][0].sum() > 100
+    np.testing.assert_array_equal(outs[0][0], outs[1][0])
+    np.testing.assert_array_equal(outs[0][1], outs[1][1])

@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from . import kernels
 from .protocols import FilterModel, FilterWorld
 
 __all__ = ["DeadlockMomentum"]
@@ -110,6 +111,18 @@ class DeadlockMomentum:
         return active
 
 
+def _nearest_other(pos, idx):
+    """(distance, index) of each agent idx's nearest other agent from the compiled grid search
+    (the tree query's answer, bit for bit; kernels.nearest_other), or None where the tree must
+    answer: no numba, kernels off (MAICBF_KERNELS=numpy), non-finite positions, or a tie."""
+    if len(pos) < 2 or not kernels.resolve("auto"):
+        return None
+    out = kernels.nearest_other(pos, idx)
+    if out is None or not out[2].all():
+        return None
+    return out[0], out[1]
+
+
 def _blocking_normal(pos: np.ndarray, active: np.ndarray, world: FilterWorld, tree: cKDTree | None):
     """Unit xy direction from the nearest neighbouring agent or wall towards each active agent,
     and whether that blocker is an agent (N,) bool."""
@@ -119,15 +132,17 @@ def _blocking_normal(pos: np.ndarray, active: np.ndarray, world: FilterWorld, tr
     idx = np.nonzero(active)[0]
     if len(idx) == 0:
         return nrm, by_agent
-    if tree is None:
-        tree = cKDTree(pos)
-    dd, jj = tree.query(pos[idx], k=min(2, N))
-    dd = np.atleast_2d(dd)
-    jj = np.atleast_2d(jj)
+    near = _nearest_other(pos, idx) if tree is None else None
+    if near is None:
+        if tree is None:
+            tree = cKDTree(pos)
+        dd, jj = tree.query(pos[idx], k=min(2, N))
+        dd = np.atleast_2d(dd)
+        jj = np.atleast_2d(jj)
     away = np.zeros((len(idx), d))
     if N > 1:
-        away = pos[idx] - pos[jj[:, 1]]
-        dist_a = dd[:, 1]
+        dist_a, j_a = (dd[:, 1], jj[:, 1]) if near is None else near
+        away = pos[idx] - pos[j_a]
     else:
         dist_a = np.full(len(idx), np.inf)
     wd, wp, _ = world.nearest_walls(pos[idx, :2], 1)
