@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import _kernels
+
 __all__ = ["World", "BlockWorld", "make_world", "point_box_distance_pairs", "paper_maze_walls",
            "PAPER_MAZE_BLOCKS", "PAPER_MAZE_Z_BAND", "WORLDS"]
 
@@ -269,6 +271,14 @@ class World:
         lists, cells = self._short_lists(tabs, xy, kk, radius)
         if lists is None:
             picks = self._picks_from_grid(tabs, xy, cells, kk)
+        elif _kernels.enabled():  # picks and finish in one kernel pass (the same answers, bit for bit)
+            pad = tuple(float(c[-1]) for c in tabs.wall_coords)
+            d, idx, pts, ok = _kernels.wall_picks(xy, lists.walls, lists.boxes, kk, radius, pad)
+            if not ok.all():
+                rows = np.flatnonzero(~ok)
+                d[rows], idx[rows] = self._nearest_exact(xy[rows], self.cell_of(xy[rows]), kk, radius)
+                pts[rows] = point_box_closest(xy[rows, None, :], self.walls_padded[idx[rows]])
+            return d, idx, pts
         else:
             picks = self._picks_from_lists(lists, xy, kk)
         return self._finish_picks(tabs, picks, xy, cells, kk, radius)
@@ -308,6 +318,8 @@ class World:
         """New lists with the rows ``redo`` listed again from their cells' candidates (new arrays,
         not in-place updates: a concurrent caller may be reading the old ones)."""
         rxy = xy[redo]
+        if _kernels.enabled():  # the same lists in two kernel passes (bit for bit)
+            return self._relist_compiled(tabs, lists, rxy, redo, kk, radius, skin)
         rc = self.cell_of(rxy)
         _, _, d2 = self._cell_offsets(tabs, rc, rxy)
         dk = np.sqrt(np.partition(d2, kk - 1, axis=1)[:, kk - 1])
@@ -334,6 +346,22 @@ class World:
             c[:, redo] = np.take(wc, new)
         v = np.clip(np.minimum(self._cell_edge_margin(rxy, rc), 0.99 * skin), 0.0, None)
         origin[redo], reach2[redo] = rxy, v * v
+        return _ShortLists(origin, reach2, walls, boxes)
+
+    def _relist_compiled(self, tabs: _GridTables, lists: _ShortLists, rxy, redo, kk, radius, skin) -> _ShortLists:
+        cols, cnt, reach2_new = _kernels.relist(rxy, self.n_cells_side, self.grid_cell, tabs.cell_boxes,
+                                                self.wall_grid, kk, radius, skin)
+        w = max(1, int(cnt.max(initial=0)))
+        W, n = lists.walls.shape
+        if w > W:  # widen (pad: -1, the far box)
+            walls = np.concatenate([lists.walls, np.full((w - W, n), -1)], 0)
+            boxes = tuple(np.concatenate([c, np.full((w - W, n), wc[-1])], 0)
+                          for c, wc in zip(lists.boxes, tabs.wall_coords))
+        else:
+            walls, boxes = lists.walls.copy(), tuple(c.copy() for c in lists.boxes)
+        _kernels.relist_write(redo, cols, cnt, walls, boxes, tabs.wall_coords)
+        origin, reach2 = lists.origin.copy(), lists.reach2.copy()
+        origin[redo], reach2[redo] = rxy, reach2_new
         return _ShortLists(origin, reach2, walls, boxes)
 
     def _picks_from_grid(self, tabs: _GridTables, xy, cells, kk) -> _Picks:

@@ -66,3 +66,44 @@ def test_neighbours_equal_the_tree_query(use_kernel, monkeypatch):
         np.testing.assert_array_equal(np.where(fin, idx, -1), np.where(fin, ri[:, 1:], -1))
         lim = sw.model.u_limit
         sw.step(rng.uniform(-1, 1, (sw.n, len(lim))) * lim)
+
+
+@pytest.mark.parametrize("world", ["maze", "paper_maze"])
+def test_wall_picks_kernel_matches_numpy(world, monkeypatch):
+    """World.nearest_walls from the short lists: the kernel's picks give the numpy code's distances,
+    wall indices and closest points bit for bit (signed zeros included), step after step, with
+    points on cell corners and edges (ties, rows redone exactly) and at -0.0."""
+    worlds = []
+    for _ in range(2):  # one world per path: each keeps (and re-lists) its own short lists
+        env = maicbf_env.parallel_env(n_agents=400, world=world)
+        env.reset(seed=0)
+        worlds.append(env.unwrapped.swarm.world)
+    rng = np.random.default_rng(0)
+    xy = env.unwrapped.swarm.positions[:, :2].copy()
+    vel = rng.normal(0, 0.01, xy.shape)
+    seen_lists = 0
+    for t in range(40):
+        xy = xy + vel
+        if t == 20:
+            xy[:50] = np.round(xy[:50] * 4) / 4  # grid corners and edges: equal distances
+            xy[50:60, 1] = -0.0
+        if t == 30:
+            xy[100:200] += rng.normal(0, 0.5, (100, 2))  # jumps: many rows re-listed, lists widen
+        outs = []
+        for on, w in zip((False, True), worlds):
+            monkeypatch.setattr(_kernels, "enabled", lambda on=on: on)
+            outs.append(w.nearest_walls(xy, 4, 1.5))
+        for a, b in zip(*outs):
+            assert a.dtype == b.dtype and a.shape == b.shape
+            if a.dtype == np.float64:
+                a, b = a.view(np.int64), b.view(np.int64)
+            np.testing.assert_array_equal(a, b)
+        la, lb = (next(iter(w._grid_tables().lists.values())) for w in worlds)
+        if la.walls is not None:
+            seen_lists += 1
+            np.testing.assert_array_equal(la.walls, lb.walls)
+            np.testing.assert_array_equal(la.reach2, lb.reach2)
+            np.testing.assert_array_equal(la.origin, lb.origin)
+            for ca, cb in zip(la.boxes, lb.boxes):
+                np.testing.assert_array_equal(ca, cb)
+    assert seen_lists > 30  # the short lists (the kernels' input and output) were in use
