@@ -377,23 +377,33 @@ def pair_rows(i, j, pnow, x, du, reach_w, widest, model, predict, r, mc, tol, po
 
 # ---------------------------------------------------------------------------------- walls
 @_jit
-def _wall_kernel(px, py, cells, grid, x0, y0, x1, y1, thr, near_lim, predict, r, pos, zero, full, neg_reach,
-                 row_slack, gain, rmc, c0, brake, unsafe, min_barrier, ra, rs, rn, rh):
-    """Rows of every agent against its candidate walls (the numpy path's ``_wall_rows``): per
-    candidate the axis-gap superset test, the exact point-box distance and the reach test, then per
-    sample the clearance to the box, the certified barrier and the rows (half = c0 - distance)."""
+def _wall_near_kernel(px, py, cells, grid, x0, y0, x1, y1, thr, near_lim, predict, r, unsafe, cstart, corder, nstart,
+                      ncount, nbox):
+    """First pass of the wall rows: per agent, its candidate walls that pass the axis-gap superset
+    test, the exact point-box distance (``unsafe``) and the reach test, in candidate order, as boxes
+    appended to ``nbox`` (nstart / ncount per agent).  The agents are visited in grid-cell order
+    (a counting sort), so that the per-cell candidate tables, larger than the caches at 10^4 agents,
+    are read cell after cell instead of at random.  Returns the count, or -1 if nbox is too short."""
     N = len(px)
     K = grid.shape[1]
-    S = zero.shape[1]
-    m = gain.shape[2]
-    ddx = np.empty(S)
-    ddy = np.empty(S)
-    dist = np.empty(S)
-    kr = 0
+    G = grid.shape[0]
+    for t in range(G + 1):
+        cstart[t] = 0
     for a in range(N):
+        cstart[cells[a] + 1] += 1
+    for t in range(G):
+        cstart[t + 1] += cstart[t]
+    for a in range(N):  # agents in index order within each cell
+        c = cells[a]
+        corder[cstart[c]] = a
+        cstart[c] += 1
+    k = 0
+    for t in range(N):
+        a = corder[t]
         cell = cells[a]
         pxa = px[a]
         pya = py[a]
+        nstart[a] = k
         for q in range(K):
             w = grid[cell, q]
             bx0 = x0[cell, q]
@@ -401,11 +411,9 @@ def _wall_kernel(px, py, cells, grid, x0, y0, x1, y1, thr, near_lim, predict, r,
             bx1 = x1[cell, q]
             by1 = y1[cell, q]
             if predict:
-                t = thr[a]
-                if not (bx0 <= pxa + t and bx1 >= pxa - t and by0 <= pya + t and by1 >= pya - t):
+                tt = thr[a]
+                if not (bx0 <= pxa + tt and bx1 >= pxa - tt and by0 <= pya + tt and by1 >= pya - tt):
                     continue
-            elif w < 0:
-                continue
             if w < 0:
                 continue
             gx = max(max(bx0 - pxa, pxa - bx1), 0.0)
@@ -421,6 +429,35 @@ def _wall_kernel(px, py, cells, grid, x0, y0, x1, y1, thr, near_lim, predict, r,
                 unsafe[a] = True
             if predict and not (d0 - near_lim[a, 0] <= near_lim[a, 1]):
                 continue
+            if k == nbox.shape[0]:
+                return -1
+            nbox[k, 0] = bx0
+            nbox[k, 1] = by0
+            nbox[k, 2] = bx1
+            nbox[k, 3] = by1
+            k += 1
+        ncount[a] = k - nstart[a]
+    return k
+
+
+@_jit
+def _wall_kernel(nstart, ncount, nbox, pos, zero, full, neg_reach, row_slack, gain, rmc, c0, brake, min_barrier,
+                 ra, rs, rn, rh):
+    """Second pass, agent by agent in index order: per near wall (first pass) and sample the
+    clearance to the box, the certified barrier and the rows (half = c0 - distance)."""
+    N = len(nstart)
+    S = zero.shape[1]
+    m = gain.shape[2]
+    ddx = np.empty(S)
+    ddy = np.empty(S)
+    dist = np.empty(S)
+    kr = 0
+    for a in range(N):
+        for e in range(nstart[a], nstart[a] + ncount[a]):
+            bx0 = nbox[e, 0]
+            by0 = nbox[e, 1]
+            bx1 = nbox[e, 2]
+            by1 = nbox[e, 3]
             hmin = np.inf
             dmin = np.inf
             for s in range(S):
@@ -455,8 +492,8 @@ def _wall_kernel(px, py, cells, grid, x0, y0, x1, y1, thr, near_lim, predict, r,
                 rh[kr] = half
                 kr += 1
                 if kr == len(ra):  # buffer full: the caller grows it and calls again
-                    return kr, a, q
-    return kr, N, 0
+                    return kr, a
+    return kr, N
 
 
 def wall_rows(px, py, cells, tabs, thr, near_lim, predict, r, mc, tol, positions, zero, full, neg_reach,
@@ -464,22 +501,31 @@ def wall_rows(px, py, cells, tabs, thr, near_lim, predict, r, mc, tol, positions
     """Wall rows for every agent: updates brake / unsafe / min_barrier in place, returns the row
     part (agent, sample, normal, half) in the numpy path's order (agent-major, wall, sample)."""
     N, S, m = len(px), zero.shape[1], gain.shape[2]
-    cap = max(1024, 4 * N * S)
+    G = tabs.grid.shape[0]
+    cstart, corder = np.empty(G + 1, np.int64), np.empty(N, np.int64)
+    nstart, ncount = np.empty(N, np.int64), np.empty(N, np.int64)
+    ncap = 4 * N + 64
+    while True:
+        nbox = np.empty((ncap, 4))
+        k = _wall_near_kernel(px, py, cells, tabs.grid, tabs.x0, tabs.y0, tabs.x1, tabs.y1, thr, near_lim, predict,
+                              r, unsafe, cstart, corder, nstart, ncount, nbox)
+        if k >= 0:
+            break
+        ncap = min(ncap * 4, N * tabs.grid.shape[1] + 1)
+    cap = max(1024, S * k + 1)  # at most S rows per near wall: one pass
     while True:
         ra, rs, rh = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap)
         rn = np.empty((cap, m))
         # work on copies of the flags: a call stopped by a full buffer is redone from scratch
-        b, u, mb = brake.copy(), unsafe.copy(), min_barrier.copy()
-        k, stop, _ = _wall_kernel(px, py, cells, tabs.grid, tabs.x0, tabs.y0, tabs.x1, tabs.y1, thr, near_lim,
-                                  predict, r, positions, zero, full, neg_reach, row_slack, gain, r + mc, r + mc + tol,
-                                  b, u, mb, ra, rs, rn, rh)
+        b, mb = brake.copy(), min_barrier.copy()
+        kr, stop = _wall_kernel(nstart, ncount, nbox, positions, zero, full, neg_reach, row_slack, gain, r + mc,
+                                r + mc + tol, b, mb, ra, rs, rn, rh)
         if stop == N:
-            brake[:], unsafe[:], min_barrier[:] = b, u, mb
-            return ra[:k], rs[:k], rn[:k], rh[:k]
+            brake[:], min_barrier[:] = b, mb
+            return ra[:kr], rs[:kr], rn[:kr], rh[:kr]
         cap *= 4
 
 
-# ---------------------------------------------------------------------------------- floor / ceiling
 @_jit
 def _plane_kernel(ai, pos, axis, height, sign, zero, full, neg_reach, row_slack, gain, rmc, c0, brake, min_barrier,
                   ra, rs, rn, rh):
