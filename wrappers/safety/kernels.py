@@ -54,12 +54,15 @@ def _jit(fn):
 
 # ---------------------------------------------------------------------------------- agent pairs
 @_jit
-def _grid_pairs_kernel(px, py, pz, radius, h, x0, y0, ncx, ncy, cell, start, order, sx, sy, sz, out_i, out_j, cand):
+def _grid_pairs_kernel(px, py, pz, radius, h, x0, y0, ncx, ncy, cell, start, order, sx, sy, sz, out_i, out_j, cand,
+                       reach_w, r2mc, prune):
     """Every pair (i, j), i < j, with |p_i - p_j|^2 <= radius^2 (the squared distance summed over
     x, y, z in that order, as cKDTree does), sorted by i then j; cells of side h >= radius in xy,
     so a pair lies in 3 x 3 neighbouring cells, and the positions are copied in cell order (the
-    candidate loops read contiguous memory, branch-free).  Returns the count, or -1 if a buffer is
-    too short."""
+    candidate loops read contiguous memory, branch-free).  ``prune``: keep only the pairs that pass
+    the pair kernel's first test, dist <= (reach_w_i + reach_w_j + r2mc) (1 + 1e-9) + 1e-12 (the
+    same expression, so the same pairs reach its later tests; most pairs fail it).  Returns the
+    count, or -1 if a buffer is too short."""
     N = len(px)
     r2 = radius * radius
     ncell = ncx * ncy
@@ -99,6 +102,21 @@ def _grid_pairs_kernel(px, py, pz, radius, h, x0, y0, ncx, ncy, cell, start, ord
                 j = order[t]
                 cand[nc] = j
                 nc += (j > i) & (dx * dx + dy * dy + dz * dz <= r2)
+        if prune:  # the pair kernel's triangle-inequality test, on the few within the radius
+            kept = 0
+            for u in range(nc):
+                j = cand[u]
+                o = px[i] - px[j]
+                ss = o * o
+                o = py[i] - py[j]
+                ss += o * o
+                o = pz[i] - pz[j]
+                ss += o * o
+                lim = reach_w[i] + reach_w[j] + r2mc
+                if math.sqrt(ss) <= lim * (1.0 + 1e-9) + 1e-12:
+                    cand[kept] = j
+                    kept += 1
+            nc = kept
         if k + nc > len(out_i):
             return -1
         # sort the candidates of agent i: insertion sort for the usual few, else quicksort (crowds)
@@ -118,9 +136,10 @@ def _grid_pairs_kernel(px, py, pz, radius, h, x0, y0, ncx, ncy, cell, start, ord
     return k
 
 
-def grid_pairs(pos, radius):
+def grid_pairs(pos, radius, reach_w=None, r2mc=0.0):
     """(i, j) int64 arrays of the pairs within ``radius`` (``cKDTree.query_pairs``'s set), sorted
-    by i then j; None when the positions are not all finite (the caller uses the tree)."""
+    by i then j; None when the positions are not all finite (the caller uses the tree).  With
+    ``reach_w`` (N,): only the pairs that pass ``pair_rows``' first pruning test (see the kernel)."""
     N, d = pos.shape
     if N < 2 or not (radius > 0) or not np.isfinite(pos).all():
         return None
@@ -138,10 +157,12 @@ def grid_pairs(pos, radius):
     sx, sy, sz = np.empty(N), np.empty(N), np.empty(N)
     start = np.empty(ncx * ncy + 1, np.int64)
     cap, ccap = 16 * N, 256
+    prune = reach_w is not None
+    rw = np.ascontiguousarray(reach_w, dtype=np.float64) if prune else np.zeros(1)
     while True:
         out_i, out_j, cand = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(ccap, np.int64)
         k = _grid_pairs_kernel(px, py, pz, float(radius), h, x0, y0, ncx, ncy, cell, start, order, sx, sy, sz, out_i,
-                               out_j, cand)
+                               out_j, cand, rw, float(r2mc), prune)
         if k >= 0:
             return out_i[:k], out_j[:k]
         cap, ccap = cap * 4, min(ccap * 4, N)
@@ -1217,7 +1238,8 @@ def warm_up() -> None:
         disp_env_gain = np.ones((d, 2))
         disp_input_gain = np.ones((d, m))
 
-    grid_pairs(np.array([[0.0, 0, 0], [0.1, 0, 0], [5, 5, 0]]), 0.5)
+    for rw in (None, np.ones(3)):
+        grid_pairs(np.array([[0.0, 0, 0], [0.1, 0, 0], [5, 5, 0]]), 0.5, rw, 0.2)
     nearest_other(np.array([[0.0, 0, 0], [0.1, 0, 0], [5, 5, 0]]), np.array([0, 2]))
     for predict in (True, False):
         pair_rows(np.array([0], np.int64), np.array([1], np.int64), np.zeros((N, d)), np.zeros((N, 8)),

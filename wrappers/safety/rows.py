@@ -295,14 +295,17 @@ class ConstraintBuilder:
             # the pairs within the query radius, sorted (as the numpy path sorts the tree's): one
             # grid pass in a kernel, the tree only for non-finite positions
             radius = self.pair_query_radius(reach, widest_margin)
-            ij = kernels.grid_pairs(pos, radius)
+            reach_w = reach + widest_margin
+            # with prediction the grid search also applies the pair kernel's first (cheap) pruning
+            # test, which most pairs fail: the kernel then reads far fewer agents' plan rows
+            ij = kernels.grid_pairs(pos, radius, reach_w if predict else None, 2 * r + 2 * mc)
             if ij is None:
                 ij = _sorted_pairs(cKDTree(pos) if tree is None else tree, radius)
             i, j = ij
             if len(i):
                 parts += kernels.pair_rows(
                     i, j, np.ascontiguousarray(pos, dtype=float), np.ascontiguousarray(x, dtype=float), du_full,
-                    reach + widest_margin, widest_margin, model, predict, r, mc, tol, mg.pos, mg.zero, mg.full,
+                    reach_w, widest_margin, model, predict, r, mc, tol, mg.pos, mg.zero, mg.full,
                     neg_reach, row_slack, gain, out.brake, out.unsafe_now, out.min_barrier)
         times.append(time.perf_counter())
         if self.walls is not None:
