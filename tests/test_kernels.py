@@ -288,3 +288,20 @@ def test_momentum_update_kernel_matches_tree(world):
     assert outs[0][0].sum() > 100
     np.testing.assert_array_equal(outs[0][0], outs[1][0])
     np.testing.assert_array_equal(outs[0][1], outs[1][1])
+
+
+@pytest.mark.parametrize("dim", [3, 2])
+def test_grid_pairs_prune_is_the_pair_kernels_first_test(dim):
+    """grid_pairs(..., reach_w, r2mc) = the unpruned pairs that pass the pair kernel's first test,
+    dist <= (reach_w_i + reach_w_j + r2mc)(1 + 1e-9) + 1e-12, in the same order."""
+    rng = np.random.default_rng(dim)
+    n, radius, r2mc = 800, 2.0, 0.25
+    p = rng.uniform(0, 25, (n, dim))
+    reach_w = rng.uniform(0, 0.6, n)
+    i, j = kernels.grid_pairs(p, radius)
+    d0 = np.sqrt(((p[i] - p[j]) ** 2).sum(axis=1))
+    keep = d0 <= (reach_w[i] + reach_w[j] + r2mc) * (1.0 + 1e-9) + 1e-12
+    assert 0 < keep.sum() < len(i)
+    pi, pj = kernels.grid_pairs(p, radius, reach_w, r2mc)
+    np.testing.assert_array_equal(pi, i[keep])
+    np.testing.assert_array_equal(pj, j[keep])
