@@ -165,7 +165,19 @@ def summarize(prep: dict, args) -> dict:
         out["speedup"] = out["nn+mpc"]["ms"] / out["mpc-icbf"]["ms"]
         out["speedup_vs_numpy_path"] = out["nn+mpc"]["ms"] / out["mpc-icbf numpy"]["ms"]
     if "nn+mpc daqp" in out:
+        # the headline ratio: against the best honest per-row QP (DAQP called directly, same rows)
         out["speedup_daqp"] = out["nn+mpc daqp"]["ms"] / out["mpc-icbf"]["ms"]
+        a, q = out["mpc-icbf"], out["nn+mpc daqp"]
+        solve_a, solve_q = a["sections_ms"].get("solve"), q["sections_ms"].get("solve")
+        if solve_a is not None and solve_q is not None:
+            # What 20x would take.  Both modes pay the same row building (setup, margins, pairs,
+            # walls, trust region, momentum: everything but the solve); only the solve differs.  Even
+            # a free mpc-icbf solve leaves the ratio at nn+mpc / shared.
+            shared = a["sections_ms"]["total"] - solve_a
+            out["twenty_x"] = {"shared_ms": shared, "solve_mpc_icbf_ms": solve_a, "solve_nn_mpc_daqp_ms": solve_q,
+                               "solve_ratio": solve_q / solve_a if solve_a > 0 else float("nan"),
+                               "ceiling_if_solve_free": q["sections_ms"]["total"] / shared if shared > 0 else float("nan"),
+                               "mpc_icbf_needed_ms": q["ms"] / 20.0}
     return out
 
 
@@ -185,17 +197,32 @@ def jit_times() -> dict:
 
 def markdown(rows: list[dict]) -> str:
     lines = ["| N | before: numpy path ms (CPU ms) | after: kernels ms (CPU ms) | speed-up wall (CPU) "
-             "| after us/agent | nn+mpc ms | nn+mpc / mpc-icbf | nn+mpc (DAQP) ms | its ratio "
+             "| after us/agent | nn+mpc, best per-row QP (DAQP direct) ms | **nn+mpc / mpc-icbf** "
+             "| nn+mpc, ProxQP (default exact QP) ms | its ratio "
              "| env + filter step ms | triggered agents | exact-QP agents |",
              "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         a, b = r["mpc-icbf"], r["mpc-icbf numpy"]
-        nn = f"{r['nn+mpc']['ms']:.1f} | {r['speedup']:.1f}x" if "nn+mpc" in r else "skipped | -"
-        nn += (f" | {r['nn+mpc daqp']['ms']:.1f} | {r['speedup_daqp']:.1f}x" if "nn+mpc daqp" in r
-               else " | skipped | -")
+        nn = (f"{r['nn+mpc daqp']['ms']:.1f} | **{r['speedup_daqp']:.2f}x**" if "nn+mpc daqp" in r
+              else "skipped | -")
+        nn += f" | {r['nn+mpc']['ms']:.1f} | {r['speedup']:.1f}x" if "nn+mpc" in r else " | skipped | -"
         lines.append(f"| {r['n_agents']} | {b['ms']:.2f} ({b['cpu_ms']:.2f}) | {a['ms']:.2f} ({a['cpu_ms']:.2f}) "
                      f"| {r['kernel_speedup']:.2f}x ({r['kernel_speedup_cpu']:.2f}x) | {a['us_per_agent']:.2f} | {nn} "
                      f"| {r['wrapper_step_ms']:.1f} | {a['triggered']:.0f} | {a['exact_qp']:.0f} |")
+    return "\n".join(lines)
+
+
+def twenty_x_table(rows: list[dict]) -> str:
+    """Why >= 20x over the best per-row QP is or is not reachable: the sections both modes share."""
+    lines = ["| N | shared sections ms (both modes) | mpc-icbf solve ms | nn+mpc (DAQP) solve ms | solve ratio "
+             "| ratio if the mpc-icbf solve cost 0 | mpc-icbf ms that 20x needs | mpc-icbf ms now |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        t = r.get("twenty_x")
+        if t:
+            lines.append(f"| {r['n_agents']} | {t['shared_ms']:.2f} | {t['solve_mpc_icbf_ms']:.2f} "
+                         f"| {t['solve_nn_mpc_daqp_ms']:.2f} | {t['solve_ratio']:.2f}x | {t['ceiling_if_solve_free']:.2f}x "
+                         f"| {t['mpc_icbf_needed_ms']:.2f} | {r['mpc-icbf']['ms']:.2f} |")
     return "\n".join(lines)
 
 
@@ -254,7 +281,9 @@ def main(argv=None) -> dict:
         rows.append(r)
         a = r["mpc-icbf"]
         msg = f"N={n}: mpc-icbf {a['ms']:.2f} ms (numpy path {r['mpc-icbf numpy']['ms']:.2f} ms)"
-        msg += f", nn+mpc {r['nn+mpc']['ms']:.2f} ms" if "nn+mpc" in r else f", nn+mpc skipped ({r['nn_mpc_skipped']})"
+        if "nn+mpc daqp" in r:
+            msg += f", nn+mpc (DAQP direct) {r['nn+mpc daqp']['ms']:.2f} ms = {r['speedup_daqp']:.2f}x"
+        msg += f", nn+mpc (ProxQP) {r['nn+mpc']['ms']:.2f} ms" if "nn+mpc" in r else f", nn+mpc (ProxQP) skipped ({r['nn_mpc_skipped']})"
         print(msg, flush=True)
     load_after = os.getloadavg()
     table = markdown(rows)
@@ -269,6 +298,9 @@ def main(argv=None) -> dict:
           "the pair tree and the trust box; solve = triggers + SQP + exact QPs + final check; after = momentum "
           "update + report):\n")
     print(sections_table(rows))
+    print(f"\nnn+mpc's honest reference is the best per-row QP found (DAQP called directly, the same rows built by "
+          f"the same kernels); 20x against it (sections in {args.section_clock} time, medians):\n")
+    print(twenty_x_table(rows))
     if jit:
         print(f"\nkernels ready in a fresh process: {jit['cold_cache_s']:.1f} s with an empty numba cache "
               f"(compile), {jit['warm_cache_s']:.2f} s from the cache")

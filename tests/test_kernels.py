@@ -245,14 +245,17 @@ def test_nearest_other_matches_the_tree(n, side, dim):
     rng = np.random.default_rng(n)
     p = rng.uniform(0, side, (n, dim))
     if n > 20:
-        p[1] = p[0]  # coincident: either of the two is the same answer
+        p[1] = p[0]  # coincident: flagged, the tree answers
         p[-1, :2] = 50.0 * side  # a lone agent far from the rest (its search widens ring by ring)
     q = np.sort(rng.choice(n, max(1, n // 3), replace=False))
+    if n > 20:
+        q = np.union1d(q, [0, 1])
     dd, jj = cKDTree(p).query(p[q], k=2)
     d, j, ok = kernels.nearest_other(p, q)
-    assert ok.all()
-    np.testing.assert_array_equal(d, dd[:, 1])
-    np.testing.assert_array_equal(p[q] - p[j], p[q] - p[jj[:, 1]])
+    coincident = np.isin(q, [0, 1]) if n > 20 else np.zeros(len(q), bool)
+    np.testing.assert_array_equal(ok, ~coincident)  # coincident agents: the tree's order is its own
+    np.testing.assert_array_equal(d[ok], dd[ok, 1])
+    np.testing.assert_array_equal(j[ok], jj[ok, 1])
     # a lattice: equal distances to agents at different positions -> not ok (the tree decides)
     lat = np.stack(np.meshgrid(np.arange(6.0), np.arange(6.0), [1.0]), -1).reshape(-1, 3)[:, :dim]
     assert not kernels.nearest_other(lat, np.arange(len(lat)))[2].any()

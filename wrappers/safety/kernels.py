@@ -174,7 +174,8 @@ def _nearest_other_kernel(pos, query, h, x0, y0, ncx, ncy, cell, start, order, s
     """For each query agent i: its nearest other agent j (squared distance summed over the axes in
     order, as cKDTree does; out_d = its square root) on an xy grid of side h, searched ring by ring
     until no unvisited cell can hold a closer agent.  ok[q] False where the answer may not be
-    cKDTree's: two agents at different positions at exactly the nearest (non-zero) distance."""
+    cKDTree's: two agents at different positions at exactly the nearest distance, or an agent at
+    the query agent's own position."""
     N, d = pos.shape
     ncell = ncx * ncy
     for t in range(ncell + 1):
@@ -231,13 +232,14 @@ def _nearest_other_kernel(pos, query, h, x0, y0, ncx, ncy, cell, start, order, s
                     gy += step
         out_d[q] = np.sqrt(best)
         out_j[q] = bj
-        ok[q] = not tie
+        # coincident agents: the tree orders them (and the agent itself) its own way
+        ok[q] = not tie and best > 0.0
 
 
 def nearest_other(pos, query):
     """(distance (Q,), index (Q,), ok (Q,)) of each query agent's nearest other agent: the second
     column of ``cKDTree(pos).query(pos[query], k=2)`` (bit for bit; ``ok`` False where two agents
-    tie at that distance and the tree's choice between them is its own).  None when the positions
+    tie at that distance or one coincides with the query agent: the tree's choice is its own).  None when the positions
     are not all finite or N < 2 (the caller uses the tree)."""
     N, d = pos.shape
     if N < 2 or d < 2 or not np.isfinite(pos).all():

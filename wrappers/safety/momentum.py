@@ -111,16 +111,18 @@ class DeadlockMomentum:
         return active
 
 
-def _nearest_other(pos, idx):
-    """(distance, index) of each agent idx's nearest other agent from the compiled grid search
-    (the tree query's answer, bit for bit; kernels.nearest_other), or None where the tree must
-    answer: no numba, kernels off (MAICBF_KERNELS=numpy), non-finite positions, or a tie."""
-    if len(pos) < 2 or not kernels.resolve("auto"):
-        return None
-    out = kernels.nearest_other(pos, idx)
-    if out is None or not out[2].all():
-        return None
-    return out[0], out[1]
+def _nearest_two(pos: np.ndarray, idx: np.ndarray, tree: cKDTree | None):
+    """``tree.query(pos[idx], k=min(2, N))``: each agent itself, then its nearest other agent.  With
+    no tree at hand, from the compiled grid search (``kernels.nearest_other``, the tree's answer bit
+    for bit) instead of building one; the tree where the search can't answer (no numba, kernels
+    off, non-finite positions, ties, coincident agents)."""
+    if tree is None and len(pos) >= 2 and kernels.resolve("auto"):
+        near = kernels.nearest_other(pos, idx)
+        if near is not None and near[2].all():
+            return np.stack([np.zeros(len(idx)), near[0]], 1), np.stack([idx, near[1]], 1)
+    if tree is None:
+        tree = cKDTree(pos)
+    return tree.query(pos[idx], k=min(2, len(pos)))
 
 
 def _blocking_normal(pos: np.ndarray, active: np.ndarray, world: FilterWorld, tree: cKDTree | None):
@@ -132,17 +134,13 @@ def _blocking_normal(pos: np.ndarray, active: np.ndarray, world: FilterWorld, tr
     idx = np.nonzero(active)[0]
     if len(idx) == 0:
         return nrm, by_agent
-    near = _nearest_other(pos, idx) if tree is None else None
-    if near is None:
-        if tree is None:
-            tree = cKDTree(pos)
-        dd, jj = tree.query(pos[idx], k=min(2, N))
-        dd = np.atleast_2d(dd)
-        jj = np.atleast_2d(jj)
+    dd, jj = _nearest_two(pos, idx, tree)
+    dd = np.atleast_2d(dd)
+    jj = np.atleast_2d(jj)
     away = np.zeros((len(idx), d))
     if N > 1:
-        dist_a, j_a = (dd[:, 1], jj[:, 1]) if near is None else near
-        away = pos[idx] - pos[j_a]
+        away = pos[idx] - pos[jj[:, 1]]
+        dist_a = dd[:, 1]
     else:
         dist_a = np.full(len(idx), np.inf)
     wd, wp, _ = world.nearest_walls(pos[idx, :2], 1)
