@@ -636,6 +636,17 @@ class Swarm:
             return cached[1]
         return None
 
+    def route_waypoints(self) -> np.ndarray:
+        """(N, 2) each agent's next waypoint on its route (``world.next_waypoint``) at the current
+        positions: the one the latest observation holds while the agents, goals and world are the
+        same (the safety filter's momentum asks for it on the state the env just observed)."""
+        pos = self.positions
+        cached = self.__dict__.get("_waypoints")
+        if (cached is not None and cached[0] is self.world and cached[1].shape == pos.shape
+                and np.array_equal(cached[1], pos) and np.array_equal(cached[2], self.goals)):
+            return cached[3].copy()
+        return self.world.next_waypoint(np.ascontiguousarray(pos[:, :2]), self.goals[:, :2])[0]
+
     def _observe(self) -> tuple[np.ndarray, dict]:
         # Every block is computed in float64 and rounded once into the float32 obs (the values of
         # the straightforward concatenation, bit for bit); the neighbour and wall blocks are
@@ -650,6 +661,8 @@ class Swarm:
         K, Kw = c.n_neighbors, c.n_wall_obs
         layout = self.layout
         wp, rem = world.next_waypoint(xy, goals[:, :2])
+        # kept for route_waypoints() while the agents stay where they are (pos is a fresh gather)
+        self._waypoints = (world, pos.copy() if np.may_share_memory(pos, state) else pos, goals.copy(), wp)
         if dpos == 3:
             dz = goals[:, 2] - pos[:, 2]
             wp_rel = np.empty((N, 3))

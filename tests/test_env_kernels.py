@@ -107,3 +107,26 @@ def test_wall_picks_kernel_matches_numpy(world, monkeypatch):
             for ca, cb in zip(la.boxes, lb.boxes):
                 np.testing.assert_array_equal(ca, cb)
     assert seen_lists > 30  # the short lists (the kernels' input and output) were in use
+
+
+@pytest.mark.parametrize("world", ["maze", "empty"])
+def test_route_waypoints_reuse_the_observation(world):
+    """Swarm.route_waypoints() (the safety filter's momentum route hook) = world.next_waypoint at
+    the current positions: the latest observation's while the agents have not moved, recomputed
+    once they have (state edited behind the swarm's back)."""
+    env = maicbf_env.parallel_env(n_agents=64, world=world)
+    env.reset(seed=0)
+    sw = env.unwrapped.swarm
+
+    def fresh():
+        return sw.world.next_waypoint(np.ascontiguousarray(sw.positions[:, :2]), sw.goals[:, :2])[0]
+
+    for _ in range(5):
+        sw.step(np.full((sw.n, sw.n_input), 0.1))
+        np.testing.assert_array_equal(sw.route_waypoints(), fresh())
+    before = sw.route_waypoints()
+    sw.state[:, sw.model.pos_idx[0]] += 0.6  # moved without a step: not the cached answer
+    if world == "maze":
+        assert not np.array_equal(before, fresh())  # some agents changed cell
+    np.testing.assert_array_equal(sw.route_waypoints(), fresh())
+    assert sw.route_waypoints() is not sw.route_waypoints()  # callers get their own copy

@@ -95,8 +95,7 @@ class ICBFSafetyWrapper(BaseParallelWrapper):
 
     def _route(self) -> np.ndarray:
         """Each agent's next waypoint on its route (xy), the one its observation holds."""
-        sw = self.swarm
-        return sw.world.next_waypoint(np.ascontiguousarray(sw.positions[:, :2]), sw.goals[:, :2])[0]
+        return self.swarm.route_waypoints()  # the latest observation's, while the agents have not moved
 
     def reset(self, seed=None, options=None):
         obs, infos = self.env.reset(seed=seed, options=options)
