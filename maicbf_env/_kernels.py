@@ -408,3 +408,77 @@ def relist(rxy, g, cs, cell_boxes, grid, kk, radius, skin):
 
 def relist_write(redo, cols, cnt, walls, boxes, wall_coords):
     _relist_write(np.ascontiguousarray(redo, dtype=np.int64), cols, cnt, walls, *boxes, *wall_coords)
+
+
+@_jit
+def _verlet_kernel(pos, h, r2, x0, y0, ncy, fill_lists, cell, start, order, cnt, lst):
+    """The Verlet lists of ``Swarm.neighbors``: for each agent every agent j (itself included) with
+    |p_i - p_j|^2 <= r2 (squared distance summed over the axes in order: cKDTree.query_pairs'
+    criterion), found on an xy grid of side h > sqrt(r2), cells floor(p / h) less (x0, y0).  First call (fill_lists False): the agents sorted by cell and cnt;
+    returns the largest cell occupancy.  Second call: lst (L, N) (N: no agent)."""
+    N, dp = pos.shape
+    G = len(start) - 1
+    ncx = G // ncy
+    if not fill_lists:
+        for t in range(G + 1):
+            start[t] = 0
+        for a in range(N):
+            c = int(math.floor(pos[a, 0] / h) - x0) * ncy + int(math.floor(pos[a, 1] / h) - y0)
+            cell[a] = c
+            start[c + 1] += 1
+        occ = 0
+        for t in range(G):
+            occ = max(occ, start[t + 1])
+            start[t + 1] += start[t]
+        fill = start[:G].copy()
+        for a in range(N):  # agents in index order within each cell
+            order[fill[cell[a]]] = a
+            fill[cell[a]] += 1
+    for i in range(N):
+        ci = cell[i]
+        cx, cy = ci // ncy, ci % ncy
+        k = 0
+        for gx in range(max(cx - 1, 0), min(cx + 2, ncx)):
+            g0 = gx * ncy + max(cy - 1, 0)
+            g1 = gx * ncy + min(cy + 1, ncy - 1)
+            for t in range(start[g0], start[g1 + 1]):
+                j = order[t]
+                e = pos[i, 0] - pos[j, 0]
+                s = e * e
+                for c in range(1, dp):
+                    e = pos[i, c] - pos[j, c]
+                    s += e * e
+                if s <= r2:
+                    if fill_lists:
+                        lst[k, i] = j
+                    k += 1
+        cnt[i] = k
+    return 0 if fill_lists else occ
+
+
+def verlet_lists(pos, radius, max_occupancy):
+    """(lists, crowd): the (L, N) lists of every agent within ``radius`` of each (itself included;
+    N pads; the same sets as ``cKDTree.query_pairs(radius)`` plus self, in index order), or None
+    with crowd True when a radius-wide grid square holds more than ``max_occupancy`` agents, or
+    None with crowd False when the grid would be mostly empty (a sparse spread: build them another
+    way)."""
+    N = len(pos)
+    pos = np.ascontiguousarray(pos, dtype=np.float64)
+    r2 = float(radius) * float(radius)
+    # cells a little wider than the radius: a pair at exactly the radius lies in neighbouring cells
+    # whatever the rounding of p / h
+    h = float(radius) * (1.0 + 1e-9)
+    lo = np.floor(pos[:, :2].min(axis=0) / h)
+    span = np.floor(pos[:, :2].max(axis=0) / h) - lo + 1
+    if not np.isfinite(span).all() or span[0] * span[1] > 16 * N + 4096:
+        return None, False
+    ncx, ncy = int(span[0]), int(span[1])
+    cell, start, order = np.empty(N, np.int64), np.empty(ncx * ncy + 1, np.int64), np.empty(N, np.int64)
+    cnt = np.empty(N, np.int64)
+    occ = _verlet_kernel(pos, h, r2, float(lo[0]), float(lo[1]), ncy, False, cell, start, order, cnt,
+                         np.empty((1, 1), np.intp))
+    if occ > max_occupancy:
+        return None, True
+    lst = np.full((int(cnt.max()), N), N, dtype=np.intp)
+    _verlet_kernel(pos, h, r2, float(lo[0]), float(lo[1]), ncy, True, cell, start, order, cnt, lst)
+    return lst, False

@@ -511,7 +511,14 @@ class Swarm:
                 cache = None
         else:
             cache = None
-        if use_lists and cache is None:
+        built = None
+        if use_lists and cache is None and _kernels.enabled():
+            # the lists on a grid in one kernel (the same sets as the pair query below; their order
+            # within a row only breaks exact ties, and those rows take the tree query); no lists for
+            # a crowd: at most 64 agents per (radius + skin)-wide square
+            built, crowd = _kernels.verlet_lists(pos, radius + skin, 64)
+            use_lists = not crowd
+        if use_lists and cache is None and built is None:
             # no lists for a crowd: at most 64 agents per (radius + skin)-wide square
             h = radius + skin
             cid = np.clip(np.floor(pos[:, :2] / h), -1e6, 1e6).astype(np.int64)
@@ -519,7 +526,9 @@ class Swarm:
             use_lists = occupancy.max() <= 64
         if use_lists:
             rebuilt = cache is None
-            if rebuilt:  # (re)build the lists: every pair within radius + skin, and self
+            if rebuilt and built is not None:
+                cache = ((kk, radius), pos.copy(), built)
+            elif rebuilt:  # (re)build the lists: every pair within radius + skin, and self
                 tree = cKDTree(pos)
                 pairs = tree.query_pairs(radius + skin, output_type="ndarray")
                 src = np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(N)])

@@ -130,3 +130,27 @@ def test_route_waypoints_reuse_the_observation(world):
         assert not np.array_equal(before, fresh())  # some agents changed cell
     np.testing.assert_array_equal(sw.route_waypoints(), fresh())
     assert sw.route_waypoints() is not sw.route_waypoints()  # callers get their own copy
+
+
+@pytest.mark.parametrize("dim, side, radius", [(3, 40.0, 2.1), (2, 20.0, 1.0), (3, 2.0, 1.0)])
+def test_verlet_lists_kernel_match_the_pair_query(dim, side, radius):
+    """The neighbour search's lists built on a grid = cKDTree.query_pairs(radius) plus self, per
+    agent (pairs at exactly the radius included); a crowd is refused (the tree answers)."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(dim)
+    n = 1500
+    pos = rng.uniform(0, side, (n, dim))
+    pos[:10] = np.round(pos[:10])
+    pos[10:20] = pos[:10]
+    pos[10:20, 0] += radius
+    lst, crowd = _kernels.verlet_lists(pos, radius, 64)
+    if side < 5:  # 1500 agents in 2 m x 2 m: a crowd
+        assert lst is None and crowd
+        return
+    ref = [{i} for i in range(n)]
+    for a, b in cKDTree(pos).query_pairs(radius, output_type="ndarray"):
+        ref[a].add(b)
+        ref[b].add(a)
+    assert [set(lst[:, i][lst[:, i] < n].tolist()) for i in range(n)] == ref
+    assert lst.shape[0] == max(len(s) for s in ref)

@@ -151,7 +151,9 @@ def grid_pairs(pos, radius, reach_w=None, r2mc=0.0):
     x0, y0 = float(px.min()), float(py.min())
     ex, ey = float(px.max()) - x0, float(py.max()) - y0
     # cells of side >= radius, at most ~4 N of them
-    h = max(float(radius), np.sqrt(max(ex * ey, 1e-300) / (4.0 * N)), max(ex, ey) / 4096.0)
+    # (a little wider than the radius: a pair at exactly the radius lies in neighbouring cells
+    # whatever the rounding of (p - p0) / h)
+    h = max(float(radius) * (1.0 + 1e-9), np.sqrt(max(ex * ey, 1e-300) / (4.0 * N)), max(ex, ey) / 4096.0)
     ncx, ncy = int(ex / h) + 1, int(ey / h) + 1
     cell, order = np.empty(N, np.int64), np.empty(N, np.int64)
     sx, sy, sz = np.empty(N), np.empty(N), np.empty(N)
