@@ -492,12 +492,24 @@ class World:
             d = np.linalg.norm(goal_xy - xy, axis=-1)
             return goal_xy.copy(), d
         cache = self._waypoint_cache(xy, goal_xy)
+        if cache.legs is None and cache.origin is not None and _kernels.enabled():
+            N = len(cache.cells)
+            same, centre, beyond = np.empty(N, dtype=bool), np.empty((N, 2)), np.empty(N)
+            _kernels._waypoint_plan_kernel(np.ascontiguousarray(goal_xy, dtype=np.float64), self.cell_centres,
+                                           cache.cells, cache.goal_cells, cache.next_cells, cache.hops,
+                                           float(self.cell_size), same, centre, beyond)
+            cache.legs = (same, centre, beyond)
         if cache.legs is None:
             same = cache.cells == cache.goal_cells
             g = goal_xy - self.cell_centres[cache.goal_cells]
             beyond = np.where(same, 0.0, cache.hops * self.cell_size + np.sqrt(g[..., 0] * g[..., 0] + g[..., 1] * g[..., 1]))
             cache.legs = (same, self.cell_centres[cache.next_cells], beyond)
         same, centre, beyond = cache.legs
+        if cache.origin is not None and xy.dtype == np.float64 and _kernels.enabled():  # one pass, same values
+            wp, rem = np.empty_like(centre), np.empty(len(xy))
+            _kernels._waypoint_legs_kernel(xy, np.ascontiguousarray(goal_xy, dtype=np.float64), same, centre, beyond,
+                                           wp, rem)
+            return wp, rem
         wp = np.where(same[:, None], goal_xy, centre)
         v = wp - xy
         # == np.linalg.norm(v, axis=-1) + beyond, bit for bit (a two-term sum of squares)
@@ -514,6 +526,8 @@ class World:
                 and cache.centres is centres and cache.origin.shape == xy.shape and isinstance(goal_xy, np.ndarray)
                 and goal_xy.dtype == cache.goals.dtype and goal_xy.shape == cache.goals.shape
                 and np.array_equal(goal_xy, cache.goals)):
+            if _kernels.enabled() and xy.ndim == 2 and xy.shape[1] == 2 and np.isfinite(xy).all():
+                return self._waypoint_cache_compiled(cache, np.ascontiguousarray(xy))
             e = xy - cache.origin
             e *= e
             moved = np.flatnonzero(~(e[:, 0] + e[:, 1] < cache.margin2))  # nan-safe: nan counts as moved
@@ -542,6 +556,26 @@ class World:
             self._wp_cache = fresh
         return fresh
 
+    def _waypoint_cache_compiled(self, cache: _WaypointCache, xy) -> _WaypointCache:
+        """The cache-hit branch of ``_waypoint_cache`` with its per-row work in one kernel pass (the
+        same cells, origins and margins; new arrays, as there)."""
+        N = len(xy)
+        a, origin, margin2 = np.empty_like(cache.cells), np.empty_like(cache.origin), np.empty_like(cache.margin2)
+        changed = np.empty(N, dtype=np.int64)
+        nm, nc = _kernels._waypoint_moved_kernel(xy, cache.origin, cache.margin2, cache.cells, self.n_cells_side,
+                                                 float(self.grid_cell), a, origin, margin2, changed)
+        if nm == 0:
+            return cache
+        nxt, hops, legs = cache.next_cells, cache.hops, cache.legs
+        if nc:
+            changed = changed[:nc]
+            nxt, hops = nxt.copy(), hops.copy()
+            nxt[changed], hops[changed] = self._next_cell(a[changed], cache.goal_cells[changed])
+            legs = None
+        cache = self._wp_cache = _WaypointCache(cache.tree, cache.centres, origin, margin2, a, cache.goals,
+                                                cache.goal_cells, nxt, hops, legs)
+        return cache
+
     def _cell_margin2(self, pts, cells):
         """Squared distance a point may move and stay in its cell (-1: none)."""
         m = self._cell_edge_margin(pts, cells)
@@ -551,6 +585,10 @@ class World:
         """Next cell on the tree path from cells a to cells b, and its hops to b."""
         t = self.maze_tree
         depth, tin, tout, up = t["depth"], t["tin"], t["tout"], t["up"]
+        if _kernels.enabled() and a.ndim == 1 and a.dtype == np.int64 and b.dtype == np.int64:
+            nxt, hops = np.empty_like(a), np.empty_like(a)
+            _kernels._next_cell_kernel(a, b, depth, tin, tout, up, t["parent"], nxt, hops)
+            return nxt, hops
         is_anc = (tin[a] <= tin[b]) & (tin[b] < tout[a])
         # ancestor of b at depth[a] + 1 (valid where is_anc and a != b)
         steps = np.where(is_anc & (a != b), depth[b] - depth[a] - 1, 0)

@@ -154,3 +154,60 @@ def test_verlet_lists_kernel_match_the_pair_query(dim, side, radius):
         ref[b].add(a)
     assert [set(lst[:, i][lst[:, i] < n].tolist()) for i in range(n)] == ref
     assert lst.shape[0] == max(len(s) for s in ref)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_waypoint_kernels_match_numpy(seed, monkeypatch):
+    """World.next_waypoint with its cache's per-row work and the last leg in kernels = the numpy
+    code, bit for bit (waypoints, remaining lengths and the cache's cells, origins and margins),
+    step after step, cells changing, points on cell edges, a jump of many rows, and -0.0."""
+    worlds = []
+    for _ in range(2):  # one world per path: each keeps its own cache
+        env = maicbf_env.parallel_env(n_agents=300, world="maze")
+        env.reset(seed=seed)
+        worlds.append(env.unwrapped.swarm.world)
+    sw = env.unwrapped.swarm
+    rng = np.random.default_rng(seed)
+    xy = sw.positions[:, :2].copy()
+    goals = sw.goals[:, :2].copy()
+    vel = rng.normal(0, 0.05, xy.shape)
+    changed, prev = 0, None
+    for t in range(40):
+        xy = xy + vel
+        if t == 15:
+            xy[:30] = np.round(xy[:30] / worlds[0].grid_cell) * worlds[0].grid_cell  # on cell edges
+            xy[30:40, 0] = -0.0
+        if t == 25:
+            xy[50:150] += rng.normal(0, 2.0, (100, 2))
+        outs = []
+        for on, w in zip((False, True), worlds):
+            monkeypatch.setattr(_kernels, "enabled", lambda on=on: on)
+            outs.append(w.next_waypoint(xy, goals))
+        for a, b in zip(*outs):
+            np.testing.assert_array_equal(a.view(np.int64), b.view(np.int64))
+        ca, cb = (w._wp_cache for w in worlds)
+        for name in ("cells", "origin", "margin2", "next_cells", "hops"):
+            np.testing.assert_array_equal(getattr(ca, name), getattr(cb, name), err_msg=name)
+        changed += prev is not None and not np.array_equal(prev, ca.cells)
+        prev = ca.cells
+    assert changed > 10  # cells changed on most steps (the cache's update branches ran)
+
+
+@pytest.mark.parametrize("n_agents", [64, 1024])
+def test_next_cell_kernel_matches_numpy(n_agents, monkeypatch):
+    """The maze tree's next cell and hops (binary lifting) from the kernel = the numpy code, on
+    random cell pairs (same cell, ancestors, siblings)."""
+    env = maicbf_env.parallel_env(n_agents=n_agents, world="maze")
+    env.reset(seed=1)
+    w = env.unwrapped.swarm.world
+    rng = np.random.default_rng(0)
+    G = w.n_cells_side ** 2
+    a, b = rng.integers(0, G, 4000), rng.integers(0, G, 4000)
+    b[:100] = a[:100]
+    b[100:200] = w.maze_tree["parent"][a[100:200]]
+    outs = []
+    for on in (False, True):
+        monkeypatch.setattr(_kernels, "enabled", lambda on=on: on)
+        outs.append(w._next_cell(a, b))
+    for x, y in zip(*outs):
+        np.testing.assert_array_equal(x, y)
