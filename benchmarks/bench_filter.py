@@ -12,9 +12,12 @@ time of ``SafetyFilter.filter`` (and the median thread CPU time, which other pro
 machine disturb less), the median number of triggered agents and of agents that needed the exact
 QP (``mpc-icbf``'s fallback; in ``nn+mpc`` every triggered agent gets one).
 
-``nn+mpc`` (one QP per triggered agent: ProxQP, the filter's default exact solver, and DAQP called
-directly, the fastest exact per-agent QP found here) is timed only where the estimated total, from
-one call, stays under ``--nn-budget`` seconds; larger sizes print 'skipped' with the reason.
+``nn+mpc`` (one QP per triggered agent) is timed twice: with DAQP called directly (the fastest exact
+per-agent QP found here: the honest reference, and the ratio the table puts first) and with ProxQP
+(the filter's default exact solver, through qpsolvers), each only where the estimated total, from
+one call, stays under ``--nn-budget`` seconds; larger sizes print 'skipped' with the reason.  A
+second table says what a 20x ratio against the honest reference would need: both modes pay the
+same row building, and only the solve differs.
 
     python benchmarks/bench_filter.py                        # maze, quadrotor, N = 256 ... 10000
     python benchmarks/bench_filter.py --sizes 1024 --policy nominal --steps 50
@@ -177,7 +180,8 @@ def summarize(prep: dict, args) -> dict:
             out["twenty_x"] = {"shared_ms": shared, "solve_mpc_icbf_ms": solve_a, "solve_nn_mpc_daqp_ms": solve_q,
                                "solve_ratio": solve_q / solve_a if solve_a > 0 else float("nan"),
                                "ceiling_if_solve_free": q["sections_ms"]["total"] / shared if shared > 0 else float("nan"),
-                               "mpc_icbf_needed_ms": q["ms"] / 20.0}
+                               "mpc_icbf_needed_ms": q["sections_ms"]["total"] / 20.0,
+                               "mpc_icbf_ms": a["sections_ms"]["total"]}
     return out
 
 
@@ -215,14 +219,14 @@ def markdown(rows: list[dict]) -> str:
 def twenty_x_table(rows: list[dict]) -> str:
     """Why >= 20x over the best per-row QP is or is not reachable: the sections both modes share."""
     lines = ["| N | shared sections ms (both modes) | mpc-icbf solve ms | nn+mpc (DAQP) solve ms | solve ratio "
-             "| ratio if the mpc-icbf solve cost 0 | mpc-icbf ms that 20x needs | mpc-icbf ms now |",
+             "| ratio if the mpc-icbf solve cost 0 | mpc-icbf ms that 20x needs | mpc-icbf ms now (same clock) |",
              "|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         t = r.get("twenty_x")
         if t:
             lines.append(f"| {r['n_agents']} | {t['shared_ms']:.2f} | {t['solve_mpc_icbf_ms']:.2f} "
                          f"| {t['solve_nn_mpc_daqp_ms']:.2f} | {t['solve_ratio']:.2f}x | {t['ceiling_if_solve_free']:.2f}x "
-                         f"| {t['mpc_icbf_needed_ms']:.2f} | {r['mpc-icbf']['ms']:.2f} |")
+                         f"| {t['mpc_icbf_needed_ms']:.2f} | {t['mpc_icbf_ms']:.2f} |")
     return "\n".join(lines)
 
 
