@@ -670,8 +670,9 @@ class Swarm:
         K, Kw = c.n_neighbors, c.n_wall_obs
         layout = self.layout
         wp, rem = world.next_waypoint(xy, goals[:, :2])
-        # kept for route_waypoints() while the agents stay where they are (pos is a fresh gather)
-        self._waypoints = (world, pos.copy() if np.may_share_memory(pos, state) else pos, goals.copy(), wp)
+        # kept for route_waypoints() while the agents stay where they are (pos: a fresh gather, the
+        # model's pos_idx is an index array)
+        self._waypoints = (world, pos, goals.copy(), wp)
         if dpos == 3:
             dz = goals[:, 2] - pos[:, 2]
             wp_rel = np.empty((N, 3))
