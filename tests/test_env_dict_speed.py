@@ -56,3 +56,24 @@ def test_fast_path_keeps_the_per_agent_messages(bad, match):
     act["agent_5"] = bad
     with pytest.raises(ValueError, match=match):
         env.step(act)
+
+
+def test_wrapped_infos_and_key_fallback():
+    """Through the safety wrapper (its filter_* keys join the info) the per-agent dicts hold every
+    key in order, as Python scalars, each agent its own dict; keys that are not all strings take
+    the zip path."""
+    from maicbf_env.env import _info_maker
+    from maicbf_env.wrappers import ICBFSafetyWrapper
+
+    env = ICBFSafetyWrapper(maicbf_env.parallel_env(n_agents=32, world="maze", max_steps=20))
+    env.reset(seed=0)
+    _, _, _, _, infos = env.step({a: np.zeros(3) for a in env.agents})
+    info = env.unwrapped._last_info
+    assert any(k.startswith("filter_") for k in info)
+    for i, a in enumerate(env.unwrapped.possible_agents):
+        assert type(infos[a]) is dict and list(infos[a]) == list(info)
+        assert infos[a] == {k: np.asarray(v).tolist()[i] for k, v in info.items()}
+    infos["agent_0"]["mine"] = 1
+    assert "mine" not in infos["agent_1"]
+    assert _info_maker((1, "a")) is None
+    assert _info_maker(("it's", 'a "b"'))(1, 2) == {"it's": 1, 'a "b"': 2}
