@@ -507,8 +507,8 @@ class World:
         same, centre, beyond = cache.legs
         if cache.origin is not None and xy.dtype == np.float64 and _kernels.enabled():  # one pass, same values
             wp, rem = np.empty_like(centre), np.empty(len(xy))
-            _kernels._waypoint_legs_kernel(xy, np.ascontiguousarray(goal_xy, dtype=np.float64), same, centre, beyond,
-                                           wp, rem)
+            _kernels._waypoint_legs_kernel(np.ascontiguousarray(xy), np.ascontiguousarray(goal_xy, dtype=np.float64),
+                                           same, centre, beyond, wp, rem)  # (contiguous: one compiled version)
             return wp, rem
         wp = np.where(same[:, None], goal_xy, centre)
         v = wp - xy
