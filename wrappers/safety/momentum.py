@@ -111,18 +111,16 @@ class DeadlockMomentum:
         return active
 
 
-def _nearest_two(pos: np.ndarray, idx: np.ndarray, tree: cKDTree | None):
-    """``tree.query(pos[idx], k=min(2, N))``: each agent itself, then its nearest other agent.  With
-    no tree at hand, from the compiled grid search (``kernels.nearest_other``, the tree's answer bit
-    for bit) instead of building one; the tree where the search can't answer (no numba, kernels
-    off, non-finite positions, ties, coincident agents)."""
-    if tree is None and len(pos) >= 2 and kernels.resolve("auto"):
+def _nearest_two(pos: np.ndarray, idx: np.ndarray):
+    """``cKDTree(pos).query(pos[idx], k=min(2, N))`` (each agent itself, then its nearest other
+    agent) without building the tree: from the compiled grid search (``kernels.nearest_other``, the
+    tree's answer bit for bit); the tree where the search can't answer (no numba, kernels off,
+    non-finite positions, ties, coincident agents)."""
+    if len(pos) >= 2 and kernels.resolve("auto"):
         near = kernels.nearest_other(pos, idx)
         if near is not None and near[2].all():
             return np.stack([np.zeros(len(idx)), near[0]], 1), np.stack([idx, near[1]], 1)
-    if tree is None:
-        tree = cKDTree(pos)
-    return tree.query(pos[idx], k=min(2, len(pos)))
+    return cKDTree(pos).query(pos[idx], k=min(2, len(pos)))
 
 
 def _blocking_normal(pos: np.ndarray, active: np.ndarray, world: FilterWorld, tree: cKDTree | None):
@@ -134,7 +132,10 @@ def _blocking_normal(pos: np.ndarray, active: np.ndarray, world: FilterWorld, tr
     idx = np.nonzero(active)[0]
     if len(idx) == 0:
         return nrm, by_agent
-    dd, jj = _nearest_two(pos, idx, tree)
+    if tree is None:
+        dd, jj = _nearest_two(pos, idx)
+    else:
+        dd, jj = tree.query(pos[idx], k=min(2, N))
     dd = np.atleast_2d(dd)
     jj = np.atleast_2d(jj)
     away = np.zeros((len(idx), d))
