@@ -200,9 +200,10 @@ def solve_exact(delta, delta_des, L, U, rows: ConstraintRows, which, solver: str
         H = np.eye(m)
         sense = np.zeros(m + int(sub.counts.max(initial=0)), dtype=np.int32)
         solve = daqp.solve
+        offl, stl = off.tolist(), starts.tolist()  # Python ints: cheaper slicing in the loop
         for t in range(T):
-            o0, o1 = off[t], off[t + 1]
-            x, _, flag, _ = solve(H, f[t], A[starts[t]:starts[t + 1]], bu[o0:o1], bl[o0:o1], sense[:o1 - o0])
+            o0, o1 = offl[t], offl[t + 1]
+            x, _, flag, _ = solve(H, f[t], A[stl[t]:stl[t + 1]], bu[o0:o1], bl[o0:o1], sense[:o1 - o0])
             if flag == 1:
                 X[t] = x
     ok = np.isfinite(X).all(axis=1)
