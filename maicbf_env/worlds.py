@@ -290,7 +290,9 @@ class World:
         n = len(xy)
         skin = 0.08 * self.cell_size
         key = (kk, float(radius), n)
-        ent = tabs.lists.get(key)
+        ent = tabs.lists.pop(key, None)
+        if ent is not None:  # most recently used last: eviction below drops the least recently used (a
+            tabs.lists[key] = ent  # caller with a new row count every call must not evict the env's lists)
         lists = redo = None
         if ent is not None:
             e = xy - ent.origin
