@@ -360,9 +360,11 @@ class World:
             boxes = tuple(np.concatenate([c, np.full((w - W, n), wc[-1])], 0)
                           for c, wc in zip(lists.boxes, tabs.wall_coords))
         else:
-            walls, boxes = lists.walls.copy(), tuple(c.copy() for c in lists.boxes)
+            # in place: copying the (W, n) arrays every step cost more than the re-listing at 10^4
+            # rows.  The lists belong to this world, which one env and its filter call in turn
+            walls, boxes = lists.walls, lists.boxes
         _kernels.relist_write(redo, cols, cnt, walls, boxes, tabs.wall_coords)
-        origin, reach2 = lists.origin.copy(), lists.reach2.copy()
+        origin, reach2 = lists.origin, lists.reach2
         origin[redo], reach2[redo] = rxy, reach2_new
         return _ShortLists(origin, reach2, walls, boxes)
 
