@@ -725,7 +725,10 @@ class Swarm:
             # the metrics' nearest distance must not depend on the sensing radius either: agents with
             # no neighbour in range get their true nearest (rare in a dense swarm)
             nn = nn.copy()
-            nn[far] = self.position_tree().query(pos[far], k=2)[0][:, 1]
+            # the compiled search gives the tree's distance bit for bit (ties and coincident agents
+            # change which agent, not the distance) without building a tree of every agent
+            near = _kernels.nearest_other(pos, np.flatnonzero(far)) if _kernels.enabled() else None
+            nn[far] = near[0] if near is not None else self.position_tree().query(pos[far], k=2)[0][:, 1]
         return obs, {"nn_dist": nn, "wall_dist": wall, "remaining": rem, "waypoint_rel": wp_rel}
 
     def _wall_block(self, obs, wd, wpts, xy) -> None:

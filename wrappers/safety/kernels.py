@@ -171,94 +171,12 @@ def grid_pairs(pos, radius, reach_w=None, r2mc=0.0):
 
 
 # ---------------------------------------------------------------------------------- nearest agent
-@_jit
-def _nearest_other_kernel(pos, query, h, x0, y0, ncx, ncy, cell, start, order, sp, out_d, out_j, ok):
-    """For each query agent i: its nearest other agent j (squared distance summed over the axes in
-    order, as cKDTree does; out_d = its square root) on an xy grid of side h, searched ring by ring
-    until no unvisited cell can hold a closer agent.  ok[q] False where the answer may not be
-    cKDTree's: two agents at different positions at exactly the nearest distance, or an agent at
-    the query agent's own position."""
-    N, d = pos.shape
-    ncell = ncx * ncy
-    for t in range(ncell + 1):
-        start[t] = 0
-    for a in range(N):
-        cx = min(max(int((pos[a, 0] - x0) / h), 0), ncx - 1)
-        cy = min(max(int((pos[a, 1] - y0) / h), 0), ncy - 1)
-        cell[a] = cx * ncy + cy
-        start[cell[a] + 1] += 1
-    for t in range(ncell):
-        start[t + 1] += start[t]
-    fill = start[:ncell].copy()
-    for a in range(N):
-        t = fill[cell[a]]
-        order[t] = a
-        for c in range(d):
-            sp[t, c] = pos[a, c]
-        fill[cell[a]] = t + 1
-    rmax = max(ncx, ncy)
-    for q in range(len(query)):
-        i = query[q]
-        ci = cell[i]
-        cx, cy = ci // ncy, ci % ncy
-        best, bj, tie = np.inf, -1, False
-        for r in range(rmax + 1):
-            # every agent in a cell at ring distance > r is at least r h away in x or y
-            if r > 0 and best < (r - 1) * h * ((r - 1) * h) * (1.0 - 1e-9):
-                break
-            for gx in range(max(cx - r, 0), min(cx + r + 1, ncx)):
-                edge = gx == cx - r or gx == cx + r
-                step = 1 if edge else 2 * r
-                gy = cy - r
-                while gy <= cy + r:
-                    if 0 <= gy < ncy:
-                        g = gx * ncy + gy
-                        for t in range(start[g], start[g + 1]):
-                            j = order[t]
-                            if j == i:
-                                continue
-                            e = pos[i, 0] - sp[t, 0]
-                            s = e * e
-                            for c in range(1, d):
-                                e = pos[i, c] - sp[t, c]
-                                s += e * e
-                            if s < best:
-                                best, bj, tie = s, j, False
-                            elif s == best and s > 0.0 and not tie:
-                                # a tie matters only between agents at different positions
-                                for c in range(d):
-                                    if sp[t, c] != pos[bj, c]:
-                                        tie = True
-                    if step == 0:
-                        break
-                    gy += step
-        out_d[q] = np.sqrt(best)
-        out_j[q] = bj
-        # coincident agents: the tree orders them (and the agent itself) its own way
-        ok[q] = not tie and best > 0.0
-
-
 def nearest_other(pos, query):
-    """(distance (Q,), index (Q,), ok (Q,)) of each query agent's nearest other agent: the second
-    column of ``cKDTree(pos).query(pos[query], k=2)`` (bit for bit; ``ok`` False where two agents
-    tie at that distance or one coincides with the query agent: the tree's choice is its own).  None when the positions
-    are not all finite or N < 2 (the caller uses the tree)."""
-    N, d = pos.shape
-    if N < 2 or d < 2 or not np.isfinite(pos).all():
-        return None
-    pos = np.ascontiguousarray(pos, dtype=np.float64)
-    query = np.ascontiguousarray(query, dtype=np.int64)
-    x0, y0 = float(pos[:, 0].min()), float(pos[:, 1].min())
-    ex, ey = float(pos[:, 0].max()) - x0, float(pos[:, 1].max()) - y0
-    # about two agents per occupied cell; at most ~N cells
-    h = max(np.sqrt(max(ex * ey, 1e-300) / N) * 1.5, max(ex, ey) / 4096.0, 1e-9)
-    ncx, ncy = int(ex / h) + 1, int(ey / h) + 1
-    Q = len(query)
-    out_d, out_j, ok = np.empty(Q), np.empty(Q, np.int64), np.empty(Q, np.bool_)
-    _nearest_other_kernel(pos, query, h, x0, y0, ncx, ncy, np.empty(N, np.int64),
-                          np.empty(ncx * ncy + 1, np.int64), np.empty(N, np.int64), np.empty((N, d)), out_d, out_j,
-                          ok)
-    return out_d, out_j, ok
+    """Each query agent's nearest other agent: ``maicbf_env._kernels.nearest_other`` (the core's
+    kernel; the env's collision metric uses it too)."""
+    from maicbf_env import _kernels as core
+
+    return core.nearest_other(pos, query)
 
 
 @_jit
