@@ -4,6 +4,12 @@ learned-certificate baselines (collision avoidance, deadlocks, input-violating a
 success, controller time per step and per agent, episode wall time).
 
     python benchmarks/cbf_compare_table.py runs/cbf_grid/cells.jsonl [more.jsonl or results.csv ...]
+    python benchmarks/cbf_compare_table.py --cost runs/cbf_grid/cells.jsonl ...   # what each size costs
+
+``--cost``: a row per (method, N), both worlds and all seeds pooled: the controller's median ms
+per step and us per agent per step, filter off and on, the measured wall time per episode step
+(env + controller + metrics), and that times the env's default episode length at N (``max_steps``,
+4 x side / (v_max dt)) = what one full-length episode would take at the measured rate.
 
 ``cells.jsonl`` holds every cell an output folder has run (over resumed and widened runs);
 ``results.csv`` only the last invocation's grid.
@@ -51,7 +57,43 @@ def table(rows: list[dict]) -> str:
     return "\n".join(out)
 
 
+def default_steps(n: int) -> int:
+    import maicbf_env
+
+    return int(maicbf_env.parallel_env(n_agents=n, world="empty").unwrapped.swarm.config.max_steps)
+
+
+def cost_table(rows: list[dict]) -> str:
+    groups: dict[tuple, list[dict]] = defaultdict(list)
+    for r in rows:
+        if r.get("status", "ok") == "ok":
+            groups[(r["method"], int(r["n_agents"]), r["filter"])].append(r)
+    out = ["| method | N | episodes (off / on) | steps | controller ms/step off / on | us/agent/step off / on | "
+           "wall ms per episode step off / on | episode wall s off / on | default episode (steps) | "
+           "full-length episode at this rate, off / on |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
+    keys = sorted({(m, n) for m, n, _ in groups}, key=lambda k: (ORDER.get(k[0].split("[")[0], 9), k[0], k[1]))
+    for m, n in keys:
+        off, on = groups.get((m, n, "off"), []), groups.get((m, n, "on"), [])
+        if not off or not on:
+            continue
+        ms = [mean(_f(r, "controller_ms_per_step") for r in g) for g in (off, on)]
+        us = [mean(_f(r, "controller_us_per_agent") for r in g) for g in (off, on)]
+        per = [mean(_f(r, "cell_wall_s") / _f(r, "steps") for r in g) for g in (off, on)]
+        wall = [mean(_f(r, "cell_wall_s") for r in g) for g in (off, on)]
+        steps = sorted({int(_f(r, "steps")) for r in off + on})
+        full = default_steps(n)
+        proj = [p * full for p in per]
+        fmt = lambda s: f"{s / 60:.0f} min" if s >= 120 else f"{s:.0f} s"  # noqa: E731
+        out.append(f"| {m} | {n} | {len(off)} / {len(on)} | {'/'.join(map(str, steps))} | {ms[0]:.1f} / {ms[1]:.1f} | "
+                   f"{us[0]:.0f} / {us[1]:.0f} | {1e3 * per[0]:.0f} / {1e3 * per[1]:.0f} | {wall[0]:.0f} / {wall[1]:.0f} | "
+                   f"{full} | {fmt(proj[0])} / {fmt(proj[1])} |")
+    return "\n".join(out)
+
+
 def main(argv: list[str]) -> int:
+    cost = "--cost" in argv
+    argv = [a for a in argv if a != "--cost"]
     if not argv:
         print(__doc__, file=sys.stderr)
         return 2
@@ -66,7 +108,7 @@ def main(argv: list[str]) -> int:
             else:
                 for i, r in enumerate(csv.DictReader(fh)):
                     rows[f"{path}#{i}"] = r
-    print(table(list(rows.values())))
+    print(cost_table(list(rows.values())) if cost else table(list(rows.values())))
     return 0
 
 

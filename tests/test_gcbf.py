@@ -132,6 +132,67 @@ def test_sensing_graph_is_linear_in_n_and_never_n_by_n():
     assert cost(big) < 10.0 * cost(small)
 
 
+class _Shapes:
+    """Every tensor an op returns while active (torch's dispatch hook), to look for N x N objects."""
+
+    def __init__(self):
+        from torch.utils._python_dispatch import TorchDispatchMode
+
+        seen = self.seen = []
+
+        class Mode(TorchDispatchMode):
+            def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+                out = func(*args, **(kwargs or {}))
+                for t in (out if isinstance(out, (tuple, list)) else (out,)):
+                    if isinstance(t, torch.Tensor):
+                        seen.append((str(func), tuple(t.shape)))
+                return out
+
+        self.mode = Mode()
+
+    def dense(self, n: int, bound: int) -> list:
+        """Ops whose output has two axes >= n, or more than ``bound`` elements."""
+        return [(f, s) for f, s in self.seen
+                if sum(d >= n for d in s) >= 2 or int(np.prod(s, dtype=np.int64)) > bound]
+
+
+def test_no_n_by_n_tensor_at_1024_in_acting_or_training():
+    # every tensor the GCBF step creates at N = 1024 (graph, CBF, controller, refinement; and the
+    # training loss with the neighbours' actions) is O(N (K + Kw) width): no (N, N) matrix, and
+    # fewer elements than one (N x N = 1,048,576 > 1024 x 12 x 64). A dense pair computation
+    # anywhere in the path fails this (checked on torch.cdist below).
+    n = 1024
+    env = maicbf_env.parallel_env(n_agents=n, world="maze", max_steps=3)
+    sw = env.unwrapped.swarm
+    obs, _ = sw.reset(seed=0)
+    sw.state[:, 3:5] += 0.15 * np.random.default_rng(0).standard_normal((n, 2))  # so refinement runs
+    obs = sw._observe()[0]
+    pol = gcbf.load_policy(env, world="maze")
+    net = pol.net
+    M = net.layout.n_neighbors + net.layout.n_wall_obs
+    width = max(max(p.shape) for p in net.parameters())  # the widest layer
+    bound = n * M * width
+    assert bound < n * n
+    rec = _Shapes()
+    with rec.mode:
+        pol.act(obs)
+    assert pol.last_info.get("refined_agents", 0) > 0  # the refinement loop was exercised
+    assert rec.seen and rec.dense(n, bound) == []
+    from maicbf_env.learning.cbf_common import neighbour_indices
+
+    idx = torch.from_numpy(neighbour_indices(env.unwrapped))[None]
+    ref = torch.from_numpy(reference_action(net.model, net.layout, obs).astype(np.float32))[None]
+    train = _Shapes()
+    with train.mode:
+        loss, _ = gcbf.gcbf_loss(net, torch.from_numpy(obs)[None], idx, ref)
+        loss.backward()
+    assert train.seen and train.dense(n, bound) == []
+    probe = _Shapes()  # the detector does see a dense pair computation
+    with probe.mode:
+        torch.cdist(torch.from_numpy(obs[:, :3]), torch.from_numpy(obs[:, :3]))
+    assert probe.dense(n, bound)
+
+
 def test_labels_from_distances():
     env = maicbf_env.parallel_env(n_agents=3, world="empty", max_steps=10)
     sw = env.unwrapped.swarm

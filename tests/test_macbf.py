@@ -117,10 +117,32 @@ def test_refinement_never_increases_violation_hand_made_barrier():
 
     u0 = torch.from_numpy(model.nominal(-layout.waypoint_rel(obs).astype(float), layout.own_state(obs).astype(float))
                           ).float()
-    for lr, opt in ((1.0, "sgd"), (50.0, "sgd"), (0.1, "adam")):  # even a wild step size
-        u, info = refine_actions(u0, violation, steps=40, lr=lr, optimizer=opt)
-        assert (info["violation_after"] <= info["violation_before"] + 1e-9).all()
-    assert float(violation(u0).sum()) > 0  # the case does violate
+    v0 = violation(u0).detach()
+    assert float(v0.sum()) > 0  # the case does violate
+    gen = torch.Generator().manual_seed(0)
+    # MA-CBF's plain steps, a wild step size, GCBF's Adam with its gradient noise (x 30)
+    for lr, opt, noise in ((1.0, "sgd", 0.0), (50.0, "sgd", 0.0), (0.1, "adam", 0.0), (0.1, "adam", 30.0)):
+        u, info = refine_actions(u0, violation, steps=40, lr=lr, optimizer=opt, noise=noise, generator=gen)
+        v = violation(u).detach()  # re-evaluated here, not read from the refinement's own report
+        assert (v <= v0 + 1e-9).all(), (lr, opt, noise)
+        assert torch.allclose(v, info["violation_after"], atol=1e-9)
+        if lr == 1.0:
+            assert float(v.sum()) < 0.5 * float(v0.sum())  # and it does reduce the violation
+
+    # a case where gradient steps diverge (step 10 on a quadratic: each step multiplies the error by
+    # -19): the raw iterate ends far above the start, the refined action does not
+    target = torch.tensor([[0.1, 0.0, 0.0], [0.0, -0.1, 0.0]])
+
+    def bowl(u):
+        return ((u - target) ** 2).sum(-1)
+
+    start = torch.zeros(2, 3)
+    u, info = refine_actions(start, bowl, steps=5, lr=10.0, optimizer="sgd")
+    raw = start.clone()
+    for _ in range(5):
+        raw = raw - 10.0 * 2 * (raw - target)
+    assert (bowl(raw) > 1e3 * bowl(start)).all()
+    assert (bowl(u) <= bowl(start)).all() and info["iterations"] == 5
 
 
 def test_policy_refinement_does_not_increase_its_violation():
