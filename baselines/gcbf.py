@@ -124,6 +124,10 @@ class GcbfConfig:
     gamma_hidden: tuple[int, ...] = (64, 64)
     feat_dim: int = 64
     head_hidden: tuple[int, ...] = (64, 32)
+    # continued training: start both nets from this gcbf checkpoint (its network config must match),
+    # with the nominal acting with probability explore_start * (1 - step / steps) (public: 1 -> 0)
+    init_from: str | None = None
+    explore_start: float = 1.0
     # logging
     log_every: int = 2000
     eval_every: int = 10_000
@@ -145,6 +149,8 @@ class GcbfConfig:
             raise ValueError(f"GcbfConfig.world must be 'empty' or 'maze', got {self.world!r}")
         if self.action_units not in ("physical", "limits"):
             raise ValueError(f"GcbfConfig.action_units must be 'physical' or 'limits', got {self.action_units!r}")
+        if not (isinstance(self.explore_start, (int, float)) and 0.0 <= self.explore_start <= 1.0):
+            raise ValueError(f"GcbfConfig.explore_start must be in [0, 1], got {self.explore_start!r}")
         if self.warn_agent <= 2.0 or self.warn_wall <= 1.0:
             raise ValueError("the warning zones must lie beyond the collision distances (2r agents, r walls)")
         return self
@@ -423,6 +429,11 @@ def train(config: GcbfConfig, out: str | Path = "runs/gcbf", resume: bool = Fals
     opt_a = torch.optim.Adam(actor_params, lr=cfg.lr_actor)
     step, episode = 0, 0
     log = TrainLog(out, resume=resume)
+    if cfg.init_from and not (resume and (out / "last.pt").is_file()):
+        src, ck = _load_net(cfg.init_from)
+        if src.layout.as_dict() != swarm.layout.as_dict():
+            raise CheckpointError(f"--init-from {cfg.init_from}: its observation layout differs from this env's")
+        _load_weights(net, ck["state"], cfg.init_from)  # a width mismatch fails here, naming the file
     if resume and (out / "last.pt").is_file():
         ck = load_checkpoint(out / "last.pt", method=METHOD)
         _load_weights(net, ck["state"], out / "last.pt")
@@ -452,7 +463,7 @@ def train(config: GcbfConfig, out: str | Path = "runs/gcbf", resume: bool = Fals
             g = net.graph(o_t)
             res = net.residual(g, ur_t)
             # exploration (Trainer.train): the nominal acts with probability 1 - step / steps
-            if rng.random() < 1.0 - step / cfg.steps:
+            if rng.random() < cfg.explore_start * (1.0 - step / cfg.steps):
                 res = torch.zeros_like(res)
             u = net.action(ur_t, res)
             unsafe, _ = net.labels(o_t, g)
@@ -535,6 +546,9 @@ def train_cli(argv: list[str] | None = None) -> int:
     p.add_argument("--action-units", choices=("physical", "limits"), default=d.action_units,
                    help="units of the residual penalty (public code: physical)")
     p.add_argument("--log-every", type=positive_int, default=d.log_every)
+    p.add_argument("--init-from", default=None, help="start both networks from this gcbf checkpoint")
+    p.add_argument("--explore-start", type=float, default=d.explore_start,
+                   help="probability that the nominal acts at step 0, decaying linearly to 0 (public: 1)")
     p.add_argument("--eval-agents", type=positive_int, default=d.eval_agents)
     p.add_argument("--eval-steps", type=positive_int, default=d.eval_steps)
     a = p.parse_args(argv)
@@ -543,7 +557,14 @@ def train_cli(argv: list[str] | None = None) -> int:
                      inner_iter=a.inner_iter, lr_cbf=a.lr_cbf, lr_actor=a.lr_actor,
                      batch_snapshots=a.batch_snapshots, action_units=a.action_units, log_every=a.log_every,
                      eval_every=a.eval_every if a.eval_every is not None else d.eval_every,
-                     eval_agents=a.eval_agents, eval_steps=a.eval_steps)
+                     eval_agents=a.eval_agents, eval_steps=a.eval_steps, init_from=a.init_from,
+                     explore_start=a.explore_start)
+    if a.init_from is not None and not Path(a.init_from).is_file():
+        p.error(f"--init-from: no checkpoint at {a.init_from!r}")
+    try:
+        cfg.validate()
+    except ValueError as err:
+        p.error(str(err))
     path = train(cfg, out=a.out, resume=a.resume, progress=not a.quiet, threads=a.threads,
                  command=" ".join(["maicbf", "train", METHOD, *(argv if argv is not None else sys.argv[1:])]))
     print(f"gcbf: wrote {path} (log {Path(a.out) / 'log.csv'}, curve {Path(a.out) / 'curve.png'})")

@@ -238,3 +238,18 @@ def test_both_worlds_load_the_maze_checkpoint(world):
     assert pol.net.cfg.world == "maze"
     obs, _ = env.unwrapped.swarm.reset(seed=0)
     assert np.isfinite(pol.act(obs)).all()
+
+
+def test_init_from_starts_from_the_given_weights(tmp_path):
+    # continued training (the empty-world fine-tune): with no update inside the budget, the result
+    # carries the source checkpoint's weights exactly; a bad exploration start is rejected
+    src = gcbf.load_policy(world="maze").net
+    cfg = gcbf.GcbfConfig(n_agents=6, world="empty", area_size=3.0, episode_steps=50, steps=20, update_every=1000,
+                          inner_iter=1, batch_snapshots=4, log_every=20, eval_every=0, buffer_size=100,
+                          init_from=str(gcbf.shipped_checkpoint("gcbf", "maze")), explore_start=0.5)
+    got = gcbf.load_policy(path=gcbf.train(cfg, out=tmp_path, progress=False)).net
+    a, b = gcbf._weights(src), gcbf._weights(got)
+    assert all(torch.equal(a[p][k], b[p][k]) for p in a for k in a[p])
+    assert got.cfg.world == "empty" and got.cfg.init_from == cfg.init_from
+    with pytest.raises(ValueError, match="explore_start"):
+        gcbf.GcbfConfig(explore_start=1.5).validate()
