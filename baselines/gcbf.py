@@ -48,6 +48,7 @@ What differs from the public code, and why:
 
 from __future__ import annotations
 
+import logging
 import math
 import sys
 import time
@@ -61,10 +62,10 @@ from torch.nn.utils.parametrizations import spectral_norm
 
 from maicbf_env.dynamics import make_model
 from maicbf_env.env import parallel_env
-from maicbf_env.learning.cbf_common import (Members, SnapshotBuffer, check_env_fits, gather_neighbour_actions,
-                                            load_optimizer_state, members_from_obs, neighbour_indices,
-                                            optimizer_state, reference_action, refine_actions, shipped_checkpoint,
-                                            sparse_apply, state_scale, step_members)
+from maicbf_env.learning.cbf_common import (Members, SnapshotBuffer, check_env_fits, checkpoint_note,
+                                            gather_neighbour_actions, load_optimizer_state, members_from_obs,
+                                            neighbour_indices, optimizer_state, reference_action, refine_actions,
+                                            shipped_checkpoint, sparse_apply, state_scale, step_members)
 from maicbf_env.learning.checkpoint import CheckpointError, load_checkpoint, load_state, save_checkpoint
 from maicbf_env.learning.encoders import mlp
 from maicbf_env.learning.training import TrainLog, base_parser, evaluate, positive_float, positive_int
@@ -399,11 +400,17 @@ def load_policy(env=None, *, world: str = "maze", path=None, refine: bool = True
                 refine_iters: int | None = None, seed: int = 0) -> GcbfPolicy:
     """The shipped GCBF policy for ``world`` (or the checkpoint at ``path``); ``env`` is checked
     to have the observation layout, dynamics and time step the checkpoint was trained on."""
+    shipped = path is None
     path = Path(path) if path is not None else shipped_checkpoint(METHOD, world)
     net, ckpt = _load_net(path)
     if env is not None:
         check_env_fits(path, ckpt["extra"], env, net.cfg.dynamics, net.model.dt)
-    return GcbfPolicy(net, refine=refine, refine_iters=refine_iters, seed=seed)
+    pol = GcbfPolicy(net, refine=refine, refine_iters=refine_iters, seed=seed)
+    # which file serves this world, and why (the maze checkpoint may serve the empty world)
+    pol.checkpoint = path
+    pol.checkpoint_note = checkpoint_note(METHOD, world if shipped else None, path, net.cfg.world)
+    logging.getLogger(__name__).info(pol.checkpoint_note)
+    return pol
 
 
 # --------------------------------------------------------------------------- training

@@ -42,6 +42,7 @@ What differs from the public code, and why:
 
 from __future__ import annotations
 
+import logging
 import math
 import sys
 import time
@@ -54,10 +55,10 @@ from torch import nn
 
 from maicbf_env.dynamics import make_model
 from maicbf_env.env import parallel_env
-from maicbf_env.learning.cbf_common import (Members, check_env_fits, gather_neighbour_actions, load_optimizer_state,
-                                            member_labels, members_from_obs, neighbour_indices, optimizer_state,
-                                            reference_action, refine_actions, shipped_checkpoint, sparse_apply,
-                                            state_scale, step_members)
+from maicbf_env.learning.cbf_common import (Members, check_env_fits, checkpoint_note, gather_neighbour_actions,
+                                            load_optimizer_state, member_labels, members_from_obs, neighbour_indices,
+                                            optimizer_state, reference_action, refine_actions, shipped_checkpoint,
+                                            sparse_apply, state_scale, step_members)
 from maicbf_env.learning.checkpoint import CheckpointError, load_checkpoint, load_state, save_checkpoint
 from maicbf_env.learning.encoders import PointNet, mlp
 from maicbf_env.learning.training import TrainLog, base_parser, evaluate, positive_float, positive_int
@@ -356,11 +357,17 @@ def load_policy(env=None, *, world: str = "maze", path=None, refine: bool = True
                 refine_loops: int | None = None) -> MacbfPolicy:
     """The shipped MA-CBF policy for ``world`` (or the checkpoint at ``path``); ``env`` is checked
     to have the observation layout, dynamics and time step the checkpoint was trained on."""
+    shipped = path is None
     path = Path(path) if path is not None else shipped_checkpoint(METHOD, world)
     net, ckpt = _load_net(path)
     if env is not None:
         check_env_fits(path, ckpt["extra"], env, net.cfg.dynamics, net.model.dt)
-    return MacbfPolicy(net, refine=refine, refine_loops=refine_loops)
+    pol = MacbfPolicy(net, refine=refine, refine_loops=refine_loops)
+    # which file serves this world, and why (the maze checkpoint may serve the empty world)
+    pol.checkpoint = path
+    pol.checkpoint_note = checkpoint_note(METHOD, world if shipped else None, path, net.cfg.world)
+    logging.getLogger(__name__).info(pol.checkpoint_note)
+    return pol
 
 
 # --------------------------------------------------------------------------- training

@@ -236,6 +236,9 @@ def test_both_worlds_load_the_maze_checkpoint(world):
     env = maicbf_env.parallel_env(n_agents=4, world=world, max_steps=3)
     pol = maicbf_env.policies.load("gcbf", env, world=world)
     assert pol.net.cfg.world == "maze"
+    # the policy says which file serves the world and, for the empty world, why
+    assert pol.checkpoint == path and "gcbf_maze.pt, trained in the maze world" in pol.checkpoint_note
+    assert ("serves world='empty'" in pol.checkpoint_note and "held-out" in pol.checkpoint_note) == (world == "empty")
     obs, _ = env.unwrapped.swarm.reset(seed=0)
     assert np.isfinite(pol.act(obs)).all()
 

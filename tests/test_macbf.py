@@ -196,3 +196,4 @@ def test_each_world_loads_its_own_shipped_checkpoint(world):
     env = maicbf_env.parallel_env(n_agents=4, world=world, max_steps=3)
     pol = maicbf_env.policies.load("macbf", env, world=world)
     assert pol.net.cfg.world == world
+    assert pol.checkpoint == path and pol.checkpoint_note == f"macbf: macbf_{world}.pt, trained in the {world} world"

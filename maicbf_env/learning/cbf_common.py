@@ -310,6 +310,25 @@ def shipped_checkpoint(method: str, world: str) -> Path:
     return p if p.is_file() or world == "maze" else root / f"{method}_maze.pt"
 
 
+# why a world is served by another world's checkpoint (measured: docs/baselines.md, "Which
+# checkpoint serves the empty world")
+SERVED_BY_OTHER_WORLD = {
+    ("gcbf", "empty"): "no gcbf_empty.pt ships: on held-out seeds (3-5; N = 16, 64, 256; empty world) the maze "
+                       "checkpoint avoided collisions at least as well at every N as each GCBF trained or "
+                       "fine-tuned in the empty world, and better at N = 64 and 256",
+}
+
+
+def checkpoint_note(method: str, world: str | None, path: Path, trained_world: str) -> str:
+    """One sentence naming the file a policy was loaded from, the world it was trained in and, when
+    it serves another world, why.  Also logged (``logging``, INFO) by the loaders."""
+    note = f"{method}: {path.name}, trained in the {trained_world} world"
+    if world is not None and world != trained_world:
+        why = SERVED_BY_OTHER_WORLD.get((method, world), "no checkpoint for that world ships")
+        note += f", serves world={world!r}: {why}"
+    return note
+
+
 def check_env_fits(path, extra: dict, env, dynamics: str, dt: float) -> None:
     """The env must have the checkpoint's observation layout, dynamics and time step."""
     from .checkpoint import CheckpointError, check_layout
