@@ -41,7 +41,7 @@ from maicbf_env.obs import ObsLayout
 
 from .mappo import MAPPOConfig, _init
 
-__all__ = ["InforMARLConfig", "EntityAttention", "Actor", "Critic", "build", "train", "load_policy", "train_cli"]
+__all__ = ["InforMARLConfig", "EntityAttention", "Actor", "Critic", "build", "train", "load_policy", "load", "train_cli"]
 
 METHOD = "informarl"
 
@@ -188,6 +188,11 @@ def load_policy(env=None, *, world: str = "maze", path: str | Path | None = None
         raise TypeError(f"informarl load_policy got unexpected options {sorted(kwargs)}")
     return load_ppo_policy(METHOD, build, env, world, path, deterministic)
 
+
+def load(path: str | Path, env=None) -> PPOPolicy:
+    """The policy in the checkpoint at ``path`` (weights only; the actor alone) as a ``BatchPolicy``;
+    ``env`` given: its observation layout is checked.  ``load_policy(world=...)`` loads the shipped one."""
+    return load_policy(env, path=path)
 
 def train_cli(argv: list[str] | None = None) -> int:
     """``maicbf train informarl --agents 8 --world maze --steps 48000 ...``"""

@@ -45,7 +45,7 @@ from maicbf_env.learning.encoders import mlp
 from maicbf_env.learning.ppo import ObsScale, PPOConfig, PPOPolicy, PPOTrainer, RunningNorm, load_ppo_policy, run_cli
 from maicbf_env.obs import ObsLayout
 
-__all__ = ["MAPPOConfig", "Actor", "Critic", "global_summary", "build", "train", "load_policy", "train_cli"]
+__all__ = ["MAPPOConfig", "Actor", "Critic", "global_summary", "build", "train", "load_policy", "load", "train_cli"]
 
 METHOD = "mappo"
 
@@ -164,6 +164,11 @@ def load_policy(env=None, *, world: str = "maze", path: str | Path | None = None
         raise TypeError(f"mappo load_policy got unexpected options {sorted(kwargs)}")
     return load_ppo_policy(METHOD, build, env, world, path, deterministic)
 
+
+def load(path: str | Path, env=None) -> PPOPolicy:
+    """The policy in the checkpoint at ``path`` (weights only; the actor alone) as a ``BatchPolicy``;
+    ``env`` given: its observation layout is checked.  ``load_policy(world=...)`` loads the shipped one."""
+    return load_policy(env, path=path)
 
 def train_cli(argv: list[str] | None = None) -> int:
     """``maicbf train mappo --agents 8 --world maze --steps 72000 ...``"""

@@ -67,7 +67,7 @@ from maicbf_env.obs import ObsLayout
 from maicbf_env.policies import PolicyBase
 
 __all__ = ["PICConfig", "PICActor", "PICCritic", "PICPolicy", "ObsFeatures", "train", "load_policy",
-           "train_cli", "CHECKPOINT_DIR"]
+           "load", "train_cli", "CHECKPOINT_DIR"]
 
 METHOD = "pic"
 CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "maicbf_env" / "checkpoints"
@@ -159,6 +159,9 @@ class PICConfig:
     # Off: here the best return was the untrained, hovering actor (before the actor's updates began)
     keep_best: bool = False
     eval_seeds: tuple[int, ...] = (1000, 1001)
+    # ours: also write the actor of every evaluation as OUT/snapshots/pic_<world>_<step>.pt (a policy
+    # checkpoint, ~120 KB), so the shipped one can be chosen afterwards on held-out seeds
+    snapshots: bool = False
     out: str = "runs/pic"
     # ours: the training env's penalty per agent-step in collision (the env's own is 1; evaluation and
     # the logged eval_return use the env's).  At 1 a maze corner cut through a wall pays for itself
@@ -793,6 +796,12 @@ def train(config: PICConfig, *, resume: bool = False, progress: bool = True, sav
                     best = {"return": row["eval_return"], "step": step}
                     save_checkpoint(out / "best.pt", method=METHOD, config=ckpt_meta(),
                                     state={"actor": learner.actor.state_dict()}, extra={"step": step, **best})
+                if cfg.snapshots:
+                    save_checkpoint(out / "snapshots" / f"pic_{cfg.world}_{step:07d}.pt", method=METHOD,
+                                    config=ckpt_meta(), state={"actor": learner.actor.state_dict()},
+                                    extra={"env_steps": step, "episodes": episode, "updates": updates,
+                                           "actor_from_step": step, "eval_return": row["eval_return"],
+                                           "command": command})
                 log.append(**row)
                 log.plot(["train_return", "eval_return", "q_loss", "eval_reach_rate", "eval_collision_avoidance_pct",
                           "eval_input_violations"], title=f"PIC {cfg.world}, N={n}")
@@ -841,6 +850,12 @@ def _cfg_dict(cfg: PICConfig) -> dict:
     return d
 
 
+def load(path: str | os.PathLike, env=None) -> PICPolicy:
+    """The policy in the checkpoint at ``path`` (weights only; the actor alone) as a ``BatchPolicy``;
+    ``env`` given: its observation layout and action Box are checked.  ``load_policy(world=...)``
+    loads the shipped one."""
+    return load_policy(env, path=path)
+
 # --------------------------------------------------------------------------- CLI
 def train_cli(argv: list[str] | None = None) -> int:
     """``maicbf train pic --agents 8 --world maze --steps 60000 --out runs/pic_maze [--ship]``."""
@@ -883,6 +898,10 @@ def train_cli(argv: list[str] | None = None) -> int:
                    help="training-only: progress reward capped at the distance flown (no reward for wall tunnelling)")
     p.add_argument("--keep-best", action="store_true",
                    help="final checkpoint = the actor of the best evaluation return (default: the last)")
+    p.add_argument("--eval-seeds", type=int, nargs="+", default=list(d.eval_seeds),
+                   help="seeds of the periodic evaluation (8 agents, max-steps long)")
+    p.add_argument("--snapshots", action="store_true",
+                   help="also save the actor at every evaluation in OUT/snapshots/ (to select on held-out seeds)")
     p.add_argument("--export", choices=["last", "best"], default=None,
                    help="no training: write OUT's last.pt / best.pt actor as the final checkpoint (with --ship)")
     p.add_argument("--ship", action="store_true",
@@ -896,7 +915,7 @@ def train_cli(argv: list[str] | None = None) -> int:
                         total_steps=a.steps, seed=a.seed, batch_size=a.batch_size, update_every=a.update_every,
                         actor_updates=a.updates, critic_updates=a.critic_updates, actor_lr=a.actor_lr,
                         critic_lr=a.critic_lr, gamma=a.gamma, noise_scale=a.noise, action_reg=a.action_reg, actor_update=a.actor_update, q_weight=a.q_weight, pool=a.pool, critic_readout=a.critic_readout,
-                        buffer_size=a.buffer_size, keep_best=a.keep_best, actor_delay=a.actor_delay, action=a.action, action_repeat=a.action_repeat, v_scale=a.v_scale, residual_scale=a.residual_scale, train_collision_penalty=a.collision_penalty, cap_progress=a.cap_progress, collision_margin=a.collision_margin, eval_every=a.eval_every or 0, out=a.out)
+                        buffer_size=a.buffer_size, keep_best=a.keep_best, actor_delay=a.actor_delay, action=a.action, action_repeat=a.action_repeat, v_scale=a.v_scale, residual_scale=a.residual_scale, train_collision_penalty=a.collision_penalty, cap_progress=a.cap_progress, collision_margin=a.collision_margin, eval_every=a.eval_every or 0, eval_seeds=tuple(a.eval_seeds), snapshots=a.snapshots, out=a.out)
     except ValueError as err:
         p.error(str(err))
     ship = None

@@ -108,6 +108,7 @@ def test_checkpoint_round_trip_weights_only(method, tmp_path):
     obs, _ = env.reset(seed=3)
     batch = np.stack([obs[a] for a in env.possible_agents])
     np.testing.assert_allclose(pol.act(batch), trainer.policy().act(batch), rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(mod.load(path, env).act(batch), pol.act(batch))  # the load(path)
     # corrupt / truncated / other-method files fail clearly, naming the file
     bad = tmp_path / "bad.pt"
     bad.write_bytes(path.read_bytes()[:200])

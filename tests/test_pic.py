@@ -97,6 +97,9 @@ def test_checkpoint_round_trip_and_corrupt_file(tmp_path):
     loaded = pic.load_policy(env, path=path)
     obs = np.random.default_rng(0).normal(size=(7, env.unwrapped.layout.dim)).astype(np.float32)
     np.testing.assert_allclose(loaded.act(obs), policy.act(obs), rtol=1e-6, atol=1e-7)
+    payload = torch.load(path, weights_only=True)  # plain tensors and values: nothing to unpickle
+    assert payload["method"] == "pic" and set(payload["state"]) == {"actor"}
+    np.testing.assert_allclose(pic.load(path, env).act(obs), loaded.act(obs))  # the issue's load(path)
     bad = tmp_path / "bad.pt"
     bad.write_bytes(path.read_bytes()[:200])
     with pytest.raises(CheckpointError, match="bad.pt"):
@@ -189,3 +192,22 @@ def test_actor_update_variants_move_the_actor(tmp_path, actor_update, q_weight):
     assert any(not torch.equal(b, p) for b, p in zip(before, learner.actor.parameters()))
     with pytest.raises(ValueError, match="actor_update"):
         tiny_config(tmp_path, actor_update="all")
+
+
+def test_evaluation_never_builds_or_calls_the_critic(tmp_path, monkeypatch):
+    """The centralized critic is training-only: a trained checkpoint acts at another N without it."""
+    cfg = tiny_config(tmp_path, total_steps=80, eval_every=40, snapshots=True, eval_seeds=(5, 6, 7))
+    path = pic.train(cfg, progress=False)
+    # every evaluation's actor is kept as a loadable policy (to select on held-out seeds afterwards)
+    snaps = sorted((tmp_path / "run" / "snapshots").glob("pic_maze_*.pt"))
+    assert [p.name for p in snaps] == ["pic_maze_0000040.pt", "pic_maze_0000080.pt"]
+    assert load_checkpoint(snaps[-1], method="pic")["extra"]["actor_from_step"] == 80
+
+    def no_critic(*args, **kwargs):
+        raise AssertionError("critic used at evaluation")
+
+    monkeypatch.setattr(pic.PICCritic, "__init__", no_critic)
+    monkeypatch.setattr(pic.PICCritic, "forward", no_critic)
+    for p in (path, snaps[0]):
+        res = rollout({"n_agents": 9, "world": "maze", "max_steps": 4}, pic.load(p), seed=0)
+        assert res.steps == 4 and res.n_agents == 9  # trained with 4 agents, acts with 9
