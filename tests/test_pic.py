@@ -211,3 +211,20 @@ def test_evaluation_never_builds_or_calls_the_critic(tmp_path, monkeypatch):
     for p in (path, snaps[0]):
         res = rollout({"n_agents": 9, "world": "maze", "max_steps": 4}, pic.load(p), seed=0)
         assert res.steps == 4 and res.n_agents == 9  # trained with 4 agents, acts with 9
+
+
+def test_actor_is_local_each_agent_acts_on_its_own_observation(tmp_path):
+    """Decentralized execution: agent i's command depends on its own observation row only."""
+    cfg = tiny_config(tmp_path, action="velocity_residual", residual_scale=0.5)
+    learner, env = make_learner(cfg)
+    policy = learner.policy()
+    obs_d, _ = env.reset(seed=4)
+    obs = np.stack(list(obs_d.values()))
+    policy.reset(len(obs))
+    u = policy.act(obs)
+    changed = obs.copy()
+    changed[2] += 0.3  # another agent's observation
+    policy.reset(len(obs))
+    u2 = policy.act(changed)
+    np.testing.assert_array_equal(np.delete(u2, 2, axis=0), np.delete(u, 2, axis=0))
+    assert not np.allclose(u2[2], u[2])
