@@ -21,6 +21,8 @@ from collections import defaultdict
 
 import numpy as np
 
+from maicbf_env.compare import PAPER  # the paper's reported numbers (experiments.md)
+
 COLS = [  # (csv key, header, worst = min or max, format)
     ("collision_avoidance_pct", "collision avoidance %", min, "{:.1f}"),
     ("n_collided", "agents collided", max, "{:.1f}"),
@@ -81,6 +83,21 @@ def main(argv=None) -> int:
                     d = np.mean([float(r["collision_avoidance_pct"]) for r in rm]) - np.mean(
                         [float(r["collision_avoidance_pct"]) for r in rk])
                     out.append(f"{d:+.1f}")
+                print(f"| {method} | " + " | ".join(out) + " |")
+            print()
+        paper = PAPER.get(("empty" if world == "empty" else "paper_maze", "collision_avoidance_pct"), {})
+        pn = [n for n in (4, 8, 16, 32) if n in ns]
+        if pn and any(m in paper for m in methods):
+            src = "its empty world" if world == "empty" else "its maze (MA-CBF's layout; ours is this project's maze)"
+            print(f"#### {world}: unfiltered collision avoidance %, ours (the paper's, {src})\n")
+            print("| method | " + " | ".join(f"N={n}" for n in pn) + " |")
+            print("|---|" + "---|" * len(pn))
+            for method in methods:
+                out = []
+                for n in pn:
+                    rm = by.get((world, method, n, "off"))
+                    ours = f"{np.mean([float(r['collision_avoidance_pct']) for r in rm]):.1f}" if rm else "-"
+                    out.append(f"{ours} ({paper.get(method, {}).get(n, '-')})")
                 print(f"| {method} | " + " | ".join(out) + " |")
             print()
     bad = [r for r in rows if r["filter"] == "on" and (float(r["n_collided"]) > 0 or float(r["input_violations"]) > 0)]
