@@ -71,6 +71,16 @@ class MAICBFConfig:
     init_certificate: str | None = None  # start the certificate from this ma-icbf checkpoint
     init_from: str | None = None  # start both networks from this ma-icbf checkpoint (continued training)
     loss: ICBFLossConfig = field(default_factory=ICBFLossConfig)
+    # "icbf": the loss of eq. loss_h (+ the goal / filter / progress terms); "filtered-progress":
+    # advantage-weighted regression on the progress bought through the filter (ma_icbf_progress.py)
+    objective: str = "icbf"
+    fp_horizon: int = 60  # steps over which an agent-step's return (progress - corr_penalty * corrections) is summed
+    fp_lat: float = 0.3  # metres: exploration aims up to this far to either side of the waypoint
+    fp_speed_lo: float = 0.7  # exploration cruise speed, fraction of k(x)'s
+    fp_speed_hi: float = 1.2
+    fp_corr_penalty: float = 0.02  # metres of progress one unit of filter correction costs
+    fp_beta: float = 1.0  # AWR temperature, in standard deviations of the advantage
+    fp_fit_steps: int = 400  # Adam steps per round (value net, then controller)
 
     def as_dict(self) -> dict:
         d = asdict(self)
@@ -405,6 +415,14 @@ def train(cfg: MAICBFConfig, out: str | Path, resume: bool = False, progress: bo
     return policy
 
 
+def _train(cfg: MAICBFConfig, out, resume: bool, progress: bool, command: str | None):
+    if cfg.objective == "filtered-progress":
+        from .ma_icbf_progress import train_progress
+
+        return train_progress(cfg, out, resume=resume, progress=progress, command=command)
+    return train(cfg, out, resume=resume, progress=progress, command=command)
+
+
 def train_cli(argv: list[str]) -> int:
     p = base_parser(METHOD, default_steps=70_000, default_agents=16)
     d = MAICBFConfig()
@@ -440,7 +458,26 @@ def train_cli(argv: list[str]) -> int:
     p.add_argument("--init-certificate", default=None, help="start the certificate from this ma-icbf checkpoint")
     p.add_argument("--init-from", default=None,
                    help="start both networks from this ma-icbf checkpoint (continue a shipped controller)")
+    p.add_argument("--objective", choices=["icbf", "filtered-progress"], default=d.objective,
+                   help="icbf: the paper's loss (+ options above); filtered-progress: advantage-weighted regression "
+                        "on the route progress bought through the safety filter (docs/learning.md, fourth pass)")
+    p.add_argument("--fp-horizon", type=positive_int, default=d.fp_horizon, help="filtered-progress: return horizon (steps)")
+    p.add_argument("--fp-lat", type=float, default=d.fp_lat, help="filtered-progress: lateral exploration (m)")
+    p.add_argument("--fp-speed", type=positive_float, nargs=2, default=[d.fp_speed_lo, d.fp_speed_hi],
+                   help="filtered-progress: exploration cruise-speed range, fraction of k(x)'s")
+    p.add_argument("--fp-corr-penalty", type=float, default=d.fp_corr_penalty,
+                   help="filtered-progress: metres of progress one unit of filter correction costs")
+    p.add_argument("--fp-beta", type=positive_float, default=d.fp_beta, help="filtered-progress: AWR temperature")
+    p.add_argument("--fp-fit-steps", type=positive_int, default=d.fp_fit_steps,
+                   help="filtered-progress: Adam steps per round")
     a = p.parse_args(argv)
+    if a.objective == "filtered-progress":
+        if a.fp_lat < 0 or a.fp_corr_penalty < 0:
+            p.error("--fp-lat and --fp-corr-penalty must be >= 0")
+        if a.fp_speed[0] > a.fp_speed[1]:
+            p.error("--fp-speed LO HI needs LO <= HI")
+        if a.fp_horizon >= a.episode_steps:
+            p.error("--fp-horizon must be shorter than --episode-steps")
     if a.w_filter > 0 and not a.collect_safety:
         p.error("--w-filter > 0 needs --collect-safety (the filter's actions are its target)")
     if a.w_goal_free > 0 and not a.collect_safety:
@@ -462,10 +499,13 @@ def train_cli(argv: list[str]) -> int:
                        loss=ICBFLossConfig(deriv_reduction=a.deriv_reduction, margin_deriv=a.margin_deriv,
                                            w_deriv=a.w_deriv, w_goal=a.w_goal, w_filter=a.w_filter,
                                            w_goal_free=a.w_goal_free, w_progress=a.w_progress,
-                                           progress_horizon=a.progress_horizon, filter_mode=a.filter_mode))
+                                           progress_horizon=a.progress_horizon, filter_mode=a.filter_mode),
+                       objective=a.objective, fp_horizon=a.fp_horizon, fp_lat=a.fp_lat, fp_speed_lo=a.fp_speed[0],
+                       fp_speed_hi=a.fp_speed[1], fp_corr_penalty=a.fp_corr_penalty, fp_beta=a.fp_beta,
+                       fp_fit_steps=a.fp_fit_steps)
     command = "maicbf train ma-icbf " + " ".join(shlex.quote(x) for x in argv)
     t0 = time.perf_counter()
-    train(cfg, a.out, resume=a.resume, progress=not a.quiet, command=command)
+    _train(cfg, a.out, resume=a.resume, progress=not a.quiet, command=command)
     print(f"done: {cfg.steps} env steps (this call {time.perf_counter() - t0:.0f} s); wrote {Path(a.out) / 'final.pt'}, "
           f"{Path(a.out) / 'log.csv'}, {Path(a.out) / 'curve.png'}")
     return 0
