@@ -76,8 +76,11 @@ class MAICBFConfig:
     objective: str = "icbf"
     fp_horizon: int = 60  # steps over which an agent-step's return (progress - corr_penalty * corrections) is summed
     fp_lat: float = 0.3  # metres: exploration aims up to this far to either side of the waypoint
-    fp_speed_lo: float = 0.7  # exploration cruise speed, fraction of k(x)'s
-    fp_speed_hi: float = 1.2
+    # exploration cruise speed, fraction of k(x)'s: centred on 1 (an off-centre range biases the
+    # weighted regression towards its mean where the advantage signal is weak: a first run with
+    # 0.7-1.2 learned to fly slower), and within the envelope (k(x) cruises at 0.9 of it)
+    fp_speed_lo: float = 0.85
+    fp_speed_hi: float = 1.15
     fp_corr_penalty: float = 0.02  # metres of progress one unit of filter correction costs
     fp_beta: float = 1.0  # AWR temperature, in standard deviations of the advantage
     fp_fit_steps: int = 400  # Adam steps per round (value net, then controller)

@@ -125,7 +125,7 @@ def _fit(net, inputs: torch.Tensor, target: torch.Tensor, weight: torch.Tensor, 
         loss.backward()
         torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
         opt.step()
-        last = float(loss)
+        last = float(loss.detach())
     return last
 
 
