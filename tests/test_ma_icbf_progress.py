@@ -97,3 +97,43 @@ def test_cli_checks_the_filtered_progress_options(tmp_path):
         train_cli(base + ["--fp-lat", "-0.1"])
     with pytest.raises(SystemExit):
         train_cli(base + ["--fp-horizon", "100", "--episode-steps", "50"])
+
+
+def test_a_swarm_snapshot_is_independent_and_continues_identically():
+    # the paired branches rest on this: deepcopy(env + filter) replays the same episode and never
+    # touches the original's state
+    import copy
+
+    from maicbf_env.policies import make
+    from maicbf_env.wrappers import FilterConfig, ICBFSafetyWrapper
+
+    env = ICBFSafetyWrapper(maicbf_env.parallel_env(n_agents=24, world="maze"), config=FilterConfig())
+    o, _ = env.reset(seed=2)
+    pol = make("nominal", env)
+    obs = np.stack([o[a] for a in env.unwrapped.possible_agents])
+    for _ in range(10):
+        obs = env.step_array(pol.act(obs)).obs
+    snap = copy.deepcopy(env)
+    assert snap.unwrapped.command_filter.__self__ is snap  # the copy filters with its own filter
+    before = env.unwrapped.swarm.state.copy()
+    o2 = obs
+    for _ in range(15):
+        o2 = snap.step_array(pol.act(o2)).obs
+    np.testing.assert_array_equal(env.unwrapped.swarm.state, before)
+    o1 = obs
+    for _ in range(15):
+        o1 = env.step_array(pol.act(o1)).obs
+    np.testing.assert_array_equal(o1, o2)
+
+
+def test_a_tiny_paired_run_learns_from_mirrored_branches(tmp_path):
+    cfg = MAICBFConfig(agents=10, world="maze", steps=80, episode_steps=40, eval_every=80, eval_steps=10,
+                       eval_seeds=1, point_hidden=(8, 16), hidden=(16,), objective="filtered-progress",
+                       fp_horizon=10, fp_fit_steps=3, fp_paired=True, fp_probe_frac=0.3, seed=1)
+    train_progress(cfg, tmp_path, progress=False)
+    rows = (tmp_path / "log.csv").read_text().splitlines()
+    head = rows[0].split(",")
+    assert "adv_abs_mean" in head and len(rows) == 4  # header, step 0, 2 rounds
+    last = dict(zip(head, rows[-1].split(",")))
+    assert int(last["step"]) == 80 and float(last["samples"]) > 0
+    assert MAICBFPolicy.from_checkpoint(tmp_path / "final.pt").cfg.fp_paired is True

@@ -84,6 +84,8 @@ class MAICBFConfig:
     fp_corr_penalty: float = 0.02  # metres of progress one unit of filter correction costs
     fp_beta: float = 1.0  # AWR temperature, in standard deviations of the advantage
     fp_fit_steps: int = 400  # Adam steps per round (value net, then controller)
+    fp_paired: bool = False  # advantage from mirrored branches of the same swarm (common random numbers)
+    fp_probe_frac: float = 0.15  # paired: fraction of the agents that explore in a branch pair
 
     def as_dict(self) -> dict:
         d = asdict(self)
@@ -473,8 +475,14 @@ def train_cli(argv: list[str]) -> int:
     p.add_argument("--fp-beta", type=positive_float, default=d.fp_beta, help="filtered-progress: AWR temperature")
     p.add_argument("--fp-fit-steps", type=positive_int, default=d.fp_fit_steps,
                    help="filtered-progress: Adam steps per round")
+    p.add_argument("--fp-paired", action="store_true",
+                   help="filtered-progress: advantages from mirrored branches of the same swarm instead of a value net")
+    p.add_argument("--fp-probe-frac", type=positive_float, default=d.fp_probe_frac,
+                   help="filtered-progress --fp-paired: fraction of the agents exploring in each branch pair")
     a = p.parse_args(argv)
     if a.objective == "filtered-progress":
+        if a.fp_probe_frac > 1:
+            p.error("--fp-probe-frac must be in (0, 1]")
         if a.fp_lat < 0 or a.fp_corr_penalty < 0:
             p.error("--fp-lat and --fp-corr-penalty must be >= 0")
         if a.fp_speed[0] > a.fp_speed[1]:
@@ -505,7 +513,7 @@ def train_cli(argv: list[str]) -> int:
                                            progress_horizon=a.progress_horizon, filter_mode=a.filter_mode),
                        objective=a.objective, fp_horizon=a.fp_horizon, fp_lat=a.fp_lat, fp_speed_lo=a.fp_speed[0],
                        fp_speed_hi=a.fp_speed[1], fp_corr_penalty=a.fp_corr_penalty, fp_beta=a.fp_beta,
-                       fp_fit_steps=a.fp_fit_steps)
+                       fp_fit_steps=a.fp_fit_steps, fp_paired=a.fp_paired, fp_probe_frac=a.fp_probe_frac)
     command = "maicbf train ma-icbf " + " ".join(shlex.quote(x) for x in argv)
     t0 = time.perf_counter()
     _train(cfg, a.out, resume=a.resume, progress=not a.quiet, command=command)

@@ -24,6 +24,15 @@ The scheme is advantage-weighted regression (AWR, Peng et al. 2019) on the filte
    exp(A / (beta std A)) (clipped at 20): deviations that bought progress through the filter are
    kept, the others are not.  Repeat from 1 with the new controller.
 
+``fp_paired`` (``--fp-paired``): the advantage from paired branches with common random numbers
+instead of a value baseline.  The swarm (env + filter, ``copy.deepcopy``) is snapshotted; a random
+``fp_probe_frac`` of the agents explore with (lat, speed) in one branch and with the mirrored
+(-lat, 2 - speed) in the other, every other agent runs the controller unperturbed in both, for
+``horizon`` steps; A_i = R_i(+) - R_i(-) compares the same agent in the same traffic.  Both
+branches' states enter the regression, weighted exp(+-A / (beta std A)).  The main trajectory
+continues from the (+) branch.  This cuts the variance that the other agents' exploration adds
+to an agent's return (a first run with the value baseline learned to fly slower).
+
 The certificate h(x, u) is not trained here: it is copied from ``--init-certificate`` (it shapes
 nothing in this objective, and the filter's guarantee never rests on it).
 """
@@ -129,6 +138,78 @@ def _fit(net, inputs: torch.Tensor, target: torch.Tensor, weight: torch.Tensor, 
     return last
 
 
+def _branch(env, policy, model, lay, obs, lat, speed, H, stride, probe):
+    """Run ``H`` steps of the controller + exploration (lat, speed) through the filter from
+    ``obs``; returns (obs, the probed agents' observations / targets every ``stride`` steps,
+    their summed progress and corrections, modified agent-steps)."""
+    sw = env.unwrapped.swarm
+    rem = sw._remaining.copy()
+    prog = np.zeros(sw.n)
+    corr = np.zeros(sw.n)
+    X, Y = [], []
+    n_mod = 0
+    for k in range(H):
+        with torch.no_grad():
+            o = torch.as_tensor(obs, dtype=torch.float32)
+            d_old = policy.controller(o).double().numpy()
+            k0 = policy.nominal.from_obs(o, lay).double().numpy()
+        e = exploration_residual(model, lay, obs, lat, speed)
+        if k % stride == 0:
+            X.append(obs[probe].astype(np.float32))
+            Y.append((d_old + e)[probe].astype(np.float32))
+        res = env.step_array(k0 + d_old + e)
+        rem2 = sw._remaining.copy()
+        prog += rem - rem2
+        rem = rem2
+        corr += res.info["filter_correction"]
+        n_mod += int(res.info["filter_modified"].sum())
+        obs = res.obs
+    return obs, X, Y, prog[probe], corr[probe], n_mod
+
+
+def collect_paired(env, policy, rng, cfg, T: int, carry: dict):
+    """Paired-branch samples over ``T`` main-trajectory steps (module notes): (X, Y, A) for the
+    (+) and (-) branches stacked, the mean branch return, the modified fraction, env steps used.
+    The main trajectory carries over between calls (``carry``) and restarts when the episode
+    (the env's ``max_steps``) would end within a branch: the traffic of whole episodes is seen."""
+    import copy
+
+    base = env.unwrapped
+    sw = base.swarm
+    model, lay = sw.model, sw.layout
+    H, stride = cfg.fp_horizon, 2
+    obs = carry.get("obs")
+    Xs, Ys, As, rets = [], [], [], []
+    n_mod, used = 0, 0
+    for _ in range(max(1, T // H)):
+        if obs is None or sw.t + H > sw.config.max_steps:
+            o, _ = env.reset(seed=int(rng.integers(1 << 30)))
+            obs = np.stack([o[a] for a in base.possible_agents])
+        free = np.flatnonzero(~sw._reached_once) if hasattr(sw, "_reached_once") else np.arange(sw.n)
+        k = max(1, int(round(cfg.fp_probe_frac * len(free)))) if len(free) else 0
+        if k == 0:
+            break
+        probe = np.sort(rng.choice(free, size=k, replace=False))
+        lat, speed = np.zeros(sw.n), np.ones(sw.n)
+        lat[probe] = rng.uniform(-cfg.fp_lat, cfg.fp_lat, k)
+        speed[probe] = rng.uniform(cfg.fp_speed_lo, cfg.fp_speed_hi, k)
+        snap = copy.deepcopy(env)  # env + filter state: the (-) branch starts from the same swarm
+        obs_m, Xm, Ym, pm, cm, nm = _branch(snap, policy, model, lay, obs, -lat, 2.0 - speed, H, stride, probe)
+        obs, Xp, Yp, pp, cp, npl = _branch(env, policy, model, lay, obs, lat, speed, H, stride, probe)
+        del snap, obs_m
+        Rp, Rm = pp - cfg.fp_corr_penalty * cp, pm - cfg.fp_corr_penalty * cm
+        A = Rp - Rm
+        Xs += Xp + Xm
+        Ys += Yp + Ym
+        As += [A] * len(Xp) + [-A] * len(Xm)
+        rets += [Rp.mean(), Rm.mean()]
+        n_mod += nm + npl
+        used += 2 * H
+    carry["obs"] = obs
+    return (np.concatenate(Xs), np.concatenate(Ys), np.concatenate(As), float(np.mean(rets)),
+            n_mod / max(1, used * sw.n), used)
+
+
 def train_progress(cfg, out, resume: bool = False, progress: bool = True, command: str | None = None):
     """AWR on the filtered env (module notes).  ``cfg``: ``MAICBFConfig`` with objective
     "filtered-progress"; budget = ``cfg.steps`` env steps (swarm steps), in rounds of
@@ -195,10 +276,30 @@ def train_progress(cfg, out, resume: bool = False, progress: bool = True, comman
         bar = tqdm(total=cfg.steps, desc=f"ma-icbf fp m={cfg.agents} {cfg.world}", unit="step", file=sys.stderr,
                    mininterval=2.0)
     do_eval({"step": 0, "wall_s": 0.0})
+    carry: dict = {}
     for rnd in range(1, n_rounds + 1):
         T = min(cfg.episode_steps, cfg.steps - step_done)
         if T <= H:
             break
+        if cfg.fp_paired:
+            X, Y, A, ret, frac_mod, used = collect_paired(env, policy, rng, cfg, T // 2, carry)
+            step_done += used
+            if bar is not None:
+                bar.update(used)
+            w = awr_weights(A, cfg.fp_beta)
+            lp = _fit(policy.controller, torch.from_numpy(X), torch.from_numpy(Y),
+                      torch.from_numpy(w.astype(np.float32)), cfg.fp_fit_steps, 1024, cfg.lr, gen, umax)
+            row = {"step": step_done, "round": rnd, "wall_s": round(time.perf_counter() - t0, 1), "samples": len(X),
+                   "ret_mean": ret, "adv_abs_mean": float(np.abs(A).mean()), "adv_weight_max": float(w.max()),
+                   "loss_policy": lp, "frac_modified": frac_mod}
+            if rnd % max(1, cfg.eval_every // cfg.episode_steps) == 0 or step_done >= cfg.steps:
+                do_eval(row)
+            else:
+                log.append(**row)
+            if bar is not None:
+                bar.write(f"round {rnd}: branch return {ret:.4f} |A| {row['adv_abs_mean']:.4f} "
+                          f"modified {frac_mod:.3f} reach {row.get('eval_reach_rate', float('nan')):.3f}")
+            continue
         noise = segment_noise(sw.n, rng, cfg.fp_lat, (cfg.fp_speed_lo, cfg.fp_speed_hi))
         o, _ = env.reset(seed=int(rng.integers(1 << 30)))
         obs = np.stack([o[a] for a in base.possible_agents])
