@@ -169,9 +169,11 @@ class MAICBFParallelEnv(ParallelEnv):
         obs_d, infos = self._dicts(res.obs, res.info)
         names = self.possible_agents
         rewards = dict(zip(names, res.reward.tolist()))
-        terms = dict(zip(names, res.terminated.tolist()))
-        truncs = dict(zip(names, res.truncated.tolist()))
-        if res.truncated.any() or res.terminated.any():
+        any_term, any_trunc = bool(res.terminated.any()), bool(res.truncated.any())
+        # on almost every step no agent ends: one shared value, no per-agent list (same dict)
+        terms = dict(zip(names, res.terminated.tolist())) if any_term else dict.fromkeys(names, False)
+        truncs = dict(zip(names, res.truncated.tolist())) if any_trunc else dict.fromkeys(names, False)
+        if any_term or any_trunc:
             self.agents = []
         if self.render_mode == "human":
             self.render()
