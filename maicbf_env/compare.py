@@ -923,17 +923,19 @@ def _time_histogram(out: Path, rows: list[dict], plt, matplotlib):
             continue
         n = common[-1]
         pairs.append((world, n, [r for r in a if int(r["n_agents"]) == n], [r for r in b if int(r["n_agents"]) == n]))
-    if not pairs:
-        return None
-    fig, axes = plt.subplots(1, len(pairs), figsize=(4.6 * len(pairs), 3.6), squeeze=False)
-    for ax, (world, n, ra, rb) in zip(axes[0], pairs):
+    panels = []  # only the pairs whose per-step times are on disk (a journal copied without step_ms/ has none)
+    for world, n, ra, rb in pairs:
         series = []
         for rs, colour in ((ra, "tab:blue"), (rb, "tab:orange")):
             ms = [np.load(p) for p in (out / "step_ms" / f"{_cell_of_row(r).slug}.npy" for r in rs) if p.exists()]
             if ms:
                 series.append((rs[0], np.concatenate(ms) / n, colour))
-        if not series:
-            continue
+        if series:
+            panels.append((world, n, series))
+    if not panels:
+        return None
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 3.6), squeeze=False)
+    for ax, (world, n, series) in zip(axes[0], panels):
         allv = np.concatenate([v for _, v, _ in series])
         allv = allv[allv > 0]
         bins = np.logspace(np.log10(allv.min()), np.log10(allv.max() * 1.0001), 40) if len(allv) else 40
