@@ -511,7 +511,14 @@ class Swarm:
                 cache = None
         else:
             cache = None
-        if use_lists and cache is None:
+        built = None
+        if use_lists and cache is None and _kernels.enabled():
+            # the lists on a grid in one kernel (the same sets as the pair query below; their order
+            # within a row only breaks exact ties, and those rows take the tree query); no lists for
+            # a crowd: at most 64 agents per (radius + skin)-wide square
+            built, crowd = _kernels.verlet_lists(pos, radius + skin, 64)
+            use_lists = not crowd
+        if use_lists and cache is None and built is None:
             # no lists for a crowd: at most 64 agents per (radius + skin)-wide square
             h = radius + skin
             cid = np.clip(np.floor(pos[:, :2] / h), -1e6, 1e6).astype(np.int64)
@@ -519,7 +526,9 @@ class Swarm:
             use_lists = occupancy.max() <= 64
         if use_lists:
             rebuilt = cache is None
-            if rebuilt:  # (re)build the lists: every pair within radius + skin, and self
+            if rebuilt and built is not None:
+                cache = ((kk, radius), pos.copy(), built)
+            elif rebuilt:  # (re)build the lists: every pair within radius + skin, and self
                 tree = cKDTree(pos)
                 pairs = tree.query_pairs(radius + skin, output_type="ndarray")
                 src = np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(N)])
@@ -636,6 +645,17 @@ class Swarm:
             return cached[1]
         return None
 
+    def route_waypoints(self) -> np.ndarray:
+        """(N, 2) each agent's next waypoint on its route (``world.next_waypoint``) at the current
+        positions: the one the latest observation holds while the agents, goals and world are the
+        same (the safety filter's momentum asks for it on the state the env just observed)."""
+        pos = self.positions
+        cached = self.__dict__.get("_waypoints")
+        if (cached is not None and cached[0] is self.world and cached[1].shape == pos.shape
+                and np.array_equal(cached[1], pos) and np.array_equal(cached[2], self.goals)):
+            return cached[3].copy()
+        return self.world.next_waypoint(np.ascontiguousarray(pos[:, :2]), self.goals[:, :2])[0]
+
     def _observe(self) -> tuple[np.ndarray, dict]:
         # Every block is computed in float64 and rounded once into the float32 obs (the values of
         # the straightforward concatenation, bit for bit); the neighbour and wall blocks are
@@ -650,6 +670,9 @@ class Swarm:
         K, Kw = c.n_neighbors, c.n_wall_obs
         layout = self.layout
         wp, rem = world.next_waypoint(xy, goals[:, :2])
+        # kept for route_waypoints() while the agents stay where they are (pos: a fresh gather, the
+        # model's pos_idx is an index array)
+        self._waypoints = (world, pos, goals.copy(), wp)
         if dpos == 3:
             dz = goals[:, 2] - pos[:, 2]
             wp_rel = np.empty((N, 3))
@@ -702,7 +725,10 @@ class Swarm:
             # the metrics' nearest distance must not depend on the sensing radius either: agents with
             # no neighbour in range get their true nearest (rare in a dense swarm)
             nn = nn.copy()
-            nn[far] = self.position_tree().query(pos[far], k=2)[0][:, 1]
+            # the compiled search gives the tree's distance bit for bit (ties and coincident agents
+            # change which agent, not the distance) without building a tree of every agent
+            near = _kernels.nearest_other(pos, np.flatnonzero(far)) if _kernels.enabled() else None
+            nn[far] = near[0] if near is not None else self.position_tree().query(pos[far], k=2)[0][:, 1]
         return obs, {"nn_dist": nn, "wall_dist": wall, "remaining": rem, "waypoint_rel": wp_rel}
 
     def _wall_block(self, obs, wd, wpts, xy) -> None:

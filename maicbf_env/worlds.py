@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import _kernels
+
 __all__ = ["World", "BlockWorld", "make_world", "point_box_distance_pairs", "paper_maze_walls",
            "PAPER_MAZE_BLOCKS", "PAPER_MAZE_Z_BAND", "WORLDS"]
 
@@ -269,6 +271,14 @@ class World:
         lists, cells = self._short_lists(tabs, xy, kk, radius)
         if lists is None:
             picks = self._picks_from_grid(tabs, xy, cells, kk)
+        elif _kernels.enabled():  # picks and finish in one kernel pass (the same answers, bit for bit)
+            pad = tuple(float(c[-1]) for c in tabs.wall_coords)
+            d, idx, pts, ok = _kernels.wall_picks(xy, lists.walls, lists.boxes, kk, radius, pad)
+            if not ok.all():
+                rows = np.flatnonzero(~ok)
+                d[rows], idx[rows] = self._nearest_exact(xy[rows], self.cell_of(xy[rows]), kk, radius)
+                pts[rows] = point_box_closest(xy[rows, None, :], self.walls_padded[idx[rows]])
+            return d, idx, pts
         else:
             picks = self._picks_from_lists(lists, xy, kk)
         return self._finish_picks(tabs, picks, xy, cells, kk, radius)
@@ -280,7 +290,9 @@ class World:
         n = len(xy)
         skin = 0.08 * self.cell_size
         key = (kk, float(radius), n)
-        ent = tabs.lists.get(key)
+        ent = tabs.lists.pop(key, None)
+        if ent is not None:  # most recently used last: eviction below drops the least recently used (a
+            tabs.lists[key] = ent  # caller with a new row count every call must not evict the env's lists)
         lists = redo = None
         if ent is not None:
             e = xy - ent.origin
@@ -308,6 +320,8 @@ class World:
         """New lists with the rows ``redo`` listed again from their cells' candidates (new arrays,
         not in-place updates: a concurrent caller may be reading the old ones)."""
         rxy = xy[redo]
+        if _kernels.enabled():  # the same lists in two kernel passes (bit for bit)
+            return self._relist_compiled(tabs, lists, rxy, redo, kk, radius, skin)
         rc = self.cell_of(rxy)
         _, _, d2 = self._cell_offsets(tabs, rc, rxy)
         dk = np.sqrt(np.partition(d2, kk - 1, axis=1)[:, kk - 1])
@@ -334,6 +348,24 @@ class World:
             c[:, redo] = np.take(wc, new)
         v = np.clip(np.minimum(self._cell_edge_margin(rxy, rc), 0.99 * skin), 0.0, None)
         origin[redo], reach2[redo] = rxy, v * v
+        return _ShortLists(origin, reach2, walls, boxes)
+
+    def _relist_compiled(self, tabs: _GridTables, lists: _ShortLists, rxy, redo, kk, radius, skin) -> _ShortLists:
+        cols, cnt, reach2_new = _kernels.relist(rxy, self.n_cells_side, self.grid_cell, tabs.cell_boxes,
+                                                self.wall_grid, kk, radius, skin)
+        w = max(1, int(cnt.max(initial=0)))
+        W, n = lists.walls.shape
+        if w > W:  # widen (pad: -1, the far box)
+            walls = np.concatenate([lists.walls, np.full((w - W, n), -1)], 0)
+            boxes = tuple(np.concatenate([c, np.full((w - W, n), wc[-1])], 0)
+                          for c, wc in zip(lists.boxes, tabs.wall_coords))
+        else:
+            # in place: copying the (W, n) arrays every step cost more than the re-listing at 10^4
+            # rows.  The lists belong to this world, which one env and its filter call in turn
+            walls, boxes = lists.walls, lists.boxes
+        _kernels.relist_write(redo, cols, cnt, walls, boxes, tabs.wall_coords)
+        origin, reach2 = lists.origin, lists.reach2
+        origin[redo], reach2[redo] = rxy, reach2_new
         return _ShortLists(origin, reach2, walls, boxes)
 
     def _picks_from_grid(self, tabs: _GridTables, xy, cells, kk) -> _Picks:
@@ -464,12 +496,24 @@ class World:
             d = np.linalg.norm(goal_xy - xy, axis=-1)
             return goal_xy.copy(), d
         cache = self._waypoint_cache(xy, goal_xy)
+        if cache.legs is None and cache.origin is not None and _kernels.enabled():
+            N = len(cache.cells)
+            same, centre, beyond = np.empty(N, dtype=bool), np.empty((N, 2)), np.empty(N)
+            _kernels._waypoint_plan_kernel(np.ascontiguousarray(goal_xy, dtype=np.float64), self.cell_centres,
+                                           cache.cells, cache.goal_cells, cache.next_cells, cache.hops,
+                                           float(self.cell_size), same, centre, beyond)
+            cache.legs = (same, centre, beyond)
         if cache.legs is None:
             same = cache.cells == cache.goal_cells
             g = goal_xy - self.cell_centres[cache.goal_cells]
             beyond = np.where(same, 0.0, cache.hops * self.cell_size + np.sqrt(g[..., 0] * g[..., 0] + g[..., 1] * g[..., 1]))
             cache.legs = (same, self.cell_centres[cache.next_cells], beyond)
         same, centre, beyond = cache.legs
+        if cache.origin is not None and xy.dtype == np.float64 and _kernels.enabled():  # one pass, same values
+            wp, rem = np.empty_like(centre), np.empty(len(xy))
+            _kernels._waypoint_legs_kernel(np.ascontiguousarray(xy), np.ascontiguousarray(goal_xy, dtype=np.float64),
+                                           same, centre, beyond, wp, rem)  # (contiguous: one compiled version)
+            return wp, rem
         wp = np.where(same[:, None], goal_xy, centre)
         v = wp - xy
         # == np.linalg.norm(v, axis=-1) + beyond, bit for bit (a two-term sum of squares)
@@ -486,6 +530,8 @@ class World:
                 and cache.centres is centres and cache.origin.shape == xy.shape and isinstance(goal_xy, np.ndarray)
                 and goal_xy.dtype == cache.goals.dtype and goal_xy.shape == cache.goals.shape
                 and np.array_equal(goal_xy, cache.goals)):
+            if _kernels.enabled() and xy.ndim == 2 and xy.shape[1] == 2 and np.isfinite(xy).all():
+                return self._waypoint_cache_compiled(cache, np.ascontiguousarray(xy))
             e = xy - cache.origin
             e *= e
             moved = np.flatnonzero(~(e[:, 0] + e[:, 1] < cache.margin2))  # nan-safe: nan counts as moved
@@ -514,6 +560,26 @@ class World:
             self._wp_cache = fresh
         return fresh
 
+    def _waypoint_cache_compiled(self, cache: _WaypointCache, xy) -> _WaypointCache:
+        """The cache-hit branch of ``_waypoint_cache`` with its per-row work in one kernel pass (the
+        same cells, origins and margins; new arrays, as there)."""
+        N = len(xy)
+        a, origin, margin2 = np.empty_like(cache.cells), np.empty_like(cache.origin), np.empty_like(cache.margin2)
+        changed = np.empty(N, dtype=np.int64)
+        nm, nc = _kernels._waypoint_moved_kernel(xy, cache.origin, cache.margin2, cache.cells, self.n_cells_side,
+                                                 float(self.grid_cell), a, origin, margin2, changed)
+        if nm == 0:
+            return cache
+        nxt, hops, legs = cache.next_cells, cache.hops, cache.legs
+        if nc:
+            changed = changed[:nc]
+            nxt, hops = nxt.copy(), hops.copy()
+            nxt[changed], hops[changed] = self._next_cell(a[changed], cache.goal_cells[changed])
+            legs = None
+        cache = self._wp_cache = _WaypointCache(cache.tree, cache.centres, origin, margin2, a, cache.goals,
+                                                cache.goal_cells, nxt, hops, legs)
+        return cache
+
     def _cell_margin2(self, pts, cells):
         """Squared distance a point may move and stay in its cell (-1: none)."""
         m = self._cell_edge_margin(pts, cells)
@@ -523,6 +589,10 @@ class World:
         """Next cell on the tree path from cells a to cells b, and its hops to b."""
         t = self.maze_tree
         depth, tin, tout, up = t["depth"], t["tin"], t["tout"], t["up"]
+        if _kernels.enabled() and a.ndim == 1 and a.dtype == np.int64 and b.dtype == np.int64:
+            nxt, hops = np.empty_like(a), np.empty_like(a)
+            _kernels._next_cell_kernel(a, b, depth, tin, tout, up, t["parent"], nxt, hops)
+            return nxt, hops
         is_anc = (tin[a] <= tin[b]) & (tin[b] < tout[a])
         # ancestor of b at depth[a] + 1 (valid where is_anc and a != b)
         steps = np.where(is_anc & (a != b), depth[b] - depth[a] - 1, 0)

@@ -132,6 +132,67 @@ def test_sensing_graph_is_linear_in_n_and_never_n_by_n():
     assert cost(big) < 10.0 * cost(small)
 
 
+class _Shapes:
+    """Every tensor an op returns while active (torch's dispatch hook), to look for N x N objects."""
+
+    def __init__(self):
+        from torch.utils._python_dispatch import TorchDispatchMode
+
+        seen = self.seen = []
+
+        class Mode(TorchDispatchMode):
+            def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+                out = func(*args, **(kwargs or {}))
+                for t in (out if isinstance(out, (tuple, list)) else (out,)):
+                    if isinstance(t, torch.Tensor):
+                        seen.append((str(func), tuple(t.shape)))
+                return out
+
+        self.mode = Mode()
+
+    def dense(self, n: int, bound: int) -> list:
+        """Ops whose output has two axes >= n, or more than ``bound`` elements."""
+        return [(f, s) for f, s in self.seen
+                if sum(d >= n for d in s) >= 2 or int(np.prod(s, dtype=np.int64)) > bound]
+
+
+def test_no_n_by_n_tensor_at_1024_in_acting_or_training():
+    # every tensor the GCBF step creates at N = 1024 (graph, CBF, controller, refinement; and the
+    # training loss with the neighbours' actions) is O(N (K + Kw) width): no (N, N) matrix, and
+    # fewer elements than one (N x N = 1,048,576 > 1024 x 12 x 64). A dense pair computation
+    # anywhere in the path fails this (checked on torch.cdist below).
+    n = 1024
+    env = maicbf_env.parallel_env(n_agents=n, world="maze", max_steps=3)
+    sw = env.unwrapped.swarm
+    obs, _ = sw.reset(seed=0)
+    sw.state[:, 3:5] += 0.15 * np.random.default_rng(0).standard_normal((n, 2))  # so refinement runs
+    obs = sw._observe()[0]
+    pol = gcbf.load_policy(env, world="maze")
+    net = pol.net
+    M = net.layout.n_neighbors + net.layout.n_wall_obs
+    width = max(max(p.shape) for p in net.parameters())  # the widest layer
+    bound = n * M * width
+    assert bound < n * n
+    rec = _Shapes()
+    with rec.mode:
+        pol.act(obs)
+    assert pol.last_info.get("refined_agents", 0) > 0  # the refinement loop was exercised
+    assert rec.seen and rec.dense(n, bound) == []
+    from maicbf_env.learning.cbf_common import neighbour_indices
+
+    idx = torch.from_numpy(neighbour_indices(env.unwrapped))[None]
+    ref = torch.from_numpy(reference_action(net.model, net.layout, obs).astype(np.float32))[None]
+    train = _Shapes()
+    with train.mode:
+        loss, _ = gcbf.gcbf_loss(net, torch.from_numpy(obs)[None], idx, ref)
+        loss.backward()
+    assert train.seen and train.dense(n, bound) == []
+    probe = _Shapes()  # the detector does see a dense pair computation
+    with probe.mode:
+        torch.cdist(torch.from_numpy(obs[:, :3]), torch.from_numpy(obs[:, :3]))
+    assert probe.dense(n, bound)
+
+
 def test_labels_from_distances():
     env = maicbf_env.parallel_env(n_agents=3, world="empty", max_steps=10)
     sw = env.unwrapped.swarm
@@ -175,5 +236,23 @@ def test_both_worlds_load_the_maze_checkpoint(world):
     env = maicbf_env.parallel_env(n_agents=4, world=world, max_steps=3)
     pol = maicbf_env.policies.load("gcbf", env, world=world)
     assert pol.net.cfg.world == "maze"
+    # the policy says which file serves the world and, for the empty world, why
+    assert pol.checkpoint == path and "gcbf_maze.pt, trained in the maze world" in pol.checkpoint_note
+    assert ("serves world='empty'" in pol.checkpoint_note and "held-out" in pol.checkpoint_note) == (world == "empty")
     obs, _ = env.unwrapped.swarm.reset(seed=0)
     assert np.isfinite(pol.act(obs)).all()
+
+
+def test_init_from_starts_from_the_given_weights(tmp_path):
+    # continued training (the empty-world fine-tune): with no update inside the budget, the result
+    # carries the source checkpoint's weights exactly; a bad exploration start is rejected
+    src = gcbf.load_policy(world="maze").net
+    cfg = gcbf.GcbfConfig(n_agents=6, world="empty", area_size=3.0, episode_steps=50, steps=20, update_every=1000,
+                          inner_iter=1, batch_snapshots=4, log_every=20, eval_every=0, buffer_size=100,
+                          init_from=str(gcbf.shipped_checkpoint("gcbf", "maze")), explore_start=0.5)
+    got = gcbf.load_policy(path=gcbf.train(cfg, out=tmp_path, progress=False)).net
+    a, b = gcbf._weights(src), gcbf._weights(got)
+    assert all(torch.equal(a[p][k], b[p][k]) for p in a for k in a[p])
+    assert got.cfg.world == "empty" and got.cfg.init_from == cfg.init_from
+    with pytest.raises(ValueError, match="explore_start"):
+        gcbf.GcbfConfig(explore_start=1.5).validate()

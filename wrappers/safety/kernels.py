@@ -25,7 +25,7 @@ try:  # numba is a core dependency, but the numpy path must work (and be testabl
 except ImportError:  # pragma: no cover - exercised only where numba is missing
     _nb = None
 
-__all__ = ["available", "resolve", "pair_rows", "wall_rows", "sqp_aggregated", "warm_up"]
+__all__ = ["available", "resolve", "pair_rows", "wall_rows", "sqp_aggregated", "nearest_other", "warm_up"]
 
 KERNEL_CHOICES = ("auto", "numba", "numpy")
 
@@ -54,12 +54,15 @@ def _jit(fn):
 
 # ---------------------------------------------------------------------------------- agent pairs
 @_jit
-def _grid_pairs_kernel(px, py, pz, radius, h, x0, y0, ncx, ncy, cell, start, order, sx, sy, sz, out_i, out_j, cand):
+def _grid_pairs_kernel(px, py, pz, radius, h, x0, y0, ncx, ncy, cell, start, order, sx, sy, sz, out_i, out_j, cand,
+                       reach_w, r2mc, prune):
     """Every pair (i, j), i < j, with |p_i - p_j|^2 <= radius^2 (the squared distance summed over
     x, y, z in that order, as cKDTree does), sorted by i then j; cells of side h >= radius in xy,
     so a pair lies in 3 x 3 neighbouring cells, and the positions are copied in cell order (the
-    candidate loops read contiguous memory, branch-free).  Returns the count, or -1 if a buffer is
-    too short."""
+    candidate loops read contiguous memory, branch-free).  ``prune``: keep only the pairs that pass
+    the pair kernel's first test, dist <= (reach_w_i + reach_w_j + r2mc) (1 + 1e-9) + 1e-12 (the
+    same expression, so the same pairs reach its later tests; most pairs fail it).  Returns the
+    count, or -1 if a buffer is too short."""
     N = len(px)
     r2 = radius * radius
     ncell = ncx * ncy
@@ -99,6 +102,21 @@ def _grid_pairs_kernel(px, py, pz, radius, h, x0, y0, ncx, ncy, cell, start, ord
                 j = order[t]
                 cand[nc] = j
                 nc += (j > i) & (dx * dx + dy * dy + dz * dz <= r2)
+        if prune:  # the pair kernel's triangle-inequality test, on the few within the radius
+            kept = 0
+            for u in range(nc):
+                j = cand[u]
+                o = px[i] - px[j]
+                ss = o * o
+                o = py[i] - py[j]
+                ss += o * o
+                o = pz[i] - pz[j]
+                ss += o * o
+                lim = reach_w[i] + reach_w[j] + r2mc
+                if math.sqrt(ss) <= lim * (1.0 + 1e-9) + 1e-12:
+                    cand[kept] = j
+                    kept += 1
+            nc = kept
         if k + nc > len(out_i):
             return -1
         # sort the candidates of agent i: insertion sort for the usual few, else quicksort (crowds)
@@ -118,9 +136,10 @@ def _grid_pairs_kernel(px, py, pz, radius, h, x0, y0, ncx, ncy, cell, start, ord
     return k
 
 
-def grid_pairs(pos, radius):
+def grid_pairs(pos, radius, reach_w=None, r2mc=0.0):
     """(i, j) int64 arrays of the pairs within ``radius`` (``cKDTree.query_pairs``'s set), sorted
-    by i then j; None when the positions are not all finite (the caller uses the tree)."""
+    by i then j; None when the positions are not all finite (the caller uses the tree).  With
+    ``reach_w`` (N,): only the pairs that pass ``pair_rows``' first pruning test (see the kernel)."""
     N, d = pos.shape
     if N < 2 or not (radius > 0) or not np.isfinite(pos).all():
         return None
@@ -132,19 +151,32 @@ def grid_pairs(pos, radius):
     x0, y0 = float(px.min()), float(py.min())
     ex, ey = float(px.max()) - x0, float(py.max()) - y0
     # cells of side >= radius, at most ~4 N of them
-    h = max(float(radius), np.sqrt(max(ex * ey, 1e-300) / (4.0 * N)), max(ex, ey) / 4096.0)
+    # (a little wider than the radius: a pair at exactly the radius lies in neighbouring cells
+    # whatever the rounding of (p - p0) / h)
+    h = max(float(radius) * (1.0 + 1e-9), np.sqrt(max(ex * ey, 1e-300) / (4.0 * N)), max(ex, ey) / 4096.0)
     ncx, ncy = int(ex / h) + 1, int(ey / h) + 1
     cell, order = np.empty(N, np.int64), np.empty(N, np.int64)
     sx, sy, sz = np.empty(N), np.empty(N), np.empty(N)
     start = np.empty(ncx * ncy + 1, np.int64)
     cap, ccap = 16 * N, 256
+    prune = reach_w is not None
+    rw = np.ascontiguousarray(reach_w, dtype=np.float64) if prune else np.zeros(1)
     while True:
         out_i, out_j, cand = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(ccap, np.int64)
         k = _grid_pairs_kernel(px, py, pz, float(radius), h, x0, y0, ncx, ncy, cell, start, order, sx, sy, sz, out_i,
-                               out_j, cand)
+                               out_j, cand, rw, float(r2mc), prune)
         if k >= 0:
             return out_i[:k], out_j[:k]
         cap, ccap = cap * 4, min(ccap * 4, N)
+
+
+# ---------------------------------------------------------------------------------- nearest agent
+def nearest_other(pos, query):
+    """Each query agent's nearest other agent: ``maicbf_env._kernels.nearest_other`` (the core's
+    kernel; the env's collision metric uses it too)."""
+    from maicbf_env import _kernels as core
+
+    return core.nearest_other(pos, query)
 
 
 @_jit
@@ -288,23 +320,33 @@ def pair_rows(i, j, pnow, x, du, reach_w, widest, model, predict, r, mc, tol, po
 
 # ---------------------------------------------------------------------------------- walls
 @_jit
-def _wall_kernel(px, py, cells, grid, x0, y0, x1, y1, thr, near_lim, predict, r, pos, zero, full, neg_reach,
-                 row_slack, gain, rmc, c0, brake, unsafe, min_barrier, ra, rs, rn, rh):
-    """Rows of every agent against its candidate walls (the numpy path's ``_wall_rows``): per
-    candidate the axis-gap superset test, the exact point-box distance and the reach test, then per
-    sample the clearance to the box, the certified barrier and the rows (half = c0 - distance)."""
+def _wall_near_kernel(px, py, cells, grid, x0, y0, x1, y1, thr, near_lim, predict, r, unsafe, cstart, corder, nstart,
+                      ncount, nbox):
+    """First pass of the wall rows: per agent, its candidate walls that pass the axis-gap superset
+    test, the exact point-box distance (``unsafe``) and the reach test, in candidate order, as boxes
+    appended to ``nbox`` (nstart / ncount per agent).  The agents are visited in grid-cell order
+    (a counting sort), so that the per-cell candidate tables, larger than the caches at 10^4 agents,
+    are read cell after cell instead of at random.  Returns the count, or -1 if nbox is too short."""
     N = len(px)
     K = grid.shape[1]
-    S = zero.shape[1]
-    m = gain.shape[2]
-    ddx = np.empty(S)
-    ddy = np.empty(S)
-    dist = np.empty(S)
-    kr = 0
+    G = grid.shape[0]
+    for t in range(G + 1):
+        cstart[t] = 0
     for a in range(N):
+        cstart[cells[a] + 1] += 1
+    for t in range(G):
+        cstart[t + 1] += cstart[t]
+    for a in range(N):  # agents in index order within each cell
+        c = cells[a]
+        corder[cstart[c]] = a
+        cstart[c] += 1
+    k = 0
+    for t in range(N):
+        a = corder[t]
         cell = cells[a]
         pxa = px[a]
         pya = py[a]
+        nstart[a] = k
         for q in range(K):
             w = grid[cell, q]
             bx0 = x0[cell, q]
@@ -312,11 +354,9 @@ def _wall_kernel(px, py, cells, grid, x0, y0, x1, y1, thr, near_lim, predict, r,
             bx1 = x1[cell, q]
             by1 = y1[cell, q]
             if predict:
-                t = thr[a]
-                if not (bx0 <= pxa + t and bx1 >= pxa - t and by0 <= pya + t and by1 >= pya - t):
+                tt = thr[a]
+                if not (bx0 <= pxa + tt and bx1 >= pxa - tt and by0 <= pya + tt and by1 >= pya - tt):
                     continue
-            elif w < 0:
-                continue
             if w < 0:
                 continue
             gx = max(max(bx0 - pxa, pxa - bx1), 0.0)
@@ -332,6 +372,35 @@ def _wall_kernel(px, py, cells, grid, x0, y0, x1, y1, thr, near_lim, predict, r,
                 unsafe[a] = True
             if predict and not (d0 - near_lim[a, 0] <= near_lim[a, 1]):
                 continue
+            if k == nbox.shape[0]:
+                return -1
+            nbox[k, 0] = bx0
+            nbox[k, 1] = by0
+            nbox[k, 2] = bx1
+            nbox[k, 3] = by1
+            k += 1
+        ncount[a] = k - nstart[a]
+    return k
+
+
+@_jit
+def _wall_kernel(nstart, ncount, nbox, pos, zero, full, neg_reach, row_slack, gain, rmc, c0, brake, min_barrier,
+                 ra, rs, rn, rh):
+    """Second pass, agent by agent in index order: per near wall (first pass) and sample the
+    clearance to the box, the certified barrier and the rows (half = c0 - distance)."""
+    N = len(nstart)
+    S = zero.shape[1]
+    m = gain.shape[2]
+    ddx = np.empty(S)
+    ddy = np.empty(S)
+    dist = np.empty(S)
+    kr = 0
+    for a in range(N):
+        for e in range(nstart[a], nstart[a] + ncount[a]):
+            bx0 = nbox[e, 0]
+            by0 = nbox[e, 1]
+            bx1 = nbox[e, 2]
+            by1 = nbox[e, 3]
             hmin = np.inf
             dmin = np.inf
             for s in range(S):
@@ -366,8 +435,8 @@ def _wall_kernel(px, py, cells, grid, x0, y0, x1, y1, thr, near_lim, predict, r,
                 rh[kr] = half
                 kr += 1
                 if kr == len(ra):  # buffer full: the caller grows it and calls again
-                    return kr, a, q
-    return kr, N, 0
+                    return kr, a
+    return kr, N
 
 
 def wall_rows(px, py, cells, tabs, thr, near_lim, predict, r, mc, tol, positions, zero, full, neg_reach,
@@ -375,22 +444,31 @@ def wall_rows(px, py, cells, tabs, thr, near_lim, predict, r, mc, tol, positions
     """Wall rows for every agent: updates brake / unsafe / min_barrier in place, returns the row
     part (agent, sample, normal, half) in the numpy path's order (agent-major, wall, sample)."""
     N, S, m = len(px), zero.shape[1], gain.shape[2]
-    cap = max(1024, 4 * N * S)
+    G = tabs.grid.shape[0]
+    cstart, corder = np.empty(G + 1, np.int64), np.empty(N, np.int64)
+    nstart, ncount = np.empty(N, np.int64), np.empty(N, np.int64)
+    ncap = 4 * N + 64
+    while True:
+        nbox = np.empty((ncap, 4))
+        k = _wall_near_kernel(px, py, cells, tabs.grid, tabs.x0, tabs.y0, tabs.x1, tabs.y1, thr, near_lim, predict,
+                              r, unsafe, cstart, corder, nstart, ncount, nbox)
+        if k >= 0:
+            break
+        ncap = min(ncap * 4, N * tabs.grid.shape[1] + 1)
+    cap = max(1024, S * k + 1)  # at most S rows per near wall: one pass
     while True:
         ra, rs, rh = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap)
         rn = np.empty((cap, m))
         # work on copies of the flags: a call stopped by a full buffer is redone from scratch
-        b, u, mb = brake.copy(), unsafe.copy(), min_barrier.copy()
-        k, stop, _ = _wall_kernel(px, py, cells, tabs.grid, tabs.x0, tabs.y0, tabs.x1, tabs.y1, thr, near_lim,
-                                  predict, r, positions, zero, full, neg_reach, row_slack, gain, r + mc, r + mc + tol,
-                                  b, u, mb, ra, rs, rn, rh)
+        b, mb = brake.copy(), min_barrier.copy()
+        kr, stop = _wall_kernel(nstart, ncount, nbox, positions, zero, full, neg_reach, row_slack, gain, r + mc,
+                                r + mc + tol, b, mb, ra, rs, rn, rh)
         if stop == N:
-            brake[:], unsafe[:], min_barrier[:] = b, u, mb
-            return ra[:k], rs[:k], rn[:k], rh[:k]
+            brake[:], min_barrier[:] = b, mb
+            return ra[:kr], rs[:kr], rn[:kr], rh[:kr]
         cap *= 4
 
 
-# ---------------------------------------------------------------------------------- floor / ceiling
 @_jit
 def _plane_kernel(ai, pos, axis, height, sign, zero, full, neg_reach, row_slack, gain, rmc, c0, brake, min_barrier,
                   ra, rs, rn, rh):
@@ -1082,7 +1160,9 @@ def warm_up() -> None:
         disp_env_gain = np.ones((d, 2))
         disp_input_gain = np.ones((d, m))
 
-    grid_pairs(np.array([[0.0, 0, 0], [0.1, 0, 0], [5, 5, 0]]), 0.5)
+    for rw in (None, np.ones(3)):
+        grid_pairs(np.array([[0.0, 0, 0], [0.1, 0, 0], [5, 5, 0]]), 0.5, rw, 0.2)
+    nearest_other(np.array([[0.0, 0, 0], [0.1, 0, 0], [5, 5, 0]]), np.array([0, 2]))
     for predict in (True, False):
         pair_rows(np.array([0], np.int64), np.array([1], np.int64), np.zeros((N, d)), np.zeros((N, 8)),
                   np.zeros((N, m)), np.ones(N), np.ones(N), _M, predict, 0.1, 0.0, 0.0, pos, z, z, z - 1, np.ones(N),

@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from . import kernels
 from .protocols import FilterModel, FilterWorld
 
 __all__ = ["DeadlockMomentum"]
@@ -117,6 +118,18 @@ class DeadlockMomentum:
         return active
 
 
+def _nearest_two(pos: np.ndarray, idx: np.ndarray):
+    """``cKDTree(pos).query(pos[idx], k=min(2, N))`` (each agent itself, then its nearest other
+    agent) without building the tree: from the compiled grid search (``kernels.nearest_other``, the
+    tree's answer bit for bit); the tree where the search can't answer (no numba, kernels off,
+    non-finite positions, ties, coincident agents)."""
+    if len(pos) >= 2 and kernels.resolve("auto"):
+        near = kernels.nearest_other(pos, idx)
+        if near is not None and near[2].all():
+            return np.stack([np.zeros(len(idx)), near[0]], 1), np.stack([idx, near[1]], 1)
+    return cKDTree(pos).query(pos[idx], k=min(2, len(pos)))
+
+
 def _blocking_normal(pos: np.ndarray, active: np.ndarray, world: FilterWorld, tree: cKDTree | None):
     """Unit xy direction from the nearest neighbouring agent or wall towards each active agent,
     whether that blocker is an agent (N,) bool, and its index (N,) (-1: a wall or none)."""
@@ -128,8 +141,9 @@ def _blocking_normal(pos: np.ndarray, active: np.ndarray, world: FilterWorld, tr
     if len(idx) == 0:
         return nrm, by_agent, blocker
     if tree is None:
-        tree = cKDTree(pos)
-    dd, jj = tree.query(pos[idx], k=min(2, N))
+        dd, jj = _nearest_two(pos, idx)
+    else:
+        dd, jj = tree.query(pos[idx], k=min(2, N))
     dd = np.atleast_2d(dd)
     jj = np.atleast_2d(jj)
     away = np.zeros((len(idx), d))
