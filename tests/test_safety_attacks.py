@@ -47,9 +47,13 @@ class WallChaserPolicy(EnvPolicy):
     def act(self, obs):
         x = self.layout.own_state(obs).astype(float)
         s = self.layout.structured(obs)
-        target = np.zeros((len(obs), self.layout.pos_dim))
-        target[:, :2] = s.walls[:, 0]
-        err = np.where(s.wall_mask[:, :1], -target, self.layout.goal_error(obs).astype(float))
+        goal_err = self.layout.goal_error(obs).astype(float)
+        if s.walls.shape[1] == 0:  # n_wall_obs=0: no wall is ever sensed, so chase the goal
+            err = goal_err
+        else:
+            target = np.zeros((len(obs), self.layout.pos_dim))
+            target[:, :2] = s.walls[:, 0]
+            err = np.where(s.wall_mask[:, :1], -target, goal_err)
         u = self.model.nominal(err * 100.0, x)
         return np.sign(u) * self.model.u_limit * self.scale
 
@@ -274,6 +278,15 @@ def test_attack_walls_and_resonance(policy, dynamics):
     env = make_env(48, world="maze", dynamics=dynamics, max_steps=120, area_size=5.0)
     s = run_attack(env, policy, seed=9)
     _report(s, f"{policy} 48 maze {dynamics}")
+
+
+def test_attack_wall_chaser_without_wall_observations():
+    """n_wall_obs=0: the wall chaser senses no wall and goes full authority at its goal; the filter
+    still holds (it reads the walls from the world, not from the observation)."""
+    env = make_env(32, world="maze", max_steps=80, area_size=5.0, env_kwargs={"n_wall_obs": 0})
+    s = run_attack(env, "wall_chaser", seed=11)
+    _report(s, "wall_chaser 32 maze n_wall_obs=0")
+    assert s["mpc_icbf_triggers"] > 0
 
 
 @pytest.mark.parametrize("dynamics, spacing, policy", [("quadrotor", 0.2 + 1e-9, "chaser"),
