@@ -161,7 +161,7 @@ def run(n, world, policy, variant, seed, steps):
 
     def on_step(t, res):
         info = res.info
-        rem = sw._remaining.copy()
+        rem = sw.remaining
         if state["prev"] is None:
             state["prev"] = rem
             state["deg"] = cell_degree(sw.world)

@@ -208,6 +208,12 @@ class Swarm:
     def velocities(self) -> np.ndarray:
         return self.state[:, self.model.vel_idx]
 
+    @property
+    def remaining(self) -> np.ndarray:
+        """(N,) each agent's distance to its goal along its route at the current state, a copy (the
+        reward's progress term is its decrease over a step)."""
+        return self._remaining.copy()
+
     def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         lim = self.model.u_limit * self.config.action_scale
         return -lim, lim

@@ -143,7 +143,7 @@ def _branch(env, policy, model, lay, obs, lat, speed, H, stride, probe):
     ``obs``; returns (obs, the probed agents' observations / targets every ``stride`` steps,
     their summed progress and corrections, modified agent-steps)."""
     sw = env.unwrapped.swarm
-    rem = sw._remaining.copy()
+    rem = sw.remaining
     prog = np.zeros(sw.n)
     corr = np.zeros(sw.n)
     X, Y = [], []
@@ -158,7 +158,7 @@ def _branch(env, policy, model, lay, obs, lat, speed, H, stride, probe):
             X.append(obs[probe].astype(np.float32))
             Y.append((d_old + e)[probe].astype(np.float32))
         res = env.step_array(k0 + d_old + e)
-        rem2 = sw._remaining.copy()
+        rem2 = sw.remaining
         prog += rem - rem2
         rem = rem2
         corr += res.info["filter_correction"]
@@ -275,6 +275,16 @@ def train_progress(cfg, out, resume: bool = False, progress: bool = True, comman
 
         bar = tqdm(total=cfg.steps, desc=f"ma-icbf fp m={cfg.agents} {cfg.world}", unit="step", file=sys.stderr,
                    mininterval=2.0)
+    def end_round(row, head: str):
+        """Evaluate every eval_every env steps (and at the end), log the round, show it."""
+        if rnd % max(1, cfg.eval_every // cfg.episode_steps) == 0 or step_done >= cfg.steps:
+            do_eval(row)
+        else:
+            log.append(**row)
+        if bar is not None:
+            bar.write(f"round {rnd}: {head} modified {row['frac_modified']:.3f} "
+                      f"reach {row.get('eval_reach_rate', float('nan')):.3f}")
+
     do_eval({"step": 0, "wall_s": 0.0})
     carry: dict = {}
     for rnd in range(1, n_rounds + 1):
@@ -292,18 +302,12 @@ def train_progress(cfg, out, resume: bool = False, progress: bool = True, comman
             row = {"step": step_done, "round": rnd, "wall_s": round(time.perf_counter() - t0, 1), "samples": len(X),
                    "ret_mean": ret, "adv_abs_mean": float(np.abs(A).mean()), "adv_weight_max": float(w.max()),
                    "loss_policy": lp, "frac_modified": frac_mod}
-            if rnd % max(1, cfg.eval_every // cfg.episode_steps) == 0 or step_done >= cfg.steps:
-                do_eval(row)
-            else:
-                log.append(**row)
-            if bar is not None:
-                bar.write(f"round {rnd}: branch return {ret:.4f} |A| {row['adv_abs_mean']:.4f} "
-                          f"modified {frac_mod:.3f} reach {row.get('eval_reach_rate', float('nan')):.3f}")
+            end_round(row, f"branch return {ret:.4f} |A| {row['adv_abs_mean']:.4f}")
             continue
         noise = segment_noise(sw.n, rng, cfg.fp_lat, (cfg.fp_speed_lo, cfg.fp_speed_hi))
         o, _ = env.reset(seed=int(rng.integers(1 << 30)))
         obs = np.stack([o[a] for a in base.possible_agents])
-        rem = sw._remaining.copy()
+        rem = sw.remaining
         obs_k, tgt_k, t_k = [], [], []
         prog = np.zeros((T, sw.n))
         corr = np.zeros((T, sw.n))
@@ -320,7 +324,7 @@ def train_progress(cfg, out, resume: bool = False, progress: bool = True, comman
                 tgt_k.append((d_old + e).astype(np.float32))
                 t_k.append(t)
             res = env.step_array(u)
-            rem2 = sw._remaining.copy()
+            rem2 = sw.remaining
             prog[t] = rem - rem2
             rem = rem2
             corr[t] = res.info["filter_correction"]
@@ -352,13 +356,7 @@ def train_progress(cfg, out, resume: bool = False, progress: bool = True, comman
                "samples": len(X), "ret_mean": float(Rt.mean()), "ret_std": float(Rt.std()),
                "value_r2": float(1 - np.var(adv) / max(np.var(Rt), 1e-12)), "adv_weight_max": float(w.max()),
                "loss_value": lv, "loss_policy": lp, "frac_modified": n_mod / (T * sw.n)}
-        if rnd % max(1, cfg.eval_every // cfg.episode_steps) == 0 or step_done >= cfg.steps:
-            do_eval(row)
-        else:
-            log.append(**row)
-        if bar is not None:
-            bar.write(f"round {rnd}: return {row['ret_mean']:.4f} (V r2 {row['value_r2']:.2f}) "
-                      f"modified {row['frac_modified']:.3f} reach {row.get('eval_reach_rate', float('nan')):.3f}")
+        end_round(row, f"return {row['ret_mean']:.4f} (V r2 {row['value_r2']:.2f})")
     if bar is not None:
         bar.close()
     env.close()
