@@ -86,6 +86,15 @@ class MAICBFConfig:
     fp_fit_steps: int = 400  # Adam steps per round (value net, then controller)
     fp_paired: bool = False  # advantage from mirrored branches of the same swarm (common random numbers)
     fp_probe_frac: float = 0.15  # paired: fraction of the agents that explore in a branch pair
+    # "es": evolution strategies on the swarm's progress through the filter (ma_icbf_es.py)
+    es_params: str = "last"  # which controller parameters ES perturbs: last | head | all
+    es_pairs: int = 8  # antithetic pairs per generation
+    es_sigma: float = 0.02  # perturbation scale (parameter units)
+    es_lr: float = 0.01  # Adam step on the parameters
+    es_horizon: int = 400  # steps of each candidate episode
+    es_seeds: int = 2  # episodes (env seeds, shared by all candidates of a generation) per candidate
+    es_w_trigger: float = 0.5  # fitness cost of the trigger rate, in units of progress (fraction of v_max)
+    es_weight_decay: float = 0.0  # pull on theta towards 0 (delta = 0 is k(x) when the last layer is ES's)
 
     def as_dict(self) -> dict:
         d = asdict(self)
@@ -421,6 +430,10 @@ def train(cfg: MAICBFConfig, out: str | Path, resume: bool = False, progress: bo
 
 
 def _train(cfg: MAICBFConfig, out, resume: bool, progress: bool, command: str | None):
+    if cfg.objective == "es":
+        from .ma_icbf_es import train_es
+
+        return train_es(cfg, out, resume=resume, progress=progress, command=command)
     if cfg.objective == "filtered-progress":
         from .ma_icbf_progress import train_progress
 
@@ -463,9 +476,10 @@ def train_cli(argv: list[str]) -> int:
     p.add_argument("--init-certificate", default=None, help="start the certificate from this ma-icbf checkpoint")
     p.add_argument("--init-from", default=None,
                    help="start both networks from this ma-icbf checkpoint (continue a shipped controller)")
-    p.add_argument("--objective", choices=["icbf", "filtered-progress"], default=d.objective,
+    p.add_argument("--objective", choices=["icbf", "filtered-progress", "es"], default=d.objective,
                    help="icbf: the paper's loss (+ options above); filtered-progress: advantage-weighted regression "
-                        "on the route progress bought through the safety filter (docs/learning.md, fourth pass)")
+                        "on the route progress bought through the safety filter (docs/learning.md, fourth pass); "
+                        "es: evolution strategies on the whole swarm's progress through the filter (fifth pass)")
     p.add_argument("--fp-horizon", type=positive_int, default=d.fp_horizon, help="filtered-progress: return horizon (steps)")
     p.add_argument("--fp-lat", type=float, default=d.fp_lat, help="filtered-progress: lateral exploration (m)")
     p.add_argument("--fp-speed", type=positive_float, nargs=2, default=[d.fp_speed_lo, d.fp_speed_hi],
@@ -479,7 +493,19 @@ def train_cli(argv: list[str]) -> int:
                    help="filtered-progress: advantages from mirrored branches of the same swarm instead of a value net")
     p.add_argument("--fp-probe-frac", type=positive_float, default=d.fp_probe_frac,
                    help="filtered-progress --fp-paired: fraction of the agents exploring in each branch pair")
+    p.add_argument("--es-params", choices=["last", "head", "all"], default=d.es_params,
+                   help="es: the controller parameters perturbed (output layer, head MLP, all)")
+    p.add_argument("--es-pairs", type=positive_int, default=d.es_pairs, help="es: antithetic pairs per generation")
+    p.add_argument("--es-sigma", type=positive_float, default=d.es_sigma, help="es: perturbation scale")
+    p.add_argument("--es-lr", type=positive_float, default=d.es_lr, help="es: Adam step size")
+    p.add_argument("--es-horizon", type=positive_int, default=d.es_horizon, help="es: steps per candidate episode")
+    p.add_argument("--es-seeds", type=positive_int, default=d.es_seeds, help="es: episodes per candidate")
+    p.add_argument("--es-w-trigger", type=float, default=d.es_w_trigger,
+                   help="es: fitness cost of the filter's trigger rate (progress units)")
+    p.add_argument("--es-weight-decay", type=float, default=d.es_weight_decay, help="es: pull of theta towards 0")
     a = p.parse_args(argv)
+    if a.objective == "es" and (a.es_w_trigger < 0 or a.es_weight_decay < 0):
+        p.error("--es-w-trigger and --es-weight-decay must be >= 0")
     if a.objective == "filtered-progress":
         if a.fp_probe_frac > 1:
             p.error("--fp-probe-frac must be in (0, 1]")
@@ -493,8 +519,9 @@ def train_cli(argv: list[str]) -> int:
         p.error("--w-filter > 0 needs --collect-safety (the filter's actions are its target)")
     if a.w_goal_free > 0 and not a.collect_safety:
         p.error("--w-goal-free > 0 needs --collect-safety")
-    if a.zero_init and a.init_from:
-        p.error("--zero-init and --init-from exclude each other")
+    if a.zero_init and a.init_from and a.objective != "es":
+        p.error("--zero-init and --init-from exclude each other (except with --objective es: load, then zero "
+                "the controller's last layer)")
     if min(a.w_deriv, a.w_goal, a.w_filter, a.w_goal_free, a.w_progress) < 0:
         p.error("loss weights must be >= 0")
     if a.explore_noise < 0:
@@ -513,7 +540,10 @@ def train_cli(argv: list[str]) -> int:
                                            progress_horizon=a.progress_horizon, filter_mode=a.filter_mode),
                        objective=a.objective, fp_horizon=a.fp_horizon, fp_lat=a.fp_lat, fp_speed_lo=a.fp_speed[0],
                        fp_speed_hi=a.fp_speed[1], fp_corr_penalty=a.fp_corr_penalty, fp_beta=a.fp_beta,
-                       fp_fit_steps=a.fp_fit_steps, fp_paired=a.fp_paired, fp_probe_frac=a.fp_probe_frac)
+                       fp_fit_steps=a.fp_fit_steps, fp_paired=a.fp_paired, fp_probe_frac=a.fp_probe_frac,
+                       es_params=a.es_params, es_pairs=a.es_pairs, es_sigma=a.es_sigma, es_lr=a.es_lr,
+                       es_horizon=a.es_horizon, es_seeds=a.es_seeds, es_w_trigger=a.es_w_trigger,
+                       es_weight_decay=a.es_weight_decay)
     command = "maicbf train ma-icbf " + " ".join(shlex.quote(x) for x in argv)
     t0 = time.perf_counter()
     _train(cfg, a.out, resume=a.resume, progress=not a.quiet, command=command)

@@ -1,0 +1,225 @@
+"""MA-ICBF's controller tuned by evolution strategies on the SWARM's progress through the filter
+(fifth pass, issue 7).
+
+    maicbf train ma-icbf --objective es --agents 64 --world maze --steps 400000 \\
+        --init-from maicbf_env/checkpoints/ma-icbf_maze_m16.pt --zero-init --out runs/es_maze
+
+Why (docs/learning.md, "Fifth pass"): the fourth pass measured that one agent's own choice explains
+R^2 = 0.03 of its progress through the filter (``benchmarks/leverage_probe.py``), so every
+per-agent credit (the loss of eq. ``loss_h``, its filter terms, advantage-weighted regression) is
+noise.  What the altitude layers showed (issue 13) is that the gain lies in a rule EVERY agent
+shares.  Evolution strategies score exactly that: one perturbation of the shared controller is
+applied to every agent at once, and it is judged by the whole swarm's outcome.
+
+The scheme is OpenAI-ES (Salimans et al. 2017) with antithetic pairs and common random numbers:
+
+1. theta = the chosen parameters of the controller (``es_params``: its last layer, the whole
+   head MLP, or every parameter), flattened.
+2. Each generation draws ``es_pairs`` directions eps_i ~ N(0, I) and ``es_seeds`` env seeds; each
+   candidate theta +- sigma eps_i runs the filtered closed loop (``ICBFSafetyWrapper``, the test
+   settings) for ``es_horizon`` steps from each seed, every candidate from the same starts.
+3. Fitness of a candidate = the swarm's mean route progress per agent-second, as a fraction of the
+   envelope speed, minus ``es_w_trigger`` times the fraction of agent-steps the filter triggered,
+   averaged over the seeds.  Route progress (``Swarm.remaining``, the maze route distance) is the
+   smooth form of the reach rate: an agent that reaches its goal has made all of its progress.
+4. Centred ranks over the 2 x ``es_pairs`` fitnesses; gradient
+   g = sum_i (rank_i^+ - rank_i^-) eps_i / (2 es_pairs sigma); Adam ascent on theta.
+
+``--zero-init`` with ``--init-from``: load both networks (the features of a controller trained by
+the paper's loss) and zero the controller's last layer, so generation 0 is exactly k(x), the
+baseline to beat.  The certificate is copied and not trained here (it shapes nothing in this
+objective; the filter's guarantee never rests on it).  The budget ``cfg.steps`` counts every env
+step of every candidate's episodes.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.nn.utils import parameters_to_vector, vector_to_parameters
+
+from .checkpoint import check_layout, load_checkpoint, load_state, save_checkpoint
+from .training import TrainLog, evaluate
+
+__all__ = ["es_parameters", "centred_ranks", "es_gradient", "swarm_fitness", "train_es"]
+
+ES_PARAMS = ("last", "head", "all")
+
+
+def es_parameters(controller, which: str) -> list[torch.nn.Parameter]:
+    """The controller parameters ES perturbs: ``last`` (the output layer), ``head`` (the MLP after the
+    PointNet encoders) or ``all``."""
+    if which == "last":
+        return list(controller.head[-1].parameters())
+    if which == "head":
+        return list(controller.head.parameters())
+    if which == "all":
+        return list(controller.parameters())
+    raise ValueError(f"es_params must be one of {ES_PARAMS}, got {which!r}")
+
+
+def centred_ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks scaled to [-0.5, 0.5] (ties broken by order): ES's fitness shaping, invariant to the
+    fitness's scale and robust to one outlying episode."""
+    x = np.asarray(x, dtype=float).ravel()
+    if x.size < 2:
+        return np.zeros_like(x)
+    r = np.empty(x.size)
+    r[np.argsort(x, kind="stable")] = np.arange(x.size)
+    return r / (x.size - 1) - 0.5
+
+
+def es_gradient(eps: np.ndarray, f_plus: np.ndarray, f_minus: np.ndarray, sigma: float) -> np.ndarray:
+    """Antithetic ES estimate of grad E[F(theta + sigma eps)] from centred ranks: (P, D) directions,
+    (P,) fitnesses of theta + sigma eps_i and theta - sigma eps_i."""
+    P = len(eps)
+    r = centred_ranks(np.concatenate([f_plus, f_minus]))
+    return (r[:P] - r[P:]) @ eps / (2 * P * sigma)
+
+
+def swarm_fitness(env, policy, seeds, horizon: int, w_trigger: float) -> dict[str, float]:
+    """Run ``policy`` through the wrapped ``env`` for ``horizon`` steps from each seed; the swarm's
+    progress (fraction of the envelope speed, per agent-second), trigger rate and fitness, means
+    over the seeds."""
+    base = env.unwrapped
+    sw = base.swarm
+    dt, v = sw.config.dt, float(sw.model.v_max)
+    prog, trig, reach = [], [], []
+    for s in seeds:
+        o, _ = env.reset(seed=int(s))
+        obs = np.stack([o[a] for a in base.possible_agents])
+        rem0 = sw.remaining
+        n_trig = 0
+        reached = np.zeros(sw.n, dtype=bool)
+        for _ in range(horizon):
+            res = env.step_array(policy.act(obs))
+            n_trig += int(np.count_nonzero(res.info["filter_triggered"]))
+            reached |= res.info["reached"]
+            obs = res.obs
+            if res.truncated.any() or res.terminated.all():
+                break
+        prog.append(float(np.mean(rem0 - sw.remaining)) / (horizon * dt * v))
+        trig.append(n_trig / (horizon * sw.n))
+        reach.append(float(reached.mean()))
+    p, t = float(np.mean(prog)), float(np.mean(trig))
+    return {"progress": p, "trigger_rate": t, "reach": float(np.mean(reach)), "fitness": p - w_trigger * t}
+
+
+def train_es(cfg, out, resume: bool = False, progress: bool = True, command: str | None = None):
+    """OpenAI-ES on the filtered swarm (module notes).  ``cfg``: ``MAICBFConfig`` with objective "es";
+    budget = ``cfg.steps`` env steps over all candidates' episodes."""
+    from maicbf_env.env import parallel_env
+    from maicbf_env.wrappers import FilterConfig, ICBFSafetyWrapper
+
+    from .ma_icbf import METHOD, MAICBFPolicy, _env_kwargs
+
+    if resume:
+        raise ValueError("--resume is not supported with --objective es (continue with --init-from OUT/last.pt)")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    env = ICBFSafetyWrapper(parallel_env(**_env_kwargs(cfg, max_steps=cfg.es_horizon + 1)),
+                            config=FilterConfig(mode=cfg.collect_safety or "mpc-icbf"))
+    sw = env.unwrapped.swarm
+    lay, model = sw.layout, sw.model
+    policy = MAICBFPolicy(lay, model, cfg, sw.config.agent_radius)
+    for src, nets in ((cfg.init_from, ("controller", "certificate")), (cfg.init_certificate, ("certificate",))):
+        if src:
+            ck = load_checkpoint(src, method=METHOD)
+            check_layout(src, ck["config"]["layout"], lay)
+            for name in nets:
+                load_state(getattr(policy, name), ck["state"].get(name), src, name)
+    if cfg.zero_init or not cfg.init_from:  # generation 0 = k(x) exactly
+        with torch.no_grad():
+            policy.controller.head[-1].weight.zero_()
+            policy.controller.head[-1].bias.zero_()
+    params = es_parameters(policy.controller, cfg.es_params)
+    theta = parameters_to_vector(params).detach().double().numpy().copy()
+    D, P = theta.size, cfg.es_pairs
+    adam_m, adam_v = np.zeros(D), np.zeros(D)
+    b1, b2 = 0.9, 0.999
+
+    def set_theta(x: np.ndarray) -> None:
+        with torch.no_grad():
+            vector_to_parameters(torch.as_tensor(x, dtype=torch.float32), params)
+
+    log = TrainLog(out)
+    eval_kwargs = _env_kwargs(cfg, max_steps=cfg.eval_steps)
+    eval_seeds = [10_000 + i for i in range(cfg.eval_seeds)]
+    per_gen = 2 * P * cfg.es_seeds * cfg.es_horizon
+    n_gen = max(1, cfg.steps // per_gen)
+    t0 = time.perf_counter()
+    step_done, gen = 0, 0
+
+    def save(name: str):
+        extra = {"step": step_done, "wall_s": time.perf_counter() - t0, "command": command or "",
+                 "env_steps": step_done, "agent_samples": step_done * sw.n, "generation": gen}
+        return save_checkpoint(out / name, method=METHOD,
+                               config={"train": cfg.as_dict(), "layout": lay.as_dict(), "dynamics": model.name,
+                                       "agent_radius": policy.agent_radius}, state=policy.state(), extra=extra)
+
+    def do_eval(row):
+        set_theta(theta)
+        row.update(evaluate(policy, eval_kwargs, seeds=eval_seeds, safety="mpc-icbf",
+                            extra_keys=("mpc_icbf_triggers",)))
+        log.append(**row)
+        log.plot(["fitness_mean", "fitness_best", "progress_mean", "trigger_rate_mean", "eval_reach_rate",
+                  "eval_mpc_icbf_triggers"], title=f"ma-icbf es, {cfg.agents} agents, {cfg.world}")
+        save("last.pt")
+        save(f"step_{step_done}.pt")
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_gen * per_gen, desc=f"ma-icbf es m={cfg.agents} {cfg.world}", unit="step",
+                   file=sys.stderr, mininterval=2.0)
+    eval_every_gen = max(1, math.ceil(cfg.eval_every / per_gen))
+    do_eval({"step": 0, "generation": 0, "wall_s": 0.0})
+    for gen in range(1, n_gen + 1):
+        seeds = rng.integers(1 << 30, size=cfg.es_seeds)
+        eps = rng.standard_normal((P, D))
+        fits = {+1: [], -1: []}
+        stats = []
+        for i in range(P):
+            for sign in (+1, -1):
+                set_theta(theta + sign * cfg.es_sigma * eps[i])
+                f = swarm_fitness(env, policy, seeds, cfg.es_horizon, cfg.es_w_trigger)
+                fits[sign].append(f["fitness"])
+                stats.append(f)
+                step_done += cfg.es_seeds * cfg.es_horizon
+                if bar is not None:
+                    bar.update(cfg.es_seeds * cfg.es_horizon)
+        fp, fm = np.array(fits[+1]), np.array(fits[-1])
+        g = es_gradient(eps, fp, fm, cfg.es_sigma) - cfg.es_weight_decay * theta
+        adam_m = b1 * adam_m + (1 - b1) * g
+        adam_v = b2 * adam_v + (1 - b2) * g * g
+        theta = theta + cfg.es_lr * (adam_m / (1 - b1 ** gen)) / (np.sqrt(adam_v / (1 - b2 ** gen)) + 1e-8)
+        set_theta(theta)
+        allf = np.concatenate([fp, fm])
+        row = {"step": step_done, "generation": gen, "wall_s": round(time.perf_counter() - t0, 1),
+               "fitness_mean": float(allf.mean()), "fitness_best": float(allf.max()),
+               "fitness_spread": float(np.mean(np.abs(fp - fm))),
+               "progress_mean": float(np.mean([s["progress"] for s in stats])),
+               "trigger_rate_mean": float(np.mean([s["trigger_rate"] for s in stats])),
+               "reach_mean": float(np.mean([s["reach"] for s in stats])),
+               "theta_norm": float(np.linalg.norm(theta)), "grad_norm": float(np.linalg.norm(g))}
+        if gen % eval_every_gen == 0 or gen == n_gen:
+            do_eval(row)
+        else:
+            log.append(**row)
+        if bar is not None:
+            bar.write(f"gen {gen}: fitness {row['fitness_mean']:.4f} (best {row['fitness_best']:.4f}) "
+                      f"progress {row['progress_mean']:.4f} trig {row['trigger_rate_mean']:.4f} "
+                      f"|theta| {row['theta_norm']:.3f} eval reach {row.get('eval_reach_rate', float('nan')):.3f}")
+    if bar is not None:
+        bar.close()
+    env.close()
+    save("final.pt")
+    return policy
