@@ -85,3 +85,29 @@ def test_cli_checks_the_es_options(tmp_path):
         train_cli(base + ["--es-params", "first"])
     with pytest.raises(SystemExit):  # zero-init with init-from is for ES only
         train_cli(["--out", str(tmp_path), "--steps", "10", "--zero-init", "--init-from", "x.pt"])
+
+
+def test_against_a_reference_only_the_excess_filter_work_costs():
+    env = ICBFSafetyWrapper(maicbf_env.parallel_env(n_agents=8, world="maze", max_steps=100))
+    from maicbf_env.policies import make
+
+    nominal = make("nominal", env)
+    own = swarm_fitness(env, nominal, [3], horizon=40, w_trigger=10.0, w_modified=10.0)
+    same = swarm_fitness(env, nominal, [3], horizon=40, w_trigger=10.0, w_modified=10.0, reference=own)
+    assert same["fitness"] == pytest.approx(same["progress"])  # no more filter work than itself: no cost
+    stricter = dict(own, trigger_rate=own["trigger_rate"] - 0.01, modified_rate=own["modified_rate"] - 0.02)
+    f = swarm_fitness(env, nominal, [3], horizon=40, w_trigger=10.0, w_modified=10.0, reference=stricter)
+    assert f["fitness"] == pytest.approx(f["progress"] - 10.0 * 0.01 - 10.0 * 0.02)
+
+
+def test_a_tiny_es_run_against_k_of_x_logs_the_gain_over_it(tmp_path):
+    cfg = MAICBFConfig(agents=8, world="maze", steps=(2 * 2 + 1) * 20, eval_every=10 ** 6, eval_steps=10,
+                       eval_seeds=1, point_hidden=(8, 16), hidden=(16,), objective="es", es_pairs=2, es_seeds=1,
+                       es_horizon=20, es_reference="nominal", es_w_trigger=10.0, es_w_modified=10.0, seed=0)
+    train_es(cfg, tmp_path, progress=False)
+    head, row = (tmp_path / "log.csv").read_text().splitlines()[:3:2]
+    cols = dict(zip(head.split(","), row.split(",")))
+    assert cols["generation"] == "1" and float(cols["ref_progress"]) > 0
+    assert float(cols["progress_gain"]) == pytest.approx(float(cols["progress_mean"]) - float(cols["ref_progress"]))
+    with pytest.raises(ValueError, match="es_reference"):
+        train_es(MAICBFConfig(**{**cfg.__dict__, "es_reference": "greedy"}), tmp_path / "x", progress=False)

@@ -94,6 +94,8 @@ class MAICBFConfig:
     es_horizon: int = 400  # steps of each candidate episode
     es_seeds: int = 2  # episodes (env seeds, shared by all candidates of a generation) per candidate
     es_w_trigger: float = 0.5  # fitness cost of the trigger rate, in units of progress (fraction of v_max)
+    es_w_modified: float = 0.0  # fitness cost of the modified rate (agent-steps the filter changed)
+    es_reference: str | None = None  # "nominal": the costs apply to the rates above k(x)'s on the same starts
     es_weight_decay: float = 0.0  # pull on theta towards 0 (delta = 0 is k(x) when the last layer is ES's)
 
     def as_dict(self) -> dict:
@@ -502,10 +504,14 @@ def train_cli(argv: list[str]) -> int:
     p.add_argument("--es-seeds", type=positive_int, default=d.es_seeds, help="es: episodes per candidate")
     p.add_argument("--es-w-trigger", type=float, default=d.es_w_trigger,
                    help="es: fitness cost of the filter's trigger rate (progress units)")
+    p.add_argument("--es-w-modified", type=float, default=d.es_w_modified,
+                   help="es: fitness cost of the fraction of agent-steps whose proposal the filter changed")
+    p.add_argument("--es-reference", choices=["nominal"], default=None,
+                   help="es: charge only the trigger / modified rates above k(x)'s on the same starts")
     p.add_argument("--es-weight-decay", type=float, default=d.es_weight_decay, help="es: pull of theta towards 0")
     a = p.parse_args(argv)
-    if a.objective == "es" and (a.es_w_trigger < 0 or a.es_weight_decay < 0):
-        p.error("--es-w-trigger and --es-weight-decay must be >= 0")
+    if a.objective == "es" and min(a.es_w_trigger, a.es_w_modified, a.es_weight_decay) < 0:
+        p.error("--es-w-trigger, --es-w-modified and --es-weight-decay must be >= 0")
     if a.objective == "filtered-progress":
         if a.fp_probe_frac > 1:
             p.error("--fp-probe-frac must be in (0, 1]")
@@ -543,6 +549,7 @@ def train_cli(argv: list[str]) -> int:
                        fp_fit_steps=a.fp_fit_steps, fp_paired=a.fp_paired, fp_probe_frac=a.fp_probe_frac,
                        es_params=a.es_params, es_pairs=a.es_pairs, es_sigma=a.es_sigma, es_lr=a.es_lr,
                        es_horizon=a.es_horizon, es_seeds=a.es_seeds, es_w_trigger=a.es_w_trigger,
+                       es_w_modified=a.es_w_modified, es_reference=a.es_reference,
                        es_weight_decay=a.es_weight_decay)
     command = "maicbf train ma-icbf " + " ".join(shlex.quote(x) for x in argv)
     t0 = time.perf_counter()

@@ -19,8 +19,12 @@ The scheme is OpenAI-ES (Salimans et al. 2017) with antithetic pairs and common 
    candidate theta +- sigma eps_i runs the filtered closed loop (``ICBFSafetyWrapper``, the test
    settings) for ``es_horizon`` steps from each seed, every candidate from the same starts.
 3. Fitness of a candidate = the swarm's mean route progress per agent-second, as a fraction of the
-   envelope speed, minus ``es_w_trigger`` times the fraction of agent-steps the filter triggered,
-   averaged over the seeds.  Route progress (``Swarm.remaining``, the maze route distance) is the
+   envelope speed, minus ``es_w_trigger`` times the fraction of agent-steps the filter triggered and
+   ``es_w_modified`` times the fraction whose proposal it changed, averaged over the seeds (a first
+   run without the modified cost learned to propose beyond the envelope and let the filter trim
+   it: 8% more reach, 4x the modified agent-steps).  ``es_reference="nominal"``: k(x) runs the same
+   starts each generation and the costs apply only to the rates above k(x)'s (hinges), so the
+   fitness asks for the most progress with no more filter work than k(x).  Route progress (``Swarm.remaining``, the maze route distance) is the
    smooth form of the reach rate: an agent that reaches its goal has made all of its progress.
 4. Centred ranks over the 2 x ``es_pairs`` fitnesses; gradient
    g = sum_i (rank_i^+ - rank_i^-) eps_i / (2 es_pairs sigma); Adam ascent on theta.
@@ -82,32 +86,43 @@ def es_gradient(eps: np.ndarray, f_plus: np.ndarray, f_minus: np.ndarray, sigma:
     return (r[:P] - r[P:]) @ eps / (2 * P * sigma)
 
 
-def swarm_fitness(env, policy, seeds, horizon: int, w_trigger: float) -> dict[str, float]:
+def swarm_fitness(env, policy, seeds, horizon: int, w_trigger: float, w_modified: float = 0.0,
+                  reference: dict | None = None) -> dict[str, float]:
     """Run ``policy`` through the wrapped ``env`` for ``horizon`` steps from each seed; the swarm's
-    progress (fraction of the envelope speed, per agent-second), trigger rate and fitness, means
-    over the seeds."""
+    progress (fraction of the envelope speed, per agent-second), trigger rate, modified rate (the
+    fraction of agent-steps whose proposal the filter changed) and fitness = progress - w_trigger
+    trigger rate - w_modified modified rate, means over the seeds.  With ``reference`` (this
+    function's result for another policy on the same seeds, e.g. k(x)), the costs apply only to
+    the excess over the reference's rates: max(0, rate - rate_ref), a penalty form of "no more
+    filter work than the reference"."""
     base = env.unwrapped
     sw = base.swarm
     dt, v = sw.config.dt, float(sw.model.v_max)
-    prog, trig, reach = [], [], []
+    prog, trig, mod, reach = [], [], [], []
     for s in seeds:
         o, _ = env.reset(seed=int(s))
         obs = np.stack([o[a] for a in base.possible_agents])
         rem0 = sw.remaining
-        n_trig = 0
+        n_trig = n_mod = 0
         reached = np.zeros(sw.n, dtype=bool)
         for _ in range(horizon):
             res = env.step_array(policy.act(obs))
             n_trig += int(np.count_nonzero(res.info["filter_triggered"]))
+            n_mod += int(np.count_nonzero(res.info["filter_modified"]))
             reached |= res.info["reached"]
             obs = res.obs
             if res.truncated.any() or res.terminated.all():
                 break
         prog.append(float(np.mean(rem0 - sw.remaining)) / (horizon * dt * v))
         trig.append(n_trig / (horizon * sw.n))
+        mod.append(n_mod / (horizon * sw.n))
         reach.append(float(reached.mean()))
-    p, t = float(np.mean(prog)), float(np.mean(trig))
-    return {"progress": p, "trigger_rate": t, "reach": float(np.mean(reach)), "fitness": p - w_trigger * t}
+    p, t, m = float(np.mean(prog)), float(np.mean(trig)), float(np.mean(mod))
+    ct, cm = t, m
+    if reference is not None:
+        ct, cm = max(0.0, t - reference["trigger_rate"]), max(0.0, m - reference["modified_rate"])
+    return {"progress": p, "trigger_rate": t, "modified_rate": m, "reach": float(np.mean(reach)),
+            "fitness": p - w_trigger * ct - w_modified * cm}
 
 
 def train_es(cfg, out, resume: bool = False, progress: bool = True, command: str | None = None):
@@ -139,6 +154,13 @@ def train_es(cfg, out, resume: bool = False, progress: bool = True, command: str
         with torch.no_grad():
             policy.controller.head[-1].weight.zero_()
             policy.controller.head[-1].bias.zero_()
+    nominal = None
+    if cfg.es_reference == "nominal":
+        from maicbf_env.policies import make
+
+        nominal = make("nominal", env)
+    elif cfg.es_reference is not None:
+        raise ValueError(f"es_reference must be None or 'nominal', got {cfg.es_reference!r}")
     params = es_parameters(policy.controller, cfg.es_params)
     theta = parameters_to_vector(params).detach().double().numpy().copy()
     D, P = theta.size, cfg.es_pairs
@@ -152,7 +174,7 @@ def train_es(cfg, out, resume: bool = False, progress: bool = True, command: str
     log = TrainLog(out)
     eval_kwargs = _env_kwargs(cfg, max_steps=cfg.eval_steps)
     eval_seeds = [10_000 + i for i in range(cfg.eval_seeds)]
-    per_gen = 2 * P * cfg.es_seeds * cfg.es_horizon
+    per_gen = (2 * P + (nominal is not None)) * cfg.es_seeds * cfg.es_horizon
     n_gen = max(1, cfg.steps // per_gen)
     t0 = time.perf_counter()
     step_done, gen = 0, 0
@@ -187,10 +209,16 @@ def train_es(cfg, out, resume: bool = False, progress: bool = True, command: str
         eps = rng.standard_normal((P, D))
         fits = {+1: [], -1: []}
         stats = []
+        ref = None
+        if nominal is not None:  # k(x) on the same starts: the rates not to exceed, and a progress yardstick
+            ref = swarm_fitness(env, nominal, seeds, cfg.es_horizon, 0.0)
+            step_done += cfg.es_seeds * cfg.es_horizon
+            if bar is not None:
+                bar.update(cfg.es_seeds * cfg.es_horizon)
         for i in range(P):
             for sign in (+1, -1):
                 set_theta(theta + sign * cfg.es_sigma * eps[i])
-                f = swarm_fitness(env, policy, seeds, cfg.es_horizon, cfg.es_w_trigger)
+                f = swarm_fitness(env, policy, seeds, cfg.es_horizon, cfg.es_w_trigger, cfg.es_w_modified, ref)
                 fits[sign].append(f["fitness"])
                 stats.append(f)
                 step_done += cfg.es_seeds * cfg.es_horizon
@@ -208,8 +236,15 @@ def train_es(cfg, out, resume: bool = False, progress: bool = True, command: str
                "fitness_spread": float(np.mean(np.abs(fp - fm))),
                "progress_mean": float(np.mean([s["progress"] for s in stats])),
                "trigger_rate_mean": float(np.mean([s["trigger_rate"] for s in stats])),
+               "modified_rate_mean": float(np.mean([s["modified_rate"] for s in stats])),
                "reach_mean": float(np.mean([s["reach"] for s in stats])),
                "theta_norm": float(np.linalg.norm(theta)), "grad_norm": float(np.linalg.norm(g))}
+        if ref is not None:  # comparable across generations: the candidates against k(x) on the same starts
+            row.update(ref_progress=ref["progress"], ref_trigger_rate=ref["trigger_rate"],
+                       ref_modified_rate=ref["modified_rate"],
+                       progress_gain=row["progress_mean"] - ref["progress"],
+                       trigger_excess=row["trigger_rate_mean"] - ref["trigger_rate"],
+                       modified_excess=row["modified_rate_mean"] - ref["modified_rate"])
         if gen % eval_every_gen == 0 or gen == n_gen:
             do_eval(row)
         else:
@@ -217,6 +252,7 @@ def train_es(cfg, out, resume: bool = False, progress: bool = True, command: str
         if bar is not None:
             bar.write(f"gen {gen}: fitness {row['fitness_mean']:.4f} (best {row['fitness_best']:.4f}) "
                       f"progress {row['progress_mean']:.4f} trig {row['trigger_rate_mean']:.4f} "
+                      f"mod {row['modified_rate_mean']:.4f} "
                       f"|theta| {row['theta_norm']:.3f} eval reach {row.get('eval_reach_rate', float('nan')):.3f}")
     if bar is not None:
         bar.close()
