@@ -2,13 +2,18 @@
 
     python benchmarks/probe_ma_icbf.py alone --seeds 7 8 --paths nominal runs/x/final.pt
     python benchmarks/probe_ma_icbf.py delta --paths runs/x/final.pt runs/y/final.pt
+    python benchmarks/probe_ma_icbf.py work --world empty --steps 600 --seeds 0 --paths nominal runs/x/final.pt
 
 ``alone``: maze episodes (n agents, ``--steps``) through ``rollout`` with ``safety=None`` (agents pass
 through each other: a reach ceiling, not a method).  ``delta``: on the states of one k(x) + filter
 episode (n = 256, seed 7, every 10th of 400 steps), the mean |delta| / u_max of each checkpoint's
 learned part, its 99th percentile, and the along-route velocity change it adds over k(x) after
 1 s of constant input, in units of the speed envelope V (negative = it slows the agent).
-docs/learning.md ("Third pass") has the results.
+``work``: what the filter does with each controller's proposals under ``ICBFSafetyWrapper`` (n
+agents, ``--world``): agent-steps whose proposal lies outside the input limits, that the filter
+modified, that triggered the MPC-ICBF (a certified row violated), modified without a trigger (the
+envelope box or the trust region clipped it), and the mean over steps of the agents' mean
+largest per-axis speed.  docs/learning.md ("Third pass", "Fifth pass") has the results.
 """
 
 from __future__ import annotations
@@ -30,7 +35,8 @@ from maicbf_env.runner import rollout  # noqa: E402
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("what", choices=["alone", "delta"])
+    p.add_argument("what", choices=["alone", "delta", "work"])
+    p.add_argument("--world", choices=["maze", "empty"], default="maze", help="work only")
     p.add_argument("--paths", nargs="+", required=True, help="ma-icbf checkpoints, or 'nominal' (alone only)")
     p.add_argument("--n", type=int, default=256)
     p.add_argument("--steps", type=int, default=2000)
@@ -46,6 +52,8 @@ def main(argv=None) -> int:
                 print(f"{c[-40:]:>40} alone s{s}: reach {r['reach_rate']:.3f} ca {r['collision_avoidance_pct']:.2f} "
                       f"collided {r['n_collided']} dl {r['deadlocks']} ({time.perf_counter() - t0:.0f}s)", flush=True)
         return 0
+    if a.what == "work":
+        return _work(a)
     if "nominal" in a.paths:
         p.error("delta: 'nominal' has no learned part")
     kept = []
@@ -62,6 +70,40 @@ def main(argv=None) -> int:
             dv = ((delta @ pol.progress_gain.T) / pol.progress_speed * w).sum(-1)
         print(f"{c}: mean |delta|/u_max {d.mean():.4f}, 99th pct {d.max(-1).values.quantile(0.99):.4f}, "
               f"along-route dv/V after 1 s: mean {dv.mean():+.4f}, 1st pct {dv.quantile(0.01):+.4f} ({len(obs)} states)")
+    return 0
+
+
+def _work(a) -> int:
+    import maicbf_env
+    from maicbf_env.policies import make
+    from maicbf_env.wrappers import ICBFSafetyWrapper
+
+    for c in a.paths:
+        for s in a.seeds:
+            env = ICBFSafetyWrapper(maicbf_env.parallel_env(n_agents=a.n, world=a.world, max_steps=a.steps))
+            base = env.unwrapped
+            sw = base.swarm
+            pol = make("nominal", env) if c == "nominal" else load_policy(path=c)
+            o, _ = env.reset(seed=s)
+            obs = np.stack([o[k] for k in base.possible_agents])
+            ul = np.asarray(sw.model.u_limit)
+            vel = list(sw.model.vel_idx)
+            n = {"outside_limits": 0, "modified": 0, "triggered": 0, "modified_untriggered": 0}
+            speed = []
+            for _ in range(a.steps):
+                u = pol.act(obs)
+                res = env.step_array(u)
+                mod, trig = res.info["filter_modified"], res.info["filter_triggered"]
+                n["outside_limits"] += int((np.abs(u) > ul + 1e-9).any(axis=1).sum())
+                n["modified"] += int(mod.sum())
+                n["triggered"] += int(trig.sum())
+                n["modified_untriggered"] += int((mod & ~trig).sum())
+                speed.append(float(np.abs(sw.state[:, vel]).max(axis=1).mean()))
+                obs = res.obs
+                if res.truncated.any():
+                    break
+            print(f"{a.world} n={a.n} {c[-40:]:>40} s{s}: " + " ".join(f"{k} {v}" for k, v in n.items())
+                  + f" mean max-axis speed {np.mean(speed):.4f} m/s", flush=True)
     return 0
 
 
