@@ -50,7 +50,10 @@ class NominalPolicy(EnvPolicy):
     at a junction then pass above one another instead of meeting, and transit traffic passes over
     the agents parked on their goals; on its last leg an agent aims at its goal's altitude.  An
     agent's own altitude is its goal's altitude (which it knows) plus its goal error (the
-    observation holds positions relative to the goal).
+    observation holds positions relative to the goal).  ``layer_until`` (metres, default 0): also
+    keep the layer on the last leg while the goal is at least this far away horizontally (the
+    empty world has no waypoints, so its whole trip is the last leg: there the layers need it;
+    2 m measured best, docs/learning.md "Fifth pass").
 
     Only the proposal changes: the safety filter's claim holds for any proposal.
     """
@@ -58,7 +61,8 @@ class NominalPolicy(EnvPolicy):
     name = "nominal"
 
     def __init__(self, env, keep_right: float = 0.0, fade: float = 1.0, park_aside: float = 0.0,
-                 park_clear: float = 0.15, park_range: float = 0.6, altitude_layers: bool = False):
+                 park_clear: float = 0.15, park_range: float = 0.6, altitude_layers: bool = False,
+                 layer_until: float = 0.0):
         super().__init__(env)
         if not (np.isfinite(keep_right) and keep_right >= 0):
             raise ValueError(f"keep_right must be a finite number >= 0 (metres), got {keep_right!r}")
@@ -73,6 +77,11 @@ class NominalPolicy(EnvPolicy):
                 raise ValueError(f"{k} must be a positive number (metres), got {v!r}")
         self.keep_right, self.fade = float(keep_right), float(fade)
         self.park_aside, self.park_clear, self.park_range = float(park_aside), float(park_clear), float(park_range)
+        if not (np.isfinite(layer_until) and layer_until >= 0):
+            raise ValueError(f"layer_until must be a finite number >= 0 (metres), got {layer_until!r}")
+        if layer_until > 0 and not altitude_layers:
+            raise ValueError("layer_until needs altitude_layers=True")
+        self.layer_until = float(layer_until)
         self.layers = None
         if altitude_layers:
             sw = env.unwrapped.swarm
@@ -113,6 +122,8 @@ class NominalPolicy(EnvPolicy):
             raise ValueError(f"altitude_layers: {len(obs)} observations for an env of {len(goals_z)} agents")
         goal_err = self.layout.goal_error(obs).astype(float)
         transit = np.linalg.norm(wp[:, :2] + goal_err[:, :2], axis=1) >= 1e-4  # waypoint != goal
+        if self.layer_until > 0:  # or the goal still this far away horizontally
+            transit |= np.linalg.norm(goal_err[:, :2], axis=1) >= self.layer_until
         hx, hy = wp[:, 0], wp[:, 1]
         k = np.where(np.abs(hx) >= np.abs(hy), np.where(hx >= 0, 0, 2), np.where(hy >= 0, 1, 3))
         own_z = goals_z + goal_err[:, 2]

@@ -43,7 +43,7 @@ WORST = {"mpc_icbf_triggers": max, "deadlocks": max, "collision_avoidance_pct": 
          "reach_rate": min, "success_rate": min}
 
 
-def _episode(n, world, policy, safety, seed, steps):
+def _episode(n, world, policy, safety, seed, steps, policy_kwargs=None):
     acc = {"modified": 0, "correction": 0.0}
 
     def count(t, res):  # agent-steps the filter changed the proposal, and by how much in total
@@ -52,7 +52,7 @@ def _episode(n, world, policy, safety, seed, steps):
             acc["correction"] += float(np.sum(res.info["filter_correction"]))
 
     res = rollout({"n_agents": n, "world": world, "max_steps": steps}, policy, safety=safety, seed=seed,
-                  on_step=count)
+                  on_step=count, policy_kwargs=policy_kwargs)
     row = res.row()
     row["filter_modified"] = acc["modified"] if safety else None
     row["filter_correction_sum"] = acc["correction"] if safety else None

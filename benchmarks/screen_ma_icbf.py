@@ -5,7 +5,9 @@
 
 One line per (world, checkpoint, seed), through ``rollout`` (``bench_generalization._episode``):
 MPC-ICBF triggers, agent-steps the filter modified, the sum of its corrections, reach rate,
-deadlocks, collision avoidance %, input violations.  ``nominal`` stands for k(x).  Used to pick
+deadlocks, collision avoidance %, input violations.  ``nominal`` stands for k(x), ``nominal+layers``
+for k(x) with the altitude layers by heading (``altitude_layers=True, layer_until=2.0``: in the
+empty world too, docs/learning.md "Fifth pass").  Used to pick
 a training scheme at small scale before the long runs (docs/learning.md, "Making the learned
 controller beat k(x)") and to select among a run's evaluated checkpoints on held-out seeds.
 """
@@ -25,9 +27,12 @@ from bench_generalization import _episode  # noqa: E402
 from maicbf_env.learning.ma_icbf import load_policy  # noqa: E402
 
 
+LAYERS = {"altitude_layers": True, "layer_until": 2.0}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--paths", nargs="+", required=True, help="ma-icbf checkpoints, or 'nominal'")
+    p.add_argument("--paths", nargs="+", required=True, help="ma-icbf checkpoints, 'nominal' or 'nominal+layers'")
     p.add_argument("--n", type=int, default=256)
     p.add_argument("--steps", type=int, default=600)
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
@@ -36,10 +41,11 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     for world in a.worlds:
         for c in a.paths:
-            pol = "nominal" if c == "nominal" else load_policy(path=c)
+            kw = LAYERS if c == "nominal+layers" else None
+            pol = "nominal" if c in ("nominal", "nominal+layers") else load_policy(path=c)
             for s in a.seeds:
                 t0 = time.perf_counter()
-                r = _episode(a.n, world, pol, "mpc-icbf", s, a.steps)
+                r = _episode(a.n, world, pol, "mpc-icbf", s, a.steps, policy_kwargs=kw)
                 print(f"{world} n={a.n} {c[-40:]:>40} s{s}: trig {r['mpc_icbf_triggers']:6d} "
                       f"mod {r['filter_modified']:6d} corr {r['filter_correction_sum']:8.1f} "
                       f"reach {r['reach_rate']:.3f} dl {r['deadlocks']} ca {r['collision_avoidance_pct']:.2f} "

@@ -129,6 +129,32 @@ def test_altitude_layers_aim():
     env.close()
 
 
+def test_altitude_layers_in_the_empty_world_hold_until_the_goal_is_near():
+    """The empty world has no waypoints (the whole trip is the last leg): with layer_until an agent
+    flies its heading's layer while its goal is at least that far away, then aims at its goal."""
+    from maicbf_env.policies import make
+
+    env = maicbf_env.parallel_env(n_agents=32, world="empty")
+    obs, _ = env.reset(seed=0)
+    sw = env.unwrapped.swarm
+    o = np.stack([obs[a] for a in env.agents])
+    wp = make("nominal", env).layout.waypoint_rel(o).astype(float)
+    assert np.array_equal(make("nominal", env, altitude_layers=True)._layer(o, wp), wp)  # no waypoints: no layers
+    pol = make("nominal", env, altitude_layers=True, layer_until=2.0)
+    aim = pol._layer(o, wp)
+    far = np.linalg.norm(pol.layout.goal_error(o)[:, :2], axis=1) >= 2.0
+    assert far.any() and (~far).any()
+    k = np.where(np.abs(wp[:, 0]) >= np.abs(wp[:, 1]), np.where(wp[:, 0] >= 0, 0, 2), np.where(wp[:, 1] >= 0, 1, 3))
+    np.testing.assert_allclose((sw.positions[:, 2] + aim[:, 2])[far], pol.layers[k][far], atol=1e-5)
+    np.testing.assert_array_equal(aim[~far], wp[~far])
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="layer_until"):
+            make("nominal", env, altitude_layers=True, layer_until=bad)
+    with pytest.raises(ValueError, match="needs altitude_layers"):
+        make("nominal", env, layer_until=2.0)
+    env.close()
+
+
 def test_park_aside_validated():
     env = maicbf_env.parallel_env(n_agents=4, world="maze")
     from maicbf_env.policies import make
