@@ -21,11 +21,12 @@ The scheme is OpenAI-ES (Salimans et al. 2017) with antithetic pairs and common 
 3. Fitness of a candidate = the swarm's mean route progress per agent-second, as a fraction of the
    envelope speed, minus ``es_w_trigger`` times the fraction of agent-steps the filter triggered and
    ``es_w_modified`` times the fraction whose proposal it changed, averaged over the seeds (a first
-   run without the modified cost learned to propose beyond the envelope and let the filter trim
-   it: 8% more reach, 4x the modified agent-steps).  ``es_reference="nominal"``: k(x) runs the same
-   starts each generation and the costs apply only to the rates above k(x)'s (hinges), so the
-   fitness asks for the most progress with no more filter work than k(x).  Route progress (``Swarm.remaining``, the maze route distance) is the
-   smooth form of the reach rate: an agent that reaches its goal has made all of its progress.
+   run without the modified cost learned to fly faster against the speed envelope and let the
+   filter trim it: 9% more reach, 3.7x the modified agent-steps).  ``es_reference="nominal"``: k(x)
+   runs the same starts each generation and the costs apply only to the rates above k(x)'s
+   (hinges), so the fitness asks for the most progress with no more filter work than k(x).  Route
+   progress (``Swarm.remaining``, the maze route distance) is the smooth form of the reach rate: an
+   agent that reaches its goal has made all of its progress.
 4. Centred ranks over the 2 x ``es_pairs`` fitnesses; gradient
    g = sum_i (rank_i^+ - rank_i^-) eps_i / (2 es_pairs sigma); Adam ascent on theta.
 
@@ -34,6 +35,10 @@ the paper's loss) and zero the controller's last layer, so generation 0 is exact
 baseline to beat.  The certificate is copied and not trained here (it shapes nothing in this
 objective; the filter's guarantee never rests on it).  The budget ``cfg.steps`` counts every env
 step of every candidate's episodes.
+
+Measured (docs/learning.md, "Fifth pass"): on the output layer, ES moves the swarm's outcome a lot
+and the change transfers from 64 training agents to 1,024, but along a trade-off between reach
+and filter work; no run passed k(x) + the wrapper on every count, so none ships.
 """
 
 from __future__ import annotations
