@@ -184,6 +184,22 @@ class MAICBFPolicy(PolicyBase):
                                 torch.as_tensor(np.asarray(u, dtype=np.float32))).double().numpy()
 
     # ------------------------------------------------------------------ checkpoints
+    def load_initial_weights(self, zero_last_layer: bool) -> None:
+        """A run's starting weights: both networks from ``cfg.init_from``, the certificate from
+        ``cfg.init_certificate``, then (``zero_last_layer``) the controller's output layer zeroed, so
+        it starts at delta = 0, u = k(x) (on loaded features when ``init_from`` is given)."""
+        for src, nets in ((self.cfg.init_from, ("controller", "certificate")),
+                          (self.cfg.init_certificate, ("certificate",))):
+            if src:
+                ck = load_checkpoint(src, method=METHOD)
+                check_layout(src, ck["config"]["layout"], self.layout)
+                for name in nets:
+                    load_state(getattr(self, name), ck["state"].get(name), src, name)
+        if zero_last_layer:
+            with torch.no_grad():
+                self.controller.head[-1].weight.zero_()
+                self.controller.head[-1].bias.zero_()
+
     def state(self) -> dict:
         return {"controller": self.controller.state_dict(), "certificate": self.certificate.state_dict()}
 
@@ -289,20 +305,9 @@ def train(cfg: MAICBFConfig, out: str | Path, resume: bool = False, progress: bo
     start, wall0 = 0, 0.0
     log = TrainLog(out, resume=resume)
     if start == 0 and not resume:
-        if cfg.zero_init:
-            with torch.no_grad():
-                last_layer = policy.controller.head[-1]
-                last_layer.weight.zero_()
-                last_layer.bias.zero_()
-        if cfg.init_from:
-            ck = load_checkpoint(cfg.init_from, method=METHOD)
-            check_layout(cfg.init_from, ck["config"]["layout"], sw.layout)
-            load_state(policy.controller, ck["state"].get("controller"), cfg.init_from, "controller")
-            load_state(policy.certificate, ck["state"].get("certificate"), cfg.init_from, "certificate")
-        if cfg.init_certificate:
-            ck = load_checkpoint(cfg.init_certificate, method=METHOD)
-            check_layout(cfg.init_certificate, ck["config"]["layout"], sw.layout)
-            load_state(policy.certificate, ck["state"].get("certificate"), cfg.init_certificate, "certificate")
+        # --zero-init and --init-from exclude each other here (the CLI says so); were both set,
+        # the loaded controller would win, as it always has
+        policy.load_initial_weights(zero_last_layer=cfg.zero_init and not cfg.init_from)
     if resume:
         last = out / "last.pt"
         if not last.is_file():

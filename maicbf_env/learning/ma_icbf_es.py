@@ -52,7 +52,6 @@ import numpy as np
 import torch
 from torch.nn.utils import parameters_to_vector, vector_to_parameters
 
-from .checkpoint import check_layout, load_checkpoint, load_state, save_checkpoint
 from .training import TrainLog, evaluate
 
 __all__ = ["es_parameters", "centred_ranks", "es_gradient", "swarm_fitness", "train_es"]
@@ -136,7 +135,7 @@ def train_es(cfg, out, resume: bool = False, progress: bool = True, command: str
     from maicbf_env.env import parallel_env
     from maicbf_env.wrappers import FilterConfig, ICBFSafetyWrapper
 
-    from .ma_icbf import METHOD, MAICBFPolicy, _env_kwargs
+    from .ma_icbf import MAICBFPolicy, _env_kwargs
 
     if resume:
         raise ValueError("--resume is not supported with --objective es (continue with --init-from OUT/last.pt)")
@@ -149,16 +148,7 @@ def train_es(cfg, out, resume: bool = False, progress: bool = True, command: str
     sw = env.unwrapped.swarm
     lay, model = sw.layout, sw.model
     policy = MAICBFPolicy(lay, model, cfg, sw.config.agent_radius)
-    for src, nets in ((cfg.init_from, ("controller", "certificate")), (cfg.init_certificate, ("certificate",))):
-        if src:
-            ck = load_checkpoint(src, method=METHOD)
-            check_layout(src, ck["config"]["layout"], lay)
-            for name in nets:
-                load_state(getattr(policy, name), ck["state"].get(name), src, name)
-    if cfg.zero_init or not cfg.init_from:  # generation 0 = k(x) exactly
-        with torch.no_grad():
-            policy.controller.head[-1].weight.zero_()
-            policy.controller.head[-1].bias.zero_()
+    policy.load_initial_weights(zero_last_layer=cfg.zero_init or not cfg.init_from)  # generation 0 = k(x)
     nominal = None
     if cfg.es_reference == "nominal":
         from maicbf_env.policies import make
@@ -185,11 +175,9 @@ def train_es(cfg, out, resume: bool = False, progress: bool = True, command: str
     step_done, gen = 0, 0
 
     def save(name: str):
-        extra = {"step": step_done, "wall_s": time.perf_counter() - t0, "command": command or "",
-                 "env_steps": step_done, "agent_samples": step_done * sw.n, "generation": gen}
-        return save_checkpoint(out / name, method=METHOD,
-                               config={"train": cfg.as_dict(), "layout": lay.as_dict(), "dynamics": model.name,
-                                       "agent_radius": policy.agent_radius}, state=policy.state(), extra=extra)
+        return policy.save(out / name, extra={"step": step_done, "wall_s": time.perf_counter() - t0,
+                                              "command": command or "", "env_steps": step_done,
+                                              "agent_samples": step_done * sw.n, "generation": gen})
 
     def do_eval(row):
         set_theta(theta)

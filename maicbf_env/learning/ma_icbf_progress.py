@@ -47,7 +47,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .checkpoint import check_layout, load_checkpoint, load_state, save_checkpoint
 from .nets import ControllerNet, obs_scale
 from .training import TrainLog, evaluate
 
@@ -217,7 +216,7 @@ def train_progress(cfg, out, resume: bool = False, progress: bool = True, comman
     from maicbf_env.env import parallel_env
     from maicbf_env.wrappers import FilterConfig, ICBFSafetyWrapper
 
-    from .ma_icbf import METHOD, MAICBFPolicy, _env_kwargs
+    from .ma_icbf import MAICBFPolicy, _env_kwargs
 
     if resume:
         raise ValueError("--resume is not supported with --objective filtered-progress (rounds are short: "
@@ -232,16 +231,7 @@ def train_progress(cfg, out, resume: bool = False, progress: bool = True, comman
     sw = base.swarm
     lay, model = sw.layout, sw.model
     policy = MAICBFPolicy(lay, model, cfg, sw.config.agent_radius)
-    if cfg.zero_init or not cfg.init_from:
-        with torch.no_grad():
-            policy.controller.head[-1].weight.zero_()
-            policy.controller.head[-1].bias.zero_()
-    for src, nets in ((cfg.init_from, ("controller", "certificate")), (cfg.init_certificate, ("certificate",))):
-        if src:
-            ck = load_checkpoint(src, method=METHOD)
-            check_layout(src, ck["config"]["layout"], lay)
-            for name in nets:
-                load_state(getattr(policy, name), ck["state"].get(name), src, name)
+    policy.load_initial_weights(zero_last_layer=cfg.zero_init or not cfg.init_from)
     value = ControllerNet(lay, obs_scale(lay, model, cfg.pos_scale), np.ones(1), cfg.point_hidden, cfg.hidden)
     log = TrainLog(out)
     umax = torch.as_tensor(model.u_limit, dtype=torch.float32)
@@ -253,11 +243,9 @@ def train_progress(cfg, out, resume: bool = False, progress: bool = True, comman
     n_rounds = max(1, math.ceil(cfg.steps / cfg.episode_steps))
 
     def save(name: str):
-        extra = {"step": step_done, "wall_s": time.perf_counter() - t0, "command": command or "",
-                 "env_steps": step_done, "agent_samples": step_done * sw.n, "round": rnd}
-        return save_checkpoint(out / name, method=METHOD,
-                               config={"train": cfg.as_dict(), "layout": lay.as_dict(), "dynamics": model.name,
-                                       "agent_radius": policy.agent_radius}, state=policy.state(), extra=extra)
+        return policy.save(out / name, extra={"step": step_done, "wall_s": time.perf_counter() - t0,
+                                              "command": command or "", "env_steps": step_done,
+                                              "agent_samples": step_done * sw.n, "round": rnd})
 
     def do_eval(row):
         row.update(evaluate(policy, eval_kwargs, seeds=eval_seeds, safety="mpc-icbf",
