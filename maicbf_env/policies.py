@@ -163,6 +163,8 @@ def as_policy(obj: Any, env=None, name: str | None = None) -> BatchPolicy:
     if isinstance(obj, str):
         return make(obj, env)
     if isinstance(obj, BatchPolicy):
+        if env is not None and callable(getattr(obj, "bind", None)):
+            obj.bind(env)  # a policy that reads per-agent task data (its own goal) from the env it acts in
         return obj
     if hasattr(obj, "predict") and not _is_torch_module(obj):
         return SB3Policy(obj, name=name or "sb3")

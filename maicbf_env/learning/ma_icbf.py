@@ -29,6 +29,7 @@ from maicbf_env.obs import ObsLayout
 from maicbf_env.policies import PolicyBase
 
 from .buffer import RingBuffer
+from .convention import AltitudeConvention
 from .checkpoint import CheckpointError, check_layout, load_checkpoint, load_state, save_checkpoint
 from .losses import ICBFLossConfig, icbf_loss, velocity_gain
 from .nets import CertificateNet, ControllerNet, obs_scale
@@ -97,10 +98,19 @@ class MAICBFConfig:
     es_w_modified: float = 0.0  # fitness cost of the modified rate (agent-steps the filter changed)
     es_reference: str | None = None  # "nominal": the costs apply to the rates above k(x)'s on the same starts
     es_weight_decay: float = 0.0  # pull on theta towards 0 (delta = 0 is k(x) when the last layer is ES's)
+    # sixth pass: a learned altitude convention (convention.py): k(x) aims at a cruise altitude that
+    # is a learned function of heading while in transit; None = the plain waypoint (every earlier run)
+    convention: str | None = None  # None | "altitude"
+    convention_harmonics: int = 4
+    convention_until: float = 2.0  # initial transit distance D (metres; learned by ES as a log offset)
+    convention_init_std: float = 0.01  # the small random asymmetry the search starts from
+    convention_bounds: tuple | None = None  # (lo, hi) cruise altitudes, set from the training env
 
     def as_dict(self) -> dict:
         d = asdict(self)
         d["point_hidden"], d["hidden"] = list(self.point_hidden), list(self.hidden)
+        if self.convention_bounds is not None:
+            d["convention_bounds"] = list(self.convention_bounds)
         return d
 
     @classmethod
@@ -109,6 +119,8 @@ class MAICBFConfig:
         kw = {k: v for k, v in d.items() if k in names}
         kw["point_hidden"] = tuple(kw.get("point_hidden", (32, 64)))
         kw["hidden"] = tuple(kw.get("hidden", (64, 64)))
+        if kw.get("convention_bounds") is not None:
+            kw["convention_bounds"] = tuple(float(v) for v in kw["convention_bounds"])
         lnames = {f.name for f in fields(ICBFLossConfig)}
         kw["loss"] = ICBFLossConfig(**{k: v for k, v in dict(kw.get("loss", {})).items() if k in lnames})
         return cls(**kw)
@@ -123,7 +135,12 @@ def _env_kwargs(cfg: MAICBFConfig, n_agents: int | None = None, max_steps: int |
 
 
 class MAICBFPolicy(PolicyBase):
-    """The learned controller u = k(x) + delta(x) as a ``BatchPolicy`` (and its certificate h)."""
+    """The learned controller u = k(x) + delta(x) as a ``BatchPolicy`` (and its certificate h).
+
+    With ``cfg.convention == "altitude"`` (sixth pass) k(x) tracks the aim of a learned
+    ``AltitudeConvention`` (the cruise altitude by heading) instead of the plain waypoint; that needs
+    each agent's own goal altitude, read from the env the policy is bound to (``bind(env)``; loading
+    with an env, ``rollout`` and ``as_policy(policy, env)`` bind it)."""
 
     name = METHOD
 
@@ -139,13 +156,50 @@ class MAICBFPolicy(PolicyBase):
         # for the progress term: velocity after the horizon per unit constant input, and the envelope
         self.progress_gain = velocity_gain(model.A_c, model.B_c, model.vel_idx, cfg.loss.progress_horizon)
         self.progress_speed = float(getattr(model, "speed_limit", 1.0))
+        self.convention, self._swarm = None, None
+        if cfg.convention is not None:
+            if cfg.convention != "altitude":
+                raise ValueError(f"convention must be None or 'altitude', got {cfg.convention!r}")
+            if cfg.convention_bounds is None or layout.pos_dim != 3:
+                raise ValueError("the altitude convention needs 3-D agents and convention_bounds (lo, hi)")
+            lo, hi = cfg.convention_bounds
+            self.convention = AltitudeConvention(lo, hi, harmonics=int(cfg.convention_harmonics),
+                                                 until=float(cfg.convention_until),
+                                                 init_std=float(cfg.convention_init_std), seed=cfg.seed)
 
     def parameters(self):
-        return list(self.controller.parameters()) + list(self.certificate.parameters())
+        nets = [self.controller, self.certificate] + ([self.convention] if self.convention is not None else [])
+        return [p for net in nets for p in net.parameters()]
+
+    def bind(self, env) -> "MAICBFPolicy":
+        """Remember the env's swarm: the altitude convention reads each agent's own goal altitude there
+        (at every step, so resets with new goals are followed).  A no-op need for plain controllers."""
+        swarm = getattr(getattr(env, "unwrapped", env), "swarm", None)
+        if swarm is None:
+            raise TypeError(f"ma-icbf binds to a maicbf_env environment, got {type(env).__name__}")
+        self._swarm = swarm
+        return self
+
+    def _goal_z(self, n: int) -> torch.Tensor:
+        if self._swarm is None:
+            raise RuntimeError("this ma-icbf controller has a learned altitude convention, which needs each agent's "
+                               "goal altitude: bind it to its env first (policy.bind(env), or load it with env=...)")
+        goals = self._swarm.goals
+        if len(goals) != n:
+            raise ValueError(f"ma-icbf: {n} observations for a bound env of {len(goals)} agents (bind the env "
+                             f"these observations come from)")
+        return torch.as_tensor(goals[:, 2], dtype=torch.float32)
+
+    def aim(self, obs: torch.Tensor) -> torch.Tensor:
+        """The waypoint k(x) tracks, relative to each agent (the plain one without a convention)."""
+        wp = self.layout.waypoint_rel(obs)
+        if self.convention is None:
+            return wp
+        return self.convention.aim(wp, self.layout.goal_error(obs), self._goal_z(obs.shape[0]))
 
     @torch.no_grad()
     def control(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.nominal.from_obs(obs, self.layout) + self.controller(obs)
+        return self.nominal(-self.aim(obs), self.layout.own_state(obs)) + self.controller(obs)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         o = torch.as_tensor(np.asarray(obs, dtype=np.float32))
@@ -195,13 +249,18 @@ class MAICBFPolicy(PolicyBase):
                 check_layout(src, ck["config"]["layout"], self.layout)
                 for name in nets:
                     load_state(getattr(self, name), ck["state"].get(name), src, name)
+                if self.convention is not None and src == self.cfg.init_from and "convention" in ck["state"]:
+                    load_state(self.convention, ck["state"]["convention"], src, "convention")
         if zero_last_layer:
             with torch.no_grad():
                 self.controller.head[-1].weight.zero_()
                 self.controller.head[-1].bias.zero_()
 
     def state(self) -> dict:
-        return {"controller": self.controller.state_dict(), "certificate": self.certificate.state_dict()}
+        st = {"controller": self.controller.state_dict(), "certificate": self.certificate.state_dict()}
+        if self.convention is not None:
+            st["convention"] = self.convention.state_dict()
+        return st
 
     def save(self, path, extra: dict | None = None) -> Path:
         config = {"train": self.cfg.as_dict(), "layout": self.layout.as_dict(), "dynamics": self.dynamics,
@@ -234,6 +293,10 @@ class MAICBFPolicy(PolicyBase):
         pol = cls(layout, model, cfg, radius)
         load_state(pol.controller, ckpt["state"].get("controller"), path, "controller")
         load_state(pol.certificate, ckpt["state"].get("certificate"), path, "certificate")
+        if pol.convention is not None:
+            load_state(pol.convention, ckpt["state"].get("convention"), path, "convention")
+        if env is not None:
+            pol.bind(env)
         pol.extra = ckpt.get("extra", {})
         return pol
 
@@ -437,6 +500,9 @@ def train(cfg: MAICBFConfig, out: str | Path, resume: bool = False, progress: bo
 
 
 def _train(cfg: MAICBFConfig, out, resume: bool, progress: bool, command: str | None):
+    if cfg.convention is not None and cfg.objective != "es":
+        raise ValueError("a learned convention (--convention) is trained by --objective es only: its rule is shared "
+                         "by every agent, so its credit is the whole swarm's (docs/learning.md, sixth pass)")
     if cfg.objective == "es":
         from .ma_icbf_es import train_es
 
@@ -500,8 +566,19 @@ def train_cli(argv: list[str]) -> int:
                    help="filtered-progress: advantages from mirrored branches of the same swarm instead of a value net")
     p.add_argument("--fp-probe-frac", type=positive_float, default=d.fp_probe_frac,
                    help="filtered-progress --fp-paired: fraction of the agents exploring in each branch pair")
-    p.add_argument("--es-params", choices=["last", "head", "all"], default=d.es_params,
-                   help="es: the controller parameters perturbed (output layer, head MLP, all)")
+    p.add_argument("--es-params", choices=["last", "head", "all", "convention", "convention+last"],
+                   default=d.es_params,
+                   help="es: the parameters perturbed (the controller's output layer, head MLP, all; the learned "
+                        "convention's, alone or with the output layer)")
+    p.add_argument("--convention", choices=["altitude"], default=None,
+                   help="a learned altitude convention: k(x) aims at a cruise altitude learned as a function of "
+                        "heading while in transit (docs/learning.md, sixth pass; needs --objective es)")
+    p.add_argument("--convention-harmonics", type=positive_int, default=d.convention_harmonics,
+                   help="convention: Fourier harmonics of the heading")
+    p.add_argument("--convention-until", type=positive_float, default=d.convention_until,
+                   help="convention: initial transit distance to the goal (metres; learned)")
+    p.add_argument("--convention-init-std", type=float, default=d.convention_init_std,
+                   help="convention: std of the random start of its coefficients (0: one cruise altitude)")
     p.add_argument("--es-pairs", type=positive_int, default=d.es_pairs, help="es: antithetic pairs per generation")
     p.add_argument("--es-sigma", type=positive_float, default=d.es_sigma, help="es: perturbation scale")
     p.add_argument("--es-lr", type=positive_float, default=d.es_lr, help="es: Adam step size")
@@ -517,6 +594,14 @@ def train_cli(argv: list[str]) -> int:
     a = p.parse_args(argv)
     if a.objective == "es" and min(a.es_w_trigger, a.es_w_modified, a.es_weight_decay) < 0:
         p.error("--es-w-trigger, --es-w-modified and --es-weight-decay must be >= 0")
+    if a.convention and a.objective != "es":
+        p.error("--convention needs --objective es (a shared rule: its credit is the whole swarm's)")
+    if a.es_params.startswith("convention") and not a.convention:
+        p.error(f"--es-params {a.es_params} needs --convention altitude")
+    if a.convention and a.dynamics != "quadrotor":
+        p.error("--convention altitude needs quadrotor dynamics (3-D agents)")
+    if a.convention_init_std < 0:
+        p.error("--convention-init-std must be >= 0")
     if a.objective == "filtered-progress":
         if a.fp_probe_frac > 1:
             p.error("--fp-probe-frac must be in (0, 1]")
@@ -555,7 +640,9 @@ def train_cli(argv: list[str]) -> int:
                        es_params=a.es_params, es_pairs=a.es_pairs, es_sigma=a.es_sigma, es_lr=a.es_lr,
                        es_horizon=a.es_horizon, es_seeds=a.es_seeds, es_w_trigger=a.es_w_trigger,
                        es_w_modified=a.es_w_modified, es_reference=a.es_reference,
-                       es_weight_decay=a.es_weight_decay)
+                       es_weight_decay=a.es_weight_decay, convention=a.convention,
+                       convention_harmonics=a.convention_harmonics, convention_until=a.convention_until,
+                       convention_init_std=a.convention_init_std)
     command = "maicbf train ma-icbf " + " ".join(shlex.quote(x) for x in argv)
     t0 = time.perf_counter()
     _train(cfg, a.out, resume=a.resume, progress=not a.quiet, command=command)

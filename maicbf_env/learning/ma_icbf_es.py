@@ -56,12 +56,20 @@ from .training import TrainLog, evaluate
 
 __all__ = ["es_parameters", "centred_ranks", "es_gradient", "swarm_fitness", "train_es"]
 
-ES_PARAMS = ("last", "head", "all")
+ES_PARAMS = ("last", "head", "all", "convention", "convention+last")
 
 
-def es_parameters(controller, which: str) -> list[torch.nn.Parameter]:
-    """The controller parameters ES perturbs: ``last`` (the output layer), ``head`` (the MLP after the
-    PointNet encoders) or ``all``."""
+def es_parameters(controller, which: str, convention=None) -> list[torch.nn.Parameter]:
+    """The parameters ES perturbs: the controller's ``last`` (output layer), ``head`` (the MLP after
+    the PointNet encoders) or ``all``; ``convention`` (the learned altitude convention's) or
+    ``convention+last``."""
+    if which.startswith("convention"):
+        if convention is None:
+            raise ValueError(f"es_params {which!r} needs a controller with a learned convention (--convention)")
+        extra = list(controller.head[-1].parameters()) if which == "convention+last" else []
+        if which not in ("convention", "convention+last"):
+            raise ValueError(f"es_params must be one of {ES_PARAMS}, got {which!r}")
+        return list(convention.parameters()) + extra
     if which == "last":
         return list(controller.head[-1].parameters())
     if which == "head":
@@ -147,8 +155,14 @@ def train_es(cfg, out, resume: bool = False, progress: bool = True, command: str
                             config=FilterConfig(mode=cfg.collect_safety or "mpc-icbf"))
     sw = env.unwrapped.swarm
     lay, model = sw.layout, sw.model
+    if cfg.convention is not None and cfg.convention_bounds is None:
+        from .convention import band_limits
+
+        c = sw.config
+        cfg.convention_bounds = band_limits(c.z_band, c.arena_height, c.agent_radius)
     policy = MAICBFPolicy(lay, model, cfg, sw.config.agent_radius)
     policy.load_initial_weights(zero_last_layer=cfg.zero_init or not cfg.init_from)  # generation 0 = k(x)
+    policy.bind(env)
     nominal = None
     if cfg.es_reference == "nominal":
         from maicbf_env.policies import make
@@ -156,7 +170,7 @@ def train_es(cfg, out, resume: bool = False, progress: bool = True, command: str
         nominal = make("nominal", env)
     elif cfg.es_reference is not None:
         raise ValueError(f"es_reference must be None or 'nominal', got {cfg.es_reference!r}")
-    params = es_parameters(policy.controller, cfg.es_params)
+    params = es_parameters(policy.controller, cfg.es_params, policy.convention)
     theta = parameters_to_vector(params).detach().double().numpy().copy()
     D, P = theta.size, cfg.es_pairs
     adam_m, adam_v = np.zeros(D), np.zeros(D)
@@ -183,6 +197,7 @@ def train_es(cfg, out, resume: bool = False, progress: bool = True, command: str
         set_theta(theta)
         row.update(evaluate(policy, eval_kwargs, seeds=eval_seeds, safety="mpc-icbf",
                             extra_keys=("mpc_icbf_triggers",)))
+        policy.bind(env)  # rollout bound it to the evaluation env: back to the training swarm
         log.append(**row)
         log.plot(["fitness_mean", "fitness_best", "progress_mean", "trigger_rate_mean", "eval_reach_rate",
                   "eval_mpc_icbf_triggers"], title=f"ma-icbf es, {cfg.agents} agents, {cfg.world}")
@@ -238,6 +253,8 @@ def train_es(cfg, out, resume: bool = False, progress: bool = True, command: str
                        progress_gain=row["progress_mean"] - ref["progress"],
                        trigger_excess=row["trigger_rate_mean"] - ref["trigger_rate"],
                        modified_excess=row["modified_rate_mean"] - ref["modified_rate"])
+        if policy.convention is not None:  # the learned rule in words: cruise altitude by heading
+            row["convention"] = policy.convention.describe()
         if gen % eval_every_gen == 0 or gen == n_gen:
             do_eval(row)
         else:

@@ -1,0 +1,100 @@
+"""A learned traffic convention for MA-ICBF's controller: the cruise altitude as a function of heading
+(sixth pass, issue 7; docs/learning.md "Sixth pass").
+
+Why: the fifth pass measured that the gain past k(x) + the filter is collective (a rule every agent
+follows at once), and the hand-made altitude layers by heading (``NominalPolicy(altitude_layers=
+True)``) showed one such rule.  The controller's network cannot express it: its observation holds
+p - goal, never the altitude itself.  This module gives the controller its own goal's altitude (which
+an agent knows: it is its task) and a learned map from heading to cruise altitude:
+
+    phi  = heading of the horizontal aim (the waypoint minus own position)
+    z_c(phi) = lo + (hi - lo) * sigmoid(gain * (a_0 + sum_{k=1..K} a_k cos k phi + b_k sin k phi))
+
+While the agent is in transit (its waypoint is not its goal, or its goal is at least
+D = until * exp(gain_until * d) metres away horizontally) k(x) aims at altitude z_c(phi) instead
+of the waypoint's; on the last leg it aims at the goal.  [lo, hi] is the free air above the band
+where starts and goals lie (``band_limits``), so a cruising agent never sits among parked ones.
+
+The 2K + 2 parameters are trained by evolution strategies on the whole swarm's outcome through
+the filter (``ma_icbf_es.py``, ``--es-params convention``): the rule is shared, so its credit is
+collective.  ``gain`` and ``gain_until`` put the parameters on the scale of ES's other parameters
+(a step of 0.02 moves a logit by 0.2).  All coefficients zero is ONE cruise altitude for everyone,
+the worst convention (every flow on one plane), so the search starts from a small random
+asymmetry; nothing about the hand rule (four layers, dominant axis) is given to it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+__all__ = ["AltitudeConvention", "band_limits"]
+
+
+def band_limits(z_band: tuple[float, float], arena_height: float, agent_radius: float) -> tuple[float, float]:
+    """(lo, hi) of the cruise altitudes: a body's clearance (2r + 5 cm) above the top of the band of
+    starts and goals, r + 12 cm below the ceiling (the hand rule's bounds, ``NominalPolicy``)."""
+    lo, hi = float(z_band[1]) + 2 * agent_radius + 0.05, float(arena_height) - agent_radius - 0.12
+    if not hi > lo:
+        raise ValueError(f"altitude convention: no free air between the top of z_band {z_band[1]} and the "
+                         f"ceiling {arena_height} (raise arena_height)")
+    return lo, hi
+
+
+class AltitudeConvention(nn.Module):
+    """z_c(phi), the learned cruise altitude by heading, and the aim it gives k(x) (module notes)."""
+
+    def __init__(self, lo: float, hi: float, harmonics: int = 4, until: float = 2.0, gain: float = 10.0,
+                 gain_until: float = 5.0, init_std: float = 0.0, seed: int = 0):
+        super().__init__()
+        if not (np.isfinite(lo) and np.isfinite(hi) and hi > lo):
+            raise ValueError(f"AltitudeConvention needs finite lo < hi, got {lo}, {hi}")
+        if not (isinstance(harmonics, int) and harmonics >= 1):
+            raise ValueError(f"harmonics must be an integer >= 1, got {harmonics!r}")
+        if not (np.isfinite(until) and until > 0):
+            raise ValueError(f"until must be a positive distance (metres), got {until!r}")
+        self.harmonics = harmonics
+        self.register_buffer("bounds", torch.tensor([lo, hi], dtype=torch.float32))
+        self.register_buffer("gains", torch.tensor([gain, gain_until, until], dtype=torch.float32))
+        g = torch.Generator().manual_seed(int(seed))
+        # a_0, a_1, b_1, ..., a_K, b_K (in units of 1 / gain logits)
+        self.coef = nn.Parameter(torch.randn(2 * harmonics + 1, generator=g) * float(init_std))
+        self.until = nn.Parameter(torch.zeros(1))  # log-scale offset of the transit distance D
+
+    def features(self, phi: torch.Tensor) -> torch.Tensor:
+        k = torch.arange(1, self.harmonics + 1, dtype=phi.dtype)
+        kp = phi[..., None] * k
+        cs = torch.stack([torch.cos(kp), torch.sin(kp)], dim=-1).flatten(-2)  # cos 1, sin 1, cos 2, ...
+        return torch.cat([torch.ones_like(phi)[..., None], cs], dim=-1)
+
+    def cruise_altitude(self, phi: torch.Tensor) -> torch.Tensor:
+        lo, hi = self.bounds[0], self.bounds[1]
+        return lo + (hi - lo) * torch.sigmoid(self.gains[0] * (self.features(phi) @ self.coef))
+
+    def transit_distance(self) -> torch.Tensor:
+        return self.gains[2] * torch.exp(self.gains[1] * self.until[0])
+
+    def aim(self, waypoint_rel: torch.Tensor, goal_error: torch.Tensor, goal_z: torch.Tensor) -> torch.Tensor:
+        """The waypoint k(x) tracks, relative to the agent: (N, 3) ``waypoint_rel`` with its altitude
+        replaced by z_c(phi) - own z while in transit.  ``goal_error`` = p - goal (N, 3); ``goal_z``
+        (N,) each agent's goal altitude."""
+        if waypoint_rel.shape[-1] != 3:
+            raise ValueError("the altitude convention needs 3-D agents (quadrotor dynamics)")
+        last_leg = torch.linalg.norm(waypoint_rel[..., :2] + goal_error[..., :2], dim=-1) < 1e-4
+        far = torch.linalg.norm(goal_error[..., :2], dim=-1) >= self.transit_distance()
+        transit = ~last_leg | far
+        phi = torch.atan2(waypoint_rel[..., 1], waypoint_rel[..., 0])
+        own_z = goal_z + goal_error[..., 2]
+        z = torch.where(transit, self.cruise_altitude(phi) - own_z, waypoint_rel[..., 2])
+        return torch.cat([waypoint_rel[..., :2], z[..., None]], dim=-1)
+
+    def describe(self, n: int = 8) -> str:
+        """The cruise altitude at n evenly spaced headings (for logs and docs)."""
+        with torch.no_grad():
+            phi = torch.arange(n, dtype=torch.float32) * (2 * math.pi / n)
+            z = self.cruise_altitude(phi)
+            return ", ".join(f"{math.degrees(p):.0f} deg: {v:.2f} m" for p, v in zip(phi.tolist(), z.tolist())) + \
+                f"; transit while the goal is >= {float(self.transit_distance()):.2f} m away"

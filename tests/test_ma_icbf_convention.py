@@ -1,0 +1,152 @@
+"""MA-ICBF's learned altitude convention (sixth pass): the cruise altitude by heading, trained by ES."""
+
+import math
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+import maicbf_env  # noqa: E402
+from maicbf_env.learning.checkpoint import CheckpointError  # noqa: E402
+from maicbf_env.learning.convention import AltitudeConvention, band_limits  # noqa: E402
+from maicbf_env.learning.ma_icbf import MAICBFConfig, MAICBFPolicy, load_policy, train_cli  # noqa: E402
+from maicbf_env.learning.ma_icbf_es import es_parameters, train_es  # noqa: E402
+from maicbf_env.policies import as_policy  # noqa: E402
+from maicbf_env.runner import rollout  # noqa: E402
+
+torch.set_num_threads(1)
+SMALL = dict(point_hidden=(8, 16), hidden=(16,))
+
+
+def _policy(env, **kw):
+    sw = env.unwrapped.swarm
+    c = sw.config
+    cfg = MAICBFConfig(convention="altitude", convention_bounds=band_limits(c.z_band, c.arena_height, c.agent_radius),
+                       **SMALL, **kw)
+    pol = MAICBFPolicy(sw.layout, sw.model, cfg, c.agent_radius)
+    pol.load_initial_weights(zero_last_layer=True)  # delta = 0: only the convention changes k(x)'s aim
+    return pol
+
+
+def _obs(env, seed=0):
+    o, _ = env.reset(seed=seed)
+    return np.stack([o[a] for a in env.unwrapped.possible_agents])
+
+
+def test_band_limits_leave_a_body_above_the_goal_band_and_below_the_ceiling():
+    lo, hi = band_limits((0.5, 1.5), 3.0, 0.1)
+    assert lo == pytest.approx(1.5 + 0.2 + 0.05) and hi == pytest.approx(3.0 - 0.1 - 0.12)
+    with pytest.raises(ValueError, match="free air"):
+        band_limits((0.5, 2.8), 3.0, 0.1)
+
+
+def test_cruise_altitude_follows_the_heading_and_stays_in_the_band():
+    conv = AltitudeConvention(1.0, 2.0, harmonics=2)
+    phi = torch.tensor([0.0, math.pi / 2, math.pi, -math.pi / 2])
+    np.testing.assert_allclose(conv.cruise_altitude(phi).detach().numpy(), 1.5, atol=1e-6)  # all zero: one altitude
+    with torch.no_grad():
+        conv.coef[1] = 0.5  # a_1 cos(phi): heading +x high, -x low
+    z = conv.cruise_altitude(phi).detach().numpy()
+    assert z[0] > 1.95 and z[2] < 1.05 and abs(z[1] - 1.5) < 1e-5 and abs(z[3] - 1.5) < 1e-5
+    with torch.no_grad():
+        conv.coef[1] = 1e3  # saturated: still inside [lo, hi]
+    z = conv.cruise_altitude(torch.linspace(-4, 4, 101)).detach().numpy()
+    assert z.min() >= 1.0 and z.max() <= 2.0
+
+
+def test_the_aim_changes_only_the_altitude_and_only_in_transit():
+    conv = AltitudeConvention(2.0, 2.5, harmonics=1, until=2.0)
+    goal_err = torch.tensor([[-5.0, 0.0, 0.1], [-1.0, 0.0, 0.1], [-1.0, 0.0, 0.1]])  # p - goal
+    wp = torch.tensor([[5.0, 0.0, -0.1], [1.0, 0.0, -0.1], [0.5, 0.5, 0.0]])  # rows 0, 1: waypoint = goal
+    goal_z = torch.tensor([1.0, 1.0, 1.0])
+    aim = conv.aim(wp, goal_err, goal_z)
+    np.testing.assert_allclose(aim[:, :2].detach().numpy(), wp[:, :2].numpy())
+    # row 0: goal 5 m away (>= D = 2 m): cruise at 2.25 m, own z is 1.1 m; row 1: last leg, 1 m away: the goal;
+    # row 2: the waypoint is not the goal (maze transit): cruise
+    np.testing.assert_allclose(aim[:, 2].detach().numpy(), [2.25 - 1.1, -0.1, 2.25 - 1.1], atol=1e-6)
+    with torch.no_grad():
+        conv.until[0] = 1.0  # D = 2 exp(5) m: row 0 is on its last leg now
+    assert float(conv.aim(wp, goal_err, goal_z)[0, 2].detach()) == pytest.approx(-0.1)
+    with pytest.raises(ValueError, match="3-D"):
+        conv.aim(wp[:, :2], goal_err[:, :2], goal_z)
+
+
+def test_the_policy_needs_its_env_for_the_goal_altitudes_and_matches_k_of_x_on_the_last_leg():
+    env = maicbf_env.parallel_env(n_agents=8, world="empty", area_size=6.0)
+    pol = _policy(env)
+    obs = _obs(env)
+    with pytest.raises(RuntimeError, match="bind"):
+        pol.act(obs)
+    as_policy(pol, env)  # rollout's binding
+    u = pol.act(obs)
+    assert u.shape == (8, 3) and np.all(np.isfinite(u))
+    with pytest.raises(ValueError, match="8 agents"):
+        pol.act(obs[:4])
+    from maicbf_env.policies import make
+
+    k = make("nominal", env).act(obs)
+    lay = env.unwrapped.layout
+    far = np.linalg.norm(lay.goal_error(obs)[:, :2], axis=1) >= 2.0
+    np.testing.assert_allclose(u[~far], k[~far], atol=1e-5)  # near the goal: k(x) itself
+    np.testing.assert_allclose(u[far, :2], k[far, :2], atol=1e-5)  # in transit only the vertical input differs
+    if far.any():
+        assert np.abs(u[far, 2] - k[far, 2]).max() > 1e-3
+
+
+def test_checkpoint_round_trip_keeps_the_convention_and_names_missing_weights(tmp_path):
+    env = maicbf_env.parallel_env(n_agents=8, world="maze")
+    pol = _policy(env)
+    with torch.no_grad():
+        pol.convention.coef[1:3] = torch.tensor([0.3, -0.2])
+    pol.bind(env)
+    path = pol.save(tmp_path / "c.pt")
+    loaded = load_policy(env, path=path)  # loading with an env binds it
+    obs = _obs(env, seed=2)
+    np.testing.assert_allclose(loaded.act(obs), pol.act(obs), atol=1e-6)
+    assert loaded.cfg.convention_bounds == pol.cfg.convention_bounds
+    ck = torch.load(path, weights_only=True)
+    del ck["state"]["convention"]
+    torch.save(ck, tmp_path / "bad.pt")
+    with pytest.raises(CheckpointError, match="convention"):
+        MAICBFPolicy.from_checkpoint(tmp_path / "bad.pt")
+
+
+def test_es_parameters_of_the_convention():
+    env = maicbf_env.parallel_env(n_agents=4, world="maze")
+    pol = _policy(env)
+    conv = es_parameters(pol.controller, "convention", pol.convention)
+    assert sum(p.numel() for p in conv) == 2 * 4 + 1 + 1  # a_0, (a_k, b_k) for 4 harmonics, D
+    both = es_parameters(pol.controller, "convention+last", pol.convention)
+    assert sum(p.numel() for p in both) == 10 + 16 * 3 + 3
+    with pytest.raises(ValueError, match="convention"):
+        es_parameters(pol.controller, "convention")
+
+
+def test_a_tiny_convention_es_run_moves_only_the_convention_and_acts_safely_at_scale(tmp_path):
+    cfg = MAICBFConfig(agents=8, world="empty", steps=2 * 2 * 1 * 20 * 2, eval_every=10 ** 6, eval_steps=10,
+                       eval_seeds=1, objective="es", es_params="convention", es_pairs=2, es_seeds=1,
+                       es_horizon=20, convention="altitude", seed=0, **SMALL)
+    pol = train_es(cfg, tmp_path, progress=False)
+    start = MAICBFPolicy.from_checkpoint(tmp_path / "step_0.pt")
+    assert float(start.controller.head[-1].weight.abs().sum()) == 0.0  # delta stays 0 ...
+    assert float(pol.controller.head[-1].weight.abs().sum()) == 0.0
+    assert not torch.equal(start.convention.coef, pol.convention.coef)  # ... the convention moved
+    assert "convention" in (tmp_path / "log.csv").read_text()
+    m = rollout({"n_agents": 256, "world": "empty"}, load_policy(path=tmp_path / "final.pt"), safety="mpc-icbf",
+                steps=60, seed=3).metrics
+    assert m["n_collided"] == 0 and m["input_violations"] == 0
+
+
+def test_cli_checks_the_convention_options(tmp_path):
+    base = ["--out", str(tmp_path), "--steps", "10"]
+    with pytest.raises(SystemExit):  # trained by ES only
+        train_cli(base + ["--convention", "altitude"])
+    with pytest.raises(SystemExit):
+        train_cli(base + ["--objective", "es", "--es-params", "convention"])
+    with pytest.raises(SystemExit):
+        train_cli(base + ["--objective", "es", "--convention", "altitude", "--dynamics", "double_integrator"])
+    with pytest.raises(ValueError, match="objective es"):
+        from maicbf_env.learning.ma_icbf import _train
+
+        _train(MAICBFConfig(convention="altitude"), tmp_path, False, False, None)
