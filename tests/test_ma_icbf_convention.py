@@ -65,9 +65,8 @@ def test_the_aim_changes_only_the_altitude_and_only_in_transit():
     # row 0: goal 5 m away (>= D = 2 m): cruise at 2.25 m, own z is 1.1 m; row 1: last leg, 1 m away: the goal;
     # row 2: the waypoint is not the goal (maze transit): cruise
     np.testing.assert_allclose(aim[:, 2].detach().numpy(), [2.25 - 1.1, -0.1, 2.25 - 1.1], atol=1e-6)
-    with torch.no_grad():
-        conv.until[0] = 1.0  # D = 2 exp(5) m: row 0 is on its last leg now
-    assert float(conv.aim(wp, goal_err, goal_z)[0, 2].detach()) == pytest.approx(-0.1)
+    near = AltitudeConvention(2.0, 2.5, harmonics=1, until=6.0)  # D = 6 m: row 0 is on its last leg
+    assert float(near.aim(wp, goal_err, goal_z)[0, 2].detach()) == pytest.approx(-0.1)
     with pytest.raises(ValueError, match="3-D"):
         conv.aim(wp[:, :2], goal_err[:, :2], goal_z)
 
@@ -116,9 +115,9 @@ def test_es_parameters_of_the_convention():
     env = maicbf_env.parallel_env(n_agents=4, world="maze")
     pol = _policy(env)
     conv = es_parameters(pol.controller, "convention", pol.convention)
-    assert sum(p.numel() for p in conv) == 2 * 4 + 1 + 1  # a_0, (a_k, b_k) for 4 harmonics, D
+    assert sum(p.numel() for p in conv) == 2 * 4 + 1  # a_0, (a_k, b_k) for 4 harmonics
     both = es_parameters(pol.controller, "convention+last", pol.convention)
-    assert sum(p.numel() for p in both) == 10 + 16 * 3 + 3
+    assert sum(p.numel() for p in both) == 9 + 16 * 3 + 3
     with pytest.raises(ValueError, match="convention"):
         es_parameters(pol.controller, "convention")
 
@@ -126,7 +125,7 @@ def test_es_parameters_of_the_convention():
 def test_a_tiny_convention_es_run_moves_only_the_convention_and_acts_safely_at_scale(tmp_path):
     cfg = MAICBFConfig(agents=8, world="empty", steps=2 * 2 * 1 * 20 * 2, eval_every=10 ** 6, eval_steps=10,
                        eval_seeds=1, objective="es", es_params="convention", es_pairs=2, es_seeds=1,
-                       es_horizon=20, convention="altitude", seed=0, **SMALL)
+                       es_horizon=20, convention="altitude", es_progress="horizontal", seed=0, **SMALL)
     pol = train_es(cfg, tmp_path, progress=False)
     start = MAICBFPolicy.from_checkpoint(tmp_path / "step_0.pt")
     assert float(start.controller.head[-1].weight.abs().sum()) == 0.0  # delta stays 0 ...
@@ -150,3 +149,15 @@ def test_cli_checks_the_convention_options(tmp_path):
         from maicbf_env.learning.ma_icbf import _train
 
         _train(MAICBFConfig(convention="altitude"), tmp_path, False, False, None)
+
+
+def test_horizontal_progress_leaves_out_the_vertical_distance():
+    from maicbf_env.learning.ma_icbf_es import _remaining
+
+    env = maicbf_env.parallel_env(n_agents=8, world="maze")
+    env.reset(seed=0)
+    sw = env.unwrapped.swarm
+    dz = np.abs(sw.goals[:, 2] - sw.positions[:, 2])
+    np.testing.assert_allclose(_remaining(sw, "route") - _remaining(sw, "horizontal"), dz)
+    with pytest.raises(ValueError, match="es_progress"):
+        _remaining(sw, "vertical")

@@ -10,15 +10,17 @@ an agent knows: it is its task) and a learned map from heading to cruise altitud
     phi  = heading of the horizontal aim (the waypoint minus own position)
     z_c(phi) = lo + (hi - lo) * sigmoid(gain * (a_0 + sum_{k=1..K} a_k cos k phi + b_k sin k phi))
 
-While the agent is in transit (its waypoint is not its goal, or its goal is at least
-D = until * exp(gain_until * d) metres away horizontally) k(x) aims at altitude z_c(phi) instead
+While the agent is in transit (its waypoint is not its goal, or its goal is at least D = ``until``
+metres away horizontally: 2 m, the hand rule's measured best, fixed so that the descent to the goal
+always has the last 2 m of horizontal travel to happen in) k(x) aims at altitude z_c(phi) instead
 of the waypoint's; on the last leg it aims at the goal.  [lo, hi] is the free air above the band
 where starts and goals lie (``band_limits``), so a cruising agent never sits among parked ones.
 
-The 2K + 2 parameters are trained by evolution strategies on the whole swarm's outcome through
-the filter (``ma_icbf_es.py``, ``--es-params convention``): the rule is shared, so its credit is
-collective.  ``gain`` and ``gain_until`` put the parameters on the scale of ES's other parameters
-(a step of 0.02 moves a logit by 0.2).  All coefficients zero is ONE cruise altitude for everyone,
+The 2K + 1 coefficients are trained by evolution strategies on the whole swarm's outcome through
+the filter (``ma_icbf_es.py``, ``--es-params convention``, with ``--es-progress horizontal``: the
+climb to the cruise altitude runs beside the horizontal travel, so it is not lost progress): the
+rule is shared, so its credit is collective.  ``gain`` puts the coefficients on the scale of ES's
+other parameters (a step of 0.02 moves a logit by 0.2).  All coefficients zero is ONE cruise altitude for everyone,
 the worst convention (every flow on one plane), so the search starts from a small random
 asymmetry; nothing about the hand rule (four layers, dominant axis) is given to it.
 """
@@ -48,7 +50,7 @@ class AltitudeConvention(nn.Module):
     """z_c(phi), the learned cruise altitude by heading, and the aim it gives k(x) (module notes)."""
 
     def __init__(self, lo: float, hi: float, harmonics: int = 4, until: float = 2.0, gain: float = 10.0,
-                 gain_until: float = 5.0, init_std: float = 0.0, seed: int = 0):
+                 init_std: float = 0.0, seed: int = 0):
         super().__init__()
         if not (np.isfinite(lo) and np.isfinite(hi) and hi > lo):
             raise ValueError(f"AltitudeConvention needs finite lo < hi, got {lo}, {hi}")
@@ -58,11 +60,10 @@ class AltitudeConvention(nn.Module):
             raise ValueError(f"until must be a positive distance (metres), got {until!r}")
         self.harmonics = harmonics
         self.register_buffer("bounds", torch.tensor([lo, hi], dtype=torch.float32))
-        self.register_buffer("gains", torch.tensor([gain, gain_until, until], dtype=torch.float32))
+        self.register_buffer("gains", torch.tensor([gain, until], dtype=torch.float32))
         g = torch.Generator().manual_seed(int(seed))
         # a_0, a_1, b_1, ..., a_K, b_K (in units of 1 / gain logits)
         self.coef = nn.Parameter(torch.randn(2 * harmonics + 1, generator=g) * float(init_std))
-        self.until = nn.Parameter(torch.zeros(1))  # log-scale offset of the transit distance D
 
     def features(self, phi: torch.Tensor) -> torch.Tensor:
         k = torch.arange(1, self.harmonics + 1, dtype=phi.dtype)
@@ -75,7 +76,7 @@ class AltitudeConvention(nn.Module):
         return lo + (hi - lo) * torch.sigmoid(self.gains[0] * (self.features(phi) @ self.coef))
 
     def transit_distance(self) -> torch.Tensor:
-        return self.gains[2] * torch.exp(self.gains[1] * self.until[0])
+        return self.gains[1]
 
     def aim(self, waypoint_rel: torch.Tensor, goal_error: torch.Tensor, goal_z: torch.Tensor) -> torch.Tensor:
         """The waypoint k(x) tracks, relative to the agent: (N, 3) ``waypoint_rel`` with its altitude

@@ -98,11 +98,12 @@ class MAICBFConfig:
     es_w_modified: float = 0.0  # fitness cost of the modified rate (agent-steps the filter changed)
     es_reference: str | None = None  # "nominal": the costs apply to the rates above k(x)'s on the same starts
     es_weight_decay: float = 0.0  # pull on theta towards 0 (delta = 0 is k(x) when the last layer is ES's)
+    es_progress: str = "route"  # "route": Swarm.remaining (3-D); "horizontal": its horizontal part
     # sixth pass: a learned altitude convention (convention.py): k(x) aims at a cruise altitude that
     # is a learned function of heading while in transit; None = the plain waypoint (every earlier run)
     convention: str | None = None  # None | "altitude"
     convention_harmonics: int = 4
-    convention_until: float = 2.0  # initial transit distance D (metres; learned by ES as a log offset)
+    convention_until: float = 2.0  # transit distance D (metres): cruise while the goal is this far away
     convention_init_std: float = 0.01  # the small random asymmetry the search starts from
     convention_bounds: tuple | None = None  # (lo, hi) cruise altitudes, set from the training env
 
@@ -576,7 +577,10 @@ def train_cli(argv: list[str]) -> int:
     p.add_argument("--convention-harmonics", type=positive_int, default=d.convention_harmonics,
                    help="convention: Fourier harmonics of the heading")
     p.add_argument("--convention-until", type=positive_float, default=d.convention_until,
-                   help="convention: initial transit distance to the goal (metres; learned)")
+                   help="convention: cruise while the goal is at least this far away horizontally (metres)")
+    p.add_argument("--es-progress", choices=["route", "horizontal"], default=d.es_progress,
+                   help="es: the progress scored: along the route in 3-D (the reach metric's distance), or its "
+                        "horizontal part (a climb beside the horizontal travel is not lost progress)")
     p.add_argument("--convention-init-std", type=float, default=d.convention_init_std,
                    help="convention: std of the random start of its coefficients (0: one cruise altitude)")
     p.add_argument("--es-pairs", type=positive_int, default=d.es_pairs, help="es: antithetic pairs per generation")
@@ -642,7 +646,7 @@ def train_cli(argv: list[str]) -> int:
                        es_w_modified=a.es_w_modified, es_reference=a.es_reference,
                        es_weight_decay=a.es_weight_decay, convention=a.convention,
                        convention_harmonics=a.convention_harmonics, convention_until=a.convention_until,
-                       convention_init_std=a.convention_init_std)
+                       convention_init_std=a.convention_init_std, es_progress=a.es_progress)
     command = "maicbf train ma-icbf " + " ".join(shlex.quote(x) for x in argv)
     t0 = time.perf_counter()
     _train(cfg, a.out, resume=a.resume, progress=not a.quiet, command=command)

@@ -98,15 +98,28 @@ def es_gradient(eps: np.ndarray, f_plus: np.ndarray, f_minus: np.ndarray, sigma:
     return (r[:P] - r[P:]) @ eps / (2 * P * sigma)
 
 
+def _remaining(sw, progress: str) -> np.ndarray:
+    """Each agent's remaining distance: along its route (``Swarm.remaining``: horizontal route + |dz|)
+    or its horizontal part only."""
+    if progress == "route":
+        return sw.remaining
+    if progress == "horizontal":
+        if sw.pos_dim != 3:
+            return sw.remaining
+        return sw.remaining - np.abs(sw.goals[:, 2] - sw.positions[:, 2])
+    raise ValueError(f"es_progress must be 'route' or 'horizontal', got {progress!r}")
+
+
 def swarm_fitness(env, policy, seeds, horizon: int, w_trigger: float, w_modified: float = 0.0,
-                  reference: dict | None = None) -> dict[str, float]:
+                  reference: dict | None = None, progress: str = "route") -> dict[str, float]:
     """Run ``policy`` through the wrapped ``env`` for ``horizon`` steps from each seed; the swarm's
     progress (fraction of the envelope speed, per agent-second), trigger rate, modified rate (the
     fraction of agent-steps whose proposal the filter changed) and fitness = progress - w_trigger
     trigger rate - w_modified modified rate, means over the seeds.  With ``reference`` (this
     function's result for another policy on the same seeds, e.g. k(x)), the costs apply only to
     the excess over the reference's rates: max(0, rate - rate_ref), a penalty form of "no more
-    filter work than the reference"."""
+    filter work than the reference".  ``progress``: "route" (3-D route distance, ``Swarm.remaining``)
+    or "horizontal" (its horizontal part)."""
     base = env.unwrapped
     sw = base.swarm
     dt, v = sw.config.dt, float(sw.model.v_max)
@@ -114,7 +127,7 @@ def swarm_fitness(env, policy, seeds, horizon: int, w_trigger: float, w_modified
     for s in seeds:
         o, _ = env.reset(seed=int(s))
         obs = np.stack([o[a] for a in base.possible_agents])
-        rem0 = sw.remaining
+        rem0 = _remaining(sw, progress)
         n_trig = n_mod = 0
         reached = np.zeros(sw.n, dtype=bool)
         for _ in range(horizon):
@@ -125,7 +138,7 @@ def swarm_fitness(env, policy, seeds, horizon: int, w_trigger: float, w_modified
             obs = res.obs
             if res.truncated.any() or res.terminated.all():
                 break
-        prog.append(float(np.mean(rem0 - sw.remaining)) / (horizon * dt * v))
+        prog.append(float(np.mean(rem0 - _remaining(sw, progress))) / (horizon * dt * v))
         trig.append(n_trig / (horizon * sw.n))
         mod.append(n_mod / (horizon * sw.n))
         reach.append(float(reached.mean()))
@@ -219,14 +232,15 @@ def train_es(cfg, out, resume: bool = False, progress: bool = True, command: str
         stats = []
         ref = None
         if nominal is not None:  # k(x) on the same starts: the rates not to exceed, and a progress yardstick
-            ref = swarm_fitness(env, nominal, seeds, cfg.es_horizon, 0.0)
+            ref = swarm_fitness(env, nominal, seeds, cfg.es_horizon, 0.0, progress=cfg.es_progress)
             step_done += cfg.es_seeds * cfg.es_horizon
             if bar is not None:
                 bar.update(cfg.es_seeds * cfg.es_horizon)
         for i in range(P):
             for sign in (+1, -1):
                 set_theta(theta + sign * cfg.es_sigma * eps[i])
-                f = swarm_fitness(env, policy, seeds, cfg.es_horizon, cfg.es_w_trigger, cfg.es_w_modified, ref)
+                f = swarm_fitness(env, policy, seeds, cfg.es_horizon, cfg.es_w_trigger, cfg.es_w_modified, ref,
+                                  progress=cfg.es_progress)
                 fits[sign].append(f["fitness"])
                 stats.append(f)
                 step_done += cfg.es_seeds * cfg.es_horizon
