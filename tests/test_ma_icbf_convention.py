@@ -161,3 +161,14 @@ def test_horizontal_progress_leaves_out_the_vertical_distance():
     np.testing.assert_allclose(_remaining(sw, "route") - _remaining(sw, "horizontal"), dz)
     with pytest.raises(ValueError, match="es_progress"):
         _remaining(sw, "vertical")
+
+
+def test_the_goal_heading_series_adds_2k_coefficients_and_reads_the_goal_direction():
+    conv = AltitudeConvention(1.0, 2.0, harmonics=2, goal_heading=True)
+    assert conv.coef.numel() == 5 + 4
+    with torch.no_grad():
+        conv.coef[5] = 0.5  # cos(psi) of the goal heading only
+    wp = torch.tensor([[0.0, 3.0, 0.0], [0.0, 3.0, 0.0]])  # both fly +y to the next waypoint ...
+    goal_err = torch.tensor([[-5.0, -5.0, 0.0], [5.0, -5.0, 0.0]])  # ... one's goal is to +x, the other's to -x
+    z = conv.aim(wp, goal_err, torch.zeros(2))[:, 2].detach().numpy()
+    assert z[0] > 1.9 and z[1] < 1.1

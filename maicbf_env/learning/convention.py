@@ -10,6 +10,9 @@ an agent knows: it is its task) and a learned map from heading to cruise altitud
     phi  = heading of the horizontal aim (the waypoint minus own position)
     z_c(phi) = lo + (hi - lo) * sigmoid(gain * (a_0 + sum_{k=1..K} a_k cos k phi + b_k sin k phi))
 
+(``goal_heading=True``: plus the same series on psi, the heading of the goal itself, which in the
+maze does not turn at every corner as the waypoint's does.)
+
 While the agent is in transit (its waypoint is not its goal, or its goal is at least D = ``until``
 metres away horizontally: 2 m, the hand rule's measured best, fixed so that the descent to the goal
 always has the last 2 m of horizontal travel to happen in) k(x) aims at altitude z_c(phi) instead
@@ -50,7 +53,7 @@ class AltitudeConvention(nn.Module):
     """z_c(phi), the learned cruise altitude by heading, and the aim it gives k(x) (module notes)."""
 
     def __init__(self, lo: float, hi: float, harmonics: int = 4, until: float = 2.0, gain: float = 10.0,
-                 init_std: float = 0.0, seed: int = 0):
+                 init_std: float = 0.0, seed: int = 0, goal_heading: bool = False):
         super().__init__()
         if not (np.isfinite(lo) and np.isfinite(hi) and hi > lo):
             raise ValueError(f"AltitudeConvention needs finite lo < hi, got {lo}, {hi}")
@@ -58,12 +61,14 @@ class AltitudeConvention(nn.Module):
             raise ValueError(f"harmonics must be an integer >= 1, got {harmonics!r}")
         if not (np.isfinite(until) and until > 0):
             raise ValueError(f"until must be a positive distance (metres), got {until!r}")
-        self.harmonics = harmonics
+        self.harmonics, self.goal_heading = harmonics, bool(goal_heading)
         self.register_buffer("bounds", torch.tensor([lo, hi], dtype=torch.float32))
         self.register_buffer("gains", torch.tensor([gain, until], dtype=torch.float32))
         g = torch.Generator().manual_seed(int(seed))
-        # a_0, a_1, b_1, ..., a_K, b_K (in units of 1 / gain logits)
-        self.coef = nn.Parameter(torch.randn(2 * harmonics + 1, generator=g) * float(init_std))
+        # a_0, a_1, b_1, ..., a_K, b_K (in units of 1 / gain logits); with goal_heading, 2K more on the
+        # heading of the goal itself (the maze's waypoint heading turns at every corner, the goal's does not)
+        size = 2 * harmonics + 1 + (2 * harmonics if goal_heading else 0)
+        self.coef = nn.Parameter(torch.randn(size, generator=g) * float(init_std))
 
     def features(self, phi: torch.Tensor) -> torch.Tensor:
         k = torch.arange(1, self.harmonics + 1, dtype=phi.dtype)
@@ -71,9 +76,14 @@ class AltitudeConvention(nn.Module):
         cs = torch.stack([torch.cos(kp), torch.sin(kp)], dim=-1).flatten(-2)  # cos 1, sin 1, cos 2, ...
         return torch.cat([torch.ones_like(phi)[..., None], cs], dim=-1)
 
-    def cruise_altitude(self, phi: torch.Tensor) -> torch.Tensor:
+    def cruise_altitude(self, phi: torch.Tensor, phi_goal: torch.Tensor | None = None) -> torch.Tensor:
+        """z_c at waypoint heading ``phi`` (and goal heading ``phi_goal``: default the same, as in the
+        empty world, where the waypoint is the goal)."""
         lo, hi = self.bounds[0], self.bounds[1]
-        return lo + (hi - lo) * torch.sigmoid(self.gains[0] * (self.features(phi) @ self.coef))
+        f = self.features(phi)
+        if self.goal_heading:
+            f = torch.cat([f, self.features(phi if phi_goal is None else phi_goal)[..., 1:]], dim=-1)
+        return lo + (hi - lo) * torch.sigmoid(self.gains[0] * (f @ self.coef))
 
     def transit_distance(self) -> torch.Tensor:
         return self.gains[1]
@@ -88,8 +98,9 @@ class AltitudeConvention(nn.Module):
         far = torch.linalg.norm(goal_error[..., :2], dim=-1) >= self.transit_distance()
         transit = ~last_leg | far
         phi = torch.atan2(waypoint_rel[..., 1], waypoint_rel[..., 0])
+        phi_goal = torch.atan2(-goal_error[..., 1], -goal_error[..., 0])
         own_z = goal_z + goal_error[..., 2]
-        z = torch.where(transit, self.cruise_altitude(phi) - own_z, waypoint_rel[..., 2])
+        z = torch.where(transit, self.cruise_altitude(phi, phi_goal) - own_z, waypoint_rel[..., 2])
         return torch.cat([waypoint_rel[..., :2], z[..., None]], dim=-1)
 
     def describe(self, n: int = 8) -> str:

@@ -105,6 +105,7 @@ class MAICBFConfig:
     convention_harmonics: int = 4
     convention_until: float = 2.0  # transit distance D (metres): cruise while the goal is this far away
     convention_init_std: float = 0.01  # the small random asymmetry the search starts from
+    convention_goal_heading: bool = False  # also a series on the goal's heading (maze: it does not turn at corners)
     convention_bounds: tuple | None = None  # (lo, hi) cruise altitudes, set from the training env
 
     def as_dict(self) -> dict:
@@ -166,7 +167,8 @@ class MAICBFPolicy(PolicyBase):
             lo, hi = cfg.convention_bounds
             self.convention = AltitudeConvention(lo, hi, harmonics=int(cfg.convention_harmonics),
                                                  until=float(cfg.convention_until),
-                                                 init_std=float(cfg.convention_init_std), seed=cfg.seed)
+                                                 init_std=float(cfg.convention_init_std), seed=cfg.seed,
+                                                 goal_heading=bool(cfg.convention_goal_heading))
 
     def parameters(self):
         nets = [self.controller, self.certificate] + ([self.convention] if self.convention is not None else [])
@@ -578,6 +580,8 @@ def train_cli(argv: list[str]) -> int:
                    help="convention: Fourier harmonics of the heading")
     p.add_argument("--convention-until", type=positive_float, default=d.convention_until,
                    help="convention: cruise while the goal is at least this far away horizontally (metres)")
+    p.add_argument("--convention-goal-heading", action="store_true",
+                   help="convention: a series on the goal's heading too (the maze's waypoint heading turns at corners)")
     p.add_argument("--es-progress", choices=["route", "horizontal"], default=d.es_progress,
                    help="es: the progress scored: along the route in 3-D (the reach metric's distance), or its "
                         "horizontal part (a climb beside the horizontal travel is not lost progress)")
@@ -646,7 +650,8 @@ def train_cli(argv: list[str]) -> int:
                        es_w_modified=a.es_w_modified, es_reference=a.es_reference,
                        es_weight_decay=a.es_weight_decay, convention=a.convention,
                        convention_harmonics=a.convention_harmonics, convention_until=a.convention_until,
-                       convention_init_std=a.convention_init_std, es_progress=a.es_progress)
+                       convention_init_std=a.convention_init_std,
+                       convention_goal_heading=a.convention_goal_heading, es_progress=a.es_progress)
     command = "maicbf train ma-icbf " + " ".join(shlex.quote(x) for x in argv)
     t0 = time.perf_counter()
     _train(cfg, a.out, resume=a.resume, progress=not a.quiet, command=command)
