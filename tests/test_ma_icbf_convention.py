@@ -10,7 +10,7 @@ torch = pytest.importorskip("torch")
 import maicbf_env  # noqa: E402
 from maicbf_env.learning.checkpoint import CheckpointError  # noqa: E402
 from maicbf_env.learning.convention import AltitudeConvention, band_limits  # noqa: E402
-from maicbf_env.learning.ma_icbf import MAICBFConfig, MAICBFPolicy, load_policy, train_cli  # noqa: E402
+from maicbf_env.learning.ma_icbf import CHECKPOINT_DIR, MAICBFConfig, MAICBFPolicy, load_policy, train_cli  # noqa: E402
 from maicbf_env.learning.ma_icbf_es import es_parameters, train_es  # noqa: E402
 from maicbf_env.policies import as_policy  # noqa: E402
 from maicbf_env.runner import rollout  # noqa: E402
@@ -172,3 +172,31 @@ def test_the_goal_heading_series_adds_2k_coefficients_and_reads_the_goal_directi
     goal_err = torch.tensor([[-5.0, -5.0, 0.0], [5.0, -5.0, 0.0]])  # ... one's goal is to +x, the other's to -x
     z = conv.aim(wp, goal_err, torch.zeros(2))[:, 2].detach().numpy()
     assert z[0] > 1.9 and z[1] < 1.1
+
+
+# ----------------------------------------------------------------------------- the shipped convention controller
+SHIPPED_CONVENTION = [w for w in ("empty", "maze")
+                      if (CHECKPOINT_DIR / f"ma-icbf_{w}_m64.pt").is_file()]
+
+
+@pytest.mark.skipif(not SHIPPED_CONVENTION, reason="no shipped convention checkpoint")
+@pytest.mark.parametrize("world", SHIPPED_CONVENTION)
+def test_the_shipped_convention_controller_loads_by_name_is_small_and_acts_safely(world):
+    from maicbf_env import policies
+
+    path = CHECKPOINT_DIR / f"ma-icbf_{world}_m64.pt"
+    assert path.stat().st_size < 5 * 2 ** 20
+    pol = policies.load("ma-icbf", m=64, world=world)
+    assert pol.convention is not None and pol.cfg.objective == "es" and pol.cfg.world == world
+    res = rollout({"n_agents": 256, "world": world}, pol, safety="mpc-icbf", steps=50, seed=0)
+    assert res.metrics["n_collided"] == 0 and res.metrics["input_violations"] == 0
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not SHIPPED_CONVENTION, reason="no shipped convention checkpoint")
+@pytest.mark.parametrize("world", SHIPPED_CONVENTION)
+def test_the_shipped_convention_controller_acts_safely_at_1024_through_the_wrapper(world):
+    res = rollout({"n_agents": 1024, "world": world}, load_policy(m=64, world=world), safety="mpc-icbf",
+                  steps=300, seed=1)
+    assert res.metrics["collision_avoidance_pct"] == 100.0 and res.metrics["n_collided"] == 0
+    assert res.metrics["input_violations"] == 0

@@ -307,8 +307,10 @@ class MAICBFPolicy(PolicyBase):
 def load_policy(env=None, *, m: int = 16, world: str = "maze", path=None, **kw) -> MAICBFPolicy:
     """The shipped MA-ICBF controller trained with ``m`` agents (or the checkpoint at ``path``).
 
-    ``world="empty"`` takes ``ma-icbf_empty_m{m}.pt`` where one ships (m = 16), else the maze
-    checkpoint of that m (docs/learning.md measures both in the empty world)."""
+    ``world="empty"`` takes ``ma-icbf_empty_m{m}.pt`` where one ships (m = 16; m = 64: the learned
+    altitude convention of the sixth pass, trained by ES with 64 agents), else the maze checkpoint
+    of that m (docs/learning.md measures both in the empty world).  With ``env`` the policy is bound
+    to it (a convention controller reads its agents' goal altitudes there; ``rollout`` binds too)."""
     if kw:
         raise TypeError(f"load_policy got unexpected options {sorted(kw)}; it takes env, m, world, path")
     if world not in ("maze", "empty"):
