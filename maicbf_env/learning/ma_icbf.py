@@ -99,6 +99,7 @@ class MAICBFConfig:
     es_reference: str | None = None  # "nominal": the costs apply to the rates above k(x)'s on the same starts
     es_weight_decay: float = 0.0  # pull on theta towards 0 (delta = 0 is k(x) when the last layer is ES's)
     es_progress: str = "route"  # "route": Swarm.remaining (3-D); "horizontal": its horizontal part
+    es_w_correction: float = 0.0  # fitness cost of the filter's mean correction per agent-step
     # sixth pass: a learned altitude convention (convention.py): k(x) aims at a cruise altitude that
     # is a learned function of heading while in transit; None = the plain waypoint (every earlier run)
     convention: str | None = None  # None | "altitude"
@@ -598,12 +599,14 @@ def train_cli(argv: list[str]) -> int:
                    help="es: fitness cost of the filter's trigger rate (progress units)")
     p.add_argument("--es-w-modified", type=float, default=d.es_w_modified,
                    help="es: fitness cost of the fraction of agent-steps whose proposal the filter changed")
+    p.add_argument("--es-w-correction", type=float, default=d.es_w_correction,
+                   help="es: fitness cost of the filter's mean correction per agent-step")
     p.add_argument("--es-reference", choices=["nominal"], default=None,
                    help="es: charge only the trigger / modified rates above k(x)'s on the same starts")
     p.add_argument("--es-weight-decay", type=float, default=d.es_weight_decay, help="es: pull of theta towards 0")
     a = p.parse_args(argv)
-    if a.objective == "es" and min(a.es_w_trigger, a.es_w_modified, a.es_weight_decay) < 0:
-        p.error("--es-w-trigger, --es-w-modified and --es-weight-decay must be >= 0")
+    if a.objective == "es" and min(a.es_w_trigger, a.es_w_modified, a.es_w_correction, a.es_weight_decay) < 0:
+        p.error("--es-w-trigger, --es-w-modified, --es-w-correction and --es-weight-decay must be >= 0")
     if a.convention and a.objective != "es":
         p.error("--convention needs --objective es (a shared rule: its credit is the whole swarm's)")
     if a.es_params.startswith("convention") and not a.convention:
@@ -653,7 +656,8 @@ def train_cli(argv: list[str]) -> int:
                        es_weight_decay=a.es_weight_decay, convention=a.convention,
                        convention_harmonics=a.convention_harmonics, convention_until=a.convention_until,
                        convention_init_std=a.convention_init_std,
-                       convention_goal_heading=a.convention_goal_heading, es_progress=a.es_progress)
+                       convention_goal_heading=a.convention_goal_heading, es_progress=a.es_progress,
+                       es_w_correction=a.es_w_correction)
     command = "maicbf train ma-icbf " + " ".join(shlex.quote(x) for x in argv)
     t0 = time.perf_counter()
     _train(cfg, a.out, resume=a.resume, progress=not a.quiet, command=command)

@@ -111,7 +111,7 @@ def _remaining(sw, progress: str) -> np.ndarray:
 
 
 def swarm_fitness(env, policy, seeds, horizon: int, w_trigger: float, w_modified: float = 0.0,
-                  reference: dict | None = None, progress: str = "route") -> dict[str, float]:
+                  reference: dict | None = None, progress: str = "route", w_correction: float = 0.0) -> dict[str, float]:
     """Run ``policy`` through the wrapped ``env`` for ``horizon`` steps from each seed; the swarm's
     progress (fraction of the envelope speed, per agent-second), trigger rate, modified rate (the
     fraction of agent-steps whose proposal the filter changed) and fitness = progress - w_trigger
@@ -119,21 +119,24 @@ def swarm_fitness(env, policy, seeds, horizon: int, w_trigger: float, w_modified
     function's result for another policy on the same seeds, e.g. k(x)), the costs apply only to
     the excess over the reference's rates: max(0, rate - rate_ref), a penalty form of "no more
     filter work than the reference".  ``progress``: "route" (3-D route distance, ``Swarm.remaining``)
-    or "horizontal" (its horizontal part)."""
+    or "horizontal" (its horizontal part).  ``w_correction``: cost of the filter's mean correction per
+    agent-step (``filter_correction``, the size of the change it made), hinged like the rates."""
     base = env.unwrapped
     sw = base.swarm
     dt, v = sw.config.dt, float(sw.model.v_max)
-    prog, trig, mod, reach = [], [], [], []
+    prog, trig, mod, reach, corr = [], [], [], [], []
     for s in seeds:
         o, _ = env.reset(seed=int(s))
         obs = np.stack([o[a] for a in base.possible_agents])
         rem0 = _remaining(sw, progress)
         n_trig = n_mod = 0
+        c_sum = 0.0
         reached = np.zeros(sw.n, dtype=bool)
         for _ in range(horizon):
             res = env.step_array(policy.act(obs))
             n_trig += int(np.count_nonzero(res.info["filter_triggered"]))
             n_mod += int(np.count_nonzero(res.info["filter_modified"]))
+            c_sum += float(np.sum(res.info["filter_correction"]))
             reached |= res.info["reached"]
             obs = res.obs
             if res.truncated.any() or res.terminated.all():
@@ -141,13 +144,15 @@ def swarm_fitness(env, policy, seeds, horizon: int, w_trigger: float, w_modified
         prog.append(float(np.mean(rem0 - _remaining(sw, progress))) / (horizon * dt * v))
         trig.append(n_trig / (horizon * sw.n))
         mod.append(n_mod / (horizon * sw.n))
+        corr.append(c_sum / (horizon * sw.n))
         reach.append(float(reached.mean()))
-    p, t, m = float(np.mean(prog)), float(np.mean(trig)), float(np.mean(mod))
-    ct, cm = t, m
+    p, t, m, c = float(np.mean(prog)), float(np.mean(trig)), float(np.mean(mod)), float(np.mean(corr))
+    ct, cm, cc = t, m, c
     if reference is not None:
         ct, cm = max(0.0, t - reference["trigger_rate"]), max(0.0, m - reference["modified_rate"])
-    return {"progress": p, "trigger_rate": t, "modified_rate": m, "reach": float(np.mean(reach)),
-            "fitness": p - w_trigger * ct - w_modified * cm}
+        cc = max(0.0, c - reference["correction_rate"])
+    return {"progress": p, "trigger_rate": t, "modified_rate": m, "correction_rate": c,
+            "reach": float(np.mean(reach)), "fitness": p - w_trigger * ct - w_modified * cm - w_correction * cc}
 
 
 def train_es(cfg, out, resume: bool = False, progress: bool = True, command: str | None = None):
@@ -240,7 +245,7 @@ def train_es(cfg, out, resume: bool = False, progress: bool = True, command: str
             for sign in (+1, -1):
                 set_theta(theta + sign * cfg.es_sigma * eps[i])
                 f = swarm_fitness(env, policy, seeds, cfg.es_horizon, cfg.es_w_trigger, cfg.es_w_modified, ref,
-                                  progress=cfg.es_progress)
+                                  progress=cfg.es_progress, w_correction=cfg.es_w_correction)
                 fits[sign].append(f["fitness"])
                 stats.append(f)
                 step_done += cfg.es_seeds * cfg.es_horizon
@@ -259,6 +264,7 @@ def train_es(cfg, out, resume: bool = False, progress: bool = True, command: str
                "progress_mean": float(np.mean([s["progress"] for s in stats])),
                "trigger_rate_mean": float(np.mean([s["trigger_rate"] for s in stats])),
                "modified_rate_mean": float(np.mean([s["modified_rate"] for s in stats])),
+               "correction_rate_mean": float(np.mean([s["correction_rate"] for s in stats])),
                "reach_mean": float(np.mean([s["reach"] for s in stats])),
                "theta_norm": float(np.linalg.norm(theta)), "grad_norm": float(np.linalg.norm(g))}
         if ref is not None:  # comparable across generations: the candidates against k(x) on the same starts
