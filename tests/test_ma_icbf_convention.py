@@ -200,3 +200,17 @@ def test_the_shipped_convention_controller_acts_safely_at_1024_through_the_wrapp
                   steps=300, seed=1)
     assert res.metrics["collision_avoidance_pct"] == 100.0 and res.metrics["n_collided"] == 0
     assert res.metrics["input_violations"] == 0
+
+
+def test_a_convention_controller_keeps_its_proposals_inside_the_input_limits():
+    env = maicbf_env.parallel_env(n_agents=32, world="empty", area_size=8.0)
+    pol = _policy(env)
+    with torch.no_grad():
+        pol.convention.coef[1:5] = torch.tensor([0.8, -0.6, 0.5, 0.7])  # steep altitude changes with heading
+    pol.bind(env)
+    obs = _obs(env, seed=4)
+    lim = env.unwrapped.swarm.model.u_limit
+    for _ in range(60):
+        u = pol.act(obs)
+        assert np.all(np.abs(u) <= lim + 1e-6)
+        obs = env.unwrapped.step_array(u).obs

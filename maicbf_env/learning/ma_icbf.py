@@ -203,7 +203,13 @@ class MAICBFPolicy(PolicyBase):
 
     @torch.no_grad()
     def control(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.nominal(-self.aim(obs), self.layout.own_state(obs)) + self.controller(obs)
+        u = self.nominal(-self.aim(obs), self.layout.own_state(obs)) + self.controller(obs)
+        if self.convention is not None:
+            # a cruise-altitude switch (a new heading) can ask k(x)'s vertical channel for more than its
+            # limit (measured: up to 1.31x on 21 of 512,000 agent-steps): the controller saturates itself
+            lim = self.controller.u_limit
+            u = torch.maximum(torch.minimum(u, lim), -lim)
+        return u
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         o = torch.as_tensor(np.asarray(obs, dtype=np.float32))

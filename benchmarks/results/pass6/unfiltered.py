@@ -1,0 +1,26 @@
+"""Unfiltered rows (the controller alone, no wrapper) for the sixth pass: k(x) and the convention controller.
+
+    python benchmarks/results/pass6/unfiltered.py --world empty --n 256 --seeds 0 1 2 --paths nominal maicbf_env/checkpoints/ma-icbf_empty_m64.pt
+"""
+import argparse
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+from bench_generalization import _episode  # noqa: E402
+
+from maicbf_env.learning.ma_icbf import load_policy  # noqa: E402
+
+p = argparse.ArgumentParser()
+p.add_argument("--world", default="empty")
+p.add_argument("--n", type=int, default=256)
+p.add_argument("--steps", type=int, default=2000)
+p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+p.add_argument("--paths", nargs="+", required=True)
+a = p.parse_args()
+for c in a.paths:
+    pol = "nominal" if c == "nominal" else load_policy(path=c)
+    for s in a.seeds:
+        r = _episode(a.n, a.world, pol, None, s, a.steps)
+        print(f"{a.world} n={a.n} {c[-40:]:>40} s{s} unfiltered: ca {r['collision_avoidance_pct']:.2f} "
+              f"reach {r['reach_rate']:.3f} dl {r['deadlocks']} iv {r['input_violations']}", flush=True)
