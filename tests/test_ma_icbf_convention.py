@@ -212,5 +212,5 @@ def test_a_convention_controller_keeps_its_proposals_inside_the_input_limits():
     lim = env.unwrapped.swarm.model.u_limit
     for _ in range(60):
         u = pol.act(obs)
-        assert np.all(np.abs(u) <= lim + 1e-6)
+        assert np.all(np.abs(u) <= lim)  # exactly: the metrics count anything above the limit
         obs = env.unwrapped.step_array(u).obs

@@ -203,20 +203,20 @@ class MAICBFPolicy(PolicyBase):
 
     @torch.no_grad()
     def control(self, obs: torch.Tensor) -> torch.Tensor:
-        u = self.nominal(-self.aim(obs), self.layout.own_state(obs)) + self.controller(obs)
-        if self.convention is not None:
-            # a cruise-altitude switch (a new heading) can ask k(x)'s vertical channel for more than its
-            # limit (measured: up to 1.31x on 21 of 512,000 agent-steps): the controller saturates itself
-            lim = self.controller.u_limit
-            u = torch.maximum(torch.minimum(u, lim), -lim)
-        return u
+        return self.nominal(-self.aim(obs), self.layout.own_state(obs)) + self.controller(obs)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         o = torch.as_tensor(np.asarray(obs, dtype=np.float32))
         if o.ndim != 2 or o.shape[1] != self.layout.dim:
             raise ValueError(f"ma-icbf acts on (N, {self.layout.dim}) observations, got {tuple(o.shape)}")
         self._last_obs = o  # the state the filter is about to see (for momentum_gradient)
-        return self.control(o).double().numpy()
+        u = self.control(o).double().numpy()
+        if self.convention is not None:
+            # a cruise-altitude switch (a new heading) can ask k(x)'s vertical channel for more than its
+            # limit (measured: up to 1.31x on 21 of 512,000 agent-steps): the controller saturates
+            # itself, in float64 against the model's limits (float32 0.2 is above 0.2)
+            np.clip(u, -self.u_limit, self.u_limit, out=u)
+        return u
 
     def momentum_gradient(self, obs: np.ndarray | None = None) -> np.ndarray:
         """(N, d) grad of c(x; theta) = ||u(x; theta_c) - k(x)||^2 = ||delta(x)||^2 w.r.t. each agent's
