@@ -50,7 +50,7 @@ def _check_resolved(row, stuck: int = 0):
 def test_antipodal_swap_resolves(n):
     row = run_cell("antipodal", n, True, seed=0, steps=6000 if n == 64 else 12000, policy_kwargs=KEEP_RIGHT,
                    progress=False)
-    _check_resolved(row, stuck=1)
+    _check_resolved(row, stuck=1 if n == 64 else 0)  # 256 resolves with the kernels here (all at step 8,006)
 
 
 def test_antipodal_swap_of_64_resolves_completely_on_the_numpy_path():
