@@ -38,7 +38,9 @@ step of every candidate's episodes.
 
 Measured (docs/learning.md, "Fifth pass"): on the output layer, ES moves the swarm's outcome a lot
 and the change transfers from 64 training agents to 1,024, but along a trade-off between reach
-and filter work; no run passed k(x) + the wrapper on every count, so none ships.
+and filter work; no run passed k(x) + the wrapper on every count, so none ships.  Sixth pass: on
+the learned altitude convention (``convention.py``, ``--es-params convention``) it finds a rule
+that beats k(x) + the wrapper on every count in the empty world (shipped: ``ma-icbf_empty_m64``).
 """
 
 from __future__ import annotations
@@ -63,12 +65,10 @@ def es_parameters(controller, which: str, convention=None) -> list[torch.nn.Para
     """The parameters ES perturbs: the controller's ``last`` (output layer), ``head`` (the MLP after
     the PointNet encoders) or ``all``; ``convention`` (the learned altitude convention's) or
     ``convention+last``."""
-    if which.startswith("convention"):
+    if which in ("convention", "convention+last"):
         if convention is None:
             raise ValueError(f"es_params {which!r} needs a controller with a learned convention (--convention)")
         extra = list(controller.head[-1].parameters()) if which == "convention+last" else []
-        if which not in ("convention", "convention+last"):
-            raise ValueError(f"es_params must be one of {ES_PARAMS}, got {which!r}")
         return list(convention.parameters()) + extra
     if which == "last":
         return list(controller.head[-1].parameters())
