@@ -21,7 +21,20 @@ import numpy as np
 
 from maicbf_env.policies import EnvPolicy
 
-__all__ = ["NominalPolicy", "GoalGreedyPolicy", "RandomPolicy", "MaxInputPolicy", "ChaserPolicy"]
+__all__ = ["NominalPolicy", "GoalGreedyPolicy", "RandomPolicy", "MaxInputPolicy", "ChaserPolicy", "cruise_band",
+           "heading_layer"]
+
+
+def cruise_band(z_band, arena_height: float, agent_radius: float) -> tuple[float, float]:
+    """(lo, hi) of the transit altitudes: a body's clearance (2r + 5 cm) above the top of the band of
+    starts and goals, r + 12 cm below the ceiling (the altitude layers' and the learned convention's)."""
+    return float(z_band[1]) + 2 * agent_radius + 0.05, float(arena_height) - agent_radius - 0.12
+
+
+def heading_layer(hx, hy) -> np.ndarray:
+    """Layer index of a heading (dominant axis): +x 0, +y 1, -x 2, -y 3."""
+    hx, hy = np.asarray(hx), np.asarray(hy)
+    return np.where(np.abs(hx) >= np.abs(hy), np.where(hx >= 0, 0, 2), np.where(hy >= 0, 1, 3))
 
 
 class NominalPolicy(EnvPolicy):
@@ -88,7 +101,7 @@ class NominalPolicy(EnvPolicy):
             c = sw.config
             if sw.pos_dim != 3:
                 raise ValueError("altitude_layers needs 3-D agents (quadrotor dynamics)")
-            lo, hi = c.z_band[1] + 2 * c.agent_radius + 0.05, c.arena_height - c.agent_radius - 0.12
+            lo, hi = cruise_band(c.z_band, c.arena_height, c.agent_radius)
             if hi - lo < 3 * (2 * c.agent_radius + 0.05):
                 raise ValueError(f"altitude_layers: no room for 4 layers between {lo:.2f} and {hi:.2f} m "
                                  f"(raise arena_height above the z_band)")
@@ -124,8 +137,7 @@ class NominalPolicy(EnvPolicy):
         transit = np.linalg.norm(wp[:, :2] + goal_err[:, :2], axis=1) >= 1e-4  # waypoint != goal
         if self.layer_until > 0:  # or the goal still this far away horizontally
             transit |= np.linalg.norm(goal_err[:, :2], axis=1) >= self.layer_until
-        hx, hy = wp[:, 0], wp[:, 1]
-        k = np.where(np.abs(hx) >= np.abs(hy), np.where(hx >= 0, 0, 2), np.where(hy >= 0, 1, 3))
+        k = heading_layer(wp[:, 0], wp[:, 1])
         own_z = goals_z + goal_err[:, 2]
         wp = wp.copy()
         wp[:, 2] = np.where(transit, self.layers[k] - own_z, wp[:, 2])

@@ -1,7 +1,7 @@
 """The learned altitude conventions of MA-ICBF checkpoints against the hand-made layers by heading.
 
     python benchmarks/plot_convention.py --paths maicbf_env/checkpoints/ma-icbf_empty_m64.pt \\
-        maicbf_env/checkpoints/ma-icbf_maze_m64.pt --out docs/img/ma-icbf_convention.png
+        --out docs/img/ma-icbf_convention.png
 
 Prints each checkpoint's cruise altitude at 8 headings and plots z_c(phi) over the heading, with
 the four layers of ``NominalPolicy(altitude_layers=True)`` (the semicircular rule, dominant axis)
@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 import maicbf_env
+from maicbf_env.baselines.simple_policies import heading_layer
 from maicbf_env.learning.ma_icbf import load_policy
 from maicbf_env.policies import make
 
@@ -36,8 +37,7 @@ def main(argv=None) -> int:
     fig, ax = plt.subplots(figsize=(7, 3.6))
     env = maicbf_env.parallel_env(n_agents=4, world="empty")
     hand = make("nominal", env, altitude_layers=True, layer_until=2.0)
-    hx, hy = np.cos(phi), np.sin(phi)
-    k = np.where(np.abs(hx) >= np.abs(hy), np.where(hx >= 0, 0, 2), np.where(hy >= 0, 1, 3))
+    k = heading_layer(np.cos(phi), np.sin(phi))
     ax.plot(np.degrees(phi), hand.layers[k], "k--", lw=1, label="hand layers (issue 13)")
     band = env.unwrapped.swarm.config.z_band
     ax.axhspan(band[0], band[1], color="0.9", label="starts and goals")

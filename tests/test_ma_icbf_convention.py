@@ -88,9 +88,9 @@ def test_the_policy_needs_its_env_for_the_goal_altitudes_and_matches_k_of_x_on_t
     lay = env.unwrapped.layout
     far = np.linalg.norm(lay.goal_error(obs)[:, :2], axis=1) >= 2.0
     np.testing.assert_allclose(u[~far], k[~far], atol=1e-5)  # near the goal: k(x) itself
+    assert far.any() and (~far).any()  # seed 0 in the 6 m world has agents of both kinds
     np.testing.assert_allclose(u[far, :2], k[far, :2], atol=1e-5)  # in transit only the vertical input differs
-    if far.any():
-        assert np.abs(u[far, 2] - k[far, 2]).max() > 1e-3
+    assert np.abs(u[far, 2] - k[far, 2]).max() > 1e-3
 
 
 def test_checkpoint_round_trip_keeps_the_convention_and_names_missing_weights(tmp_path):

@@ -36,13 +36,14 @@ import numpy as np
 import torch
 from torch import nn
 
+from maicbf_env.baselines.simple_policies import cruise_band
+
 __all__ = ["AltitudeConvention", "band_limits"]
 
 
 def band_limits(z_band: tuple[float, float], arena_height: float, agent_radius: float) -> tuple[float, float]:
-    """(lo, hi) of the cruise altitudes: a body's clearance (2r + 5 cm) above the top of the band of
-    starts and goals, r + 12 cm below the ceiling (the hand rule's bounds, ``NominalPolicy``)."""
-    lo, hi = float(z_band[1]) + 2 * agent_radius + 0.05, float(arena_height) - agent_radius - 0.12
+    """(lo, hi) of the cruise altitudes: the hand layers' band (``cruise_band``), checked non-empty."""
+    lo, hi = cruise_band(z_band, arena_height, agent_radius)
     if not hi > lo:
         raise ValueError(f"altitude convention: no free air between the top of z_band {z_band[1]} and the "
                          f"ceiling {arena_height} (raise arena_height)")

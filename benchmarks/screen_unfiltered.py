@@ -1,12 +1,13 @@
-"""Unfiltered rows (the controller alone, no wrapper) for the sixth pass: k(x) and the convention controller.
+"""Unfiltered rows (the controller alone, no wrapper): k(x) or ma-icbf checkpoints, as ``screen_ma_icbf.py``
+runs them with the wrapper (docs/learning.md, "Sixth pass").
 
-    python benchmarks/results/pass6/unfiltered.py --world empty --n 256 --seeds 0 1 2 --paths nominal maicbf_env/checkpoints/ma-icbf_empty_m64.pt
+    python benchmarks/screen_unfiltered.py --world empty --n 256 --seeds 0 1 2 --paths nominal maicbf_env/checkpoints/ma-icbf_empty_m64.pt
 """
 import argparse
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_generalization import _episode  # noqa: E402
 
 from maicbf_env.learning.ma_icbf import load_policy  # noqa: E402
