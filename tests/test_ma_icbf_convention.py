@@ -1,4 +1,5 @@
-"""MA-ICBF's learned altitude convention (sixth pass): the cruise altitude by heading, trained by ES."""
+"""MA-ICBF's learned altitude conventions: the cruise altitude by heading (sixth pass) and the climb by
+heading above the agent's own goal altitude (seventh pass), trained by ES."""
 
 import math
 
@@ -9,8 +10,9 @@ torch = pytest.importorskip("torch")
 
 import maicbf_env  # noqa: E402
 from maicbf_env.learning.checkpoint import CheckpointError  # noqa: E402
-from maicbf_env.learning.convention import AltitudeConvention, band_limits  # noqa: E402
-from maicbf_env.learning.ma_icbf import CHECKPOINT_DIR, MAICBFConfig, MAICBFPolicy, load_policy, train_cli  # noqa: E402
+from maicbf_env.learning.convention import AltitudeConvention, air_limits, band_limits  # noqa: E402
+from maicbf_env.learning.ma_icbf import (CHECKPOINT_DIR, MAICBFConfig, MAICBFPolicy, convention_limits,  # noqa: E402
+                                         load_policy, train_cli)
 from maicbf_env.learning.ma_icbf_es import es_parameters, train_es  # noqa: E402
 from maicbf_env.policies import as_policy  # noqa: E402
 from maicbf_env.runner import rollout  # noqa: E402
@@ -19,10 +21,11 @@ torch.set_num_threads(1)
 SMALL = dict(point_hidden=(8, 16), hidden=(16,))
 
 
-def _policy(env, **kw):
+def _policy(env, convention="altitude", **kw):
     sw = env.unwrapped.swarm
     c = sw.config
-    cfg = MAICBFConfig(convention="altitude", convention_bounds=band_limits(c.z_band, c.arena_height, c.agent_radius),
+    cfg = MAICBFConfig(convention=convention,
+                       convention_bounds=convention_limits(convention, c.z_band, c.arena_height, c.agent_radius),
                        **SMALL, **kw)
     pol = MAICBFPolicy(sw.layout, sw.model, cfg, c.agent_radius)
     pol.load_initial_weights(zero_last_layer=True)  # delta = 0: only the convention changes k(x)'s aim
@@ -213,4 +216,69 @@ def test_a_convention_controller_keeps_its_proposals_inside_the_input_limits():
     for _ in range(60):
         u = pol.act(obs)
         assert np.all(np.abs(u) <= lim)  # exactly: the metrics count anything above the limit
+        obs = env.unwrapped.step_array(u).obs
+
+
+# ----------------------------------------------------------------------------- the spread convention (seventh pass)
+def test_air_limits_and_the_spread_convention_checks():
+    lo, hi = air_limits(3.0, 0.1)
+    assert lo == pytest.approx(0.3) and hi == pytest.approx(band_limits((0.5, 1.5), 3.0, 0.1)[1])
+    assert convention_limits("spread", (0.5, 1.5), 3.0, 0.1) == (lo, hi)
+    with pytest.raises(ValueError, match="free air"):
+        air_limits(0.4, 0.1)
+    with pytest.raises(ValueError, match="convention must be"):
+        convention_limits("semicircular", (0.5, 1.5), 3.0, 0.1)
+    with pytest.raises(ValueError, match="spread_band"):
+        AltitudeConvention(0.3, 2.78, spread_band=(1.5, 0.5))
+    env = maicbf_env.parallel_env(n_agents=4, world="maze")
+    sw = env.unwrapped.swarm
+    with pytest.raises(ValueError, match="convention_band"):
+        MAICBFPolicy(sw.layout, sw.model, MAICBFConfig(convention="spread", convention_bounds=(0.3, 2.78), **SMALL),
+                     sw.config.agent_radius)
+
+
+def test_the_spread_weight_mixes_the_headings_layer_with_the_agents_own_place_in_the_band():
+    conv = AltitudeConvention(0.3, 2.78, harmonics=1, spread_band=(0.5, 1.5))
+    assert conv.coef.numel() == 3 + 1  # a_0, a_1, b_1 and the spread logit
+    phi = torch.tensor([0.0, 0.0, math.pi, math.pi])
+    goal_z = torch.tensor([0.5, 1.5, 0.5, 1.5])  # s = 0, 1, 0, 1
+    with torch.no_grad():
+        conv.coef[1] = 1e3  # cos(phi) saturated: +x's layer at the top, -x's at the bottom
+        conv.coef[-1] = -1e3  # w = 0: layers only (the sixth pass's form over the whole air)
+    np.testing.assert_allclose(conv.cruise_altitude(phi, goal_z=goal_z).detach().numpy(), [2.78, 2.78, 0.3, 0.3],
+                               atol=1e-5)
+    with torch.no_grad():
+        conv.coef[-1] = 1e3  # w = 1: each agent at its own place, the heading no longer counts
+    np.testing.assert_allclose(conv.cruise_altitude(phi, goal_z=goal_z).detach().numpy(), [0.3, 2.78, 0.3, 2.78],
+                               atol=1e-5)
+    with torch.no_grad():
+        conv.coef[-1] = 0.0  # w = 1/2: half the air by heading, half by place
+    np.testing.assert_allclose(conv.cruise_altitude(phi, goal_z=goal_z).detach().numpy(),
+                               0.3 + 2.48 * np.array([0.5, 1.0, 0.0, 0.5]), atol=1e-5)
+    assert float(conv.spread_weight()) == pytest.approx(0.5) and "spread weight w 0.500" in conv.describe()
+    # the aim: transit agents go to their altitude, the last leg to the goal
+    wp = torch.tensor([[5.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    goal_err = -wp.clone()  # waypoint = goal: 5 m (transit) and 1 m (last leg) away; own z = goal z
+    z = conv.aim(wp, goal_err, torch.tensor([1.5, 1.5]))[:, 2].detach().numpy()
+    np.testing.assert_allclose(z, [0.3 + 2.48 - 1.5, 0.0], atol=1e-5)
+
+
+def test_a_spread_convention_controller_round_trips_and_acts_inside_the_limits(tmp_path):
+    env = maicbf_env.parallel_env(n_agents=16, world="maze")
+    pol = _policy(env, convention="spread", convention_band=env.unwrapped.swarm.config.z_band)
+    assert pol.convention.spread and pol.cfg.convention_bounds == pytest.approx((0.3, 2.78))
+    with torch.no_grad():
+        pol.convention.coef[1:3] = torch.tensor([0.8, -0.5])
+        pol.convention.coef[-1] = 0.1
+    pol.bind(env)
+    path = pol.save(tmp_path / "spread.pt")
+    loaded = load_policy(env, path=path)
+    assert loaded.cfg.convention == "spread" and loaded.cfg.convention_band == (0.5, 1.5)
+    assert float(loaded.convention.spread_weight()) == pytest.approx(float(pol.convention.spread_weight()))
+    obs = _obs(env, seed=1)
+    lim = env.unwrapped.swarm.model.u_limit
+    for _ in range(30):
+        u = loaded.act(obs)
+        np.testing.assert_allclose(u, pol.act(obs), atol=1e-6)
+        assert np.all(np.abs(u) <= lim)
         obs = env.unwrapped.step_array(u).obs

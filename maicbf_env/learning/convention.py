@@ -38,7 +38,7 @@ from torch import nn
 
 from maicbf_env.baselines.simple_policies import cruise_band
 
-__all__ = ["AltitudeConvention", "band_limits"]
+__all__ = ["AltitudeConvention", "band_limits", "air_limits"]
 
 
 def band_limits(z_band: tuple[float, float], arena_height: float, agent_radius: float) -> tuple[float, float]:
@@ -50,11 +50,21 @@ def band_limits(z_band: tuple[float, float], arena_height: float, agent_radius: 
     return lo, hi
 
 
+def air_limits(arena_height: float, agent_radius: float) -> tuple[float, float]:
+    """(lo, hi) of the whole free air, for the spread convention (``spread=True``): r + 0.2 m above the
+    floor, r + 0.12 m below the ceiling (the top of ``cruise_band``)."""
+    lo, hi = float(agent_radius) + 0.2, float(arena_height) - float(agent_radius) - 0.12
+    if not hi > lo:
+        raise ValueError(f"spread convention: no free air below the ceiling {arena_height} (raise arena_height)")
+    return lo, hi
+
+
 class AltitudeConvention(nn.Module):
     """z_c(phi), the learned cruise altitude by heading, and the aim it gives k(x) (module notes)."""
 
     def __init__(self, lo: float, hi: float, harmonics: int = 4, until: float = 2.0, gain: float = 10.0,
-                 init_std: float = 0.0, seed: int = 0, goal_heading: bool = False):
+                 init_std: float = 0.0, seed: int = 0, goal_heading: bool = False,
+                 spread_band: tuple[float, float] | None = None):
         super().__init__()
         if not (np.isfinite(lo) and np.isfinite(hi) and hi > lo):
             raise ValueError(f"AltitudeConvention needs finite lo < hi, got {lo}, {hi}")
@@ -63,12 +73,19 @@ class AltitudeConvention(nn.Module):
         if not (np.isfinite(until) and until > 0):
             raise ValueError(f"until must be a positive distance (metres), got {until!r}")
         self.harmonics, self.goal_heading = harmonics, bool(goal_heading)
+        self.spread = spread_band is not None
+        if self.spread and not (np.all(np.isfinite(spread_band)) and spread_band[1] > spread_band[0]):
+            raise ValueError(f"spread_band must be a finite (lo, hi) with lo < hi, got {spread_band!r}")
+        # the band of goal altitudes an agent's place s in [0, 1] is read from (spread convention)
+        self.register_buffer("band", torch.tensor(spread_band if self.spread else (0.0, 1.0), dtype=torch.float32),
+                             persistent=False)  # from the config (the sixth pass's checkpoints have none)
         self.register_buffer("bounds", torch.tensor([lo, hi], dtype=torch.float32))
         self.register_buffer("gains", torch.tensor([gain, until], dtype=torch.float32))
         g = torch.Generator().manual_seed(int(seed))
         # a_0, a_1, b_1, ..., a_K, b_K (in units of 1 / gain logits); with goal_heading, 2K more on the
         # heading of the goal itself (the maze's waypoint heading turns at every corner, the goal's does not)
-        size = 2 * harmonics + 1 + (2 * harmonics if goal_heading else 0)
+        # spread: one more, the logit of the spread weight w (last)
+        size = 2 * harmonics + 1 + (2 * harmonics if goal_heading else 0) + (1 if self.spread else 0)
         self.coef = nn.Parameter(torch.randn(size, generator=g) * float(init_std))
 
     def features(self, phi: torch.Tensor) -> torch.Tensor:
@@ -77,14 +94,27 @@ class AltitudeConvention(nn.Module):
         cs = torch.stack([torch.cos(kp), torch.sin(kp)], dim=-1).flatten(-2)  # cos 1, sin 1, cos 2, ...
         return torch.cat([torch.ones_like(phi)[..., None], cs], dim=-1)
 
-    def cruise_altitude(self, phi: torch.Tensor, phi_goal: torch.Tensor | None = None) -> torch.Tensor:
+    def spread_weight(self) -> torch.Tensor:
+        """w in [0, 1]: the share of the air spread by the agents' own goal altitudes (spread convention)."""
+        return torch.sigmoid(self.gains[0] * self.coef[-1]) if self.spread else torch.zeros(())
+
+    def cruise_altitude(self, phi: torch.Tensor, phi_goal: torch.Tensor | None = None,
+                        goal_z: torch.Tensor | None = None) -> torch.Tensor:
         """z_c at waypoint heading ``phi`` (and goal heading ``phi_goal``: default the same, as in the
-        empty world, where the waypoint is the goal)."""
+        empty world, where the waypoint is the goal).  Spread convention: ``goal_z`` (each agent's own
+        goal altitude; default the middle of the band) places the agent inside its heading's layer."""
         lo, hi = self.bounds[0], self.bounds[1]
         f = self.features(phi)
         if self.goal_heading:
             f = torch.cat([f, self.features(phi if phi_goal is None else phi_goal)[..., 1:]], dim=-1)
-        return lo + (hi - lo) * torch.sigmoid(self.gains[0] * (f @ self.coef))
+        coef = self.coef[:-1] if self.spread else self.coef
+        c = torch.sigmoid(self.gains[0] * (f @ coef))  # the heading's layer, 0..1 of [lo, hi]
+        if self.spread:
+            b_lo, b_hi = self.band[0], self.band[1]
+            s = 0.5 if goal_z is None else torch.clamp((goal_z - b_lo) / (b_hi - b_lo), 0.0, 1.0)
+            w = self.spread_weight()
+            c = (1 - w) * c + w * s
+        return lo + (hi - lo) * c
 
     def transit_distance(self) -> torch.Tensor:
         return self.gains[1]
@@ -101,7 +131,7 @@ class AltitudeConvention(nn.Module):
         phi = torch.atan2(waypoint_rel[..., 1], waypoint_rel[..., 0])
         phi_goal = torch.atan2(-goal_error[..., 1], -goal_error[..., 0])
         own_z = goal_z + goal_error[..., 2]
-        z = torch.where(transit, self.cruise_altitude(phi, phi_goal) - own_z, waypoint_rel[..., 2])
+        z = torch.where(transit, self.cruise_altitude(phi, phi_goal, goal_z) - own_z, waypoint_rel[..., 2])
         return torch.cat([waypoint_rel[..., :2], z[..., None]], dim=-1)
 
     def describe(self, n: int = 8) -> str:
@@ -109,5 +139,8 @@ class AltitudeConvention(nn.Module):
         with torch.no_grad():
             phi = torch.arange(n, dtype=torch.float32) * (2 * math.pi / n)
             z = self.cruise_altitude(phi)
-            return ", ".join(f"{math.degrees(p):.0f} deg: {v:.2f} m" for p, v in zip(phi.tolist(), z.tolist())) + \
-                f"; transit while the goal is >= {float(self.transit_distance()):.2f} m away"
+            text = ", ".join(f"{math.degrees(p):.0f} deg: {v:.2f} m" for p, v in zip(phi.tolist(), z.tolist()))
+            if self.spread:
+                text = (f"spread weight w {float(self.spread_weight()):.3f}; at the middle of the band of goals: "
+                        + text)
+            return text + f"; transit while the goal is >= {float(self.transit_distance()):.2f} m away"

@@ -29,7 +29,21 @@ from maicbf_env.obs import ObsLayout
 from maicbf_env.policies import PolicyBase
 
 from .buffer import RingBuffer
-from .convention import AltitudeConvention
+from .convention import AltitudeConvention, air_limits, band_limits
+
+# the learned altitude conventions (convention.py): "altitude" aims at a cruise altitude by heading in
+# the free air above the band of starts and goals (sixth pass); "spread" aims, over the whole air, at
+# a mix of the heading's layer and the agent's own place in the band of goals, the mix learned too
+# (seventh pass: every agent of a flow keeps its own altitude)
+CONVENTIONS = ("altitude", "spread")
+
+
+def convention_limits(kind: str, z_band, arena_height: float, agent_radius: float) -> tuple[float, float]:
+    """The (lo, hi) cruise altitudes of convention ``kind`` in an env with these settings."""
+    if kind not in CONVENTIONS:
+        raise ValueError(f"convention must be one of {CONVENTIONS}, got {kind!r}")
+    return band_limits(z_band, arena_height, agent_radius) if kind == "altitude" else air_limits(arena_height,
+                                                                                                 agent_radius)
 from .checkpoint import CheckpointError, check_layout, load_checkpoint, load_state, save_checkpoint
 from .losses import ICBFLossConfig, icbf_loss, velocity_gain
 from .nets import CertificateNet, ControllerNet, obs_scale
@@ -102,18 +116,20 @@ class MAICBFConfig:
     es_w_correction: float = 0.0  # fitness cost of the filter's mean correction per agent-step
     # sixth pass: a learned altitude convention (convention.py): k(x) aims at a cruise altitude that
     # is a learned function of heading while in transit; None = the plain waypoint (every earlier run)
-    convention: str | None = None  # None | "altitude"
+    convention: str | None = None  # None | "altitude" (sixth pass) | "spread" (seventh pass)
     convention_harmonics: int = 4
     convention_until: float = 2.0  # transit distance D (metres): cruise while the goal is this far away
     convention_init_std: float = 0.01  # the small random asymmetry the search starts from
     convention_goal_heading: bool = False  # also a series on the goal's heading (maze: it does not turn at corners)
     convention_bounds: tuple | None = None  # (lo, hi) cruise altitudes, set from the training env
+    convention_band: tuple | None = None  # spread: the band of goal altitudes (the env's z_band), set so too
 
     def as_dict(self) -> dict:
         d = asdict(self)
         d["point_hidden"], d["hidden"] = list(self.point_hidden), list(self.hidden)
-        if self.convention_bounds is not None:
-            d["convention_bounds"] = list(self.convention_bounds)
+        for k in ("convention_bounds", "convention_band"):
+            if d[k] is not None:
+                d[k] = list(d[k])
         return d
 
     @classmethod
@@ -122,8 +138,9 @@ class MAICBFConfig:
         kw = {k: v for k, v in d.items() if k in names}
         kw["point_hidden"] = tuple(kw.get("point_hidden", (32, 64)))
         kw["hidden"] = tuple(kw.get("hidden", (64, 64)))
-        if kw.get("convention_bounds") is not None:
-            kw["convention_bounds"] = tuple(float(v) for v in kw["convention_bounds"])
+        for k in ("convention_bounds", "convention_band"):
+            if kw.get(k) is not None:
+                kw[k] = tuple(float(v) for v in kw[k])
         lnames = {f.name for f in fields(ICBFLossConfig)}
         kw["loss"] = ICBFLossConfig(**{k: v for k, v in dict(kw.get("loss", {})).items() if k in lnames})
         return cls(**kw)
@@ -161,15 +178,18 @@ class MAICBFPolicy(PolicyBase):
         self.progress_speed = float(getattr(model, "speed_limit", 1.0))
         self.convention, self._swarm = None, None
         if cfg.convention is not None:
-            if cfg.convention != "altitude":
-                raise ValueError(f"convention must be None or 'altitude', got {cfg.convention!r}")
+            if cfg.convention not in CONVENTIONS:
+                raise ValueError(f"convention must be None or one of {CONVENTIONS}, got {cfg.convention!r}")
             if cfg.convention_bounds is None or layout.pos_dim != 3:
                 raise ValueError("the altitude convention needs 3-D agents and convention_bounds (lo, hi)")
+            if cfg.convention == "spread" and cfg.convention_band is None:
+                raise ValueError("the spread convention needs convention_band (the env's z_band of goal altitudes)")
             lo, hi = cfg.convention_bounds
             self.convention = AltitudeConvention(lo, hi, harmonics=int(cfg.convention_harmonics),
                                                  until=float(cfg.convention_until),
                                                  init_std=float(cfg.convention_init_std), seed=cfg.seed,
-                                                 goal_heading=bool(cfg.convention_goal_heading))
+                                                 goal_heading=bool(cfg.convention_goal_heading),
+                                                 spread_band=cfg.convention_band if cfg.convention == "spread" else None)
 
     def parameters(self):
         nets = [self.controller, self.certificate] + ([self.convention] if self.convention is not None else [])
@@ -582,9 +602,11 @@ def train_cli(argv: list[str]) -> int:
                    default=d.es_params,
                    help="es: the parameters perturbed (the controller's output layer, head MLP, all; the learned "
                         "convention's, alone or with the output layer)")
-    p.add_argument("--convention", choices=["altitude"], default=None,
-                   help="a learned altitude convention: k(x) aims at a cruise altitude learned as a function of "
-                        "heading while in transit (docs/learning.md, sixth pass; needs --objective es)")
+    p.add_argument("--convention", choices=list(CONVENTIONS), default=None,
+                   help="a learned altitude convention: while in transit k(x) aims at a cruise altitude learned as a "
+                        "function of heading above the band of goals (altitude), or over the whole air mixed with the "
+                        "agent's own place in the band of goals, the mix learned too (spread) (docs/learning.md, "
+                        "sixth and seventh passes; needs --objective es)")
     p.add_argument("--convention-harmonics", type=positive_int, default=d.convention_harmonics,
                    help="convention: Fourier harmonics of the heading")
     p.add_argument("--convention-until", type=positive_float, default=d.convention_until,
@@ -616,9 +638,9 @@ def train_cli(argv: list[str]) -> int:
     if a.convention and a.objective != "es":
         p.error("--convention needs --objective es (a shared rule: its credit is the whole swarm's)")
     if a.es_params.startswith("convention") and not a.convention:
-        p.error(f"--es-params {a.es_params} needs --convention altitude")
+        p.error(f"--es-params {a.es_params} needs --convention altitude or spread")
     if a.convention and a.dynamics != "quadrotor":
-        p.error("--convention altitude needs quadrotor dynamics (3-D agents)")
+        p.error(f"--convention {a.convention} needs quadrotor dynamics (3-D agents)")
     if a.convention_init_std < 0:
         p.error("--convention-init-std must be >= 0")
     if a.objective == "filtered-progress":

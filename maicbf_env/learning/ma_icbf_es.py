@@ -174,10 +174,12 @@ def train_es(cfg, out, resume: bool = False, progress: bool = True, command: str
     sw = env.unwrapped.swarm
     lay, model = sw.layout, sw.model
     if cfg.convention is not None and cfg.convention_bounds is None:
-        from .convention import band_limits
+        from .ma_icbf import convention_limits
 
         c = sw.config
-        cfg.convention_bounds = band_limits(c.z_band, c.arena_height, c.agent_radius)
+        cfg.convention_bounds = convention_limits(cfg.convention, c.z_band, c.arena_height, c.agent_radius)
+    if cfg.convention == "spread" and cfg.convention_band is None:
+        cfg.convention_band = tuple(float(v) for v in sw.config.z_band)
     policy = MAICBFPolicy(lay, model, cfg, sw.config.agent_radius)
     policy.load_initial_weights(zero_last_layer=cfg.zero_init or not cfg.init_from)  # generation 0 = k(x)
     policy.bind(env)
