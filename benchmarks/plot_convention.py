@@ -1,11 +1,15 @@
 """The learned altitude conventions of MA-ICBF checkpoints against the hand-made layers by heading.
 
-    python benchmarks/plot_convention.py --paths maicbf_env/checkpoints/ma-icbf_empty_m64.pt \\
+    python benchmarks/plot_convention.py --paths benchmarks/results/pass6/cv2_empty_m64.pt \\
         --out docs/img/ma-icbf_convention.png
+    python benchmarks/plot_convention.py --paths maicbf_env/checkpoints/ma-icbf_empty_m64.pt \\
+        maicbf_env/checkpoints/ma-icbf_maze_m64.pt --out docs/img/ma-icbf_spread_convention.png
 
 Prints each checkpoint's cruise altitude at 8 headings and plots z_c(phi) over the heading, with
 the four layers of ``NominalPolicy(altitude_layers=True)`` (the semicircular rule, dominant axis)
-and the band of starts and goals for reference (docs/learning.md, "Sixth pass").
+and the band of starts and goals for reference (docs/learning.md, "Sixth pass").  A spread
+convention (seventh pass) is drawn as the band of its cruise altitudes from the lowest goal to the
+highest, with the middle goal's line.
 """
 
 from __future__ import annotations
@@ -45,10 +49,18 @@ def main(argv=None) -> int:
         pol = load_policy(path=path)
         if pol.convention is None:
             raise SystemExit(f"{path} has no learned convention")
-        with torch.no_grad():
-            z = pol.convention.cruise_altitude(torch.as_tensor(phi, dtype=torch.float32)).numpy()
-        ax.plot(np.degrees(phi), z, lw=2, label=f"{Path(path).stem} ({pol.cfg.world})")
         print(f"{path}: {pol.convention.describe()}")
+        ph = torch.as_tensor(phi, dtype=torch.float32)
+        with torch.no_grad():
+            if pol.convention.spread:  # the cruise altitude of the lowest, the middle and the highest goal
+                zs = [pol.convention.cruise_altitude(ph, goal_z=torch.full_like(ph, float(g))).numpy()
+                      for g in (band[0], 0.5 * (band[0] + band[1]), band[1])]
+                line, = ax.plot(np.degrees(phi), zs[1], lw=2, label=f"{Path(path).stem} ({pol.cfg.world}), middle goal")
+                ax.fill_between(np.degrees(phi), zs[0], zs[2], color=line.get_color(), alpha=0.2,
+                                label=f"{Path(path).stem}: lowest to highest goal")
+                continue
+            z = pol.convention.cruise_altitude(ph).numpy()
+        ax.plot(np.degrees(phi), z, lw=2, label=f"{Path(path).stem} ({pol.cfg.world})")
     ax.set_xlabel("heading of the aim (deg; 0 = +x, 90 = +y)")
     ax.set_ylabel("cruise altitude (m)")
     ax.set_xticks(range(-180, 181, 45))

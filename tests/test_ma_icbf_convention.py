@@ -282,3 +282,16 @@ def test_a_spread_convention_controller_round_trips_and_acts_inside_the_limits(t
         np.testing.assert_allclose(u, pol.act(obs), atol=1e-6)
         assert np.all(np.abs(u) <= lim)
         obs = env.unwrapped.step_array(u).obs
+
+
+def test_an_all_zero_output_layer_skips_the_network_and_changes_nothing():
+    env = maicbf_env.parallel_env(n_agents=12, world="maze")
+    pol = _policy(env)
+    pol.bind(env)
+    o = torch.as_tensor(_obs(env, seed=5), dtype=torch.float32)
+    with torch.no_grad():
+        full = pol.nominal(-pol.aim(o), pol.layout.own_state(o)) + pol.controller(o)
+    np.testing.assert_array_equal(pol.control(o).numpy(), full.numpy())  # the skip is exact
+    with torch.no_grad():
+        pol.controller.head[-1].bias[0] = 0.1  # a residual again: the network runs
+    assert float((pol.control(o) - full)[:, 0].abs().min()) > 0.0

@@ -223,7 +223,11 @@ class MAICBFPolicy(PolicyBase):
 
     @torch.no_grad()
     def control(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.nominal(-self.aim(obs), self.layout.own_state(obs)) + self.controller(obs)
+        u = self.nominal(-self.aim(obs), self.layout.own_state(obs))
+        last = self.controller.head[-1]
+        if not (bool(last.weight.any()) or bool(last.bias.any())):
+            return u  # an all-zero output layer adds exactly 0 (the convention controllers): skip the network
+        return u + self.controller(obs)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         o = torch.as_tensor(np.asarray(obs, dtype=np.float32))
@@ -334,9 +338,10 @@ class MAICBFPolicy(PolicyBase):
 def load_policy(env=None, *, m: int = 16, world: str = "maze", path=None, **kw) -> MAICBFPolicy:
     """The shipped MA-ICBF controller trained with ``m`` agents (or the checkpoint at ``path``).
 
-    ``world="empty"`` takes ``ma-icbf_empty_m{m}.pt`` where one ships (m = 16; m = 64: the learned
-    altitude convention of the sixth pass, trained by ES with 64 agents), else the maze checkpoint
-    of that m (docs/learning.md measures both in the empty world).  With ``env`` the policy is bound
+    ``world="empty"`` takes ``ma-icbf_empty_m{m}.pt`` where one ships (m = 16, 64), else the maze
+    checkpoint of that m (docs/learning.md measures both in the empty world).  m = 64 (both worlds)
+    is the controller with the learned spread convention of the seventh pass, trained by ES with 64
+    agents: the one that beats k(x) + the wrapper.  With ``env`` the policy is bound
     to it (a convention controller reads its agents' goal altitudes there; ``rollout`` binds too)."""
     if kw:
         raise TypeError(f"load_policy got unexpected options {sorted(kw)}; it takes env, m, world, path")

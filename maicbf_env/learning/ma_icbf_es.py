@@ -40,7 +40,8 @@ Measured (docs/learning.md, "Fifth pass"): on the output layer, ES moves the swa
 and the change transfers from 64 training agents to 1,024, but along a trade-off between reach
 and filter work; no run passed k(x) + the wrapper on every count, so none ships.  Sixth pass: on
 the learned altitude convention (``convention.py``, ``--es-params convention``) it finds a rule
-that beats k(x) + the wrapper on every count in the empty world (shipped: ``ma-icbf_empty_m64``).
+that beats k(x) + the wrapper on every count in the empty world; the seventh pass's spread
+convention (``--convention spread``) beats it in both worlds (shipped: ``ma-icbf_{empty,maze}_m64``).
 """
 
 from __future__ import annotations
