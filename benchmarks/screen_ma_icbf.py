@@ -37,7 +37,10 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=600)
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
     p.add_argument("--worlds", nargs="+", choices=["maze", "empty", "paper_maze"], default=["maze", "empty"])
+    p.add_argument("--momentum-memory", type=int, default=0,
+                   help="the filter's momentum_memory (0, the default: a modification counts on its own step only)")
     a = p.parse_args(argv)
+    safety = "mpc-icbf" if a.momentum_memory == 0 else {"mode": "mpc-icbf", "momentum_memory": a.momentum_memory}
     torch.set_num_threads(1)
     for world in a.worlds:
         for c in a.paths:
@@ -45,7 +48,7 @@ def main(argv=None) -> int:
             pol = "nominal" if c in ("nominal", "nominal+layers") else load_policy(path=c)
             for s in a.seeds:
                 t0 = time.perf_counter()
-                r = _episode(a.n, world, pol, "mpc-icbf", s, a.steps, policy_kwargs=kw)
+                r = _episode(a.n, world, pol, safety, s, a.steps, policy_kwargs=kw)
                 print(f"{world} n={a.n} {c[-40:]:>40} s{s}: trig {r['mpc_icbf_triggers']:6d} "
                       f"mod {r['filter_modified']:6d} corr {r['filter_correction_sum']:8.1f} "
                       f"reach {r['reach_rate']:.3f} dl {r['deadlocks']} ca {r['collision_avoidance_pct']:.2f} "

@@ -206,3 +206,24 @@ def test_park_aside_holds_inside_reach_disc():
     assert np.all(cos > 1 - 1e-6)  # straight at the wall point
     assert np.all(np.linalg.norm(wall - aim, axis=1) >= 0.15 - 1e-6)
     env.close()
+
+
+@pytest.mark.parametrize("memory, starts", [(0, False), (10, True)])
+def test_momentum_memory_catches_an_agent_braked_every_seventh_step(memory, starts):
+    """The limit cycle at a parked blocker (docs/deadlocks.md, "Seventh pass"): the proposal passes
+    the filter for 6 steps and is braked on the 7th.  With momentum_memory = 0 the agent is never
+    modified momentum_window = 5 steps running, so its momentum never starts; with 10 it does."""
+    from maicbf_env.wrappers import FilterConfig, ICBFSafetyWrapper
+
+    env = ICBFSafetyWrapper(maicbf_env.parallel_env(n_agents=16, world="empty"),
+                            config=FilterConfig(momentum_memory=memory))
+    env.reset(seed=0)
+    sw, f = env.unwrapped.swarm, env.safety_filter
+    x = sw.state.copy()
+    x[:, sw.model.vel_idx] = 0.0  # everyone stopped
+    far = np.linalg.norm(sw.positions - sw.goals, axis=1) > sw.config.reach_tolerance
+    assert far.sum() >= 12
+    ever = np.zeros(sw.n, dtype=bool)
+    for t in range(40):
+        ever |= f.momentum.update(x, np.full(sw.n, t % 7 == 6), sw.goals, f.world, None)
+    assert ever[far].all() == starts and not ever[~far].any()

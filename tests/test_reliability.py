@@ -30,7 +30,7 @@ BAD_FILTER_OPTIONS = [
     ("feasibility_tolerance", -1e-9), ("momentum_gamma", math.nan), ("momentum_gamma", math.inf),
     ("momentum_gamma", -0.1), ("momentum_gamma", 1.5), ("momentum_eta", math.nan), ("momentum_eta", math.inf),
     ("momentum_eta", -0.01), ("momentum_eps", math.nan), ("momentum_eps", -1.0), ("momentum_window", 0),
-    ("momentum_window", 2.5), ("beta", math.nan), ("beta", math.inf), ("beta", 0.0), ("beta", -50.0),
+    ("momentum_window", 2.5), ("momentum_memory", -1), ("momentum_memory", 2.5), ("beta", math.nan), ("beta", math.inf), ("beta", 0.0), ("beta", -50.0),
     ("beta", 1e7), ("horizon", 0), ("horizon", -5), ("horizon", 2.5), ("sqp_iterations", 0),
     ("sqp_iterations", 1.5), ("tail_tolerance", 0.0), ("tail_tolerance", math.nan), ("icbf_alpha", math.nan),
     ("icbf_alpha", 0.0), ("icbf_alpha", 1.5), ("collision_prediction", "yes"), ("deadlock_momentum", None),
@@ -328,6 +328,7 @@ def configurations(draw):
     policy = draw(st.sampled_from(["max_input", "random", "chaser", "wall_chaser", "altitude_up", "altitude_down"]))
     seed = draw(st.integers(0, 2**31 - 1))
     filt["momentum_parked_turn"] = draw(st.booleans())  # drawn last: the earlier draws stay as they were
+    filt["momentum_memory"] = draw(st.integers(0, 30))  # seventh pass, drawn after the others for the same reason
     return env, sensing, filt, policy, seed
 
 

@@ -30,6 +30,11 @@ class FilterConfig:
     # 0.03 m/s and 5 steps reached 100% with no collision.
     momentum_eps: float = 0.03
     momentum_window: int = 5  # steps an agent must be slow and modified before momentum starts
+    # "modified" within the last this many steps counts (0: this step only, as before).  An agent
+    # that creeps at a parked blocker passes the filter for ~6 steps and is braked on the 7th: it is
+    # never modified 5 steps running, so with 0 its momentum never starts (docs/deadlocks.md,
+    # "Seventh pass")
+    momentum_memory: int = 0
     # "geometric": grad_x c from the blocking geometry (goal direction tangent to the blockage);
     # "paper": grad_x c(x; theta), c = ||u(x; theta_c) - k(x)||^2, from the learned controller
     # through a hook (ICBFSafetyWrapper.set_momentum_gradient; rollout sets it from the policy)
@@ -76,6 +81,7 @@ class FilterConfig:
         _number("feasibility_tolerance", self.feasibility_tolerance, 0.0, MAX_FEASIBILITY_TOLERANCE, True, True)
         _integer("sqp_iterations", self.sqp_iterations, 1, 1000)
         _integer("momentum_window", self.momentum_window, 1, 10**6)
+        _integer("momentum_memory", self.momentum_memory, 0, 10**6)
         if self.horizon is not None:
             _integer("horizon", self.horizon, 1, MAX_HORIZON)
         import qpsolvers

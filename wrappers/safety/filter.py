@@ -77,7 +77,7 @@ class SafetyFilter:
                                       cfg.collision_prediction, cfg.feasibility_tolerance, self.use_kernels)
         self.momentum = DeadlockMomentum(model, cfg.momentum_gamma, cfg.momentum_eta, cfg.momentum_eps,
                                          cfg.momentum_window, self.reach_tolerance, kind=cfg.momentum,
-                                         parked_turn=cfg.momentum_parked_turn)
+                                         parked_turn=cfg.momentum_parked_turn, memory=cfg.momentum_memory)
         self.world = None
         self.reset(world, 0)
 
@@ -105,12 +105,14 @@ class SafetyFilter:
     def agent_state(self) -> dict:
         """Copies of the per-agent state carried between steps (for snapshots and benchmarks)."""
         return {"u_prev": self._u_prev.copy(), "momentum": self.momentum.w.copy(),
-                "stuck_steps": self.momentum.stuck_steps.copy()}
+                "stuck_steps": self.momentum.stuck_steps.copy(), "since_modified": self.momentum.since_modified.copy()}
 
     def set_agent_state(self, state: dict) -> None:
         self._u_prev = state["u_prev"].copy()
         self.momentum.w = state["momentum"].copy()
         self.momentum.stuck_steps = state["stuck_steps"].copy()
+        if "since_modified" in state:
+            self.momentum.since_modified = state["since_modified"].copy()
 
     # ------------------------------------------------------------------ main entry
     def filter(self, state: np.ndarray, u_des: np.ndarray, goals: np.ndarray | None = None,

@@ -12,6 +12,7 @@ from .protocols import FilterModel, FilterWorld
 
 __all__ = ["DeadlockMomentum"]
 
+NEVER = 2 ** 40  # steps since the last modification of an agent never modified
 AGENT_BLOCK_RANGE = 0.6  # metres: 2.5x the closest certified pair distance (2r + 2 m_c = 0.236 m)
 
 
@@ -19,14 +20,15 @@ class DeadlockMomentum:
     """Per-agent momentum state and its update.
 
     An agent is stuck when it is away from its goal, slower than ``eps`` and its command was
-    modified, for ``window`` consecutive steps.  grad_x c is taken as minus the unit direction that
+    modified (this step, or within the last ``memory`` steps), for ``window`` consecutive steps.
+    grad_x c is taken as minus the unit direction that
     lets it progress: the component of its goal direction tangent to the blocking constraint, or,
     when the blockage is head-on (tangent ~ 0), the blocking normal turned by +90 degrees about z
     (everyone turns the same way, which breaks symmetric deadlocks).
     """
 
     def __init__(self, model: FilterModel, gamma: float, eta: float, eps: float, window: int,
-                 reach_tolerance: float, kind: str = "geometric", parked_turn: bool = True):
+                 reach_tolerance: float, kind: str = "geometric", parked_turn: bool = True, memory: int = 0):
         if kind not in ("geometric", "paper"):
             raise ValueError(f"momentum must be 'geometric' or 'paper', got {kind!r}")
         self.model = model
@@ -41,11 +43,14 @@ class DeadlockMomentum:
         self.gamma, self.eta, self.eps, self.window = gamma, eta, eps, window
         self.reach_tolerance = reach_tolerance
         self.parked_turn = bool(parked_turn)
+        self.memory = int(memory)
         self.reset(0)
 
     def reset(self, n_agents: int) -> None:
         self.w = np.zeros((n_agents, self.model.pos_dim))
         self.stuck_steps = np.zeros(n_agents, dtype=np.int64)
+        # steps since the agent's command was last modified (large: never)
+        self.since_modified = np.full(n_agents, NEVER, dtype=np.int64)
 
     def offset(self, x: np.ndarray):
         """Input offset from the momentum state: the agent is steered along -w (K_v (-w))."""
@@ -67,7 +72,8 @@ class DeadlockMomentum:
             far = np.linalg.norm(pos - goals, axis=1) > self.reach_tolerance
         else:
             far = np.ones(N, dtype=bool)
-        stuck_now = (speed < self.eps) & far & modified
+        self.since_modified = np.where(modified, 0, np.minimum(self.since_modified + 1, NEVER))
+        stuck_now = (speed < self.eps) & far & (self.since_modified <= self.memory)
         self.stuck_steps = np.where(stuck_now, self.stuck_steps + 1, 0)
         active = self.stuck_steps >= self.window
         self.w *= self.gamma
