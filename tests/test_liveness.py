@@ -59,6 +59,15 @@ def test_antipodal_swap_of_64_resolves_completely_on_the_numpy_path():
     _check_resolved(row)
 
 
+@pytest.mark.slow
+def test_antipodal_swap_of_64_resolves_completely_with_momentum_memory():
+    """The default path's one stuck agent above is the limit cycle momentum_memory catches (seventh
+    pass: all 64 arrived at step 2,716 with the kernels, momentum_memory=10)."""
+    row = run_cell("antipodal", 64, True, seed=0, steps=6000, policy_kwargs=KEEP_RIGHT,
+                   filter_kwargs={"momentum_memory": 10}, progress=False)
+    _check_resolved(row)
+
+
 def corridor_case(world_seed: int = 3, hops: int = 5):
     """16 agents in a perfect maze of 8 x 8 cells: 8 start in two neighbouring cells at one end of a
     route of ``hops`` cells, 8 in two cells at the other end, and each group's goals are the other's
