@@ -26,6 +26,17 @@ rule is shared, so its credit is collective.  ``gain`` puts the coefficients on 
 other parameters (a step of 0.02 moves a logit by 0.2).  All coefficients zero is ONE cruise altitude for everyone,
 the worst convention (every flow on one plane), so the search starts from a small random
 asymmetry; nothing about the hand rule (four layers, dominant axis) is given to it.
+
+The spread convention (seventh pass, ``spread_band`` = the band of goal altitudes; ``--convention
+spread``): the sixth pass's form flattens every heading's flow onto one plane, where k(x) keeps each
+agent at its own (goal) altitude, and in the maze that costs filter work at 1,024 agents
+(docs/learning.md, "Seventh pass").  So [lo, hi] becomes the whole air (``air_limits``) and
+
+    z_c = lo + (hi - lo) ((1 - w) c(phi) + w s),   w = sigmoid(gain * beta),
+
+with c(phi) the sigmoid of the series above, s in [0, 1] the agent's own place in the band of goals
+and beta one more learned coefficient (the last): w = 0 is the layer by heading alone, w = 1 each
+agent at its own place stretched over the air.  ES took w from 0.5 to 0.98 in both worlds.
 """
 
 from __future__ import annotations
@@ -51,7 +62,7 @@ def band_limits(z_band: tuple[float, float], arena_height: float, agent_radius: 
 
 
 def air_limits(arena_height: float, agent_radius: float) -> tuple[float, float]:
-    """(lo, hi) of the whole free air, for the spread convention (``spread=True``): r + 0.2 m above the
+    """(lo, hi) of the whole free air, for the spread convention (``spread_band`` given): r + 0.2 m above the
     floor, r + 0.12 m below the ceiling (the top of ``cruise_band``)."""
     lo, hi = float(agent_radius) + 0.2, float(arena_height) - float(agent_radius) - 0.12
     if not hi > lo:
@@ -60,7 +71,8 @@ def air_limits(arena_height: float, agent_radius: float) -> tuple[float, float]:
 
 
 class AltitudeConvention(nn.Module):
-    """z_c(phi), the learned cruise altitude by heading, and the aim it gives k(x) (module notes)."""
+    """z_c(phi), the learned cruise altitude by heading (with ``spread_band``: mixed with each agent's
+    own place in that band of goal altitudes), and the aim it gives k(x) (module notes)."""
 
     def __init__(self, lo: float, hi: float, harmonics: int = 4, until: float = 2.0, gain: float = 10.0,
                  init_std: float = 0.0, seed: int = 0, goal_heading: bool = False,
