@@ -295,3 +295,20 @@ def test_an_all_zero_output_layer_skips_the_network_and_changes_nothing():
     with torch.no_grad():
         pol.controller.head[-1].bias[0] = 0.1  # a residual again: the network runs
     assert float((pol.control(o) - full)[:, 0].abs().min()) > 0.0
+
+
+def test_binding_takes_the_conventions_bounds_from_the_env_it_acts_in():
+    """The paper's maze has goals at 1-6 m under a 7.5 m ceiling: a spread controller trained in the
+    3 m worlds takes that env's air and band when bound (not the training env's 0.3-2.78 m)."""
+    train = maicbf_env.parallel_env(n_agents=8, world="maze")
+    pol = _policy(train, convention="spread", convention_band=train.unwrapped.swarm.config.z_band)
+    pol.bind(train)
+    np.testing.assert_allclose(pol.convention.bounds.numpy(), [0.3, 2.78], atol=1e-6)
+    paper = maicbf_env.parallel_env(n_agents=8, world="paper_maze")
+    c = paper.unwrapped.swarm.config
+    pol.bind(paper)
+    np.testing.assert_allclose(pol.convention.bounds.numpy(), air_limits(c.arena_height, c.agent_radius), atol=1e-6)
+    np.testing.assert_allclose(pol.convention.band.numpy(), c.z_band, atol=1e-6)
+    assert pol.cfg.convention_bounds == pytest.approx((0.3, 2.78))  # the checkpoint's config stays the training's
+    obs = _obs(paper)
+    assert np.all(np.abs(pol.act(obs)) <= paper.unwrapped.swarm.model.u_limit)

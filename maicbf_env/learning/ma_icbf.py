@@ -197,10 +197,22 @@ class MAICBFPolicy(PolicyBase):
 
     def bind(self, env) -> "MAICBFPolicy":
         """Remember the env's swarm: the altitude convention reads each agent's own goal altitude there
-        (at every step, so resets with new goals are followed).  A no-op need for plain controllers."""
+        (at every step, so resets with new goals are followed).  A no-op need for plain controllers.
+
+        The convention's altitudes are relative (fractions of the free air, places in the band of
+        goals), so binding also sets its bounds (and the spread convention's band) from this env's
+        z_band, arena height and agent radius.  In the worlds it was trained in they are the same.
+        The paper's maze has goals at 1-6 m under a 7.5 m ceiling, and there the training env's
+        bounds would squeeze every flight under 2.78 m (docs/learning.md, "Seventh pass")."""
         swarm = getattr(getattr(env, "unwrapped", env), "swarm", None)
         if swarm is None:
             raise TypeError(f"ma-icbf binds to a maicbf_env environment, got {type(env).__name__}")
+        if self.convention is not None:
+            c = swarm.config
+            lo, hi = convention_limits(self.cfg.convention, c.z_band, c.arena_height, c.agent_radius)
+            self.convention.bounds.copy_(torch.tensor([lo, hi], dtype=torch.float32))
+            if self.convention.spread:
+                self.convention.band.copy_(torch.tensor([float(v) for v in c.z_band], dtype=torch.float32))
         self._swarm = swarm
         return self
 
