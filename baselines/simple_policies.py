@@ -22,13 +22,23 @@ import numpy as np
 from maicbf_env.policies import EnvPolicy
 
 __all__ = ["NominalPolicy", "GoalGreedyPolicy", "RandomPolicy", "MaxInputPolicy", "ChaserPolicy", "cruise_band",
-           "heading_layer"]
+           "heading_layer", "in_transit"]
 
 
 def cruise_band(z_band, arena_height: float, agent_radius: float) -> tuple[float, float]:
     """(lo, hi) of the transit altitudes: a body's clearance (2r + 5 cm) above the top of the band of
     starts and goals, r + 12 cm below the ceiling (the altitude layers' and the learned convention's)."""
     return float(z_band[1]) + 2 * agent_radius + 0.05, float(arena_height) - agent_radius - 0.12
+
+
+def in_transit(waypoint_rel, goal_error, until: float = 0.0) -> np.ndarray:
+    """(N,) bool: the agent's waypoint is not its goal, or (``until`` > 0) its goal is at least
+    ``until`` metres away horizontally.  ``waypoint_rel`` = waypoint - p, ``goal_error`` = p - goal."""
+    wp, ge = np.asarray(waypoint_rel, dtype=float), np.asarray(goal_error, dtype=float)
+    transit = np.linalg.norm(wp[:, :2] + ge[:, :2], axis=1) >= 1e-4
+    if until > 0:
+        transit |= np.linalg.norm(ge[:, :2], axis=1) >= until
+    return transit
 
 
 def heading_layer(hx, hy) -> np.ndarray:
@@ -134,9 +144,7 @@ class NominalPolicy(EnvPolicy):
         if len(goals_z) != len(obs):
             raise ValueError(f"altitude_layers: {len(obs)} observations for an env of {len(goals_z)} agents")
         goal_err = self.layout.goal_error(obs).astype(float)
-        transit = np.linalg.norm(wp[:, :2] + goal_err[:, :2], axis=1) >= 1e-4  # waypoint != goal
-        if self.layer_until > 0:  # or the goal still this far away horizontally
-            transit |= np.linalg.norm(goal_err[:, :2], axis=1) >= self.layer_until
+        transit = in_transit(wp, goal_err, self.layer_until)  # waypoint != goal, or the goal still far
         k = heading_layer(wp[:, 0], wp[:, 1])
         own_z = goals_z + goal_err[:, 2]
         wp = wp.copy()

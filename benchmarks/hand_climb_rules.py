@@ -31,7 +31,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_generalization import _episode  # noqa: E402
 
-from maicbf_env.baselines.simple_policies import NominalPolicy, heading_layer  # noqa: E402
+from maicbf_env.baselines.simple_policies import NominalPolicy, heading_layer, in_transit  # noqa: E402
 from maicbf_env.runner import make_env  # noqa: E402
 
 RULES = ("nominal", "lift", "split2", "split2xy", "split4", "spread", "split2full")
@@ -78,8 +78,7 @@ class HandClimbPolicy(NominalPolicy):
         if len(z_goal) != len(obs):
             raise ValueError(f"hand climb rule: {len(obs)} observations for an env of {len(z_goal)} agents")
         goal_err = self.layout.goal_error(obs).astype(float)  # p - goal
-        transit = ((np.linalg.norm(wp[:, :2] + goal_err[:, :2], axis=1) >= 1e-4)
-                   | (np.linalg.norm(goal_err[:, :2], axis=1) >= self.until))
+        transit = in_transit(wp, goal_err, self.until)
         z = self._altitude(heading_layer(wp[:, 0], wp[:, 1]), z_goal)
         wp[:, 2] = np.where(transit, z - (z_goal + goal_err[:, 2]), wp[:, 2])
         return self.model.nominal(-wp, x)
