@@ -30,6 +30,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_generalization import _episode  # noqa: E402
+from screen_ma_icbf import row_line  # noqa: E402
 
 from maicbf_env.baselines.simple_policies import NominalPolicy, heading_layer, in_transit  # noqa: E402
 from maicbf_env.runner import make_env  # noqa: E402
@@ -102,10 +103,7 @@ def main(argv=None) -> int:
                 pol = HandClimbPolicy(env, rule)  # rollout binds it to the episode's env
                 env.close()
             r = _episode(a.n, a.world, pol, "mpc-icbf", s, a.steps)
-            print(f"{a.world} n={a.n} {rule:>12} s{s}: trig {r['mpc_icbf_triggers']:6d} mod {r['filter_modified']:6d} "
-                  f"corr {r['filter_correction_sum']:8.1f} reach {r['reach_rate']:.3f} dl {r['deadlocks']} "
-                  f"ca {r['collision_avoidance_pct']:.2f} iv {r['input_violations']} ({time.perf_counter() - t0:.0f}s)",
-                  flush=True)
+            print(row_line(a.world, a.n, rule, s, r, time.perf_counter() - t0, width=12), flush=True)
     return 0
 
 

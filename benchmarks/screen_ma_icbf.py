@@ -30,6 +30,14 @@ from maicbf_env.learning.ma_icbf import load_policy  # noqa: E402
 LAYERS = {"altitude_layers": True, "layer_until": 2.0}
 
 
+def row_line(world: str, n: int, label: str, seed: int, r: dict, seconds: float, width: int = 40) -> str:
+    """One screening line (the format every ``benchmarks/results/pass*/`` screen file holds)."""
+    return (f"{world} n={n} {label:>{width}} s{seed}: trig {r['mpc_icbf_triggers']:6d} "
+            f"mod {r['filter_modified']:6d} corr {r['filter_correction_sum']:8.1f} "
+            f"reach {r['reach_rate']:.3f} dl {r['deadlocks']} ca {r['collision_avoidance_pct']:.2f} "
+            f"iv {r['input_violations']} ({seconds:.0f}s)")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--paths", nargs="+", required=True, help="ma-icbf checkpoints, 'nominal' or 'nominal+layers'")
@@ -49,10 +57,7 @@ def main(argv=None) -> int:
             for s in a.seeds:
                 t0 = time.perf_counter()
                 r = _episode(a.n, world, pol, safety, s, a.steps, policy_kwargs=kw)
-                print(f"{world} n={a.n} {c[-40:]:>40} s{s}: trig {r['mpc_icbf_triggers']:6d} "
-                      f"mod {r['filter_modified']:6d} corr {r['filter_correction_sum']:8.1f} "
-                      f"reach {r['reach_rate']:.3f} dl {r['deadlocks']} ca {r['collision_avoidance_pct']:.2f} "
-                      f"iv {r['input_violations']} ({time.perf_counter() - t0:.0f}s)", flush=True)
+                print(row_line(world, a.n, c[-40:], s, r, time.perf_counter() - t0), flush=True)
     return 0
 
 

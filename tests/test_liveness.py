@@ -236,3 +236,5 @@ def test_momentum_memory_catches_an_agent_braked_every_seventh_step(memory, star
     for t in range(40):
         ever |= f.momentum.update(x, np.full(sw.n, t % 7 == 6), sw.goals, f.world, None)
     assert ever[far].all() == starts and not ever[~far].any()
+    if not starts:
+        assert not ever.any()  # with memory 0 no agent's momentum ever starts

@@ -29,7 +29,17 @@ from maicbf_env.obs import ObsLayout
 from maicbf_env.policies import PolicyBase
 
 from .buffer import RingBuffer
+from .checkpoint import CheckpointError, check_layout, load_checkpoint, load_state, save_checkpoint
 from .convention import AltitudeConvention, air_limits, band_limits
+from .losses import ICBFLossConfig, icbf_loss, velocity_gain
+from .nets import CertificateNet, ControllerNet, obs_scale
+from .torch_dynamics import TorchNominal, model_matrices
+from .training import TrainLog, base_parser, evaluate, positive_float, positive_int, set_torch_threads
+
+__all__ = ["MAICBFConfig", "MAICBFPolicy", "train", "train_cli", "load_policy", "CHECKPOINT_DIR"]
+
+METHOD = "ma-icbf"
+CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "checkpoints"
 
 # the learned altitude conventions (convention.py): "altitude" aims at a cruise altitude by heading in
 # the free air above the band of starts and goals (sixth pass); "spread" aims, over the whole air, at
@@ -42,18 +52,9 @@ def convention_limits(kind: str, z_band, arena_height: float, agent_radius: floa
     """The (lo, hi) cruise altitudes of convention ``kind`` in an env with these settings."""
     if kind not in CONVENTIONS:
         raise ValueError(f"convention must be one of {CONVENTIONS}, got {kind!r}")
-    return band_limits(z_band, arena_height, agent_radius) if kind == "altitude" else air_limits(arena_height,
-                                                                                                 agent_radius)
-from .checkpoint import CheckpointError, check_layout, load_checkpoint, load_state, save_checkpoint
-from .losses import ICBFLossConfig, icbf_loss, velocity_gain
-from .nets import CertificateNet, ControllerNet, obs_scale
-from .torch_dynamics import TorchNominal, model_matrices
-from .training import TrainLog, base_parser, evaluate, positive_float, positive_int, set_torch_threads
-
-__all__ = ["MAICBFConfig", "MAICBFPolicy", "train", "train_cli", "load_policy", "CHECKPOINT_DIR"]
-
-METHOD = "ma-icbf"
-CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "checkpoints"
+    if kind == "altitude":
+        return band_limits(z_band, arena_height, agent_radius)
+    return air_limits(arena_height, agent_radius)
 
 
 @dataclass

@@ -21,10 +21,10 @@ class DeadlockMomentum:
 
     An agent is stuck when it is away from its goal, slower than ``eps`` and its command was
     modified (this step, or within the last ``memory`` steps), for ``window`` consecutive steps.
-    grad_x c is taken as minus the unit direction that
-    lets it progress: the component of its goal direction tangent to the blocking constraint, or,
-    when the blockage is head-on (tangent ~ 0), the blocking normal turned by +90 degrees about z
-    (everyone turns the same way, which breaks symmetric deadlocks).
+    grad_x c is taken as minus the unit direction that lets it progress: the component of its goal
+    direction tangent to the blocking constraint, or, when the blockage is head-on (tangent ~ 0),
+    the blocking normal turned by +90 degrees about z (everyone turns the same way, which breaks
+    symmetric deadlocks).
     """
 
     def __init__(self, model: FilterModel, gamma: float, eta: float, eps: float, window: int,
