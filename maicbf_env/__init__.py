@@ -4,11 +4,13 @@
     env = maicbf_env.parallel_env(n_agents=256)          # PettingZoo ParallelEnv
     aec = maicbf_env.env(n_agents=16)                     # the AEC version
     swarm = env.unwrapped.swarm                           # batched core: swarm.step(actions (N, m))
+    venv = maicbf_env.vector_env(num_envs=256, n_agents=8)  # 256 scenes in one array step (E, N, ...)
 """
 
 from .dynamics import DoubleIntegratorModel, LinearModel, QuadrotorModel, make_model
 from .env import MAICBFParallelEnv, env, parallel_env, raw_env
 from .swarm import StepResult, Swarm, SwarmConfig
+from .vector_env import MAICBFVectorEnv, VectorSwarm, vector_env
 
 __version__ = "0.1.0"
 
@@ -30,6 +32,6 @@ def _register() -> None:
 _register()
 
 __all__ = [
-    "parallel_env", "env", "raw_env", "MAICBFParallelEnv", "Swarm", "SwarmConfig", "StepResult",
+    "parallel_env", "vector_env", "env", "raw_env", "MAICBFVectorEnv", "VectorSwarm", "MAICBFParallelEnv", "Swarm", "SwarmConfig", "StepResult",
     "LinearModel", "QuadrotorModel", "DoubleIntegratorModel", "make_model", "__version__",
 ]

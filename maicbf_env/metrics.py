@@ -63,6 +63,8 @@ __all__ = [
     "collisions",
     "MetricConfig",
     "EpisodeMetrics",
+    "SceneMetrics",
+    "summarize",
     "input_violations",
 ]
 
@@ -205,35 +207,127 @@ class EpisodeMetrics:
 
     def summary(self) -> dict[str, float | int]:
         """The episode's metrics as plain Python floats/ints (json-serialisable)."""
-        n = self.n_agents
-        ever_collided = self.ever_collided
-        n_collided = int(np.count_nonzero(ever_collided))
-        n_reached = int(np.count_nonzero(self._reached))
-        n_success = int(np.count_nonzero(self._reached & ~ever_collided))
-        if self._controller_times:
-            ms = float(np.median(np.asarray(self._controller_times))) * 1000.0
-            ms_agent = ms / n
-        else:
-            ms = ms_agent = math.nan
-        return {
-            "n_agents": n,
-            "steps": int(self._steps),
-            "collision_avoidance_pct": 100.0 * (n - n_collided) / n,
-            "n_collided": n_collided,
-            "n_collided_agent": int(np.count_nonzero(self._ever_collided_agent)),
-            "n_collided_wall": int(np.count_nonzero(self._ever_collided_wall)),
-            "deadlocks": int(np.count_nonzero(self._deadlocked)),
-            "ever_deadlocked": int(np.count_nonzero(self._ever_deadlocked)),
-            "input_violations": int(np.count_nonzero(self._ever_input_violation)),
-            "reach_rate": n_reached / n,
-            "success_rate": n_success / n,
-            "n_reached": n_reached,
-            "min_agent_distance": float(self._min_agent_distance),
-            "min_wall_distance": float(self._min_wall_distance),
-            "controller_ms_per_step": float(ms),
-            "controller_ms_per_agent_step": float(ms_agent),
-            "mpc_icbf_triggers": int(self._mpc_icbf_triggers),
-        }
+        return summarize(ever_collided_agent=self._ever_collided_agent, ever_collided_wall=self._ever_collided_wall,
+                         ever_input_violation=self._ever_input_violation, deadlocked=self._deadlocked,
+                         ever_deadlocked=self._ever_deadlocked, reached=self._reached, steps=self._steps,
+                         min_agent_distance=self._min_agent_distance, min_wall_distance=self._min_wall_distance,
+                         controller_times=self._controller_times, mpc_icbf_triggers=self._mpc_icbf_triggers)
+
+
+def summarize(*, ever_collided_agent, ever_collided_wall, ever_input_violation, deadlocked, ever_deadlocked,
+              reached, steps, min_agent_distance, min_wall_distance, controller_times, mpc_icbf_triggers) -> dict:
+    """The metric summary of one episode from its per-agent flags (N,) and scalars: the one
+    definition behind ``EpisodeMetrics.summary`` and ``SceneMetrics.summary``."""
+    n = len(reached)
+    ever_collided = ever_collided_agent | ever_collided_wall
+    n_collided = int(np.count_nonzero(ever_collided))
+    n_reached = int(np.count_nonzero(reached))
+    n_success = int(np.count_nonzero(reached & ~ever_collided))
+    if len(controller_times):
+        ms = float(np.median(np.asarray(controller_times))) * 1000.0
+        ms_agent = ms / n
+    else:  # nobody timed the controller (the dict loop does not; rollout() does)
+        ms = ms_agent = math.nan
+    return {
+        "n_agents": n,
+        "steps": int(steps),
+        "collision_avoidance_pct": 100.0 * (n - n_collided) / n,
+        "n_collided": n_collided,
+        "n_collided_agent": int(np.count_nonzero(ever_collided_agent)),
+        "n_collided_wall": int(np.count_nonzero(ever_collided_wall)),
+        "deadlocks": int(np.count_nonzero(deadlocked)),
+        "ever_deadlocked": int(np.count_nonzero(ever_deadlocked)),
+        "input_violations": int(np.count_nonzero(ever_input_violation)),
+        "reach_rate": n_reached / n,
+        "success_rate": n_success / n,
+        "n_reached": n_reached,
+        "min_agent_distance": float(min_agent_distance),
+        "min_wall_distance": float(min_wall_distance),
+        "controller_ms_per_step": float(ms),
+        "controller_ms_per_agent_step": float(ms_agent),
+        "mpc_icbf_triggers": int(mpc_icbf_triggers),
+    }
+
+
+class SceneMetrics:
+    """``EpisodeMetrics`` for E independent scenes of N agents, fed (E, N) arrays once per batched
+    step; each scene has its own step count, minima, timings and trigger count, and ``reset(rows)``
+    restarts only the scenes given.  ``summary(k)`` is scene k's ``EpisodeMetrics.summary()``."""
+
+    def __init__(self, num_scenes: int, n_agents: int, config: MetricConfig = MetricConfig()):
+        self.num_scenes, self.n_agents, self.config = int(num_scenes), int(n_agents), config
+        E, n = self.num_scenes, self.n_agents
+        self._steps = np.zeros(E, dtype=np.int64)
+        self._ever_collided_agent = np.zeros((E, n), dtype=bool)
+        self._ever_collided_wall = np.zeros((E, n), dtype=bool)
+        self._ever_input_violation = np.zeros((E, n), dtype=bool)
+        self._stopped_steps = np.zeros((E, n), dtype=np.int64)
+        self._deadlocked = np.zeros((E, n), dtype=bool)
+        self._ever_deadlocked = np.zeros((E, n), dtype=bool)
+        self._reached = np.zeros((E, n), dtype=bool)
+        self._min_agent_distance = np.full(E, math.inf)
+        self._min_wall_distance = np.full(E, math.inf)
+        self._controller_times: list[list[float]] = [[] for _ in range(E)]
+        self._mpc_icbf_triggers = np.zeros(E, dtype=np.int64)
+
+    def reset(self, scenes: np.ndarray | None = None) -> None:
+        """Restart the scenes given (indices or an (E,) mask; all when None)."""
+        sel = slice(None) if scenes is None else np.asarray(scenes)
+        for arr in (self._steps, self._ever_collided_agent, self._ever_collided_wall, self._ever_input_violation,
+                    self._stopped_steps, self._deadlocked, self._ever_deadlocked, self._reached,
+                    self._mpc_icbf_triggers):
+            arr[sel] = 0
+        self._min_agent_distance[sel] = math.inf
+        self._min_wall_distance[sel] = math.inf
+        for k in np.arange(self.num_scenes)[sel]:
+            self._controller_times[k] = []
+
+    def update(self, *, collided_agent, collided_wall, input_violation, reached, speed, min_agent_distance,
+               min_wall_distance) -> np.ndarray:
+        """Accumulate one step of every scene ((E, N) arrays); returns ``deadlocked`` (E, N)."""
+        self._steps += 1
+        self._ever_collided_agent |= collided_agent
+        self._ever_collided_wall |= collided_wall
+        self._ever_input_violation |= input_violation
+        stopped = speed < self.config.stop_speed
+        self._stopped_steps = np.where(stopped, self._stopped_steps + 1, 0)
+        self._deadlocked = ~reached & (self._stopped_steps >= self.config.deadlock_window)
+        self._ever_deadlocked |= self._deadlocked
+        self._reached = reached.copy()
+        # nan distances are skipped, as EpisodeMetrics does
+        np.fmin(self._min_agent_distance, np.fmin.reduce(min_agent_distance, axis=1), out=self._min_agent_distance)
+        np.fmin(self._min_wall_distance, np.fmin.reduce(min_wall_distance, axis=1), out=self._min_wall_distance)
+        return self._deadlocked.copy()
+
+    def record_controller_time(self, seconds: float, scenes=None) -> None:
+        """The policy + filter wall time of one batched step, each scene charged its share (1/E)."""
+        seconds = float(seconds)
+        if not (math.isfinite(seconds) and seconds >= 0):
+            raise ValueError(f"seconds must be finite and >= 0, got {seconds!r}")
+        ks = range(self.num_scenes) if scenes is None else scenes
+        share = seconds / self.num_scenes
+        for k in ks:
+            self._controller_times[k].append(share)
+
+    def record_filter_report(self, triggered: np.ndarray) -> None:
+        """Which agents' MPC-ICBF was triggered at this step, bool (E, N)."""
+        self._mpc_icbf_triggers += np.count_nonzero(triggered, axis=1)
+
+    @property
+    def steps(self) -> np.ndarray:
+        return self._steps.copy()
+
+    @property
+    def ever_collided(self) -> np.ndarray:
+        return self._ever_collided_agent | self._ever_collided_wall
+
+    def summary(self, k: int) -> dict[str, float | int]:
+        """Scene k's metric summary (the keys and definitions of ``EpisodeMetrics.summary``)."""
+        return summarize(ever_collided_agent=self._ever_collided_agent[k], ever_collided_wall=self._ever_collided_wall[k],
+                         ever_input_violation=self._ever_input_violation[k], deadlocked=self._deadlocked[k],
+                         ever_deadlocked=self._ever_deadlocked[k], reached=self._reached[k], steps=self._steps[k],
+                         min_agent_distance=self._min_agent_distance[k], min_wall_distance=self._min_wall_distance[k],
+                         controller_times=self._controller_times[k], mpc_icbf_triggers=self._mpc_icbf_triggers[k])
 
 
 def collisions(agent_distance, wall_distance, agent_radius: float) -> tuple[np.ndarray, np.ndarray]:
