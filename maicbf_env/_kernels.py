@@ -684,3 +684,51 @@ def nearest_other(pos, query):
                           np.empty(ncx * ncy + 1, np.int64), np.empty(N, np.int64), np.empty((N, d)), out_d, out_j,
                           ok)
     return out_d, out_j, ok
+
+
+@_jit
+def _grid_walls_kernel(xy, cells, grid, walls_padded, kk, radius, d_out, idx_out, pts_out):
+    """``World._nearest_exact`` row by row on a (cell, candidate) wall table: each candidate's
+    distance by ``point_box_distance_pairs``' expression (the gaps, then hypot), the kk nearest within
+    radius kept in a stable insertion (ties in candidate order), inf / -1 beyond; the closest points
+    by ``point_box_closest`` (the pad row -1 included)."""
+    C = grid.shape[1]
+    for r in range(xy.shape[0]):
+        px, py = xy[r, 0], xy[r, 1]
+        m = 0
+        for c in range(C):
+            w = grid[cells[r], c]
+            if w < 0:
+                continue
+            gx = max(max(walls_padded[w, 0] - px, px - walls_padded[w, 2]), 0.0)
+            gy = max(max(walls_padded[w, 1] - py, py - walls_padded[w, 3]), 0.0)
+            dd = math.hypot(gx, gy)
+            if not dd <= radius:
+                continue
+            if m < kk or dd < d_out[r, m - 1]:
+                j = m if m < kk else kk - 1
+                while j > 0 and d_out[r, j - 1] > dd:
+                    d_out[r, j] = d_out[r, j - 1]
+                    idx_out[r, j] = idx_out[r, j - 1]
+                    j -= 1
+                d_out[r, j] = dd
+                idx_out[r, j] = w
+                if m < kk:
+                    m += 1
+        for j in range(m, kk):
+            d_out[r, j] = np.inf
+            idx_out[r, j] = -1
+        for j in range(kk):
+            w = idx_out[r, j]
+            pts_out[r, j, 0] = min(max(px, walls_padded[w, 0]), walls_padded[w, 2])
+            pts_out[r, j, 1] = min(max(py, walls_padded[w, 1]), walls_padded[w, 3])
+
+
+def grid_walls(xy, cells, grid, walls_padded, kk, radius):
+    """(distance (N, kk), closest point (N, kk, 2), wall index (N, kk)) from a wall table (see
+    ``_grid_walls_kernel``)."""
+    N = len(xy)
+    d, idx, pts = np.empty((N, kk)), np.empty((N, kk), dtype=np.int64), np.empty((N, kk, 2))
+    _grid_walls_kernel(np.ascontiguousarray(xy, dtype=np.float64), np.ascontiguousarray(cells, dtype=np.int64),
+                       grid, walls_padded, int(kk), float(radius), d, idx, pts)
+    return d, pts, idx

@@ -18,7 +18,7 @@ import numpy as np
 from . import _kernels
 from .worlds import World, point_box_closest, point_box_distance_pairs
 
-__all__ = ["SceneWorlds", "SharedWorld", "StackedMazes", "scene_worlds"]
+__all__ = ["SceneWorlds", "SharedWorld", "StackedMazes", "TiledWalls", "scene_worlds"]
 
 
 class SceneWorlds:
@@ -102,20 +102,7 @@ class StackedMazes(SceneWorlds):
 
     def nearest_walls(self, xy, k, radius):
         # World._nearest_exact on the stacked grid (World.nearest_walls' fast path gives the same)
-        cand = self.wall_grid[self._cells(xy)]
-        dist = point_box_distance_pairs(xy[:, None, :], self.walls_padded[cand])
-        dist = np.where((cand >= 0) & (dist <= radius), dist, np.inf)
-        kk = min(k, cand.shape[1])
-        part = np.argsort(dist, axis=1, kind="stable")[:, :kk]
-        d = np.take_along_axis(dist, part, 1)
-        idx = np.where(np.isfinite(d), np.take_along_axis(cand, part, 1), -1)
-        pts = point_box_closest(xy[:, None, :], self.walls_padded[idx])
-        if kk < k:
-            pad = k - kk
-            d = np.concatenate([d, np.full((len(xy), pad), np.inf)], 1)
-            idx = np.concatenate([idx, np.full((len(xy), pad), -1)], 1)
-            pts = np.concatenate([pts, np.zeros((len(xy), pad, 2))], 1)
-        return d, pts, idx
+        return _grid_nearest_walls(xy, self._cells(xy), self.wall_grid, self.walls_padded, k, radius)
 
     def wall_distance(self, xy, rows):
         cand = self.wall_grid[self._cells(xy, rows)]
@@ -165,6 +152,28 @@ class StackedMazes(SceneWorlds):
         return wp, rem
 
 
+def _grid_nearest_walls(xy, cells, grid, walls_padded, k, radius):
+    """``World._nearest_exact`` on a (cell, candidate) wall table, padded to k columns (compiled
+    where the kernels are on: the same values)."""
+    kk = min(k, grid.shape[1])
+    if _kernels.enabled() and kk >= 1:
+        d, pts, idx = _kernels.grid_walls(xy, cells, grid, walls_padded, kk, radius)
+    else:
+        cand = grid[cells]
+        dist = point_box_distance_pairs(xy[:, None, :], walls_padded[cand])
+        dist = np.where((cand >= 0) & (dist <= radius), dist, np.inf)
+        part = np.argsort(dist, axis=1, kind="stable")[:, :kk]
+        d = np.take_along_axis(dist, part, 1)
+        idx = np.where(np.isfinite(d), np.take_along_axis(cand, part, 1), -1)
+        pts = point_box_closest(xy[:, None, :], walls_padded[idx])
+    if kk < k:
+        pad = k - kk
+        d = np.concatenate([d, np.full((len(xy), pad), np.inf)], 1)
+        idx = np.concatenate([idx, np.full((len(xy), pad), -1)], 1)
+        pts = np.concatenate([pts, np.zeros((len(xy), pad, 2))], 1)
+    return d, pts, idx
+
+
 def scene_worlds(worlds: list[World], n_agents: int) -> SceneWorlds:
     """The batched view of these scenes' worlds: shared when they are one floor plan."""
     w0 = worlds[0]
@@ -173,3 +182,56 @@ def scene_worlds(worlds: list[World], n_agents: int) -> SceneWorlds:
     if same or w0.maze_tree is None:
         return SharedWorld(w0, len(worlds))
     return StackedMazes(worlds, n_agents)
+
+
+class TiledWalls:
+    """The walls of E scenes laid side by side on one plane, for the safety filter: scene k's walls
+    shifted to its tile at ``offsets[k]``, tiles ``pitch`` apart (``pitch`` exceeds the side by more
+    than any sensing or wall-query radius, so no constraint ever spans two scenes).  Implements the
+    filter's ``FilterWorld`` protocol with the scenes' own grid tables stacked (no plane-sized grid):
+    a point's tile, then its cell in the scene's grid."""
+
+    def __init__(self, worlds: list[World], pitch: float):
+        w0 = worlds[0]
+        E = len(worlds)
+        self.num_scenes, self.pitch = E, float(pitch)
+        self.tiles = T = int(np.ceil(np.sqrt(E)))
+        k = np.arange(E)
+        self.offsets = np.stack([(k % T) * self.pitch, (k // T) * self.pitch], axis=1)
+        self.height = w0.height
+        self.query_radius = w0.query_radius
+        self._proto = w0
+        G = w0.n_cells_side ** 2
+        self.G = G
+        counts = np.array([len(w.walls) for w in worlds])
+        base = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        shift = np.concatenate([self.offsets, self.offsets], axis=1)[:, [0, 1, 0, 1]]
+        self.walls = np.concatenate([w.walls + shift[s] for s, w in enumerate(worlds)], axis=0)
+        self.walls_padded = np.concatenate([self.walls, w0.walls_padded[-1:]], axis=0)
+        kmax = max(w.wall_grid.shape[1] for w in worlds)
+        grid = np.full((E, G, kmax), -1, dtype=np.int64)
+        for s, w in enumerate(worlds):
+            g = w.wall_grid
+            grid[s, :, :g.shape[1]] = np.where(g >= 0, g + base[s], -1)
+        self.wall_grid = grid.reshape(E * G, kmax)
+
+    def scene_of(self, xy: np.ndarray) -> np.ndarray:
+        T = self.tiles
+        ij = np.clip(np.floor(np.asarray(xy) / self.pitch).astype(np.int64), 0, T - 1)
+        return np.minimum(ij[..., 1] * T + ij[..., 0], self.num_scenes - 1)
+
+    def cell_of(self, xy: np.ndarray) -> np.ndarray:
+        xy = np.asarray(xy)
+        k = self.scene_of(xy)
+        return self._proto.cell_of(xy - self.offsets[k]) + k * self.G
+
+    def nearest_walls(self, xy: np.ndarray, k: int, radius: float | None = None):
+        radius = self.query_radius if radius is None else radius
+        xy = np.asarray(xy, dtype=float)
+        return _grid_nearest_walls(xy, self.cell_of(xy), self.wall_grid, self.walls_padded, k, radius)
+
+    def wall_distance(self, xy: np.ndarray) -> np.ndarray:
+        cand = self.wall_grid[self.cell_of(xy)]
+        dist = point_box_distance_pairs(xy[:, None, :], self.walls_padded[cand])
+        dist = np.where(cand >= 0, dist, np.inf)
+        return dist.min(axis=1) if dist.shape[1] else np.full(len(xy), np.inf)

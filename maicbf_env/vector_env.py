@@ -149,6 +149,11 @@ class VectorSwarm:
         if obs is None:
             obs = np.zeros((E * N, self.obs_dim), dtype=np.float32)
         info = getattr(self, "_last_info", None)
+        keys = list(fresh[0][3])
+        if info is not None and all(key in info for key in keys):
+            info = {key: info[key].copy() for key in keys}  # the core's keys (a wrapper may have added its own)
+        else:
+            info = None
         for k, sw, obs_k, info_k in fresh:
             self.scenes[k] = sw
             r = slice(k * N, (k + 1) * N)
@@ -174,6 +179,8 @@ class VectorSwarm:
         self.episode += 1
         self.worlds = scene_worlds(self.world_list, N)
         self._waypoints = None
+        if E == 1:
+            self.state, self.goals = self.scenes[0].state, self.scenes[0].goals
         self._obs, self._last_info = obs, info
         return obs.copy(), {k: v.copy() for k, v in info.items()}
 
@@ -202,6 +209,12 @@ class VectorSwarm:
         if self.worlds is None:
             raise RuntimeError("call reset() before step()")
         u = self.validate_actions(actions)
+        if self.num_envs == 1:  # one scene: the Swarm's own step (its Verlet lists and caches)
+            sw = self.scenes[0]
+            res = sw.step(u)
+            self.state, self.goals, self.t[0] = sw.state, sw.goals, sw.t
+            self._obs, self._last_info = res.obs, res.info
+            return res
         c, N = self.config, self.n
         lo, hi = self.action_bounds()
         lo32, hi32 = lo.astype(np.float32), hi.astype(np.float32)
@@ -358,6 +371,8 @@ class VectorSwarm:
 
     def route_waypoints(self) -> np.ndarray:
         """(E N, 2) each agent's next waypoint on its route at the current positions."""
+        if self.num_envs == 1:
+            return self.scenes[0].route_waypoints()
         pos = self.positions
         if self._waypoints is not None and np.array_equal(self._waypoints[0], pos):
             return self._waypoints[1].copy()
@@ -438,15 +453,27 @@ class VectorSwarm:
 
     def episode_metrics(self, k: int | None = None):
         """Scene k's metric summary, or the list of every scene's when k is None."""
+        if self.num_envs == 1:  # the one scene's own Swarm keeps them (see step)
+            summaries = [self.scenes[0].episode_metrics()]
+        else:
+            summaries = None
         if k is None:
-            return [self.metrics.summary(j) for j in range(self.num_envs)]
-        return self.metrics.summary(k)
+            return summaries or [self.metrics.summary(j) for j in range(self.num_envs)]
+        if not (isinstance(k, (int, np.integer)) and 0 <= k < self.num_envs):
+            raise ValueError(f"scene index must be an integer in [0, {self.num_envs - 1}], got {k!r}")
+        return summaries[0] if summaries else self.metrics.summary(k)
 
     def record_filter_report(self, triggered: np.ndarray) -> None:
-        self.metrics.record_filter_report(np.asarray(triggered).reshape(self.num_envs, self.n))
+        if self.num_envs == 1:
+            self.scenes[0].record_filter_report(np.asarray(triggered).reshape(-1))
+        else:
+            self.metrics.record_filter_report(np.asarray(triggered).reshape(self.num_envs, self.n))
 
     def record_controller_time(self, seconds: float) -> None:
-        self.metrics.record_controller_time(seconds)
+        if self.num_envs == 1:
+            self.scenes[0].record_controller_time(seconds)
+        else:
+            self.metrics.record_controller_time(seconds)
 
 
 def _scene_seeds(seed, E: int):
@@ -487,6 +514,7 @@ class MAICBFVectorEnv(gymnasium.vector.VectorEnv):
     """
 
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
+    is_vector_swarm = True  # ICBFSafetyWrapper(vector_env(...)) dispatches on it
 
     def __init__(self, num_envs: int, autoreset: bool = True, **options):
         if not isinstance(autoreset, bool):
@@ -544,12 +572,16 @@ class MAICBFVectorEnv(gymnasium.vector.VectorEnv):
             info.update(self.command_filter.reset_info(self.swarm.rows))
         return self._shape(obs, info)
 
+    @property
+    def unwrapped(self):
+        return self
+
     def step(self, actions):
         if self._done.any():
             raise RuntimeError("a scene's episode is over (autoreset=False): call reset() before step()")
         sw = self.swarm
-        u = sw.validate_actions(actions)
-        if self.command_filter is not None:
+        u = actions
+        if self.command_filter is not None:  # it validates the proposals (shape, finite) first
             u, extra = self.command_filter(u)
         res = sw.step(u)
         info = res.info

@@ -35,6 +35,14 @@ class ICBFSafetyWrapper(BaseParallelWrapper):
     ``env``: a maicbf_env ParallelEnv, possibly inside other ParallelEnv wrappers.
     """
 
+    def __new__(cls, env=None, *args, **kwargs):
+        # a maicbf_env vector_env gets the batched wrapper (the same options and claim per scene)
+        if cls is ICBFSafetyWrapper and getattr(getattr(env, "unwrapped", None), "is_vector_swarm", False):
+            from .vector_wrapper import VectorICBFSafetyWrapper
+
+            return VectorICBFSafetyWrapper(env, *args, **kwargs)
+        return super().__new__(cls)
+
     def __init__(self, env, config: FilterConfig | None = None, **kwargs):
         if isinstance(env, AECEnv):
             raise TypeError("ICBFSafetyWrapper filters a ParallelEnv; got an AEC env: wrap "
