@@ -95,8 +95,9 @@ def make_env(env_or_kwargs, safety=None, render: bool = False):
 def rollout(env_or_kwargs, policy, safety=None, steps: int | None = None, seed: int | None = 0,
             options: dict | None = None, progress: bool = False, frame_every: int = 0,
             policy_kwargs: dict | None = None, label: str | None = None,
-            on_step: Callable[[int, Any], None] | None = None) -> EpisodeResult:
-    """Run one episode and return its metrics.
+            on_step: Callable[[int, Any], None] | None = None,
+            num_envs: int | None = None) -> EpisodeResult | list[EpisodeResult]:
+    """Run one episode and return its metrics (``num_envs=E``: E scenes in one batch, a list back).
 
     env_or_kwargs: a maicbf_env ParallelEnv (wrapped in ``ICBFSafetyWrapper`` or not) or a dict of
         ``parallel_env`` options.
@@ -109,7 +110,19 @@ def rollout(env_or_kwargs, policy, safety=None, steps: int | None = None, seed: 
         ``render_mode="rgb_array"``).
     on_step: called as ``on_step(t, step_result)`` after every step (checks, logging), with the
         core's ``StepResult`` (arrays; the filter's report under ``filter_*`` info keys).
+    num_envs: evaluate E seeds (``seed``, ``seed + 1``, ...) as E scenes of one ``vector_env`` batch
+        (``env_or_kwargs`` a dict of options or a ``vector_env``); returns one ``EpisodeResult`` per
+        scene.  Unfiltered, each scene's metrics are bit for bit those of its own ``parallel_env``
+        episode (for a policy that acts on each agent's observation alone); filtered, the filter
+        sees the scenes side by side, so distances may differ from the single-scene run in the
+        last bits (the tile offsets' rounding, ~1e-15 m).  Timings are the batch's per-scene
+        share (batch time / E).
     """
+    if num_envs is not None or getattr(getattr(env_or_kwargs, "unwrapped", None), "is_vector_swarm", False):
+        if frame_every:
+            raise ValueError("frame_every is not available with num_envs (no renderer for a batch of scenes)")
+        return _rollout_scenes(env_or_kwargs, policy, safety, steps, seed, options, progress, policy_kwargs,
+                               label, on_step, num_envs)
     if steps is not None and (not isinstance(steps, (int, np.integer)) or steps < 1):
         raise ValueError(f"steps must be a positive integer, got {steps!r}")
     if not isinstance(frame_every, (int, np.integer)) or frame_every < 0:
@@ -173,3 +186,80 @@ def rollout(env_or_kwargs, policy, safety=None, steps: int | None = None, seed: 
     finally:
         if built:
             env.close()
+
+
+def _rollout_scenes(env_or_kwargs, policy, safety, steps, seed, options, progress, policy_kwargs, label, on_step,
+                    num_envs) -> list[EpisodeResult]:
+    """``rollout`` over the E scenes of one ``vector_env`` (auto-reset off: one episode each)."""
+    from .vector_env import vector_env
+
+    if isinstance(env_or_kwargs, dict):
+        if num_envs is None:
+            raise ValueError("num_envs is needed to build a vector_env from options")
+        env, built = vector_env(num_envs, autoreset=False, **env_or_kwargs), True
+    else:
+        env, built = env_or_kwargs, False
+        if num_envs is not None and num_envs != env.unwrapped.num_envs:
+            raise ValueError(f"num_envs={num_envs} but the vector_env given has {env.unwrapped.num_envs} scenes")
+        if env.unwrapped.autoreset:
+            raise ValueError("rollout needs a vector_env built with autoreset=False (one episode per scene)")
+    config = _filter_config(safety)
+    if config is not None:
+        from .wrappers import ICBFSafetyWrapper
+
+        if hasattr(env, "filter_actions"):
+            raise ValueError("the env is already wrapped in ICBFSafetyWrapper: pass safety=None")
+        env = ICBFSafetyWrapper(env, config=config)
+    base = env.unwrapped
+    swarm = base.swarm
+    E, N = swarm.num_envs, swarm.n
+    filtered = hasattr(env, "filter_actions")
+    pol: BatchPolicy = (make(policy, env, **(policy_kwargs or {})) if isinstance(policy, str)
+                        else as_policy(policy, env))
+    if filtered and getattr(env.filter_config, "momentum", "geometric") == "paper":
+        grad = getattr(pol, "momentum_gradient", None)
+        if grad is None:
+            raise ValueError(f"FilterConfig(momentum='paper') needs a policy with momentum_gradient(); "
+                             f"{pol.name!r} has none")
+        env.set_momentum_gradient(grad)
+    obs, _ = env.reset(seed=seed, options=options)
+    obs = obs.reshape(E * N, -1)
+    pol.reset(E * N, seed)
+    n_steps = swarm.config.max_steps if steps is None else min(int(steps), swarm.config.max_steps)
+    policy_t, filter_t = np.zeros(n_steps), np.zeros(n_steps)
+    iterator = range(n_steps)
+    if progress:
+        from tqdm import tqdm
+
+        desc = label or f"{pol.name} {'filtered' if filtered else 'unfiltered'} {E} x N={N}"
+        iterator = tqdm(iterator, desc=desc, unit="step", file=sys.stderr, leave=False)
+    t_start = time.perf_counter()
+    done = 0
+    for t in iterator:
+        t0 = time.perf_counter()
+        u = pol.act(obs)
+        policy_t[t] = time.perf_counter() - t0
+        obs, rew, term, trunc, info = env.step(np.asarray(u).reshape(E, N, -1))
+        filter_t[t] = env.last_filter_time if filtered else 0.0
+        swarm.record_controller_time(policy_t[t] + filter_t[t])
+        obs = obs.reshape(E * N, -1)
+        done = t + 1
+        if on_step is not None:
+            on_step(t, (obs, rew, term, trunc, info))
+        if trunc.all() or term.all():
+            break
+    wall = time.perf_counter() - t_start
+    policy_t, filter_t = policy_t[:done] / E, filter_t[:done] / E
+    med = (lambda a: float(np.median(a)) * 1e3 if len(a) else float("nan"))
+    mode = env.filter_config.mode if filtered else "off"
+    results = []
+    for k in range(E):
+        m = env.episode_metrics(k)
+        results.append(EpisodeResult(
+            metrics=m, steps=done, n_agents=N, seed=None if seed is None else seed + k, policy=pol.name,
+            safety=mode, policy_ms_per_step=med(policy_t), filter_ms_per_step=med(filter_t) if filtered else 0.0,
+            controller_ms_per_step=med(policy_t + filter_t),
+            filter_counters={"mpc_icbf_triggers": m["mpc_icbf_triggers"]} if filtered else {}, wall_s=wall / E))
+    if built:
+        env.close()
+    return results

@@ -191,3 +191,37 @@ def test_one_filter_per_vector_env():
     ICBFSafetyWrapper(venv)
     with pytest.raises(ValueError, match="already has a safety filter"):
         ICBFSafetyWrapper(venv, mode="off")
+
+
+def test_rollout_num_envs_matches_single_scene_rollouts():
+    from maicbf_env.runner import rollout
+
+    opts = {"n_agents": 6, "world": "maze", "max_steps": 60}
+    batch = rollout(opts, "nominal", seed=4, num_envs=3)
+    assert [r.seed for r in batch] == [4, 5, 6]
+    for k, r in enumerate(batch):
+        one = rollout(opts, "nominal", seed=4 + k)
+        drop = ("controller_ms_per_step", "controller_ms_per_agent_step")
+        assert {a: v for a, v in r.metrics.items() if a not in drop} == \
+            {a: v for a, v in one.metrics.items() if a not in drop}
+    filtered = rollout(opts, "greedy", safety="mpc-icbf", seed=0, num_envs=3, policy_kwargs={"scale": 3.0})
+    assert all(r.metrics["collision_avoidance_pct"] == 100.0 and r.metrics["input_violations"] == 0
+               for r in filtered)
+
+
+def test_sb3_vecenv_view_trains_ppo():
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3 import PPO
+
+    from maicbf_env.sb3_vec import SB3VecEnv
+
+    vec = SB3VecEnv(maicbf_env.vector_env(4, n_agents=4, world="maze", max_steps=20))
+    assert vec.num_envs == 16
+    vec.seed(0)
+    obs = vec.reset()
+    assert obs.shape == (16, vec.observation_space.shape[0])
+    model = PPO("MlpPolicy", vec, n_steps=32, batch_size=128, n_epochs=1, seed=0, device="cpu")
+    model.learn(total_timesteps=16 * 64)  # crosses the 20-step episodes: terminal observations are used
+    vec.step_async(np.zeros((16, 3)))
+    o, r, d, infos = vec.step_wait()
+    assert o.shape == (16, obs.shape[1]) and r.shape == d.shape == (16,) and len(infos) == 16
