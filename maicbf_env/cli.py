@@ -110,6 +110,10 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "train":  # the trainers parse their own options
         return cmd_train(argv[1:])
+    if argv and argv[0] == "compare":  # = python examples/compare_baselines.py (its own options)
+        from maicbf_env.compare import main as compare_main
+
+        return compare_main(argv[1:], prog="maicbf compare")
     parser = argparse.ArgumentParser(prog="maicbf", description="maicbf_env command line")
     sub = parser.add_subparsers(dest="command", required=True)
     demo = sub.add_parser("demo", help="nominal controller with and without the safety filter")
@@ -125,6 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     demo.add_argument("--quiet", action="store_true", help="no progress bars")
     demo.set_defaults(func=cmd_demo)
     sub.add_parser("train", help="train a learned method: maicbf train {" + ",".join(TRAINERS) + "} --help")
+    sub.add_parser("compare", help="the comparison sweep (= examples/compare_baselines.py): maicbf compare --help")
     args = parser.parse_args(argv)
     return args.func(args)
 

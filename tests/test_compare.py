@@ -105,7 +105,7 @@ def test_filtered_nominal_is_safe_and_greedy_unfiltered_violates(tiny_run):
 def test_resume_never_recomputes_a_finished_cell(tmp_path, monkeypatch):
     grid = Grid(**{**TINY, "worlds": ("empty",), "filters": ("off",)})
     calls = []
-    real = compare.run_cell
+    real = compare.cell.run_cell
 
     def counting(cell, **kw):
         calls.append(cell.key)
@@ -113,7 +113,7 @@ def test_resume_never_recomputes_a_finished_cell(tmp_path, monkeypatch):
             raise KeyboardInterrupt  # the user stops the sweep mid-grid
         return real(cell, **kw)
 
-    monkeypatch.setattr(compare, "run_cell", counting)
+    monkeypatch.setattr(compare.cell, "run_cell", counting)
     with pytest.raises(KeyboardInterrupt):
         run_sweep(grid, tmp_path, **QUIET)
     assert len(read_journal(tmp_path / "cells.jsonl")) == 2
@@ -121,7 +121,7 @@ def test_resume_never_recomputes_a_finished_cell(tmp_path, monkeypatch):
         f.write(b'{"key": "torn li')  # a kill mid-write leaves a torn last line: skipped on read
     first = list(calls[:2])
     calls.clear()
-    monkeypatch.setattr(compare, "run_cell", lambda cell, **kw: (calls.append(cell.key), real(cell, **kw))[1])
+    monkeypatch.setattr(compare.cell, "run_cell", lambda cell, **kw: (calls.append(cell.key), real(cell, **kw))[1])
     rows = run_sweep(grid, tmp_path, **QUIET)
     assert not set(first) & set(calls)  # the two finished cells were not run again
     assert len(calls) == len(grid.cells()) - 2 and len(rows) == len(grid.cells())
@@ -143,7 +143,7 @@ def subset(rows, grid):
 
 def test_resumed_sweep_gives_the_uninterrupted_csv(tmp_path, tiny_run, monkeypatch):
     out, _ = tiny_run
-    real = compare.run_cell
+    real = compare.cell.run_cell
     n = []
 
     def stop_after_two(cell, **kw):
@@ -152,10 +152,10 @@ def test_resumed_sweep_gives_the_uninterrupted_csv(tmp_path, tiny_run, monkeypat
             raise KeyboardInterrupt
         return real(cell, **kw)
 
-    monkeypatch.setattr(compare, "run_cell", stop_after_two)
+    monkeypatch.setattr(compare.cell, "run_cell", stop_after_two)
     with pytest.raises(KeyboardInterrupt):
         run_sweep(Grid(**SUB), tmp_path, **QUIET)
-    monkeypatch.setattr(compare, "run_cell", real)
+    monkeypatch.setattr(compare.cell, "run_cell", real)
     run_sweep(Grid(**SUB), tmp_path, **QUIET)
     got = comparable(read_csv(tmp_path / "results.csv"))
     assert len(got) == 4 and got == subset(read_csv(out / "results.csv"), Grid(**SUB))
@@ -272,3 +272,25 @@ def test_ray_backend_matches_local(tmp_path, tiny_run):
     out, _ = tiny_run
     run_sweep(Grid(**TINY), tmp_path, backend="ray", workers=2, **QUIET)
     assert comparable(read_csv(tmp_path / "results.csv")) == comparable(read_csv(out / "results.csv"))
+
+
+def test_maicbf_compare_is_the_example_script(capsys):
+    from maicbf_env.cli import main as maicbf_main
+
+    argv = ["--methods", "nominal", "--worlds", "empty", "--agents", "4,8", "--seeds", "2", "--dry-run"]
+    assert maicbf_main(["compare", *argv]) == 0
+    via_cli = capsys.readouterr().out
+    assert main(argv) == 0
+    assert capsys.readouterr().out == via_cli and via_cli.strip().endswith("8 cells")
+    with pytest.raises(SystemExit) as e:
+        maicbf_main(["compare", "--help"])
+    assert e.value.code == 0 and capsys.readouterr().out.startswith("usage: maicbf compare")
+
+
+def test_figure_offsets_keep_equal_lines_apart():
+    from maicbf_env.compare.figures import x_offsets
+
+    shift = x_offsets(list(compare.DEFAULT_METHODS))
+    xs = sorted(shift.values())
+    assert len(set(xs)) == 2 * len(compare.DEFAULT_METHODS)  # every (method, filter) line at its own x
+    assert 2 ** -0.3 < xs[0] and xs[-1] < 2 ** 0.3  # within a third of an octave of N: ticks still read

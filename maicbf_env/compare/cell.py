@@ -1,0 +1,128 @@
+"""One cell of the sweep: one episode through ``maicbf_env.runner.rollout``, returned as a record
+(never raises for the method's own failures)."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+import traceback
+from typing import Any
+
+import numpy as np
+
+from .grid import CHECKPOINT_WORLD, Cell
+
+
+# --------------------------------------------------------------------------- one cell
+ID_COLS = ["method", "world", "n_agents", "seed", "filter", "safety", "episode_steps", "status", "error"]
+METRIC_COLS = ["collision_avoidance_pct", "deadlocks", "input_violations", "reach_rate", "success_rate",
+               "mpc_icbf_triggers", "controller_ms_per_step", "controller_ms_per_agent",
+               "policy_ms_per_step", "filter_ms_per_step", "step_ms_p95", "step_ms_max",
+               "n_collided", "n_collided_agent", "n_collided_wall", "ever_deadlocked", "n_reached",
+               "min_agent_distance", "min_wall_distance", "steps"]
+# columns that are wall-clock measurements: everything else is deterministic per cell
+TIMING_COLS = {"controller_ms_per_step", "controller_ms_per_agent", "controller_us_per_agent",
+               "controller_ms_per_agent_step", "policy_ms_per_step", "filter_ms_per_step", "step_ms_p95",
+               "step_ms_max", "wall_s", "cell_wall_s"}
+
+
+class _TimedPolicy:
+    """Forwards to a BatchPolicy and keeps the wall time of every ``act`` call (seconds)."""
+
+    def __init__(self, policy):
+        self.policy = policy
+        self.name = policy.name
+        self.times: list[float] = []
+
+    def reset(self, n_agents, seed=None):
+        self.times.clear()
+        self.policy.reset(n_agents, seed)
+
+    def act(self, obs):
+        t0 = time.perf_counter()
+        out = self.policy.act(obs)
+        self.times.append(time.perf_counter() - t0)
+        return out
+
+
+def _env_kwargs(cell: Cell) -> dict:
+    kw = dict(n_agents=cell.n_agents, world=cell.world)
+    if cell.steps is not None:
+        kw["max_steps"] = int(cell.steps)
+    return kw
+
+
+def _single_thread() -> None:
+    """One thread per worker: cells run side by side, and results do not depend on thread counts."""
+    torch = sys.modules.get("torch")
+    if torch is not None and torch.get_num_threads() != 1:
+        torch.set_num_threads(1)
+
+
+def run_cell(cell: Cell | dict, frame_every: int = 0) -> dict:
+    """Run one cell; never raises for the method's failures: returns a record
+    ``{"key", "cell", "row", "step_ms"}`` (``row["status"]`` is "ok" or "error" with ``row["error"]``).
+    ``frame_every`` > 0 also returns ``"frames"`` (for a GIF)."""
+    from ..policies import make
+    from ..runner import make_env, rollout
+
+    if isinstance(cell, dict):
+        cell = Cell.from_dict(cell)
+    t_start = time.perf_counter()
+    safety = cell.filter_mode if cell.filter == "on" else "off"
+    row: dict[str, Any] = dict(method=cell.method, world=cell.world, n_agents=cell.n_agents, seed=cell.seed,
+                               filter=cell.filter, safety=safety,
+                               episode_steps=cell.steps if cell.steps is not None else "default",
+                               status="ok", error="")
+    kwargs = dict(cell.policy_kwargs)
+    if cell.learned:
+        kwargs.setdefault("world", CHECKPOINT_WORLD.get(cell.world, cell.world))
+    if kwargs:
+        row["policy_kwargs"] = json.dumps(kwargs, sort_keys=True)
+    record: dict[str, Any] = {"key": cell.key, "cell": cell.as_dict(), "row": row, "step_ms": None}
+    env = None
+    try:
+        _single_thread()
+        env, _ = make_env(_env_kwargs(cell), None if safety == "off" else safety, render=frame_every > 0)
+        policy = _TimedPolicy(make(cell.policy, env, **kwargs))
+        _single_thread()  # a learned method may have just imported torch
+        filter_s: list[float] = []
+        on_step = (lambda t, res: filter_s.append(env.last_filter_time)) if safety != "off" else None
+        res = rollout(env, policy, seed=cell.seed, on_step=on_step, frame_every=frame_every)
+        step_ms = 1e3 * np.asarray(policy.times[:res.steps], dtype=float)
+        if filter_s:
+            step_ms = step_ms + 1e3 * np.asarray(filter_s[:res.steps], dtype=float)
+        out = res.row()
+        out["policy_name"] = out.pop("policy")
+        out.pop("safety", None)
+        out.pop("n_agents", None)
+        out.pop("seed", None)
+        row.update(out)
+        row["controller_ms_per_agent"] = res.controller_ms_per_step / cell.n_agents
+        row["step_ms_p95"] = float(np.percentile(step_ms, 95)) if len(step_ms) else float("nan")
+        row["step_ms_max"] = float(step_ms.max()) if len(step_ms) else float("nan")
+        record["step_ms"] = [round(float(v), 4) for v in step_ms]
+        if frame_every:
+            record["frames"] = res.frames
+    except Exception as err:  # the method's failure is data: record it, the sweep goes on
+        row["status"] = "error"
+        row["error"] = f"{type(err).__name__}: {err}".replace("\n", " ")[:500]
+        record["traceback"] = traceback.format_exc(limit=6)
+    finally:
+        if env is not None:
+            try:
+                env.close()
+            except Exception:
+                pass
+    row["cell_wall_s"] = time.perf_counter() - t_start
+    return record
+
+
+
+def crash_record(cell: Cell, err: BaseException) -> dict:
+    row = dict(method=cell.method, world=cell.world, n_agents=cell.n_agents, seed=cell.seed, filter=cell.filter,
+               safety=cell.filter_mode if cell.filter == "on" else "off",
+               episode_steps=cell.steps if cell.steps is not None else "default", status="error",
+               error=f"worker failed: {type(err).__name__}: {err}".replace("\n", " ")[:500])
+    return {"key": cell.key, "cell": cell.as_dict(), "row": row, "step_ms": None}
