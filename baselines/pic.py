@@ -33,7 +33,7 @@ The defaults below are PIC's (and ours where marked); the shipped (third-pass) c
 trained with the overrides in docs/baselines.md: ``action="velocity_residual"`` (k(x)'s velocity
 reference + the actor's residual), TD3+BC's normalized actor loss (``q_weight=2.5, action_reg=1``),
 actor lr 1e-5, a smaller batch and a critic warm-up; every unregularized run collapsed into one
-agent-constant drift (the diagnosis: docs/baselines.md, ``benchmarks/pic_diagnose.py``).
+agent-constant drift (the diagnosis: docs/baselines.md, ``scripts/diagnostics/pic_diagnose.py``).
 
     from maicbf_env.baselines.pic import PICConfig, train, load_policy
     ckpt = train(PICConfig(n_agents=8, world="maze", total_steps=22_000, batch_size=256, actor_lr=1e-5,

@@ -25,128 +25,18 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
-from maicbf_env.runner import make_env, rollout
+from maicbf_env.scenarios import liveness_episode, parse_kv
 
 RESULTS = Path(__file__).parent / "results"
-AUTHORS_U_EPS = 0.01  # ||u_xy|| threshold of the authors' code
-AUTHORS_WINDOW = 6  # consecutive steps
 # the bench's nominal options per scenario (docs/deadlocks.md): lanes everywhere; the altitude layers
 # (fourth pass) in the perfect maze, where they were measured (they never act in the empty world,
 # where the waypoint is the goal; in the paper's maze they were not run)
 DEFAULT_POLICY_KW = {"maze": {"keep_right": 0.15, "altitude_layers": True}}
 LANES = {"keep_right": 0.15}
-
-
-class _AllReached(Exception):
-    pass
-
-
-def antipodal_kwargs(n: int) -> dict:
-    """The swap on a circle whose circumference gives each agent 0.5 m (at least a 10 m square)."""
-    side = max(10.0, 2 * (n * 0.5 / (2 * np.pi)) + 2.0)
-    return dict(n_agents=n, world="empty", scenario="antipodal", area_size=side)
-
-
-def env_kwargs(kind: str, n: int, steps: int | None) -> dict:
-    kw = antipodal_kwargs(n) if kind == "antipodal" else dict(n_agents=n, world=kind)
-    if steps is not None:
-        kw["max_steps"] = steps
-    return kw
-
-
-class LivenessProbe:
-    """on_step hook: the authors' deadlock count (applied ||u_xy|| < 0.01 for 6 steps away from the
-    goal) and the early stop once every agent is at its goal."""
-
-    def __init__(self, env, early_stop: bool):
-        self.env, self.early_stop = env, early_stop
-        n = env.unwrapped.swarm.n
-        self.low_u = np.zeros(n, dtype=np.int64)
-        self.ever = np.zeros(n, dtype=bool)
-        self.now = np.zeros(n, dtype=bool)
-        self.first_all_reached = None
-
-    def __call__(self, t, res):
-        u = self.env.safety_filter.agent_state()["u_prev"]  # the command the filter applied
-        reached = np.asarray(res.info["reached"], dtype=bool)
-        low = np.linalg.norm(u[:, :2], axis=1) < AUTHORS_U_EPS
-        self.low_u = np.where(low, self.low_u + 1, 0)
-        self.now = ~reached & (self.low_u >= AUTHORS_WINDOW)
-        self.ever |= self.now
-        if reached.all():
-            self.first_all_reached = t + 1
-            if self.early_stop:
-                raise _AllReached
-
-
-def run_cell(kind: str, n: int, momentum: bool, seed: int, steps: int | None = None, early_stop: bool = True,
-             policy: str = "nominal", policy_kwargs: dict | None = None, filter_kwargs: dict | None = None,
-             progress: bool = True, keep_state: bool = False, env_overrides: dict | None = None,
-             options: dict | None = None, snapshot: str | None = None, snapshot_every: int = 1000) -> dict:
-    """One episode of the table; returns its row (and the final swarm state if ``keep_state``).
-    ``env_overrides``: more ``parallel_env`` options; ``options``: reset options (starts, goals...);
-    ``snapshot``: an .npz path for snapshots every ``snapshot_every`` steps in ``stall_timeline.py``'s
-    format (``plot_timeline.py`` draws them)."""
-    safety = {"deadlock_momentum": momentum, **(filter_kwargs or {})}
-    env, _ = make_env({**env_kwargs(kind, n, steps), **(env_overrides or {})}, safety)
-    probe = LivenessProbe(env, early_stop)
-    snaps = {k: [] for k in ("t", "pos", "vel", "wp", "reached", "dead", "dead_authors")}
-    on_step = probe
-    if snapshot:
-        sw0 = env.unwrapped.swarm
-
-        def on_step(t, res):
-            if (t + 1) % snapshot_every == 0:
-                wp, _ = sw0.world.next_waypoint(np.ascontiguousarray(sw0.positions[:, :2]), sw0.goals[:, :2])
-                for k, v in (("t", t + 1), ("pos", sw0.positions[:, :2].astype(np.float32)),
-                             ("vel", sw0.state[:, 3:5].astype(np.float32)), ("wp", wp.astype(np.float32)),
-                             ("reached", np.asarray(res.info["reached"], bool)),
-                             ("dead", np.asarray(sw0.metrics.deadlocked, bool).copy()), ("dead_authors", probe.now.copy())):
-                    snaps[k].append(v)
-            probe(t, res)
-    t0 = time.perf_counter()
-    try:
-        try:
-            res = rollout(env, policy, seed=seed, progress=progress, on_step=on_step, policy_kwargs=policy_kwargs,
-                          options=options,
-                          label=f"{kind} N={n} momentum={'on' if momentum else 'off'} seed={seed}")
-            m, n_steps = res.metrics, res.steps
-        except _AllReached:
-            m = env.episode_metrics()
-            n_steps = m["steps"]
-        wall = time.perf_counter() - t0
-        sw = env.unwrapped.swarm
-        row = {"scenario": kind, "n_agents": n, "momentum": momentum, "seed": seed, "policy": policy,
-               "policy_kwargs": policy_kwargs or {}, "filter_kwargs": filter_kwargs or {},
-               "max_steps": sw.config.max_steps, "steps": n_steps, "all_reached_at": probe.first_all_reached,
-               "reach_rate": m["reach_rate"], "deadlocks": m["deadlocks"], "ever_deadlocked": m["ever_deadlocked"],
-               "deadlocks_authors": int(probe.now.sum()), "ever_deadlocked_authors": int(probe.ever.sum()),
-               "n_collided": m["n_collided"], "collision_avoidance_pct": m["collision_avoidance_pct"],
-               "input_violations": m["input_violations"], "min_agent_distance": m["min_agent_distance"],
-               "min_wall_distance": m["min_wall_distance"],
-               "mpc_icbf_triggers": env.filter_counters["mpc_icbf_triggers"],
-               "backup_agent_steps": env.filter_counters["backup"],
-               "momentum_agent_steps": env.filter_counters["momentum"], "wall_s": wall,
-               # numba kernels or the numpy code: the same answers to rounding, but a 1024-agent episode
-               # amplifies rounding into different outcomes (docs/deadlocks.md)
-               "kernels": "numba" if env.safety_filter.use_kernels else "numpy"}
-        if snapshot:
-            np.savez_compressed(snapshot, **{k: np.array(v) for k, v in snaps.items()}, goals=sw.goals[:, :2].copy(),
-                                walls=sw.world.walls.copy(), size=sw.world.size,
-                                row=json.dumps(dict(reach=row["reach_rate"], deadlocks=row["deadlocks"], steps=n_steps)))
-        if keep_state:
-            wp, _ = sw.world.next_waypoint(np.ascontiguousarray(sw.positions[:, :2]), sw.goals[:, :2])
-            row["_state"] = dict(state=sw.state.copy(), goals=sw.goals.copy(), walls=sw.world.walls.copy(), waypoints=wp,
-                                 size=sw.world.size, deadlocked=np.asarray(sw.metrics.deadlocked),
-                                 deadlocked_authors=probe.now.copy())
-        return row
-    finally:
-        env.close()
 
 
 def cell_key(r: dict) -> tuple:
@@ -201,16 +91,6 @@ def _kw(js: str) -> str:
     return " ".join(f"{k}={v}" for k, v in sorted(d.items()))
 
 
-def _kv(items: list[str]) -> dict:
-    out = {}
-    for it in items or []:
-        k, _, v = it.partition("=")
-        if not _:
-            raise SystemExit(f"expected key=value, got {it!r}")
-        out[k] = json.loads(v) if v not in ("geometric", "paper") else v
-    return out
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--worlds", nargs="+", default=["empty", "maze", "paper_maze"],
@@ -255,7 +135,7 @@ def main(argv=None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     if args.snapshots:
         Path(args.snapshots).mkdir(parents=True, exist_ok=True)
-    fk = _kv(args.filter_kw)
+    fk = parse_kv(args.filter_kw)
     modes = {"both": [True, False], "on": [True], "off": [False]}[args.momentum]
     done = {cell_key(r) for r in load_rows(out)} if not args.no_resume else set()
     cells = [(w, n, mom, s) for n in args.agents for w in args.worlds for mom in modes for s in args.seeds]
@@ -263,12 +143,12 @@ def main(argv=None) -> int:
 
     bar = tqdm(cells, desc="liveness cells", unit="episode", file=sys.stderr, disable=args.quiet)
     for w, n, mom, s in bar:
-        pk = _kv(args.policy_kw) if args.policy_kw is not None else DEFAULT_POLICY_KW.get(w, LANES)
+        pk = parse_kv(args.policy_kw) if args.policy_kw is not None else DEFAULT_POLICY_KW.get(w, LANES)
         probe_row = {"scenario": w, "n_agents": n, "momentum": mom, "seed": s, "policy": "nominal",
                      "policy_kwargs": pk, "filter_kwargs": fk, "max_steps_arg": args.steps}
         if cell_key(probe_row) in done:
             continue
-        r = run_cell(w, n, mom, s, steps=args.steps, early_stop=not args.no_early_stop, policy_kwargs=pk or None,
+        r = liveness_episode(w, n, mom, s, steps=args.steps, early_stop=not args.no_early_stop, policy_kwargs=pk or None,
                      filter_kwargs=fk or None, progress=not args.quiet,
                      snapshot=(str(Path(args.snapshots) / f"{w}_{n}_{'on' if mom else 'off'}_s{s}.npz")
                                if args.snapshots else None), snapshot_every=args.every)

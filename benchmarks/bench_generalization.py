@@ -37,26 +37,11 @@ from maicbf_env.io import atomic_write_json
 from maicbf_env.learning.losses import state_labels, unsafe_inputs
 from maicbf_env.learning.ma_icbf import load_policy
 from maicbf_env.runner import rollout
+from maicbf_env.scenarios import filter_episode
 
 KEYS = ["mpc_icbf_triggers", "deadlocks", "collision_avoidance_pct", "input_violations", "reach_rate", "success_rate"]
 WORST = {"mpc_icbf_triggers": max, "deadlocks": max, "collision_avoidance_pct": min, "input_violations": max,
          "reach_rate": min, "success_rate": min}
-
-
-def _episode(n, world, policy, safety, seed, steps, policy_kwargs=None):
-    acc = {"modified": 0, "correction": 0.0}
-
-    def count(t, res):  # agent-steps the filter changed the proposal, and by how much in total
-        if "filter_modified" in res.info:
-            acc["modified"] += int(np.count_nonzero(res.info["filter_modified"]))
-            acc["correction"] += float(np.sum(res.info["filter_correction"]))
-
-    res = rollout({"n_agents": n, "world": world, "max_steps": steps}, policy, safety=safety, seed=seed,
-                  on_step=count, policy_kwargs=policy_kwargs)
-    row = res.row()
-    row["filter_modified"] = acc["modified"] if safety else None
-    row["filter_correction_sum"] = acc["correction"] if safety else None
-    return row
 
 
 def _agg(rows, key):
@@ -81,7 +66,7 @@ def part_gen(args, out):
                 for safety in ("mpc-icbf", None):
                     for s in args.seeds:
                         t0 = time.perf_counter()
-                        r = _episode(n, world, pol, safety, s, args.steps)
+                        r = filter_episode(n, world, pol, safety, s, args.steps)
                         r.update(train_m=m, world=world, method="MA-ICBF" if safety else "learned alone")
                         rows.append(r)
                         print(f"  {world} m={m} n={n} {r['method']:<13} seed {s}: {time.perf_counter() - t0:.1f} s",
@@ -121,7 +106,7 @@ def part_nominal(args, out):
         for n in args.n_nominal:
             for name, p in pols:
                 for s in args.seeds:
-                    r = _episode(n, world, p, "mpc-icbf", s, args.steps)
+                    r = filter_episode(n, world, p, "mpc-icbf", s, args.steps)
                     r.update(world=world, method=name)
                     rows.append(r)
                     print(f"  {world} n={n} {name} seed {s}", file=sys.stderr)
@@ -152,7 +137,7 @@ def part_momentum(args, out):
     for n in args.n_nominal:
         for kind in ("geometric", "paper"):
             for s in args.seeds:
-                r = _episode(n, "maze", pol, {"mode": "mpc-icbf", "momentum": kind}, s, args.steps)
+                r = filter_episode(n, "maze", pol, {"mode": "mpc-icbf", "momentum": kind}, s, args.steps)
                 r.update(momentum=kind)
                 rows.append(r)
                 print(f"  n={n} momentum={kind} seed {s}", file=sys.stderr)

@@ -19,12 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from maicbf_env.learning.checkpoint import atomic_write_text
+from maicbf_env.learning.training import positive_int
+from maicbf_env.runner import rollout
 
-from maicbf_env.learning.checkpoint import atomic_write_text  # noqa: E402
-from maicbf_env.learning.training import positive_int  # noqa: E402
-from maicbf_env.runner import rollout  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 SUMMARY = [  # (row key, how the worst seed is taken)
     ("collision_avoidance_pct", min), ("deadlocks", max), ("input_violations", max), ("reach_rate", min),

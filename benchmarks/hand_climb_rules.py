@@ -22,18 +22,13 @@ One line per (rule, seed) through ``rollout`` with the wrapper (mpc-icbf), as ``
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).parent))
-from bench_generalization import _episode  # noqa: E402
-from screen_ma_icbf import row_line  # noqa: E402
-
-from maicbf_env.baselines.simple_policies import NominalPolicy, heading_layer, in_transit  # noqa: E402
-from maicbf_env.runner import make_env  # noqa: E402
+from maicbf_env.baselines.simple_policies import NominalPolicy, heading_layer, in_transit
+from maicbf_env.runner import make_env
+from maicbf_env.scenarios import filter_episode, screen_line
 
 RULES = ("nominal", "lift", "split2", "split2xy", "split4", "spread", "split2full")
 
@@ -102,8 +97,8 @@ def main(argv=None) -> int:
                 env, _ = make_env({"n_agents": a.n, "world": a.world, "max_steps": a.steps}, None)
                 pol = HandClimbPolicy(env, rule)  # rollout binds it to the episode's env
                 env.close()
-            r = _episode(a.n, a.world, pol, "mpc-icbf", s, a.steps)
-            print(row_line(a.world, a.n, rule, s, r, time.perf_counter() - t0, width=12), flush=True)
+            r = filter_episode(a.n, a.world, pol, "mpc-icbf", s, a.steps)
+            print(screen_line(a.world, a.n, rule, s, r, time.perf_counter() - t0, width=12), flush=True)
     return 0
 
 

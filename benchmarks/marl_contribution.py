@@ -34,13 +34,11 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+import maicbf_env
+from maicbf_env.learning.checkpoint import atomic_write_text
+from maicbf_env.policies import PolicyBase, load
+from maicbf_env.runner import rollout
 
-import maicbf_env  # noqa: E402
-from maicbf_env.learning.checkpoint import atomic_write_text  # noqa: E402
-from maicbf_env.policies import PolicyBase, load  # noqa: E402
-from maicbf_env.runner import rollout  # noqa: E402
 
 HELD_OUT = (5000, 5001, 5002, 5003, 5004)  # not a training-episode, training-evaluation or grid seed
 METRICS = ("env_return", "collision_avoidance_pct", "reach_rate", "input_violations", "deadlocks",

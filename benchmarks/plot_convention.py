@@ -1,6 +1,6 @@
 """The learned altitude conventions of MA-ICBF checkpoints against the hand-made layers by heading.
 
-    python benchmarks/plot_convention.py --paths benchmarks/results/pass6/cv2_empty_m64.pt \\
+    python benchmarks/plot_convention.py --paths benchmarks/results/archive/pass6/cv2_empty_m64.pt \\
         --out docs/img/ma-icbf_convention.png
     python benchmarks/plot_convention.py --paths maicbf_env/checkpoints/ma-icbf_empty_m64.pt \\
         maicbf_env/checkpoints/ma-icbf_maze_m64.pt --out docs/img/ma-icbf_spread_convention.png

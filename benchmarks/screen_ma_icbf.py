@@ -3,7 +3,7 @@
     python benchmarks/screen_ma_icbf.py --n 256 --steps 600 --seeds 0 --worlds maze empty \\
         --paths nominal runs/expH/final.pt
 
-One line per (world, checkpoint, seed), through ``rollout`` (``bench_generalization._episode``):
+One line per (world, checkpoint, seed), through ``rollout`` (``maicbf_env.scenarios.filter_episode``):
 MPC-ICBF triggers, agent-steps the filter modified, the sum of its corrections, reach rate,
 deadlocks, collision avoidance %, input violations.  ``nominal`` stands for k(x), ``nominal+layers``
 for k(x) with the altitude layers by heading (``altitude_layers=True, layer_until=2.0``: in the
@@ -15,27 +15,15 @@ controller beat k(x)") and to select among a run's evaluated checkpoints on held
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).parent))
-from bench_generalization import _episode  # noqa: E402
-
-from maicbf_env.learning.ma_icbf import load_policy  # noqa: E402
+from maicbf_env.learning.ma_icbf import load_policy
+from maicbf_env.scenarios import filter_episode, screen_line
 
 
 LAYERS = {"altitude_layers": True, "layer_until": 2.0}
-
-
-def row_line(world: str, n: int, label: str, seed: int, r: dict, seconds: float, width: int = 40) -> str:
-    """One screening line (the format every ``benchmarks/results/pass*/`` screen file holds)."""
-    return (f"{world} n={n} {label:>{width}} s{seed}: trig {r['mpc_icbf_triggers']:6d} "
-            f"mod {r['filter_modified']:6d} corr {r['filter_correction_sum']:8.1f} "
-            f"reach {r['reach_rate']:.3f} dl {r['deadlocks']} ca {r['collision_avoidance_pct']:.2f} "
-            f"iv {r['input_violations']} ({seconds:.0f}s)")
 
 
 def main(argv=None) -> int:
@@ -56,8 +44,8 @@ def main(argv=None) -> int:
             pol = "nominal" if c in ("nominal", "nominal+layers") else load_policy(path=c)
             for s in a.seeds:
                 t0 = time.perf_counter()
-                r = _episode(a.n, world, pol, safety, s, a.steps, policy_kwargs=kw)
-                print(row_line(world, a.n, c[-40:], s, r, time.perf_counter() - t0), flush=True)
+                r = filter_episode(a.n, world, pol, safety, s, a.steps, policy_kwargs=kw)
+                print(screen_line(world, a.n, c[-40:], s, r, time.perf_counter() - t0), flush=True)
     return 0
 
 

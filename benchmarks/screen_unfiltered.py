@@ -4,13 +4,9 @@ runs them with the wrapper (docs/learning.md, "Sixth pass").
     python benchmarks/screen_unfiltered.py --world empty --n 256 --seeds 0 1 2 --paths nominal maicbf_env/checkpoints/ma-icbf_maze_m64.pt
 """
 import argparse
-import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_generalization import _episode  # noqa: E402
-
-from maicbf_env.learning.ma_icbf import load_policy  # noqa: E402
+from maicbf_env.learning.ma_icbf import load_policy
+from maicbf_env.scenarios import filter_episode
 
 p = argparse.ArgumentParser()
 p.add_argument("--world", default="empty")
@@ -22,6 +18,6 @@ a = p.parse_args()
 for c in a.paths:
     pol = "nominal" if c == "nominal" else load_policy(path=c)
     for s in a.seeds:
-        r = _episode(a.n, a.world, pol, None, s, a.steps)
+        r = filter_episode(a.n, a.world, pol, None, s, a.steps)
         print(f"{a.world} n={a.n} {c[-40:]:>40} s{s} unfiltered: ca {r['collision_avoidance_pct']:.2f} "
               f"reach {r['reach_rate']:.3f} dl {r['deadlocks']} iv {r['input_violations']}", flush=True)

@@ -3,22 +3,17 @@
 The antipodal swap (every agent heads for the antipode of its start: the textbook symmetric jam)
 and a dense head-on corridor case in the perfect maze must resolve: every agent at its goal and no
 agent deadlocked at the end, with zero collisions and input violations.  Episodes stop once every
-agent has arrived (``bench_deadlock.run_cell``).  64 agents and the corridor are fast; 256 is slow.
+agent has arrived (``maicbf_env.scenarios.liveness_episode``).  64 agents and the corridor are fast; 256 is slow.
 """
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from bench_deadlock import run_cell  # noqa: E402
-from junction_rules import junction_case  # noqa: E402
-
-import maicbf_env  # noqa: E402
+import maicbf_env
+from maicbf_env.scenarios import junction_case
+from maicbf_env.scenarios import liveness_episode as run_cell
 
 KEEP_RIGHT = {"keep_right": 0.15}  # the lanes bench_deadlock uses (docs/deadlocks.md)
 # the junction rules (docs/deadlocks.md): altitude layers by heading; for planar agents, parked

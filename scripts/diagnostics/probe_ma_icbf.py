@@ -1,8 +1,8 @@
 """Where MA-ICBF's reach goes: controllers without the filter, and the size of the learned part.
 
-    python benchmarks/probe_ma_icbf.py alone --seeds 7 8 --paths nominal runs/x/final.pt
-    python benchmarks/probe_ma_icbf.py delta --paths runs/x/final.pt runs/y/final.pt
-    python benchmarks/probe_ma_icbf.py work --world empty --steps 600 --seeds 0 --paths nominal runs/x/final.pt
+    python scripts/diagnostics/probe_ma_icbf.py alone --seeds 7 8 --paths nominal runs/x/final.pt
+    python scripts/diagnostics/probe_ma_icbf.py delta --paths runs/x/final.pt runs/y/final.pt
+    python scripts/diagnostics/probe_ma_icbf.py work --world empty --steps 600 --seeds 0 --paths nominal runs/x/final.pt
 
 ``alone``: maze episodes (n agents, ``--steps``) through ``rollout`` with ``safety=None`` (agents pass
 through each other: a reach ceiling, not a method).  ``delta``: on the states of one k(x) + filter
@@ -19,18 +19,14 @@ largest per-axis speed.  docs/learning.md ("Third pass", "Fifth pass") has the r
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).parent))
-from bench_generalization import _episode  # noqa: E402
-
-from maicbf_env.learning.ma_icbf import load_policy  # noqa: E402
-from maicbf_env.runner import rollout  # noqa: E402
+from maicbf_env.learning.ma_icbf import load_policy
+from maicbf_env.runner import rollout
+from maicbf_env.scenarios import filter_episode
 
 
 def main(argv=None) -> int:
@@ -48,7 +44,7 @@ def main(argv=None) -> int:
             pol = "nominal" if c == "nominal" else load_policy(path=c)
             for s in a.seeds:
                 t0 = time.perf_counter()
-                r = _episode(a.n, "maze", pol, None, s, a.steps)
+                r = filter_episode(a.n, "maze", pol, None, s, a.steps)
                 print(f"{c[-40:]:>40} alone s{s}: reach {r['reach_rate']:.3f} ca {r['collision_avoidance_pct']:.2f} "
                       f"collided {r['n_collided']} dl {r['deadlocks']} ({time.perf_counter() - t0:.0f}s)", flush=True)
         return 0

@@ -3,7 +3,7 @@ the per-decision rewards, realised discounted returns against the critic's Q of 
 actor's actions, and the actor's residual (saturation; its mean and spread over agents: an
 agent-constant drift has a large mean and a small spread).
 
-    python benchmarks/pic_diagnose.py outputs/runs3/diag_pic_maze_vres
+    python scripts/diagnostics/pic_diagnose.py outputs/runs3/diag_pic_maze_vres
 """
 import sys
 

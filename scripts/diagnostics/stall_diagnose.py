@@ -1,19 +1,16 @@
 """What the filter does to the agents of a stalled cluster: rebuild the episode's world, put the
 swarm in a snapshot's state and run one filter step on the nominal proposals.
 
-    python benchmarks/stall_diagnose.py snapshot.npz [--policy-kw keep_right=0.25]
+    python scripts/diagnostics/stall_diagnose.py snapshot.npz [--policy-kw keep_right=0.25]
 """
 from __future__ import annotations
 
 import argparse
 import json
-import os
-import sys
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(__file__))
-from bench_deadlock import _kv, env_kwargs  # noqa: E402
+from maicbf_env.scenarios import parse_kv, scenario_env_kwargs
 
 
 def main(argv=None) -> int:
@@ -27,13 +24,13 @@ def main(argv=None) -> int:
     from maicbf_env.runner import make_env
     from maicbf_env.wrappers.safety.plan import TRUST_SCALES
 
-    env, _ = make_env(env_kwargs(row["scenario"], row["n_agents"], row["max_steps"]), {"deadlock_momentum": row["momentum"]})
+    env, _ = make_env(scenario_env_kwargs(row["scenario"], row["n_agents"], row["max_steps"]), {"deadlock_momentum": row["momentum"]})
     env.reset(seed=row["seed"])
     sw = env.unwrapped.swarm
     assert np.allclose(sw.world.walls, z["walls"]), "not the snapshot's world"
     sw.state[:] = z["state"]
     obs, _ = sw._observe()
-    pol = make("nominal", env, **_kv(a.policy_kw))
+    pol = make("nominal", env, **parse_kv(a.policy_kw))
     u_nom = pol.act(obs)
     filt = env.safety_filter
     x = sw.state

@@ -2,7 +2,7 @@
 green at goal, blue moving, orange slower than 0.03 m/s, red deadlocked; arrows: direction to the next
 waypoint) and the reach / slow-agent curve of the whole episode.
 
-    python benchmarks/plot_timeline.py timeline.npz out.png --steps 3000 6000 --centre 26.9 33.1 --half 2.5
+    python scripts/diagnostics/plot_timeline.py timeline.npz out.png --steps 3000 6000 --centre 26.9 33.1 --half 2.5
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Who is deadlocked at the end of an episode, and what stands around them (docs/learning.md, "Seventh pass").
 
-    python benchmarks/deadlock_neighbours.py --world empty --n 256 --steps 2000 --seed 101 \\
+    python scripts/diagnostics/deadlock_neighbours.py --world empty --n 256 --steps 2000 --seed 101 \\
         --policy maicbf_env/checkpoints/ma-icbf_empty_m64.pt
 
 One episode with the wrapper (mpc-icbf).  For every agent deadlocked at the end (the metrics'

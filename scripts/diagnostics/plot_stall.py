@@ -1,7 +1,7 @@
 """Picture of a stalled cluster from a ``stall_snapshot.py`` file: the whole world (left) and a zoom
 on the densest group of deadlocked agents (right), with each agent's next waypoint direction.
 
-    python benchmarks/plot_stall.py snapshot.npz docs/img/stall.png [--title TEXT]
+    python scripts/diagnostics/plot_stall.py snapshot.npz docs/img/stall.png [--title TEXT]
 """
 from __future__ import annotations
 

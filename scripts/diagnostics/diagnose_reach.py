@@ -1,6 +1,6 @@
 """Where does a controller + ``ICBFSafetyWrapper`` lose its reach?  (issue 7, fourth pass)
 
-    python benchmarks/diagnose_reach.py --n 256 --steps 2000 --seeds 0 --world maze \\
+    python scripts/diagnostics/diagnose_reach.py --n 256 --steps 2000 --seeds 0 --world maze \\
         --variants alone full walls pairs --out benchmarks/results/diagnose_reach_nominal.json
 
 Runs one controller (``--policy nominal`` = k(x), or an ma-icbf checkpoint) through ``rollout`` in

@@ -2,10 +2,10 @@
 must learn from): collision avoidance, input-violating agents, reach and controller time over
 three seeds (101, 102, 103), with and without the method's test-time refinement, or k(x) alone.
 
-    python benchmarks/cbf_dense_probe.py macbf maicbf_env/checkpoints/macbf_maze.pt maze          # 16 agents, 3 m, 400 steps
-    python benchmarks/cbf_dense_probe.py gcbf maicbf_env/checkpoints/gcbf_maze.pt maze 16 4       # 16 agents, 4 m
-    python benchmarks/cbf_dense_probe.py nominal - maze 16 3                                       # k(x) alone
-    python benchmarks/cbf_dense_probe.py macbf PATH maze --diagnose   # only: residual size, per-term actor gradients
+    python scripts/diagnostics/cbf_dense_probe.py macbf maicbf_env/checkpoints/macbf_maze.pt maze          # 16 agents, 3 m, 400 steps
+    python scripts/diagnostics/cbf_dense_probe.py gcbf maicbf_env/checkpoints/gcbf_maze.pt maze 16 4       # 16 agents, 4 m
+    python scripts/diagnostics/cbf_dense_probe.py nominal - maze 16 3                                       # k(x) alone
+    python scripts/diagnostics/cbf_dense_probe.py macbf PATH maze --diagnose   # only: residual size, per-term actor gradients
 
 Every episode goes through ``rollout``; the numbers in docs/baselines.md ("second pass") come from it.
 """

@@ -1,7 +1,7 @@
 """Where the filter's triggers fall, by the phase of each agent's trip (docs/learning.md, "Seventh pass").
 
-    python benchmarks/trigger_phases.py --world maze --n 1024 --steps 1000 --seed 0 \\
-        --policies nominal layers benchmarks/results/pass6/cv4_maze_m64.pt
+    python scripts/diagnostics/trigger_phases.py --world maze --n 1024 --steps 1000 --seed 0 \\
+        --policies nominal layers benchmarks/results/archive/pass6/cv4_maze_m64.pt
 
 One episode per policy with the wrapper (mpc-icbf).  Every agent-step is put in one phase: reached
 (within 0.2 m of its goal), last leg under 1 m, last leg over 1 m, transit (the waypoint is not the

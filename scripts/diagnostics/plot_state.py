@@ -1,8 +1,8 @@
-"""Pictures of final swarm states saved by ``run_cell(..., keep_state=True)`` (``np.savez(path, **state)``),
+"""Pictures of final swarm states saved by ``maicbf_env.scenarios.liveness_episode(..., keep_state=True)`` (``np.savez(path, **state)``),
 side by side: agents as circles with their index (green at goal, red deadlocked, blue on the way), a
 dotted line to the goal and an arrow towards the next waypoint; grey crosses: goals.
 
-    python benchmarks/plot_state.py out.png --centre 1.9 3.8 --half 2.4 a.npz "title a" b.npz "title b"
+    python scripts/diagnostics/plot_state.py out.png --centre 1.9 3.8 --half 2.4 a.npz "title a" b.npz "title b"
 """
 from __future__ import annotations
 

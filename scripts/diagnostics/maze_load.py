@@ -2,7 +2,7 @@
 crosses it in each direction, from the episode's starts and goals (no simulation).  In a perfect
 maze there is one route between two cells, so this is the traffic every controller must pass.
 
-    python benchmarks/maze_load.py --agents 1024 --seeds 0 1 2 3 4
+    python scripts/diagnostics/maze_load.py --agents 1024 --seeds 0 1 2 3 4
 """
 from __future__ import annotations
 

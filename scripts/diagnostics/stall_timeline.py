@@ -1,21 +1,18 @@
 """One liveness episode with snapshots every ``--every`` steps (positions, goals, speeds, waypoints,
 reached, deadlocked): where and when a jam forms (docs/deadlocks.md).
 
-    python benchmarks/stall_timeline.py maze 1024 3 out.npz [--every 1000] [--policy-kw k=v ...] [--filter-kw k=v ...]
+    python scripts/diagnostics/stall_timeline.py maze 1024 3 out.npz [--every 1000] [--policy-kw k=v ...] [--filter-kw k=v ...]
 """
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 
 import numpy as np
 
-sys.path.insert(0, __import__("os").path.dirname(__file__))
-from bench_deadlock import LivenessProbe, _AllReached, _kv, env_kwargs  # noqa: E402
-
-from maicbf_env.runner import make_env, rollout  # noqa: E402
+from maicbf_env.runner import make_env, rollout
+from maicbf_env.scenarios import AllReached, LivenessProbe, parse_kv, scenario_env_kwargs
 
 
 def main(argv=None) -> int:
@@ -30,7 +27,7 @@ def main(argv=None) -> int:
     p.add_argument("--policy-kw", nargs="*", default=["keep_right=0.15"])
     p.add_argument("--filter-kw", nargs="*", default=[])
     a = p.parse_args(argv)
-    env, _ = make_env(env_kwargs(a.world, a.agents, a.steps), {"deadlock_momentum": a.momentum == "on", **_kv(a.filter_kw)})
+    env, _ = make_env(scenario_env_kwargs(a.world, a.agents, a.steps), {"deadlock_momentum": a.momentum == "on", **parse_kv(a.filter_kw)})
     probe = LivenessProbe(env, True)
     sw = env.unwrapped.swarm
     snaps: dict[str, list] = {k: [] for k in ("t", "pos", "vel", "wp", "reached", "dead", "dead_authors")}
@@ -51,9 +48,9 @@ def main(argv=None) -> int:
 
     t0 = time.perf_counter()
     try:
-        res = rollout(env, "nominal", seed=a.seed, on_step=hook, policy_kwargs=_kv(a.policy_kw) or None)
+        res = rollout(env, "nominal", seed=a.seed, on_step=hook, policy_kwargs=parse_kv(a.policy_kw) or None)
         m = res.metrics
-    except _AllReached:
+    except AllReached:
         m = env.episode_metrics()
     row = dict(reach=m["reach_rate"], deadlocks=m["deadlocks"], collided=m["n_collided"],
                violations=m["input_violations"], steps=m["steps"], wall=time.perf_counter() - t0)
