@@ -55,7 +55,8 @@ from pathlib import Path
 import numpy as np
 
 import maicbf_env
-from maicbf_env.baselines.simple_policies import GoalGreedyPolicy, NominalPolicy
+from maicbf_env.baselines.simple_policies import GoalGreedyPolicy
+from maicbf_env.controllers import NominalPolicy
 from maicbf_env.wrappers import FilterConfig, ICBFSafetyWrapper, SafetyFilter
 
 POLICIES = {"greedy": GoalGreedyPolicy, "nominal": NominalPolicy}

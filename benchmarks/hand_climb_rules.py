@@ -26,7 +26,7 @@ import time
 
 import numpy as np
 
-from maicbf_env.baselines.simple_policies import NominalPolicy, heading_layer, in_transit
+from maicbf_env.controllers import NominalPolicy, heading_layer, in_transit
 from maicbf_env.runner import make_env
 from maicbf_env.scenarios import filter_episode, screen_line
 

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 import maicbf_env
-from maicbf_env.baselines.simple_policies import heading_layer
+from maicbf_env.controllers import heading_layer
 from maicbf_env.learning.ma_icbf import load_policy
 from maicbf_env.policies import make
 

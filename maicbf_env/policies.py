@@ -180,7 +180,7 @@ def as_policy(obj: Any, env=None, name: str | None = None) -> BatchPolicy:
 # --------------------------------------------------------------------------- registry
 # name -> factory(env, **kwargs) or "module:attr" of one (imported on first use)
 _REGISTRY: dict[str, str | Callable[..., BatchPolicy]] = {
-    "nominal": "maicbf_env.baselines.simple_policies:NominalPolicy",
+    "nominal": "maicbf_env.controllers:NominalPolicy",
     "greedy": "maicbf_env.baselines.simple_policies:GoalGreedyPolicy",
     "random": "maicbf_env.baselines.simple_policies:RandomPolicy",
     "max-input": "maicbf_env.baselines.simple_policies:MaxInputPolicy",

@@ -47,7 +47,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from maicbf_env.baselines.simple_policies import cruise_band
+from maicbf_env.controllers import cruise_band
 
 __all__ = ["AltitudeConvention", "band_limits", "air_limits"]
 
