@@ -122,13 +122,14 @@ class MAICBFParallelEnv(ParallelEnv):
         if not keys:
             return obs_d, {a: {} for a in names}
         cols = [np.asarray(v).tolist() for v in info.values()]
-        make = _info_maker(keys)
-        if make is not None:  # one dict display per agent, mapped over the per-key lists
-            return obs_d, dict(zip(names, map(make, *cols)))
-        # one dict per agent, built by C-level zips over the per-key lists (the same keys, order and
-        # Python scalars as a comprehension, at about half its cost)
-        infos = dict(zip(names, map(dict, map(zip, [keys] * len(names), zip(*cols)))))
-        return obs_d, infos
+        # one dict per agent with every key in order (copies of one template), then filled a key at
+        # a time from that key's list: the same dicts as a comprehension, at about half its cost
+        template = dict.fromkeys(keys)
+        rows = [template.copy() for _ in names]
+        for key, col in zip(keys, cols):
+            for row, value in zip(rows, col):
+                row[key] = value
+        return obs_d, dict(zip(names, rows))
 
     # ------------------------------------------------------------------ API
     def reset(self, seed: int | None = None, options: dict | None = None):
@@ -240,25 +241,6 @@ class MAICBFParallelEnv(ParallelEnv):
         state["_fig"] = None
         state.pop("_im", None)
         return state
-
-
-_INFO_MAKERS: dict = {}
-
-
-def _info_maker(keys: tuple):
-    """``lambda v0, v1, ...: {keys[0]: v0, keys[1]: v1, ...}`` for these string keys (cached): a
-    dict display builds each agent's info dict at about half the cost of dict(zip(keys, row)), with
-    the same keys in the same order.  None for keys that are not all strings."""
-    make = _INFO_MAKERS.get(keys)
-    if make is None and keys not in _INFO_MAKERS:
-        if all(type(k) is str for k in keys):
-            args = ", ".join(f"v{i}" for i in range(len(keys)))
-            body = ", ".join(f"{k!r}: v{i}" for i, k in enumerate(keys))
-            make = eval(f"lambda {args}: {{{body}}}")  # noqa: S307 - the source is built from repr()s above
-        if len(_INFO_MAKERS) > 64:
-            _INFO_MAKERS.clear()
-        _INFO_MAKERS[keys] = make
-    return make
 
 
 def parallel_env(**kwargs) -> MAICBFParallelEnv:

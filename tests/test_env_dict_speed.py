@@ -60,9 +60,7 @@ def test_fast_path_keeps_the_per_agent_messages(bad, match):
 
 def test_wrapped_infos_and_key_fallback():
     """Through the safety wrapper (its filter_* keys join the info) the per-agent dicts hold every
-    key in order, as Python scalars, each agent its own dict; keys that are not all strings take
-    the zip path."""
-    from maicbf_env.env import _info_maker
+    key in order, as Python scalars, each agent its own dict; keys of any kind come through."""
     from maicbf_env.wrappers import ICBFSafetyWrapper
 
     env = ICBFSafetyWrapper(maicbf_env.parallel_env(n_agents=32, world="maze", max_steps=20))
@@ -75,5 +73,6 @@ def test_wrapped_infos_and_key_fallback():
         assert infos[a] == {k: np.asarray(v).tolist()[i] for k, v in info.items()}
     infos["agent_0"]["mine"] = 1
     assert "mine" not in infos["agent_1"]
-    assert _info_maker((1, "a")) is None
-    assert _info_maker(("it's", 'a "b"'))(1, 2) == {"it's": 1, 'a "b"': 2}
+    base = env.unwrapped
+    _, odd = base._dicts(np.zeros((32, 1)), {1: np.arange(32), "it's": np.ones(32), 'a "b"': np.zeros(32, bool)})
+    assert odd["agent_3"] == {1: 3, "it's": 1.0, 'a "b"': False} and list(odd["agent_3"]) == [1, "it's", 'a "b"']
