@@ -19,7 +19,7 @@ torch-geometric would add an install and nothing else.
 Sizes follow InforMARL's small GNN (their defaults: hidden 16, 3 heads, 2 layers; here 16 wide,
 2 heads, 2 rounds); the PPO part is MAPPO's (``maicbf_env/learning/ppo.py``, same defaults).
 
-    # the shipped informarl_<world>.pt (second pass: training reward and schedules in docs/baselines.md)
+    # the shipped informarl_<world>.pt (its training reward and schedules: docs/baselines.md)
     maicbf train informarl --agents 8 --world maze --steps 48000 --envs 4 --epochs 5 --collision-penalty 10 \
         --collision-margin 0.1 --cap-progress --entropy 0 --lr 1e-4 --lr-decay
     policy = maicbf_env.policies.load("informarl", world="maze")

@@ -25,7 +25,7 @@ through SuperSuit every agent becomes one sub-env stepped via PettingZoo dicts, 
 (``env.step_array``) steps all agents in one call.  The PPO pieces are small and shared with
 InforMARL: ``maicbf_env/learning/ppo.py``.
 
-    # the shipped mappo_empty.pt (second pass: training reward and schedules in docs/baselines.md)
+    # the shipped mappo_empty.pt (its training reward and schedules: docs/baselines.md)
     maicbf train mappo --agents 8 --world empty --steps 72000 --collision-penalty 10 --collision-margin 0.1 \
         --cap-progress --entropy 0 --lr 1e-4 --lr-decay
     policy = maicbf_env.policies.load("mappo", world="empty")

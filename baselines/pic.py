@@ -29,7 +29,7 @@ One readable file in the CleanRL manner.  What it is:
   (MADDPG; PIC's code uses the online one), no terminal masks (every episode ends by time limit, so
   we bootstrap through it), and the defaults marked "ours" below.
 
-The defaults below are PIC's (and ours where marked); the shipped (third-pass) checkpoints were
+The defaults below are PIC's (and ours where marked); the shipped checkpoints were
 trained with the overrides in docs/baselines.md: ``action="velocity_residual"`` (k(x)'s velocity
 reference + the actor's residual), TD3+BC's normalized actor loss (``q_weight=2.5, action_reg=1``),
 actor lr 1e-5, a smaller batch and a critic warm-up; every unregularized run collapsed into one
@@ -115,13 +115,13 @@ class PICConfig:
     # has fitted Q of the near-k(x) behaviour; earlier, its action-gradient is noise that Adam turns
     # into a saturated residual within ~150 updates (measured: docs/baselines.md)
     actor_delay: int = 0
-    # ours (third pass): "joint" = every agent's action from the actor in the actor's update (PIC's
+    # ours: "joint" = every agent's action from the actor in the actor's update (PIC's
     # code, the mean of the Q_i); "own" = MADDPG's per-agent update: in each sample one agent's
     # action comes from the actor, the others' stay the buffer's, and the loss is that agent's -Q_k.
     # With "joint" the gradient reaching every agent through the critic's pool over agents is the
     # same for all of them, and the actor learned one agent-constant drift (docs/baselines.md)
     actor_update: str = "joint"
-    # ours (third pass): > 0 makes the actor's loss -q_weight * Q / mean|Q| + action_reg * logit^2
+    # ours: > 0 makes the actor's loss -q_weight * Q / mean|Q| + action_reg * logit^2
     # (TD3+BC's normalization, Fujimoto & Gu 2021, with its alpha 2.5), so with a residual mode and
     # action_reg ~1 the residual leaves k(x) only as far as the critic's gradient, in units of its
     # own scale, pays for.  0: PIC's plain -Q.  Why: every unregularized run here learned one
@@ -139,7 +139,7 @@ class PICConfig:
     #   "residual": k(x) (saturated LQR to the waypoint) + residual_scale * tanh * Box: the critic's
     #       action-gradient pushed every agent the same way (a saturated constant residual) and
     #       the return collapsed once the actor trained.
-    #   "velocity_residual" (third pass): the velocity reference is k(x)'s own (the velocity that the
+    #   "velocity_residual": the velocity reference is k(x)'s own (the velocity that the
     #       saturated LQR to the waypoint tracks, so a zero output IS k(x)) + residual_scale * tanh *
     #       v_scale * envelope, the sum clipped to +-v_scale * envelope.  "velocity" starts from zero
     #       velocity (hovering), and its warm-up data (hover + noise) taught the critic the

@@ -71,7 +71,7 @@ class NominalPolicy(EnvPolicy):
     observation holds positions relative to the goal).  ``layer_until`` (metres, default 0): also
     keep the layer on the last leg while the goal is at least this far away horizontally (the
     empty world has no waypoints, so its whole trip is the last leg: there the layers need it;
-    2 m measured best, docs/learning.md "Fifth pass").
+    2 m measured best: docs/learning.md, the altitude layers by heading).
 
     Only the proposal changes: the safety filter's claim holds for any proposal.
     """

@@ -184,7 +184,7 @@ def filter_episode(n, world, policy, safety, seed, steps, policy_kwargs=None) ->
 
 
 def screen_line(world: str, n: int, label: str, seed: int, r: dict, seconds: float, width: int = 40) -> str:
-    """One screening line (the format every ``benchmarks/results/pass*/`` screen file holds)."""
+    """One screening line (the format of the screening files under ``benchmarks/results/``)."""
     return (f"{world} n={n} {label:>{width}} s{seed}: trig {r['mpc_icbf_triggers']:6d} "
             f"mod {r['filter_modified']:6d} corr {r['filter_correction_sum']:8.1f} "
             f"reach {r['reach_rate']:.3f} dl {r['deadlocks']} ca {r['collision_avoidance_pct']:.2f} "
