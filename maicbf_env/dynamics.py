@@ -235,7 +235,6 @@ class LinearModel:
 
     def tail_bound(self, horizon: int) -> float:
         """Max displacement of the backup after ``horizon`` steps, from any envelope state."""
-        n = self.state_dim
         A_h = np.linalg.matrix_power(self.A_cl, horizon)
         Acl_pow = A_h.copy()
         worst = np.zeros(self.pos_dim)

@@ -105,7 +105,10 @@ def parse_method(label: str, registered: dict[str, str] | None = None) -> Method
     # a method that differs from another only in its filter mode is that method when unfiltered:
     # its filter-off cells are the other's (not run twice)
     rest = ",".join(f"{k}={v if isinstance(v, str) else json.dumps(v)}" for k, v in kwargs.items())
-    with_rest = (lambda base_name: f"{base_name}[{rest}]" if rest else base_name)
+
+    def with_rest(base_name: str) -> str:
+        return f"{base_name}[{rest}]" if rest else base_name
+
     dup = with_rest(name) if mode is not None and mode != METHODS.get(name, MethodSpec("", "")).filter_mode else None
     if name in METHODS:
         base = METHODS[name]
