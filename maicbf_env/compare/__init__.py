@@ -16,6 +16,11 @@ at ``--address`` or on a local Ray instance; ``pip install -e ".[ray]"``).  Outp
 ``results.csv`` / ``results.json`` (tidy, a row per cell), ``compare_*.png`` (the paper's figures),
 ``summary.md``, ``step_ms/`` (per-step controller times, for the time histogram), ``config.json``,
 and ``gif_*.gif`` for ``--gif``.  Nothing here imports torch unless a learned method is asked for.
+
+The modules: ``grid`` (method specs, cells, the grid), ``cell`` (``run_cell``), ``journal``,
+``backends`` (local, ray), ``sweep`` (``run_sweep``, ``write_outputs``), ``report`` (CSV, Markdown,
+the paper's numbers), ``figures`` and ``cli`` (``maicbf compare`` and the example script).  The
+backends call ``maicbf_env.compare.cell.run_cell`` when each cell runs (patch it there in a test).
 """
 
 from .cell import ID_COLS, METRIC_COLS, TIMING_COLS, run_cell
