@@ -189,7 +189,7 @@ def worker_main() -> None:
     for line in sys.stdin:
         try:
             out = handle(json.loads(line))
-        except Exception:
+        except Exception:  # reported to the parent, which raises
             out = {"error": traceback.format_exc()}
         sys.stdout.write(json.dumps(out) + "\n")
         sys.stdout.flush()
