@@ -5,8 +5,9 @@ PPO update, and the training loop (progress bar, CSV log, PNG curve, resumable c
 The pieces are method-agnostic: a method gives an ``actor`` (``dist(obs) -> Normal`` over actions in
 units of the input limits, parameter-shared, local observation only) and a ``critic`` with
 ``critic_input(obs, states) -> tensor`` (the centralized part: it may read every agent of its env)
-and ``forward(critic_input) -> value``.  Rollouts step E envs of N agents through the batch API
-(``env.step_array``); all agents of an env truncate together at ``max_steps``.
+and ``forward(critic_input) -> value``.  Rollouts step E scenes of N agents as one
+``vector_env`` batch (scene e of iteration i is the ``parallel_env`` of its seed, bit for bit); all
+agents of a scene truncate together at ``max_steps``.
 
     trainer = PPOTrainer(method="mappo", cfg=cfg, actor=actor, critic=critic, u_limit=model.u_limit)
     path = trainer.run(out_dir, resume=False)
@@ -315,19 +316,20 @@ class PPOTrainer:
 
     def __init__(self, method: str, cfg, build: Callable[[dict, Any], tuple[nn.Module, nn.Module]],
                  progress: bool = True, command: str = ""):
-        from maicbf_env.env import parallel_env
+        from maicbf_env.vector_env import vector_env
 
         self.method, self.cfg, self.build = method, cfg, build
         self.progress, self.command = progress, command
         _check_config(cfg)
         torch.manual_seed(cfg.seed)
-        self.envs = [parallel_env(n_agents=cfg.n_agents, world=cfg.world, dynamics=cfg.dynamics,
-                                  max_steps=cfg.episode_steps) for _ in range(cfg.n_envs)]
-        # the training reward: the env's with the training-only changes of the config
-        self.train_rewards = [TrainReward(env, float(getattr(cfg, "train_collision_penalty", 1.0)),
-                                          bool(getattr(cfg, "cap_progress", False)),
-                                          float(getattr(cfg, "collision_margin", 0.0))) for env in self.envs]
-        base = self.envs[0].unwrapped
+        # the E training scenes stepped as one batch (each scene is the parallel_env of its seed)
+        self.venv = vector_env(cfg.n_envs, n_agents=cfg.n_agents, world=cfg.world, dynamics=cfg.dynamics,
+                               max_steps=cfg.episode_steps, autoreset=False)
+        # the training reward: the env's with the training-only changes of the config (per row)
+        self.train_reward = TrainReward(self.venv, float(getattr(cfg, "train_collision_penalty", 1.0)),
+                                        bool(getattr(cfg, "cap_progress", False)),
+                                        float(getattr(cfg, "collision_margin", 0.0)))
+        base = self.venv.unwrapped
         self.layout = base.layout
         self.model = base.swarm.model
         self.u_limit = torch.as_tensor(self.model.u_limit, dtype=torch.float32)
@@ -345,16 +347,15 @@ class PPOTrainer:
 
     # ---- env plumbing (numpy arrays per env, stacked (E, N, .))
     def _reset_envs(self) -> np.ndarray:
-        obs = []
-        for e, env in enumerate(self.envs):
-            o, _ = env.reset(seed=int(self.cfg.seed * 100_003 + self.episodes * len(self.envs) + e))
-            obs.append(np.stack([o[a] for a in env.unwrapped.possible_agents]))
-            self.train_rewards[e].reset(obs[-1])
+        E = self.cfg.n_envs
+        first = int(self.cfg.seed * 100_003 + self.episodes * E)
+        obs, _ = self.venv.reset(seed=[first + e for e in range(E)])
+        self.train_reward.reset(obs.reshape(E * self.cfg.n_agents, -1))
         self.episodes += 1
-        return np.stack(obs).astype(np.float32)
+        return obs.astype(np.float32)
 
     def _states(self) -> np.ndarray:
-        return np.stack([env.unwrapped.state() for env in self.envs])
+        return self.venv.state()
 
     def collect(self) -> tuple[dict, dict]:
         """One iteration: every env runs one whole episode of ``episode_steps`` steps."""
@@ -367,7 +368,10 @@ class PPOTrainer:
         env_ret = torch.zeros(E, N)  # the env's own reward
         info_sums = {"collision": 0.0, "violation": 0.0}
         reached = None
+        swarm = self.venv.swarm
+        self.timing = {"env_s": 0.0, "net_s": 0.0}
         for t in range(T):
+            t_net = time.perf_counter()
             offset = torch.from_numpy(reference_action(self.model, self.layout, obs.numpy())) if cfg.residual else None
             with torch.no_grad():
                 dist = self.actor.dist(obs, offset)
@@ -376,22 +380,25 @@ class PPOTrainer:
                 cin = self.critic.critic_input(obs, torch.from_numpy(self._states()))
                 v = self.critic(cin)
             u = (act.clamp(-self.scale, self.scale) * self.u_limit).double().numpy()
-            results = [env.step_array(u[e]) for e, env in enumerate(self.envs)]
-            nobs = torch.from_numpy(np.stack([r.obs for r in results]).astype(np.float32))
-            rews = [tr(r) for tr, r in zip(self.train_rewards, results)]
-            rew = torch.from_numpy(np.stack([tr for tr, _ in rews]))
-            done = bool(results[0].truncated.all()) or t == T - 1
+            t_env = time.perf_counter()
+            self.timing["net_s"] += t_env - t_net
+            res = swarm.step(u.reshape(E * N, -1))  # every scene in one array step
+            self.timing["env_s"] += time.perf_counter() - t_env
+            nobs = torch.from_numpy(res.obs.reshape(E, N, -1).astype(np.float32))
+            train_rew, env_rew = self.train_reward(res)
+            rew = torch.from_numpy(train_rew.reshape(E, N))
+            done = bool(res.truncated.all()) or t == T - 1
             for k, x in zip(("obs", "critic_in", "act", "logp", "values", "rewards"), (obs, cin, act, logp, v, rew)):
                 buf[k].append(x)
             buf["ends"].append(torch.full((E, N), float(done)))
             if offset is not None:
                 buf["offset"].append(offset)
             ep_ret += rew
-            env_ret += torch.from_numpy(np.stack([er for _, er in rews]))
-            col = np.stack([r.info["collision_agent"] | r.info["collision_wall"] for r in results])
+            env_ret += torch.from_numpy(env_rew.reshape(E, N))
+            col = res.info["collision_agent"] | res.info["collision_wall"]
             info_sums["collision"] += float(col.mean())
-            info_sums["violation"] += float(np.mean([r.info["input_violation"].mean() for r in results]))
-            reached = np.mean([r.info["reached"].mean() for r in results])
+            info_sums["violation"] += float(res.info["input_violation"].mean())
+            reached = res.info["reached"].mean()
             obs = nobs
             if done:
                 break
@@ -494,7 +501,9 @@ class PPOTrainer:
                                    **{k: round(v, 5) for k, v in roll.items()},
                                    **{k: round(v, 5) for k, v in stats.items()},
                                    "lr": round(self.opt.param_groups[0]["lr"], 7),
-                                   "collect_s": round(t1 - t0, 2), "update_s": round(time.perf_counter() - t1, 2)}
+                                   "collect_s": round(t1 - t0, 2), "update_s": round(time.perf_counter() - t1, 2),
+                                   "collect_env_s": round(self.timing["env_s"], 2),
+                                   "collect_net_s": round(self.timing["net_s"], 2)}
             if self.step >= next_eval or self.step >= cfg.total_steps:
                 next_eval = (self.step // eval_every + 1) * eval_every
                 te = time.perf_counter()
