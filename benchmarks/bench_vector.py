@@ -4,7 +4,8 @@
 
 Prints the median step time of: the loop over E ``parallel_env(n_agents=N)`` batch steps; one
 ``vector_env(E, N)`` step; the same through ``ICBFSafetyWrapper`` (both); and E = 1 x N = 1024 against
-``parallel_env(n_agents=1024)``.  Agent-steps/s = E N / median step time.
+``parallel_env(n_agents=1024)``; and one MAPPO iteration on E x N split into env, network and update
+time.  Agent-steps/s = E N / median step time.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ def main(argv=None) -> None:
     p.add_argument("--world", default="maze")
     p.add_argument("--steps", type=int, default=60, help="timed steps per measurement")
     p.add_argument("--big", type=int, default=1024, help="N of the E = 1 comparison")
+    p.add_argument("--mappo-steps", type=int, default=50, help="episode steps of the MAPPO split (0: skip it)")
     a = p.parse_args(argv)
     E, N = a.scenes, a.agents
     rng = np.random.default_rng(0)
@@ -99,6 +101,33 @@ def main(argv=None) -> None:
         t_v.append(median_step(ve.step, bacts, a.steps // 3))
     tp, tv = float(np.median(t_p)), float(np.median(t_v))
     print(f"E = 1 x N = {a.big}: parallel_env {tp * 1e3:.2f} ms, vector_env {tv * 1e3:.2f} ms, ratio {tv / tp:.3f}")
+    if a.mappo_steps:
+        mappo_split(E, N, a.world, a.mappo_steps)
+
+
+def mappo_split(E: int, N: int, world: str, steps: int) -> None:
+    """One MAPPO iteration on E x N: where the time goes (env step vs networks vs PPO update)."""
+    import tempfile
+
+    from maicbf_env.baselines import mappo
+    from maicbf_env.learning.ppo import PPOTrainer
+    from maicbf_env.learning.training import set_torch_threads
+
+    set_torch_threads(2)
+    cfg = mappo.MAPPOConfig(n_agents=N, n_envs=E, world=world, episode_steps=steps, total_steps=E * steps,
+                            eval_every=10**12, eval_agents=N, eval_steps=10, eval_seeds=1)
+    trainer = PPOTrainer("mappo", cfg, mappo.build, progress=False)
+    with tempfile.TemporaryDirectory() as out:
+        trainer.run(out)
+        import csv
+
+        row = next(csv.DictReader(open(f"{out}/log.csv")))
+    env_s, net_s = float(row["collect_env_s"]), float(row["collect_net_s"])
+    upd_s = float(row["update_s"])
+    total = float(row["collect_s"]) + upd_s
+    print(f"MAPPO, one iteration of E = {E} x N = {N} x {steps} steps ({E * N * steps:,} agent-steps): "
+          f"env {env_s:.2f} s, networks in collection {net_s:.2f} s, PPO update {upd_s:.2f} s; "
+          f"networks {100 * (net_s + upd_s) / total:.0f} % of {total:.2f} s")
 
 
 if __name__ == "__main__":
