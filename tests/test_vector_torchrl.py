@@ -7,9 +7,9 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("torchrl", reason="needs the torchrl extra: pip install -e '.[torchrl]'")
 
 try:  # torchrl >= 0.15 names it Collector
-    from torchrl.collectors import Collector as SyncDataCollector  # noqa: E402
+    from torchrl.collectors import Collector as SyncDataCollector
 except ImportError:
-    from torchrl.collectors import SyncDataCollector  # noqa: E402
+    from torchrl.collectors import SyncDataCollector
 from torchrl.envs.utils import check_env_specs  # noqa: E402
 
 from maicbf_env.torchrl_env import MAICBFTorchRLEnv  # noqa: E402
