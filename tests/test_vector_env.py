@@ -225,3 +225,20 @@ def test_sb3_vecenv_view_trains_ppo():
     vec.step_async(np.zeros((16, 3)))
     o, r, d, infos = vec.step_wait()
     assert o.shape == (16, obs.shape[1]) and r.shape == d.shape == (16,) and len(infos) == 16
+
+
+def test_comparison_batches_small_cells_with_the_single_cell_results():
+    from maicbf_env.compare.cell import group_cells, run_cell, run_cells
+    from maicbf_env.compare.grid import Cell
+
+    cells = [Cell("nominal", "maze", 4, s, "off", 60, policy="nominal") for s in (3, 4, 5)]
+    cells.append(Cell("nominal", "maze", 64, 3, "off", 60, policy="nominal"))
+    jobs = group_cells(cells, max_agents=32)
+    assert [len(j) for j in jobs] == [3, 1]
+    batched = run_cells(jobs[0])
+    for c, rec in zip(jobs[0], batched):
+        single = run_cell(c)["row"]
+        row = rec["row"]
+        assert row["status"] == "ok" and row["batched_scenes"] == 3 and row["seed"] == c.seed
+        for k in ("collision_avoidance_pct", "deadlocks", "reach_rate", "min_agent_distance", "steps", "n_reached"):
+            assert row[k] == single[k], k

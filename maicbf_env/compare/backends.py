@@ -44,11 +44,25 @@ class Progress:
             self.bar.close()
 
 
-def run_local(cells: list[Cell], workers: int, on_done: Callable[[Cell, dict], None]) -> None:
+def run_local(cells: list[Cell], workers: int, on_done: Callable[[Cell, dict], None], batch_agents: int = 0) -> None:
+    """``batch_agents`` > 0: cells of at most that many agents that differ only in consecutive seeds
+    run as one ``vector_env`` batch (``cell.run_cells``)."""
+    if batch_agents > 0:
+        jobs = _cell.group_cells(cells, batch_agents)
+        if workers <= 1 or len(jobs) <= 1:
+            for job in jobs:
+                for c, rec in zip(job, _cell.run_cells(job)):
+                    on_done(c, rec)
+            return
+        return _run_pool(jobs, workers, on_done)
     if workers <= 1 or len(cells) <= 1:
         for c in cells:
             on_done(c, _cell.run_cell(c))
         return
+    return _run_pool([[c] for c in cells], workers, on_done)
+
+
+def _run_pool(jobs: list[list[Cell]], workers: int, on_done: Callable[[Cell, dict], None]) -> None:
     import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
@@ -56,20 +70,25 @@ def run_local(cells: list[Cell], workers: int, on_done: Callable[[Cell, dict], N
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
     try:
         # a bounded window of submissions, in the grid's order, so that cheap cells finish first
-        queue = list(cells)
+        queue = list(jobs)
         running = {}
         while queue or running:
             while queue and len(running) < 2 * workers:
-                c = queue.pop(0)
-                running[pool.submit(_cell.run_cell, c.as_dict())] = c
+                job = queue.pop(0)
+                if len(job) == 1:
+                    running[pool.submit(_cell.run_cell, job[0].as_dict())] = job
+                else:
+                    running[pool.submit(_cell.run_cells, [c.as_dict() for c in job])] = job
             finished, _ = wait(running, return_when=FIRST_COMPLETED)
             for fut in finished:
-                c = running.pop(fut)
+                job = running.pop(fut)
                 try:
-                    rec = fut.result()
+                    recs = fut.result()
+                    recs = [recs] if isinstance(recs, dict) else recs
                 except Exception as err:  # the worker itself died (out of memory, killed)
-                    rec = crash_record(c, err)
-                on_done(c, rec)
+                    recs = [crash_record(c, err) for c in job]
+                for c, rec in zip(job, recs):
+                    on_done(c, rec)
     except BaseException:
         pool.shutdown(wait=False, cancel_futures=True)
         raise

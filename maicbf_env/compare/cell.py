@@ -120,6 +120,97 @@ def run_cell(cell: Cell | dict, frame_every: int = 0) -> dict:
 
 
 
+def batch_key(cell: Cell) -> tuple:
+    """Cells with the same key (all but the seed) can run as the scenes of one vector_env."""
+    return (cell.method, cell.world, cell.n_agents, cell.filter, cell.filter_mode, cell.steps, cell.policy,
+            cell.policy_kwargs, cell.learned)
+
+
+def group_cells(cells: list[Cell], max_agents: int) -> list[list[Cell]]:
+    """The cells as jobs: runs of consecutive seeds of one batch key with N <= max_agents become one
+    job (one vector_env batch; its scenes are seeded seed, seed + 1, ... exactly as single cells
+    are), every other cell a job of its own.  The order of first appearance is kept."""
+    jobs: list[list[Cell]] = []
+    open_jobs: dict = {}
+    for c in cells:
+        if c.n_agents > max_agents:
+            jobs.append([c])
+            continue
+        k = batch_key(c)
+        job = open_jobs.get(k)
+        if job is not None and job[-1].seed + 1 == c.seed:
+            job.append(c)
+        else:
+            job = [c]
+            open_jobs[k] = job
+            jobs.append(job)
+    return jobs
+
+
+def run_cells(cells: list[Cell | dict]) -> list[dict]:
+    """Run a job of cells: one cell alone, or cells differing only in consecutive seeds as the scenes
+    of one ``vector_env`` (``rollout(..., num_envs=E)``).  Per scene the env is its own cell's
+    (unfiltered: bit for bit; filtered: the filter sees the scenes side by side, distances may differ
+    in the last bits), and the policy acts on all E N rows at once (a learned network's outputs
+    may then differ in the last bits from a single cell's; a random policy draws one stream for the
+    batch).  Timings are each scene's share of the batch.  Never raises: on a failure of the batch
+    every cell is run alone."""
+    from ..policies import make
+    from ..runner import rollout
+    from ..vector_env import vector_env
+
+    cells = [Cell.from_dict(c) if isinstance(c, dict) else c for c in cells]
+    if len(cells) == 1:
+        return [run_cell(cells[0])]
+    t_start = time.perf_counter()
+    first = cells[0]
+    safety = first.filter_mode if first.filter == "on" else "off"
+    kwargs = dict(first.policy_kwargs)
+    if first.learned:
+        kwargs.setdefault("world", CHECKPOINT_WORLD.get(first.world, first.world))
+    try:
+        _single_thread()
+        env = vector_env(len(cells), autoreset=False, **_env_kwargs(first))
+        if safety != "off":
+            from ..runner import make_env  # noqa: F401  (the wrapper's import path)
+            from ..wrappers import ICBFSafetyWrapper
+
+            env = ICBFSafetyWrapper(env, mode=safety)
+        policy = _TimedPolicy(make(first.policy, env, **kwargs))
+        _single_thread()
+        filter_s: list[float] = []
+        on_step = (lambda t, res: filter_s.append(env.last_filter_time)) if safety != "off" else None
+        results = rollout(env, policy, seed=first.seed, on_step=on_step)
+    except Exception:  # the batch failed: each cell alone records its own outcome
+        return [run_cell(c) for c in cells]
+    E = len(cells)
+    step_ms = 1e3 * np.asarray(policy.times[:results[0].steps], dtype=float) / E
+    if filter_s:
+        step_ms = step_ms + 1e3 * np.asarray(filter_s[:results[0].steps], dtype=float) / E
+    wall = (time.perf_counter() - t_start) / E
+    records = []
+    for cell, res in zip(cells, results):
+        row: dict[str, Any] = dict(method=cell.method, world=cell.world, n_agents=cell.n_agents, seed=cell.seed,
+                                   filter=cell.filter, safety=safety,
+                                   episode_steps=cell.steps if cell.steps is not None else "default",
+                                   status="ok", error="")
+        if kwargs:
+            row["policy_kwargs"] = json.dumps(kwargs, sort_keys=True)
+        out = res.row()
+        out["policy_name"] = out.pop("policy")
+        for k in ("safety", "n_agents", "seed"):
+            out.pop(k, None)
+        row.update(out)
+        row["controller_ms_per_agent"] = res.controller_ms_per_step / cell.n_agents
+        row["step_ms_p95"] = float(np.percentile(step_ms, 95)) if len(step_ms) else float("nan")
+        row["step_ms_max"] = float(step_ms.max()) if len(step_ms) else float("nan")
+        row["batched_scenes"] = E
+        row["cell_wall_s"] = wall
+        records.append({"key": cell.key, "cell": cell.as_dict(), "row": row,
+                        "step_ms": [round(float(v), 4) for v in step_ms]})
+    return records
+
+
 def crash_record(cell: Cell, err: BaseException) -> dict:
     row = dict(method=cell.method, world=cell.world, n_agents=cell.n_agents, seed=cell.seed, filter=cell.filter,
                safety=cell.filter_mode if cell.filter == "on" else "off",

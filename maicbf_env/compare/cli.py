@@ -143,6 +143,9 @@ def build_parser(prog: str = "compare_baselines.py") -> argparse.ArgumentParser:
     p.add_argument("--keep-errors", action="store_true", help="do not retry cells that failed in an earlier run")
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--batch-agents", type=non_negative_int, default=32,
+                   help="cells of at most this many agents that differ only in their seed run as the scenes of one "
+                        "vector_env batch (local backend; 0: every cell alone; default 32)")
     p.add_argument("--dry-run", action="store_true", help="list the cells and exit")
     return p
 
@@ -218,7 +221,8 @@ def main(argv: list[str] | None = None, prog: str = "compare_baselines.py") -> i
     command = launcher + " " + " ".join(sys.argv[1:] if argv is None else argv)
     rows = run_sweep(grid, args.out, backend=args.backend, workers=workers, address=args.address,
                      runtime_env=args.ray_runtime_env, progress=not args.no_progress,
-                     retry_errors=not args.keep_errors, command=command.strip(), figures=not args.no_figures)
+                     retry_errors=not args.keep_errors, command=command.strip(), figures=not args.no_figures,
+                     batch_agents=args.batch_agents if args.backend == "local" else 0)
     if args.gif:
         method, world, n, seed, f = args.gif
         spec = parse_method(method, grid.registered)

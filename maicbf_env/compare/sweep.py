@@ -54,8 +54,10 @@ def _npy_bytes(a: np.ndarray) -> bytes:
 def run_sweep(grid: Grid, out: str | os.PathLike, *, backend: str = "local", workers: int = 1,
               address: str | None = None, runtime_env: dict | None = None, progress: bool = True,
               retry_errors: bool = True, command: str | None = None, figures: bool = True,
-              log: Callable[[str], None] = print) -> list[dict]:
-    """Run the grid's unfinished cells and write every output; returns the rows (grid order)."""
+              log: Callable[[str], None] = print, batch_agents: int = 0) -> list[dict]:
+    """Run the grid's unfinished cells and write every output; returns the rows (grid order).
+    ``batch_agents`` > 0 (local backend): cells of at most that many agents that differ only in
+    consecutive seeds run as the scenes of one ``vector_env`` batch."""
     if backend not in ("local", "ray"):
         raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
     if not isinstance(workers, int) or workers < 1:
@@ -100,7 +102,7 @@ def run_sweep(grid: Grid, out: str | os.PathLike, *, backend: str = "local", wor
 
     try:
         if backend == "local":
-            run_local(pending, workers, on_done)
+            run_local(pending, workers, on_done, batch_agents=batch_agents)
         else:
             run_ray(pending, workers, address, runtime_env, on_done)
     finally:
