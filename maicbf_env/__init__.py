@@ -4,13 +4,32 @@
     env = maicbf_env.parallel_env(n_agents=256)          # PettingZoo ParallelEnv
     aec = maicbf_env.env(n_agents=16)                     # the AEC version
     swarm = env.unwrapped.swarm                           # batched core: swarm.step(actions (N, m))
+    maicbf_env.policies, maicbf_env.runner                # loaded on first use (no torch imported)
 """
 
 from .dynamics import DoubleIntegratorModel, LinearModel, QuadrotorModel, make_model
 from .env import MAICBFParallelEnv, env, parallel_env, raw_env
 from .swarm import StepResult, Swarm, SwarmConfig
 
-__version__ = "0.1.0"
+__version__ = "0.3.0"
+
+# submodules reachable as attributes after a bare ``import maicbf_env``, imported on first use: they
+# stay cheap (``policies`` imports torch only when a learned method is asked for)
+_LAZY_SUBMODULES = ("policies", "runner", "wrappers", "metrics", "render", "obs", "worlds", "utils", "cli")
+
+
+def __getattr__(name: str):
+    if name in _LAZY_SUBMODULES:
+        import importlib
+
+        module = importlib.import_module(f"{__name__}.{name}")
+        globals()[name] = module
+        return module
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY_SUBMODULES))
 
 
 def _register() -> None:

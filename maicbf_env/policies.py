@@ -216,9 +216,27 @@ def _resolve(path: str) -> Callable[..., BatchPolicy]:
         obj = importlib.import_module(module)
         for part in attr.split("."):
             obj = getattr(obj, part)
-    except (ImportError, AttributeError) as err:
+    except ImportError as err:
+        missing = _missing_learn_dependency(err)
+        if missing is not None:
+            raise ImportError(f"policy factory {path!r} needs {missing}, which is not installed: the learned "
+                              f"methods need the [learn] extra: pip install 'maicbf_env[learn]' (for a CPU-only "
+                              f"torch, first: pip install torch --index-url https://download.pytorch.org/whl/cpu)"
+                              ) from None
+        raise ValueError(f"cannot import policy factory {path!r}: {err}") from None
+    except AttributeError as err:
         raise ValueError(f"cannot import policy factory {path!r}: {err}") from None
     return obj
+
+
+# what the [learn] extra installs (pyproject.toml), by top-level module name
+_LEARN_MODULES = ("torch", "stable_baselines3", "supersuit")
+
+
+def _missing_learn_dependency(err: ImportError) -> str | None:
+    """The [learn] extra's module an ImportError is about (``torch``...), or None."""
+    name = (getattr(err, "name", None) or "").split(".")[0]
+    return name if name in _LEARN_MODULES else None
 
 
 def make(name: str, env=None, **kwargs) -> BatchPolicy:

@@ -10,6 +10,7 @@ are both reset with it), and measures the policy and the filter separately.
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -73,6 +74,26 @@ def _filter_config(safety):
                     f"got {type(safety).__name__}")
 
 
+PROGRESS_DELAY_S = 3.0  # progress=None: the bar appears once an episode has run this long
+
+
+def _progress_mode(progress) -> tuple[bool, float]:
+    """(show a bar, its tqdm delay in seconds) for rollout's ``progress`` argument."""
+    if progress is None:
+        env = os.environ.get("MAICBF_PROGRESS", "").strip().lower()
+        if env in ("0", "false", "no", "off"):
+            return False, 0.0
+        if env in ("1", "true", "yes", "on"):
+            return True, 0.0
+        # pool workers (the comparison's) stay quiet unless asked: their bars would interleave
+        import multiprocessing
+
+        return multiprocessing.parent_process() is None, PROGRESS_DELAY_S
+    if not isinstance(progress, (bool, np.bool_)):
+        raise TypeError(f"progress must be True, False or None (auto), got {progress!r}")
+    return bool(progress), 0.0
+
+
 def make_env(env_or_kwargs, safety=None, render: bool = False):
     """The env a rollout runs: a maicbf_env env (optionally wrapped) or one built from kwargs.
     Returns (env, built): ``built`` says whether this call made it (and so closes it)."""
@@ -93,7 +114,7 @@ def make_env(env_or_kwargs, safety=None, render: bool = False):
 
 
 def rollout(env_or_kwargs, policy, safety=None, steps: int | None = None, seed: int | None = 0,
-            options: dict | None = None, progress: bool = False, frame_every: int = 0,
+            options: dict | None = None, progress: bool | None = None, frame_every: int = 0,
             policy_kwargs: dict | None = None, label: str | None = None,
             on_step: Callable[[int, Any], None] | None = None) -> EpisodeResult:
     """Run one episode and return its metrics.
@@ -105,6 +126,10 @@ def rollout(env_or_kwargs, policy, safety=None, steps: int | None = None, seed: 
     safety: None (the env as given), ``"mpc-icbf"``, ``"nn+mpc"``, a ``FilterConfig`` or a dict of its
         options: wraps the env in ``ICBFSafetyWrapper``.
     steps: at most this many steps (default: until the env truncates, at its ``max_steps``).
+    progress: a progress bar with an ETA on stderr. None (default): shown once the episode has run
+        for ``PROGRESS_DELAY_S`` seconds (short episodes print nothing), not in worker processes;
+        True: from the first step; False: never. ``MAICBF_PROGRESS=0`` / ``=1`` in the environment
+        overrides the default (None) for every rollout.
     frame_every: keep an RGB frame every k steps (k >= 1; needs an env built here or with
         ``render_mode="rgb_array"``).
     on_step: called as ``on_step(t, step_result)`` after every step (checks, logging), with the
@@ -137,11 +162,13 @@ def rollout(env_or_kwargs, policy, safety=None, steps: int | None = None, seed: 
         filter_t = np.zeros(n_steps)
         frames = [] if frame_every else None
         iterator = range(n_steps)
-        if progress:
+        show, delay = _progress_mode(progress)
+        if show:
             from tqdm import tqdm
 
             desc = label or f"{pol.name} {'filtered' if filtered else 'unfiltered'} N={swarm.n}"
-            iterator = tqdm(iterator, desc=desc, unit="step", file=sys.stderr, leave=False)
+            iterator = tqdm(iterator, desc=desc, unit="step", file=sys.stderr, leave=False, delay=delay,
+                            mininterval=0.5)
         t_start = time.perf_counter()
         done = 0
         for t in iterator:

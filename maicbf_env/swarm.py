@@ -19,7 +19,7 @@ from .metrics import EpisodeMetrics, MetricConfig, collisions, input_violations
 from .obs import ObsLayout
 from .worlds import PAPER_MAZE_SIDE, PAPER_MAZE_Z_BAND, World, make_world
 
-__all__ = ["SwarmConfig", "Swarm", "StepResult"]
+__all__ = ["SwarmConfig", "Swarm", "StepResult", "UnknownOptionError"]
 
 
 @dataclass(frozen=True)
@@ -62,6 +62,14 @@ class SwarmConfig:
     out_of_box: str = "clip"
     world_seed: int | None = None  # fixes the floor plan (maze walls) across resets
     model_kwargs: dict = field(default_factory=dict)
+
+    def __new__(cls, *args, **kwargs):
+        # an unknown keyword gets the one-line ValueError of a bad value, listing the valid options
+        # (the dataclass __init__ would raise TypeError "unexpected keyword argument" without them)
+        unknown = [k for k in kwargs if k not in _option_names(cls)]
+        if unknown:
+            raise UnknownOptionError(unknown_option_message(unknown, _option_names(cls)))
+        return super().__new__(cls)
 
     def resolved(self, model: LinearModel) -> "SwarmConfig":
         """Fill derived defaults and validate every option (message: option, value, valid range)."""
@@ -125,6 +133,30 @@ class SwarmConfig:
         return replace(self, area_size=float(size), sensing_radius=float(sensing), max_steps=int(steps),
                        reach_tolerance=float(reach), n_agents=int(self.n_agents), arena_height=float(height),
                        z_band=(lo, hi))
+
+
+class UnknownOptionError(ValueError, TypeError):
+    """An option name that does not exist (a ValueError like a bad value; a TypeError for code that
+    catches Python's "unexpected keyword argument")."""
+
+
+def _option_names(cls) -> tuple[str, ...]:
+    import dataclasses
+
+    return tuple(f.name for f in dataclasses.fields(cls) if f.init)
+
+
+def unknown_option_message(unknown, valid, extra=("render_mode",)) -> str:
+    """``unknown option 'nagents' (did you mean 'n_agents'?); valid options: ...`` on one line."""
+    import difflib
+
+    names = list(valid) + [e for e in extra if e not in valid]
+    parts = []
+    for k in unknown:
+        close = difflib.get_close_matches(str(k), names, n=1)
+        parts.append(f"{k!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
+    return (f"unknown option{'s' if len(unknown) > 1 else ''} {', '.join(parts)}; "
+            f"valid options: {', '.join(names)}")
 
 
 WORLDS = ("empty", "maze", "paper_maze")
