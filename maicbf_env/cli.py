@@ -1,7 +1,11 @@
-"""``maicbf`` command line: the demo (the project's main job until the full comparison lands).
+"""``maicbf`` command line (also ``python -m maicbf_env``): the demo and the trainers.
 
-    maicbf demo                       # 256 agents, maze, nominal controller, with and without the filter
-    maicbf demo --n-agents 64 --world empty --steps 1500 --out outputs/demo
+    maicbf --version
+    maicbf demo --n-agents 32 --steps 400   # the quickstart: a small swarm with and without the filter
+    maicbf demo                             # 256 agents, maze, nominal controller, 2000 steps
+    maicbf train ma-icbf --help             # the learned methods' trainers (need the [learn] extra)
+
+The project's main job, the comparison of every method, is ``examples/compare_baselines.py``.
 
 This module sits at the top of the import graph (like ``examples/``): it may import everything.
 """
@@ -42,15 +46,21 @@ def run_episode(n_agents: int, world: str, steps: int, seed: int, filtered: bool
     return summary
 
 
-def write_side_by_side(left: list, right: list, path: Path) -> Path:
-    """One GIF with two runs next to each other (frame k of each), a white gutter between."""
+def write_side_by_side(left: list, right: list, path: Path, png: bool = False) -> Path:
+    """One GIF with two runs next to each other (frame k of each), a white gutter between; with
+    ``png``, its last frame also as a PNG beside it (``path`` with the suffix .png)."""
     import numpy as np
 
     from maicbf_env.render import write_gif
 
     k = min(len(left), len(right))
     gutter = np.full((left[0].shape[0], 8, 3), 255, dtype=np.uint8)
-    return write_gif([np.concatenate([left[i], gutter, right[i]], axis=1) for i in range(k)], path, fps=10)
+    frames = [np.concatenate([left[i], gutter, right[i]], axis=1) for i in range(k)]
+    if png:
+        import imageio.v3 as iio
+
+        iio.imwrite(Path(path).with_suffix(".png"), frames[-1])
+    return write_gif(frames, path, fps=10)
 
 
 def cmd_demo(args) -> int:
@@ -64,8 +74,11 @@ def cmd_demo(args) -> int:
         results.append(run_episode(args.n_agents, args.world, args.steps, args.seed, filtered, gif,
                                    args.frame_every, dynamics=args.dynamics, policy=args.policy,
                                    progress=not args.quiet, frames_out=frames[filtered]))
+    picture = None
     if frames[False] and frames[True]:
-        write_side_by_side(frames[False], frames[True], out / f"demo_{args.world}_{args.n_agents}_side_by_side.gif")
+        side = write_side_by_side(frames[False], frames[True], out / f"demo_{args.world}_{args.n_agents}_side_by_side.gif",
+                                  png=True)
+        picture = side.with_suffix(".png")
     keys = ["collision_avoidance_pct", "n_collided", "input_violations", "deadlocks", "reach_rate",
             "success_rate", "min_agent_distance", "min_wall_distance", "controller_ms_per_step",
             "mpc_icbf_triggers"]
@@ -78,7 +91,11 @@ def cmd_demo(args) -> int:
         print(f"| {k} | {fmt(a)} | {fmt(b)} |")
     atomic_write_json(out / "demo_metrics.json", results)
     print(f"\nwrote {out / 'demo_metrics.json'}" + ("" if args.no_gif else f" and GIFs in {out}/"))
+    if picture is not None:
+        print(f"picture: {picture} (the last frame, without the filter | with it; gold rings: commands the "
+              f"filter modified, magenta squares: its backup law, since the frame before)")
     return 0
+
 
 
 # `maicbf train <method> ...`: each trainer owns its options (module:function taking argv)
@@ -110,18 +127,25 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "train":  # the trainers parse their own options
         return cmd_train(argv[1:])
-    parser = argparse.ArgumentParser(prog="maicbf", description="maicbf_env command line")
+    from maicbf_env import __version__
+
+    parser = argparse.ArgumentParser(prog="maicbf", description="maicbf_env command line (also: python -m maicbf_env)",
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"maicbf_env {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
-    demo = sub.add_parser("demo", help="nominal controller with and without the safety filter")
-    demo.add_argument("--n-agents", type=positive_int, default=256)
-    demo.add_argument("--world", choices=["empty", "maze", "paper_maze"], default="maze")
-    demo.add_argument("--dynamics", choices=["quadrotor", "double_integrator"], default="quadrotor")
-    demo.add_argument("--policy", choices=["nominal", "greedy", "random"], default="nominal")
+    demo = sub.add_parser("demo", help="a policy with and without the safety filter: metrics, GIFs and a PNG",
+                          formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    demo.add_argument("--n-agents", type=positive_int, default=256, help="swarm size")
+    demo.add_argument("--world", choices=["empty", "maze", "paper_maze"], default="maze", help="floor plan")
+    demo.add_argument("--dynamics", choices=["quadrotor", "double_integrator"], default="quadrotor",
+                      help="agent model")
+    demo.add_argument("--policy", choices=["nominal", "greedy", "random"], default="nominal",
+                      help="the proposal the filter checks (greedy: twice the input limits)")
     demo.add_argument("--steps", type=positive_int, default=2000, help="episode length in steps (dt = 0.05 s)")
-    demo.add_argument("--seed", type=non_negative_int, default=0)
+    demo.add_argument("--seed", type=non_negative_int, default=0, help="episode seed (starts, goals, maze)")
     demo.add_argument("--out", default="outputs/demo", help="folder for the GIFs and the metrics JSON")
     demo.add_argument("--frame-every", type=positive_int, default=20, help="GIF frame every k steps")
-    demo.add_argument("--no-gif", action="store_true")
+    demo.add_argument("--no-gif", action="store_true", help="metrics only (no GIFs, no PNG)")
     demo.add_argument("--quiet", action="store_true", help="no progress bars")
     demo.set_defaults(func=cmd_demo)
     sub.add_parser("train", help="train a learned method: maicbf train {" + ",".join(TRAINERS) + "} --help")

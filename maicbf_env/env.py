@@ -49,6 +49,8 @@ class MAICBFParallelEnv(ParallelEnv):
         # here, between the actions and the core, so that every path to the swarm (wrappers between
         # the filter and this env, this env's own step) applies filtered commands only.
         self.command_filter = None
+        self._filter_tally = [0, 0]  # this episode's filter-modified and backup agent-steps (the frames' counters)
+        self._filter_marks = None  # agents modified / backed up since the last frame (the frames' marks)
 
     @property
     def config(self) -> SwarmConfig:
@@ -133,6 +135,8 @@ class MAICBFParallelEnv(ParallelEnv):
     # ------------------------------------------------------------------ API
     def reset(self, seed: int | None = None, options: dict | None = None):
         obs, info = self.swarm.reset(seed=seed, options=options)
+        self._filter_tally = [0, 0]
+        self._filter_marks = None
         self.agents = list(self.possible_agents)
         self._last_info = info
         obs_d, infos = self._dicts(obs, info)
@@ -151,6 +155,13 @@ class MAICBFParallelEnv(ParallelEnv):
         u, extra = self.command_filter(u)
         res = self.swarm.step(u)
         res.info.update(extra)
+        if "filter_modified" in extra and "filter_backup" in extra:
+            mod, bak = np.asarray(extra["filter_modified"], bool), np.asarray(extra["filter_backup"], bool)
+            self._filter_tally[0] += int(np.count_nonzero(mod))
+            self._filter_tally[1] += int(np.count_nonzero(bak))
+            if self.render_mode is not None:
+                marks = self._filter_marks
+                self._filter_marks = (mod.copy(), bak.copy()) if marks is None else (marks[0] | mod, marks[1] | bak)
         return res
 
     def step_array(self, actions: np.ndarray):
@@ -196,15 +207,26 @@ class MAICBFParallelEnv(ParallelEnv):
             # ~32 px per metre (agents of r = 0.1 m about 6 px wide) within 640..1280 px
             self._renderer = SwarmRenderer(data["area"], data["walls"], self.config.agent_radius,
                                            size_px=int(np.clip(32 * side, 640, 1280)), legend=True, min_agent_px=5.0,
-                                           title=f"{self.config.world}, N={self.swarm.n}, {self.render_label}")
+                                           title=f"{self.config.world}, N={self.swarm.n}, {self.render_label}",
+                                           header=3, filter_legend=True)
             self._renderer_walls = data["walls"]
         info = self._last_info or {}
         collided = None
         if "collision_agent" in info:
             collided = np.asarray(info["collision_agent"]) | np.asarray(info["collision_wall"])
+        ever = self.swarm.metrics.ever_collided
+        text = f"t = {self.swarm.t * self.config.dt:6.1f} s   collided so far: {int(np.count_nonzero(ever))} agents"
+        modified = backup = None
+        if self.command_filter is None:
+            text += "\nfilter off"
+        else:  # marks: the agents the filter acted on since the last frame; counts: the episode's
+            if self._filter_marks is not None:
+                modified, backup = self._filter_marks
+                self._filter_marks = None
+            text += f"\nfilter on: {self._filter_tally[0]:,} commands modified, {self._filter_tally[1]:,} backups"
         frame = self._renderer.frame(data["positions"], data["goals"], collided=collided,
-                                     reached=info.get("reached"), ever_collided=self.swarm.metrics.ever_collided,
-                                     step=self.swarm.t, text=f"t = {self.swarm.t * self.config.dt:.1f} s")
+                                     reached=info.get("reached"), ever_collided=ever, step=self.swarm.t,
+                                     text=text, modified=modified, backup=backup)
         if self.render_mode == "rgb_array":
             return frame
         self._show(frame)

@@ -3,6 +3,10 @@
 The renderer draws the world from above: wall boxes (dark grey), goals (small
 green squares), agents (blue discs, red when collided, darker rim when the goal
 is reached) and, for small swarms, a thin grey line from each agent to its goal.
+With a safety filter, agents whose command the filter changed this step get a
+gold ring and agents it made apply their backup (braking) law a magenta square;
+``header=True`` puts the title, the clock and running counters in a strip above
+the map, so no text covers it.
 Colours follow the paper's figures: agents RGB(102,153,204), goals
 RGB(102,204,153).
 
@@ -51,6 +55,8 @@ REACHED_EDGE_RGBA = np.array([10 / 255, 25 / 255, 60 / 255, 1.0])  # darker, thi
 COLLIDED_RGBA = np.array([220 / 255, 30 / 255, 30 / 255, 1.0])  # in collision now
 EVER_COLLIDED_RGBA = np.array([245 / 255, 150 / 255, 40 / 255, 1.0])  # collided earlier in the episode
 GOAL_RGBA = np.array([102 / 255, 204 / 255, 153 / 255, 1.0])
+MODIFIED_RGBA = np.array([235 / 255, 170 / 255, 0.0, 1.0])  # ring: the filter changed this agent's command
+BACKUP_RGBA = np.array([200 / 255, 0.0, 200 / 255, 1.0])  # square: the filter applied the backup law
 GOAL_EDGE_RGBA = np.array([30 / 255, 120 / 255, 70 / 255, 1.0])
 WALL_RGBA = (0.25, 0.25, 0.25, 1.0)
 LINE_RGBA = (0.55, 0.55, 0.55, 0.6)
@@ -92,7 +98,13 @@ class SwarmRenderer:
         Optional fixed first line of the overlay text.
     legend:
         Add a strip under the map with the legend (agent, reached, in collision, collided before,
-        goal); the frame is then taller than the map.
+        goal; with ``filter_legend`` a second row: modified by the filter, backup); the frame is
+        then taller than the map.
+    header:
+        Put the title, the step and the ``text`` of each frame in a strip above the map (``header``
+        lines of text) instead of a box on the map; the frame is then taller than the map.
+    filter_legend:
+        Add the filter's marks (modified ring, backup square) to the legend (a second row).
     min_agent_px:
         Agents narrower than this many pixels are drawn as markers of this size (not to scale).
     """
@@ -107,6 +119,8 @@ class SwarmRenderer:
         title: str | None = None,
         legend: bool = False,
         min_agent_px: float = _MIN_AGENT_PX,
+        header: int | bool = 0,
+        filter_legend: bool = False,
     ) -> None:
         xmin, ymin, xmax, ymax = (float(v) for v in area)
         if not (xmax > xmin and ymax > ymin):
@@ -123,11 +137,15 @@ class SwarmRenderer:
         self._h_px = max(1, int(round(height_m * scale)))
         self._px_per_m = scale
 
-        strip_px = 26 if legend else 0
-        total_h = self._h_px + strip_px
+        header_lines = 3 if header is True else int(header or 0)
+        if header_lines < 0:
+            raise ValueError(f"header must be a non-negative number of lines, got {header!r}")
+        strip_px = (44 if filter_legend else 26) if legend else 0
+        header_px = 6 + 14 * header_lines if header_lines else 0
+        total_h = self._h_px + strip_px + header_px
         self._fig = Figure(figsize=(self._w_px / _DPI, total_h / _DPI), dpi=_DPI, facecolor="white")
         self._canvas = FigureCanvasAgg(self._fig)
-        # Axes fill the canvas (above the legend strip): linear world->pixel mapping, no wasted margin.
+        # Axes fill the canvas between the strips: linear world->pixel mapping, no wasted margin.
         ax = self._fig.add_axes((0.0, strip_px / total_h, 1.0, self._h_px / total_h))
         ax.set_xlim(xmin, xmax)
         ax.set_ylim(ymin, ymax)
@@ -184,21 +202,39 @@ class SwarmRenderer:
             self._edge_width = 0.5 if diam_px >= 6 else 0.0
             self._reached_edge_width = 1.5 if diam_px >= 8 else 1.0
 
-        self._text = ax.text(
-            0.01, 0.99, "", transform=ax.transAxes, ha="left", va="top", fontsize=9, family="monospace",
-            zorder=5, animated=True,
-            bbox=dict(boxstyle="round,pad=0.2", facecolor="white", edgecolor="none", alpha=0.7),
+        # The filter's marks (fixed pixel size: visible at any world scale), drawn over the agents.
+        ring_px = max(2.0 * diam_px if not self._agents_as_markers else 2.0 * min_agent_px, 9.0)
+        self._modified = ax.scatter(
+            empty[:, 0], empty[:, 1], s=_px_to_pt(ring_px) ** 2, marker="o", facecolors="none",
+            edgecolors=[MODIFIED_RGBA], linewidths=1.3, zorder=5, animated=True,
         )
-        self._dynamic = (self._lines, self._goals, self._agents, self._text)
+        self._backup = ax.scatter(
+            empty[:, 0], empty[:, 1], s=_px_to_pt(ring_px + 2.0) ** 2, marker="s", facecolors="none",
+            edgecolors=[BACKUP_RGBA], linewidths=1.6, zorder=6, animated=True,
+        )
+        self._header_lines = header_lines
+        if header_lines:
+            # Text above the map, in its own axes: never over the agents.
+            hax = self._fig.add_axes((0.0, (strip_px + self._h_px) / total_h, 1.0, header_px / total_h))
+            hax.set_axis_off()
+            self._text = hax.text(0.01, 0.5, "", transform=hax.transAxes, ha="left", va="center", fontsize=9,
+                                  family="monospace", zorder=5, animated=True, linespacing=1.15)
+        else:
+            self._text = ax.text(
+                0.01, 0.99, "", transform=ax.transAxes, ha="left", va="top", fontsize=9, family="monospace",
+                zorder=7, animated=True,
+                bbox=dict(boxstyle="round,pad=0.2", facecolor="white", edgecolor="none", alpha=0.7),
+            )
+        self._dynamic = (self._lines, self._goals, self._agents, self._modified, self._backup, self._text)
         if legend:
-            self._draw_legend(strip_px / total_h)
+            self._draw_legend(strip_px / total_h, filter_legend)
 
         # Rasterise the static part once and keep it for every frame.
         self._canvas.draw()
         self._background = self._canvas.copy_from_bbox(self._fig.bbox)
         self._closed = False
 
-    def _draw_legend(self, height_frac: float) -> None:
+    def _draw_legend(self, height_frac: float, filter_legend: bool = False) -> None:
         """Static legend in the strip under the map (part of the cached background)."""
         lax = self._fig.add_axes((0.0, 0.0, 1.0, height_frac))
         lax.set_xlim(0, 1)
@@ -210,11 +246,19 @@ class SwarmRenderer:
         x = 0.015
         fs = 8 if self._w_px >= 500 else 6
         step = 0.98 / len(entries)
+        y = 0.72 if filter_legend else 0.5
         for label, face, edge, marker in entries:
-            lax.scatter([x], [0.5], s=_px_to_pt(9) ** 2, marker=marker, c=[face], edgecolors=[edge],
+            lax.scatter([x], [y], s=_px_to_pt(9) ** 2, marker=marker, c=[face], edgecolors=[edge],
                         linewidths=2.0 if label == "reached goal" else 0.5)
-            lax.text(x + 0.018, 0.5, label, va="center", ha="left", fontsize=fs)
+            lax.text(x + 0.018, y, label, va="center", ha="left", fontsize=fs)
             x += step
+        if filter_legend:
+            for i, (label, edge, marker) in enumerate([("filter modified its command", MODIFIED_RGBA, "o"),
+                                                       ("filter applied its backup (brake)", BACKUP_RGBA, "s")]):
+                x = 0.015 + 2 * step * i
+                lax.scatter([x], [0.26], s=_px_to_pt(11) ** 2, marker=marker, facecolors="none", edgecolors=[edge],
+                            linewidths=1.5)
+                lax.text(x + 0.018, 0.26, label, va="center", ha="left", fontsize=fs)
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -232,12 +276,16 @@ class SwarmRenderer:
         step: int | None = None,
         text: str | None = None,
         ever_collided: np.ndarray | None = None,
+        modified: np.ndarray | None = None,
+        backup: np.ndarray | None = None,
     ) -> np.ndarray:
         """Render one frame and return it as an RGB ``uint8`` array ``(H, W, 3)``.
 
         ``positions`` and ``goals`` are ``(N, 2)`` or ``(N, 3)`` (only x, y are used).
         ``collided`` / ``reached`` / ``ever_collided`` are optional boolean masks of length ``N``
-        (in collision now: red; collided earlier in the episode: orange).
+        (in collision now: red; collided earlier in the episode: orange). ``modified`` / ``backup``
+        mark the agents whose command the safety filter changed this step (gold ring) or replaced
+        by the backup law (magenta square; drawn instead of the ring).
         """
         if self._closed:
             raise RuntimeError("SwarmRenderer is closed")
@@ -260,6 +308,12 @@ class SwarmRenderer:
             self._agents.set_facecolors(np.where((rch & ~col)[:, None], REACHED_EDGE_RGBA, face))
 
         self._goals.set_offsets(gol)
+        mod = np.zeros(n, bool) if modified is None else np.asarray(modified, bool).reshape(n)
+        bak = np.zeros(n, bool) if backup is None else np.asarray(backup, bool).reshape(n)
+        self._modified.set_offsets(pos[mod & ~bak] if n else pos)
+        self._modified.set_visible(bool((mod & ~bak).any()))
+        self._backup.set_offsets(pos[bak] if n else pos)
+        self._backup.set_visible(bool(bak.any()))
 
         if 0 < n <= _MAX_GOAL_LINES and len(gol) == n:
             self._lines.set_segments(np.stack([pos, gol], axis=1))
@@ -270,10 +324,15 @@ class SwarmRenderer:
         lines = []
         if self.title:
             lines.append(self.title)
-        if step is not None:
-            lines.append(f"step {int(step)}")
-        if text:
-            lines.append(str(text))
+        if self._header_lines:  # header strip: "step k   <text>" (more text lines below it)
+            first, *rest = str(text or "").split("\n")
+            clock = f"step {int(step):>5}   " if step is not None else ""
+            lines += [ln for ln in [clock + first, *rest] if ln.strip()]
+        else:
+            if step is not None:
+                lines.append(f"step {int(step)}")
+            if text:
+                lines.append(str(text))
         self._text.set_text("\n".join(lines))
         self._text.set_visible(bool(lines))
 
