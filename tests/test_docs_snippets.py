@@ -124,7 +124,7 @@ def test_every_marker_is_known():
             m = MARKER.match(ln)
             if m and parse_marker(m.group("body"))["unknown"]:
                 bad.append(f"{path.name}:{n}: {ln.strip()}")
-            elif "snippet:" in ln and "<!--" in ln and not m:
+            elif ln.lstrip().startswith("<!--") and "snippet" in ln and not m:
                 bad.append(f"{path.name}:{n}: malformed: {ln.strip()}")
     assert not bad, "unknown snippet markers:\n" + "\n".join(bad)
 
