@@ -85,13 +85,26 @@ def _progress_mode(progress) -> tuple[bool, float]:
             return False, 0.0
         if env in ("1", "true", "yes", "on"):
             return True, 0.0
-        # pool workers (the comparison's) stay quiet unless asked: their bars would interleave
-        import multiprocessing
-
-        return multiprocessing.parent_process() is None, PROGRESS_DELAY_S
+        return _interactive(), PROGRESS_DELAY_S
     if not isinstance(progress, (bool, np.bool_)):
         raise TypeError(f"progress must be True, False or None (auto), got {progress!r}")
     return bool(progress), 0.0
+
+
+def _interactive() -> bool:
+    """Someone is watching: stderr is a terminal (or a Jupyter kernel's), and this is not a pool
+    worker (the comparison's workers: their bars would interleave). Log files, pytest's capture and
+    Ray workers (stderr redirected) get no bar unless asked."""
+    import multiprocessing
+
+    if multiprocessing.parent_process() is not None:
+        return False
+    if "ipykernel" in sys.modules:
+        return True
+    try:
+        return bool(sys.stderr.isatty())
+    except (AttributeError, ValueError):  # replaced or closed stderr
+        return False
 
 
 def make_env(env_or_kwargs, safety=None, render: bool = False):
@@ -127,9 +140,9 @@ def rollout(env_or_kwargs, policy, safety=None, steps: int | None = None, seed: 
         options: wraps the env in ``ICBFSafetyWrapper``.
     steps: at most this many steps (default: until the env truncates, at its ``max_steps``).
     progress: a progress bar with an ETA on stderr. None (default): shown once the episode has run
-        for ``PROGRESS_DELAY_S`` seconds (short episodes print nothing), not in worker processes;
-        True: from the first step; False: never. ``MAICBF_PROGRESS=0`` / ``=1`` in the environment
-        overrides the default (None) for every rollout.
+        for ``PROGRESS_DELAY_S`` seconds (short episodes print nothing) when stderr is a terminal or
+        a Jupyter kernel, not in pool workers; True: from the first step; False: never.
+        ``MAICBF_PROGRESS=0`` / ``=1`` in the environment overrides the default (None) everywhere.
     frame_every: keep an RGB frame every k steps (k >= 1; needs an env built here or with
         ``render_mode="rgb_array"``).
     on_step: called as ``on_step(t, step_result)`` after every step (checks, logging), with the

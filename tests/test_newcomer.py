@@ -179,7 +179,10 @@ def test_progress_true_shows_a_bar_with_eta(capsys):
 
 
 def test_progress_false_and_short_auto_runs_print_nothing(capsys, monkeypatch):
+    from maicbf_env import runner
+
     monkeypatch.delenv("MAICBF_PROGRESS", raising=False)
+    monkeypatch.setattr(runner, "_interactive", lambda: True)
     _short(False)
     _short(None)  # auto: 30 steps end long before the delay
     assert capsys.readouterr().err == ""
@@ -189,6 +192,7 @@ def test_progress_auto_shows_once_an_episode_runs_long(capsys, monkeypatch):
     from maicbf_env import runner
 
     monkeypatch.delenv("MAICBF_PROGRESS", raising=False)
+    monkeypatch.setattr(runner, "_interactive", lambda: True)  # as in a terminal
     assert runner._progress_mode(None) == (True, runner.PROGRESS_DELAY_S)
     monkeypatch.setattr(runner, "PROGRESS_DELAY_S", 0.0)
     _short(None)
@@ -217,6 +221,17 @@ def test_pool_workers_stay_quiet_by_default():
     ctx = multiprocessing.get_context("spawn")
     with ctx.Pool(1) as pool:
         assert pool.apply(_worker_progress_mode) == (False, pytest.approx(3.0))
+
+
+def test_no_bar_by_default_when_stderr_is_not_a_terminal(monkeypatch):
+    from maicbf_env import runner
+
+    monkeypatch.delenv("MAICBF_PROGRESS", raising=False)
+    monkeypatch.setattr(sys, "stderr", open(os.devnull, "w"))  # a log file
+    try:
+        assert runner._progress_mode(None)[0] is ("ipykernel" in sys.modules)
+    finally:
+        sys.stderr.close()
 
 
 def _worker_progress_mode():
