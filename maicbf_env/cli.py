@@ -97,7 +97,6 @@ def cmd_demo(args) -> int:
     return 0
 
 
-
 # `maicbf train <method> ...`: each trainer owns its options (module:function taking argv)
 TRAINERS = {
     "ma-icbf": "maicbf_env.learning.ma_icbf:train_cli",
