@@ -22,7 +22,6 @@ None for scenes that did not end); ``infos["_final_obs"]`` (E,) says which scene
 from __future__ import annotations
 
 import copy
-import dataclasses
 
 import gymnasium
 import numpy as np
@@ -43,11 +42,7 @@ _SCENE_GAP = 1.0e6
 
 
 def swarm_config(**kwargs) -> SwarmConfig:
-    """``SwarmConfig(**kwargs)`` with a one-line error for an unknown option that lists the valid ones."""
-    names = [f.name for f in dataclasses.fields(SwarmConfig)]
-    unknown = sorted(set(kwargs) - set(names))
-    if unknown:
-        raise ValueError(f"unknown option(s) {', '.join(map(repr, unknown))}; valid options: {', '.join(names)}")
+    """``SwarmConfig(**kwargs)``: an unknown option gets its one-line error listing the valid ones."""
     return SwarmConfig(**kwargs)
 
 

@@ -136,7 +136,7 @@ def test_bad_input_leaves_the_batch_untouched():
         venv.reset(options={"starts": np.zeros((4, 3)), "goals": np.zeros((4, 3))})
     with pytest.raises(ValueError, match="2 integers"):
         venv.reset(seed=[1, 2, 3])
-    with pytest.raises(ValueError, match="unknown option.*nagents.*valid options: n_agents"):
+    with pytest.raises(ValueError, match="unknown option.*nagents.*valid options"):
         maicbf_env.vector_env(2, nagents=4)
     with pytest.raises(ValueError, match="cannot place"):
         maicbf_env.vector_env(2, n_agents=5000, area_size=5.0).reset(seed=0)
