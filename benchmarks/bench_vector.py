@@ -96,9 +96,14 @@ def main(argv=None) -> None:
     ve.reset(seed=0)
     bacts = [nominal_like(rng, (1, a.big, len(lim)), lim) for _ in range(8)]
     t_p, t_v = [], []
-    for _ in range(3):  # interleaved: the machine's noise hits both alike
-        t_p.append(median_step(lambda u: pe.step_array(u[0]), bacts, a.steps // 3))
-        t_v.append(median_step(ve.step, bacts, a.steps // 3))
+    for t in range(2 * a.steps):  # interleaved step by step: the machine's noise hits both alike
+        u = bacts[t % len(bacts)]
+        t0 = time.perf_counter()
+        pe.step_array(u[0])
+        t_p.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        ve.step(u)
+        t_v.append(time.perf_counter() - t0)
     tp, tv = float(np.median(t_p)), float(np.median(t_v))
     print(f"E = 1 x N = {a.big}: parallel_env {tp * 1e3:.2f} ms, vector_env {tv * 1e3:.2f} ms, ratio {tv / tp:.3f}")
     if a.mappo_steps:

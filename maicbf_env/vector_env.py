@@ -202,13 +202,16 @@ class VectorSwarm:
         """Apply (E, N, m) commands to every scene at once; arrays (E N, ...) back."""
         if self.worlds is None:
             raise RuntimeError("call reset() before step()")
-        u = self.validate_actions(actions)
-        if self.num_envs == 1:  # one scene: the Swarm's own step (its Verlet lists and caches)
+        if self.num_envs == 1:  # one scene: the Swarm's own step (its Verlet lists and caches; it validates)
             sw = self.scenes[0]
-            res = sw.step(u)
+            a = actions
+            if isinstance(a, np.ndarray) and a.shape == (1, self.n, self.n_input):
+                a = a[0]
+            res = sw.step(a)
             self.state, self.goals, self.t[0] = sw.state, sw.goals, sw.t
             self._obs, self._last_info = res.obs, res.info
             return res
+        u = self.validate_actions(actions)
         c, N = self.config, self.n
         lo, hi = self.action_bounds()
         lo32, hi32 = lo.astype(np.float32), hi.astype(np.float32)
