@@ -130,7 +130,7 @@ def rollout(env_or_kwargs, policy, safety=None, steps: int | None = None, seed: 
             options: dict | None = None, progress: bool | None = None, frame_every: int = 0,
             policy_kwargs: dict | None = None, label: str | None = None,
             on_step: Callable[[int, Any], None] | None = None,
-            num_envs: int | None = None) -> EpisodeResult | list[EpisodeResult]:
+            num_envs: int | None = None, until_arrived: bool = False) -> EpisodeResult | list[EpisodeResult]:
     """Run one episode and return its metrics (``num_envs=E``: E scenes in one batch, a list back).
 
     env_or_kwargs: a maicbf_env ParallelEnv (wrapped in ``ICBFSafetyWrapper`` or not) or a dict of
@@ -148,6 +148,9 @@ def rollout(env_or_kwargs, policy, safety=None, steps: int | None = None, seed: 
         ``render_mode="rgb_array"``).
     on_step: called as ``on_step(t, step_result)`` after every step (checks, logging), with the
         core's ``StepResult`` (arrays; the filter's report under ``filter_*`` info keys).
+    until_arrived: end the episode at the first step on which every agent is at its goal (the
+        paper's protocol: a cell stops early once all have arrived); ``steps`` in the result says
+        where it ended.
     num_envs: evaluate E seeds (``seed``, ``seed + 1``, ...) as E scenes of one ``vector_env`` batch
         (``env_or_kwargs`` a dict of options or a ``vector_env``); returns one ``EpisodeResult`` per
         scene.  Unfiltered, each scene's metrics are bit for bit those of its own ``parallel_env``
@@ -160,7 +163,7 @@ def rollout(env_or_kwargs, policy, safety=None, steps: int | None = None, seed: 
         if frame_every:
             raise ValueError("frame_every is not available with num_envs (no renderer for a batch of scenes)")
         return _rollout_scenes(env_or_kwargs, policy, safety, steps, seed, options, progress, policy_kwargs,
-                               label, on_step, num_envs)
+                               label, on_step, num_envs, until_arrived)
     if steps is not None and (not isinstance(steps, (int, np.integer)) or steps < 1):
         raise ValueError(f"steps must be a positive integer, got {steps!r}")
     if not isinstance(frame_every, (int, np.integer)) or frame_every < 0:
@@ -213,7 +216,7 @@ def rollout(env_or_kwargs, policy, safety=None, steps: int | None = None, seed: 
                 on_step(t, res)
             if frames is not None and t % frame_every == 0:
                 frames.append(base.render())
-            if res.truncated.all() or res.terminated.all():
+            if res.truncated.all() or res.terminated.all() or (until_arrived and res.info["reached"].all()):
                 break
         wall = time.perf_counter() - t_start
         policy_t, filter_t = policy_t[:done], filter_t[:done]
@@ -229,8 +232,10 @@ def rollout(env_or_kwargs, policy, safety=None, steps: int | None = None, seed: 
 
 
 def _rollout_scenes(env_or_kwargs, policy, safety, steps, seed, options, progress, policy_kwargs, label, on_step,
-                    num_envs) -> list[EpisodeResult]:
-    """``rollout`` over the E scenes of one ``vector_env`` (auto-reset off: one episode each)."""
+                    num_envs, until_arrived=False) -> list[EpisodeResult]:
+    """``rollout`` over the E scenes of one ``vector_env`` (auto-reset off: one episode each).  With
+    ``until_arrived`` a scene's result is taken at its first all-arrived step (as its own rollout
+    would end there) and the batch ends when every scene has arrived."""
     from .vector_env import vector_env
 
     if isinstance(env_or_kwargs, dict):
@@ -277,6 +282,8 @@ def _rollout_scenes(env_or_kwargs, policy, safety, steps, seed, options, progres
                         mininterval=0.5)
     t_start = time.perf_counter()
     done = 0
+    ended_at = np.full(E, -1, dtype=np.int64)  # until_arrived: each scene's all-arrived step
+    frozen: dict[int, dict] = {}
     for t in iterator:
         t0 = time.perf_counter()
         u = pol.act(obs)
@@ -288,6 +295,12 @@ def _rollout_scenes(env_or_kwargs, policy, safety, steps, seed, options, progres
         done = t + 1
         if on_step is not None:
             on_step(t, (obs, rew, term, trunc, info))
+        if until_arrived:
+            for k in np.flatnonzero(info["reached"].all(axis=1) & (ended_at < 0)):
+                ended_at[k] = done
+                frozen[k] = env.episode_metrics(int(k))
+            if (ended_at > 0).all():
+                break
         if trunc.all() or term.all():
             break
     wall = time.perf_counter() - t_start
@@ -296,9 +309,9 @@ def _rollout_scenes(env_or_kwargs, policy, safety, steps, seed, options, progres
     mode = env.filter_config.mode if filtered else "off"
     results = []
     for k in range(E):
-        m = env.episode_metrics(k)
+        m = frozen.get(k) or env.episode_metrics(k)
         results.append(EpisodeResult(
-            metrics=m, steps=done, n_agents=N, seed=None if seed is None else seed + k, policy=pol.name,
+            metrics=m, steps=int(ended_at[k]) if ended_at[k] > 0 else done, n_agents=N, seed=None if seed is None else seed + k, policy=pol.name,
             safety=mode, policy_ms_per_step=med(policy_t), filter_ms_per_step=med(filter_t) if filtered else 0.0,
             controller_ms_per_step=med(policy_t + filter_t),
             filter_counters={"mpc_icbf_triggers": m["mpc_icbf_triggers"]} if filtered else {}, wall_s=wall / E))

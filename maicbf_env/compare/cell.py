@@ -89,7 +89,8 @@ def run_cell(cell: Cell | dict, frame_every: int = 0) -> dict:
         _single_thread()  # a learned method may have just imported torch
         filter_s: list[float] = []
         on_step = (lambda t, res: filter_s.append(env.last_filter_time)) if safety != "off" else None
-        res = rollout(env, policy, seed=cell.seed, on_step=on_step, frame_every=frame_every)
+        res = rollout(env, policy, seed=cell.seed, on_step=on_step, frame_every=frame_every,
+                      until_arrived=cell.until_arrived)
         step_ms = 1e3 * np.asarray(policy.times[:res.steps], dtype=float)
         if filter_s:
             step_ms = step_ms + 1e3 * np.asarray(filter_s[:res.steps], dtype=float)
@@ -123,7 +124,7 @@ def run_cell(cell: Cell | dict, frame_every: int = 0) -> dict:
 def batch_key(cell: Cell) -> tuple:
     """Cells with the same key (all but the seed) can run as the scenes of one vector_env."""
     return (cell.method, cell.world, cell.n_agents, cell.filter, cell.filter_mode, cell.steps, cell.policy,
-            cell.policy_kwargs, cell.learned)
+            cell.policy_kwargs, cell.learned, cell.until_arrived)
 
 
 def group_cells(cells: list[Cell], max_agents: int) -> list[list[Cell]]:
@@ -180,13 +181,13 @@ def run_cells(cells: list[Cell | dict]) -> list[dict]:
         _single_thread()
         filter_s: list[float] = []
         on_step = (lambda t, res: filter_s.append(env.last_filter_time)) if safety != "off" else None
-        results = rollout(env, policy, seed=first.seed, on_step=on_step)
+        results = rollout(env, policy, seed=first.seed, on_step=on_step, until_arrived=first.until_arrived)
     except Exception:  # the batch failed: each cell alone records its own outcome
         return [run_cell(c) for c in cells]
     E = len(cells)
-    step_ms = 1e3 * np.asarray(policy.times[:results[0].steps], dtype=float) / E
+    step_ms = 1e3 * np.asarray(policy.times, dtype=float) / E  # the batch's steps, each scene's share
     if filter_s:
-        step_ms = step_ms + 1e3 * np.asarray(filter_s[:results[0].steps], dtype=float) / E
+        step_ms = step_ms + 1e3 * np.asarray(filter_s[:len(step_ms)], dtype=float) / E
     wall = (time.perf_counter() - t_start) / E
     records = []
     for cell, res in zip(cells, results):

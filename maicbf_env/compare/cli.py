@@ -107,6 +107,9 @@ def _runtime_env(text: str) -> dict:
 # the --quick grid: every method, every world, a small and a middle size, 2 seeds, both filter
 # settings, short episodes (collision and constraint figures are meaningful; reach is not)
 QUICK = dict(agents=(8, 32), seeds=2, steps=300)
+# --protocol paper: the paper's evaluation: every method x world x N = 4..1024 x 5 seeds x filter on
+# and off, at the env's default episode length, each cell ending once all its agents have arrived
+PROTOCOL_OUT = Path("benchmarks/results/paper_protocol")
 
 
 def build_parser(prog: str = "compare_baselines.py") -> argparse.ArgumentParser:
@@ -127,7 +130,14 @@ def build_parser(prog: str = "compare_baselines.py") -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true",
                    help=f"a small grid (~5 min on 2 cores): every method and world, N={','.join(map(str, QUICK['agents']))}, "
                         f"{QUICK['seeds']} seeds, {QUICK['steps']} steps, filter on,off, 2 workers; options given override it")
-    p.add_argument("--out", type=Path, default=Path("compare_out"), help="output folder (resumes from its cells.jsonl)")
+    p.add_argument("--protocol", choices=["paper"], default=None,
+                   help="the paper's protocol: every method x world x N=4..1024 x 5 seeds x filter on,off at the "
+                        f"default episode length, cells ending once all agents arrived, into {PROTOCOL_OUT} "
+                        "(resumable: run it again to continue); options given override it")
+    p.add_argument("--until-arrived", action="store_true",
+                   help="end each cell at the first step on which every agent is at its goal")
+    p.add_argument("--out", type=Path, default=None, help="output folder (resumes from its cells.jsonl; default "
+                                                          "compare_out, or the protocol's folder)")
     p.add_argument("--workers", type=positive_int, default=None, help="parallel cells (default 1; --quick: 2)")
     p.add_argument("--backend", choices=["local", "ray"], default="local", help="local processes or Ray tasks")
     p.add_argument("--address", default=None,
@@ -157,9 +167,13 @@ def grid_from_args(args) -> Grid:
     agents = args.agents or (QUICK["agents"] if quick else DEFAULT_AGENTS)
     n_seeds = args.seeds or (QUICK["seeds"] if quick else 5)
     steps = args.episode_steps or (QUICK["steps"] if quick else None)
+    protocol = getattr(args, "protocol", None) == "paper"
+    if quick and protocol:
+        raise ValueError("--quick and --protocol paper are two different grids: pick one")
     grid = Grid(methods=methods, worlds=tuple(worlds), agents=tuple(agents),
                 seeds=tuple(range(args.first_seed, args.first_seed + n_seeds)), filters=tuple(args.filter or ("on", "off")),
-                steps=steps, registered=dict(args.register))
+                steps=steps, registered=dict(args.register),
+                until_arrived=bool(getattr(args, "until_arrived", False) or protocol))
     gen = args.generalization
     wanted = "ma-icbf" in methods and "maze" in grid.worlds and "on" in grid.filters and max(grid.agents) >= 256
     if gen == "off" or not wanted:
@@ -203,7 +217,12 @@ def main(argv: list[str] | None = None, prog: str = "compare_baselines.py") -> i
             args.generalization = _agent_list_plain(args.generalization)
         except argparse.ArgumentTypeError as err:
             parser.error(f"argument --generalization: {err}")
-    grid = grid_from_args(args)
+    if args.out is None:
+        args.out = PROTOCOL_OUT if args.protocol == "paper" else Path("compare_out")
+    try:
+        grid = grid_from_args(args)
+    except ValueError as err:
+        parser.error(str(err))
     try:
         specs = grid.specs()
     except ValueError as err:

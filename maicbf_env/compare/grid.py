@@ -145,11 +145,13 @@ class Cell:
     filter_mode: str = "mpc-icbf"
     policy_kwargs: tuple = ()  # sorted (key, value) pairs
     learned: bool = False
+    until_arrived: bool = False  # the episode ends once every agent has arrived (the paper's protocol)
 
     @property
     def key(self) -> str:
         steps = "default" if self.steps is None else str(self.steps)
-        return f"{self.method}|{self.world}|{self.n_agents}|{self.seed}|{self.filter}|{steps}"
+        tail = "|until-arrived" if self.until_arrived else ""
+        return f"{self.method}|{self.world}|{self.n_agents}|{self.seed}|{self.filter}|{steps}{tail}"
 
     @property
     def slug(self) -> str:
@@ -196,6 +198,7 @@ class Grid:
     # the paper's generalization table: ma-icbf[m=M] (trained with M agents), maze, filter on, N >= 256
     generalization: tuple = ()
     notes: tuple = ()  # said in the summary (e.g. why the generalization table is absent)
+    until_arrived: bool = False  # every cell ends once all its agents have arrived
 
     def specs(self) -> list[MethodSpec]:
         return [parse_method(m, self.registered) for m in self.methods]
@@ -222,7 +225,7 @@ class Grid:
                             if f == "off" and spec.off_duplicate_of:
                                 continue
                             out.append(Cell(spec.label, world, int(n), int(seed), f, self.steps, spec.policy,
-                                            spec.filter_mode, kw, spec.learned))
+                                            spec.filter_mode, kw, spec.learned, self.until_arrived))
         if self.generalization and "maze" in self.worlds and "on" in self.filters:
             for m in self.generalization:
                 spec = parse_method(f"ma-icbf[m={int(m)}]")
@@ -230,7 +233,7 @@ class Grid:
                 for n in self.agents:
                     if n >= 256:
                         out.extend(Cell(spec.label, "maze", int(n), int(seed), "on", self.steps, spec.policy,
-                                        spec.filter_mode, kw, True) for seed in self.seeds)
+                                        spec.filter_mode, kw, True, self.until_arrived) for seed in self.seeds)
         out = list({c.key: c for c in out}.values())  # a generalization cell may also be in --methods
         order = {m: i for i, m in enumerate(self.methods)}
         out.sort(key=lambda c: (c.n_agents, c.world, order.get(c.method, 0), c.filter, c.seed))
