@@ -87,8 +87,11 @@ class PICConfig:
     world: str = "maze"
     dynamics: str = "quadrotor"
     max_steps: int = 300  # short training episodes (ours; a 10 m world takes 1000-2000 steps to cross)
-    total_steps: int = 60_000  # env steps (each is one step of all N agents)
+    total_steps: int = 60_000  # env steps (each is one step of all N agents of one scene)
     seed: int = 0
+    # scenes collected side by side, as one vector_env batch (each batch step is n_envs env steps;
+    # every scene's decisions go to the replay buffer).  1: one env, as PIC's own code runs
+    n_envs: int = 1
     # --- PIC defaults (IouJenLiu/PIC maddpg/main_vec.py) unless marked "ours"
     gamma: float = 0.95
     tau: float = 0.01
@@ -182,7 +185,7 @@ class PICConfig:
         if self.pool not in ("max", "mean"):
             raise ValueError(f"pool must be 'max' or 'mean', got {self.pool!r}")
         for name in ("n_agents", "max_steps", "total_steps", "hidden", "batch_size", "buffer_size",
-                     "update_every", "actor_updates", "critic_updates", "action_repeat"):
+                     "update_every", "actor_updates", "critic_updates", "action_repeat", "n_envs"):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"PICConfig.{name} must be a positive integer, got {v!r}")
@@ -673,14 +676,15 @@ def train(config: PICConfig, *, resume: bool = False, progress: bool = True, sav
     moments, counters, RNG states, the replay buffer); ``resume=True`` continues from them
     up to ``config.total_steps``.  ``save_to`` also writes the final policy there (e.g. the shipped
     checkpoint)."""
-    from maicbf_env.env import parallel_env
+    from maicbf_env.vector_env import vector_env
 
     cfg = config
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    env = parallel_env(**cfg.env_kwargs())
+    E = cfg.n_envs
+    env = vector_env(E, autoreset=False, **cfg.env_kwargs())  # E scenes in one array step
     train_reward = TrainReward(env, float(cfg.train_collision_penalty), bool(cfg.cap_progress),
                                float(cfg.collision_margin))
     swarm = env.unwrapped.swarm
@@ -725,14 +729,27 @@ def train(config: PICConfig, *, resume: bool = False, progress: bool = True, sav
         replay.save(out / "replay.npz")
 
     def reset_env():
-        obs_d, _ = env.reset(seed=int(cfg.seed * 1_000_003 + episode))
-        o = np.stack([obs_d[a] for a in env.possible_agents])
+        o, _ = env.reset(seed=[int(cfg.seed * 1_000_003 + episode + e) for e in range(E)])
+        o = o.reshape(E * n, -1)
         train_reward.reset(o)
-        return o, env.state().reshape(n, -1)
+        return o, env.state().reshape(E, n, -1)
+
+    def add_decisions(dec, next_obs, next_state):  # one joint transition per scene
+        next_nom = behaviour.nominal(next_obs).reshape(E, n, -1)
+        nxt = next_obs.reshape(E, n, -1)
+        for e in range(E):
+            replay.add(obs=dec["obs"][e], state=dec["state"][e], act=dec["act"][e], rew=dec["rew"][e],
+                       nom=dec["nom"][e], next_obs=nxt[e], next_state=next_state[e], next_nom=next_nom[e])
+
+    def as_scenes(d):
+        return {"obs": d["obs"].reshape(E, n, -1), "state": d["state"], "act": d["act"].reshape(E, n, -1),
+                "rew": d["rew"].reshape(E, n), "nom": d["nom"].reshape(E, n, -1)}
 
     obs, state = reset_env()
     pending = None  # the decision being held: its transition is stored when the next one starts
-    ep_ret, ep_cols, ep_viol, ep_len = 0.0, np.zeros(n, bool), np.zeros(n, bool), 0
+    ep_ret, ep_cols, ep_viol, ep_len = 0.0, np.zeros(E * n, bool), np.zeros(E * n, bool), 0
+    next_update = (step // cfg.update_every + 1) * cfg.update_every  # env steps: E per batch step
+    next_eval = (step // eval_every + 1) * eval_every
     recent: dict[str, list[float]] = {"return": [], "q_loss": [], "pi_loss": [], "q": [], "collided": [],
                                       "violated": []}
     bar = None
@@ -747,11 +764,11 @@ def train(config: PICConfig, *, resume: bool = False, progress: bool = True, sav
         while step < cfg.total_steps:
             if ep_len % cfg.action_repeat == 0:  # a decision: close the previous one, take a new one
                 if pending is not None:
-                    replay.add(**pending, next_obs=obs, next_state=state, next_nom=behaviour.nominal(obs))
-                a = np.clip(behaviour.critic_action(obs) + cfg.noise_scale * rng.standard_normal((n, m)), -1.0, 1.0)
-                pending = {"obs": obs, "state": state, "act": a, "rew": np.zeros(n), "nom": behaviour.nominal(obs)}
-            res = env.step_array(behaviour.to_input(obs, pending["act"]))
-            next_state = env.state().reshape(n, -1)
+                    add_decisions(as_scenes(pending), obs, state)
+                a = np.clip(behaviour.critic_action(obs) + cfg.noise_scale * rng.standard_normal((E * n, m)), -1.0, 1.0)
+                pending = {"obs": obs, "state": state, "act": a, "rew": np.zeros(E * n), "nom": behaviour.nominal(obs)}
+            res = swarm.step(behaviour.to_input(obs, pending["act"]))
+            next_state = env.state().reshape(E, n, -1)
             r_train, r_env = train_reward(res)
             pending["rew"] = pending["rew"] + r_train  # each agent's training reward summed over the held steps
             # train_return: the env's own reward, comparable across runs and with eval_return
@@ -759,18 +776,22 @@ def train(config: PICConfig, *, resume: bool = False, progress: bool = True, sav
             ep_cols |= res.info["collision_agent"] | res.info["collision_wall"]
             ep_viol |= res.info["input_violation"]
             ep_len += 1
-            step += 1
+            step += E
             obs, state = res.obs, next_state
             if res.truncated.all() or res.terminated.all():
-                replay.add(**pending, next_obs=obs, next_state=state, next_nom=behaviour.nominal(obs))
+                add_decisions(as_scenes(pending), obs, state)
                 pending = None
                 recent["return"].append(ep_ret)
                 recent["collided"].append(float(ep_cols.mean()))
                 recent["violated"].append(float(ep_viol.mean()))
-                episode += 1
+                episode += E
                 obs, state = reset_env()
                 ep_ret, ep_cols[:], ep_viol[:], ep_len = 0.0, False, False, 0
-            if step % cfg.update_every == 0 and replay.size >= cfg.batch_size:
+            rounds = 0
+            while step >= next_update:  # an update round per update_every env steps
+                rounds += 1
+                next_update += cfg.update_every
+            for _ in range(rounds if replay.size >= cfg.batch_size else 0):
                 learner.set_lr(step)
                 for _ in range(cfg.actor_updates if step > cfg.actor_delay else 0):  # PIC: actor, then critic
                     pl, q = learner.update_actor(replay.sample(cfg.batch_size, rng))
@@ -780,11 +801,12 @@ def train(config: PICConfig, *, resume: bool = False, progress: bool = True, sav
                     recent["q_loss"].append(learner.update_critic(replay.sample(cfg.batch_size, rng)))
                 updates += (cfg.actor_updates if step > cfg.actor_delay else 0) + cfg.critic_updates
             if bar is not None:
-                bar.update(1)
-                if step % 500 == 0 and recent["return"]:
+                bar.update(E)
+                if step % 500 < E and recent["return"]:
                     bar.set_postfix(ret=f"{recent['return'][-1]:.2f}",
                                     qloss=f"{recent['q_loss'][-1]:.3g}" if recent["q_loss"] else "-")
-            if step % eval_every == 0 or step == cfg.total_steps:
+            if step >= next_eval or step >= cfg.total_steps:
+                next_eval = (step // eval_every + 1) * eval_every
                 row = {"step": step, "episode": episode, "updates": updates,
                        "wall_s": round(wall_before + time.perf_counter() - t0, 1)}
                 for k, v in recent.items():
@@ -862,6 +884,8 @@ def train_cli(argv: list[str] | None = None) -> int:
     d = PICConfig()
     p = base_parser(METHOD, default_steps=d.total_steps, default_agents=d.n_agents)
     p.add_argument("--max-steps", type=positive_int, default=d.max_steps, help="training episode length")
+    p.add_argument("--n-envs", type=positive_int, default=d.n_envs,
+                   help="scenes collected side by side as one vector_env batch (each batch step: n-envs env steps)")
     p.add_argument("--batch-size", type=positive_int, default=d.batch_size)
     p.add_argument("--update-every", type=positive_int, default=d.update_every,
                    help="env steps between update rounds")
@@ -911,7 +935,7 @@ def train_cli(argv: list[str] | None = None) -> int:
 
     set_torch_threads(a.threads)
     try:
-        cfg = PICConfig(n_agents=a.agents, world=a.world, dynamics=a.dynamics, max_steps=a.max_steps,
+        cfg = PICConfig(n_agents=a.agents, world=a.world, dynamics=a.dynamics, max_steps=a.max_steps, n_envs=a.n_envs,
                         total_steps=a.steps, seed=a.seed, batch_size=a.batch_size, update_every=a.update_every,
                         actor_updates=a.updates, critic_updates=a.critic_updates, actor_lr=a.actor_lr,
                         critic_lr=a.critic_lr, gamma=a.gamma, noise_scale=a.noise, action_reg=a.action_reg, actor_update=a.actor_update, q_weight=a.q_weight, pool=a.pool, critic_readout=a.critic_readout,

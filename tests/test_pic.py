@@ -228,3 +228,17 @@ def test_actor_is_local_each_agent_acts_on_its_own_observation(tmp_path):
     u2 = policy.act(changed)
     np.testing.assert_array_equal(np.delete(u2, 2, axis=0), np.delete(u, 2, axis=0))
     assert not np.allclose(u2[2], u[2])
+
+
+def test_pic_collects_scenes_side_by_side(tmp_path):
+    """n_envs > 1: the scenes of one vector_env batch; every scene's decisions reach the replay."""
+    from maicbf_env.baselines import pic
+
+    cfg = pic.PICConfig(n_agents=3, world="maze", max_steps=20, total_steps=120, batch_size=8, update_every=20,
+                        actor_updates=1, critic_updates=1, eval_seeds=(1000,), out=str(tmp_path), n_envs=3)
+    path = pic.train(cfg, progress=False)
+    assert path.is_file()
+    import csv
+
+    rows = list(csv.DictReader(open(tmp_path / "log.csv")))
+    assert int(rows[-1]["step"]) == 120 and int(rows[-1]["episode"]) == 6  # 2 batches of 3 scenes x 20 steps
