@@ -693,6 +693,11 @@ def _grid_walls_kernel(xy, cells, grid, walls_padded, kk, radius, d_out, idx_out
     radius kept in a stable insertion (ties in candidate order), inf / -1 beyond; the closest points
     by ``point_box_closest`` (the pad row -1 included)."""
     C = grid.shape[1]
+    # hypot is the costly part: a candidate whose squared gap is clearly beyond the radius, or beyond
+    # the kk-th kept one's, cannot be kept (hypot is within an ulp of sqrt(d2): the 1e-12 margin
+    # leaves every possible tie to the exact comparison)
+    lim2 = radius * radius * (1.0 + 1e-12)
+    d2k = np.empty(kk)
     for r in range(xy.shape[0]):
         px, py = xy[r, 0], xy[r, 1]
         m = 0
@@ -702,6 +707,9 @@ def _grid_walls_kernel(xy, cells, grid, walls_padded, kk, radius, d_out, idx_out
                 continue
             gx = max(max(walls_padded[w, 0] - px, px - walls_padded[w, 2]), 0.0)
             gy = max(max(walls_padded[w, 1] - py, py - walls_padded[w, 3]), 0.0)
+            g2 = gx * gx + gy * gy
+            if g2 > lim2 or (m == kk and g2 > d2k[kk - 1] * (1.0 + 1e-12)):
+                continue
             dd = math.hypot(gx, gy)
             if not dd <= radius:
                 continue
@@ -710,9 +718,11 @@ def _grid_walls_kernel(xy, cells, grid, walls_padded, kk, radius, d_out, idx_out
                 while j > 0 and d_out[r, j - 1] > dd:
                     d_out[r, j] = d_out[r, j - 1]
                     idx_out[r, j] = idx_out[r, j - 1]
+                    d2k[j] = d2k[j - 1]
                     j -= 1
                 d_out[r, j] = dd
                 idx_out[r, j] = w
+                d2k[j] = g2
                 if m < kk:
                     m += 1
         for j in range(m, kk):
