@@ -49,9 +49,10 @@ def test_antipodal_swap_resolves(n):
 
 
 def test_antipodal_swap_of_64_resolves_on_the_numpy_path():
-    """The numpy path is on the same knife edge: with the packages of 2026-12-24 (scipy 1.17, numpy
-    2.4) it also leaves one agent of 64 deadlocked on this machine (it resolved the whole swap with
-    scipy 1.16); the whole swap resolving is the slow momentum_memory test below."""
+    """The numpy path is on the same knife edge: on this machine on 2026-12-24 (scipy 1.17.1, numpy
+    2.4.6) it leaves one agent of 64 deadlocked, where docs/deadlocks.md recorded the whole swap
+    resolving at step 2,867 (what changed was not isolated); the whole swap resolving is the slow
+    momentum_memory test below."""
     row = run_cell("antipodal", 64, True, seed=0, steps=6000, policy_kwargs=KEEP_RIGHT,
                    filter_kwargs={"kernels": "numpy"}, progress=False)
     _check_resolved(row, stuck=1)
