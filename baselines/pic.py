@@ -50,7 +50,6 @@ import os
 import shlex
 import sys
 import tempfile
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -61,7 +60,7 @@ from torch import nn
 from maicbf_env.learning.checkpoint import (CheckpointError, check_layout, load_checkpoint, load_state,
                                             save_checkpoint)
 from maicbf_env.learning.encoders import mlp
-from maicbf_env.learning.training import TrainLog, base_parser, evaluate, positive_float, positive_int
+from maicbf_env.learning.training import TrainingRun, base_parser, evaluate, positive_float, positive_int
 from maicbf_env.learning.train_reward import TrainReward
 from maicbf_env.obs import ObsLayout
 from maicbf_env.policies import PolicyBase
@@ -668,6 +667,176 @@ def _set_rng_state(rng: np.random.Generator, d: dict) -> None:
 
 
 # --------------------------------------------------------------------------- train
+class PICRun(TrainingRun):
+    """PIC's training on the shared loop: each round collects from ``n_envs`` scenes of one
+    ``vector_env`` batch until the next update round (every ``update_every`` env steps), storing
+    each scene's decisions (every ``action_repeat`` steps) as joint transitions, then runs PIC's
+    actor and critic updates.  ``OUT/last.pt`` (+ ``OUT/replay.npz``) is written with each
+    evaluation (the replay buffer is large)."""
+
+    def __init__(self, cfg: PICConfig, progress: bool = True, command: str = ""):
+        from maicbf_env.vector_env import vector_env
+
+        eval_every = cfg.eval_every or max(cfg.update_every, cfg.total_steps // 20)
+        super().__init__(cfg.out, cfg.total_steps, eval_every, progress, save_every="evaluation")
+        self.cfg, self.command = cfg, command
+        torch.manual_seed(cfg.seed)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.E = E = cfg.n_envs
+        self.env = vector_env(E, autoreset=False, **cfg.env_kwargs())  # E scenes in one array step
+        self.train_reward = TrainReward(self.env, float(cfg.train_collision_penalty), bool(cfg.cap_progress),
+                                        float(cfg.collision_margin))
+        self.swarm = swarm = self.env.unwrapped.swarm
+        layout, self.n, m = swarm.layout, cfg.n_agents, swarm.n_input
+        self.m = m
+        act_high = swarm.action_bounds()[1].astype(float)
+        self.learner = PICLearner(cfg, layout, swarm.config, m, act_high, model=swarm.model)
+        self.behaviour = self.learner.policy()
+        decisions = cfg.total_steps // cfg.action_repeat + cfg.total_steps // cfg.max_steps + 1
+        self.replay = Replay(min(cfg.buffer_size, decisions), self.n, layout.dim, layout.n_state + layout.pos_dim, m)
+        self.episode, self.updates = 0, 0
+        self.best_step = -1
+        self.desc, self.title = f"pic {cfg.world} N={self.n}", f"PIC {cfg.world}, N={self.n}"
+        self.plot_keys = ("train_return", "eval_return", "q_loss", "eval_reach_rate", "eval_collision_avoidance_pct",
+                          "eval_input_violations")
+        self.recent: dict[str, list[float]] = {k: [] for k in ("return", "q_loss", "pi_loss", "q", "collided",
+                                                                 "violated")}
+        self.obs = None
+
+    # --- checkpoints
+    def _meta(self) -> dict:
+        return {"actor": self.behaviour.meta(), "train": _cfg_dict(self.cfg)}
+
+    def save_last(self) -> None:
+        st = self.learner.state()
+        st["torch_rng"] = {"state": torch.get_rng_state()}
+        save_checkpoint(self.out / "last.pt", method=METHOD, config=self._meta(), state=st,
+                        extra={"step": self.step, "episode": self.episode, "updates": self.updates,
+                               "rng": _rng_state(self.rng), "best_return": self.best, "best_step": self.best_step,
+                               "wall_s": round(self.wall, 1), "command": self.command})
+        self.replay.save(self.out / "replay.npz")
+
+    def restore_last(self) -> None:
+        last = self.out / "last.pt"
+        if not last.is_file():
+            raise FileNotFoundError(f"--resume: no {last} to continue from")
+        ck = load_checkpoint(last, method=METHOD)
+        saved = ck["config"].get("train", {})
+        for key in ("n_agents", "world", "dynamics", "max_steps", "hidden", "pool", "action", "residual_scale",
+                    "v_scale", "action_repeat", "critic_readout"):
+            if saved.get(key) != getattr(self.cfg, key):
+                raise CheckpointError(f"{last} was trained with {key}={saved.get(key)!r}, this run has "
+                                      f"{getattr(self.cfg, key)!r}")
+        self.learner.load(ck["state"], last)
+        ex = ck["extra"]
+        self.step, self.episode, self.updates = int(ex["step"]), int(ex["episode"]), int(ex["updates"])
+        self.best, self.best_step = float(ex.get("best_return", -float("inf"))), int(ex.get("best_step", -1))
+        rows = self.log.rows if self.log is not None else []
+        self.wall = float(ex.get("wall_s", rows[-1].get("wall_s", 0.0) if rows else 0.0))
+        _set_rng_state(self.rng, ex["rng"])
+        torch.set_rng_state(ck["state"]["torch_rng"]["state"])
+        if not self.replay.load(self.out / "replay.npz"):
+            print(f"pic: {self.out / 'replay.npz'} missing or unusable: refilling the replay buffer", file=sys.stderr)
+        self.obs = None  # a resumed run starts a new episode
+
+    def save_best(self) -> None:
+        self.best_step = self.step
+        save_checkpoint(self.out / "best.pt", method=METHOD, config=self._meta(),
+                        state={"actor": self.learner.actor.state_dict()},
+                        extra={"step": self.step, "return": self.best, "step_best": self.step})
+
+    # --- collection
+    def _reset_env(self) -> None:
+        E, n = self.E, self.n
+        o, _ = self.env.reset(seed=[int(self.cfg.seed * 1_000_003 + self.episode + e) for e in range(E)])
+        self.obs = o.reshape(E * n, -1)
+        self.train_reward.reset(self.obs)
+        self.state = self.env.state().reshape(E, n, -1)
+        self.pending = None  # the decision being held: its transition is stored when the next one starts
+        self.ep_ret, self.ep_len = 0.0, 0
+        self.ep_cols, self.ep_viol = np.zeros(E * n, bool), np.zeros(E * n, bool)
+
+    def _store(self) -> None:
+        """The held decision of every scene, as one joint transition per scene."""
+        E, n, d = self.E, self.n, self.pending
+        next_nom = self.behaviour.nominal(self.obs).reshape(E, n, -1)
+        nxt = self.obs.reshape(E, n, -1)
+        obs, act, nom = d["obs"].reshape(E, n, -1), d["act"].reshape(E, n, -1), d["nom"].reshape(E, n, -1)
+        rew = d["rew"].reshape(E, n)
+        for e in range(E):
+            self.replay.add(obs=obs[e], state=d["state"][e], act=act[e], rew=rew[e], nom=nom[e], next_obs=nxt[e],
+                            next_state=self.state[e], next_nom=next_nom[e])
+
+    def iterate(self) -> dict:
+        cfg, E, n = self.cfg, self.E, self.n
+        if self.obs is None:
+            self._reset_env()
+        start = self.step
+        stop = min(self.total_steps, (self.step // cfg.update_every + 1) * cfg.update_every, self.next_eval)
+        beh = self.behaviour
+        while self.step < stop:
+            if self.ep_len % cfg.action_repeat == 0:  # a decision: close the previous one, take a new one
+                if self.pending is not None:
+                    self._store()
+                noise = cfg.noise_scale * self.rng.standard_normal((E * n, self.m))
+                a = np.clip(beh.critic_action(self.obs) + noise, -1.0, 1.0)
+                self.pending = {"obs": self.obs, "state": self.state, "act": a, "rew": np.zeros(E * n),
+                                "nom": beh.nominal(self.obs)}
+            res = self.swarm.step(beh.to_input(self.obs, self.pending["act"]))
+            r_train, r_env = self.train_reward(res)
+            self.pending["rew"] = self.pending["rew"] + r_train  # summed over the held steps
+            self.ep_ret += float(r_env.mean())  # the env's own reward: comparable with eval_return
+            self.ep_cols |= res.info["collision_agent"] | res.info["collision_wall"]
+            self.ep_viol |= res.info["input_violation"]
+            self.ep_len += 1
+            self.step += E
+            self.obs, self.state = res.obs, self.env.state().reshape(E, n, -1)
+            if res.truncated.all() or res.terminated.all():
+                self._store()
+                self.recent["return"].append(self.ep_ret)
+                self.recent["collided"].append(float(self.ep_cols.mean()))
+                self.recent["violated"].append(float(self.ep_viol.mean()))
+                self.episode += E
+                self._reset_env()
+        # an update round per update_every env steps crossed (a batch step of E scenes may cross several)
+        rounds = self.step // cfg.update_every - start // cfg.update_every
+        for _ in range(rounds if self.replay.size >= cfg.batch_size else 0):
+            learner, rng = self.learner, self.rng
+            learner.set_lr(self.step)
+            actor_updates = cfg.actor_updates if self.step > cfg.actor_delay else 0
+            for _ in range(actor_updates):  # PIC: actor, then critic
+                pl, q = learner.update_actor(self.replay.sample(cfg.batch_size, rng))
+                self.recent["pi_loss"].append(pl)
+                self.recent["q"].append(q)
+            for _ in range(cfg.critic_updates):
+                self.recent["q_loss"].append(learner.update_critic(self.replay.sample(cfg.batch_size, rng)))
+            self.updates += actor_updates + cfg.critic_updates
+        return {}
+
+    def evaluate(self) -> dict:
+        row = {"episode": self.episode, "updates": self.updates}
+        for k, v in self.recent.items():
+            if v:
+                row[f"train_{k}" if k in ("return", "collided", "violated") else k] = float(np.mean(v))
+        row["lr_frac"] = self.learner.set_lr(self.step)
+        row.update(evaluate(self.learner.policy(), self.cfg.env_kwargs(), seeds=self.cfg.eval_seeds))
+        row["eval_score"] = row["eval_return"]
+        if self.cfg.snapshots:
+            save_checkpoint(self.out / "snapshots" / f"pic_{self.cfg.world}_{self.step:07d}.pt", method=METHOD,
+                            config=self._meta(), state={"actor": self.learner.actor.state_dict()},
+                            extra={"env_steps": self.step, "episodes": self.episode, "updates": self.updates,
+                                   "actor_from_step": self.step, "eval_return": row["eval_return"],
+                                   "command": self.command})
+        self.recent = {k: [] for k in self.recent}
+        return row
+
+    def postfix(self, row: dict) -> dict:
+        if not self.recent["return"] and "train_return" not in row:
+            return {}
+        ret = row.get("train_return", self.recent["return"][-1] if self.recent["return"] else float("nan"))
+        return {"ret": f"{ret:.2f}"}
+
+
 def train(config: PICConfig, *, resume: bool = False, progress: bool = True, save_to=None,
           command: str = "") -> Path:
     """Train PIC; returns the path of the final policy checkpoint (``OUT/pic_<world>.pt``).
@@ -676,176 +845,20 @@ def train(config: PICConfig, *, resume: bool = False, progress: bool = True, sav
     moments, counters, RNG states, the replay buffer); ``resume=True`` continues from them
     up to ``config.total_steps``.  ``save_to`` also writes the final policy there (e.g. the shipped
     checkpoint)."""
-    from maicbf_env.vector_env import vector_env
-
     cfg = config
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
-    E = cfg.n_envs
-    env = vector_env(E, autoreset=False, **cfg.env_kwargs())  # E scenes in one array step
-    train_reward = TrainReward(env, float(cfg.train_collision_penalty), bool(cfg.cap_progress),
-                               float(cfg.collision_margin))
-    swarm = env.unwrapped.swarm
-    layout, n, m = swarm.layout, cfg.n_agents, swarm.n_input
-    act_high = swarm.action_bounds()[1].astype(float)
-    learner = PICLearner(cfg, layout, swarm.config, m, act_high, model=swarm.model)
-    behaviour = learner.policy()
-    decisions = cfg.total_steps // cfg.action_repeat + cfg.total_steps // cfg.max_steps + 1
-    replay = Replay(min(cfg.buffer_size, decisions), n, layout.dim, layout.n_state + layout.pos_dim, m)
-    log = TrainLog(out, resume=resume)
-    step, episode, updates = 0, 0, 0
-    best = {"return": -float("inf"), "step": -1}
-    last = out / "last.pt"
-    if resume:
-        if not last.is_file():
-            raise FileNotFoundError(f"--resume: no {last} to continue from")
-        ck = load_checkpoint(last, method=METHOD)
-        saved = ck["config"].get("train", {})
-        for key in ("n_agents", "world", "dynamics", "max_steps", "hidden", "pool", "action", "residual_scale", "v_scale", "action_repeat",
-                    "critic_readout"):
-            if saved.get(key) != getattr(cfg, key):
-                raise CheckpointError(f"{last} was trained with {key}={saved.get(key)!r}, this run has "
-                                      f"{getattr(cfg, key)!r}")
-        learner.load(ck["state"], last)
-        ex = ck["extra"]
-        step, episode, updates = int(ex["step"]), int(ex["episode"]), int(ex["updates"])
-        best = {"return": float(ex.get("best_return", -float("inf"))), "step": int(ex.get("best_step", -1))}
-        _set_rng_state(rng, ex["rng"])
-        torch.set_rng_state(ck["state"]["torch_rng"]["state"])
-        if not replay.load(out / "replay.npz"):
-            print(f"pic: {out / 'replay.npz'} missing or unusable: refilling the replay buffer", file=sys.stderr)
-    eval_every = cfg.eval_every or max(cfg.update_every, cfg.total_steps // 20)
-    ckpt_meta = lambda: {"actor": behaviour.meta(), "train": _cfg_dict(cfg)}  # noqa: E731
-
-    def save_last() -> None:
-        st = learner.state()
-        st["torch_rng"] = {"state": torch.get_rng_state()}
-        save_checkpoint(last, method=METHOD, config=ckpt_meta(), state=st,
-                        extra={"step": step, "episode": episode, "updates": updates, "rng": _rng_state(rng),
-                               "best_return": best["return"], "best_step": best["step"],
-                               "command": command})
-        replay.save(out / "replay.npz")
-
-    def reset_env():
-        o, _ = env.reset(seed=[int(cfg.seed * 1_000_003 + episode + e) for e in range(E)])
-        o = o.reshape(E * n, -1)
-        train_reward.reset(o)
-        return o, env.state().reshape(E, n, -1)
-
-    def add_decisions(dec, next_obs, next_state):  # one joint transition per scene
-        next_nom = behaviour.nominal(next_obs).reshape(E, n, -1)
-        nxt = next_obs.reshape(E, n, -1)
-        for e in range(E):
-            replay.add(obs=dec["obs"][e], state=dec["state"][e], act=dec["act"][e], rew=dec["rew"][e],
-                       nom=dec["nom"][e], next_obs=nxt[e], next_state=next_state[e], next_nom=next_nom[e])
-
-    def as_scenes(d):
-        return {"obs": d["obs"].reshape(E, n, -1), "state": d["state"], "act": d["act"].reshape(E, n, -1),
-                "rew": d["rew"].reshape(E, n), "nom": d["nom"].reshape(E, n, -1)}
-
-    obs, state = reset_env()
-    pending = None  # the decision being held: its transition is stored when the next one starts
-    ep_ret, ep_cols, ep_viol, ep_len = 0.0, np.zeros(E * n, bool), np.zeros(E * n, bool), 0
-    next_update = (step // cfg.update_every + 1) * cfg.update_every  # env steps: E per batch step
-    next_eval = (step // eval_every + 1) * eval_every
-    recent: dict[str, list[float]] = {"return": [], "q_loss": [], "pi_loss": [], "q": [], "collided": [],
-                                      "violated": []}
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=cfg.total_steps, initial=step, desc=f"pic {cfg.world} N={n}", unit="step",
-                   file=sys.stderr, smoothing=0.05)
-    t0 = time.perf_counter()
-    wall_before = float(log.rows[-1].get("wall_s", 0.0)) if log.rows else 0.0
+    run = PICRun(cfg, progress=progress, command=command)
     try:
-        while step < cfg.total_steps:
-            if ep_len % cfg.action_repeat == 0:  # a decision: close the previous one, take a new one
-                if pending is not None:
-                    add_decisions(as_scenes(pending), obs, state)
-                a = np.clip(behaviour.critic_action(obs) + cfg.noise_scale * rng.standard_normal((E * n, m)), -1.0, 1.0)
-                pending = {"obs": obs, "state": state, "act": a, "rew": np.zeros(E * n), "nom": behaviour.nominal(obs)}
-            res = swarm.step(behaviour.to_input(obs, pending["act"]))
-            next_state = env.state().reshape(E, n, -1)
-            r_train, r_env = train_reward(res)
-            pending["rew"] = pending["rew"] + r_train  # each agent's training reward summed over the held steps
-            # train_return: the env's own reward, comparable across runs and with eval_return
-            ep_ret += float(r_env.mean())
-            ep_cols |= res.info["collision_agent"] | res.info["collision_wall"]
-            ep_viol |= res.info["input_violation"]
-            ep_len += 1
-            step += E
-            obs, state = res.obs, next_state
-            if res.truncated.all() or res.terminated.all():
-                add_decisions(as_scenes(pending), obs, state)
-                pending = None
-                recent["return"].append(ep_ret)
-                recent["collided"].append(float(ep_cols.mean()))
-                recent["violated"].append(float(ep_viol.mean()))
-                episode += E
-                obs, state = reset_env()
-                ep_ret, ep_cols[:], ep_viol[:], ep_len = 0.0, False, False, 0
-            rounds = 0
-            while step >= next_update:  # an update round per update_every env steps
-                rounds += 1
-                next_update += cfg.update_every
-            for _ in range(rounds if replay.size >= cfg.batch_size else 0):
-                learner.set_lr(step)
-                for _ in range(cfg.actor_updates if step > cfg.actor_delay else 0):  # PIC: actor, then critic
-                    pl, q = learner.update_actor(replay.sample(cfg.batch_size, rng))
-                    recent["pi_loss"].append(pl)
-                    recent["q"].append(q)
-                for _ in range(cfg.critic_updates):
-                    recent["q_loss"].append(learner.update_critic(replay.sample(cfg.batch_size, rng)))
-                updates += (cfg.actor_updates if step > cfg.actor_delay else 0) + cfg.critic_updates
-            if bar is not None:
-                bar.update(E)
-                if step % 500 < E and recent["return"]:
-                    bar.set_postfix(ret=f"{recent['return'][-1]:.2f}",
-                                    qloss=f"{recent['q_loss'][-1]:.3g}" if recent["q_loss"] else "-")
-            if step >= next_eval or step >= cfg.total_steps:
-                next_eval = (step // eval_every + 1) * eval_every
-                row = {"step": step, "episode": episode, "updates": updates,
-                       "wall_s": round(wall_before + time.perf_counter() - t0, 1)}
-                for k, v in recent.items():
-                    if v:
-                        row[f"train_{k}" if k in ("return", "collided", "violated") else k] = float(np.mean(v))
-                row["lr_frac"] = learner.set_lr(step)
-                row.update(evaluate(learner.policy(), cfg.env_kwargs(), seeds=cfg.eval_seeds))
-                if row["eval_return"] > best["return"]:
-                    best = {"return": row["eval_return"], "step": step}
-                    save_checkpoint(out / "best.pt", method=METHOD, config=ckpt_meta(),
-                                    state={"actor": learner.actor.state_dict()}, extra={"step": step, **best})
-                if cfg.snapshots:
-                    save_checkpoint(out / "snapshots" / f"pic_{cfg.world}_{step:07d}.pt", method=METHOD,
-                                    config=ckpt_meta(), state={"actor": learner.actor.state_dict()},
-                                    extra={"env_steps": step, "episodes": episode, "updates": updates,
-                                           "actor_from_step": step, "eval_return": row["eval_return"],
-                                           "command": command})
-                log.append(**row)
-                log.plot(["train_return", "eval_return", "q_loss", "eval_reach_rate", "eval_collision_avoidance_pct",
-                          "eval_input_violations"], title=f"PIC {cfg.world}, N={n}")
-                recent = {k: [] for k in recent}
-                save_last()
-    except KeyboardInterrupt:
-        print(f"\npic: interrupted at step {step}; saving {last} (resume with --resume)", file=sys.stderr)
-        save_last()
-        raise
+        run.run(resume=resume)
     finally:
-        if bar is not None:
-            bar.close()
-        env.close()
-    meta = ckpt_meta()
-    actor_state = learner.actor.state_dict()
-    chosen = step
-    if cfg.keep_best and (out / "best.pt").is_file() and best["step"] >= 0:
+        run.env.close()
+    out, meta = run.out, run._meta()
+    actor_state = run.learner.actor.state_dict()
+    chosen = run.step
+    if cfg.keep_best and (out / "best.pt").is_file() and run.best_step >= 0:
         actor_state = load_checkpoint(out / "best.pt", method=METHOD)["state"]["actor"]
-        chosen = best["step"]
-    extra = {"env_steps": step, "episodes": episode, "updates": updates, "actor_from_step": chosen,
-             "best_eval_return": best["return"], "wall_s": round(wall_before + time.perf_counter() - t0, 1),
-             "command": command}
+        chosen = run.best_step
+    extra = {"env_steps": run.step, "episodes": run.episode, "updates": run.updates, "actor_from_step": chosen,
+             "best_eval_return": run.best, "wall_s": round(run.wall, 1), "command": command}
     final = save_checkpoint(out / f"pic_{cfg.world}.pt", method=METHOD, config=meta,
                             state={"actor": actor_state}, extra=extra)
     if save_to is not None:

@@ -242,3 +242,19 @@ def test_pic_collects_scenes_side_by_side(tmp_path):
 
     rows = list(csv.DictReader(open(tmp_path / "log.csv")))
     assert int(rows[-1]["step"]) == 120 and int(rows[-1]["episode"]) == 6  # 2 batches of 3 scenes x 20 steps
+
+
+def test_pic_resumes_on_the_shared_loop(tmp_path):
+    """The shared TrainingRun loop: a run stopped at 80 steps and resumed to 160 writes the rows and
+    checkpoints of one run (last.pt with its replay buffer, the log continued)."""
+    import csv
+
+    from maicbf_env.baselines import pic
+
+    kw = dict(n_agents=3, world="maze", max_steps=20, batch_size=8, update_every=20, actor_updates=1,
+              critic_updates=1, eval_seeds=(1000,), eval_every=40, out=str(tmp_path))
+    pic.train(pic.PICConfig(total_steps=80, **kw), progress=False)
+    assert (tmp_path / "last.pt").is_file() and (tmp_path / "replay.npz").is_file()
+    pic.train(pic.PICConfig(total_steps=160, **kw), progress=False, resume=True)
+    rows = list(csv.DictReader(open(tmp_path / "log.csv")))
+    assert [int(r["step"]) for r in rows] == [40, 80, 120, 160]

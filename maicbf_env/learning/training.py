@@ -23,7 +23,8 @@ from maicbf_env.runner import rollout
 from maicbf_env.argtypes import positive_float, positive_int  # noqa: F401 (re-exported for the trainers)
 from maicbf_env.io import atomic_write_bytes, atomic_write_text
 
-__all__ = ["TrainLog", "evaluate", "base_parser", "positive_int", "positive_float", "set_torch_threads"]
+__all__ = ["TrainLog", "TrainingRun", "evaluate", "base_parser", "positive_int", "positive_float",
+           "set_torch_threads"]
 
 EVAL_KEYS = ("collision_avoidance_pct", "reach_rate", "success_rate", "deadlocks", "input_violations",
              "min_agent_distance")
@@ -76,6 +77,114 @@ class TrainLog:
         fig.savefig(buf, format="png", dpi=110)
         plt.close(fig)
         return atomic_write_bytes(path or self.dir / "curve.png", buf.getvalue())
+
+
+class TrainingRun:
+    """The loop every trainer shares: rounds of collection (from ``maicbf_env.vector_env``) and the
+    method's update until ``total_steps`` env steps, an evaluation every ``eval_every`` env steps, the
+    CSV log and PNG curve, checkpoints (``last`` to resume from, ``best`` by the method's score) and
+    a progress bar with an ETA.  A method subclasses it and fills in:
+
+    - ``iterate() -> dict``: one round (collect, update), advancing ``self.step`` (env steps: one
+      step of one scene; a round may stop at ``self.next_eval``, the step of the next evaluation);
+      returns the row's training numbers;
+    - ``evaluate() -> dict``: the evaluation numbers, with ``eval_score`` (higher is better);
+    - ``save_last()`` / ``restore_last()``: the resumable state (networks, optimizers, counters,
+      RNGs, buffers); ``save_best()``: the policy at a new best score;
+    - ``desc`` (the bar's label), ``plot_keys`` and ``title`` (the curve), ``postfix(row)``.
+
+    ``save_every``: "iteration" writes ``last`` after every round, "evaluation" only with each
+    evaluation (for a method whose resumable state is large, such as a replay buffer).
+    """
+
+    desc = "train"
+    title = ""
+    plot_keys: tuple = ()
+
+    def __init__(self, out: str | Path, total_steps: int, eval_every: int, progress: bool = True,
+                 save_every: str = "iteration"):
+        if save_every not in ("iteration", "evaluation"):
+            raise ValueError(f"save_every must be 'iteration' or 'evaluation', got {save_every!r}")
+        self.out = Path(out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.total_steps, self.eval_every = int(total_steps), max(1, int(eval_every))
+        self.progress, self.save_every = progress, save_every
+        self.step = 0
+        self.best = -math.inf
+        self.wall = 0.0
+        self.log: TrainLog | None = None
+
+    # --- what a method fills in
+    def iterate(self) -> dict:
+        raise NotImplementedError
+
+    def evaluate(self) -> dict:
+        raise NotImplementedError
+
+    def save_last(self) -> None:
+        raise NotImplementedError
+
+    def restore_last(self) -> None:
+        raise NotImplementedError
+
+    def save_best(self) -> None:
+        raise NotImplementedError
+
+    def postfix(self, row: dict) -> dict:
+        return {}
+
+    # --- the loop
+    def run(self, resume: bool = False) -> None:
+        import sys
+        import time
+
+        self.log = TrainLog(self.out, resume=resume)
+        if resume:
+            self.restore_last()
+            self.log.rows = [r for r in self.log.rows if r.get("step", 0) <= self.step]
+        bar = None
+        if self.progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=self.total_steps, initial=min(self.step, self.total_steps), unit="step", desc=self.desc,
+                       file=sys.stderr, dynamic_ncols=True, smoothing=0.05)
+        self.next_eval = next_eval = (self.step // self.eval_every + 1) * self.eval_every
+        try:
+            while self.step < self.total_steps:
+                t0, before = time.perf_counter(), self.step
+                row = {"step": None, **self.iterate()}
+                row["step"] = self.step
+                evaluated = self.step >= next_eval or self.step >= self.total_steps
+                self.wall += time.perf_counter() - t0
+                if evaluated:
+                    self.next_eval = next_eval = (self.step // self.eval_every + 1) * self.eval_every
+                    te = time.perf_counter()
+                    ev = self.evaluate()
+                    row.update(ev)
+                    row["eval_s"] = round(time.perf_counter() - te, 1)
+                    self.wall += time.perf_counter() - te
+                    if ev["eval_score"] > self.best:
+                        self.best = ev["eval_score"]
+                        self.save_best()
+                row["wall_s"] = round(self.wall, 1)
+                if evaluated or self.save_every == "iteration":
+                    self.log.append(**row)
+                    self.save_last()
+                if evaluated:
+                    self.log.plot(list(self.plot_keys), title=self.title)
+                if bar is not None:
+                    bar.update(min(self.step, self.total_steps) - min(before, self.total_steps))
+                    post = self.postfix(row)
+                    if post:
+                        bar.set_postfix(**post)
+        except KeyboardInterrupt:
+            print(f"\n{self.desc}: interrupted at step {self.step}; saving {self.out / 'last.pt'} (resume with --resume)",
+                  file=sys.stderr)
+            self.save_last()
+            raise
+        finally:
+            if bar is not None:
+                bar.close()
 
 
 def _num(v: str):
