@@ -88,8 +88,14 @@ def make_env(env_or_kwargs, safety=None, render: bool = False):
 
         if isinstance(env, ICBFSafetyWrapper):
             raise ValueError("the env is already wrapped in ICBFSafetyWrapper: pass safety=None")
-        env = ICBFSafetyWrapper(env, config=config)
+        # momentum="paper" is refused without its hook: rollout sets the policy's right after
+        hook = _hook_set_by_rollout if (config.momentum == "paper" and config.deadlock_momentum) else None
+        env = ICBFSafetyWrapper(env, config=config, momentum_gradient=hook)
     return env, built
+
+
+def _hook_set_by_rollout():
+    raise RuntimeError("rollout sets the momentum gradient hook from its policy before the first step")
 
 
 def rollout(env_or_kwargs, policy, safety=None, steps: int | None = None, seed: int | None = 0,

@@ -312,13 +312,14 @@ class Swarm:
 
     def _validate_points(self, pts, name: str) -> np.ndarray:
         c = self.config
+        shapes = f"({self.n}, {self.pos_dim})" + (f" or ({self.n}, 2)" if self.pos_dim != 2 else "")
         try:
             pts = np.asarray(pts, dtype=float)
         except (TypeError, ValueError) as err:
-            raise ValueError(f"reset option {name!r} must be a numeric ({self.n}, {self.pos_dim}) or ({self.n}, 2) "
+            raise ValueError(f"reset option {name!r} must be a numeric {shapes} "
                              f"array of positions in metres: {err}") from None
         if pts.ndim != 2 or pts.shape[0] != self.n or pts.shape[1] not in (2, self.pos_dim):
-            raise ValueError(f"{name} must have shape ({self.n}, {self.pos_dim}) or ({self.n}, 2), got {pts.shape}")
+            raise ValueError(f"{name} must have shape {shapes}, got {pts.shape}")
         if not np.all(np.isfinite(pts)):
             bad = int(np.argwhere(~np.isfinite(pts))[0, 0])
             raise ValueError(f"{name}[{bad}] (agent_{bad}) is not finite: {pts[bad]}")

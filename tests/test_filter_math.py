@@ -317,7 +317,11 @@ def test_mpc_icbf_and_nn_mpc_agree_on_real_states():
         ra_, rb_ = outs["mpc-icbf"][1], outs["nn+mpc"][1]
         np.testing.assert_array_equal(ra_["backup"], rb_["backup"], err_msg=f"backup sets differ at step {step}")
         np.testing.assert_array_equal(ra_["triggered"], rb_["triggered"], err_msg=f"triggered sets differ at step {step}")
-        np.testing.assert_array_equal(ra_["backup"], brake & (np.bincount(ra, minlength=sw.n) > 0))
+        # the backup is reported wherever it is applied: braked, trust scale 0, or a solve that lands
+        # on delta = 0 (issue 28)
+        landed = ra_["modified"] & (outs["mpc-icbf"][0] == u_b_safe).all(axis=1)
+        np.testing.assert_array_equal(ra_["backup"], (brake & (np.bincount(ra, minlength=sw.n) > 0))
+                                      | (scale == 0) | landed)
         n_triggered += int(ra_["triggered"].sum())
         max_diff = max(max_diff, float(np.abs(outs["mpc-icbf"][0] - outs["nn+mpc"][0]).max()))
         res = env.step_array(u_des)

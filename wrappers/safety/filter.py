@@ -67,6 +67,7 @@ class SafetyFilter:
                 raise ValueError(msg + "; raise it or pass FilterConfig(allow_short_sensing=True)")
             warnings.warn(msg + ": the no-collision guarantee does NOT hold", stacklevel=2)
         self.short_sensing = self.sensing_radius < need
+        self.required_sensing_radius = float(need)
         self.use_kernels = kernels.resolve(cfg.kernels)
         if self.use_kernels:
             kernels.warm_up()  # compile / load the kernels here, not inside the first filtered step
@@ -177,6 +178,8 @@ class SafetyFilter:
         t2 = time.perf_counter()
         brake = con.brake | bad_env
         rep["assumption_violated"] = bad_env | con.unsafe_now
+        if self.short_sensing:  # allow_short_sensing=True: no claim for agents an unsensed agent could reach
+            rep["assumption_violated"] |= self._unsensed_within_reach(x)
         rep["min_barrier"] = con.min_barrier
 
         rows = con.rows
@@ -223,7 +226,11 @@ class SafetyFilter:
         rep["modified"] = modified
         rep["triggered"] = trig
         rep["exact_qp"] = exact
-        rep["backup"] = brake  # every agent that was made to apply its backup law (delta = 0)
+        # every agent that was made to apply its backup law (delta = 0): braked, at trust scale 0
+        # (its box is [0, 0] about the backup input, so it applies exactly the backup),
+        # or whose answer is exactly the backup input while its proposal was not (the solve landed on
+        # delta = 0): the report names every application of the backup law
+        rep["backup"] = brake | (con.scale == 0) | (modified & (u == u_b_safe).all(axis=1))
         if cfg.deadlock_momentum:
             rep["momentum_active"] = self.momentum.update(x, rep["modified"], goals, self.world, tree)
         c = self.counters
@@ -235,6 +242,21 @@ class SafetyFilter:
         self.last_timing = {"setup": t1 - t0, "constraints": t2 - t1, "solve": t3 - t2,
                             "total": time.perf_counter() - t0, **con.section_times}
         return u, rep
+
+    def _unsensed_within_reach(self, x) -> np.ndarray:
+        """Agents with another agent beyond the sensing radius but within the radius the claim needs
+        (only with allow_short_sensing=True): their pair is not constrained, and could collide."""
+        out = np.zeros(len(x), dtype=bool)
+        if len(x) < 2:
+            return out
+        pos = x[:, self.model.pos_idx]
+        pairs = cKDTree(pos).query_pairs(self.required_sensing_radius, output_type="ndarray")
+        if len(pairs):
+            d = np.linalg.norm(pos[pairs[:, 0]] - pos[pairs[:, 1]], axis=1)
+            far = pairs[d > self.sensing_radius]
+            out[far[:, 0]] = True
+            out[far[:, 1]] = True
+        return out
 
     def _violated(self, rows, delta):
         """Agents with a row violated by more than the tolerance (kernels: one pass, no temporaries)."""

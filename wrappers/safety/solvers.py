@@ -15,6 +15,8 @@ dot products are lane sums (``sum_lanes``) rather than (N, m) gathers with 3-ele
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from .numerics import sum_lanes
@@ -207,9 +209,16 @@ def solve_exact(delta, delta_des, L, U, rows: ConstraintRows, which, solver: str
             if flag == 1:
                 X[t] = x
     ok = np.isfinite(X).all(axis=1)
+    # bounded in time on any finite input: each solver call is iteration-capped, and once this call
+    # has spent EXACT_QP_TIME_BUDGET the remaining agents go to DAQP (the same QP, an active-set
+    # solver: microseconds); what no solver answers is scaled towards delta = 0 below (the claim holds)
+    # (and proposals far outside the box, where one ProxQP call took seconds even capped, go to DAQP)
+    deadline = time.perf_counter() + EXACT_QP_TIME_BUDGET
+    scaled = np.abs(dd).max(axis=1) <= PROXQP_PROPOSAL_BOUND * (1.0 + np.maximum(np.abs(Lk), np.abs(Uk)).max(axis=1))
     for t in np.nonzero(~ok)[0]:  # other solvers, and DAQP failures: the general path
         s0, s1 = starts[t], starts[t + 1]
-        x = solve_qp_exact(dd[t], A[s0:s1], b[s0:s1], Lk[t], Uk[t], solver)
+        name = solver if (scaled[t] and time.perf_counter() < deadline) else "daqp"
+        x = solve_qp_exact(dd[t], A[s0:s1], b[s0:s1], Lk[t], Uk[t], name)
         if x is not None and np.all(np.isfinite(x)):
             X[t] = x
             ok[t] = True
@@ -235,8 +244,15 @@ def _scale_to_feasible(x, A, b):
     return theta * x * (1 - 1e-12)
 
 
+# max_iter: the iteration cap (ProxQP needs a few tens on these problems; on huge proposals, e.g.
+# 1e6 x the limits, it never converges at these tolerances, and 100000 iterations took seconds per
+# agent, issue 28); beyond it DAQP answers
 PROXQP_SETTINGS = dict(eps_abs=1e-11, eps_rel=0.0, check_duality_gap=True, eps_duality_gap_abs=1e-11,
-                       eps_duality_gap_rel=0.0, max_iter=100000)
+                       eps_duality_gap_rel=0.0, max_iter=1000)
+# seconds of exact-QP solving per filter call with the requested solver; the rest go to DAQP
+EXACT_QP_TIME_BUDGET = 0.01
+# proposals (deviations from the backup) beyond this many times the box's size go to DAQP directly
+PROXQP_PROPOSAL_BOUND = 1e3
 
 
 def solve_qp_exact(delta_des, A, b, lo, hi, solver: str = "proxqp", backup_solver: str | None = "daqp"):
