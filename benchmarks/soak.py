@@ -124,22 +124,27 @@ class Checker:
                 for _ in range(bad):
                     self._fail(f"{where}: pair distance {float(d.min()):.6f} < 2r")
         if len(walls):
+            # candidate (point, wall) pairs: points within NEAR of the wall's bounding circle
             xy = pos[:, :2]
-            # candidate walls per point: those whose box, grown by NEAR, contains it (by chunks)
-            wmin = np.inf
-            for s in range(0, len(xy), 2048):
-                p = xy[s:s + 2048]
-                near = ((p[:, None, 0] >= walls[None, :, 0] - self.NEAR) & (p[:, None, 0] <= walls[None, :, 2] + self.NEAR)
-                        & (p[:, None, 1] >= walls[None, :, 1] - self.NEAR) & (p[:, None, 1] <= walls[None, :, 3] + self.NEAR))
-                cols = np.flatnonzero(near.any(axis=0))
-                if len(cols) == 0:
-                    continue
-                dist = np.where(near[:, cols], _box_distance(p, walls[cols]), np.inf).min(axis=1)
-                wmin = min(wmin, float(dist.min()))
-                nbad = int((dist < r - 1e-9).sum())
-                for _ in range(nbad):
+            centre = (walls[:, :2] + walls[:, 2:]) / 2
+            half = np.hypot(walls[:, 2] - walls[:, 0], walls[:, 3] - walls[:, 1]) / 2
+            big = half > 1.0  # long walls (the boundary): every point against them
+            small = np.flatnonzero(~big)
+            lists = cKDTree(xy).query_ball_point(centre[small], half[small] + self.NEAR, return_sorted=False)
+            lens = np.fromiter(map(len, lists), dtype=np.int64, count=len(lists))
+            nb = int(big.sum())
+            wi = np.concatenate([np.repeat(small, lens), np.repeat(np.flatnonzero(big), len(xy))])
+            pi = np.concatenate([np.fromiter((i for lst in lists for i in lst), dtype=np.int64, count=int(lens.sum())),
+                                 np.tile(np.arange(len(xy)), nb)])
+            if len(pi):
+                b, p = walls[wi], xy[pi]
+                dx = np.maximum(np.maximum(b[:, 0] - p[:, 0], p[:, 0] - b[:, 2]), 0.0)
+                dy = np.maximum(np.maximum(b[:, 1] - p[:, 1], p[:, 1] - b[:, 3]), 0.0)
+                dist = np.hypot(dx, dy)
+                self.min_wall = min(self.min_wall, float(dist.min()))
+                bad = np.unique(pi[dist < r - 1e-9])
+                for _ in range(len(bad)):
                     self._fail(f"{where}: wall distance {float(dist.min()):.6f} < r")
-            self.min_wall = min(self.min_wall, wmin)
         if self.H is not None:
             z = pos[:, 2]
             margin = float(min(z.min() - r, self.H - r - z.max()))

@@ -509,20 +509,20 @@ def test_agent_inside_wall_margin_is_flagged():
 
 
 def test_short_sensing_radius_is_refused_or_warned():
-    env = ICBFSafetyWrapper(maicbf_env.parallel_env(n_agents=8, world="empty", sensing_radius=1.0))
-    need = env.swarm.model.required_sensing_radius(env.swarm.config.agent_radius)
+    base = maicbf_env.parallel_env(n_agents=8, world="empty", sensing_radius=1.0)
+    need = base.swarm.model.required_sensing_radius(base.swarm.config.agent_radius)
     assert 1.0 < need
-    with pytest.raises(ValueError, match="sensing_radius 1.000"):
-        env.reset(seed=0)
-    env = ICBFSafetyWrapper(maicbf_env.parallel_env(n_agents=8, world="empty", sensing_radius=1.0),
-                            allow_short_sensing=True)
+    with pytest.raises(ValueError, match="sensing_radius 1.000"):  # when the wrapper is built (issue 28)
+        ICBFSafetyWrapper(base)
     with pytest.warns(UserWarning, match="sensing_radius 1.000 m is below"):
-        env.reset(seed=0)
+        env = ICBFSafetyWrapper(maicbf_env.parallel_env(n_agents=8, world="empty", sensing_radius=1.0),
+                                allow_short_sensing=True)
+    env.reset(seed=0)
     assert env.safety_filter.short_sensing
     # exactly the required radius is accepted silently
-    env = ICBFSafetyWrapper(maicbf_env.parallel_env(n_agents=8, world="empty", sensing_radius=need))
     with warnings.catch_warnings():
         warnings.simplefilter("error")
+        env = ICBFSafetyWrapper(maicbf_env.parallel_env(n_agents=8, world="empty", sensing_radius=need))
         env.reset(seed=0)
 
 
