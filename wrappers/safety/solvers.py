@@ -249,8 +249,10 @@ def _scale_to_feasible(x, A, b):
 # agent, issue 28); beyond it DAQP answers
 PROXQP_SETTINGS = dict(eps_abs=1e-11, eps_rel=0.0, check_duality_gap=True, eps_duality_gap_abs=1e-11,
                        eps_duality_gap_rel=0.0, max_iter=1000)
-# seconds of exact-QP solving per filter call with the requested solver; the rest go to DAQP
-EXACT_QP_TIME_BUDGET = 0.01
+# seconds of exact-QP solving per filter call with the requested solver; the rest go to DAQP (the
+# same QP, ~40x faster per call): keeps a step with every agent triggered (hostile proposals) within
+# ~10x a normal step (benchmarks/bench_hostile_step.py)
+EXACT_QP_TIME_BUDGET = 0.001
 # proposals (deviations from the backup) beyond this many times the box's size go to DAQP directly
 PROXQP_PROPOSAL_BOUND = 1e3
 
