@@ -294,7 +294,8 @@ def families(scale: str = "full") -> list[dict]:
         for world in ("empty", "maze", "paper_maze"):
             for attack in ("ram", "wall", "random", "goal", "mix", "huge"):
                 fams.append(_fam(f"{attack}_{d}_{world}_64", 64, 300, 40, world=world, dynamics=dyn, attack=attack))
-            fams.append(_fam(f"ram_{d}_{world}_4_dense", 4, 400, 40, world=world, dynamics=dyn, area=1.2))
+            fams.append(_fam(f"ram_{d}_{world}_4_dense", 4, 400, 40, world=world, dynamics=dyn,
+                             area=1.2 if world != "paper_maze" else None))
             fams.append(_fam(f"mix_{d}_{world}_1024", 1024, 300, 12, world=world, dynamics=dyn, attack="mix"))
             fams.append(_fam(f"max_float_nnmpc_{d}_{world}_32", 32, 200, 10, world=world, dynamics=dyn,
                              attack="max_float", mode="nn+mpc"))
@@ -309,9 +310,9 @@ def families(scale: str = "full") -> list[dict]:
             # the bulk of the agent-steps: 10,000 agents, long episodes
             fams.append(_fam(f"mix_{d}_{world}_10000", 10000, 400, 10, world=world, dynamics=dyn, attack="mix"))
         fams.append(_fam(f"up_{d}_empty_256", 256, 300, 6, attack="up") if dyn == "quadrotor" else
-                    _fam(f"ram_{d}_empty_256_dense", 256, 300, 6, area=6.0))
+                    _fam(f"ram_{d}_empty_256_dense", 256, 300, 6, area=11.0, dynamics=dyn))
         fams.append(_fam(f"down_{d}_maze_256", 256, 300, 6, world="maze", attack="down") if dyn == "quadrotor" else
-                    _fam(f"wall_{d}_maze_256", 256, 300, 6, world="maze", attack="wall"))
+                    _fam(f"wall_{d}_maze_256", 256, 300, 6, world="maze", attack="wall", dynamics=dyn))
     return fams
 
 
@@ -411,6 +412,7 @@ def summarize(fams: list[dict], entries: list[dict]) -> dict:
         agent_steps=steps, target_agent_steps=TARGET, target_reached=steps >= TARGET,
         violations=sum(e["violations"] for e in entries),
         unreported_backups=sum(e["unreported_backups"] for e in entries),
+        errors=[f"{e['family']} #{e['chunk']}: {e['error']}" for e in entries if e.get("error")],
         backups_reported=sum(e["backups_reported"] for e in entries),
         min_pair_distance=mn("min_pair_distance"), required_pair_distance=0.2,
         min_wall_distance=mn("min_wall_distance"), required_wall_distance=0.1,
@@ -442,13 +444,22 @@ def run(fams: list[dict], journal: pathlib.Path, budget_s: float | None = None, 
                 break
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                e = run_chunk(f, k)
+                try:
+                    e = run_chunk(f, k)
+                except Exception as err:  # recorded, never hidden: the summary counts them as errors
+                    e = dict(family=f["name"], chunk=k, seed=None, n=f["n"], steps=0, agent_steps=0, violations=0,
+                             unreported_backups=0, backups_reported=0, filter_backup_counter=0,
+                             min_pair_distance=None, min_wall_distance=None, min_altitude_margin=None,
+                             max_input_ratio=0.0, first_violation=None, wall_s=0.0,
+                             error=f"{type(err).__name__}: {err}")
             with open(journal, "a") as fh:
                 fh.write(json.dumps(e) + "\n")
                 fh.flush()
                 os.fsync(fh.fileno())
             done.add((f["name"], k))
-            if verbose:
+            if verbose and e.get("error"):
+                print(f"{e['family']} #{k}: ERROR {e['error']}", flush=True)
+            elif verbose:
                 print(f"{e['family']} #{k}: {e['agent_steps']} agent-steps, {e['violations']} violations, "
                       f"{e['unreported_backups']} unreported, min pair {e['min_pair_distance']:.4f}, "
                       f"{e['wall_s']:.1f} s", flush=True)
@@ -483,7 +494,7 @@ def main(argv=None):
     else:
         s = run(fams, a.journal, a.budget_s, pathlib.Path(a.out), verbose=True)
     print(json.dumps({k: v for k, v in s.items() if k != "families"}, indent=2))
-    return 0 if s["violations"] == 0 and s["unreported_backups"] == 0 else 1
+    return 0 if s["violations"] == 0 and s["unreported_backups"] == 0 and not s["errors"] else 1
 
 
 if __name__ == "__main__":
