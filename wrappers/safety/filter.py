@@ -33,6 +33,10 @@ from .solvers import solve_aggregated, solve_exact
 
 __all__ = ["SafetyFilter"]
 
+# an applied command within this fraction of the limits of the backup input counts as the backup
+# (report key "backup"): a solve that lands on delta = 0 does so only to rounding (~1e-16)
+BACKUP_MATCH = 1e-9
+
 
 class SafetyFilter:
     """Batched safety filter for a swarm of identical linear agents among box walls.
@@ -228,9 +232,10 @@ class SafetyFilter:
         rep["exact_qp"] = exact
         # every agent that was made to apply its backup law (delta = 0): braked, at trust scale 0
         # (its box is [0, 0] about the backup input, so it applies exactly the backup),
-        # or whose answer is exactly the backup input while its proposal was not (the solve landed on
-        # delta = 0): the report names every application of the backup law
-        rep["backup"] = brake | (con.scale == 0) | (modified & (u == u_b_safe).all(axis=1))
+        # or whose answer is the backup input (within BACKUP_MATCH of the limits: a solve that landed
+        # on delta = 0, to rounding) while its proposal was not: every application of the backup law
+        landed = modified & (np.abs(u - u_b_safe) <= BACKUP_MATCH * model.u_limit).all(axis=1)
+        rep["backup"] = brake | (con.scale == 0) | landed
         if cfg.deadlock_momentum:
             rep["momentum_active"] = self.momentum.update(x, rep["modified"], goals, self.world, tree)
         c = self.counters
