@@ -179,3 +179,5 @@ def rollout(env_or_kwargs, policy, safety=None, steps: int | None = None, seed: 
     finally:
         if built:
             env.close()
+        elif env is not env_or_kwargs:
+            env.detach()  # the filter this call put on the caller's env: its command slot is free again

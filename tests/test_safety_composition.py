@@ -48,6 +48,16 @@ def test_detach_frees_the_slot():
     assert "filter_backup" in res.info
 
 
+def test_rollout_frees_the_slot_of_the_filter_it_added():
+    from maicbf_env.runner import rollout
+
+    base = maicbf_env.parallel_env(n_agents=4, world="empty", max_steps=10)
+    for mode in ("mpc-icbf", "nn+mpc"):  # a second rollout with a filter on the same env is not refused
+        res = rollout(base, "nominal", safety=mode, steps=3)
+        assert res.safety == mode
+        assert base.command_filter is None
+
+
 # --------------------------------------------------------------------------- the Box rule
 def test_out_of_box_error_is_honoured_under_the_wrapper():
     base = maicbf_env.parallel_env(n_agents=4, world="empty", max_steps=20, out_of_box="error")
