@@ -122,8 +122,14 @@ def make_env(env_or_kwargs, safety=None, render: bool = False):
 
         if isinstance(env, ICBFSafetyWrapper):
             raise ValueError("the env is already wrapped in ICBFSafetyWrapper: pass safety=None")
-        env = ICBFSafetyWrapper(env, config=config)
+        # momentum="paper" is refused without its hook: rollout sets the policy's right after
+        hook = _hook_set_by_rollout if (config.momentum == "paper" and config.deadlock_momentum) else None
+        env = ICBFSafetyWrapper(env, config=config, momentum_gradient=hook)
     return env, built
+
+
+def _hook_set_by_rollout():
+    raise RuntimeError("rollout sets the momentum gradient hook from its policy before the first step")
 
 
 def rollout(env_or_kwargs, policy, safety=None, steps: int | None = None, seed: int | None = 0,
@@ -229,6 +235,8 @@ def rollout(env_or_kwargs, policy, safety=None, steps: int | None = None, seed: 
     finally:
         if built:
             env.close()
+        elif env is not env_or_kwargs:
+            env.detach()  # the filter this call put on the caller's env: its command slot is free again
 
 
 def _rollout_scenes(env_or_kwargs, policy, safety, steps, seed, options, progress, policy_kwargs, label, on_step,
@@ -254,7 +262,8 @@ def _rollout_scenes(env_or_kwargs, policy, safety, steps, seed, options, progres
 
         if hasattr(env, "filter_actions"):
             raise ValueError("the env is already wrapped in ICBFSafetyWrapper: pass safety=None")
-        env = ICBFSafetyWrapper(env, config=config)
+        hook = _hook_set_by_rollout if (config.momentum == "paper" and config.deadlock_momentum) else None
+        env = ICBFSafetyWrapper(env, config=config, momentum_gradient=hook)
     base = env.unwrapped
     swarm = base.swarm
     E, N = swarm.num_envs, swarm.n
@@ -317,4 +326,6 @@ def _rollout_scenes(env_or_kwargs, policy, safety, steps, seed, options, progres
             filter_counters={"mpc_icbf_triggers": m["mpc_icbf_triggers"]} if filtered else {}, wall_s=wall / E))
     if built:
         env.close()
+    elif env is not env_or_kwargs:
+        env.detach()  # the filter this call put on the caller's env: its command slot is free again
     return results

@@ -242,3 +242,27 @@ def test_comparison_batches_small_cells_with_the_single_cell_results():
         assert row["status"] == "ok" and row["batched_scenes"] == 3 and row["seed"] == c.seed
         for k in ("collision_avoidance_pct", "deadlocks", "reach_rate", "min_agent_distance", "steps", "n_reached"):
             assert row[k] == single[k], k
+
+
+def test_vector_filter_applies_the_box_rule_and_detaches():
+    venv = maicbf_env.vector_env(2, n_agents=4, world="maze", max_steps=20)
+    env = ICBFSafetyWrapper(venv)
+    env.reset(seed=0)
+    hi = venv.swarm.action_bounds()[1]
+    a = np.zeros((2, 4, 3))
+    a[1, 3] = 10 * hi  # outside the action Box: clipped before the filter, and reported
+    _, _, _, _, info = env.step(a)
+    assert info["action_clipped"][1, 3] and info["action_clipped"].sum() == 1
+    assert not info["input_violation"].any()
+    env.detach()
+    with pytest.raises(RuntimeError, match="detached"):
+        env.step(a)
+    raw = ICBFSafetyWrapper(venv, mode="off")  # the slot is free again
+    raw.reset(seed=0)
+    strict = maicbf_env.vector_env(2, n_agents=4, world="maze", max_steps=20, out_of_box="error")
+    env2 = ICBFSafetyWrapper(strict)
+    env2.reset(seed=0)
+    with pytest.raises(ValueError, match="scene 1, agent_3 .* outside the action space"):
+        env2.step(a)
+    with pytest.raises(ValueError, match="needs its gradient hook"):
+        ICBFSafetyWrapper(maicbf_env.vector_env(2, n_agents=4), momentum="paper")

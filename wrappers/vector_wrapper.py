@@ -16,6 +16,7 @@ from scipy.spatial import cKDTree
 
 from maicbf_env.scene_worlds import TiledWalls
 
+from .icbf_wrapper import _needs_gradient
 from .safety import REPORT_KEYS, FilterConfig, SafetyFilter
 
 __all__ = ["VectorICBFSafetyWrapper"]
@@ -24,21 +25,32 @@ __all__ = ["VectorICBFSafetyWrapper"]
 class VectorICBFSafetyWrapper:
     """``ICBFSafetyWrapper`` for ``MAICBFVectorEnv``: the same options, arrays (E, N, ...) in and out."""
 
-    def __init__(self, env, config: FilterConfig | None = None, **kwargs):
+    def __init__(self, env, config: FilterConfig | None = None, momentum_gradient=None, **kwargs):
         base = env.unwrapped
         if not hasattr(base, "swarm") or not hasattr(base, "command_filter"):
             raise TypeError(f"VectorICBFSafetyWrapper needs a maicbf_env vector_env, got {type(env).__name__}")
         if base.command_filter is not None:
             owner = getattr(base.command_filter, "wrapper", base.command_filter)
-            raise ValueError(f"this vector_env already has a safety filter ({type(owner).__name__}): "
-                             "one filter per env; wrap it once")
+            name = (f"{type(owner).__name__}(mode={owner.filter_config.mode!r}) at {id(owner):#x}"
+                    if isinstance(owner, VectorICBFSafetyWrapper) else repr(owner))
+            raise ValueError(f"this vector_env already has a safety filter in its command slot: {name}; a second "
+                             f"ICBFSafetyWrapper would replace it. Wrap a fresh env, or call detach() on the "
+                             f"existing wrapper first")
         if config is not None and kwargs:
             raise ValueError("pass either config=FilterConfig(...) or keyword options, not both")
         if config is not None and not isinstance(config, FilterConfig):
             raise TypeError(f"config must be a FilterConfig, got {type(config).__name__}")
+        cfg = config or FilterConfig(**kwargs)
+        if momentum_gradient is not None and not callable(momentum_gradient):
+            raise TypeError("momentum_gradient must be a callable () -> (E N, d) array, or None, got "
+                            f"{type(momentum_gradient).__name__}")
+        if _needs_gradient(cfg) and momentum_gradient is None:
+            raise ValueError("FilterConfig.momentum='paper' needs its gradient hook: pass "
+                             "ICBFSafetyWrapper(env, momentum_gradient=fn) (fn() -> (E N, d) grad_x c), or use "
+                             "momentum='geometric'")
         self.env = env
         self._base = base
-        self.filter_config = config or FilterConfig(**kwargs)
+        self.filter_config = cfg
         sw = base.swarm
         c = sw.config
         # tiles far enough apart that no sensing disc, wall query or backup plan reaches the next one
@@ -49,9 +61,21 @@ class VectorICBFSafetyWrapper:
         self._tiles = None
         self._worlds = None
         self._scene_episode = None
-        self._momentum_gradient = None
+        self._momentum_gradient = momentum_gradient
+        self._detached = False
         self.last_filter_time = float("nan")
-        base.command_filter = _CommandFilter(self)
+        self._slot = _CommandFilter(self)
+        base.command_filter = self._slot
+
+    def detach(self) -> None:
+        """Free the vector env's command slot (it is unfiltered again; this wrapper can no longer step)."""
+        if self._base.command_filter is self._slot:
+            self._base.command_filter = None
+        self._detached = True
+
+    def _check_attached(self) -> None:
+        if self._detached:
+            raise RuntimeError("this ICBFSafetyWrapper was detached from its env: it no longer filters")
 
     # gymnasium VectorEnv surface, delegated
     def __getattr__(self, name):
@@ -71,6 +95,9 @@ class VectorICBFSafetyWrapper:
         """The hook of ``FilterConfig(momentum="paper")``: ``fn() -> (E N, d)`` array."""
         if fn is not None and not callable(fn):
             raise TypeError("set_momentum_gradient needs a callable () -> (E N, d) array, or None")
+        if fn is None and _needs_gradient(self.filter_config):
+            raise ValueError("FilterConfig.momentum='paper' needs its gradient hook: "
+                             "set_momentum_gradient(None) would leave it without one")
         self._momentum_gradient = fn
         self.safety_filter.momentum.gradient = fn
 
@@ -119,10 +146,24 @@ class VectorICBFSafetyWrapper:
 
     def filter_actions(self, actions) -> tuple[np.ndarray, dict]:
         """(E, N, m) or (E N, m) proposals -> (E N, m) safe commands and the (E N,) report."""
+        return self._filter(actions)[:2]
+
+    def _filter(self, actions):
+        self._check_attached()
         sw = self.swarm
         if self._scene_episode is None or self._episode != sw.episode:
             self._bind()
         u = sw.validate_actions(actions)
+        # the env's Box rule before the filter (as for unfiltered commands): outside the action Box
+        # (its float32 bounds) -> clipped and reported, or refused with out_of_box="error"
+        lo, hi = sw.action_bounds()
+        clipped = ((u < lo.astype(np.float32)) | (u > hi.astype(np.float32))).any(axis=1)
+        if clipped.any():
+            if sw.config.out_of_box == "error":
+                i = int(np.argmax(clipped))
+                raise ValueError(f"action for scene {i // sw.n}, agent_{i % sw.n} {u[i]} is outside the action "
+                                 f"space [{lo}, {hi}] (out_of_box='error'; 'clip' clips to the Box)")
+            u = np.clip(u, lo, hi)
         t0 = time.perf_counter()
         pi = np.asarray(sw.model.pos_idx)
         x = self._tiled(sw.state, pi)
@@ -133,14 +174,16 @@ class VectorICBFSafetyWrapper:
         safe, rep = f.filter(x, u, goals=goals, tree=tree)
         self.last_filter_time = time.perf_counter() - t0
         sw.record_filter_report(rep["triggered"])
-        return safe, rep
+        return safe, rep, clipped
 
     def reset(self, *, seed=None, options=None):
+        self._check_attached()
         obs, infos = self.env.reset(seed=seed, options=options)
         self._bind()
         return obs, infos
 
     def step(self, actions):
+        self._check_attached()
         return self.env.step(actions)
 
     def episode_metrics(self, k: int | None = None):
@@ -160,8 +203,10 @@ class _CommandFilter:
         self.wrapper = wrapper
 
     def __call__(self, actions):
-        safe, rep = self.wrapper.filter_actions(actions)
-        return safe, {f"filter_{k}": v for k, v in rep.items()}
+        safe, rep, clipped = self.wrapper._filter(actions)
+        extra = {f"filter_{k}": v for k, v in rep.items()}
+        extra["action_clipped"] = clipped  # the proposal's, not the (always in-box) filtered command's
+        return safe, extra
 
     def reset_info(self, rows: int) -> dict:
         """The report keys at a reset (nothing filtered yet), as the ParallelEnv wrapper gives them."""
