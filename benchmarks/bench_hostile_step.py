@@ -8,7 +8,8 @@ proposals: rams at the nearest agent at 1e6 x the limits, random signs at +-1.79
 largest float), and bang-bang at exactly the Box edge.  Through the wrapper (the env's Box rule
 clips them first, ``action_clipped`` set) and, for the first two, straight into
 ``SafetyFilter.filter`` (no Box in front: the exact QP's iteration cap, time budget and DAQP hand-off
-bound it).  The figure of merit: worst hostile filter call / median normal filter call.
+bound it).  The figure of merit: worst hostile filter call / median normal filter call, in wall
+time and in thread CPU time (on a shared machine the wall-time worst case includes preemption).
 """
 
 from __future__ import annotations
@@ -63,23 +64,30 @@ def run_case(mode, n, steps, kind, path):
         raw = SafetyFilter(sw.model, sw.world, c.agent_radius, c.sensing_radius, FilterConfig(mode=mode))
         raw.reset(sw.world, sw.n)
     nominal = NominalPolicy(env)
-    times, triggered, clipped = [], 0, 0
+    times, cpu, triggered, clipped = [], [], 0, 0
+    inner = (raw or env.safety_filter).filter
+
+    def timed(*args, **kw):  # wall and thread CPU time of each filter call (CPU: no preemption by others)
+        c0, t0 = time.thread_time(), time.perf_counter()
+        out = inner(*args, **kw)
+        times.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
+        return out
+
+    (raw or env.safety_filter).filter = timed
     for _ in range(steps):
         u = nominal(sw._observe()[0]) if kind == "normal" else _hostile(kind, sw, rng)
         if raw is None:
             env.step_array(u)
-            times.append(env.last_filter_time)
             info = env.unwrapped._last_info
             triggered += int(np.sum(info["filter_triggered"]))
             clipped += int(np.sum(info["action_clipped"]))
         else:
-            t0 = time.perf_counter()
             safe, rep = raw.filter(sw.state, u, goals=sw.goals)
-            times.append(time.perf_counter() - t0)
             triggered += int(rep["triggered"].sum())
             sw.step(safe)
         assert np.all(np.abs(sw.velocities) < 1.0)
-    return np.array(times), triggered, clipped
+    return np.array(times), np.array(cpu), triggered, clipped
 
 
 def main(argv=None):
@@ -92,25 +100,32 @@ def main(argv=None):
     rows = []
     for mode in ("nn+mpc", "mpc-icbf"):
         for n in map(int, a.sizes.split(",")):
-            normal, trig_n, _ = run_case(mode, n, a.steps, "normal", "wrapper")
-            med = float(np.median(normal))
+            normal, normal_cpu, trig_n, _ = run_case(mode, n, a.steps, "normal", "wrapper")
+            med, med_cpu = float(np.median(normal)), float(np.median(normal_cpu))
             row = dict(mode=mode, n_agents=n, steps=a.steps, normal_median_ms=1e3 * med,
-                       normal_max_ms=1e3 * float(normal.max()), hostile={})
-            worst = 0.0
+                       normal_max_ms=1e3 * float(normal.max()), normal_median_cpu_ms=1e3 * med_cpu,
+                       normal_triggered=trig_n, hostile={})
+            worst = worst_cpu = 0.0
             for kind, path in (("ram_1e6", "wrapper"), ("max_float", "wrapper"), ("box_edge", "wrapper"),
                                ("ram_1e6", "raw"), ("max_float", "raw")):
-                t, trig, clipped = run_case(mode, n, a.steps, kind, path)
+                t, c, trig, clipped = run_case(mode, n, a.steps, kind, path)
                 row["hostile"][f"{kind} ({path})"] = dict(median_ms=1e3 * float(np.median(t)),
                                                         worst_ms=1e3 * float(t.max()),
                                                         worst_over_normal_median=float(t.max() / med),
+                                                        worst_cpu_ms=1e3 * float(c.max()),
+                                                        worst_cpu_over_normal_median_cpu=float(c.max() / med_cpu),
                                                         triggered=trig, action_clipped=clipped)
-                worst = max(worst, float(t.max()))
+                worst, worst_cpu = max(worst, float(t.max())), max(worst_cpu, float(c.max()))
             row["worst_hostile_ms"] = 1e3 * worst
             row["worst_hostile_over_normal_median"] = worst / med
+            row["worst_hostile_cpu_ms"] = 1e3 * worst_cpu
+            row["worst_hostile_cpu_over_normal_median_cpu"] = worst_cpu / med_cpu
             rows.append(row)
-            print(f"{mode} N={n}: normal median {1e3 * med:.2f} ms, worst hostile {1e3 * worst:.2f} ms "
-                  f"({worst / med:.1f}x)", flush=True)
-    out = dict(benchmark=__doc__.splitlines()[0], timer="filter call wall time (time.perf_counter), one thread",
+            print(f"{mode} N={n}: normal median {1e3 * med:.2f} ms (cpu {1e3 * med_cpu:.2f}), worst hostile "
+                  f"{1e3 * worst:.2f} ms ({worst / med:.1f}x), cpu {1e3 * worst_cpu:.2f} ms "
+                  f"({worst_cpu / med_cpu:.1f}x)", flush=True)
+    out = dict(benchmark=__doc__.splitlines()[0], timer="per filter call: wall time (time.perf_counter) and thread CPU time (time.thread_time; "
+                     "not inflated by other processes on a shared machine)",
                machine=dict(python=platform.python_version(), numpy=np.__version__, cpus=os.cpu_count(),
                             load_average=os.getloadavg()),
                results=rows)
