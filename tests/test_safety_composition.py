@@ -1,10 +1,9 @@
 """The claim under composition and abuse (issue 28): one filter per env, every mode bounded in time on
 any finite proposal, every backup reported, the env's Box rule before the filter, misconfigurations
-refused when the wrapper is built, and a fast slice of the soak (``benchmarks/soak.py``)."""
+refused when the wrapper is built, and a fast slice of the soak (``maicbf_env.soak``, run by ``benchmarks/soak.py``)."""
 
 from __future__ import annotations
 
-import importlib.util
 import pathlib
 import time
 import warnings
@@ -229,10 +228,9 @@ def test_double_integrator_start_shape_message():
 
 # --------------------------------------------------------------------------- a slice of the soak
 def _soak():
-    spec = importlib.util.spec_from_file_location("soak", ROOT / "benchmarks" / "soak.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    from maicbf_env import soak
+
+    return soak
 
 
 def test_soak_slice(tmp_path):
@@ -240,7 +238,7 @@ def test_soak_slice(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         summary = soak.run(soak.families(scale="slice"), journal=tmp_path / "journal.jsonl", budget_s=None)
-    assert summary["agent_steps"] == 16 * 40 + 16 * 40 + 16 * 30 + 8 * 30 and summary["families_run"] == 4
+    assert summary["agent_steps"] == 16 * 40 + 16 * 40 + 16 * 30 + 8 * 30 + 4 * 8 * 30 and summary["families_run"] == 5
     assert summary["violations"] == 0 and summary["unreported_backups"] == 0, summary
     assert summary["min_pair_distance"] >= 0.2 and summary["min_wall_distance"] >= 0.1
     # resumes from the journal: nothing is run twice
