@@ -17,7 +17,39 @@ import numpy as np
 
 from .policies import EnvPolicy
 
-__all__ = ["NominalPolicy", "cruise_band", "heading_layer", "in_transit"]
+__all__ = ["NominalPolicy", "cruise_band", "heading_layer", "in_transit", "air_band", "fitted_spread_coefficients",
+           "ALTITUDE_RULES"]
+
+# the named altitude rules of k(x) (``make("nominal[rule=spread]", env)``); all written by hand, the
+# last one with 10 numbers fitted by evolution strategies (docs/learning.md, "What is written by hand")
+ALTITUDE_RULES = ("layers", "spread", "fitted-spread")
+
+
+def air_band(arena_height: float, agent_radius: float) -> tuple[float, float]:
+    """(lo, hi) of the whole free air the spread rules use: r + 0.2 m above the floor, r + 0.12 m below
+    the ceiling (0.3 - 2.78 m in the default 3 m arena)."""
+    lo, hi = float(agent_radius) + 0.2, float(arena_height) - float(agent_radius) - 0.12
+    if not hi > lo:
+        raise ValueError(f"spread rule: no free air below the ceiling {arena_height} (raise arena_height)")
+    return lo, hi
+
+
+def fitted_spread_coefficients(world: str = "maze") -> np.ndarray:
+    """The 10 numbers of the ES-fitted spread rule (a_0, a_1, b_1, ..., a_4, b_4, beta), read from the
+    shipped checkpoint ``ma-icbf_{world}_m64.pt`` where they were stored (torch needed to read it).
+    That checkpoint's network adds exactly zero: it is k(x) plus this rule, not a learned MA-ICBF."""
+    if world not in ("maze", "empty"):
+        raise ValueError(f"fitted-spread: world must be 'maze' or 'empty', got {world!r}")
+    from pathlib import Path
+
+    from .learning.checkpoint import load_checkpoint
+
+    path = Path(__file__).resolve().parent / "checkpoints" / f"ma-icbf_{world}_m64.pt"
+    ck = load_checkpoint(path, method="ma-icbf")
+    coef = np.asarray(ck["state"]["convention"]["coef"].double().numpy(), dtype=float)
+    if coef.shape != (10,):
+        raise ValueError(f"{path}: expected the 10 coefficients of the spread rule, got shape {coef.shape}")
+    return coef
 
 
 def cruise_band(z_band, arena_height: float, agent_radius: float) -> tuple[float, float]:
@@ -73,6 +105,18 @@ class NominalPolicy(EnvPolicy):
     empty world has no waypoints, so its whole trip is the last leg: there the layers need it;
     2 m measured best: docs/learning.md, the altitude layers by heading).
 
+    ``rule`` (default None): a named altitude rule while in transit (the goal at least ``until`` = 2 m
+    away horizontally, or the waypoint not the goal), every one of them written by hand:
+
+    * ``"layers"``: the altitude layers by heading above (``altitude_layers=True, layer_until=until``);
+    * ``"spread"``: every agent cruises at its own place s in the band of goal altitudes stretched over
+      the whole free air, z = lo + s (hi - lo) (``air_band``), whatever its heading;
+    * ``"fitted-spread"``: the same form mixed with a heading term, 10 numbers fitted by evolution
+      strategies with 64 agents (``world`` picks the maze's or the empty world's fit):
+      z = lo + (hi - lo) ((1 - w) sigmoid(10 (a_0 + sum_k a_k cos k phi + b_k sin k phi)) + w s),
+      w = sigmoid(10 beta), phi the heading of the aim.  It was shipped before as "ma-icbf, m = 64";
+      its network's output layer is all zero, and it measures within 1-3 % of ``"spread"``.
+
     Only the proposal changes: the safety filter's claim holds for any proposal.
     """
 
@@ -80,8 +124,26 @@ class NominalPolicy(EnvPolicy):
 
     def __init__(self, env, keep_right: float = 0.0, fade: float = 1.0, park_aside: float = 0.0,
                  park_clear: float = 0.15, park_range: float = 0.6, altitude_layers: bool = False,
-                 layer_until: float = 0.0):
+                 layer_until: float = 0.0, rule: str | None = None, until: float = 2.0, world: str = "maze"):
         super().__init__(env)
+        if rule is not None and rule not in ALTITUDE_RULES:
+            raise ValueError(f"rule must be None or one of {ALTITUDE_RULES}, got {rule!r}")
+        if not (np.isfinite(until) and until > 0):
+            raise ValueError(f"until must be a positive distance (metres), got {until!r}")
+        self.rule, self.until = rule, float(until)
+        if rule == "layers":
+            altitude_layers, layer_until = True, (layer_until or float(until))
+        elif rule is not None:
+            if altitude_layers:
+                raise ValueError(f"rule={rule!r} and altitude_layers=True exclude each other")
+            sw = env.unwrapped.swarm
+            if sw.pos_dim != 3:
+                raise ValueError(f"rule={rule!r} needs 3-D agents (quadrotor dynamics)")
+            self._swarm = sw
+            self._coef = fitted_spread_coefficients(world) if rule == "fitted-spread" else None
+            self.name = f"nominal[rule={rule}" + (f",world={world}]" if rule == "fitted-spread" else "]")
+        if rule == "layers":
+            self.name = "nominal[rule=layers]"
         if not (np.isfinite(keep_right) and keep_right >= 0):
             raise ValueError(f"keep_right must be a finite number >= 0 (metres), got {keep_right!r}")
         if not (np.isfinite(fade) and fade > 0):
@@ -118,6 +180,8 @@ class NominalPolicy(EnvPolicy):
         wp = self.layout.waypoint_rel(obs).astype(float)
         if self.layers is not None:
             wp = self._layer(obs, wp)
+        elif self.rule is not None:
+            wp = self._spread(obs, wp)
         if self.keep_right > 0:
             wp = wp.copy()
             xy = wp[:, :2]
@@ -144,6 +208,34 @@ class NominalPolicy(EnvPolicy):
         own_z = goals_z + goal_err[:, 2]
         wp = wp.copy()
         wp[:, 2] = np.where(transit, self.layers[k] - own_z, wp[:, 2])
+        return wp
+
+    def _spread(self, obs, wp):
+        """Aim at the spread rule's altitude (hand, or its ES-fitted variant) while in transit."""
+        sw = self._swarm
+        c = sw.config
+        goals_z = sw.goals[:, 2]
+        if len(goals_z) != len(obs):
+            raise ValueError(f"rule={self.rule}: {len(obs)} observations for an env of {len(goals_z)} agents")
+        lo, hi = air_band(c.arena_height, c.agent_radius)
+        b_lo, b_hi = float(c.z_band[0]), float(c.z_band[1])
+        s = np.clip((goals_z - b_lo) / max(b_hi - b_lo, 1e-12), 0.0, 1.0)
+        if self._coef is None:
+            frac = s
+        else:
+            a = self._coef
+            phi = np.arctan2(wp[:, 1], wp[:, 0])
+            k = np.arange(1, 5)
+            kp = phi[:, None] * k
+            f = np.concatenate([np.ones((len(phi), 1)), np.stack([np.cos(kp), np.sin(kp)], -1).reshape(len(phi), -1)], 1)
+            sig = (lambda v: 1.0 / (1.0 + np.exp(-v)))
+            w = sig(10.0 * a[-1])
+            frac = (1 - w) * sig(10.0 * (f @ a[:-1])) + w * s
+        goal_err = self.layout.goal_error(obs).astype(float)
+        transit = in_transit(wp, goal_err, self.until)
+        own_z = goals_z + goal_err[:, 2]
+        wp = wp.copy()
+        wp[:, 2] = np.where(transit, lo + (hi - lo) * frac - own_z, wp[:, 2])
         return wp
 
     def _park(self, obs, wp):

@@ -221,11 +221,44 @@ def _resolve(path: str) -> Callable[..., BatchPolicy]:
     return obj
 
 
+def _split_options(name):
+    """``"name[key=value,...]"`` -> ("name", {key: value}) (values read as JSON, else strings), the
+    comparison's method syntax; a plain name -> (name, {})."""
+    import json
+    import re
+
+    if not isinstance(name, str):
+        return name, {}
+    m = re.match(r"^(?P<name>[^\[\]]+?)\[(?P<kw>[^\[\]]*)\]$", name.strip())
+    if m is None:
+        return name, {}
+    out = {}
+    for part in filter(None, (p.strip() for p in m.group("kw").split(","))):
+        key, eq, value = part.partition("=")
+        if not eq or not key.strip():
+            raise ValueError(f"policy {name!r}: option {part!r} is not key=value")
+        try:
+            out[key.strip()] = json.loads(value.strip())
+        except ValueError:
+            out[key.strip()] = value.strip()
+    return m.group("name").strip(), out
+
+
 def make(name: str, env=None, **kwargs) -> BatchPolicy:
     """Build a method by registered name (or ``"module:attr"`` path): ``factory(env, **kwargs)``.
 
+    ``"name[key=value,...]"`` passes the options in brackets too (the comparison's syntax):
+    ``make("nominal[rule=spread]", env)`` is k(x) with the hand spread rule.
     Simple policies need the env (its model and layout); learned ones load their shipped checkpoint
     and take the env only to check that it fits."""
+    base_name, opts = _split_options(name)
+    if opts or base_name != name:
+        if base_name not in _REGISTRY:
+            raise ValueError(f"unknown policy {base_name!r}; registered: {', '.join(available())}")
+        clash = sorted(set(opts) & set(kwargs))
+        if clash:
+            raise ValueError(f"policy {name!r}: options {clash} given both in brackets and as keywords")
+        name, kwargs = base_name, {**opts, **kwargs}
     if name in _REGISTRY:
         factory = _REGISTRY[name]
     elif isinstance(name, str) and ":" in name:

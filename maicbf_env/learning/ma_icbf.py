@@ -351,23 +351,34 @@ class MAICBFPolicy(PolicyBase):
 def load_policy(env=None, *, m: int = 16, world: str = "maze", path=None, **kw) -> MAICBFPolicy:
     """The shipped MA-ICBF controller trained with ``m`` agents (or the checkpoint at ``path``).
 
-    ``world="empty"`` takes ``ma-icbf_empty_m{m}.pt`` where one ships (m = 16, 64), else the maze
-    checkpoint of that m (docs/learning.md measures both in the empty world).  m = 64 (both worlds)
-    is the controller with the learned spread convention of the seventh pass, trained by ES with 64
-    agents: the one that beats k(x) + the wrapper.  With ``env`` the policy is bound
-    to it (a convention controller reads its agents' goal altitudes there; ``rollout`` binds too)."""
+    ``world="empty"`` takes ``ma-icbf_empty_m{m}.pt`` where one ships (m = 16), else the maze
+    checkpoint of that m (docs/learning.md measures both in the empty world).  With ``env`` the
+    policy is bound to it.
+
+    m = 64 is refused: the files ``ma-icbf_{maze,empty}_m64.pt`` hold an all-zero output layer and a
+    10-number altitude rule fitted by evolution strategies, i.e. k(x) plus a hand-designed rule, not
+    a learned MA-ICBF.  That rule is ``policies.load("nominal[rule=fitted-spread,world=maze]", env)``;
+    ``path=`` still loads the file itself (its policy is then named ``nominal+fitted-spread``)."""
     if kw:
         raise TypeError(f"load_policy got unexpected options {sorted(kw)}; it takes env, m, world, path")
     if world not in ("maze", "empty"):
         raise ValueError(f"world must be 'maze' or 'empty', got {world!r}")
     if path is None:
+        if m == 64:
+            raise ValueError("ma-icbf m=64 is not a learned MA-ICBF: its network's output layer is zero and it is "
+                             "k(x) plus a 10-coefficient altitude rule fitted by evolution strategies. Load that rule "
+                             f"as nominal[rule=fitted-spread,world={world}] (or the hand rule nominal[rule=spread]); "
+                             "the learned MA-ICBF ships for m = 4, 8, 16")
         shipped = sorted(CHECKPOINT_DIR.glob(f"{METHOD}_*.pt"))
         cands = [CHECKPOINT_DIR / f"{METHOD}_{world}_m{m}.pt", CHECKPOINT_DIR / f"{METHOD}_maze_m{m}.pt"]
-        path = next((p for p in cands if p.is_file()), None)
+        path = next((p for p in cands if p.is_file() and not p.name.endswith("_m64.pt")), None)
         if path is None:
             raise FileNotFoundError(f"no shipped ma-icbf checkpoint for m={m}; shipped: "
                                     f"{[p.name for p in shipped] or 'none'} (or pass path=...)")
-    return MAICBFPolicy.from_checkpoint(path, env)
+    pol = MAICBFPolicy.from_checkpoint(path, env)
+    if pol.convention is not None:
+        pol.name = "nominal+fitted-spread" if pol.convention.spread else "nominal+fitted-altitude"
+    return pol
 
 
 # ---------------------------------------------------------------------- optimizer state (weights-only)
