@@ -59,6 +59,12 @@ def _filter_config(safety):
     """None | mode string | FilterConfig | dict of FilterConfig options -> FilterConfig or None."""
     if safety is None or safety is False or safety == "off":
         return None
+    if isinstance(safety, str) and safety in ("paper", "paper+backstop"):
+        from .learning.paper_pipeline import PaperConfig  # the paper's own pipeline (not the sound filter)
+
+        return PaperConfig(mode=safety)
+    if type(safety).__name__ == "PaperConfig":
+        return safety
     from .wrappers import FilterConfig  # the filter is optional to a rollout: import it only when asked
 
     if isinstance(safety, FilterConfig):
@@ -86,9 +92,14 @@ def make_env(env_or_kwargs, safety=None, render: bool = False):
     if config is not None:
         from .wrappers import ICBFSafetyWrapper
 
-        if isinstance(env, ICBFSafetyWrapper):
-            raise ValueError("the env is already wrapped in ICBFSafetyWrapper: pass safety=None")
-        env = ICBFSafetyWrapper(env, config=config)
+        if isinstance(env, ICBFSafetyWrapper) or hasattr(env, "filter_actions"):
+            raise ValueError("the env is already wrapped in a safety filter: pass safety=None")
+        if type(config).__name__ == "PaperConfig":
+            from .learning.paper_pipeline import PaperSafetyWrapper
+
+            env = PaperSafetyWrapper(env, config)
+        else:
+            env = ICBFSafetyWrapper(env, config=config)
     return env, built
 
 
@@ -104,7 +115,10 @@ def rollout(env_or_kwargs, policy, safety=None, steps: int | None = None, seed: 
     policy: a ``BatchPolicy``, a registered name (``"nominal"``...), an SB3 model, a torch module or
         a callable on arrays or dicts (``maicbf_env.policies.as_policy``).
     safety: None (the env as given), ``"mpc-icbf"``, ``"nn+mpc"``, a ``FilterConfig`` or a dict of its
-        options: wraps the env in ``ICBFSafetyWrapper``.
+        options: wraps the env in ``ICBFSafetyWrapper``.  ``"paper"`` / ``"paper+backstop"`` (or a
+        ``learning.paper_pipeline.PaperConfig``): the paper's own pipeline (the NN alone until its
+        rollout predicts a collision, then the paper's MPC-ICBF; not the sound filter), without or
+        with the sound filter after it; its triggers are ``filter_counters["paper_triggers"]``.
     steps: at most this many steps (default: until the env truncates, at its ``max_steps``).
     frame_every: keep an RGB frame every k steps (k >= 1; needs an env built here or with
         ``render_mode="rgb_array"``).
@@ -204,6 +218,8 @@ def _rollout_scenes(env_or_kwargs, policy, safety, steps, seed, options, progres
         if env.unwrapped.autoreset:
             raise ValueError("rollout needs a vector_env built with autoreset=False (one episode per scene)")
     config = _filter_config(safety)
+    if type(config).__name__ == "PaperConfig":
+        raise ValueError("safety='paper' runs one scene at a time (num_envs=None)")
     if config is not None:
         from .wrappers import ICBFSafetyWrapper
 
