@@ -189,7 +189,10 @@ def test_the_shipped_convention_controller_loads_by_name_is_small_and_acts_safel
 
     path = CHECKPOINT_DIR / f"ma-icbf_{world}_m64.pt"
     assert path.stat().st_size < 5 * 2 ** 20
-    pol = policies.load("ma-icbf", m=64, world=world)
+    with pytest.raises(ValueError, match="not a learned MA-ICBF"):  # no longer presented as MA-ICBF
+        policies.load("ma-icbf", m=64, world=world)
+    pol = load_policy(path=path)  # the file itself still loads, under an honest name
+    assert pol.name == "nominal+fitted-spread"
     assert pol.convention is not None and pol.cfg.objective == "es" and pol.cfg.world == world
     res = rollout({"n_agents": 256, "world": world}, pol, safety="mpc-icbf", steps=50, seed=0)
     assert res.metrics["n_collided"] == 0 and res.metrics["input_violations"] == 0
@@ -199,7 +202,7 @@ def test_the_shipped_convention_controller_loads_by_name_is_small_and_acts_safel
 @pytest.mark.skipif(not SHIPPED_CONVENTION, reason="no shipped convention checkpoint")
 @pytest.mark.parametrize("world", SHIPPED_CONVENTION)
 def test_the_shipped_convention_controller_acts_safely_at_1024_through_the_wrapper(world):
-    res = rollout({"n_agents": 1024, "world": world}, load_policy(m=64, world=world), safety="mpc-icbf",
+    res = rollout({"n_agents": 1024, "world": world}, f"nominal[rule=fitted-spread,world={world}]", safety="mpc-icbf",
                   steps=300, seed=1)
     assert res.metrics["collision_avoidance_pct"] == 100.0 and res.metrics["n_collided"] == 0
     assert res.metrics["input_violations"] == 0

@@ -119,7 +119,7 @@ def predict_collisions(model, state: np.ndarray, u0: np.ndarray, aim: np.ndarray
                        ) -> tuple[np.ndarray, np.ndarray]:
     """The paper's trigger: (N,) bool, agent i's rollout comes closer than 2r to a neighbour's (one
     within ``sensing_radius`` now) at some step 0..horizon; and (N,) the predicted closest distance
-    to a sensed neighbour (inf where none)."""
+    to a sensed neighbour that could come within 2r in the rollout (inf where none could)."""
     pos = policy_rollout(model, state, u0, aim, horizon, mode)
     n = pos.shape[1]
     flag = np.zeros(n, dtype=bool)
