@@ -1,0 +1,187 @@
+"""MA-ICBF's joint training (controller + neural ICBF, the loss of ``losses.icbf_loss`` term by term)
+on ``maicbf_env.vector_env``: E scenes of m agents stepped as one array, filtered in one call.
+
+    python -m maicbf_env.learning.ma_icbf_vector --agents 16 --envs 8 --steps 70000 --out runs/mav_m16
+
+One training step = one batch step of the E scenes (E m agent samples into the ring buffer), then
+(every ``update_every`` steps) one Adam step on a batch of buffer samples: the paper's "training
+steps", each a batch of scenes.  The data are online, from the swarm the current controller drives
+through the sound filter (``ICBFSafetyWrapper(vector_env(...))``); the buffer keeps the applied
+(filtered) action and whether the filter changed the proposal, for the loss's filter term.  The
+scenes auto-reset (a fresh start / goal draw each) when their episode ends.  Every ``eval_every``
+steps a row of training statistics goes to ``log.csv`` (loss terms, the filter's modified and
+triggered fractions, collisions) and ``last.pt`` is written; the end writes ``final.pt``, a normal
+``ma-icbf`` checkpoint (``load_policy(path=...)``).
+
+Measured budget: see docs/learning.md ("Training").  This module has no per-evaluation rollouts of
+its own (``benchmarks/bench_paper.py`` evaluates a checkpoint, with the ablation beside it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .buffer import RingBuffer
+from .losses import icbf_loss
+from .ma_icbf import MAICBFConfig, MAICBFPolicy
+from .training import TrainLog
+
+__all__ = ["train_vector", "main"]
+
+
+class _Capture:
+    """Sits in the vector env's command slot in front of the filter's hook, keeping the applied action."""
+
+    def __init__(self, inner):
+        self.inner, self.u, self.modified = inner, None, None
+        self.wrapper = getattr(inner, "wrapper", inner)
+
+    def __call__(self, u):
+        safe, extra = self.inner(u)
+        self.u = np.asarray(safe, dtype=float)
+        m = np.asarray(extra.get("filter_modified", np.zeros(len(self.u), bool)), dtype=bool)
+        b = np.asarray(extra.get("filter_backup", np.zeros(len(self.u), bool)), dtype=bool)
+        self.modified = m.reshape(-1) & ~b.reshape(-1)  # braking-backup rows: no action to imitate
+        return safe, extra
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+
+def _neighbour_inputs(rows: int, u: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """(R, K, m) the applied inputs of each row's sensed neighbours (index R where absent -> zeros)."""
+    upad = np.concatenate([u, np.zeros((1, u.shape[1]))], 0)
+    return upad[np.minimum(idx, rows)].astype(np.float32)
+
+
+def train_vector(cfg: MAICBFConfig, out, num_envs: int = 8, progress: bool = True, command: str = "") -> MAICBFPolicy:
+    from maicbf_env.vector_env import vector_env
+    from maicbf_env.wrappers import FilterConfig, ICBFSafetyWrapper
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    kw = {"n_agents": cfg.agents, "world": cfg.world, "dynamics": cfg.dynamics, "max_steps": cfg.episode_steps}
+    if cfg.area_size is not None:
+        kw["area_size"] = cfg.area_size
+    venv = ICBFSafetyWrapper(vector_env(num_envs, **kw), config=FilterConfig(mode=cfg.collect_safety or "mpc-icbf"))
+    base = venv.unwrapped
+    sw = base.swarm
+    R = sw.rows
+    policy = MAICBFPolicy(sw.layout, sw.model, cfg, sw.config.agent_radius)
+    policy.load_initial_weights(zero_last_layer=cfg.zero_init and not cfg.init_from)
+    opt = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
+    cap = _Capture(base.command_filter)
+    base.command_filter = cap
+    lay = sw.layout
+    buf = RingBuffer(cfg.buffer, obs=(lay.dim,), u_nb=(lay.n_neighbors, sw.n_input), u_f=(sw.n_input,), modified=())
+    rng = np.random.default_rng(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    obs, _ = venv.reset(seed=[int(s) for s in rng.integers(1 << 30, size=num_envs)])
+    obs = np.asarray(obs).reshape(R, -1)
+    noise = cfg.explore_noise * sw.model.u_limit
+    log = TrainLog(out, resume=False)
+    stats: dict[str, list[float]] = {}
+    t0 = time.perf_counter()
+    bar = None
+    it = range(cfg.steps)
+    if progress:
+        from tqdm import tqdm
+
+        bar = it = tqdm(it, desc=f"ma-icbf vector {num_envs} x {cfg.agents} {cfg.world}", unit="step", file=sys.stderr,
+                        mininterval=2.0)
+
+    def save(name, step):
+        extra = {"step": step, "wall_s": time.perf_counter() - t0, "command": command, "env_steps": step,
+                 "scenes": num_envs, "agent_samples": step * R}
+        policy.save(out / name, extra=extra)
+
+    for step in it:
+        u = policy.act(obs) + rng.normal(0.0, 1.0, (R, sw.n_input)) * noise
+        nb_idx = sw.neighbors()[1]  # the neighbours the observation was written from
+        o_prev = obs
+        obs, rew, term, trunc, info = venv.step(u.reshape(num_envs, cfg.agents, -1))
+        obs = np.asarray(obs).reshape(R, -1)
+        buf.add(obs=o_prev, u_nb=_neighbour_inputs(R, cap.u, nb_idx), u_f=cap.u.astype(np.float32),
+                modified=cap.modified.astype(np.float32))
+        trig = info.get("filter_triggered")
+        if trig is not None:
+            stats.setdefault("frac_filter_triggered", []).append(float(np.mean(trig)))
+        stats.setdefault("frac_filter_modified", []).append(float(cap.modified.mean()))
+        coll = info.get("collision_agent")
+        if coll is not None:
+            stats.setdefault("frac_collided", []).append(float(np.mean(coll)))
+        if step % cfg.update_every == 0 and len(buf) >= cfg.batch:
+            b = buf.sample(cfg.batch, rng)
+            loss, st = icbf_loss(policy.controller, policy.certificate, policy.nominal, torch.from_numpy(b["obs"]),
+                                 torch.from_numpy(b["u_nb"]), lay, policy.A_c, policy.B_c, policy.agent_radius,
+                                 cfg.loss, gen, u_filtered=torch.from_numpy(b["u_f"]),
+                                 modified=torch.from_numpy(b["modified"]) > 0.5,
+                                 progress_gain=policy.progress_gain, progress_speed=policy.progress_speed)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
+            opt.step()
+            for k, v in st.items():
+                if math.isfinite(v):
+                    stats.setdefault(k, []).append(v)
+        done = step + 1
+        if done % cfg.eval_every == 0 or done == cfg.steps:
+            row = {"step": done, "wall_s": round(time.perf_counter() - t0, 1), "agent_samples": done * R}
+            row.update({k: float(np.mean(v)) for k, v in stats.items()})
+            stats.clear()
+            last = policy.controller.head[-1]
+            row["delta_weight_norm"] = float(last.weight.detach().norm())
+            log.append(**row)
+            save("last.pt", done)
+            if bar is not None:
+                bar.write(f"step {done}: loss {row.get('loss', float('nan')):.4f}")
+    save("final.pt", cfg.steps)
+    return policy
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--agents", type=int, default=16)
+    p.add_argument("--envs", type=int, default=8, help="scenes per batch step")
+    p.add_argument("--world", choices=["maze", "empty"], default="maze")
+    p.add_argument("--steps", type=int, default=70_000, help="training steps (each a batch step of the scenes)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch", type=int, default=128)
+    p.add_argument("--update-every", type=int, default=1)
+    p.add_argument("--buffer", type=int, default=50_000)
+    p.add_argument("--eval-every", type=int, default=1000)
+    p.add_argument("--episode-steps", type=int, default=1500)
+    p.add_argument("--explore-noise", type=float, default=0.0)
+    p.add_argument("--w-filter", type=float, default=1.0)
+    p.add_argument("--w-goal-free", type=float, default=1.0)
+    p.add_argument("--zero-init", action="store_true")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", required=True)
+    p.add_argument("--quiet", action="store_true")
+    a = p.parse_args(argv)
+    if min(a.agents, a.envs, a.steps, a.batch, a.update_every, a.buffer, a.eval_every) < 1:
+        p.error("--agents --envs --steps --batch --update-every --buffer --eval-every must be >= 1")
+    torch.set_num_threads(a.threads)
+    d = MAICBFConfig()
+    cfg = MAICBFConfig(agents=a.agents, world=a.world, steps=a.steps, seed=a.seed, batch=a.batch,
+                       update_every=a.update_every, buffer=a.buffer, eval_every=a.eval_every,
+                       episode_steps=a.episode_steps, explore_noise=a.explore_noise, collect_safety="mpc-icbf",
+                       zero_init=a.zero_init,
+                       loss=replace(d.loss, w_filter=a.w_filter, w_goal_free=a.w_goal_free))
+    command = "python -m maicbf_env.learning.ma_icbf_vector " + " ".join(argv if argv is not None else sys.argv[1:])
+    train_vector(cfg, a.out, a.envs, progress=not a.quiet, command=command)
+    print(f"wrote {Path(a.out) / 'final.pt'}, {Path(a.out) / 'log.csv'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
