@@ -8,8 +8,10 @@ Parts (all episodes through ``maicbf_env.runner.rollout``; the policies are the 
 gen      trained with m = 4, 8, 16 agents (maze), tested with n = 256, 512, 1024 in the maze, for
          MA-ICBF (the learned controller + ``ICBFSafetyWrapper`` in "mpc-icbf" mode) and for the learned
          controller alone: MPC-ICBF triggers, deadlocks, collision avoidance %, input violations,
-         reach and success rate (mean and worst over seeds).  Our trigger counts the agent-steps on
-         which the proposal violated a certified constraint row: stricter than the paper's.
+         reach and success rate (mean and worst over seeds).  Two trigger counts: ours
+         (``mpc_icbf_triggers``, agent-steps whose proposal violated a certified constraint row) and
+         the paper's (``paper_triggers``, agent-steps whose 60-step policy rollout predicts a
+         collision with a neighbour; ``learning/paper_pipeline.py``).
 nominal  MA-ICBF (m = 16) against the nominal k(x) + the same wrapper, n = 256 and 1024, maze and empty.
 momentum MA-ICBF (m = 16) with the filter's deadlock momentum as the paper writes it
          (``FilterConfig(momentum="paper")``: w_t = gamma w_{t-1} + eta grad_x c, c = ||u(x; theta_c) -
@@ -37,15 +39,30 @@ from maicbf_env.io import atomic_write_json
 from maicbf_env.learning.losses import state_labels, unsafe_inputs
 from maicbf_env.learning.ma_icbf import load_policy
 from maicbf_env.runner import rollout
-from maicbf_env.scenarios import filter_episode
+from maicbf_env.learning.paper_pipeline import PaperTriggerCounter
+from maicbf_env.scenarios import filter_episode as _filter_episode
 
-KEYS = ["mpc_icbf_triggers", "deadlocks", "collision_avoidance_pct", "input_violations", "reach_rate", "success_rate"]
-WORST = {"mpc_icbf_triggers": max, "deadlocks": max, "collision_avoidance_pct": min, "input_violations": max,
+PAPER_HORIZON = 60  # steps (3 s): the paper trigger's look-ahead (maicbf_env/learning/paper_pipeline.py)
+
+
+def filter_episode(n, world, policy, safety, seed, steps):
+    """``scenarios.filter_episode`` with the paper's trigger counted beside ours (``paper_triggers``:
+    agent-steps whose 60-step policy rollout predicts a collision with a neighbour)."""
+    counter = PaperTriggerCounter(policy, horizon=PAPER_HORIZON)
+    row = _filter_episode(n, world, counter, safety, seed, steps)
+    row["paper_triggers"] = counter.triggers
+    return row
+
+
+KEYS = ["mpc_icbf_triggers", "paper_triggers", "deadlocks", "collision_avoidance_pct", "input_violations", "reach_rate", "success_rate"]
+WORST = {"mpc_icbf_triggers": max, "paper_triggers": max, "deadlocks": max, "collision_avoidance_pct": min, "input_violations": max,
          "reach_rate": min, "success_rate": min}
 
 
 def _agg(rows, key):
-    vals = [r[key] for r in rows]
+    vals = [r[key] for r in rows if r.get(key) is not None]  # (rows of earlier runs lack paper_triggers)
+    if not vals:
+        return float("nan"), float("nan")
     return float(np.mean(vals)), float(WORST[key](vals))
 
 
