@@ -21,7 +21,10 @@ What this module implements (the paper leaves the h^j and the prediction open; t
   neighbours' states, is not predicted; ``mode="hold"`` holds the whole command instead).  Every
   agent is rolled forward the same way (its neighbours' current proposals are the ones they send),
   and agent i is flagged when some sensed neighbour's predicted position comes closer than 2r at
-  some step 1..horizon (or is closer now).  This is the paper's trigger count.
+  some step 0..horizon, or its own comes closer than r to a wall (checked every 5th predicted step;
+  ``walls=False``: agents only).  This is the paper's trigger count.  (With agents only, the
+  pipeline let 6-19 of 1,024 agents hit maze walls in 300 steps: the MPC's steering took agents
+  that no neighbour flagged into walls k(x) then could not brake for.)
 * **The MPC-ICBF** (``PaperMPCICBF``), for the flagged agents only: the decision is the agent's input
   u, held 10 steps (0.5 s, a move-blocked MPC, re-solved every step), then a braking law
   (``brake_gain``: an LQR brake within the limits), sampled in the hold and at the filter's plan
@@ -68,7 +71,7 @@ class PaperConfig:
     alpha: float = 0.2  # discrete ICBF decay: h_c(x+) >= (1 - alpha) h_c(x)
     sqp_iterations: int = 5
     mpc_hold: int = 10  # the MPC's decision u is held this many steps (0.5 s), then the braking backup
-    walls: bool = True  # the sensed wall points are constraints of the MPC too
+    walls: bool = True  # a predicted wall collision triggers too, and the sensed wall points are MPC rows
     momentum: str = "none"  # (rollout reads it: the paper pipeline has no deadlock momentum here)
 
     def __post_init__(self):
@@ -115,27 +118,35 @@ def policy_rollout(model, state: np.ndarray, u0: np.ndarray, aim: np.ndarray, ho
 
 
 def predict_collisions(model, state: np.ndarray, u0: np.ndarray, aim: np.ndarray, agent_radius: float,
-                       horizon: int, mode: str = "closed-loop", sensing_radius: float = np.inf,
-                       ) -> tuple[np.ndarray, np.ndarray]:
+                       horizon: int, mode: str = "closed-loop", sensing_radius: float = np.inf, world=None,
+                       wall_every: int = 5) -> tuple[np.ndarray, np.ndarray]:
     """The paper's trigger: (N,) bool, agent i's rollout comes closer than 2r to a neighbour's (one
-    within ``sensing_radius`` now) at some step 0..horizon; and (N,) the predicted closest distance
-    to a sensed neighbour that could come within 2r in the rollout (inf where none could)."""
+    within ``sensing_radius`` now) at some step 0..horizon, or (``world`` given) closer than r to a
+    wall at one of every ``wall_every``-th predicted steps and the last (the paper's neighbours are
+    agents and obstacles); and (N,) the predicted closest distance to a sensed neighbour that could
+    come within 2r in the rollout (inf where none could)."""
     pos = policy_rollout(model, state, u0, aim, horizon, mode)
     n = pos.shape[1]
     flag = np.zeros(n, dtype=bool)
     dmin = np.full(n, np.inf)
+    wall_flag = np.zeros(n, dtype=bool)
+    if world is not None and len(getattr(world, "walls", ())) and horizon:
+        ts = sorted(set(range(wall_every, horizon + 1, wall_every)) | {horizon})
+        xy = np.ascontiguousarray(pos[ts][..., :2].reshape(-1, 2))
+        wd = world.wall_distance(xy).reshape(len(ts), n)
+        wall_flag = (wd < agent_radius).any(axis=0)
     if n < 2:
-        return flag, dmin
+        return wall_flag, dmin
     reach = float(np.max(np.linalg.norm(pos - pos[0], axis=-1))) if horizon else 0.0
     radius = min(2 * agent_radius + 2 * reach, sensing_radius)
     pairs = cKDTree(pos[0]).query_pairs(radius, output_type="ndarray")
     if len(pairs) == 0:
-        return flag, dmin
+        return wall_flag, dmin
     i, j = pairs[:, 0], pairs[:, 1]
     d = np.linalg.norm(pos[:, i] - pos[:, j], axis=-1).min(axis=0)  # (P,) closest over the rollout
     np.minimum.at(dmin, i, d)
     np.minimum.at(dmin, j, d)
-    flag = dmin < 2 * agent_radius
+    flag = (dmin < 2 * agent_radius) | wall_flag
     return flag, dmin
 
 
@@ -347,7 +358,7 @@ class PaperSafetyWrapper:
         if self._u_prev is None or self._u_prev.shape != u.shape:
             self._u_prev = np.zeros_like(u)
         flag, _ = predict_collisions(sw.model, sw.state, u, aims(sw), sw.config.agent_radius, cfg.horizon,
-                                     cfg.predict, sw.config.sensing_radius)
+                                     cfg.predict, sw.config.sensing_radius, sw.world if cfg.walls else None)
         out = u.copy()
         idx = np.flatnonzero(flag)
         if len(idx):
@@ -396,8 +407,8 @@ class PaperTriggerCounter:
     """Wraps any policy and counts the paper's trigger on its proposals (beside whatever filter runs):
     ``counter.triggers`` agent-steps whose ``horizon``-step rollout predicts a collision."""
 
-    def __init__(self, policy, horizon: int = 60, mode: str = "closed-loop"):
-        self.policy, self.horizon, self.mode = policy, int(horizon), mode
+    def __init__(self, policy, horizon: int = 60, mode: str = "closed-loop", walls: bool = True):
+        self.policy, self.horizon, self.mode, self.walls = policy, int(horizon), mode, bool(walls)
         self.name = getattr(policy, "name", "policy")
         self.triggers, self._swarm = 0, None
 
@@ -419,7 +430,7 @@ class PaperTriggerCounter:
         if sw is None:
             raise RuntimeError("PaperTriggerCounter: bind(env) first (rollout does)")
         flag, _ = predict_collisions(sw.model, sw.state, u, aims(sw), sw.config.agent_radius, self.horizon,
-                                     self.mode, sw.config.sensing_radius)
+                                     self.mode, sw.config.sensing_radius, sw.world if self.walls else None)
         self.triggers += int(flag.sum())
         return u
 
