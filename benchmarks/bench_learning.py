@@ -64,6 +64,23 @@ def measure(m: int, world: str, env_steps: int, updates: int, seed: int = 0) -> 
             "params": sum(p.numel() for p in pol.parameters())}
 
 
+def measure_vector(m: int, world: str, envs: int, steps: int, seed: int = 0) -> dict:
+    """``ma_icbf_vector.train_vector`` (E scenes per training step, filtered, one Adam step each) for
+    ``steps`` training steps: its wall time per step and the 70,000-step projection."""
+    import tempfile
+
+    from maicbf_env.learning.ma_icbf_vector import train_vector
+
+    cfg = MAICBFConfig(agents=m, world=world, steps=steps, seed=seed, update_every=1, eval_every=steps,
+                       collect_safety="mpc-icbf", zero_init=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        train_vector(cfg, tmp, num_envs=envs, progress=False)
+        wall = time.perf_counter() - t0
+    return {"agents": m, "world": world, "envs": envs, "steps": steps, "s_per_step": wall / steps,
+            "agent_samples_per_s": steps * envs * m / wall, "projected_s_70000": 70000 * wall / steps}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--agents", type=int, nargs="+", default=[4, 8, 16])
@@ -71,9 +88,26 @@ def main(argv=None) -> int:
     p.add_argument("--env-steps", type=int, default=600)
     p.add_argument("--updates", type=int, default=60)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--vector-envs", type=int, default=0,
+                   help="time the vector_env trainer instead (E scenes per training step, --env-steps steps)")
     p.add_argument("--out", default=str(Path(__file__).parent / "results" / "bench_learning.json"))
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
+    if a.vector_envs:
+        rows = []
+        print(f"\nMA-ICBF vector_env training throughput, {a.world}, {a.threads} torch thread(s)\n")
+        print("| m | scenes | training steps | s / step | agent samples/s | 70,000 steps | load avg |")
+        print("|---:|---:|---:|---:|---:|---:|---:|")
+        for m in a.agents:
+            load = os.getloadavg()[0]
+            r = measure_vector(m, a.world, a.vector_envs, a.env_steps)
+            r["load_avg_1min"] = load
+            rows.append(r)
+            print(f"| {m} | {a.vector_envs} | {a.env_steps} | {r['s_per_step']:.4f} | {r['agent_samples_per_s']:.0f} | "
+                  f"{r['projected_s_70000'] / 60:.1f} min | {load:.1f} |")
+        atomic_write_json(a.out, {"config": vars(a), "machine": platform.platform(), "vector_rows": rows})
+        print(f"wrote {a.out}")
+        return 0
     rows = []
     for m in a.agents:
         load = os.getloadavg()[0]
