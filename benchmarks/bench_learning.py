@@ -73,10 +73,12 @@ def measure_vector(m: int, world: str, envs: int, steps: int, seed: int = 0) -> 
 
     cfg = MAICBFConfig(agents=m, world=world, steps=steps, seed=seed, update_every=1, eval_every=steps,
                        collect_safety="mpc-icbf", zero_init=True)
+    import csv
+
     with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.perf_counter()
         train_vector(cfg, tmp, num_envs=envs, progress=False)
-        wall = time.perf_counter() - t0
+        with open(Path(tmp) / "log.csv") as f:  # the training loop's own clock (set-up and compile excluded)
+            wall = float(list(csv.DictReader(f))[-1]["wall_s"])
     return {"agents": m, "world": world, "envs": envs, "steps": steps, "s_per_step": wall / steps,
             "agent_samples_per_s": steps * envs * m / wall, "projected_s_70000": 70000 * wall / steps}
 
