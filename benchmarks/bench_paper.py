@@ -39,6 +39,12 @@ from maicbf_env.learning.paper_pipeline import PaperTriggerCounter
 from maicbf_env.runner import rollout
 
 HORIZON = 60
+PAPER_KEYS = ["collision_avoidance_pct", "n_collided_agent", "n_collided_wall", "input_violations", "paper_triggers",
+              "ours_triggers", "reach_rate", "deadlocks", "controller_us_per_agent"]
+ABLATION_KEYS = ["ours_triggers", "paper_triggers", "filter_modified", "filter_correction_sum", "reach_rate", "deadlocks",
+                 "collision_avoidance_pct", "input_violations"]
+MOMENTUM_KEYS = ["momentum_active", "eta_grad_median", "eta_grad_max", "deadlocks", "reach_rate",
+                 "collision_avoidance_pct"]
 
 
 def episode(n, world, policy, safety, seed, steps, options=None, env_extra=None):
@@ -138,9 +144,7 @@ def part_paper(a, out):
                     rows.append(r)
                     atomic_write_json(Path(a.out), out)
                     print(f"  paper {world} n={n} {safety} s{s}: {r['wall']:.0f} s", file=sys.stderr, flush=True)
-    keys = ["collision_avoidance_pct", "n_collided", "input_violations", "paper_triggers", "ours_triggers",
-            "reach_rate", "deadlocks", "controller_us_per_agent"]
-    table(rows, ["world", "n_agents", "mode", "steps"], keys,
+    table(rows, ["world", "n_agents", "mode", "steps"], PAPER_KEYS,
           f"The paper's pipeline, MA-ICBF m=16 (paper trigger horizon {HORIZON} steps = 3 s)")
 
 
@@ -159,9 +163,7 @@ def part_ablation(a, out):
                     rows.append(r)
                     atomic_write_json(Path(a.out), out)
                     print(f"  ablation {world} n={n} {name} s{s}: {r['wall']:.0f} s", file=sys.stderr, flush=True)
-    keys = ["ours_triggers", "paper_triggers", "filter_modified", "filter_correction_sum", "reach_rate", "deadlocks",
-            "collision_avoidance_pct", "input_violations"]
-    table(rows, ["world", "n_agents", "method", "steps"], keys, "The network's work: ablation through the sound filter")
+    table(rows, ["world", "n_agents", "method", "steps"], ABLATION_KEYS, "The network's work: ablation through the sound filter")
 
 
 def part_momentum(a, out):
@@ -177,8 +179,7 @@ def part_momentum(a, out):
                 rows.append(r)
                 atomic_write_json(Path(a.out), out)
                 print(f"  momentum {label} n={n} {kind} s{s}: {r['wall']:.0f} s", file=sys.stderr, flush=True)
-    keys = ["momentum_active", "eta_grad_median", "eta_grad_max", "deadlocks", "reach_rate", "collision_avoidance_pct"]
-    table(rows, ["case", "n_agents", "momentum", "steps"], keys,
+    table(rows, ["case", "n_agents", "momentum", "steps"], MOMENTUM_KEYS,
           "Deadlock momentum: the paper's grad_x c(x; theta) from the m=16 network vs the geometric one")
 
 
@@ -196,7 +197,23 @@ def main(argv=None) -> int:
     p.add_argument("--swap-steps", type=int, default=1500)
     p.add_argument("--momentum-seeds", type=int, default=3)
     p.add_argument("--out", default=str(Path(__file__).parent / "results" / "bench_paper.json"))
+    p.add_argument("--tables", nargs="+", default=None, help="print the tables of these result files and exit")
     a = p.parse_args(argv)
+    if a.tables:
+        import json
+
+        rows = {"paper": [], "ablation": [], "momentum": []}
+        for f in a.tables:
+            d = json.loads(Path(f).read_text())
+            for k in rows:
+                rows[k] += d.get(k, [])
+        if rows["paper"]:
+            table(rows["paper"], ["world", "n_agents", "mode", "steps"], PAPER_KEYS, "The paper's pipeline, MA-ICBF m=16")
+        if rows["ablation"]:
+            table(rows["ablation"], ["world", "n_agents", "method", "steps"], ABLATION_KEYS, "Ablation")
+        if rows["momentum"]:
+            table(rows["momentum"], ["case", "n_agents", "momentum", "steps"], MOMENTUM_KEYS, "Deadlock momentum")
+        return 0
     torch.set_num_threads(1)
     out = {"config": vars(a), "machine": platform.platform(), "started": time.strftime("%Y-%m-%d %H:%M:%S")}
     t0 = time.perf_counter()
