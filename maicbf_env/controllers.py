@@ -34,6 +34,10 @@ def air_band(arena_height: float, agent_radius: float) -> tuple[float, float]:
     return lo, hi
 
 
+def _sigmoid(v):
+    return 1.0 / (1.0 + np.exp(-v))
+
+
 def fitted_spread_coefficients(world: str = "maze") -> np.ndarray:
     """The 10 numbers of the ES-fitted spread rule (a_0, a_1, b_1, ..., a_4, b_4, beta), read from the
     shipped checkpoint ``ma-icbf_{world}_m64.pt`` where they were stored (torch needed to read it).
@@ -228,9 +232,8 @@ class NominalPolicy(EnvPolicy):
             k = np.arange(1, 5)
             kp = phi[:, None] * k
             f = np.concatenate([np.ones((len(phi), 1)), np.stack([np.cos(kp), np.sin(kp)], -1).reshape(len(phi), -1)], 1)
-            sig = (lambda v: 1.0 / (1.0 + np.exp(-v)))
-            w = sig(10.0 * a[-1])
-            frac = (1 - w) * sig(10.0 * (f @ a[:-1])) + w * s
+            w = _sigmoid(10.0 * a[-1])
+            frac = (1 - w) * _sigmoid(10.0 * (f @ a[:-1])) + w * s
         goal_err = self.layout.goal_error(obs).astype(float)
         transit = in_transit(wp, goal_err, self.until)
         own_z = goals_z + goal_err[:, 2]
