@@ -60,6 +60,12 @@ def _filter_config(safety):
     """None | mode string | FilterConfig | dict of FilterConfig options -> FilterConfig or None."""
     if safety is None or safety is False or safety == "off":
         return None
+    if isinstance(safety, str) and safety in ("paper", "paper+backstop"):
+        from .learning.paper_pipeline import PaperConfig  # the paper's own pipeline (not the sound filter)
+
+        return PaperConfig(mode=safety)
+    if type(safety).__name__ == "PaperConfig":
+        return safety
     from .wrappers import FilterConfig  # the filter is optional to a rollout: import it only when asked
 
     if isinstance(safety, FilterConfig):
@@ -120,11 +126,16 @@ def make_env(env_or_kwargs, safety=None, render: bool = False):
     if config is not None:
         from .wrappers import ICBFSafetyWrapper
 
-        if isinstance(env, ICBFSafetyWrapper):
-            raise ValueError("the env is already wrapped in ICBFSafetyWrapper: pass safety=None")
-        # momentum="paper" is refused without its hook: rollout sets the policy's right after
-        hook = _hook_set_by_rollout if (config.momentum == "paper" and config.deadlock_momentum) else None
-        env = ICBFSafetyWrapper(env, config=config, momentum_gradient=hook)
+        if isinstance(env, ICBFSafetyWrapper) or hasattr(env, "filter_actions"):
+            raise ValueError("the env is already wrapped in a safety filter: pass safety=None")
+        if type(config).__name__ == "PaperConfig":
+            from .learning.paper_pipeline import PaperSafetyWrapper
+
+            env = PaperSafetyWrapper(env, config)
+        else:
+            # momentum="paper" is refused without its hook: rollout sets the policy's right after
+            hook = _hook_set_by_rollout if (config.momentum == "paper" and config.deadlock_momentum) else None
+            env = ICBFSafetyWrapper(env, config=config, momentum_gradient=hook)
     return env, built
 
 
@@ -144,7 +155,10 @@ def rollout(env_or_kwargs, policy, safety=None, steps: int | None = None, seed: 
     policy: a ``BatchPolicy``, a registered name (``"nominal"``...), an SB3 model, a torch module or
         a callable on arrays or dicts (``maicbf_env.policies.as_policy``).
     safety: None (the env as given), ``"mpc-icbf"``, ``"nn+mpc"``, a ``FilterConfig`` or a dict of its
-        options: wraps the env in ``ICBFSafetyWrapper``.
+        options: wraps the env in ``ICBFSafetyWrapper``.  ``"paper"`` / ``"paper+backstop"`` (or a
+        ``learning.paper_pipeline.PaperConfig``): the paper's own pipeline (the NN alone until its
+        rollout predicts a collision, then the paper's MPC-ICBF; not the sound filter), without or
+        with the sound filter after it; its triggers are ``filter_counters["paper_triggers"]``.
     steps: at most this many steps (default: until the env truncates, at its ``max_steps``).
     progress: a progress bar with an ETA on stderr. None (default): shown once the episode has run
         for ``PROGRESS_DELAY_S`` seconds (short episodes print nothing) when stderr is a terminal or
@@ -257,6 +271,8 @@ def _rollout_scenes(env_or_kwargs, policy, safety, steps, seed, options, progres
         if env.unwrapped.autoreset:
             raise ValueError("rollout needs a vector_env built with autoreset=False (one episode per scene)")
     config = _filter_config(safety)
+    if type(config).__name__ == "PaperConfig":
+        raise ValueError("safety='paper' runs one scene at a time (num_envs=None)")
     if config is not None:
         from .wrappers import ICBFSafetyWrapper
 
