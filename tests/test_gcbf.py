@@ -3,7 +3,6 @@ the refinement never increases the violation, and the sensing graph is O(N) (no 
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
@@ -114,22 +113,15 @@ def test_sensing_graph_is_linear_in_n_and_never_n_by_n():
         assert t.numel() <= 1024 * M * layout.n_state  # O(N K) storage: no (N, N) object anywhere
     # every in-edge is a sensed member within the radius; there are at most K + Kw per agent
     assert bool((g.dist[g.mask] <= 1.0 + 1e-6).all())
-    # building it (and the CBF on it) costs O(N): 4x the agents, well under 16x the time
+    # O(N): 4x the agents give exactly 4x the graph and one barrier value per agent (the speed
+    # itself is measured by benchmarks/bench_cbf_baselines.py, not in a timed test)
     net = _net(env)
-    big = torch.from_numpy(np.tile(obs, (4, 1)))
-    small = torch.from_numpy(obs)
-
-    def cost(o):
-        best = float("inf")
-        for _ in range(3):
-            t = time.perf_counter()
-            with torch.no_grad():
-                net.barrier(gcbf.sensing_graph(layout, o, 1.0))
-            best = min(best, time.perf_counter() - t)
-        return best
-
-    cost(small)
-    assert cost(big) < 10.0 * cost(small)
+    big = gcbf.sensing_graph(layout, torch.from_numpy(np.tile(obs, (4, 1))), 1.0)
+    for a, b in ((g.rel, big.rel), (g.mask, big.mask), (g.dist, big.dist)):
+        assert b.numel() == 4 * a.numel()
+    with torch.no_grad():
+        h_small, h_big = net.barrier(g), net.barrier(big)
+    assert h_big.shape[0] == 4 * h_small.shape[0] == 4 * 1024
 
 
 class _Shapes:
