@@ -46,6 +46,20 @@ class _TimedPolicy:
         return out
 
 
+def _make_policy(cell: Cell, env, kwargs: dict):
+    """The cell's policy, and the world its checkpoint was trained in.  A learned method with no
+    checkpoint for this world (MAPPO and InforMARL as published ship the empty world's only) runs
+    its empty-world checkpoint, and the row says so (``checkpoint_world``)."""
+    from ..policies import make
+
+    try:
+        return make(cell.policy, env, **kwargs), kwargs.get("world", "")
+    except FileNotFoundError:
+        if not cell.learned or kwargs.get("world") in (None, "empty"):
+            raise
+        return make(cell.policy, env, **{**kwargs, "world": "empty"}), "empty"
+
+
 def _env_kwargs(cell: Cell) -> dict:
     kw = dict(n_agents=cell.n_agents, world=cell.world)
     if cell.steps is not None:
@@ -64,7 +78,6 @@ def run_cell(cell: Cell | dict, frame_every: int = 0) -> dict:
     """Run one cell; never raises for the method's failures: returns a record
     ``{"key", "cell", "row", "step_ms"}`` (``row["status"]`` is "ok" or "error" with ``row["error"]``).
     ``frame_every`` > 0 also returns ``"frames"`` (for a GIF)."""
-    from ..policies import make
     from ..runner import make_env, rollout
 
     if isinstance(cell, dict):
@@ -85,7 +98,10 @@ def run_cell(cell: Cell | dict, frame_every: int = 0) -> dict:
     try:
         _single_thread()
         env, _ = make_env(_env_kwargs(cell), None if safety == "off" else safety, render=frame_every > 0)
-        policy = _TimedPolicy(make(cell.policy, env, **kwargs))
+        pol, ckpt_world = _make_policy(cell, env, kwargs)
+        policy = _TimedPolicy(pol)
+        if cell.learned:
+            row["checkpoint_world"] = ckpt_world
         _single_thread()  # a learned method may have just imported torch
         filter_s: list[float] = []
         on_step = (lambda t, res: filter_s.append(env.last_filter_time)) if safety != "off" else None
@@ -156,7 +172,6 @@ def run_cells(cells: list[Cell | dict]) -> list[dict]:
     may then differ in the last bits from a single cell's; a random policy draws one stream for the
     batch).  Timings are each scene's share of the batch.  Never raises: on a failure of the batch
     every cell is run alone."""
-    from ..policies import make
     from ..runner import rollout
     from ..vector_env import vector_env
 
@@ -177,7 +192,8 @@ def run_cells(cells: list[Cell | dict]) -> list[dict]:
             from ..wrappers import ICBFSafetyWrapper
 
             env = ICBFSafetyWrapper(env, mode=safety)
-        policy = _TimedPolicy(make(first.policy, env, **kwargs))
+        pol, ckpt_world = _make_policy(first, env, kwargs)
+        policy = _TimedPolicy(pol)
         _single_thread()
         filter_s: list[float] = []
         on_step = (lambda t, res: filter_s.append(env.last_filter_time)) if safety != "off" else None
@@ -206,6 +222,8 @@ def run_cells(cells: list[Cell | dict]) -> list[dict]:
         row["step_ms_p95"] = float(np.percentile(step_ms, 95)) if len(step_ms) else float("nan")
         row["step_ms_max"] = float(step_ms.max()) if len(step_ms) else float("nan")
         row["batched_scenes"] = E
+        if cell.learned:
+            row["checkpoint_world"] = ckpt_world
         row["cell_wall_s"] = wall
         records.append({"key": cell.key, "cell": cell.as_dict(), "row": row,
                         "step_ms": [round(float(v), 4) for v in step_ms]})
