@@ -62,10 +62,11 @@ from torch.nn.utils.parametrizations import spectral_norm
 
 from maicbf_env.dynamics import make_model
 from maicbf_env.env import parallel_env
-from maicbf_env.learning.cbf_common import (Members, SnapshotBuffer, check_env_fits, checkpoint_note,
-                                            gather_neighbour_actions, load_optimizer_state, members_from_obs,
-                                            neighbour_indices, optimizer_state, reference_action, refine_actions,
-                                            shipped_checkpoint, sparse_apply, state_scale, step_members)
+from maicbf_env.learning.cbf_common import (FlatMembers, FlatStep, Members, SnapshotBuffer, check_env_fits,
+                                            checkpoint_note, flatten_members, frozen, gather_neighbour_actions,
+                                            load_optimizer_state, members_from_obs, neighbour_indices,
+                                            optimizer_state, reference_action, refine_actions, segment_softmax,
+                                            segment_sum, shipped_checkpoint, sparse_apply, state_scale, step_members)
 from maicbf_env.learning.checkpoint import CheckpointError, load_checkpoint, load_state, save_checkpoint
 from maicbf_env.learning.encoders import mlp
 from maicbf_env.learning.training import TrainLog, base_parser, evaluate, positive_float, positive_int
@@ -204,6 +205,16 @@ class GraphLayer(nn.Module):
         aggr = (a.unsqueeze(-1) * msg).sum(-2)
         return self.gamma(torch.cat([aggr, x_i], dim=-1))
 
+    def forward_flat(self, x_i: torch.Tensor, x_j: torch.Tensor, e: torch.Tensor, owner: torch.Tensor) -> torch.Tensor:
+        """``forward`` on flat edges: x_i (R, node), x_j (P, node), e (P, edge), owner (P,) -> (R, feat);
+        the softmax and the sum over each agent's in-edges are segment operations (the padded
+        ``forward``'s result up to rounding)."""
+        R = x_i.shape[0]
+        msg = self.phi(torch.cat([x_i[owner], x_j, e], dim=-1))
+        a = segment_softmax(self.gate(msg).squeeze(-1), owner, R)
+        aggr = segment_sum(a.unsqueeze(-1) * msg, owner, R)
+        return self.gamma(torch.cat([aggr, x_i], dim=-1))
+
 
 class GcbfModel(nn.Module):
     """CBF GNN + controller GNN + the fixed geometry (scales, thresholds, discrete model)."""
@@ -238,6 +249,20 @@ class GcbfModel(nn.Module):
         """The controller's output, in units of the input limits."""
         x_i, x_j = self._nodes(g)
         feat = self.actor_layer(x_i, x_j, g.rel / self.scale, g.mask)
+        return self.actor_head(torch.cat([feat, u_ref / self.u_limit], dim=-1))
+
+    # the acting path on flat edges (the present in-edges only; FlatMembers)
+    def _flat_nodes(self, is_wall: torch.Tensor, n_rows: int, dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        return torch.zeros(n_rows, 1, dtype=dtype), is_wall.to(dtype).unsqueeze(-1)
+
+    def barrier_flat(self, rel: torch.Tensor, fm: FlatMembers) -> torch.Tensor:
+        """h per agent from flat edges ``rel`` (P, n) (fm: owners and kinds)."""
+        x_i, x_j = self._flat_nodes(fm.is_wall, fm.n_rows, rel.dtype)
+        return self.cbf_head(self.cbf_layer.forward_flat(x_i, x_j, rel / self.scale, fm.owner)).squeeze(-1)
+
+    def residual_flat(self, fm: FlatMembers, u_ref: torch.Tensor) -> torch.Tensor:
+        x_i, x_j = self._flat_nodes(fm.is_wall, fm.n_rows, fm.rel.dtype)
+        feat = self.actor_layer.forward_flat(x_i, x_j, fm.rel / self.scale, fm.owner)
         return self.actor_head(torch.cat([feat, u_ref / self.u_limit], dim=-1))
 
     def action(self, u_ref: torch.Tensor, res: torch.Tensor) -> torch.Tensor:
@@ -316,33 +341,45 @@ class GcbfPolicy(PolicyBase):
         if seed is not None:
             self.gen.manual_seed(int(seed))
 
+    def flat_violation(self, obs_t: torch.Tensor, fm: FlatMembers, h: torch.Tensor, u_ref: torch.Tensor):
+        """residual -> relu(-h_dot - alpha h) per agent on flat edges (``FlatStep``: the one-step
+        prediction is affine in the agent's own input, built once): ``h_dot_violation`` up to rounding."""
+        net = self.net
+        step = FlatStep(self.layout, net.A, net.B, self.layout.own_state(obs_t), fm)
+
+        def fn(r: torch.Tensor) -> torch.Tensor:
+            rel, _ = step(net.action(u_ref, r))
+            h_dot = (net.barrier_flat(rel, fm) - h) / net.model.dt
+            return torch.relu(-h_dot - net.cfg.alpha * h)
+        return fn
+
     def act(self, obs: np.ndarray) -> np.ndarray:
+        """Batched over all agents on flat edges (no per-agent Python, no N x N object); the agents
+        whose condition fails under k(x) refine their residual together, at most ``refine_iters``
+        Adam steps, each on its own input."""
         obs = np.asarray(obs, dtype=np.float32)
         obs_t = torch.from_numpy(obs)
         u_ref = torch.from_numpy(reference_action(self.model, self.layout, obs).astype(np.float32))
         net = self.net
-        with torch.no_grad():
-            g = net.graph(obs_t)
-            h = net.barrier(g)
-            res = net.residual(g, u_ref)
+        self.last_info = {"refined_agents": 0, "iterations": 0}
+        with frozen(net), torch.no_grad():
+            fm = flatten_members(net.graph(obs_t))
+            res = net.residual_flat(fm, u_ref)
             if not self.refine or self.refine_iters <= 0:
                 return self._limit(net.action(u_ref, res))
+            h = net.barrier_flat(fm.rel, fm)
             # agents whose condition holds under the nominal input keep it (GCBF.apply)
-            nominal_ok = net.h_dot_violation(obs_t, g, h, net.action(u_ref, torch.zeros_like(res))) <= 0
+            nominal_ok = self.flat_violation(obs_t, fm, h, u_ref)(torch.zeros_like(res)) <= 0
             res = torch.where(nominal_ok.unsqueeze(-1), torch.zeros_like(res), res)
-        rows = torch.nonzero(~nominal_ok).squeeze(-1)
-        self.last_info = {"refined_agents": 0, "iterations": 0}
-        if len(rows):
-            o, gs, hs, ur = obs_t[rows], g.select(rows), h[rows], u_ref[rows]
-
-            def violation(r: torch.Tensor) -> torch.Tensor:
-                return net.h_dot_violation(o, gs, hs, net.action(ur, r))
-
-            sub, info = refine_actions(res[rows], violation, self.refine_iters, net.cfg.refine_lr, optimizer="adam",
-                                       noise=net.cfg.refine_noise, generator=self.gen)
-            res = res.clone()
-            res[rows] = sub
-            self.last_info = {k: v for k, v in info.items() if not torch.is_tensor(v)}
+            rows = torch.nonzero(~nominal_ok).squeeze(-1)
+            if len(rows):
+                sub_fm, _ = fm.subset(~nominal_ok)
+                fn = self.flat_violation(obs_t[rows], sub_fm, h[rows], u_ref[rows])
+                sub, info = refine_actions(res[rows], fn, self.refine_iters, net.cfg.refine_lr, optimizer="adam",
+                                           noise=net.cfg.refine_noise, generator=self.gen)
+                res = res.clone()
+                res[rows] = sub
+                self.last_info = {k: v for k, v in info.items() if not torch.is_tensor(v)}
         return self._limit(net.action(u_ref, res).detach())
 
     def _limit(self, u: torch.Tensor) -> np.ndarray:

@@ -55,9 +55,10 @@ from torch import nn
 
 from maicbf_env.dynamics import make_model
 from maicbf_env.env import parallel_env
-from maicbf_env.learning.cbf_common import (Members, check_env_fits, checkpoint_note, gather_neighbour_actions,
-                                            load_optimizer_state, member_labels, members_from_obs, neighbour_indices,
-                                            optimizer_state, reference_action, refine_actions, shipped_checkpoint,
+from maicbf_env.learning.cbf_common import (FlatMembers, FlatStep, Members, check_env_fits, checkpoint_note,
+                                            flatten_members, frozen, gather_neighbour_actions, load_optimizer_state,
+                                            member_labels, members_from_obs, neighbour_indices, optimizer_state,
+                                            reference_action, refine_actions, segment_sum, shipped_checkpoint,
                                             sparse_apply, state_scale, step_members)
 from maicbf_env.learning.checkpoint import CheckpointError, load_checkpoint, load_state, save_checkpoint
 from maicbf_env.learning.encoders import PointNet, mlp
@@ -167,6 +168,13 @@ def member_features(geo: _Geometry, m: Members) -> torch.Tensor:
     return torch.cat([m.rel / geo.scale, kind.unsqueeze(-1), (d - r).unsqueeze(-1) / geo.scale[0]], dim=-1)
 
 
+def flat_features(geo: _Geometry, rel: torch.Tensor, dist: torch.Tensor, is_wall: torch.Tensor) -> torch.Tensor:
+    """``member_features`` of flat (present) members: (P, n), (P,), (P,) -> (P, n + 2)."""
+    r = torch.where(is_wall, torch.tensor(geo.wall_thr[0]), torch.tensor(geo.agent_thr[0]))
+    return torch.cat([rel / geo.scale, is_wall.to(rel.dtype).unsqueeze(-1), ((dist - r) / geo.scale[0]).unsqueeze(-1)],
+                     dim=-1)
+
+
 class BarrierNet(nn.Module):
     """h per member: 1x1 conv stack 64-128-64-1 (ReLU), masked to 0 beyond the radius."""
 
@@ -227,6 +235,20 @@ class MacbfModel(nn.Module):
 
     def labels(self, m: Members):
         return member_labels(m, agent=self.geo.agent_thr, wall=self.geo.wall_thr)
+
+    # the acting path on flat members (the present ones only: no padded slot is computed)
+    def barrier_flat(self, rel: torch.Tensor, dist: torch.Tensor, is_wall: torch.Tensor) -> torch.Tensor:
+        return self.cbf.net(flat_features(self.geo, rel, dist, is_wall)).squeeze(-1)
+
+    def action_flat(self, obs: torch.Tensor, fm: FlatMembers, u_ref: torch.Tensor) -> torch.Tensor:
+        """``action`` from flat members: the masked max-pool as a per-owner ``amax``."""
+        feats = self.actor.points.net(flat_features(self.geo, fm.rel, fm.dist, fm.is_wall))
+        d = self.actor.points.out_dim
+        pooled = feats.new_full((fm.n_rows, d), float("-inf")).scatter_reduce(
+            0, fm.owner.unsqueeze(-1).expand(-1, d), feats, "amax", include_self=True)
+        pooled = torch.where(torch.isfinite(pooled), pooled, torch.zeros_like(pooled))  # no member: zeros
+        out = self.actor.head(torch.cat([pooled, own_error(self.layout, obs, self.geo.scale)], dim=-1))
+        return u_ref + out * self.u_limit
 
     def derivative(self, obs, m: Members, h, u, u_nb=None) -> tuple[torch.Tensor, Members]:
         nxt = step_members(self.layout, self.A, self.B, obs, m, u, u_nb)
@@ -299,22 +321,43 @@ class MacbfPolicy(PolicyBase):
             return torch.relu(-deriv * m.mask).sum(-1)
         return fn
 
+    def flat_violation(self, obs_t: torch.Tensor, fm: FlatMembers, h_flat: torch.Tensor):
+        """``violation`` on flat members (the refining agents' present members, P rows): the
+        one-step prediction is affine in u_i (``FlatStep``, built once), so each refinement step is
+        one barrier pass over P rows and one per-owner sum.  Equal to ``violation`` up to rounding."""
+        net = self.net
+        step = FlatStep(self.layout, net.A, net.B, self.layout.own_state(obs_t), fm)
+        decay = net.model.dt * net.cfg.alpha * h_flat
+
+        def fn(u: torch.Tensor) -> torch.Tensor:
+            rel, dist = step(u)
+            deriv = net.barrier_flat(rel, dist, fm.is_wall) - h_flat + decay
+            return segment_sum(torch.relu(-deriv), fm.owner, fm.n_rows)
+        return fn
+
     def act(self, obs: np.ndarray) -> np.ndarray:
+        """Batched over all agents on flat members (no per-agent Python, no N x N object); the
+        refinement runs ``refine_loops`` (bounded) gradient steps for the agents not all-safe, all
+        together, each on its own input."""
         obs = np.asarray(obs, dtype=np.float32)
         obs_t = torch.from_numpy(obs)
         u_ref = torch.from_numpy(reference_action(self.model, self.layout, obs).astype(np.float32))
-        with torch.no_grad():
-            m = self.net.members(obs_t)
-            h = self.net.barrier(m)
-            u = self.net.action(obs_t, m, u_ref)
-        if self.refine and self.refine_loops > 0:
-            _, safe = self.net.labels(m)
+        net = self.net
+        with frozen(net), torch.no_grad():
+            m = net.members(obs_t)
+            fm = flatten_members(m)
+            h_flat = net.barrier_flat(fm.rel, fm.dist, fm.is_wall)
+            u = net.action_flat(obs_t, fm, u_ref)
+            self.last_info = {"refined_agents": 0, "iterations": 0}
+            if not (self.refine and self.refine_loops > 0):
+                return u.double().numpy()
+            _, safe = net.labels(m)
             active = ~(~m.mask | safe).all(dim=-1)  # MA-CBF refines only when not everything is safe
             rows = torch.nonzero(active).squeeze(-1)
-            self.last_info = {"refined_agents": 0, "iterations": 0}
             if len(rows):  # only the agents that refine pay for it
-                sub, info = refine_actions(u[rows], self.violation(obs_t[rows], m.select(rows), h[rows]),
-                                           self.refine_loops, self.net.cfg.refine_lr, optimizer="sgd")
+                sub_fm, sel = fm.subset(active)  # their present members, renumbered 0..R-1
+                fn = self.flat_violation(obs_t[rows], sub_fm, h_flat[sel])
+                sub, info = refine_actions(u[rows], fn, self.refine_loops, net.cfg.refine_lr, optimizer="sgd")
                 u = u.clone()
                 u[rows] = sub
                 self.last_info = {k: v for k, v in info.items() if not torch.is_tensor(v)}

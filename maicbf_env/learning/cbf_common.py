@@ -32,6 +32,7 @@ from maicbf_env.obs import ObsLayout
 from .buffer import RingBuffer
 
 __all__ = ["Members", "members_from_obs", "step_members", "member_labels", "gather_neighbour_actions",
+           "FlatMembers", "flatten_members", "FlatStep", "segment_sum", "segment_softmax", "frozen",
            "state_scale", "sparse_apply", "SnapshotBuffer", "neighbour_indices", "refine_actions", "reference_action",
            "optimizer_state", "load_optimizer_state", "shipped_checkpoint", "check_env_fits"]
 
@@ -111,6 +112,100 @@ def step_members(layout: ObsLayout, A: torch.Tensor, B: torch.Tensor, obs: torch
     rel = torch.where(members.mask.unsqueeze(-1), rel, torch.zeros_like(rel))
     dist = torch.where(members.mask, _dist(layout, rel), torch.full_like(rel[..., 0], float("inf")))
     return Members(rel=rel, mask=members.mask, is_wall=members.is_wall, dist=dist)
+
+
+@dataclass
+class FlatMembers:
+    """The *present* members of R agents as P flat rows (no padded slots): what the test-time
+    refinement iterates on, so each of its gradient steps costs O(edges), not O(R (K + Kw))."""
+
+    rel: torch.Tensor  # (P, n) x_member - x_owner
+    dist: torch.Tensor  # (P,) centre distance
+    is_wall: torch.Tensor  # (P,) bool
+    owner: torch.Tensor  # (P,) long, row in [0, R)
+    slot: torch.Tensor  # (P,) long, column in the padded (R, M) layout
+    n_rows: int  # R
+
+    def take(self, padded: torch.Tensor) -> torch.Tensor:
+        """(R, M, ...) padded per-member values -> (P, ...) at the present members."""
+        return padded[self.owner, self.slot]
+
+    def subset(self, active: torch.Tensor) -> tuple["FlatMembers", torch.Tensor]:
+        """The members of the agents with ``active`` (R,) True, their owners renumbered 0..R'-1 in
+        row order; also returns the boolean selector of those members' flat rows (P,)."""
+        sel = active[self.owner]
+        remap = torch.cumsum(active.long(), 0) - 1
+        return FlatMembers(rel=self.rel[sel], dist=self.dist[sel], is_wall=self.is_wall[sel], owner=remap[self.owner[sel]],
+                           slot=self.slot[sel], n_rows=int(active.sum())), sel
+
+
+def flatten_members(m: Members) -> FlatMembers:
+    """Members (R, M, ...) -> their present rows (one ``nonzero``, done once per refinement)."""
+    owner, slot = torch.nonzero(m.mask, as_tuple=True)
+    return FlatMembers(rel=m.rel[owner, slot], dist=m.dist[owner, slot], is_wall=m.is_wall[slot], owner=owner,
+                       slot=slot, n_rows=int(m.mask.shape[0]))
+
+
+class FlatStep:
+    """``step_members`` on flat members as the affine map of the owner's own input it is (the
+    neighbours' inputs held at zero, the decentralized refinement): ``rel' = base - (B u_i)[owner] * keep``
+    with ``base`` (the prediction at u_i = 0) computed once; ``keep`` zeroes a wall member's vertical
+    offset.  Equal to ``step_members(..., u_nb=None)`` at the present members."""
+
+    def __init__(self, layout: ObsLayout, A: torch.Tensor, B: torch.Tensor, own: torch.Tensor, fm: FlatMembers):
+        self.layout, self.B, self.owner = layout, B, fm.owner
+        self.pos = list(layout.pos_idx)
+        wall = fm.is_wall.unsqueeze(-1)
+        eye = torch.eye(A.shape[0], dtype=A.dtype)
+        base_a = fm.rel @ A.T
+        base_w = fm.rel - own[fm.owner] @ (A - eye).T
+        keep = torch.ones_like(fm.rel)
+        if layout.pos_dim == 3:  # walls are full height: no vertical offset
+            base_w[:, self.pos[2]] = 0.0
+            keep = torch.where(wall, keep.index_fill(1, torch.tensor([self.pos[2]]), 0.0), keep)
+        self.base = torch.where(wall, base_w, base_a)
+        self.keep = keep
+
+    def __call__(self, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        rel = self.base - (u @ self.B.T)[self.owner] * self.keep
+        return rel, torch.linalg.vector_norm(rel[:, self.pos], dim=-1)
+
+
+def segment_sum(x: torch.Tensor, owner: torch.Tensor, n_rows: int) -> torch.Tensor:
+    """Sum of flat rows (P, ...) per owner -> (R, ...); owners without rows get 0 (differentiable)."""
+    return x.new_zeros((n_rows, *x.shape[1:])).index_add(0, owner, x)
+
+
+def segment_softmax(g: torch.Tensor, owner: torch.Tensor, n_rows: int) -> torch.Tensor:
+    """Softmax of flat scores g (P,) over each owner's rows (the padded softmax over present slots)."""
+    gmax = g.new_full((n_rows,), float("-inf")).scatter_reduce(0, owner, g.detach(), "amax", include_self=True)
+    e = torch.exp(g - gmax[owner])
+    return e / segment_sum(e, owner, n_rows)[owner]
+
+
+class frozen:
+    """Context: the module's parameters stop requiring gradients (the refinement differentiates
+    with respect to the actions only: no weight gradients computed or accumulated), and
+    parametrized weights (GCBF's spectral norm) are computed once for the whole block."""
+
+    def __init__(self, module: torch.nn.Module):
+        self.module = module
+
+    def __enter__(self):
+        from torch.nn.utils import parametrize
+
+        self.flags = [(p, p.requires_grad) for p in self.module.parameters()]
+        for p, _ in self.flags:
+            p.requires_grad_(False)
+        self.cache = parametrize.cached()
+        self.cache.__enter__()
+        return self.module
+
+    def __exit__(self, *exc):
+        self.cache.__exit__(*exc)
+        for p, flag in self.flags:
+            p.requires_grad_(flag)
+        return False
 
 
 def member_labels(members: Members, agent: tuple[float, float], wall: tuple[float, float]
