@@ -61,12 +61,12 @@ from torch import nn
 from torch.nn.utils.parametrizations import spectral_norm
 
 from maicbf_env.dynamics import make_model
-from maicbf_env.env import parallel_env
 from maicbf_env.learning.cbf_common import (FlatMembers, FlatStep, Members, SnapshotBuffer, check_env_fits,
                                             checkpoint_note, flatten_members, frozen, gather_neighbour_actions,
-                                            load_optimizer_state, members_from_obs, neighbour_indices,
-                                            optimizer_state, reference_action, refine_actions, segment_softmax,
-                                            segment_sum, shipped_checkpoint, sparse_apply, state_scale, step_members)
+                                            load_optimizer_state, members_from_obs,
+                                            optimizer_state, reference_action, refine_actions, scene_neighbour_indices,
+                                            segment_softmax, segment_sum, shipped_checkpoint, sparse_apply,
+                                            state_scale, step_members)
 from maicbf_env.learning.checkpoint import CheckpointError, load_checkpoint, load_state, save_checkpoint
 from maicbf_env.learning.encoders import mlp
 from maicbf_env.learning.training import TrainLog, base_parser, evaluate, positive_float, positive_int
@@ -85,6 +85,9 @@ class GcbfConfig:
     ``env/simple_drone.py``) unless noted."""
 
     n_agents: int = 16
+    # training scenes stepped as one batch (maicbf_env.vector_env): each array step adds n_envs
+    # snapshots to the buffer; n_envs = 1 is the single-scene training exactly (checked: weight hash)
+    n_envs: int = 1
     world: str = "maze"
     dynamics: str = "quadrotor"
     # SimpleDrone: 16 agents in 2 m with 0.05 m drones = 16 in 4 m at our 0.1 m (1.0 agents per m^2)
@@ -137,7 +140,7 @@ class GcbfConfig:
     eval_steps: int = 1000
 
     def validate(self) -> "GcbfConfig":
-        for f in ("n_agents", "episode_steps", "steps", "update_every", "inner_iter", "batch_snapshots",
+        for f in ("n_agents", "n_envs", "episode_steps", "steps", "update_every", "inner_iter", "batch_snapshots",
                   "buffer_size", "refine_iters", "phi_dim", "feat_dim", "log_every", "eval_agents", "eval_steps"):
             v = getattr(self, f)
             if not isinstance(v, (int, np.integer)) or v < 1:
@@ -453,7 +456,9 @@ def load_policy(env=None, *, world: str = "maze", path=None, refine: bool = True
 # --------------------------------------------------------------------------- training
 def train(config: GcbfConfig, out: str | Path = "runs/gcbf", resume: bool = False, progress: bool = True,
           threads: int = 1, command: str | None = None) -> Path:
-    """Train GCBF off-policy from a replay buffer of whole-swarm snapshots; writes OUT/last.pt
+    """Train GCBF off-policy from a replay buffer of whole-scene snapshots, collected from the
+    ``n_envs`` scenes of one ``vector_env`` (``steps`` and ``update_every`` count scene steps: one
+    array step = n_envs of them, each one snapshot; exploration is drawn per scene); writes OUT/last.pt
     (resumable; the buffer is not saved, it refills), OUT/final.pt (weights only), OUT/log.csv,
     OUT/curve.png.  Returns the path of final.pt."""
     cfg = config.validate()
@@ -462,10 +467,12 @@ def train(config: GcbfConfig, out: str | Path = "runs/gcbf", resume: bool = Fals
     rng = np.random.default_rng(cfg.seed)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    env = parallel_env(n_agents=cfg.n_agents, world=cfg.world, dynamics=cfg.dynamics, area_size=cfg.area_size,
-                       max_steps=cfg.episode_steps)
-    base = env.unwrapped
-    swarm = base.swarm
+    from maicbf_env.vector_env import vector_env
+
+    E, N = cfg.n_envs, cfg.n_agents
+    env = vector_env(E, n_agents=N, world=cfg.world, dynamics=cfg.dynamics, area_size=cfg.area_size,
+                     max_steps=cfg.episode_steps, autoreset=False)
+    swarm = env.unwrapped.swarm  # VectorSwarm: (E N, ...) rows; E = 1 steps the Swarm itself
     net = _build(cfg, swarm.layout, swarm.config.agent_radius, swarm.model.dt).eval()  # train() only in updates
     cbf_params = list(net.cbf_layer.parameters()) + list(net.cbf_head.parameters())
     actor_params = list(net.actor_layer.parameters()) + list(net.actor_head.parameters())
@@ -485,9 +492,12 @@ def train(config: GcbfConfig, out: str | Path = "runs/gcbf", resume: bool = Fals
         load_optimizer_state(opt_a, ck["state"].get("opt_actor", {}))
         step, episode = int(ck["extra"]["step"]), int(ck["extra"]["episode"])
     buf = SnapshotBuffer(cfg.buffer_size, cfg.n_agents, swarm.layout.dim, swarm.layout.n_neighbors, seed=cfg.seed)
-    obs, _ = swarm.reset(seed=cfg.seed * 100_003 + episode)
+    def reset_scenes():  # scene k of this batch of episodes: the (episode + k)-th training seed
+        return swarm.reset(seed=[cfg.seed * 100_003 + episode + k for k in range(E)])[0]
+
+    obs = reset_scenes()
     ep_t = 0
-    collided = np.zeros(cfg.n_agents, bool)
+    collided = np.zeros(E * N, bool)
     window: dict[str, list[float]] = {}
     t0 = time.perf_counter()
     wall_before = float(log.rows[-1]["wall_s"]) if log.rows and "wall_s" in log.rows[-1] else 0.0
@@ -500,29 +510,29 @@ def train(config: GcbfConfig, out: str | Path = "runs/gcbf", resume: bool = Fals
     next_eval = (step // cfg.eval_every + 1) * cfg.eval_every if cfg.eval_every else None
     since_update = 0
     while step < cfg.steps:
-        idx = neighbour_indices(base)
+        idx = scene_neighbour_indices(swarm)  # (E, N, K), scene-local
         u_ref = reference_action(net.model, net.layout, obs).astype(np.float32)
         with torch.no_grad():
             o_t, ur_t = torch.from_numpy(obs), torch.from_numpy(u_ref)
             g = net.graph(o_t)
             res = net.residual(g, ur_t)
-            # exploration (Trainer.train): the nominal acts with probability 1 - step / steps
-            if rng.random() < cfg.explore_start * (1.0 - step / cfg.steps):
-                res = torch.zeros_like(res)
+            # exploration (Trainer.train): the nominal acts with probability 1 - step / steps, per scene
+            nominal = rng.random(E) < cfg.explore_start * (1.0 - step / cfg.steps)
+            res = torch.where(torch.from_numpy(np.repeat(nominal, N)).unsqueeze(-1), torch.zeros_like(res), res)
             u = net.action(ur_t, res)
             unsafe, _ = net.labels(o_t, g)
-        buf.add(obs, idx, bool(unsafe.any()))
+        buf.add_scenes(obs.reshape(E, N, -1), idx, unsafe.reshape(E, N).any(-1).numpy())
         r = swarm.step(u.double().numpy())
         collided |= r.info["collision_agent"] | r.info["collision_wall"]
         obs = r.obs
-        step += 1
+        step += E
         ep_t += 1
-        since_update += 1
+        since_update += E
         if ep_t >= cfg.episode_steps:
             window.setdefault("episode_safe_rate", []).append(1.0 - collided.mean())
             window.setdefault("episode_reach_rate", []).append(float(r.info["reached"].mean()))
-            episode += 1
-            obs, _ = swarm.reset(seed=cfg.seed * 100_003 + episode)
+            episode += E
+            obs = reset_scenes()
             collided[:] = False
             ep_t = 0
         if since_update >= cfg.update_every:
@@ -551,7 +561,7 @@ def train(config: GcbfConfig, out: str | Path = "runs/gcbf", resume: bool = Fals
             net.eval()
             since_update = 0
         if bar is not None:
-            bar.update(1)
+            bar.update(E)
         if step >= next_log or step >= cfg.steps:
             row = {"step": step, "episode": episode, "wall_s": round(wall_before + time.perf_counter() - t0, 1)}
             row.update({k: float(np.mean(v)) for k, v in window.items()})
@@ -583,6 +593,8 @@ def train_cli(argv: list[str] | None = None) -> int:
     p.add_argument("--area-size", type=positive_float, default=d.area_size, help="training arena side (m)")
     p.add_argument("--episode-steps", type=positive_int, default=d.episode_steps)
     p.add_argument("--update-every", type=positive_int, default=d.update_every)
+    p.add_argument("--envs", type=positive_int, default=d.n_envs,
+                   help="training scenes stepped as one batch (vector_env); 1 = the single-scene training")
     p.add_argument("--inner-iter", type=positive_int, default=d.inner_iter)
     p.add_argument("--lr-cbf", type=positive_float, default=d.lr_cbf)
     p.add_argument("--lr-actor", type=positive_float, default=d.lr_actor)
@@ -596,7 +608,7 @@ def train_cli(argv: list[str] | None = None) -> int:
     p.add_argument("--eval-agents", type=positive_int, default=d.eval_agents)
     p.add_argument("--eval-steps", type=positive_int, default=d.eval_steps)
     a = p.parse_args(argv)
-    cfg = GcbfConfig(n_agents=a.agents, world=a.world, dynamics=a.dynamics, area_size=a.area_size,
+    cfg = GcbfConfig(n_agents=a.agents, n_envs=a.envs, world=a.world, dynamics=a.dynamics, area_size=a.area_size,
                      episode_steps=a.episode_steps, steps=a.steps, seed=a.seed, update_every=a.update_every,
                      inner_iter=a.inner_iter, lr_cbf=a.lr_cbf, lr_actor=a.lr_actor,
                      batch_snapshots=a.batch_snapshots, action_units=a.action_units, log_every=a.log_every,

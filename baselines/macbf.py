@@ -54,12 +54,11 @@ import torch
 from torch import nn
 
 from maicbf_env.dynamics import make_model
-from maicbf_env.env import parallel_env
 from maicbf_env.learning.cbf_common import (FlatMembers, FlatStep, Members, check_env_fits, checkpoint_note,
                                             flatten_members, frozen, gather_neighbour_actions, load_optimizer_state,
-                                            member_labels, members_from_obs, neighbour_indices, optimizer_state,
-                                            reference_action, refine_actions, segment_sum, shipped_checkpoint,
-                                            sparse_apply, state_scale, step_members)
+                                            member_labels, members_from_obs, optimizer_state,
+                                            reference_action, refine_actions, scene_neighbour_indices, segment_sum,
+                                            shipped_checkpoint, sparse_apply, state_scale, step_members)
 from maicbf_env.learning.checkpoint import CheckpointError, load_checkpoint, load_state, save_checkpoint
 from maicbf_env.learning.encoders import PointNet, mlp
 from maicbf_env.learning.training import TrainLog, base_parser, evaluate, positive_float, positive_int
@@ -80,6 +79,9 @@ class MacbfConfig:
     # scaled to our collision distance (16 agents on a 1 m grid in 8 m with a 0.6 m collision
     # check = 16 agents in 2.7 m at our 0.2 m); 1.8 agents per m^2, 2.8x the evaluation's densest
     n_agents: int = 16
+    # training scenes stepped as one batch (maicbf_env.vector_env): each array step gives n_envs
+    # snapshots; n_envs = 1 is the single-scene training exactly (checked: weight hash)
+    n_envs: int = 1
     world: str = "maze"
     dynamics: str = "quadrotor"
     area_size: float = 3.0
@@ -121,7 +123,7 @@ class MacbfConfig:
     eval_steps: int = 600
 
     def validate(self) -> "MacbfConfig":
-        for f in ("n_agents", "episode_steps", "steps", "accum_steps", "alternate_every", "refine_loops",
+        for f in ("n_agents", "n_envs", "episode_steps", "steps", "accum_steps", "alternate_every", "refine_loops",
                   "log_every", "eval_agents", "eval_steps"):
             v = getattr(self, f)
             if not isinstance(v, (int, np.integer)) or v < 1:
@@ -416,19 +418,21 @@ def load_policy(env=None, *, world: str = "maze", path=None, refine: bool = True
 # --------------------------------------------------------------------------- training
 def train(config: MacbfConfig, out: str | Path = "runs/macbf", resume: bool = False, progress: bool = True,
           threads: int = 1, command: str | None = None) -> Path:
-    """Train MA-CBF on-policy (gradient accumulation over ``accum_steps`` env steps, alternating
-    barrier / controller updates); writes OUT/last.pt (resumable), OUT/final.pt (weights only),
-    OUT/log.csv and OUT/curve.png.  Returns the path of final.pt."""
+    """Train MA-CBF on-policy (gradient accumulation over ``accum_steps`` array steps of the
+    ``n_envs`` scenes of one ``vector_env``, alternating barrier / controller updates); writes
+    OUT/last.pt (resumable), OUT/final.pt (weights only), OUT/log.csv and OUT/curve.png.  ``steps``
+    counts scene steps (one array step = n_envs of them).  Returns the path of final.pt."""
     cfg = config.validate()
     torch.set_num_threads(int(threads))
     torch.manual_seed(cfg.seed)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    env_kw = dict(n_agents=cfg.n_agents, world=cfg.world, dynamics=cfg.dynamics, area_size=cfg.area_size,
-                  max_steps=cfg.episode_steps)
-    env = parallel_env(**env_kw)
-    base = env.unwrapped
-    swarm = base.swarm
+    from maicbf_env.vector_env import vector_env
+
+    E, N = cfg.n_envs, cfg.n_agents
+    env = vector_env(E, n_agents=N, world=cfg.world, dynamics=cfg.dynamics, area_size=cfg.area_size,
+                     max_steps=cfg.episode_steps, autoreset=False)
+    swarm = env.unwrapped.swarm  # VectorSwarm: (E N, ...) rows; E = 1 steps the Swarm itself
     net = _build(cfg, swarm.layout, swarm.config.agent_radius, swarm.model.dt)
     opt_h = torch.optim.Adam(net.cbf.parameters(), lr=cfg.lr)
     opt_a = torch.optim.Adam(net.actor.parameters(), lr=cfg.lr)
@@ -441,10 +445,13 @@ def train(config: MacbfConfig, out: str | Path = "runs/macbf", resume: bool = Fa
         load_optimizer_state(opt_h, ck["state"].get("opt_h", {}))
         load_optimizer_state(opt_a, ck["state"].get("opt_a", {}))
         step, update, episode = (int(ck["extra"][k]) for k in ("step", "update", "episode"))
-    obs, _ = swarm.reset(seed=cfg.seed * 100_003 + episode)
+    def reset_scenes():  # scene k of this batch of episodes: the (episode + k)-th training seed
+        return swarm.reset(seed=[cfg.seed * 100_003 + episode + k for k in range(E)])[0]
+
+    obs = reset_scenes()
     ep_t = 0
     window: dict[str, list[float]] = {}
-    collided = np.zeros(cfg.n_agents, bool)
+    collided = np.zeros(E * N, bool)
     t0 = time.perf_counter()
     wall_before = float(log.rows[-1]["wall_s"]) if log.rows and "wall_s" in log.rows[-1] else 0.0
     bar = None
@@ -461,30 +468,31 @@ def train(config: MacbfConfig, out: str | Path = "runs/macbf", resume: bool = Fa
         # accumulates step by step (and ~10x cheaper in torch op overhead).
         b_obs, b_idx, b_ref = [], [], []
         for _ in range(cfg.accum_steps):
-            idx = neighbour_indices(base)
+            idx = scene_neighbour_indices(swarm)  # (E, N, K), scene-local
             u_ref = reference_action(net.model, net.layout, obs).astype(np.float32)
             with torch.no_grad():
                 o_t = torch.from_numpy(obs)
                 u = net.action(o_t, net.members(o_t), torch.from_numpy(u_ref))
-            b_obs.append(obs)
+            b_obs.append(obs.reshape(E, N, -1))
             b_idx.append(idx)
-            b_ref.append(u_ref)
+            b_ref.append(u_ref.reshape(E, N, -1))
             res = swarm.step(u.double().numpy())
             collided |= res.info["collision_agent"] | res.info["collision_wall"]
             obs = res.obs
-            step += 1
+            step += E
             ep_t += 1
             if ep_t >= cfg.episode_steps:
                 window.setdefault("episode_safe_rate", []).append(1.0 - collided.mean())
                 window.setdefault("episode_reach_rate", []).append(float(res.info["reached"].mean()))
-                episode += 1
-                obs, _ = swarm.reset(seed=cfg.seed * 100_003 + episode)
+                episode += E
+                obs = reset_scenes()
                 collided[:] = False
                 ep_t = 0
         opt_h.zero_grad(set_to_none=True)
         opt_a.zero_grad(set_to_none=True)
-        loss, stats = macbf_loss(net, torch.from_numpy(np.stack(b_obs)), torch.from_numpy(np.stack(b_idx)),
-                                 torch.from_numpy(np.stack(b_ref)))
+        # (accum_steps E) whole-scene snapshots, time-major
+        loss, stats = macbf_loss(net, torch.from_numpy(np.concatenate(b_obs)), torch.from_numpy(np.concatenate(b_idx)),
+                                 torch.from_numpy(np.concatenate(b_ref)))
         loss.backward()
         for k, v in stats.items():
             if not math.isnan(v):
@@ -493,7 +501,7 @@ def train(config: MacbfConfig, out: str | Path = "runs/macbf", resume: bool = Fa
         (opt_h if (update // cfg.alternate_every) % 2 == 0 else opt_a).step()
         update += 1
         if bar is not None:
-            bar.update(cfg.accum_steps)
+            bar.update(cfg.accum_steps * E)
         if step >= next_log or step >= cfg.steps:
             row = {"step": step, "update": update, "episode": episode,
                    "wall_s": round(wall_before + time.perf_counter() - t0, 1)}
@@ -529,13 +537,15 @@ def train_cli(argv: list[str] | None = None) -> int:
     p.add_argument("--episode-steps", type=positive_int, default=d.episode_steps)
     p.add_argument("--lr", type=positive_float, default=d.lr)
     p.add_argument("--accum-steps", type=positive_int, default=d.accum_steps)
+    p.add_argument("--envs", type=positive_int, default=d.n_envs,
+                   help="training scenes stepped as one batch (vector_env); 1 = the single-scene training")
     p.add_argument("--action-units", choices=("physical", "limits"), default=d.action_units,
                    help="units of the action hinge u - k(x) (public code: physical)")
     p.add_argument("--log-every", type=positive_int, default=d.log_every)
     p.add_argument("--eval-agents", type=positive_int, default=d.eval_agents)
     p.add_argument("--eval-steps", type=positive_int, default=d.eval_steps)
     a = p.parse_args(argv)
-    cfg = MacbfConfig(n_agents=a.agents, world=a.world, dynamics=a.dynamics, area_size=a.area_size,
+    cfg = MacbfConfig(n_agents=a.agents, n_envs=a.envs, world=a.world, dynamics=a.dynamics, area_size=a.area_size,
                       episode_steps=a.episode_steps, steps=a.steps, seed=a.seed, lr=a.lr, accum_steps=a.accum_steps,
                       action_units=a.action_units,
                       log_every=a.log_every, eval_every=a.eval_every if a.eval_every is not None else d.eval_every,

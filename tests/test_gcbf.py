@@ -256,3 +256,28 @@ def test_init_from_starts_from_the_given_weights(tmp_path):
     assert got.cfg.world == "empty" and got.cfg.init_from == cfg.init_from
     with pytest.raises(ValueError, match="explore_start"):
         gcbf.GcbfConfig(explore_start=1.5).validate()
+
+
+def test_flat_acting_path_equals_the_padded_one():
+    # the fast path (flat present edges, segment softmax, FlatStep) gives the padded path's values
+    from maicbf_env.learning.cbf_common import flatten_members
+
+    env = maicbf_env.parallel_env(n_agents=64, world="maze", max_steps=3)
+    sw = env.unwrapped.swarm
+    sw.reset(seed=2)
+    sw.state[:, 3:5] += 0.3 * np.random.default_rng(1).standard_normal((64, 2))
+    obs = sw._observe()[0]
+    pol = gcbf.load_policy(env, world="maze")
+    net = pol.net
+    o = torch.from_numpy(obs)
+    u_ref = torch.from_numpy(reference_action(net.model, net.layout, obs).astype(np.float32))
+    with torch.no_grad():
+        g = net.graph(o)
+        fm = flatten_members(g)
+        h = net.barrier(g)
+        torch.testing.assert_close(net.barrier_flat(fm.rel, fm), h, rtol=1e-5, atol=1e-6)
+        res = net.residual(g, u_ref)
+        torch.testing.assert_close(net.residual_flat(fm, u_ref), res, rtol=1e-5, atol=1e-6)
+        r_try = res + 0.3 * torch.randn(res.shape, generator=torch.Generator().manual_seed(0))
+        torch.testing.assert_close(pol.flat_violation(o, fm, h, u_ref)(r_try),
+                                   net.h_dot_violation(o, g, h, net.action(u_ref, r_try)), rtol=1e-4, atol=1e-4)

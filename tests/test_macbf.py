@@ -197,3 +197,82 @@ def test_each_world_loads_its_own_shipped_checkpoint(world):
     pol = maicbf_env.policies.load("macbf", env, world=world)
     assert pol.net.cfg.world == world
     assert pol.checkpoint == path and pol.checkpoint_note == f"macbf: macbf_{world}.pt, trained in the {world} world"
+
+
+class _Shapes:
+    """Every tensor an op returns while active (torch's dispatch hook), to look for N x N objects."""
+
+    def __init__(self):
+        from torch.utils._python_dispatch import TorchDispatchMode
+
+        seen = self.seen = []
+
+        class Mode(TorchDispatchMode):
+            def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+                out = func(*args, **(kwargs or {}))
+                for t in (out if isinstance(out, (tuple, list)) else (out,)):
+                    if isinstance(t, torch.Tensor):
+                        seen.append((str(func), tuple(t.shape)))
+                return out
+
+        self.mode = Mode()
+
+    def dense(self, n: int, bound: int) -> list:
+        """Ops whose output has two axes >= n, or more than ``bound`` elements."""
+        return [(f, s) for f, s in self.seen
+                if sum(d >= n for d in s) >= 2 or int(np.prod(s, dtype=np.int64)) > bound]
+
+
+def test_no_n_by_n_tensor_at_1024_in_acting_with_refinement():
+    # every tensor MA-CBF's acting path creates at N = 1024 (members, barrier, controller, the
+    # refinement's gradient steps) is O(N (K + Kw) width): no tensor with two axes >= N (no (N, N)
+    # object), none with more elements than 1024 x 12 x the widest layer; the detector does see a
+    # dense pair computation
+    n = 1024
+    env = maicbf_env.parallel_env(n_agents=n, world="empty", max_steps=3)
+    sw = env.unwrapped.swarm
+    sw.reset(seed=0)
+    # a 0.3 m grid (every agent has medium-range members) with random velocities: refinement runs
+    lo = sw.positions[:, :2].min(0)
+    g = np.stack(np.meshgrid(np.arange(32), np.arange(32)), -1).reshape(-1, 2) * 0.3
+    sw.state[:, :2] = lo + 0.5 + g
+    sw.state[:, 3:5] = 0.3 * np.random.default_rng(0).standard_normal((n, 2))
+    obs = sw._observe()[0]
+    pol = macbf.load_policy(env, world="empty")
+    M = pol.layout.n_neighbors + pol.layout.n_wall_obs
+    width = max(max(p.shape) for p in pol.net.parameters())
+    bound = n * M * width
+    rec = _Shapes()
+    with rec.mode:
+        pol.act(obs)
+    assert pol.last_info.get("refined_agents", 0) > 0 and pol.last_info["iterations"] > 0
+    assert rec.seen and rec.dense(n, bound) == []
+    probe = _Shapes()
+    with probe.mode:
+        torch.cdist(torch.from_numpy(obs[:, :3]), torch.from_numpy(obs[:, :3]))
+    assert probe.dense(n, bound)
+
+
+def test_flat_acting_path_equals_the_padded_one():
+    # the fast path (flat present members, FlatStep) gives the padded path's actions and violations
+    env = maicbf_env.parallel_env(n_agents=64, world="maze", max_steps=3)
+    sw = env.unwrapped.swarm
+    sw.reset(seed=2)
+    sw.state[:, 3:5] += 0.3 * np.random.default_rng(1).standard_normal((64, 2))
+    obs = sw._observe()[0]
+    pol = macbf.load_policy(env, world="maze")
+    net = pol.net
+    o = torch.from_numpy(obs)
+    u_ref = torch.from_numpy(reference_action(net.model, net.layout, obs).astype(np.float32))
+    with torch.no_grad():
+        m = net.members(o)
+        h = net.barrier(m)
+        u_pad = net.action(o, m, u_ref)
+        from maicbf_env.learning.cbf_common import flatten_members
+
+        fm = flatten_members(m)
+        torch.testing.assert_close(net.action_flat(o, fm, u_ref), u_pad, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(net.barrier_flat(fm.rel, fm.dist, fm.is_wall), fm.take(h), rtol=1e-5, atol=1e-6)
+        u_try = u_pad + 0.05 * torch.randn(u_pad.shape, generator=torch.Generator().manual_seed(0))
+        torch.testing.assert_close(pol.flat_violation(o, fm, fm.take(h))(u_try), pol.violation(o, m, h)(u_try),
+                                   rtol=1e-4, atol=1e-5)

@@ -34,7 +34,8 @@ from .buffer import RingBuffer
 __all__ = ["Members", "members_from_obs", "step_members", "member_labels", "gather_neighbour_actions",
            "FlatMembers", "flatten_members", "FlatStep", "segment_sum", "segment_softmax", "frozen",
            "state_scale", "sparse_apply", "SnapshotBuffer", "neighbour_indices", "refine_actions", "reference_action",
-           "optimizer_state", "load_optimizer_state", "shipped_checkpoint", "check_env_fits"]
+           "optimizer_state", "load_optimizer_state", "shipped_checkpoint", "check_env_fits",
+           "scene_neighbour_indices"]
 
 
 @dataclass
@@ -282,6 +283,11 @@ class SnapshotBuffer:
     def add(self, obs: np.ndarray, idx: np.ndarray, unsafe: bool) -> None:
         self.ring.add(obs=obs[None], idx=idx[None].astype(np.float32), unsafe=np.array([float(unsafe)]))
 
+    def add_scenes(self, obs: np.ndarray, idx: np.ndarray, unsafe: np.ndarray) -> None:
+        """E snapshots at once: obs (E, N, D), idx (E, N, K) (scene-local), unsafe (E,); in scene order
+        (the same ring rows as E calls of ``add``)."""
+        self.ring.add(obs=obs, idx=idx.astype(np.float32), unsafe=np.asarray(unsafe, dtype=float).reshape(-1))
+
     def _slots(self, newest: int | None, skip_newest: int) -> np.ndarray:
         """Ring slots of the ``newest`` entries (all if None), leaving out the ``skip_newest`` latest."""
         n = self.size if newest is None else min(newest, self.size)
@@ -312,6 +318,21 @@ def neighbour_indices(base_env) -> np.ndarray:
     swarm = base_env.swarm
     d, idx = swarm.neighbors()
     return np.where(np.isfinite(d), idx, -1).astype(np.int64)
+
+
+def scene_neighbour_indices(swarm) -> np.ndarray:
+    """``neighbour_indices`` for a ``VectorSwarm`` of E scenes (or a ``Swarm``): (E, N, K) indices
+    local to each scene (-1 absent), the order of each scene's observation.  One scene: the Swarm's
+    own search, exactly what the single-env trainers used."""
+    scenes = getattr(swarm, "scenes", None)
+    if scenes is None or len(scenes) == 1:
+        sw = swarm if scenes is None else scenes[0]
+        d, idx = sw.neighbors()
+        return np.where(np.isfinite(d), idx, -1).astype(np.int64)[None]
+    E, N = swarm.num_envs, swarm.n
+    d, idx = swarm.neighbors()
+    local = idx - np.repeat(np.arange(E) * N, N)[:, None]
+    return np.where(np.isfinite(d), local, -1).astype(np.int64).reshape(E, N, -1)
 
 
 def refine_actions(u0: torch.Tensor, violation: Callable[[torch.Tensor], torch.Tensor], steps: int, lr: float,
