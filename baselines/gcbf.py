@@ -64,7 +64,8 @@ from maicbf_env.dynamics import make_model
 from maicbf_env.learning.cbf_common import (FlatMembers, FlatStep, Members, SnapshotBuffer, check_env_fits,
                                             checkpoint_note, flatten_members, frozen, gather_neighbour_actions,
                                             load_optimizer_state, members_from_obs,
-                                            optimizer_state, reference_action, refine_actions, scene_neighbour_indices,
+                                            linear_layers, mlp_backward, mlp_forward, optimizer_state, reference_action,
+                                            refine_adam, scene_neighbour_indices,
                                             segment_softmax, segment_sum, shipped_checkpoint, sparse_apply,
                                             state_scale, step_members)
 from maicbf_env.learning.checkpoint import CheckpointError, load_checkpoint, load_state, save_checkpoint
@@ -356,6 +357,50 @@ class GcbfPolicy(PolicyBase):
             return torch.relu(-h_dot - net.cfg.alpha * h)
         return fn
 
+    def flat_violation_grad(self, obs_t: torch.Tensor, fm: FlatMembers, h: torch.Tensor, u_ref: torch.Tensor):
+        """``flat_violation`` with its gradient by an explicit backward pass (the clamp, the affine
+        one-step prediction, the CBF layer's messages, attention softmax and sums over each agent's
+        edges, its update MLP, the head and tanh): residual (R, m) -> (violation (R,), gradient (R, m)).
+        No autograd graph: a refinement step is a fixed number of batched ops over the P edges."""
+        net = self.net
+        layer = net.cbf_layer
+        step = FlatStep(self.layout, net.A, net.B, self.layout.own_state(obs_t), fm)
+        phi, gate, gamma = linear_layers(layer.phi), linear_layers(layer.gate), linear_layers(layer.gamma)
+        head = linear_layers(net.cbf_head[0])
+        owner, R = fm.owner, fm.n_rows
+        x_i, x_j = net._flat_nodes(fm.is_wall, R, h.dtype)
+        xi_e = x_i[owner]
+        dt, alpha = net.model.dt, net.cfg.alpha
+        lim = net.u_limit
+
+        def fn(r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            raw = u_ref + r * lim
+            u = torch.clamp(raw, -lim, lim)
+            rel, _ = step(u)
+            msg, m_phi = mlp_forward(phi, torch.cat([xi_e, x_j, rel / net.scale], dim=-1))
+            score, m_gate = mlp_forward(gate, msg)
+            a = segment_softmax(score.squeeze(-1), owner, R)
+            aggr = segment_sum(a.unsqueeze(-1) * msg, owner, R)
+            feat, m_gamma = mlp_forward(gamma, torch.cat([aggr, x_i], dim=-1))
+            pre, m_head = mlp_forward(head, feat)
+            h_next = torch.tanh(pre.squeeze(-1))
+            arg = -(h_next - h) / dt - alpha * h
+            viol = torch.relu(arg)
+            # backward
+            g_pre = (-(arg > 0).to(h.dtype) / dt * (1 - h_next * h_next)).unsqueeze(-1)
+            g_feat = mlp_backward(head, m_head, g_pre)
+            g_aggr = mlp_backward(gamma, m_gamma, g_feat)[:, : msg.shape[-1]]
+            g_ae = g_aggr[owner]  # (P, phi)
+            g_a = (msg * g_ae).sum(-1)
+            g_score = a * (g_a - segment_sum(a * g_a, owner, R)[owner])
+            g_msg = a.unsqueeze(-1) * g_ae + mlp_backward(gate, m_gate, g_score.unsqueeze(-1))
+            g_in = mlp_backward(phi, m_phi, g_msg)
+            g_rel = g_in[:, x_i.shape[-1] + x_j.shape[-1]:] / net.scale
+            g_u = segment_sum(-g_rel * step.keep, owner, R) @ net.B
+            inside = (raw >= -lim) & (raw <= lim)  # where torch.clamp passes the gradient
+            return viol, g_u * inside.to(h.dtype) * lim
+        return fn
+
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Batched over all agents on flat edges (no per-agent Python, no N x N object); the agents
         whose condition fails under k(x) refine their residual together, at most ``refine_iters``
@@ -377,9 +422,9 @@ class GcbfPolicy(PolicyBase):
             rows = torch.nonzero(~nominal_ok).squeeze(-1)
             if len(rows):
                 sub_fm, _ = fm.subset(~nominal_ok)
-                fn = self.flat_violation(obs_t[rows], sub_fm, h[rows], u_ref[rows])
-                sub, info = refine_actions(res[rows], fn, self.refine_iters, net.cfg.refine_lr, optimizer="adam",
-                                           noise=net.cfg.refine_noise, generator=self.gen)
+                fn = self.flat_violation_grad(obs_t[rows], sub_fm, h[rows], u_ref[rows])
+                sub, info = refine_adam(res[rows], fn, self.refine_iters, net.cfg.refine_lr,
+                                        noise=net.cfg.refine_noise, generator=self.gen)
                 res = res.clone()
                 res[rows] = sub
                 self.last_info = {k: v for k, v in info.items() if not torch.is_tensor(v)}

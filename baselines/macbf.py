@@ -57,7 +57,7 @@ from maicbf_env.dynamics import make_model
 from maicbf_env.learning.cbf_common import (FlatMembers, FlatStep, Members, check_env_fits, checkpoint_note,
                                             flatten_members, frozen, gather_neighbour_actions, load_optimizer_state,
                                             member_labels, members_from_obs, optimizer_state,
-                                            reference_action, refine_actions, scene_neighbour_indices, segment_sum,
+                                            reference_action, refine_sgd, scene_neighbour_indices, segment_sum,
                                             shipped_checkpoint, sparse_apply, state_scale, step_members)
 from maicbf_env.learning.checkpoint import CheckpointError, load_checkpoint, load_state, save_checkpoint
 from maicbf_env.learning.encoders import PointNet, mlp
@@ -337,6 +337,43 @@ class MacbfPolicy(PolicyBase):
             return segment_sum(torch.relu(-deriv), fm.owner, fm.n_rows)
         return fn
 
+    def flat_violation_grad(self, obs_t: torch.Tensor, fm: FlatMembers, h_flat: torch.Tensor):
+        """``flat_violation`` with its gradient by an explicit backward pass through the barrier MLP
+        (Linear / ReLU layers), the features and the affine one-step prediction: u (R, m) ->
+        (violation (R,), d violation / du (R, m)).  No autograd graph, so a refinement step is ~25
+        batched tensor ops over the P member rows."""
+        net, geo = self.net, self.net.geo
+        step = FlatStep(self.layout, net.A, net.B, self.layout.own_state(obs_t), fm)
+        decay_minus_h = net.model.dt * net.cfg.alpha * h_flat - h_flat
+        layers = [(m.weight, m.bias) for m in net.cbf.net if isinstance(m, nn.Linear)]
+        n = self.layout.n_state
+        kind = fm.is_wall.to(h_flat.dtype).unsqueeze(-1)
+        r = torch.where(fm.is_wall, torch.tensor(geo.wall_thr[0]), torch.tensor(geo.agent_thr[0]))
+        s0 = geo.scale[0]
+        pos = list(self.layout.pos_idx)
+        owner, R = fm.owner, fm.n_rows
+
+        def fn(u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            rel, dist = step(u)
+            x = torch.cat([rel / geo.scale, kind, ((dist - r) / s0).unsqueeze(-1)], dim=-1)
+            masks = []
+            for i, (W, b) in enumerate(layers):
+                x = torch.addmm(b, x, W.T)
+                if i < len(layers) - 1:
+                    masks.append(x > 0)
+                    x = x.clamp(min=0)
+            deriv = x.squeeze(-1) + decay_minus_h
+            viol = segment_sum(torch.relu(-deriv), owner, R)
+            # backward: d relu(-deriv) / d h_next = -1 where deriv < 0
+            g = -(deriv < 0).to(u.dtype).unsqueeze(-1) * layers[-1][0]  # (P, last hidden)
+            for (W, _), mk in zip(reversed(layers[:-1]), reversed(masks)):
+                g = (g * mk) @ W
+            g_rel = g[:, :n] / geo.scale
+            g_rel[:, pos] += (g[:, n + 1] / s0 / dist.clamp(min=1e-12)).unsqueeze(-1) * rel[:, pos]
+            g_du = segment_sum(-g_rel * step.keep, owner, R)  # rel = base - (B u)[owner] * keep
+            return viol, g_du @ net.B
+        return fn
+
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Batched over all agents on flat members (no per-agent Python, no N x N object); the
         refinement runs ``refine_loops`` (bounded) gradient steps for the agents not all-safe, all
@@ -358,8 +395,8 @@ class MacbfPolicy(PolicyBase):
             rows = torch.nonzero(active).squeeze(-1)
             if len(rows):  # only the agents that refine pay for it
                 sub_fm, sel = fm.subset(active)  # their present members, renumbered 0..R-1
-                fn = self.flat_violation(obs_t[rows], sub_fm, h_flat[sel])
-                sub, info = refine_actions(u[rows], fn, self.refine_loops, net.cfg.refine_lr, optimizer="sgd")
+                fn = self.flat_violation_grad(obs_t[rows], sub_fm, h_flat[sel])
+                sub, info = refine_sgd(u[rows], fn, self.refine_loops, net.cfg.refine_lr)
                 u = u.clone()
                 u[rows] = sub
                 self.last_info = {k: v for k, v in info.items() if not torch.is_tensor(v)}

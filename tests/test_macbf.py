@@ -276,3 +276,28 @@ def test_flat_acting_path_equals_the_padded_one():
         u_try = u_pad + 0.05 * torch.randn(u_pad.shape, generator=torch.Generator().manual_seed(0))
         torch.testing.assert_close(pol.flat_violation(o, fm, fm.take(h))(u_try), pol.violation(o, m, h)(u_try),
                                    rtol=1e-4, atol=1e-5)
+
+
+def test_explicit_gradient_matches_autograd():
+    # the refinement's explicit backward pass equals autograd's gradient of the flat violation
+    from maicbf_env.learning.cbf_common import flatten_members
+
+    env = maicbf_env.parallel_env(n_agents=64, world="maze", max_steps=3)
+    sw = env.unwrapped.swarm
+    sw.reset(seed=2)
+    sw.state[:, 3:5] += 0.3 * np.random.default_rng(1).standard_normal((64, 2))
+    obs = sw._observe()[0]
+    pol = macbf.load_policy(env, world="maze")
+    net = pol.net
+    o = torch.from_numpy(obs)
+    with torch.no_grad():
+        fm = flatten_members(net.members(o))
+        h = net.barrier_flat(fm.rel, fm.dist, fm.is_wall)
+    u = (0.1 * torch.randn(64, 3, generator=torch.Generator().manual_seed(0))).requires_grad_(True)
+    v_auto = pol.flat_violation(o, fm, h)(u)
+    (g_auto,) = torch.autograd.grad(v_auto.sum(), u)
+    with torch.no_grad():
+        v, g = pol.flat_violation_grad(o, fm, h)(u.detach())
+    assert float(v_auto.sum()) > 0
+    torch.testing.assert_close(v, v_auto.detach(), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(g, g_auto, rtol=1e-4, atol=1e-5)
