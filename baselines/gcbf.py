@@ -410,7 +410,7 @@ class GcbfPolicy(PolicyBase):
         u_ref = torch.from_numpy(reference_action(self.model, self.layout, obs).astype(np.float32))
         net = self.net
         self.last_info = {"refined_agents": 0, "iterations": 0}
-        with frozen(net), torch.no_grad():
+        with frozen(net), torch.inference_mode():
             fm = flatten_members(net.graph(obs_t))
             res = net.residual_flat(fm, u_ref)
             if not self.refine or self.refine_iters <= 0:

@@ -382,7 +382,7 @@ class MacbfPolicy(PolicyBase):
         obs_t = torch.from_numpy(obs)
         u_ref = torch.from_numpy(reference_action(self.model, self.layout, obs).astype(np.float32))
         net = self.net
-        with frozen(net), torch.no_grad():
+        with frozen(net), torch.inference_mode():
             m = net.members(obs_t)
             fm = flatten_members(m)
             h_flat = net.barrier_flat(fm.rel, fm.dist, fm.is_wall)

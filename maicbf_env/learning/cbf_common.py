@@ -432,7 +432,7 @@ def refine_adam(u0: torch.Tensor, violation_grad: Callable[[torch.Tensor], tuple
     if steps < 0 or not np.isfinite(lr) or lr <= 0:
         raise ValueError(f"refinement needs steps >= 0 and lr > 0, got steps={steps}, lr={lr}")
     b1, b2 = betas
-    with torch.no_grad():
+    with torch.inference_mode():
         u0 = u0.detach()
         v0, g = violation_grad(u0)
         best_u, best_v = u0.clone(), v0.clone()
@@ -474,7 +474,7 @@ def refine_sgd(u0: torch.Tensor, violation_grad: Callable[[torch.Tensor], tuple[
     agents, at most ``steps`` of them."""
     if steps < 0 or not np.isfinite(lr) or lr <= 0:
         raise ValueError(f"refinement needs steps >= 0 and lr > 0, got steps={steps}, lr={lr}")
-    with torch.no_grad():
+    with torch.inference_mode():
         u = u0.detach().clone()
         v0, g = violation_grad(u)
         best_u, best_v = u.clone(), v0.clone()
