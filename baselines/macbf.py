@@ -385,7 +385,6 @@ class MacbfPolicy(PolicyBase):
         with frozen(net), torch.inference_mode():
             m = net.members(obs_t)
             fm = flatten_members(m)
-            h_flat = net.barrier_flat(fm.rel, fm.dist, fm.is_wall)
             u = net.action_flat(obs_t, fm, u_ref)
             self.last_info = {"refined_agents": 0, "iterations": 0}
             if not (self.refine and self.refine_loops > 0):
@@ -394,8 +393,10 @@ class MacbfPolicy(PolicyBase):
             active = ~(~m.mask | safe).all(dim=-1)  # MA-CBF refines only when not everything is safe
             rows = torch.nonzero(active).squeeze(-1)
             if len(rows):  # only the agents that refine pay for it
-                sub_fm, sel = fm.subset(active)  # their present members, renumbered 0..R-1
-                fn = self.flat_violation_grad(obs_t[rows], sub_fm, h_flat[sel])
+                sub_fm, _ = fm.subset(active)  # their present members, renumbered 0..R-1
+                # the barrier only where it is used: the refining agents' members
+                h_flat = net.barrier_flat(sub_fm.rel, sub_fm.dist, sub_fm.is_wall)
+                fn = self.flat_violation_grad(obs_t[rows], sub_fm, h_flat)
                 sub, info = refine_sgd(u[rows], fn, self.refine_loops, net.cfg.refine_lr)
                 u = u.clone()
                 u[rows] = sub
