@@ -281,3 +281,11 @@ def test_flat_acting_path_equals_the_padded_one():
         r_try = res + 0.3 * torch.randn(res.shape, generator=torch.Generator().manual_seed(0))
         torch.testing.assert_close(pol.flat_violation(o, fm, h, u_ref)(r_try),
                                    net.h_dot_violation(o, g, h, net.action(u_ref, r_try)), rtol=1e-4, atol=1e-4)
+
+
+def test_train_on_vector_env_scenes(tmp_path):
+    # n_envs = 2: two scenes per array step, each a snapshot in the buffer; the run completes
+    p = gcbf.train(gcbf.GcbfConfig(n_agents=6, n_envs=2, area_size=3.0, episode_steps=20, steps=80, update_every=20,
+                                   inner_iter=1, batch_snapshots=4, buffer_size=100, log_every=40, eval_every=0),
+                   out=tmp_path / "r", progress=False)
+    assert p.is_file() and gcbf.load_policy(path=p).net.cfg.n_envs == 2

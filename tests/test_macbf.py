@@ -301,3 +301,32 @@ def test_explicit_gradient_matches_autograd():
     assert float(v_auto.sum()) > 0
     torch.testing.assert_close(v, v_auto.detach(), rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(g, g_auto, rtol=1e-4, atol=1e-5)
+
+
+def test_vector_env_training_scene_indices_match_the_observation(tmp_path):
+    # E scenes: each scene's neighbour indices (scene-local) point at the agents its observation
+    # shows, so the joint derivative condition pairs every member with its own action; and a tiny
+    # n_envs = 2 training run completes
+    from maicbf_env.learning.cbf_common import scene_neighbour_indices
+    from maicbf_env.vector_env import vector_env
+
+    E, N = 3, 12
+    venv = vector_env(E, n_agents=N, world="maze", area_size=3.0, max_steps=20, autoreset=False)
+    sw = venv.unwrapped.swarm
+    obs, _ = sw.reset(seed=[5, 6, 7])
+    for _ in range(3):
+        obs = sw.step(np.zeros((E * N, 3))).obs
+    idx = scene_neighbour_indices(sw)
+    assert idx.shape == (E, N, sw.layout.n_neighbors)
+    s = sw.layout.structured(obs.reshape(E, N, -1))
+    pos = sw.positions.reshape(E, N, -1)
+    for e in range(E):
+        for i in range(N):
+            for k in range(idx.shape[-1]):
+                j = idx[e, i, k]
+                assert bool(s.neighbour_mask[e, i, k]) == (j >= 0)
+                if j >= 0:
+                    np.testing.assert_allclose(s.neighbours[e, i, k, :3], pos[e, j] - pos[e, i], atol=1e-5)
+    p = macbf.train(macbf.MacbfConfig(n_agents=6, n_envs=2, area_size=3.0, episode_steps=20, steps=80,
+                                      accum_steps=10, log_every=40, eval_every=0), out=tmp_path / "r", progress=False)
+    assert p.is_file() and macbf.load_policy(path=p).net.cfg.n_envs == 2
