@@ -61,11 +61,13 @@ from torch import nn
 from torch.nn.utils.parametrizations import spectral_norm
 
 from maicbf_env.dynamics import make_model
-from maicbf_env.env import parallel_env
-from maicbf_env.learning.cbf_common import (Members, SnapshotBuffer, check_env_fits, checkpoint_note,
-                                            gather_neighbour_actions, load_optimizer_state, members_from_obs,
-                                            neighbour_indices, optimizer_state, reference_action, refine_actions,
-                                            shipped_checkpoint, sparse_apply, state_scale, step_members)
+from maicbf_env.learning.cbf_common import (FlatMembers, FlatStep, Members, SnapshotBuffer, check_env_fits,
+                                            checkpoint_note, flatten_members, frozen, gather_neighbour_actions,
+                                            load_optimizer_state, members_from_obs,
+                                            linear_layers, mlp_backward, mlp_forward, optimizer_state, reference_action,
+                                            refine_adam, scene_neighbour_indices,
+                                            segment_softmax, segment_sum, shipped_checkpoint, sparse_apply,
+                                            state_scale, step_members)
 from maicbf_env.learning.checkpoint import CheckpointError, load_checkpoint, load_state, save_checkpoint
 from maicbf_env.learning.encoders import mlp
 from maicbf_env.learning.training import TrainLog, base_parser, evaluate, positive_float, positive_int
@@ -84,6 +86,9 @@ class GcbfConfig:
     ``env/simple_drone.py``) unless noted."""
 
     n_agents: int = 16
+    # training scenes stepped as one batch (maicbf_env.vector_env): each array step adds n_envs
+    # snapshots to the buffer; n_envs = 1 is the single-scene training exactly (checked: weight hash)
+    n_envs: int = 1
     world: str = "maze"
     dynamics: str = "quadrotor"
     # SimpleDrone: 16 agents in 2 m with 0.05 m drones = 16 in 4 m at our 0.1 m (1.0 agents per m^2)
@@ -136,7 +141,7 @@ class GcbfConfig:
     eval_steps: int = 1000
 
     def validate(self) -> "GcbfConfig":
-        for f in ("n_agents", "episode_steps", "steps", "update_every", "inner_iter", "batch_snapshots",
+        for f in ("n_agents", "n_envs", "episode_steps", "steps", "update_every", "inner_iter", "batch_snapshots",
                   "buffer_size", "refine_iters", "phi_dim", "feat_dim", "log_every", "eval_agents", "eval_steps"):
             v = getattr(self, f)
             if not isinstance(v, (int, np.integer)) or v < 1:
@@ -204,6 +209,16 @@ class GraphLayer(nn.Module):
         aggr = (a.unsqueeze(-1) * msg).sum(-2)
         return self.gamma(torch.cat([aggr, x_i], dim=-1))
 
+    def forward_flat(self, x_i: torch.Tensor, x_j: torch.Tensor, e: torch.Tensor, owner: torch.Tensor) -> torch.Tensor:
+        """``forward`` on flat edges: x_i (R, node), x_j (P, node), e (P, edge), owner (P,) -> (R, feat);
+        the softmax and the sum over each agent's in-edges are segment operations (the padded
+        ``forward``'s result up to rounding)."""
+        R = x_i.shape[0]
+        msg = self.phi(torch.cat([x_i[owner], x_j, e], dim=-1))
+        a = segment_softmax(self.gate(msg).squeeze(-1), owner, R)
+        aggr = segment_sum(a.unsqueeze(-1) * msg, owner, R)
+        return self.gamma(torch.cat([aggr, x_i], dim=-1))
+
 
 class GcbfModel(nn.Module):
     """CBF GNN + controller GNN + the fixed geometry (scales, thresholds, discrete model)."""
@@ -238,6 +253,20 @@ class GcbfModel(nn.Module):
         """The controller's output, in units of the input limits."""
         x_i, x_j = self._nodes(g)
         feat = self.actor_layer(x_i, x_j, g.rel / self.scale, g.mask)
+        return self.actor_head(torch.cat([feat, u_ref / self.u_limit], dim=-1))
+
+    # the acting path on flat edges (the present in-edges only; FlatMembers)
+    def _flat_nodes(self, is_wall: torch.Tensor, n_rows: int, dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        return torch.zeros(n_rows, 1, dtype=dtype), is_wall.to(dtype).unsqueeze(-1)
+
+    def barrier_flat(self, rel: torch.Tensor, fm: FlatMembers) -> torch.Tensor:
+        """h per agent from flat edges ``rel`` (P, n) (fm: owners and kinds)."""
+        x_i, x_j = self._flat_nodes(fm.is_wall, fm.n_rows, rel.dtype)
+        return self.cbf_head(self.cbf_layer.forward_flat(x_i, x_j, rel / self.scale, fm.owner)).squeeze(-1)
+
+    def residual_flat(self, fm: FlatMembers, u_ref: torch.Tensor) -> torch.Tensor:
+        x_i, x_j = self._flat_nodes(fm.is_wall, fm.n_rows, fm.rel.dtype)
+        feat = self.actor_layer.forward_flat(x_i, x_j, fm.rel / self.scale, fm.owner)
         return self.actor_head(torch.cat([feat, u_ref / self.u_limit], dim=-1))
 
     def action(self, u_ref: torch.Tensor, res: torch.Tensor) -> torch.Tensor:
@@ -316,33 +345,89 @@ class GcbfPolicy(PolicyBase):
         if seed is not None:
             self.gen.manual_seed(int(seed))
 
+    def flat_violation(self, obs_t: torch.Tensor, fm: FlatMembers, h: torch.Tensor, u_ref: torch.Tensor):
+        """residual -> relu(-h_dot - alpha h) per agent on flat edges (``FlatStep``: the one-step
+        prediction is affine in the agent's own input, built once): ``h_dot_violation`` up to rounding."""
+        net = self.net
+        step = FlatStep(self.layout, net.A, net.B, self.layout.own_state(obs_t), fm)
+
+        def fn(r: torch.Tensor) -> torch.Tensor:
+            rel, _ = step(net.action(u_ref, r))
+            h_dot = (net.barrier_flat(rel, fm) - h) / net.model.dt
+            return torch.relu(-h_dot - net.cfg.alpha * h)
+        return fn
+
+    def flat_violation_grad(self, obs_t: torch.Tensor, fm: FlatMembers, h: torch.Tensor, u_ref: torch.Tensor):
+        """``flat_violation`` with its gradient by an explicit backward pass (the clamp, the affine
+        one-step prediction, the CBF layer's messages, attention softmax and sums over each agent's
+        edges, its update MLP, the head and tanh): residual (R, m) -> (violation (R,), gradient (R, m)).
+        No autograd graph: a refinement step is a fixed number of batched ops over the P edges."""
+        net = self.net
+        layer = net.cbf_layer
+        step = FlatStep(self.layout, net.A, net.B, self.layout.own_state(obs_t), fm)
+        phi, gate, gamma = linear_layers(layer.phi), linear_layers(layer.gate), linear_layers(layer.gamma)
+        head = linear_layers(net.cbf_head[0])
+        owner, R = fm.owner, fm.n_rows
+        x_i, x_j = net._flat_nodes(fm.is_wall, R, h.dtype)
+        xi_e = x_i[owner]
+        dt, alpha = net.model.dt, net.cfg.alpha
+        lim = net.u_limit
+
+        def fn(r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            raw = u_ref + r * lim
+            u = torch.clamp(raw, -lim, lim)
+            rel, _ = step(u)
+            msg, m_phi = mlp_forward(phi, torch.cat([xi_e, x_j, rel / net.scale], dim=-1))
+            score, m_gate = mlp_forward(gate, msg)
+            a = segment_softmax(score.squeeze(-1), owner, R)
+            aggr = segment_sum(a.unsqueeze(-1) * msg, owner, R)
+            feat, m_gamma = mlp_forward(gamma, torch.cat([aggr, x_i], dim=-1))
+            pre, m_head = mlp_forward(head, feat)
+            h_next = torch.tanh(pre.squeeze(-1))
+            arg = -(h_next - h) / dt - alpha * h
+            viol = torch.relu(arg)
+            # backward
+            g_pre = (-(arg > 0).to(h.dtype) / dt * (1 - h_next * h_next)).unsqueeze(-1)
+            g_feat = mlp_backward(head, m_head, g_pre)
+            g_aggr = mlp_backward(gamma, m_gamma, g_feat)[:, : msg.shape[-1]]
+            g_ae = g_aggr[owner]  # (P, phi)
+            g_a = (msg * g_ae).sum(-1)
+            g_score = a * (g_a - segment_sum(a * g_a, owner, R)[owner])
+            g_msg = a.unsqueeze(-1) * g_ae + mlp_backward(gate, m_gate, g_score.unsqueeze(-1))
+            g_in = mlp_backward(phi, m_phi, g_msg)
+            g_rel = g_in[:, x_i.shape[-1] + x_j.shape[-1]:] / net.scale
+            g_u = segment_sum(-g_rel * step.keep, owner, R) @ net.B
+            inside = (raw >= -lim) & (raw <= lim)  # where torch.clamp passes the gradient
+            return viol, g_u * inside.to(h.dtype) * lim
+        return fn
+
     def act(self, obs: np.ndarray) -> np.ndarray:
+        """Batched over all agents on flat edges (no per-agent Python, no N x N object); the agents
+        whose condition fails under k(x) refine their residual together, at most ``refine_iters``
+        Adam steps, each on its own input."""
         obs = np.asarray(obs, dtype=np.float32)
         obs_t = torch.from_numpy(obs)
         u_ref = torch.from_numpy(reference_action(self.model, self.layout, obs).astype(np.float32))
         net = self.net
-        with torch.no_grad():
-            g = net.graph(obs_t)
-            h = net.barrier(g)
-            res = net.residual(g, u_ref)
+        self.last_info = {"refined_agents": 0, "iterations": 0}
+        with frozen(net), torch.inference_mode():
+            fm = flatten_members(net.graph(obs_t))
+            res = net.residual_flat(fm, u_ref)
             if not self.refine or self.refine_iters <= 0:
                 return self._limit(net.action(u_ref, res))
+            h = net.barrier_flat(fm.rel, fm)
             # agents whose condition holds under the nominal input keep it (GCBF.apply)
-            nominal_ok = net.h_dot_violation(obs_t, g, h, net.action(u_ref, torch.zeros_like(res))) <= 0
+            nominal_ok = self.flat_violation(obs_t, fm, h, u_ref)(torch.zeros_like(res)) <= 0
             res = torch.where(nominal_ok.unsqueeze(-1), torch.zeros_like(res), res)
-        rows = torch.nonzero(~nominal_ok).squeeze(-1)
-        self.last_info = {"refined_agents": 0, "iterations": 0}
-        if len(rows):
-            o, gs, hs, ur = obs_t[rows], g.select(rows), h[rows], u_ref[rows]
-
-            def violation(r: torch.Tensor) -> torch.Tensor:
-                return net.h_dot_violation(o, gs, hs, net.action(ur, r))
-
-            sub, info = refine_actions(res[rows], violation, self.refine_iters, net.cfg.refine_lr, optimizer="adam",
-                                       noise=net.cfg.refine_noise, generator=self.gen)
-            res = res.clone()
-            res[rows] = sub
-            self.last_info = {k: v for k, v in info.items() if not torch.is_tensor(v)}
+            rows = torch.nonzero(~nominal_ok).squeeze(-1)
+            if len(rows):
+                sub_fm, _ = fm.subset(~nominal_ok)
+                fn = self.flat_violation_grad(obs_t[rows], sub_fm, h[rows], u_ref[rows])
+                sub, info = refine_adam(res[rows], fn, self.refine_iters, net.cfg.refine_lr,
+                                        noise=net.cfg.refine_noise, generator=self.gen)
+                res = res.clone()
+                res[rows] = sub
+                self.last_info = {k: v for k, v in info.items() if not torch.is_tensor(v)}
         return self._limit(net.action(u_ref, res).detach())
 
     def _limit(self, u: torch.Tensor) -> np.ndarray:
@@ -416,7 +501,9 @@ def load_policy(env=None, *, world: str = "maze", path=None, refine: bool = True
 # --------------------------------------------------------------------------- training
 def train(config: GcbfConfig, out: str | Path = "runs/gcbf", resume: bool = False, progress: bool = True,
           threads: int = 1, command: str | None = None) -> Path:
-    """Train GCBF off-policy from a replay buffer of whole-swarm snapshots; writes OUT/last.pt
+    """Train GCBF off-policy from a replay buffer of whole-scene snapshots, collected from the
+    ``n_envs`` scenes of one ``vector_env`` (``steps`` and ``update_every`` count scene steps: one
+    array step = n_envs of them, each one snapshot; exploration is drawn per scene); writes OUT/last.pt
     (resumable; the buffer is not saved, it refills), OUT/final.pt (weights only), OUT/log.csv,
     OUT/curve.png.  Returns the path of final.pt."""
     cfg = config.validate()
@@ -425,10 +512,12 @@ def train(config: GcbfConfig, out: str | Path = "runs/gcbf", resume: bool = Fals
     rng = np.random.default_rng(cfg.seed)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    env = parallel_env(n_agents=cfg.n_agents, world=cfg.world, dynamics=cfg.dynamics, area_size=cfg.area_size,
-                       max_steps=cfg.episode_steps)
-    base = env.unwrapped
-    swarm = base.swarm
+    from maicbf_env.vector_env import vector_env
+
+    E, N = cfg.n_envs, cfg.n_agents
+    env = vector_env(E, n_agents=N, world=cfg.world, dynamics=cfg.dynamics, area_size=cfg.area_size,
+                     max_steps=cfg.episode_steps, autoreset=False)
+    swarm = env.unwrapped.swarm  # VectorSwarm: (E N, ...) rows; E = 1 steps the Swarm itself
     net = _build(cfg, swarm.layout, swarm.config.agent_radius, swarm.model.dt).eval()  # train() only in updates
     cbf_params = list(net.cbf_layer.parameters()) + list(net.cbf_head.parameters())
     actor_params = list(net.actor_layer.parameters()) + list(net.actor_head.parameters())
@@ -448,9 +537,12 @@ def train(config: GcbfConfig, out: str | Path = "runs/gcbf", resume: bool = Fals
         load_optimizer_state(opt_a, ck["state"].get("opt_actor", {}))
         step, episode = int(ck["extra"]["step"]), int(ck["extra"]["episode"])
     buf = SnapshotBuffer(cfg.buffer_size, cfg.n_agents, swarm.layout.dim, swarm.layout.n_neighbors, seed=cfg.seed)
-    obs, _ = swarm.reset(seed=cfg.seed * 100_003 + episode)
+    def reset_scenes():  # scene k of this batch of episodes: the (episode + k)-th training seed
+        return swarm.reset(seed=[cfg.seed * 100_003 + episode + k for k in range(E)])[0]
+
+    obs = reset_scenes()
     ep_t = 0
-    collided = np.zeros(cfg.n_agents, bool)
+    collided = np.zeros(E * N, bool)
     window: dict[str, list[float]] = {}
     t0 = time.perf_counter()
     wall_before = float(log.rows[-1]["wall_s"]) if log.rows and "wall_s" in log.rows[-1] else 0.0
@@ -463,29 +555,29 @@ def train(config: GcbfConfig, out: str | Path = "runs/gcbf", resume: bool = Fals
     next_eval = (step // cfg.eval_every + 1) * cfg.eval_every if cfg.eval_every else None
     since_update = 0
     while step < cfg.steps:
-        idx = neighbour_indices(base)
+        idx = scene_neighbour_indices(swarm)  # (E, N, K), scene-local
         u_ref = reference_action(net.model, net.layout, obs).astype(np.float32)
         with torch.no_grad():
             o_t, ur_t = torch.from_numpy(obs), torch.from_numpy(u_ref)
             g = net.graph(o_t)
             res = net.residual(g, ur_t)
-            # exploration (Trainer.train): the nominal acts with probability 1 - step / steps
-            if rng.random() < cfg.explore_start * (1.0 - step / cfg.steps):
-                res = torch.zeros_like(res)
+            # exploration (Trainer.train): the nominal acts with probability 1 - step / steps, per scene
+            nominal = rng.random(E) < cfg.explore_start * (1.0 - step / cfg.steps)
+            res = torch.where(torch.from_numpy(np.repeat(nominal, N)).unsqueeze(-1), torch.zeros_like(res), res)
             u = net.action(ur_t, res)
             unsafe, _ = net.labels(o_t, g)
-        buf.add(obs, idx, bool(unsafe.any()))
+        buf.add_scenes(obs.reshape(E, N, -1), idx, unsafe.reshape(E, N).any(-1).numpy())
         r = swarm.step(u.double().numpy())
         collided |= r.info["collision_agent"] | r.info["collision_wall"]
         obs = r.obs
-        step += 1
+        step += E
         ep_t += 1
-        since_update += 1
+        since_update += E
         if ep_t >= cfg.episode_steps:
             window.setdefault("episode_safe_rate", []).append(1.0 - collided.mean())
             window.setdefault("episode_reach_rate", []).append(float(r.info["reached"].mean()))
-            episode += 1
-            obs, _ = swarm.reset(seed=cfg.seed * 100_003 + episode)
+            episode += E
+            obs = reset_scenes()
             collided[:] = False
             ep_t = 0
         if since_update >= cfg.update_every:
@@ -514,7 +606,7 @@ def train(config: GcbfConfig, out: str | Path = "runs/gcbf", resume: bool = Fals
             net.eval()
             since_update = 0
         if bar is not None:
-            bar.update(1)
+            bar.update(E)
         if step >= next_log or step >= cfg.steps:
             row = {"step": step, "episode": episode, "wall_s": round(wall_before + time.perf_counter() - t0, 1)}
             row.update({k: float(np.mean(v)) for k, v in window.items()})
@@ -546,6 +638,8 @@ def train_cli(argv: list[str] | None = None) -> int:
     p.add_argument("--area-size", type=positive_float, default=d.area_size, help="training arena side (m)")
     p.add_argument("--episode-steps", type=positive_int, default=d.episode_steps)
     p.add_argument("--update-every", type=positive_int, default=d.update_every)
+    p.add_argument("--envs", type=positive_int, default=d.n_envs,
+                   help="training scenes stepped as one batch (vector_env); 1 = the single-scene training")
     p.add_argument("--inner-iter", type=positive_int, default=d.inner_iter)
     p.add_argument("--lr-cbf", type=positive_float, default=d.lr_cbf)
     p.add_argument("--lr-actor", type=positive_float, default=d.lr_actor)
@@ -559,7 +653,7 @@ def train_cli(argv: list[str] | None = None) -> int:
     p.add_argument("--eval-agents", type=positive_int, default=d.eval_agents)
     p.add_argument("--eval-steps", type=positive_int, default=d.eval_steps)
     a = p.parse_args(argv)
-    cfg = GcbfConfig(n_agents=a.agents, world=a.world, dynamics=a.dynamics, area_size=a.area_size,
+    cfg = GcbfConfig(n_agents=a.agents, n_envs=a.envs, world=a.world, dynamics=a.dynamics, area_size=a.area_size,
                      episode_steps=a.episode_steps, steps=a.steps, seed=a.seed, update_every=a.update_every,
                      inner_iter=a.inner_iter, lr_cbf=a.lr_cbf, lr_actor=a.lr_actor,
                      batch_snapshots=a.batch_snapshots, action_units=a.action_units, log_every=a.log_every,

@@ -54,11 +54,11 @@ import torch
 from torch import nn
 
 from maicbf_env.dynamics import make_model
-from maicbf_env.env import parallel_env
-from maicbf_env.learning.cbf_common import (Members, check_env_fits, checkpoint_note, gather_neighbour_actions,
-                                            load_optimizer_state, member_labels, members_from_obs, neighbour_indices,
-                                            optimizer_state, reference_action, refine_actions, shipped_checkpoint,
-                                            sparse_apply, state_scale, step_members)
+from maicbf_env.learning.cbf_common import (FlatMembers, FlatStep, Members, check_env_fits, checkpoint_note,
+                                            flatten_members, frozen, gather_neighbour_actions, load_optimizer_state,
+                                            member_labels, members_from_obs, optimizer_state,
+                                            reference_action, refine_sgd, scene_neighbour_indices, segment_sum,
+                                            shipped_checkpoint, sparse_apply, state_scale, step_members)
 from maicbf_env.learning.checkpoint import CheckpointError, load_checkpoint, load_state, save_checkpoint
 from maicbf_env.learning.encoders import PointNet, mlp
 from maicbf_env.learning.training import TrainLog, base_parser, evaluate, positive_float, positive_int
@@ -79,6 +79,9 @@ class MacbfConfig:
     # scaled to our collision distance (16 agents on a 1 m grid in 8 m with a 0.6 m collision
     # check = 16 agents in 2.7 m at our 0.2 m); 1.8 agents per m^2, 2.8x the evaluation's densest
     n_agents: int = 16
+    # training scenes stepped as one batch (maicbf_env.vector_env): each array step gives n_envs
+    # snapshots; n_envs = 1 is the single-scene training exactly (checked: weight hash)
+    n_envs: int = 1
     world: str = "maze"
     dynamics: str = "quadrotor"
     area_size: float = 3.0
@@ -120,7 +123,7 @@ class MacbfConfig:
     eval_steps: int = 600
 
     def validate(self) -> "MacbfConfig":
-        for f in ("n_agents", "episode_steps", "steps", "accum_steps", "alternate_every", "refine_loops",
+        for f in ("n_agents", "n_envs", "episode_steps", "steps", "accum_steps", "alternate_every", "refine_loops",
                   "log_every", "eval_agents", "eval_steps"):
             v = getattr(self, f)
             if not isinstance(v, (int, np.integer)) or v < 1:
@@ -165,6 +168,13 @@ def member_features(geo: _Geometry, m: Members) -> torch.Tensor:
     r = torch.where(m.is_wall, torch.tensor(geo.wall_thr[0]), torch.tensor(geo.agent_thr[0]))
     d = torch.where(m.mask, m.dist, torch.zeros_like(m.dist))
     return torch.cat([m.rel / geo.scale, kind.unsqueeze(-1), (d - r).unsqueeze(-1) / geo.scale[0]], dim=-1)
+
+
+def flat_features(geo: _Geometry, rel: torch.Tensor, dist: torch.Tensor, is_wall: torch.Tensor) -> torch.Tensor:
+    """``member_features`` of flat (present) members: (P, n), (P,), (P,) -> (P, n + 2)."""
+    r = torch.where(is_wall, torch.tensor(geo.wall_thr[0]), torch.tensor(geo.agent_thr[0]))
+    return torch.cat([rel / geo.scale, is_wall.to(rel.dtype).unsqueeze(-1), ((dist - r) / geo.scale[0]).unsqueeze(-1)],
+                     dim=-1)
 
 
 class BarrierNet(nn.Module):
@@ -227,6 +237,20 @@ class MacbfModel(nn.Module):
 
     def labels(self, m: Members):
         return member_labels(m, agent=self.geo.agent_thr, wall=self.geo.wall_thr)
+
+    # the acting path on flat members (the present ones only: no padded slot is computed)
+    def barrier_flat(self, rel: torch.Tensor, dist: torch.Tensor, is_wall: torch.Tensor) -> torch.Tensor:
+        return self.cbf.net(flat_features(self.geo, rel, dist, is_wall)).squeeze(-1)
+
+    def action_flat(self, obs: torch.Tensor, fm: FlatMembers, u_ref: torch.Tensor) -> torch.Tensor:
+        """``action`` from flat members: the masked max-pool as a per-owner ``amax``."""
+        feats = self.actor.points.net(flat_features(self.geo, fm.rel, fm.dist, fm.is_wall))
+        d = self.actor.points.out_dim
+        pooled = feats.new_full((fm.n_rows, d), float("-inf")).scatter_reduce(
+            0, fm.owner.unsqueeze(-1).expand(-1, d), feats, "amax", include_self=True)
+        pooled = torch.where(torch.isfinite(pooled), pooled, torch.zeros_like(pooled))  # no member: zeros
+        out = self.actor.head(torch.cat([pooled, own_error(self.layout, obs, self.geo.scale)], dim=-1))
+        return u_ref + out * self.u_limit
 
     def derivative(self, obs, m: Members, h, u, u_nb=None) -> tuple[torch.Tensor, Members]:
         nxt = step_members(self.layout, self.A, self.B, obs, m, u, u_nb)
@@ -299,22 +323,81 @@ class MacbfPolicy(PolicyBase):
             return torch.relu(-deriv * m.mask).sum(-1)
         return fn
 
+    def flat_violation(self, obs_t: torch.Tensor, fm: FlatMembers, h_flat: torch.Tensor):
+        """``violation`` on flat members (the refining agents' present members, P rows): the
+        one-step prediction is affine in u_i (``FlatStep``, built once), so each refinement step is
+        one barrier pass over P rows and one per-owner sum.  Equal to ``violation`` up to rounding."""
+        net = self.net
+        step = FlatStep(self.layout, net.A, net.B, self.layout.own_state(obs_t), fm)
+        decay = net.model.dt * net.cfg.alpha * h_flat
+
+        def fn(u: torch.Tensor) -> torch.Tensor:
+            rel, dist = step(u)
+            deriv = net.barrier_flat(rel, dist, fm.is_wall) - h_flat + decay
+            return segment_sum(torch.relu(-deriv), fm.owner, fm.n_rows)
+        return fn
+
+    def flat_violation_grad(self, obs_t: torch.Tensor, fm: FlatMembers, h_flat: torch.Tensor):
+        """``flat_violation`` with its gradient by an explicit backward pass through the barrier MLP
+        (Linear / ReLU layers), the features and the affine one-step prediction: u (R, m) ->
+        (violation (R,), d violation / du (R, m)).  No autograd graph, so a refinement step is ~25
+        batched tensor ops over the P member rows."""
+        net, geo = self.net, self.net.geo
+        step = FlatStep(self.layout, net.A, net.B, self.layout.own_state(obs_t), fm)
+        decay_minus_h = net.model.dt * net.cfg.alpha * h_flat - h_flat
+        layers = [(m.weight, m.bias) for m in net.cbf.net if isinstance(m, nn.Linear)]
+        n = self.layout.n_state
+        kind = fm.is_wall.to(h_flat.dtype).unsqueeze(-1)
+        r = torch.where(fm.is_wall, torch.tensor(geo.wall_thr[0]), torch.tensor(geo.agent_thr[0]))
+        s0 = geo.scale[0]
+        pos = list(self.layout.pos_idx)
+        owner, R = fm.owner, fm.n_rows
+
+        def fn(u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            rel, dist = step(u)
+            x = torch.cat([rel / geo.scale, kind, ((dist - r) / s0).unsqueeze(-1)], dim=-1)
+            masks = []
+            for i, (W, b) in enumerate(layers):
+                x = torch.addmm(b, x, W.T)
+                if i < len(layers) - 1:
+                    masks.append(x > 0)
+                    x = x.clamp(min=0)
+            deriv = x.squeeze(-1) + decay_minus_h
+            viol = segment_sum(torch.relu(-deriv), owner, R)
+            # backward: d relu(-deriv) / d h_next = -1 where deriv < 0
+            g = -(deriv < 0).to(u.dtype).unsqueeze(-1) * layers[-1][0]  # (P, last hidden)
+            for (W, _), mk in zip(reversed(layers[:-1]), reversed(masks)):
+                g = (g * mk) @ W
+            g_rel = g[:, :n] / geo.scale
+            g_rel[:, pos] += (g[:, n + 1] / s0 / dist.clamp(min=1e-12)).unsqueeze(-1) * rel[:, pos]
+            g_du = segment_sum(-g_rel * step.keep, owner, R)  # rel = base - (B u)[owner] * keep
+            return viol, g_du @ net.B
+        return fn
+
     def act(self, obs: np.ndarray) -> np.ndarray:
+        """Batched over all agents on flat members (no per-agent Python, no N x N object); the
+        refinement runs ``refine_loops`` (bounded) gradient steps for the agents not all-safe, all
+        together, each on its own input."""
         obs = np.asarray(obs, dtype=np.float32)
         obs_t = torch.from_numpy(obs)
         u_ref = torch.from_numpy(reference_action(self.model, self.layout, obs).astype(np.float32))
-        with torch.no_grad():
-            m = self.net.members(obs_t)
-            h = self.net.barrier(m)
-            u = self.net.action(obs_t, m, u_ref)
-        if self.refine and self.refine_loops > 0:
-            _, safe = self.net.labels(m)
+        net = self.net
+        with frozen(net), torch.inference_mode():
+            m = net.members(obs_t)
+            fm = flatten_members(m)
+            u = net.action_flat(obs_t, fm, u_ref)
+            self.last_info = {"refined_agents": 0, "iterations": 0}
+            if not (self.refine and self.refine_loops > 0):
+                return u.double().numpy()
+            _, safe = net.labels(m)
             active = ~(~m.mask | safe).all(dim=-1)  # MA-CBF refines only when not everything is safe
             rows = torch.nonzero(active).squeeze(-1)
-            self.last_info = {"refined_agents": 0, "iterations": 0}
             if len(rows):  # only the agents that refine pay for it
-                sub, info = refine_actions(u[rows], self.violation(obs_t[rows], m.select(rows), h[rows]),
-                                           self.refine_loops, self.net.cfg.refine_lr, optimizer="sgd")
+                sub_fm, _ = fm.subset(active)  # their present members, renumbered 0..R-1
+                # the barrier only where it is used: the refining agents' members
+                h_flat = net.barrier_flat(sub_fm.rel, sub_fm.dist, sub_fm.is_wall)
+                fn = self.flat_violation_grad(obs_t[rows], sub_fm, h_flat)
+                sub, info = refine_sgd(u[rows], fn, self.refine_loops, net.cfg.refine_lr)
                 u = u.clone()
                 u[rows] = sub
                 self.last_info = {k: v for k, v in info.items() if not torch.is_tensor(v)}
@@ -373,19 +456,21 @@ def load_policy(env=None, *, world: str = "maze", path=None, refine: bool = True
 # --------------------------------------------------------------------------- training
 def train(config: MacbfConfig, out: str | Path = "runs/macbf", resume: bool = False, progress: bool = True,
           threads: int = 1, command: str | None = None) -> Path:
-    """Train MA-CBF on-policy (gradient accumulation over ``accum_steps`` env steps, alternating
-    barrier / controller updates); writes OUT/last.pt (resumable), OUT/final.pt (weights only),
-    OUT/log.csv and OUT/curve.png.  Returns the path of final.pt."""
+    """Train MA-CBF on-policy (gradient accumulation over ``accum_steps`` array steps of the
+    ``n_envs`` scenes of one ``vector_env``, alternating barrier / controller updates); writes
+    OUT/last.pt (resumable), OUT/final.pt (weights only), OUT/log.csv and OUT/curve.png.  ``steps``
+    counts scene steps (one array step = n_envs of them).  Returns the path of final.pt."""
     cfg = config.validate()
     torch.set_num_threads(int(threads))
     torch.manual_seed(cfg.seed)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    env_kw = dict(n_agents=cfg.n_agents, world=cfg.world, dynamics=cfg.dynamics, area_size=cfg.area_size,
-                  max_steps=cfg.episode_steps)
-    env = parallel_env(**env_kw)
-    base = env.unwrapped
-    swarm = base.swarm
+    from maicbf_env.vector_env import vector_env
+
+    E, N = cfg.n_envs, cfg.n_agents
+    env = vector_env(E, n_agents=N, world=cfg.world, dynamics=cfg.dynamics, area_size=cfg.area_size,
+                     max_steps=cfg.episode_steps, autoreset=False)
+    swarm = env.unwrapped.swarm  # VectorSwarm: (E N, ...) rows; E = 1 steps the Swarm itself
     net = _build(cfg, swarm.layout, swarm.config.agent_radius, swarm.model.dt)
     opt_h = torch.optim.Adam(net.cbf.parameters(), lr=cfg.lr)
     opt_a = torch.optim.Adam(net.actor.parameters(), lr=cfg.lr)
@@ -398,10 +483,13 @@ def train(config: MacbfConfig, out: str | Path = "runs/macbf", resume: bool = Fa
         load_optimizer_state(opt_h, ck["state"].get("opt_h", {}))
         load_optimizer_state(opt_a, ck["state"].get("opt_a", {}))
         step, update, episode = (int(ck["extra"][k]) for k in ("step", "update", "episode"))
-    obs, _ = swarm.reset(seed=cfg.seed * 100_003 + episode)
+    def reset_scenes():  # scene k of this batch of episodes: the (episode + k)-th training seed
+        return swarm.reset(seed=[cfg.seed * 100_003 + episode + k for k in range(E)])[0]
+
+    obs = reset_scenes()
     ep_t = 0
     window: dict[str, list[float]] = {}
-    collided = np.zeros(cfg.n_agents, bool)
+    collided = np.zeros(E * N, bool)
     t0 = time.perf_counter()
     wall_before = float(log.rows[-1]["wall_s"]) if log.rows and "wall_s" in log.rows[-1] else 0.0
     bar = None
@@ -418,30 +506,31 @@ def train(config: MacbfConfig, out: str | Path = "runs/macbf", resume: bool = Fa
         # accumulates step by step (and ~10x cheaper in torch op overhead).
         b_obs, b_idx, b_ref = [], [], []
         for _ in range(cfg.accum_steps):
-            idx = neighbour_indices(base)
+            idx = scene_neighbour_indices(swarm)  # (E, N, K), scene-local
             u_ref = reference_action(net.model, net.layout, obs).astype(np.float32)
             with torch.no_grad():
                 o_t = torch.from_numpy(obs)
                 u = net.action(o_t, net.members(o_t), torch.from_numpy(u_ref))
-            b_obs.append(obs)
+            b_obs.append(obs.reshape(E, N, -1))
             b_idx.append(idx)
-            b_ref.append(u_ref)
+            b_ref.append(u_ref.reshape(E, N, -1))
             res = swarm.step(u.double().numpy())
             collided |= res.info["collision_agent"] | res.info["collision_wall"]
             obs = res.obs
-            step += 1
+            step += E
             ep_t += 1
             if ep_t >= cfg.episode_steps:
                 window.setdefault("episode_safe_rate", []).append(1.0 - collided.mean())
                 window.setdefault("episode_reach_rate", []).append(float(res.info["reached"].mean()))
-                episode += 1
-                obs, _ = swarm.reset(seed=cfg.seed * 100_003 + episode)
+                episode += E
+                obs = reset_scenes()
                 collided[:] = False
                 ep_t = 0
         opt_h.zero_grad(set_to_none=True)
         opt_a.zero_grad(set_to_none=True)
-        loss, stats = macbf_loss(net, torch.from_numpy(np.stack(b_obs)), torch.from_numpy(np.stack(b_idx)),
-                                 torch.from_numpy(np.stack(b_ref)))
+        # (accum_steps E) whole-scene snapshots, time-major
+        loss, stats = macbf_loss(net, torch.from_numpy(np.concatenate(b_obs)), torch.from_numpy(np.concatenate(b_idx)),
+                                 torch.from_numpy(np.concatenate(b_ref)))
         loss.backward()
         for k, v in stats.items():
             if not math.isnan(v):
@@ -450,7 +539,7 @@ def train(config: MacbfConfig, out: str | Path = "runs/macbf", resume: bool = Fa
         (opt_h if (update // cfg.alternate_every) % 2 == 0 else opt_a).step()
         update += 1
         if bar is not None:
-            bar.update(cfg.accum_steps)
+            bar.update(cfg.accum_steps * E)
         if step >= next_log or step >= cfg.steps:
             row = {"step": step, "update": update, "episode": episode,
                    "wall_s": round(wall_before + time.perf_counter() - t0, 1)}
@@ -486,13 +575,15 @@ def train_cli(argv: list[str] | None = None) -> int:
     p.add_argument("--episode-steps", type=positive_int, default=d.episode_steps)
     p.add_argument("--lr", type=positive_float, default=d.lr)
     p.add_argument("--accum-steps", type=positive_int, default=d.accum_steps)
+    p.add_argument("--envs", type=positive_int, default=d.n_envs,
+                   help="training scenes stepped as one batch (vector_env); 1 = the single-scene training")
     p.add_argument("--action-units", choices=("physical", "limits"), default=d.action_units,
                    help="units of the action hinge u - k(x) (public code: physical)")
     p.add_argument("--log-every", type=positive_int, default=d.log_every)
     p.add_argument("--eval-agents", type=positive_int, default=d.eval_agents)
     p.add_argument("--eval-steps", type=positive_int, default=d.eval_steps)
     a = p.parse_args(argv)
-    cfg = MacbfConfig(n_agents=a.agents, world=a.world, dynamics=a.dynamics, area_size=a.area_size,
+    cfg = MacbfConfig(n_agents=a.agents, n_envs=a.envs, world=a.world, dynamics=a.dynamics, area_size=a.area_size,
                       episode_steps=a.episode_steps, steps=a.steps, seed=a.seed, lr=a.lr, accum_steps=a.accum_steps,
                       action_units=a.action_units,
                       log_every=a.log_every, eval_every=a.eval_every if a.eval_every is not None else d.eval_every,

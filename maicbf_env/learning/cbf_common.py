@@ -20,6 +20,7 @@ neighbours' global indices (``Swarm.neighbors``, the same search and order as th
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -32,8 +33,11 @@ from maicbf_env.obs import ObsLayout
 from .buffer import RingBuffer
 
 __all__ = ["Members", "members_from_obs", "step_members", "member_labels", "gather_neighbour_actions",
+           "FlatMembers", "flatten_members", "FlatStep", "segment_sum", "segment_softmax", "frozen",
            "state_scale", "sparse_apply", "SnapshotBuffer", "neighbour_indices", "refine_actions", "reference_action",
-           "optimizer_state", "load_optimizer_state", "shipped_checkpoint", "check_env_fits"]
+           "optimizer_state", "load_optimizer_state", "shipped_checkpoint", "check_env_fits",
+           "scene_neighbour_indices", "refine_sgd", "refine_adam", "linear_layers", "mlp_forward",
+           "mlp_backward"]
 
 
 @dataclass
@@ -113,6 +117,100 @@ def step_members(layout: ObsLayout, A: torch.Tensor, B: torch.Tensor, obs: torch
     return Members(rel=rel, mask=members.mask, is_wall=members.is_wall, dist=dist)
 
 
+@dataclass
+class FlatMembers:
+    """The *present* members of R agents as P flat rows (no padded slots): what the test-time
+    refinement iterates on, so each of its gradient steps costs O(edges), not O(R (K + Kw))."""
+
+    rel: torch.Tensor  # (P, n) x_member - x_owner
+    dist: torch.Tensor  # (P,) centre distance
+    is_wall: torch.Tensor  # (P,) bool
+    owner: torch.Tensor  # (P,) long, row in [0, R)
+    slot: torch.Tensor  # (P,) long, column in the padded (R, M) layout
+    n_rows: int  # R
+
+    def take(self, padded: torch.Tensor) -> torch.Tensor:
+        """(R, M, ...) padded per-member values -> (P, ...) at the present members."""
+        return padded[self.owner, self.slot]
+
+    def subset(self, active: torch.Tensor) -> tuple["FlatMembers", torch.Tensor]:
+        """The members of the agents with ``active`` (R,) True, their owners renumbered 0..R'-1 in
+        row order; also returns the boolean selector of those members' flat rows (P,)."""
+        sel = active[self.owner]
+        remap = torch.cumsum(active.long(), 0) - 1
+        return FlatMembers(rel=self.rel[sel], dist=self.dist[sel], is_wall=self.is_wall[sel], owner=remap[self.owner[sel]],
+                           slot=self.slot[sel], n_rows=int(active.sum())), sel
+
+
+def flatten_members(m: Members) -> FlatMembers:
+    """Members (R, M, ...) -> their present rows (one ``nonzero``, done once per refinement)."""
+    owner, slot = torch.nonzero(m.mask, as_tuple=True)
+    return FlatMembers(rel=m.rel[owner, slot], dist=m.dist[owner, slot], is_wall=m.is_wall[slot], owner=owner,
+                       slot=slot, n_rows=int(m.mask.shape[0]))
+
+
+class FlatStep:
+    """``step_members`` on flat members as the affine map of the owner's own input it is (the
+    neighbours' inputs held at zero, the decentralized refinement): ``rel' = base - (B u_i)[owner] * keep``
+    with ``base`` (the prediction at u_i = 0) computed once; ``keep`` zeroes a wall member's vertical
+    offset.  Equal to ``step_members(..., u_nb=None)`` at the present members."""
+
+    def __init__(self, layout: ObsLayout, A: torch.Tensor, B: torch.Tensor, own: torch.Tensor, fm: FlatMembers):
+        self.layout, self.B, self.owner = layout, B, fm.owner
+        self.pos = list(layout.pos_idx)
+        wall = fm.is_wall.unsqueeze(-1)
+        eye = torch.eye(A.shape[0], dtype=A.dtype)
+        base_a = fm.rel @ A.T
+        base_w = fm.rel - own[fm.owner] @ (A - eye).T
+        keep = torch.ones_like(fm.rel)
+        if layout.pos_dim == 3:  # walls are full height: no vertical offset
+            base_w[:, self.pos[2]] = 0.0
+            keep = torch.where(wall, keep.index_fill(1, torch.tensor([self.pos[2]]), 0.0), keep)
+        self.base = torch.where(wall, base_w, base_a)
+        self.keep = keep
+
+    def __call__(self, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        rel = self.base - (u @ self.B.T)[self.owner] * self.keep
+        return rel, torch.linalg.vector_norm(rel[:, self.pos], dim=-1)
+
+
+def segment_sum(x: torch.Tensor, owner: torch.Tensor, n_rows: int) -> torch.Tensor:
+    """Sum of flat rows (P, ...) per owner -> (R, ...); owners without rows get 0 (differentiable)."""
+    return x.new_zeros((n_rows, *x.shape[1:])).index_add(0, owner, x)
+
+
+def segment_softmax(g: torch.Tensor, owner: torch.Tensor, n_rows: int) -> torch.Tensor:
+    """Softmax of flat scores g (P,) over each owner's rows (the padded softmax over present slots)."""
+    gmax = g.new_full((n_rows,), float("-inf")).scatter_reduce(0, owner, g.detach(), "amax", include_self=True)
+    e = torch.exp(g - gmax[owner])
+    return e / segment_sum(e, owner, n_rows)[owner]
+
+
+class frozen:
+    """Context: the module's parameters stop requiring gradients (the refinement differentiates
+    with respect to the actions only: no weight gradients computed or accumulated), and
+    parametrized weights (GCBF's spectral norm) are computed once for the whole block."""
+
+    def __init__(self, module: torch.nn.Module):
+        self.module = module
+
+    def __enter__(self):
+        from torch.nn.utils import parametrize
+
+        self.flags = [(p, p.requires_grad) for p in self.module.parameters()]
+        for p, _ in self.flags:
+            p.requires_grad_(False)
+        self.cache = parametrize.cached()
+        self.cache.__enter__()
+        return self.module
+
+    def __exit__(self, *exc):
+        self.cache.__exit__(*exc)
+        for p, flag in self.flags:
+            p.requires_grad_(flag)
+        return False
+
+
 def member_labels(members: Members, agent: tuple[float, float], wall: tuple[float, float]
                   ) -> tuple[torch.Tensor, torch.Tensor]:
     """(danger, safe) per member from distances: danger below the first threshold of its kind,
@@ -187,6 +285,11 @@ class SnapshotBuffer:
     def add(self, obs: np.ndarray, idx: np.ndarray, unsafe: bool) -> None:
         self.ring.add(obs=obs[None], idx=idx[None].astype(np.float32), unsafe=np.array([float(unsafe)]))
 
+    def add_scenes(self, obs: np.ndarray, idx: np.ndarray, unsafe: np.ndarray) -> None:
+        """E snapshots at once: obs (E, N, D), idx (E, N, K) (scene-local), unsafe (E,); in scene order
+        (the same ring rows as E calls of ``add``)."""
+        self.ring.add(obs=obs, idx=idx.astype(np.float32), unsafe=np.asarray(unsafe, dtype=float).reshape(-1))
+
     def _slots(self, newest: int | None, skip_newest: int) -> np.ndarray:
         """Ring slots of the ``newest`` entries (all if None), leaving out the ``skip_newest`` latest."""
         n = self.size if newest is None else min(newest, self.size)
@@ -217,6 +320,21 @@ def neighbour_indices(base_env) -> np.ndarray:
     swarm = base_env.swarm
     d, idx = swarm.neighbors()
     return np.where(np.isfinite(d), idx, -1).astype(np.int64)
+
+
+def scene_neighbour_indices(swarm) -> np.ndarray:
+    """``neighbour_indices`` for a ``VectorSwarm`` of E scenes (or a ``Swarm``): (E, N, K) indices
+    local to each scene (-1 absent), the order of each scene's observation.  One scene: the Swarm's
+    own search, exactly what the single-env trainers used."""
+    scenes = getattr(swarm, "scenes", None)
+    if scenes is None or len(scenes) == 1:
+        sw = swarm if scenes is None else scenes[0]
+        d, idx = sw.neighbors()
+        return np.where(np.isfinite(d), idx, -1).astype(np.int64)[None]
+    E, N = swarm.num_envs, swarm.n
+    d, idx = swarm.neighbors()
+    local = idx - np.repeat(np.arange(E) * N, N)[:, None]
+    return np.where(np.isfinite(d), local, -1).astype(np.int64).reshape(E, N, -1)
 
 
 def refine_actions(u0: torch.Tensor, violation: Callable[[torch.Tensor], torch.Tensor], steps: int, lr: float,
@@ -277,6 +395,103 @@ def _descend(u0, violation, steps, lr, opt, res, rowmask, todo, best_u, best_v, 
             with torch.no_grad():
                 res -= noise * lr * torch.randn(res.shape, generator=generator, dtype=res.dtype) * res.grad * keep
     return best_u, best_v
+
+
+def linear_layers(seq: torch.nn.Module) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """(weight, bias) of each Linear of an ``mlp`` (Linear / ReLU ... Linear); parametrized weights
+    (spectral norm) as they are now (inside ``frozen``: computed once)."""
+    return [(m.weight, m.bias) for m in seq if isinstance(m, torch.nn.Linear)]
+
+
+def mlp_forward(layers, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """An ``mlp`` forward that keeps its ReLU masks for ``mlp_backward``."""
+    masks = []
+    for i, (W, b) in enumerate(layers):
+        x = torch.addmm(b, x, W.T)
+        if i < len(layers) - 1:
+            masks.append(x > 0)
+            x = x.clamp(min=0)
+    return x, masks
+
+
+def mlp_backward(layers, masks: list[torch.Tensor], g: torch.Tensor) -> torch.Tensor:
+    """Gradient at the input of an ``mlp`` from the gradient ``g`` at its output (batched rows)."""
+    g = g @ layers[-1][0]
+    for (W, _), mk in zip(reversed(layers[:-1]), reversed(masks)):
+        g = (g * mk) @ W
+    return g
+
+
+def refine_adam(u0: torch.Tensor, violation_grad: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]],
+                steps: int, lr: float, noise: float = 0.0, generator: torch.Generator | None = None,
+                betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8) -> tuple[torch.Tensor, dict]:
+    """``refine_actions(..., optimizer="adam", noise=...)`` for an objective that returns its own
+    gradient (``refine_sgd``'s contract): torch's Adam update written out (the moments of every row,
+    the gradients of the finished rows zeroed, as there), then GCBF's gradient noise, and the same
+    random draws from ``generator``; up to rounding the same iterates, no autograd graph."""
+    if steps < 0 or not np.isfinite(lr) or lr <= 0:
+        raise ValueError(f"refinement needs steps >= 0 and lr > 0, got steps={steps}, lr={lr}")
+    b1, b2 = betas
+    with torch.inference_mode():
+        u0 = u0.detach()
+        v0, g = violation_grad(u0)
+        best_u, best_v = u0.clone(), v0.clone()
+        todo = v0 > 0
+        info = {"refined_agents": int(todo.sum()), "iterations": 0}
+        if steps == 0 or not bool(todo.any()):
+            return best_u, {**info, "violation_before": v0, "violation_after": best_v}
+        rowmask = todo.unsqueeze(-1).to(u0.dtype)
+        res = torch.zeros_like(u0)
+        m1, m2 = torch.zeros_like(u0), torch.zeros_like(u0)
+        v = v0
+        for it in range(steps):
+            still = todo & (v > 0)
+            info["iterations"] = it + 1
+            if not bool(still.any()):
+                break
+            grad = g * rowmask * still.unsqueeze(-1).to(u0.dtype)  # d/dres of v(u0 + res * rowmask)
+            t = it + 1
+            m1 = m1 * b1 + grad * (1 - b1)
+            m2 = m2 * b2 + grad * grad * (1 - b2)
+            denom = (m2.sqrt() / math.sqrt(1 - b2 ** t)) + eps
+            res = res - (lr / (1 - b1 ** t)) * m1 / denom
+            if noise > 0:
+                res = res - noise * lr * torch.randn(res.shape, generator=generator, dtype=res.dtype) * grad
+            u = u0 + res * rowmask
+            v, g = violation_grad(u)
+            better = v < best_v
+            best_u = torch.where(better.unsqueeze(-1), u, best_u)
+            best_v = torch.where(better, v, best_v)
+    return best_u, {**info, "violation_before": v0, "violation_after": best_v}
+
+
+def refine_sgd(u0: torch.Tensor, violation_grad: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]],
+               steps: int, lr: float) -> tuple[torch.Tensor, dict]:
+    """``refine_actions(..., optimizer="sgd")`` for an objective that returns its own gradient:
+    ``violation_grad(u) -> (v (N,), dv/du (N, m))`` (each row's gradient of its own violation, e.g.
+    an analytic backward pass).  The same iterates, stopping rule and best-so-far choice, up to
+    rounding, with no autograd graph: one forward and one backward pass per step, batched over the
+    agents, at most ``steps`` of them."""
+    if steps < 0 or not np.isfinite(lr) or lr <= 0:
+        raise ValueError(f"refinement needs steps >= 0 and lr > 0, got steps={steps}, lr={lr}")
+    with torch.inference_mode():
+        u = u0.detach().clone()
+        v0, g = violation_grad(u)
+        best_u, best_v = u.clone(), v0.clone()
+        todo = v0 > 0
+        info = {"refined_agents": int(todo.sum()), "iterations": 0}
+        v = v0
+        for it in range(steps):
+            still = todo & (v > 0)
+            info["iterations"] = it + 1
+            if not bool(still.any()):
+                break
+            u = u - lr * g * still.unsqueeze(-1).to(u.dtype)
+            v, g = violation_grad(u)
+            better = v < best_v
+            best_u = torch.where(better.unsqueeze(-1), u, best_u)
+            best_v = torch.where(better, v, best_v)
+    return best_u, {**info, "violation_before": v0, "violation_after": best_v}
 
 
 def optimizer_state(opt: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
