@@ -5,24 +5,30 @@ the sensing radius with a graph attention encoder.
 Each agent's local graph is a star: the agent (ego node: own state relative to its goal, next
 waypoint) and the entities it senses — up to K neighbour agents (relative states ``x_j - x_i``),
 its own goal and next waypoint (relative positions), and up to Kw wall points (relative xy) —
-exactly the sets ``ObsLayout`` exposes, with their masks.  Each entity type has its own embedding;
-the ego node attends over the present entities with masked multi-head attention (``gnn_layers``
-rounds, the ego query refined each round, as a graph-transformer layer on the star graph does).
-Dense masked attention over the fixed K + Kw + 2 slots is that graph layer without edge lists, so
-torch-geometric would add an install and nothing else.
+exactly the sets ``ObsLayout`` exposes, with their masks.  Each entity type has its own embedding
+(InforMARL's entity-type embedding); the ego node attends over the present entities with masked
+multi-head attention, ``gnn_layers`` rounds, the heads averaged (InforMARL's TransformerConv with
+``gnn_concat_heads=False``).  Dense masked attention over the fixed K + Kw + 2 slots is that graph
+layer on the star graph without edge lists, so torch-geometric would add an install and nothing
+else.  One difference to the original: the original's graph also links the sensed entities among
+themselves; here only what the agent itself observes enters (its own observation), so the ego node
+is the only one updated.
 
-- Actor (local only, parameter-shared): [ego features, attention embedding] -> MLP 64-64 ->
-  Gaussian mean; it runs at any N (a policy trained with 8 agents acts at 1024).
+- Actor (local only, parameter-shared): [ego features, ego node embedding] -> MLP 64-64 ->
+  Gaussian mean (InforMARL's ``actor_graph_aggr="node"``); it runs at any N.
 - Critic (training only, centralized as in InforMARL): its own encoder embeds every agent's local
   graph; the value of agent i reads [h_i, mean over all agents j of its env h_j] (InforMARL's
-  global graph pooling), so its input is the (N, obs_dim) observations of the whole env.
-Sizes follow InforMARL's small GNN (their defaults: hidden 16, 3 heads, 2 layers; here 16 wide,
-2 heads, 2 rounds); the PPO part is MAPPO's (``maicbf_env/learning/ppo.py``, same defaults).
+  ``critic_graph_aggr="global"`` pooling).
+Sizes are InforMARL's defaults: gnn_hidden_size 16 per head, 3 heads (averaged), 2 layers; the PPO
+part and the reward are MAPPO's here (``baselines/mappo.py``, ``maicbf_env/learning/ppo.py``;
+InforMARL's code uses the same MAPPO defaults and this navigation reward).  As published: the mean
+is the network alone (``residual=False``).  ``informarl-residual`` is this project's k(x)-plus-
+network variant (its checkpoints ``informarl-residual_<world>.pt``, the older 2-head layout).
 
-    # the shipped informarl_<world>.pt (its training reward and schedules: docs/baselines.md)
-    maicbf train informarl --agents 8 --world maze --steps 48000 --envs 4 --epochs 5 --collision-penalty 10 \
-        --collision-margin 0.1 --cap-progress --entropy 0 --lr 1e-4 --lr-decay
-    policy = maicbf_env.policies.load("informarl", world="maze")
+    # the shipped informarl_empty.pt (budget, curve and selection: docs/baselines_marl.md)
+    maicbf train informarl --agents 8 --world empty --steps 768000 --envs 32 --episode-steps 400 \
+        --snapshot-every 10 --eval-steps 1500 --threads 1 --out outputs/runs/informarl_empty
+    policy = maicbf_env.policies.load("informarl", world="empty")
 """
 
 from __future__ import annotations
@@ -41,20 +47,22 @@ from maicbf_env.obs import ObsLayout
 
 from .mappo import MAPPOConfig, _init
 
-__all__ = ["InforMARLConfig", "EntityAttention", "Actor", "Critic", "build", "train", "load_policy", "load", "train_cli"]
+__all__ = ["InforMARLConfig", "EntityAttention", "Actor", "Critic", "build", "train", "load_policy",
+           "load_residual_policy", "load", "train_cli"]
 
 METHOD = "informarl"
 
 
 @dataclass
 class InforMARLConfig(MAPPOConfig):
-    # the attention costs ~4x MAPPO's MLP per sample on a CPU: fewer envs and epochs per iteration
-    n_envs: int = 4
+    # the attention costs ~4x MAPPO's MLP per sample on a CPU: fewer epochs per iteration
     epochs: int = 5
-    total_steps: int = 84_000
-    gnn_dim: int = 16  # InforMARL's gnn_hidden_size
-    gnn_heads: int = 2
-    gnn_layers: int = 2
+    gnn_dim: int = 16  # InforMARL's gnn_hidden_size (each head's width)
+    gnn_heads: int = 3  # InforMARL's gnn_num_heads
+    gnn_layers: int = 2  # InforMARL's gnn_layer_N
+    # InforMARL's gnn_concat_heads=False: the heads' messages are averaged, each head gnn_dim wide.
+    # False: the residual variant's layout (gnn_dim split over the heads, concatenated)
+    gnn_average_heads: bool = True
 
 
 class EntityAttention(nn.Module):
@@ -62,14 +70,17 @@ class EntityAttention(nn.Module):
     normalized ego features.  Masked entities never receive attention; the goal and the waypoint
     are always present, so the softmax always has support."""
 
-    def __init__(self, layout: ObsLayout, model, dim: int = 16, heads: int = 2, layers: int = 2):
+    def __init__(self, layout: ObsLayout, model, dim: int = 16, heads: int = 2, layers: int = 2,
+                 average_heads: bool = False):
         super().__init__()
-        if dim % heads:
+        if not average_heads and dim % heads:
             raise ValueError(f"gnn_dim={dim} must be a multiple of gnn_heads={heads}")
         self.layout = layout
         n, d = layout.n_state, layout.pos_dim
         self.pos = list(layout.pos_idx)
-        self.heads, self.dh = heads, dim // heads
+        self.average = bool(average_heads)
+        self.heads, self.dh = heads, (dim if average_heads else dim // heads)
+        width = self.heads * self.dh  # all heads' queries, keys and values
         self.ego_dim = n + d
         self.scale = ObsScale(layout, model)  # fixed physical scales, the same at any N (see ObsScale)
         self.ego = nn.Sequential(nn.Linear(n + d, dim), nn.ReLU())
@@ -77,9 +88,9 @@ class EntityAttention(nn.Module):
                                     "waypoint": nn.Linear(d, dim), "wall": nn.Linear(2, dim)})
         # the entities are leaves of the star graph (their features never update), so their keys
         # and values are computed once; each round refines only the ego query
-        self.kv = nn.Linear(dim, 2 * dim)
-        self.q = nn.ModuleList(nn.Linear(dim, dim) for _ in range(layers))
-        self.o = nn.ModuleList(nn.Linear(dim, dim) for _ in range(layers))
+        self.kv = nn.Linear(dim, 2 * width)
+        self.q = nn.ModuleList(nn.Linear(dim, width) for _ in range(layers))
+        self.o = nn.ModuleList(nn.Linear(dim if average_heads else width, dim) for _ in range(layers))
         self.out_dim = dim
 
     def _parts(self, obs: torch.Tensor):
@@ -110,7 +121,8 @@ class EntityAttention(nn.Module):
             # broadcast products, not einsum: CPU bmm over millions of 1 x dh x M products is slower
             score = (qh * k).sum(-1) / np.sqrt(self.dh)  # (..., M, H)
             att = torch.softmax(score.masked_fill(absent, float("-inf")), dim=-2)
-            msg = (att.unsqueeze(-1) * v).sum(-3).reshape(*lead, -1)
+            msg = (att.unsqueeze(-1) * v).sum(-3)  # (..., H, dh)
+            msg = msg.mean(-2) if self.average else msg.reshape(*lead, -1)
             h = h + torch.relu(o(msg))
         return h, ego_n
 
@@ -119,9 +131,9 @@ class Actor(nn.Module):
     """Shared actor on the local graph -> diagonal Gaussian over actions in input-limit units."""
 
     def __init__(self, layout: ObsLayout, model, act_dim: int, hidden: int = 64, dim: int = 16, heads: int = 2,
-                 layers: int = 2, init_log_std: float = 0.0):
+                 layers: int = 2, init_log_std: float = 0.0, average_heads: bool = False):
         super().__init__()
-        self.gnn = EntityAttention(layout, model, dim, heads, layers)
+        self.gnn = EntityAttention(layout, model, dim, heads, layers, average_heads)
         self.body = _init(mlp([dim + self.gnn.ego_dim, hidden, hidden], last_activation=True), np.sqrt(2))
         self.mean = _init(nn.Linear(hidden, act_dim), 0.01)
         self.log_std = nn.Parameter(torch.full((act_dim,), float(init_log_std)))
@@ -142,10 +154,11 @@ class Actor(nn.Module):
 class Critic(nn.Module):
     """Centralized critic: every agent's local-graph embedding, pooled over the env's agents."""
 
-    def __init__(self, layout: ObsLayout, model, hidden: int = 64, dim: int = 16, heads: int = 2, layers: int = 2):
+    def __init__(self, layout: ObsLayout, model, hidden: int = 64, dim: int = 16, heads: int = 2, layers: int = 2,
+                 average_heads: bool = False):
         super().__init__()
         self.layout = layout
-        self.gnn = EntityAttention(layout, model, dim, heads, layers)
+        self.gnn = EntityAttention(layout, model, dim, heads, layers, average_heads)
         self.input_dim = layout.dim  # per agent; the critic reads all N rows of its env
         self.net = nn.Sequential(_init(mlp([2 * dim, hidden, hidden], last_activation=True), np.sqrt(2)),
                                  _init(nn.Linear(hidden, 1), 1.0))
@@ -171,8 +184,10 @@ def build(config: dict, layout: ObsLayout) -> tuple[Actor, Critic]:
 
     model = make_model(config["dynamics"])
     g = (int(config["gnn_dim"]), int(config["gnn_heads"]), int(config["gnn_layers"]))
-    actor = Actor(layout, model, model.input_dim, int(config["hidden"]), *g, init_log_std=float(config["init_log_std"]))
-    return actor, Critic(layout, model, int(config["hidden"]), *g)
+    avg = bool(config.get("gnn_average_heads", False))  # absent: a residual-variant checkpoint
+    actor = Actor(layout, model, model.input_dim, int(config["hidden"]), *g, init_log_std=float(config["init_log_std"]),
+                  average_heads=avg)
+    return actor, Critic(layout, model, int(config["hidden"]), *g, average_heads=avg)
 
 
 def train(config: InforMARLConfig, out: str | Path = "runs/informarl", resume: bool = False, progress: bool = True,
@@ -181,12 +196,19 @@ def train(config: InforMARLConfig, out: str | Path = "runs/informarl", resume: b
     return PPOTrainer(METHOD, config, build, progress=progress, command=command).run(out, resume=resume)
 
 
-def load_policy(env=None, *, world: str = "maze", path: str | Path | None = None,
-                deterministic: bool = True, **kwargs) -> PPOPolicy:
-    """The shipped InforMARL actor for ``world`` (or the checkpoint at ``path``) as a ``BatchPolicy``."""
+def load_policy(env=None, *, world: str = "empty", path: str | Path | None = None,
+                deterministic: bool = True, variant: str | None = None, **kwargs) -> PPOPolicy:
+    """The shipped InforMARL actor for ``world`` (or the checkpoint at ``path``) as a ``BatchPolicy``;
+    ``variant="residual"``: this project's k(x)-plus-residual version (``informarl-residual``)."""
     if kwargs:
         raise TypeError(f"informarl load_policy got unexpected options {sorted(kwargs)}")
-    return load_ppo_policy(METHOD, build, env, world, path, deterministic)
+    return load_ppo_policy(METHOD, build, env, world, path, deterministic, variant)
+
+
+def load_residual_policy(env=None, *, world: str = "maze", path: str | Path | None = None,
+                         deterministic: bool = True, **kwargs) -> PPOPolicy:
+    """``policies.load("informarl-residual", world=...)``: the residual variant's shipped checkpoint."""
+    return load_policy(env, world=world, path=path, deterministic=deterministic, variant="residual", **kwargs)
 
 
 def load(path: str | Path, env=None) -> PPOPolicy:
@@ -195,8 +217,8 @@ def load(path: str | Path, env=None) -> PPOPolicy:
     return load_policy(env, path=path)
 
 def train_cli(argv: list[str] | None = None) -> int:
-    """``maicbf train informarl --agents 8 --world maze --steps 48000 ...``"""
-    return run_cli(METHOD, InforMARLConfig, train, sys.argv[1:] if argv is None else list(argv), 84_000)
+    """``maicbf train informarl --agents 8 --world empty --steps 1536000 ...``"""
+    return run_cli(METHOD, InforMARLConfig, train, sys.argv[1:] if argv is None else list(argv), 1_536_000)
 
 
 if __name__ == "__main__":

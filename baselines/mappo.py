@@ -5,29 +5,33 @@ critic on the MAPPO paper's agent-specific global state: the agent's local obser
 fixed-size summary of ``env.state()`` — the mean- and max-pooled relative states of ALL other
 agents (``x_j - x_i`` and ``goal_j - p_i``, 2 x (n + d) numbers), so the same critic works for any N.
 The critic exists only in training; the shipped policy is the actor alone, so a policy trained with
-8 agents acts at 1024.  Defaults from the MAPPO code (marlbenchmark/on-policy): hidden 64 (two
-layers, ReLU, orthogonal init, 0.01 gain on the action mean), lr 5e-4, clip 0.2, entropy 0.01,
-gamma 0.99, GAE lambda 0.95, ValueNorm, Huber value loss (delta 10), grad-norm 10, 10 epochs.
-Two departures, both measured (docs/baselines.md): the Gaussian is centred on the env's reference
-controller k(x) plus the network (``residual=True``, MA-CBF's controller structure; ``--action
-direct`` learns the raw tilt-rate commands and did not get anywhere in this machine's budget), and
-it starts at std 0.2 x the input limits (MAPPO: 1).  Inputs use fixed physical scales
-(``ObsScale``) so they mean the same at N = 8 and N = 1024.  Actions are in units of the input
-limits, output in physical units, and not bounded by the limits (the action Box is +-3x them):
-violating the limits is what an unfiltered MARL policy does, and it is measured.
+8 agents acts at 1024.
 
-Why not stable-baselines3 (the design card lists it, and ``examples/wrap_third_party.py`` trains
-SB3 PPO through SuperSuit): SB3 PPO could be bent into this with an observation wrapper appending
-the global summary and a custom ActorCriticPolicy whose actor reads only the local slice, but (1) it
-has no value normalization (MAPPO's ValueNorm is one of the paper's five key choices), (2) its
-checkpoints are cloudpickled zip files, while this project ships weights-only checkpoints, and (3)
-through SuperSuit every agent becomes one sub-env stepped via PettingZoo dicts, where the batch API
-(``env.step_array``) steps all agents in one call.  The PPO pieces are small and shared with
+As published (the default, ``residual=False``): the Gaussian's mean is the actor network alone —
+the tilt-rate and vertical commands are learned from scratch, nothing hand-written underneath.
+Defaults from the MAPPO code (marlbenchmark/on-policy): hidden 64 (two layers, ReLU, orthogonal
+init, 0.01 gain on the action mean), lr 5e-4, clip 0.2, entropy 0.01, gamma 0.99, GAE lambda 0.95,
+ValueNorm, Huber value loss (delta 10), clipped value loss, grad-norm 10, 10 epochs, Gaussian std 1
+(here: one input limit, as actions are in units of the input limits).  The reward is the navigation
+task's of InforMARL's public code, on which InforMARL's paper also trains its MAPPO baseline
+(``maicbf_env.learning.train_reward.TaskReward``: -distance to goal per step, +5 at the goal, -5 per
+collision step, no input-limit term).  Inputs use fixed physical scales (``ObsScale``) so they mean
+the same at N = 8 and N = 1024.  Actions are output in physical units, not bounded by the limits
+(the action Box is +-3x them): violating the limits is what an unfiltered MARL policy does, and it
+is measured.
+
+``mappo-residual`` (``policies.load("mappo-residual", world=...)``, ``residual=True``) is this
+project's variant, not the published method: the mean is the env's reference controller k(x) plus
+the network, trained on the env's reward (its checkpoints ``mappo-residual_<world>.pt``).
+
+Why not stable-baselines3: no value normalization (one of MAPPO's five key choices), cloudpickled
+checkpoints (this project ships weights-only ones), and one SuperSuit sub-env per agent where
+``vector_env`` steps E scenes x N agents in one array call.  The PPO pieces are shared with
 InforMARL: ``maicbf_env/learning/ppo.py``.
 
-    # the shipped mappo_empty.pt (its training reward and schedules: docs/baselines.md)
-    maicbf train mappo --agents 8 --world empty --steps 72000 --collision-penalty 10 --collision-margin 0.1 \
-        --cap-progress --entropy 0 --lr 1e-4 --lr-decay
+    # the shipped mappo_empty.pt (budget, curve and selection: docs/baselines_marl.md)
+    maicbf train mappo --agents 8 --world empty --steps 1536000 --envs 32 --episode-steps 400 \
+        --snapshot-every 10 --eval-steps 1500 --threads 1 --out outputs/runs/mappo_empty
     policy = maicbf_env.policies.load("mappo", world="empty")
 """
 
@@ -45,7 +49,8 @@ from maicbf_env.learning.encoders import mlp
 from maicbf_env.learning.ppo import ObsScale, PPOConfig, PPOPolicy, PPOTrainer, RunningNorm, load_ppo_policy, run_cli
 from maicbf_env.obs import ObsLayout
 
-__all__ = ["MAPPOConfig", "Actor", "Critic", "global_summary", "build", "train", "load_policy", "load", "train_cli"]
+__all__ = ["MAPPOConfig", "Actor", "Critic", "global_summary", "build", "train", "load_policy", "load_residual_policy",
+           "load", "train_cli"]
 
 METHOD = "mappo"
 
@@ -55,14 +60,14 @@ class MAPPOConfig(PPOConfig):
     n_agents: int = 8
     world: str = "maze"
     dynamics: str = "quadrotor"
-    n_envs: int = 8  # parallel envs per iteration (each runs one whole short episode)
-    episode_steps: int = 300  # training episode length (15 s at dt 0.05)
-    total_steps: int = 96_000  # env steps (one step of one env of n_agents agents)
+    n_envs: int = 32  # vector_env scenes per iteration (each runs one whole episode)
+    episode_steps: int = 400  # training episode length (20 s at dt 0.05)
+    total_steps: int = 1_536_000  # env steps (one step of one scene of n_agents agents): 12.3M agent-steps
     hidden: int = 64
     seed: int = 0
     eval_every: int = 0  # env steps between evaluations (0: a tenth of the run)
     eval_agents: int = 8
-    eval_steps: int = 600
+    eval_steps: int = 1500
     eval_seeds: int = 2
 
 
@@ -157,12 +162,19 @@ def train(config: MAPPOConfig, out: str | Path = "runs/mappo", resume: bool = Fa
     return PPOTrainer(METHOD, config, build, progress=progress, command=command).run(out, resume=resume)
 
 
-def load_policy(env=None, *, world: str = "maze", path: str | Path | None = None,
-                deterministic: bool = True, **kwargs) -> PPOPolicy:
-    """The shipped MAPPO actor for ``world`` (or the checkpoint at ``path``) as a ``BatchPolicy``."""
+def load_policy(env=None, *, world: str = "empty", path: str | Path | None = None,
+                deterministic: bool = True, variant: str | None = None, **kwargs) -> PPOPolicy:
+    """The shipped MAPPO actor for ``world`` (or the checkpoint at ``path``) as a ``BatchPolicy``;
+    ``variant="residual"``: this project's k(x)-plus-residual version (``mappo-residual``)."""
     if kwargs:
         raise TypeError(f"mappo load_policy got unexpected options {sorted(kwargs)}")
-    return load_ppo_policy(METHOD, build, env, world, path, deterministic)
+    return load_ppo_policy(METHOD, build, env, world, path, deterministic, variant)
+
+
+def load_residual_policy(env=None, *, world: str = "maze", path: str | Path | None = None,
+                         deterministic: bool = True, **kwargs) -> PPOPolicy:
+    """``policies.load("mappo-residual", world=...)``: the residual variant's shipped checkpoint."""
+    return load_policy(env, world=world, path=path, deterministic=deterministic, variant="residual", **kwargs)
 
 
 def load(path: str | Path, env=None) -> PPOPolicy:
@@ -171,8 +183,8 @@ def load(path: str | Path, env=None) -> PPOPolicy:
     return load_policy(env, path=path)
 
 def train_cli(argv: list[str] | None = None) -> int:
-    """``maicbf train mappo --agents 8 --world maze --steps 72000 ...``"""
-    return run_cli(METHOD, MAPPOConfig, train, sys.argv[1:] if argv is None else list(argv), 96_000)
+    """``maicbf train mappo --agents 8 --world empty --steps 1536000 ...``"""
+    return run_cli(METHOD, MAPPOConfig, train, sys.argv[1:] if argv is None else list(argv), 1_536_000)
 
 
 if __name__ == "__main__":

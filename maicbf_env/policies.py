@@ -190,6 +190,9 @@ _REGISTRY: dict[str, str | Callable[..., BatchPolicy]] = {
     "mappo": "maicbf_env.baselines.mappo:load_policy",
     "pic": "maicbf_env.baselines.pic:load_policy",
     "informarl": "maicbf_env.baselines.informarl:load_policy",
+    # this project's variants of the two: the Gaussian mean is k(x) + the network (not the published methods)
+    "mappo-residual": "maicbf_env.baselines.mappo:load_residual_policy",
+    "informarl-residual": "maicbf_env.baselines.informarl:load_residual_policy",
     "macbf": "maicbf_env.baselines.macbf:load_policy",
     "gcbf": "maicbf_env.baselines.gcbf:load_policy",
 }

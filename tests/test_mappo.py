@@ -153,8 +153,19 @@ def test_train_cli_writes_and_ships(method, tmp_path):
         mod.train_cli(["--agents", "0"])
 
 
-@pytest.mark.parametrize("method", METHODS)
-@pytest.mark.parametrize("world", ["empty", "maze"])
+def _shipped():
+    """(registered name, world) of every shipped MAPPO / InforMARL checkpoint (faithful and residual)."""
+    import pathlib
+
+    out = []
+    for p in sorted((pathlib.Path(maicbf_env.__path__[0]) / "checkpoints").glob("*.pt")):
+        name, _, world = p.stem.rpartition("_")
+        if name.split("-")[0] in METHODS:
+            out.append((name, world))
+    return out
+
+
+@pytest.mark.parametrize("method, world", _shipped())
 def test_shipped_checkpoint_acts_at_4_and_256_agents(method, world):
     pol = maicbf_env.policies.load(method, world=world)
     for n in (4, 256):

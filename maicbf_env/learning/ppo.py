@@ -34,7 +34,7 @@ from maicbf_env.obs import ObsLayout
 from maicbf_env.policies import PolicyBase
 
 from .checkpoint import CheckpointError, check_layout, load_checkpoint, load_state, save_checkpoint
-from .train_reward import TrainReward
+from .train_reward import TaskReward, TrainReward
 from .training import TrainLog, base_parser, evaluate, positive_float, positive_int, set_torch_threads
 
 __all__ = ["RunningNorm", "ObsScale", "ValueNorm", "PPOConfig", "compute_gae", "ppo_update", "PPOTrainer", "PPOPolicy",
@@ -158,16 +158,22 @@ class PPOConfig:
     max_grad_norm: float = 10.0
     huber_delta: float = 10.0
     value_norm: bool = True
-    # MAPPO's DiagGaussian starts at std 1; here actions are in input-limit units, and exploration
-    # noise of one limit (or half) on tilt RATES integrates three times into metres of drift per
-    # episode that drown the learning signal (measured: no progress in 29k env steps at std 0.5)
-    init_log_std: float = -1.609  # std 0.2 x the input limit
+    # MAPPO's DiagGaussian starts at std 1 (log std 0): here one input limit, as actions are in
+    # units of the input limits.  (The residual variants were trained from std 0.2, log std -1.609.)
+    init_log_std: float = 0.0
     adam_eps: float = 1e-5
-    # residual: the actor's Gaussian is centred on the env's reference controller k(x) (saturated
-    # LQR to the next waypoint, maicbf_env.baselines.simple_policies.NominalPolicy) plus the network,
-    # the structure of the MA-CBF anchor's controller and of MA-ICBF's; "direct" learns the tilt-rate
-    # commands from scratch (measured: no usable controller within this machine's budget, docs/baselines.md)
-    residual: bool = True
+    # residual=False (the methods as published): the actor's Gaussian mean is the network alone, the
+    # tilt-rate commands learned from scratch.  residual=True is this project's variant
+    # ("mappo-residual", "informarl-residual"): the mean is the env's reference controller k(x)
+    # (saturated LQR to the next waypoint) plus the network, MA-CBF's controller structure.
+    residual: bool = False
+    # the training reward: "task" = InforMARL's navigation reward (train_reward.TaskReward: -distance
+    # to goal, +goal_reward within the reach tolerance, -collision_penalty per collision step; the
+    # faithful methods); "env" = the env's reward with the changes below (the residual variants)
+    reward: str = "task"
+    task_dist_weight: float = 1.0
+    task_goal_reward: float = 5.0  # InforMARL's goal_rew
+    task_collision_penalty: float = 5.0  # InforMARL's collision_rew
     # ---- training-only reward changes (maicbf_env/learning/train_reward.py has the why and the
     # measurements; docs/baselines.md, "Training reward and schedules"): the penalty per agent-step in
     # collision (the env's is 1) and the progress term capped at the distance flown (in the maze an
@@ -179,6 +185,8 @@ class PPOConfig:
     # MAPPO's use_linear_lr_decay: lr linearly to 0 over the run (a curve that settles, not one that
     # keeps moving at full step size)
     lr_decay: bool = False
+    # keep out/iter_<k>.pt every this many iterations (0: none): the candidates of a held-out selection
+    snapshot_every: int = 0
 
 
 def compute_gae(rewards: torch.Tensor, values: torch.Tensor, next_values: torch.Tensor, ends: torch.Tensor,
@@ -326,9 +334,13 @@ class PPOTrainer:
         self.venv = vector_env(cfg.n_envs, n_agents=cfg.n_agents, world=cfg.world, dynamics=cfg.dynamics,
                                max_steps=cfg.episode_steps, autoreset=False)
         # the training reward: the env's with the training-only changes of the config (per row)
-        self.train_reward = TrainReward(self.venv, float(getattr(cfg, "train_collision_penalty", 1.0)),
-                                        bool(getattr(cfg, "cap_progress", False)),
-                                        float(getattr(cfg, "collision_margin", 0.0)))
+        if getattr(cfg, "reward", "env") == "task":
+            self.train_reward = TaskReward(self.venv, float(cfg.task_dist_weight), float(cfg.task_goal_reward),
+                                           float(cfg.task_collision_penalty))
+        else:
+            self.train_reward = TrainReward(self.venv, float(getattr(cfg, "train_collision_penalty", 1.0)),
+                                            bool(getattr(cfg, "cap_progress", False)),
+                                            float(getattr(cfg, "collision_margin", 0.0)))
         base = self.venv.unwrapped
         self.layout = base.layout
         self.model = base.swarm.model
@@ -518,6 +530,8 @@ class PPOTrainer:
                     self.save(out / "best.pt", best_score=score)
             log.append(**row)
             self.save(last, best_score=self.best)
+            if getattr(cfg, "snapshot_every", 0) and self.iteration % cfg.snapshot_every == 0:
+                self.save(out / f"iter_{self.iteration:04d}.pt", best_score=self.best)
             if "eval_s" in row:  # the PNG costs a matplotlib figure: redraw it with each evaluation
                 log.plot(["episode_return", "train_return", "eval_return", "eval_reach_rate",
                           "eval_collision_avoidance_pct", "collision_rate", "action_std"], title=f"{self.method} {cfg.world} N={cfg.n_agents}")
@@ -547,10 +561,16 @@ def _check_config(cfg) -> None:
     checks = {"lr": cfg.lr > 0, "clip": 0 < cfg.clip < 1, "gamma": 0 < cfg.gamma <= 1,
               "gae_lambda": 0 <= cfg.gae_lambda <= 1, "entropy_coef": cfg.entropy_coef >= 0,
               "max_grad_norm": cfg.max_grad_norm > 0, "eval_every": cfg.eval_every >= 0,
-              "train_collision_penalty": cfg.train_collision_penalty >= 0}
+              "train_collision_penalty": cfg.train_collision_penalty >= 0,
+              "task_dist_weight": cfg.task_dist_weight >= 0, "task_goal_reward": cfg.task_goal_reward >= 0,
+              "task_collision_penalty": cfg.task_collision_penalty >= 0, "init_log_std": True}
     for k, ok in checks.items():
         if not (ok and math.isfinite(getattr(cfg, k))):
             raise ValueError(f"{k}={getattr(cfg, k)!r} is out of range")
+    if cfg.reward not in ("task", "env"):
+        raise ValueError(f"reward must be 'task' or 'env', got {cfg.reward!r}")
+    if not isinstance(cfg.snapshot_every, (int, np.integer)) or cfg.snapshot_every < 0:
+        raise ValueError(f"snapshot_every must be an integer >= 0, got {cfg.snapshot_every!r}")
     if cfg.world not in ("empty", "maze"):
         raise ValueError(f"world must be 'empty' or 'maze', got {cfg.world!r}")
 
@@ -573,14 +593,20 @@ def _load_flat_optimizer(opt: torch.optim.Optimizer, flat: dict[str, torch.Tenso
 
 
 # --------------------------------------------------------------------------- loading and CLI
-def load_ppo_policy(method: str, build_fn, env, world: str, path, deterministic: bool = True) -> PPOPolicy:
-    """The shipped ``<method>_<world>.pt`` (or ``path``) as a ``PPOPolicy`` (actor only)."""
+def load_ppo_policy(method: str, build_fn, env, world: str, path, deterministic: bool = True,
+                    variant: str | None = None) -> PPOPolicy:
+    """The shipped ``<method>_<world>.pt`` (``variant="residual"``: ``<method>-residual_<world>.pt``,
+    this project's k(x)-plus-residual version), or the checkpoint at ``path``, as a ``PPOPolicy``
+    (actor only)."""
+    if variant not in (None, "residual"):
+        raise ValueError(f"{method} variant must be None or 'residual', got {variant!r}")
     if path is None:
         if world not in ("empty", "maze"):
             raise ValueError(f"world must be 'empty' or 'maze', got {world!r}")
-        path = Path(str(importlib.resources.files("maicbf_env") / "checkpoints")) / f"{method}_{world}.pt"
+        stem = method if variant is None else f"{method}-{variant}"
+        path = Path(str(importlib.resources.files("maicbf_env") / "checkpoints")) / f"{stem}_{world}.pt"
         if not path.is_file():
-            raise FileNotFoundError(f"no shipped {method} checkpoint for the {world} world at {path}; "
+            raise FileNotFoundError(f"no shipped {stem} checkpoint for the {world} world at {path}; "
                                     f"train one with `maicbf train {method} --world {world}` and pass path=")
     actor, ckpt = load_ppo_checkpoint(path, method, build_fn, env=env)
     from maicbf_env.dynamics import make_model
@@ -602,7 +628,17 @@ def add_ppo_options(p, cfg) -> None:
     p.add_argument("--eval-steps", type=positive_int, default=cfg.eval_steps)
     p.add_argument("--eval-seeds", type=positive_int, default=cfg.eval_seeds)
     p.add_argument("--action", choices=["residual", "direct"], default="residual" if cfg.residual else "direct",
-                   help="residual: Gaussian centred on k(x) + network (default); direct: the network alone")
+                   help="direct: the network alone (default, the published method); residual: Gaussian centred "
+                        "on k(x) + network (this project's variant)")
+    p.add_argument("--reward", choices=["task", "env"], default=cfg.reward,
+                   help="task: InforMARL's navigation reward (default); env: the env's reward with the options below")
+    p.add_argument("--goal-reward", type=float, default=cfg.task_goal_reward, help="task reward: per step at the goal")
+    p.add_argument("--task-collision-penalty", type=float, default=cfg.task_collision_penalty,
+                   help="task reward: per agent-step in collision")
+    p.add_argument("--init-log-std", type=float, default=cfg.init_log_std,
+                   help="initial log std of the Gaussian, in input-limit units (MAPPO: 0)")
+    p.add_argument("--snapshot-every", type=int, default=cfg.snapshot_every,
+                   help="keep OUT/iter_<k>.pt every this many iterations (selection candidates; 0: none)")
     p.add_argument("--entropy", type=float, default=cfg.entropy_coef, help="entropy bonus coefficient (>= 0)")
     p.add_argument("--collision-penalty", type=float, default=cfg.train_collision_penalty,
                    help="training-only penalty per agent-step in collision (the env's is 1; evaluation uses the env's)")
@@ -622,7 +658,9 @@ def config_from_args(cls, args):
                minibatches=args.minibatches, eval_agents=args.eval_agents or args.agents,
                eval_steps=args.eval_steps, eval_seeds=args.eval_seeds, residual=args.action == "residual",
                entropy_coef=args.entropy, train_collision_penalty=args.collision_penalty, lr_decay=args.lr_decay,
-               cap_progress=args.cap_progress, collision_margin=args.collision_margin)
+               cap_progress=args.cap_progress, collision_margin=args.collision_margin, reward=args.reward,
+               task_goal_reward=args.goal_reward, task_collision_penalty=args.task_collision_penalty,
+               init_log_std=args.init_log_std, snapshot_every=args.snapshot_every)
 
 
 def run_cli(method: str, cls, train_fn, argv: list[str], default_steps: int) -> int:

@@ -1,4 +1,13 @@
-"""The training reward of the MARL baselines (MAPPO, InforMARL, PIC): the env's reward with two
+"""The training rewards of the MARL baselines.
+
+``TaskReward`` is the navigation task reward of InforMARL's public code (its MPE ``navigation_graph``
+scenario, on which InforMARL's paper also trains its MAPPO baseline): per agent-step ``-distance to
+goal`` (``+goal_reward`` instead once within the reach tolerance) and ``-collision_penalty`` per step
+in collision; no input-limit term (neither original has one).  The faithful MAPPO and InforMARL
+train on it.  The distance is the env's own remaining-distance metric (straight distance in the
+empty world, the path length in the maze).
+
+``TrainReward`` (the residual variants and PIC): the env's reward with two
 training-only changes, each measured on the first-pass checkpoints (docs/baselines.md, "Training
 reward and schedules").  Evaluation, the logged ``episode_return`` and every table use the env's
 own reward.
@@ -37,7 +46,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["TrainReward"]
+__all__ = ["TrainReward", "TaskReward"]
 
 
 @dataclass
@@ -103,3 +112,46 @@ class TrainReward:
             self._reached |= reached
         self._prev = pos
         return train.astype(np.float32), r.astype(np.float32)
+
+
+@dataclass
+class TaskReward:
+    """InforMARL's navigation reward (see the module docstring), batched over the env's rows.
+
+    Per agent-step: ``-dist_weight * d`` (``+goal_reward`` instead where the agent is within the
+    reach tolerance), ``-collision_penalty`` where it is in collision (agent or wall).  Defaults: the
+    public code's (``collision_rew`` 5, ``goal_rew`` 5, the distance unweighted)."""
+
+    env: object
+    dist_weight: float = 1.0
+    goal_reward: float = 5.0
+    collision_penalty: float = 5.0
+
+    def __post_init__(self):
+        for k in ("dist_weight", "goal_reward", "collision_penalty"):
+            v = getattr(self, k)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"{k} must be a finite number >= 0, got {v!r}")
+        self._base = getattr(self.env, "unwrapped", self.env)
+        self.layout = self._base.layout
+        self._pos = list(self.layout.pos_idx)
+
+    def reset(self, obs: np.ndarray) -> None:
+        """Nothing to remember (kept for the TrainReward interface)."""
+
+    def _distance(self, res) -> np.ndarray:
+        # the env's remaining distance after this step (Swarm and the vector swarm keep it)
+        rem = getattr(self._base.swarm, "_remaining", None)
+        if rem is not None and np.shape(rem) == np.shape(res.reward):
+            return np.asarray(rem, dtype=np.float64)
+        d = self.layout.own_state(np.asarray(res.obs, dtype=np.float64))[:, self._pos]  # p - goal
+        return np.linalg.norm(d, axis=1)
+
+    def __call__(self, res) -> tuple[np.ndarray, np.ndarray]:
+        """A ``StepResult`` -> (training reward, env reward), float32 (N,)."""
+        info = res.info
+        col = np.asarray(info["collision_agent"]) | np.asarray(info["collision_wall"])
+        reached = np.asarray(info["reached"], dtype=bool)
+        train = np.where(reached, self.goal_reward, -self.dist_weight * self._distance(res))
+        train = train - self.collision_penalty * col
+        return train.astype(np.float32), np.asarray(res.reward, dtype=np.float32)
