@@ -109,12 +109,12 @@ def test_shipped_checkpoints_weights_only_and_named_variants(method, tmp_path):
     assert u.shape == (4, 3) and np.all(np.isfinite(u))
     r = rollout({"n_agents": 256, "world": "empty", "max_steps": 3}, pol, seed=0)  # any N
     assert r.steps == 3
+    data = (pathlib.Path(CKPT) / f"{method}_empty.pt").read_bytes()
     bad = tmp_path / "corrupt.pt"
-    data = bytearray((pathlib.Path(CKPT) / f"{method}_empty.pt").read_bytes())
-    data[len(data) // 2: len(data) // 2 + 64] = b"\x00" * 64
-    bad.write_bytes(bytes(data))
-    with pytest.raises(CheckpointError, match="corrupt.pt"):
-        module(method).load_policy(path=bad)
+    for broken in (data[: len(data) // 2], data[:-120] + b"\x00" * 120, b"not a checkpoint" * 10):
+        bad.write_bytes(broken)  # truncated, its zip directory overwritten, not a zip at all
+        with pytest.raises(CheckpointError, match="corrupt.pt"):
+            module(method).load_policy(path=bad)
     with pytest.raises(ValueError, match="variant"):
         module(method).load_policy(world="empty", variant="bogus")
 
@@ -143,19 +143,28 @@ def test_task_reward_is_informarls():
         TaskReward(env, goal_reward=-1)
 
 
-def _det_return(pol, seed, steps):
-    ret = [0.0]
-    rollout({"n_agents": 4, "world": "empty", "max_steps": steps}, pol, seed=seed,
-            on_step=lambda t, r: ret.__setitem__(0, ret[0] + float(np.mean(r.reward))))
-    return ret[0]
+def _det_returns(pol, seed, steps, n=4):
+    """(task return, env return) per agent of the deterministic policy on one fixed seed."""
+    env = maicbf_env.parallel_env(n_agents=n, world="empty")
+    obs, _ = env.reset(seed=seed)
+    task, sw = TaskReward(env), env.unwrapped.swarm
+    ret = np.zeros(2)
+    for _ in range(steps):
+        res = sw.step(pol.act(np.stack([obs[a] for a in env.possible_agents])))
+        obs = {a: res.obs[i] for i, a in enumerate(env.possible_agents)}
+        ret += [float(np.mean(r)) for r in task(res)]
+    return ret
 
 
 def test_short_training_on_vector_env_improves_the_return(tmp_path):
+    """~600k agent-steps (24 iterations of 64 scenes x 4 agents x 100 steps, ~30 s on one core): the
+    deterministic actor, which starts at ~zero commands, now flies toward the goals on seed 77
+    (measured: task return -422 -> -339, env return -0.1 -> 25.5 at iteration 23)."""
     mod = module("mappo")
-    cfg = config("mappo", n_agents=4, world="empty", n_envs=16, episode_steps=100, total_steps=16 * 100 * 12,
+    cfg = config("mappo", n_agents=4, world="empty", n_envs=64, episode_steps=100, total_steps=64 * 100 * 24,
                  eval_agents=4, eval_steps=10, eval_seeds=1, eval_every=10**7, seed=3)
     trainer = PPOTrainer("mappo", cfg, mod.build, progress=False)
-    before = _det_return(trainer.policy(), seed=77, steps=300)
+    before = _det_returns(trainer.policy(), seed=77, steps=100)
     trainer.run(tmp_path / "run")
-    after = _det_return(trainer.policy(), seed=77, steps=300)
-    assert after > before + 1.0, (before, after)
+    after = _det_returns(trainer.policy(), seed=77, steps=100)
+    assert after[0] > before[0] + 30.0 and after[1] > before[1] + 10.0, (before, after)
