@@ -20,7 +20,6 @@ import importlib.resources
 import math
 import shlex
 import shutil
-import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -35,7 +34,7 @@ from maicbf_env.policies import PolicyBase
 
 from .checkpoint import CheckpointError, check_layout, load_checkpoint, load_state, save_checkpoint
 from .train_reward import TaskReward, TrainReward
-from .training import TrainLog, base_parser, evaluate, positive_float, positive_int, set_torch_threads
+from .training import TrainingRun, base_parser, evaluate, positive_float, positive_int, set_torch_threads
 
 __all__ = ["RunningNorm", "ObsScale", "ValueNorm", "PPOConfig", "compute_gae", "ppo_update", "PPOTrainer", "PPOPolicy",
            "load_ppo_checkpoint",
@@ -315,7 +314,7 @@ def load_ppo_checkpoint(path, method: str, build: Callable[[dict, Any], tuple[nn
 
 
 # --------------------------------------------------------------------------- trainer
-class PPOTrainer:
+class PPOTrainer(TrainingRun):
     """Collect E envs x T steps with the shared actor, update with PPO, log, evaluate, checkpoint.
 
     ``cfg`` is the method's config dataclass: it must carry the PPOConfig fields and ``n_agents``,
@@ -474,75 +473,69 @@ class PPOTrainer:
 
     # ---- the loop
     def run(self, out_dir: str | Path, resume: bool = False, final_path: str | Path | None = None) -> Path:
-        """Train to ``cfg.total_steps`` env steps; ``out_dir/last.pt`` every iteration (resume point),
-        ``out_dir/best.pt`` at the best evaluation, ``final_path`` (default ``out_dir/final.pt``) at
-        the end: the last policy (the curve says whether it flattened)."""
+        """Train to ``cfg.total_steps`` env steps on the shared loop (``TrainingRun``):
+        ``out_dir/last.pt`` every iteration (resume point), ``out_dir/best.pt`` at the best
+        evaluation, ``final_path`` (default ``out_dir/final.pt``) at the end: the last policy (the
+        curve says whether it flattened)."""
         cfg = self.cfg
-        out = Path(out_dir)
-        log = TrainLog(out, resume=resume)
-        last = out / "last.pt"
-        if resume:
-            if not last.is_file():
-                raise FileNotFoundError(f"--resume: no {last} to continue from")
-            self.restore(last)
-            log.rows = [r for r in log.rows if r.get("step", 0) <= self.step]
+        self.out = Path(out_dir)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.total_steps = int(cfg.total_steps)
         per_iter = cfg.n_envs * cfg.episode_steps
-        bar = None
-        if self.progress:
-            from tqdm import tqdm
+        self.eval_every = int(cfg.eval_every or max(per_iter, cfg.total_steps // 10))
+        self.save_every = "iteration"
+        self.desc, self.title = f"{self.method} {cfg.world} N={cfg.n_agents}", f"{self.method} {cfg.world} N={cfg.n_agents}"
+        self.plot_keys = ("episode_return", "train_return", "eval_return", "eval_reach_rate",
+                          "eval_collision_avoidance_pct", "collision_rate", "action_std")
+        TrainingRun.run(self, resume=resume)
+        final = Path(final_path) if final_path else self.out / "final.pt"
+        return self.save(final, best_score=self.best)
 
-            bar = tqdm(total=cfg.total_steps, initial=min(self.step, cfg.total_steps), unit="step",
-                       desc=f"{self.method} {cfg.world} N={cfg.n_agents}", file=sys.stderr, dynamic_ncols=True)
-        eval_every = cfg.eval_every or max(per_iter, cfg.total_steps // 10)
-        next_eval = (self.step // eval_every + 1) * eval_every
-        while self.step < cfg.total_steps:
-            t0 = time.perf_counter()
-            if getattr(cfg, "lr_decay", False):  # MAPPO's linear decay, by env steps done
-                for g in self.opt.param_groups:
-                    g["lr"] = cfg.lr * max(0.0, 1.0 - self.step / cfg.total_steps)
-            batch, roll = self.collect()
-            t1 = time.perf_counter()
-            stats = ppo_update(self.actor, self.critic, self.opt, batch, cfg, self.value_norm, self.rng)
-            # input statistics move only between iterations, so the behaviour policy's log-probs
-            # and values stay those of the network that is updated
-            self.actor.update_norm(batch["obs"])
-            self.critic.update_norm(batch["critic_in"])
-            self.iteration += 1
-            self.wall += time.perf_counter() - t0
-            row: dict[str, Any] = {"step": self.step, "iteration": self.iteration, "wall_s": round(self.wall, 1),
-                                   **{k: round(v, 5) for k, v in roll.items()},
-                                   **{k: round(v, 5) for k, v in stats.items()},
-                                   "lr": round(self.opt.param_groups[0]["lr"], 7),
-                                   "collect_s": round(t1 - t0, 2), "update_s": round(time.perf_counter() - t1, 2),
-                                   "collect_env_s": round(self.timing["env_s"], 2),
-                                   "collect_net_s": round(self.timing["net_s"], 2)}
-            if self.step >= next_eval or self.step >= cfg.total_steps:
-                next_eval = (self.step // eval_every + 1) * eval_every
-                te = time.perf_counter()
-                ev = evaluate(self.policy(), {"n_agents": cfg.eval_agents, "world": cfg.world,
-                                              "dynamics": cfg.dynamics, "max_steps": cfg.eval_steps},
-                              seeds=[10_000 + s for s in range(cfg.eval_seeds)])
-                row.update({k: round(v, 4) for k, v in ev.items()})
-                row["eval_s"] = round(time.perf_counter() - te, 1)
-                score = ev["eval_reach_rate"] + 0.01 * ev["eval_collision_avoidance_pct"] / 100.0
-                if score > self.best:
-                    self.best = score
-                    self.save(out / "best.pt", best_score=score)
-            log.append(**row)
-            self.save(last, best_score=self.best)
-            if getattr(cfg, "snapshot_every", 0) and self.iteration % cfg.snapshot_every == 0:
-                self.save(out / f"iter_{self.iteration:04d}.pt", best_score=self.best)
-            if "eval_s" in row:  # the PNG costs a matplotlib figure: redraw it with each evaluation
-                log.plot(["episode_return", "train_return", "eval_return", "eval_reach_rate",
-                          "eval_collision_avoidance_pct", "collision_rate", "action_std"], title=f"{self.method} {cfg.world} N={cfg.n_agents}")
-            if bar is not None:
-                bar.update(min(per_iter, cfg.total_steps - bar.n))
-                bar.set_postfix(ret=f"{roll['episode_return']:.2f}", reach=f"{roll['train_reach_rate']:.2f}")
-        if bar is not None:
-            bar.close()
-        final = Path(final_path) if final_path else out / "final.pt"
-        path = self.save(final, best_score=self.best)
-        return path
+    # ---- what the shared loop (TrainingRun) asks of a method
+    def iterate(self) -> dict:
+        """One PPO iteration: every scene runs one whole episode, then the update."""
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        if getattr(cfg, "lr_decay", False):  # MAPPO's linear decay, by env steps done
+            for g in self.opt.param_groups:
+                g["lr"] = cfg.lr * max(0.0, 1.0 - self.step / cfg.total_steps)
+        batch, roll = self.collect()
+        t1 = time.perf_counter()
+        stats = ppo_update(self.actor, self.critic, self.opt, batch, cfg, self.value_norm, self.rng)
+        # input statistics move only between iterations, so the behaviour policy's log-probs
+        # and values stay those of the network that is updated
+        self.actor.update_norm(batch["obs"])
+        self.critic.update_norm(batch["critic_in"])
+        self.iteration += 1
+        self._roll = roll
+        return {"iteration": self.iteration, **{k: round(v, 5) for k, v in roll.items()},
+                **{k: round(v, 5) for k, v in stats.items()}, "lr": round(self.opt.param_groups[0]["lr"], 7),
+                "collect_s": round(t1 - t0, 2), "update_s": round(time.perf_counter() - t1, 2),
+                "collect_env_s": round(self.timing["env_s"], 2), "collect_net_s": round(self.timing["net_s"], 2)}
+
+    def evaluate(self) -> dict:
+        cfg = self.cfg
+        ev = evaluate(self.policy(), {"n_agents": cfg.eval_agents, "world": cfg.world, "dynamics": cfg.dynamics,
+                                      "max_steps": cfg.eval_steps}, seeds=[10_000 + s for s in range(cfg.eval_seeds)])
+        score = ev["eval_reach_rate"] + 0.01 * ev["eval_collision_avoidance_pct"] / 100.0
+        return {**{k: round(v, 4) for k, v in ev.items()}, "eval_score": score}
+
+    def save_best(self) -> None:
+        self.save(self.out / "best.pt", best_score=self.best)
+
+    def save_last(self) -> None:
+        self.save(self.out / "last.pt", best_score=self.best)
+        if getattr(self.cfg, "snapshot_every", 0) and self.iteration % self.cfg.snapshot_every == 0:
+            self.save(self.out / f"iter_{self.iteration:04d}.pt", best_score=self.best)
+
+    def restore_last(self) -> None:
+        last = self.out / "last.pt"
+        if not last.is_file():
+            raise FileNotFoundError(f"--resume: no {last} to continue from")
+        self.restore(last)
+
+    def postfix(self, row: dict) -> dict:
+        return {"ret": f"{row['episode_return']:.2f}", "reach": f"{row['train_reach_rate']:.2f}"}
 
     def policy(self) -> PPOPolicy:
         actor, _ = self.build(self._config(), self.layout)
