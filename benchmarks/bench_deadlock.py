@@ -33,7 +33,7 @@ from maicbf_env.scenarios import liveness_episode, parse_kv
 
 RESULTS = Path(__file__).parent / "results"
 # the bench's nominal options per scenario (docs/deadlocks.md): lanes everywhere; the altitude layers
-# (fourth pass) in the perfect maze, where they were measured (they never act in the empty world,
+# in the perfect maze, where they were measured (they never act in the empty world,
 # where the waypoint is the goal; in the paper's maze they were not run)
 DEFAULT_POLICY_KW = {"maze": {"keep_right": 0.15, "altitude_layers": True}}
 LANES = {"keep_right": 0.15}

@@ -1,4 +1,4 @@
-"""Step time on hostile proposals against the median normal step (issue 28).
+"""Step time on hostile proposals against the median normal step.
 
     python benchmarks/bench_hostile_step.py            # writes benchmarks/results/bench_hostile_step.json
 

@@ -1,4 +1,4 @@
-"""Hand-made climb rules on k(x), the reference the learned climb convention (seventh pass) is read against.
+"""Hand-made climb rules on k(x), the reference the fitted climb convention is read against.
 
     python benchmarks/hand_climb_rules.py --world maze --n 1024 --steps 1000 --seeds 0 \\
         --rules nominal lift split2 split2xy split4 spread split2full

@@ -7,8 +7,8 @@
 
 Prints each checkpoint's cruise altitude at 8 headings and plots z_c(phi) over the heading, with
 the four layers of ``NominalPolicy(altitude_layers=True)`` (the semicircular rule, dominant axis)
-and the band of starts and goals for reference (docs/learning.md, "Sixth pass").  A spread
-convention (seventh pass) is drawn as the band of its cruise altitudes from the lowest goal to the
+and the band of starts and goals for reference .  A spread
+convention is drawn as the band of its cruise altitudes from the lowest goal to the
 highest, with the middle goal's line.
 """
 
@@ -42,7 +42,7 @@ def main(argv=None) -> int:
     env = maicbf_env.parallel_env(n_agents=4, world="empty")
     hand = make("nominal", env, altitude_layers=True, layer_until=2.0)
     k = heading_layer(np.cos(phi), np.sin(phi))
-    ax.plot(np.degrees(phi), hand.layers[k], "k--", lw=1, label="hand layers (issue 13)")
+    ax.plot(np.degrees(phi), hand.layers[k], "k--", lw=1, label="hand layers")
     band = env.unwrapped.swarm.config.z_band
     ax.axhspan(band[0], band[1], color="0.9", label="starts and goals")
     for path in a.paths:

@@ -7,7 +7,7 @@ One line per (world, checkpoint, seed), through ``rollout`` (``maicbf_env.scenar
 MPC-ICBF triggers, agent-steps the filter modified, the sum of its corrections, reach rate,
 deadlocks, collision avoidance %, input violations.  ``nominal`` stands for k(x), ``nominal+layers``
 for k(x) with the altitude layers by heading (``altitude_layers=True, layer_until=2.0``: in the
-empty world too, docs/learning.md "Fifth pass").  Used to pick
+empty world too).  Used to pick
 a training scheme at small scale before the long runs (docs/learning.md, "Making the learned
 controller beat k(x)") and to select among a run's evaluated checkpoints on held-out seeds.
 """

@@ -1,4 +1,4 @@
-"""Mean (worst) table from ``screen_ma_icbf.py`` output lines (docs/learning.md, fourth pass).
+"""Mean (worst) table from ``screen_ma_icbf.py`` output lines .
 
     python benchmarks/screen_table.py runs/eval/*.txt
 

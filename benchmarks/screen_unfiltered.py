@@ -1,5 +1,5 @@
 """Unfiltered rows (the controller alone, no wrapper): k(x) or ma-icbf checkpoints, as ``screen_ma_icbf.py``
-runs them with the wrapper (docs/learning.md, "Sixth pass").
+runs them with the wrapper .
 
     python benchmarks/screen_unfiltered.py --world empty --n 256 --seeds 0 1 2 --paths nominal maicbf_env/checkpoints/ma-icbf_maze_m64.pt
 """

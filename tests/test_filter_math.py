@@ -318,7 +318,7 @@ def test_mpc_icbf_and_nn_mpc_agree_on_real_states():
         np.testing.assert_array_equal(ra_["backup"], rb_["backup"], err_msg=f"backup sets differ at step {step}")
         np.testing.assert_array_equal(ra_["triggered"], rb_["triggered"], err_msg=f"triggered sets differ at step {step}")
         # the backup is reported wherever it is applied: braked, trust scale 0, or a solve that lands
-        # on delta = 0 (issue 28)
+        # on delta = 0
         landed = ra_["modified"] & (np.abs(outs["mpc-icbf"][0] - u_b_safe) <= 1e-9 * lim).all(axis=1)
         np.testing.assert_array_equal(ra_["backup"], (brake & (np.bincount(ra, minlength=sw.n) > 0))
                                       | (scale == 0) | landed)

@@ -1,4 +1,4 @@
-"""Liveness of the nominal controller through the safety filter (issue 13, docs/deadlocks.md).
+"""Liveness of the nominal controller through the safety filter (docs/deadlocks.md).
 
 The antipodal swap (every agent heads for the antipode of its start: the textbook symmetric jam)
 and a dense head-on corridor case in the perfect maze must resolve: every agent at its goal and no
@@ -218,7 +218,7 @@ def test_park_aside_holds_inside_reach_disc():
 
 @pytest.mark.parametrize("memory, starts", [(0, False), (10, True)])
 def test_momentum_memory_catches_an_agent_braked_every_seventh_step(memory, starts):
-    """The limit cycle at a parked blocker (docs/deadlocks.md, "Seventh pass"): the proposal passes
+    """The limit cycle at a parked blocker (docs/deadlocks.md): the proposal passes
     the filter for 6 steps and is braked on the 7th.  With momentum_memory = 0 the agent is never
     modified momentum_window = 5 steps running, so its momentum never starts; with 10 it does."""
     from maicbf_env.wrappers import FilterConfig, ICBFSafetyWrapper

@@ -1,5 +1,5 @@
-"""MA-ICBF's learned altitude conventions: the cruise altitude by heading (sixth pass) and the climb by
-heading above the agent's own goal altitude (seventh pass), trained by ES."""
+"""MA-ICBF's fitted altitude conventions: the cruise altitude by heading and the spread over the air
+mixed with the agent's own place in the band of goals, fitted by ES."""
 
 import math
 
@@ -222,7 +222,7 @@ def test_a_convention_controller_keeps_its_proposals_inside_the_input_limits():
         obs = env.unwrapped.step_array(u).obs
 
 
-# ----------------------------------------------------------------------------- the spread convention (seventh pass)
+# ----------------------------------------------------------------------------- the spread convention
 def test_air_limits_and_the_spread_convention_checks():
     lo, hi = air_limits(3.0, 0.1)
     assert lo == pytest.approx(0.3) and hi == pytest.approx(band_limits((0.5, 1.5), 3.0, 0.1)[1])
@@ -247,7 +247,7 @@ def test_the_spread_weight_mixes_the_headings_layer_with_the_agents_own_place_in
     goal_z = torch.tensor([0.5, 1.5, 0.5, 1.5])  # s = 0, 1, 0, 1
     with torch.no_grad():
         conv.coef[1] = 1e3  # cos(phi) saturated: +x's layer at the top, -x's at the bottom
-        conv.coef[-1] = -1e3  # w = 0: layers only (the sixth pass's form over the whole air)
+        conv.coef[-1] = -1e3  # w = 0: layers only (the altitude form over the whole air)
     np.testing.assert_allclose(conv.cruise_altitude(phi, goal_z=goal_z).detach().numpy(), [2.78, 2.78, 0.3, 0.3],
                                atol=1e-5)
     with torch.no_grad():

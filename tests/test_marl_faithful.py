@@ -1,4 +1,4 @@
-"""The faithful MAPPO and InforMARL (issue 25): the actor alone maps the agent's own observation to
+"""The faithful MAPPO and InforMARL: the actor alone maps the agent's own observation to
 its command (no k(x) underneath), the last layer zeroed commands zero, the shipped checkpoints load
 weights-only (the residual variants under their own names), the task reward is InforMARL's, and a
 short training run on vector_env improves the deterministic return on a fixed seed."""

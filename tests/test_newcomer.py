@@ -1,4 +1,4 @@
-"""What a newcomer meets first (issue 29): the CLI's version and help, ``python -m``, the package's
+"""What a newcomer meets first: the CLI's version and help, ``python -m``, the package's
 metadata files, lazy submodules without torch, the error texts, progress bars, the demo's pictures,
 the README's shape; slow: the README's quickstart in a fresh venv."""
 

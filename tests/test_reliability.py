@@ -1,4 +1,4 @@
-"""Reliability of the safety claim (issue 14): no accepted option voids it, the wrapper cannot be
+"""Reliability of the safety claim: no accepted option voids it, the wrapper cannot be
 fooled by composition or a stray reset, and the reports match what happened.
 
 The distance / limit / altitude checks reuse ``SafetyMonitor`` of ``test_safety_attacks`` (it
@@ -328,7 +328,7 @@ def configurations(draw):
     policy = draw(st.sampled_from(["max_input", "random", "chaser", "wall_chaser", "altitude_up", "altitude_down"]))
     seed = draw(st.integers(0, 2**31 - 1))
     filt["momentum_parked_turn"] = draw(st.booleans())  # drawn last: the earlier draws stay as they were
-    filt["momentum_memory"] = draw(st.integers(0, 30))  # seventh pass, drawn after the others for the same reason
+    filt["momentum_memory"] = draw(st.integers(0, 30))  # drawn after the others for the same reason
     return env, sensing, filt, policy, seed
 
 

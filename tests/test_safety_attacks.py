@@ -512,7 +512,7 @@ def test_short_sensing_radius_is_refused_or_warned():
     base = maicbf_env.parallel_env(n_agents=8, world="empty", sensing_radius=1.0)
     need = base.swarm.model.required_sensing_radius(base.swarm.config.agent_radius)
     assert 1.0 < need
-    with pytest.raises(ValueError, match="sensing_radius 1.000"):  # when the wrapper is built (issue 28)
+    with pytest.raises(ValueError, match="sensing_radius 1.000"):  # when the wrapper is built
         ICBFSafetyWrapper(base)
     with pytest.warns(UserWarning, match="sensing_radius 1.000 m is below"):
         env = ICBFSafetyWrapper(maicbf_env.parallel_env(n_agents=8, world="empty", sensing_radius=1.0),

@@ -1,4 +1,4 @@
-"""The claim under composition and abuse (issue 28): one filter per env, every mode bounded in time on
+"""The claim under composition and abuse: one filter per env, every mode bounded in time on
 any finite proposal, every backup reported, the env's Box rule before the filter, misconfigurations
 refused when the wrapper is built, and a fast slice of the soak (``maicbf_env.soak``, run by ``benchmarks/soak.py``)."""
 

@@ -64,7 +64,7 @@ class ICBFSafetyWrapper(BaseParallelWrapper):
             raise TypeError(f"config must be a FilterConfig, got {type(config).__name__}")
         existing = base.command_filter
         if existing is not None:
-            # a second filter would silently take over the command slot of the first (issue 28)
+            # a second filter would silently take over the command slot of the first
             owner = getattr(existing, "__self__", None)
             name = (f"{type(owner).__name__}(mode={owner.filter_config.mode!r}) at {id(owner):#x}"
                     if isinstance(owner, ICBFSafetyWrapper) else repr(existing))

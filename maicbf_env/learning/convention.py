@@ -1,9 +1,9 @@
-"""A learned traffic convention for MA-ICBF's controller: the cruise altitude as a function of heading
-(sixth pass, issue 7; docs/learning.md "Sixth pass").
+"""A fitted traffic convention for MA-ICBF's controller: the cruise altitude as a function of heading.
 
-Why: the fifth pass measured that the gain past k(x) + the filter is collective (a rule every agent
-follows at once), and the hand-made altitude layers by heading (``NominalPolicy(altitude_layers=
-True)``) showed one such rule.  The controller's network cannot express it: its observation holds
+It is a hand-designed rule with a few fitted numbers, not a learned network (docs/learning.md;
+``nominal[rule=fitted-spread]`` runs the fitted one).  Why such a rule: the gain past k(x) + the
+filter is collective (a rule every agent follows at once), and the hand-made altitude layers by
+heading (``NominalPolicy(altitude_layers=True)``) are one such rule.  The controller's network cannot express it: its observation holds
 p - goal, never the altitude itself.  This module gives the controller its own goal's altitude (which
 an agent knows: it is its task) and a learned map from heading to cruise altitude:
 
@@ -27,10 +27,10 @@ other parameters (a step of 0.02 moves a logit by 0.2).  All coefficients zero i
 the worst convention (every flow on one plane), so the search starts from a small random
 asymmetry; nothing about the hand rule (four layers, dominant axis) is given to it.
 
-The spread convention (seventh pass, ``spread_band`` = the band of goal altitudes; ``--convention
-spread``): the sixth pass's form flattens every heading's flow onto one plane, where k(x) keeps each
-agent at its own (goal) altitude, and in the maze that costs filter work at 1,024 agents
-(docs/learning.md, "Seventh pass").  So [lo, hi] becomes the whole air (``air_limits``) and
+The spread convention (``spread_band`` = the band of goal altitudes; ``--convention spread``): the
+altitude form flattens every heading's flow onto one plane, where k(x) keeps each agent at its own
+(goal) altitude, and in the maze that costs filter work at 1,024 agents.  So [lo, hi] becomes the
+whole air (``air_limits``) and
 
     z_c = lo + (hi - lo) ((1 - w) c(phi) + w s),   w = sigmoid(gain * beta),
 
@@ -90,7 +90,7 @@ class AltitudeConvention(nn.Module):
             raise ValueError(f"spread_band must be a finite (lo, hi) with lo < hi, got {spread_band!r}")
         # the band of goal altitudes an agent's place s in [0, 1] is read from (spread convention)
         self.register_buffer("band", torch.tensor(spread_band if self.spread else (0.0, 1.0), dtype=torch.float32),
-                             persistent=False)  # from the config (the sixth pass's checkpoints have none)
+                             persistent=False)  # from the config (altitude-form checkpoints have none)
         self.register_buffer("bounds", torch.tensor([lo, hi], dtype=torch.float32))
         self.register_buffer("gains", torch.tensor([gain, until], dtype=torch.float32))
         g = torch.Generator().manual_seed(int(seed))

@@ -41,10 +41,10 @@ __all__ = ["MAICBFConfig", "MAICBFPolicy", "train", "train_cli", "load_policy", 
 METHOD = "ma-icbf"
 CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "checkpoints"
 
-# the learned altitude conventions (convention.py): "altitude" aims at a cruise altitude by heading in
-# the free air above the band of starts and goals (sixth pass); "spread" aims, over the whole air, at
-# a mix of the heading's layer and the agent's own place in the band of goals, the mix learned too
-# (seventh pass: every agent of a flow keeps its own altitude)
+# the fitted altitude conventions (convention.py): "altitude" aims at a cruise altitude by heading in
+# the free air above the band of starts and goals; "spread" aims, over the whole air, at a mix of the
+# heading's layer and the agent's own place in the band of goals, the mix fitted too (every agent of
+# a flow keeps its own altitude)
 CONVENTIONS = ("altitude", "spread")
 
 
@@ -115,9 +115,9 @@ class MAICBFConfig:
     es_weight_decay: float = 0.0  # pull on theta towards 0 (delta = 0 is k(x) when the last layer is ES's)
     es_progress: str = "route"  # "route": Swarm.remaining (3-D); "horizontal": its horizontal part
     es_w_correction: float = 0.0  # fitness cost of the filter's mean correction per agent-step
-    # sixth pass: a learned altitude convention (convention.py): k(x) aims at a cruise altitude that
-    # is a learned function of heading while in transit; None = the plain waypoint (every earlier run)
-    convention: str | None = None  # None | "altitude" (sixth pass) | "spread" (seventh pass)
+    # a fitted altitude convention (convention.py): k(x) aims at a cruise altitude that is a fitted
+    # function of heading while in transit; None = the plain waypoint
+    convention: str | None = None  # None | "altitude" | "spread"
     convention_harmonics: int = 4
     convention_until: float = 2.0  # transit distance D (metres): cruise while the goal is this far away
     convention_init_std: float = 0.01  # the small random asymmetry the search starts from
@@ -158,7 +158,7 @@ def _env_kwargs(cfg: MAICBFConfig, n_agents: int | None = None, max_steps: int |
 class MAICBFPolicy(PolicyBase):
     """The learned controller u = k(x) + delta(x) as a ``BatchPolicy`` (and its certificate h).
 
-    With ``cfg.convention == "altitude"`` (sixth pass) k(x) tracks the aim of a learned
+    With ``cfg.convention == "altitude"`` k(x) tracks the aim of a learned
     ``AltitudeConvention`` (the cruise altitude by heading) instead of the plain waypoint; that needs
     each agent's own goal altitude, read from the env the policy is bound to (``bind(env)``; loading
     with an env, ``rollout`` and ``as_policy(policy, env)`` bind it)."""
@@ -204,7 +204,7 @@ class MAICBFPolicy(PolicyBase):
         goals), so binding also sets its bounds (and the spread convention's band) from this env's
         z_band, arena height and agent radius.  In the worlds it was trained in they are the same.
         The paper's maze has goals at 1-6 m under a 7.5 m ceiling, and there the training env's
-        bounds would squeeze every flight under 2.78 m (docs/learning.md, "Seventh pass")."""
+        bounds would squeeze every flight under 2.78 m."""
         swarm = getattr(getattr(env, "unwrapped", env), "swarm", None)
         if swarm is None:
             raise TypeError(f"ma-icbf binds to a maicbf_env environment, got {type(env).__name__}")
@@ -563,7 +563,7 @@ def train(cfg: MAICBFConfig, out: str | Path, resume: bool = False, progress: bo
 def _train(cfg: MAICBFConfig, out, resume: bool, progress: bool, command: str | None):
     if cfg.convention is not None and cfg.objective != "es":
         raise ValueError("a learned convention (--convention) is trained by --objective es only: its rule is shared "
-                         "by every agent, so its credit is the whole swarm's (docs/learning.md, sixth pass)")
+                         "by every agent, so its credit is the whole swarm's")
     if cfg.objective == "es":
         from .ma_icbf_es import train_es
 
@@ -612,8 +612,8 @@ def train_cli(argv: list[str]) -> int:
                    help="start both networks from this ma-icbf checkpoint (continue a shipped controller)")
     p.add_argument("--objective", choices=["icbf", "filtered-progress", "es"], default=d.objective,
                    help="icbf: the paper's loss (+ options above); filtered-progress: advantage-weighted regression "
-                        "on the route progress bought through the safety filter (docs/learning.md, fourth pass); "
-                        "es: evolution strategies on the whole swarm's progress through the filter (fifth pass)")
+                        "on the route progress bought through the safety filter; "
+                        "es: evolution strategies on the whole swarm's progress through the filter")
     p.add_argument("--fp-horizon", type=positive_int, default=d.fp_horizon, help="filtered-progress: return horizon (steps)")
     p.add_argument("--fp-lat", type=float, default=d.fp_lat, help="filtered-progress: lateral exploration (m)")
     p.add_argument("--fp-speed", type=positive_float, nargs=2, default=[d.fp_speed_lo, d.fp_speed_hi],
@@ -634,8 +634,7 @@ def train_cli(argv: list[str]) -> int:
     p.add_argument("--convention", choices=list(CONVENTIONS), default=None,
                    help="a learned altitude convention: while in transit k(x) aims at a cruise altitude learned as a "
                         "function of heading above the band of goals (altitude), or over the whole air mixed with the "
-                        "agent's own place in the band of goals, the mix learned too (spread) (docs/learning.md, "
-                        "sixth and seventh passes; needs --objective es)")
+                        "agent's own place in the band of goals, the mix fitted too (spread) (needs --objective es)")
     p.add_argument("--convention-harmonics", type=positive_int, default=d.convention_harmonics,
                    help="convention: Fourier harmonics of the heading")
     p.add_argument("--convention-until", type=positive_float, default=d.convention_until,

@@ -1,14 +1,12 @@
-"""MA-ICBF's controller tuned by evolution strategies on the SWARM's progress through the filter
-(fifth pass, issue 7).
+"""MA-ICBF's controller tuned by evolution strategies on the SWARM's progress through the filter.
 
     maicbf train ma-icbf --objective es --agents 64 --world maze --steps 400000 \\
         --init-from maicbf_env/checkpoints/ma-icbf_maze_m16.pt --zero-init --out runs/es_maze
 
-Why (docs/learning.md, "Fifth pass"): the fourth pass measured that one agent's own choice explains
-R^2 = 0.03 of its progress through the filter (``benchmarks/leverage_probe.py``), so every
-per-agent credit (the loss of eq. ``loss_h``, its filter terms, advantage-weighted regression) is
-noise.  What the altitude layers showed (issue 13) is that the gain lies in a rule EVERY agent
-shares.  Evolution strategies score exactly that: one perturbation of the shared controller is
+Why: one agent's own choice explains R^2 = 0.03 of its progress through the filter
+(``scripts/diagnostics/leverage_probe.py``), so every per-agent credit (the loss of eq. ``loss_h``,
+its filter terms, advantage-weighted regression) is noise.  The hand altitude layers show that the
+gain lies in a rule EVERY agent shares.  Evolution strategies score exactly that: one perturbation of the shared controller is
 applied to every agent at once, and it is judged by the whole swarm's outcome.
 
 The scheme is OpenAI-ES (Salimans et al. 2017) with antithetic pairs and common random numbers:
@@ -36,12 +34,10 @@ baseline to beat.  The certificate is copied and not trained here (it shapes not
 objective; the filter's guarantee never rests on it).  The budget ``cfg.steps`` counts every env
 step of every candidate's episodes.
 
-Measured (docs/learning.md, "Fifth pass"): on the output layer, ES moves the swarm's outcome a lot
-and the change transfers from 64 training agents to 1,024, but along a trade-off between reach
-and filter work; no run passed k(x) + the wrapper on every count, so none ships.  Sixth pass: on
-the learned altitude convention (``convention.py``, ``--es-params convention``) it finds a rule
-that beats k(x) + the wrapper on every count in the empty world; the seventh pass's spread
-convention (``--convention spread``) beats it in both worlds (shipped: ``ma-icbf_{empty,maze}_m64``).
+Measured (docs/archive, linked from docs/learning.md): on the output layer, ES moves the swarm's
+outcome along a trade-off between reach and filter work, and no run passed k(x) + the wrapper on
+every count.  On the altitude convention (``convention.py``, ``--es-params convention``) it fits
+the 10 numbers of ``nominal[rule=fitted-spread]``: a hand rule, not a learned MA-ICBF.
 """
 
 from __future__ import annotations

@@ -1,10 +1,10 @@
-"""MA-ICBF's controller trained on the progress of the FILTERED action (fourth pass, issue 7).
+"""MA-ICBF's controller trained on the progress of the FILTERED action (measured, not shipped).
 
     maicbf train ma-icbf --objective filtered-progress --agents 64 --world maze --steps 30000 \\
         --init-certificate maicbf_env/checkpoints/ma-icbf_maze_m16.pt --out runs/fp_maze_m64
 
-Why (docs/learning.md, "Fourth pass"): in the maze at n = 256 the filter's wall rows cost k(x)
-nothing and its agent-pair rows cost all of the reach (``benchmarks/diagnose_reach.py``); the loss
+Why: in the maze at n = 256 the filter's wall rows cost k(x)
+nothing and its agent-pair rows cost all of the reach (``scripts/diagnostics/diagnose_reach.py``); the loss
 of eq. ``loss_h`` only ever sees the filter's one-step correction, and imitating it teaches
 braking.  Here the controller is judged by what it buys through the filter over the next seconds.
 

@@ -7,7 +7,7 @@ three seeds (101, 102, 103), with and without the method's test-time refinement,
     python scripts/diagnostics/cbf_dense_probe.py nominal - maze 16 3                                       # k(x) alone
     python scripts/diagnostics/cbf_dense_probe.py macbf PATH maze --diagnose   # only: residual size, per-term actor gradients
 
-Every episode goes through ``rollout``; the numbers in docs/baselines.md ("second pass") come from it.
+Every episode goes through ``rollout``; the numbers in the archived baselines record (benchmarks/results/archive/) come from it.
 """
 
 from __future__ import annotations

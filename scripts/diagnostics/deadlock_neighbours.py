@@ -1,4 +1,4 @@
-"""Who is deadlocked at the end of an episode, and what stands around them (docs/learning.md, "Seventh pass").
+"""Who is deadlocked at the end of an episode, and what stands around them.
 
     python scripts/diagnostics/deadlock_neighbours.py --world empty --n 256 --steps 2000 --seed 101 \\
         --policy maicbf_env/checkpoints/ma-icbf_empty_m64.pt

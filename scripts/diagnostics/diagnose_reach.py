@@ -1,4 +1,4 @@
-"""Where does a controller + ``ICBFSafetyWrapper`` lose its reach?  (issue 7, fourth pass)
+"""Where does a controller + ``ICBFSafetyWrapper`` lose its reach?
 
     python scripts/diagnostics/diagnose_reach.py --n 256 --steps 2000 --seeds 0 --world maze \\
         --variants alone full walls pairs --out benchmarks/results/diagnose_reach_nominal.json

@@ -1,4 +1,4 @@
-"""How much progress can ONE agent buy through the filter by changing its own proposal?  (issue 7)
+"""How much progress can ONE agent buy through the filter by changing its own proposal?
 
     python scripts/diagnostics/leverage_probe.py --horizon 60 --calls 3 --out benchmarks/results/leverage_probe_h60.json
 

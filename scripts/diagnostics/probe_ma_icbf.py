@@ -13,7 +13,7 @@ learned part, its 99th percentile, and the along-route velocity change it adds o
 agents, ``--world``): agent-steps whose proposal lies outside the input limits, that the filter
 modified, that triggered the MPC-ICBF (a certified row violated), modified without a trigger (the
 envelope box or the trust region clipped it), and the mean over steps of the agents' mean
-largest per-axis speed.  docs/learning.md ("Third pass", "Fifth pass") has the results.
+largest per-axis speed.  the archived MA-ICBF record (benchmarks/results/archive/) has the results.
 """
 
 from __future__ import annotations

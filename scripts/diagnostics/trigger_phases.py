@@ -1,4 +1,4 @@
-"""Where the filter's triggers fall, by the phase of each agent's trip (docs/learning.md, "Seventh pass").
+"""Where the filter's triggers fall, by the phase of each agent's trip.
 
     python scripts/diagnostics/trigger_phases.py --world maze --n 1024 --steps 1000 --seed 0 \\
         --policies nominal layers benchmarks/results/archive/pass6/cv4_maze_m64.pt

@@ -30,10 +30,9 @@ class FilterConfig:
     # 0.03 m/s and 5 steps reached 100% with no collision.
     momentum_eps: float = 0.03
     momentum_window: int = 5  # steps an agent must be slow and modified before momentum starts
-    # "modified" within the last this many steps counts (0: this step only, as before).  An agent
-    # that creeps at a parked blocker passes the filter for ~6 steps and is braked on the 7th: it is
-    # never modified 5 steps running, so with 0 its momentum never starts (docs/deadlocks.md,
-    # "Seventh pass")
+    # "modified" within the last this many steps counts (0: this step only).  An agent that creeps
+    # at a parked blocker passes the filter for ~6 steps and is braked on the 7th: it is never
+    # modified 5 steps running, so with 0 its momentum never starts (docs/deadlocks.md)
     momentum_memory: int = 0
     # "geometric": grad_x c from the blocking geometry (goal direction tangent to the blockage);
     # "paper": grad_x c(x; theta), c = ||u(x; theta_c) - k(x)||^2, from the learned controller

@@ -246,7 +246,7 @@ def _scale_to_feasible(x, A, b):
 
 # max_iter: the iteration cap (ProxQP needs a few tens on these problems; on huge proposals, e.g.
 # 1e6 x the limits, it never converges at these tolerances, and 100000 iterations took seconds per
-# agent, issue 28); beyond it DAQP answers
+# agent); beyond it DAQP answers
 PROXQP_SETTINGS = dict(eps_abs=1e-11, eps_rel=0.0, check_duality_gap=True, eps_duality_gap_abs=1e-11,
                        eps_duality_gap_rel=0.0, max_iter=1000)
 # seconds of exact-QP solving per filter call with the requested solver; the rest go to DAQP (the
