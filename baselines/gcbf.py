@@ -109,7 +109,7 @@ class GcbfConfig:
     coef_h_dot: float = 0.5
     coef_action: float = 0.05
     # units of ||residual||^2: "limits" (over the input limits) or "physical" (u_limit^2 ~ 1/23 as
-    # much); measured both, docs/baselines.md: "physical" let the residual wreck k(x)
+    # much); measured both, benchmarks/results/archive/baselines_record.md: "physical" let the residual wreck k(x)
     action_units: str = "limits"
     # optimisation
     lr_cbf: float = 1e-3  # public 3e-4 over 500k env steps; ours ~24k

@@ -34,7 +34,7 @@ What differs from the public code, and why:
 * Training scenes: 16 agents in a 3 m arena (the public Cityscape's encounter density scaled to our
   collision distance), a new scene every 400 steps; one update per ``accum_steps`` = 20 env steps
   at learning rate 1e-3 (public: one per 480-step scene at 1e-4, for 70,000 scenes): see
-  ``docs/baselines.md`` for the budget and the measurements behind each choice.
+  ``benchmarks/results/archive/baselines_record.md`` for the budget and the measurements behind each choice.
 
     maicbf train macbf --world maze --steps 60000 --out runs/macbf_maze
     policy = maicbf_env.policies.load("macbf", world="maze")
@@ -103,7 +103,7 @@ class MacbfConfig:
     weight_decay: float = 1e-8
     # units of the action hinge on u - k(x): "limits" (over the input limits, O(1) as the public
     # code's u is in its own units) or "physical" (weighs it u_limit^2 ~ 1/23 as much); measured
-    # both, docs/baselines.md: "limits" refines to fewer collisions
+    # both, benchmarks/results/archive/baselines_record.md: "limits" refines to fewer collisions
     action_units: str = "limits"
     # optimisation (LEARNING_RATE, INNER_LOOPS, the 10/10 alternation of train.py)
     lr: float = 1e-3  # public 1e-4 for 70,000 updates; ours has ~3,000

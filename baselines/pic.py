@@ -30,10 +30,10 @@ One readable file in the CleanRL manner.  What it is:
   we bootstrap through it), and the defaults marked "ours" below.
 
 The defaults below are PIC's (and ours where marked); the shipped checkpoints were
-trained with the overrides in docs/baselines.md: ``action="velocity_residual"`` (k(x)'s velocity
+trained with the overrides in benchmarks/results/archive/baselines_record.md: ``action="velocity_residual"`` (k(x)'s velocity
 reference + the actor's residual), TD3+BC's normalized actor loss (``q_weight=2.5, action_reg=1``),
 actor lr 1e-5, a smaller batch and a critic warm-up; every unregularized run collapsed into one
-agent-constant drift (the diagnosis: docs/baselines.md, ``scripts/diagnostics/pic_diagnose.py``).
+agent-constant drift (the diagnosis: benchmarks/results/archive/baselines_record.md, ``scripts/diagnostics/pic_diagnose.py``).
 
     from maicbf_env.baselines.pic import PICConfig, train, load_policy
     ckpt = train(PICConfig(n_agents=8, world="maze", total_steps=22_000, batch_size=256, actor_lr=1e-5,
@@ -110,27 +110,27 @@ class PICConfig:
     pool: str = "mean"  # gcn_mean (PIC also has gcn_max, its README's command; max can't add up a team's rewards)
     # ours: "agent" reads Q_i out of agent i's node embedding + the pool and learns it on agent i's
     # own reward (MADDPG's per-agent critics); "team" (PIC's cooperative critic, team-mean reward)
-    # left each agent's action-gradient 1/N of the signal and it collapsed here (docs/baselines.md)
+    # left each agent's action-gradient 1/N of the signal and it collapsed here (benchmarks/results/archive/baselines_record.md)
     critic_readout: str = "agent"
     lr_decay: bool = True  # linear to 0 over the second half of training (PIC lambda1)
     # ours: critic warm-up.  The actor's updates start after this many env steps, once the critic
     # has fitted Q of the near-k(x) behaviour; earlier, its action-gradient is noise that Adam turns
-    # into a saturated residual within ~150 updates (measured: docs/baselines.md)
+    # into a saturated residual within ~150 updates (measured: benchmarks/results/archive/baselines_record.md)
     actor_delay: int = 0
     # ours: "joint" = every agent's action from the actor in the actor's update (PIC's
     # code, the mean of the Q_i); "own" = MADDPG's per-agent update: in each sample one agent's
     # action comes from the actor, the others' stay the buffer's, and the loss is that agent's -Q_k.
     # With "joint" the gradient reaching every agent through the critic's pool over agents is the
-    # same for all of them, and the actor learned one agent-constant drift (docs/baselines.md)
+    # same for all of them, and the actor learned one agent-constant drift (benchmarks/results/archive/baselines_record.md)
     actor_update: str = "joint"
     # ours: > 0 makes the actor's loss -q_weight * Q / mean|Q| + action_reg * logit^2
     # (TD3+BC's normalization, Fujimoto & Gu 2021, with its alpha 2.5), so with a residual mode and
     # action_reg ~1 the residual leaves k(x) only as far as the critic's gradient, in units of its
     # own scale, pays for.  0: PIC's plain -Q.  Why: every unregularized run here learned one
-    # agent-constant drift within ~2000 env steps of actor training (docs/baselines.md)
+    # agent-constant drift within ~2000 env steps of actor training (benchmarks/results/archive/baselines_record.md)
     q_weight: float = 0.0
     # --- ours: observation scaling and evaluation
-    # What the actor's output means (ours; docs/baselines.md has the measurements behind it):
+    # What the actor's output means (ours; benchmarks/results/archive/baselines_record.md has the measurements behind it):
     #   "velocity": a velocity reference, tanh * v_scale * the 0.2 m/s speed envelope, tracked by the
     #       model's own velocity loop (velocity_command: LQR gains on velocity and tilt), the result
     #       clipped to the action Box.  MPE, where PIC was made, has damped point masses whose
@@ -145,12 +145,12 @@ class PICConfig:
     #       saturated LQR to the waypoint tracks, so a zero output IS k(x)) + residual_scale * tanh *
     #       v_scale * envelope, the sum clipped to +-v_scale * envelope.  "velocity" starts from zero
     #       velocity (hovering), and its warm-up data (hover + noise) taught the critic the
-    #       penalties of noise-driven drift into walls, not progress (measured: docs/baselines.md).
+    #       penalties of noise-driven drift into walls, not progress (measured: benchmarks/results/archive/baselines_record.md).
     action: str = "velocity"
     # ours: the actor decides every `action_repeat` env steps (0.5 s) and its command is held in
     # between (the velocity loop still runs every step).  At dt = 0.05 s one step of a command
     # barely moves this craft, so the critic's action-gradient was noise that Adam turned into a
-    # saturated constant action (every mode collapsed once the actor trained, docs/baselines.md);
+    # saturated constant action (every mode collapsed once the actor trained, benchmarks/results/archive/baselines_record.md);
     # action repeat is the usual cure for DDPG on small-dt control.  gamma is per decision.
     action_repeat: int = 10
     v_scale: float = 3.0  # velocity references up to 3x the speed envelope (as the Box is 3x the limits)
@@ -167,7 +167,7 @@ class PICConfig:
     out: str = "runs/pic"
     # ours: the training env's penalty per agent-step in collision (the env's own is 1; evaluation and
     # the logged eval_return use the env's).  At 1 a maze corner cut through a wall pays for itself
-    # in progress; see docs/baselines.md ("Training reward and schedules")
+    # in progress; see benchmarks/results/archive/baselines_record.md ("Training reward and schedules")
     train_collision_penalty: float = 1.0
     collision_margin: float = 0.0  # ours: the penalty applies this many metres outside a collision too
     cap_progress: bool = False  # ours: progress capped at the distance flown (maicbf_env/learning/train_reward.py)
@@ -260,7 +260,7 @@ class GraphConv(nn.Module):
 
     PIC's code then divides by N; we don't (``adj`` already averages over the others): the two
     divisions shrink the critic's range by N^2 and with returns of tens here its TD loss grew
-    instead of falling (docs/baselines.md)."""
+    instead of falling (benchmarks/results/archive/baselines_record.md)."""
 
     def __init__(self, in_dim: int, out_dim: int):
         super().__init__()

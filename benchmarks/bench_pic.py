@@ -1,7 +1,7 @@
 """PIC's results table: the shipped checkpoints in the empty and maze worlds at N = 4 .. 1024, with
 and without ``ICBFSafetyWrapper`` (safety="mpc-icbf"), over several seeds, through ``rollout``.
 
-    python benchmarks/bench_pic.py                       # the table of docs/baselines.md
+    python benchmarks/bench_pic.py                       # the table of benchmarks/results/archive/baselines_record.md
     python benchmarks/bench_pic.py --agents 4 8 --seeds 0 --steps 200 --out /tmp/pic.json
 
 Prints a markdown table (mean over seeds, and the worst seed) and writes every episode's row plus

@@ -1,5 +1,5 @@
 """One Markdown table per run of ``examples/compare_baselines.py``: a row per (method, world, N,
-filter, episode steps) with mean / worst over the seeds of what docs/baselines.md reports for the
+filter, episode steps) with mean / worst over the seeds of what benchmarks/results/archive/baselines_record.md reports for the
 learned-certificate baselines (collision avoidance, deadlocks, input-violating agents, reach,
 success, controller time per step and per agent, episode wall time).
 

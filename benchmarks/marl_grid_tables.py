@@ -1,4 +1,4 @@
-"""The MARL part of docs/baselines.md from one ``examples/compare_baselines.py`` run's results.csv.
+"""The MARL part of benchmarks/results/archive/baselines_record.md from one ``examples/compare_baselines.py`` run's results.csv.
 
     python examples/compare_baselines.py --methods mappo,pic,informarl,nominal --worlds empty,maze \
         --agents 4..1024 --seeds 2 --episode-steps 600 --workers 1 --out outputs/compare_marl4

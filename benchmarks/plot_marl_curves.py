@@ -1,4 +1,4 @@
-"""Learning curves of the MARL baselines' training runs for docs/baselines.md.
+"""Learning curves of the MARL baselines' training runs for benchmarks/results/archive/baselines_record.md.
 
 Each training iteration's return is the mean over only a few episodes with fresh random starts and
 goals, so the raw per-iteration curve is noisy; this plots it (faint) with a moving average over

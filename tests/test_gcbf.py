@@ -220,7 +220,7 @@ def test_action_units_scale_the_residual_penalty():
 @pytest.mark.parametrize("world", ["empty", "maze"])
 def test_both_worlds_load_the_maze_checkpoint(world):
     # the maze checkpoint serves the empty world: it measured better there than the one trained in
-    # open 4 m arenas (docs/baselines.md, "Which checkpoint serves the empty world")
+    # open 4 m arenas (benchmarks/results/archive/baselines_record.md, "Which checkpoint serves the empty world")
     from maicbf_env.learning.cbf_common import shipped_checkpoint
 
     path = shipped_checkpoint("gcbf", world)

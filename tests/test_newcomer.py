@@ -337,7 +337,7 @@ def test_readme_is_a_users_document():
     assert quick < setup < text.index("## Usage")
     for cmd in SETUP_COMMANDS:
         assert cmd in lines, cmd
-    assert "| method |" not in text  # result tables live in docs/results.md
+    assert "| method |" not in text  # result tables live in the docs
     assert "2026-12-23" in text and "2 CPU cores" in text
     assert (ROOT / "docs" / "img" / "quickstart_maze_32.png").is_file()
 

@@ -525,7 +525,7 @@ def shipped_checkpoint(method: str, world: str) -> Path:
     return p if p.is_file() or world == "maze" else root / f"{method}_maze.pt"
 
 
-# why a world is served by another world's checkpoint (measured: docs/baselines.md, "Which
+# why a world is served by another world's checkpoint (measured: benchmarks/results/archive/baselines_record.md, "Which
 # checkpoint serves the empty world")
 SERVED_BY_OTHER_WORLD = {
     ("gcbf", "empty"): "no gcbf_empty.pt ships: on held-out seeds (3-5; N = 16, 64, 256; empty world) the maze "

@@ -34,7 +34,7 @@ baseline to beat.  The certificate is copied and not trained here (it shapes not
 objective; the filter's guarantee never rests on it).  The budget ``cfg.steps`` counts every env
 step of every candidate's episodes.
 
-Measured (docs/archive, linked from docs/learning.md): on the output layer, ES moves the swarm's
+Measured (benchmarks/results/archive/learning_record.md): on the output layer, ES moves the swarm's
 outcome along a trade-off between reach and filter work, and no run passed k(x) + the wrapper on
 every count.  On the altitude convention (``convention.py``, ``--es-params convention``) it fits
 the 10 numbers of ``nominal[rule=fitted-spread]``: a hand rule, not a learned MA-ICBF.

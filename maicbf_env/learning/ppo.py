@@ -174,7 +174,7 @@ class PPOConfig:
     task_goal_reward: float = 5.0  # InforMARL's goal_rew
     task_collision_penalty: float = 5.0  # InforMARL's collision_rew
     # ---- training-only reward changes (maicbf_env/learning/train_reward.py has the why and the
-    # measurements; docs/baselines.md, "Training reward and schedules"): the penalty per agent-step in
+    # measurements; benchmarks/results/archive/baselines_record.md, "Training reward and schedules"): the penalty per agent-step in
     # collision (the env's is 1) and the progress term capped at the distance flown (in the maze an
     # unfiltered agent earns whole cells of progress by flying through a wall).  Evaluation, the
     # logged ``episode_return`` and every table use the env's own reward.

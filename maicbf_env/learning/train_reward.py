@@ -8,7 +8,7 @@ train on it.  The distance is the env's own remaining-distance metric (straight 
 empty world, the path length in the maze).
 
 ``TrainReward`` (the residual variants and PIC): the env's reward with two
-training-only changes, each measured on the first-pass checkpoints (docs/baselines.md, "Training
+training-only changes, each measured on the first-pass checkpoints (benchmarks/results/archive/baselines_record.md, "Training
 reward and schedules").  Evaluation, the logged ``episode_return`` and every table use the env's
 own reward.
 
