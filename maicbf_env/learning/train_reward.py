@@ -8,7 +8,7 @@ train on it.  The distance is the env's own remaining-distance metric (straight 
 empty world, the path length in the maze).
 
 ``TrainReward`` (the residual variants and PIC): the env's reward with two
-training-only changes, each measured on the first-pass checkpoints (benchmarks/results/archive/baselines_record.md, "Training
+training-only changes, each measured on the earliest residual checkpoints (benchmarks/results/archive/baselines_record.md, "Training
 reward and schedules").  Evaluation, the logged ``episode_return`` and every table use the env's
 own reward.
 
@@ -28,7 +28,7 @@ own reward.
   In the maze the env's progress is the drop of the remaining maze-path length (distance to the next
   cell centre + one cell per remaining hop), which falls by whole cells when an unfiltered agent
   flies through a wall into a cell further along its path (walls are not physical for an unfiltered
-  policy).  Measured on the first-pass ``mappo_maze.pt`` (8 agents, seeds 10000-10001, 600 steps):
+  policy).  Measured on an early residual ``mappo_maze.pt`` (8 agents, seeds 10000-10001, 600 steps):
   44.4 of its 84.0 m of progress were more progress than distance flown.  In the empty world progress
   is the drop of the straight distance to the goal, never more than the distance flown.  The speed
   cap: with the distance cap alone (and the collision penalty 10), MAPPO in the maze still declined
