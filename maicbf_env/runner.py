@@ -122,21 +122,34 @@ def make_env(env_or_kwargs, safety=None, render: bool = False):
     env = parallel_env(**env_or_kwargs, render_mode="rgb_array" if render else None) if built else env_or_kwargs
     if not hasattr(env.unwrapped, "swarm"):
         raise TypeError(f"rollout needs a maicbf_env environment or its kwargs, got {type(env).__name__}")
-    config = _filter_config(safety)
-    if config is not None:
-        from .wrappers import ICBFSafetyWrapper
+    return _with_filter(env, _filter_config(safety)), built
 
-        if isinstance(env, ICBFSafetyWrapper) or hasattr(env, "filter_actions"):
-            raise ValueError("the env is already wrapped in a safety filter: pass safety=None")
-        if type(config).__name__ == "PaperConfig":
-            from .learning.paper_pipeline import PaperSafetyWrapper
 
-            env = PaperSafetyWrapper(env, config)
-        else:
-            # momentum="paper" is refused without its hook: rollout sets the policy's right after
-            hook = _hook_set_by_rollout if (config.momentum == "paper" and config.deadlock_momentum) else None
-            env = ICBFSafetyWrapper(env, config=config, momentum_gradient=hook)
-    return env, built
+def _with_filter(env, config):
+    """``env`` wrapped in the filter ``config`` asks for (None: as it is); a ParallelEnv or a vector_env."""
+    if config is None:
+        return env
+    from .wrappers import ICBFSafetyWrapper
+
+    if isinstance(env, ICBFSafetyWrapper) or hasattr(env, "filter_actions"):
+        raise ValueError("the env is already wrapped in a safety filter: pass safety=None")
+    if type(config).__name__ == "PaperConfig":
+        from .learning.paper_pipeline import PaperSafetyWrapper
+
+        return PaperSafetyWrapper(env, config)
+    # momentum="paper" is refused without its hook: rollout sets the policy's right after
+    hook = _hook_set_by_rollout if (config.momentum == "paper" and config.deadlock_momentum) else None
+    return ICBFSafetyWrapper(env, config=config, momentum_gradient=hook)
+
+
+def _bind_momentum(env, pol, filtered: bool) -> None:
+    """``FilterConfig(momentum="paper")``: the filter's gradient hook is the policy's own."""
+    if filtered and getattr(env.filter_config, "momentum", "geometric") == "paper":
+        grad = getattr(pol, "momentum_gradient", None)
+        if grad is None:
+            raise ValueError(f"FilterConfig(momentum='paper') needs a policy with momentum_gradient() "
+                             f"(grad_x c of its learned controller); {pol.name!r} has none")
+        env.set_momentum_gradient(grad)
 
 
 def _hook_set_by_rollout():
@@ -196,12 +209,7 @@ def rollout(env_or_kwargs, policy, safety=None, steps: int | None = None, seed: 
     filtered = hasattr(env, "filter_actions")
     pol: BatchPolicy = (make(policy, env, **(policy_kwargs or {})) if isinstance(policy, str)
                         else as_policy(policy, env))
-    if filtered and getattr(env.filter_config, "momentum", "geometric") == "paper":
-        grad = getattr(pol, "momentum_gradient", None)
-        if grad is None:
-            raise ValueError(f"FilterConfig(momentum='paper') needs a policy with momentum_gradient() "
-                             f"(grad_x c of its learned controller); {pol.name!r} has none")
-        env.set_momentum_gradient(grad)
+    _bind_momentum(env, pol, filtered)
     try:
         obs_d, _ = env.reset(seed=seed, options=options)
         obs = np.stack([obs_d[a] for a in base.possible_agents])
@@ -273,25 +281,14 @@ def _rollout_scenes(env_or_kwargs, policy, safety, steps, seed, options, progres
     config = _filter_config(safety)
     if type(config).__name__ == "PaperConfig":
         raise ValueError("safety='paper' runs one scene at a time (num_envs=None)")
-    if config is not None:
-        from .wrappers import ICBFSafetyWrapper
-
-        if hasattr(env, "filter_actions"):
-            raise ValueError("the env is already wrapped in ICBFSafetyWrapper: pass safety=None")
-        hook = _hook_set_by_rollout if (config.momentum == "paper" and config.deadlock_momentum) else None
-        env = ICBFSafetyWrapper(env, config=config, momentum_gradient=hook)
+    env = _with_filter(env, config)
     base = env.unwrapped
     swarm = base.swarm
     E, N = swarm.num_envs, swarm.n
     filtered = hasattr(env, "filter_actions")
     pol: BatchPolicy = (make(policy, env, **(policy_kwargs or {})) if isinstance(policy, str)
                         else as_policy(policy, env))
-    if filtered and getattr(env.filter_config, "momentum", "geometric") == "paper":
-        grad = getattr(pol, "momentum_gradient", None)
-        if grad is None:
-            raise ValueError(f"FilterConfig(momentum='paper') needs a policy with momentum_gradient(); "
-                             f"{pol.name!r} has none")
-        env.set_momentum_gradient(grad)
+    _bind_momentum(env, pol, filtered)
     obs, _ = env.reset(seed=seed, options=options)
     obs = obs.reshape(E * N, -1)
     pol.reset(E * N, seed)

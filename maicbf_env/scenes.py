@@ -18,7 +18,8 @@ from scipy.spatial import cKDTree
 from . import _kernels
 from .metrics import EpisodeMetrics, MetricConfig, SceneMetrics, collisions, input_violations
 from .scene_worlds import SceneWorlds, scene_worlds
-from .swarm import RESET_OPTIONS, StepResult, Swarm, SwarmConfig, _int_option
+from .swarm import (RESET_OPTIONS, StepResult, Swarm, SwarmConfig, _int_option, box_rule, contain,
+                    goal_distance_and_speed)
 
 __all__ = ["VectorSwarm", "swarm_config"]
 
@@ -200,14 +201,7 @@ class VectorSwarm:
             return res
         u = self.validate_actions(actions)
         c, N = self.config, self.n
-        lo, hi = self.action_bounds()
-        lo32, hi32 = lo.astype(np.float32), hi.astype(np.float32)
-        clipped = ((u < lo32) | (u > hi32)).any(axis=1)
-        if clipped.any() and c.out_of_box == "error":
-            i = int(np.argmax(clipped))
-            raise ValueError(f"action for scene {i // N}, agent_{i % N} {u[i]} is outside the action space "
-                             f"[{lo}, {hi}] (out_of_box='error'; 'clip' clips to the Box)")
-        u = np.clip(u, lo, hi)
+        u, clipped = self.box_rule(u)
         if c.clip_actions:
             u = np.clip(u, -self.model.u_limit, self.model.u_limit)
         violation = input_violations(u, self.model.u_limit, self.metrics.config.input_tolerance)
@@ -230,39 +224,20 @@ class VectorSwarm:
         self._obs, self._last_info = obs, info
         return StepResult(obs, reward.astype(np.float32), terminated, truncated, info)
 
+    def box_rule(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(E N, m) commands through the env's action Box rule (``swarm.box_rule``), rows named by scene."""
+        N = self.n
+        return box_rule(u, *self.action_bounds(), self.config.out_of_box, who=lambda i: f"scene {i // N}, agent_{i % N}")
+
     def _contain(self) -> np.ndarray:
         """``Swarm._contain`` on every row (the arena is the same square in every scene)."""
-        lo, hi = self.arena_bounds()
-        pos = self.positions
-        below, above = pos < lo, pos > hi
-        outside = (below | above).any(axis=1)
-        if outside.any():
-            pi, vi = self.model.pos_idx, self.model.vel_idx
-            rows = np.flatnonzero(outside)
-            sub = self.state[rows]
-            vel = sub[:, vi]
-            vel[(below[rows] & (vel < 0)) | (above[rows] & (vel > 0))] = 0.0
-            sub[:, vi] = vel
-            sub[:, pi] = np.clip(sub[:, pi], lo, hi)
-            self.state[rows] = sub
-        return outside
+        return contain(self.state, self.model, *self.arena_bounds())
 
     def _info(self, geo, violation, out_of_bounds, clipped) -> dict[str, np.ndarray]:
         c, E, N = self.config, self.num_envs, self.n
         nn, wd = geo["nn_dist"], geo["wall_dist"]
         col_a, col_w = collisions(nn, wd, c.agent_radius)
-        st, goals = self.state, self.goals
-        pi, vi = self.model.pos_idx, self.model.vel_idx
-        e = st[:, pi[0]] - goals[:, 0]
-        acc = e * e
-        v = st[:, vi[0]]
-        sp = v * v
-        for j in range(1, len(pi)):  # == Swarm._info's sums, bit for bit
-            e = st[:, pi[j]] - goals[:, j]
-            acc += e * e
-            v = st[:, vi[j]]
-            sp += v * v
-        dist_goal, speed = np.sqrt(acc), np.sqrt(sp)
+        dist_goal, speed = goal_distance_and_speed(self.state, self.goals, self.model)
         reached = dist_goal <= c.reach_tolerance
         col_a_m, col_w_m, nn_m, wd_m = col_a, col_w, nn, wd
         if self._pending.any():  # a scene's start state folds into its first step (as Swarm does)

@@ -204,6 +204,59 @@ def _first_bad_row(actions, m: int):
     return None
 
 
+def box_rule(u: np.ndarray, lo: np.ndarray, hi: np.ndarray, out_of_box: str, who=None):
+    """The env's action Box rule on (rows, m) commands: (the commands clipped to the Box, the rows
+    that were outside it).  Judged against the Box's own float32 bounds, so a command exactly at the
+    Box edge (where SB3 clips to) is inside; the applied command is clipped to the exact float64
+    bounds.  ``out_of_box="error"`` refuses a command outside, naming its row (``who(i)``)."""
+    clipped = ((u < lo.astype(np.float32)) | (u > hi.astype(np.float32))).any(axis=1)
+    if clipped.any() and out_of_box == "error":
+        i = int(np.argmax(clipped))
+        name = who(i) if who is not None else f"agent_{i}"
+        raise ValueError(f"action for {name} {u[i]} is outside the action space [{lo}, {hi}] "
+                         f"(out_of_box='error'; 'clip' clips to the Box)")
+    return np.clip(u, lo, hi), clipped
+
+
+def contain(state: np.ndarray, model, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Flag the rows of ``state`` outside the arena [lo, hi] and put them back on its boundary with
+    the outward velocity zeroed (in place).  The clamp cannot touch the safety argument: in xy,
+    reaching it means crossing a boundary wall first, and the safety filter keeps every agent centre
+    within [r, arena_height - r] in altitude (floor and ceiling rows), so a filtered agent is never
+    clamped; it stops unfiltered agents from leaving the arena."""
+    pos = state[:, model.pos_idx]
+    below, above = pos < lo, pos > hi
+    outside = (below | above).any(axis=1)
+    if outside.any():
+        pi, vi = model.pos_idx, model.vel_idx
+        rows = np.flatnonzero(outside)
+        sub = state[rows]
+        vel = sub[:, vi]
+        vel[(below[rows] & (vel < 0)) | (above[rows] & (vel > 0))] = 0.0
+        sub[:, vi] = vel
+        sub[:, pi] = np.clip(sub[:, pi], lo, hi)
+        state[rows] = sub
+    return outside
+
+
+def goal_distance_and_speed(state: np.ndarray, goals: np.ndarray, model) -> tuple[np.ndarray, np.ndarray]:
+    """Each row's distance to its goal and its speed; == np.linalg.norm(axis=1) bit for bit (numpy
+    sums 2 or 3 squares in order)."""
+    pi, vi = model.pos_idx, model.vel_idx
+    if len(pi) > 3:
+        return np.linalg.norm(state[:, pi] - goals, axis=1), np.linalg.norm(state[:, vi], axis=1)
+    e = state[:, pi[0]] - goals[:, 0]
+    acc = e * e
+    v = state[:, vi[0]]
+    sp = v * v
+    for j in range(1, len(pi)):
+        e = state[:, pi[j]] - goals[:, j]
+        acc += e * e
+        v = state[:, vi[j]]
+        sp += v * v
+    return np.sqrt(acc), np.sqrt(sp)
+
+
 class Swarm:
     """Batched multi-agent simulator over a world and a dynamics model."""
 
@@ -409,16 +462,7 @@ class Swarm:
             raise RuntimeError("call reset() before step()")
         u = self.validate_actions(actions)
         c = self.config
-        lo, hi = self.action_bounds()
-        # judged against the Box's own float32 bounds: a command exactly at the Box edge (where SB3
-        # clips to) is inside; the applied command is still clipped to the exact float64 bounds
-        lo32, hi32 = lo.astype(np.float32), hi.astype(np.float32)
-        clipped = ((u < lo32) | (u > hi32)).any(axis=1)
-        if clipped.any() and c.out_of_box == "error":
-            i = int(np.argmax(clipped))
-            raise ValueError(f"action for agent_{i} {u[i]} is outside the action space [{lo}, {hi}] "
-                             f"(out_of_box='error'; 'clip' clips to the Box)")
-        u = np.clip(u, lo, hi)
+        u, clipped = self.box_rule(u)
         if c.clip_actions:
             u = np.clip(u, -self.model.u_limit, self.model.u_limit)
         violation = input_violations(u, self.model.u_limit, self.metrics.config.input_tolerance)
@@ -440,26 +484,13 @@ class Swarm:
         terminated = np.zeros(self.n, dtype=bool)
         return StepResult(obs, reward.astype(np.float32), terminated, truncated, info)
 
+    def box_rule(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N, m) commands through the env's action Box rule (``box_rule``)."""
+        return box_rule(u, *self.action_bounds(), self.config.out_of_box)
+
     def _contain(self) -> np.ndarray:
-        """Flag agents outside the arena [0, side]^2 (x [0, arena_height]) and put them back on its
-        boundary with the outward velocity zeroed.  The clamp cannot touch the safety argument: in
-        xy, reaching it means crossing a boundary wall first, and the safety filter keeps every
-        agent centre within [r, arena_height - r] in altitude (floor and ceiling rows), so a
-        filtered agent is never clamped; it stops unfiltered agents from leaving the arena."""
-        lo, hi = self.arena_bounds()
-        pos = self.positions
-        below, above = pos < lo, pos > hi
-        outside = (below | above).any(axis=1)
-        if outside.any():
-            pi, vi = self.model.pos_idx, self.model.vel_idx
-            rows = np.flatnonzero(outside)
-            sub = self.state[rows]
-            vel = sub[:, vi]
-            vel[(below[rows] & (vel < 0)) | (above[rows] & (vel > 0))] = 0.0
-            sub[:, vi] = vel
-            sub[:, pi] = np.clip(sub[:, pi], lo, hi)
-            self.state[rows] = sub
-        return outside
+        """Agents outside the arena [0, side]^2 (x [0, arena_height]) put back on it (``contain``)."""
+        return contain(self.state, self.model, *self.arena_bounds())
 
     def _info(self, geo: dict, violation: np.ndarray, first: bool = False, out_of_bounds: np.ndarray | None = None,
               clipped: np.ndarray | None = None) -> dict[str, np.ndarray]:
@@ -467,23 +498,7 @@ class Swarm:
         nn = geo["nn_dist"]
         wd = geo["wall_dist"]
         col_a, col_w = collisions(nn, wd, c.agent_radius)
-        st, goals = self.state, self.goals
-        pi, vi = self.model.pos_idx, self.model.vel_idx
-        if len(pi) <= 3:
-            # == np.linalg.norm(axis=1) bit for bit (numpy sums 2 or 3 squares in order)
-            e = st[:, pi[0]] - goals[:, 0]
-            acc = e * e
-            v = st[:, vi[0]]
-            sp = v * v
-            for j in range(1, len(pi)):
-                e = st[:, pi[j]] - goals[:, j]
-                acc += e * e
-                v = st[:, vi[j]]
-                sp += v * v
-            dist_goal, speed = np.sqrt(acc), np.sqrt(sp)
-        else:
-            dist_goal = np.linalg.norm(self.positions - goals, axis=1)
-            speed = np.linalg.norm(self.velocities, axis=1)
+        dist_goal, speed = goal_distance_and_speed(self.state, self.goals, self.model)
         reached = dist_goal <= c.reach_tolerance
         if first:
             # the start state is not a step: its collisions and distances are folded into step 1

@@ -58,10 +58,6 @@ class ICBFSafetyWrapper(BaseParallelWrapper):
         if not hasattr(base, "swarm") or not hasattr(base, "command_filter"):
             raise TypeError("ICBFSafetyWrapper needs a maicbf_env ParallelEnv (env.unwrapped.swarm), "
                             f"got {type(env).__name__}")
-        if config is not None and kwargs:
-            raise ValueError("pass either config=FilterConfig(...) or keyword options, not both")
-        if config is not None and not isinstance(config, FilterConfig):
-            raise TypeError(f"config must be a FilterConfig, got {type(config).__name__}")
         existing = base.command_filter
         if existing is not None:
             # a second filter would silently take over the command slot of the first
@@ -71,14 +67,7 @@ class ICBFSafetyWrapper(BaseParallelWrapper):
             raise ValueError(f"this env already has a safety filter in its command slot: {name}; a second "
                              f"ICBFSafetyWrapper would replace it. Wrap a fresh env, or call detach() on the "
                              f"existing wrapper first")
-        cfg = config or FilterConfig(**kwargs)
-        if momentum_gradient is not None and not callable(momentum_gradient):
-            raise TypeError("momentum_gradient must be a callable () -> (N, d) array, or None, got "
-                            f"{type(momentum_gradient).__name__}")
-        if _needs_gradient(cfg) and momentum_gradient is None:
-            raise ValueError("FilterConfig.momentum='paper' needs its gradient hook: pass "
-                             "ICBFSafetyWrapper(env, momentum_gradient=fn) (fn() -> (N, d) grad_x c, e.g. "
-                             "MAICBFPolicy.momentum_gradient), or use momentum='geometric'")
+        cfg = filter_options(config, kwargs, momentum_gradient)
         super().__init__(env)
         self.filter_config = cfg
         self._base = base
@@ -170,14 +159,7 @@ class ICBFSafetyWrapper(BaseParallelWrapper):
         # the env's Box rule, before the filter (as Swarm.step applies it to unfiltered commands):
         # outside the action Box (judged against its float32 bounds) -> clipped and reported, or
         # refused with out_of_box="error"
-        lo, hi = sw.action_bounds()
-        clipped = ((u < lo.astype(np.float32)) | (u > hi.astype(np.float32))).any(axis=1)
-        if clipped.any():
-            if sw.config.out_of_box == "error":
-                i = int(np.argmax(clipped))
-                raise ValueError(f"action for agent_{i} {u[i]} is outside the action space [{lo}, {hi}] "
-                                 f"(out_of_box='error'; 'clip' clips to the Box)")
-            u = np.clip(u, lo, hi)
+        u, clipped = sw.box_rule(u)
         t0 = time.perf_counter()
         f = self.safety_filter
         # the kernels find the pairs without a tree (the momentum builds one only for stuck agents)
@@ -206,6 +188,24 @@ class ICBFSafetyWrapper(BaseParallelWrapper):
 
     def episode_metrics(self) -> dict:
         return self._base.episode_metrics()
+
+
+def filter_options(config: FilterConfig | None, kwargs: dict, momentum_gradient, rows: str = "N") -> FilterConfig:
+    """The wrapper's FilterConfig from ``config=`` or keyword options, refused when built where it
+    cannot run (``momentum="paper"`` without its gradient hook); ``rows`` names the hook's rows."""
+    if config is not None and kwargs:
+        raise ValueError("pass either config=FilterConfig(...) or keyword options, not both")
+    if config is not None and not isinstance(config, FilterConfig):
+        raise TypeError(f"config must be a FilterConfig, got {type(config).__name__}")
+    cfg = config or FilterConfig(**kwargs)
+    if momentum_gradient is not None and not callable(momentum_gradient):
+        raise TypeError(f"momentum_gradient must be a callable () -> ({rows}, d) array, or None, got "
+                        f"{type(momentum_gradient).__name__}")
+    if _needs_gradient(cfg) and momentum_gradient is None:
+        raise ValueError("FilterConfig.momentum='paper' needs its gradient hook: pass "
+                         f"ICBFSafetyWrapper(env, momentum_gradient=fn) (fn() -> ({rows}, d) grad_x c, e.g. "
+                         "MAICBFPolicy.momentum_gradient), or use momentum='geometric'")
+    return cfg
 
 
 def _needs_gradient(cfg: FilterConfig) -> bool:

@@ -16,7 +16,7 @@ from scipy.spatial import cKDTree
 
 from maicbf_env.scene_worlds import TiledWalls
 
-from .icbf_wrapper import _needs_gradient
+from .icbf_wrapper import _needs_gradient, filter_options
 from .safety import REPORT_KEYS, FilterConfig, SafetyFilter
 
 __all__ = ["VectorICBFSafetyWrapper"]
@@ -36,18 +36,7 @@ class VectorICBFSafetyWrapper:
             raise ValueError(f"this vector_env already has a safety filter in its command slot: {name}; a second "
                              f"ICBFSafetyWrapper would replace it. Wrap a fresh env, or call detach() on the "
                              f"existing wrapper first")
-        if config is not None and kwargs:
-            raise ValueError("pass either config=FilterConfig(...) or keyword options, not both")
-        if config is not None and not isinstance(config, FilterConfig):
-            raise TypeError(f"config must be a FilterConfig, got {type(config).__name__}")
-        cfg = config or FilterConfig(**kwargs)
-        if momentum_gradient is not None and not callable(momentum_gradient):
-            raise TypeError("momentum_gradient must be a callable () -> (E N, d) array, or None, got "
-                            f"{type(momentum_gradient).__name__}")
-        if _needs_gradient(cfg) and momentum_gradient is None:
-            raise ValueError("FilterConfig.momentum='paper' needs its gradient hook: pass "
-                             "ICBFSafetyWrapper(env, momentum_gradient=fn) (fn() -> (E N, d) grad_x c), or use "
-                             "momentum='geometric'")
+        cfg = filter_options(config, kwargs, momentum_gradient, rows="E N")
         self.env = env
         self._base = base
         self.filter_config = cfg
@@ -156,14 +145,7 @@ class VectorICBFSafetyWrapper:
         u = sw.validate_actions(actions)
         # the env's Box rule before the filter (as for unfiltered commands): outside the action Box
         # (its float32 bounds) -> clipped and reported, or refused with out_of_box="error"
-        lo, hi = sw.action_bounds()
-        clipped = ((u < lo.astype(np.float32)) | (u > hi.astype(np.float32))).any(axis=1)
-        if clipped.any():
-            if sw.config.out_of_box == "error":
-                i = int(np.argmax(clipped))
-                raise ValueError(f"action for scene {i // sw.n}, agent_{i % sw.n} {u[i]} is outside the action "
-                                 f"space [{lo}, {hi}] (out_of_box='error'; 'clip' clips to the Box)")
-            u = np.clip(u, lo, hi)
+        u, clipped = sw.box_rule(u)
         t0 = time.perf_counter()
         pi = np.asarray(sw.model.pos_idx)
         x = self._tiled(sw.state, pi)
