@@ -35,7 +35,7 @@ import torch
 
 from maicbf_env.io import atomic_write_json
 from maicbf_env.learning.ma_icbf import load_policy
-from maicbf_env.learning.paper_pipeline import PaperTriggerCounter
+from maicbf_env.learning.paper_pipeline import PaperConfig, PaperTriggerCounter
 from maicbf_env.runner import rollout
 
 HORIZON = 60
@@ -66,7 +66,7 @@ def episode(n, world, policy, safety, seed, steps, options=None, env_extra=None)
                 acc["grad"].extend((0.01 * np.linalg.norm(g[act], axis=1)).tolist())
             hook["g"] = None
 
-    paper_mode = isinstance(safety, str) and safety.startswith("paper")
+    paper_mode = (isinstance(safety, str) and safety.startswith("paper")) or isinstance(safety, PaperConfig)
     pol = policy if paper_mode else counter  # (the paper's pipeline counts its own triggers)
     grad_fn = getattr(policy, "momentum_gradient", None)
     if isinstance(safety, dict) and safety.get("momentum") == "paper" and grad_fn is not None:
@@ -132,14 +132,18 @@ def zeroed(pol):
     return z
 
 
+# "paper[learned]": the paper's pipeline with the learned certificate as the MPC's constraint
+SAFETY = {"paper[learned]": PaperConfig(constraints="learned")}
+
+
 def part_paper(a, out):
     rows = out.setdefault("paper", [])
     for world in a.worlds:
         pol = load_policy(m=16, world=world)
         for n in a.n:
-            for safety in ("paper", "paper+backstop", "mpc-icbf"):
+            for safety in a.modes:
                 for s in (a.seeds if n <= 256 else a.seeds[:a.big_seeds]):
-                    r = episode(n, world, pol, safety, s, a.steps if n <= 256 else a.big_steps)
+                    r = episode(n, world, pol, SAFETY.get(safety, safety), s, a.steps if n <= 256 else a.big_steps)
                     r.update(world=world, mode=safety)
                     rows.append(r)
                     atomic_write_json(Path(a.out), out)
@@ -188,6 +192,8 @@ def main(argv=None) -> int:
     p.add_argument("--parts", nargs="+", choices=["paper", "ablation", "momentum"], default=["paper", "ablation",
                                                                                              "momentum"])
     p.add_argument("--worlds", nargs="+", default=["maze", "empty"])
+    p.add_argument("--modes", nargs="+", choices=["paper", "paper[learned]", "paper+backstop", "mpc-icbf"],
+                   default=["paper", "paper+backstop", "mpc-icbf"], help="the paper part's safety layers")
     p.add_argument("--n", type=int, nargs="+", default=[256, 1024])
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     p.add_argument("--steps", type=int, default=300)

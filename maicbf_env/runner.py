@@ -143,7 +143,10 @@ def _with_filter(env, config):
 
 
 def _bind_momentum(env, pol, filtered: bool) -> None:
-    """``FilterConfig(momentum="paper")``: the filter's gradient hook is the policy's own."""
+    """``FilterConfig(momentum="paper")``: the filter's gradient hook is the policy's own;
+    ``PaperConfig(constraints="learned")``: the paper pipeline's constraint is the policy's certificate."""
+    if filtered and getattr(env.filter_config, "constraints", "analytic") == "learned":
+        env.set_certificate(pol)
     if filtered and getattr(env.filter_config, "momentum", "geometric") == "paper":
         grad = getattr(pol, "momentum_gradient", None)
         if grad is None:

@@ -153,3 +153,54 @@ def test_the_fitted_spread_rule_is_the_old_m64_controller_and_no_longer_ma_icbf(
         assert np.allclose(old.act(obs), new.act(obs), atol=1e-6)
         with pytest.raises(ValueError, match="not a learned MA-ICBF"):
             policies.load("ma-icbf", m=64, world=world)
+
+
+# ----------------------------------------------------------------------------- the learned certificate as the constraint
+def test_learned_constraint_option_is_checked_and_needs_a_certificate():
+    with pytest.raises(ValueError, match="constraints"):
+        PaperConfig(constraints="neural")
+    with pytest.raises(ValueError, match="certificate"):
+        rollout({"n_agents": 4, "max_steps": 5}, "nominal", safety=PaperConfig(constraints="learned"), seed=0)
+
+
+def test_learned_icbf_step_keeps_a_satisfied_proposal_and_otherwise_meets_its_constraint():
+    """LearnedICBF.solve: where p^T (u_NN - u_prev) >= -dt (grad_x h f + alpha h) it returns u_NN
+    (in the box); elsewhere the returned u meets the linear constraint (up to the box clip, which
+    the test avoids by small proposals) and is the closest such u to u_NN (it moves along p)."""
+    torch = pytest.importorskip("torch")
+    from maicbf_env.learning.ma_icbf import load_policy
+    from maicbf_env.learning.paper_pipeline import LearnedICBF, certificate_terms
+
+    pol = load_policy(m=16, world="empty")
+    env = maicbf_env.parallel_env(n_agents=32, max_steps=50)
+    obs_d, _ = env.reset(seed=3)
+    obs = np.stack([obs_d[a] for a in env.possible_agents])
+    sw = env.unwrapped.swarm
+    rng = np.random.default_rng(0)
+    lim = sw.model.u_limit
+    u_prev = rng.uniform(-0.3, 0.3, (32, sw.n_input)) * lim
+    u_nn = rng.uniform(-0.3, 0.3, (32, sw.n_input)) * lim
+    u_nb = np.zeros((32, pol.layout.n_neighbors, sw.n_input))
+    solver = LearnedICBF(pol, sw.model)
+    u, h0 = solver.solve(obs, u_nn, u_prev, u_nb)
+    h, p, lf = certificate_terms(pol, obs, u_prev, u_nb)
+    assert np.allclose(h0, h)
+    need = np.einsum("ae,ae->a", p, u_prev) - sw.model.dt * (lf + solver.alpha * h)
+    ok = np.einsum("ae,ae->a", p, u_nn) >= need
+    assert np.array_equal(u[ok], u_nn[ok])
+    inside = (np.abs(u) < lim - 1e-9).all(axis=1) & ~ok
+    assert ok.any() and inside.any()  # both branches are exercised by these draws
+    assert np.all(np.einsum("ae,ae->a", p[inside], u[inside]) >= need[inside] - 1e-6)
+    move = u[inside] - u_nn[inside]
+    cos = np.einsum("ae,ae->a", move, p[inside]) / (np.linalg.norm(move, axis=1) * np.linalg.norm(p[inside], axis=1))
+    assert np.allclose(cos, 1.0, atol=1e-6)
+    assert torch is not None
+
+
+def test_paper_pipeline_with_the_learned_constraint_runs_and_counts_its_triggers():
+    from maicbf_env.learning.ma_icbf import load_policy
+
+    pol = load_policy(m=16, world="empty")
+    res = rollout({"n_agents": 16, "max_steps": 40}, pol, safety=PaperConfig(constraints="learned"), seed=1)
+    assert res.filter_counters["steps"] == 40
+    assert res.metrics["input_violations"] == 0  # the box clip keeps the limits exact

@@ -40,6 +40,13 @@ What this module implements (the paper leaves the h^j and the prediction open; t
   certificate) are used: the paper's text writes h^j(x) and h^j(u) as the state and input
   constraints of the neighbours, and the learned h(x, u) is one agent's certificate over all its
   neighbours at once, with no per-neighbour term to aggregate.
+* **The learned certificate as the constraint** (``PaperConfig(constraints="learned")``, measured
+  beside the default): for the flagged agents the constraint is the policy's own ICBF h(x, u) in the
+  paper's continuous form, h_dot + alpha h >= 0 with h_dot = grad_x h f(x, u) + grad_u h u_dot, u_dot
+  taken as (u - u_prev) / dt and every term evaluated at (x, u_prev): one linear constraint
+  p^T (u - u_prev) >= -dt (grad_x h f + alpha h), p = grad_u h, solved in closed form as
+  min ||u - u_NN||^2 and clipped to the input box (``LearnedICBF``).  ``rollout`` binds the policy
+  (``set_certificate``); a policy without a certificate is refused.
 * It is **not** this project's sound discrete-time filter: the neighbours' next inputs are assumed,
   the log-sum-exp is linearised and the condition is a decay rate, not a certified plan.  Its
   collisions are measured and reported as they are; ``backstop=True`` passes its output through
@@ -54,8 +61,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["PaperConfig", "predict_collisions", "policy_rollout", "PaperMPCICBF", "PaperSafetyWrapper",
-           "PaperTriggerCounter", "aims", "PAPER_MODES"]
+__all__ = ["PaperConfig", "predict_collisions", "policy_rollout", "PaperMPCICBF", "LearnedICBF", "PaperSafetyWrapper",
+           "PaperTriggerCounter", "aims", "certificate_terms", "PAPER_MODES"]
 
 PAPER_MODES = ("paper", "paper+backstop")
 
@@ -72,6 +79,9 @@ class PaperConfig:
     sqp_iterations: int = 5
     mpc_hold: int = 10  # the MPC's decision u is held this many steps (0.5 s), then the braking backup
     walls: bool = True  # a predicted wall collision triggers too, and the sensed wall points are MPC rows
+    # the MPC's constraint: "analytic" (distance and input ICBF rows, combined) | "learned" (the
+    # policy's certificate h(x, u) in the paper's ICBF form; module notes)
+    constraints: str = "analytic"
     momentum: str = "none"  # (rollout reads it: the paper pipeline has no deadlock momentum here)
 
     def __post_init__(self):
@@ -85,6 +95,8 @@ class PaperConfig:
             raise ValueError(f"beta must be > 0, got {self.beta!r}")
         if not (0 < self.alpha <= 1):
             raise ValueError(f"alpha must be in (0, 1], got {self.alpha!r}")
+        if self.constraints not in ("analytic", "learned"):
+            raise ValueError(f"constraints must be 'analytic' or 'learned', got {self.constraints!r}")
 
 
 def aims(swarm) -> np.ndarray:
@@ -290,6 +302,50 @@ class PaperMPCICBF:
         return u, hc, req
 
 
+def certificate_terms(policy, obs: np.ndarray, u0: np.ndarray, u_nb: np.ndarray):
+    """The learned certificate's ICBF terms per row at (x, u0): h(x, u0), p = grad_u h (A, m) and
+    grad_x h f(x, u0) (A,), f the observation's rate with the neighbours' inputs ``u_nb`` (A, K, m).
+    ``policy``: an MA-ICBF policy (its ``certificate``, ``layout`` and model matrices ``A_c``, ``B_c``)."""
+    import torch
+
+    from .torch_dynamics import obs_derivative
+
+    o = torch.as_tensor(np.asarray(obs, dtype=np.float32)).requires_grad_(True)
+    u = torch.as_tensor(np.asarray(u0, dtype=np.float32)).requires_grad_(True)
+    with torch.enable_grad():
+        h = policy.certificate(o, u)
+        gx, gu = torch.autograd.grad(h.sum(), (o, u))
+    with torch.no_grad():
+        f = obs_derivative(o.detach(), u.detach(), torch.as_tensor(np.asarray(u_nb, dtype=np.float32)),
+                           policy.layout, policy.A_c, policy.B_c)
+        lf = (gx * f).sum(-1)
+    return h.detach().double().numpy(), gu.double().numpy(), lf.double().numpy()
+
+
+class LearnedICBF:
+    """The paper's MPC-ICBF step with the learned certificate as its constraint (module notes): per
+    agent min ||u - u_NN||^2 s.t. p^T (u - u_prev) >= -dt (grad_x h f + alpha h), then the input box."""
+
+    def __init__(self, policy, model):
+        for name in ("certificate", "layout", "A_c", "B_c", "cfg"):
+            if not hasattr(policy, name):
+                raise ValueError(f"PaperConfig(constraints='learned') needs an MA-ICBF policy with a learned "
+                                 f"certificate; {getattr(policy, 'name', type(policy).__name__)!r} has no {name}")
+        self.policy, self.dt = policy, float(model.dt)
+        self.alpha = float(policy.cfg.loss.alpha)  # the certificate's class-K gain in training
+        self.u_limit = np.asarray(model.u_limit, dtype=float)
+
+    def solve(self, obs, u_nn, u_prev, u_nb):
+        """(A, m) inputs and (A,) h(x, u_prev) of the agents taken over."""
+        h0, p, lf = certificate_terms(self.policy, obs, u_prev, u_nb)
+        need = np.einsum("ae,ae->a", p, u_prev) - self.dt * (lf + self.alpha * h0)  # p^T u >= need
+        u_ref = np.clip(u_nn, -self.u_limit, self.u_limit)
+        slack = np.einsum("ae,ae->a", p, u_ref) - need
+        pp = np.einsum("ae,ae->a", p, p)
+        step = np.where(slack < 0, -slack / np.maximum(pp, 1e-12), 0.0)
+        return np.clip(u_ref + step[:, None] * p, -self.u_limit, self.u_limit), h0
+
+
 # --------------------------------------------------------------------------- the env wrapper
 class PaperSafetyWrapper:
     """A maicbf_env env whose commands go through the paper's pipeline (for ``rollout``).
@@ -321,6 +377,8 @@ class PaperSafetyWrapper:
         base.command_filter = self._filter_commands
         sw = base.swarm
         self.mpc = PaperMPCICBF(sw.model, sw.config.agent_radius, self.filter_config)
+        self.learned = None  # LearnedICBF, bound by set_certificate (constraints="learned")
+        self._obs = None  # the observation the policy acted on (the learned constraint's x)
         self.last_filter_time = float("nan")
         self.counters = {"paper_triggers": 0, "steps": 0}
         self._u_prev = None
@@ -339,6 +397,14 @@ class PaperSafetyWrapper:
     def set_momentum_gradient(self, fn):
         raise ValueError("safety='paper' has no deadlock momentum here")
 
+    def set_certificate(self, policy) -> None:
+        """``constraints="learned"``: the MPC's constraint is ``policy``'s certificate (``rollout`` binds it)."""
+        self.learned = LearnedICBF(policy, self.swarm.model)
+
+    def _remember(self, obs):
+        self._obs = (np.stack([obs[a] for a in self._base.possible_agents]) if isinstance(obs, dict)
+                     else np.asarray(obs))
+
     def detach(self) -> None:
         """Free the base env's command slot (and the backstop's): the env is unfiltered again."""
         if self._base.command_filter == self._filter_commands:
@@ -348,6 +414,7 @@ class PaperSafetyWrapper:
 
     def reset(self, seed=None, options=None):
         out = self.env.reset(seed=seed, options=options)
+        self._remember(out[0])
         self.counters = {"paper_triggers": 0, "steps": 0}
         self._u_prev = np.zeros((self.swarm.n, self.swarm.n_input))
         return out
@@ -384,7 +451,15 @@ class PaperSafetyWrapper:
                                                      sw.config.n_wall_obs, sw.config.wall_sensing_radius)
                 wall_ok = np.isfinite(wd)
                 walls = np.where(wall_ok[..., None], wpts, 0.0)
-            out[idx], _, _ = self.mpc.solve(sw.state[idx], u[idx], self._u_prev[idx], x_nb, ok, u_nb, walls, wall_ok)
+            if cfg.constraints == "learned":
+                if self.learned is None or self._obs is None:
+                    raise RuntimeError("PaperConfig(constraints='learned') needs the policy's certificate: "
+                                       "call set_certificate(policy) (rollout does) and reset() first")
+                out[idx], _ = self.learned.solve(self._obs[idx], u[idx], self._u_prev[idx],
+                                                 np.where(ok[..., None], u_nb, 0.0))
+            else:
+                out[idx], _, _ = self.mpc.solve(sw.state[idx], u[idx], self._u_prev[idx], x_nb, ok, u_nb, walls,
+                                                wall_ok)
         self.counters["paper_triggers"] += int(flag.sum())
         self.counters["steps"] += 1
         return out, flag
@@ -401,10 +476,14 @@ class PaperSafetyWrapper:
         return u, extra
 
     def step_array(self, actions):
-        return self._base.step_array(actions)
+        res = self._base.step_array(actions)
+        self._remember(res.obs)
+        return res
 
     def step(self, actions):
-        return self.env.step(actions)
+        out = self.env.step(actions)
+        self._remember(out[0])
+        return out
 
     def episode_metrics(self) -> dict:
         return self._base.episode_metrics()
