@@ -123,6 +123,11 @@ def table(rows, group, keys, title):
     sys.stdout.flush()
 
 
+def controller(a, world):
+    """The MA-ICBF controller measured: ``--checkpoint`` (every world) or the shipped m = 16 one."""
+    return load_policy(path=a.checkpoint) if a.checkpoint else load_policy(m=16, world=world)
+
+
 def zeroed(pol):
     z = copy.deepcopy(pol)
     with torch.no_grad():
@@ -139,7 +144,7 @@ SAFETY = {"paper[learned]": PaperConfig(constraints="learned")}
 def part_paper(a, out):
     rows = out.setdefault("paper", [])
     for world in a.worlds:
-        pol = load_policy(m=16, world=world)
+        pol = controller(a, world)
         for n in a.n:
             for safety in a.modes:
                 for s in (a.seeds if n <= 256 else a.seeds[:a.big_seeds]):
@@ -155,7 +160,7 @@ def part_paper(a, out):
 def part_ablation(a, out):
     rows = out.setdefault("ablation", [])
     for world in a.worlds:
-        pol = load_policy(m=16, world=world)
+        pol = controller(a, world)
         for name, p in (("ma-icbf m=16", pol), ("output zeroed", zeroed(pol)), ("k(x)", "nominal")):
             for n in a.n[:1]:
                 for s in a.seeds:
@@ -172,7 +177,7 @@ def part_ablation(a, out):
 
 def part_momentum(a, out):
     rows = out.setdefault("momentum", [])
-    pol = load_policy(m=16)
+    pol = controller(a, "maze")
     cases = [("swap", "empty", a.swap_n, {"scenario": "antipodal"}, a.swap_steps),
              ("maze", "maze", a.n[0], None, a.steps)]
     for label, world, n, opts, steps in cases:
@@ -192,6 +197,7 @@ def main(argv=None) -> int:
     p.add_argument("--parts", nargs="+", choices=["paper", "ablation", "momentum"], default=["paper", "ablation",
                                                                                              "momentum"])
     p.add_argument("--worlds", nargs="+", default=["maze", "empty"])
+    p.add_argument("--checkpoint", default=None, help="an ma-icbf checkpoint to measure (default: the shipped m=16)")
     p.add_argument("--modes", nargs="+", choices=["paper", "paper[learned]", "paper+backstop", "mpc-icbf"],
                    default=["paper", "paper+backstop", "mpc-icbf"], help="the paper part's safety layers")
     p.add_argument("--n", type=int, nargs="+", default=[256, 1024])
