@@ -1,9 +1,9 @@
 """Imports point one way (docs/architecture.md): dynamics, worlds <- obs, metrics, swarm <- env,
 runner, policies <- wrappers, learning <- baselines <- examples, cli.
 
-The imports are read from the source with ``ast`` (nothing is imported), so the test also sees the
-folders installed under other names (``wrappers/`` as ``maicbf_env.wrappers``, ``baselines/`` as
-``maicbf_env.baselines``).  Module-level imports must point to the same layer or a lower one and must
+The imports are read from the source with ``ast`` (nothing is imported), from the folders themselves
+(``wrappers/`` is ``maicbf_env.wrappers`` and ``baselines/`` is ``maicbf_env.baselines`` through the
+symlinks ``maicbf_env/wrappers`` and ``maicbf_env/baselines``).  Module-level imports must point to the same layer or a lower one and must
 not form a cycle; an import inside a function (a factory resolving a name on first use, the CLI
 loading a trainer) may reach up, which is how the registry and the optional torch parts stay lazy.
 """
@@ -11,6 +11,7 @@ loading a trainer) may reach up, which is how the registry and the optional torc
 from __future__ import annotations
 
 import ast
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -18,7 +19,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-# where each installed package's source lives in a checkout (pyproject's package-dir)
+# where each package's source lives in a checkout (maicbf_env/wrappers and maicbf_env/baselines are
+# symlinks to the top-level folders: each file is read once, from its folder)
 SOURCES = {"maicbf_env": ROOT / "maicbf_env", "maicbf_env.wrappers": ROOT / "wrappers",
            "maicbf_env.baselines": ROOT / "baselines"}
 
@@ -182,3 +184,39 @@ def test_importing_the_package_does_not_import_torch(stmt):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
+
+
+PLAIN_IMPORT = """
+import importlib.machinery as m, os, sys
+# the path-based finder only: no editable-install hook, no installed copy can answer
+sys.meta_path[:] = [f for f in sys.meta_path if f in (m.BuiltinImporter, m.FrozenImporter, m.PathFinder)]
+assert "maicbf_env" not in sys.modules
+import maicbf_env.wrappers, maicbf_env.wrappers.safety, maicbf_env.baselines, maicbf_env.baselines.simple_policies
+for mod in (maicbf_env, maicbf_env.wrappers, maicbf_env.wrappers.safety, maicbf_env.baselines):
+    print(mod.__name__, mod.__file__, os.path.realpath(mod.__file__))
+print("top-level", "wrappers" in sys.modules, "baselines" in sys.modules)
+"""
+
+
+def test_a_plain_checkout_imports_the_subpackages(tmp_path):
+    """From a checkout on PYTHONPATH (no install), ``maicbf_env.wrappers`` and ``maicbf_env.baselines``
+    are the top-level folders through relative symlinks (a clone keeps them), as editors and type
+    checkers see them; nothing is imported as a top-level ``wrappers`` or ``baselines``."""
+    for name in ("wrappers", "baselines"):
+        link = ROOT / "maicbf_env" / name
+        assert link.is_symlink() and Path(link.readlink()) == Path("..") / name, link
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    env["PYTHONPATH"] = str(ROOT)
+    out = subprocess.run([sys.executable, "-c", PLAIN_IMPORT], cwd=tmp_path, env=env, capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    rows = {line.split()[0]: line.split()[1:] for line in out.stdout.splitlines()}
+    pkg = ROOT / "maicbf_env"
+    expect = {"maicbf_env": (pkg, pkg), "maicbf_env.wrappers": (pkg / "wrappers", ROOT / "wrappers"),
+              "maicbf_env.wrappers.safety": (pkg / "wrappers" / "safety", ROOT / "wrappers" / "safety"),
+              "maicbf_env.baselines": (pkg / "baselines", ROOT / "baselines")}
+    for name, (where, real) in expect.items():
+        file, resolved = rows[name]
+        assert Path(file) == where / "__init__.py", (name, file)
+        assert Path(resolved) == (real / "__init__.py").resolve(), (name, resolved)
+    assert rows["top-level"] == ["False", "False"]
