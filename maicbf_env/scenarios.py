@@ -141,7 +141,7 @@ def junction_case(world_seed: int = 0, depth: int = 2):
     slots, _ = world.slots(sw.config.agent_radius)
     cell = world.cell_of(slots)
     G = world.n_cells_side ** 2
-    dist = np.array([[world._tree_distance(np.array([a]), np.array([b]))[0] for b in range(G)] for a in range(G)])
+    dist = np.array([[world.tree_distance(np.array([a]), np.array([b]))[0] for b in range(G)] for a in range(G)])
     env.close()
     for j in range(G):
         nb = np.flatnonzero(dist[j] == 1)

@@ -78,7 +78,7 @@ def corridor_case(world_seed: int = 3, hops: int = 5):
     slots, _ = world.slots(r)
     cell = world.cell_of(slots)
     G = world.n_cells_side ** 2
-    dist = np.array([[world._tree_distance(np.array([a]), np.array([b]))[0] for b in range(G)] for a in range(G)])
+    dist = np.array([[world.tree_distance(np.array([a]), np.array([b]))[0] for b in range(G)] for a in range(G)])
     # the first pair of cells (a, b) `hops` apart whose end cells each have a neighbour on the route
     # away from the other end (so that 8 agents fit at each end)
     for a in range(G):

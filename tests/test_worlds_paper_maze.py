@@ -7,7 +7,8 @@ from scipy.spatial import cKDTree
 import maicbf_env
 from maicbf_env.runner import rollout
 from maicbf_env.swarm import SwarmConfig
-from maicbf_env.worlds import PAPER_MAZE_BLOCKS, _block_routes, make_world
+from maicbf_env.floor_plans import block_routes
+from maicbf_env.worlds import PAPER_MAZE_BLOCKS, make_world
 
 R = 0.1
 
@@ -71,7 +72,7 @@ def test_z_band_override_and_validation():
 
 
 def test_routing_graph_connects_every_free_cell_and_never_enters_a_block():
-    r = _block_routes()
+    r = block_routes()
     free = ~r["blocked"]
     d = r["dist"][np.ix_(free, free)]
     assert np.isfinite(d).all()  # every free cell reaches every other
