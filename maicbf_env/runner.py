@@ -20,7 +20,7 @@ import numpy as np
 
 from .policies import BatchPolicy, as_policy, make
 
-__all__ = ["EpisodeResult", "rollout", "make_env"]
+__all__ = ["EpisodeResult", "rollout", "make_env", "safety_config"]
 
 
 @dataclass
@@ -56,7 +56,7 @@ class EpisodeResult:
         return out
 
 
-def _filter_config(safety):
+def safety_config(safety):
     """None | mode string | FilterConfig | dict of FilterConfig options -> FilterConfig or None."""
     if safety is None or safety is False or safety == "off":
         return None
@@ -122,7 +122,7 @@ def make_env(env_or_kwargs, safety=None, render: bool = False):
     env = parallel_env(**env_or_kwargs, render_mode="rgb_array" if render else None) if built else env_or_kwargs
     if not hasattr(env.unwrapped, "swarm"):
         raise TypeError(f"rollout needs a maicbf_env environment or its kwargs, got {type(env).__name__}")
-    return _with_filter(env, _filter_config(safety)), built
+    return _with_filter(env, safety_config(safety)), built
 
 
 def _with_filter(env, config):
@@ -278,7 +278,7 @@ def _rollout_scenes(env_or_kwargs, policy, safety, steps, seed, options, progres
             raise ValueError(f"num_envs={num_envs} but the vector_env given has {env.unwrapped.num_envs} scenes")
         if env.unwrapped.autoreset:
             raise ValueError("rollout needs a vector_env built with autoreset=False (one episode per scene)")
-    config = _filter_config(safety)
+    config = safety_config(safety)
     if type(config).__name__ == "PaperConfig":
         raise ValueError("safety='paper' runs one scene at a time (num_envs=None)")
     env = _with_filter(env, config)

@@ -10,16 +10,15 @@ is ``maicbf_env.vector_env``.
 
 from __future__ import annotations
 
-import copy
-
 import numpy as np
 from scipy.spatial import cKDTree
 
 from . import _kernels
-from .metrics import EpisodeMetrics, MetricConfig, SceneMetrics, collisions, input_violations
+from .metrics import MetricConfig, SceneMetrics, collisions, input_violations
 from .scene_worlds import SceneWorlds, scene_worlds
-from .swarm import (RESET_OPTIONS, StepResult, Swarm, SwarmConfig, _int_option, box_rule, contain,
-                    goal_distance_and_speed)
+from .step_rules import box_rule, contain, goal_distance_and_speed
+from .swarm import StepResult, Swarm
+from .swarm_config import RESET_OPTIONS, SwarmConfig, require_int
 
 __all__ = ["VectorSwarm", "swarm_config"]
 
@@ -38,7 +37,7 @@ class VectorSwarm:
     """E scenes x N agents stepped as one array step; every array is (E N, ...) scene-major."""
 
     def __init__(self, num_envs: int, config: SwarmConfig | None = None, **kwargs):
-        _int_option("num_envs", num_envs, 1)
+        require_int("num_envs", num_envs, 1)
         proto = Swarm(config if config is not None else swarm_config(**kwargs))
         self.num_envs = E = int(num_envs)
         self.config = c = proto.config
@@ -48,7 +47,7 @@ class VectorSwarm:
         self.n_state, self.n_input, self.pos_dim, self.obs_dim = proto.n_state, proto.n_input, proto.pos_dim, proto.obs_dim
         # one Swarm per scene draws that scene's worlds, starts and goals at reset (and so keeps the
         # seeding of parallel_env exactly); the steps are batched here
-        self.scenes = [proto] + [self._clone(proto) for _ in range(E - 1)]
+        self.scenes = [proto] + [proto.spawn() for _ in range(E - 1)]
         self.rows = E * N
         self.scene_of_row = np.repeat(np.arange(E), N)
         self.metrics = SceneMetrics(E, N, MetricConfig(stop_speed=c.stop_speed, deadlock_window=c.deadlock_window))
@@ -58,21 +57,12 @@ class VectorSwarm:
         self.worlds: SceneWorlds | None = None
         self.episode = 0  # bumped by every reset of any scene (the safety filter re-binds on it)
         self.scene_episode = np.zeros(E, dtype=np.int64)
-        self._reached_once = np.zeros(E * N, dtype=bool)
+        # which agents have reached their goal this scene episode (the goal bonus is paid once)
+        self.reached_once = np.zeros(E * N, dtype=bool)
         self._remaining = np.zeros(E * N)
         self._pending = np.zeros(E, dtype=bool)  # scenes whose start-state report folds into their next step
         self._initial = (np.zeros(E * N, bool), np.zeros(E * N, bool), np.full(E * N, np.inf), np.full(E * N, np.inf))
         self._waypoints = None
-
-    @staticmethod
-    def _clone(proto: Swarm) -> Swarm:
-        sw = copy.copy(proto)  # shares the model, layout and config (immutable); own episode state
-        sw.__dict__ = {k: v for k, v in proto.__dict__.items() if not k.startswith("_") or k in ("_initial",)}
-        sw.metrics = EpisodeMetrics(proto.n, proto.metrics.config)
-        sw._rng = np.random.default_rng()
-        sw._initial = None
-        sw.world = None
-        return sw
 
     # ------------------------------------------------------------------ properties
     @property
@@ -88,6 +78,15 @@ class VectorSwarm:
 
     def arena_bounds(self):
         return self.scenes[0].arena_bounds()
+
+    @property
+    def remaining(self) -> np.ndarray:
+        """(E N,) each agent's distance to its goal along its route at the current state, a copy."""
+        return self._remaining.copy()
+
+    @property
+    def _reached_once(self) -> np.ndarray:  # the older private name (maicbf_env.learning reads it)
+        return self.reached_once
 
     @property
     def world_list(self):
@@ -116,9 +115,7 @@ class VectorSwarm:
         fresh = []
         for k in ks:
             old = self.scenes[k]
-            sw = self._clone(old)
-            sw._rng = copy.deepcopy(old._rng)  # a reset without a seed continues the scene's generator
-            sw.episode = old.episode
+            sw = old.spawn(keep_generator=True)  # a reset without a seed continues the scene's generator
             opts = dict(options)
             for name, pts in per_scene.items():
                 opts[name] = pts[k]
@@ -141,7 +138,7 @@ class VectorSwarm:
             r = slice(k * N, (k + 1) * N)
             self.state[r] = sw.state
             self.goals[r] = sw.goals
-            self._reached_once[r] = False
+            self.reached_once[r] = False
             self._remaining[r] = sw.remaining
             for arr, key in zip(self._initial, ("collision_agent", "collision_wall", "min_distance", "min_wall_distance")):
                 arr[r] = info_k[key]
@@ -208,13 +205,13 @@ class VectorSwarm:
         self.state = self.model.step(self.state, u)
         out_of_bounds = self._contain()
         self.t += 1
-        obs, geo = self._observe()
+        obs, geo = self.observe()
         progress = self._remaining - geo["remaining"]
         self._remaining = geo["remaining"]
         info = self._info(geo, violation, out_of_bounds, clipped)
         reached = info["reached"]
-        arrived = reached & ~self._reached_once
-        self._reached_once |= reached
+        arrived = reached & ~self.reached_once
+        self.reached_once |= reached
         collided = info["collision_agent"] | info["collision_wall"]
         reward = (c.progress_weight * progress + c.goal_bonus * arrived
                   - c.collision_penalty * collided - c.violation_penalty * violation
@@ -225,12 +222,12 @@ class VectorSwarm:
         return StepResult(obs, reward.astype(np.float32), terminated, truncated, info)
 
     def box_rule(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(E N, m) commands through the env's action Box rule (``swarm.box_rule``), rows named by scene."""
+        """(E N, m) commands through the env's action Box rule (``step_rules.box_rule``), rows named by scene."""
         N = self.n
         return box_rule(u, *self.action_bounds(), self.config.out_of_box, who=lambda i: f"scene {i // N}, agent_{i % N}")
 
     def _contain(self) -> np.ndarray:
-        """``Swarm._contain`` on every row (the arena is the same square in every scene)."""
+        """``step_rules.contain`` on every row (the arena is the same square in every scene)."""
         return contain(self.state, self.model, *self.arena_bounds())
 
     def _info(self, geo, violation, out_of_bounds, clipped) -> dict[str, np.ndarray]:
@@ -337,8 +334,9 @@ class VectorSwarm:
             return self._waypoints[1].copy()
         return self.worlds.next_waypoint(np.ascontiguousarray(pos[:, :2]), self.goals[:, :2])[0]
 
-    def _observe(self):
-        # Swarm._observe on every row (the same blocks, expressions and rounding), with the
+    def observe(self):
+        """``Swarm.observe`` of every scene: (obs (E N, obs_dim), geometry arrays (E N,))."""
+        # Swarm.observe on every row (the same blocks, expressions and rounding), with the
         # neighbour, wall and route queries batched over scenes
         c = self.config
         R, n, dpos = self.rows, self.n_state, self.pos_dim

@@ -3,12 +3,15 @@
 ``Swarm`` holds every agent's state, goal and bookkeeping as arrays and steps them all at once.
 The PettingZoo adapter (``env.py``), the safety filter and fast policies all talk to it in arrays;
 dicts exist only at the PettingZoo edge.  The observation is written through ``ObsLayout``
-(``maicbf_env.obs``), the one place that knows its slices.
+(``maicbf_env.obs``), the one place that knows its slices.  Its options are ``SwarmConfig``
+(``maicbf_env.swarm_config``), the per-row rules of a step live in ``maicbf_env.step_rules`` and the
+neighbour search in ``maicbf_env.neighbours``; their public names import from here too.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+import copy
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -16,167 +19,15 @@ from scipy.spatial import cKDTree
 from . import _kernels
 from .dynamics import LinearModel, make_model
 from .metrics import EpisodeMetrics, MetricConfig, collisions, input_violations
+from .neighbours import NeighbourSearch
 from .obs import ObsLayout
-from .worlds import PAPER_MAZE_SIDE, PAPER_MAZE_Z_BAND, World, make_world
+from .step_rules import box_rule, contain, first_bad_row, goal_distance_and_speed
+from .swarm_config import (RESET_OPTIONS, SwarmConfig, UnknownOptionError, require_int, require_positive,
+                           unknown_option_message)
+from .worlds import WORLDS, World, make_world
 
-__all__ = ["SwarmConfig", "Swarm", "StepResult", "UnknownOptionError"]
-
-
-@dataclass(frozen=True)
-class SwarmConfig:
-    """Every option of the simulator.  ``None`` fields get a derived default (see ``resolved``)."""
-
-    n_agents: int = 64
-    world: str = "maze"
-    dynamics: str = "quadrotor"
-    dt: float = 0.05
-    max_steps: int | None = None  # default: 4 * side / (v_max dt) steps
-    area_size: float | None = None  # default: 10 m up to 64 agents, then 10 * sqrt(N / 64) (paper_maze: 20 m, 20 * sqrt(N / 64))
-    agent_radius: float = 0.1
-    sensing_radius: float | None = None  # default: what the safety filter's argument needs
-    n_neighbors: int = 8
-    n_wall_obs: int = 4
-    wall_sensing_radius: float = 1.5
-    clip_actions: bool = False
-    scenario: str = "random"  # "random" | "antipodal"
-    # quadrotors: starts and goals are sampled in this height band; default (0.5, 1.5) m, and in the
-    # paper's maze the anchors' band, (1, 6) m (MA-CBF's goal heights, below its 6 m blocks)
-    z_band: tuple[float, float] | None = None
-    reach_tolerance: float | None = None  # default 2r
-    action_scale: float = 3.0  # action Box = +- action_scale * input limits
-    # rewards
-    progress_weight: float = 10.0
-    goal_bonus: float = 1.0
-    collision_penalty: float = 1.0
-    violation_penalty: float = 0.1
-    deadlock_window: int = 40
-    stop_speed: float = 0.01
-    # the arena: agents outside [0, side]^2 x [0, arena_height] are flagged ``out_of_bounds`` (in
-    # ``cost``, penalised) and put back on its boundary (outward velocity zeroed): that needs crossing
-    # a boundary wall, the floor or the ceiling first, which a filtered agent never does
-    arena_height: float | None = None  # quadrotors; default: top of z_band + 1.5 m
-    out_of_bounds_penalty: float = 1.0
-    # commands outside the action Box (+- action_scale x the limits): "clip" to the Box (reported
-    # as ``action_clipped``) or "error"; commands beyond the limits but inside the Box are applied
-    # and counted as input violations
-    out_of_box: str = "clip"
-    world_seed: int | None = None  # fixes the floor plan (maze walls) across resets
-    model_kwargs: dict = field(default_factory=dict)
-
-    def __new__(cls, *args, **kwargs):
-        # an unknown keyword gets the one-line ValueError of a bad value, listing the valid options
-        # (the dataclass __init__ would raise TypeError "unexpected keyword argument" without them)
-        unknown = [k for k in kwargs if k not in _option_names(cls)]
-        if unknown:
-            raise UnknownOptionError(unknown_option_message(unknown, _option_names(cls)))
-        return super().__new__(cls)
-
-    def resolved(self, model: LinearModel) -> "SwarmConfig":
-        """Fill derived defaults and validate every option (message: option, value, valid range)."""
-        _int_option("n_agents", self.n_agents, 1)
-        if self.world not in WORLDS:
-            raise ValueError(f"unknown world {self.world!r}; expected one of {', '.join(WORLDS)}")
-        if self.scenario not in ("random", "antipodal"):
-            raise ValueError(f"unknown scenario {self.scenario!r}; expected 'random' or 'antipodal'")
-        if self.out_of_box not in ("clip", "error"):
-            raise ValueError(f"out_of_box must be 'clip' or 'error', got {self.out_of_box!r}")
-        _positive("dt", self.dt)
-        _positive("agent_radius", self.agent_radius)
-        _int_option("n_neighbors", self.n_neighbors, 0)
-        _int_option("n_wall_obs", self.n_wall_obs, 0)
-        _positive("wall_sensing_radius", self.wall_sensing_radius, allow_zero=True)
-        _positive("action_scale", self.action_scale)
-        if self.action_scale < 1.0:
-            raise ValueError(f"action_scale must be >= 1 (the action Box must hold the input limits), "
-                             f"got {self.action_scale}")
-        for name in ("progress_weight", "goal_bonus", "collision_penalty", "violation_penalty",
-                     "out_of_bounds_penalty"):
-            if not _is_real(getattr(self, name)) or not np.isfinite(getattr(self, name)):
-                raise ValueError(f"{name} must be a finite number, got {getattr(self, name)!r}")
-        _int_option("deadlock_window", self.deadlock_window, 1)
-        _positive("stop_speed", self.stop_speed)
-        if self.world_seed is not None:
-            _int_option("world_seed", self.world_seed, 0)
-        try:
-            band = self.z_band if self.z_band is not None else (
-                PAPER_MAZE_Z_BAND if self.world == "paper_maze" else (0.5, 1.5))
-            lo, hi = (float(v) for v in band)
-        except (TypeError, ValueError):
-            raise ValueError(f"z_band must be two numbers (low, high) in metres, got {self.z_band!r}") from None
-        if not (np.isfinite(lo) and np.isfinite(hi) and 0.0 <= lo <= hi):
-            raise ValueError(f"z_band must satisfy 0 <= low <= high (finite), got {self.z_band!r}")
-        size = self.area_size
-        if size is not None:
-            _positive("area_size", size)
-        if size is None:  # constant density; the paper's maze has MA-CBF's side (20 m at 64 agents)
-            side = PAPER_MAZE_SIDE if self.world == "paper_maze" else 10.0
-            size = side * float(np.sqrt(max(1.0, self.n_agents / 64.0)))
-        sensing = self.sensing_radius
-        if sensing is None:
-            need = model.required_sensing_radius(self.agent_radius)
-            sensing = float(np.ceil(need * 10.0) / 10.0)
-        _positive("sensing_radius", sensing)
-        steps = self.max_steps
-        if steps is None:
-            steps = int(np.ceil(4.0 * size / (model.v_max * self.dt)))
-        _int_option("max_steps", steps, 1)
-        reach = self.reach_tolerance if self.reach_tolerance is not None else 2.0 * self.agent_radius
-        _positive("reach_tolerance", reach)
-        height = self.arena_height if self.arena_height is not None else hi + 1.5
-        _positive("arena_height", height)
-        if height < hi:
-            raise ValueError(f"arena_height {height} is below the top of z_band {hi}")
-        if model.pos_dim == 3 and not (self.agent_radius <= lo and hi <= height - self.agent_radius):
-            # starts and goals are agent centres: the whole body must be inside [0, arena_height]
-            raise ValueError(f"z_band must lie within [agent_radius, arena_height - agent_radius] = "
-                             f"[{self.agent_radius}, {height - self.agent_radius}], got {self.z_band!r}")
-        return replace(self, area_size=float(size), sensing_radius=float(sensing), max_steps=int(steps),
-                       reach_tolerance=float(reach), n_agents=int(self.n_agents), arena_height=float(height),
-                       z_band=(lo, hi))
-
-
-class UnknownOptionError(ValueError, TypeError):
-    """An option name that does not exist (a ValueError like a bad value; a TypeError for code that
-    catches Python's "unexpected keyword argument")."""
-
-
-def _option_names(cls) -> tuple[str, ...]:
-    import dataclasses
-
-    return tuple(f.name for f in dataclasses.fields(cls) if f.init)
-
-
-def unknown_option_message(unknown, valid, extra=("render_mode",)) -> str:
-    """``unknown option 'nagents' (did you mean 'n_agents'?); valid options: ...`` on one line."""
-    import difflib
-
-    names = list(valid) + [e for e in extra if e not in valid]
-    parts = []
-    for k in unknown:
-        close = difflib.get_close_matches(str(k), names, n=1)
-        parts.append(f"{k!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
-    return (f"unknown option{'s' if len(unknown) > 1 else ''} {', '.join(parts)}; "
-            f"valid options: {', '.join(names)}")
-
-
-WORLDS = ("empty", "maze", "paper_maze")
-RESET_OPTIONS = ("starts", "goals", "scenario", "world_seed")
-
-
-def _is_real(v) -> bool:
-    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
-
-
-def _positive(name: str, value, allow_zero: bool = False) -> None:
-    ok = _is_real(value) and np.isfinite(value) and (value >= 0 if allow_zero else value > 0)
-    if not ok:
-        rng = "a finite number >= 0" if allow_zero else "a positive finite number"
-        raise ValueError(f"{name} must be {rng}, got {value!r}")
-
-
-def _int_option(name: str, value, low: int) -> None:
-    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < low:
-        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+__all__ = ["SwarmConfig", "Swarm", "StepResult", "UnknownOptionError", "unknown_option_message", "RESET_OPTIONS",
+           "WORLDS", "box_rule", "contain", "goal_distance_and_speed"]
 
 
 @dataclass
@@ -190,79 +41,12 @@ class StepResult:
     info: dict[str, np.ndarray]
 
 
-def _first_bad_row(actions, m: int):
-    """Index of the first row that is not a numeric length-m vector (for error messages)."""
-    try:
-        for i, row in enumerate(actions):
-            try:
-                if np.asarray(row, dtype=float).shape != (m,):
-                    return i
-            except (ValueError, TypeError):
-                return i
-    except TypeError:
-        return None
-    return None
-
-
-def box_rule(u: np.ndarray, lo: np.ndarray, hi: np.ndarray, out_of_box: str, who=None):
-    """The env's action Box rule on (rows, m) commands: (the commands clipped to the Box, the rows
-    that were outside it).  Judged against the Box's own float32 bounds, so a command exactly at the
-    Box edge (where SB3 clips to) is inside; the applied command is clipped to the exact float64
-    bounds.  ``out_of_box="error"`` refuses a command outside, naming its row (``who(i)``)."""
-    clipped = ((u < lo.astype(np.float32)) | (u > hi.astype(np.float32))).any(axis=1)
-    if clipped.any() and out_of_box == "error":
-        i = int(np.argmax(clipped))
-        name = who(i) if who is not None else f"agent_{i}"
-        raise ValueError(f"action for {name} {u[i]} is outside the action space [{lo}, {hi}] "
-                         f"(out_of_box='error'; 'clip' clips to the Box)")
-    return np.clip(u, lo, hi), clipped
-
-
-def contain(state: np.ndarray, model, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """Flag the rows of ``state`` outside the arena [lo, hi] and put them back on its boundary with
-    the outward velocity zeroed (in place).  The clamp cannot touch the safety argument: in xy,
-    reaching it means crossing a boundary wall first, and the safety filter keeps every agent centre
-    within [r, arena_height - r] in altitude (floor and ceiling rows), so a filtered agent is never
-    clamped; it stops unfiltered agents from leaving the arena."""
-    pos = state[:, model.pos_idx]
-    below, above = pos < lo, pos > hi
-    outside = (below | above).any(axis=1)
-    if outside.any():
-        pi, vi = model.pos_idx, model.vel_idx
-        rows = np.flatnonzero(outside)
-        sub = state[rows]
-        vel = sub[:, vi]
-        vel[(below[rows] & (vel < 0)) | (above[rows] & (vel > 0))] = 0.0
-        sub[:, vi] = vel
-        sub[:, pi] = np.clip(sub[:, pi], lo, hi)
-        state[rows] = sub
-    return outside
-
-
-def goal_distance_and_speed(state: np.ndarray, goals: np.ndarray, model) -> tuple[np.ndarray, np.ndarray]:
-    """Each row's distance to its goal and its speed; == np.linalg.norm(axis=1) bit for bit (numpy
-    sums 2 or 3 squares in order)."""
-    pi, vi = model.pos_idx, model.vel_idx
-    if len(pi) > 3:
-        return np.linalg.norm(state[:, pi] - goals, axis=1), np.linalg.norm(state[:, vi], axis=1)
-    e = state[:, pi[0]] - goals[:, 0]
-    acc = e * e
-    v = state[:, vi[0]]
-    sp = v * v
-    for j in range(1, len(pi)):
-        e = state[:, pi[j]] - goals[:, j]
-        acc += e * e
-        v = state[:, vi[j]]
-        sp += v * v
-    return np.sqrt(acc), np.sqrt(sp)
-
-
-class Swarm:
+class Swarm(NeighbourSearch):
     """Batched multi-agent simulator over a world and a dynamics model."""
 
     def __init__(self, config: SwarmConfig | None = None, **kwargs):
         config = config if config is not None else SwarmConfig(**kwargs)
-        _positive("dt", config.dt)  # before the model: its exact discretisation divides by nothing else
+        require_positive("dt", config.dt)  # before the model: its exact discretisation divides by nothing else
         self.model: LinearModel = make_model(config.dynamics, dt=config.dt, **config.model_kwargs)
         self.config = config.resolved(self.model)
         c = self.config
@@ -280,9 +64,25 @@ class Swarm:
         self.t = 0
         self._rng = np.random.default_rng()
         self._initial = None
+        # which agents have reached their goal this episode (the goal bonus is paid on the first arrival)
+        self.reached_once = np.zeros(self.n, dtype=bool)
         # bumped by every reset (a new world and new agents): whoever caches per-episode data (the
         # safety filter's wall tables and momentum) compares it to know that data is stale
         self.episode = 0
+
+    def spawn(self, keep_generator: bool = False) -> "Swarm":
+        """A Swarm for another scene of the same options: this one's model, config and layout
+        (immutable: shared) and episode stamp, and its own episode state: no world until its
+        ``reset``, fresh metrics, none of this one's caches.  Its generator is a copy of this one's
+        (``keep_generator``: a reset without a seed continues this scene's draws) or a fresh one."""
+        sw = copy.copy(self)
+        sw.__dict__ = {k: v for k, v in self.__dict__.items() if not k.startswith("_")}
+        sw.metrics = EpisodeMetrics(self.n, self.metrics.config)
+        sw._rng = copy.deepcopy(self._rng) if keep_generator else np.random.default_rng()
+        sw._initial = None
+        sw.world = None
+        sw.reached_once = np.zeros(self.n, dtype=bool)
+        return sw
 
     # ------------------------------------------------------------------ properties
     @property
@@ -317,7 +117,7 @@ class Swarm:
         c = self.config
         seed = c.world_seed if world_seed is None else world_seed
         if seed is not None:
-            _int_option("world_seed", seed, 0)
+            require_int("world_seed", seed, 0)
             rng = np.random.default_rng(seed)
         elif rng is None:
             rng = self._rng
@@ -363,8 +163,8 @@ class Swarm:
         self.goals = goals.astype(float).copy()
         self.t = 0
         self.metrics.reset()
-        self._reached_once = np.zeros(self.n, dtype=bool)
-        obs, geo = self._observe()
+        self.reached_once = np.zeros(self.n, dtype=bool)
+        obs, geo = self.observe()
         self._remaining = geo["remaining"]
         info = self._info(geo, np.zeros(self.n, dtype=bool), first=True)
         return obs, info
@@ -445,7 +245,7 @@ class Swarm:
         try:
             a = np.asarray(actions, dtype=float)
         except (ValueError, TypeError) as err:
-            bad = _first_bad_row(actions, self.n_input)
+            bad = first_bad_row(actions, self.n_input)
             where = f" (first bad row: agent_{bad})" if bad is not None else ""
             raise ValueError(f"actions must be a numeric ({self.n}, {self.n_input}) array{where}: {err}") from None
         if a.shape != (self.n, self.n_input):
@@ -469,13 +269,13 @@ class Swarm:
         self.state = self.model.step(self.state, u)
         out_of_bounds = self._contain()
         self.t += 1
-        obs, geo = self._observe()
+        obs, geo = self.observe()
         progress = self._remaining - geo["remaining"]
         self._remaining = geo["remaining"]
         info = self._info(geo, violation, out_of_bounds=out_of_bounds, clipped=clipped)
         reached = info["reached"]
-        arrived = reached & ~self._reached_once
-        self._reached_once |= reached
+        arrived = reached & ~self.reached_once
+        self.reached_once |= reached
         collided = info["collision_agent"] | info["collision_wall"]
         reward = (c.progress_weight * progress + c.goal_bonus * arrived
                   - c.collision_penalty * collided - c.violation_penalty * violation
@@ -532,173 +332,6 @@ class Swarm:
             "action_clipped": np.zeros(self.n, dtype=bool) if clipped is None else clipped,
         }
 
-    # ------------------------------------------------------------------ sensing
-    def neighbors(self, k: int | None = None, radius: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """k nearest agents within radius: (distance (N, k), index (N, k)); inf / N when absent.
-
-        Exactly ``cKDTree(positions).query(positions, k + 1, distance_upper_bound=radius)`` without
-        the self column, computed from Verlet lists: each agent lists the agents within
-        ``min(radius, d + skin) + skin`` of it (skin = 0.1 radius, d its (k+1)-th nearest distance,
-        self included), found with one pair query of the tree, and the lists are reused while no
-        agent has moved more than skin / 2 since: they then hold its k + 1 nearest within
-        ``radius``.  Distances to the listed agents use cKDTree's own expression (bit for bit);
-        rows whose k nearest are not unambiguous (equal distances, a distance within 1e-12 of
-        ``radius``) are answered by the tree query itself, as are small swarms, large k or radius,
-        and crowds (the lists would be long).
-        """
-        k = self.config.n_neighbors if k is None else k
-        radius = self.config.sensing_radius if radius is None else radius
-        pos = self.positions
-        N, dpos = self.n, self.pos_dim
-        kk = min(k + 1, N)
-        # threads pay off only for large swarms (2 cores: ~1.4x at 10k; a loss below ~2k agents)
-        workers = 1 if N < 2048 else -1
-        tree = None
-        skin = 0.1 * radius
-        use_lists = (N >= 128 and 2 <= kk <= 64 and 0.0 < radius <= 0.25 * self.config.area_size
-                     and (np.abs(pos) < 1e100).all())
-        cache = self.__dict__.get("_verlet") if use_lists else None
-        if cache is not None and cache[0] == (kk, radius) and cache[1].shape == pos.shape:
-            disp = pos - cache[1]
-            disp *= disp
-            if not disp.sum(axis=1).max() < (0.45 * skin) ** 2:
-                cache = None
-        else:
-            cache = None
-        built = None
-        if use_lists and cache is None and _kernels.enabled():
-            # the lists on a grid in one kernel (the same sets as the pair query below; their order
-            # within a row only breaks exact ties, and those rows take the tree query); no lists for
-            # a crowd: at most 64 agents per (radius + skin)-wide square
-            built, crowd = _kernels.verlet_lists(pos, radius + skin, 64)
-            use_lists = not crowd
-        if use_lists and cache is None and built is None:
-            # no lists for a crowd: at most 64 agents per (radius + skin)-wide square
-            h = radius + skin
-            cid = np.clip(np.floor(pos[:, :2] / h), -1e6, 1e6).astype(np.int64)
-            _, occupancy = np.unique(cid[:, 0] * 2000003 + cid[:, 1], return_counts=True)
-            use_lists = occupancy.max() <= 64
-        if use_lists:
-            rebuilt = cache is None
-            if rebuilt and built is not None:
-                cache = ((kk, radius), pos.copy(), built)
-            elif rebuilt:  # (re)build the lists: every pair within radius + skin, and self
-                tree = cKDTree(pos)
-                pairs = tree.query_pairs(radius + skin, output_type="ndarray")
-                src = np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(N)])
-                dst = np.concatenate([pairs[:, 1], pairs[:, 0], np.arange(N)])
-                order = np.argsort(src.astype(np.uint16) if N <= 65535 else src, kind="stable")
-                src, dst = src[order], dst[order]
-                cnt = np.bincount(src, minlength=N)
-                slot = np.arange(len(src)) - (np.cumsum(cnt) - cnt)[src]
-                lst = np.full((int(cnt.max()), N), N, dtype=np.intp)  # (L, N): rows of N agents
-                lst[slot, src] = dst
-                cache = ((kk, radius), pos.copy(), lst)
-            lst = cache[2]
-            L = lst.shape[0]
-        if use_lists and _kernels.enabled():  # the picks below in one kernel pass (same answers)
-            d, idx, ok, trimmed = _kernels.neighbour_picks(pos, lst, kk, radius, rebuilt)
-            if rebuilt:
-                self._verlet = ((kk, radius), cache[1], trimmed)
-            if not ok.all():  # ambiguous rows: the tree query itself (per-point results, same tree)
-                rows = np.flatnonzero(~ok)
-                if tree is None:
-                    tree = cKDTree(pos)
-                df, jf = tree.query(pos[rows], k=kk, distance_upper_bound=radius, workers=workers)
-                d[rows], idx[rows] = df.reshape(len(rows), kk), jf.reshape(len(rows), kk)
-        elif use_lists:
-            # squared distances to the listed agents, summed in cKDTree's order (index N -> a point
-            # 1e150 away: finite keys, so the float sort below never meets a NaN bit pattern)
-            ext = np.empty((dpos, N + 1))
-            ext[:, :N] = pos.T
-            ext[:, N] = 1e150
-            d2 = None
-            for c in range(dpos):
-                t = np.take(ext[c], lst)
-                t -= ext[c, :N]
-                t *= t
-                if d2 is None:
-                    d2 = t
-                else:
-                    d2 += t
-            # the kk + 1 nearest: one key per entry, the squared distance with the list row in its
-            # lowest mantissa bits (non-negative doubles order like their bit patterns), sorted as
-            # doubles along contiguous rows (a full sort of short rows beats a partition)
-            S = min(kk + 1, L)
-            bits = max(1, (L - 1).bit_length())
-            low = np.int64((1 << bits) - 1)
-            key = d2.view(np.int64) & ~low
-            key |= np.arange(L, dtype=np.int64)[:, None]
-            key = np.ascontiguousarray(key.T).view(np.float64)
-            key.sort(axis=1)
-            if rebuilt:
-                # While every agent stays within skin / 2 of here, distances change by < skin: an
-                # agent farther than min(radius + skin, d_kk + 2 skin) now (d_kk: the kk-th
-                # nearest, self included) can't be among the kk nearest within radius then.
-                order = np.ascontiguousarray(key.T).view(np.int64) & low
-                order *= N
-                order += np.arange(N)
-                d2s = np.take(d2, order)  # (L, N), each column sorted
-                dkk = d2s[kk - 1] if L >= kk else np.full(N, np.inf)
-                thr = np.minimum(radius + skin, np.sqrt(dkk) + 2.0 * skin) * (1.0 + 1e-9)
-                keep = d2s <= thr * thr  # a prefix of each column
-                width = max(1, int(keep.sum(axis=0).max()))
-                trimmed = np.where(keep[:width], np.take(lst, order[:width]), N)
-                self._verlet = ((kk, radius), cache[1], trimmed)
-            flat = np.ascontiguousarray(key[:, :S].T).view(np.int64) & low  # (S, N) list rows of the picks
-            flat *= N
-            flat += np.arange(N)
-            dsel = np.sqrt(np.take(d2, flat))  # cKDTree's distances of the picks, (S, N)
-            isel = np.take(lst, flat)
-            lo, hi = radius * (1.0 - 1e-12), radius * (1.0 + 1e-12)
-            dl, dr = dsel[:-1], dsel[1:]
-            ok = ((dr > dl * (1.0 + 1e-12)) | (dl > hi)).all(axis=0)
-            ok &= ~((dsel >= lo) & (dsel <= hi)).any(axis=0)
-            m = min(S, kk)
-            within = dsel[:m] < radius
-            d = np.empty((N, kk))
-            idx = np.empty((N, kk), dtype=np.intp)
-            np.copyto(d.T[:m], np.where(within, dsel[:m], np.inf))
-            np.copyto(idx.T[:m], np.where(within, isel[:m], N))
-            if m < kk:
-                d[:, m:] = np.inf
-                idx[:, m:] = N
-            if not ok.all():  # ambiguous rows: the tree query itself (per-point results, same tree)
-                rows = np.flatnonzero(~ok)
-                if tree is None:
-                    tree = cKDTree(pos)
-                df, jf = tree.query(pos[rows], k=kk, distance_upper_bound=radius, workers=workers)
-                d[rows], idx[rows] = df.reshape(len(rows), kk), jf.reshape(len(rows), kk)
-        else:
-            tree = cKDTree(pos)
-            d, idx = tree.query(pos, k=kk, distance_upper_bound=radius, workers=workers)
-            d, idx = d.reshape(self.n, kk), idx.reshape(self.n, kk)
-        d, idx = d[:, 1:], idx[:, 1:]  # drop self (distance 0, always first)
-        if k + 1 > kk:
-            pad = k + 1 - kk
-            d = np.concatenate([d, np.full((self.n, pad), np.inf)], 1)
-            idx = np.concatenate([idx, np.full((self.n, pad), self.n)], 1)
-        if tree is not None:  # the latest tree built (not every call builds one)
-            self._kdtree = (pos, tree)
-        return d, idx
-
-    def position_tree(self) -> cKDTree:
-        """A cKDTree of the current positions: the one the latest neighbour search built when the
-        agents have not moved since (the safety filter's pair query then shares it), else a new one."""
-        pos = self.positions
-        cached = self.__dict__.get("_kdtree")
-        if cached is None or cached[0].shape != pos.shape or not np.array_equal(cached[0], pos):
-            cached = self._kdtree = (pos, cKDTree(pos))
-        return cached[1]
-
-    def cached_position_tree(self) -> cKDTree | None:
-        """The tree of the current positions if the latest neighbour search built one (no new
-        tree: for callers that can do without, like the safety filter's kernels)."""
-        cached = self.__dict__.get("_kdtree")
-        if cached is not None and cached[0].shape == self.positions.shape and np.array_equal(cached[0], self.positions):
-            return cached[1]
-        return None
-
     def route_waypoints(self) -> np.ndarray:
         """(N, 2) each agent's next waypoint on its route (``world.next_waypoint``) at the current
         positions: the one the latest observation holds while the agents, goals and world are the
@@ -710,7 +343,11 @@ class Swarm:
             return cached[3].copy()
         return self.world.next_waypoint(np.ascontiguousarray(pos[:, :2]), self.goals[:, :2])[0]
 
-    def _observe(self) -> tuple[np.ndarray, dict]:
+    def observe(self) -> tuple[np.ndarray, dict]:
+        """The observation of the current state, (N, obs_dim) float32, and its geometry: each agent's
+        nearest-agent and nearest-wall distance, remaining route length and waypoint offset (what
+        ``step`` and ``reset`` build their info and reward from).  Reads the state only (the
+        neighbour lists and route caches it keeps give the same answers)."""
         # Every block is computed in float64 and rounded once into the float32 obs (the values of
         # the straightforward concatenation, bit for bit); the neighbour and wall blocks are
         # written through (N, K, n + 1) / (N, Kw, 3) views of obs, in row blocks that keep the
@@ -821,6 +458,13 @@ class Swarm:
     def record_controller_time(self, seconds: float) -> None:
         """Record the policy + filter wall time of this step in the episode metrics."""
         self.metrics.record_controller_time(seconds)
+
+    # older private names of ``observe`` and ``reached_once`` (maicbf_env.learning and some tests read them)
+    _observe = observe
+
+    @property
+    def _reached_once(self) -> np.ndarray:
+        return self.reached_once
 
     # ------------------------------------------------------------------ rendering support
     def render_data(self) -> dict:

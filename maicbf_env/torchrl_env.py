@@ -34,10 +34,10 @@ class MAICBFTorchRLEnv(EnvBase):
     def __init__(self, num_envs: int, n_agents: int = 8, safety=None, info_keys=INFO_KEYS, **options):
         venv = vector_env(num_envs, n_agents=n_agents, autoreset=False, **options)
         if safety is not None:
-            from .runner import _filter_config
+            from .runner import safety_config
             from .wrappers import ICBFSafetyWrapper
 
-            config = _filter_config(safety)
+            config = safety_config(safety)
             venv = ICBFSafetyWrapper(venv, config=config) if config is not None else venv
         self.venv = venv
         base = venv.unwrapped

@@ -30,7 +30,8 @@ LAYERS = [
     ["maicbf_env.dynamics", "maicbf_env.worlds", "maicbf_env.wall_index", "maicbf_env.floor_plans",
      "maicbf_env.box_geometry", "maicbf_env._kernels", "maicbf_env.utils", "maicbf_env.io", "maicbf_env.argtypes"],
     # 1: observations, metrics, the batched core, pictures
-    ["maicbf_env.obs", "maicbf_env.metrics", "maicbf_env.swarm", "maicbf_env.scene_worlds", "maicbf_env.scenes", "maicbf_env.render"],
+    ["maicbf_env.obs", "maicbf_env.metrics", "maicbf_env.swarm", "maicbf_env.swarm_config", "maicbf_env.step_rules",
+     "maicbf_env.neighbours", "maicbf_env.scene_worlds", "maicbf_env.scenes", "maicbf_env.render"],
     # 2: the PettingZoo / vector edges, the episode loop, the policy protocol and the reference k(x)
     ["maicbf_env.env", "maicbf_env.vector_env", "maicbf_env.sb3_vec", "maicbf_env.torchrl_env", "maicbf_env.runner", "maicbf_env.policies",
      "maicbf_env.controllers", "maicbf_env.scenarios"],

@@ -129,7 +129,7 @@ def _monitored_steps(env, policy, steps, where, dict_api=False):
     sw = env.swarm
     mon = SafetyMonitor(env)
     obs = None
-    o = sw._observe()[0]
+    o = sw.observe()[0]
     for t in range(steps):
         x_prev = sw.state.copy()
         if dict_api:
@@ -254,7 +254,7 @@ def test_every_backup_application_is_reported(monkeypatch):
 
     monkeypatch.setattr(f, "constraints", forced)
     sw = env.swarm
-    u = MaxInputPolicy(env, scale=1.0, seed=0)(sw._observe()[0])
+    u = MaxInputPolicy(env, scale=1.0, seed=0)(sw.observe()[0])
     safe, rep = env.filter_actions(u)
     lo, hi = sw.model.envelope_input_box(sw.state)
     np.testing.assert_array_equal(safe[0], np.clip(sw.model.backup(sw.state)[0], lo[0], hi[0]))  # the backup
@@ -283,7 +283,7 @@ def test_applied_commands_are_within_the_limits_bit_exactly(dynamics, input_mode
            "oscillator": lambda: OscillatorPolicy(env, seed=1),
            "random": lambda: RandomPolicy(env, scale=3.0, seed=1),
            "altitude_down": lambda: AltitudeSeekerPolicy(env, -1.0, seed=1)}[policy]()
-    o = sw._observe()[0]
+    o = sw.observe()[0]
     for _ in range(120):
         res = env.step_array(pol(o))
         o = res.obs
@@ -356,7 +356,7 @@ def _run_configuration(env_kwargs, sensing, filt, policy, seed, steps=40):
         # the documented "no claim": loud at construction, and nothing below is promised
         assert sensing == "short" and any("does NOT hold" in str(w.message) for w in caught)
         for _ in range(5):
-            env.step_array(RandomPolicy(env, scale=3.0, seed=seed)(env.swarm._observe()[0]))
+            env.step_array(RandomPolicy(env, scale=3.0, seed=seed)(env.swarm.observe()[0]))
         return None
     assert not any("does NOT hold" in str(w.message) for w in caught)
     pols = {"max_input": lambda: MaxInputPolicy(env, scale=3.0, seed=seed),
@@ -411,7 +411,7 @@ def test_a_non_finite_solver_answer_becomes_the_reported_backup(monkeypatch):
     env = ICBFSafetyWrapper(maicbf_env.parallel_env(n_agents=16, world="maze", max_steps=40, area_size=3.0))
     env.reset(seed=0)
     pol = MaxInputPolicy(env, scale=3.0, seed=0)
-    o = env.swarm._observe()[0]
+    o = env.swarm.observe()[0]
     seen = 0
     for _ in range(40):
         res = env.step_array(pol(o))

@@ -113,7 +113,7 @@ def _dense_chase(mode, magnitude, steps=30, n=32):
     pol = ChaserPolicy(env, scale=1.0)
     worst, triggered = 0.0, 0
     for _ in range(steps):
-        u = np.sign(pol(sw._observe()[0])) * magnitude
+        u = np.sign(pol(sw.observe()[0])) * magnitude
         t0 = time.perf_counter()
         safe, rep = f.filter(sw.state, u)
         worst = max(worst, time.perf_counter() - t0)
@@ -168,7 +168,7 @@ def test_backups_at_trust_scale_zero_are_reported(dynamics):
     env.reset(seed=0, options={"starts": x[:, p], "goals": x[:, p][::-1].copy()})
     before = f.counters["backup"]
     pol = MaxInputPolicy(env, scale=1.0, seed=0)
-    res = env.step_array(pol(sw._observe()[0]))
+    res = env.step_array(pol(sw.observe()[0]))
     lo, hi = sw.model.envelope_input_box(x)
     ub = np.clip(sw.model.backup(x), lo, hi)
     applied = (sw.state - x @ sw.model.A.T) @ np.linalg.pinv(sw.model.B).T

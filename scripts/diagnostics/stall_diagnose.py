@@ -29,7 +29,7 @@ def main(argv=None) -> int:
     sw = env.unwrapped.swarm
     assert np.allclose(sw.world.walls, z["walls"]), "not the snapshot's world"
     sw.state[:] = z["state"]
-    obs, _ = sw._observe()
+    obs, _ = sw.observe()
     pol = make("nominal", env, **parse_kv(a.policy_kw))
     u_nom = pol.act(obs)
     filt = env.safety_filter
