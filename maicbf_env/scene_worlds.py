@@ -16,7 +16,8 @@ from __future__ import annotations
 import numpy as np
 
 from . import _kernels
-from .worlds import World, point_box_closest, point_box_distance_pairs
+from .box_geometry import point_box_closest, point_box_distance_pairs
+from .worlds import World
 
 __all__ = ["SceneWorlds", "SharedWorld", "StackedMazes", "TiledWalls", "scene_worlds"]
 
