@@ -78,6 +78,7 @@ class MAICBFConfig:
     grad_clip: float = 10.0
     point_hidden: tuple = (32, 64)
     hidden: tuple = (64, 64)
+    activation: str = "relu"  # the controller head's hidden activation: relu | tanh (nets.ControllerNet)
     pos_scale: float = 1.0  # metres
     area_size: float | None = None  # training world side (None: the env's default, 10 m up to 64 agents)
     # filter in the loop: collect with the learned controller + ICBFSafetyWrapper in this mode (the
@@ -169,7 +170,7 @@ class MAICBFPolicy(PolicyBase):
         self.layout, self.cfg, self.agent_radius = layout, cfg, float(agent_radius)
         self.dynamics = model.name
         scale = obs_scale(layout, model, cfg.pos_scale)
-        self.controller = ControllerNet(layout, scale, model.u_limit, cfg.point_hidden, cfg.hidden)
+        self.controller = ControllerNet(layout, scale, model.u_limit, cfg.point_hidden, cfg.hidden, cfg.activation)
         self.certificate = CertificateNet(layout, scale, model.u_limit, cfg.point_hidden, cfg.hidden)
         self.nominal = TorchNominal(model)
         self.A_c, self.B_c = model_matrices(model)

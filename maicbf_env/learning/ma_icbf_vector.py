@@ -62,6 +62,18 @@ def _neighbour_inputs(rows: int, u: np.ndarray, idx: np.ndarray) -> np.ndarray:
     return upad[np.minimum(idx, rows)].astype(np.float32)
 
 
+def _alive_fraction(controller, obs: np.ndarray) -> float:
+    """Fraction of the controller head's last hidden units that respond (change sign or are nonzero)
+    on any of these observations: a dead layer (0) leaves only the output bias to learn."""
+    seen = {}
+    hook = controller.head[-2].register_forward_hook(lambda m, i, o: seen.__setitem__("h", o))
+    with torch.no_grad():
+        controller(torch.as_tensor(np.asarray(obs, dtype=np.float32)))
+    hook.remove()
+    h = seen["h"]
+    return float(((h != 0).any(0) & (h.std(0) > 1e-6)).float().mean())
+
+
 def train_vector(cfg: MAICBFConfig, out, num_envs: int = 8, progress: bool = True, command: str = "") -> MAICBFPolicy:
     from maicbf_env.vector_env import vector_env
     from maicbf_env.wrappers import FilterConfig, ICBFSafetyWrapper
@@ -140,6 +152,7 @@ def train_vector(cfg: MAICBFConfig, out, num_envs: int = 8, progress: bool = Tru
             stats.clear()
             last = policy.controller.head[-1]
             row["delta_weight_norm"] = float(last.weight.detach().norm())
+            row["head_units_alive"] = _alive_fraction(policy.controller, obs)
             log.append(**row)
             save("last.pt", done)
             if bar is not None:
@@ -164,6 +177,7 @@ def main(argv=None) -> int:
     p.add_argument("--w-filter", type=float, default=1.0)
     p.add_argument("--w-goal-free", type=float, default=1.0)
     p.add_argument("--zero-init", action="store_true")
+    p.add_argument("--activation", choices=["relu", "tanh"], default="relu", help="the controller head's hidden activation")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", required=True)
     p.add_argument("--quiet", action="store_true")
@@ -175,7 +189,7 @@ def main(argv=None) -> int:
     cfg = MAICBFConfig(agents=a.agents, world=a.world, steps=a.steps, seed=a.seed, batch=a.batch,
                        update_every=a.update_every, buffer=a.buffer, eval_every=a.eval_every,
                        episode_steps=a.episode_steps, explore_noise=a.explore_noise, collect_safety="mpc-icbf",
-                       zero_init=a.zero_init,
+                       zero_init=a.zero_init, activation=a.activation,
                        loss=replace(d.loss, w_filter=a.w_filter, w_goal_free=a.w_goal_free))
     command = "python -m maicbf_env.learning.ma_icbf_vector " + " ".join(argv if argv is not None else sys.argv[1:])
     train_vector(cfg, a.out, a.envs, progress=not a.quiet, command=command)

@@ -50,17 +50,26 @@ class _ScaledObs(nn.Module):
         self.register_buffer("u_limit", torch.as_tensor(np.asarray(u_limit, dtype=float), dtype=torch.float32))
 
 
+HEAD_ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh}
+
+
 class ControllerNet(_ScaledObs):
     """delta(x) in physical units (u = k(x) + delta(x)): own + waypoint + PointNet(nb) + PointNet(walls)
     -> MLP -> m outputs times the input limits."""
 
-    def __init__(self, layout: ObsLayout, scale, u_limit, point_hidden=(64, 128), hidden=(128, 64)):
+    def __init__(self, layout: ObsLayout, scale, u_limit, point_hidden=(64, 128), hidden=(128, 64),
+                 activation: str = "relu"):
         super().__init__(layout, scale, u_limit)
         n, d = layout.n_state, layout.pos_dim
         self.nb = PointNet(n, tuple(point_hidden)) if layout.n_neighbors else None
         self.walls = PointNet(2, tuple(point_hidden)) if layout.n_wall_obs else None
         width = n + d + (point_hidden[-1] if self.nb else 0) + (point_hidden[-1] if self.walls else 0)
-        self.head = mlp([width, *hidden, len(u_limit)])
+        # the head's hidden activation: "tanh" cannot die; with "relu" the pull of delta towards 0 on
+        # most samples switches whole layers off (measured: 0 of 64 second-layer units active after
+        # 50,000 vector-env steps), after which only the output bias can learn
+        if activation not in HEAD_ACTIVATIONS:
+            raise ValueError(f"activation must be one of {sorted(HEAD_ACTIVATIONS)}, got {activation!r}")
+        self.head = mlp([width, *hidden, len(u_limit)], activation=HEAD_ACTIVATIONS[activation])
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         s = self.layout.structured(obs * self.inv_scale)
