@@ -28,6 +28,7 @@ from dataclasses import asdict, dataclass
 
 import torch
 
+from maicbf_env.config_cli import finite, in_range, non_negative, one_of, option, positive
 from maicbf_env.obs import ObsLayout
 
 from .torch_dynamics import obs_derivative
@@ -37,43 +38,59 @@ __all__ = ["ICBFLossConfig", "state_labels", "place_unsafe_states", "unsafe_inpu
            "input_bound_term", "filter_term", "progress_term", "lateral_filter_term", "velocity_gain", "icbf_loss"]
 
 
+FILTER_MODES = ("full", "lateral")
+DERIV_REDUCTIONS = ("mean", "active")
+
+
 @dataclass(frozen=True)
 class ICBFLossConfig:
-    alpha: float = 1.0  # alpha(h) = alpha * h, 1/s (linear class-K)
-    margin_deriv: float = 0.0
-    margin_safe: float = 0.02
-    margin_unsafe: float = 0.02
-    w_deriv: float = 1.0
-    w_safe: float = 1.0
-    w_unsafe: float = 1.0
-    w_goal: float = 0.05
-    w_input: float = 1.0
+    """The loss's weights and margins (its command-line flags have no prefix: ``--w-goal``)."""
+
+    cli_prefix = ""
+    alpha: float = option(1.0, help="class-K gain of the derivative condition, alpha(h) = alpha h (1/s)")
+    margin_deriv: float = option(0.0, help="margin of the derivative hinge")
+    margin_safe: float = option(0.02, help="margin of the safe-state hinge")
+    margin_unsafe: float = option(0.02, help="margin of the unsafe-state hinge")
+    w_deriv: float = option(1.0, help="weight of the derivative hinge")
+    w_safe: float = option(1.0, help="weight of the safe-state hinge")
+    w_unsafe: float = option(1.0, help="weight of the unsafe-state (and unsafe-input) hinge")
+    w_goal: float = option(0.05, help="weight of the goal term ||delta/u_max||^2")
+    w_input: float = option(1.0, help="weight of the input-bound term")
     # filter term (ours, beyond eq. loss_h): pull the proposal towards the action the safety filter
     # applied on the samples where it changed the proposal (collected with the filter in the loop);
     # 0 = off (the paper's loss plus the goal and input terms only)
-    w_filter: float = 0.0
+    w_filter: float = option(0.0, help="weight of the filter term (needs --collect-safety)")
     # and where the filter let the proposal pass: an extra goal term there (stay at k(x), which
     # keeps the speed towards the goal, where no correction is needed)
-    w_goal_free: float = 0.0
+    w_goal_free: float = option(0.0, help="extra goal-term weight where the filter let the proposal pass "
+                                          "(needs --collect-safety)")
     # progress term (ours): one-sided, the along-route velocity the learned part removes, relative to
     # k(x) after ``progress_horizon`` seconds of constant input, on the samples where the filter let
     # the proposal pass (all samples without the filter in the loop); 0 = off
-    w_progress: float = 0.0
-    progress_horizon: float = 1.0  # seconds
+    w_progress: float = option(0.0, help="weight of the progress term: the learned part must not slow the agent "
+                                         "along its route where the filter lets the proposal pass")
+    progress_horizon: float = option(1.0, help="seconds of constant input over which the progress term measures "
+                                               "the velocity change")
     # "full": the filter term pulls the whole proposal to the filtered action; "lateral": only the part
     # of the correction that steers (across the route) or speeds up along it, not the braking, in
     # velocity-change units after progress_horizon (needs progress_gain / progress_speed)
-    filter_mode: str = "full"
-    unsafe_frac: float = 0.5  # placed-unsafe states and unsafe inputs, each this fraction of the batch
+    filter_mode: str = option("full", choices=FILTER_MODES,
+                              help="filter term on the whole correction, or only on its steering / speeding-up part")
+    unsafe_frac: float = option(0.5, help="placed-unsafe states and unsafe inputs, each this fraction of the batch")
     # "mean": the derivative hinge averaged over all safe samples; "active": over the violating ones
     # only (the paper's sum, normalised by the count, so rare violations are not diluted)
-    deriv_reduction: str = "mean"
+    deriv_reduction: str = option("mean", choices=DERIV_REDUCTIONS,
+                                  help="derivative hinge averaged over all safe samples (mean) or over the "
+                                       "violating ones (active)")
 
     def __post_init__(self):
-        if self.deriv_reduction not in ("mean", "active"):
-            raise ValueError(f"deriv_reduction must be 'mean' or 'active', got {self.deriv_reduction!r}")
-        if self.filter_mode not in ("full", "lateral"):
-            raise ValueError(f"filter_mode must be 'full' or 'lateral', got {self.filter_mode!r}")
+        one_of(self, "deriv_reduction", DERIV_REDUCTIONS)
+        one_of(self, "filter_mode", FILTER_MODES)
+        positive(self, "alpha", "progress_horizon")
+        finite(self, "margin_deriv")
+        non_negative(self, "margin_safe", "margin_unsafe", "w_deriv", "w_safe", "w_unsafe", "w_goal", "w_input",
+                     "w_filter", "w_goal_free", "w_progress")
+        in_range(self, "unsafe_frac", 0.0, 1.0, lo_open=True)
 
     def as_dict(self) -> dict:
         return asdict(self)

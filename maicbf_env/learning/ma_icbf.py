@@ -16,10 +16,8 @@ definitions, labels, budgets and results.
 from __future__ import annotations
 
 import math
-import shlex
 import sys
 import time
-from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -30,122 +28,19 @@ from maicbf_env.policies import PolicyBase
 
 from .buffer import RingBuffer
 from .checkpoint import CheckpointError, check_layout, load_checkpoint, load_state, save_checkpoint
-from .convention import AltitudeConvention, air_limits, band_limits
-from .losses import ICBFLossConfig, icbf_loss, velocity_gain
+from .convention import AltitudeConvention
+from .losses import icbf_loss, velocity_gain
+from .ma_icbf_config import (CONVENTIONS, ConventionConfig, ESConfig, FilteredProgressConfig, MAICBFConfig,
+                             convention_limits)
 from .nets import CertificateNet, ControllerNet, obs_scale
 from .torch_dynamics import TorchNominal, model_matrices
-from .training import TrainLog, base_parser, evaluate, positive_float, positive_int, set_torch_threads
+from .training import TrainLog, evaluate
 
-__all__ = ["MAICBFConfig", "MAICBFPolicy", "train", "train_cli", "load_policy", "CHECKPOINT_DIR"]
+__all__ = ["MAICBFConfig", "FilteredProgressConfig", "ESConfig", "ConventionConfig", "CONVENTIONS",
+           "convention_limits", "MAICBFPolicy", "train", "train_cli", "load_policy", "CHECKPOINT_DIR"]
 
 METHOD = "ma-icbf"
 CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "checkpoints"
-
-# the fitted altitude conventions (convention.py): "altitude" aims at a cruise altitude by heading in
-# the free air above the band of starts and goals; "spread" aims, over the whole air, at a mix of the
-# heading's layer and the agent's own place in the band of goals, the mix fitted too (every agent of
-# a flow keeps its own altitude)
-CONVENTIONS = ("altitude", "spread")
-
-
-def convention_limits(kind: str, z_band, arena_height: float, agent_radius: float) -> tuple[float, float]:
-    """The (lo, hi) cruise altitudes of convention ``kind`` in an env with these settings."""
-    if kind not in CONVENTIONS:
-        raise ValueError(f"convention must be one of {CONVENTIONS}, got {kind!r}")
-    if kind == "altitude":
-        return band_limits(z_band, arena_height, agent_radius)
-    return air_limits(arena_height, agent_radius)
-
-
-@dataclass
-class MAICBFConfig:
-    """Every option of a training run (stored in the checkpoint)."""
-
-    agents: int = 16
-    world: str = "maze"
-    dynamics: str = "quadrotor"
-    steps: int = 70_000  # env steps (paper: 70,000 training steps)
-    seed: int = 0
-    lr: float = 1e-3  # paper
-    batch: int = 128
-    buffer: int = 20_000  # rows (agent samples) kept: the most recent ~1,250 env steps at 16 agents
-    update_every: int = 8  # env steps between Adam updates (128 new agent samples at 16 agents)
-    episode_steps: int = 1500  # training episodes (then a fresh start/goal draw)
-    explore_noise: float = 0.1  # Gaussian exploration, fraction of the input limits
-    eval_every: int = 5000
-    eval_steps: int = 1500  # evaluation episode length (steps of 0.05 s)
-    eval_seeds: int = 2
-    grad_clip: float = 10.0
-    point_hidden: tuple = (32, 64)
-    hidden: tuple = (64, 64)
-    pos_scale: float = 1.0  # metres
-    area_size: float | None = None  # training world side (None: the env's default, 10 m up to 64 agents)
-    # filter in the loop: collect with the learned controller + ICBFSafetyWrapper in this mode (the
-    # applied = filtered action goes to the env and the buffer; the loss's filter term imitates it)
-    collect_safety: str | None = None
-    zero_init: bool = False  # start the controller at delta = 0 (u = k(x)): its last layer zeroed
-    init_certificate: str | None = None  # start the certificate from this ma-icbf checkpoint
-    init_from: str | None = None  # start both networks from this ma-icbf checkpoint (continued training)
-    loss: ICBFLossConfig = field(default_factory=ICBFLossConfig)
-    # "icbf": the loss of eq. loss_h (+ the goal / filter / progress terms); "filtered-progress":
-    # advantage-weighted regression on the progress bought through the filter (ma_icbf_progress.py)
-    objective: str = "icbf"
-    fp_horizon: int = 60  # steps over which an agent-step's return (progress - corr_penalty * corrections) is summed
-    fp_lat: float = 0.3  # metres: exploration aims up to this far to either side of the waypoint
-    # exploration cruise speed, fraction of k(x)'s: centred on 1 (an off-centre range biases the
-    # weighted regression towards its mean where the advantage signal is weak: a first run with
-    # 0.7-1.2 learned to fly slower), and within the envelope (k(x) cruises at 0.9 of it)
-    fp_speed_lo: float = 0.85
-    fp_speed_hi: float = 1.15
-    fp_corr_penalty: float = 0.02  # metres of progress one unit of filter correction costs
-    fp_beta: float = 1.0  # AWR temperature, in standard deviations of the advantage
-    fp_fit_steps: int = 400  # Adam steps per round (value net, then controller)
-    fp_paired: bool = False  # advantage from mirrored branches of the same swarm (common random numbers)
-    fp_probe_frac: float = 0.15  # paired: fraction of the agents that explore in a branch pair
-    # "es": evolution strategies on the swarm's progress through the filter (ma_icbf_es.py)
-    es_params: str = "last"  # which controller parameters ES perturbs: last | head | all
-    es_pairs: int = 8  # antithetic pairs per generation
-    es_sigma: float = 0.02  # perturbation scale (parameter units)
-    es_lr: float = 0.01  # Adam step on the parameters
-    es_horizon: int = 400  # steps of each candidate episode
-    es_seeds: int = 2  # episodes (env seeds, shared by all candidates of a generation) per candidate
-    es_w_trigger: float = 0.5  # fitness cost of the trigger rate, in units of progress (fraction of v_max)
-    es_w_modified: float = 0.0  # fitness cost of the modified rate (agent-steps the filter changed)
-    es_reference: str | None = None  # "nominal": the costs apply to the rates above k(x)'s on the same starts
-    es_weight_decay: float = 0.0  # pull on theta towards 0 (delta = 0 is k(x) when the last layer is ES's)
-    es_progress: str = "route"  # "route": Swarm.remaining (3-D); "horizontal": its horizontal part
-    es_w_correction: float = 0.0  # fitness cost of the filter's mean correction per agent-step
-    # a fitted altitude convention (convention.py): k(x) aims at a cruise altitude that is a fitted
-    # function of heading while in transit; None = the plain waypoint
-    convention: str | None = None  # None | "altitude" | "spread"
-    convention_harmonics: int = 4
-    convention_until: float = 2.0  # transit distance D (metres): cruise while the goal is this far away
-    convention_init_std: float = 0.01  # the small random asymmetry the search starts from
-    convention_goal_heading: bool = False  # also a series on the goal's heading (maze: it does not turn at corners)
-    convention_bounds: tuple | None = None  # (lo, hi) cruise altitudes, set from the training env
-    convention_band: tuple | None = None  # spread: the band of goal altitudes (the env's z_band), set so too
-
-    def as_dict(self) -> dict:
-        d = asdict(self)
-        d["point_hidden"], d["hidden"] = list(self.point_hidden), list(self.hidden)
-        for k in ("convention_bounds", "convention_band"):
-            if d[k] is not None:
-                d[k] = list(d[k])
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "MAICBFConfig":
-        names = {f.name for f in fields(cls)}
-        kw = {k: v for k, v in d.items() if k in names}
-        kw["point_hidden"] = tuple(kw.get("point_hidden", (32, 64)))
-        kw["hidden"] = tuple(kw.get("hidden", (64, 64)))
-        for k in ("convention_bounds", "convention_band"):
-            if kw.get(k) is not None:
-                kw[k] = tuple(float(v) for v in kw[k])
-        lnames = {f.name for f in fields(ICBFLossConfig)}
-        kw["loss"] = ICBFLossConfig(**{k: v for k, v in dict(kw.get("loss", {})).items() if k in lnames})
-        return cls(**kw)
-
 
 def _env_kwargs(cfg: MAICBFConfig, n_agents: int | None = None, max_steps: int | None = None) -> dict:
     kw = {"n_agents": n_agents or cfg.agents, "world": cfg.world, "dynamics": cfg.dynamics,
@@ -158,7 +53,7 @@ def _env_kwargs(cfg: MAICBFConfig, n_agents: int | None = None, max_steps: int |
 class MAICBFPolicy(PolicyBase):
     """The learned controller u = k(x) + delta(x) as a ``BatchPolicy`` (and its certificate h).
 
-    With ``cfg.convention == "altitude"`` k(x) tracks the aim of a learned
+    With a ``cfg.convention.kind`` k(x) tracks the aim of a learned
     ``AltitudeConvention`` (the cruise altitude by heading) instead of the plain waypoint; that needs
     each agent's own goal altitude, read from the env the policy is bound to (``bind(env)``; loading
     with an env, ``rollout`` and ``as_policy(policy, env)`` bind it)."""
@@ -178,19 +73,17 @@ class MAICBFPolicy(PolicyBase):
         self.progress_gain = velocity_gain(model.A_c, model.B_c, model.vel_idx, cfg.loss.progress_horizon)
         self.progress_speed = float(getattr(model, "speed_limit", 1.0))
         self.convention, self._swarm = None, None
-        if cfg.convention is not None:
-            if cfg.convention not in CONVENTIONS:
-                raise ValueError(f"convention must be None or one of {CONVENTIONS}, got {cfg.convention!r}")
-            if cfg.convention_bounds is None or layout.pos_dim != 3:
-                raise ValueError("the altitude convention needs 3-D agents and convention_bounds (lo, hi)")
-            if cfg.convention == "spread" and cfg.convention_band is None:
-                raise ValueError("the spread convention needs convention_band (the env's z_band of goal altitudes)")
-            lo, hi = cfg.convention_bounds
-            self.convention = AltitudeConvention(lo, hi, harmonics=int(cfg.convention_harmonics),
-                                                 until=float(cfg.convention_until),
-                                                 init_std=float(cfg.convention_init_std), seed=cfg.seed,
-                                                 goal_heading=bool(cfg.convention_goal_heading),
-                                                 spread_band=cfg.convention_band if cfg.convention == "spread" else None)
+        cv = cfg.convention
+        if cv.kind is not None:
+            if cv.bounds is None or layout.pos_dim != 3:
+                raise ValueError("the altitude convention needs 3-D agents and convention.bounds (lo, hi)")
+            if cv.kind == "spread" and cv.band is None:
+                raise ValueError("the spread convention needs convention.band (the env's z_band of goal altitudes)")
+            lo, hi = cv.bounds
+            self.convention = AltitudeConvention(lo, hi, harmonics=int(cv.harmonics), until=float(cv.until),
+                                                 init_std=float(cv.init_std), seed=cfg.seed,
+                                                 goal_heading=bool(cv.goal_heading),
+                                                 spread_band=cv.band if cv.kind == "spread" else None)
 
     def parameters(self):
         nets = [self.controller, self.certificate] + ([self.convention] if self.convention is not None else [])
@@ -210,7 +103,7 @@ class MAICBFPolicy(PolicyBase):
             raise TypeError(f"ma-icbf binds to a maicbf_env environment, got {type(env).__name__}")
         if self.convention is not None:
             c = swarm.config
-            lo, hi = convention_limits(self.cfg.convention, c.z_band, c.arena_height, c.agent_radius)
+            lo, hi = convention_limits(self.cfg.convention.kind, c.z_band, c.arena_height, c.agent_radius)
             self.convention.bounds.copy_(torch.tensor([lo, hi], dtype=torch.float32))
             if self.convention.spread:
                 self.convention.band.copy_(torch.tensor([float(v) for v in c.z_band], dtype=torch.float32))
@@ -560,163 +453,5 @@ def train(cfg: MAICBFConfig, out: str | Path, resume: bool = False, progress: bo
     return policy
 
 
-def _train(cfg: MAICBFConfig, out, resume: bool, progress: bool, command: str | None):
-    if cfg.convention is not None and cfg.objective != "es":
-        raise ValueError("a learned convention (--convention) is trained by --objective es only: its rule is shared "
-                         "by every agent, so its credit is the whole swarm's")
-    if cfg.objective == "es":
-        from .ma_icbf_es import train_es
-
-        return train_es(cfg, out, resume=resume, progress=progress, command=command)
-    if cfg.objective == "filtered-progress":
-        from .ma_icbf_progress import train_progress
-
-        return train_progress(cfg, out, resume=resume, progress=progress, command=command)
-    return train(cfg, out, resume=resume, progress=progress, command=command)
-
-
-def train_cli(argv: list[str]) -> int:
-    p = base_parser(METHOD, default_steps=70_000, default_agents=16)
-    d = MAICBFConfig()
-    p.add_argument("--lr", type=positive_float, default=d.lr)
-    p.add_argument("--batch", type=positive_int, default=d.batch)
-    p.add_argument("--buffer", type=positive_int, default=d.buffer, help="agent samples kept")
-    p.add_argument("--update-every", type=positive_int, default=d.update_every, help="env steps per update")
-    p.add_argument("--episode-steps", type=positive_int, default=d.episode_steps)
-    p.add_argument("--eval-steps", type=positive_int, default=d.eval_steps)
-    p.add_argument("--eval-seeds", type=positive_int, default=d.eval_seeds)
-    p.add_argument("--explore-noise", type=float, default=d.explore_noise)
-    p.add_argument("--hidden", type=positive_int, nargs="+", default=list(d.hidden))
-    p.add_argument("--point-hidden", type=positive_int, nargs="+", default=list(d.point_hidden))
-    p.add_argument("--deriv-reduction", choices=["mean", "active"], default=d.loss.deriv_reduction)
-    p.add_argument("--margin-deriv", type=float, default=d.loss.margin_deriv)
-    p.add_argument("--w-deriv", type=float, default=d.loss.w_deriv, help="weight of the derivative hinge")
-    p.add_argument("--w-goal", type=float, default=d.loss.w_goal, help="weight of the goal term ||delta/u_max||^2")
-    p.add_argument("--w-filter", type=float, default=d.loss.w_filter,
-                   help="weight of the filter term (needs --collect-safety)")
-    p.add_argument("--w-goal-free", type=float, default=d.loss.w_goal_free,
-                   help="extra goal-term weight where the filter let the proposal pass (needs --collect-safety)")
-    p.add_argument("--w-progress", type=float, default=d.loss.w_progress,
-                   help="weight of the progress term: the learned part must not slow the agent along its route "
-                        "where the filter lets the proposal pass")
-    p.add_argument("--progress-horizon", type=positive_float, default=d.loss.progress_horizon,
-                   help="seconds of constant input over which the progress term measures the velocity change")
-    p.add_argument("--filter-mode", choices=["full", "lateral"], default=d.loss.filter_mode,
-                   help="filter term on the whole correction, or only on its steering / speeding-up part")
-    p.add_argument("--collect-safety", choices=["mpc-icbf", "nn+mpc"], default=None,
-                   help="collect with the learned controller + ICBFSafetyWrapper in this mode (filter in the loop)")
-    p.add_argument("--area-size", type=positive_float, default=None, help="training world side in metres")
-    p.add_argument("--zero-init", action="store_true", help="start the controller at delta = 0 (u = k(x))")
-    p.add_argument("--init-certificate", default=None, help="start the certificate from this ma-icbf checkpoint")
-    p.add_argument("--init-from", default=None,
-                   help="start both networks from this ma-icbf checkpoint (continue a shipped controller)")
-    p.add_argument("--objective", choices=["icbf", "filtered-progress", "es"], default=d.objective,
-                   help="icbf: the paper's loss (+ options above); filtered-progress: advantage-weighted regression "
-                        "on the route progress bought through the safety filter; "
-                        "es: evolution strategies on the whole swarm's progress through the filter")
-    p.add_argument("--fp-horizon", type=positive_int, default=d.fp_horizon, help="filtered-progress: return horizon (steps)")
-    p.add_argument("--fp-lat", type=float, default=d.fp_lat, help="filtered-progress: lateral exploration (m)")
-    p.add_argument("--fp-speed", type=positive_float, nargs=2, default=[d.fp_speed_lo, d.fp_speed_hi],
-                   help="filtered-progress: exploration cruise-speed range, fraction of k(x)'s")
-    p.add_argument("--fp-corr-penalty", type=float, default=d.fp_corr_penalty,
-                   help="filtered-progress: metres of progress one unit of filter correction costs")
-    p.add_argument("--fp-beta", type=positive_float, default=d.fp_beta, help="filtered-progress: AWR temperature")
-    p.add_argument("--fp-fit-steps", type=positive_int, default=d.fp_fit_steps,
-                   help="filtered-progress: Adam steps per round")
-    p.add_argument("--fp-paired", action="store_true",
-                   help="filtered-progress: advantages from mirrored branches of the same swarm instead of a value net")
-    p.add_argument("--fp-probe-frac", type=positive_float, default=d.fp_probe_frac,
-                   help="filtered-progress --fp-paired: fraction of the agents exploring in each branch pair")
-    p.add_argument("--es-params", choices=["last", "head", "all", "convention", "convention+last"],
-                   default=d.es_params,
-                   help="es: the parameters perturbed (the controller's output layer, head MLP, all; the learned "
-                        "convention's, alone or with the output layer)")
-    p.add_argument("--convention", choices=list(CONVENTIONS), default=None,
-                   help="a learned altitude convention: while in transit k(x) aims at a cruise altitude learned as a "
-                        "function of heading above the band of goals (altitude), or over the whole air mixed with the "
-                        "agent's own place in the band of goals, the mix fitted too (spread) (needs --objective es)")
-    p.add_argument("--convention-harmonics", type=positive_int, default=d.convention_harmonics,
-                   help="convention: Fourier harmonics of the heading")
-    p.add_argument("--convention-until", type=positive_float, default=d.convention_until,
-                   help="convention: cruise while the goal is at least this far away horizontally (metres)")
-    p.add_argument("--convention-goal-heading", action="store_true",
-                   help="convention: a series on the goal's heading too (the maze's waypoint heading turns at corners)")
-    p.add_argument("--es-progress", choices=["route", "horizontal"], default=d.es_progress,
-                   help="es: the progress scored: along the route in 3-D (the reach metric's distance), or its "
-                        "horizontal part (a climb beside the horizontal travel is not lost progress)")
-    p.add_argument("--convention-init-std", type=float, default=d.convention_init_std,
-                   help="convention: std of the random start of its coefficients (0: one cruise altitude)")
-    p.add_argument("--es-pairs", type=positive_int, default=d.es_pairs, help="es: antithetic pairs per generation")
-    p.add_argument("--es-sigma", type=positive_float, default=d.es_sigma, help="es: perturbation scale")
-    p.add_argument("--es-lr", type=positive_float, default=d.es_lr, help="es: Adam step size")
-    p.add_argument("--es-horizon", type=positive_int, default=d.es_horizon, help="es: steps per candidate episode")
-    p.add_argument("--es-seeds", type=positive_int, default=d.es_seeds, help="es: episodes per candidate")
-    p.add_argument("--es-w-trigger", type=float, default=d.es_w_trigger,
-                   help="es: fitness cost of the filter's trigger rate (progress units)")
-    p.add_argument("--es-w-modified", type=float, default=d.es_w_modified,
-                   help="es: fitness cost of the fraction of agent-steps whose proposal the filter changed")
-    p.add_argument("--es-w-correction", type=float, default=d.es_w_correction,
-                   help="es: fitness cost of the filter's mean correction per agent-step")
-    p.add_argument("--es-reference", choices=["nominal"], default=None,
-                   help="es: charge only the trigger / modified rates above k(x)'s on the same starts")
-    p.add_argument("--es-weight-decay", type=float, default=d.es_weight_decay, help="es: pull of theta towards 0")
-    a = p.parse_args(argv)
-    if a.objective == "es" and min(a.es_w_trigger, a.es_w_modified, a.es_w_correction, a.es_weight_decay) < 0:
-        p.error("--es-w-trigger, --es-w-modified, --es-w-correction and --es-weight-decay must be >= 0")
-    if a.convention and a.objective != "es":
-        p.error("--convention needs --objective es (a shared rule: its credit is the whole swarm's)")
-    if a.es_params.startswith("convention") and not a.convention:
-        p.error(f"--es-params {a.es_params} needs --convention altitude or spread")
-    if a.convention and a.dynamics != "quadrotor":
-        p.error(f"--convention {a.convention} needs quadrotor dynamics (3-D agents)")
-    if a.convention_init_std < 0:
-        p.error("--convention-init-std must be >= 0")
-    if a.objective == "filtered-progress":
-        if a.fp_probe_frac > 1:
-            p.error("--fp-probe-frac must be in (0, 1]")
-        if a.fp_lat < 0 or a.fp_corr_penalty < 0:
-            p.error("--fp-lat and --fp-corr-penalty must be >= 0")
-        if a.fp_speed[0] > a.fp_speed[1]:
-            p.error("--fp-speed LO HI needs LO <= HI")
-        if a.fp_horizon >= a.episode_steps:
-            p.error("--fp-horizon must be shorter than --episode-steps")
-    if a.w_filter > 0 and not a.collect_safety:
-        p.error("--w-filter > 0 needs --collect-safety (the filter's actions are its target)")
-    if a.w_goal_free > 0 and not a.collect_safety:
-        p.error("--w-goal-free > 0 needs --collect-safety")
-    if a.zero_init and a.init_from and a.objective != "es":
-        p.error("--zero-init and --init-from exclude each other (except with --objective es: load, then zero "
-                "the controller's last layer)")
-    if min(a.w_deriv, a.w_goal, a.w_filter, a.w_goal_free, a.w_progress) < 0:
-        p.error("loss weights must be >= 0")
-    if a.explore_noise < 0:
-        p.error("--explore-noise must be >= 0")
-    set_torch_threads(a.threads)
-    cfg = MAICBFConfig(agents=a.agents, world=a.world, dynamics=a.dynamics, steps=a.steps, seed=a.seed, lr=a.lr,
-                       batch=a.batch, buffer=a.buffer, update_every=a.update_every, episode_steps=a.episode_steps,
-                       explore_noise=a.explore_noise,
-                       eval_every=a.eval_every or max(1, a.steps // 14), eval_steps=a.eval_steps,
-                       eval_seeds=a.eval_seeds, hidden=tuple(a.hidden), point_hidden=tuple(a.point_hidden),
-                       area_size=a.area_size, collect_safety=a.collect_safety, zero_init=a.zero_init,
-                       init_certificate=a.init_certificate, init_from=a.init_from,
-                       loss=ICBFLossConfig(deriv_reduction=a.deriv_reduction, margin_deriv=a.margin_deriv,
-                                           w_deriv=a.w_deriv, w_goal=a.w_goal, w_filter=a.w_filter,
-                                           w_goal_free=a.w_goal_free, w_progress=a.w_progress,
-                                           progress_horizon=a.progress_horizon, filter_mode=a.filter_mode),
-                       objective=a.objective, fp_horizon=a.fp_horizon, fp_lat=a.fp_lat, fp_speed_lo=a.fp_speed[0],
-                       fp_speed_hi=a.fp_speed[1], fp_corr_penalty=a.fp_corr_penalty, fp_beta=a.fp_beta,
-                       fp_fit_steps=a.fp_fit_steps, fp_paired=a.fp_paired, fp_probe_frac=a.fp_probe_frac,
-                       es_params=a.es_params, es_pairs=a.es_pairs, es_sigma=a.es_sigma, es_lr=a.es_lr,
-                       es_horizon=a.es_horizon, es_seeds=a.es_seeds, es_w_trigger=a.es_w_trigger,
-                       es_w_modified=a.es_w_modified, es_reference=a.es_reference,
-                       es_weight_decay=a.es_weight_decay, convention=a.convention,
-                       convention_harmonics=a.convention_harmonics, convention_until=a.convention_until,
-                       convention_init_std=a.convention_init_std,
-                       convention_goal_heading=a.convention_goal_heading, es_progress=a.es_progress,
-                       es_w_correction=a.es_w_correction)
-    command = "maicbf train ma-icbf " + " ".join(shlex.quote(x) for x in argv)
-    t0 = time.perf_counter()
-    _train(cfg, a.out, resume=a.resume, progress=not a.quiet, command=command)
-    print(f"done: {cfg.steps} env steps (this call {time.perf_counter() - t0:.0f} s); wrote {Path(a.out) / 'final.pt'}, "
-          f"{Path(a.out) / 'log.csv'}, {Path(a.out) / 'curve.png'}")
-    return 0
+# the command line lives in ma_icbf_cli.py (it imports this module)
+from .ma_icbf_cli import _train, train_cli  # noqa: E402

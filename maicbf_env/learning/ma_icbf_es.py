@@ -11,22 +11,22 @@ applied to every agent at once, and it is judged by the whole swarm's outcome.
 
 The scheme is OpenAI-ES (Salimans et al. 2017) with antithetic pairs and common random numbers:
 
-1. theta = the chosen parameters of the controller (``es_params``: its last layer, the whole
+1. theta = the chosen parameters of the controller (``es.params``: its last layer, the whole
    head MLP, or every parameter), flattened.
-2. Each generation draws ``es_pairs`` directions eps_i ~ N(0, I) and ``es_seeds`` env seeds; each
+2. Each generation draws ``es.pairs`` directions eps_i ~ N(0, I) and ``es.seeds`` env seeds; each
    candidate theta +- sigma eps_i runs the filtered closed loop (``ICBFSafetyWrapper``, the test
-   settings) for ``es_horizon`` steps from each seed, every candidate from the same starts.
+   settings) for ``es.horizon`` steps from each seed, every candidate from the same starts.
 3. Fitness of a candidate = the swarm's mean route progress per agent-second, as a fraction of the
-   envelope speed, minus ``es_w_trigger`` times the fraction of agent-steps the filter triggered and
-   ``es_w_modified`` times the fraction whose proposal it changed, averaged over the seeds (a first
+   envelope speed, minus ``es.w_trigger`` times the fraction of agent-steps the filter triggered and
+   ``es.w_modified`` times the fraction whose proposal it changed, averaged over the seeds (a first
    run without the modified cost learned to fly faster against the speed envelope and let the
-   filter trim it: 9% more reach, 3.7x the modified agent-steps).  ``es_reference="nominal"``: k(x)
+   filter trim it: 9% more reach, 3.7x the modified agent-steps).  ``es.reference="nominal"``: k(x)
    runs the same starts each generation and the costs apply only to the rates above k(x)'s
    (hinges), so the fitness asks for the most progress with no more filter work than k(x).  Route
    progress (``Swarm.remaining``, the maze route distance) is the smooth form of the reach rate: an
    agent that reaches its goal has made all of its progress.
-4. Centred ranks over the 2 x ``es_pairs`` fitnesses; gradient
-   g = sum_i (rank_i^+ - rank_i^-) eps_i / (2 es_pairs sigma); Adam ascent on theta.
+4. Centred ranks over the 2 x ``es.pairs`` fitnesses; gradient
+   g = sum_i (rank_i^+ - rank_i^-) eps_i / (2 es.pairs sigma); Adam ascent on theta.
 
 ``--zero-init`` with ``--init-from``: load both networks (the features of a controller trained by
 the paper's loss) and zero the controller's last layer, so generation 0 is exactly k(x), the
@@ -166,30 +166,30 @@ def train_es(cfg, out, resume: bool = False, progress: bool = True, command: str
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    env = ICBFSafetyWrapper(parallel_env(**_env_kwargs(cfg, max_steps=cfg.es_horizon + 1)),
+    env = ICBFSafetyWrapper(parallel_env(**_env_kwargs(cfg, max_steps=cfg.es.horizon + 1)),
                             config=FilterConfig(mode=cfg.collect_safety or "mpc-icbf"))
     sw = env.unwrapped.swarm
     lay, model = sw.layout, sw.model
-    if cfg.convention is not None and cfg.convention_bounds is None:
+    if cfg.convention.kind is not None and cfg.convention.bounds is None:
         from .ma_icbf import convention_limits
 
         c = sw.config
-        cfg.convention_bounds = convention_limits(cfg.convention, c.z_band, c.arena_height, c.agent_radius)
-    if cfg.convention == "spread" and cfg.convention_band is None:
-        cfg.convention_band = tuple(float(v) for v in sw.config.z_band)
+        cfg.convention.bounds = convention_limits(cfg.convention.kind, c.z_band, c.arena_height, c.agent_radius)
+    if cfg.convention.kind == "spread" and cfg.convention.band is None:
+        cfg.convention.band = tuple(float(v) for v in sw.config.z_band)
     policy = MAICBFPolicy(lay, model, cfg, sw.config.agent_radius)
     policy.load_initial_weights(zero_last_layer=cfg.zero_init or not cfg.init_from)  # generation 0 = k(x)
     policy.bind(env)
     nominal = None
-    if cfg.es_reference == "nominal":
+    if cfg.es.reference == "nominal":
         from maicbf_env.policies import make
 
         nominal = make("nominal", env)
-    elif cfg.es_reference is not None:
-        raise ValueError(f"es_reference must be None or 'nominal', got {cfg.es_reference!r}")
-    params = es_parameters(policy.controller, cfg.es_params, policy.convention)
+    elif cfg.es.reference is not None:
+        raise ValueError(f"es.reference must be None or 'nominal', got {cfg.es.reference!r}")
+    params = es_parameters(policy.controller, cfg.es.params, policy.convention)
     theta = parameters_to_vector(params).detach().double().numpy().copy()
-    D, P = theta.size, cfg.es_pairs
+    D, P = theta.size, cfg.es.pairs
     adam_m, adam_v = np.zeros(D), np.zeros(D)
     b1, b2 = 0.9, 0.999
 
@@ -200,7 +200,7 @@ def train_es(cfg, out, resume: bool = False, progress: bool = True, command: str
     log = TrainLog(out)
     eval_kwargs = _env_kwargs(cfg, max_steps=cfg.eval_steps)
     eval_seeds = [10_000 + i for i in range(cfg.eval_seeds)]
-    per_gen = (2 * P + (nominal is not None)) * cfg.es_seeds * cfg.es_horizon
+    per_gen = (2 * P + (nominal is not None)) * cfg.es.seeds * cfg.es.horizon
     n_gen = max(1, cfg.steps // per_gen)
     t0 = time.perf_counter()
     step_done, gen = 0, 0
@@ -230,31 +230,31 @@ def train_es(cfg, out, resume: bool = False, progress: bool = True, command: str
     eval_every_gen = max(1, math.ceil(cfg.eval_every / per_gen))
     do_eval({"step": 0, "generation": 0, "wall_s": 0.0})
     for gen in range(1, n_gen + 1):
-        seeds = rng.integers(1 << 30, size=cfg.es_seeds)
+        seeds = rng.integers(1 << 30, size=cfg.es.seeds)
         eps = rng.standard_normal((P, D))
         fits = {+1: [], -1: []}
         stats = []
         ref = None
         if nominal is not None:  # k(x) on the same starts: the rates not to exceed, and a progress yardstick
-            ref = swarm_fitness(env, nominal, seeds, cfg.es_horizon, 0.0, progress=cfg.es_progress)
-            step_done += cfg.es_seeds * cfg.es_horizon
+            ref = swarm_fitness(env, nominal, seeds, cfg.es.horizon, 0.0, progress=cfg.es.progress)
+            step_done += cfg.es.seeds * cfg.es.horizon
             if bar is not None:
-                bar.update(cfg.es_seeds * cfg.es_horizon)
+                bar.update(cfg.es.seeds * cfg.es.horizon)
         for i in range(P):
             for sign in (+1, -1):
-                set_theta(theta + sign * cfg.es_sigma * eps[i])
-                f = swarm_fitness(env, policy, seeds, cfg.es_horizon, cfg.es_w_trigger, cfg.es_w_modified, ref,
-                                  progress=cfg.es_progress, w_correction=cfg.es_w_correction)
+                set_theta(theta + sign * cfg.es.sigma * eps[i])
+                f = swarm_fitness(env, policy, seeds, cfg.es.horizon, cfg.es.w_trigger, cfg.es.w_modified, ref,
+                                  progress=cfg.es.progress, w_correction=cfg.es.w_correction)
                 fits[sign].append(f["fitness"])
                 stats.append(f)
-                step_done += cfg.es_seeds * cfg.es_horizon
+                step_done += cfg.es.seeds * cfg.es.horizon
                 if bar is not None:
-                    bar.update(cfg.es_seeds * cfg.es_horizon)
+                    bar.update(cfg.es.seeds * cfg.es.horizon)
         fp, fm = np.array(fits[+1]), np.array(fits[-1])
-        g = es_gradient(eps, fp, fm, cfg.es_sigma) - cfg.es_weight_decay * theta
+        g = es_gradient(eps, fp, fm, cfg.es.sigma) - cfg.es.weight_decay * theta
         adam_m = b1 * adam_m + (1 - b1) * g
         adam_v = b2 * adam_v + (1 - b2) * g * g
-        theta = theta + cfg.es_lr * (adam_m / (1 - b1 ** gen)) / (np.sqrt(adam_v / (1 - b2 ** gen)) + 1e-8)
+        theta = theta + cfg.es.lr * (adam_m / (1 - b1 ** gen)) / (np.sqrt(adam_v / (1 - b2 ** gen)) + 1e-8)
         set_theta(theta)
         allf = np.concatenate([fp, fm])
         row = {"step": step_done, "generation": gen, "wall_s": round(time.perf_counter() - t0, 1),

@@ -24,9 +24,9 @@ The scheme is advantage-weighted regression (AWR, Peng et al. 2019) on the filte
    exp(A / (beta std A)) (clipped at 20): deviations that bought progress through the filter are
    kept, the others are not.  Repeat from 1 with the new controller.
 
-``fp_paired`` (``--fp-paired``): the advantage from paired branches with common random numbers
+``filtered_progress.paired`` (``--fp-paired``): the advantage from paired branches with common random numbers
 instead of a value baseline.  The swarm (env + filter, ``copy.deepcopy``) is snapshotted; a random
-``fp_probe_frac`` of the agents explore with (lat, speed) in one branch and with the mirrored
+``filtered_progress.probe_frac`` of the agents explore with (lat, speed) in one branch and with the mirrored
 (-lat, 2 - speed) in the other, every other agent runs the controller unperturbed in both, for
 ``horizon`` steps; A_i = R_i(+) - R_i(-) compares the same agent in the same traffic.  Both
 branches' states enter the regression, weighted exp(+-A / (beta std A)).  The main trajectory
@@ -176,7 +176,7 @@ def collect_paired(env, policy, rng, cfg, T: int, carry: dict):
     base = env.unwrapped
     sw = base.swarm
     model, lay = sw.model, sw.layout
-    H, stride = cfg.fp_horizon, 2
+    H, stride = cfg.filtered_progress.horizon, 2
     obs = carry.get("obs")
     Xs, Ys, As, rets = [], [], [], []
     n_mod, used = 0, 0
@@ -185,18 +185,18 @@ def collect_paired(env, policy, rng, cfg, T: int, carry: dict):
             o, _ = env.reset(seed=int(rng.integers(1 << 30)))
             obs = np.stack([o[a] for a in base.possible_agents])
         free = np.flatnonzero(~sw._reached_once) if hasattr(sw, "_reached_once") else np.arange(sw.n)
-        k = max(1, int(round(cfg.fp_probe_frac * len(free)))) if len(free) else 0
+        k = max(1, int(round(cfg.filtered_progress.probe_frac * len(free)))) if len(free) else 0
         if k == 0:
             break
         probe = np.sort(rng.choice(free, size=k, replace=False))
         lat, speed = np.zeros(sw.n), np.ones(sw.n)
-        lat[probe] = rng.uniform(-cfg.fp_lat, cfg.fp_lat, k)
-        speed[probe] = rng.uniform(cfg.fp_speed_lo, cfg.fp_speed_hi, k)
+        lat[probe] = rng.uniform(-cfg.filtered_progress.lat, cfg.filtered_progress.lat, k)
+        speed[probe] = rng.uniform(*cfg.filtered_progress.speed, k)
         snap = copy.deepcopy(env)  # env + filter state: the (-) branch starts from the same swarm
         obs_m, Xm, Ym, pm, cm, nm = _branch(snap, policy, model, lay, obs, -lat, 2.0 - speed, H, stride, probe)
         obs, Xp, Yp, pp, cp, npl = _branch(env, policy, model, lay, obs, lat, speed, H, stride, probe)
         del snap, obs_m
-        Rp, Rm = pp - cfg.fp_corr_penalty * cp, pm - cfg.fp_corr_penalty * cm
+        Rp, Rm = pp - cfg.filtered_progress.corr_penalty * cp, pm - cfg.filtered_progress.corr_penalty * cm
         A = Rp - Rm
         Xs += Xp + Xm
         Ys += Yp + Ym
@@ -235,7 +235,7 @@ def train_progress(cfg, out, resume: bool = False, progress: bool = True, comman
     value = ControllerNet(lay, obs_scale(lay, model, cfg.pos_scale), np.ones(1), cfg.point_hidden, cfg.hidden)
     log = TrainLog(out)
     umax = torch.as_tensor(model.u_limit, dtype=torch.float32)
-    H, stride = cfg.fp_horizon, 2
+    H, stride = cfg.filtered_progress.horizon, 2
     eval_kwargs = _env_kwargs(cfg, max_steps=cfg.eval_steps)
     eval_seeds = [10_000 + i for i in range(cfg.eval_seeds)]
     t0 = time.perf_counter()
@@ -279,20 +279,20 @@ def train_progress(cfg, out, resume: bool = False, progress: bool = True, comman
         T = min(cfg.episode_steps, cfg.steps - step_done)
         if T <= H:
             break
-        if cfg.fp_paired:
+        if cfg.filtered_progress.paired:
             X, Y, A, ret, frac_mod, used = collect_paired(env, policy, rng, cfg, T // 2, carry)
             step_done += used
             if bar is not None:
                 bar.update(used)
-            w = awr_weights(A, cfg.fp_beta)
+            w = awr_weights(A, cfg.filtered_progress.beta)
             lp = _fit(policy.controller, torch.from_numpy(X), torch.from_numpy(Y),
-                      torch.from_numpy(w.astype(np.float32)), cfg.fp_fit_steps, 1024, cfg.lr, gen, umax)
+                      torch.from_numpy(w.astype(np.float32)), cfg.filtered_progress.fit_steps, 1024, cfg.lr, gen, umax)
             row = {"step": step_done, "round": rnd, "wall_s": round(time.perf_counter() - t0, 1), "samples": len(X),
                    "ret_mean": ret, "adv_abs_mean": float(np.abs(A).mean()), "adv_weight_max": float(w.max()),
                    "loss_policy": lp, "frac_modified": frac_mod}
             end_round(row, f"branch return {ret:.4f} |A| {row['adv_abs_mean']:.4f}")
             continue
-        noise = segment_noise(sw.n, rng, cfg.fp_lat, (cfg.fp_speed_lo, cfg.fp_speed_hi))
+        noise = segment_noise(sw.n, rng, cfg.filtered_progress.lat, cfg.filtered_progress.speed)
         o, _ = env.reset(seed=int(rng.integers(1 << 30)))
         obs = np.stack([o[a] for a in base.possible_agents])
         rem = sw.remaining
@@ -322,7 +322,7 @@ def train_progress(cfg, out, resume: bool = False, progress: bool = True, comman
             if bar is not None:
                 bar.update(1)
         step_done += T
-        R = horizon_returns(prog, corr, H, cfg.fp_corr_penalty)  # (T - H + 1, N)
+        R = horizon_returns(prog, corr, H, cfg.filtered_progress.corr_penalty)  # (T - H + 1, N)
         keep_t = [i for i, t in enumerate(t_k) if t < len(R)]
         X = np.concatenate([obs_k[i] for i in keep_t])
         Y = np.concatenate([tgt_k[i] for i in keep_t])
@@ -333,13 +333,13 @@ def train_progress(cfg, out, resume: bool = False, progress: bool = True, comman
         Xt = torch.from_numpy(X)
         Rtt = torch.from_numpy(Rt.astype(np.float32))[:, None]
         ones = torch.ones(len(X))
-        lv = _fit(value, Xt, Rtt, ones, cfg.fp_fit_steps, 1024, 1e-3, gen, torch.ones(1) * float(Rt.std() or 1.0))
+        lv = _fit(value, Xt, Rtt, ones, cfg.filtered_progress.fit_steps, 1024, 1e-3, gen, torch.ones(1) * float(Rt.std() or 1.0))
         with torch.no_grad():
             V = torch.cat([value(Xt[i:i + 8192]) for i in range(0, len(Xt), 8192)]).squeeze(-1).numpy()
         adv = Rt - V
-        w = awr_weights(adv, cfg.fp_beta)
+        w = awr_weights(adv, cfg.filtered_progress.beta)
         lp = _fit(policy.controller, Xt, torch.from_numpy(Y), torch.from_numpy(w.astype(np.float32)),
-                  cfg.fp_fit_steps, 1024, cfg.lr, gen, umax)
+                  cfg.filtered_progress.fit_steps, 1024, cfg.lr, gen, umax)
         row = {"step": step_done, "round": rnd, "wall_s": round(time.perf_counter() - t0, 1),
                "samples": len(X), "ret_mean": float(Rt.mean()), "ret_std": float(Rt.std()),
                "value_r2": float(1 - np.var(adv) / max(np.var(Rt), 1e-12)), "adv_weight_max": float(w.max()),

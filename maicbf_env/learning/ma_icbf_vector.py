@@ -23,11 +23,13 @@ import argparse
 import math
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import torch
+
+from maicbf_env.argtypes import positive_int
+from maicbf_env.config_cli import add_config_arguments, build_config
 
 from .buffer import RingBuffer
 from .losses import icbf_loss
@@ -148,35 +150,31 @@ def train_vector(cfg: MAICBFConfig, out, num_envs: int = 8, progress: bool = Tru
     return policy
 
 
+# the options of MAICBFConfig this trainer reads, and its own defaults (filter in the loop, the
+# filter term on, an update every batch step)
+OPTIONS_USED = ("agents", "world", "dynamics", "steps", "seed", "lr", "batch", "buffer", "update_every", "episode_steps",
+                "explore_noise", "eval_every", "grad_clip", "point_hidden", "hidden", "pos_scale", "area_size",
+                "collect_safety", "zero_init", "init_certificate", "init_from", "loss")
+DEFAULTS = {"update_every": 1, "buffer": 50_000, "eval_every": 1000, "explore_noise": 0.0, "collect_safety": "mpc-icbf",
+            "loss.w_filter": 1.0, "loss.w_goal_free": 1.0}
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m maicbf_env.learning.ma_icbf_vector",
+                                description=__doc__.split("\n\n")[0])
+    p.add_argument("--envs", type=positive_int, default=8, help="scenes per batch step")
+    p.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads")
+    p.add_argument("--out", required=True, help="folder for the checkpoints and log.csv")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_config_arguments(p, MAICBFConfig, include=OPTIONS_USED, defaults=DEFAULTS)
+    return p
+
+
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--agents", type=int, default=16)
-    p.add_argument("--envs", type=int, default=8, help="scenes per batch step")
-    p.add_argument("--world", choices=["maze", "empty"], default="maze")
-    p.add_argument("--steps", type=int, default=70_000, help="training steps (each a batch step of the scenes)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--batch", type=int, default=128)
-    p.add_argument("--update-every", type=int, default=1)
-    p.add_argument("--buffer", type=int, default=50_000)
-    p.add_argument("--eval-every", type=int, default=1000)
-    p.add_argument("--episode-steps", type=int, default=1500)
-    p.add_argument("--explore-noise", type=float, default=0.0)
-    p.add_argument("--w-filter", type=float, default=1.0)
-    p.add_argument("--w-goal-free", type=float, default=1.0)
-    p.add_argument("--zero-init", action="store_true")
-    p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--out", required=True)
-    p.add_argument("--quiet", action="store_true")
+    p = parser()
     a = p.parse_args(argv)
-    if min(a.agents, a.envs, a.steps, a.batch, a.update_every, a.buffer, a.eval_every) < 1:
-        p.error("--agents --envs --steps --batch --update-every --buffer --eval-every must be >= 1")
+    cfg = build_config(MAICBFConfig, a, p)
     torch.set_num_threads(a.threads)
-    d = MAICBFConfig()
-    cfg = MAICBFConfig(agents=a.agents, world=a.world, steps=a.steps, seed=a.seed, batch=a.batch,
-                       update_every=a.update_every, buffer=a.buffer, eval_every=a.eval_every,
-                       episode_steps=a.episode_steps, explore_noise=a.explore_noise, collect_safety="mpc-icbf",
-                       zero_init=a.zero_init,
-                       loss=replace(d.loss, w_filter=a.w_filter, w_goal_free=a.w_goal_free))
     command = "python -m maicbf_env.learning.ma_icbf_vector " + " ".join(argv if argv is not None else sys.argv[1:])
     train_vector(cfg, a.out, a.envs, progress=not a.quiet, command=command)
     print(f"wrote {Path(a.out) / 'final.pt'}, {Path(a.out) / 'log.csv'}")

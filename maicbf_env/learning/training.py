@@ -23,7 +23,7 @@ from maicbf_env.runner import rollout
 from maicbf_env.argtypes import positive_float, positive_int  # noqa: F401 (re-exported for the trainers)
 from maicbf_env.io import atomic_write_bytes, atomic_write_text
 
-__all__ = ["TrainLog", "TrainingRun", "evaluate", "base_parser", "positive_int", "positive_float",
+__all__ = ["TrainLog", "TrainingRun", "evaluate", "base_parser", "run_parser", "positive_int", "positive_float",
            "set_torch_threads"]
 
 EVAL_KEYS = ("collision_avoidance_pct", "reach_rate", "success_rate", "deadlocks", "input_violations",
@@ -232,6 +232,17 @@ def base_parser(method: str, default_steps: int, default_agents: int = 8) -> arg
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=f"runs/{method}", help="folder for checkpoints, log.csv and curve.png")
     p.add_argument("--eval-every", type=positive_int, default=None, help="env steps between evaluations")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def run_parser(method: str, description: str | None = None) -> argparse.ArgumentParser:
+    """The options of a training run that are not the method's config: where it writes, whether it
+    resumes, threads and the progress bar (``config_cli.add_config_arguments`` adds the config's)."""
+    p = argparse.ArgumentParser(prog=f"maicbf train {method}", description=description or f"train {method} on maicbf_env")
+    p.add_argument("--out", default=f"runs/{method}", help="folder for checkpoints, log.csv and curve.png")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
