@@ -41,6 +41,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from maicbf_env.config_cli import one_of, option, positive_int, require
 from maicbf_env.learning.encoders import mlp
 from maicbf_env.learning.ppo import ObsScale, PPOPolicy, PPOTrainer, load_ppo_policy, run_cli
 from maicbf_env.obs import ObsLayout
@@ -55,14 +56,25 @@ METHOD = "informarl"
 
 @dataclass
 class InforMARLConfig(MAPPOConfig):
+    """InforMARL's training run: MAPPO's options and the entity attention's."""
+
     # the attention costs ~4x MAPPO's MLP per sample on a CPU: fewer epochs per iteration
-    epochs: int = 5
-    gnn_dim: int = 16  # InforMARL's gnn_hidden_size (each head's width)
-    gnn_heads: int = 3  # InforMARL's gnn_num_heads
-    gnn_layers: int = 2  # InforMARL's gnn_layer_N
+    epochs: int = option(5, help="PPO epochs per iteration")
+    gnn_dim: int = option(16, help="InforMARL's gnn_hidden_size (each head's width)")
+    gnn_heads: int = option(3, help="InforMARL's gnn_num_heads")
+    gnn_layers: int = option(2, help="InforMARL's gnn_layer_N")
     # InforMARL's gnn_concat_heads=False: the heads' messages are averaged, each head gnn_dim wide.
     # False: the residual variant's layout (gnn_dim split over the heads, concatenated)
-    gnn_average_heads: bool = True
+    gnn_average_heads: bool = option(True, help="average the heads' messages (InforMARL's gnn_concat_heads=False); "
+                                                "off: gnn_dim split over the heads, concatenated")
+
+    def __post_init__(self):
+        super().__post_init__()
+        positive_int(self, "gnn_dim", "gnn_heads", "gnn_layers")
+        one_of(self, "gnn_average_heads", (False, True))
+        require(self.gnn_average_heads or self.gnn_dim % self.gnn_heads == 0,
+                f"InforMARLConfig.gnn_dim (--gnn-dim) = {self.gnn_dim} must be a multiple of gnn_heads (--gnn-heads) "
+                f"= {self.gnn_heads} when the heads are concatenated (--no-gnn-average-heads)")
 
 
 class EntityAttention(nn.Module):

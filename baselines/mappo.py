@@ -45,6 +45,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from maicbf_env.config_cli import non_negative_int, one_of, option, positive_int, require
 from maicbf_env.learning.encoders import mlp
 from maicbf_env.learning.ppo import ObsScale, PPOConfig, PPOPolicy, PPOTrainer, RunningNorm, load_ppo_policy, run_cli
 from maicbf_env.obs import ObsLayout
@@ -53,22 +54,37 @@ __all__ = ["MAPPOConfig", "Actor", "Critic", "global_summary", "build", "train",
            "load", "train_cli"]
 
 METHOD = "mappo"
+WORLDS = ("empty", "maze")
+DYNAMICS = ("quadrotor", "double_integrator")
 
 
 @dataclass
 class MAPPOConfig(PPOConfig):
-    n_agents: int = 8
-    world: str = "maze"
-    dynamics: str = "quadrotor"
-    n_envs: int = 32  # vector_env scenes per iteration (each runs one whole episode)
-    episode_steps: int = 400  # training episode length (20 s at dt 0.05)
-    total_steps: int = 1_536_000  # env steps (one step of one scene of n_agents agents): 12.3M agent-steps
-    hidden: int = 64
-    seed: int = 0
-    eval_every: int = 0  # env steps between evaluations (0: a tenth of the run)
-    eval_agents: int = 8
-    eval_steps: int = 1500
-    eval_seeds: int = 2
+    """MAPPO's training run: the PPO options and the env, network and evaluation settings."""
+
+    n_agents: int = option(8, flag="--agents", help="agents in the training env")
+    world: str = option("maze", choices=WORLDS, help="training world")
+    dynamics: str = option("quadrotor", choices=DYNAMICS, help="agent model")
+    n_envs: int = option(32, flag="--envs", help="vector_env scenes per iteration (each runs one whole episode)")
+    episode_steps: int = option(400, help="training episode length (20 s at dt 0.05)")
+    total_steps: int = option(1_536_000, flag="--steps", help="training env steps (one step of one scene of n_agents "
+                                                              "agents): 12.3M agent-steps")
+    hidden: int = option(64, help="width of the actor's and critic's hidden layers")
+    seed: int = option(0, help="seed of the scenes, the initial weights and the sampling")
+    eval_every: int = option(0, help="env steps between evaluations (0: a tenth of the run)")
+    eval_agents: int = option(8, help="agents in evaluations")
+    eval_steps: int = option(1500, help="evaluation episode length")
+    eval_seeds: int = option(2, help="evaluation episodes")
+
+    def __post_init__(self):
+        super().__post_init__()
+        positive_int(self, "n_agents", "n_envs", "episode_steps", "total_steps", "hidden", "eval_agents", "eval_steps",
+                     "eval_seeds")
+        non_negative_int(self, "eval_every")
+        require(isinstance(self.seed, int) and not isinstance(self.seed, bool),
+                f"{type(self).__name__}.seed (--seed) must be an integer, got {self.seed!r}")
+        one_of(self, "world", WORLDS)
+        one_of(self, "dynamics", DYNAMICS)
 
 
 def _init(module: nn.Module, gain: float) -> nn.Module:

@@ -266,7 +266,7 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls: type, *, defaults
         if md.get("metavar"):
             kw["metavar"] = md["metavar"]
         if "action" not in kw and "metavar" not in kw:
-            kw["metavar"] = lf.field.name.upper()
+            kw["metavar"] = {int: "N", float: "X"}.get(kw.get("type"), "S")
         shown_default = help_defaults.get(lf.key, kw["default"])
         if isinstance(shown_default, list):
             shown_default = " ".join(str(v) for v in shown_default)

@@ -11,7 +11,7 @@ torch = pytest.importorskip("torch")
 import maicbf_env  # noqa: E402
 from maicbf_env.learning.checkpoint import CheckpointError  # noqa: E402
 from maicbf_env.learning.convention import AltitudeConvention, air_limits, band_limits  # noqa: E402
-from maicbf_env.learning.ma_icbf import (CHECKPOINT_DIR, MAICBFConfig, MAICBFPolicy, convention_limits,  # noqa: E402
+from maicbf_env.learning.ma_icbf import (CHECKPOINT_DIR, ConventionConfig, ESConfig, MAICBFConfig, MAICBFPolicy, convention_limits,  # noqa: E402
                                          load_policy, train_cli)
 from maicbf_env.learning.ma_icbf_es import es_parameters, train_es  # noqa: E402
 from maicbf_env.policies import as_policy  # noqa: E402
@@ -24,9 +24,8 @@ SMALL = dict(point_hidden=(8, 16), hidden=(16,))
 def _policy(env, convention="altitude", **kw):
     sw = env.unwrapped.swarm
     c = sw.config
-    cfg = MAICBFConfig(convention=convention,
-                       convention_bounds=convention_limits(convention, c.z_band, c.arena_height, c.agent_radius),
-                       **SMALL, **kw)
+    cfg = MAICBFConfig(convention=ConventionConfig(kind=convention, bounds=convention_limits(
+                           convention, c.z_band, c.arena_height, c.agent_radius), **kw), objective="es", **SMALL)
     pol = MAICBFPolicy(sw.layout, sw.model, cfg, c.agent_radius)
     pol.load_initial_weights(zero_last_layer=True)  # delta = 0: only the convention changes k(x)'s aim
     return pol
@@ -106,7 +105,7 @@ def test_checkpoint_round_trip_keeps_the_convention_and_names_missing_weights(tm
     loaded = load_policy(env, path=path)  # loading with an env binds it
     obs = _obs(env, seed=2)
     np.testing.assert_allclose(loaded.act(obs), pol.act(obs), atol=1e-6)
-    assert loaded.cfg.convention_bounds == pol.cfg.convention_bounds
+    assert loaded.cfg.convention.bounds == pol.cfg.convention.bounds
     ck = torch.load(path, weights_only=True)
     del ck["state"]["convention"]
     torch.save(ck, tmp_path / "bad.pt")
@@ -127,8 +126,9 @@ def test_es_parameters_of_the_convention():
 
 def test_a_tiny_convention_es_run_moves_only_the_convention_and_acts_safely_at_scale(tmp_path):
     cfg = MAICBFConfig(agents=8, world="empty", steps=2 * 2 * 1 * 20 * 2, eval_every=10 ** 6, eval_steps=10,
-                       eval_seeds=1, objective="es", es_params="convention", es_pairs=2, es_seeds=1,
-                       es_horizon=20, convention="altitude", es_progress="horizontal", seed=0, **SMALL)
+                       eval_seeds=1, objective="es", es=ESConfig(params="convention", pairs=2, seeds=1, horizon=20,
+                                                                 progress="horizontal"),
+                       convention=ConventionConfig(kind="altitude"), seed=0, **SMALL)
     pol = train_es(cfg, tmp_path, progress=False)
     start = MAICBFPolicy.from_checkpoint(tmp_path / "step_0.pt")
     assert float(start.controller.head[-1].weight.abs().sum()) == 0.0  # delta stays 0 ...
@@ -151,7 +151,11 @@ def test_cli_checks_the_convention_options(tmp_path):
     with pytest.raises(ValueError, match="objective es"):
         from maicbf_env.learning.ma_icbf import _train
 
-        _train(MAICBFConfig(convention="altitude"), tmp_path, False, False, None)
+        _train(MAICBFConfig(convention=ConventionConfig(kind="altitude")), tmp_path, False, False, None)
+    cfg = MAICBFConfig(objective="es", convention=ConventionConfig(kind="altitude"))
+    cfg.objective = "icbf"  # changed after construction: training still refuses it
+    with pytest.raises(ValueError, match="objective es"):
+        _train(cfg, tmp_path, False, False, None)
 
 
 def test_horizontal_progress_leaves_out_the_vertical_distance():
@@ -235,8 +239,9 @@ def test_air_limits_and_the_spread_convention_checks():
         AltitudeConvention(0.3, 2.78, spread_band=(1.5, 0.5))
     env = maicbf_env.parallel_env(n_agents=4, world="maze")
     sw = env.unwrapped.swarm
-    with pytest.raises(ValueError, match="convention_band"):
-        MAICBFPolicy(sw.layout, sw.model, MAICBFConfig(convention="spread", convention_bounds=(0.3, 2.78), **SMALL),
+    with pytest.raises(ValueError, match="convention.band"):
+        MAICBFPolicy(sw.layout, sw.model, MAICBFConfig(convention=ConventionConfig(kind="spread", bounds=(0.3, 2.78)),
+                                                       objective="es", **SMALL),
                      sw.config.agent_radius)
 
 
@@ -268,15 +273,15 @@ def test_the_spread_weight_mixes_the_headings_layer_with_the_agents_own_place_in
 
 def test_a_spread_convention_controller_round_trips_and_acts_inside_the_limits(tmp_path):
     env = maicbf_env.parallel_env(n_agents=16, world="maze")
-    pol = _policy(env, convention="spread", convention_band=env.unwrapped.swarm.config.z_band)
-    assert pol.convention.spread and pol.cfg.convention_bounds == pytest.approx((0.3, 2.78))
+    pol = _policy(env, convention="spread", band=env.unwrapped.swarm.config.z_band)
+    assert pol.convention.spread and pol.cfg.convention.bounds == pytest.approx((0.3, 2.78))
     with torch.no_grad():
         pol.convention.coef[1:3] = torch.tensor([0.8, -0.5])
         pol.convention.coef[-1] = 0.1
     pol.bind(env)
     path = pol.save(tmp_path / "spread.pt")
     loaded = load_policy(env, path=path)
-    assert loaded.cfg.convention == "spread" and loaded.cfg.convention_band == (0.5, 1.5)
+    assert loaded.cfg.convention.kind == "spread" and loaded.cfg.convention.band == (0.5, 1.5)
     assert float(loaded.convention.spread_weight()) == pytest.approx(float(pol.convention.spread_weight()))
     obs = _obs(env, seed=1)
     lim = env.unwrapped.swarm.model.u_limit
@@ -304,7 +309,7 @@ def test_binding_takes_the_conventions_bounds_from_the_env_it_acts_in():
     """The paper's maze has goals at 1-6 m under a 7.5 m ceiling: a spread controller trained in the
     3 m worlds takes that env's air and band when bound (not the training env's 0.3-2.78 m)."""
     train = maicbf_env.parallel_env(n_agents=8, world="maze")
-    pol = _policy(train, convention="spread", convention_band=train.unwrapped.swarm.config.z_band)
+    pol = _policy(train, convention="spread", band=train.unwrapped.swarm.config.z_band)
     pol.bind(train)
     np.testing.assert_allclose(pol.convention.bounds.numpy(), [0.3, 2.78], atol=1e-6)
     paper = maicbf_env.parallel_env(n_agents=8, world="paper_maze")
@@ -312,6 +317,6 @@ def test_binding_takes_the_conventions_bounds_from_the_env_it_acts_in():
     pol.bind(paper)
     np.testing.assert_allclose(pol.convention.bounds.numpy(), air_limits(c.arena_height, c.agent_radius), atol=1e-6)
     np.testing.assert_allclose(pol.convention.band.numpy(), c.z_band, atol=1e-6)
-    assert pol.cfg.convention_bounds == pytest.approx((0.3, 2.78))  # the checkpoint's config stays the training's
+    assert pol.cfg.convention.bounds == pytest.approx((0.3, 2.78))  # the checkpoint's config stays the training's
     obs = _obs(paper)
     assert np.all(np.abs(pol.act(obs)) <= paper.unwrapped.swarm.model.u_limit)

@@ -6,7 +6,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 import maicbf_env  # noqa: E402
-from maicbf_env.learning.ma_icbf import MAICBFConfig, MAICBFPolicy, train_cli  # noqa: E402
+from maicbf_env.learning.ma_icbf import ESConfig, MAICBFConfig, MAICBFPolicy, train_cli  # noqa: E402
 from maicbf_env.learning.ma_icbf_es import (centred_ranks, es_gradient, es_parameters, swarm_fitness,  # noqa: E402
                                             train_es)
 from maicbf_env.wrappers import ICBFSafetyWrapper  # noqa: E402
@@ -59,8 +59,8 @@ def test_swarm_fitness_is_progress_minus_the_trigger_cost_and_repeats_on_the_sam
 
 def test_a_tiny_es_run_starts_at_k_of_x_moves_theta_and_writes_a_loadable_checkpoint(tmp_path):
     cfg = MAICBFConfig(agents=8, world="maze", steps=2 * 2 * 1 * 20 * 2, eval_every=10 ** 6, eval_steps=10,
-                       eval_seeds=1, point_hidden=(8, 16), hidden=(16,), objective="es", es_pairs=2, es_seeds=1,
-                       es_horizon=20, seed=0)
+                       eval_seeds=1, point_hidden=(8, 16), hidden=(16,), objective="es",
+                       es=ESConfig(pairs=2, seeds=1, horizon=20), seed=0)
     pol = train_es(cfg, tmp_path, progress=False)
     text = (tmp_path / "log.csv").read_text()
     assert "fitness_mean" in text and "eval_mpc_icbf_triggers" in text
@@ -68,7 +68,7 @@ def test_a_tiny_es_run_starts_at_k_of_x_moves_theta_and_writes_a_loadable_checkp
     assert float(start.controller.head[-1].weight.detach().abs().sum()) == 0.0  # generation 0 is k(x)
     assert float(pol.controller.head[-1].weight.detach().abs().sum()) > 0.0  # two Adam steps moved it
     loaded = MAICBFPolicy.from_checkpoint(tmp_path / "final.pt")
-    assert loaded.cfg.objective == "es" and loaded.cfg.es_pairs == 2
+    assert loaded.cfg.objective == "es" and loaded.cfg.es.pairs == 2
     env = maicbf_env.parallel_env(n_agents=8, world="maze")
     o, _ = env.reset(seed=1)
     obs = np.stack([o[a] for a in env.possible_agents])
@@ -102,12 +102,16 @@ def test_against_a_reference_only_the_excess_filter_work_costs():
 
 def test_a_tiny_es_run_against_k_of_x_logs_the_gain_over_it(tmp_path):
     cfg = MAICBFConfig(agents=8, world="maze", steps=(2 * 2 + 1) * 20, eval_every=10 ** 6, eval_steps=10,
-                       eval_seeds=1, point_hidden=(8, 16), hidden=(16,), objective="es", es_pairs=2, es_seeds=1,
-                       es_horizon=20, es_reference="nominal", es_w_trigger=10.0, es_w_modified=10.0, seed=0)
+                       eval_seeds=1, point_hidden=(8, 16), hidden=(16,), objective="es",
+                       es=ESConfig(pairs=2, seeds=1, horizon=20, reference="nominal", w_trigger=10.0, w_modified=10.0),
+                       seed=0)
     train_es(cfg, tmp_path, progress=False)
     head, row = (tmp_path / "log.csv").read_text().splitlines()[:3:2]
     cols = dict(zip(head.split(","), row.split(",")))
     assert cols["generation"] == "1" and float(cols["ref_progress"]) > 0
     assert float(cols["progress_gain"]) == pytest.approx(float(cols["progress_mean"]) - float(cols["ref_progress"]))
-    with pytest.raises(ValueError, match="es_reference"):
-        train_es(MAICBFConfig(**{**cfg.__dict__, "es_reference": "greedy"}), tmp_path / "x", progress=False)
+    with pytest.raises(ValueError, match="ESConfig.reference"):
+        ESConfig(reference="greedy")
+    cfg.es.reference = "greedy"  # changed after construction: training still refuses it
+    with pytest.raises(ValueError, match="es.reference"):
+        train_es(cfg, tmp_path / "x", progress=False)

@@ -453,5 +453,5 @@ def train(cfg: MAICBFConfig, out: str | Path, resume: bool = False, progress: bo
     return policy
 
 
-# the command line lives in ma_icbf_cli.py (it imports this module)
-from .ma_icbf_cli import _train, train_cli  # noqa: E402
+# the command line lives in ma_icbf_cli.py (re-exported here)
+from .ma_icbf_cli import _train, train_cli  # noqa: E402, F401

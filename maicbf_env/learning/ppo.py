@@ -15,13 +15,10 @@ agents of a scene truncate together at ``max_steps``.
 
 from __future__ import annotations
 
-import argparse
 import importlib.resources
 import math
-import shlex
-import shutil
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Callable
 
@@ -33,8 +30,9 @@ from maicbf_env.obs import ObsLayout
 from maicbf_env.policies import PolicyBase
 
 from .checkpoint import CheckpointError, check_layout, load_checkpoint, load_state, save_checkpoint
+from .ppo_config import PPOConfig
 from .train_reward import TaskReward, TrainReward
-from .training import TrainingRun, base_parser, evaluate, positive_float, positive_int, set_torch_threads
+from .training import TrainingRun, evaluate
 
 __all__ = ["RunningNorm", "ObsScale", "ValueNorm", "PPOConfig", "compute_gae", "ppo_update", "PPOTrainer", "PPOPolicy",
            "load_ppo_checkpoint",
@@ -141,53 +139,7 @@ class ValueNorm(nn.Module):
         return x * torch.sqrt(var) + mean
 
 
-# --------------------------------------------------------------------------- config and math
-@dataclass
-class PPOConfig:
-    """The PPO part of a method's config (MAPPO code defaults where it has one)."""
-
-    lr: float = 5e-4  # actor and critic (MAPPO: lr = critic_lr = 5e-4)
-    clip: float = 0.2
-    entropy_coef: float = 0.01
-    value_coef: float = 1.0
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    epochs: int = 10  # MAPPO's MPE scripts: ppo_epoch 10
-    minibatches: int = 4
-    max_grad_norm: float = 10.0
-    huber_delta: float = 10.0
-    value_norm: bool = True
-    # MAPPO's DiagGaussian starts at std 1 (log std 0): here one input limit, as actions are in
-    # units of the input limits.  (The residual variants were trained from std 0.2, log std -1.609.)
-    init_log_std: float = 0.0
-    adam_eps: float = 1e-5
-    # residual=False (the methods as published): the actor's Gaussian mean is the network alone, the
-    # tilt-rate commands learned from scratch.  residual=True is this project's variant
-    # ("mappo-residual", "informarl-residual"): the mean is the env's reference controller k(x)
-    # (saturated LQR to the next waypoint) plus the network, MA-CBF's controller structure.
-    residual: bool = False
-    # the training reward: "task" = InforMARL's navigation reward (train_reward.TaskReward: -distance
-    # to goal, +goal_reward within the reach tolerance, -collision_penalty per collision step; the
-    # faithful methods); "env" = the env's reward with the changes below (the residual variants)
-    reward: str = "task"
-    task_dist_weight: float = 1.0
-    task_goal_reward: float = 5.0  # InforMARL's goal_rew
-    task_collision_penalty: float = 5.0  # InforMARL's collision_rew
-    # ---- training-only reward changes (maicbf_env/learning/train_reward.py has the why and the
-    # measurements; benchmarks/results/archive/baselines_record.md, "Training reward and schedules"): the penalty per agent-step in
-    # collision (the env's is 1) and the progress term capped at the distance flown (in the maze an
-    # unfiltered agent earns whole cells of progress by flying through a wall).  Evaluation, the
-    # logged ``episode_return`` and every table use the env's own reward.
-    train_collision_penalty: float = 1.0
-    cap_progress: bool = False
-    collision_margin: float = 0.0  # metres: the penalty applies this far outside a collision too
-    # MAPPO's use_linear_lr_decay: lr linearly to 0 over the run (a curve that settles, not one that
-    # keeps moving at full step size)
-    lr_decay: bool = False
-    # keep out/iter_<k>.pt every this many iterations (0: none): the candidates of a held-out selection
-    snapshot_every: int = 0
-
-
+# --------------------------------------------------------------------------- math
 def compute_gae(rewards: torch.Tensor, values: torch.Tensor, next_values: torch.Tensor, ends: torch.Tensor,
                 gamma: float, lam: float) -> tuple[torch.Tensor, torch.Tensor]:
     """GAE over a (T, B) rollout.  ``next_values[t]`` is V(s_{t+1}) of the same episode (at a
@@ -327,7 +279,8 @@ class PPOTrainer(TrainingRun):
 
         self.method, self.cfg, self.build = method, cfg, build
         self.progress, self.command = progress, command
-        _check_config(cfg)
+        if hasattr(cfg, "__post_init__"):  # the config's own checks, again: it may have been changed since
+            cfg.__post_init__()
         torch.manual_seed(cfg.seed)
         # the E training scenes stepped as one batch (each scene is the parallel_env of its seed)
         self.venv = vector_env(cfg.n_envs, n_agents=cfg.n_agents, world=cfg.world, dynamics=cfg.dynamics,
@@ -544,30 +497,6 @@ class PPOTrainer(TrainingRun):
                          residual=self.cfg.residual)
 
 
-def _check_config(cfg) -> None:
-    """Bad training options -> ValueError naming the option (the CLI checks types; this the values)."""
-    for k in ("n_agents", "n_envs", "episode_steps", "total_steps", "epochs", "minibatches", "hidden",
-              "eval_agents", "eval_steps", "eval_seeds"):
-        v = getattr(cfg, k)
-        if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
-            raise ValueError(f"{k} must be a positive integer, got {v!r}")
-    checks = {"lr": cfg.lr > 0, "clip": 0 < cfg.clip < 1, "gamma": 0 < cfg.gamma <= 1,
-              "gae_lambda": 0 <= cfg.gae_lambda <= 1, "entropy_coef": cfg.entropy_coef >= 0,
-              "max_grad_norm": cfg.max_grad_norm > 0, "eval_every": cfg.eval_every >= 0,
-              "train_collision_penalty": cfg.train_collision_penalty >= 0,
-              "task_dist_weight": cfg.task_dist_weight >= 0, "task_goal_reward": cfg.task_goal_reward >= 0,
-              "task_collision_penalty": cfg.task_collision_penalty >= 0, "init_log_std": True}
-    for k, ok in checks.items():
-        if not (ok and math.isfinite(getattr(cfg, k))):
-            raise ValueError(f"{k}={getattr(cfg, k)!r} is out of range")
-    if cfg.reward not in ("task", "env"):
-        raise ValueError(f"reward must be 'task' or 'env', got {cfg.reward!r}")
-    if not isinstance(cfg.snapshot_every, (int, np.integer)) or cfg.snapshot_every < 0:
-        raise ValueError(f"snapshot_every must be an integer >= 0, got {cfg.snapshot_every!r}")
-    if cfg.world not in ("empty", "maze"):
-        raise ValueError(f"world must be 'empty' or 'maze', got {cfg.world!r}")
-
-
 def _flat_optimizer(opt: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
     """Adam state as a flat name -> tensor dict (weights-only checkpoints hold tensors, not objects)."""
     out = {}
@@ -609,66 +538,5 @@ def load_ppo_policy(method: str, build_fn, env, world: str, path, deterministic:
                      residual=bool(ckpt["config"].get("residual", False)))
 
 
-def add_ppo_options(p, cfg) -> None:
-    """Options the PPO baselines share on top of ``base_parser``."""
-    p.add_argument("--envs", type=positive_int, default=cfg.n_envs, help="parallel training envs")
-    p.add_argument("--episode-steps", type=positive_int, default=cfg.episode_steps, help="training episode length")
-    p.add_argument("--hidden", type=positive_int, default=cfg.hidden)
-    p.add_argument("--lr", type=positive_float, default=cfg.lr)
-    p.add_argument("--epochs", type=positive_int, default=cfg.epochs)
-    p.add_argument("--minibatches", type=positive_int, default=cfg.minibatches)
-    p.add_argument("--eval-agents", type=positive_int, default=None, help="agents in evaluations (default --agents)")
-    p.add_argument("--eval-steps", type=positive_int, default=cfg.eval_steps)
-    p.add_argument("--eval-seeds", type=positive_int, default=cfg.eval_seeds)
-    p.add_argument("--action", choices=["residual", "direct"], default="residual" if cfg.residual else "direct",
-                   help="direct: the network alone (default, the published method); residual: Gaussian centred "
-                        "on k(x) + network (this project's variant)")
-    p.add_argument("--reward", choices=["task", "env"], default=cfg.reward,
-                   help="task: InforMARL's navigation reward (default); env: the env's reward with the options below")
-    p.add_argument("--goal-reward", type=float, default=cfg.task_goal_reward, help="task reward: per step at the goal")
-    p.add_argument("--task-collision-penalty", type=float, default=cfg.task_collision_penalty,
-                   help="task reward: per agent-step in collision")
-    p.add_argument("--init-log-std", type=float, default=cfg.init_log_std,
-                   help="initial log std of the Gaussian, in input-limit units (MAPPO: 0)")
-    p.add_argument("--snapshot-every", type=int, default=cfg.snapshot_every,
-                   help="keep OUT/iter_<k>.pt every this many iterations (selection candidates; 0: none)")
-    p.add_argument("--entropy", type=float, default=cfg.entropy_coef, help="entropy bonus coefficient (>= 0)")
-    p.add_argument("--collision-penalty", type=float, default=cfg.train_collision_penalty,
-                   help="training-only penalty per agent-step in collision (the env's is 1; evaluation uses the env's)")
-    p.add_argument("--collision-margin", type=float, default=cfg.collision_margin,
-                   help="training-only: metres outside a collision where the collision penalty already applies")
-    p.add_argument("--cap-progress", action=argparse.BooleanOptionalAction, default=cfg.cap_progress,
-                   help="training-only: progress reward capped at the distance flown (no reward for wall tunnelling)")
-    p.add_argument("--lr-decay", action=argparse.BooleanOptionalAction, default=cfg.lr_decay,
-                   help="linear learning-rate decay to 0 over the run (MAPPO's use_linear_lr_decay)")
-    p.add_argument("--ship", default=None, help="also copy the final checkpoint (+ .json) to this path")
-
-
-def config_from_args(cls, args):
-    return cls(n_agents=args.agents, world=args.world, dynamics=args.dynamics, total_steps=args.steps,
-               seed=args.seed, eval_every=args.eval_every or 0, n_envs=args.envs,
-               episode_steps=args.episode_steps, hidden=args.hidden, lr=args.lr, epochs=args.epochs,
-               minibatches=args.minibatches, eval_agents=args.eval_agents or args.agents,
-               eval_steps=args.eval_steps, eval_seeds=args.eval_seeds, residual=args.action == "residual",
-               entropy_coef=args.entropy, train_collision_penalty=args.collision_penalty, lr_decay=args.lr_decay,
-               cap_progress=args.cap_progress, collision_margin=args.collision_margin, reward=args.reward,
-               task_goal_reward=args.goal_reward, task_collision_penalty=args.task_collision_penalty,
-               init_log_std=args.init_log_std, snapshot_every=args.snapshot_every)
-
-
-def run_cli(method: str, cls, train_fn, argv: list[str], default_steps: int) -> int:
-    p = base_parser(method, default_steps)
-    add_ppo_options(p, cls())
-    args = p.parse_args(argv)
-    set_torch_threads(args.threads)
-    cfg = config_from_args(cls, args)
-    command = f"maicbf train {method} " + " ".join(shlex.quote(a) for a in argv)
-    path = train_fn(cfg, out=args.out, resume=args.resume, progress=not args.quiet, command=command)
-    if args.ship:
-        dest = Path(args.ship)
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(path, dest)
-        shutil.copyfile(path.with_suffix(".json"), dest.with_suffix(".json"))
-        path = dest
-    print(f"{method}: checkpoint {path}  (log {Path(args.out) / 'log.csv'}, curve {Path(args.out) / 'curve.png'})")
-    return 0
+# the command line lives in ppo_cli.py (re-exported here)
+from .ppo_cli import run_cli  # noqa: E402

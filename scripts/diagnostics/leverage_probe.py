@@ -25,7 +25,7 @@ import torch
 
 import maicbf_env
 from maicbf_env.learning import ma_icbf_progress as mp
-from maicbf_env.learning.ma_icbf import MAICBFConfig, MAICBFPolicy
+from maicbf_env.learning.ma_icbf import FilteredProgressConfig, MAICBFConfig, MAICBFPolicy
 from maicbf_env.wrappers import FilterConfig, ICBFSafetyWrapper
 
 
@@ -38,8 +38,9 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     torch.set_num_threads(1)
-    cfg = MAICBFConfig(agents=a.n, world="maze", objective="filtered-progress", fp_paired=True, fp_horizon=a.horizon,
-                       fp_probe_frac=0.15, episode_steps=2000)
+    cfg = MAICBFConfig(agents=a.n, world="maze", objective="filtered-progress",
+                       filtered_progress=FilteredProgressConfig(paired=True, horizon=a.horizon, probe_frac=0.15),
+                       episode_steps=2000)
     env = ICBFSafetyWrapper(maicbf_env.parallel_env(n_agents=a.n, world="maze", max_steps=2000), config=FilterConfig())
     sw = env.unwrapped.swarm
     pol = MAICBFPolicy(sw.layout, sw.model, cfg, sw.config.agent_radius)
