@@ -166,6 +166,14 @@ def in_range(cfg, name: str, lo: float, hi: float, lo_open: bool = False, hi_ope
 
 
 # ---------------------------------------------------------------------- the command line
+class _Switch(argparse.BooleanOptionalAction):
+    """``--x`` / ``--no-x``, its help as given (Python 3.10's version appends the default itself)."""
+
+    def __init__(self, *args, help=None, **kwargs):
+        super().__init__(*args, help=help, **kwargs)
+        self.help = help
+
+
 @dataclasses.dataclass
 class Leaf:
     path: tuple  # field names from the top config down
@@ -248,7 +256,7 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls: type, *, defaults
             shown = next((k for k, v in values.items() if v == default), default)
             kw["default"] = shown
         elif tp is bool:
-            kw["action"] = argparse.BooleanOptionalAction
+            kw["action"] = _Switch
         elif typing.get_origin(tp) is tuple:
             args = typing.get_args(tp)
             if len(args) == 2 and args[1] is Ellipsis:
