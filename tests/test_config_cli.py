@@ -23,6 +23,8 @@ from maicbf_env.learning.losses import ICBFLossConfig
 from maicbf_env.learning.ma_icbf import (ConventionConfig, ESConfig, FilteredProgressConfig, MAICBFConfig,
                                          train_cli)
 from maicbf_env.learning.ma_icbf_config import LEGACY_KEYS
+from maicbf_env.learning.ppo_config import LEGACY_KEYS as PPO_LEGACY_KEYS
+from maicbf_env.learning.ppo_config import EnvRewardConfig, TaskRewardConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -82,6 +84,8 @@ SAME_ERROR = [
     (_mappo_cli, ["--envs", "0"], lambda: MAPPOConfig(n_envs=0)),
     (_mappo_cli, ["--world", "forest"], lambda: MAPPOConfig(world="forest")),
     (_mappo_cli, ["--entropy", "-1"], lambda: MAPPOConfig(entropy_coef=-1.0)),
+    (_mappo_cli, ["--goal-reward", "-1"], lambda: MAPPOConfig(task_reward=TaskRewardConfig(goal_reward=-1.0))),
+    (_mappo_cli, ["--collision-margin", "-0.1"], lambda: EnvRewardConfig(collision_margin=-0.1)),
     (_informarl_cli, ["--no-gnn-average-heads", "--gnn-dim", "16", "--gnn-heads", "3"],
      lambda: InforMARLConfig(gnn_average_heads=False, gnn_dim=16, gnn_heads=3)),
 ]
@@ -120,8 +124,9 @@ def test_the_flags_the_docs_use_keep_their_names():
             "--fp-speed", "--fp-paired", "--convention", "--convention-goal-heading", "--init-certificate",
             "--zero-init", "--eval-every", "--area-size"} <= flags
     ppo = {flag_of(lf.cls, lf.field.name) for lf in config_leaves(InforMARLConfig)}
+    ppo |= {a for lf in config_leaves(InforMARLConfig) for a in lf.field.metadata["maicbf_cli"]["aliases"]}
     assert {"--agents", "--steps", "--envs", "--entropy", "--collision-penalty", "--goal-reward", "--action",
-            "--cap-progress", "--lr-decay", "--snapshot-every"} <= ppo
+            "--cap-progress", "--lr-decay", "--snapshot-every", "--task-collision-penalty", "--reward"} <= ppo
 
 
 def test_the_command_line_defaults_are_the_config_defaults():
@@ -134,7 +139,10 @@ def test_the_command_line_defaults_are_the_config_defaults():
     p = ppo_cli.parser("mappo", MAPPOConfig)
     cfg = build_config(MAPPOConfig, p.parse_args(["--action", "residual", "--agents", "4", "--cap-progress"]), p,
                        overrides={"eval_agents": 4})
-    assert cfg.residual is True and cfg.n_agents == 4 and cfg.cap_progress is True
+    assert cfg.residual is True and cfg.n_agents == 4 and cfg.env_reward.cap_progress is True
+    cfg = build_config(MAPPOConfig, p.parse_args(["--goal-reward", "2", "--collision-penalty", "3"]), p,
+                       overrides={"eval_agents": 8})  # the older flag names
+    assert cfg.task_reward.goal_reward == 2.0 and cfg.env_reward.collision_penalty == 3.0
 
 
 def test_nested_options_reach_their_groups():
@@ -156,8 +164,27 @@ def test_config_dict_config_round_trip():
     d = json.loads(json.dumps(cfg.as_dict()))  # as a checkpoint's JSON stores it
     assert d["es"]["sigma"] == 0.05 and d["convention"]["kind"] == "spread"
     assert MAICBFConfig.from_dict(d) == cfg
-    for c in (MAPPOConfig(n_agents=3, residual=True), InforMARLConfig(gnn_heads=2, reward="env")):
-        assert from_dict(type(c), json.loads(json.dumps(asdict(c)))) == c
+    for c in (MAPPOConfig(n_agents=3, residual=True), InforMARLConfig(gnn_heads=2, reward="env", env_reward=
+                                                                       EnvRewardConfig(cap_progress=True))):
+        d = json.loads(json.dumps(asdict(c)))
+        assert from_dict(type(c), d) == c and type(c).from_dict(d) == c
+
+
+@pytest.mark.parametrize("method", ["mappo", "informarl"])
+def test_old_flat_ppo_dicts_load_into_the_reward_groups(method):
+    cls = MAPPOConfig if method == "mappo" else InforMARLConfig
+    metas = sorted((ROOT / "maicbf_env" / "checkpoints").glob(f"{method}*.json"))
+    assert metas
+    for meta in metas:
+        flat = json.loads(meta.read_text())["config"]
+        cfg = cls.from_dict(flat)
+        nested = cfg.as_dict()
+        for key, value in flat.items():
+            if key in PPO_LEGACY_KEYS:
+                group_, name = PPO_LEGACY_KEYS[key].split(".")
+                assert nested[group_][name] == value, (meta.name, key)
+            else:
+                assert nested[key] == value, (meta.name, key)
 
 
 def test_old_flat_dicts_load_into_the_groups():

@@ -287,12 +287,13 @@ class PPOTrainer(TrainingRun):
                                max_steps=cfg.episode_steps, autoreset=False)
         # the training reward: the env's with the training-only changes of the config (per row)
         if getattr(cfg, "reward", "env") == "task":
-            self.train_reward = TaskReward(self.venv, float(cfg.task_dist_weight), float(cfg.task_goal_reward),
-                                           float(cfg.task_collision_penalty))
+            tr = cfg.task_reward
+            self.train_reward = TaskReward(self.venv, float(tr.dist_weight), float(tr.goal_reward),
+                                           float(tr.collision_penalty))
         else:
-            self.train_reward = TrainReward(self.venv, float(getattr(cfg, "train_collision_penalty", 1.0)),
-                                            bool(getattr(cfg, "cap_progress", False)),
-                                            float(getattr(cfg, "collision_margin", 0.0)))
+            er = cfg.env_reward
+            self.train_reward = TrainReward(self.venv, float(er.collision_penalty), bool(er.cap_progress),
+                                            float(er.collision_margin))
         base = self.venv.unwrapped
         self.layout = base.layout
         self.model = base.swarm.model

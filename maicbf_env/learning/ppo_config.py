@@ -1,18 +1,55 @@
 """The PPO part of the on-policy baselines' configs (MAPPO, InforMARL), checked on construction.
 
 Each field is also a ``maicbf train mappo|informarl`` option (``maicbf_env/config_cli.py``); the
-method's config (``baselines/mappo.py``'s ``MAPPOConfig``) adds the run's fields.
+method's config (``baselines/mappo.py``'s ``MAPPOConfig``) adds the run's fields.  The training
+reward's settings are two groups, ``task_reward`` (``--task-*``) and ``env_reward``
+(``--collision-penalty``, ``--cap-progress``, ``--collision-margin``); ``from_dict`` reads the flat
+keys of older checkpoints (``task_goal_reward``, ``train_collision_penalty``, ...).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from maicbf_env.config_cli import finite, in_range, non_negative, non_negative_int, one_of, option, positive, positive_int
+from maicbf_env.config_cli import (finite, from_dict, group, in_range, non_negative, non_negative_int, one_of, option,
+                                   positive, positive_int, require, to_dict)
 
-__all__ = ["PPOConfig", "REWARDS"]
+__all__ = ["PPOConfig", "TaskRewardConfig", "EnvRewardConfig", "REWARDS"]
 
 REWARDS = ("task", "env")
+
+
+@dataclass
+class TaskRewardConfig:
+    """InforMARL's navigation reward (``reward="task"``, ``train_reward.TaskReward``)."""
+
+    cli_prefix = "task"
+    dist_weight: float = option(1.0, help="weight of the distance to the goal")
+    goal_reward: float = option(5.0, aliases=("--goal-reward",), help="per step at the goal (InforMARL's goal_rew)")
+    collision_penalty: float = option(5.0, help="per agent-step in collision (InforMARL's collision_rew)")
+
+    def __post_init__(self):
+        non_negative(self, "dist_weight", "goal_reward", "collision_penalty")
+
+
+@dataclass
+class EnvRewardConfig:
+    """Training-only changes to the env's reward (``reward="env"``, ``train_reward.TrainReward``;
+    that module has the why and the measurements, benchmarks/results/archive/baselines_record.md,
+    "Training reward and schedules"): the penalty per agent-step in collision (the env's is 1), a
+    margin outside collisions, and the progress term capped at the distance flown (in the maze an
+    unfiltered agent earns whole cells of progress by flying through a wall).  Evaluation, the logged
+    ``episode_return`` and every table use the env's own reward."""
+
+    cli_prefix = ""
+    collision_penalty: float = option(1.0, help="penalty per agent-step in collision (the env's is 1)")
+    cap_progress: bool = option(False, help="progress capped at the distance flown (no reward for wall tunnelling)")
+    collision_margin: float = option(0.0, help="metres outside a collision where the collision penalty already "
+                                               "applies")
+
+    def __post_init__(self):
+        non_negative(self, "collision_penalty", "collision_margin")
+        one_of(self, "cap_progress", (False, True))
 
 
 @dataclass
@@ -43,27 +80,13 @@ class PPOConfig:
                                  "k(x) + network (this project's variant)")
     # the training reward: "task" = InforMARL's navigation reward (train_reward.TaskReward: -distance
     # to goal, +goal_reward within the reach tolerance, -collision_penalty per collision step; the
-    # faithful methods); "env" = the env's reward with the changes below (the residual variants)
+    # faithful methods); "env" = the env's reward with the training-only changes of ``env_reward``
+    # (the residual variants)
     reward: str = option("task", choices=REWARDS,
-                         help="task: InforMARL's navigation reward; env: the env's reward with the training-only "
-                              "changes (--collision-penalty, --cap-progress, --collision-margin)")
-    task_dist_weight: float = option(1.0, help="task reward: weight of the distance to the goal")
-    task_goal_reward: float = option(5.0, flag="--goal-reward", help="task reward: per step at the goal "
-                                                                     "(InforMARL's goal_rew)")
-    task_collision_penalty: float = option(5.0, help="task reward: per agent-step in collision (InforMARL's "
-                                                     "collision_rew)")
-    # ---- training-only reward changes (maicbf_env/learning/train_reward.py has the why and the
-    # measurements; benchmarks/results/archive/baselines_record.md, "Training reward and schedules"): the penalty per agent-step in
-    # collision (the env's is 1) and the progress term capped at the distance flown (in the maze an
-    # unfiltered agent earns whole cells of progress by flying through a wall).  Evaluation, the
-    # logged ``episode_return`` and every table use the env's own reward.
-    train_collision_penalty: float = option(1.0, flag="--collision-penalty",
-                                            help="env reward: training-only penalty per agent-step in collision (the "
-                                                 "env's is 1; evaluation uses the env's)")
-    cap_progress: bool = option(False, help="env reward: progress capped at the distance flown (no reward for wall "
-                                            "tunnelling)")
-    collision_margin: float = option(0.0, help="env reward: metres outside a collision where the collision penalty "
-                                               "already applies")
+                         help="task: InforMARL's navigation reward (--task-*); env: the env's reward with the "
+                              "training-only changes (--collision-penalty, --cap-progress, --collision-margin)")
+    task_reward: TaskRewardConfig = group(TaskRewardConfig, "reward task: InforMARL's navigation reward")
+    env_reward: EnvRewardConfig = group(EnvRewardConfig, "reward env: the env's reward, changed for training only")
     # MAPPO's use_linear_lr_decay: lr linearly to 0 over the run (a curve that settles, not one that
     # keeps moving at full step size)
     lr_decay: bool = option(False, help="linear learning-rate decay to 0 over the run (MAPPO's use_linear_lr_decay)")
@@ -76,11 +99,28 @@ class PPOConfig:
         in_range(self, "clip", 0.0, 1.0, lo_open=True, hi_open=True)
         in_range(self, "gamma", 0.0, 1.0, lo_open=True)
         in_range(self, "gae_lambda", 0.0, 1.0)
-        non_negative(self, "entropy_coef", "value_coef", "task_dist_weight", "task_goal_reward",
-                     "task_collision_penalty", "train_collision_penalty", "collision_margin")
+        non_negative(self, "entropy_coef", "value_coef")
         finite(self, "init_log_std")
         positive_int(self, "epochs", "minibatches")
         non_negative_int(self, "snapshot_every")
         one_of(self, "reward", REWARDS)
-        for name in ("value_norm", "residual", "cap_progress", "lr_decay"):
+        for name in ("value_norm", "residual", "lr_decay"):
             one_of(self, name, (False, True))
+        for name, cls in (("task_reward", TaskRewardConfig), ("env_reward", EnvRewardConfig)):
+            require(isinstance(getattr(self, name), cls),
+                    f"{type(self).__name__}.{name} must be a {cls.__name__}, got {type(getattr(self, name)).__name__}")
+
+    def as_dict(self) -> dict:
+        return to_dict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict):
+        """A stored config: this format (the reward groups nested) or the flat one of older checkpoints."""
+        return from_dict(cls, d, legacy=LEGACY_KEYS)
+
+
+# the flat keys of older checkpoints -> their place in the groups
+LEGACY_KEYS = {"task_dist_weight": "task_reward.dist_weight", "task_goal_reward": "task_reward.goal_reward",
+               "task_collision_penalty": "task_reward.collision_penalty",
+               "train_collision_penalty": "env_reward.collision_penalty", "cap_progress": "env_reward.cap_progress",
+               "collision_margin": "env_reward.collision_margin"}
