@@ -167,7 +167,7 @@ def in_range(cfg, name: str, lo: float, hi: float, lo_open: bool = False, hi_ope
 
 # ---------------------------------------------------------------------- the command line
 class _Switch(argparse.BooleanOptionalAction):
-    """``--x`` / ``--no-x``, its help as given (Python 3.10's version appends the default itself)."""
+    """``--x`` / ``--no-x`` with its help as given (some Python versions append the default themselves)."""
 
     def __init__(self, *args, help=None, **kwargs):
         super().__init__(*args, help=help, **kwargs)
