@@ -28,7 +28,8 @@ SOURCES = {"maicbf_env": ROOT / "maicbf_env", "maicbf_env.wrappers": ROOT / "wra
 LAYERS = [
     # 0: the model of the world; small leaf helpers
     ["maicbf_env.dynamics", "maicbf_env.worlds", "maicbf_env.wall_index", "maicbf_env.floor_plans",
-     "maicbf_env.box_geometry", "maicbf_env._kernels", "maicbf_env.utils", "maicbf_env.io", "maicbf_env.argtypes"],
+     "maicbf_env.box_geometry", "maicbf_env._kernels", "maicbf_env.utils", "maicbf_env.io", "maicbf_env.argtypes",
+     "maicbf_env.config_cli"],
     # 1: observations, metrics, the batched core, pictures
     ["maicbf_env.obs", "maicbf_env.metrics", "maicbf_env.swarm", "maicbf_env.swarm_config", "maicbf_env.step_rules",
      "maicbf_env.neighbours", "maicbf_env.scene_worlds", "maicbf_env.scenes", "maicbf_env.render"],
