@@ -38,3 +38,24 @@ def test_a_tiny_vector_run_trains_both_networks_and_writes_a_loadable_checkpoint
 def test_cli_rejects_bad_sizes(tmp_path):
     with pytest.raises(SystemExit):
         main(["--envs", "0", "--out", str(tmp_path)])
+
+
+def test_the_controller_activation_is_an_option_stored_in_the_checkpoint(tmp_path):
+    """activation="tanh" builds Tanh hidden layers (same parameter layout as relu), the log reports
+    how many of the last hidden units respond, and the checkpoint restores the activation; an
+    unknown activation is refused by the config, from Python and from the command line alike."""
+    cfg = MAICBFConfig(agents=4, world="empty", steps=20, batch=32, update_every=1, eval_every=10, episode_steps=20,
+                       collect_safety="mpc-icbf", point_hidden=(8, 16), hidden=(16, 16), area_size=4.0,
+                       activation="tanh")
+    pol = train_vector(cfg, tmp_path, num_envs=2, progress=False)
+    assert any(isinstance(m, torch.nn.Tanh) for m in pol.controller.head)
+    header, *rows = (tmp_path / "log.csv").read_text().splitlines()
+    col = header.split(",").index("head_units_alive")
+    assert all(0.0 <= float(r.split(",")[col]) <= 1.0 for r in rows)
+    back = load_policy(path=tmp_path / "final.pt")
+    assert back.cfg.activation == "tanh" and any(isinstance(m, torch.nn.Tanh) for m in back.controller.head)
+    assert load_policy(m=16).cfg.activation == "relu"  # checkpoints from before the option: relu
+    with pytest.raises(ValueError, match="activation"):
+        MAICBFConfig(activation="sigmoid")
+    with pytest.raises(SystemExit):
+        main(["--activation", "sigmoid", "--out", str(tmp_path)])
