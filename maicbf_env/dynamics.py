@@ -106,6 +106,17 @@ class LinearModel:
         return len(self.pos_idx)
 
     @property
+    def envelope_input_index(self) -> np.ndarray:
+        """(q,) the one input component each envelope row of E B depends on."""
+        return self._env_input_index
+
+    @property
+    def envelope_input_gain(self) -> np.ndarray:
+        """(q,) that row's gain |(E B)[row, index]| (> 0): the next state's envelope value moves by
+        gain * u_index."""
+        return self._env_input_gain
+
+    @property
     def v_max(self) -> float:
         return float(self._v_max)
 
@@ -394,6 +405,17 @@ class QuadrotorModel(LinearModel):
         v_nom = self.nominal_speed * V
         self._e_max_xy = v_nom * self._K3[1] / self._K3[0]
         self._e_max_z = v_nom * self._K2[1] / self._K2[0]
+
+    @property
+    def e_max_xy(self) -> float:
+        """The nominal controller's horizontal position-error saturation (m): larger errors are scaled
+        down to it, the error whose LQR equilibrium speed is the nominal cruise speed."""
+        return self._e_max_xy
+
+    @property
+    def e_max_z(self) -> float:
+        """The same saturation for the vertical axis (m)."""
+        return self._e_max_z
 
     def nominal(self, err: np.ndarray, x: np.ndarray) -> np.ndarray:
         e_xy = err[:, :2]
