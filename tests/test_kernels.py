@@ -165,7 +165,7 @@ def test_compiled_margins_match_plan_margins():
     """The compiled path's agent-major margins = BackupPlan.margins (positions, both scales, and
     the per-scale margins of PlanMargins.at), on a swarm state with random deviation boxes."""
     from maicbf_env.wrappers.safety.plan import TRUST_SCALES
-    from maicbf_env.wrappers.safety.rows import _agent_major_margins
+    from maicbf_env.wrappers.safety.numba_backend import agent_major_margins
 
     env = ICBFSafetyWrapper(maicbf_env.parallel_env(n_agents=300, world="maze", max_steps=10**6))
     env.reset(seed=2)
@@ -176,7 +176,7 @@ def test_compiled_margins_match_plan_margins():
     x[:, sw.model.vel_idx] = rng.uniform(-0.2, 0.2, (sw.n, len(sw.model.vel_idx)))
     du = rng.uniform(0, 1, (sw.n, sw.model.input_dim)) * sw.model.u_limit
     ref = fk.plan.margins(x, du)
-    mg = _agent_major_margins(fk.rows._maps, x, du)
+    mg = agent_major_margins(fk.backend.plan_maps, x, du)
     S = len(fk.plan.samples)
     pos = mg.pos.reshape(sw.n, -1, S).transpose(1, 2, 0)  # (d, S, N) like ref.positions
     np.testing.assert_allclose(pos, np.stack(ref.positions), rtol=0, atol=TOL)
@@ -220,7 +220,7 @@ def test_grid_pairs_match_the_tree(n, side, radius, dim):
     with pairs at exactly the radius and on cell edges)."""
     from scipy.spatial import cKDTree
 
-    from maicbf_env.wrappers.safety.rows import _sorted_pairs
+    from maicbf_env.wrappers.safety.numpy_backend import sorted_pairs
 
     rng = np.random.default_rng(n)
     p = rng.uniform(0, side, (n, dim))
@@ -228,7 +228,7 @@ def test_grid_pairs_match_the_tree(n, side, radius, dim):
     p[10:20] = p[:10]
     p[10:20, 0] += radius
     i, j = kernels.grid_pairs(p, radius)
-    ri, rj = _sorted_pairs(cKDTree(p), radius)
+    ri, rj = sorted_pairs(cKDTree(p), radius)
     assert len(ri) > 0
     np.testing.assert_array_equal(i, ri)
     np.testing.assert_array_equal(j, rj)

@@ -48,7 +48,7 @@ class RowTap:
 
         self.kernels, self.rows_mod, self.drop = kernels, rows, drop
         self.orig = (kernels.pair_rows, kernels.wall_rows, kernels.plane_rows)
-        self.orig_build = rows.ConstraintBuilder._build_compiled
+        self.orig_build = rows.ConstraintBuilder.build
         self.kind_of_row = np.zeros(0, np.int8)
         self.brake_kind = None
         self.viol = None
@@ -100,7 +100,7 @@ class RowTap:
             return out
 
         K.pair_rows, K.wall_rows, K.plane_rows = pair_rows, wall_rows, plane_rows
-        self.rows_mod.ConstraintBuilder._build_compiled = build
+        self.rows_mod.ConstraintBuilder.build = build
 
         from maicbf_env.wrappers.safety.filter import SafetyFilter
 
@@ -123,7 +123,7 @@ class RowTap:
         from maicbf_env.wrappers.safety.filter import SafetyFilter
 
         self.kernels.pair_rows, self.kernels.wall_rows, self.kernels.plane_rows = self.orig
-        self.rows_mod.ConstraintBuilder._build_compiled = self.orig_build
+        self.rows_mod.ConstraintBuilder.build = self.orig_build
         SafetyFilter._violated = self.orig_violated
 
 

@@ -12,6 +12,9 @@ One call (the argument is in ``docs/safety.md``):
 3. The agents whose clipped proposal violates a row are solved: ``mpc-icbf`` in closed form on the
    aggregated constraint, ``nn+mpc`` by one exact QP each (``solvers.py``).
 4. Deadlock momentum shifts the proposal of stuck agents before step 3 (``momentum.py``).
+
+Each section runs on the filter's backend (``backends.py``), chosen once from ``FilterConfig.kernels``:
+``NumbaBackend`` (compiled kernels) or ``NumpyBackend`` (whole-array numpy), the same answers to rounding.
 """
 
 from __future__ import annotations
@@ -22,10 +25,9 @@ import warnings
 import numpy as np
 from scipy.spatial import cKDTree
 
-from . import kernels
+from .backends import FilterBackend, make_backend
 from .config import REPORT_KEYS, FilterConfig
 from .momentum import DeadlockMomentum
-from .numerics import group_norms
 from .plan import BackupPlan, backup_horizon
 from .protocols import FilterModel, FilterWorld
 from .rows import ConstraintBuilder, Constraints
@@ -72,19 +74,19 @@ class SafetyFilter:
             warnings.warn(msg + ": the no-collision guarantee does NOT hold", stacklevel=2)
         self.short_sensing = self.sensing_radius < need
         self.required_sensing_radius = float(need)
-        self.use_kernels = kernels.resolve(cfg.kernels)
-        if self.use_kernels:
-            kernels.warm_up()  # compile / load the kernels here, not inside the first filtered step
-        # the command box and the finish in one kernel pass each (a linear model that does not
-        # override its maps); else the numpy expressions below
-        self._box = kernels.LinearBox.of(model) if self.use_kernels else None
-        self.rows = ConstraintBuilder(model, self.plan, self.agent_radius, self.sensing_radius,
-                                      cfg.collision_prediction, cfg.feasibility_tolerance, self.use_kernels)
+        self.backend: FilterBackend = make_backend(cfg.kernels, model, self.plan)
+        self.rows = ConstraintBuilder(model, self.plan, self.backend, self.agent_radius, self.sensing_radius,
+                                      cfg.collision_prediction, cfg.feasibility_tolerance)
         self.momentum = DeadlockMomentum(model, cfg.momentum_gamma, cfg.momentum_eta, cfg.momentum_eps,
                                          cfg.momentum_window, self.reach_tolerance, kind=cfg.momentum,
                                          parked_turn=cfg.momentum_parked_turn, memory=cfg.momentum_memory)
         self.world = None
         self.reset(world, 0)
+
+    @property
+    def use_kernels(self) -> bool:
+        """True when the backend is the compiled kernels (``FilterConfig.kernels`` resolved)."""
+        return self.backend.compiled
 
     @property
     def horizon(self) -> int:
@@ -147,38 +149,17 @@ class SafetyFilter:
             self.counters["steps"] += 1
             return u_des.copy(), rep
 
-        if self._box is not None:
-            lo, hi, bad_env, u_b_safe, L, U, delta_des = kernels.filter_setup(
-                self._box, x, u_des, self._u_prev, cfg.input_mode == "icbf", cfg.icbf_alpha)
-        else:
-            u_b = model.backup(x)
-            lo, hi = model.envelope_input_box(x)
-            bad_env = ~model.in_envelope(x) | np.any(lo > hi + 1e-12, axis=1)
-            if cfg.input_mode == "icbf":
-                lo, hi = self._icbf_box(lo, hi, u_b)
-            # outside the envelope the guarantee does not hold: brake as hard as the limits allow
-            lo = np.where(bad_env[:, None], -model.u_limit, lo)
-            hi = np.where(bad_env[:, None], model.u_limit, hi)
-            u_b_safe = np.clip(u_b, lo, hi)
-            L, U = lo - u_b_safe, hi - u_b_safe
-            delta_des = u_des - u_b_safe
+        backend = self.backend
+        lo, hi, bad_env, u_b_safe, L, U, delta_des = backend.command_box(x, u_des, self._u_prev,
+                                                                         cfg.input_mode == "icbf", cfg.icbf_alpha)
         if cfg.deadlock_momentum:
             delta_des = delta_des + self.momentum.offset(x)
 
         t1 = time.perf_counter()
-        if tree is None and not self.use_kernels and (N > 1 or cfg.deadlock_momentum):
-            # shared by the pair query and the momentum (the kernels find the pairs on a grid, and
-            # the momentum builds a tree only when an agent is stuck)
-            tree = cKDTree(x[:, model.pos_idx])
+        tree = backend.position_tree(x, tree, cfg.deadlock_momentum)
         con = self.constraints(x, L, U, tree)
         # trust region: the margins were sized for |delta| <= scale * du_full
-        if self._box is not None:
-            L, U, delta = kernels.trust_box(L, U, con.scale, delta_des)
-        else:
-            du_full = np.maximum(np.abs(L), np.abs(U))
-            L = np.maximum(L, -con.scale[:, None] * du_full)
-            U = np.minimum(U, con.scale[:, None] * du_full)
-            delta = np.clip(delta_des, L, U)
+        L, U, delta = backend.trust_box(L, U, con.scale, delta_des)
         t2 = time.perf_counter()
         brake = con.brake | bad_env
         rep["assumption_violated"] = bad_env | con.unsafe_now
@@ -199,7 +180,7 @@ class SafetyFilter:
                                                     iterations=cfg.sqp_iterations,
                                                     tolerance=cfg.feasibility_tolerance,
                                                     fallback_solver=cfg.fallback_qp_solver,
-                                                    compiled=self.use_kernels)
+                                                    sqp=backend.aggregated_sqp)
                 else:
                     delta, exact = solve_exact(delta, delta_des, L, U, rows, trig, cfg.qp_solver,
                                                cfg.feasibility_tolerance)
@@ -208,22 +189,9 @@ class SafetyFilter:
         # lies within the limits, and rounding in u_b + delta must not step out of it (the limits
         # are promised bit-exactly; the rows absorb one ulp: their requirements carry the
         # feasibility tolerance)
-        if self._box is not None:
-            u, delta, brake, corr, modified = kernels.filter_finish(delta, brake, rows, cfg.feasibility_tolerance,
-                                                                    L, U, lo, hi, model.u_limit, u_b_safe, u_des)
-            t3 = time.perf_counter()
-        else:
-            delta = np.where(brake[:, None], 0.0, delta)
-            fail = ~np.isfinite(delta).all(axis=1)
-            if len(rows.agent):
-                fail |= self._violated(rows, delta)
-            if fail.any():
-                delta[fail] = 0.0
-                brake |= fail
-            u = np.clip(np.clip(u_b_safe + np.clip(delta, L, U), lo, hi), -model.u_limit, model.u_limit)
-            t3 = time.perf_counter()
-            corr = group_norms(u - u_des, m)[:, 0]  # = np.linalg.norm(u - u_des, axis=1)
-            modified = corr > 1e-9
+        u, delta, brake, corr, modified = backend.finish(delta, brake, rows, cfg.feasibility_tolerance, L, U, lo, hi,
+                                                         u_b_safe, u_des)
+        t3 = time.perf_counter()
 
         self._u_prev = u.copy()
         rep["correction"] = corr
@@ -264,25 +232,10 @@ class SafetyFilter:
         return out
 
     def _violated(self, rows, delta):
-        """Agents with a row violated by more than the tolerance (kernels: one pass, no temporaries)."""
-        tol = self.config.feasibility_tolerance
-        return kernels.rows_violated(rows, delta, tol) if self.use_kernels else rows.violated(delta, tol)
+        """Agents with a row violated by more than the tolerance (the trigger test)."""
+        return self.backend.violated(rows, delta, self.config.feasibility_tolerance)
 
     def constraints(self, x: np.ndarray, L: np.ndarray, U: np.ndarray, tree: cKDTree | None = None) -> Constraints:
         """The rows, trust scale, brake set, unsafe agents and barrier values for states x and the
         deviation box [L, U] (before the trust region), as ``filter`` computes them."""
         return self.rows.build(x, L, U, tree)
-
-    # ------------------------------------------------------------------ input ICBF
-    def _icbf_box(self, lo, hi, u_b):
-        """Discrete integral CBF on each command component: h = u_max - |u| decays at most by
-        (1 - alpha) per step, so commands approach the limits gradually.  The backup input is kept
-        admissible (safety first): the box is widened to contain it when needed."""
-        a = self.config.icbf_alpha
-        umax = self.model.u_limit
-        bound = umax - (1.0 - a) * (umax - np.abs(self._u_prev))
-        lo2 = np.maximum(lo, -bound)
-        hi2 = np.minimum(hi, bound)
-        lo2 = np.minimum(lo2, np.maximum(u_b, lo))
-        hi2 = np.maximum(hi2, np.minimum(u_b, hi))
-        return lo2, hi2

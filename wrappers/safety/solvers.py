@@ -22,7 +22,7 @@ import numpy as np
 from .numerics import sum_lanes
 from .rows import ConstraintRows
 
-__all__ = ["project_halfspace_box", "solve_aggregated", "solve_exact", "solve_qp_exact", "PROXQP_SETTINGS"]
+__all__ = ["project_halfspace_box", "aggregated_sqp", "solve_aggregated", "solve_exact", "solve_qp_exact", "PROXQP_SETTINGS"]
 
 
 # --------------------------------------------------------------------------- closed form
@@ -114,27 +114,17 @@ class _AgentMajorRows:
 
 
 # --------------------------------------------------------------------------- aggregated SQP
-def solve_aggregated(delta, delta_des, L, U, rows: ConstraintRows, which, *, beta: float, iterations: int,
-                     tolerance: float, fallback_solver: str, compiled: bool = False):
-    """Closed-form MPC-ICBF on the log-sum-exp aggregate for the agents in ``which``, then the
-    exact check; the few that still violate an original row get the exact QP.  ``compiled``: the
-    SQP runs agent by agent in ``kernels.sqp_aggregated`` (the same arithmetic).
-    Returns (delta, exact (N,) bool)."""
-    agents = np.nonzero(which)[0]
-    if compiled:
-        from .kernels import agent_major_rows, sqp_aggregated
-
-        normal, bound, starts = agent_major_rows(rows, agents, len(delta))
-        x, gfin = sqp_aggregated(normal, bound, starts, delta_des[agents], L[agents], U[agents], delta[agents], beta,
-                                 iterations)
-        return _finish_aggregated(delta, delta_des, L, U, rows, agents, x, gfin < -tolerance, fallback_solver,
-                                  tolerance)
-    sub = _AgentMajorRows(rows, agents, len(delta))
+def aggregated_sqp(rows: ConstraintRows, agents, n_total: int, delta_des, L, U, delta, beta: float, iterations: int):
+    """The log-sum-exp SQP for ``agents`` (T,) of the ``n_total``: ``delta_des``, ``L``, ``U`` and the
+    start point ``delta`` are their (T, m) rows.  Each iteration linearises the aggregate at the
+    iterate and projects onto that half-space in the box, in closed form.  Returns (x (T, m), the
+    smallest row value a . x - b of each agent)."""
+    sub = _AgentMajorRows(rows, agents, n_total)
     li, starts = sub.local, sub.starts[:-1]
     normalT = np.ascontiguousarray(sub.normal.T)
     bound = sub.bound
-    box = _ComponentBox(delta_des[agents], L[agents], U[agents])
-    xk = np.ascontiguousarray(delta[agents].T)  # iterate, component-major (m, T)
+    box = _ComponentBox(delta_des, L, U)
+    xk = np.ascontiguousarray(delta.T)  # iterate, component-major (m, T)
 
     def row_values(xk):  # a . delta - b per row
         return sum_lanes(list(normalT * xk[:, li])) - bound
@@ -149,8 +139,21 @@ def solve_aggregated(delta, delta_des, L, U, rows: ConstraintRows, which, *, bet
         gradT = np.add.reduceat(normalT * w, starts, axis=1)  # (m, T)
         # softmin(delta) ~ soft + grad.(delta - dk) >= 0
         xk, _ = box.project(gradT, sum_lanes(list(gradT * xk)) - soft)
-    fail = np.minimum.reduceat(row_values(xk), starts) < -tolerance
-    return _finish_aggregated(delta, delta_des, L, U, rows, agents, xk.T, fail, fallback_solver, tolerance)
+    return xk.T, np.minimum.reduceat(row_values(xk), starts)
+
+
+def solve_aggregated(delta, delta_des, L, U, rows: ConstraintRows, which, *, beta: float, iterations: int,
+                     tolerance: float, fallback_solver: str, sqp=aggregated_sqp):
+    """Closed-form MPC-ICBF on the log-sum-exp aggregate for the agents in ``which``, then the
+    exact check; the few that still violate an original row get the exact QP.  ``sqp``: the SQP
+    (``aggregated_sqp``'s arguments and answer; the filter passes its backend's, which for the
+    compiled kernels runs agent by agent in ``kernels.sqp_aggregated``, the same arithmetic).
+    Returns (delta, exact (N,) bool)."""
+    agents = np.nonzero(which)[0]
+    x, smallest = sqp(rows, agents, len(delta), delta_des[agents], L[agents], U[agents], delta[agents], beta,
+                      iterations)
+    return _finish_aggregated(delta, delta_des, L, U, rows, agents, x, smallest < -tolerance, fallback_solver,
+                              tolerance)
 
 
 def _finish_aggregated(delta, delta_des, L, U, rows, agents, x, fail, fallback_solver, tolerance):
