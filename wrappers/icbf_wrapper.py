@@ -98,7 +98,7 @@ class ICBFSafetyWrapper(BaseParallelWrapper):
         ``MAICBFPolicy.momentum_gradient``; ``rollout`` sets it)."""
         if fn is not None and not callable(fn):
             raise TypeError("set_momentum_gradient needs a callable () -> (N, d) array, or None")
-        if fn is None and _needs_gradient(self.filter_config):
+        if fn is None and self.filter_config.needs_momentum_gradient:
             raise ValueError("FilterConfig.momentum='paper' needs its gradient hook: "
                              "set_momentum_gradient(None) would leave it without one")
         self._momentum_gradient = fn
@@ -201,12 +201,8 @@ def filter_options(config: FilterConfig | None, kwargs: dict, momentum_gradient,
     if momentum_gradient is not None and not callable(momentum_gradient):
         raise TypeError(f"momentum_gradient must be a callable () -> ({rows}, d) array, or None, got "
                         f"{type(momentum_gradient).__name__}")
-    if _needs_gradient(cfg) and momentum_gradient is None:
+    if cfg.needs_momentum_gradient and momentum_gradient is None:
         raise ValueError("FilterConfig.momentum='paper' needs its gradient hook: pass "
                          f"ICBFSafetyWrapper(env, momentum_gradient=fn) (fn() -> ({rows}, d) grad_x c, e.g. "
                          "MAICBFPolicy.momentum_gradient), or use momentum='geometric'")
     return cfg
-
-
-def _needs_gradient(cfg: FilterConfig) -> bool:
-    return cfg.mode != "off" and cfg.deadlock_momentum and cfg.momentum == "paper"

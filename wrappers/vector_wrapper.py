@@ -16,7 +16,7 @@ from scipy.spatial import cKDTree
 
 from maicbf_env.scene_worlds import TiledWalls
 
-from .icbf_wrapper import _needs_gradient, filter_options
+from .icbf_wrapper import filter_options
 from .safety import REPORT_KEYS, FilterConfig, SafetyFilter
 
 __all__ = ["VectorICBFSafetyWrapper"]
@@ -84,7 +84,7 @@ class VectorICBFSafetyWrapper:
         """The hook of ``FilterConfig(momentum="paper")``: ``fn() -> (E N, d)`` array."""
         if fn is not None and not callable(fn):
             raise TypeError("set_momentum_gradient needs a callable () -> (E N, d) array, or None")
-        if fn is None and _needs_gradient(self.filter_config):
+        if fn is None and self.filter_config.needs_momentum_gradient:
             raise ValueError("FilterConfig.momentum='paper' needs its gradient hook: "
                              "set_momentum_gradient(None) would leave it without one")
         self._momentum_gradient = fn

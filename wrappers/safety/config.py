@@ -57,6 +57,11 @@ class FilterConfig:
     # the environment variable MAICBF_KERNELS=numpy (docs/performance.md)
     kernels: str = "auto"
 
+    @property
+    def needs_momentum_gradient(self) -> bool:
+        """True when the filter will call the momentum gradient hook (``momentum="paper"``, on)."""
+        return self.mode != "off" and self.deadlock_momentum and self.momentum == "paper"
+
     def __post_init__(self):
         if self.mode not in ("mpc-icbf", "nn+mpc", "off"):
             raise ValueError(f"mode must be 'mpc-icbf', 'nn+mpc' or 'off', got {self.mode!r}")
