@@ -26,7 +26,8 @@ SOURCES = {"maicbf_env": ROOT / "maicbf_env", "maicbf_env.wrappers": ROOT / "wra
 LAYERS = [
     # 0: the model of the world; small leaf helpers
     ["maicbf_env.dynamics", "maicbf_env.worlds", "maicbf_env._kernels", "maicbf_env.utils", "maicbf_env.io",
-     "maicbf_env.argtypes"],
+     "maicbf_env.argtypes",
+     "maicbf_env._kernels_jit", "maicbf_env._kernels_agents", "maicbf_env._kernels_walls", "maicbf_env._kernels_routes"],
     # 1: observations, metrics, the batched core, pictures
     ["maicbf_env.obs", "maicbf_env.metrics", "maicbf_env.swarm", "maicbf_env.scene_worlds", "maicbf_env.scenes", "maicbf_env.render"],
     # 2: the PettingZoo / vector edges, the episode loop, the policy protocol and the reference k(x)
