@@ -4,9 +4,12 @@ Modules, each readable alone:
 
 * ``protocols``: ``FilterModel`` / ``FilterWorld``, what the filter needs from a model and a world;
 * ``plan``: the backup plan at its sample steps and the margins between samples;
-* ``rows``: the constraint rows for agent pairs and walls, the brake rule, the trust region;
+* ``rows``: the constraint rows for agent pairs and walls, the brake rule, the trust region
+  (``ConstraintBuilder``, one code path over the backend's sections);
 * ``solvers``: the batched closed form (``project_halfspace_box``, the aggregated SQP) and the exact QPs;
 * ``momentum``: deadlock momentum;
+* ``backends``: ``make_backend``: ``NumpyBackend`` (``numpy_backend``) or ``NumbaBackend``
+  (``numba_backend``, on the compiled kernels of ``kernels``), chosen once per filter;
 * ``filter``: ``SafetyFilter``, which runs one step through the above;
 * ``config``: ``FilterConfig`` and ``REPORT_KEYS``; ``numerics``: small dense kernels.
 """
