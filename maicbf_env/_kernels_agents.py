@@ -10,7 +10,7 @@ import numpy as np
 
 from ._kernels_jit import lazy_jit
 
-__all__ = ['assemble_obs', 'neighbour_picks', 'verlet_lists', 'nearest_other']
+__all__ = ["assemble_obs", "neighbour_picks", "verlet_lists", "nearest_other"]
 
 
 @lazy_jit

@@ -7,7 +7,7 @@ import numpy as np
 
 from ._kernels_jit import lazy_jit
 
-__all__ = ['waypoint_moved_kernel', 'waypoint_legs_kernel', 'waypoint_plan_kernel', 'next_cell_kernel']
+__all__ = ["waypoint_moved_kernel", "waypoint_legs_kernel", "waypoint_plan_kernel", "next_cell_kernel"]
 
 
 @lazy_jit

@@ -10,7 +10,7 @@ import numpy as np
 
 from ._kernels_jit import lazy_jit
 
-__all__ = ['wall_picks', 'relist', 'relist_write', 'grid_walls']
+__all__ = ["wall_picks", "relist", "relist_write", "grid_walls"]
 
 
 @lazy_jit

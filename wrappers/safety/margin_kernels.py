@@ -8,7 +8,7 @@ import numpy as np
 
 from .numba_support import jit
 
-__all__ = ['sparse_columns', 'margins']
+__all__ = ["sparse_columns", "margins"]
 
 
 def sparse_columns(M):

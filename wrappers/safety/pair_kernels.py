@@ -10,7 +10,7 @@ import numpy as np
 from .margin_kernels import sparse_columns
 from .numba_support import jit
 
-__all__ = ['grid_pairs', 'pair_rows']
+__all__ = ["grid_pairs", "pair_rows"]
 
 
 @jit
@@ -133,7 +133,7 @@ def grid_pairs(pos, radius, reach_w=None, r2mc=0.0):
 @jit
 def _pair_kernel(ii, jj, pnow, x, du, reach_w, widest, Ep, Er, Ev, Wp, Wr, Wv, Gp, Gr, Gv, predict, r, r2mc, pos,
                  zero, full, neg_reach, row_slack, gain, c0, brake, unsafe, min_barrier, ra, rs, rn, rh, na, ns, nn, nh):
-    """Rows of the candidate pairs (ii[p], jj[p]) (the numpy path's ``_pair_rows`` from the pair
+    """Rows of the candidate pairs (ii[p], jj[p]) (``NumpyBackend.pair_rows`` from the pair
     list on); ``pnow`` (N, d) positions now; agent-major plan arrays: ``pos`` (N, d S) sample
     positions (axis-major columns), ``zero`` / ``full`` / ``neg_reach`` (N, S); ``gain`` (d, S, m).
 
@@ -142,7 +142,7 @@ def _pair_kernel(ii, jj, pnow, x, du, reach_w, widest, Ep, Er, Ev, Wp, Wr, Wv, G
     (du_i + du_j) Ginp^T).  For each kept pair and sample: dist = |p_i - p_j|, the certified
     barrier dist - (2r + 2mc + 2 max(zero margins)) (brake if < 0 anywhere), and a row for each
     agent where half = c0 - dist / 2 plus the margin can exceed the least a . delta in the box
-    (``_RowCollector.add``).  Rows of agent i go to (ra, rs, rn, rh), of agent j to (na, ns, nn,
+    (``RowCollector.add``).  Rows of agent i go to (ra, rs, rn, rh), of agent j to (na, ns, nn,
     nh); returns both counts."""
     d, S, m = gain.shape
     q = len(Ep) - 1

@@ -9,7 +9,7 @@ import numpy as np
 
 from .numba_support import jit, lanes
 
-__all__ = ['agent_major_rows', 'sqp_aggregated']
+__all__ = ["agent_major_rows", "sqp_aggregated"]
 
 
 @jit

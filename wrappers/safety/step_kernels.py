@@ -1,6 +1,6 @@
 """Compiled kernels of one filter step around the rows: the command box (setup), the rows' trust
-scale and bounds, the trust box, the row check and the finish (``SafetyFilter.filter``'s numpy
-expressions, in ``NumpyBackend``, one agent or row at a time)."""
+scale and bounds, the trust box, the row check and the finish (``NumpyBackend``'s numpy expressions,
+one agent or row at a time)."""
 
 from __future__ import annotations
 
@@ -12,12 +12,12 @@ from maicbf_env.dynamics import LinearModel
 
 from .numba_support import jit, lanes
 
-__all__ = ['LinearBox', 'filter_setup', 'trust_region', 'trust_box', 'rows_violated', 'filter_finish']
+__all__ = ["LinearBox", "filter_setup", "trust_region", "trust_box", "rows_violated", "filter_finish"]
 
 
 @jit
 def _trust_kernel(agent, sample, half, full, mz, md, gs, gd, gap_all, scales, half_max, scale_idx, bound):
-    """``ConstraintBuilder._trust_region`` after the concatenation: per (agent, sample) the largest
+    """``NumpyBackend.trust_region`` after the concatenation: per (agent, sample) the largest
     half; per agent the number of trust scales whose margins fail some of its (agent, sample)
     maxima (capped at the last scale); the rows' bounds min(half + full-scale margin, 0)."""
     N, S = full.shape
@@ -106,7 +106,7 @@ class LinearBox:
 def _setup_kernel(x, u_des, u_prev, F, E, EA, ebound, eidx, egain, ulim, icbf, alpha, lo, hi, ubs, L, U, ddes, bad):
     """Per agent: u_b = -F x, the envelope-and-limits box [lo, hi] (``envelope_input_box``), outside
     the envelope (or an empty box) the whole limits, the ICBF box when ``icbf``; u_b clipped into
-    it, L, U = the box minus it, delta_des = u_des minus it (``SafetyFilter.filter``'s setup)."""
+    it, L, U = the box minus it, delta_des = u_des minus it (``NumpyBackend.command_box``)."""
     N, n = x.shape
     m = F.shape[0]
     q = E.shape[0]
@@ -164,7 +164,7 @@ def _setup_kernel(x, u_des, u_prev, F, E, EA, ebound, eidx, egain, ulim, icbf, a
 
 
 def filter_setup(box, x, u_des, u_prev, icbf, alpha):
-    """(lo, hi, bad_env, u_b_safe, L, U, delta_des) of ``SafetyFilter.filter``'s setup in one pass."""
+    """(lo, hi, bad_env, u_b_safe, L, U, delta_des) of ``NumpyBackend.command_box`` in one pass."""
     N, m = u_des.shape
     lo, hi, ubs, L, U, dd = (np.empty((N, m)) for _ in range(6))
     bad = np.empty(N, dtype=np.bool_)
@@ -202,7 +202,7 @@ def trust_box(L, U, scale, delta_des):
 
 @jit
 def _finish_kernel(delta, brake, agent, normal, bound, tol, L, U, lo, hi, ulim, ubs, u_des, u, corr, modified):
-    """``SafetyFilter.filter``'s end: braking agents get delta = 0; a non-finite delta or a row
+    """``NumpyBackend.finish``: braking agents get delta = 0; a non-finite delta or a row
     violated by more than tol -> brake; u = clip(clip(u_b + clip(delta, L, U), lo, hi), limits);
     the correction |u - u_des| and whether it exceeds 1e-9.  ``delta`` and ``brake`` in place."""
     N, m = delta.shape
@@ -242,7 +242,7 @@ def _finish_kernel(delta, brake, agent, normal, bound, tol, L, U, lo, hi, ulim, 
 
 
 def filter_finish(delta, brake, rows, tol, L, U, lo, hi, u_limit, u_b_safe, u_des):
-    """(u, delta, brake, correction, modified) of ``SafetyFilter.filter``'s end (see the kernel)."""
+    """(u, delta, brake, correction, modified) of ``NumpyBackend.finish`` (see the kernel)."""
     delta = np.array(delta, dtype=np.float64)
     brake = np.array(brake, dtype=np.bool_)
     N, m = delta.shape

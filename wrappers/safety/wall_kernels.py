@@ -9,7 +9,7 @@ import numpy as np
 
 from .numba_support import jit
 
-__all__ = ['wall_rows', 'plane_rows']
+__all__ = ["wall_rows", "plane_rows"]
 
 
 @jit
@@ -166,7 +166,7 @@ def wall_rows(px, py, cells, tabs, thr, near_lim, predict, r, mc, tol, positions
 def _plane_kernel(ai, pos, axis, height, sign, zero, full, neg_reach, row_slack, gain, rmc, c0, brake, min_barrier,
                   ra, rs, rn, rh):
     """Rows for the plane z = 0 (sign +1: distance = z(s)) or z = height (sign -1: height - z(s))
-    for the agents ``ai`` (the numpy path's ``_altitude_rows`` / ``_RowCollector.add_plane``)."""
+    for the agents ``ai`` (``NumpyBackend.altitude_rows`` / ``RowCollector.add_plane``)."""
     S = zero.shape[1]
     m = gain.shape[2]
     kr = 0
