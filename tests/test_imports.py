@@ -29,7 +29,8 @@ LAYERS = [
     # 0: the model of the world; small leaf helpers
     ["maicbf_env.dynamics", "maicbf_env.worlds", "maicbf_env.wall_index", "maicbf_env.floor_plans",
      "maicbf_env.box_geometry", "maicbf_env._kernels", "maicbf_env.utils", "maicbf_env.io", "maicbf_env.argtypes",
-     "maicbf_env.config_cli"],
+     "maicbf_env.config_cli",
+     "maicbf_env._kernels_jit", "maicbf_env._kernels_agents", "maicbf_env._kernels_walls", "maicbf_env._kernels_routes"],
     # 1: observations, metrics, the batched core, pictures
     ["maicbf_env.obs", "maicbf_env.metrics", "maicbf_env.swarm", "maicbf_env.swarm_config", "maicbf_env.step_rules",
      "maicbf_env.neighbours", "maicbf_env.scene_worlds", "maicbf_env.scenes", "maicbf_env.render"],
