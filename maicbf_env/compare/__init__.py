@@ -19,7 +19,9 @@ and ``gif_*.gif`` for ``--gif``.  Nothing here imports torch unless a learned me
 
 The modules: ``grid`` (method specs, cells, the grid), ``cell`` (``run_cell``), ``journal``,
 ``backends`` (local, ray), ``sweep`` (``run_sweep``, ``write_outputs``), ``report`` (CSV, Markdown,
-the paper's numbers), ``figures`` and ``cli`` (``maicbf compare`` and the example script).  The
+the headline table), ``paper`` (the paper's reported numbers), ``figures``, ``page`` (the results page
+and the README's results block, from a sweep's folder: ``--report``) and ``cli`` (``maicbf compare``
+and the example script).  The
 backends call ``maicbf_env.compare.cell.run_cell`` when each cell runs (patch it there in a test).
 """
 
@@ -29,11 +31,16 @@ from .figures import FIGURES, write_figures
 from .grid import (CHECKPOINT_WORLD, DEFAULT_AGENTS, DEFAULT_METHODS, DEFAULT_WORLDS, FILTER_MODES, LEARNED, METHODS,
                    Cell, Grid, MethodSpec, parse_method)
 from .journal import append_line, read_journal
-from .report import PAPER, PAPER_NOTE, TABLE_METRICS, generalization_markdown, rows_to_csv, summary_markdown
+from .page import load_run, results_page, write_report
+from .paper import PAPER, PAPER_GENERALIZATION, PAPER_NOTE, PAPER_TIME_BARS
+from .report import (HEADLINE, TABLE_METRICS, generalization_markdown, grid_of_rows, headline_markdown, headline_values,
+                     rows_from_csv, rows_to_csv, summary_markdown)
 from .sweep import run_sweep, write_gif, write_outputs
 
 __all__ = ["METHODS", "DEFAULT_METHODS", "DEFAULT_WORLDS", "DEFAULT_AGENTS", "FILTER_MODES", "LEARNED",
            "CHECKPOINT_WORLD", "MethodSpec", "Cell", "Grid", "parse_method", "run_cell", "ID_COLS", "METRIC_COLS",
            "TIMING_COLS", "run_sweep", "read_journal", "append_line", "write_outputs", "write_gif", "rows_to_csv",
            "summary_markdown", "generalization_markdown", "TABLE_METRICS", "PAPER", "PAPER_NOTE", "FIGURES",
+           "PAPER_GENERALIZATION", "PAPER_TIME_BARS", "HEADLINE", "headline_values", "headline_markdown",
+           "rows_from_csv", "grid_of_rows", "load_run", "results_page", "write_report",
            "write_figures", "QUICK", "build_parser", "grid_from_args", "probe_generalization", "main"]

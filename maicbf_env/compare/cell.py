@@ -150,7 +150,7 @@ def group_cells(cells: list[Cell], max_agents: int) -> list[list[Cell]]:
     jobs: list[list[Cell]] = []
     open_jobs: dict = {}
     for c in cells:
-        if c.n_agents > max_agents:
+        if c.n_agents > max_agents or (c.filter == "on" and c.filter_mode.startswith("paper")):  # paper: one scene
             jobs.append([c])
             continue
         k = batch_key(c)

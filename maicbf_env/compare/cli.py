@@ -110,6 +110,7 @@ QUICK = dict(agents=(8, 32), seeds=2, steps=300)
 # --protocol paper: the paper's evaluation: every method x world x N = 4..1024 x 5 seeds x filter on
 # and off, at the env's default episode length, each cell ending once all its agents have arrived
 PROTOCOL_OUT = Path("benchmarks/results/paper_protocol")
+PROTOCOL_PAGE = Path("docs/results.md")  # the protocol's results page (and README.md's results block)
 
 
 def build_parser(prog: str = "compare_baselines.py") -> argparse.ArgumentParser:
@@ -157,6 +158,16 @@ def build_parser(prog: str = "compare_baselines.py") -> argparse.ArgumentParser:
                    help="cells of at most this many agents that differ only in their seed run as the scenes of one "
                         "vector_env batch (local backend; 0: every cell alone; default 32)")
     p.add_argument("--dry-run", action="store_true", help="list the cells and exit")
+    p.add_argument("--report", action="store_true",
+                   help="run no cell: rewrite --out's results.csv/.json, summary.md and figures from its journal "
+                        "(or its results.csv alone), and the results page / README block if asked for "
+                        f"(--protocol paper --report: {PROTOCOL_OUT} -> {PROTOCOL_PAGE})")
+    p.add_argument("--results-page", type=Path, default=None,
+                   help="also write the results page (Markdown: provenance, headline table, figures, every table) "
+                        f"here; default with --protocol paper: {PROTOCOL_PAGE} when that folder exists")
+    p.add_argument("--readme", type=Path, default=None,
+                   help="also rewrite the results block of this README (between its results-block markers); "
+                        "default with --protocol paper: README.md when it has the markers")
     return p
 
 
@@ -219,6 +230,9 @@ def main(argv: list[str] | None = None, prog: str = "compare_baselines.py") -> i
             parser.error(f"argument --generalization: {err}")
     if args.out is None:
         args.out = PROTOCOL_OUT if args.protocol == "paper" else Path("compare_out")
+    _page_defaults(args)
+    if args.report:
+        return _report(args, parser, prog)
     try:
         grid = grid_from_args(args)
     except ValueError as err:
@@ -247,5 +261,53 @@ def main(argv: list[str] | None = None, prog: str = "compare_baselines.py") -> i
         spec = parse_method(method, grid.registered)
         write_gif(args.out, Cell(spec.label, world, n, seed, f, grid.steps, spec.policy, spec.filter_mode,
                                  tuple(sorted(spec.kwargs.items())), spec.learned))
+    if args.results_page or args.readme:
+        from .page import write_report
+
+        write_report(args.out, page=args.results_page, readme=args.readme, figures=False,
+                     command=_report_command(args, prog))
     n_err = sum(r.get("status") != "ok" for r in rows)
     return 0 if rows and n_err < len(rows) else 1
+
+
+def _page_defaults(args) -> None:
+    """--protocol paper writes docs/results.md (where docs/ exists) and README.md's results block
+    (where the README has one)."""
+    if args.protocol != "paper":
+        return
+    if args.results_page is None and PROTOCOL_PAGE.parent.is_dir():
+        args.results_page = PROTOCOL_PAGE
+    if args.readme is None and Path("README.md").is_file():
+        from .page import README_END
+
+        if README_END in Path("README.md").read_text():
+            args.readme = Path("README.md")
+
+
+def _report_command(args, prog: str) -> str:
+    """The command that writes the page, as the page names it (the same folder gives the same text)."""
+    launcher = "maicbf compare" if prog == "maicbf compare" else "python examples/compare_baselines.py"
+    if args.protocol == "paper" and args.out == PROTOCOL_OUT and args.results_page in (None, PROTOCOL_PAGE):
+        return f"{launcher} --protocol paper --report"
+    cmd = f"{launcher} --report --out {args.out.as_posix()}"
+    if args.results_page:
+        cmd += f" --results-page {args.results_page.as_posix()}"
+    if args.readme:
+        cmd += f" --readme {args.readme.as_posix()}"
+    return cmd
+
+
+def _report(args, parser, prog: str) -> int:
+    from .page import write_report
+
+    if args.dry_run:
+        parser.error("--report runs no cell: --dry-run has nothing to list")
+    try:
+        write_report(args.out, page=args.results_page, readme=args.readme, figures=not args.no_figures,
+                     command=_report_command(args, prog))
+    except FileNotFoundError as err:
+        what = "maicbf compare --protocol paper" if args.protocol == "paper" else "the sweep"
+        parser.error(f"--report: {err} ({what} writes it)")
+    except ValueError as err:
+        parser.error(f"--report: {err}")
+    return 0

@@ -10,6 +10,7 @@ import numpy as np
 
 from ..io import atomic_write_bytes
 from .grid import Cell, Grid
+from .paper import PAPER, PAPER_TIME_BARS
 from .report import _groups, _num
 
 
@@ -77,6 +78,11 @@ def write_figures(out: Path, rows: list[dict], grid: Grid) -> list[Path]:
                 xs = np.asarray(ns, dtype=float) * shift[(m, f)]
                 ax.plot(xs, mean, label=f"{m} ({'filter ' + s if f == 'on' else 'no filter'})", **style)
                 ax.fill_between(xs, lo, hi, color=colours[m], alpha=0.12, lw=0)
+            for m, by_n in PAPER.get((world, metric), {}).items():  # the paper's numbers beside ours
+                if m in colours and by_n:
+                    pn = sorted(by_n)
+                    ax.plot(np.asarray(pn, dtype=float) * shift[(m, "on")], [by_n[n] for n in pn], color=colours[m],
+                            marker="x", ms=4, ls=":", lw=1.0, alpha=0.8, label=f"paper: {m}")
             ax.set_xscale("log", base=2)
             ax.set_xticks(sorted({n for k, v in groups.items() if k[0] == world for n in v}))
             ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
@@ -98,8 +104,10 @@ def write_figures(out: Path, rows: list[dict], grid: Grid) -> list[Path]:
                 legend.setdefault(lab, h)
         handles, labels = list(legend.values()), list(legend)
         fig.legend(handles, labels, loc="lower center", ncol=min(4, max(1, len(labels))), fontsize=8, frameon=False)
+        paper = any(m in colours for w in worlds for m in PAPER.get((w, metric), {}))
         fig.suptitle(f"{label} vs N (mean over {n_seeds} seed{'s' if n_seeds != 1 else ''}; band: range; "
-                     f"methods offset in N)", fontsize=10)
+                     f"methods offset in N" + ("; dotted: the paper's reported numbers" if paper else "") + ")",
+                     fontsize=10)
         fig.tight_layout(rect=(0, 0.06 + 0.035 * ((len(labels) - 1) // 4), 1, 1))
         path = out / f"compare_{metric}.png"
         _save_fig(fig, path)
@@ -165,7 +173,10 @@ def _time_histogram(out: Path, rows: list[dict], plt, matplotlib):
         ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_xlabel("controller time per agent per step (ms)")
         ax.set_ylabel("steps")
-        ax.set_title(f"{world}, N={n}")
+        bars = PAPER_TIME_BARS.get(n)
+        ax.set_title(f"{world}, N={n}" + ("" if bars is None else
+                                          f" (paper, its maze: MA-ICBF {bars[0]:g}, NN+MPC {bars[1]:g} ms/agent)"),
+                     fontsize=9)
         ax.legend(fontsize=7)
     fig.suptitle("MPC-ICBF vs NN+MPC filter: controller time per step", fontsize=10)
     fig.tight_layout()

@@ -47,7 +47,11 @@ METHODS: dict[str, MethodSpec] = {
 DEFAULT_METHODS = ("ma-icbf", "nn+mpc", "macbf", "gcbf", "informarl", "mappo", "pic", "nominal")
 DEFAULT_WORLDS = ("empty", "maze", "paper_maze")
 DEFAULT_AGENTS = (4, 8, 16, 32, 64, 128, 256, 512, 1024)
-FILTER_MODES = ("mpc-icbf", "nn+mpc")
+# the sound filter's modes, then the paper's own pipeline without and with the sound filter behind it
+# (learning.paper_pipeline; its trigger count is the row's filter_paper_triggers)
+FILTER_MODES = ("mpc-icbf", "nn+mpc", "paper", "paper+backstop")
+# the generalization table's cells: ma-icbf[m=M] under the filter, and under the paper's pipeline
+GENERALIZATION_MODES = ("mpc-icbf", "paper+backstop")
 # the learned methods ship checkpoints per world ('empty', 'maze'); the paper's maze uses the maze one
 CHECKPOINT_WORLD = {"empty": "empty", "maze": "maze", "paper_maze": "maze"}
 
@@ -195,7 +199,8 @@ class Grid:
     filters: tuple = ("on", "off")
     steps: int | None = None
     registered: dict = field(default_factory=dict)  # extra names -> import paths
-    # the paper's generalization table: ma-icbf[m=M] (trained with M agents), maze, filter on, N >= 256
+    # the paper's generalization table: ma-icbf[m=M] (trained with M agents), maze, filter on, N >= 256,
+    # under the filter and under the paper's pipeline (GENERALIZATION_MODES)
     generalization: tuple = ()
     notes: tuple = ()  # said in the summary (e.g. why the generalization table is absent)
     until_arrived: bool = False  # every cell ends once all its agents have arrived
@@ -228,12 +233,13 @@ class Grid:
                                             spec.filter_mode, kw, spec.learned, self.until_arrived))
         if self.generalization and "maze" in self.worlds and "on" in self.filters:
             for m in self.generalization:
-                spec = parse_method(f"ma-icbf[m={int(m)}]")
-                kw = tuple(sorted(spec.kwargs.items()))
-                for n in self.agents:
-                    if n >= 256:
-                        out.extend(Cell(spec.label, "maze", int(n), int(seed), "on", self.steps, spec.policy,
-                                        spec.filter_mode, kw, True, self.until_arrived) for seed in self.seeds)
+                for mode in GENERALIZATION_MODES:
+                    spec = parse_method(f"ma-icbf[m={int(m)}]" if mode == "mpc-icbf" else f"ma-icbf[m={int(m)},safety={mode}]")
+                    kw = tuple(sorted(spec.kwargs.items()))
+                    for n in self.agents:
+                        if n >= 256:
+                            out.extend(Cell(spec.label, "maze", int(n), int(seed), "on", self.steps, spec.policy,
+                                            spec.filter_mode, kw, True, self.until_arrived) for seed in self.seeds)
         out = list({c.key: c for c in out}.values())  # a generalization cell may also be in --methods
         order = {m: i for i, m in enumerate(self.methods)}
         out.sort(key=lambda c: (c.n_agents, c.world, order.get(c.method, 0), c.filter, c.seed))

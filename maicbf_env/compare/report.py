@@ -1,5 +1,6 @@
-"""The tidy outputs of a sweep: the CSV, and the Markdown summary with the paper's reported numbers
-beside ours (``PAPER``) and the generalization table."""
+"""The tidy outputs of a sweep: the CSV (and the rows read back from it), and the Markdown summary:
+the headline table, a table per world and metric with the paper's reported numbers beside ours
+(``paper.PAPER``), and the generalization table."""
 
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ import re
 import numpy as np
 
 from .cell import ID_COLS, METRIC_COLS
-from .grid import Grid
+from .grid import DEFAULT_WORLDS, Grid
+from .paper import PAPER, PAPER_GENERALIZATION, PAPER_NOTE
 
 
 def _columns(rows: list[dict]) -> list[str]:
@@ -58,41 +60,6 @@ TABLE_METRICS = {
 }
 
 
-# The paper's reported numbers (ma-icbf-paper.tex, "Evaluation and Discussion"; collected in the
-# design notes' experiments.md), shown as reference rows under our tables: its empty world beside
-# ours, its maze (MA-CBF's layout) beside `paper_maze`.  N -> value; absent: not reported.
-_N = (4, 8, 16, 32, 64, 128, 256, 512, 1024)
-PAPER = {
-    ("empty", "collision_avoidance_pct"): {
-        "ma-icbf": dict(zip(_N, [100] * 9)),
-        "macbf": dict(zip(_N, [100, 100, 98.66, 98.03, 96.68, 96, 91, 96, 94])),
-        "gcbf": dict(zip(_N, [100, 100, 100, 81.25, 67, 51, 40.75])),
-        "informarl": dict(zip(_N, [98, 98, 97, 94])), "mappo": dict(zip(_N, [97, 99, 98, 96])),
-        "pic": dict(zip(_N[1:], [75, 68, 53]))},  # the paper's first PIC entry is at N = 6
-    ("paper_maze", "collision_avoidance_pct"): {
-        "ma-icbf": dict(zip(_N, [100] * 9)),
-        "macbf": dict(zip(_N, [100, 100, 100, 100, 100, 97, 97, 96, 94])),
-        "gcbf": dict(zip(_N, [100, 75, 62.5, 66, 66, 41, 25.75])),
-        "informarl": dict(zip(_N, [38, 69, 50, 59])), "mappo": dict(zip(_N, [34, 68, 56, 50])),
-        "pic": dict(zip(_N, [75, 62, 56, 40]))},
-    ("empty", "deadlocks"): {
-        "ma-icbf": dict(zip(_N[1:], [0, 3, 3, 8, 16, 9, 20, 22])),
-        "macbf": dict(zip(_N[1:], [3, 10, 17, 47, 69, 82, 139, 359])),
-        "gcbf": dict(zip(_N[1:], [6, 14, 28, 52, 113, 243]))},
-    ("paper_maze", "deadlocks"): {
-        "ma-icbf": dict(zip(_N[1:], [0, 2, 3, 9, 10, 6, 15, 7])),
-        "macbf": dict(zip(_N[1:], [2, 5, 21, 39, 72, 97, 113, 84])),
-        "gcbf": dict(zip(_N[1:], [3, 16, 26, 52, 99, 201]))},
-    ("empty", "input_violations"): {
-        "ma-icbf": dict(zip(_N[1:], [0] * 8)),
-        "macbf": dict(zip(_N[1:], [2, 7, 21, 49, 102, 214, 457, 948])),
-        "gcbf": dict(zip(_N[1:], [0, 1, 5, 9, 17, 25]))},
-}
-PAPER_NOTE = ("Rows `paper: X` are the paper's reported averages over its 5 trials (its empty world beside "
-              "`empty`, its maze, MA-CBF's layout, beside `paper_maze`; deadlocks counted with the authors' "
-              "6-step window, ours with 40 steps, see maicbf_env/metrics.py); not measured here.")
-
-
 def _groups(rows: list[dict]):
     """(world, method, filter, safety) -> {N: [ok rows]}."""
     g: dict = {}
@@ -101,6 +68,15 @@ def _groups(rows: list[dict]):
             continue
         g.setdefault((r["world"], r["method"], r["filter"], r["safety"]), {}).setdefault(int(r["n_agents"]), []).append(r)
     return g
+
+
+def _skipped(grid: Grid) -> list[str]:
+    """``grid.skipped()``, or nothing when a method's name does not resolve here (a grid read back
+    from a CSV may name a policy registered only in the run that wrote it)."""
+    try:
+        return list(grid.skipped())
+    except ValueError:
+        return []
 
 
 def summary_markdown(rows: list[dict], grid: Grid, wall_s: float | None = None, command: str | None = None) -> str:
@@ -116,10 +92,16 @@ def summary_markdown(rows: list[dict], grid: Grid, wall_s: float | None = None, 
               f"fewer where a cell failed, n given as `/k`)." + (f" Sweep wall time: {wall_s:.0f} s." if wall_s else ""),
               "Filter `on` = the method's actions through `ICBFSafetyWrapper` (mode in the `safety` column), "
               "`off` = the bare method.", ""]
-    for s in list(grid.skipped()) + list(grid.notes):
+    skipped = _skipped(grid)
+    for s in skipped + list(grid.notes):
         lines += [f"- {s}"]
-    if grid.skipped() or grid.notes:
+    if skipped or grid.notes:
         lines.append("")
+    head = headline_markdown(rows, grid)
+    if head:
+        lines += ["## Headline: every world and N", "",
+                  "Per method, filter on | off: **mean (worst)** over every cell (every world, N and seed).", ""]
+        lines += head + [""]
     groups = _groups(rows)
     ns = sorted({int(r["n_agents"]) for r in rows})
     paper_rows_shown = False
@@ -170,25 +152,115 @@ def summary_markdown(rows: list[dict], grid: Grid, wall_s: float | None = None, 
 
 
 def generalization_markdown(rows: list[dict]) -> list[str]:
-    """The paper's generalization table: ma-icbf trained with m agents (``ma-icbf[m=M]``), tested
-    with n, maze, filter on: MPC-ICBF triggers / deadlocks, mean over seeds."""
+    """The paper's generalization table: ma-icbf trained with m agents (``ma-icbf[m=M]``), tested with
+    n, filter on, mean over seeds; a row per m and pipeline: the MPC-ICBF filter's triggers and the
+    deadlocks; where ``ma-icbf[m=M,safety=paper+backstop]`` ran, the paper's own trigger (a collision
+    anticipated by rolling the network forward), the sound filter's triggers behind it and the
+    deadlocks; and the paper's reported triggers / deadlocks (maze)."""
     pat = re.compile(r"^ma-icbf\[(?:.*,)?m=(\d+)(?:,.*)?\]$")
     sel = [r for r in rows if r.get("status") == "ok" and r.get("filter") == "on" and pat.match(str(r["method"]))]
     if not sel:
         return []
+    kinds = (("mpc-icbf", "MA-ICBF + MPC-ICBF filter: triggers / deadlocks", ("mpc_icbf_triggers", "deadlocks")),
+             ("paper+backstop", "the paper's pipeline + the filter: paper triggers / filter triggers / deadlocks",
+              ("filter_paper_triggers", "mpc_icbf_triggers", "deadlocks")))
     lines = []
     for world in sorted({r["world"] for r in sel}):
         rs = [r for r in sel if r["world"] == world]
         ms = sorted({int(pat.match(r["method"]).group(1)) for r in rs})
         ns = sorted({int(r["n_agents"]) for r in rs})
-        lines += [f"## Generalization (`{world}`, trained with m agents, tested with n): MPC-ICBF triggers / deadlocks, "
-                  f"mean over seeds", "", "| m | " + " | ".join(f"n={n}" for n in ns) + " |", "|---|" + "---|" * len(ns)]
+        lines += [f"## Generalization (`{world}`, trained with m agents, tested with n), mean over seeds", "",
+                  "| m | pipeline | " + " | ".join(f"n={n}" for n in ns) + " |", "|---|---|" + "---|" * len(ns)]
         for m in ms:
-            cells = []
-            for n in ns:
-                v = [r for r in rs if int(pat.match(r["method"]).group(1)) == m and int(r["n_agents"]) == n]
-                cells.append("-" if not v else f"{np.mean([_num(r['mpc_icbf_triggers']) for r in v]):.0f} / "
-                                               f"{np.mean([_num(r['deadlocks']) for r in v]):.1f}")
-            lines.append(f"| {m} | " + " | ".join(cells) + " |")
+            for safety, title, cols in kinds:
+                cells, any_run = [], False
+                for n in ns:
+                    v = [r for r in rs if int(pat.match(r["method"]).group(1)) == m and int(r["n_agents"]) == n
+                         and r.get("safety") == safety]
+                    any_run = any_run or bool(v)
+                    cells.append("-" if not v else " / ".join(
+                        (f"{np.mean([_num(r.get(c)) for r in v]):.1f}" if c == "deadlocks"
+                         else f"{np.mean([_num(r.get(c)) for r in v]):.0f}") for c in cols))
+                if any_run:
+                    lines.append(f"| {m} | {title} | " + " | ".join(cells) + " |")
+            reported = PAPER_GENERALIZATION.get(m, {}) if world == "maze" else {}
+            if any(n in reported for n in ns):
+                lines.append(f"| {m} | paper (reported): triggers / deadlocks | "
+                             + " | ".join("-" if n not in reported else "{} / {}".format(*reported[n]) for n in ns) + " |")
         lines.append("")
     return lines
+
+
+# --------------------------------------------------------------------------- the headline table
+# metric -> (column title, worst over cells, format of the mean, format of the worst)
+HEADLINE = {
+    "collision_avoidance_pct": ("collision-free %", min, "{:.1f}", "{:.1f}"),
+    "input_violations": ("input violations", max, "{:.1f}", "{:.0f}"),
+    "deadlocks": ("deadlocks", max, "{:.1f}", "{:.0f}"),
+    "reach_rate": ("reach rate", min, "{:.2f}", "{:.2f}"),
+}
+
+
+def headline_values(rows: list[dict]) -> dict:
+    """(method, "on" | "off") -> {"cells": k, metric: (mean, worst)} over the ok cells of every world
+    and N (the numbers of the headline table)."""
+    out: dict = {}
+    for r in rows:
+        if r.get("status") == "ok":
+            out.setdefault((r["method"], r["filter"]), []).append(r)
+    table = {}
+    for key, rs in out.items():
+        entry: dict = {"cells": len(rs)}
+        for metric, (_, worst, _, _) in HEADLINE.items():
+            vals = [v for v in (_num(r.get(metric)) for r in rs) if not math.isnan(v)]
+            entry[metric] = (float(np.mean(vals)), float(worst(vals))) if vals else None
+        table[key] = entry
+    return table
+
+
+def headline_markdown(rows: list[dict], grid: Grid) -> list[str]:
+    """A row per method, filter on | off side by side: **mean (worst)** over every cell of the grid
+    (every world and N, every seed)."""
+    table = headline_values(rows)
+    if not table:
+        return []
+    labels = [m for m in grid.methods if any(k[0] == m for k in table)]
+    labels += sorted({k[0] for k in table} - set(labels))
+    head = "| method | cells on / off | " + " | ".join(f"{t}, on | off" for t, *_ in HEADLINE.values()) + " |"
+    lines = [head, "|---|---|" + "---|---|" * len(HEADLINE)]
+    for m in labels:
+        on, off = table.get((m, "on")), table.get((m, "off"))
+        cells = [f"{on['cells'] if on else 0} / {off['cells'] if off else 0}"]
+        for metric, (_, _, fmt_mean, fmt_worst) in HEADLINE.items():
+            for e in (on, off):
+                v = None if e is None else e[metric]
+                cells.append("-" if v is None else f"{fmt_mean.format(v[0])} ({fmt_worst.format(v[1])})")
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    return lines
+
+
+# --------------------------------------------------------------------------- rows and grid from a CSV
+def rows_from_csv(text: str) -> list[dict]:
+    """The rows of ``results.csv`` (strings; the tables read them with ``float``).  Empty cells of
+    columns a row does not have are dropped, as if the row never had them."""
+    return [{k: v for k, v in r.items() if v != ""} | {"error": r.get("error", "")}
+            for r in csv.DictReader(io.StringIO(text))]
+
+
+def grid_of_rows(rows: list[dict]) -> Grid:
+    """The grid a CSV was written by, as far as the rows say (methods in the order they first
+    appear; ``ma-icbf[m=M...]`` labels only in filtered maze cells of N >= 256 are the
+    generalization's)."""
+    pat = re.compile(r"^ma-icbf\[(?:.*,)?m=(\d+)(?:,.*)?\]$")
+    labels = list(dict.fromkeys(r["method"] for r in rows))
+    gen = [m for m in labels if pat.match(m) and all(r["world"] == "maze" and r["filter"] == "on"
+                                                     and int(r["n_agents"]) >= 256 for r in rows if r["method"] == m)]
+    worlds = {r["world"] for r in rows}
+    steps = {str(r.get("episode_steps", "default")) for r in rows}
+    return Grid(methods=tuple(m for m in labels if m not in gen),
+                worlds=tuple(w for w in DEFAULT_WORLDS if w in worlds) + tuple(sorted(worlds - set(DEFAULT_WORLDS))),
+                agents=tuple(sorted({int(r["n_agents"]) for r in rows})),
+                seeds=tuple(sorted({int(r["seed"]) for r in rows})),
+                filters=tuple(f for f in ("on", "off") if any(r["filter"] == f for r in rows)),
+                steps=int(next(iter(steps))) if len(steps) == 1 and steps != {"default"} else None,
+                generalization=tuple(sorted({int(pat.match(m).group(1)) for m in gen})))

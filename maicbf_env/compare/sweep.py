@@ -108,6 +108,8 @@ def run_sweep(grid: Grid, out: str | os.PathLike, *, backend: str = "local", wor
     finally:
         bar.close()
     wall = time.perf_counter() - t0
+    runs[-1].update(wall_s=round(wall, 1), cells_run=len(pending))  # the report's compute time
+    atomic_write_text(out / "config.json", json.dumps(config, indent=2, default=_json_default) + "\n")
     rows = [done[c.key]["row"] for c in cells if c.key in done]
     write_outputs(out, rows, grid, wall_s=wall, figures=figures, command=command, log=log)
     return rows
