@@ -337,7 +337,11 @@ def test_readme_is_a_users_document():
     assert quick < setup < text.index("## Usage")
     for cmd in SETUP_COMMANDS:
         assert cmd in lines, cmd
-    assert "| method |" not in text  # result tables live in the docs
+    # one table and one figure: the results block, generated from a sweep (test_protocol.py checks it);
+    # every other result table lives in the docs
+    begin, end = text.index("<!-- results-block: "), text.index("<!-- /results-block -->")
+    assert "| method |" not in text[:begin] + text[end:]
+    assert "| method |" in text[begin:end] and "](docs/results.md)" in text[begin:end] and "![" in text[begin:end]
     assert "2026-12-23" in text and "2 CPU cores" in text
     assert (ROOT / "docs" / "img" / "quickstart_maze_32.png").is_file()
 
@@ -345,7 +349,7 @@ def test_readme_is_a_users_document():
 def test_changelog_versions():
     text = (ROOT / "CHANGELOG.md").read_text()
     heads = re.findall(r"^## (\d+\.\d+\.\d+)", text, re.M)
-    assert heads == ["0.3.0", "0.2.0", "0.1.0"]
+    assert heads == ["0.4.0", "0.3.0", "0.2.0", "0.1.0"]
     assert "## 0.3.0 (Unreleased)" in text
 
 

@@ -120,7 +120,7 @@ def build_parser(prog: str = "compare_baselines.py") -> argparse.ArgumentParser:
                     "checkpoints; tidy CSV/JSON, the paper's figures, a Markdown summary. Resumable.")
     p.add_argument("--methods", type=_split_top, default=None,
                    help=f"comma list (default: {','.join(DEFAULT_METHODS)}); NAME[key=value,...] passes options "
-                        "(ma-icbf[m=4]; safety=nn+mpc picks the filter mode); a registered name or package.module:factory")
+                        "(ma-icbf[m=4]; safety=nn+mpc, paper or paper+backstop picks the filter mode); a registered name or package.module:factory")
     p.add_argument("--worlds", type=_world_list, default=None, help=f"comma list (default: {','.join(DEFAULT_WORLDS)})")
     p.add_argument("--agents", type=_agent_list, default=None, help="agent counts: 4,16,64 or 4..1024 (powers of two; default 4..1024)")
     p.add_argument("--seeds", type=positive_int, default=None, help="number of seeds per cell (default 5)")
