@@ -92,11 +92,13 @@ def write_figures(out: Path, rows: list[dict], grid: Grid) -> list[Path]:
             ax.grid(alpha=0.3)
             if yscale == "symlog":  # counts: 0 stays visible, large counts compress
                 ax.set_yscale("symlog", linthresh=1)
-                ax.set_ylim(bottom=-0.1, top=max(1.0, ax.get_ylim()[1]))
             elif yscale == "log":
                 ax.set_yscale("log")
-            if metric == "collision_avoidance_pct":  # the 100 % line inside the frame, not on it
-                ax.set_ylim(top=101.5)
+        # the shared y range once every panel is drawn (a limit set earlier would freeze it at the first panel's data)
+        if yscale == "symlog":
+            axes[0][0].set_ylim(bottom=-0.1, top=max(1.0, axes[0][0].get_ylim()[1]))
+        if metric == "collision_avoidance_pct":  # the 100 % line inside the frame, not on it
+            axes[0][0].set_ylim(top=101.5)
         axes[0][0].set_ylabel(label)
         legend = {}  # every panel's lines, once each (a method may run in one world only)
         for ax in axes[0]:
@@ -106,8 +108,8 @@ def write_figures(out: Path, rows: list[dict], grid: Grid) -> list[Path]:
         fig.legend(handles, labels, loc="lower center", ncol=min(4, max(1, len(labels))), fontsize=8, frameon=False)
         paper = any(m in colours for w in worlds for m in PAPER.get((w, metric), {}))
         fig.suptitle(f"{label} vs N (mean over {n_seeds} seed{'s' if n_seeds != 1 else ''}; band: range; "
-                     f"methods offset in N" + ("; dotted: the paper's reported numbers" if paper else "") + ")",
-                     fontsize=10)
+                     f"methods offset in N)" + ("\ndotted: the paper's reported numbers (its empty world, its maze "
+                                                "= our paper_maze)" if paper else ""), fontsize=9)
         fig.tight_layout(rect=(0, 0.06 + 0.035 * ((len(labels) - 1) // 4), 1, 1))
         path = out / f"compare_{metric}.png"
         _save_fig(fig, path)

@@ -1,6 +1,6 @@
 """How much progress can ONE agent buy through the filter by changing its own proposal?
 
-    python scripts/diagnostics/leverage_probe.py --horizon 60 --calls 3 --out benchmarks/results/archive/leverage_probe_h60.json
+    python scripts/diagnostics/leverage_probe.py --horizon 60 --calls 3 --out outputs/leverage_probe_h60.json
 
 k(x) + ``ICBFSafetyWrapper`` in the perfect maze (n = 256, 2,000-step episodes).  Every ``horizon``
 steps the swarm (env + filter) is snapshotted (``copy.deepcopy``) and run twice from the same state
