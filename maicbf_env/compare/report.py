@@ -87,6 +87,8 @@ def summary_markdown(rows: list[dict], grid: Grid, wall_s: float | None = None, 
     if command:
         lines += [f"Command: `{command}`", ""]
     steps = "the env's default (4 x side / (v_max dt))" if grid.steps is None else f"{grid.steps}"
+    if grid.until_arrived:
+        steps += ", each cell ending once every agent has arrived"
     lines += [f"{len(rows)} cells ({len(ok)} ok, {len(errors)} failed); episode steps: {steps}; "
               f"entries are **mean (worst)** over the seeds {seeds} ({len(seeds)} seed{'s' if len(seeds) != 1 else ''}; "
               f"fewer where a cell failed, n given as `/k`)." + (f" Sweep wall time: {wall_s:.0f} s." if wall_s else ""),
