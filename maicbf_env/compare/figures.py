@@ -78,9 +78,10 @@ def write_figures(out: Path, rows: list[dict], grid: Grid) -> list[Path]:
                 xs = np.asarray(ns, dtype=float) * shift[(m, f)]
                 ax.plot(xs, mean, label=f"{m} ({'filter ' + s if f == 'on' else 'no filter'})", **style)
                 ax.fill_between(xs, lo, hi, color=colours[m], alpha=0.12, lw=0)
-            for m, by_n in PAPER.get((world, metric), {}).items():  # the paper's numbers beside ours
-                if m in colours and by_n:
-                    pn = sorted(by_n)
+            ours = [n for k, v in groups.items() if k[0] == world for n in v]
+            for m, by_n in PAPER.get((world, metric), {}).items():  # the paper's numbers, within our range of N
+                pn = sorted(n for n in by_n if min(ours) <= n <= max(ours))
+                if m in colours and pn:
                     ax.plot(np.asarray(pn, dtype=float) * shift[(m, "on")], [by_n[n] for n in pn], color=colours[m],
                             marker="x", ms=4, ls=":", lw=1.0, alpha=0.8, label=f"paper: {m}")
             ax.set_xscale("log", base=2)
@@ -110,7 +111,10 @@ def write_figures(out: Path, rows: list[dict], grid: Grid) -> list[Path]:
         fig.suptitle(f"{label} vs N (mean over {n_seeds} seed{'s' if n_seeds != 1 else ''}; band: range; "
                      f"methods offset in N)" + ("\ndotted: the paper's reported numbers (its empty world, its maze "
                                                 "= our paper_maze)" if paper else ""), fontsize=9)
-        fig.tight_layout(rect=(0, 0.06 + 0.035 * ((len(labels) - 1) // 4), 1, 1))
+        legend_rows = -(-len(labels) // min(4, max(1, len(labels))))  # the legend's rows, below the panels
+        legend_h = 0.2 + 0.17 * legend_rows  # inches
+        fig.set_size_inches(fig.get_size_inches()[0], 3.4 + legend_h)
+        fig.tight_layout(rect=(0, legend_h / (3.4 + legend_h), 1, 1))
         path = out / f"compare_{metric}.png"
         _save_fig(fig, path)
         plt.close(fig)
@@ -172,7 +176,8 @@ def _time_histogram(out: Path, rows: list[dict], plt, matplotlib):
             ax.hist(v, bins=bins, alpha=0.6, color=colour,
                     label=f"{r0['method']} ({r0['safety']}): median {np.median(v):.3g} ms, {len(v)} steps")
         ax.set_xscale("log")
-        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+        if len(allv) and allv.max() > 10 * allv.min():  # more than a decade: label the decades only
+            ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_xlabel("controller time per agent per step (ms)")
         ax.set_ylabel("steps")
         bars = PAPER_TIME_BARS.get(n)
