@@ -182,8 +182,9 @@ def test_docs_results_page_and_readme_block_are_the_generated_ones():
     assert m, text.splitlines()[0]
     command, out = m.group(1), ROOT / m.group(2)
     rows, grid, config = _page.load_run(out)
-    assert _page.results_page(rows, grid, config, Path(m.group(2)), Path("docs/results.md"), command) == text
+    stale = f"docs/results.md or the README's results block is not what the generator writes: run `{command}`"
+    assert _page.results_page(rows, grid, config, Path(m.group(2)), Path("docs/results.md"), command) == text, stale
     readme = (ROOT / "README.md").read_text()
     block = _page.readme_block(rows, grid, config, Path(m.group(2)), Path("README.md"), Path("docs/results.md"),
                                command)
-    assert block in readme
+    assert block in readme, stale
