@@ -10,6 +10,7 @@ import numpy as np
 
 from ..io import atomic_write_bytes
 from .grid import Cell, Grid
+from .paper import PAPER, PAPER_TIME_BARS
 from .report import _groups, _num
 
 
@@ -77,6 +78,12 @@ def write_figures(out: Path, rows: list[dict], grid: Grid) -> list[Path]:
                 xs = np.asarray(ns, dtype=float) * shift[(m, f)]
                 ax.plot(xs, mean, label=f"{m} ({'filter ' + s if f == 'on' else 'no filter'})", **style)
                 ax.fill_between(xs, lo, hi, color=colours[m], alpha=0.12, lw=0)
+            ours = [n for k, v in groups.items() if k[0] == world for n in v]
+            for m, by_n in PAPER.get((world, metric), {}).items():  # the paper's numbers, within our range of N
+                pn = sorted(n for n in by_n if min(ours) <= n <= max(ours))
+                if m in colours and pn:
+                    ax.plot(np.asarray(pn, dtype=float) * shift[(m, "on")], [by_n[n] for n in pn], color=colours[m],
+                            marker="x", ms=4, ls=":", lw=1.0, alpha=0.8, label=f"paper: {m}")
             ax.set_xscale("log", base=2)
             ax.set_xticks(sorted({n for k, v in groups.items() if k[0] == world for n in v}))
             ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
@@ -86,11 +93,13 @@ def write_figures(out: Path, rows: list[dict], grid: Grid) -> list[Path]:
             ax.grid(alpha=0.3)
             if yscale == "symlog":  # counts: 0 stays visible, large counts compress
                 ax.set_yscale("symlog", linthresh=1)
-                ax.set_ylim(bottom=-0.1, top=max(1.0, ax.get_ylim()[1]))
             elif yscale == "log":
                 ax.set_yscale("log")
-            if metric == "collision_avoidance_pct":  # the 100 % line inside the frame, not on it
-                ax.set_ylim(top=101.5)
+        # the shared y range once every panel is drawn (a limit set earlier would freeze it at the first panel's data)
+        if yscale == "symlog":
+            axes[0][0].set_ylim(bottom=-0.1, top=max(1.0, axes[0][0].get_ylim()[1]))
+        if metric == "collision_avoidance_pct":  # the 100 % line inside the frame, not on it
+            axes[0][0].set_ylim(top=101.5)
         axes[0][0].set_ylabel(label)
         legend = {}  # every panel's lines, once each (a method may run in one world only)
         for ax in axes[0]:
@@ -98,9 +107,14 @@ def write_figures(out: Path, rows: list[dict], grid: Grid) -> list[Path]:
                 legend.setdefault(lab, h)
         handles, labels = list(legend.values()), list(legend)
         fig.legend(handles, labels, loc="lower center", ncol=min(4, max(1, len(labels))), fontsize=8, frameon=False)
+        paper = any(m in colours for w in worlds for m in PAPER.get((w, metric), {}))
         fig.suptitle(f"{label} vs N (mean over {n_seeds} seed{'s' if n_seeds != 1 else ''}; band: range; "
-                     f"methods offset in N)", fontsize=10)
-        fig.tight_layout(rect=(0, 0.06 + 0.035 * ((len(labels) - 1) // 4), 1, 1))
+                     f"methods offset in N)" + ("\ndotted: the paper's reported numbers (its empty world, its maze "
+                                                "= our paper_maze)" if paper else ""), fontsize=9)
+        legend_rows = -(-len(labels) // min(4, max(1, len(labels))))  # the legend's rows, below the panels
+        legend_h = 0.2 + 0.17 * legend_rows  # inches
+        fig.set_size_inches(fig.get_size_inches()[0], 3.4 + legend_h)
+        fig.tight_layout(rect=(0, legend_h / (3.4 + legend_h), 1, 1))
         path = out / f"compare_{metric}.png"
         _save_fig(fig, path)
         plt.close(fig)
@@ -162,10 +176,14 @@ def _time_histogram(out: Path, rows: list[dict], plt, matplotlib):
             ax.hist(v, bins=bins, alpha=0.6, color=colour,
                     label=f"{r0['method']} ({r0['safety']}): median {np.median(v):.3g} ms, {len(v)} steps")
         ax.set_xscale("log")
-        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+        if len(allv) and allv.max() > 10 * allv.min():  # more than a decade: label the decades only
+            ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_xlabel("controller time per agent per step (ms)")
         ax.set_ylabel("steps")
-        ax.set_title(f"{world}, N={n}")
+        bars = PAPER_TIME_BARS.get(n)
+        ax.set_title(f"{world}, N={n}" + ("" if bars is None else
+                                          f" (paper, its maze: MA-ICBF {bars[0]:g}, NN+MPC {bars[1]:g} ms/agent)"),
+                     fontsize=9)
         ax.legend(fontsize=7)
     fig.suptitle("MPC-ICBF vs NN+MPC filter: controller time per step", fontsize=10)
     fig.tight_layout()
