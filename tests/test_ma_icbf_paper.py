@@ -201,6 +201,15 @@ def test_paper_pipeline_with_the_learned_constraint_runs_and_counts_its_triggers
     from maicbf_env.learning.ma_icbf import load_policy
 
     pol = load_policy(m=16, world="empty")
-    res = rollout({"n_agents": 16, "max_steps": 40}, pol, safety=PaperConfig(constraints="learned"), seed=1)
-    assert res.filter_counters["steps"] == 40
-    assert res.metrics["input_violations"] == 0  # the box clip keeps the limits exact
+    seen = []
+
+    def record(t, r):  # the agents the MPC took over have their commands clipped to the box
+        flag = r.info["filter_paper_triggered"]
+        seen.append((int(flag.sum()), bool(r.info["input_violation"][flag].any())))
+
+    starts = np.array([[4.2, 5.0, 1.0], [5.8, 5.0, 1.0]])  # a head-on pair 1.6 m apart: the predictor fires
+    res = rollout({"n_agents": 2, "world": "empty", "max_steps": 150}, pol, safety=PaperConfig(constraints="learned"),
+                  seed=0, options={"starts": starts, "goals": starts[::-1].copy()}, on_step=record)
+    assert res.filter_counters["steps"] == 150
+    assert res.filter_counters["paper_triggers"] == sum(k for k, _ in seen) > 0
+    assert not any(bad for _, bad in seen)
