@@ -59,11 +59,14 @@ from maicbf_env.learning.cbf_common import (FlatMembers, FlatStep, Members, chec
                                             member_labels, members_from_obs, optimizer_state,
                                             reference_action, refine_sgd, scene_neighbour_indices, segment_sum,
                                             shipped_checkpoint, sparse_apply, state_scale, step_members)
+from maicbf_env.learning.cbf_refine import mlp_apply
 from maicbf_env.learning.checkpoint import CheckpointError, load_checkpoint, load_state, save_checkpoint
 from maicbf_env.learning.encoders import PointNet, mlp
 from maicbf_env.learning.training import TrainLog, base_parser, evaluate, positive_float, positive_int
 from maicbf_env.obs import ObsLayout
 from maicbf_env.policies import PolicyBase
+
+from .macbf_refine import MacbfObjective
 
 __all__ = ["MacbfConfig", "BarrierNet", "ControllerNet", "MacbfPolicy", "macbf_loss", "train", "load_policy",
            "train_cli"]
@@ -240,16 +243,16 @@ class MacbfModel(nn.Module):
 
     # the acting path on flat members (the present ones only: no padded slot is computed)
     def barrier_flat(self, rel: torch.Tensor, dist: torch.Tensor, is_wall: torch.Tensor) -> torch.Tensor:
-        return self.cbf.net(flat_features(self.geo, rel, dist, is_wall)).squeeze(-1)
+        return mlp_apply(self.cbf.net, flat_features(self.geo, rel, dist, is_wall)).squeeze(-1)
 
     def action_flat(self, obs: torch.Tensor, fm: FlatMembers, u_ref: torch.Tensor) -> torch.Tensor:
         """``action`` from flat members: the masked max-pool as a per-owner ``amax``."""
-        feats = self.actor.points.net(flat_features(self.geo, fm.rel, fm.dist, fm.is_wall))
+        feats = mlp_apply(self.actor.points.net, flat_features(self.geo, fm.rel, fm.dist, fm.is_wall))
         d = self.actor.points.out_dim
-        pooled = feats.new_full((fm.n_rows, d), float("-inf")).scatter_reduce(
+        # the member features end in a ReLU (>= 0): a max from 0 is the masked max, and 0 with no member
+        pooled = feats.new_zeros((fm.n_rows, d)).scatter_reduce_(
             0, fm.owner.unsqueeze(-1).expand(-1, d), feats, "amax", include_self=True)
-        pooled = torch.where(torch.isfinite(pooled), pooled, torch.zeros_like(pooled))  # no member: zeros
-        out = self.actor.head(torch.cat([pooled, own_error(self.layout, obs, self.geo.scale)], dim=-1))
+        out = mlp_apply(self.actor.head, torch.cat([pooled, own_error(self.layout, obs, self.geo.scale)], dim=-1))
         return u_ref + out * self.u_limit
 
     def derivative(self, obs, m: Members, h, u, u_nb=None) -> tuple[torch.Tensor, Members]:
@@ -337,47 +340,16 @@ class MacbfPolicy(PolicyBase):
             return segment_sum(torch.relu(-deriv), fm.owner, fm.n_rows)
         return fn
 
-    def flat_violation_grad(self, obs_t: torch.Tensor, fm: FlatMembers, h_flat: torch.Tensor):
+    def flat_violation_grad(self, obs_t: torch.Tensor, fm: FlatMembers, h_flat: torch.Tensor) -> MacbfObjective:
         """``flat_violation`` with its gradient by an explicit backward pass through the barrier MLP
         (Linear / ReLU layers), the features and the affine one-step prediction: u (R, m) ->
-        (violation (R,), d violation / du (R, m)).  No autograd graph, so a refinement step is ~25
-        batched tensor ops over the P member rows."""
-        net, geo = self.net, self.net.geo
-        step = FlatStep(self.layout, net.A, net.B, self.layout.own_state(obs_t), fm)
-        decay_minus_h = net.model.dt * net.cfg.alpha * h_flat - h_flat
-        layers = [(m.weight, m.bias) for m in net.cbf.net if isinstance(m, nn.Linear)]
-        n = self.layout.n_state
-        kind = fm.is_wall.to(h_flat.dtype).unsqueeze(-1)
-        r = torch.where(fm.is_wall, torch.tensor(geo.wall_thr[0]), torch.tensor(geo.agent_thr[0]))
-        s0 = geo.scale[0]
-        pos = list(self.layout.pos_idx)
-        owner, R = fm.owner, fm.n_rows
-
-        def fn(u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            rel, dist = step(u)
-            x = torch.cat([rel / geo.scale, kind, ((dist - r) / s0).unsqueeze(-1)], dim=-1)
-            masks = []
-            for i, (W, b) in enumerate(layers):
-                x = torch.addmm(b, x, W.T)
-                if i < len(layers) - 1:
-                    masks.append(x > 0)
-                    x = x.clamp(min=0)
-            deriv = x.squeeze(-1) + decay_minus_h
-            viol = segment_sum(torch.relu(-deriv), owner, R)
-            # backward: d relu(-deriv) / d h_next = -1 where deriv < 0
-            g = -(deriv < 0).to(u.dtype).unsqueeze(-1) * layers[-1][0]  # (P, last hidden)
-            for (W, _), mk in zip(reversed(layers[:-1]), reversed(masks)):
-                g = (g * mk) @ W
-            g_rel = g[:, :n] / geo.scale
-            g_rel[:, pos] += (g[:, n + 1] / s0 / dist.clamp(min=1e-12)).unsqueeze(-1) * rel[:, pos]
-            g_du = segment_sum(-g_rel * step.keep, owner, R)  # rel = base - (B u)[owner] * keep
-            return viol, g_du @ net.B
-        return fn
+        (violation (R,), d violation / du (R, m)); no autograd graph (``MacbfObjective``)."""
+        return MacbfObjective(self.net, obs_t, fm, h_flat)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Batched over all agents on flat members (no per-agent Python, no N x N object); the
-        refinement runs ``refine_loops`` (bounded) gradient steps for the agents not all-safe, all
-        together, each on its own input."""
+        refinement runs at most ``refine_loops`` gradient steps for the agents not all-safe whose
+        condition fails, all together, each on its own input, until every one has met it."""
         obs = np.asarray(obs, dtype=np.float32)
         obs_t = torch.from_numpy(obs)
         u_ref = torch.from_numpy(reference_action(self.model, self.layout, obs).astype(np.float32))
@@ -396,12 +368,11 @@ class MacbfPolicy(PolicyBase):
                 sub_fm, _ = fm.subset(active)  # their present members, renumbered 0..R-1
                 # the barrier only where it is used: the refining agents' members
                 h_flat = net.barrier_flat(sub_fm.rel, sub_fm.dist, sub_fm.is_wall)
-                fn = self.flat_violation_grad(obs_t[rows], sub_fm, h_flat)
-                sub, info = refine_sgd(u[rows], fn, self.refine_loops, net.cfg.refine_lr)
-                u = u.clone()
+                objective = MacbfObjective(net, obs_t.index_select(0, rows), sub_fm, h_flat)
+                sub, info = refine_sgd(u.index_select(0, rows), objective, self.refine_loops, net.cfg.refine_lr)
                 u[rows] = sub
                 self.last_info = {k: v for k, v in info.items() if not torch.is_tensor(v)}
-        return u.detach().double().numpy()
+        return u.double().numpy()
 
     def save(self, path) -> Path:
         return _save(path, self.net, extra={})

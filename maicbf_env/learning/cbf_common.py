@@ -11,7 +11,9 @@ points the env already found with its O(N) neighbour search), so every tensor he
     nxt = step_members(layout, A, B, obs, members, u_i, u_nb)           # one-step prediction
     danger, safe = member_labels(members, agent=(0.2, 0.4), wall=(0.1, 0.3))
     buf = SnapshotBuffer(capacity, n_agents, obs_dim, K)   # whole-swarm snapshots in MA-ICBF's RingBuffer
-    u, info = refine_actions(u0, violation_fn, steps=40, lr=1.0)        # test-time refinement
+
+The test-time refinement (``refine_sgd``, ``refine_adam``, ``refine_actions``) lives in
+``cbf_refine`` and is re-exported here.
 
 Training needs the neighbours' *actions* in the one-step prediction of the barrier (the joint
 derivative condition of both papers), so the buffer stores whole-swarm snapshots with the
@@ -20,7 +22,6 @@ neighbours' global indices (``Swarm.neighbors``, the same search and order as th
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -31,6 +32,7 @@ import torch
 from maicbf_env.obs import ObsLayout
 
 from .buffer import RingBuffer
+from .cbf_refine import linear_layers, mlp_backward, mlp_forward, refine_actions, refine_adam, refine_sgd
 
 __all__ = ["Members", "members_from_obs", "step_members", "member_labels", "gather_neighbour_actions",
            "FlatMembers", "flatten_members", "FlatStep", "segment_sum", "segment_softmax", "frozen",
@@ -335,163 +337,6 @@ def scene_neighbour_indices(swarm) -> np.ndarray:
     d, idx = swarm.neighbors()
     local = idx - np.repeat(np.arange(E) * N, N)[:, None]
     return np.where(np.isfinite(d), local, -1).astype(np.int64).reshape(E, N, -1)
-
-
-def refine_actions(u0: torch.Tensor, violation: Callable[[torch.Tensor], torch.Tensor], steps: int, lr: float,
-                   optimizer: str = "sgd", noise: float = 0.0, active: torch.Tensor | None = None,
-                   generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
-    """Test-time refinement of the actions by gradient steps on the barrier condition.
-
-    ``violation(u) -> (N,)`` non-negative, per agent and depending only on that agent's own row of
-    u (the decentralized form).  Each agent keeps the best action it has seen, so its violation
-    never ends above where it started; agents with zero violation (or outside ``active``) are left
-    alone.  ``optimizer`` "sgd" (MA-CBF: plain gradient steps on a residual) or "adam" (GCBF);
-    ``noise`` scales GCBF's random perturbation of the gradient step."""
-    if steps < 0 or not np.isfinite(lr) or lr <= 0:
-        raise ValueError(f"refinement needs steps >= 0 and lr > 0, got steps={steps}, lr={lr}")
-    if optimizer not in ("sgd", "adam"):
-        raise ValueError(f"optimizer must be 'sgd' or 'adam', got {optimizer!r}")
-    u0 = u0.detach()
-    with torch.no_grad():
-        v0 = violation(u0)
-    best_u, best_v = u0.clone(), v0.clone()
-    todo = v0 > 0 if active is None else (v0 > 0) & active
-    info = {"refined_agents": int(todo.sum()), "iterations": 0}
-    if steps == 0 or not bool(todo.any()):
-        return best_u, {**info, "violation_before": v0, "violation_after": best_v}
-    res = torch.zeros_like(u0, requires_grad=True)
-    opt = (torch.optim.Adam([res], lr=lr) if optimizer == "adam" else torch.optim.SGD([res], lr=lr))
-    rowmask = todo.unsqueeze(-1).to(u0.dtype)
-    with torch.enable_grad():  # callers often act under no_grad; the refinement needs its gradients
-        best_u, best_v = _descend(u0, violation, steps, lr, opt, res, rowmask, todo, best_u, best_v, noise,
-                                  generator, info)
-    with torch.no_grad():  # the last step's point too
-        u = u0 + res.detach() * rowmask
-        v = violation(u)
-        better = v < best_v
-        best_u = torch.where(better.unsqueeze(-1), u, best_u)
-        best_v = torch.where(better, v, best_v)
-    return best_u, {**info, "violation_before": v0, "violation_after": best_v}
-
-
-def _descend(u0, violation, steps, lr, opt, res, rowmask, todo, best_u, best_v, noise, generator, info):
-    for it in range(steps):
-        opt.zero_grad(set_to_none=True)
-        u = u0 + res * rowmask
-        v = violation(u)
-        with torch.no_grad():
-            better = v < best_v
-            best_u = torch.where(better.unsqueeze(-1), u.detach(), best_u)
-            best_v = torch.where(better, v.detach(), best_v)
-            still = todo & (v.detach() > 0)
-        info["iterations"] = it + 1
-        if not bool(still.any()):
-            break
-        v.sum().backward()  # rows are independent: the sum's gradient is each agent's own
-        keep = still.unsqueeze(-1).to(u0.dtype)
-        res.grad = res.grad * keep
-        opt.step()
-        if noise > 0:  # GCBF's random perturbation along the gradient, after the optimizer step
-            with torch.no_grad():
-                res -= noise * lr * torch.randn(res.shape, generator=generator, dtype=res.dtype) * res.grad * keep
-    return best_u, best_v
-
-
-def linear_layers(seq: torch.nn.Module) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """(weight, bias) of each Linear of an ``mlp`` (Linear / ReLU ... Linear); parametrized weights
-    (spectral norm) as they are now (inside ``frozen``: computed once)."""
-    return [(m.weight, m.bias) for m in seq if isinstance(m, torch.nn.Linear)]
-
-
-def mlp_forward(layers, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
-    """An ``mlp`` forward that keeps its ReLU masks for ``mlp_backward``."""
-    masks = []
-    for i, (W, b) in enumerate(layers):
-        x = torch.addmm(b, x, W.T)
-        if i < len(layers) - 1:
-            masks.append(x > 0)
-            x = x.clamp(min=0)
-    return x, masks
-
-
-def mlp_backward(layers, masks: list[torch.Tensor], g: torch.Tensor) -> torch.Tensor:
-    """Gradient at the input of an ``mlp`` from the gradient ``g`` at its output (batched rows)."""
-    g = g @ layers[-1][0]
-    for (W, _), mk in zip(reversed(layers[:-1]), reversed(masks)):
-        g = (g * mk) @ W
-    return g
-
-
-def refine_adam(u0: torch.Tensor, violation_grad: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]],
-                steps: int, lr: float, noise: float = 0.0, generator: torch.Generator | None = None,
-                betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8) -> tuple[torch.Tensor, dict]:
-    """``refine_actions(..., optimizer="adam", noise=...)`` for an objective that returns its own
-    gradient (``refine_sgd``'s contract): torch's Adam update written out (the moments of every row,
-    the gradients of the finished rows zeroed, as there), then GCBF's gradient noise, and the same
-    random draws from ``generator``; up to rounding the same iterates, no autograd graph."""
-    if steps < 0 or not np.isfinite(lr) or lr <= 0:
-        raise ValueError(f"refinement needs steps >= 0 and lr > 0, got steps={steps}, lr={lr}")
-    b1, b2 = betas
-    with torch.inference_mode():
-        u0 = u0.detach()
-        v0, g = violation_grad(u0)
-        best_u, best_v = u0.clone(), v0.clone()
-        todo = v0 > 0
-        info = {"refined_agents": int(todo.sum()), "iterations": 0}
-        if steps == 0 or not bool(todo.any()):
-            return best_u, {**info, "violation_before": v0, "violation_after": best_v}
-        rowmask = todo.unsqueeze(-1).to(u0.dtype)
-        res = torch.zeros_like(u0)
-        m1, m2 = torch.zeros_like(u0), torch.zeros_like(u0)
-        v = v0
-        for it in range(steps):
-            still = todo & (v > 0)
-            info["iterations"] = it + 1
-            if not bool(still.any()):
-                break
-            grad = g * rowmask * still.unsqueeze(-1).to(u0.dtype)  # d/dres of v(u0 + res * rowmask)
-            t = it + 1
-            m1 = m1 * b1 + grad * (1 - b1)
-            m2 = m2 * b2 + grad * grad * (1 - b2)
-            denom = (m2.sqrt() / math.sqrt(1 - b2 ** t)) + eps
-            res = res - (lr / (1 - b1 ** t)) * m1 / denom
-            if noise > 0:
-                res = res - noise * lr * torch.randn(res.shape, generator=generator, dtype=res.dtype) * grad
-            u = u0 + res * rowmask
-            v, g = violation_grad(u)
-            better = v < best_v
-            best_u = torch.where(better.unsqueeze(-1), u, best_u)
-            best_v = torch.where(better, v, best_v)
-    return best_u, {**info, "violation_before": v0, "violation_after": best_v}
-
-
-def refine_sgd(u0: torch.Tensor, violation_grad: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]],
-               steps: int, lr: float) -> tuple[torch.Tensor, dict]:
-    """``refine_actions(..., optimizer="sgd")`` for an objective that returns its own gradient:
-    ``violation_grad(u) -> (v (N,), dv/du (N, m))`` (each row's gradient of its own violation, e.g.
-    an analytic backward pass).  The same iterates, stopping rule and best-so-far choice, up to
-    rounding, with no autograd graph: one forward and one backward pass per step, batched over the
-    agents, at most ``steps`` of them."""
-    if steps < 0 or not np.isfinite(lr) or lr <= 0:
-        raise ValueError(f"refinement needs steps >= 0 and lr > 0, got steps={steps}, lr={lr}")
-    with torch.inference_mode():
-        u = u0.detach().clone()
-        v0, g = violation_grad(u)
-        best_u, best_v = u.clone(), v0.clone()
-        todo = v0 > 0
-        info = {"refined_agents": int(todo.sum()), "iterations": 0}
-        v = v0
-        for it in range(steps):
-            still = todo & (v > 0)
-            info["iterations"] = it + 1
-            if not bool(still.any()):
-                break
-            u = u - lr * g * still.unsqueeze(-1).to(u.dtype)
-            v, g = violation_grad(u)
-            better = v < best_v
-            best_u = torch.where(better.unsqueeze(-1), u, best_u)
-            best_v = torch.where(better, v, best_v)
-    return best_u, {**info, "violation_before": v0, "violation_after": best_v}
 
 
 def optimizer_state(opt: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
