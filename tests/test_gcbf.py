@@ -148,18 +148,19 @@ class _Shapes:
                 if sum(d >= n for d in s) >= 2 or int(np.prod(s, dtype=np.int64)) > bound]
 
 
-def test_no_n_by_n_tensor_at_1024_in_acting_or_training():
+@pytest.mark.parametrize("world", ["empty", "maze"])
+def test_no_n_by_n_tensor_at_1024_in_acting_or_training(world):
     # every tensor the GCBF step creates at N = 1024 (graph, CBF, controller, refinement; and the
     # training loss with the neighbours' actions) is O(N (K + Kw) width): no (N, N) matrix, and
     # fewer elements than one (N x N = 1,048,576 > 1024 x 12 x 64). A dense pair computation
     # anywhere in the path fails this (checked on torch.cdist below).
     n = 1024
-    env = maicbf_env.parallel_env(n_agents=n, world="maze", max_steps=3)
+    env = maicbf_env.parallel_env(n_agents=n, world=world, max_steps=3)
     sw = env.unwrapped.swarm
     obs, _ = sw.reset(seed=0)
     sw.state[:, 3:5] += 0.15 * np.random.default_rng(0).standard_normal((n, 2))  # so refinement runs
     obs = sw._observe()[0]
-    pol = gcbf.load_policy(env, world="maze")
+    pol = gcbf.load_policy(env, world=world)
     net = pol.net
     M = net.layout.n_neighbors + net.layout.n_wall_obs
     width = max(max(p.shape) for p in net.parameters())  # the widest layer

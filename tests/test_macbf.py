@@ -223,13 +223,19 @@ class _Shapes:
                 if sum(d >= n for d in s) >= 2 or int(np.prod(s, dtype=np.int64)) > bound]
 
 
-def test_no_n_by_n_tensor_at_1024_in_acting_with_refinement():
+@pytest.mark.parametrize("world", ["empty", "maze"])
+def test_no_n_by_n_tensor_at_1024_in_acting_with_refinement(world, monkeypatch):
     # every tensor MA-CBF's acting path creates at N = 1024 (members, barrier, controller, the
-    # refinement's gradient steps) is O(N (K + Kw) width): no tensor with two axes >= N (no (N, N)
-    # object), none with more elements than 1024 x 12 x the widest layer; the detector does see a
-    # dense pair computation
+    # refinement's gradient steps, its re-packed batches) is O(N (K + Kw) width): no tensor with two
+    # axes >= N (no (N, N) object), none with more elements than 1024 x 12 x the widest layer; the
+    # detector does see a dense pair computation
+    from maicbf_env.learning import cbf_refine
+
+    packs = []
+    orig = cbf_refine._Batch.pack
+    monkeypatch.setattr(cbf_refine._Batch, "pack", lambda self, keep: (packs.append(1), orig(self, keep)))
     n = 1024
-    env = maicbf_env.parallel_env(n_agents=n, world="empty", max_steps=3)
+    env = maicbf_env.parallel_env(n_agents=n, world=world, max_steps=3)
     sw = env.unwrapped.swarm
     sw.reset(seed=0)
     # a 0.3 m grid (every agent has medium-range members) with random velocities: refinement runs
@@ -238,14 +244,14 @@ def test_no_n_by_n_tensor_at_1024_in_acting_with_refinement():
     sw.state[:, :2] = lo + 0.5 + g
     sw.state[:, 3:5] = 0.3 * np.random.default_rng(0).standard_normal((n, 2))
     obs = sw._observe()[0]
-    pol = macbf.load_policy(env, world="empty")
+    pol = macbf.load_policy(env, world=world)
     M = pol.layout.n_neighbors + pol.layout.n_wall_obs
     width = max(max(p.shape) for p in pol.net.parameters())
     bound = n * M * width
     rec = _Shapes()
     with rec.mode:
         pol.act(obs)
-    assert pol.last_info.get("refined_agents", 0) > 0 and pol.last_info["iterations"] > 0
+    assert pol.last_info.get("refined_agents", 0) > 0 and pol.last_info["iterations"] > 0 and packs
     assert rec.seen and rec.dense(n, bound) == []
     probe = _Shapes()
     with probe.mode:
