@@ -42,7 +42,8 @@ class GcbfObjective:
         if layout.pos_dim == 3:  # walls are full height: no vertical offset
             keeps[1][layout.pos_idx[2]] = 0.0
         w_u = torch.cat([(net.B.T * (k / net.scale)) @ W1x.T for k in keeps], dim=1)  # (m, 2 width)
-        self.w_u, self.neg_w_u_t = w_u, -w_u.T.contiguous()
+        self.w_u = w_u
+        self.neg_w_u_t_lim = -w_u.T * net.u_limit  # the gradient in u, times du/dr = u_limit inside the clamp
         gamma = linear_layers(layer.gamma)
         phi_dim = phi[-1][0].shape[0]
         # (W, W.T, b) per layer, transposed once; gamma's node input x_i is 0: its columns drop out
@@ -50,7 +51,7 @@ class GcbfObjective:
         self.gate = _prepared(linear_layers(layer.gate))
         self.gamma = _prepared([(gamma[0][0][:, :phi_dim], gamma[0][1]), *gamma[1:]])
         self.head = _prepared(linear_layers(net.cbf_head[0]))
-        self.neg_inv_dt = -1.0 / net.model.dt
+        self.neg_inv_dt = torch.tensor(-1.0 / net.model.dt, dtype=W1.dtype)
         self.dt = net.model.dt
         self.h, self.ah = h, net.cfg.alpha * h
         self.u_ref, self.lim, self.neg_lim = u_ref, net.u_limit, -net.u_limit
@@ -108,7 +109,8 @@ class GcbfObjective:
         raw, acts_phi, msg, acts_gate, a, acts_gamma, acts_head, h_next, arg = self._forward(r, keep=True)
         R, owner = self.n_rows, self.owner
         # d relu(arg) / d pre = -(arg > 0) / dt (1 - tanh^2)
-        g = torch.where(arg > 0, (1 - h_next * h_next) * self.neg_inv_dt, 0.0).unsqueeze(-1)
+        g = torch.where(arg > 0, torch.addcmul(self.neg_inv_dt, h_next, h_next, value=-self.neg_inv_dt), 0.0)
+        g = g.unsqueeze(-1)
         g_aggr = _backward(self.gamma, acts_gamma, _backward(self.head, acts_head, g))
         g_ae = g_aggr.index_select(0, owner)  # (P, phi)
         g_a = torch.linalg.vecdot(msg, g_ae).unsqueeze(-1)
@@ -120,9 +122,9 @@ class GcbfObjective:
             g = torch.mm(torch.ops.aten.threshold_backward(g, act, 0.0), W)
         g = torch.ops.aten.threshold_backward(g, acts_phi[0], 0.0)  # at the first layer's output
         per_owner = g.new_zeros(2 * R, g.shape[1]).index_add_(0, self.slot, g)
-        g_u = torch.mm(per_owner.view(R, -1), self.neg_w_u_t)
-        inside = (raw >= self.neg_lim) & (raw <= self.lim)  # where torch.clamp passes the gradient
-        return torch.relu(arg), torch.where(inside, g_u * self.lim, 0.0)
+        g_u = torch.mm(per_owner.view(R, -1), self.neg_w_u_t_lim)  # d v / du * u_limit
+        # where torch.clamp passes the gradient: |raw| <= u_limit
+        return torch.relu(arg), torch.where(raw.abs() <= self.lim, g_u, 0.0)
 
 
 def _prepared(layers):

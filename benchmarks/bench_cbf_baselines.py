@@ -9,13 +9,8 @@ episode (``--resume`` skips the episodes already there, so an interrupted run co
     python benchmarks/bench_cbf_baselines.py --methods gcbf --worlds empty --agents 4 8 --seeds 0
     python benchmarks/bench_cbf_baselines.py --methods nominal --resume         # add k(x) alone as yardstick
     python benchmarks/bench_cbf_baselines.py --table-only                      # print the saved table
-    python benchmarks/bench_cbf_baselines.py --speed --agents 1024 --worlds empty maze   # time per step
 
-``--speed``: MA-CBF and GCBF (unfiltered, their own acting path with the test-time refinement)
-beside the safety filter (``ICBFSafetyWrapper`` mpc-icbf on the nominal policy), side by side in
-one process: the three lanes step in lockstep (one step of each, in turn), so machine load changes
-hit all of them alike; per lane the median (and p90) controller time per step, and each method's
-median over the filter's.  Written to ``benchmarks/results/bench_cbf_speed.json``.
+Their time per step beside the filter's: ``benchmarks/bench_cbf_speed.py``.
 """
 
 from __future__ import annotations
@@ -56,79 +51,6 @@ def run_one(method: str, world: str, n: int, safety: str, seed: int, steps: int,
     return row
 
 
-SPEED_OUT = Path(__file__).parent / "results" / "bench_cbf_speed.json"
-
-
-def speed(n: int, world: str, steps: int, seed: int, methods=("macbf", "gcbf")) -> dict:
-    """Controller time per step of each method and of the filter (nominal + mpc-icbf), in lockstep."""
-    import maicbf_env
-    from maicbf_env.policies import make
-    from maicbf_env.wrappers import ICBFSafetyWrapper
-
-    kw = {"n_agents": n, "world": world, "max_steps": max(steps, 1)}
-    lanes = {}
-    fenv = ICBFSafetyWrapper(maicbf_env.parallel_env(**kw), mode="mpc-icbf")
-    lanes["filter"] = (fenv, make("nominal", fenv), True)
-    for m in methods:
-        env = maicbf_env.parallel_env(**kw)
-        lanes[m] = (env, load(m, world=world), False)
-    obs, times, refined = {}, {k: [] for k in lanes}, {k: [] for k in lanes}
-    for k, (env, pol, _) in lanes.items():
-        od, _ = env.reset(seed=seed)
-        obs[k] = np.stack([od[a] for a in env.unwrapped.possible_agents])
-        pol.reset(n, seed)
-    for t in range(steps):
-        for k, (env, pol, filtered) in lanes.items():
-            t0 = time.perf_counter()
-            u = pol.act(obs[k])
-            dt = time.perf_counter() - t0
-            if filtered:
-                r = env.step_array(u)
-                dt += env.last_filter_time
-            else:
-                r = env.unwrapped.step_array(u)
-            times[k].append(dt)
-            refined[k].append(getattr(pol, "last_info", {}).get("refined_agents", 0))
-            obs[k] = r.obs
-    for env, _, _ in lanes.values():
-        env.close()
-    out = {"n_agents": n, "world": world, "steps": steps, "seed": seed}
-    f_med = float(np.median(times["filter"])) * 1e3
-    for k, ts in times.items():
-        a = np.asarray(ts) * 1e3
-        out[k] = {"median_ms": float(np.median(a)), "p90_ms": float(np.percentile(a, 90)), "mean_ms": float(a.mean()),
-                  "median_refined_agents": float(np.median(refined[k])),
-                  "ratio_to_filter": float(np.median(a)) / f_med}
-    return out
-
-
-def speed_main(a) -> int:
-    import os
-
-    rows = json.loads(SPEED_OUT.read_text())["rows"] if a.resume and SPEED_OUT.is_file() else []
-    for n in a.agents:
-        for world in a.worlds:
-            for seed in a.seeds:
-                r = speed(n, world, a.steps, seed, methods=[m for m in a.methods if m != "nominal"])
-                r["load_avg_1min"] = os.getloadavg()[0]
-                r["threads"] = a.threads
-                rows.append(r)
-                atomic_write_text(SPEED_OUT, json.dumps({"command": " ".join(sys.argv), "rows": rows}, indent=1))
-    print("| N | world | seed | steps | filter ms/step (median / p90) | MA-CBF ms/step | x filter | GCBF ms/step "
-          "| x filter | median refining agents (MA-CBF / GCBF) | load avg |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for r in rows:
-        f, m, g = r["filter"], r.get("macbf", {}), r.get("gcbf", {})
-
-        def cell(d):
-            return (f"{d['median_ms']:.1f} / {d['p90_ms']:.1f}", f"{d['ratio_to_filter']:.2f}") if d else ("-", "-")
-        mc, gc = cell(m), cell(g)
-        print(f"| {r['n_agents']} | {r['world']} | {r['seed']} | {r['steps']} | {f['median_ms']:.1f} / {f['p90_ms']:.1f} "
-              f"| {mc[0]} | {mc[1]} | {gc[0]} | {gc[1]} | {m.get('median_refined_agents', '-')} / "
-              f"{g.get('median_refined_agents', '-')} | {r['load_avg_1min']:.1f} |")
-    return 0
-
-
 def table(rows: list[dict]) -> str:
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
@@ -166,13 +88,10 @@ def main(argv=None) -> int:
     p.add_argument("--resume", action="store_true", help="keep the rows already in OUT and skip their episodes")
     p.add_argument("--table-only", action="store_true")
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--speed", action="store_true", help="time per step of MA-CBF and GCBF beside the filter's")
     a = p.parse_args(argv)
     import torch
 
     torch.set_num_threads(a.threads)
-    if a.speed:
-        return speed_main(a)
     out = Path(a.out)
     rows = json.loads(out.read_text())["rows"] if (a.resume or a.table_only) and out.is_file() else []
     if not a.table_only:

@@ -114,7 +114,7 @@ def test_sensing_graph_is_linear_in_n_and_never_n_by_n():
     # every in-edge is a sensed member within the radius; there are at most K + Kw per agent
     assert bool((g.dist[g.mask] <= 1.0 + 1e-6).all())
     # O(N): 4x the agents give exactly 4x the graph and one barrier value per agent (the speed
-    # itself is measured by benchmarks/bench_cbf_baselines.py, not in a timed test)
+    # itself is measured by benchmarks/bench_cbf_speed.py, not in a timed test)
     net = _net(env)
     big = gcbf.sensing_graph(layout, torch.from_numpy(np.tile(obs, (4, 1))), 1.0)
     for a, b in ((g.rel, big.rel), (g.mask, big.mask), (g.dist, big.dist)):

@@ -229,6 +229,8 @@ def refine_sgd(u0: torch.Tensor, objective, steps: int, lr: float, shrink: float
                     b.pack(live)
                     u, g, bu, bv = (b.state[k] for k in ("u", "g", "bu", "bv"))
                     u = u - lr * g
+                elif n_live == len(b.rows):
+                    u = u - lr * g
                 else:
                     u = u - lr * g * live.unsqueeze(-1).to(u.dtype)
                 v, g = b.objective(u)
@@ -277,6 +279,8 @@ def refine_adam(u0: torch.Tensor, objective, steps: int, lr: float, noise: float
                     b.pack(live)
                     u_start, g, res, m1, m2, bu, bv = (b.state[k] for k in ("u0", "g", "res", "m1", "m2", "bu", "bv"))
                     live = torch.ones(len(b.rows), dtype=torch.bool)
+                    grad = g
+                elif n_live == len(b.rows):
                     grad = g
                 else:
                     grad = g * live.unsqueeze(-1).to(u0.dtype)
