@@ -28,8 +28,9 @@ learned with a distributed controller, as the public code (MIT-REALM/gcbf-pytorc
 
 What differs from the public code, and why:
 * Widths are 1/32 of the public ones (2048 -> 64 hidden, 1024 -> 64 features): the public networks
-  are ~20 M parameters, neither trainable on this 2-core machine in minutes, nor shippable under
-  1 MB, nor runnable at 1024 agents in tens of milliseconds per step; 64 snapshots per inner
+  are 24 M parameters, neither trainable on this 2-core machine in minutes, nor shippable under
+  1 MB, nor runnable at 1024 agents in milliseconds per step (19-43 s with random weights,
+  ``benchmarks/bench_cbf_speed.py --public-widths``); 64 snapshots per inner
   iteration instead of ~300 graphs, for the same reason.
 * The new-link correction of ``h_dot`` (a detached residue from re-linking the predicted graph) is
   left out: with K = 8 neighbours sensed to 1 m, links appear at the edge of the radius where they
