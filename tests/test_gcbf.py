@@ -114,7 +114,7 @@ def test_sensing_graph_is_linear_in_n_and_never_n_by_n():
     # every in-edge is a sensed member within the radius; there are at most K + Kw per agent
     assert bool((g.dist[g.mask] <= 1.0 + 1e-6).all())
     # O(N): 4x the agents give exactly 4x the graph and one barrier value per agent (the speed
-    # itself is measured by benchmarks/bench_cbf_baselines.py, not in a timed test)
+    # itself is measured by benchmarks/bench_cbf_speed.py, not in a timed test)
     net = _net(env)
     big = gcbf.sensing_graph(layout, torch.from_numpy(np.tile(obs, (4, 1))), 1.0)
     for a, b in ((g.rel, big.rel), (g.mask, big.mask), (g.dist, big.dist)):
@@ -148,18 +148,19 @@ class _Shapes:
                 if sum(d >= n for d in s) >= 2 or int(np.prod(s, dtype=np.int64)) > bound]
 
 
-def test_no_n_by_n_tensor_at_1024_in_acting_or_training():
+@pytest.mark.parametrize("world", ["empty", "maze"])
+def test_no_n_by_n_tensor_at_1024_in_acting_or_training(world):
     # every tensor the GCBF step creates at N = 1024 (graph, CBF, controller, refinement; and the
     # training loss with the neighbours' actions) is O(N (K + Kw) width): no (N, N) matrix, and
     # fewer elements than one (N x N = 1,048,576 > 1024 x 12 x 64). A dense pair computation
     # anywhere in the path fails this (checked on torch.cdist below).
     n = 1024
-    env = maicbf_env.parallel_env(n_agents=n, world="maze", max_steps=3)
+    env = maicbf_env.parallel_env(n_agents=n, world=world, max_steps=3)
     sw = env.unwrapped.swarm
     obs, _ = sw.reset(seed=0)
     sw.state[:, 3:5] += 0.15 * np.random.default_rng(0).standard_normal((n, 2))  # so refinement runs
     obs = sw._observe()[0]
-    pol = gcbf.load_policy(env, world="maze")
+    pol = gcbf.load_policy(env, world=world)
     net = pol.net
     M = net.layout.n_neighbors + net.layout.n_wall_obs
     width = max(max(p.shape) for p in net.parameters())  # the widest layer
