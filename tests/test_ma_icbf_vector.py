@@ -54,7 +54,8 @@ def test_the_controller_activation_is_an_option_stored_in_the_checkpoint(tmp_pat
     assert all(0.0 <= float(r.split(",")[col]) <= 1.0 for r in rows)
     back = load_policy(path=tmp_path / "final.pt")
     assert back.cfg.activation == "tanh" and any(isinstance(m, torch.nn.Tanh) for m in back.controller.head)
-    assert load_policy(m=16).cfg.activation == "relu"  # checkpoints from before the option: relu
+    assert load_policy(m=8).cfg.activation == "relu"  # checkpoints from before the option: relu
+    assert load_policy(m=16).cfg.activation == "tanh"  # the shipped m = 16 (70,000 vector-env steps)
     with pytest.raises(ValueError, match="activation"):
         MAICBFConfig(activation="sigmoid")
     with pytest.raises(SystemExit):

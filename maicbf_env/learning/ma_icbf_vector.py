@@ -64,6 +64,10 @@ def _neighbour_inputs(rows: int, u: np.ndarray, idx: np.ndarray) -> np.ndarray:
     return upad[np.minimum(idx, rows)].astype(np.float32)
 
 
+# the panels of out/curve.png
+CURVE_KEYS = ["frac_filter_triggered", "frac_filter_modified", "loss_filter", "delta_weight_norm", "head_units_alive"]
+
+
 def _alive_fraction(controller, obs: np.ndarray) -> float:
     """Fraction of the controller head's last hidden units that respond (nonzero and varying) on
     these observations: a dead layer (0) leaves only the output bias to learn."""
@@ -160,6 +164,8 @@ def train_vector(cfg: MAICBFConfig, out, num_envs: int = 8, progress: bool = Tru
             if bar is not None:
                 bar.write(f"step {done}: loss {row.get('loss', float('nan')):.4f}")
     save("final.pt", cfg.steps)
+    if log.rows:
+        log.plot(CURVE_KEYS, title=f"ma-icbf on vector_env: {num_envs} x {cfg.agents} agents, {cfg.world}")
     return policy
 
 
