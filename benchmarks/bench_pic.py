@@ -65,19 +65,19 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
     p.add_argument("--steps", type=positive_int, default=1000, help="episode length (env steps, dt 0.05 s)")
     p.add_argument("--safety", nargs="+", choices=["off", "mpc-icbf"], default=["off", "mpc-icbf"])
-    p.add_argument("--checkpoint-dir", default=None, help="load pic_<world>.pt from here (default: shipped)")
+    p.add_argument("--checkpoint-dir", default=None, help="load pic-residual_<world>.pt from here (default: shipped)")
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_pic.json"))
     a = p.parse_args(argv)
 
     import torch
 
     torch.set_num_threads(1)
-    from maicbf_env.baselines.pic import load_policy
+    from maicbf_env.baselines.pic_residual import load_policy
 
     rows, summary = [], []
     t_all = time.perf_counter()
     for world in a.worlds:
-        path = None if a.checkpoint_dir is None else Path(a.checkpoint_dir) / f"pic_{world}.pt"
+        path = None if a.checkpoint_dir is None else Path(a.checkpoint_dir) / f"pic-residual_{world}.pt"
         policy = load_policy(world=world, path=path)
         for n in a.agents:
             dec = decision_ms(policy, world, n)

@@ -102,6 +102,7 @@ TRAINERS = {
     "ma-icbf": "maicbf_env.learning.ma_icbf:train_cli",
     "mappo": "maicbf_env.baselines.mappo:train_cli",
     "pic": "maicbf_env.baselines.pic:train_cli",
+    "pic-residual": "maicbf_env.baselines.pic_residual:train_cli",
     "informarl": "maicbf_env.baselines.informarl:train_cli",
     "macbf": "maicbf_env.baselines.macbf:train_cli",
     "gcbf": "maicbf_env.baselines.gcbf:train_cli",

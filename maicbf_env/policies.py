@@ -193,6 +193,8 @@ _REGISTRY: dict[str, str | Callable[..., BatchPolicy]] = {
     # this project's variants of the two: the Gaussian mean is k(x) + the network (not the published methods)
     "mappo-residual": "maicbf_env.baselines.mappo:load_residual_policy",
     "informarl-residual": "maicbf_env.baselines.informarl:load_residual_policy",
+    # this project's PIC variant: the actor's velocity reference on top of k(x)'s (not PIC as published)
+    "pic-residual": "maicbf_env.baselines.pic_residual:load_policy",
     "macbf": "maicbf_env.baselines.macbf:load_policy",
     "gcbf": "maicbf_env.baselines.gcbf:load_policy",
 }

@@ -11,11 +11,11 @@ import numpy as np
 import torch
 
 import maicbf_env
-from maicbf_env.baselines import pic
+from maicbf_env.baselines import pic_residual as pic
 from maicbf_env.learning.checkpoint import load_checkpoint
 torch.set_num_threads(1)
 run = sys.argv[1]
-ck = load_checkpoint(f"{run}/last.pt", method="pic")
+ck = load_checkpoint(f"{run}/last.pt", method="pic-residual")
 tc = dict(ck["config"]["train"]); tc["eval_seeds"] = tuple(tc["eval_seeds"])
 cfg = pic.PICConfig(**tc)
 env = maicbf_env.parallel_env(**cfg.env_kwargs()); sw = env.unwrapped.swarm

@@ -1,6 +1,9 @@
-"""PIC: MADDPG with a Permutation Invariant Critic (Liu et al., CoRL 2019), on maicbf_env.
+"""``pic-residual``: this project's variant of PIC (MADDPG with a Permutation Invariant Critic, Liu
+et al., CoRL 2019), not the published method; ``baselines/pic.py`` is PIC as published.  Its shipped
+checkpoints (``pic-residual_<world>.pt``) put the actor's output on top of k(x)'s velocity reference,
+so with a zero output it flies k(x).  ``policies.load("pic-residual", world=...)`` loads them.
 
-One readable file in the CleanRL manner.  What it is:
+What it is:
 
 * **Actor** (deterministic, parameter-shared by all agents): an MLP on the agent's LOCAL observation
   only (two hidden layers of 128, as PIC's ``Actor``) with a ``tanh`` output.  By default
@@ -35,12 +38,12 @@ reference + the actor's residual), TD3+BC's normalized actor loss (``q_weight=2.
 actor lr 1e-5, a smaller batch and a critic warm-up; every unregularized run collapsed into one
 agent-constant drift (the diagnosis: benchmarks/results/archive/baselines_record.md, ``scripts/diagnostics/pic_diagnose.py``).
 
-    from maicbf_env.baselines.pic import PICConfig, train, load_policy
+    from maicbf_env.baselines.pic_residual import PICConfig, train, load_policy
     ckpt = train(PICConfig(n_agents=8, world="maze", total_steps=22_000, batch_size=256, actor_lr=1e-5,
                            action="velocity_residual", residual_scale=0.5, q_weight=2.5, action_reg=1.0))
     policy = load_policy(world="maze")                     # the shipped checkpoint
-    maicbf train pic --agents 8 --world maze --steps 22000 --action velocity_residual --residual-scale 0.5
-        #   --q-weight 2.5 --action-reg 1.0 --actor-lr 1e-5 ... --out runs/pic_maze   # --resume, --ship
+    maicbf train pic-residual --agents 8 --world maze --steps 22000 --action velocity_residual --residual-scale 0.5
+        #   --q-weight 2.5 --action-reg 1.0 --actor-lr 1e-5 ... --out runs/pic-residual_maze   # --resume, --ship
 """
 
 from __future__ import annotations
@@ -68,7 +71,7 @@ from maicbf_env.policies import PolicyBase
 __all__ = ["PICConfig", "PICActor", "PICCritic", "PICPolicy", "ObsFeatures", "train", "load_policy",
            "load", "train_cli", "CHECKPOINT_DIR"]
 
-METHOD = "pic"
+METHOD = "pic-residual"
 CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "maicbf_env" / "checkpoints"
 if not CHECKPOINT_DIR.is_dir():  # installed non-editable: baselines/ lives inside the package
     CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "checkpoints"
@@ -161,7 +164,7 @@ class PICConfig:
     # Off: here the best return was the untrained, hovering actor (before the actor's updates began)
     keep_best: bool = False
     eval_seeds: tuple[int, ...] = (1000, 1001)
-    # ours: also write the actor of every evaluation as OUT/snapshots/pic_<world>_<step>.pt (a policy
+    # ours: also write the actor of every evaluation as OUT/snapshots/pic-residual_<world>_<step>.pt (a policy
     # checkpoint, ~120 KB), so the shipped one can be chosen afterwards on held-out seeds
     snapshots: bool = False
     out: str = "runs/pic"
@@ -433,19 +436,19 @@ def _build_actor(meta: dict) -> PICActor:
 
 
 def load_policy(env=None, *, world: str = "maze", path=None, dynamics: str = "quadrotor", **kw) -> PICPolicy:
-    """The shipped PIC policy of ``world`` (``maicbf_env/checkpoints/pic_<world>.pt``) or ``path``.
+    """The shipped PIC policy of ``world`` (``maicbf_env/checkpoints/pic-residual_<world>.pt``) or ``path``.
 
     With ``env``, checks that its observation layout and action Box are the ones trained on."""
     if kw:
-        raise TypeError(f"load_policy('pic') got unexpected options {sorted(kw)}")
+        raise TypeError(f"load_policy('pic-residual') got unexpected options {sorted(kw)}")
     if path is None:
         if world not in ("empty", "maze"):
             raise ValueError(f"world must be 'empty' or 'maze', got {world!r}")
         suffix = "" if dynamics == "quadrotor" else f"_{dynamics}"
-        path = CHECKPOINT_DIR / f"pic_{world}{suffix}.pt"
+        path = CHECKPOINT_DIR / f"pic-residual_{world}{suffix}.pt"
         if not path.is_file():
             raise FileNotFoundError(f"no shipped PIC checkpoint {path}; train one with "
-                                    f"`maicbf train pic --world {world} --dynamics {dynamics}` and pass path=")
+                                    f"`maicbf train pic-residual --world {world} --dynamics {dynamics}` and pass path=")
     ckpt = load_checkpoint(path, method=METHOD)
     meta = ckpt["config"].get("actor")
     if not isinstance(meta, dict):
@@ -696,7 +699,7 @@ class PICRun(TrainingRun):
         self.replay = Replay(min(cfg.buffer_size, decisions), self.n, layout.dim, layout.n_state + layout.pos_dim, m)
         self.episode, self.updates = 0, 0
         self.best_step = -1
-        self.desc, self.title = f"pic {cfg.world} N={self.n}", f"PIC {cfg.world}, N={self.n}"
+        self.desc, self.title = f"pic-residual {cfg.world} N={self.n}", f"pic-residual {cfg.world}, N={self.n}"
         self.plot_keys = ("train_return", "eval_return", "q_loss", "eval_reach_rate", "eval_collision_avoidance_pct",
                           "eval_input_violations")
         self.recent: dict[str, list[float]] = {k: [] for k in ("return", "q_loss", "pi_loss", "q", "collided",
@@ -822,7 +825,7 @@ class PICRun(TrainingRun):
         row.update(evaluate(self.learner.policy(), self.cfg.env_kwargs(), seeds=self.cfg.eval_seeds))
         row["eval_score"] = row["eval_return"]
         if self.cfg.snapshots:
-            save_checkpoint(self.out / "snapshots" / f"pic_{self.cfg.world}_{self.step:07d}.pt", method=METHOD,
+            save_checkpoint(self.out / "snapshots" / f"pic-residual_{self.cfg.world}_{self.step:07d}.pt", method=METHOD,
                             config=self._meta(), state={"actor": self.learner.actor.state_dict()},
                             extra={"env_steps": self.step, "episodes": self.episode, "updates": self.updates,
                                    "actor_from_step": self.step, "eval_return": row["eval_return"],
@@ -839,7 +842,7 @@ class PICRun(TrainingRun):
 
 def train(config: PICConfig, *, resume: bool = False, progress: bool = True, save_to=None,
           command: str = "") -> Path:
-    """Train PIC; returns the path of the final policy checkpoint (``OUT/pic_<world>.pt``).
+    """Train PIC; returns the path of the final policy checkpoint (``OUT/pic-residual_<world>.pt``).
 
     ``OUT/last.pt`` (+ ``OUT/replay.npz``) hold everything a resume needs (networks, targets, Adam
     moments, counters, RNG states, the replay buffer); ``resume=True`` continues from them
@@ -859,7 +862,7 @@ def train(config: PICConfig, *, resume: bool = False, progress: bool = True, sav
         chosen = run.best_step
     extra = {"env_steps": run.step, "episodes": run.episode, "updates": run.updates, "actor_from_step": chosen,
              "best_eval_return": run.best, "wall_s": round(run.wall, 1), "command": command}
-    final = save_checkpoint(out / f"pic_{cfg.world}.pt", method=METHOD, config=meta,
+    final = save_checkpoint(out / f"pic-residual_{cfg.world}.pt", method=METHOD, config=meta,
                             state={"actor": actor_state}, extra=extra)
     if save_to is not None:
         save_checkpoint(save_to, method=METHOD, config=meta, state={"actor": actor_state}, extra=extra)
@@ -893,7 +896,7 @@ def load(path: str | os.PathLike, env=None) -> PICPolicy:
 
 # --------------------------------------------------------------------------- CLI
 def train_cli(argv: list[str] | None = None) -> int:
-    """``maicbf train pic --agents 8 --world maze --steps 60000 --out runs/pic_maze [--ship]``."""
+    """``maicbf train pic-residual --agents 8 --world maze --steps 60000 --out runs/pic-residual_maze [--ship]``."""
     d = PICConfig()
     p = base_parser(METHOD, default_steps=d.total_steps, default_agents=d.n_agents)
     p.add_argument("--max-steps", type=positive_int, default=d.max_steps, help="training episode length")
@@ -942,7 +945,7 @@ def train_cli(argv: list[str] | None = None) -> int:
     p.add_argument("--export", choices=["last", "best"], default=None,
                    help="no training: write OUT's last.pt / best.pt actor as the final checkpoint (with --ship)")
     p.add_argument("--ship", action="store_true",
-                   help=f"also write the final policy to {CHECKPOINT_DIR}/pic_<world>.pt (the shipped one)")
+                   help=f"also write the final policy to {CHECKPOINT_DIR}/pic-residual_<world>.pt (the shipped one)")
     a = p.parse_args(argv)
     from maicbf_env.learning.training import set_torch_threads
 
@@ -958,13 +961,13 @@ def train_cli(argv: list[str] | None = None) -> int:
     ship = None
     if a.ship:
         suffix = "" if a.dynamics == "quadrotor" else f"_{a.dynamics}"
-        ship = CHECKPOINT_DIR / f"pic_{a.world}{suffix}.pt"
-    command = "maicbf train pic " + " ".join(shlex.quote(x) for x in (argv if argv is not None else sys.argv[1:]))
+        ship = CHECKPOINT_DIR / f"pic-residual_{a.world}{suffix}.pt"
+    command = "maicbf train pic-residual " + " ".join(shlex.quote(x) for x in (argv if argv is not None else sys.argv[1:]))
     if a.export:
         try:
-            path = export(Path(a.out) / f"{a.export}.pt", ship or Path(a.out) / f"pic_{a.world}.pt", command)
+            path = export(Path(a.out) / f"{a.export}.pt", ship or Path(a.out) / f"pic-residual_{a.world}.pt", command)
         except (FileNotFoundError, CheckpointError) as err:
-            print(f"maicbf train pic: {err}", file=sys.stderr)
+            print(f"maicbf train pic-residual: {err}", file=sys.stderr)
             return 2
         print(json.dumps({"checkpoint": str(path)}))
         return 0
@@ -973,7 +976,7 @@ def train_cli(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         return 130
     except (FileNotFoundError, CheckpointError) as err:
-        print(f"maicbf train pic: {err}", file=sys.stderr)
+        print(f"maicbf train pic-residual: {err}", file=sys.stderr)
         return 2
     print(json.dumps({"checkpoint": str(path), "log": str(Path(cfg.out) / "log.csv"),
                       "curve": str(Path(cfg.out) / "curve.png")}))

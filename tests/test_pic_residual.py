@@ -1,4 +1,4 @@
-"""PIC (MADDPG + permutation-invariant GCN critic): training moves, checkpoints, scale, critic size."""
+"""pic-residual (this project's PIC variant: MADDPG + GCN critic, k(x) underneath): training moves, checkpoints, scale, critic size."""
 
 import json
 
@@ -8,7 +8,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 import maicbf_env  # noqa: E402
-from maicbf_env.baselines import pic  # noqa: E402
+from maicbf_env.baselines import pic_residual as pic  # noqa: E402
 from maicbf_env.learning.checkpoint import CheckpointError, load_checkpoint  # noqa: E402
 from maicbf_env.policies import BatchPolicy, load  # noqa: E402
 from maicbf_env.runner import rollout  # noqa: E402
@@ -68,21 +68,21 @@ def test_train_few_iterations_logs_and_checkpoint(tmp_path):
     header = log[0].split(",")
     assert len(log) == 3 and "q_loss" in header and "eval_reach_rate" in header
     assert (tmp_path / "run" / "curve.png").stat().st_size > 1000
-    ck = load_checkpoint(path, method="pic")
+    ck = load_checkpoint(path, method="pic-residual")
     assert set(ck["state"]) == {"actor"}  # the critic is training-only: not in the policy checkpoint
     assert ck["extra"]["env_steps"] == 160
     policy = pic.load_policy(path=path)
-    assert isinstance(policy, BatchPolicy) and policy.name == "pic"
+    assert isinstance(policy, BatchPolicy) and policy.name == "pic-residual"
 
 
 def test_resume_continues_from_last(tmp_path):
     cfg = tiny_config(tmp_path, total_steps=80, eval_every=80)
     pic.train(cfg, progress=False)
-    last = load_checkpoint(tmp_path / "run" / "last.pt", method="pic")
+    last = load_checkpoint(tmp_path / "run" / "last.pt", method="pic-residual")
     assert last["extra"]["step"] == 80 and {"critic", "critic_target", "actor_opt"} <= set(last["state"])
     cfg2 = tiny_config(tmp_path, total_steps=160, eval_every=80)
     path = pic.train(cfg2, resume=True, progress=False)
-    assert load_checkpoint(path, method="pic")["extra"]["env_steps"] == 160
+    assert load_checkpoint(path, method="pic-residual")["extra"]["env_steps"] == 160
     rows = (tmp_path / "run" / "log.csv").read_text().splitlines()
     assert [r.split(",")[0] for r in rows[1:]] == ["80", "160"]
     with pytest.raises(CheckpointError, match="n_agents"):
@@ -98,7 +98,7 @@ def test_checkpoint_round_trip_and_corrupt_file(tmp_path):
     obs = np.random.default_rng(0).normal(size=(7, env.unwrapped.layout.dim)).astype(np.float32)
     np.testing.assert_allclose(loaded.act(obs), policy.act(obs), rtol=1e-6, atol=1e-7)
     payload = torch.load(path, weights_only=True)  # plain tensors and values: nothing to unpickle
-    assert payload["method"] == "pic" and set(payload["state"]) == {"actor"}
+    assert payload["method"] == "pic-residual" and set(payload["state"]) == {"actor"}
     np.testing.assert_allclose(pic.load(path, env).act(obs), loaded.act(obs))  # the issue's load(path)
     bad = tmp_path / "bad.pt"
     bad.write_bytes(path.read_bytes()[:200])
@@ -135,12 +135,12 @@ def test_critic_input_size_is_the_trained_n_and_permutation_invariant(tmp_path):
 
 @pytest.mark.parametrize("world", ["maze", "empty"])
 def test_shipped_checkpoint_acts_at_4_and_256(world):
-    policy = load("pic", world=world)
-    assert policy.name == "pic"
+    policy = load("pic-residual", world=world)
+    assert policy.name == "pic-residual"
     high = None
     for n in (4, 256):
         env = maicbf_env.parallel_env(n_agents=n, world=world, max_steps=3)
-        policy = load("pic", env, world=world)  # the layout check passes at any N
+        policy = load("pic-residual", env, world=world)  # the layout check passes at any N
         acts = []
         res = rollout(env, policy, seed=0, on_step=lambda t, r: acts.append(r.obs.shape))
         assert res.steps == 3 and res.n_agents == n and acts[0] == (n, env.unwrapped.layout.dim)
@@ -148,9 +148,9 @@ def test_shipped_checkpoint_acts_at_4_and_256(world):
         u = policy.act(np.stack(list(obs.values())))
         high = env.unwrapped.swarm.action_bounds()[1]
         assert u.shape == (n, 3) and np.all(np.abs(u) <= high + 1e-6)
-    meta = json.loads(pic.CHECKPOINT_DIR.joinpath(f"pic_{world}.json").read_text())
+    meta = json.loads(pic.CHECKPOINT_DIR.joinpath(f"pic-residual_{world}.json").read_text())
     assert meta["config"]["train"]["n_agents"] == 8 and "critic" not in load_checkpoint(
-        pic.CHECKPOINT_DIR / f"pic_{world}.pt")["state"]
+        pic.CHECKPOINT_DIR / f"pic-residual_{world}.pt")["state"]
 
 
 @pytest.mark.parametrize("dynamics", ["quadrotor", "double_integrator"])
@@ -199,9 +199,9 @@ def test_evaluation_never_builds_or_calls_the_critic(tmp_path, monkeypatch):
     cfg = tiny_config(tmp_path, total_steps=80, eval_every=40, snapshots=True, eval_seeds=(5, 6, 7))
     path = pic.train(cfg, progress=False)
     # every evaluation's actor is kept as a loadable policy (to select on held-out seeds afterwards)
-    snaps = sorted((tmp_path / "run" / "snapshots").glob("pic_maze_*.pt"))
-    assert [p.name for p in snaps] == ["pic_maze_0000040.pt", "pic_maze_0000080.pt"]
-    assert load_checkpoint(snaps[-1], method="pic")["extra"]["actor_from_step"] == 80
+    snaps = sorted((tmp_path / "run" / "snapshots").glob("pic-residual_maze_*.pt"))
+    assert [p.name for p in snaps] == ["pic-residual_maze_0000040.pt", "pic-residual_maze_0000080.pt"]
+    assert load_checkpoint(snaps[-1], method="pic-residual")["extra"]["actor_from_step"] == 80
 
     def no_critic(*args, **kwargs):
         raise AssertionError("critic used at evaluation")
@@ -232,7 +232,7 @@ def test_actor_is_local_each_agent_acts_on_its_own_observation(tmp_path):
 
 def test_pic_collects_scenes_side_by_side(tmp_path):
     """n_envs > 1: the scenes of one vector_env batch; every scene's decisions reach the replay."""
-    from maicbf_env.baselines import pic
+    from maicbf_env.baselines import pic_residual as pic
 
     cfg = pic.PICConfig(n_agents=3, world="maze", max_steps=20, total_steps=120, batch_size=8, update_every=20,
                         actor_updates=1, critic_updates=1, eval_seeds=(1000,), out=str(tmp_path), n_envs=3)
@@ -249,7 +249,7 @@ def test_pic_resumes_on_the_shared_loop(tmp_path):
     checkpoints of one run (last.pt with its replay buffer, the log continued)."""
     import csv
 
-    from maicbf_env.baselines import pic
+    from maicbf_env.baselines import pic_residual as pic
 
     kw = dict(n_agents=3, world="maze", max_steps=20, batch_size=8, update_every=20, actor_updates=1,
               critic_updates=1, eval_seeds=(1000,), eval_every=40, out=str(tmp_path))
