@@ -1,4 +1,4 @@
-"""PIC's results table: the shipped checkpoints in the empty and maze worlds at N = 4 .. 1024, with
+"""pic-residual's results table (this project's PIC variant): the shipped checkpoints in the empty and maze worlds at N = 4 .. 1024, with
 and without ``ICBFSafetyWrapper`` (safety="mpc-icbf"), over several seeds, through ``rollout``.
 
     python benchmarks/bench_pic.py                       # the table of benchmarks/results/archive/baselines_record.md

@@ -1,7 +1,7 @@
-"""Select and measure the faithful MAPPO / InforMARL checkpoints (docs/baselines_marl.md).
+"""Select and measure the faithful MAPPO / InforMARL / PIC checkpoints (docs/baselines_marl.md).
 
     # selection (the rule, fixed before any candidate was looked at): among the run's snapshots
-    # (OUT/iter_*.pt, best.pt, final.pt; last.pt for a run stopped early) the highest mean reach
+    # (OUT/iter_*.pt or, for PIC, OUT/snap_*.pt, best.pt, final.pt; last.pt for a run stopped early) the highest mean reach
     # rate on seeds 5000-5004 (N = 8, the run's world, unfiltered, the env's default episode
     # length); ties: the higher mean env return
     python benchmarks/marl_faithful.py select mappo outputs/runs/mappo_empty --world empty \
@@ -39,10 +39,11 @@ def _policy(method: str, path: str | Path, zero_last: bool = False):
 
     mod = importlib.import_module(f"maicbf_env.baselines.{method}")
     pol = mod.load_policy(path=path)
-    if zero_last:
+    if zero_last:  # the actor's output layer: the Gaussian mean (PPO) or PIC's mu
+        last = pol.actor.mu if method == "pic" else pol.actor.mean
         with torch.no_grad():
-            pol.actor.mean.weight.zero_()
-            pol.actor.mean.bias.zero_()
+            last.weight.zero_()
+            last.bias.zero_()
         pol.name = f"{method} (last layer zeroed)"
     return pol
 
@@ -94,7 +95,7 @@ def evaluate(pol, world: str, n_agents: int, seeds: list[int], steps: int | None
 
 
 def select(method: str, run: Path, world: str, n_agents: int) -> dict:
-    cands = sorted(run.glob("iter_*.pt")) + [p for p in (run / "best.pt", run / "final.pt") if p.is_file()]
+    cands = sorted(run.glob("iter_*.pt")) + sorted(run.glob("snap_*.pt")) + [p for p in (run / "best.pt", run / "final.pt") if p.is_file()]
     if not (run / "final.pt").is_file() and (run / "last.pt").is_file():
         cands.append(run / "last.pt")  # a run stopped before its end: its latest iteration
     rows = []
@@ -102,7 +103,7 @@ def select(method: str, run: Path, world: str, n_agents: int) -> dict:
         ev = evaluate(_policy(method, c), world, n_agents, SELECT_SEEDS)
         rows.append({"candidate": str(c), "reach_mean": ev["reach_mean"], "return_mean": ev["return_mean"],
                      "collision_avoidance_pct_mean": ev["collision_avoidance_pct_mean"]})
-        print(f"{c.name:16s} reach {ev['reach_mean']:.3f}  return {ev['return_mean']:9.2f}  "
+        print(f"{c.name:20s} reach {ev['reach_mean']:.3f}  return {ev['return_mean']:9.2f}  "
               f"CA {ev['collision_avoidance_pct_mean']:.1f}%", flush=True)
     best = max(rows, key=lambda r: (r["reach_mean"], r["return_mean"]))
     return {"rule": "highest mean reach rate on seeds 5000-5004 (N = %d, %s, unfiltered, default episode length); "
@@ -139,7 +140,7 @@ def grid(method: str, path: Path, world: str, agents: list[int]) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("what", choices=["select", "measure", "grid"])
-    p.add_argument("method", choices=["mappo", "informarl"])
+    p.add_argument("method", choices=["mappo", "informarl", "pic"])
     p.add_argument("path", help="select: the run folder; measure: the checkpoint")
     p.add_argument("--world", default="empty", choices=["empty", "maze"])
     p.add_argument("--agents", type=int, default=8)

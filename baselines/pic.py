@@ -1,0 +1,599 @@
+"""PIC: MADDPG with a Permutation Invariant Critic (Liu, Yeh & Schwing, CoRL 2019), as published.
+
+One file in the CleanRL manner.  Checked against the public code (IouJenLiu/PIC: ``maddpg/main_vec.py``,
+``ddpg_vec.py``, ``models/graph_net.py``), read for its structure and defaults; none of it is copied.
+
+* **Actor** (deterministic, one network shared by the homogeneous agents, as PIC's code): an MLP
+  128-128 with ReLU on the agent's OWN observation, a linear output layer ``mu`` initialized at 0.1x
+  (PIC's ``Actor``) and ``tanh`` times the env's action Box half-width: physical tilt-rate / vertical
+  inputs, nothing hand-written underneath.  With ``mu`` zeroed the command is exactly zero.  The
+  observation enters through fixed physical scales (``ObsScale``, shared with MAPPO), so a policy
+  trained with 8 agents acts at 1024.
+* **Critic** (training only): PIC's graph-convolution critic over all agents.  Node i = [agent i's
+  observation (scaled), its action in [-1, 1]]; two layers ``relu(A W h) + relu(V h)`` on the fully
+  connected agent graph (``A = (1 - I) / N``); mean pooling over agents (``gcn_mean``; ``max`` is
+  PIC's other choice); a linear head (0.1x init) -> one Q of the team.  Permuting the agents leaves
+  Q unchanged, and the graph is built for whatever N comes in.
+* **MADDPG**: a replay buffer of joint transitions, target actor and critic with Polyak averaging
+  (tau), white Gaussian exploration noise (or OU, PIC's ``--ou_noise``), every ``update_every`` env
+  steps ``actor_updates`` actor updates then ``critic_updates`` critic updates (PIC's order), both
+  clipped at grad norm 0.5, the actor's loss ``-Q + 1e-3 * mu**2`` with every agent's action from the
+  actor, learning rates linear to zero over the second half (PIC's ``lambda1``).
+* **Reward**: the navigation task reward the faithful MAPPO and InforMARL train on
+  (``train_reward.TaskReward``: -distance to goal, +5 at the goal, -5 per collision step, no
+  input-limit term); the critic learns the team's (the agents' mean), as PIC's cooperative tasks
+  share one reward.  Evaluation uses the env's own reward and metrics.
+
+Departures from the PIC code, each for this env: gamma 0.975 (PIC's 0.95 per 0.1 s MPE step is the
+same 2 s horizon at dt = 0.05 s); the TD target uses the target actor (MADDPG; PIC's code uses the
+online one); no extra ``/ N`` after each graph layer (``A`` already averages; for a positive factor
+it is a reparametrization that only slows the fit of returns in the hundreds); a replay buffer of
+200k joint transitions instead of 1M (8 agents x 95-number observations); E scenes stepped side by
+side as one ``vector_env`` batch (every scene's transitions stored).  docs/baselines_marl.md has the
+budget, the curve, the selection and the measurements.
+
+    maicbf train pic --agents 8 --world empty --steps 250000 --envs 16 --out outputs/runs/pic_empty
+    policy = maicbf_env.policies.load("pic", world="empty")
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shlex
+import sys
+import tempfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from maicbf_env.learning.buffer import RingBuffer
+from maicbf_env.learning.checkpoint import CheckpointError, check_layout, load_checkpoint, load_state, save_checkpoint
+from maicbf_env.learning.encoders import mlp
+from maicbf_env.learning.ppo import ObsScale
+from maicbf_env.learning.train_reward import TaskReward
+from maicbf_env.learning.training import TrainingRun, base_parser, evaluate, positive_float, positive_int
+from maicbf_env.obs import ObsLayout
+from maicbf_env.policies import PolicyBase
+
+__all__ = ["PICConfig", "Actor", "Critic", "PICPolicy", "PICRun", "train", "load_policy", "load", "train_cli",
+           "CHECKPOINT_DIR"]
+
+METHOD = "pic"
+CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "maicbf_env" / "checkpoints"
+if not CHECKPOINT_DIR.is_dir():  # installed non-editable: baselines/ lives inside the package
+    CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "checkpoints"
+
+
+@dataclass
+class PICConfig:
+    n_agents: int = 8
+    world: str = "empty"
+    dynamics: str = "quadrotor"
+    n_envs: int = 16  # scenes per vector_env batch step (each batch step is n_envs env steps)
+    episode_steps: int = 400  # training episode length (20 s at dt 0.05), as the faithful MAPPO
+    total_steps: int = 250_000  # env steps (one step of one scene of n_agents agents)
+    seed: int = 0
+    # PIC's defaults (maddpg/main_vec.py) unless the module docstring says otherwise
+    gamma: float = 0.975
+    tau: float = 0.01
+    hidden: int = 128
+    actor_lr: float = 1e-2
+    critic_lr: float = 1e-2
+    batch_size: int = 1024
+    buffer_size: int = 200_000  # joint transitions
+    update_every: int = 100  # env steps between update rounds (steps_per_actor/critic_update)
+    actor_updates: int = 8  # updates_per_step
+    critic_updates: int = 8  # critic_updates_per_step
+    noise: str = "gaussian"  # or "ou" (theta 0.15, sigma 0.2 x noise_scale, as PIC's OUNoise)
+    noise_scale: float = 0.3  # in units of the Box half-width
+    grad_clip: float = 0.5
+    action_reg: float = 1e-3  # on the actor's pre-tanh output squared
+    pool: str = "mean"
+    lr_decay: bool = True
+    # the task reward (train_reward.TaskReward; the faithful MAPPO's)
+    task_dist_weight: float = 1.0
+    task_goal_reward: float = 5.0
+    task_collision_penalty: float = 5.0
+    # evaluation during training (N = eval_agents, eval_steps long, seeds 10000..)
+    eval_every: int = 0  # env steps (0: total_steps / 25)
+    eval_agents: int = 8
+    eval_steps: int = 1500
+    eval_seeds: int = 2
+    snapshot_every: int = 1  # keep OUT/snap_<step>.pt every this many evaluations (0: none)
+
+    def __post_init__(self):
+        if self.world not in ("empty", "maze", "paper_maze"):
+            raise ValueError(f"world must be 'empty', 'maze' or 'paper_maze', got {self.world!r}")
+        if self.noise not in ("gaussian", "ou"):
+            raise ValueError(f"noise must be 'gaussian' or 'ou', got {self.noise!r}")
+        if self.pool not in ("mean", "max"):
+            raise ValueError(f"pool must be 'mean' or 'max', got {self.pool!r}")
+        for k in ("n_agents", "n_envs", "episode_steps", "total_steps", "hidden", "batch_size", "buffer_size",
+                  "update_every", "actor_updates", "critic_updates", "eval_agents", "eval_steps", "eval_seeds"):
+            v = getattr(self, k)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"PICConfig.{k} must be a positive integer, got {v!r}")
+        for k in ("tau", "actor_lr", "critic_lr", "grad_clip"):
+            v = getattr(self, k)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"PICConfig.{k} must be a positive number, got {v!r}")
+        if not 0.0 <= self.gamma < 1.0 or not self.tau <= 1.0:
+            raise ValueError(f"gamma must be in [0, 1) and tau in (0, 1], got {self.gamma}, {self.tau}")
+        for k in ("noise_scale", "action_reg", "task_dist_weight", "task_goal_reward", "task_collision_penalty"):
+            v = getattr(self, k)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"PICConfig.{k} must be a number >= 0, got {v!r}")
+        for k in ("eval_every", "snapshot_every"):
+            if not isinstance(getattr(self, k), (int, np.integer)) or getattr(self, k) < 0:
+                raise ValueError(f"PICConfig.{k} must be an integer >= 0, got {getattr(self, k)!r}")
+
+
+# --------------------------------------------------------------------------- networks
+class Actor(nn.Module):
+    """Own observation -> action in [-1, 1]^m (times the Box half-width: the physical command)."""
+
+    def __init__(self, layout: ObsLayout, model, m: int, hidden: int = 128):
+        super().__init__()
+        self.norm = ObsScale(layout, model)
+        self.body = mlp([layout.dim, hidden, hidden], last_activation=True)
+        self.mu = nn.Linear(hidden, m)
+        with torch.no_grad():  # PIC's Actor: a small initial output layer
+            self.mu.weight.mul_(0.1)
+            self.mu.bias.mul_(0.1)
+
+    def logits(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.mu(self.body(self.norm(obs)))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.logits(obs))
+
+
+class GraphConv(nn.Module):
+    """One PIC graph layer: relu(A W h) + relu(V h), A the (N, N) adjacency."""
+
+    def __init__(self, in_dim: int, out_dim: int):
+        super().__init__()
+        self.w = nn.Linear(in_dim, out_dim)
+        self.v = nn.Linear(in_dim, out_dim)
+
+    def forward(self, h: torch.Tensor, adj: torch.Tensor) -> torch.Tensor:
+        return torch.relu(adj @ self.w(h)) + torch.relu(self.v(h))
+
+
+class Critic(nn.Module):
+    """PIC's permutation-invariant critic: (obs (B, N, dim), act (B, N, m)) -> team Q (B,)."""
+
+    def __init__(self, layout: ObsLayout, model, m: int, hidden: int = 128, pool: str = "mean"):
+        super().__init__()
+        self.norm, self.pool = ObsScale(layout, model), pool
+        self.gc1 = GraphConv(layout.dim + m, hidden)
+        self.gc2 = GraphConv(hidden, hidden)
+        self.q = nn.Linear(hidden, 1)
+        with torch.no_grad():
+            self.q.weight.mul_(0.1)
+            self.q.bias.mul_(0.1)
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        n = obs.shape[1]
+        adj = (torch.ones(n, n, dtype=obs.dtype) - torch.eye(n, dtype=obs.dtype)) / n  # fully connected
+        h = self.gc2(self.gc1(torch.cat([self.norm(obs), act], dim=-1), adj), adj)
+        pooled = h.mean(dim=1) if self.pool == "mean" else h.max(dim=1).values
+        return self.q(pooled).squeeze(-1)
+
+
+# --------------------------------------------------------------------------- policy
+class PICPolicy(PolicyBase):
+    """The actor as a ``BatchPolicy``: (N, obs_dim) -> (N, m) physical inputs in the action Box."""
+
+    name = METHOD
+
+    def __init__(self, actor: Actor, layout: ObsLayout, act_high, meta: dict | None = None):
+        self.actor = actor
+        self.layout = layout
+        self.act_high = np.asarray(act_high, dtype=np.float64)
+        self.meta = meta or {}
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs, dtype=np.float32)
+        if obs.ndim != 2 or obs.shape[1] != self.layout.dim:
+            raise ValueError(f"pic expects observations of shape (N, {self.layout.dim}), got {obs.shape}")
+        with torch.no_grad():
+            a = self.actor(torch.from_numpy(obs)).double().numpy()
+        return a * self.act_high
+
+    def save(self, path) -> Path:
+        return save_checkpoint(path, method=METHOD, config={"actor": self.meta}, state={"actor": self.actor.state_dict()})
+
+
+def _actor_meta(layout: ObsLayout, cfg: PICConfig, m: int, act_high) -> dict:
+    return {"arch": "pic-mlp-tanh", "layout": layout.as_dict(), "dynamics": cfg.dynamics, "hidden": int(cfg.hidden),
+            "m": int(m), "act_high": [float(v) for v in act_high]}
+
+
+def policy_from_checkpoint(path, env=None) -> PICPolicy:
+    """A PIC checkpoint (a snapshot, ``best``, ``final``, ``last`` or the shipped one) -> its actor's policy."""
+    from maicbf_env.dynamics import make_model
+
+    ckpt = load_checkpoint(path, method=METHOD)
+    meta = ckpt["config"].get("actor")
+    if not isinstance(meta, dict) or meta.get("arch") != "pic-mlp-tanh":
+        raise CheckpointError(f"checkpoint {path} holds no PIC actor (a 'pic-residual' checkpoint loads with "
+                              f"policies.load('pic-residual', path=...))")
+    try:
+        layout = ObsLayout(**meta["layout"])
+        actor = Actor(layout, make_model(meta["dynamics"]), int(meta["m"]), int(meta["hidden"]))
+        high = np.asarray(meta["act_high"], dtype=np.float64)
+    except (KeyError, TypeError, ValueError) as err:
+        raise CheckpointError(f"checkpoint {path} has an unusable PIC actor description: {err}") from None
+    load_state(actor, ckpt["state"].get("actor"), path, "actor")
+    if env is not None:
+        swarm = env.unwrapped.swarm
+        check_layout(path, meta["layout"], swarm.layout)
+        if not np.allclose(swarm.action_bounds()[1], high, rtol=1e-5):
+            raise CheckpointError(f"checkpoint {path} was trained with action bounds +-{list(high)}, the env has "
+                                  f"+-{list(map(float, swarm.action_bounds()[1]))}")
+    return PICPolicy(actor.eval(), layout, high, meta)
+
+
+def load_policy(env=None, *, world: str = "empty", path=None, **kwargs) -> PICPolicy:
+    """The shipped PIC actor for ``world`` (``maicbf_env/checkpoints/pic_<world>.pt``) or the one at ``path``."""
+    if kwargs:
+        raise TypeError(f"pic load_policy got unexpected options {sorted(kwargs)}")
+    if path is None:
+        if world not in ("empty", "maze"):
+            raise ValueError(f"world must be 'empty' or 'maze', got {world!r}")
+        path = CHECKPOINT_DIR / f"pic_{world}.pt"
+        if not path.is_file():
+            raise FileNotFoundError(f"no shipped pic checkpoint for the {world} world at {path}; train one with "
+                                    f"`maicbf train pic --world {world}` and pass path=")
+    return policy_from_checkpoint(path, env)
+
+
+def load(path: str | os.PathLike, env=None) -> PICPolicy:
+    """The policy in the checkpoint at ``path`` (weights only; the actor alone)."""
+    return load_policy(env, path=path)
+
+
+# --------------------------------------------------------------------------- training pieces
+def _soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    with torch.no_grad():
+        for t, s in zip(target.parameters(), source.parameters()):
+            t.mul_(1.0 - tau).add_(s, alpha=tau)
+
+
+def _flat_optim(opt: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
+    """Adam's moments as a flat dict of tensors (what a weights-only checkpoint holds)."""
+    return {f"{i}.{k}": (v if torch.is_tensor(v) else torch.tensor(v))
+            for i, st in opt.state_dict()["state"].items() for k, v in st.items()}
+
+
+def _load_optim(opt: torch.optim.Optimizer, flat: dict[str, torch.Tensor]) -> None:
+    sd = opt.state_dict()
+    state: dict[int, dict] = {}
+    for key, v in flat.items():
+        i, k = key.split(".", 1)
+        state.setdefault(int(i), {})[k] = v
+    sd["state"] = state
+    opt.load_state_dict(sd)
+
+
+class PICRun(TrainingRun):
+    """PIC's training on the shared loop.  Each round steps the ``n_envs`` scenes (one ``vector_env``
+    batch per step, every scene's joint transition stored) until the next multiple of
+    ``update_every`` env steps, then runs the update rounds crossed.  ``OUT/last.pt`` (networks,
+    targets, Adam moments, counters, RNGs) and ``OUT/replay.npz`` are written with each evaluation."""
+
+    def __init__(self, cfg: PICConfig, out, progress: bool = True, command: str = ""):
+        from maicbf_env.dynamics import make_model
+        from maicbf_env.vector_env import vector_env
+
+        super().__init__(out, cfg.total_steps, cfg.eval_every or max(cfg.update_every, cfg.total_steps // 25),
+                         progress, save_every="evaluation")
+        self.cfg, self.command = cfg, command
+        torch.manual_seed(cfg.seed)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.E, self.n = cfg.n_envs, cfg.n_agents
+        self.env = vector_env(cfg.n_envs, n_agents=cfg.n_agents, world=cfg.world, dynamics=cfg.dynamics,
+                              max_steps=cfg.episode_steps, autoreset=False)
+        self.reward = TaskReward(self.env, float(cfg.task_dist_weight), float(cfg.task_goal_reward),
+                                 float(cfg.task_collision_penalty))
+        self.swarm = swarm = self.env.unwrapped.swarm
+        self.layout, self.m = layout, m = swarm.layout, swarm.n_input
+        self.act_high = swarm.action_bounds()[1].astype(np.float64)
+        model = make_model(cfg.dynamics)
+        self.actor, self.actor_target = Actor(layout, model, m, cfg.hidden), Actor(layout, model, m, cfg.hidden)
+        self.critic = Critic(layout, model, m, cfg.hidden, cfg.pool)
+        self.critic_target = Critic(layout, model, m, cfg.hidden, cfg.pool)
+        self.actor_target.load_state_dict(self.actor.state_dict())
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
+        n, d = self.n, layout.dim
+        self.replay = RingBuffer(min(cfg.buffer_size, cfg.total_steps + cfg.n_envs), obs=(n, d), act=(n, m),
+                                 rew=(1,), next_obs=(n, d))
+        self.episode, self.updates, self.evals = 0, 0, 0
+        self.obs = None
+        self.desc, self.title = f"pic {cfg.world} N={n}", f"PIC {cfg.world}, N={n} (E={cfg.n_envs})"
+        self.plot_keys = ("train_return", "episode_return", "train_reach_rate", "eval_reach_rate", "q_loss", "q")
+        self.recent: dict[str, list[float]] = {k: [] for k in ("train_return", "episode_return", "train_reach_rate",
+                                                                 "train_collision_rate", "q_loss", "pi_loss", "q")}
+
+    # --- collection
+    def _reset(self) -> None:
+        E, cfg = self.E, self.cfg
+        first = int(cfg.seed * 100_003 + self.episode * E)
+        obs, _ = self.env.reset(seed=[first + e for e in range(E)])
+        self.obs, self.ou = obs.reshape(E * self.n, -1).astype(np.float32), np.zeros((E * self.n, self.m))
+        self.reward.reset(self.obs)
+        self.ep_train, self.ep_env, self.ep_col = np.zeros(E * self.n), np.zeros(E * self.n), np.zeros(E * self.n, bool)
+        self.t = 0
+
+    def _noise(self) -> np.ndarray:
+        c = self.cfg
+        if c.noise == "ou":  # dx = theta (0 - x) + sigma dW, per agent and input
+            self.ou += -0.15 * self.ou + 0.2 * self.rng.standard_normal(self.ou.shape)
+            return c.noise_scale * self.ou
+        return c.noise_scale * self.rng.standard_normal(self.ou.shape)
+
+    def _collect_step(self) -> None:
+        E, n = self.E, self.n
+        with torch.no_grad():
+            a = self.actor(torch.from_numpy(self.obs)).double().numpy()
+        a = np.clip(a + self._noise(), -1.0, 1.0)
+        res = self.swarm.step(a * self.act_high)  # every scene in one array step
+        r_train, r_env = self.reward(res)
+        nxt = res.obs.astype(np.float32)
+        team = r_train.reshape(E, n).mean(axis=1, keepdims=True)  # the team's reward (PIC's cooperative critic)
+        self.replay.add(obs=self.obs.reshape(E, n, -1), act=a.reshape(E, n, -1).astype(np.float32), rew=team,
+                        next_obs=nxt.reshape(E, n, -1))
+        self.ep_train += r_train
+        self.ep_env += r_env
+        self.ep_col |= res.info["collision_agent"] | res.info["collision_wall"]
+        self.obs, self.t, self.step = nxt, self.t + 1, self.step + E
+        if res.truncated.all() or res.terminated.all() or self.t >= self.cfg.episode_steps:
+            rc = self.recent
+            rc["train_return"].append(float(self.ep_train.mean()))
+            rc["episode_return"].append(float(self.ep_env.mean()))
+            rc["train_reach_rate"].append(float(np.mean(res.info["reached"])))
+            rc["train_collision_rate"].append(float(self.ep_col.mean()))
+            self.episode += 1
+            self._reset()
+
+    # --- updates (PIC's ddpg_vec: the actor's, then the critic's; targets follow both)
+    def set_lr(self) -> float:
+        c, frac = self.cfg, 1.0
+        if c.lr_decay and self.step > c.total_steps / 2:
+            frac = max(0.0, 1.0 - (self.step - c.total_steps / 2) / (c.total_steps / 2))
+        for opt, lr in ((self.actor_opt, c.actor_lr), (self.critic_opt, c.critic_lr)):
+            for g in opt.param_groups:
+                g["lr"] = lr * frac
+        return frac
+
+    def _batch(self) -> dict[str, torch.Tensor]:
+        return {k: torch.from_numpy(v) for k, v in self.replay.sample(self.cfg.batch_size, self.rng).items()}
+
+    def update_actor(self, b: dict) -> tuple[float, float]:
+        c = self.cfg
+        logits = self.actor.logits(b["obs"])
+        q = self.critic(b["obs"], torch.tanh(logits))  # every agent's action from the actor
+        loss = -q.mean() + c.action_reg * (logits ** 2).mean()
+        self.actor_opt.zero_grad()
+        loss.backward()
+        nn.utils.clip_grad_norm_(self.actor.parameters(), c.grad_clip)
+        self.actor_opt.step()
+        _soft_update(self.actor_target, self.actor, c.tau)
+        _soft_update(self.critic_target, self.critic, c.tau)
+        return loss.item(), q.mean().item()
+
+    def update_critic(self, b: dict) -> float:
+        c = self.cfg
+        with torch.no_grad():  # episodes end by the time limit only: always bootstrap
+            y = b["rew"][:, 0] + c.gamma * self.critic_target(b["next_obs"], self.actor_target(b["next_obs"]))
+        loss = ((self.critic(b["obs"], b["act"]) - y) ** 2).mean()
+        self.critic_opt.zero_grad()
+        loss.backward()
+        nn.utils.clip_grad_norm_(self.critic.parameters(), c.grad_clip)
+        self.critic_opt.step()
+        _soft_update(self.critic_target, self.critic, c.tau)
+        return loss.item()
+
+    def iterate(self) -> dict:
+        c = self.cfg
+        if self.obs is None:
+            self._reset()
+        start = self.step
+        stop = min(self.total_steps, (self.step // c.update_every + 1) * c.update_every, self.next_eval)
+        while self.step < stop:
+            self._collect_step()
+        rounds = self.step // c.update_every - start // c.update_every
+        if self.replay.size < c.batch_size:  # PIC: updates start once the buffer holds a batch
+            rounds = 0
+        for _ in range(rounds):
+            self.set_lr()
+            for _ in range(c.actor_updates):
+                pl, q = self.update_actor(self._batch())
+                self.recent["pi_loss"].append(pl)
+                self.recent["q"].append(q)
+            for _ in range(c.critic_updates):
+                self.recent["q_loss"].append(self.update_critic(self._batch()))
+            self.updates += c.actor_updates + c.critic_updates
+        return {}
+
+    # --- evaluation, checkpoints
+    def policy(self) -> PICPolicy:
+        return PICPolicy(self.actor, self.layout, self.act_high, _actor_meta(self.layout, self.cfg, self.m, self.act_high))
+
+    def _meta(self) -> dict:
+        return {"actor": _actor_meta(self.layout, self.cfg, self.m, self.act_high), "train": asdict(self.cfg)}
+
+    def _save_actor(self, path: Path, **extra) -> Path:
+        return save_checkpoint(path, method=METHOD, config=self._meta(), state={"actor": self.actor.state_dict()},
+                               extra={"env_steps": self.step, "agent_steps": self.step * self.n,
+                                      "episodes": self.episode * self.E, "updates": self.updates,
+                                      "wall_s": round(self.wall, 1), "command": self.command, **extra})
+
+    def evaluate(self) -> dict:
+        c = self.cfg
+        row = {"episodes": self.episode * self.E, "updates": self.updates, "lr_frac": round(self.set_lr(), 4),
+               "replay": self.replay.size}
+        for k, v in self.recent.items():
+            if v:
+                row[k] = round(float(np.mean(v)), 5)
+        ev = evaluate(self.policy(), {"n_agents": c.eval_agents, "world": c.world, "dynamics": c.dynamics,
+                                      "max_steps": c.eval_steps}, seeds=[10_000 + s for s in range(c.eval_seeds)])
+        row.update({k: round(v, 4) for k, v in ev.items()})
+        row["eval_score"] = ev["eval_reach_rate"] + 0.01 * ev["eval_collision_avoidance_pct"] / 100.0
+        self.evals += 1
+        if c.snapshot_every and self.evals % c.snapshot_every == 0:
+            self._save_actor(self.out / f"snap_{self.step:08d}.pt", eval_reach_rate=ev["eval_reach_rate"])
+        self.recent = {k: [] for k in self.recent}
+        return row
+
+    def save_best(self) -> None:
+        self._save_actor(self.out / "best.pt", eval_score=self.best)
+
+    def save_last(self) -> None:
+        state = {"actor": self.actor.state_dict(), "actor_target": self.actor_target.state_dict(),
+                 "critic": self.critic.state_dict(), "critic_target": self.critic_target.state_dict(),
+                 "actor_opt": _flat_optim(self.actor_opt), "critic_opt": _flat_optim(self.critic_opt),
+                 "torch_rng": {"state": torch.get_rng_state()}}
+        save_checkpoint(self.out / "last.pt", method=METHOD, config=self._meta(), state=state,
+                        extra={"step": self.step, "episode": self.episode, "updates": self.updates, "evals": self.evals,
+                               "best": self.best, "wall_s": round(self.wall, 1), "command": self.command,
+                               "rng": json.dumps(self.rng.bit_generator.state)})
+        _save_replay(self.replay, self.out / "replay.npz")
+
+    def restore_last(self) -> None:
+        last = self.out / "last.pt"
+        if not last.is_file():
+            raise FileNotFoundError(f"--resume: no {last} to continue from")
+        ck = load_checkpoint(last, method=METHOD)
+        saved = ck["config"].get("train", {})
+        for key in ("n_agents", "world", "dynamics", "n_envs", "episode_steps", "hidden", "pool"):
+            if saved.get(key) != getattr(self.cfg, key):
+                raise CheckpointError(f"{last} was trained with {key}={saved.get(key)!r}, this run has "
+                                      f"{getattr(self.cfg, key)!r}")
+        st = ck["state"]
+        for name in ("actor", "actor_target", "critic", "critic_target"):
+            load_state(getattr(self, name), st.get(name), last, name)
+        try:
+            _load_optim(self.actor_opt, st["actor_opt"])
+            _load_optim(self.critic_opt, st["critic_opt"])
+            torch.set_rng_state(st["torch_rng"]["state"])
+            ex = ck["extra"]
+            self.step, self.episode, self.updates = int(ex["step"]), int(ex["episode"]), int(ex["updates"])
+            self.evals, self.best, self.wall = int(ex["evals"]), float(ex["best"]), float(ex["wall_s"])
+            self.rng.bit_generator.state = json.loads(ex["rng"])
+        except (KeyError, ValueError, RuntimeError, TypeError) as err:
+            raise CheckpointError(f"checkpoint {last} has unusable training state: {err}") from None
+        if not _load_replay(self.replay, self.out / "replay.npz"):
+            print(f"pic: {self.out / 'replay.npz'} missing or unusable: the replay buffer starts empty", file=sys.stderr)
+        self.obs = None  # a resumed run starts new episodes
+
+    def postfix(self, row: dict) -> dict:
+        ret = self.recent["train_return"][-1] if self.recent["train_return"] else row.get("train_return")
+        return {} if ret is None else {"ret": f"{ret:.1f}"}
+
+
+def _save_replay(buf: RingBuffer, path: Path) -> None:
+    """The kept rows as plain numpy arrays (np.load(allow_pickle=False) reads them), written atomically."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, size=buf.size, pos=buf.pos, **{k: v[: buf.size] for k, v in buf.data.items()})
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _load_replay(buf: RingBuffer, path: Path) -> bool:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            size, pos = int(z["size"]), int(z["pos"])
+            if size > buf.capacity or any(z[k].shape[1:] != v.shape[1:] for k, v in buf.data.items()):
+                return False
+            for k, v in buf.data.items():
+                v[:size] = z[k]
+    except (OSError, ValueError, KeyError):
+        return False
+    buf.size, buf.pos = size, pos % buf.capacity
+    return True
+
+
+def train(config: PICConfig, out: str | Path = "runs/pic", resume: bool = False, progress: bool = True,
+          command: str = "", ship: str | Path | None = None) -> Path:
+    """Train PIC; returns the final actor's checkpoint (``out/final.pt``; ``out/last.pt`` resumes);
+    ``ship``: also write it there."""
+    run = PICRun(config, out, progress=progress, command=command)
+    run.run(resume=resume)
+    final = run._save_actor(run.out / "final.pt")
+    if ship is not None:
+        run._save_actor(Path(ship))
+    return final
+
+
+# --------------------------------------------------------------------------- CLI
+def train_cli(argv: list[str] | None = None) -> int:
+    """``maicbf train pic --agents 8 --world empty --steps 250000 --envs 16 --out outputs/runs/pic_empty``"""
+    from maicbf_env.learning.training import set_torch_threads
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    d = PICConfig()
+    p = base_parser(METHOD, default_steps=d.total_steps, default_agents=d.n_agents)
+    p.set_defaults(world=d.world)
+    p.add_argument("--envs", type=positive_int, default=d.n_envs, help="scenes per vector_env batch step")
+    p.add_argument("--episode-steps", type=positive_int, default=d.episode_steps, help="training episode length")
+    p.add_argument("--gamma", type=float, default=d.gamma)
+    p.add_argument("--tau", type=positive_float, default=d.tau)
+    p.add_argument("--hidden", type=positive_int, default=d.hidden)
+    p.add_argument("--actor-lr", type=positive_float, default=d.actor_lr)
+    p.add_argument("--critic-lr", type=positive_float, default=d.critic_lr)
+    p.add_argument("--batch-size", type=positive_int, default=d.batch_size)
+    p.add_argument("--buffer-size", type=positive_int, default=d.buffer_size, help="joint transitions kept")
+    p.add_argument("--update-every", type=positive_int, default=d.update_every, help="env steps between update rounds")
+    p.add_argument("--actor-updates", type=positive_int, default=d.actor_updates)
+    p.add_argument("--critic-updates", type=positive_int, default=d.critic_updates)
+    p.add_argument("--noise", choices=["gaussian", "ou"], default=d.noise)
+    p.add_argument("--noise-scale", type=float, default=d.noise_scale, help="exploration noise, x Box half-width")
+    p.add_argument("--pool", choices=["mean", "max"], default=d.pool, help="the critic's pooling over agents")
+    p.add_argument("--no-lr-decay", action="store_true", help="constant learning rates (PIC's --fixed_lr)")
+    p.add_argument("--eval-agents", type=positive_int, default=d.eval_agents)
+    p.add_argument("--eval-steps", type=positive_int, default=d.eval_steps)
+    p.add_argument("--eval-seeds", type=positive_int, default=d.eval_seeds)
+    p.add_argument("--snapshot-every", type=int, default=d.snapshot_every,
+                   help="keep OUT/snap_<step>.pt every this many evaluations (0: none)")
+    p.add_argument("--ship", action="store_true", help=f"also write the final actor to {CHECKPOINT_DIR}/pic_<world>.pt")
+    a = p.parse_args(argv)
+    set_torch_threads(a.threads)
+    try:
+        cfg = PICConfig(n_agents=a.agents, world=a.world, dynamics=a.dynamics, n_envs=a.envs,
+                        episode_steps=a.episode_steps, total_steps=a.steps, seed=a.seed, gamma=a.gamma, tau=a.tau,
+                        hidden=a.hidden, actor_lr=a.actor_lr, critic_lr=a.critic_lr, batch_size=a.batch_size,
+                        buffer_size=a.buffer_size, update_every=a.update_every, actor_updates=a.actor_updates,
+                        critic_updates=a.critic_updates, noise=a.noise, noise_scale=a.noise_scale, pool=a.pool,
+                        lr_decay=not a.no_lr_decay, eval_every=a.eval_every or 0, eval_agents=a.eval_agents,
+                        eval_steps=a.eval_steps, eval_seeds=a.eval_seeds, snapshot_every=a.snapshot_every)
+    except ValueError as err:
+        p.error(str(err))
+    ship = CHECKPOINT_DIR / f"pic_{a.world}.pt" if a.ship else None
+    command = "maicbf train pic " + " ".join(shlex.quote(x) for x in argv)
+    try:
+        path = train(cfg, a.out, resume=a.resume, progress=not a.quiet, command=command, ship=ship)
+    except KeyboardInterrupt:
+        return 130
+    except (FileNotFoundError, CheckpointError) as err:
+        print(f"maicbf train pic: {err}", file=sys.stderr)
+        return 2
+    print(json.dumps({"checkpoint": str(path), "log": str(Path(a.out) / "log.csv"),
+                      "curve": str(Path(a.out) / "curve.png")}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(train_cli())
