@@ -345,8 +345,8 @@ def test_readme_is_a_users_document():
 def test_changelog_versions():
     text = (ROOT / "CHANGELOG.md").read_text()
     heads = re.findall(r"^## (\d+\.\d+\.\d+)", text, re.M)
-    assert heads == ["0.3.0", "0.2.0", "0.1.0"]
-    assert "## 0.3.0 (Unreleased)" in text
+    assert heads == ["0.4.0", "0.3.0", "0.2.0", "0.1.0"]
+    assert "## 0.4.0 (unreleased)" in text and "## 0.3.0 (Unreleased)" in text
 
 
 def test_readme_links_resolve():
