@@ -12,7 +12,6 @@ import maicbf_env  # noqa: E402
 from maicbf_env import policies  # noqa: E402
 from maicbf_env.baselines import pic  # noqa: E402
 from maicbf_env.learning.checkpoint import CheckpointError, load_checkpoint  # noqa: E402
-from maicbf_env.learning.train_reward import TaskReward  # noqa: E402
 from maicbf_env.runner import rollout  # noqa: E402
 
 
@@ -145,29 +144,20 @@ def test_shipped_checkpoint_weights_only_and_the_variant_under_its_name():
         policies.load("pic", world="maze")
 
 
-def _task_return(pol, seed, steps, n=4):
-    env = maicbf_env.parallel_env(n_agents=n, world="empty")
-    obs, _ = env.reset(seed=seed)
-    task, sw = TaskReward(env), env.unwrapped.swarm
-    ret = 0.0
-    for _ in range(steps):
-        res = sw.step(pol.act(np.stack([obs[a] for a in env.possible_agents])))
-        obs = {a: res.obs[i] for i, a in enumerate(env.possible_agents)}
-        ret += float(np.mean(task(res)[0]))
-    return ret
-
-
 @pytest.mark.slow
 def test_short_training_on_vector_env_improves_the_return(tmp_path):
-    """A short PIC run on vector_env (see the config) improves the deterministic actor's task return
-    on a fixed seed, which at the start commands ~zero."""
+    """The first 50,000 env steps of the shipped run's configuration (8 agents, 16 scenes per
+    vector_env batch step, 400-step episodes, batch 256, PIC's learning rates held constant): the
+    deterministic actor's env return on the fixed evaluation seeds 10000-10001 (1,500 steps) rises
+    from the first evaluation (10,000 env steps) to the fifth (measured in the run's smoke phase:
+    -3060 -> -1640).  About 2-3 minutes on one core."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
-    cfg = pic.PICConfig(n_agents=4, n_envs=16, episode_steps=100, total_steps=16_000, batch_size=256, seed=3,
-                        eval_every=10**7, eval_agents=4, eval_steps=10, eval_seeds=1, snapshot_every=0)
+    cfg = pic.PICConfig(n_agents=8, n_envs=16, episode_steps=400, total_steps=50_000, batch_size=256,
+                        eval_every=10_000, lr_decay=False, snapshot_every=0)
     run = pic.PICRun(cfg, tmp_path / "run", progress=False)
-    before = _task_return(run.policy(), seed=77, steps=100)
     run.run()
-    after = _task_return(run.policy(), seed=77, steps=100)
     torch.set_num_threads(threads)
-    assert after > before + 10.0, (before, after)
+    rows = [r for r in run.log.rows if "eval_return" in r]
+    assert [r["step"] for r in rows] == [10_000, 20_000, 30_000, 40_000, 50_000]
+    assert rows[-1]["eval_return"] > rows[0]["eval_return"] + 500.0, [r["eval_return"] for r in rows]
