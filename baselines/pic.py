@@ -19,10 +19,9 @@ One file in the CleanRL manner.  Checked against the public code (IouJenLiu/PIC:
   steps ``actor_updates`` actor updates then ``critic_updates`` critic updates (PIC's order), both
   clipped at grad norm 0.5, the actor's loss ``-Q + 1e-3 * mu**2`` with every agent's action from the
   actor, learning rates linear to zero over the second half (PIC's ``lambda1``).
-* **Reward**: the navigation task reward the faithful MAPPO and InforMARL train on
-  (``train_reward.TaskReward``: -distance to goal, +5 at the goal, -5 per collision step, no
-  input-limit term); the critic learns the team's (the agents' mean), as PIC's cooperative tasks
-  share one reward.  Evaluation uses the env's own reward and metrics.
+* **Reward**: the faithful MAPPO's navigation task reward (``train_reward.TaskReward``: -distance to
+  goal, +5 at the goal, -5 per collision step, no input-limit term); the critic learns the team's
+  (the agents' mean), as PIC's tasks share one reward.  Evaluation uses the env's own reward.
 
 Departures from the PIC code, each for this env: gamma 0.975 (PIC's 0.95 per 0.1 s MPE step is the
 same 2 s horizon at dt = 0.05 s); the TD target uses the target actor (MADDPG; PIC's code uses the
@@ -32,7 +31,9 @@ it is a reparametrization that only slows the fit of returns in the hundreds); a
 side as one ``vector_env`` batch (every scene's transitions stored).  docs/baselines_marl.md has the
 budget, the curve, the selection and the measurements.
 
-    maicbf train pic --agents 8 --world empty --steps 250000 --envs 16 --out outputs/runs/pic_empty
+    # the shipped pic_empty.pt's run (resumed twice: docs/baselines_marl.md, "PIC"); batch 256, not PIC's 1024
+    maicbf train pic --agents 8 --world empty --steps 700000 --envs 16 --episode-steps 400 \
+        --batch-size 256 --eval-every 20000 --threads 1 --out outputs/runs/pic_empty
     policy = maicbf_env.policies.load("pic", world="empty")
 """
 
