@@ -1,9 +1,6 @@
-"""``pic-residual``: this project's variant of PIC (MADDPG with a Permutation Invariant Critic, Liu
-et al., CoRL 2019), not the published method; ``baselines/pic.py`` is PIC as published.  Its shipped
-checkpoints (``pic-residual_<world>.pt``) put the actor's output on top of k(x)'s velocity reference,
-so with a zero output it flies k(x).  ``policies.load("pic-residual", world=...)`` loads them.
-
-What it is:
+"""``pic-residual``: this project's PIC variant (not PIC as published: that is ``baselines/pic.py``).
+Its shipped ``pic-residual_<world>.pt`` (``policies.load("pic-residual", world=...)``) put the
+actor's output on top of k(x)'s velocity reference: with a zero output it flies k(x).  What it is:
 
 * **Actor** (deterministic, parameter-shared by all agents): an MLP on the agent's LOCAL observation
   only (two hidden layers of 128, as PIC's ``Actor``) with a ``tanh`` output.  By default
