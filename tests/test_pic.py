@@ -150,7 +150,7 @@ def test_short_training_on_vector_env_improves_the_return(tmp_path):
     vector_env batch step, 400-step episodes, batch 256, PIC's learning rates held constant): the
     deterministic actor's env return on the fixed evaluation seeds 10000-10001 (1,500 steps) rises
     from the first evaluation (10,000 env steps) to the fifth (measured in the run's smoke phase:
-    -3060 -> -1640).  About 2-3 minutes on one core."""
+    -3060 -> -1640).  2.5-5 minutes on one core (308 s beside other jobs)."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     cfg = pic.PICConfig(n_agents=8, n_envs=16, episode_steps=400, total_steps=50_000, batch_size=256,
