@@ -1,6 +1,7 @@
-"""PIC (MADDPG + permutation-invariant GCN critic): training moves, checkpoints, scale, critic size."""
-
-import json
+"""PIC as published: the actor's command depends only on the agent's own observation, its last layer
+zeroed commands exactly zero, the critic is invariant to permuting the agents, checkpoints load
+weights-only (corrupt files and the variant's files get a clear CheckpointError), training resumes,
+and a short training run on vector_env improves the return on a fixed seed."""
 
 import numpy as np
 import pytest
@@ -8,253 +9,155 @@ import pytest
 torch = pytest.importorskip("torch")
 
 import maicbf_env  # noqa: E402
+from maicbf_env import policies  # noqa: E402
 from maicbf_env.baselines import pic  # noqa: E402
 from maicbf_env.learning.checkpoint import CheckpointError, load_checkpoint  # noqa: E402
-from maicbf_env.policies import BatchPolicy, load  # noqa: E402
 from maicbf_env.runner import rollout  # noqa: E402
 
 
-def tiny_config(tmp_path, **kw):
-    base = dict(n_agents=4, world="maze", max_steps=40, total_steps=160, batch_size=32, update_every=20, action_repeat=2,
-                actor_updates=2, critic_updates=2, hidden=32, eval_every=80, eval_seeds=(5,),
-                out=str(tmp_path / "run"))
+def tiny(tmp_path, **kw):
+    base = dict(n_agents=4, n_envs=4, episode_steps=40, total_steps=400, batch_size=64, hidden=32, eval_every=200,
+                eval_agents=4, eval_steps=20, eval_seeds=1)
     base.update(kw)
     return pic.PICConfig(**base)
 
 
-def make_learner(cfg):
-    env = maicbf_env.parallel_env(**cfg.env_kwargs())
-    sw = env.unwrapped.swarm
-    return pic.PICLearner(cfg, sw.layout, sw.config, sw.n_input, sw.action_bounds()[1], model=sw.model), env
+def batch_obs(n=6, world="empty", seed=0, **opts):
+    env = maicbf_env.parallel_env(n_agents=n, world=world, **opts)
+    obs, _ = env.reset(seed=seed)
+    return env, np.stack([obs[a] for a in env.possible_agents]).astype(np.float32)
 
 
-def fill_replay(cfg, env, steps=36, seed=0):
-    sw = env.unwrapped.swarm
-    n = cfg.n_agents
-    rep = pic.Replay(steps, n, sw.layout.dim, sw.layout.n_state + sw.layout.pos_dim, sw.n_input)
-    rng = np.random.default_rng(seed)
-    obs_d, _ = env.reset(seed=seed)
-    obs, state = np.stack(list(obs_d.values())), env.state().reshape(n, -1)
-    for _ in range(steps):
-        a = rng.uniform(-1, 1, (n, sw.n_input))
-        res = env.step_array(a * sw.action_bounds()[1])
-        nxt = env.state().reshape(n, -1)
-        rep.add(obs=obs, state=state, act=a, rew=res.reward, next_obs=res.obs, next_state=nxt,
-                nom=np.zeros((n, sw.n_input)), next_nom=np.zeros((n, sw.n_input)))
-        obs, state = res.obs, nxt
-    return rep
+def a_policy(tmp_path, seed=0):
+    """A fresh run's actor with its output layer scaled up (it starts at 0.1x)."""
+    torch.manual_seed(seed)
+    run = pic.PICRun(tiny(tmp_path), tmp_path / "run", progress=False)
+    with torch.no_grad():
+        run.actor.mu.weight.mul_(30.0)
+        run.actor.mu.bias.normal_()
+    return run
 
 
-def test_critic_loss_moves_and_actor_gets_gradients(tmp_path):
-    torch.manual_seed(0)
-    cfg = tiny_config(tmp_path, critic_lr=1e-3, actor_lr=1e-3)
-    learner, env = make_learner(cfg)
-    rep = fill_replay(cfg, env)
-    batch = rep.sample(36, np.random.default_rng(1))
-    first = learner.update_critic(batch)
-    for _ in range(30):
-        last = learner.update_critic(batch)
-    assert np.isfinite(first) and last < 0.5 * first  # fits a fixed batch: the TD loss falls
-    before = [p.detach().clone() for p in learner.actor.parameters()]
-    learner.update_actor(batch)
-    assert any(not torch.equal(b, p) for b, p in zip(before, learner.actor.parameters()))
+def test_defaults_are_pics():
+    c = pic.PICConfig()
+    assert (c.tau, c.hidden, c.actor_lr, c.critic_lr, c.batch_size) == (0.01, 128, 1e-2, 1e-2, 1024)
+    assert (c.update_every, c.actor_updates, c.critic_updates, c.noise_scale, c.grad_clip, c.action_reg) == (
+        100, 8, 8, 0.3, 0.5, 1e-3)
+    assert c.gamma == pytest.approx(0.95 ** 0.5, abs=1e-3)  # PIC's 0.95 per 0.1 s, at dt = 0.05 s
+    assert (c.task_dist_weight, c.task_goal_reward, c.task_collision_penalty) == (1.0, 5.0, 5.0)
+    for bad in (dict(pool="sum"), dict(noise="pink"), dict(gamma=1.0), dict(batch_size=0), dict(actor_lr=-1.0)):
+        with pytest.raises(ValueError):
+            pic.PICConfig(**bad)
 
 
-def test_train_few_iterations_logs_and_checkpoint(tmp_path):
-    cfg = tiny_config(tmp_path)
-    path = pic.train(cfg, progress=False)
-    assert path.is_file() and path.with_suffix(".json").is_file()
-    log = (tmp_path / "run" / "log.csv").read_text().splitlines()
-    header = log[0].split(",")
-    assert len(log) == 3 and "q_loss" in header and "eval_reach_rate" in header
-    assert (tmp_path / "run" / "curve.png").stat().st_size > 1000
-    ck = load_checkpoint(path, method="pic")
-    assert set(ck["state"]) == {"actor"}  # the critic is training-only: not in the policy checkpoint
-    assert ck["extra"]["env_steps"] == 160
-    policy = pic.load_policy(path=path)
-    assert isinstance(policy, BatchPolicy) and policy.name == "pic"
+def test_command_depends_only_on_the_agents_own_observation(tmp_path):
+    pol = a_policy(tmp_path).policy()
+    env, obs = batch_obs(n=6, world="maze", area_size=4.0)  # dense: neighbours and walls in range
+    base = pol.act(obs)
+    assert np.abs(base).max() > 0 and np.all(np.abs(base) <= pol.act_high + 1e-9)
+    for i in range(len(obs)):
+        np.testing.assert_allclose(pol.act(obs[i:i + 1])[0], base[i], rtol=1e-5, atol=1e-7)  # alone
+        other = obs.copy()
+        others = np.arange(len(obs)) != i
+        other[others] = obs[::-1][others] + 0.3  # everyone else changes
+        np.testing.assert_allclose(pol.act(other)[i], base[i], rtol=1e-5, atol=1e-7)
+    moved = obs.copy()
+    moved[2, 0] += 0.5  # its own observation does matter
+    assert not np.allclose(pol.act(moved)[2], base[2])
 
 
-def test_resume_continues_from_last(tmp_path):
-    cfg = tiny_config(tmp_path, total_steps=80, eval_every=80)
-    pic.train(cfg, progress=False)
-    last = load_checkpoint(tmp_path / "run" / "last.pt", method="pic")
-    assert last["extra"]["step"] == 80 and {"critic", "critic_target", "actor_opt"} <= set(last["state"])
-    cfg2 = tiny_config(tmp_path, total_steps=160, eval_every=80)
-    path = pic.train(cfg2, resume=True, progress=False)
-    assert load_checkpoint(path, method="pic")["extra"]["env_steps"] == 160
-    rows = (tmp_path / "run" / "log.csv").read_text().splitlines()
-    assert [r.split(",")[0] for r in rows[1:]] == ["80", "160"]
-    with pytest.raises(CheckpointError, match="n_agents"):
-        pic.train(tiny_config(tmp_path, n_agents=5, total_steps=240), resume=True, progress=False)
+def test_last_layer_zeroed_commands_exactly_zero(tmp_path):
+    pol = a_policy(tmp_path).policy()
+    _, obs = batch_obs(n=5)
+    with torch.no_grad():
+        pol.actor.mu.weight.zero_()
+        pol.actor.mu.bias.zero_()
+    np.testing.assert_array_equal(pol.act(obs), 0.0)  # nothing hand-written underneath
 
 
-def test_checkpoint_round_trip_and_corrupt_file(tmp_path):
-    cfg = tiny_config(tmp_path)
-    learner, env = make_learner(cfg)
-    policy = learner.policy()
-    path = policy.save(tmp_path / "p.pt")
-    loaded = pic.load_policy(env, path=path)
-    obs = np.random.default_rng(0).normal(size=(7, env.unwrapped.layout.dim)).astype(np.float32)
-    np.testing.assert_allclose(loaded.act(obs), policy.act(obs), rtol=1e-6, atol=1e-7)
-    payload = torch.load(path, weights_only=True)  # plain tensors and values: nothing to unpickle
+def test_critic_is_permutation_invariant_and_takes_any_n(tmp_path):
+    run = a_policy(tmp_path)
+    torch.manual_seed(1)
+    for n in (4, 7):
+        obs = torch.randn(5, n, run.layout.dim)
+        act = torch.rand(5, n, run.m) * 2 - 1
+        q = run.critic(obs, act)
+        assert q.shape == (5,)
+        perm = torch.randperm(n)
+        torch.testing.assert_close(run.critic(obs[:, perm], act[:, perm]), q, rtol=1e-5, atol=1e-5)
+        act2 = act.clone()
+        act2[:, 0] = -act2[:, 0]  # an agent's action matters
+        assert not torch.allclose(run.critic(obs, act2), q)
+    run.critic.pool = "max"
+    torch.testing.assert_close(run.critic(obs[:, perm], act[:, perm]), run.critic(obs, act), rtol=1e-5, atol=1e-5)
+
+
+def test_training_checkpoints_resume_and_corrupt_files(tmp_path):
+    cfg = tiny(tmp_path)
+    path = pic.train(cfg, tmp_path / "run", progress=False)
+    out = tmp_path / "run"
+    assert path == out / "final.pt" and (out / "log.csv").is_file() and (out / "curve.png").is_file()
+    assert sorted(p.name for p in out.glob("snap_*.pt")) == ["snap_00000200.pt", "snap_00000400.pt"]
+    payload = torch.load(path, weights_only=True)
     assert payload["method"] == "pic" and set(payload["state"]) == {"actor"}
-    np.testing.assert_allclose(pic.load(path, env).act(obs), loaded.act(obs))  # the issue's load(path)
-    bad = tmp_path / "bad.pt"
-    bad.write_bytes(path.read_bytes()[:200])
-    with pytest.raises(CheckpointError, match="bad.pt"):
-        pic.load_policy(path=bad)
-    with pytest.raises(FileNotFoundError):
-        pic.load_policy(path=tmp_path / "missing.pt")
-    # an env whose action Box differs from the trained one is refused
-    other = maicbf_env.parallel_env(n_agents=4, world="maze", action_scale=2.0)
-    with pytest.raises(CheckpointError, match="action bounds"):
-        pic.load_policy(other, path=path)
-    with pytest.raises(ValueError, match="observations"):
-        loaded.act(obs[:, :10])
+    assert payload["extra"]["env_steps"] == 400 and payload["extra"]["agent_steps"] == 1600
+    pol = pic.load_policy(path=path)
+    assert isinstance(pol, policies.BatchPolicy) and pol.name == "pic"
+    r = rollout({"n_agents": 64, "world": "empty", "max_steps": 3}, pol, seed=0)  # any N
+    assert r.steps == 3
+    env = maicbf_env.parallel_env(n_agents=4, world="empty")
+    pic.load_policy(env, path=out / "last.pt")  # the resumable checkpoint holds the actor too
+    with pytest.raises(CheckpointError, match="layout"):
+        pic.load_policy(maicbf_env.parallel_env(n_agents=4, world="empty", n_neighbors=4), path=path)
+    # resume continues from last.pt to the new total, with the replay buffer
+    before = load_checkpoint(out / "last.pt", method="pic")["extra"]["updates"]
+    pic.train(tiny(tmp_path, total_steps=600), out, resume=True, progress=False)
+    last = load_checkpoint(out / "last.pt", method="pic")["extra"]
+    assert last["step"] == 600 and last["updates"] > before
+    with pytest.raises(CheckpointError, match="n_envs"):
+        pic.train(tiny(tmp_path, total_steps=800, n_envs=2), out, resume=True, progress=False)
+    data = path.read_bytes()
+    bad = tmp_path / "corrupt.pt"
+    for broken in (data[: len(data) // 2], data[:-120] + b"\x00" * 120, b"not a checkpoint" * 10):
+        bad.write_bytes(broken)
+        with pytest.raises(CheckpointError, match="corrupt.pt"):
+            pic.load_policy(path=bad)
+    with pytest.raises(CheckpointError, match="pic-residual"):  # the variant's files are another method
+        pic.load_policy(path=pic.CHECKPOINT_DIR / "pic-residual_empty.pt")
+    with pytest.raises(TypeError):
+        pic.load_policy(world="empty", bogus=1)
 
 
-def test_critic_input_size_is_the_trained_n_and_permutation_invariant(tmp_path):
-    cfg = tiny_config(tmp_path, n_agents=6)
-    learner, env = make_learner(cfg)
-    lay = env.unwrapped.layout
-    assert learner.critic.adj.shape == (6, 6)
-    # obs features + state part + action (+ the action in the waypoint frame, velocity actions)
-    assert learner.node_dim == lay.dim + lay.n_state + lay.pos_dim + env.unwrapped.swarm.n_input + 3
-    nodes = torch.randn(3, 6, learner.node_dim)
-    perm = torch.randperm(6)
-    q = learner.critic(nodes)  # per-agent readout: Q_i for each agent, permuted with the agents
-    assert q.shape == (3, 6, 1)
-    torch.testing.assert_close(learner.critic(nodes[:, perm]), q[:, perm])
-    team = pic.PICCritic(6, learner.node_dim, 32, pool="max", readout="team")  # PIC's team Q: invariant
-    torch.testing.assert_close(team(nodes[:, perm]), team(nodes))
-    assert team(nodes).shape == (3, 1)
-    with pytest.raises(ValueError, match="built for 6 agents"):
-        learner.critic(torch.randn(3, 7, learner.node_dim))
+def test_shipped_checkpoint_weights_only_and_the_variant_under_its_name():
+    path = pic.CHECKPOINT_DIR / "pic_empty.pt"
+    payload = torch.load(path, weights_only=True)
+    assert payload["method"] == "pic" and set(payload["state"]) == {"actor"} and path.stat().st_size < 5_000_000
+    assert payload["config"]["train"]["n_agents"] == 8 and payload["config"]["train"]["world"] == "empty"
+    pol = policies.load("pic", world="empty")
+    assert isinstance(pol, pic.PICPolicy)
+    env, obs = batch_obs(n=4)
+    u = policies.load("pic", env, world="empty").act(obs)
+    assert u.shape == (4, 3) and np.all(np.isfinite(u))
+    res = policies.load("pic-residual", world="maze")
+    assert res.name == "pic-residual" and not isinstance(res, pic.PICPolicy)
+    with pytest.raises(FileNotFoundError, match="maicbf train pic"):
+        policies.load("pic", world="maze")
 
 
-@pytest.mark.parametrize("world", ["maze", "empty"])
-def test_shipped_checkpoint_acts_at_4_and_256(world):
-    policy = load("pic", world=world)
-    assert policy.name == "pic"
-    high = None
-    for n in (4, 256):
-        env = maicbf_env.parallel_env(n_agents=n, world=world, max_steps=3)
-        policy = load("pic", env, world=world)  # the layout check passes at any N
-        acts = []
-        res = rollout(env, policy, seed=0, on_step=lambda t, r: acts.append(r.obs.shape))
-        assert res.steps == 3 and res.n_agents == n and acts[0] == (n, env.unwrapped.layout.dim)
-        obs, _ = env.reset(seed=1)
-        u = policy.act(np.stack(list(obs.values())))
-        high = env.unwrapped.swarm.action_bounds()[1]
-        assert u.shape == (n, 3) and np.all(np.abs(u) <= high + 1e-6)
-    meta = json.loads(pic.CHECKPOINT_DIR.joinpath(f"pic_{world}.json").read_text())
-    assert meta["config"]["train"]["n_agents"] == 8 and "critic" not in load_checkpoint(
-        pic.CHECKPOINT_DIR / f"pic_{world}.pt")["state"]
-
-
-@pytest.mark.parametrize("dynamics", ["quadrotor", "double_integrator"])
-def test_velocity_residual_with_zero_residual_is_k_of_x(tmp_path, dynamics):
-    # "velocity_residual": the velocity reference is k(x)'s own plus the actor's residual, so a
-    # zero residual must reproduce the env's saturated LQR k(x) exactly, agent by agent
-    cfg = tiny_config(tmp_path, action="velocity_residual", dynamics=dynamics, residual_scale=0.5)
-    learner, env = make_learner(cfg)
-    with torch.no_grad():  # a zero actor output
-        learner.actor.net[-1].weight.zero_()
-        learner.actor.net[-1].bias.zero_()
-    policy = learner.policy()
-    sw, lay = env.unwrapped.swarm, env.unwrapped.layout
-    obs_d, _ = env.reset(seed=2)
-    obs = np.stack(list(obs_d.values()))
-    for _ in range(25):
-        policy.reset(cfg.n_agents)  # decide at every call
-        x = lay.own_state(obs).astype(float)
-        k = sw.model.nominal(-lay.waypoint_rel(obs).astype(float), x)
-        np.testing.assert_allclose(policy.act(obs), k, rtol=1e-6, atol=1e-9)
-        obs = env.step_array(k).obs
-    # the critic judges the sum, in [-1, 1]: a residual moves it, clipped to the range
-    zeros = torch.zeros(2, cfg.n_agents, sw.n_input)
-    assert torch.all(learner.critic_action(torch.ones_like(zeros), zeros) == 0.5)
-    assert torch.all(learner.critic_action(torch.ones_like(zeros), zeros + 0.8) == 1.0)
-
-
-@pytest.mark.parametrize("actor_update,q_weight", [("own", 0.0), ("joint", 2.5)])
-def test_actor_update_variants_move_the_actor(tmp_path, actor_update, q_weight):
-    torch.manual_seed(0)
-    cfg = tiny_config(tmp_path, actor_lr=1e-3, actor_update=actor_update, q_weight=q_weight, action_reg=1.0)
-    learner, env = make_learner(cfg)
-    batch = fill_replay(cfg, env).sample(36, np.random.default_rng(1))
-    for _ in range(5):
-        learner.update_critic(batch)
-    before = [p.detach().clone() for p in learner.actor.parameters()]
-    loss, q = learner.update_actor(batch)
-    assert np.isfinite(loss) and np.isfinite(q)
-    assert any(not torch.equal(b, p) for b, p in zip(before, learner.actor.parameters()))
-    with pytest.raises(ValueError, match="actor_update"):
-        tiny_config(tmp_path, actor_update="all")
-
-
-def test_evaluation_never_builds_or_calls_the_critic(tmp_path, monkeypatch):
-    """The centralized critic is training-only: a trained checkpoint acts at another N without it."""
-    cfg = tiny_config(tmp_path, total_steps=80, eval_every=40, snapshots=True, eval_seeds=(5, 6, 7))
-    path = pic.train(cfg, progress=False)
-    # every evaluation's actor is kept as a loadable policy (to select on held-out seeds afterwards)
-    snaps = sorted((tmp_path / "run" / "snapshots").glob("pic_maze_*.pt"))
-    assert [p.name for p in snaps] == ["pic_maze_0000040.pt", "pic_maze_0000080.pt"]
-    assert load_checkpoint(snaps[-1], method="pic")["extra"]["actor_from_step"] == 80
-
-    def no_critic(*args, **kwargs):
-        raise AssertionError("critic used at evaluation")
-
-    monkeypatch.setattr(pic.PICCritic, "__init__", no_critic)
-    monkeypatch.setattr(pic.PICCritic, "forward", no_critic)
-    for p in (path, snaps[0]):
-        res = rollout({"n_agents": 9, "world": "maze", "max_steps": 4}, pic.load(p), seed=0)
-        assert res.steps == 4 and res.n_agents == 9  # trained with 4 agents, acts with 9
-
-
-def test_actor_is_local_each_agent_acts_on_its_own_observation(tmp_path):
-    """Decentralized execution: agent i's command depends on its own observation row only."""
-    cfg = tiny_config(tmp_path, action="velocity_residual", residual_scale=0.5)
-    learner, env = make_learner(cfg)
-    policy = learner.policy()
-    obs_d, _ = env.reset(seed=4)
-    obs = np.stack(list(obs_d.values()))
-    policy.reset(len(obs))
-    u = policy.act(obs)
-    changed = obs.copy()
-    changed[2] += 0.3  # another agent's observation
-    policy.reset(len(obs))
-    u2 = policy.act(changed)
-    np.testing.assert_array_equal(np.delete(u2, 2, axis=0), np.delete(u, 2, axis=0))
-    assert not np.allclose(u2[2], u[2])
-
-
-def test_pic_collects_scenes_side_by_side(tmp_path):
-    """n_envs > 1: the scenes of one vector_env batch; every scene's decisions reach the replay."""
-    from maicbf_env.baselines import pic
-
-    cfg = pic.PICConfig(n_agents=3, world="maze", max_steps=20, total_steps=120, batch_size=8, update_every=20,
-                        actor_updates=1, critic_updates=1, eval_seeds=(1000,), out=str(tmp_path), n_envs=3)
-    path = pic.train(cfg, progress=False)
-    assert path.is_file()
-    import csv
-
-    rows = list(csv.DictReader(open(tmp_path / "log.csv")))
-    assert int(rows[-1]["step"]) == 120 and int(rows[-1]["episode"]) == 6  # 2 batches of 3 scenes x 20 steps
-
-
-def test_pic_resumes_on_the_shared_loop(tmp_path):
-    """The shared TrainingRun loop: a run stopped at 80 steps and resumed to 160 writes the rows and
-    checkpoints of one run (last.pt with its replay buffer, the log continued)."""
-    import csv
-
-    from maicbf_env.baselines import pic
-
-    kw = dict(n_agents=3, world="maze", max_steps=20, batch_size=8, update_every=20, actor_updates=1,
-              critic_updates=1, eval_seeds=(1000,), eval_every=40, out=str(tmp_path))
-    pic.train(pic.PICConfig(total_steps=80, **kw), progress=False)
-    assert (tmp_path / "last.pt").is_file() and (tmp_path / "replay.npz").is_file()
-    pic.train(pic.PICConfig(total_steps=160, **kw), progress=False, resume=True)
-    rows = list(csv.DictReader(open(tmp_path / "log.csv")))
-    assert [int(r["step"]) for r in rows] == [40, 80, 120, 160]
+@pytest.mark.slow
+def test_short_training_on_vector_env_improves_the_return(tmp_path):
+    """The first 50,000 env steps of the shipped run's configuration (8 agents, 16 scenes per
+    vector_env batch step, 400-step episodes, batch 256, PIC's learning rates held constant): the
+    deterministic actor's env return on the fixed evaluation seeds 10000-10001 (1,500 steps) rises
+    from the first evaluation (10,000 env steps) to the fifth (measured in the run's smoke phase:
+    -3060 -> -1640).  2.5-5 minutes on one core (308 s beside other jobs)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    cfg = pic.PICConfig(n_agents=8, n_envs=16, episode_steps=400, total_steps=50_000, batch_size=256,
+                        eval_every=10_000, lr_decay=False, snapshot_every=0)
+    run = pic.PICRun(cfg, tmp_path / "run", progress=False)
+    run.run()
+    torch.set_num_threads(threads)
+    rows = [r for r in run.log.rows if "eval_return" in r]
+    assert [r["step"] for r in rows] == [10_000, 20_000, 30_000, 40_000, 50_000]
+    assert rows[-1]["eval_return"] > rows[0]["eval_return"] + 500.0, [r["eval_return"] for r in rows]
