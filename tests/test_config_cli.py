@@ -195,6 +195,9 @@ def test_old_flat_dicts_load_into_the_groups():
         flat = json.loads(meta.read_text())["config"]["train"]
         cfg = MAICBFConfig.from_dict(flat)
         nested = cfg.as_dict()
+        if isinstance(flat.get("es"), dict):  # saved with the nested config already: a plain round trip
+            assert json.loads(json.dumps(nested)) == flat, meta.name
+            continue
         for key, value in flat.items():
             if key in ("fp_speed_lo", "fp_speed_hi"):
                 assert nested["filtered_progress"]["speed"][key == "fp_speed_hi"] == value
