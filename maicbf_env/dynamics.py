@@ -474,6 +474,11 @@ class DoubleIntegratorModel(LinearModel):
         self._K2 = _dlqr(A2, B2, np.diag([1.0, 2.0]), np.array([[20.0]]))[0]
         self._e_max = self.nominal_speed * self.speed_limit * self._K2[1] / self._K2[0]
 
+    @property
+    def e_max(self) -> float:
+        """The nominal controller's position-error saturation (m), as ``QuadrotorModel.e_max_xy``."""
+        return self._e_max
+
     def nominal(self, err: np.ndarray, x: np.ndarray) -> np.ndarray:
         n = np.linalg.norm(err, axis=1, keepdims=True)
         e = err * np.minimum(1.0, self._e_max / np.maximum(n, 1e-12))

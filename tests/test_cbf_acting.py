@@ -91,7 +91,7 @@ def test_gcbf_explicit_gradient_matches_autograd():
     sw = env.unwrapped.swarm
     sw.reset(seed=2)
     sw.state[:, 3:5] += 0.3 * np.random.default_rng(1).standard_normal((64, 2))
-    obs = sw._observe()[0]
+    obs = sw.observe()[0]
     pol = gcbf.load_policy(env, world="maze")
     net = pol.net
     o = torch.from_numpy(obs)

@@ -84,7 +84,7 @@ def test_refinement_does_not_increase_violation():
     sw = env.unwrapped.swarm
     sw.reset(seed=0, options={"starts": [[4.86, 5.0], [5.14, 5.0]], "goals": [[8.0, 5.0], [2.0, 5.0]]})
     sw.state[0, 3], sw.state[1, 3] = 0.15, -0.15  # closing head on
-    obs = sw._observe()[0]
+    obs = sw.observe()[0]
     pol = gcbf.load_policy(env, world="maze")
     net = pol.net
     o = torch.from_numpy(obs)
@@ -159,7 +159,7 @@ def test_no_n_by_n_tensor_at_1024_in_acting_or_training(world):
     sw = env.unwrapped.swarm
     obs, _ = sw.reset(seed=0)
     sw.state[:, 3:5] += 0.15 * np.random.default_rng(0).standard_normal((n, 2))  # so refinement runs
-    obs = sw._observe()[0]
+    obs = sw.observe()[0]
     pol = gcbf.load_policy(env, world=world)
     net = pol.net
     M = net.layout.n_neighbors + net.layout.n_wall_obs
@@ -193,11 +193,11 @@ def test_labels_from_distances():
     sw.reset(seed=0, options={"starts": [[3.0, 3.0], [3.3, 3.0], [7.0, 7.0]],
                               "goals": [[1.0, 1.0], [2.0, 1.0], [8.0, 8.0]]})
     net = _net(env)
-    obs = torch.from_numpy(sw._observe()[0])
+    obs = torch.from_numpy(sw.observe()[0])
     unsafe, safe = net.labels(obs, net.graph(obs))
     assert unsafe.tolist() == [False, False, False] and safe.tolist() == [False, False, True]
     sw.state[0, 3] = 0.1  # agent 0 now flies at agent 1: inside the collision cone
-    obs = torch.from_numpy(sw._observe()[0])
+    obs = torch.from_numpy(sw.observe()[0])
     unsafe, _ = net.labels(obs, net.graph(obs))
     assert unsafe.tolist() == [True, False, False]
 
@@ -259,7 +259,7 @@ def test_flat_acting_path_equals_the_padded_one():
     sw = env.unwrapped.swarm
     sw.reset(seed=2)
     sw.state[:, 3:5] += 0.3 * np.random.default_rng(1).standard_normal((64, 2))
-    obs = sw._observe()[0]
+    obs = sw.observe()[0]
     pol = gcbf.load_policy(env, world="maze")
     net = pol.net
     o = torch.from_numpy(obs)

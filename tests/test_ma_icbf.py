@@ -64,7 +64,7 @@ def test_obs_derivative_matches_one_env_step():
     base, sw = env.unwrapped, env.unwrapped.swarm
     sw.state[:, 3:5] = [[0.1, -0.05], [-0.12, 0.02]]  # moving, so the relative state changes
     sw.state[:, 6:8] = [[0.02, 0.0], [0.0, -0.03]]
-    obs0 = sw._observe()[0]
+    obs0 = sw.observe()[0]
     u = np.array([[0.1, -0.05, 0.1], [-0.08, 0.1, -0.1]])
     u_nb = _neighbour_inputs(sw, u)
     A_c, B_c = model_matrices(sw.model)
@@ -121,7 +121,7 @@ def _pair_obs(rel_v):
     env.reset(seed=0, options={"starts": [[5.0, 5.0, 1.0], [5.5, 5.0, 1.0]], "goals": [[5.0, 5.0, 1.0], [5.5, 5.0, 1.0]]})
     sw = env.unwrapped.swarm
     sw.state[1, 3] = rel_v
-    return sw, sw._observe()[0][:1]
+    return sw, sw.observe()[0][:1]
 
 
 @pytest.mark.parametrize("rel_v,violated", [(-0.4, True), (0.1, False)])

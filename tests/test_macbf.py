@@ -89,7 +89,7 @@ def _head_on(gap=0.3, speed=0.15):
     sw.reset(seed=0, options={"starts": [[5.0 - gap / 2, 5.0], [5.0 + gap / 2, 5.0]],
                               "goals": [[8.0, 5.0], [2.0, 5.0]]})
     sw.state[0, 3], sw.state[1, 3] = speed, -speed
-    return env, sw._observe()[0]
+    return env, sw.observe()[0]
 
 
 def test_refinement_never_increases_violation_hand_made_barrier():
@@ -243,7 +243,7 @@ def test_no_n_by_n_tensor_at_1024_in_acting_with_refinement(world, monkeypatch):
     g = np.stack(np.meshgrid(np.arange(32), np.arange(32)), -1).reshape(-1, 2) * 0.3
     sw.state[:, :2] = lo + 0.5 + g
     sw.state[:, 3:5] = 0.3 * np.random.default_rng(0).standard_normal((n, 2))
-    obs = sw._observe()[0]
+    obs = sw.observe()[0]
     pol = macbf.load_policy(env, world=world)
     M = pol.layout.n_neighbors + pol.layout.n_wall_obs
     width = max(max(p.shape) for p in pol.net.parameters())
@@ -265,7 +265,7 @@ def test_flat_acting_path_equals_the_padded_one():
     sw = env.unwrapped.swarm
     sw.reset(seed=2)
     sw.state[:, 3:5] += 0.3 * np.random.default_rng(1).standard_normal((64, 2))
-    obs = sw._observe()[0]
+    obs = sw.observe()[0]
     pol = macbf.load_policy(env, world="maze")
     net = pol.net
     o = torch.from_numpy(obs)
@@ -292,7 +292,7 @@ def test_explicit_gradient_matches_autograd():
     sw = env.unwrapped.swarm
     sw.reset(seed=2)
     sw.state[:, 3:5] += 0.3 * np.random.default_rng(1).standard_normal((64, 2))
-    obs = sw._observe()[0]
+    obs = sw.observe()[0]
     pol = macbf.load_policy(env, world="maze")
     net = pol.net
     o = torch.from_numpy(obs)

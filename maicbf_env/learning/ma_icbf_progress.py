@@ -76,7 +76,7 @@ def exploration_residual(model, layout, obs: np.ndarray, lat: np.ndarray, speed:
     k0 = model.nominal(-wp, x)
     e = -wp2[:, :2]
     n = np.linalg.norm(e, axis=1, keepdims=True)
-    e = e * np.minimum(1.0, (model._e_max_xy * speed)[:, None] / np.maximum(n, 1e-12))
+    e = e * np.minimum(1.0, (model.e_max_xy * speed)[:, None] / np.maximum(n, 1e-12))
     K3 = model._K3
     k1 = k0.copy()
     k1[:, 0] = -(K3[0] * e[:, 0] + K3[1] * x[:, 3] + K3[2] * x[:, 6])
@@ -184,7 +184,7 @@ def collect_paired(env, policy, rng, cfg, T: int, carry: dict):
         if obs is None or sw.t + H > sw.config.max_steps:
             o, _ = env.reset(seed=int(rng.integers(1 << 30)))
             obs = np.stack([o[a] for a in base.possible_agents])
-        free = np.flatnonzero(~sw._reached_once) if hasattr(sw, "_reached_once") else np.arange(sw.n)
+        free = np.flatnonzero(~sw.reached_once) if hasattr(sw, "reached_once") else np.arange(sw.n)
         k = max(1, int(round(cfg.filtered_progress.probe_frac * len(free)))) if len(free) else 0
         if k == 0:
             break

@@ -32,10 +32,10 @@ class TorchNominal(nn.Module):
         if self.kind == "quadrotor":
             self.register_buffer("K3", torch.as_tensor(model._K3, dtype=torch.float32))
             self.register_buffer("K2", torch.as_tensor(model._K2, dtype=torch.float32))
-            self.register_buffer("e_max", torch.tensor([model._e_max_xy, model._e_max_z], dtype=torch.float32))
+            self.register_buffer("e_max", torch.tensor([model.e_max_xy, model.e_max_z], dtype=torch.float32))
         elif self.kind == "double_integrator":
             self.register_buffer("K2", torch.as_tensor(model._K2, dtype=torch.float32))
-            self.register_buffer("e_max", torch.tensor([model._e_max], dtype=torch.float32))
+            self.register_buffer("e_max", torch.tensor([model.e_max], dtype=torch.float32))
         else:
             raise ValueError(f"TorchNominal knows the quadrotor and double_integrator models, not {self.kind!r}")
 
