@@ -1,6 +1,7 @@
 """Fingerprints that a change to the trainers' option handling must leave unchanged: the weights
 after tiny training runs through each trainer's command line, and the actions of every shipped and
-archived MA-ICBF / PPO checkpoint on a fixed observation batch.
+archived MA-ICBF / PPO checkpoint and of every shipped PIC, pic-residual, MA-CBF and GCBF
+checkpoint on a fixed observation batch.
 
     python scripts/diagnostics/config_identity.py --out /tmp/ids_before.json
     (change the code)
@@ -8,8 +9,9 @@ archived MA-ICBF / PPO checkpoint on a fixed observation batch.
 
 The runs: MA-ICBF's joint training (300 env steps, filter in the loop), its filtered-progress and
 evolution-strategies objectives (with and without a learned convention), the vector trainer, and one
-PPO iteration each of MAPPO and InforMARL.  Only the weights are hashed (the stored config, the
-command and the timings may differ).  Single-threaded torch; about a minute on one core.
+PPO iteration each of MAPPO and InforMARL, and a few hundred env steps each of PIC, pic-residual,
+MA-CBF and GCBF.  Only the weights are hashed (the stored config, the
+command and the timings may differ).  Single-threaded torch; a few minutes on one core.
 """
 
 from __future__ import annotations
@@ -52,7 +54,21 @@ RUNS = {
     "informarl": ["informarl", "--agents", "4", "--world", "maze", "--envs", "2", "--episode-steps", "20", "--steps",
                   "40", "--hidden", "16", "--epochs", "1", "--action", "residual", "--reward", "env", "--cap-progress",
                   *TINY],
+    "pic": ["pic", "--agents", "4", "--world", "empty", "--envs", "2", "--episode-steps", "20", "--steps", "200",
+            "--hidden", "16", "--batch-size", "32", "--buffer-size", "1000", "--update-every", "50", "--actor-updates",
+            "2", "--critic-updates", "2", "--eval-every", "100", "--eval-agents", "4", *TINY],
+    "pic-residual": ["pic-residual", "--agents", "4", "--world", "maze", "--n-envs", "2", "--max-steps", "40",
+                     "--steps", "200", "--batch-size", "16", "--buffer-size", "1000", "--update-every", "50",
+                     "--updates", "2", "--critic-updates", "2", "--action-repeat", "2", "--eval-every", "100",
+                     "--eval-seeds", "1000", "--collision-penalty", "3", "--cap-progress", "--quiet", "--threads", "1"],
+    "macbf": ["macbf", "--agents", "4", "--world", "empty", "--area-size", "3", "--episode-steps", "30", "--steps",
+              "60", "--accum-steps", "5", "--log-every", "20", "--eval-every", "60", "--eval-agents", "4", "--eval-steps", "10", "--quiet", "--threads", "1"],
+    "gcbf": ["gcbf", "--agents", "4", "--world", "empty", "--area-size", "3", "--episode-steps", "30", "--steps",
+             "60", "--update-every", "20", "--inner-iter", "2", "--batch-snapshots", "8", "--log-every", "20",
+             "--eval-every", "60", "--eval-agents", "4", "--explore-start", "0.5", "--eval-steps", "10", "--quiet",
+             "--threads", "1"],
 }
+FINAL = {"pic-residual": "pic-residual_maze.pt"}  # the final checkpoint's name where it is not final.pt
 VECTOR = ["--agents", "4", "--envs", "2", "--world", "empty", "--steps", "40", "--batch", "16", "--eval-every", "20",
           "--episode-steps", "20", "--quiet"]
 
@@ -100,8 +116,14 @@ def checkpoint_actions() -> dict:
             mod = importlib.import_module(f"maicbf_env.baselines.{method}")
             env = parallel_env(n_agents=8, world="empty" if "empty" in p.name else "maze", max_steps=50)
             pol = mod.load(p, env)
+        elif method in ("pic", "pic-residual", "macbf", "gcbf") and "checkpoints" in p.parts:
+            from maicbf_env.policies import make
+
+            env = parallel_env(n_agents=8, world="empty" if "empty" in p.name else "maze", max_steps=50)
+            pol = make(method, env, path=p)
+            pol.reset(8, seed=0)
         else:
-            continue  # MA-CBF, GCBF, PIC: not configured by the code this fingerprints
+            continue
         out[str(p.relative_to(ROOT))] = action_hash(pol, env)
     return out
 
@@ -117,7 +139,7 @@ def training_runs(tmp: Path) -> dict:
         rc = cmd_train([*argv, "--out", str(d)])
         if rc:
             raise SystemExit(f"{name}: exit {rc}")
-        out[name] = state_hash(d / "final.pt")
+        out[name] = state_hash(d / FINAL.get(name, "final.pt"))
         print(f"{name}: {out[name][:16]}", file=sys.stderr)
     d = tmp / "vector"
     torch.manual_seed(0)
