@@ -46,13 +46,15 @@ import logging
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
+from maicbf_env.config_cli import (add_config_arguments, build_config, describe, from_dict, one_of, option,
+                                   non_negative_int, positive, positive_int, require)
 from maicbf_env.dynamics import make_model
 from maicbf_env.learning.cbf_common import (FlatMembers, FlatStep, Members, check_env_fits, checkpoint_note,
                                             flatten_members, frozen, gather_neighbour_actions, load_optimizer_state,
@@ -62,7 +64,7 @@ from maicbf_env.learning.cbf_common import (FlatMembers, FlatStep, Members, chec
 from maicbf_env.learning.cbf_refine import mlp_apply
 from maicbf_env.learning.checkpoint import CheckpointError, load_checkpoint, load_state, save_checkpoint
 from maicbf_env.learning.encoders import PointNet, mlp
-from maicbf_env.learning.training import TrainLog, base_parser, evaluate, positive_float, positive_int
+from maicbf_env.learning.training import TrainLog, evaluate, run_parser
 from maicbf_env.obs import ObsLayout
 from maicbf_env.policies import PolicyBase
 
@@ -74,6 +76,11 @@ __all__ = ["MacbfConfig", "BarrierNet", "ControllerNet", "MacbfPolicy", "macbf_l
 METHOD = "macbf"
 
 
+WORLDS = ("empty", "maze")
+DYNAMICS = ("quadrotor", "double_integrator")
+ACTION_UNITS = ("physical", "limits")
+
+
 @dataclass
 class MacbfConfig:
     """Defaults from MIT-REALM/macbf ``drones/config.py`` and ``train.py`` unless noted."""
@@ -81,75 +88,76 @@ class MacbfConfig:
     # training scene: 16 agents (train.py) in a 3 m arena, the public Cityscape's encounter density
     # scaled to our collision distance (16 agents on a 1 m grid in 8 m with a 0.6 m collision
     # check = 16 agents in 2.7 m at our 0.2 m); 1.8 agents per m^2, 2.8x the evaluation's densest
-    n_agents: int = 16
+    n_agents: int = option(16, flag="--agents", help="agents in the training env")
     # training scenes stepped as one batch (maicbf_env.vector_env): each array step gives n_envs
     # snapshots; n_envs = 1 is the single-scene training exactly (checked: weight hash)
-    n_envs: int = 1
-    world: str = "maze"
-    dynamics: str = "quadrotor"
-    area_size: float = 3.0
-    episode_steps: int = 400  # a new scene (new encounters) after this many env steps; public: 480
-    steps: int = 60_000  # env steps of training (the paper: 70,000 iterations of whole episodes)
-    seed: int = 0
+    n_envs: int = option(1, flag="--envs", help="training scenes stepped as one batch (vector_env); 1 = the "
+                                                 "single-scene training")
+    world: str = option("maze", choices=WORLDS, help="training world")
+    dynamics: str = option("quadrotor", choices=DYNAMICS, help="agent model")
+    area_size: float = option(3.0, help="training arena side (m)")
+    episode_steps: int = option(400, help="a new scene (new encounters) after this many env steps (public: 480)")
+    steps: int = option(60_000, help="training env steps (the paper: 70,000 iterations of whole episodes)")
+    seed: int = option(0, help="seed of the scenes and the initial weights")
     # sensing (TOP_K = 8, OBS_RADIUS = 1.0)
-    obs_radius: float = 1.0
+    obs_radius: float = option(1.0, help="sensing radius of the barrier's and controller's inputs (m)")
     # distances: the code's 0.6 (collision check) : 0.8 (DIST_MIN_THRES) : 1.0 (DIST_SAFE), scaled to 2r
-    danger_ratio: float = 0.8 / 0.6
-    safe_ratio: float = 1.0 / 0.6
+    danger_ratio: float = option(0.8 / 0.6, help="dangerous below this x the collision distance")
+    safe_ratio: float = option(1.0 / 0.6, help="safe beyond this x the collision distance")
     # barrier condition and loss (ALPHA_CBF, eps of loss_barrier / loss_derivatives, weights of train.py)
-    alpha: float = 1.0
-    eps_danger: float = 5e-2
-    eps_safe: float = 1e-3
-    eps_deriv: tuple[float, float, float] = (8e-2, 0.0, 3e-2)  # dangerous, safe, medium
-    weights: tuple[float, ...] = (1.0, 1.0, 3.0, 1.0, 2.0, 0.5)  # dang, safe, d_dang, d_safe, d_med, action
-    loss_scale: float = 10.0
-    weight_decay: float = 1e-8
+    alpha: float = option(1.0, help="class-K rate of the barrier condition (ALPHA_CBF)")
+    eps_danger: float = option(5e-2, help="margin of the barrier loss on dangerous pairs")
+    eps_safe: float = option(1e-3, help="margin of the barrier loss on safe pairs")
+    eps_deriv: tuple[float, float, float] = option((8e-2, 0.0, 3e-2), metavar=("DANGEROUS", "SAFE", "MEDIUM"),
+                                                   help="margins of the derivative loss")
+    weights: tuple[float, ...] = option((1.0, 1.0, 3.0, 1.0, 2.0, 0.5),
+                                        help="loss weights: dangerous, safe, d_dangerous, d_safe, d_medium, action")
+    loss_scale: float = option(10.0, help="the loss's overall scale")
+    weight_decay: float = option(1e-8, help="L2 weight penalty")
     # units of the action hinge on u - k(x): "limits" (over the input limits, O(1) as the public
     # code's u is in its own units) or "physical" (weighs it u_limit^2 ~ 1/23 as much); measured
     # both, benchmarks/results/archive/baselines_record.md: "limits" refines to fewer collisions
-    action_units: str = "limits"
+    action_units: str = option("limits", choices=ACTION_UNITS,
+                               help="units of the action hinge u - k(x) (public code: physical)")
     # optimisation (LEARNING_RATE, INNER_LOOPS, the 10/10 alternation of train.py)
-    lr: float = 1e-3  # public 1e-4 for 70,000 updates; ours has ~3,000
-    accum_steps: int = 20  # public INNER_LOOPS = 40 per waypoint, one update per 480-step scene
-    alternate_every: int = 10
+    lr: float = option(1e-3, help="Adam step size (public 1e-4 for 70,000 updates; ours has ~3,000)")
+    accum_steps: int = option(20, help="array steps of gradient accumulation per update (public INNER_LOOPS = 40)")
+    alternate_every: int = option(10, help="updates of one network before switching to the other")
     # test-time refinement (REFINE_LEARNING_RATE, REFINE_LOOPS)
-    refine_lr: float = 1.0
-    refine_loops: int = 40
+    refine_lr: float = option(1.0, help="step size of the test-time action refinement")
+    refine_loops: int = option(40, help="steps of the test-time action refinement")
     # networks (network_cbf, network_action)
-    cbf_hidden: tuple[int, ...] = (64, 128, 64)
-    action_point_hidden: tuple[int, ...] = (64, 128)
-    action_hidden: tuple[int, ...] = (64, 128, 64)
+    cbf_hidden: tuple[int, ...] = option((64, 128, 64), help="the barrier network's hidden widths")
+    action_point_hidden: tuple[int, ...] = option((64, 128), help="the controller's per-neighbour widths")
+    action_hidden: tuple[int, ...] = option((64, 128, 64), help="the controller's hidden widths")
     # logging
-    log_every: int = 2000  # env steps between log rows
-    eval_every: int = 20_000  # env steps between evaluations
-    eval_agents: int = 16
-    eval_steps: int = 600
+    log_every: int = option(2000, help="env steps between log rows")
+    eval_every: int = option(20_000, help="env steps between evaluations (0: none)")
+    eval_agents: int = option(16, help="agents of the periodic evaluation")
+    eval_steps: int = option(600, help="steps of the periodic evaluation")
+
+    def __post_init__(self):
+        positive_int(self, "n_agents", "n_envs", "episode_steps", "steps", "accum_steps", "alternate_every",
+                     "refine_loops", "log_every", "eval_agents", "eval_steps")
+        non_negative_int(self, "eval_every")
+        positive(self, "area_size", "obs_radius", "danger_ratio", "safe_ratio", "alpha", "lr", "refine_lr",
+                 "loss_scale")
+        require(self.safe_ratio > self.danger_ratio,
+                f"{describe(self, 'safe_ratio')} must exceed {describe(self, 'danger_ratio')}")
+        one_of(self, "world", WORLDS)
+        one_of(self, "dynamics", DYNAMICS)
+        one_of(self, "action_units", ACTION_UNITS)
+        require(len(self.weights) == 6 and len(self.eps_deriv) == 3,
+                f"{describe(self, 'weights')} needs 6 numbers and {describe(self, 'eps_deriv')} 3")
 
     def validate(self) -> "MacbfConfig":
-        for f in ("n_agents", "n_envs", "episode_steps", "steps", "accum_steps", "alternate_every", "refine_loops",
-                  "log_every", "eval_agents", "eval_steps"):
-            v = getattr(self, f)
-            if not isinstance(v, (int, np.integer)) or v < 1:
-                raise ValueError(f"MacbfConfig.{f} must be a positive integer, got {v!r}")
-        for f in ("area_size", "obs_radius", "danger_ratio", "safe_ratio", "alpha", "lr", "refine_lr", "loss_scale"):
-            v = getattr(self, f)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"MacbfConfig.{f} must be a positive finite number, got {v!r}")
-        if self.safe_ratio <= self.danger_ratio:
-            raise ValueError("MacbfConfig.safe_ratio must exceed danger_ratio")
-        if self.world not in ("empty", "maze"):
-            raise ValueError(f"MacbfConfig.world must be 'empty' or 'maze', got {self.world!r}")
-        if self.action_units not in ("physical", "limits"):
-            raise ValueError(f"MacbfConfig.action_units must be 'physical' or 'limits', got {self.action_units!r}")
-        if len(self.weights) != 6 or len(self.eps_deriv) != 3:
-            raise ValueError("MacbfConfig.weights needs 6 numbers and eps_deriv 3")
+        """Checks it again (a config changed after construction); returns it."""
+        self.__post_init__()
         return self
 
     @classmethod
     def from_dict(cls, d: dict) -> "MacbfConfig":
-        names = {f.name for f in fields(cls)}
-        kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in names}
-        return cls(**kw)
+        return from_dict(cls, d)
 
 
 # --------------------------------------------------------------------------- networks
@@ -538,29 +546,20 @@ def train(config: MacbfConfig, out: str | Path = "runs/macbf", resume: bool = Fa
                                                 "wall_s": round(wall_before + time.perf_counter() - t0, 1)})
 
 
+def parser():
+    p = run_parser(METHOD, "train MA-CBF on maicbf_env")
+    add_config_arguments(p, MacbfConfig)
+    return p
+
+
 def train_cli(argv: list[str] | None = None) -> int:
-    """``maicbf train macbf ...``"""
-    d = MacbfConfig()
-    p = base_parser(METHOD, d.steps, default_agents=d.n_agents)
-    p.add_argument("--area-size", type=positive_float, default=d.area_size, help="training arena side (m)")
-    p.add_argument("--episode-steps", type=positive_int, default=d.episode_steps)
-    p.add_argument("--lr", type=positive_float, default=d.lr)
-    p.add_argument("--accum-steps", type=positive_int, default=d.accum_steps)
-    p.add_argument("--envs", type=positive_int, default=d.n_envs,
-                   help="training scenes stepped as one batch (vector_env); 1 = the single-scene training")
-    p.add_argument("--action-units", choices=("physical", "limits"), default=d.action_units,
-                   help="units of the action hinge u - k(x) (public code: physical)")
-    p.add_argument("--log-every", type=positive_int, default=d.log_every)
-    p.add_argument("--eval-agents", type=positive_int, default=d.eval_agents)
-    p.add_argument("--eval-steps", type=positive_int, default=d.eval_steps)
+    """``maicbf train macbf ...``: every option a field of ``MacbfConfig``."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    p = parser()
     a = p.parse_args(argv)
-    cfg = MacbfConfig(n_agents=a.agents, n_envs=a.envs, world=a.world, dynamics=a.dynamics, area_size=a.area_size,
-                      episode_steps=a.episode_steps, steps=a.steps, seed=a.seed, lr=a.lr, accum_steps=a.accum_steps,
-                      action_units=a.action_units,
-                      log_every=a.log_every, eval_every=a.eval_every if a.eval_every is not None else d.eval_every,
-                      eval_agents=a.eval_agents, eval_steps=a.eval_steps)
+    cfg = build_config(MacbfConfig, a, p)
     path = train(cfg, out=a.out, resume=a.resume, progress=not a.quiet, threads=a.threads,
-                 command=" ".join(["maicbf", "train", METHOD, *(argv if argv is not None else sys.argv[1:])]))
+                 command=" ".join(["maicbf", "train", METHOD, *argv]))
     print(f"macbf: wrote {path} (log {Path(a.out) / 'log.csv'}, curve {Path(a.out) / 'curve.png'})")
     return 0
 
