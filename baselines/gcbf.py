@@ -59,12 +59,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from maicbf_env.config_cli import add_config_arguments, build_config
 from maicbf_env.dynamics import make_model
 from maicbf_env.learning.cbf_common import (SnapshotBuffer, check_env_fits, checkpoint_note, load_optimizer_state,
                                             optimizer_state, reference_action, scene_neighbour_indices,
                                             shipped_checkpoint)
 from maicbf_env.learning.checkpoint import CheckpointError, load_checkpoint, load_state, save_checkpoint
-from maicbf_env.learning.training import TrainLog, base_parser, evaluate, positive_float, positive_int
+from maicbf_env.learning.training import TrainLog, evaluate, run_parser
 from maicbf_env.obs import ObsLayout
 
 from .gcbf_model import GcbfConfig, GcbfModel, GraphLayer, gcbf_loss, sensing_graph
@@ -268,43 +269,22 @@ def train(config: GcbfConfig, out: str | Path = "runs/gcbf", resume: bool = Fals
                                                 "wall_s": round(wall_before + time.perf_counter() - t0, 1)})
 
 
+def parser():
+    p = run_parser(METHOD, "train GCBF on maicbf_env")
+    add_config_arguments(p, GcbfConfig)
+    return p
+
+
 def train_cli(argv: list[str] | None = None) -> int:
-    """``maicbf train gcbf ...``"""
-    d = GcbfConfig()
-    p = base_parser(METHOD, d.steps, default_agents=d.n_agents)
-    p.add_argument("--area-size", type=positive_float, default=d.area_size, help="training arena side (m)")
-    p.add_argument("--episode-steps", type=positive_int, default=d.episode_steps)
-    p.add_argument("--update-every", type=positive_int, default=d.update_every)
-    p.add_argument("--envs", type=positive_int, default=d.n_envs,
-                   help="training scenes stepped as one batch (vector_env); 1 = the single-scene training")
-    p.add_argument("--inner-iter", type=positive_int, default=d.inner_iter)
-    p.add_argument("--lr-cbf", type=positive_float, default=d.lr_cbf)
-    p.add_argument("--lr-actor", type=positive_float, default=d.lr_actor)
-    p.add_argument("--batch-snapshots", type=positive_int, default=d.batch_snapshots)
-    p.add_argument("--action-units", choices=("physical", "limits"), default=d.action_units,
-                   help="units of the residual penalty (public code: physical)")
-    p.add_argument("--log-every", type=positive_int, default=d.log_every)
-    p.add_argument("--init-from", default=None, help="start both networks from this gcbf checkpoint")
-    p.add_argument("--explore-start", type=float, default=d.explore_start,
-                   help="probability that the nominal acts at step 0, decaying linearly to 0 (public: 1)")
-    p.add_argument("--eval-agents", type=positive_int, default=d.eval_agents)
-    p.add_argument("--eval-steps", type=positive_int, default=d.eval_steps)
+    """``maicbf train gcbf ...``: every option a field of ``GcbfConfig``."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    p = parser()
     a = p.parse_args(argv)
-    cfg = GcbfConfig(n_agents=a.agents, n_envs=a.envs, world=a.world, dynamics=a.dynamics, area_size=a.area_size,
-                     episode_steps=a.episode_steps, steps=a.steps, seed=a.seed, update_every=a.update_every,
-                     inner_iter=a.inner_iter, lr_cbf=a.lr_cbf, lr_actor=a.lr_actor,
-                     batch_snapshots=a.batch_snapshots, action_units=a.action_units, log_every=a.log_every,
-                     eval_every=a.eval_every if a.eval_every is not None else d.eval_every,
-                     eval_agents=a.eval_agents, eval_steps=a.eval_steps, init_from=a.init_from,
-                     explore_start=a.explore_start)
-    if a.init_from is not None and not Path(a.init_from).is_file():
-        p.error(f"--init-from: no checkpoint at {a.init_from!r}")
-    try:
-        cfg.validate()
-    except ValueError as err:
-        p.error(str(err))
+    cfg = build_config(GcbfConfig, a, p)
+    if cfg.init_from is not None and not Path(cfg.init_from).is_file():
+        p.error(f"--init-from: no checkpoint at {cfg.init_from!r}")
     path = train(cfg, out=a.out, resume=a.resume, progress=not a.quiet, threads=a.threads,
-                 command=" ".join(["maicbf", "train", METHOD, *(argv if argv is not None else sys.argv[1:])]))
+                 command=" ".join(["maicbf", "train", METHOD, *argv]))
     print(f"gcbf: wrote {path} (log {Path(a.out) / 'log.csv'}, curve {Path(a.out) / 'curve.png'})")
     return 0
 

@@ -4,14 +4,14 @@ loss.  The method, its sources and what differs from the public code: ``baseline
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
-import numpy as np
 import torch
 from torch import nn
 from torch.nn.utils.parametrizations import spectral_norm
 
+from maicbf_env.config_cli import (describe, from_dict, in_range, non_negative_int, one_of, option, positive,
+                                   positive_int, require)
 from maicbf_env.learning.cbf_common import (FlatMembers, Members, gather_neighbour_actions, members_from_obs,
                                             segment_softmax, segment_sum, sparse_apply, state_scale, step_members)
 from maicbf_env.learning.cbf_refine import Workspace, mlp_apply
@@ -21,91 +21,97 @@ from maicbf_env.obs import ObsLayout
 __all__ = ["GcbfConfig", "GraphLayer", "GcbfModel", "gcbf_loss", "sensing_graph"]
 
 
+WORLDS = ("empty", "maze")
+DYNAMICS = ("quadrotor", "double_integrator")
+ACTION_UNITS = ("physical", "limits")
+
+
 @dataclass
 class GcbfConfig:
     """Defaults from MIT-REALM/gcbf-pytorch (``algo/gcbf.py``, ``trainer/hyperparams.yaml`` SimpleDrone,
     ``env/simple_drone.py``) unless noted."""
 
-    n_agents: int = 16
+    n_agents: int = option(16, flag="--agents", help="agents in the training env")
     # training scenes stepped as one batch (maicbf_env.vector_env): each array step adds n_envs
     # snapshots to the buffer; n_envs = 1 is the single-scene training exactly (checked: weight hash)
-    n_envs: int = 1
-    world: str = "maze"
-    dynamics: str = "quadrotor"
+    n_envs: int = option(1, flag="--envs", help="training scenes stepped as one batch (vector_env); 1 = the "
+                                                 "single-scene training")
+    world: str = option("maze", choices=WORLDS, help="training world")
+    dynamics: str = option("quadrotor", choices=DYNAMICS, help="agent model")
     # SimpleDrone: 16 agents in 2 m with 0.05 m drones = 16 in 4 m at our 0.1 m (1.0 agents per m^2)
-    area_size: float = 4.0
-    episode_steps: int = 400  # a new scene (new encounters) after this many env steps
-    steps: int = 24_000
-    seed: int = 0
-    sensing_radius: float = 1.0  # comm_radius = 10 drone radii
+    area_size: float = option(4.0, help="training arena side (m)")
+    episode_steps: int = option(400, help="a new scene (new encounters) after this many env steps")
+    steps: int = option(24_000, help="training env steps")
+    seed: int = option(0, help="seed of the scenes and the initial weights")
+    sensing_radius: float = option(1.0, help="radius of the sensing graph (m; public comm_radius = 10 radii)")
     # labels, in agent radii (collision 2r with agents, r with walls; warning / safe zone 4r, 3r)
-    warn_agent: float = 4.0
-    warn_wall: float = 3.0
-    cone: bool = True  # the unsafe-direction cone inside the warning zone
+    warn_agent: float = option(4.0, help="warning zone around agents, in agent radii (> 2)")
+    warn_wall: float = option(3.0, help="warning zone around walls, in agent radii (> 1)")
+    cone: bool = option(True, help="the unsafe-direction cone inside the warning zone")
     # loss (SimpleDrone gcbf hyperparameters)
-    alpha: float = 1.0
-    eps: float = 0.02
-    coef_unsafe: float = 1.0
-    coef_safe: float = 1.0
-    coef_h_dot: float = 0.5
-    coef_action: float = 0.05
+    alpha: float = option(1.0, help="class-K rate of the CBF condition")
+    eps: float = option(0.02, help="margin of the CBF losses")
+    coef_unsafe: float = option(1.0, help="weight of the unsafe-label loss")
+    coef_safe: float = option(1.0, help="weight of the safe-label loss")
+    coef_h_dot: float = option(0.5, help="weight of the derivative loss")
+    coef_action: float = option(0.05, help="weight of the residual penalty")
     # units of ||residual||^2: "limits" (over the input limits) or "physical" (u_limit^2 ~ 1/23 as
     # much); measured both, benchmarks/results/archive/baselines_record.md: "physical" let the residual wreck k(x)
-    action_units: str = "limits"
+    action_units: str = option("limits", choices=ACTION_UNITS,
+                               help="units of the residual penalty (public code: physical)")
     # optimisation
-    lr_cbf: float = 1e-3  # public 3e-4 over 500k env steps; ours ~24k
-    lr_actor: float = 1e-3
-    grad_clip: float = 1e-3
-    update_every: int = 100  # env steps between updates (public batch_size 500)
-    inner_iter: int = 10
-    batch_snapshots: int = 64  # ours (public: batch_size // 5 segments of 3 graphs)
-    buffer_size: int = 10_000
+    lr_cbf: float = option(1e-3, help="Adam step size of the CBF (public 3e-4 over 500k env steps; ours ~24k)")
+    lr_actor: float = option(1e-3, help="Adam step size of the controller")
+    grad_clip: float = option(1e-3, help="gradient-norm clip")
+    update_every: int = option(100, help="env steps between updates (public batch_size 500)")
+    inner_iter: int = option(10, help="gradient steps per update")
+    batch_snapshots: int = option(64, help="snapshots per gradient step (public: batch_size // 5 segments of 3 graphs)")
+    buffer_size: int = option(10_000, help="snapshots kept")
     # test-time refinement (GCBF.apply)
-    refine_lr: float = 0.1
-    refine_iters: int = 30
-    refine_noise: float = 30.0
+    refine_lr: float = option(0.1, help="step size of the test-time refinement")
+    refine_iters: int = option(30, help="steps of the test-time refinement")
+    refine_noise: float = option(30.0, help="noise of the test-time refinement")
     # networks (1/32 of the public widths: 2048 -> 64 hidden, 256 -> 32 messages, 1024 -> 64 features)
-    phi_hidden: tuple[int, ...] = (64, 64)
-    phi_dim: int = 32
-    gate_hidden: tuple[int, ...] = (32,)
-    gamma_hidden: tuple[int, ...] = (64, 64)
-    feat_dim: int = 64
-    head_hidden: tuple[int, ...] = (64, 32)
+    phi_hidden: tuple[int, ...] = option((64, 64), help="hidden widths of the message network")
+    phi_dim: int = option(32, help="message size")
+    gate_hidden: tuple[int, ...] = option((32,), help="hidden widths of the attention gate")
+    gamma_hidden: tuple[int, ...] = option((64, 64), help="hidden widths of the node update")
+    feat_dim: int = option(64, help="node feature size")
+    head_hidden: tuple[int, ...] = option((64, 32), help="hidden widths of the output heads")
     # continued training: start both nets from this gcbf checkpoint (its network config must match),
     # with the nominal acting with probability explore_start * (1 - step / steps) (public: 1 -> 0)
-    init_from: str | None = None
-    explore_start: float = 1.0
+    init_from: str | None = option(None, help="start both networks from this gcbf checkpoint")
+    explore_start: float = option(1.0, help="probability that the nominal acts at step 0, decaying linearly to 0 "
+                                            "(public: 1)")
     # logging
-    log_every: int = 2000
-    eval_every: int = 10_000
-    eval_agents: int = 16
-    eval_steps: int = 1000
+    log_every: int = option(2000, help="env steps between log rows")
+    eval_every: int = option(10_000, help="env steps between evaluations (0: none)")
+    eval_agents: int = option(16, help="agents of the periodic evaluation")
+    eval_steps: int = option(1000, help="steps of the periodic evaluation")
+
+    def __post_init__(self):
+        positive_int(self, "n_agents", "n_envs", "episode_steps", "steps", "update_every", "inner_iter",
+                     "batch_snapshots", "buffer_size", "refine_iters", "phi_dim", "feat_dim", "log_every",
+                     "eval_agents", "eval_steps")
+        non_negative_int(self, "eval_every")
+        positive(self, "area_size", "sensing_radius", "warn_agent", "warn_wall", "alpha", "lr_cbf", "lr_actor",
+                 "grad_clip", "refine_lr")
+        one_of(self, "world", WORLDS)
+        one_of(self, "dynamics", DYNAMICS)
+        one_of(self, "action_units", ACTION_UNITS)
+        in_range(self, "explore_start", 0.0, 1.0)
+        require(self.warn_agent > 2.0 and self.warn_wall > 1.0,
+                f"the warning zones must lie beyond the collision distances (2r agents, r walls): "
+                f"{describe(self, 'warn_agent')} > 2 and {describe(self, 'warn_wall')} > 1")
 
     def validate(self) -> "GcbfConfig":
-        for f in ("n_agents", "n_envs", "episode_steps", "steps", "update_every", "inner_iter", "batch_snapshots",
-                  "buffer_size", "refine_iters", "phi_dim", "feat_dim", "log_every", "eval_agents", "eval_steps"):
-            v = getattr(self, f)
-            if not isinstance(v, (int, np.integer)) or v < 1:
-                raise ValueError(f"GcbfConfig.{f} must be a positive integer, got {v!r}")
-        for f in ("area_size", "sensing_radius", "warn_agent", "warn_wall", "alpha", "lr_cbf", "lr_actor",
-                  "grad_clip", "refine_lr"):
-            v = getattr(self, f)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"GcbfConfig.{f} must be a positive finite number, got {v!r}")
-        if self.world not in ("empty", "maze"):
-            raise ValueError(f"GcbfConfig.world must be 'empty' or 'maze', got {self.world!r}")
-        if self.action_units not in ("physical", "limits"):
-            raise ValueError(f"GcbfConfig.action_units must be 'physical' or 'limits', got {self.action_units!r}")
-        if not (isinstance(self.explore_start, (int, float)) and 0.0 <= self.explore_start <= 1.0):
-            raise ValueError(f"GcbfConfig.explore_start must be in [0, 1], got {self.explore_start!r}")
-        if self.warn_agent <= 2.0 or self.warn_wall <= 1.0:
-            raise ValueError("the warning zones must lie beyond the collision distances (2r agents, r walls)")
+        """Checks it again (a config changed after construction); returns it."""
+        self.__post_init__()
         return self
 
     @classmethod
     def from_dict(cls, d: dict) -> "GcbfConfig":
-        names = {f.name for f in fields(cls)}
-        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in names})
+        return from_dict(cls, d)
 
 
 # --------------------------------------------------------------------------- the sensing graph
