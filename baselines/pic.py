@@ -40,7 +40,6 @@ budget, the curve, the selection and the measurements.
 from __future__ import annotations
 
 import json
-import math
 import os
 import shlex
 import sys
@@ -52,12 +51,14 @@ import numpy as np
 import torch
 from torch import nn
 
+from maicbf_env.config_cli import (add_config_arguments, build_config, in_range, non_negative, non_negative_int,
+                                   one_of, option, positive, positive_int)
 from maicbf_env.learning.buffer import RingBuffer
 from maicbf_env.learning.checkpoint import CheckpointError, check_layout, load_checkpoint, load_state, save_checkpoint
 from maicbf_env.learning.encoders import mlp
 from maicbf_env.learning.ppo import ObsScale
 from maicbf_env.learning.train_reward import TaskReward
-from maicbf_env.learning.training import TrainingRun, base_parser, evaluate, positive_float, positive_int
+from maicbf_env.learning.training import TrainingRun, evaluate, run_parser
 from maicbf_env.obs import ObsLayout
 from maicbf_env.policies import PolicyBase
 
@@ -70,68 +71,62 @@ if not CHECKPOINT_DIR.is_dir():  # installed non-editable: baselines/ lives insi
     CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "checkpoints"
 
 
+WORLDS = ("empty", "maze", "paper_maze")
+
+
 @dataclass
 class PICConfig:
-    n_agents: int = 8
-    world: str = "empty"
-    dynamics: str = "quadrotor"
-    n_envs: int = 16  # scenes per vector_env batch step (each batch step is n_envs env steps)
-    episode_steps: int = 400  # training episode length (20 s at dt 0.05), as the faithful MAPPO
-    total_steps: int = 250_000  # env steps (one step of one scene of n_agents agents)
-    seed: int = 0
+    n_agents: int = option(8, flag="--agents", help="agents in the training env")
+    world: str = option("empty", choices=WORLDS, help="training world")
+    dynamics: str = option("quadrotor", choices=("quadrotor", "double_integrator"), help="agent model")
+    n_envs: int = option(16, flag="--envs", help="scenes per vector_env batch step (each is n_envs env steps)")
+    episode_steps: int = option(400, help="training episode length (20 s at dt 0.05, as the faithful MAPPO)")
+    total_steps: int = option(250_000, flag="--steps", help="training env steps (one step of one scene)")
+    seed: int = option(0, help="seed of the scenes, the initial weights and the noise")
     # PIC's defaults (maddpg/main_vec.py) unless the module docstring says otherwise
-    gamma: float = 0.975
-    tau: float = 0.01
-    hidden: int = 128
-    actor_lr: float = 1e-2
-    critic_lr: float = 1e-2
-    batch_size: int = 1024
-    buffer_size: int = 200_000  # joint transitions
-    update_every: int = 100  # env steps between update rounds (steps_per_actor/critic_update)
-    actor_updates: int = 8  # updates_per_step
-    critic_updates: int = 8  # critic_updates_per_step
-    noise: str = "gaussian"  # or "ou" (theta 0.15, sigma 0.2 x noise_scale, as PIC's OUNoise)
-    noise_scale: float = 0.3  # in units of the Box half-width
-    grad_clip: float = 0.5
-    action_reg: float = 1e-3  # on the actor's pre-tanh output squared
-    pool: str = "mean"
-    lr_decay: bool = True
+    gamma: float = option(0.975, help="discount per env step")
+    tau: float = option(0.01, help="Polyak rate of the target networks")
+    hidden: int = option(128, help="hidden width of actor and critic")
+    actor_lr: float = option(1e-2, help="Adam step size of the actor")
+    critic_lr: float = option(1e-2, help="Adam step size of the critic")
+    batch_size: int = option(1024, help="transitions per update")
+    buffer_size: int = option(200_000, help="joint transitions kept")
+    update_every: int = option(100, help="env steps between update rounds (steps_per_actor/critic_update)")
+    actor_updates: int = option(8, help="actor updates per round (updates_per_step)")
+    critic_updates: int = option(8, help="critic updates per round (critic_updates_per_step)")
+    noise: str = option("gaussian", choices=("gaussian", "ou"),
+                        help="exploration noise (ou: theta 0.15, sigma 0.2 x noise-scale, as PIC's OUNoise)")
+    noise_scale: float = option(0.3, help="exploration noise, x Box half-width")
+    grad_clip: float = option(0.5, help="gradient-norm clip of actor and critic")
+    action_reg: float = option(1e-3, help="penalty on the actor's pre-tanh output squared")
+    pool: str = option("mean", choices=("mean", "max"), help="the critic's pooling over agents")
+    lr_decay: bool = option(True, help="learning rates linear to 0 over the second half (--no-lr-decay: PIC's "
+                                       "--fixed_lr)")
     # the task reward (train_reward.TaskReward; the faithful MAPPO's)
-    task_dist_weight: float = 1.0
-    task_goal_reward: float = 5.0
-    task_collision_penalty: float = 5.0
+    task_dist_weight: float = option(1.0, help="task reward: weight of -distance to goal")
+    task_goal_reward: float = option(5.0, help="task reward: bonus within the reach tolerance")
+    task_collision_penalty: float = option(5.0, help="task reward: penalty per collision step")
     # evaluation during training (N = eval_agents, eval_steps long, seeds 10000..)
-    eval_every: int = 0  # env steps (0: total_steps / 25)
-    eval_agents: int = 8
-    eval_steps: int = 1500
-    eval_seeds: int = 2
-    snapshot_every: int = 1  # keep OUT/snap_<step>.pt every this many evaluations (0: none)
+    eval_every: int = option(0, help="env steps between evaluations (0: a 25th of --steps)")
+    eval_agents: int = option(8, help="agents of the periodic evaluation")
+    eval_steps: int = option(1500, help="steps of the periodic evaluation")
+    eval_seeds: int = option(2, help="episodes of the periodic evaluation (seeds 10000..)")
+    snapshot_every: int = option(1, help="keep OUT/snap_<step>.pt every this many evaluations (0: none)")
 
     def __post_init__(self):
-        if self.world not in ("empty", "maze", "paper_maze"):
-            raise ValueError(f"world must be 'empty', 'maze' or 'paper_maze', got {self.world!r}")
-        if self.noise not in ("gaussian", "ou"):
-            raise ValueError(f"noise must be 'gaussian' or 'ou', got {self.noise!r}")
-        if self.pool not in ("mean", "max"):
-            raise ValueError(f"pool must be 'mean' or 'max', got {self.pool!r}")
-        for k in ("n_agents", "n_envs", "episode_steps", "total_steps", "hidden", "batch_size", "buffer_size",
-                  "update_every", "actor_updates", "critic_updates", "eval_agents", "eval_steps", "eval_seeds"):
-            v = getattr(self, k)
-            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"PICConfig.{k} must be a positive integer, got {v!r}")
-        for k in ("tau", "actor_lr", "critic_lr", "grad_clip"):
-            v = getattr(self, k)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"PICConfig.{k} must be a positive number, got {v!r}")
-        if not 0.0 <= self.gamma < 1.0 or not self.tau <= 1.0:
-            raise ValueError(f"gamma must be in [0, 1) and tau in (0, 1], got {self.gamma}, {self.tau}")
-        for k in ("noise_scale", "action_reg", "task_dist_weight", "task_goal_reward", "task_collision_penalty"):
-            v = getattr(self, k)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"PICConfig.{k} must be a number >= 0, got {v!r}")
-        for k in ("eval_every", "snapshot_every"):
-            if not isinstance(getattr(self, k), (int, np.integer)) or getattr(self, k) < 0:
-                raise ValueError(f"PICConfig.{k} must be an integer >= 0, got {getattr(self, k)!r}")
+        one_of(self, "world", WORLDS)
+        one_of(self, "dynamics", ("quadrotor", "double_integrator"))
+        one_of(self, "noise", ("gaussian", "ou"))
+        one_of(self, "pool", ("mean", "max"))
+        positive_int(self, "n_agents", "n_envs", "episode_steps", "total_steps", "hidden", "batch_size",
+                     "buffer_size", "update_every", "actor_updates", "critic_updates", "eval_agents", "eval_steps",
+                     "eval_seeds")
+        positive(self, "tau", "actor_lr", "critic_lr", "grad_clip")
+        in_range(self, "gamma", 0.0, 1.0, hi_open=True)
+        in_range(self, "tau", 0.0, 1.0, lo_open=True)
+        non_negative(self, "noise_scale", "action_reg", "task_dist_weight", "task_goal_reward",
+                     "task_collision_penalty")
+        non_negative_int(self, "eval_every", "snapshot_every")
 
 
 # --------------------------------------------------------------------------- networks
@@ -545,43 +540,12 @@ def train_cli(argv: list[str] | None = None) -> int:
     from maicbf_env.learning.training import set_torch_threads
 
     argv = sys.argv[1:] if argv is None else list(argv)
-    d = PICConfig()
-    p = base_parser(METHOD, default_steps=d.total_steps, default_agents=d.n_agents)
-    p.set_defaults(world=d.world)
-    p.add_argument("--envs", type=positive_int, default=d.n_envs, help="scenes per vector_env batch step")
-    p.add_argument("--episode-steps", type=positive_int, default=d.episode_steps, help="training episode length")
-    p.add_argument("--gamma", type=float, default=d.gamma)
-    p.add_argument("--tau", type=positive_float, default=d.tau)
-    p.add_argument("--hidden", type=positive_int, default=d.hidden)
-    p.add_argument("--actor-lr", type=positive_float, default=d.actor_lr)
-    p.add_argument("--critic-lr", type=positive_float, default=d.critic_lr)
-    p.add_argument("--batch-size", type=positive_int, default=d.batch_size)
-    p.add_argument("--buffer-size", type=positive_int, default=d.buffer_size, help="joint transitions kept")
-    p.add_argument("--update-every", type=positive_int, default=d.update_every, help="env steps between update rounds")
-    p.add_argument("--actor-updates", type=positive_int, default=d.actor_updates)
-    p.add_argument("--critic-updates", type=positive_int, default=d.critic_updates)
-    p.add_argument("--noise", choices=["gaussian", "ou"], default=d.noise)
-    p.add_argument("--noise-scale", type=float, default=d.noise_scale, help="exploration noise, x Box half-width")
-    p.add_argument("--pool", choices=["mean", "max"], default=d.pool, help="the critic's pooling over agents")
-    p.add_argument("--no-lr-decay", action="store_true", help="constant learning rates (PIC's --fixed_lr)")
-    p.add_argument("--eval-agents", type=positive_int, default=d.eval_agents)
-    p.add_argument("--eval-steps", type=positive_int, default=d.eval_steps)
-    p.add_argument("--eval-seeds", type=positive_int, default=d.eval_seeds)
-    p.add_argument("--snapshot-every", type=int, default=d.snapshot_every,
-                   help="keep OUT/snap_<step>.pt every this many evaluations (0: none)")
+    p = run_parser(METHOD, "train PIC (MADDPG with a permutation-invariant critic) on maicbf_env")
+    add_config_arguments(p, PICConfig)
     p.add_argument("--ship", action="store_true", help=f"also write the final actor to {CHECKPOINT_DIR}/pic_<world>.pt")
     a = p.parse_args(argv)
     set_torch_threads(a.threads)
-    try:
-        cfg = PICConfig(n_agents=a.agents, world=a.world, dynamics=a.dynamics, n_envs=a.envs,
-                        episode_steps=a.episode_steps, total_steps=a.steps, seed=a.seed, gamma=a.gamma, tau=a.tau,
-                        hidden=a.hidden, actor_lr=a.actor_lr, critic_lr=a.critic_lr, batch_size=a.batch_size,
-                        buffer_size=a.buffer_size, update_every=a.update_every, actor_updates=a.actor_updates,
-                        critic_updates=a.critic_updates, noise=a.noise, noise_scale=a.noise_scale, pool=a.pool,
-                        lr_decay=not a.no_lr_decay, eval_every=a.eval_every or 0, eval_agents=a.eval_agents,
-                        eval_steps=a.eval_steps, eval_seeds=a.eval_seeds, snapshot_every=a.snapshot_every)
-    except ValueError as err:
-        p.error(str(err))
+    cfg = build_config(PICConfig, a, p)
     ship = CHECKPOINT_DIR / f"pic_{a.world}.pt" if a.ship else None
     command = "maicbf train pic " + " ".join(shlex.quote(x) for x in argv)
     try:
