@@ -55,9 +55,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from maicbf_env.config_cli import (add_config_arguments, build_config, describe, in_range, non_negative,
+                                   non_negative_int, one_of, option, positive, positive_int, require)
 from maicbf_env.learning.checkpoint import (CheckpointError, check_layout, load_checkpoint, load_state,
                                             save_checkpoint)
-from maicbf_env.learning.training import base_parser, positive_float, positive_int
+from maicbf_env.learning.training import run_parser
 from maicbf_env.obs import ObsLayout
 from maicbf_env.policies import PolicyBase
 
@@ -72,6 +74,8 @@ if not CHECKPOINT_DIR.is_dir():  # installed non-editable: baselines/ lives insi
     CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "checkpoints"
 
 
+WORLDS = ("empty", "maze")
+DYNAMICS = ("quadrotor", "double_integrator")
 ACTION_MODES = ("velocity", "direct", "residual", "velocity_residual")
 VELOCITY_MODES = ("velocity", "velocity_residual")  # the actor's output is a velocity reference
 RESIDUAL_MODES = ("residual", "velocity_residual")  # ... added to k(x)'s (the critic judges the sum)
@@ -80,53 +84,70 @@ RESIDUAL_MODES = ("residual", "velocity_residual")  # ... added to k(x)'s (the c
 @dataclass
 class PICConfig:
     # --- environment (ours: what the training env is)
-    n_agents: int = 8
-    world: str = "maze"
-    dynamics: str = "quadrotor"
-    max_steps: int = 300  # short training episodes (ours; a 10 m world takes 1000-2000 steps to cross)
-    total_steps: int = 60_000  # env steps (each is one step of all N agents of one scene)
-    seed: int = 0
+    n_agents: int = option(8, flag="--agents", help="agents in the training env (>= 2: the critic is a graph over "
+                                                    "agents)")
+    world: str = option("maze", choices=WORLDS, help="training world")
+    dynamics: str = option("quadrotor", choices=DYNAMICS, help="agent model")
+    # short training episodes (ours; a 10 m world takes 1000-2000 steps to cross)
+    max_steps: int = option(300, help="training episode length")
+    # env steps (each is one step of all N agents of one scene)
+    total_steps: int = option(60_000, flag="--steps", help="training env steps")
+    seed: int = option(0, help="seed of the scenes, the initial weights and the noise")
     # scenes collected side by side, as one vector_env batch (each batch step is n_envs env steps;
     # every scene's decisions go to the replay buffer).  1: one env, as PIC's own code runs
-    n_envs: int = 1
+    n_envs: int = option(1, help="scenes collected side by side as one vector_env batch (each batch step: n-envs env "
+                                 "steps)")
     # --- PIC defaults (IouJenLiu/PIC maddpg/main_vec.py) unless marked "ours"
-    gamma: float = 0.95
-    tau: float = 0.01
-    hidden: int = 128
-    actor_lr: float = 1e-2
-    critic_lr: float = 1e-2
-    batch_size: int = 1024
-    buffer_size: int = 1_000_000  # decisions; allocated as min(buffer_size, what total_steps makes)
-    update_every: int = 100  # env steps between update rounds (steps_per_actor/critic_update)
-    actor_updates: int = 8  # updates_per_step
-    critic_updates: int = 8  # critic_updates_per_step
+    gamma: float = option(0.95, help="discount per decision")
+    tau: float = option(0.01, help="Polyak rate of the target networks")
+    hidden: int = option(128, help="hidden width of actor and critic")
+    actor_lr: float = option(1e-2, help="Adam step size of the actor")
+    critic_lr: float = option(1e-2, help="Adam step size of the critic")
+    batch_size: int = option(1024, help="decisions per update")
+    # decisions; allocated as min(buffer_size, what total_steps makes)
+    buffer_size: int = option(1_000_000, help="decisions kept (allocated as min(buffer-size, what --steps makes))")
+    # env steps between update rounds (steps_per_actor/critic_update)
+    update_every: int = option(100, help="env steps between update rounds")
+    # updates_per_step
+    actor_updates: int = option(8, flag="--updates", help="actor updates per round")
+    # critic_updates_per_step
+    critic_updates: int = option(8, help="critic updates per round")
     # exploration: PIC's scale 0.3 (of the action range), white Gaussian rather than OU (correlated
     # noise on "direct" tilt-rate actions integrates into metres-per-second drifts)
-    noise_scale: float = 0.3
-    grad_clip: float = 0.5
-    action_reg: float = 1e-3  # penalty on the actor's pre-tanh output
-    pool: str = "mean"  # gcn_mean (PIC also has gcn_max, its README's command; max can't add up a team's rewards)
+    noise_scale: float = option(0.3, flag="--noise", help="Gaussian exploration noise std (x Box half-width)")
+    grad_clip: float = option(0.5, help="gradient-norm clip of actor and critic")
+    # penalty on the actor's pre-tanh output
+    action_reg: float = option(1e-3, help="penalty on the actor's pre-tanh output squared (PIC: 1e-3); with a residual "
+                                          "mode it keeps the residual small unless the critic's gradient says "
+                                          "otherwise")
+    # gcn_mean (PIC also has gcn_max, its README's command; max can't add up a team's rewards)
+    pool: str = option("mean", choices=("max", "mean"), help="the critic's pooling over agents")
     # ours: "agent" reads Q_i out of agent i's node embedding + the pool and learns it on agent i's
     # own reward (MADDPG's per-agent critics); "team" (PIC's cooperative critic, team-mean reward)
     # left each agent's action-gradient 1/N of the signal and it collapsed here (benchmarks/results/archive/baselines_record.md)
-    critic_readout: str = "agent"
-    lr_decay: bool = True  # linear to 0 over the second half of training (PIC lambda1)
+    critic_readout: str = option("agent", choices=("agent", "team"), help="agent: Q_i from agent i's node and the "
+                                                                          "pool, on its own reward; team: PIC's team "
+                                                                          "critic")
+    # linear to 0 over the second half of training (PIC lambda1)
+    lr_decay: bool = option(True, help="learning rates linear to 0 over the second half of training (PIC's lambda1)")
     # ours: critic warm-up.  The actor's updates start after this many env steps, once the critic
     # has fitted Q of the near-k(x) behaviour; earlier, its action-gradient is noise that Adam turns
     # into a saturated residual within ~150 updates (measured: benchmarks/results/archive/baselines_record.md)
-    actor_delay: int = 0
+    actor_delay: int = option(0, help="env steps of critic-only updates first")
     # ours: "joint" = every agent's action from the actor in the actor's update (PIC's
     # code, the mean of the Q_i); "own" = MADDPG's per-agent update: in each sample one agent's
     # action comes from the actor, the others' stay the buffer's, and the loss is that agent's -Q_k.
     # With "joint" the gradient reaching every agent through the critic's pool over agents is the
     # same for all of them, and the actor learned one agent-constant drift (benchmarks/results/archive/baselines_record.md)
-    actor_update: str = "joint"
+    actor_update: str = option("joint", choices=("joint", "own"), help="joint: all agents' actions from the actor "
+                                                                       "(PIC); own: one agent's per sample (MADDPG)")
     # ours: > 0 makes the actor's loss -q_weight * Q / mean|Q| + action_reg * logit^2
     # (TD3+BC's normalization, Fujimoto & Gu 2021, with its alpha 2.5), so with a residual mode and
     # action_reg ~1 the residual leaves k(x) only as far as the critic's gradient, in units of its
     # own scale, pays for.  0: PIC's plain -Q.  Why: every unregularized run here learned one
     # agent-constant drift within ~2000 env steps of actor training (benchmarks/results/archive/baselines_record.md)
-    q_weight: float = 0.0
+    q_weight: float = option(0.0, help="> 0: actor loss -q_weight * Q / mean|Q| + action_reg * logit^2 (TD3+BC; 0: "
+                                       "PIC's -Q)")
     # --- ours: observation scaling and evaluation
     # What the actor's output means (ours; benchmarks/results/archive/baselines_record.md has the measurements behind it):
     #   "velocity": a velocity reference, tanh * v_scale * the 0.2 m/s speed envelope, tracked by the
@@ -144,59 +165,62 @@ class PICConfig:
     #       v_scale * envelope, the sum clipped to +-v_scale * envelope.  "velocity" starts from zero
     #       velocity (hovering), and its warm-up data (hover + noise) taught the critic the
     #       penalties of noise-driven drift into walls, not progress (measured: benchmarks/results/archive/baselines_record.md).
-    action: str = "velocity"
+    action: str = option("velocity", choices=ACTION_MODES, help="what the actor's output means (PICConfig.action)")
     # ours: the actor decides every `action_repeat` env steps (0.5 s) and its command is held in
     # between (the velocity loop still runs every step).  At dt = 0.05 s one step of a command
     # barely moves this craft, so the critic's action-gradient was noise that Adam turned into a
     # saturated constant action (every mode collapsed once the actor trained, benchmarks/results/archive/baselines_record.md);
     # action repeat is the usual cure for DDPG on small-dt control.  gamma is per decision.
-    action_repeat: int = 10
-    v_scale: float = 3.0  # velocity references up to 3x the speed envelope (as the Box is 3x the limits)
-    residual_scale: float = 1.0  # "residual": its range, in Box half-widths ("velocity_residual": in v_scale x envelope)
-    goal_clip: float = 2.0  # goal / waypoint vectors: norm clipped to this (m), then divided by it
-    eval_every: int = 0  # env steps between evaluations (0: total_steps / 20)
+    action_repeat: int = option(10, help="env steps each decision is held")
+    # velocity references up to 3x the speed envelope (as the Box is 3x the limits)
+    v_scale: float = option(3.0, help="velocity references up to this x the speed envelope")
+    # "residual": its range, in Box half-widths ("velocity_residual": in v_scale x envelope)
+    residual_scale: float = option(1.0, help="range of the actor's residual, in action-Box half-widths")
+    # goal / waypoint vectors: norm clipped to this (m), then divided by it
+    goal_clip: float = option(2.0, help="goal / waypoint vectors: norm clipped to this (m), then divided by it")
+    # env steps between evaluations (0: total_steps / 20)
+    eval_every: int = option(0, help="env steps between evaluations (0: a 20th of --steps)")
     # ship the actor of the best evaluation return (PIC's agents_best.ckpt) instead of the last one.
     # Off: here the best return was the untrained, hovering actor (before the actor's updates began)
-    keep_best: bool = False
-    eval_seeds: tuple[int, ...] = (1000, 1001)
+    keep_best: bool = option(False, help="final checkpoint = the actor of the best evaluation return (default: the "
+                                         "last)")
+    eval_seeds: tuple[int, ...] = option((1000, 1001), help="seeds of the periodic evaluation (8 agents, max-steps "
+                                                            "long)")
     # ours: also write the actor of every evaluation as OUT/snapshots/pic-residual_<world>_<step>.pt (a policy
     # checkpoint, ~120 KB), so the shipped one can be chosen afterwards on held-out seeds
-    snapshots: bool = False
-    out: str = "runs/pic"
+    snapshots: bool = option(False, help="also save the actor at every evaluation in OUT/snapshots/ (to select on "
+                                         "held-out seeds)")
+    out: str = option("runs/pic", cli=False, help="folder of the run (the command line's --out)")
     # ours: the training env's penalty per agent-step in collision (the env's own is 1; evaluation and
     # the logged eval_return use the env's).  At 1 a maze corner cut through a wall pays for itself
     # in progress; see benchmarks/results/archive/baselines_record.md ("Training reward and schedules")
-    train_collision_penalty: float = 1.0
-    collision_margin: float = 0.0  # ours: the penalty applies this many metres outside a collision too
-    cap_progress: bool = False  # ours: progress capped at the distance flown (maicbf_env/learning/train_reward.py)
+    train_collision_penalty: float = option(1.0, flag="--collision-penalty", help="training-only penalty per "
+                                                                                  "agent-step in collision (the env's "
+                                                                                  "is 1; evaluation uses the env's)")
+    # ours: the penalty applies this many metres outside a collision too
+    collision_margin: float = option(0.0, help="training-only: metres outside a collision where the collision penalty "
+                                               "already applies")
+    # ours: progress capped at the distance flown (maicbf_env/learning/train_reward.py)
+    cap_progress: bool = option(False, help="training-only: progress reward capped at the distance flown (no reward "
+                                            "for wall tunnelling)")
 
     def __post_init__(self):
-        if self.world not in ("empty", "maze"):
-            raise ValueError(f"world must be 'empty' or 'maze', got {self.world!r}")
-        if self.action not in ACTION_MODES:
-            raise ValueError(f"action must be one of {ACTION_MODES}, got {self.action!r}")
-        if self.critic_readout not in ("agent", "team"):
-            raise ValueError(f"critic_readout must be 'agent' or 'team', got {self.critic_readout!r}")
-        if self.actor_update not in ("joint", "own"):
-            raise ValueError(f"actor_update must be 'joint' or 'own', got {self.actor_update!r}")
-        if self.pool not in ("max", "mean"):
-            raise ValueError(f"pool must be 'max' or 'mean', got {self.pool!r}")
-        for name in ("n_agents", "max_steps", "total_steps", "hidden", "batch_size", "buffer_size",
-                     "update_every", "actor_updates", "critic_updates", "action_repeat", "n_envs"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"PICConfig.{name} must be a positive integer, got {v!r}")
-        if self.n_agents < 2:
-            raise ValueError("PIC's critic is a graph over agents: n_agents must be >= 2")
-        for name in ("tau", "actor_lr", "critic_lr", "grad_clip", "goal_clip", "residual_scale", "v_scale"):
-            if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
-                raise ValueError(f"PICConfig.{name} must be positive, got {getattr(self, name)!r}")
-        if not 0.0 <= self.gamma < 1.0:
-            raise ValueError(f"gamma must be in [0, 1), got {self.gamma}")
-        if self.noise_scale < 0 or self.action_reg < 0 or self.actor_delay < 0 or self.q_weight < 0:
-            raise ValueError("noise_scale, action_reg and actor_delay must be >= 0")
-        if not (np.isfinite(self.train_collision_penalty) and self.train_collision_penalty >= 0):
-            raise ValueError(f"train_collision_penalty must be >= 0, got {self.train_collision_penalty!r}")
+        one_of(self, "world", WORLDS)
+        one_of(self, "dynamics", DYNAMICS)
+        one_of(self, "action", ACTION_MODES)
+        one_of(self, "critic_readout", ("agent", "team"))
+        one_of(self, "actor_update", ("joint", "own"))
+        one_of(self, "pool", ("max", "mean"))
+        positive_int(self, "n_agents", "max_steps", "total_steps", "hidden", "batch_size", "buffer_size",
+                     "update_every", "actor_updates", "critic_updates", "action_repeat", "n_envs")
+        require(self.n_agents >= 2, f"PIC's critic is a graph over agents: {describe(self, 'n_agents')} must be >= 2, "
+                                    f"got {self.n_agents!r}")
+        positive(self, "tau", "actor_lr", "critic_lr", "grad_clip", "goal_clip", "residual_scale", "v_scale")
+        in_range(self, "gamma", 0.0, 1.0, hi_open=True)
+        non_negative(self, "noise_scale", "action_reg", "q_weight", "train_collision_penalty", "collision_margin")
+        non_negative_int(self, "actor_delay", "eval_every")
+        for name in ("lr_decay", "keep_best", "snapshots", "cap_progress"):
+            one_of(self, name, (False, True))
         self.eval_seeds = tuple(int(s) for s in self.eval_seeds)
 
     def env_kwargs(self, **over) -> dict:
@@ -369,51 +393,8 @@ def __getattr__(name: str):
 # --------------------------------------------------------------------------- CLI
 def train_cli(argv: list[str] | None = None) -> int:
     """``maicbf train pic-residual --agents 8 --world maze --steps 60000 --out runs/pic-residual_maze [--ship]``."""
-    d = PICConfig()
-    p = base_parser(METHOD, default_steps=d.total_steps, default_agents=d.n_agents)
-    p.add_argument("--max-steps", type=positive_int, default=d.max_steps, help="training episode length")
-    p.add_argument("--n-envs", type=positive_int, default=d.n_envs,
-                   help="scenes collected side by side as one vector_env batch (each batch step: n-envs env steps)")
-    p.add_argument("--batch-size", type=positive_int, default=d.batch_size)
-    p.add_argument("--update-every", type=positive_int, default=d.update_every,
-                   help="env steps between update rounds")
-    p.add_argument("--updates", type=positive_int, default=d.actor_updates, help="actor updates per round")
-    p.add_argument("--critic-updates", type=positive_int, default=d.critic_updates, help="critic updates per round")
-    p.add_argument("--actor-lr", type=positive_float, default=d.actor_lr)
-    p.add_argument("--critic-lr", type=positive_float, default=d.critic_lr)
-    p.add_argument("--gamma", type=float, default=d.gamma)
-    p.add_argument("--noise", type=float, default=d.noise_scale, help="Gaussian exploration noise std (x Box half-width)")
-    p.add_argument("--pool", choices=["max", "mean"], default=d.pool)
-    p.add_argument("--critic-readout", choices=["agent", "team"], default=d.critic_readout)
-    p.add_argument("--q-weight", type=float, default=d.q_weight,
-                   help="> 0: actor loss -q_weight * Q / mean|Q| + action_reg * logit^2 (TD3+BC; 0: PIC's -Q)")
-    p.add_argument("--actor-update", choices=["joint", "own"], default=d.actor_update,
-                   help="joint: all agents' actions from the actor (PIC); own: one agent's per sample (MADDPG)")
-    p.add_argument("--action-reg", type=float, default=d.action_reg,
-                   help="penalty on the actor's pre-tanh output squared (PIC: 1e-3); with a residual mode it "
-                        "keeps the residual small unless the critic's gradient says otherwise")
-    p.add_argument("--buffer-size", type=positive_int, default=d.buffer_size)
-    p.add_argument("--actor-delay", type=int, default=d.actor_delay, help="env steps of critic-only updates first")
-    p.add_argument("--residual-scale", type=positive_float, default=d.residual_scale,
-                   help="range of the actor's residual, in action-Box half-widths")
-    p.add_argument("--action", choices=list(ACTION_MODES), default=d.action,
-                   help="what the actor's output means (PICConfig.action)")
-    p.add_argument("--action-repeat", type=positive_int, default=d.action_repeat,
-                   help="env steps each decision is held")
-    p.add_argument("--v-scale", type=positive_float, default=d.v_scale,
-                   help="velocity references up to this x the speed envelope")
-    p.add_argument("--collision-penalty", type=float, default=d.train_collision_penalty,
-                   help="training-only penalty per agent-step in collision (the env's is 1; evaluation uses the env's)")
-    p.add_argument("--collision-margin", type=float, default=d.collision_margin,
-                   help="training-only: metres outside a collision where the collision penalty already applies")
-    p.add_argument("--cap-progress", action="store_true",
-                   help="training-only: progress reward capped at the distance flown (no reward for wall tunnelling)")
-    p.add_argument("--keep-best", action="store_true",
-                   help="final checkpoint = the actor of the best evaluation return (default: the last)")
-    p.add_argument("--eval-seeds", type=int, nargs="+", default=list(d.eval_seeds),
-                   help="seeds of the periodic evaluation (8 agents, max-steps long)")
-    p.add_argument("--snapshots", action="store_true",
-                   help="also save the actor at every evaluation in OUT/snapshots/ (to select on held-out seeds)")
+    p = run_parser(METHOD, "train pic-residual (this project's PIC variant) on maicbf_env")
+    add_config_arguments(p, PICConfig)
     p.add_argument("--export", choices=["last", "best"], default=None,
                    help="no training: write OUT's last.pt / best.pt actor as the final checkpoint (with --ship)")
     p.add_argument("--ship", action="store_true",
@@ -424,14 +405,7 @@ def train_cli(argv: list[str] | None = None) -> int:
     from .pic_residual_train import export, train
 
     set_torch_threads(a.threads)
-    try:
-        cfg = PICConfig(n_agents=a.agents, world=a.world, dynamics=a.dynamics, max_steps=a.max_steps, n_envs=a.n_envs,
-                        total_steps=a.steps, seed=a.seed, batch_size=a.batch_size, update_every=a.update_every,
-                        actor_updates=a.updates, critic_updates=a.critic_updates, actor_lr=a.actor_lr,
-                        critic_lr=a.critic_lr, gamma=a.gamma, noise_scale=a.noise, action_reg=a.action_reg, actor_update=a.actor_update, q_weight=a.q_weight, pool=a.pool, critic_readout=a.critic_readout,
-                        buffer_size=a.buffer_size, keep_best=a.keep_best, actor_delay=a.actor_delay, action=a.action, action_repeat=a.action_repeat, v_scale=a.v_scale, residual_scale=a.residual_scale, train_collision_penalty=a.collision_penalty, cap_progress=a.cap_progress, collision_margin=a.collision_margin, eval_every=a.eval_every or 0, eval_seeds=tuple(a.eval_seeds), snapshots=a.snapshots, out=a.out)
-    except ValueError as err:
-        p.error(str(err))
+    cfg = build_config(PICConfig, a, p, overrides={"out": a.out})
     ship = None
     if a.ship:
         suffix = "" if a.dynamics == "quadrotor" else f"_{a.dynamics}"
