@@ -535,14 +535,19 @@ def train(config: PICConfig, out: str | Path = "runs/pic", resume: bool = False,
 
 
 # --------------------------------------------------------------------------- CLI
+def parser():
+    p = run_parser(METHOD, "train PIC (MADDPG with a permutation-invariant critic) on maicbf_env")
+    add_config_arguments(p, PICConfig)
+    p.add_argument("--ship", action="store_true", help=f"also write the final actor to {CHECKPOINT_DIR}/pic_<world>.pt")
+    return p
+
+
 def train_cli(argv: list[str] | None = None) -> int:
     """``maicbf train pic --agents 8 --world empty --steps 250000 --envs 16 --out outputs/runs/pic_empty``"""
     from maicbf_env.learning.training import set_torch_threads
 
     argv = sys.argv[1:] if argv is None else list(argv)
-    p = run_parser(METHOD, "train PIC (MADDPG with a permutation-invariant critic) on maicbf_env")
-    add_config_arguments(p, PICConfig)
-    p.add_argument("--ship", action="store_true", help=f"also write the final actor to {CHECKPOINT_DIR}/pic_<world>.pt")
+    p = parser()
     a = p.parse_args(argv)
     set_torch_threads(a.threads)
     cfg = build_config(PICConfig, a, p)

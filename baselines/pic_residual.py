@@ -66,7 +66,7 @@ from maicbf_env.policies import PolicyBase
 from .pic_residual_nets import ObsFeatures, PICActor, PICCritic, nominal_velocity
 
 __all__ = ["PICConfig", "PICActor", "PICCritic", "PICPolicy", "ObsFeatures", "load_policy",
-           "load", "train_cli", "CHECKPOINT_DIR"]
+           "load", "train_cli", "parser", "CHECKPOINT_DIR"]
 
 METHOD = "pic-residual"
 CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "maicbf_env" / "checkpoints"
@@ -391,14 +391,20 @@ def __getattr__(name: str):
 
 
 # --------------------------------------------------------------------------- CLI
-def train_cli(argv: list[str] | None = None) -> int:
-    """``maicbf train pic-residual --agents 8 --world maze --steps 60000 --out runs/pic-residual_maze [--ship]``."""
+def parser():
     p = run_parser(METHOD, "train pic-residual (this project's PIC variant) on maicbf_env")
     add_config_arguments(p, PICConfig)
     p.add_argument("--export", choices=["last", "best"], default=None,
                    help="no training: write OUT's last.pt / best.pt actor as the final checkpoint (with --ship)")
     p.add_argument("--ship", action="store_true",
                    help=f"also write the final policy to {CHECKPOINT_DIR}/pic-residual_<world>.pt (the shipped one)")
+    return p
+
+
+def train_cli(argv: list[str] | None = None) -> int:
+    """``maicbf train pic-residual --agents 8 --world maze --steps 60000 --out runs/pic-residual_maze``
+    (``--resume``, ``--ship``, ``--export last|best``); every other option a field of ``PICConfig``."""
+    p = parser()
     a = p.parse_args(argv)
     from maicbf_env.learning.training import set_torch_threads
 

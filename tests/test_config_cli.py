@@ -14,7 +14,10 @@ import pytest
 
 pytest.importorskip("torch")
 
+from maicbf_env.baselines import gcbf, macbf, pic, pic_residual
+from maicbf_env.baselines.gcbf_model import GcbfConfig
 from maicbf_env.baselines.informarl import InforMARLConfig
+from maicbf_env.baselines.macbf import MacbfConfig
 from maicbf_env.baselines.mappo import MAPPOConfig
 from maicbf_env.config_cli import (add_config_arguments, build_config, config_leaves, flag_of, from_dict, group,
                                    option, positive, require, to_dict)
@@ -88,6 +91,30 @@ SAME_ERROR = [
     (_mappo_cli, ["--collision-margin", "-0.1"], lambda: EnvRewardConfig(collision_margin=-0.1)),
     (_informarl_cli, ["--no-gnn-average-heads", "--gnn-dim", "16", "--gnn-heads", "3"],
      lambda: InforMARLConfig(gnn_average_heads=False, gnn_dim=16, gnn_heads=3)),
+    (pic.train_cli, ["--gamma", "1"], lambda: pic.PICConfig(gamma=1.0)),
+    (pic.train_cli, ["--tau", "1.5"], lambda: pic.PICConfig(tau=1.5)),
+    (pic.train_cli, ["--pool", "sum"], lambda: pic.PICConfig(pool="sum")),
+    (pic.train_cli, ["--envs", "0"], lambda: pic.PICConfig(n_envs=0)),
+    (pic.train_cli, ["--noise-scale", "-0.1"], lambda: pic.PICConfig(noise_scale=-0.1)),
+    (pic.train_cli, ["--snapshot-every", "-1"], lambda: pic.PICConfig(snapshot_every=-1)),
+    (pic_residual.train_cli, ["--agents", "1"], lambda: pic_residual.PICConfig(n_agents=1)),
+    (pic_residual.train_cli, ["--world", "paper_maze"], lambda: pic_residual.PICConfig(world="paper_maze")),
+    (pic_residual.train_cli, ["--action", "sideways"], lambda: pic_residual.PICConfig(action="sideways")),
+    (pic_residual.train_cli, ["--actor-update", "all"], lambda: pic_residual.PICConfig(actor_update="all")),
+    (pic_residual.train_cli, ["--noise", "-1"], lambda: pic_residual.PICConfig(noise_scale=-1.0)),
+    (pic_residual.train_cli, ["--updates", "0"], lambda: pic_residual.PICConfig(actor_updates=0)),
+    (pic_residual.train_cli, ["--collision-penalty", "-1"], lambda: pic_residual.PICConfig(train_collision_penalty=-1.0)),
+    (pic_residual.train_cli, ["--actor-delay", "-5"], lambda: pic_residual.PICConfig(actor_delay=-5)),
+    (macbf.train_cli, ["--lr", "0"], lambda: MacbfConfig(lr=0.0)),
+    (macbf.train_cli, ["--world", "city"], lambda: MacbfConfig(world="city")),
+    (macbf.train_cli, ["--action-units", "newtons"], lambda: MacbfConfig(action_units="newtons")),
+    (macbf.train_cli, ["--danger-ratio", "2", "--safe-ratio", "1.5"], lambda: MacbfConfig(danger_ratio=2.0,
+                                                                                          safe_ratio=1.5)),
+    (macbf.train_cli, ["--weights", "1", "2"], lambda: MacbfConfig(weights=(1.0, 2.0))),
+    (gcbf.train_cli, ["--explore-start", "1.5"], lambda: GcbfConfig(explore_start=1.5)),
+    (gcbf.train_cli, ["--inner-iter", "0"], lambda: GcbfConfig(inner_iter=0)),
+    (gcbf.train_cli, ["--warn-agent", "1.5"], lambda: GcbfConfig(warn_agent=1.5)),
+    (gcbf.train_cli, ["--action-units", "newtons"], lambda: GcbfConfig(action_units="newtons")),
 ]
 
 
@@ -102,7 +129,11 @@ def test_the_same_bad_value_gets_the_same_message_from_python_and_the_command_li
 PARSERS = [("ma-icbf", ma_icbf_cli.parser(), MAICBFConfig, None),
            ("ma-icbf vector", ma_icbf_vector.parser(), MAICBFConfig, ma_icbf_vector.OPTIONS_USED),
            ("mappo", ppo_cli.parser("mappo", MAPPOConfig), MAPPOConfig, None),
-           ("informarl", ppo_cli.parser("informarl", InforMARLConfig), InforMARLConfig, None)]
+           ("informarl", ppo_cli.parser("informarl", InforMARLConfig), InforMARLConfig, None),
+           ("pic", pic.parser(), pic.PICConfig, None),
+           ("pic-residual", pic_residual.parser(), pic_residual.PICConfig, None),
+           ("macbf", macbf.parser(), MacbfConfig, None),
+           ("gcbf", gcbf.parser(), GcbfConfig, None)]
 
 
 @pytest.mark.parametrize("name,parser,cls,include", PARSERS, ids=[p[0] for p in PARSERS])
@@ -198,7 +229,7 @@ def test_old_flat_dicts_load_into_the_groups():
         for key, value in flat.items():
             if key in ("fp_speed_lo", "fp_speed_hi"):
                 assert nested["filtered_progress"]["speed"][key == "fp_speed_hi"] == value
-            elif key in LEGACY_KEYS:
+            elif key in LEGACY_KEYS and not isinstance(value, dict):  # a flat key (a nested group stays)
                 group_, name = LEGACY_KEYS[key].split(".")
                 assert nested[group_][name] == value, (meta.name, key)
             else:
@@ -212,6 +243,50 @@ def test_old_flat_dicts_load_into_the_groups():
     assert m64.convention.kind == "spread" and m64.convention.band == (0.5, 1.5) and m64.es.params == "convention"
     # a partly flat, partly nested dict: the nested value wins
     assert MAICBFConfig.from_dict({"es_sigma": 0.1, "es": {"sigma": 0.3}}).es.sigma == 0.3
+
+
+BASELINE_CONFIGS = [("pic_*.json", pic.PICConfig, "train"), ("pic-residual_*.json", pic_residual.PICConfig, "train"),
+                    ("macbf_*.json", MacbfConfig, None), ("gcbf_*.json", GcbfConfig, None)]
+
+
+@pytest.mark.parametrize("pattern,cls,key", BASELINE_CONFIGS, ids=[c[0] for c in BASELINE_CONFIGS])
+def test_the_shipped_baseline_configs_load_unchanged(pattern, cls, key):
+    metas = sorted((ROOT / "maicbf_env" / "checkpoints").glob(pattern))
+    assert metas
+    names = {lf.key for lf in config_leaves(cls)} | {"out"}
+    for meta in metas:
+        stored = json.loads(meta.read_text())["config"]
+        stored = stored[key] if key else stored
+        cfg = from_dict(cls, stored)
+        if hasattr(cls, "from_dict"):
+            assert cls.from_dict(stored) == cfg
+        again = to_dict(cfg)
+        for k, v in stored.items():
+            assert k in names, f"{meta.name}: stored key {k!r} is no option"
+            assert again[k] == v, (meta.name, k)
+
+
+@pytest.mark.parametrize("name,make_parser,cls,argv,expected", [
+    ("pic", pic.parser, pic.PICConfig, ["--agents", "4", "--envs", "2", "--no-lr-decay", "--noise", "ou"],
+     dict(n_agents=4, n_envs=2, lr_decay=False, noise="ou")),
+    ("pic-residual", pic_residual.parser, pic_residual.PICConfig,
+     ["--n-envs", "2", "--max-steps", "40", "--updates", "3", "--noise", "0.1", "--collision-penalty", "3",
+      "--cap-progress", "--eval-seeds", "1000", "1001", "1002", "--action", "velocity_residual", "--keep-best"],
+     dict(n_envs=2, max_steps=40, actor_updates=3, noise_scale=0.1, train_collision_penalty=3.0, cap_progress=True,
+          eval_seeds=(1000, 1001, 1002), action="velocity_residual", keep_best=True)),
+    ("macbf", macbf.parser, MacbfConfig, ["--agents", "6", "--envs", "2", "--action-units", "physical",
+                                          "--accum-steps", "5"],
+     dict(n_agents=6, n_envs=2, action_units="physical", accum_steps=5)),
+    ("gcbf", gcbf.parser, GcbfConfig, ["--agents", "6", "--envs", "2", "--explore-start", "0.5", "--lr-cbf", "1e-4",
+                                       "--init-from", "x.pt"],
+     dict(n_agents=6, n_envs=2, explore_start=0.5, lr_cbf=1e-4, init_from="x.pt")),
+])
+def test_the_baselines_command_lines_keep_their_flags_and_defaults(name, make_parser, cls, argv, expected):
+    p = make_parser()
+    over = {"out": "runs/x"} if name == "pic-residual" else None
+    assert build_config(cls, p.parse_args([]), p, overrides=over) == cls(**(over or {}))
+    cfg = build_config(cls, p.parse_args(argv), p, overrides=over)
+    assert cfg == cls(**expected, **(over or {}))
 
 
 def test_old_checkpoints_load_and_act(tmp_path):
