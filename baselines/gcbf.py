@@ -61,9 +61,16 @@ import torch
 
 from maicbf_env.config_cli import add_config_arguments, build_config
 from maicbf_env.dynamics import make_model
-from maicbf_env.learning.cbf_common import (SnapshotBuffer, check_env_fits, checkpoint_note, load_optimizer_state,
-                                            optimizer_state, reference_action, scene_neighbour_indices,
-                                            shipped_checkpoint)
+from maicbf_env.learning.cbf_common import (
+    SnapshotBuffer,
+    check_env_fits,
+    checkpoint_note,
+    load_optimizer_state,
+    optimizer_state,
+    reference_action,
+    scene_neighbour_indices,
+    shipped_checkpoint,
+)
 from maicbf_env.learning.checkpoint import CheckpointError, load_checkpoint, load_state, save_checkpoint
 from maicbf_env.learning.training import TrainLog, evaluate, run_parser
 from maicbf_env.obs import ObsLayout
@@ -71,8 +78,18 @@ from maicbf_env.obs import ObsLayout
 from .gcbf_model import GcbfConfig, GcbfModel, GraphLayer, gcbf_loss, sensing_graph
 from .gcbf_policy import GcbfObjective, GcbfPolicy
 
-__all__ = ["GcbfConfig", "GraphLayer", "GcbfModel", "GcbfPolicy", "GcbfObjective", "gcbf_loss", "sensing_graph",
-           "train", "load_policy", "train_cli"]
+__all__ = [
+    "GcbfConfig",
+    "GraphLayer",
+    "GcbfModel",
+    "GcbfPolicy",
+    "GcbfObjective",
+    "gcbf_loss",
+    "sensing_graph",
+    "train",
+    "load_policy",
+    "train_cli",
+]
 
 METHOD = "gcbf"
 
@@ -83,10 +100,16 @@ def _build(cfg: GcbfConfig, layout: ObsLayout, agent_radius: float, dt: float) -
 
 
 def _weights(net: GcbfModel) -> dict:
-    return {"cbf": {**{f"layer.{k}": v for k, v in net.cbf_layer.state_dict().items()},
-                    **{f"head.{k}": v for k, v in net.cbf_head.state_dict().items()}},
-            "actor": {**{f"layer.{k}": v for k, v in net.actor_layer.state_dict().items()},
-                      **{f"head.{k}": v for k, v in net.actor_head.state_dict().items()}}}
+    return {
+        "cbf": {
+            **{f"layer.{k}": v for k, v in net.cbf_layer.state_dict().items()},
+            **{f"head.{k}": v for k, v in net.cbf_head.state_dict().items()},
+        },
+        "actor": {
+            **{f"layer.{k}": v for k, v in net.actor_layer.state_dict().items()},
+            **{f"head.{k}": v for k, v in net.actor_head.state_dict().items()},
+        },
+    }
 
 
 def _load_weights(net: GcbfModel, state: dict, path) -> None:
@@ -102,9 +125,13 @@ def _save(path, net: GcbfModel, extra: dict, optim: dict | None = None) -> Path:
     state = _weights(net)
     if optim:
         state.update(optim)
-    return save_checkpoint(path, method=METHOD, config=asdict(net.cfg), state=state,
-                           extra={"layout": net.layout.as_dict(), "agent_radius": net.agent_radius,
-                                  "dt": net.model.dt, **extra})
+    return save_checkpoint(
+        path,
+        method=METHOD,
+        config=asdict(net.cfg),
+        state=state,
+        extra={"layout": net.layout.as_dict(), "agent_radius": net.agent_radius, "dt": net.model.dt, **extra},
+    )
 
 
 def _load_net(path) -> tuple[GcbfModel, dict]:
@@ -119,8 +146,9 @@ def _load_net(path) -> tuple[GcbfModel, dict]:
     return net, ckpt
 
 
-def load_policy(env=None, *, world: str = "maze", path=None, refine: bool = True,
-                refine_iters: int | None = None, seed: int = 0) -> GcbfPolicy:
+def load_policy(
+    env=None, *, world: str = "maze", path=None, refine: bool = True, refine_iters: int | None = None, seed: int = 0
+) -> GcbfPolicy:
     """The shipped GCBF policy for ``world`` (or the checkpoint at ``path``); ``env`` is checked
     to have the observation layout, dynamics and time step the checkpoint was trained on."""
     shipped = path is None
@@ -137,8 +165,14 @@ def load_policy(env=None, *, world: str = "maze", path=None, refine: bool = True
 
 
 # --------------------------------------------------------------------------- training
-def train(config: GcbfConfig, out: str | Path = "runs/gcbf", resume: bool = False, progress: bool = True,
-          threads: int = 1, command: str | None = None) -> Path:
+def train(
+    config: GcbfConfig,
+    out: str | Path = "runs/gcbf",
+    resume: bool = False,
+    progress: bool = True,
+    threads: int = 1,
+    command: str | None = None,
+) -> Path:
     """Train GCBF off-policy from a replay buffer of whole-scene snapshots, collected from the
     ``n_envs`` scenes of one ``vector_env`` (``steps`` and ``update_every`` count scene steps: one
     array step = n_envs of them, each one snapshot; exploration is drawn per scene); writes OUT/last.pt
@@ -153,8 +187,15 @@ def train(config: GcbfConfig, out: str | Path = "runs/gcbf", resume: bool = Fals
     from maicbf_env.vector_env import vector_env
 
     E, N = cfg.n_envs, cfg.n_agents
-    env = vector_env(E, n_agents=N, world=cfg.world, dynamics=cfg.dynamics, area_size=cfg.area_size,
-                     max_steps=cfg.episode_steps, autoreset=False)
+    env = vector_env(
+        E,
+        n_agents=N,
+        world=cfg.world,
+        dynamics=cfg.dynamics,
+        area_size=cfg.area_size,
+        max_steps=cfg.episode_steps,
+        autoreset=False,
+    )
     swarm = env.unwrapped.swarm  # VectorSwarm: (E N, ...) rows; E = 1 steps the Swarm itself
     net = _build(cfg, swarm.layout, swarm.config.agent_radius, swarm.model.dt).eval()  # train() only in updates
     cbf_params = list(net.cbf_layer.parameters()) + list(net.cbf_head.parameters())
@@ -175,6 +216,7 @@ def train(config: GcbfConfig, out: str | Path = "runs/gcbf", resume: bool = Fals
         load_optimizer_state(opt_a, ck["state"].get("opt_actor", {}))
         step, episode = int(ck["extra"]["step"]), int(ck["extra"]["episode"])
     buf = SnapshotBuffer(cfg.buffer_size, cfg.n_agents, swarm.layout.dim, swarm.layout.n_neighbors, seed=cfg.seed)
+
     def reset_scenes():  # scene k of this batch of episodes: the (episode + k)-th training seed
         return swarm.reset(seed=[cfg.seed * 100_003 + episode + k for k in range(E)])[0]
 
@@ -249,24 +291,50 @@ def train(config: GcbfConfig, out: str | Path = "runs/gcbf", resume: bool = Fals
             row = {"step": step, "episode": episode, "wall_s": round(wall_before + time.perf_counter() - t0, 1)}
             row.update({k: float(np.mean(v)) for k, v in window.items()})
             if next_eval is not None and step >= next_eval:
-                eval_env = {"n_agents": cfg.eval_agents, "world": cfg.world, "dynamics": cfg.dynamics,
-                            "max_steps": cfg.eval_steps}
+                eval_env = {
+                    "n_agents": cfg.eval_agents,
+                    "world": cfg.world,
+                    "dynamics": cfg.dynamics,
+                    "max_steps": cfg.eval_steps,
+                }
                 row.update(evaluate(GcbfPolicy(net, refine=True), eval_env, seeds=[10_000]))
                 next_eval += cfg.eval_every
             log.append(**row)
-            log.plot(["loss", "acc_unsafe", "acc_safe", "acc_h_dot", "l_action", "eval_collision_avoidance_pct",
-                      "eval_reach_rate"], title="GCBF training")
+            log.plot(
+                [
+                    "loss",
+                    "acc_unsafe",
+                    "acc_safe",
+                    "acc_h_dot",
+                    "l_action",
+                    "eval_collision_avoidance_pct",
+                    "eval_reach_rate",
+                ],
+                title="GCBF training",
+            )
             window = {}
             next_log += cfg.log_every
-            _save(out / "last.pt", net, extra={"step": step, "episode": episode},
-                  optim={"opt_cbf": optimizer_state(opt_c), "opt_actor": optimizer_state(opt_a)})
+            _save(
+                out / "last.pt",
+                net,
+                extra={"step": step, "episode": episode},
+                optim={"opt_cbf": optimizer_state(opt_c), "opt_actor": optimizer_state(opt_a)},
+            )
             if bar is not None:
                 bar.set_postfix(loss=f"{row.get('loss', float('nan')):.3f}")
     if bar is not None:
         bar.close()
     env.close()
-    return _save(out / "final.pt", net, extra={"command": command or "", "step": step, "episode": episode,
-                                                "wall_s": round(wall_before + time.perf_counter() - t0, 1)})
+    return _save(
+        out / "final.pt",
+        net,
+        extra={
+            "command": command or "",
+            "step": step,
+            "episode": episode,
+            "wall_s": round(wall_before + time.perf_counter() - t0, 1),
+        },
+    )
 
 
 def parser():
@@ -283,8 +351,14 @@ def train_cli(argv: list[str] | None = None) -> int:
     cfg = build_config(GcbfConfig, a, p)
     if cfg.init_from is not None and not Path(cfg.init_from).is_file():
         p.error(f"--init-from: no checkpoint at {cfg.init_from!r}")
-    path = train(cfg, out=a.out, resume=a.resume, progress=not a.quiet, threads=a.threads,
-                 command=" ".join(["maicbf", "train", METHOD, *argv]))
+    path = train(
+        cfg,
+        out=a.out,
+        resume=a.resume,
+        progress=not a.quiet,
+        threads=a.threads,
+        command=" ".join(["maicbf", "train", METHOD, *argv]),
+    )
     print(f"gcbf: wrote {path} (log {Path(a.out) / 'log.csv'}, curve {Path(a.out) / 'curve.png'})")
     return 0
 

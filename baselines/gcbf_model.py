@@ -10,10 +10,28 @@ import torch
 from torch import nn
 from torch.nn.utils.parametrizations import spectral_norm
 
-from maicbf_env.config_cli import (describe, from_dict, in_range, non_negative_int, one_of, option, positive,
-                                   positive_int, require)
-from maicbf_env.learning.cbf_common import (FlatMembers, Members, gather_neighbour_actions, members_from_obs,
-                                            segment_softmax, segment_sum, sparse_apply, state_scale, step_members)
+from maicbf_env.config_cli import (
+    describe,
+    from_dict,
+    in_range,
+    non_negative_int,
+    one_of,
+    option,
+    positive,
+    positive_int,
+    require,
+)
+from maicbf_env.learning.cbf_common import (
+    FlatMembers,
+    Members,
+    gather_neighbour_actions,
+    members_from_obs,
+    segment_softmax,
+    segment_sum,
+    sparse_apply,
+    state_scale,
+    step_members,
+)
 from maicbf_env.learning.cbf_refine import Workspace, mlp_apply
 from maicbf_env.learning.encoders import mlp
 from maicbf_env.obs import ObsLayout
@@ -34,8 +52,9 @@ class GcbfConfig:
     n_agents: int = option(16, flag="--agents", help="agents in the training env")
     # training scenes stepped as one batch (maicbf_env.vector_env): each array step adds n_envs
     # snapshots to the buffer; n_envs = 1 is the single-scene training exactly (checked: weight hash)
-    n_envs: int = option(1, flag="--envs", help="training scenes stepped as one batch (vector_env); 1 = the "
-                                                 "single-scene training")
+    n_envs: int = option(
+        1, flag="--envs", help="training scenes stepped as one batch (vector_env); 1 = the single-scene training"
+    )
     world: str = option("maze", choices=WORLDS, help="training world")
     dynamics: str = option("quadrotor", choices=DYNAMICS, help="agent model")
     # SimpleDrone: 16 agents in 2 m with 0.05 m drones = 16 in 4 m at our 0.1 m (1.0 agents per m^2)
@@ -57,8 +76,9 @@ class GcbfConfig:
     coef_action: float = option(0.05, help="weight of the residual penalty")
     # units of ||residual||^2: "limits" (over the input limits) or "physical" (u_limit^2 ~ 1/23 as
     # much); measured both, benchmarks/results/archive/baselines_record.md: "physical" let the residual wreck k(x)
-    action_units: str = option("limits", choices=ACTION_UNITS,
-                               help="units of the residual penalty (public code: physical)")
+    action_units: str = option(
+        "limits", choices=ACTION_UNITS, help="units of the residual penalty (public code: physical)"
+    )
     # optimisation
     lr_cbf: float = option(1e-3, help="Adam step size of the CBF (public 3e-4 over 500k env steps; ours ~24k)")
     lr_actor: float = option(1e-3, help="Adam step size of the controller")
@@ -81,8 +101,9 @@ class GcbfConfig:
     # continued training: start both nets from this gcbf checkpoint (its network config must match),
     # with the nominal acting with probability explore_start * (1 - step / steps) (public: 1 -> 0)
     init_from: str | None = option(None, help="start both networks from this gcbf checkpoint")
-    explore_start: float = option(1.0, help="probability that the nominal acts at step 0, decaying linearly to 0 "
-                                            "(public: 1)")
+    explore_start: float = option(
+        1.0, help="probability that the nominal acts at step 0, decaying linearly to 0 (public: 1)"
+    )
     # logging
     log_every: int = option(2000, help="env steps between log rows")
     eval_every: int = option(10_000, help="env steps between evaluations (0: none)")
@@ -90,19 +111,45 @@ class GcbfConfig:
     eval_steps: int = option(1000, help="steps of the periodic evaluation")
 
     def __post_init__(self):
-        positive_int(self, "n_agents", "n_envs", "episode_steps", "steps", "update_every", "inner_iter",
-                     "batch_snapshots", "buffer_size", "refine_iters", "phi_dim", "feat_dim", "log_every",
-                     "eval_agents", "eval_steps")
+        positive_int(
+            self,
+            "n_agents",
+            "n_envs",
+            "episode_steps",
+            "steps",
+            "update_every",
+            "inner_iter",
+            "batch_snapshots",
+            "buffer_size",
+            "refine_iters",
+            "phi_dim",
+            "feat_dim",
+            "log_every",
+            "eval_agents",
+            "eval_steps",
+        )
         non_negative_int(self, "eval_every")
-        positive(self, "area_size", "sensing_radius", "warn_agent", "warn_wall", "alpha", "lr_cbf", "lr_actor",
-                 "grad_clip", "refine_lr")
+        positive(
+            self,
+            "area_size",
+            "sensing_radius",
+            "warn_agent",
+            "warn_wall",
+            "alpha",
+            "lr_cbf",
+            "lr_actor",
+            "grad_clip",
+            "refine_lr",
+        )
         one_of(self, "world", WORLDS)
         one_of(self, "dynamics", DYNAMICS)
         one_of(self, "action_units", ACTION_UNITS)
         in_range(self, "explore_start", 0.0, 1.0)
-        require(self.warn_agent > 2.0 and self.warn_wall > 1.0,
-                f"the warning zones must lie beyond the collision distances (2r agents, r walls): "
-                f"{describe(self, 'warn_agent')} > 2 and {describe(self, 'warn_wall')} > 1")
+        require(
+            self.warn_agent > 2.0 and self.warn_wall > 1.0,
+            f"the warning zones must lie beyond the collision distances (2r agents, r walls): "
+            f"{describe(self, 'warn_agent')} > 2 and {describe(self, 'warn_wall')} > 1",
+        )
 
     def validate(self) -> "GcbfConfig":
         """Checks it again (a config changed after construction); returns it."""
@@ -156,16 +203,26 @@ class GraphLayer(nn.Module):
         aggr = (a.unsqueeze(-1) * msg).sum(-2)
         return self.gamma(torch.cat([aggr, x_i], dim=-1))
 
-    def forward_flat(self, x_i: torch.Tensor, x_j: torch.Tensor, e: torch.Tensor, owner: torch.Tensor,
-                     ws: Workspace | None = None, key: str = "layer") -> torch.Tensor:
+    def forward_flat(
+        self,
+        x_i: torch.Tensor,
+        x_j: torch.Tensor,
+        e: torch.Tensor,
+        owner: torch.Tensor,
+        ws: Workspace | None = None,
+        key: str = "layer",
+    ) -> torch.Tensor:
         """``forward`` on flat edges: x_i (R, node), x_j (P, node), e (P, edge), owner (P,) -> (R, feat);
         the softmax and the sum over each agent's in-edges are segment operations (the padded
         ``forward``'s result up to rounding).  ``ws``: the acting path's reused buffers (inference)."""
         R = x_i.shape[0]
         msg = mlp_apply(self.phi, torch.cat([x_i[owner], x_j, e], dim=-1), ws, key + ".phi")
         a = segment_softmax(mlp_apply(self.gate, msg, ws, key + ".gate").squeeze(-1), owner, R)
-        weighted = (torch.mul(a.unsqueeze(-1), msg) if ws is None else
-                    torch.mul(a.unsqueeze(-1), msg, out=ws.get(key + ".am", *msg.shape)))
+        weighted = (
+            torch.mul(a.unsqueeze(-1), msg)
+            if ws is None
+            else torch.mul(a.unsqueeze(-1), msg, out=ws.get(key + ".am", *msg.shape))
+        )
         aggr = segment_sum(weighted, owner, R)
         return mlp_apply(self.gamma, torch.cat([aggr, x_i], dim=-1), ws, key + ".gamma")
 
@@ -265,14 +322,22 @@ def gcbf_loss(net: GcbfModel, obs: torch.Tensor, idx: torch.Tensor, u_ref: torch
     l_hdot = viol.mean()
     res_u = res * net.u_limit if cfg.action_units == "physical" else res
     l_act = (res_u * res_u).sum(-1).mean()
-    loss = (cfg.coef_unsafe * l_unsafe + cfg.coef_safe * l_safe + cfg.coef_h_dot * l_hdot
-            + cfg.coef_action * l_act)
+    loss = cfg.coef_unsafe * l_unsafe + cfg.coef_safe * l_safe + cfg.coef_h_dot * l_hdot + cfg.coef_action * l_act
     with torch.no_grad():
+
         def acc(cond, mask):
             n = mask.sum()
             return float((cond.float() * mask).sum() / n) if n > 0 else float("nan")
 
-        stats = {"loss": float(loss), "l_unsafe": float(l_unsafe), "l_safe": float(l_safe), "l_h_dot": float(l_hdot),
-                 "l_action": float(l_act), "acc_unsafe": acc(h < 0, uf), "acc_safe": acc(h >= 0, sf),
-                 "acc_h_dot": float((viol <= cfg.eps).float().mean()), "unsafe_frac": float(uf.mean())}
+        stats = {
+            "loss": float(loss),
+            "l_unsafe": float(l_unsafe),
+            "l_safe": float(l_safe),
+            "l_h_dot": float(l_hdot),
+            "l_action": float(l_act),
+            "acc_unsafe": acc(h < 0, uf),
+            "acc_safe": acc(h >= 0, sf),
+            "acc_h_dot": float((viol <= cfg.eps).float().mean()),
+            "unsafe_frac": float(uf.mean()),
+        }
     return loss, stats

@@ -26,8 +26,15 @@ class GcbfObjective:
     normalised weights.  ``value`` is the violation alone (GCBF's check of the nominal input on all
     agents); ``subset(rows)`` the objective of some agents (the refinement drops the finished ones)."""
 
-    def __init__(self, net: GcbfModel, obs_t: torch.Tensor, fm: FlatMembers, h: torch.Tensor, u_ref: torch.Tensor,
-                 ws: Workspace | None = None):
+    def __init__(
+        self,
+        net: GcbfModel,
+        obs_t: torch.Tensor,
+        fm: FlatMembers,
+        h: torch.Tensor,
+        u_ref: torch.Tensor,
+        ws: Workspace | None = None,
+    ):
         layout = net.layout
         layer = net.cbf_layer
         n = layout.n_state
@@ -176,10 +183,12 @@ class GcbfPolicy(PolicyBase):
             rel, _ = step(net.action(u_ref, r))
             h_dot = (net.barrier_flat(rel, fm) - h) / net.model.dt
             return torch.relu(-h_dot - net.cfg.alpha * h)
+
         return fn
 
-    def flat_violation_grad(self, obs_t: torch.Tensor, fm: FlatMembers, h: torch.Tensor,
-                            u_ref: torch.Tensor) -> GcbfObjective:
+    def flat_violation_grad(
+        self, obs_t: torch.Tensor, fm: FlatMembers, h: torch.Tensor, u_ref: torch.Tensor
+    ) -> GcbfObjective:
         """``flat_violation`` with its gradient by an explicit backward pass: residual (R, m) ->
         (violation (R,), gradient (R, m)), no autograd graph (``GcbfObjective``)."""
         return GcbfObjective(self.net, obs_t, fm, h, u_ref)
@@ -206,8 +215,14 @@ class GcbfPolicy(PolicyBase):
             if len(rows):  # the controller only where its output is used
                 sub_fm, _ = fm.subset(~nominal_ok)
                 start = net.residual_flat(sub_fm, u_ref.index_select(0, rows))
-                sub, info = refine_adam(start, objective.subset(rows), self.refine_iters, net.cfg.refine_lr,
-                                        noise=net.cfg.refine_noise, generator=self.gen)
+                sub, info = refine_adam(
+                    start,
+                    objective.subset(rows),
+                    self.refine_iters,
+                    net.cfg.refine_lr,
+                    noise=net.cfg.refine_noise,
+                    generator=self.gen,
+                )
                 res[rows] = sub
                 self.last_info = {k: v for k, v in info.items() if not torch.is_tensor(v)}
         return self._limit(net.action(u_ref, res))

@@ -48,8 +48,18 @@ from maicbf_env.obs import ObsLayout
 
 from .mappo import MAPPOConfig, _init
 
-__all__ = ["InforMARLConfig", "EntityAttention", "Actor", "Critic", "build", "train", "load_policy",
-           "load_residual_policy", "load", "train_cli"]
+__all__ = [
+    "InforMARLConfig",
+    "EntityAttention",
+    "Actor",
+    "Critic",
+    "build",
+    "train",
+    "load_policy",
+    "load_residual_policy",
+    "load",
+    "train_cli",
+]
 
 METHOD = "informarl"
 
@@ -65,16 +75,21 @@ class InforMARLConfig(MAPPOConfig):
     gnn_layers: int = option(2, help="InforMARL's gnn_layer_N")
     # InforMARL's gnn_concat_heads=False: the heads' messages are averaged, each head gnn_dim wide.
     # False: the residual variant's layout (gnn_dim split over the heads, concatenated)
-    gnn_average_heads: bool = option(True, help="average the heads' messages (InforMARL's gnn_concat_heads=False); "
-                                                "off: gnn_dim split over the heads, concatenated")
+    gnn_average_heads: bool = option(
+        True,
+        help="average the heads' messages (InforMARL's gnn_concat_heads=False); "
+        "off: gnn_dim split over the heads, concatenated",
+    )
 
     def __post_init__(self):
         super().__post_init__()
         positive_int(self, "gnn_dim", "gnn_heads", "gnn_layers")
         one_of(self, "gnn_average_heads", (False, True))
-        require(self.gnn_average_heads or self.gnn_dim % self.gnn_heads == 0,
-                f"InforMARLConfig.gnn_dim (--gnn-dim) = {self.gnn_dim} must be a multiple of gnn_heads (--gnn-heads) "
-                f"= {self.gnn_heads} when the heads are concatenated (--no-gnn-average-heads)")
+        require(
+            self.gnn_average_heads or self.gnn_dim % self.gnn_heads == 0,
+            f"InforMARLConfig.gnn_dim (--gnn-dim) = {self.gnn_dim} must be a multiple of gnn_heads (--gnn-heads) "
+            f"= {self.gnn_heads} when the heads are concatenated (--no-gnn-average-heads)",
+        )
 
 
 class EntityAttention(nn.Module):
@@ -82,8 +97,9 @@ class EntityAttention(nn.Module):
     normalized ego features.  Masked entities never receive attention; the goal and the waypoint
     are always present, so the softmax always has support."""
 
-    def __init__(self, layout: ObsLayout, model, dim: int = 16, heads: int = 2, layers: int = 2,
-                 average_heads: bool = False):
+    def __init__(
+        self, layout: ObsLayout, model, dim: int = 16, heads: int = 2, layers: int = 2, average_heads: bool = False
+    ):
         super().__init__()
         if not average_heads and dim % heads:
             raise ValueError(f"gnn_dim={dim} must be a multiple of gnn_heads={heads}")
@@ -96,8 +112,14 @@ class EntityAttention(nn.Module):
         self.ego_dim = n + d
         self.scale = ObsScale(layout, model)  # fixed physical scales, the same at any N (see ObsScale)
         self.ego = nn.Sequential(nn.Linear(n + d, dim), nn.ReLU())
-        self.embed = nn.ModuleDict({"agent": nn.Linear(n, dim), "goal": nn.Linear(d, dim),
-                                    "waypoint": nn.Linear(d, dim), "wall": nn.Linear(2, dim)})
+        self.embed = nn.ModuleDict(
+            {
+                "agent": nn.Linear(n, dim),
+                "goal": nn.Linear(d, dim),
+                "waypoint": nn.Linear(d, dim),
+                "wall": nn.Linear(2, dim),
+            }
+        )
         # the entities are leaves of the star graph (their features never update), so their keys
         # and values are computed once; each round refines only the ego query
         self.kv = nn.Linear(dim, 2 * width)
@@ -142,8 +164,18 @@ class EntityAttention(nn.Module):
 class Actor(nn.Module):
     """Shared actor on the local graph -> diagonal Gaussian over actions in input-limit units."""
 
-    def __init__(self, layout: ObsLayout, model, act_dim: int, hidden: int = 64, dim: int = 16, heads: int = 2,
-                 layers: int = 2, init_log_std: float = 0.0, average_heads: bool = False):
+    def __init__(
+        self,
+        layout: ObsLayout,
+        model,
+        act_dim: int,
+        hidden: int = 64,
+        dim: int = 16,
+        heads: int = 2,
+        layers: int = 2,
+        init_log_std: float = 0.0,
+        average_heads: bool = False,
+    ):
         super().__init__()
         self.gnn = EntityAttention(layout, model, dim, heads, layers, average_heads)
         self.body = _init(mlp([dim + self.gnn.ego_dim, hidden, hidden], last_activation=True), np.sqrt(2))
@@ -166,14 +198,23 @@ class Actor(nn.Module):
 class Critic(nn.Module):
     """Centralized critic: every agent's local-graph embedding, pooled over the env's agents."""
 
-    def __init__(self, layout: ObsLayout, model, hidden: int = 64, dim: int = 16, heads: int = 2, layers: int = 2,
-                 average_heads: bool = False):
+    def __init__(
+        self,
+        layout: ObsLayout,
+        model,
+        hidden: int = 64,
+        dim: int = 16,
+        heads: int = 2,
+        layers: int = 2,
+        average_heads: bool = False,
+    ):
         super().__init__()
         self.layout = layout
         self.gnn = EntityAttention(layout, model, dim, heads, layers, average_heads)
         self.input_dim = layout.dim  # per agent; the critic reads all N rows of its env
-        self.net = nn.Sequential(_init(mlp([2 * dim, hidden, hidden], last_activation=True), np.sqrt(2)),
-                                 _init(nn.Linear(hidden, 1), 1.0))
+        self.net = nn.Sequential(
+            _init(mlp([2 * dim, hidden, hidden], last_activation=True), np.sqrt(2)), _init(nn.Linear(hidden, 1), 1.0)
+        )
 
     def critic_input(self, obs: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
         """obs (E, N, obs_dim): the whole env's observations (the global state enters through them:
@@ -197,19 +238,38 @@ def build(config: dict, layout: ObsLayout) -> tuple[Actor, Critic]:
     model = make_model(config["dynamics"])
     g = (int(config["gnn_dim"]), int(config["gnn_heads"]), int(config["gnn_layers"]))
     avg = bool(config.get("gnn_average_heads", False))  # absent: a residual-variant checkpoint
-    actor = Actor(layout, model, model.input_dim, int(config["hidden"]), *g, init_log_std=float(config["init_log_std"]),
-                  average_heads=avg)
+    actor = Actor(
+        layout,
+        model,
+        model.input_dim,
+        int(config["hidden"]),
+        *g,
+        init_log_std=float(config["init_log_std"]),
+        average_heads=avg,
+    )
     return actor, Critic(layout, model, int(config["hidden"]), *g, average_heads=avg)
 
 
-def train(config: InforMARLConfig, out: str | Path = "runs/informarl", resume: bool = False, progress: bool = True,
-          command: str = "") -> Path:
+def train(
+    config: InforMARLConfig,
+    out: str | Path = "runs/informarl",
+    resume: bool = False,
+    progress: bool = True,
+    command: str = "",
+) -> Path:
     """Train InforMARL; returns the final checkpoint (``out/final.pt``; ``out/last.pt`` resumes)."""
     return PPOTrainer(METHOD, config, build, progress=progress, command=command).run(out, resume=resume)
 
 
-def load_policy(env=None, *, world: str = "empty", path: str | Path | None = None,
-                deterministic: bool = True, variant: str | None = None, **kwargs) -> PPOPolicy:
+def load_policy(
+    env=None,
+    *,
+    world: str = "empty",
+    path: str | Path | None = None,
+    deterministic: bool = True,
+    variant: str | None = None,
+    **kwargs,
+) -> PPOPolicy:
     """The shipped InforMARL actor for ``world`` (or the checkpoint at ``path``) as a ``BatchPolicy``;
     ``variant="residual"``: this project's k(x)-plus-residual version (``informarl-residual``)."""
     if kwargs:
@@ -217,8 +277,9 @@ def load_policy(env=None, *, world: str = "empty", path: str | Path | None = Non
     return load_ppo_policy(METHOD, build, env, world, path, deterministic, variant)
 
 
-def load_residual_policy(env=None, *, world: str = "maze", path: str | Path | None = None,
-                         deterministic: bool = True, **kwargs) -> PPOPolicy:
+def load_residual_policy(
+    env=None, *, world: str = "maze", path: str | Path | None = None, deterministic: bool = True, **kwargs
+) -> PPOPolicy:
     """``policies.load("informarl-residual", world=...)``: the residual variant's shipped checkpoint."""
     return load_policy(env, world=world, path=path, deterministic=deterministic, variant="residual", **kwargs)
 
@@ -227,6 +288,7 @@ def load(path: str | Path, env=None) -> PPOPolicy:
     """The policy in the checkpoint at ``path`` (weights only; the actor alone) as a ``BatchPolicy``;
     ``env`` given: its observation layout is checked.  ``load_policy(world=...)`` loads the shipped one."""
     return load_policy(env, path=path)
+
 
 def train_cli(argv: list[str] | None = None) -> int:
     """``maicbf train informarl --agents 8 --world empty --steps 1536000 ...``"""

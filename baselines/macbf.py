@@ -53,14 +53,41 @@ import numpy as np
 import torch
 from torch import nn
 
-from maicbf_env.config_cli import (add_config_arguments, build_config, describe, from_dict, one_of, option,
-                                   non_negative_int, positive, positive_int, require)
+from maicbf_env.config_cli import (
+    add_config_arguments,
+    build_config,
+    describe,
+    from_dict,
+    one_of,
+    option,
+    non_negative_int,
+    positive,
+    positive_int,
+    require,
+)
 from maicbf_env.dynamics import make_model
-from maicbf_env.learning.cbf_common import (FlatMembers, FlatStep, Members, check_env_fits, checkpoint_note,
-                                            flatten_members, frozen, gather_neighbour_actions, load_optimizer_state,
-                                            member_labels, members_from_obs, optimizer_state,
-                                            reference_action, refine_sgd, scene_neighbour_indices, segment_sum,
-                                            shipped_checkpoint, sparse_apply, state_scale, step_members)
+from maicbf_env.learning.cbf_common import (
+    FlatMembers,
+    FlatStep,
+    Members,
+    check_env_fits,
+    checkpoint_note,
+    flatten_members,
+    frozen,
+    gather_neighbour_actions,
+    load_optimizer_state,
+    member_labels,
+    members_from_obs,
+    optimizer_state,
+    reference_action,
+    refine_sgd,
+    scene_neighbour_indices,
+    segment_sum,
+    shipped_checkpoint,
+    sparse_apply,
+    state_scale,
+    step_members,
+)
 from maicbf_env.learning.cbf_refine import mlp_apply
 from maicbf_env.learning.checkpoint import CheckpointError, load_checkpoint, load_state, save_checkpoint
 from maicbf_env.learning.encoders import PointNet, mlp
@@ -70,8 +97,16 @@ from maicbf_env.policies import PolicyBase
 
 from .macbf_refine import MacbfObjective
 
-__all__ = ["MacbfConfig", "BarrierNet", "ControllerNet", "MacbfPolicy", "macbf_loss", "train", "load_policy",
-           "train_cli"]
+__all__ = [
+    "MacbfConfig",
+    "BarrierNet",
+    "ControllerNet",
+    "MacbfPolicy",
+    "macbf_loss",
+    "train",
+    "load_policy",
+    "train_cli",
+]
 
 METHOD = "macbf"
 
@@ -91,8 +126,9 @@ class MacbfConfig:
     n_agents: int = option(16, flag="--agents", help="agents in the training env")
     # training scenes stepped as one batch (maicbf_env.vector_env): each array step gives n_envs
     # snapshots; n_envs = 1 is the single-scene training exactly (checked: weight hash)
-    n_envs: int = option(1, flag="--envs", help="training scenes stepped as one batch (vector_env); 1 = the "
-                                                 "single-scene training")
+    n_envs: int = option(
+        1, flag="--envs", help="training scenes stepped as one batch (vector_env); 1 = the single-scene training"
+    )
     world: str = option("maze", choices=WORLDS, help="training world")
     dynamics: str = option("quadrotor", choices=DYNAMICS, help="agent model")
     area_size: float = option(3.0, help="training arena side (m)")
@@ -108,17 +144,20 @@ class MacbfConfig:
     alpha: float = option(1.0, help="class-K rate of the barrier condition (ALPHA_CBF)")
     eps_danger: float = option(5e-2, help="margin of the barrier loss on dangerous pairs")
     eps_safe: float = option(1e-3, help="margin of the barrier loss on safe pairs")
-    eps_deriv: tuple[float, float, float] = option((8e-2, 0.0, 3e-2), metavar=("DANGEROUS", "SAFE", "MEDIUM"),
-                                                   help="margins of the derivative loss")
-    weights: tuple[float, ...] = option((1.0, 1.0, 3.0, 1.0, 2.0, 0.5),
-                                        help="loss weights: dangerous, safe, d_dangerous, d_safe, d_medium, action")
+    eps_deriv: tuple[float, float, float] = option(
+        (8e-2, 0.0, 3e-2), metavar=("DANGEROUS", "SAFE", "MEDIUM"), help="margins of the derivative loss"
+    )
+    weights: tuple[float, ...] = option(
+        (1.0, 1.0, 3.0, 1.0, 2.0, 0.5), help="loss weights: dangerous, safe, d_dangerous, d_safe, d_medium, action"
+    )
     loss_scale: float = option(10.0, help="the loss's overall scale")
     weight_decay: float = option(1e-8, help="L2 weight penalty")
     # units of the action hinge on u - k(x): "limits" (over the input limits, O(1) as the public
     # code's u is in its own units) or "physical" (weighs it u_limit^2 ~ 1/23 as much); measured
     # both, benchmarks/results/archive/baselines_record.md: "limits" refines to fewer collisions
-    action_units: str = option("limits", choices=ACTION_UNITS,
-                               help="units of the action hinge u - k(x) (public code: physical)")
+    action_units: str = option(
+        "limits", choices=ACTION_UNITS, help="units of the action hinge u - k(x) (public code: physical)"
+    )
     # optimisation (LEARNING_RATE, INNER_LOOPS, the 10/10 alternation of train.py)
     lr: float = option(1e-3, help="Adam step size (public 1e-4 for 70,000 updates; ours has ~3,000)")
     accum_steps: int = option(20, help="array steps of gradient accumulation per update (public INNER_LOOPS = 40)")
@@ -137,18 +176,34 @@ class MacbfConfig:
     eval_steps: int = option(600, help="steps of the periodic evaluation")
 
     def __post_init__(self):
-        positive_int(self, "n_agents", "n_envs", "episode_steps", "steps", "accum_steps", "alternate_every",
-                     "refine_loops", "log_every", "eval_agents", "eval_steps")
+        positive_int(
+            self,
+            "n_agents",
+            "n_envs",
+            "episode_steps",
+            "steps",
+            "accum_steps",
+            "alternate_every",
+            "refine_loops",
+            "log_every",
+            "eval_agents",
+            "eval_steps",
+        )
         non_negative_int(self, "eval_every")
-        positive(self, "area_size", "obs_radius", "danger_ratio", "safe_ratio", "alpha", "lr", "refine_lr",
-                 "loss_scale")
-        require(self.safe_ratio > self.danger_ratio,
-                f"{describe(self, 'safe_ratio')} must exceed {describe(self, 'danger_ratio')}")
+        positive(
+            self, "area_size", "obs_radius", "danger_ratio", "safe_ratio", "alpha", "lr", "refine_lr", "loss_scale"
+        )
+        require(
+            self.safe_ratio > self.danger_ratio,
+            f"{describe(self, 'safe_ratio')} must exceed {describe(self, 'danger_ratio')}",
+        )
         one_of(self, "world", WORLDS)
         one_of(self, "dynamics", DYNAMICS)
         one_of(self, "action_units", ACTION_UNITS)
-        require(len(self.weights) == 6 and len(self.eps_deriv) == 3,
-                f"{describe(self, 'weights')} needs 6 numbers and {describe(self, 'eps_deriv')} 3")
+        require(
+            len(self.weights) == 6 and len(self.eps_deriv) == 3,
+            f"{describe(self, 'weights')} needs 6 numbers and {describe(self, 'eps_deriv')} 3",
+        )
 
     def validate(self) -> "MacbfConfig":
         """Checks it again (a config changed after construction); returns it."""
@@ -184,8 +239,9 @@ def member_features(geo: _Geometry, m: Members) -> torch.Tensor:
 def flat_features(geo: _Geometry, rel: torch.Tensor, dist: torch.Tensor, is_wall: torch.Tensor) -> torch.Tensor:
     """``member_features`` of flat (present) members: (P, n), (P,), (P,) -> (P, n + 2)."""
     r = torch.where(is_wall, torch.tensor(geo.wall_thr[0]), torch.tensor(geo.agent_thr[0]))
-    return torch.cat([rel / geo.scale, is_wall.to(rel.dtype).unsqueeze(-1), ((dist - r) / geo.scale[0]).unsqueeze(-1)],
-                     dim=-1)
+    return torch.cat(
+        [rel / geo.scale, is_wall.to(rel.dtype).unsqueeze(-1), ((dist - r) / geo.scale[0]).unsqueeze(-1)], dim=-1
+    )
 
 
 class BarrierNet(nn.Module):
@@ -259,7 +315,8 @@ class MacbfModel(nn.Module):
         d = self.actor.points.out_dim
         # the member features end in a ReLU (>= 0): a max from 0 is the masked max, and 0 with no member
         pooled = feats.new_zeros((fm.n_rows, d)).scatter_reduce_(
-            0, fm.owner.unsqueeze(-1).expand(-1, d), feats, "amax", include_self=True)
+            0, fm.owner.unsqueeze(-1).expand(-1, d), feats, "amax", include_self=True
+        )
         out = mlp_apply(self.actor.head, torch.cat([pooled, own_error(self.layout, obs, self.geo.scale)], dim=-1))
         return u_ref + out * self.u_limit
 
@@ -299,17 +356,28 @@ def macbf_loss(net: MacbfModel, obs: torch.Tensor, idx: torch.Tensor, u_ref: tor
     all_safe = (~m.mask | safe).all(dim=-1).float()  # every present member is safe
     l_act = (((torch.minimum(du.abs(), du * du).sum(-1) * all_safe).sum(-1)) / (1e-4 + all_safe.sum(-1))).mean()
     parts = [l_dang, l_safe, l_ddang, l_dsafe, l_dmed, l_act]
-    loss = cfg.loss_scale * (sum(w * p for w, p in zip(cfg.weights, parts))
-                             + cfg.weight_decay * sum((p * p).sum() / 2 for p in net.parameters()))
+    loss = cfg.loss_scale * (
+        sum(w * p for w, p in zip(cfg.weights, parts))
+        + cfg.weight_decay * sum((p * p).sum() / 2 for p in net.parameters())
+    )
     with torch.no_grad():
+
         def acc(cond, mask):
             n = mask.sum()
             return float((cond.float() * mask).sum() / n) if n > 0 else float("nan")
 
-        stats = {"loss": float(loss), "l_dang": float(l_dang), "l_safe": float(l_safe), "l_deriv_dang": float(l_ddang),
-                 "l_deriv_safe": float(l_dsafe), "l_deriv_medium": float(l_dmed), "l_action": float(l_act),
-                 "acc_dang": acc(h <= 0, dang_f), "acc_safe": acc(h >= 0, safe_f),
-                 "acc_deriv": acc(deriv >= 0, m.mask.float())}
+        stats = {
+            "loss": float(loss),
+            "l_dang": float(l_dang),
+            "l_safe": float(l_safe),
+            "l_deriv_dang": float(l_ddang),
+            "l_deriv_safe": float(l_dsafe),
+            "l_deriv_medium": float(l_dmed),
+            "l_action": float(l_act),
+            "acc_dang": acc(h <= 0, dang_f),
+            "acc_safe": acc(h >= 0, safe_f),
+            "acc_deriv": acc(deriv >= 0, m.mask.float()),
+        }
     return loss, stats
 
 
@@ -329,9 +397,11 @@ class MacbfPolicy(PolicyBase):
     def violation(self, obs_t: torch.Tensor, m: Members, h: torch.Tensor):
         """Per-agent refinement objective: sum_j relu(-(h(s') - h(s) + dt alpha h)) over present
         members, the neighbours' inputs held at zero (decentralized)."""
+
         def fn(u: torch.Tensor) -> torch.Tensor:
             deriv, nxt = self.net.derivative(obs_t, m, h, u)
             return torch.relu(-deriv * m.mask).sum(-1)
+
         return fn
 
     def flat_violation(self, obs_t: torch.Tensor, fm: FlatMembers, h_flat: torch.Tensor):
@@ -346,6 +416,7 @@ class MacbfPolicy(PolicyBase):
             rel, dist = step(u)
             deriv = net.barrier_flat(rel, dist, fm.is_wall) - h_flat + decay
             return segment_sum(torch.relu(-deriv), fm.owner, fm.n_rows)
+
         return fn
 
     def flat_violation_grad(self, obs_t: torch.Tensor, fm: FlatMembers, h_flat: torch.Tensor) -> MacbfObjective:
@@ -396,9 +467,13 @@ def _save(path, net: MacbfModel, extra: dict, optim: dict | None = None) -> Path
     state = {"cbf": net.cbf.state_dict(), "actor": net.actor.state_dict()}
     if optim:
         state.update(optim)
-    return save_checkpoint(path, method=METHOD, config=asdict(net.cfg),
-                           state=state, extra={"layout": net.layout.as_dict(), "agent_radius": net.geo.agent_radius,
-                                               "dt": net.model.dt, **extra})
+    return save_checkpoint(
+        path,
+        method=METHOD,
+        config=asdict(net.cfg),
+        state=state,
+        extra={"layout": net.layout.as_dict(), "agent_radius": net.geo.agent_radius, "dt": net.model.dt, **extra},
+    )
 
 
 def _load_net(path) -> tuple[MacbfModel, dict]:
@@ -415,8 +490,9 @@ def _load_net(path) -> tuple[MacbfModel, dict]:
     return net, ckpt
 
 
-def load_policy(env=None, *, world: str = "maze", path=None, refine: bool = True,
-                refine_loops: int | None = None) -> MacbfPolicy:
+def load_policy(
+    env=None, *, world: str = "maze", path=None, refine: bool = True, refine_loops: int | None = None
+) -> MacbfPolicy:
     """The shipped MA-CBF policy for ``world`` (or the checkpoint at ``path``); ``env`` is checked
     to have the observation layout, dynamics and time step the checkpoint was trained on."""
     shipped = path is None
@@ -433,8 +509,14 @@ def load_policy(env=None, *, world: str = "maze", path=None, refine: bool = True
 
 
 # --------------------------------------------------------------------------- training
-def train(config: MacbfConfig, out: str | Path = "runs/macbf", resume: bool = False, progress: bool = True,
-          threads: int = 1, command: str | None = None) -> Path:
+def train(
+    config: MacbfConfig,
+    out: str | Path = "runs/macbf",
+    resume: bool = False,
+    progress: bool = True,
+    threads: int = 1,
+    command: str | None = None,
+) -> Path:
     """Train MA-CBF on-policy (gradient accumulation over ``accum_steps`` array steps of the
     ``n_envs`` scenes of one ``vector_env``, alternating barrier / controller updates); writes
     OUT/last.pt (resumable), OUT/final.pt (weights only), OUT/log.csv and OUT/curve.png.  ``steps``
@@ -447,8 +529,15 @@ def train(config: MacbfConfig, out: str | Path = "runs/macbf", resume: bool = Fa
     from maicbf_env.vector_env import vector_env
 
     E, N = cfg.n_envs, cfg.n_agents
-    env = vector_env(E, n_agents=N, world=cfg.world, dynamics=cfg.dynamics, area_size=cfg.area_size,
-                     max_steps=cfg.episode_steps, autoreset=False)
+    env = vector_env(
+        E,
+        n_agents=N,
+        world=cfg.world,
+        dynamics=cfg.dynamics,
+        area_size=cfg.area_size,
+        max_steps=cfg.episode_steps,
+        autoreset=False,
+    )
     swarm = env.unwrapped.swarm  # VectorSwarm: (E N, ...) rows; E = 1 steps the Swarm itself
     net = _build(cfg, swarm.layout, swarm.config.agent_radius, swarm.model.dt)
     opt_h = torch.optim.Adam(net.cbf.parameters(), lr=cfg.lr)
@@ -462,6 +551,7 @@ def train(config: MacbfConfig, out: str | Path = "runs/macbf", resume: bool = Fa
         load_optimizer_state(opt_h, ck["state"].get("opt_h", {}))
         load_optimizer_state(opt_a, ck["state"].get("opt_a", {}))
         step, update, episode = (int(ck["extra"][k]) for k in ("step", "update", "episode"))
+
     def reset_scenes():  # scene k of this batch of episodes: the (episode + k)-th training seed
         return swarm.reset(seed=[cfg.seed * 100_003 + episode + k for k in range(E)])[0]
 
@@ -508,8 +598,12 @@ def train(config: MacbfConfig, out: str | Path = "runs/macbf", resume: bool = Fa
         opt_h.zero_grad(set_to_none=True)
         opt_a.zero_grad(set_to_none=True)
         # (accum_steps E) whole-scene snapshots, time-major
-        loss, stats = macbf_loss(net, torch.from_numpy(np.concatenate(b_obs)), torch.from_numpy(np.concatenate(b_idx)),
-                                 torch.from_numpy(np.concatenate(b_ref)))
+        loss, stats = macbf_loss(
+            net,
+            torch.from_numpy(np.concatenate(b_obs)),
+            torch.from_numpy(np.concatenate(b_idx)),
+            torch.from_numpy(np.concatenate(b_ref)),
+        )
         loss.backward()
         for k, v in stats.items():
             if not math.isnan(v):
@@ -520,30 +614,66 @@ def train(config: MacbfConfig, out: str | Path = "runs/macbf", resume: bool = Fa
         if bar is not None:
             bar.update(cfg.accum_steps * E)
         if step >= next_log or step >= cfg.steps:
-            row = {"step": step, "update": update, "episode": episode,
-                   "wall_s": round(wall_before + time.perf_counter() - t0, 1)}
+            row = {
+                "step": step,
+                "update": update,
+                "episode": episode,
+                "wall_s": round(wall_before + time.perf_counter() - t0, 1),
+            }
             row.update({k: float(np.mean(v)) for k, v in window.items()})
             if next_eval is not None and step >= next_eval:
                 pol = MacbfPolicy(net, refine=True)
-                row.update(evaluate(pol, {"n_agents": cfg.eval_agents, "world": cfg.world, "dynamics": cfg.dynamics,
-                                          "max_steps": cfg.eval_steps}, seeds=[10_000]))
+                row.update(
+                    evaluate(
+                        pol,
+                        {
+                            "n_agents": cfg.eval_agents,
+                            "world": cfg.world,
+                            "dynamics": cfg.dynamics,
+                            "max_steps": cfg.eval_steps,
+                        },
+                        seeds=[10_000],
+                    )
+                )
                 net.train()
                 next_eval += cfg.eval_every
             log.append(**row)
-            log.plot(["loss", "acc_dang", "acc_safe", "acc_deriv", "l_action", "eval_collision_avoidance_pct",
-                      "eval_reach_rate"], title="MA-CBF training")
+            log.plot(
+                [
+                    "loss",
+                    "acc_dang",
+                    "acc_safe",
+                    "acc_deriv",
+                    "l_action",
+                    "eval_collision_avoidance_pct",
+                    "eval_reach_rate",
+                ],
+                title="MA-CBF training",
+            )
             window = {}
             next_log += cfg.log_every
-            _save(out / "last.pt", net, extra={"step": step, "update": update, "episode": episode},
-                  optim={"opt_h": optimizer_state(opt_h), "opt_a": optimizer_state(opt_a)})
+            _save(
+                out / "last.pt",
+                net,
+                extra={"step": step, "update": update, "episode": episode},
+                optim={"opt_h": optimizer_state(opt_h), "opt_a": optimizer_state(opt_a)},
+            )
             if bar is not None:
                 bar.set_postfix(loss=f"{row.get('loss', float('nan')):.3f}", acc_d=f"{row.get('acc_deriv', 0):.2f}")
     if bar is not None:
         bar.close()
     env.close()
-    return _save(out / "final.pt", net, extra={"command": command or "", "step": step, "update": update,
-                                                "episode": episode,
-                                                "wall_s": round(wall_before + time.perf_counter() - t0, 1)})
+    return _save(
+        out / "final.pt",
+        net,
+        extra={
+            "command": command or "",
+            "step": step,
+            "update": update,
+            "episode": episode,
+            "wall_s": round(wall_before + time.perf_counter() - t0, 1),
+        },
+    )
 
 
 def parser():
@@ -558,8 +688,14 @@ def train_cli(argv: list[str] | None = None) -> int:
     p = parser()
     a = p.parse_args(argv)
     cfg = build_config(MacbfConfig, a, p)
-    path = train(cfg, out=a.out, resume=a.resume, progress=not a.quiet, threads=a.threads,
-                 command=" ".join(["maicbf", "train", METHOD, *argv]))
+    path = train(
+        cfg,
+        out=a.out,
+        resume=a.resume,
+        progress=not a.quiet,
+        threads=a.threads,
+        command=" ".join(["maicbf", "train", METHOD, *argv]),
+    )
     print(f"macbf: wrote {path} (log {Path(a.out) / 'log.csv'}, curve {Path(a.out) / 'curve.png'})")
     return 0
 

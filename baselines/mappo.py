@@ -50,8 +50,18 @@ from maicbf_env.learning.encoders import mlp
 from maicbf_env.learning.ppo import ObsScale, PPOConfig, PPOPolicy, PPOTrainer, RunningNorm, load_ppo_policy, run_cli
 from maicbf_env.obs import ObsLayout
 
-__all__ = ["MAPPOConfig", "Actor", "Critic", "global_summary", "build", "train", "load_policy", "load_residual_policy",
-           "load", "train_cli"]
+__all__ = [
+    "MAPPOConfig",
+    "Actor",
+    "Critic",
+    "global_summary",
+    "build",
+    "train",
+    "load_policy",
+    "load_residual_policy",
+    "load",
+    "train_cli",
+]
 
 METHOD = "mappo"
 WORLDS = ("empty", "maze")
@@ -67,8 +77,11 @@ class MAPPOConfig(PPOConfig):
     dynamics: str = option("quadrotor", choices=DYNAMICS, help="agent model")
     n_envs: int = option(32, flag="--envs", help="vector_env scenes per iteration (each runs one whole episode)")
     episode_steps: int = option(400, help="training episode length (20 s at dt 0.05)")
-    total_steps: int = option(1_536_000, flag="--steps", help="training env steps (one step of one scene of n_agents "
-                                                              "agents): 12.3M agent-steps")
+    total_steps: int = option(
+        1_536_000,
+        flag="--steps",
+        help="training env steps (one step of one scene of n_agents agents): 12.3M agent-steps",
+    )
     hidden: int = option(64, help="width of the actor's and critic's hidden layers")
     seed: int = option(0, help="seed of the scenes, the initial weights and the sampling")
     eval_every: int = option(0, help="env steps between evaluations (0: a tenth of the run)")
@@ -78,11 +91,22 @@ class MAPPOConfig(PPOConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        positive_int(self, "n_agents", "n_envs", "episode_steps", "total_steps", "hidden", "eval_agents", "eval_steps",
-                     "eval_seeds")
+        positive_int(
+            self,
+            "n_agents",
+            "n_envs",
+            "episode_steps",
+            "total_steps",
+            "hidden",
+            "eval_agents",
+            "eval_steps",
+            "eval_seeds",
+        )
         non_negative_int(self, "eval_every")
-        require(isinstance(self.seed, int) and not isinstance(self.seed, bool),
-                f"{type(self).__name__}.seed (--seed) must be an integer, got {self.seed!r}")
+        require(
+            isinstance(self.seed, int) and not isinstance(self.seed, bool),
+            f"{type(self).__name__}.seed (--seed) must be an integer, got {self.seed!r}",
+        )
         one_of(self, "world", WORLDS)
         one_of(self, "dynamics", DYNAMICS)
 
@@ -146,14 +170,18 @@ class Critic(nn.Module):
         self.summary_dim = 2 * (layout.n_state + layout.pos_dim)
         self.input_dim = layout.dim + self.summary_dim
         self.norm = RunningNorm(self.input_dim)
-        self.net = nn.Sequential(_init(mlp([self.input_dim, hidden, hidden], last_activation=True), np.sqrt(2)),
-                                 _init(nn.Linear(hidden, 1), 1.0))
+        self.net = nn.Sequential(
+            _init(mlp([self.input_dim, hidden, hidden], last_activation=True), np.sqrt(2)),
+            _init(nn.Linear(hidden, 1), 1.0),
+        )
 
     def critic_input(self, obs: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
         """obs (E, N, obs_dim), states (E, N (n + d)) -> (E, N, obs_dim + 2 (n + d))."""
         if states.shape[-1] != obs.shape[1] * (self.n_state + len(self.pos_idx)):
-            raise ValueError(f"global state has {states.shape[-1]} numbers, expected N (n + d) = "
-                             f"{obs.shape[1] * (self.n_state + len(self.pos_idx))} for N = {obs.shape[1]}")
+            raise ValueError(
+                f"global state has {states.shape[-1]} numbers, expected N (n + d) = "
+                f"{obs.shape[1] * (self.n_state + len(self.pos_idx))} for N = {obs.shape[1]}"
+            )
         return torch.cat([obs, global_summary(states.float(), self.n_state, self.pos_idx)], dim=-1)
 
     def forward(self, cin: torch.Tensor) -> torch.Tensor:
@@ -172,14 +200,22 @@ def build(config: dict, layout: ObsLayout) -> tuple[Actor, Critic]:
     return actor, Critic(layout, int(config["hidden"]))
 
 
-def train(config: MAPPOConfig, out: str | Path = "runs/mappo", resume: bool = False, progress: bool = True,
-          command: str = "") -> Path:
+def train(
+    config: MAPPOConfig, out: str | Path = "runs/mappo", resume: bool = False, progress: bool = True, command: str = ""
+) -> Path:
     """Train MAPPO; returns the final checkpoint (``out/final.pt``; ``out/last.pt`` resumes)."""
     return PPOTrainer(METHOD, config, build, progress=progress, command=command).run(out, resume=resume)
 
 
-def load_policy(env=None, *, world: str = "empty", path: str | Path | None = None,
-                deterministic: bool = True, variant: str | None = None, **kwargs) -> PPOPolicy:
+def load_policy(
+    env=None,
+    *,
+    world: str = "empty",
+    path: str | Path | None = None,
+    deterministic: bool = True,
+    variant: str | None = None,
+    **kwargs,
+) -> PPOPolicy:
     """The shipped MAPPO actor for ``world`` (or the checkpoint at ``path``) as a ``BatchPolicy``;
     ``variant="residual"``: this project's k(x)-plus-residual version (``mappo-residual``)."""
     if kwargs:
@@ -187,8 +223,9 @@ def load_policy(env=None, *, world: str = "empty", path: str | Path | None = Non
     return load_ppo_policy(METHOD, build, env, world, path, deterministic, variant)
 
 
-def load_residual_policy(env=None, *, world: str = "maze", path: str | Path | None = None,
-                         deterministic: bool = True, **kwargs) -> PPOPolicy:
+def load_residual_policy(
+    env=None, *, world: str = "maze", path: str | Path | None = None, deterministic: bool = True, **kwargs
+) -> PPOPolicy:
     """``policies.load("mappo-residual", world=...)``: the residual variant's shipped checkpoint."""
     return load_policy(env, world=world, path=path, deterministic=deterministic, variant="residual", **kwargs)
 
@@ -197,6 +234,7 @@ def load(path: str | Path, env=None) -> PPOPolicy:
     """The policy in the checkpoint at ``path`` (weights only; the actor alone) as a ``BatchPolicy``;
     ``env`` given: its observation layout is checked.  ``load_policy(world=...)`` loads the shipped one."""
     return load_policy(env, path=path)
+
 
 def train_cli(argv: list[str] | None = None) -> int:
     """``maicbf train mappo --agents 8 --world empty --steps 1536000 ...``"""

@@ -51,8 +51,17 @@ import numpy as np
 import torch
 from torch import nn
 
-from maicbf_env.config_cli import (add_config_arguments, build_config, in_range, non_negative, non_negative_int,
-                                   one_of, option, positive, positive_int)
+from maicbf_env.config_cli import (
+    add_config_arguments,
+    build_config,
+    in_range,
+    non_negative,
+    non_negative_int,
+    one_of,
+    option,
+    positive,
+    positive_int,
+)
 from maicbf_env.learning.buffer import RingBuffer
 from maicbf_env.learning.checkpoint import CheckpointError, check_layout, load_checkpoint, load_state, save_checkpoint
 from maicbf_env.learning.encoders import mlp
@@ -62,8 +71,18 @@ from maicbf_env.learning.training import TrainingRun, evaluate, run_parser
 from maicbf_env.obs import ObsLayout
 from maicbf_env.policies import PolicyBase
 
-__all__ = ["PICConfig", "Actor", "Critic", "PICPolicy", "PICRun", "train", "load_policy", "load", "train_cli",
-           "CHECKPOINT_DIR"]
+__all__ = [
+    "PICConfig",
+    "Actor",
+    "Critic",
+    "PICPolicy",
+    "PICRun",
+    "train",
+    "load_policy",
+    "load",
+    "train_cli",
+    "CHECKPOINT_DIR",
+]
 
 METHOD = "pic"
 CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "maicbf_env" / "checkpoints"
@@ -94,14 +113,18 @@ class PICConfig:
     update_every: int = option(100, help="env steps between update rounds (steps_per_actor/critic_update)")
     actor_updates: int = option(8, help="actor updates per round (updates_per_step)")
     critic_updates: int = option(8, help="critic updates per round (critic_updates_per_step)")
-    noise: str = option("gaussian", choices=("gaussian", "ou"),
-                        help="exploration noise (ou: theta 0.15, sigma 0.2 x noise-scale, as PIC's OUNoise)")
+    noise: str = option(
+        "gaussian",
+        choices=("gaussian", "ou"),
+        help="exploration noise (ou: theta 0.15, sigma 0.2 x noise-scale, as PIC's OUNoise)",
+    )
     noise_scale: float = option(0.3, help="exploration noise, x Box half-width")
     grad_clip: float = option(0.5, help="gradient-norm clip of actor and critic")
     action_reg: float = option(1e-3, help="penalty on the actor's pre-tanh output squared")
     pool: str = option("mean", choices=("mean", "max"), help="the critic's pooling over agents")
-    lr_decay: bool = option(True, help="learning rates linear to 0 over the second half (--no-lr-decay: PIC's "
-                                       "--fixed_lr)")
+    lr_decay: bool = option(
+        True, help="learning rates linear to 0 over the second half (--no-lr-decay: PIC's --fixed_lr)"
+    )
     # the task reward (train_reward.TaskReward; the faithful MAPPO's)
     task_dist_weight: float = option(1.0, help="task reward: weight of -distance to goal")
     task_goal_reward: float = option(5.0, help="task reward: bonus within the reach tolerance")
@@ -118,14 +141,28 @@ class PICConfig:
         one_of(self, "dynamics", ("quadrotor", "double_integrator"))
         one_of(self, "noise", ("gaussian", "ou"))
         one_of(self, "pool", ("mean", "max"))
-        positive_int(self, "n_agents", "n_envs", "episode_steps", "total_steps", "hidden", "batch_size",
-                     "buffer_size", "update_every", "actor_updates", "critic_updates", "eval_agents", "eval_steps",
-                     "eval_seeds")
+        positive_int(
+            self,
+            "n_agents",
+            "n_envs",
+            "episode_steps",
+            "total_steps",
+            "hidden",
+            "batch_size",
+            "buffer_size",
+            "update_every",
+            "actor_updates",
+            "critic_updates",
+            "eval_agents",
+            "eval_steps",
+            "eval_seeds",
+        )
         positive(self, "tau", "actor_lr", "critic_lr", "grad_clip")
         in_range(self, "gamma", 0.0, 1.0, hi_open=True)
         in_range(self, "tau", 0.0, 1.0, lo_open=True)
-        non_negative(self, "noise_scale", "action_reg", "task_dist_weight", "task_goal_reward",
-                     "task_collision_penalty")
+        non_negative(
+            self, "noise_scale", "action_reg", "task_dist_weight", "task_goal_reward", "task_collision_penalty"
+        )
         non_negative_int(self, "eval_every", "snapshot_every")
 
 
@@ -203,12 +240,20 @@ class PICPolicy(PolicyBase):
         return a * self.act_high
 
     def save(self, path) -> Path:
-        return save_checkpoint(path, method=METHOD, config={"actor": self.meta}, state={"actor": self.actor.state_dict()})
+        return save_checkpoint(
+            path, method=METHOD, config={"actor": self.meta}, state={"actor": self.actor.state_dict()}
+        )
 
 
 def _actor_meta(layout: ObsLayout, cfg: PICConfig, m: int, act_high) -> dict:
-    return {"arch": "pic-mlp-tanh", "layout": layout.as_dict(), "dynamics": cfg.dynamics, "hidden": int(cfg.hidden),
-            "m": int(m), "act_high": [float(v) for v in act_high]}
+    return {
+        "arch": "pic-mlp-tanh",
+        "layout": layout.as_dict(),
+        "dynamics": cfg.dynamics,
+        "hidden": int(cfg.hidden),
+        "m": int(m),
+        "act_high": [float(v) for v in act_high],
+    }
 
 
 def policy_from_checkpoint(path, env=None) -> PICPolicy:
@@ -218,8 +263,10 @@ def policy_from_checkpoint(path, env=None) -> PICPolicy:
     ckpt = load_checkpoint(path, method=METHOD)
     meta = ckpt["config"].get("actor")
     if not isinstance(meta, dict) or meta.get("arch") != "pic-mlp-tanh":
-        raise CheckpointError(f"checkpoint {path} holds no PIC actor (a 'pic-residual' checkpoint loads with "
-                              f"policies.load('pic-residual', path=...))")
+        raise CheckpointError(
+            f"checkpoint {path} holds no PIC actor (a 'pic-residual' checkpoint loads with "
+            f"policies.load('pic-residual', path=...))"
+        )
     try:
         layout = ObsLayout(**meta["layout"])
         actor = Actor(layout, make_model(meta["dynamics"]), int(meta["m"]), int(meta["hidden"]))
@@ -231,8 +278,10 @@ def policy_from_checkpoint(path, env=None) -> PICPolicy:
         swarm = env.unwrapped.swarm
         check_layout(path, meta["layout"], swarm.layout)
         if not np.allclose(swarm.action_bounds()[1], high, rtol=1e-5):
-            raise CheckpointError(f"checkpoint {path} was trained with action bounds +-{list(high)}, the env has "
-                                  f"+-{list(map(float, swarm.action_bounds()[1]))}")
+            raise CheckpointError(
+                f"checkpoint {path} was trained with action bounds +-{list(high)}, the env has "
+                f"+-{list(map(float, swarm.action_bounds()[1]))}"
+            )
     return PICPolicy(actor.eval(), layout, high, meta)
 
 
@@ -245,8 +294,10 @@ def load_policy(env=None, *, world: str = "empty", path=None, **kwargs) -> PICPo
             raise ValueError(f"world must be 'empty' or 'maze', got {world!r}")
         path = CHECKPOINT_DIR / f"pic_{world}.pt"
         if not path.is_file():
-            raise FileNotFoundError(f"no shipped pic checkpoint for the {world} world at {path}; train one with "
-                                    f"`maicbf train pic --world {world}` and pass path=")
+            raise FileNotFoundError(
+                f"no shipped pic checkpoint for the {world} world at {path}; train one with "
+                f"`maicbf train pic --world {world}` and pass path="
+            )
     return policy_from_checkpoint(path, env)
 
 
@@ -264,8 +315,11 @@ def _soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
 
 def _flat_optim(opt: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
     """Adam's moments as a flat dict of tensors (what a weights-only checkpoint holds)."""
-    return {f"{i}.{k}": (v if torch.is_tensor(v) else torch.tensor(v))
-            for i, st in opt.state_dict()["state"].items() for k, v in st.items()}
+    return {
+        f"{i}.{k}": (v if torch.is_tensor(v) else torch.tensor(v))
+        for i, st in opt.state_dict()["state"].items()
+        for k, v in st.items()
+    }
 
 
 def _load_optim(opt: torch.optim.Optimizer, flat: dict[str, torch.Tensor]) -> None:
@@ -288,16 +342,28 @@ class PICRun(TrainingRun):
         from maicbf_env.dynamics import make_model
         from maicbf_env.vector_env import vector_env
 
-        super().__init__(out, cfg.total_steps, cfg.eval_every or max(cfg.update_every, cfg.total_steps // 25),
-                         progress, save_every="evaluation")
+        super().__init__(
+            out,
+            cfg.total_steps,
+            cfg.eval_every or max(cfg.update_every, cfg.total_steps // 25),
+            progress,
+            save_every="evaluation",
+        )
         self.cfg, self.command = cfg, command
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
         self.E, self.n = cfg.n_envs, cfg.n_agents
-        self.env = vector_env(cfg.n_envs, n_agents=cfg.n_agents, world=cfg.world, dynamics=cfg.dynamics,
-                              max_steps=cfg.episode_steps, autoreset=False)
-        self.reward = TaskReward(self.env, float(cfg.task_dist_weight), float(cfg.task_goal_reward),
-                                 float(cfg.task_collision_penalty))
+        self.env = vector_env(
+            cfg.n_envs,
+            n_agents=cfg.n_agents,
+            world=cfg.world,
+            dynamics=cfg.dynamics,
+            max_steps=cfg.episode_steps,
+            autoreset=False,
+        )
+        self.reward = TaskReward(
+            self.env, float(cfg.task_dist_weight), float(cfg.task_goal_reward), float(cfg.task_collision_penalty)
+        )
         self.swarm = swarm = self.env.unwrapped.swarm
         self.layout, self.m = layout, m = swarm.layout, swarm.n_input
         self.act_high = swarm.action_bounds()[1].astype(np.float64)
@@ -310,14 +376,25 @@ class PICRun(TrainingRun):
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
         n, d = self.n, layout.dim
-        self.replay = RingBuffer(min(cfg.buffer_size, cfg.total_steps + cfg.n_envs), obs=(n, d), act=(n, m),
-                                 rew=(1,), next_obs=(n, d))
+        self.replay = RingBuffer(
+            min(cfg.buffer_size, cfg.total_steps + cfg.n_envs), obs=(n, d), act=(n, m), rew=(1,), next_obs=(n, d)
+        )
         self.episode, self.updates, self.evals = 0, 0, 0
         self.obs = None
         self.desc, self.title = f"pic {cfg.world} N={n}", f"PIC {cfg.world}, N={n} (E={cfg.n_envs})"
         self.plot_keys = ("train_return", "episode_return", "train_reach_rate", "eval_reach_rate", "q_loss", "q")
-        self.recent: dict[str, list[float]] = {k: [] for k in ("train_return", "episode_return", "train_reach_rate",
-                                                                 "train_collision_rate", "q_loss", "pi_loss", "q")}
+        self.recent: dict[str, list[float]] = {
+            k: []
+            for k in (
+                "train_return",
+                "episode_return",
+                "train_reach_rate",
+                "train_collision_rate",
+                "q_loss",
+                "pi_loss",
+                "q",
+            )
+        }
 
     # --- collection
     def _reset(self) -> None:
@@ -345,8 +422,12 @@ class PICRun(TrainingRun):
         r_train, r_env = self.reward(res)
         nxt = res.obs.astype(np.float32)
         team = r_train.reshape(E, n).mean(axis=1, keepdims=True)  # the team's reward (PIC's cooperative critic)
-        self.replay.add(obs=self.obs.reshape(E, n, -1), act=a.reshape(E, n, -1).astype(np.float32), rew=team,
-                        next_obs=nxt.reshape(E, n, -1))
+        self.replay.add(
+            obs=self.obs.reshape(E, n, -1),
+            act=a.reshape(E, n, -1).astype(np.float32),
+            rew=team,
+            next_obs=nxt.reshape(E, n, -1),
+        )
         self.ep_train += r_train
         self.ep_env += r_env
         self.ep_col |= res.info["collision_agent"] | res.info["collision_wall"]
@@ -377,7 +458,7 @@ class PICRun(TrainingRun):
         c = self.cfg
         logits = self.actor.logits(b["obs"])
         q = self.critic(b["obs"], torch.tanh(logits))  # every agent's action from the actor
-        loss = -q.mean() + c.action_reg * (logits ** 2).mean()
+        loss = -q.mean() + c.action_reg * (logits**2).mean()
         self.actor_opt.zero_grad()
         loss.backward()
         nn.utils.clip_grad_norm_(self.actor.parameters(), c.grad_clip)
@@ -422,26 +503,46 @@ class PICRun(TrainingRun):
 
     # --- evaluation, checkpoints
     def policy(self) -> PICPolicy:
-        return PICPolicy(self.actor, self.layout, self.act_high, _actor_meta(self.layout, self.cfg, self.m, self.act_high))
+        return PICPolicy(
+            self.actor, self.layout, self.act_high, _actor_meta(self.layout, self.cfg, self.m, self.act_high)
+        )
 
     def _meta(self) -> dict:
         return {"actor": _actor_meta(self.layout, self.cfg, self.m, self.act_high), "train": asdict(self.cfg)}
 
     def _save_actor(self, path: Path, **extra) -> Path:
-        return save_checkpoint(path, method=METHOD, config=self._meta(), state={"actor": self.actor.state_dict()},
-                               extra={"env_steps": self.step, "agent_steps": self.step * self.n,
-                                      "episodes": self.episode * self.E, "updates": self.updates,
-                                      "wall_s": round(self.wall, 1), "command": self.command, **extra})
+        return save_checkpoint(
+            path,
+            method=METHOD,
+            config=self._meta(),
+            state={"actor": self.actor.state_dict()},
+            extra={
+                "env_steps": self.step,
+                "agent_steps": self.step * self.n,
+                "episodes": self.episode * self.E,
+                "updates": self.updates,
+                "wall_s": round(self.wall, 1),
+                "command": self.command,
+                **extra,
+            },
+        )
 
     def evaluate(self) -> dict:
         c = self.cfg
-        row = {"episodes": self.episode * self.E, "updates": self.updates, "lr_frac": round(self.set_lr(), 4),
-               "replay": self.replay.size}
+        row = {
+            "episodes": self.episode * self.E,
+            "updates": self.updates,
+            "lr_frac": round(self.set_lr(), 4),
+            "replay": self.replay.size,
+        }
         for k, v in self.recent.items():
             if v:
                 row[k] = round(float(np.mean(v)), 5)
-        ev = evaluate(self.policy(), {"n_agents": c.eval_agents, "world": c.world, "dynamics": c.dynamics,
-                                      "max_steps": c.eval_steps}, seeds=[10_000 + s for s in range(c.eval_seeds)])
+        ev = evaluate(
+            self.policy(),
+            {"n_agents": c.eval_agents, "world": c.world, "dynamics": c.dynamics, "max_steps": c.eval_steps},
+            seeds=[10_000 + s for s in range(c.eval_seeds)],
+        )
         row.update({k: round(v, 4) for k, v in ev.items()})
         row["eval_score"] = ev["eval_reach_rate"] + 0.01 * ev["eval_collision_avoidance_pct"] / 100.0
         self.evals += 1
@@ -454,14 +555,31 @@ class PICRun(TrainingRun):
         self._save_actor(self.out / "best.pt", eval_score=self.best)
 
     def save_last(self) -> None:
-        state = {"actor": self.actor.state_dict(), "actor_target": self.actor_target.state_dict(),
-                 "critic": self.critic.state_dict(), "critic_target": self.critic_target.state_dict(),
-                 "actor_opt": _flat_optim(self.actor_opt), "critic_opt": _flat_optim(self.critic_opt),
-                 "torch_rng": {"state": torch.get_rng_state()}}
-        save_checkpoint(self.out / "last.pt", method=METHOD, config=self._meta(), state=state,
-                        extra={"step": self.step, "episode": self.episode, "updates": self.updates, "evals": self.evals,
-                               "best": self.best, "wall_s": round(self.wall, 1), "command": self.command,
-                               "rng": json.dumps(self.rng.bit_generator.state)})
+        state = {
+            "actor": self.actor.state_dict(),
+            "actor_target": self.actor_target.state_dict(),
+            "critic": self.critic.state_dict(),
+            "critic_target": self.critic_target.state_dict(),
+            "actor_opt": _flat_optim(self.actor_opt),
+            "critic_opt": _flat_optim(self.critic_opt),
+            "torch_rng": {"state": torch.get_rng_state()},
+        }
+        save_checkpoint(
+            self.out / "last.pt",
+            method=METHOD,
+            config=self._meta(),
+            state=state,
+            extra={
+                "step": self.step,
+                "episode": self.episode,
+                "updates": self.updates,
+                "evals": self.evals,
+                "best": self.best,
+                "wall_s": round(self.wall, 1),
+                "command": self.command,
+                "rng": json.dumps(self.rng.bit_generator.state),
+            },
+        )
         _save_replay(self.replay, self.out / "replay.npz")
 
     def restore_last(self) -> None:
@@ -472,8 +590,9 @@ class PICRun(TrainingRun):
         saved = ck["config"].get("train", {})
         for key in ("n_agents", "world", "dynamics", "n_envs", "episode_steps", "hidden", "pool"):
             if saved.get(key) != getattr(self.cfg, key):
-                raise CheckpointError(f"{last} was trained with {key}={saved.get(key)!r}, this run has "
-                                      f"{getattr(self.cfg, key)!r}")
+                raise CheckpointError(
+                    f"{last} was trained with {key}={saved.get(key)!r}, this run has {getattr(self.cfg, key)!r}"
+                )
         st = ck["state"]
         for name in ("actor", "actor_target", "critic", "critic_target"):
             load_state(getattr(self, name), st.get(name), last, name)
@@ -488,7 +607,9 @@ class PICRun(TrainingRun):
         except (KeyError, ValueError, RuntimeError, TypeError) as err:
             raise CheckpointError(f"checkpoint {last} has unusable training state: {err}") from None
         if not _load_replay(self.replay, self.out / "replay.npz"):
-            print(f"pic: {self.out / 'replay.npz'} missing or unusable: the replay buffer starts empty", file=sys.stderr)
+            print(
+                f"pic: {self.out / 'replay.npz'} missing or unusable: the replay buffer starts empty", file=sys.stderr
+            )
         self.obs = None  # a resumed run starts new episodes
 
     def postfix(self, row: dict) -> dict:
@@ -522,8 +643,14 @@ def _load_replay(buf: RingBuffer, path: Path) -> bool:
     return True
 
 
-def train(config: PICConfig, out: str | Path = "runs/pic", resume: bool = False, progress: bool = True,
-          command: str = "", ship: str | Path | None = None) -> Path:
+def train(
+    config: PICConfig,
+    out: str | Path = "runs/pic",
+    resume: bool = False,
+    progress: bool = True,
+    command: str = "",
+    ship: str | Path | None = None,
+) -> Path:
     """Train PIC; returns the final actor's checkpoint (``out/final.pt``; ``out/last.pt`` resumes);
     ``ship``: also write it there."""
     run = PICRun(config, out, progress=progress, command=command)
@@ -560,8 +687,11 @@ def train_cli(argv: list[str] | None = None) -> int:
     except (FileNotFoundError, CheckpointError) as err:
         print(f"maicbf train pic: {err}", file=sys.stderr)
         return 2
-    print(json.dumps({"checkpoint": str(path), "log": str(Path(a.out) / "log.csv"),
-                      "curve": str(Path(a.out) / "curve.png")}))
+    print(
+        json.dumps(
+            {"checkpoint": str(path), "log": str(Path(a.out) / "log.csv"), "curve": str(Path(a.out) / "curve.png")}
+        )
+    )
     return 0
 
 

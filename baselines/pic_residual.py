@@ -55,18 +55,38 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from maicbf_env.config_cli import (add_config_arguments, build_config, describe, in_range, non_negative,
-                                   non_negative_int, one_of, option, positive, positive_int, require)
-from maicbf_env.learning.checkpoint import (CheckpointError, check_layout, load_checkpoint, load_state,
-                                            save_checkpoint)
+from maicbf_env.config_cli import (
+    add_config_arguments,
+    build_config,
+    describe,
+    in_range,
+    non_negative,
+    non_negative_int,
+    one_of,
+    option,
+    positive,
+    positive_int,
+    require,
+)
+from maicbf_env.learning.checkpoint import CheckpointError, check_layout, load_checkpoint, load_state, save_checkpoint
 from maicbf_env.learning.training import run_parser
 from maicbf_env.obs import ObsLayout
 from maicbf_env.policies import PolicyBase
 
 from .pic_residual_nets import ObsFeatures, PICActor, PICCritic, nominal_velocity
 
-__all__ = ["PICConfig", "PICActor", "PICCritic", "PICPolicy", "ObsFeatures", "load_policy",
-           "load", "train_cli", "parser", "CHECKPOINT_DIR"]
+__all__ = [
+    "PICConfig",
+    "PICActor",
+    "PICCritic",
+    "PICPolicy",
+    "ObsFeatures",
+    "load_policy",
+    "load",
+    "train_cli",
+    "parser",
+    "CHECKPOINT_DIR",
+]
 
 METHOD = "pic-residual"
 CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "maicbf_env" / "checkpoints"
@@ -84,8 +104,9 @@ RESIDUAL_MODES = ("residual", "velocity_residual")  # ... added to k(x)'s (the c
 @dataclass
 class PICConfig:
     # --- environment (ours: what the training env is)
-    n_agents: int = option(8, flag="--agents", help="agents in the training env (>= 2: the critic is a graph over "
-                                                    "agents)")
+    n_agents: int = option(
+        8, flag="--agents", help="agents in the training env (>= 2: the critic is a graph over agents)"
+    )
     world: str = option("maze", choices=WORLDS, help="training world")
     dynamics: str = option("quadrotor", choices=DYNAMICS, help="agent model")
     # short training episodes (ours; a 10 m world takes 1000-2000 steps to cross)
@@ -95,8 +116,9 @@ class PICConfig:
     seed: int = option(0, help="seed of the scenes, the initial weights and the noise")
     # scenes collected side by side, as one vector_env batch (each batch step is n_envs env steps;
     # every scene's decisions go to the replay buffer).  1: one env, as PIC's own code runs
-    n_envs: int = option(1, help="scenes collected side by side as one vector_env batch (each batch step: n-envs env "
-                                 "steps)")
+    n_envs: int = option(
+        1, help="scenes collected side by side as one vector_env batch (each batch step: n-envs env steps)"
+    )
     # --- PIC defaults (IouJenLiu/PIC maddpg/main_vec.py) unless marked "ours"
     gamma: float = option(0.95, help="discount per decision")
     tau: float = option(0.01, help="Polyak rate of the target networks")
@@ -117,17 +139,22 @@ class PICConfig:
     noise_scale: float = option(0.3, flag="--noise", help="Gaussian exploration noise std (x Box half-width)")
     grad_clip: float = option(0.5, help="gradient-norm clip of actor and critic")
     # penalty on the actor's pre-tanh output
-    action_reg: float = option(1e-3, help="penalty on the actor's pre-tanh output squared (PIC: 1e-3); with a residual "
-                                          "mode it keeps the residual small unless the critic's gradient says "
-                                          "otherwise")
+    action_reg: float = option(
+        1e-3,
+        help="penalty on the actor's pre-tanh output squared (PIC: 1e-3); with a residual "
+        "mode it keeps the residual small unless the critic's gradient says "
+        "otherwise",
+    )
     # gcn_mean (PIC also has gcn_max, its README's command; max can't add up a team's rewards)
     pool: str = option("mean", choices=("max", "mean"), help="the critic's pooling over agents")
     # ours: "agent" reads Q_i out of agent i's node embedding + the pool and learns it on agent i's
     # own reward (MADDPG's per-agent critics); "team" (PIC's cooperative critic, team-mean reward)
     # left each agent's action-gradient 1/N of the signal and it collapsed here (benchmarks/results/archive/baselines_record.md)
-    critic_readout: str = option("agent", choices=("agent", "team"), help="agent: Q_i from agent i's node and the "
-                                                                          "pool, on its own reward; team: PIC's team "
-                                                                          "critic")
+    critic_readout: str = option(
+        "agent",
+        choices=("agent", "team"),
+        help="agent: Q_i from agent i's node and the pool, on its own reward; team: PIC's team critic",
+    )
     # linear to 0 over the second half of training (PIC lambda1)
     lr_decay: bool = option(True, help="learning rates linear to 0 over the second half of training (PIC's lambda1)")
     # ours: critic warm-up.  The actor's updates start after this many env steps, once the critic
@@ -139,15 +166,19 @@ class PICConfig:
     # action comes from the actor, the others' stay the buffer's, and the loss is that agent's -Q_k.
     # With "joint" the gradient reaching every agent through the critic's pool over agents is the
     # same for all of them, and the actor learned one agent-constant drift (benchmarks/results/archive/baselines_record.md)
-    actor_update: str = option("joint", choices=("joint", "own"), help="joint: all agents' actions from the actor "
-                                                                       "(PIC); own: one agent's per sample (MADDPG)")
+    actor_update: str = option(
+        "joint",
+        choices=("joint", "own"),
+        help="joint: all agents' actions from the actor (PIC); own: one agent's per sample (MADDPG)",
+    )
     # ours: > 0 makes the actor's loss -q_weight * Q / mean|Q| + action_reg * logit^2
     # (TD3+BC's normalization, Fujimoto & Gu 2021, with its alpha 2.5), so with a residual mode and
     # action_reg ~1 the residual leaves k(x) only as far as the critic's gradient, in units of its
     # own scale, pays for.  0: PIC's plain -Q.  Why: every unregularized run here learned one
     # agent-constant drift within ~2000 env steps of actor training (benchmarks/results/archive/baselines_record.md)
-    q_weight: float = option(0.0, help="> 0: actor loss -q_weight * Q / mean|Q| + action_reg * logit^2 (TD3+BC; 0: "
-                                       "PIC's -Q)")
+    q_weight: float = option(
+        0.0, help="> 0: actor loss -q_weight * Q / mean|Q| + action_reg * logit^2 (TD3+BC; 0: PIC's -Q)"
+    )
     # --- ours: observation scaling and evaluation
     # What the actor's output means (ours; benchmarks/results/archive/baselines_record.md has the measurements behind it):
     #   "velocity": a velocity reference, tanh * v_scale * the 0.2 m/s speed envelope, tracked by the
@@ -182,27 +213,34 @@ class PICConfig:
     eval_every: int = option(0, help="env steps between evaluations (0: a 20th of --steps)")
     # ship the actor of the best evaluation return (PIC's agents_best.ckpt) instead of the last one.
     # Off: here the best return was the untrained, hovering actor (before the actor's updates began)
-    keep_best: bool = option(False, help="final checkpoint = the actor of the best evaluation return (default: the "
-                                         "last)")
-    eval_seeds: tuple[int, ...] = option((1000, 1001), help="seeds of the periodic evaluation (8 agents, max-steps "
-                                                            "long)")
+    keep_best: bool = option(
+        False, help="final checkpoint = the actor of the best evaluation return (default: the last)"
+    )
+    eval_seeds: tuple[int, ...] = option(
+        (1000, 1001), help="seeds of the periodic evaluation (8 agents, max-steps long)"
+    )
     # ours: also write the actor of every evaluation as OUT/snapshots/pic-residual_<world>_<step>.pt (a policy
     # checkpoint, ~120 KB), so the shipped one can be chosen afterwards on held-out seeds
-    snapshots: bool = option(False, help="also save the actor at every evaluation in OUT/snapshots/ (to select on "
-                                         "held-out seeds)")
+    snapshots: bool = option(
+        False, help="also save the actor at every evaluation in OUT/snapshots/ (to select on held-out seeds)"
+    )
     out: str = option("runs/pic", cli=False, help="folder of the run (the command line's --out)")
     # ours: the training env's penalty per agent-step in collision (the env's own is 1; evaluation and
     # the logged eval_return use the env's).  At 1 a maze corner cut through a wall pays for itself
     # in progress; see benchmarks/results/archive/baselines_record.md ("Training reward and schedules")
-    train_collision_penalty: float = option(1.0, flag="--collision-penalty", help="training-only penalty per "
-                                                                                  "agent-step in collision (the env's "
-                                                                                  "is 1; evaluation uses the env's)")
+    train_collision_penalty: float = option(
+        1.0,
+        flag="--collision-penalty",
+        help="training-only penalty per agent-step in collision (the env's is 1; evaluation uses the env's)",
+    )
     # ours: the penalty applies this many metres outside a collision too
-    collision_margin: float = option(0.0, help="training-only: metres outside a collision where the collision penalty "
-                                               "already applies")
+    collision_margin: float = option(
+        0.0, help="training-only: metres outside a collision where the collision penalty already applies"
+    )
     # ours: progress capped at the distance flown (maicbf_env/learning/train_reward.py)
-    cap_progress: bool = option(False, help="training-only: progress reward capped at the distance flown (no reward "
-                                            "for wall tunnelling)")
+    cap_progress: bool = option(
+        False, help="training-only: progress reward capped at the distance flown (no reward for wall tunnelling)"
+    )
 
     def __post_init__(self):
         one_of(self, "world", WORLDS)
@@ -211,10 +249,24 @@ class PICConfig:
         one_of(self, "critic_readout", ("agent", "team"))
         one_of(self, "actor_update", ("joint", "own"))
         one_of(self, "pool", ("max", "mean"))
-        positive_int(self, "n_agents", "max_steps", "total_steps", "hidden", "batch_size", "buffer_size",
-                     "update_every", "actor_updates", "critic_updates", "action_repeat", "n_envs")
-        require(self.n_agents >= 2, f"PIC's critic is a graph over agents: {describe(self, 'n_agents')} must be >= 2, "
-                                    f"got {self.n_agents!r}")
+        positive_int(
+            self,
+            "n_agents",
+            "max_steps",
+            "total_steps",
+            "hidden",
+            "batch_size",
+            "buffer_size",
+            "update_every",
+            "actor_updates",
+            "critic_updates",
+            "action_repeat",
+            "n_envs",
+        )
+        require(
+            self.n_agents >= 2,
+            f"PIC's critic is a graph over agents: {describe(self, 'n_agents')} must be >= 2, got {self.n_agents!r}",
+        )
         positive(self, "tau", "actor_lr", "critic_lr", "grad_clip", "goal_clip", "residual_scale", "v_scale")
         in_range(self, "gamma", 0.0, 1.0, hi_open=True)
         non_negative(self, "noise_scale", "action_reg", "q_weight", "train_collision_penalty", "collision_margin")
@@ -224,8 +276,7 @@ class PICConfig:
         self.eval_seeds = tuple(int(s) for s in self.eval_seeds)
 
     def env_kwargs(self, **over) -> dict:
-        kw = {"n_agents": self.n_agents, "world": self.world, "dynamics": self.dynamics,
-              "max_steps": self.max_steps}
+        kw = {"n_agents": self.n_agents, "world": self.world, "dynamics": self.dynamics, "max_steps": self.max_steps}
         kw.update(over)
         return kw
 
@@ -235,8 +286,17 @@ class PICPolicy(PolicyBase):
 
     name = METHOD
 
-    def __init__(self, actor: PICActor, act_high: np.ndarray, mode: str = "direct", model=None,
-                 residual_scale: float = 1.0, v_max: float = 0.0, repeat: int = 1, source: str = ""):
+    def __init__(
+        self,
+        actor: PICActor,
+        act_high: np.ndarray,
+        mode: str = "direct",
+        model=None,
+        residual_scale: float = 1.0,
+        v_max: float = 0.0,
+        repeat: int = 1,
+        source: str = "",
+    ):
         if mode != "direct" and model is None:
             raise ValueError(f"PIC action mode {mode!r} needs the dynamics model")
         self.actor = actor.eval()
@@ -294,17 +354,30 @@ class PICPolicy(PolicyBase):
         f = self.actor.features
         model = None
         if self.model is not None:  # what rebuilds the same inner loop at load time
-            model = {"dynamics": "quadrotor" if type(self.model).__name__ == "QuadrotorModel" else "double_integrator",
-                     "dt": float(self.model.dt), "u_limit": [float(v) for v in self.model.u_limit]}
-        return {"layout": f.layout.as_dict(), "hidden": self.actor.net[0].out_features,
-                "m": self.actor.net[-1].out_features, "goal_clip": f.goal_clip, "nb_scale": f.nb_scale,
-                "wall_scale": f.wall_scale, "act_high": [float(v) for v in self.act_high], "mode": self.mode,
-                "model": model, "residual_scale": self.residual_scale, "v_max": self.v_max,
-                "repeat": self.repeat}
+            model = {
+                "dynamics": "quadrotor" if type(self.model).__name__ == "QuadrotorModel" else "double_integrator",
+                "dt": float(self.model.dt),
+                "u_limit": [float(v) for v in self.model.u_limit],
+            }
+        return {
+            "layout": f.layout.as_dict(),
+            "hidden": self.actor.net[0].out_features,
+            "m": self.actor.net[-1].out_features,
+            "goal_clip": f.goal_clip,
+            "nb_scale": f.nb_scale,
+            "wall_scale": f.wall_scale,
+            "act_high": [float(v) for v in self.act_high],
+            "mode": self.mode,
+            "model": model,
+            "residual_scale": self.residual_scale,
+            "v_max": self.v_max,
+            "repeat": self.repeat,
+        }
 
     def save(self, path) -> Path:
-        return save_checkpoint(path, method=METHOD, config={"actor": self.meta()},
-                               state={"actor": self.actor.state_dict()})
+        return save_checkpoint(
+            path, method=METHOD, config={"actor": self.meta()}, state={"actor": self.actor.state_dict()}
+        )
 
 
 def _build_model(meta: dict):
@@ -315,15 +388,20 @@ def _build_model(meta: dict):
 
     model = make_model(res["dynamics"], dt=float(res["dt"]))
     if not np.allclose(model.u_limit, res["u_limit"]):
-        raise CheckpointError(f"the checkpoint's inner loop had input limits {res['u_limit']}, "
-                              f"the default {res['dynamics']} model has {list(map(float, model.u_limit))}")
+        raise CheckpointError(
+            f"the checkpoint's inner loop had input limits {res['u_limit']}, "
+            f"the default {res['dynamics']} model has {list(map(float, model.u_limit))}"
+        )
     return model
 
 
 def _build_actor(meta: dict) -> PICActor:
     layout = ObsLayout(**meta["layout"])
-    return PICActor(ObsFeatures(layout, meta["goal_clip"], meta["nb_scale"], meta["wall_scale"]),
-                    int(meta["m"]), int(meta["hidden"]))
+    return PICActor(
+        ObsFeatures(layout, meta["goal_clip"], meta["nb_scale"], meta["wall_scale"]),
+        int(meta["m"]),
+        int(meta["hidden"]),
+    )
 
 
 def load_policy(env=None, *, world: str = "maze", path=None, dynamics: str = "quadrotor", **kw) -> PICPolicy:
@@ -338,8 +416,10 @@ def load_policy(env=None, *, world: str = "maze", path=None, dynamics: str = "qu
         suffix = "" if dynamics == "quadrotor" else f"_{dynamics}"
         path = CHECKPOINT_DIR / f"pic-residual_{world}{suffix}.pt"
         if not path.is_file():
-            raise FileNotFoundError(f"no shipped PIC checkpoint {path}; train one with "
-                                    f"`maicbf train pic-residual --world {world} --dynamics {dynamics}` and pass path=")
+            raise FileNotFoundError(
+                f"no shipped PIC checkpoint {path}; train one with "
+                f"`maicbf train pic-residual --world {world} --dynamics {dynamics}` and pass path="
+            )
     ckpt = load_checkpoint(path, method=METHOD)
     meta = ckpt["config"].get("actor")
     if not isinstance(meta, dict):
@@ -355,15 +435,25 @@ def load_policy(env=None, *, world: str = "maze", path=None, dynamics: str = "qu
         check_layout(path, meta["layout"], swarm.layout)
         high = swarm.action_bounds()[1]
         if not np.allclose(high, meta["act_high"], rtol=1e-5):
-            raise CheckpointError(f"checkpoint {path} was trained with action bounds +-{meta['act_high']}, "
-                                  f"the env has +-{list(map(float, high))}")
+            raise CheckpointError(
+                f"checkpoint {path} was trained with action bounds +-{meta['act_high']}, "
+                f"the env has +-{list(map(float, high))}"
+            )
         if meta.get("model") and not np.isclose(swarm.model.dt, meta["model"]["dt"]):
-            raise CheckpointError(f"checkpoint {path} was trained with dt={meta['model']['dt']}, "
-                                  f"the env has dt={swarm.model.dt}")
+            raise CheckpointError(
+                f"checkpoint {path} was trained with dt={meta['model']['dt']}, the env has dt={swarm.model.dt}"
+            )
         model = swarm.model if meta.get("model") else None  # the env's own model
-    return PICPolicy(actor, np.asarray(meta["act_high"]), mode=meta.get("mode", "direct"), model=model,
-                     residual_scale=float(meta.get("residual_scale", 1.0)), v_max=float(meta.get("v_max", 0.0)),
-                     repeat=int(meta.get("repeat", 1)), source=str(path))
+    return PICPolicy(
+        actor,
+        np.asarray(meta["act_high"]),
+        mode=meta.get("mode", "direct"),
+        model=model,
+        residual_scale=float(meta.get("residual_scale", 1.0)),
+        v_max=float(meta.get("v_max", 0.0)),
+        repeat=int(meta.get("repeat", 1)),
+        source=str(path),
+    )
 
 
 def _cfg_dict(cfg: PICConfig) -> dict:
@@ -377,6 +467,7 @@ def load(path: str | os.PathLike, env=None) -> PICPolicy:
     ``env`` given: its observation layout and action Box are checked.  ``load_policy(world=...)``
     loads the shipped one."""
     return load_policy(env, path=path)
+
 
 # the training loop lives in pic_residual_train (it imports this module's config and policy)
 _TRAINING = ("Replay", "PICLearner", "PICRun", "train", "export")
@@ -394,10 +485,17 @@ def __getattr__(name: str):
 def parser():
     p = run_parser(METHOD, "train pic-residual (this project's PIC variant) on maicbf_env")
     add_config_arguments(p, PICConfig)
-    p.add_argument("--export", choices=["last", "best"], default=None,
-                   help="no training: write OUT's last.pt / best.pt actor as the final checkpoint (with --ship)")
-    p.add_argument("--ship", action="store_true",
-                   help=f"also write the final policy to {CHECKPOINT_DIR}/pic-residual_<world>.pt (the shipped one)")
+    p.add_argument(
+        "--export",
+        choices=["last", "best"],
+        default=None,
+        help="no training: write OUT's last.pt / best.pt actor as the final checkpoint (with --ship)",
+    )
+    p.add_argument(
+        "--ship",
+        action="store_true",
+        help=f"also write the final policy to {CHECKPOINT_DIR}/pic-residual_<world>.pt (the shipped one)",
+    )
     return p
 
 
@@ -416,7 +514,9 @@ def train_cli(argv: list[str] | None = None) -> int:
     if a.ship:
         suffix = "" if a.dynamics == "quadrotor" else f"_{a.dynamics}"
         ship = CHECKPOINT_DIR / f"pic-residual_{a.world}{suffix}.pt"
-    command = "maicbf train pic-residual " + " ".join(shlex.quote(x) for x in (argv if argv is not None else sys.argv[1:]))
+    command = "maicbf train pic-residual " + " ".join(
+        shlex.quote(x) for x in (argv if argv is not None else sys.argv[1:])
+    )
     if a.export:
         try:
             path = export(Path(a.out) / f"{a.export}.pt", ship or Path(a.out) / f"pic-residual_{a.world}.pt", command)
@@ -432,8 +532,11 @@ def train_cli(argv: list[str] | None = None) -> int:
     except (FileNotFoundError, CheckpointError) as err:
         print(f"maicbf train pic-residual: {err}", file=sys.stderr)
         return 2
-    print(json.dumps({"checkpoint": str(path), "log": str(Path(cfg.out) / "log.csv"),
-                      "curve": str(Path(cfg.out) / "curve.png")}))
+    print(
+        json.dumps(
+            {"checkpoint": str(path), "log": str(Path(cfg.out) / "log.csv"), "curve": str(Path(cfg.out) / "curve.png")}
+        )
+    )
     return 0
 
 

@@ -40,8 +40,17 @@ class ObsFeatures(nn.Module):
         nb = s.neighbours.clone()
         nb[..., self.pos] = nb[..., self.pos] / self.nb_scale
         lead = obs.shape[:-1]
-        return torch.cat([own, self._clip(s.waypoint), nb.reshape(*lead, -1), s.neighbour_mask.to(obs.dtype),
-                          (s.walls / self.wall_scale).reshape(*lead, -1), s.wall_mask.to(obs.dtype)], dim=-1)
+        return torch.cat(
+            [
+                own,
+                self._clip(s.waypoint),
+                nb.reshape(*lead, -1),
+                s.neighbour_mask.to(obs.dtype),
+                (s.walls / self.wall_scale).reshape(*lead, -1),
+                s.wall_mask.to(obs.dtype),
+            ],
+            dim=-1,
+        )
 
 
 class PICActor(nn.Module):
@@ -86,8 +95,7 @@ class PICCritic(nn.Module):
     The graph is fully connected over the N agents it was built for (a buffer of shape (N, N)):
     the input must have exactly N nodes of ``node_dim`` features."""
 
-    def __init__(self, n_agents: int, node_dim: int, hidden: int = 128, pool: str = "max",
-                 readout: str = "team"):
+    def __init__(self, n_agents: int, node_dim: int, hidden: int = 128, pool: str = "max", readout: str = "team"):
         super().__init__()
         self.n_agents, self.node_dim, self.pool, self.readout = int(n_agents), int(node_dim), pool, readout
         self.gc1 = GraphConv(node_dim, hidden)
@@ -100,8 +108,10 @@ class PICCritic(nn.Module):
 
     def forward(self, nodes: torch.Tensor) -> torch.Tensor:
         if nodes.dim() != 3 or nodes.shape[1:] != (self.n_agents, self.node_dim):
-            raise ValueError(f"the PIC critic was built for {self.n_agents} agents x {self.node_dim} node "
-                             f"features (batch, N, features); got shape {tuple(nodes.shape)}")
+            raise ValueError(
+                f"the PIC critic was built for {self.n_agents} agents x {self.node_dim} node "
+                f"features (batch, N, features); got shape {tuple(nodes.shape)}"
+            )
         h = self.gc2(self.gc1(nodes, self.adj), self.adj)
         pooled = h.max(dim=1).values if self.pool == "max" else h.mean(dim=1)
         if self.readout == "team":
@@ -109,8 +119,15 @@ class PICCritic(nn.Module):
         return self.q(torch.cat([h, pooled.unsqueeze(1).expand_as(h)], dim=-1))
 
 
-def critic_nodes(features: torch.Tensor, state: torch.Tensor, action: torch.Tensor, area: float,
-                 pos_idx: list[int], n_state: int, aligned: bool = False) -> torch.Tensor:
+def critic_nodes(
+    features: torch.Tensor,
+    state: torch.Tensor,
+    action: torch.Tensor,
+    area: float,
+    pos_idx: list[int],
+    n_state: int,
+    aligned: bool = False,
+) -> torch.Tensor:
     """Node features (B, N, n + d + F_obs + m [+ 3]): the agent's global-state part (state, goal;
     positions over the world side), its observation features and its normalized action; with
     ``aligned``, also the horizontal action along and across the waypoint direction and the
@@ -120,7 +137,7 @@ def critic_nodes(features: torch.Tensor, state: torch.Tensor, action: torch.Tens
     st[..., n_state:] = st[..., n_state:] / area
     parts = [st, features, action]
     if aligned:  # features[n_state : n_state + d] is the (clipped) waypoint vector
-        wp = features[..., n_state: n_state + 3]
+        wp = features[..., n_state : n_state + 3]
         w = wp[..., :2] / wp[..., :2].norm(dim=-1, keepdim=True).clamp(min=1e-6)
         along = (action[..., :2] * w).sum(-1, keepdim=True)
         across = action[..., :1] * w[..., 1:2] - action[..., 1:2] * w[..., :1]

@@ -31,13 +31,17 @@ class Replay:
 
     def __init__(self, capacity: int, n: int, obs_dim: int, state_dim: int, m: int):
         self.capacity, self.size, self.ptr = int(capacity), 0, 0
-        self.data = {"obs": np.zeros((capacity, n, obs_dim), np.float32),
-                     "state": np.zeros((capacity, n, state_dim), np.float32),
-                     "act": np.zeros((capacity, n, m), np.float32), "rew": np.zeros((capacity, n), np.float32),
-                     "next_obs": np.zeros((capacity, n, obs_dim), np.float32),
-                     "next_state": np.zeros((capacity, n, state_dim), np.float32),
-                     # k(x) in critic units at obs and next_obs (zeros but for the residual modes)
-                     "nom": np.zeros((capacity, n, m), np.float32), "next_nom": np.zeros((capacity, n, m), np.float32)}
+        self.data = {
+            "obs": np.zeros((capacity, n, obs_dim), np.float32),
+            "state": np.zeros((capacity, n, state_dim), np.float32),
+            "act": np.zeros((capacity, n, m), np.float32),
+            "rew": np.zeros((capacity, n), np.float32),
+            "next_obs": np.zeros((capacity, n, obs_dim), np.float32),
+            "next_state": np.zeros((capacity, n, state_dim), np.float32),
+            # k(x) in critic units at obs and next_obs (zeros but for the residual modes)
+            "nom": np.zeros((capacity, n, m), np.float32),
+            "next_nom": np.zeros((capacity, n, m), np.float32),
+        }
 
     def add(self, **row) -> None:
         for k in self.KEYS:
@@ -103,15 +107,16 @@ def _load_optim(opt: torch.optim.Optimizer, flat: dict[str, torch.Tensor]) -> No
 class PICLearner:
     """Networks, targets, optimizers and the updates; everything a resume needs is in ``state()``."""
 
-    def __init__(self, cfg: PICConfig, layout: ObsLayout, swarm_config, m: int, act_high: np.ndarray,
-                 model=None):
+    def __init__(self, cfg: PICConfig, layout: ObsLayout, swarm_config, m: int, act_high: np.ndarray, model=None):
         self.cfg = cfg
         self.model = model
         self.layout = layout
         self.act_high = np.asarray(act_high, dtype=float)
         self.area = float(swarm_config.area_size)
-        feats = lambda: ObsFeatures(layout, cfg.goal_clip, swarm_config.sensing_radius,  # noqa: E731
-                                    swarm_config.wall_sensing_radius)
+
+        def feats():
+            return ObsFeatures(layout, cfg.goal_clip, swarm_config.sensing_radius, swarm_config.wall_sensing_radius)
+
         self.actor = PICActor(feats(), m, cfg.hidden)
         self.actor_target = PICActor(feats(), m, cfg.hidden)
         self.aligned = cfg.action in VELOCITY_MODES and layout.pos_dim == 3 and m == 3
@@ -124,8 +129,15 @@ class PICLearner:
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
 
     def nodes(self, actor: PICActor, obs, state, action) -> torch.Tensor:
-        return critic_nodes(actor.features(obs), state, action, self.area, list(self.layout.pos_idx),
-                            self.layout.n_state, aligned=self.aligned)
+        return critic_nodes(
+            actor.features(obs),
+            state,
+            action,
+            self.area,
+            list(self.layout.pos_idx),
+            self.layout.n_state,
+            aligned=self.aligned,
+        )
 
     def set_lr(self, step: int) -> float:
         """PIC's lambda1: constant for the first half, then linear to 0 at total_steps."""
@@ -170,7 +182,7 @@ class PICLearner:
             q = q[torch.arange(a.shape[0]), k]  # -Q_k: the value of the agent whose action moved
             logits = logits[torch.arange(a.shape[0]), k]
         q_term = q.mean() if c.q_weight <= 0 else c.q_weight * q.mean() / q.abs().mean().detach().clamp(min=1e-6)
-        loss = -q_term + c.action_reg * (logits ** 2).mean()
+        loss = -q_term + c.action_reg * (logits**2).mean()
         self.actor_opt.zero_grad()
         loss.backward()
         nn.utils.clip_grad_norm_(self.actor.parameters(), c.grad_clip)
@@ -186,14 +198,25 @@ class PICLearner:
 
     def policy(self) -> PICPolicy:
         v_max = self.cfg.v_scale * float(getattr(self.model, "speed_limit", 0.0) or 0.0)
-        return PICPolicy(self.actor, self.act_high, mode=self.cfg.action,
-                         model=None if self.cfg.action == "direct" else self.model,
-                         residual_scale=self.cfg.residual_scale, v_max=v_max, repeat=self.cfg.action_repeat)
+        return PICPolicy(
+            self.actor,
+            self.act_high,
+            mode=self.cfg.action,
+            model=None if self.cfg.action == "direct" else self.model,
+            residual_scale=self.cfg.residual_scale,
+            v_max=v_max,
+            repeat=self.cfg.action_repeat,
+        )
 
     def state(self) -> dict[str, dict]:
-        return {"actor": self.actor.state_dict(), "actor_target": self.actor_target.state_dict(),
-                "critic": self.critic.state_dict(), "critic_target": self.critic_target.state_dict(),
-                "actor_opt": _optim_state(self.actor_opt), "critic_opt": _optim_state(self.critic_opt)}
+        return {
+            "actor": self.actor.state_dict(),
+            "actor_target": self.actor_target.state_dict(),
+            "critic": self.critic.state_dict(),
+            "critic_target": self.critic_target.state_dict(),
+            "actor_opt": _optim_state(self.actor_opt),
+            "critic_opt": _optim_state(self.critic_opt),
+        }
 
     def load(self, state: dict, path) -> None:
         for name in ("actor", "actor_target", "critic", "critic_target"):
@@ -207,14 +230,22 @@ class PICLearner:
 
 def _rng_state(rng: np.random.Generator) -> dict:
     s = rng.bit_generator.state
-    return {"bit_generator": s["bit_generator"], "state": str(s["state"]["state"]), "inc": str(s["state"]["inc"]),
-            "has_uint32": int(s["has_uint32"]), "uinteger": int(s["uinteger"])}
+    return {
+        "bit_generator": s["bit_generator"],
+        "state": str(s["state"]["state"]),
+        "inc": str(s["state"]["inc"]),
+        "has_uint32": int(s["has_uint32"]),
+        "uinteger": int(s["uinteger"]),
+    }
 
 
 def _set_rng_state(rng: np.random.Generator, d: dict) -> None:
-    rng.bit_generator.state = {"bit_generator": d["bit_generator"],
-                               "state": {"state": int(d["state"]), "inc": int(d["inc"])},
-                               "has_uint32": int(d["has_uint32"]), "uinteger": int(d["uinteger"])}
+    rng.bit_generator.state = {
+        "bit_generator": d["bit_generator"],
+        "state": {"state": int(d["state"]), "inc": int(d["inc"])},
+        "has_uint32": int(d["has_uint32"]),
+        "uinteger": int(d["uinteger"]),
+    }
 
 
 # --------------------------------------------------------------------------- train
@@ -235,8 +266,9 @@ class PICRun(TrainingRun):
         self.rng = np.random.default_rng(cfg.seed)
         self.E = E = cfg.n_envs
         self.env = vector_env(E, autoreset=False, **cfg.env_kwargs())  # E scenes in one array step
-        self.train_reward = TrainReward(self.env, float(cfg.train_collision_penalty), bool(cfg.cap_progress),
-                                        float(cfg.collision_margin))
+        self.train_reward = TrainReward(
+            self.env, float(cfg.train_collision_penalty), bool(cfg.cap_progress), float(cfg.collision_margin)
+        )
         self.swarm = swarm = self.env.unwrapped.swarm
         layout, self.n, m = swarm.layout, cfg.n_agents, swarm.n_input
         self.m = m
@@ -248,10 +280,17 @@ class PICRun(TrainingRun):
         self.episode, self.updates = 0, 0
         self.best_step = -1
         self.desc, self.title = f"pic-residual {cfg.world} N={self.n}", f"pic-residual {cfg.world}, N={self.n}"
-        self.plot_keys = ("train_return", "eval_return", "q_loss", "eval_reach_rate", "eval_collision_avoidance_pct",
-                          "eval_input_violations")
-        self.recent: dict[str, list[float]] = {k: [] for k in ("return", "q_loss", "pi_loss", "q", "collided",
-                                                                 "violated")}
+        self.plot_keys = (
+            "train_return",
+            "eval_return",
+            "q_loss",
+            "eval_reach_rate",
+            "eval_collision_avoidance_pct",
+            "eval_input_violations",
+        )
+        self.recent: dict[str, list[float]] = {
+            k: [] for k in ("return", "q_loss", "pi_loss", "q", "collided", "violated")
+        }
         self.obs = None
 
     # --- checkpoints
@@ -261,10 +300,22 @@ class PICRun(TrainingRun):
     def save_last(self) -> None:
         st = self.learner.state()
         st["torch_rng"] = {"state": torch.get_rng_state()}
-        save_checkpoint(self.out / "last.pt", method=METHOD, config=self._meta(), state=st,
-                        extra={"step": self.step, "episode": self.episode, "updates": self.updates,
-                               "rng": _rng_state(self.rng), "best_return": self.best, "best_step": self.best_step,
-                               "wall_s": round(self.wall, 1), "command": self.command})
+        save_checkpoint(
+            self.out / "last.pt",
+            method=METHOD,
+            config=self._meta(),
+            state=st,
+            extra={
+                "step": self.step,
+                "episode": self.episode,
+                "updates": self.updates,
+                "rng": _rng_state(self.rng),
+                "best_return": self.best,
+                "best_step": self.best_step,
+                "wall_s": round(self.wall, 1),
+                "command": self.command,
+            },
+        )
         self.replay.save(self.out / "replay.npz")
 
     def restore_last(self) -> None:
@@ -273,11 +324,23 @@ class PICRun(TrainingRun):
             raise FileNotFoundError(f"--resume: no {last} to continue from")
         ck = load_checkpoint(last, method=METHOD)
         saved = ck["config"].get("train", {})
-        for key in ("n_agents", "world", "dynamics", "max_steps", "hidden", "pool", "action", "residual_scale",
-                    "v_scale", "action_repeat", "critic_readout"):
+        for key in (
+            "n_agents",
+            "world",
+            "dynamics",
+            "max_steps",
+            "hidden",
+            "pool",
+            "action",
+            "residual_scale",
+            "v_scale",
+            "action_repeat",
+            "critic_readout",
+        ):
             if saved.get(key) != getattr(self.cfg, key):
-                raise CheckpointError(f"{last} was trained with {key}={saved.get(key)!r}, this run has "
-                                      f"{getattr(self.cfg, key)!r}")
+                raise CheckpointError(
+                    f"{last} was trained with {key}={saved.get(key)!r}, this run has {getattr(self.cfg, key)!r}"
+                )
         self.learner.load(ck["state"], last)
         ex = ck["extra"]
         self.step, self.episode, self.updates = int(ex["step"]), int(ex["episode"]), int(ex["updates"])
@@ -292,9 +355,13 @@ class PICRun(TrainingRun):
 
     def save_best(self) -> None:
         self.best_step = self.step
-        save_checkpoint(self.out / "best.pt", method=METHOD, config=self._meta(),
-                        state={"actor": self.learner.actor.state_dict()},
-                        extra={"step": self.step, "return": self.best, "step_best": self.step})
+        save_checkpoint(
+            self.out / "best.pt",
+            method=METHOD,
+            config=self._meta(),
+            state={"actor": self.learner.actor.state_dict()},
+            extra={"step": self.step, "return": self.best, "step_best": self.step},
+        )
 
     # --- collection
     def _reset_env(self) -> None:
@@ -315,8 +382,16 @@ class PICRun(TrainingRun):
         obs, act, nom = d["obs"].reshape(E, n, -1), d["act"].reshape(E, n, -1), d["nom"].reshape(E, n, -1)
         rew = d["rew"].reshape(E, n)
         for e in range(E):
-            self.replay.add(obs=obs[e], state=d["state"][e], act=act[e], rew=rew[e], nom=nom[e], next_obs=nxt[e],
-                            next_state=self.state[e], next_nom=next_nom[e])
+            self.replay.add(
+                obs=obs[e],
+                state=d["state"][e],
+                act=act[e],
+                rew=rew[e],
+                nom=nom[e],
+                next_obs=nxt[e],
+                next_state=self.state[e],
+                next_nom=next_nom[e],
+            )
 
     def iterate(self) -> dict:
         cfg, E, n = self.cfg, self.E, self.n
@@ -331,8 +406,13 @@ class PICRun(TrainingRun):
                     self._store()
                 noise = cfg.noise_scale * self.rng.standard_normal((E * n, self.m))
                 a = np.clip(beh.critic_action(self.obs) + noise, -1.0, 1.0)
-                self.pending = {"obs": self.obs, "state": self.state, "act": a, "rew": np.zeros(E * n),
-                                "nom": beh.nominal(self.obs)}
+                self.pending = {
+                    "obs": self.obs,
+                    "state": self.state,
+                    "act": a,
+                    "rew": np.zeros(E * n),
+                    "nom": beh.nominal(self.obs),
+                }
             res = self.swarm.step(beh.to_input(self.obs, self.pending["act"]))
             r_train, r_env = self.train_reward(res)
             self.pending["rew"] = self.pending["rew"] + r_train  # summed over the held steps
@@ -373,11 +453,20 @@ class PICRun(TrainingRun):
         row.update(evaluate(self.learner.policy(), self.cfg.env_kwargs(), seeds=self.cfg.eval_seeds))
         row["eval_score"] = row["eval_return"]
         if self.cfg.snapshots:
-            save_checkpoint(self.out / "snapshots" / f"pic-residual_{self.cfg.world}_{self.step:07d}.pt", method=METHOD,
-                            config=self._meta(), state={"actor": self.learner.actor.state_dict()},
-                            extra={"env_steps": self.step, "episodes": self.episode, "updates": self.updates,
-                                   "actor_from_step": self.step, "eval_return": row["eval_return"],
-                                   "command": self.command})
+            save_checkpoint(
+                self.out / "snapshots" / f"pic-residual_{self.cfg.world}_{self.step:07d}.pt",
+                method=METHOD,
+                config=self._meta(),
+                state={"actor": self.learner.actor.state_dict()},
+                extra={
+                    "env_steps": self.step,
+                    "episodes": self.episode,
+                    "updates": self.updates,
+                    "actor_from_step": self.step,
+                    "eval_return": row["eval_return"],
+                    "command": self.command,
+                },
+            )
         self.recent = {k: [] for k in self.recent}
         return row
 
@@ -388,8 +477,7 @@ class PICRun(TrainingRun):
         return {"ret": f"{ret:.2f}"}
 
 
-def train(config: PICConfig, *, resume: bool = False, progress: bool = True, save_to=None,
-          command: str = "") -> Path:
+def train(config: PICConfig, *, resume: bool = False, progress: bool = True, save_to=None, command: str = "") -> Path:
     """Train PIC; returns the path of the final policy checkpoint (``OUT/pic-residual_<world>.pt``).
 
     ``OUT/last.pt`` (+ ``OUT/replay.npz``) hold everything a resume needs (networks, targets, Adam
@@ -408,10 +496,18 @@ def train(config: PICConfig, *, resume: bool = False, progress: bool = True, sav
     if cfg.keep_best and (out / "best.pt").is_file() and run.best_step >= 0:
         actor_state = load_checkpoint(out / "best.pt", method=METHOD)["state"]["actor"]
         chosen = run.best_step
-    extra = {"env_steps": run.step, "episodes": run.episode, "updates": run.updates, "actor_from_step": chosen,
-             "best_eval_return": run.best, "wall_s": round(run.wall, 1), "command": command}
-    final = save_checkpoint(out / f"pic-residual_{cfg.world}.pt", method=METHOD, config=meta,
-                            state={"actor": actor_state}, extra=extra)
+    extra = {
+        "env_steps": run.step,
+        "episodes": run.episode,
+        "updates": run.updates,
+        "actor_from_step": chosen,
+        "best_eval_return": run.best,
+        "wall_s": round(run.wall, 1),
+        "command": command,
+    }
+    final = save_checkpoint(
+        out / f"pic-residual_{cfg.world}.pt", method=METHOD, config=meta, state={"actor": actor_state}, extra=extra
+    )
     if save_to is not None:
         save_checkpoint(save_to, method=METHOD, config=meta, state={"actor": actor_state}, extra=extra)
         return Path(save_to)
@@ -425,6 +521,12 @@ def export(src, dest, command: str = "") -> Path:
     if actor is None or "actor" not in ck["config"]:
         raise CheckpointError(f"checkpoint {src} holds no PIC actor")
     ex = ck["extra"]
-    extra = {"env_steps": ex.get("step"), "episodes": ex.get("episode"), "updates": ex.get("updates"),
-             "actor_from_step": ex.get("step"), "exported_from": Path(src).name, "command": command}
+    extra = {
+        "env_steps": ex.get("step"),
+        "episodes": ex.get("episode"),
+        "updates": ex.get("updates"),
+        "actor_from_step": ex.get("step"),
+        "exported_from": Path(src).name,
+        "command": command,
+    }
     return save_checkpoint(dest, method=METHOD, config=ck["config"], state={"actor": actor}, extra=extra)

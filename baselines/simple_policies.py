@@ -22,8 +22,16 @@ import numpy as np
 from maicbf_env.controllers import NominalPolicy, cruise_band, heading_layer, in_transit
 from maicbf_env.policies import EnvPolicy
 
-__all__ = ["NominalPolicy", "GoalGreedyPolicy", "RandomPolicy", "MaxInputPolicy", "ChaserPolicy", "cruise_band",
-           "heading_layer", "in_transit"]
+__all__ = [
+    "NominalPolicy",
+    "GoalGreedyPolicy",
+    "RandomPolicy",
+    "MaxInputPolicy",
+    "ChaserPolicy",
+    "cruise_band",
+    "heading_layer",
+    "in_transit",
+]
 
 
 class GoalGreedyPolicy(EnvPolicy):

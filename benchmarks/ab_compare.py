@@ -60,12 +60,20 @@ def make_trees(base_rev: str, tmp: Path) -> dict:
 
 class Worker:
     def __init__(self, name: str, tree: Path, tmp: Path):
-        env = dict(os.environ, PYTHONPATH=str(tree), NUMBA_CACHE_DIR=str(tmp / f"numba_{name}"),
-                   PYTHONDONTWRITEBYTECODE="1")
+        env = dict(
+            os.environ, PYTHONPATH=str(tree), NUMBA_CACHE_DIR=str(tmp / f"numba_{name}"), PYTHONDONTWRITEBYTECODE="1"
+        )
         env.pop("MAICBF_KERNELS", None)
         # cwd outside any checkout: the package comes from PYTHONPATH, not an editable install
-        self.p = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--worker"], cwd=str(tmp), env=env,
-                                  stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
+        self.p = subprocess.Popen(
+            [sys.executable, str(Path(__file__).resolve()), "--worker"],
+            cwd=str(tmp),
+            env=env,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+            bufsize=1,
+        )
         self.name = name
 
     def __call__(self, **cmd):
@@ -111,19 +119,33 @@ def worker_main() -> None:
             for t in range(c["warmup"] + c["steps"]):
                 u = np.asarray(pol(obs), dtype=float)
                 if t >= c["warmup"]:
-                    snaps.append(dict(state=sw.state.copy(), u_des=u.copy(), goals=sw.goals.copy(),
-                                      **env.safety_filter.agent_state()))
+                    snaps.append(
+                        dict(
+                            state=sw.state.copy(),
+                            u_des=u.copy(),
+                            goals=sw.goals.copy(),
+                            **env.safety_filter.agent_state(),
+                        )
+                    )
                 obs = env.step_array(u).obs
             np.savez(c["path"], **{f"{i}_{key}": v for i, s in enumerate(snaps) for key, v in s.items()})
             return {"snapshots": len(snaps)}
         if k == "filter_setup":
             env, _ = wrapped(c["n"], c["seed"])
             sw, cfg = env.swarm, env.swarm.config
-            f = SafetyFilter(sw.model, sw.world, cfg.agent_radius, cfg.sensing_radius, FilterConfig(),
-                             reach_tolerance=cfg.reach_tolerance)
+            f = SafetyFilter(
+                sw.model,
+                sw.world,
+                cfg.agent_radius,
+                cfg.sensing_radius,
+                FilterConfig(),
+                reach_tolerance=cfg.reach_tolerance,
+            )
             z = np.load(c["path"])
-            snaps = [{key: z[f"{i}_{key}"] for key in ("state", "u_des", "goals", "u_prev", "momentum", "stuck_steps")}
-                     for i in range(c["snapshots"])]
+            snaps = [
+                {key: z[f"{i}_{key}"] for key in ("state", "u_des", "goals", "u_prev", "momentum", "stuck_steps")}
+                for i in range(c["snapshots"])
+            ]
             st[("filter", c["n"])] = (f, snaps)
             return {}
         if k == "filter":
@@ -201,7 +223,7 @@ def _abba(workers, fn, rounds):
     out = {w.name: [] for w in workers}
     a, b = workers
     for r in range(rounds):
-        for w in ((a, b) if r % 2 == 0 else (b, a)):
+        for w in (a, b) if r % 2 == 0 else (b, a):
             out[w.name].append(fn(w))
     return out
 
@@ -227,15 +249,25 @@ def main(argv=None) -> dict:
     if args.worker:
         worker_main()
         return {}
-    rev = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", args.base_rev], capture_output=True,
-                         text=True, check=True).stdout.strip()
-    head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                          check=True).stdout.strip()
-    dirty = bool(subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
-                                capture_output=True, text=True).stdout.strip())
+    rev = subprocess.run(
+        ["git", "-C", str(ROOT), "rev-parse", "--short", args.base_rev], capture_output=True, text=True, check=True
+    ).stdout.strip()
+    head = subprocess.run(
+        ["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
+    ).stdout.strip()
+    dirty = bool(
+        subprocess.run(
+            ["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True
+        ).stdout.strip()
+    )
     load0 = os.getloadavg()
-    res = {"base_rev": rev, "new": head + (" + uncommitted changes" if dirty else ""), "load_before": load0,
-           "cpus": os.cpu_count(), "sizes": {}}
+    res = {
+        "base_rev": rev,
+        "new": head + (" + uncommitted changes" if dirty else ""),
+        "load_before": load0,
+        "cpus": os.cpu_count(),
+        "sizes": {},
+    }
     with tempfile.TemporaryDirectory() as td:
         tmp = Path(td)
         trees = make_trees(args.base_rev, tmp)
@@ -256,11 +288,14 @@ def main(argv=None) -> dict:
                         got = _abba(ws, lambda w: w(cmd="filter", n=n, k=k), args.repeats)
                         for name, v in got.items():
                             calls[name] += v
-                    r["filter"] = {clk: _summary([c[clk] for c in calls["base"]], [c[clk] for c in calls["new"]])
-                                   for clk in ("wall", "cpu")}
+                    r["filter"] = {
+                        clk: _summary([c[clk] for c in calls["base"]], [c[clk] for c in calls["new"]])
+                        for clk in ("wall", "cpu")
+                    }
                     r["filter"]["sections_cpu"] = {
                         s: _summary([c["sections"][s] for c in calls["base"]], [c["sections"][s] for c in calls["new"]])
-                        for s in SECTIONS}
+                        for s in SECTIONS
+                    }
                 for kind in ("env", "wrapper"):
                     if kind not in args.only:
                         continue
@@ -268,26 +303,36 @@ def main(argv=None) -> dict:
                         w(cmd=f"{kind}_setup", n=n, seed=args.seed, warmup=args.warmup)
                     chunk = 5
                     got = _abba(ws, lambda w: w(cmd=kind, n=n, steps=chunk), max(2, args.env_steps // chunk))
-                    r[kind] = {clk: _summary(sum((g[clk] for g in got["base"]), []),
-                                             sum((g[clk] for g in got["new"]), []))
-                               for clk in ("wall", "cpu")}
-                    r[kind]["fastest"] = {"base_ms": 1e3 * min(sum((g["wall"] for g in got["base"]), [])),
-                                          "new_ms": 1e3 * min(sum((g["wall"] for g in got["new"]), []))}
-                print(f"N={n}: " + json.dumps({k: {c: round(v[c]["ratio"], 3) for c in ("wall", "cpu")}
-                                              for k, v in r.items()}), flush=True)
+                    r[kind] = {
+                        clk: _summary(sum((g[clk] for g in got["base"]), []), sum((g[clk] for g in got["new"]), []))
+                        for clk in ("wall", "cpu")
+                    }
+                    r[kind]["fastest"] = {
+                        "base_ms": 1e3 * min(sum((g["wall"] for g in got["base"]), [])),
+                        "new_ms": 1e3 * min(sum((g["wall"] for g in got["new"]), [])),
+                    }
+                print(
+                    f"N={n}: "
+                    + json.dumps({k: {c: round(v[c]["ratio"], 3) for c in ("wall", "cpu")} for k, v in r.items()}),
+                    flush=True,
+                )
         finally:
             for w in ws:
                 w.close()
     res["load_after"] = os.getloadavg()
-    print(f"\nbase = {rev}, new = {res['new']}; 1-min load average {load0[0]:.2f} -> {res['load_after'][0]:.2f} "
-          f"on {os.cpu_count()} CPUs; medians, ms (base / new = the speed-up)\n")
+    print(
+        f"\nbase = {rev}, new = {res['new']}; 1-min load average {load0[0]:.2f} -> {res['load_after'][0]:.2f} "
+        f"on {os.cpu_count()} CPUs; medians, ms (base / new = the speed-up)\n"
+    )
     print("| N | what | base wall | new wall | speed-up wall | base CPU | new CPU | speed-up CPU |")
     print("|---:|---|---:|---:|---:|---:|---:|---:|")
     for n, r in res["sizes"].items():
         for kind, v in r.items():
             w, c = v["wall"], v["cpu"]
-            print(f"| {n} | {kind} | {w['base_ms']:.2f} | {w['new_ms']:.2f} | {w['ratio']:.2f}x | {c['base_ms']:.2f} "
-                  f"| {c['new_ms']:.2f} | {c['ratio']:.2f}x |")
+            print(
+                f"| {n} | {kind} | {w['base_ms']:.2f} | {w['new_ms']:.2f} | {w['ratio']:.2f}x | {c['base_ms']:.2f} "
+                f"| {c['new_ms']:.2f} | {c['ratio']:.2f}x |"
+            )
     if any("filter" in r for r in res["sizes"].values()):
         print("\nfilter sections, thread CPU ms, base -> new:\n")
         print("| N | " + " | ".join(SECTIONS) + " |")
@@ -295,8 +340,11 @@ def main(argv=None) -> dict:
         for n, r in res["sizes"].items():
             if "filter" in r:
                 sc = r["filter"]["sections_cpu"]
-                print(f"| {n} | " + " | ".join(f"{sc[s]['base_ms']:.2f} -> {sc[s]['new_ms']:.2f}" for s in SECTIONS)
-                      + " |")
+                print(
+                    f"| {n} | "
+                    + " | ".join(f"{sc[s]['base_ms']:.2f} -> {sc[s]['new_ms']:.2f}" for s in SECTIONS)
+                    + " |"
+                )
     for n, r in res["sizes"].items():
         for kind in ("env", "wrapper"):
             if kind in r:

@@ -28,8 +28,16 @@ from maicbf_env.policies import load
 from maicbf_env.runner import rollout
 
 OUT = Path(__file__).parent / "results" / "bench_cbf_baselines.json"
-METRICS = ("collision_avoidance_pct", "n_collided", "deadlocks", "ever_deadlocked", "input_violations",
-           "reach_rate", "success_rate", "min_agent_distance")
+METRICS = (
+    "collision_avoidance_pct",
+    "n_collided",
+    "deadlocks",
+    "ever_deadlocked",
+    "input_violations",
+    "reach_rate",
+    "success_rate",
+    "min_agent_distance",
+)
 
 
 def key(r: dict) -> tuple:
@@ -39,15 +47,25 @@ def key(r: dict) -> tuple:
 def run_one(method: str, world: str, n: int, safety: str, seed: int, steps: int, policies: dict) -> dict:
     # the reference k(x) alone ("nominal") is the yardstick both learned methods add to
     pol = "nominal" if method == "nominal" else policies.setdefault((method, world), load(method, world=world))
-    res = rollout({"n_agents": n, "world": world, "max_steps": steps}, pol,
-                  safety=None if safety == "off" else safety, seed=seed, progress=True,
-                  label=f"{method} {world} N={n} {safety} seed={seed}")
+    res = rollout(
+        {"n_agents": n, "world": world, "max_steps": steps},
+        pol,
+        safety=None if safety == "off" else safety,
+        seed=seed,
+        progress=True,
+        label=f"{method} {world} N={n} {safety} seed={seed}",
+    )
     m = res.metrics
     row = {"method": method, "world": world, "n_agents": n, "safety": safety, "seed": seed, "steps": res.steps}
     row.update({k: m[k] for k in METRICS})
-    row.update(policy_ms_per_step=res.policy_ms_per_step, filter_ms_per_step=res.filter_ms_per_step,
-               controller_ms_per_step=res.controller_ms_per_step, controller_us_per_agent=res.controller_us_per_agent,
-               mpc_icbf_triggers=res.filter_counters.get("mpc_icbf_triggers", 0), wall_s=res.wall_s)
+    row.update(
+        policy_ms_per_step=res.policy_ms_per_step,
+        filter_ms_per_step=res.filter_ms_per_step,
+        controller_ms_per_step=res.controller_ms_per_step,
+        controller_us_per_agent=res.controller_us_per_agent,
+        mpc_icbf_triggers=res.filter_counters.get("mpc_icbf_triggers", 0),
+        wall_s=res.wall_s,
+    )
     return row
 
 
@@ -55,10 +73,12 @@ def table(rows: list[dict]) -> str:
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
         groups.setdefault((r["method"], r["world"], r["n_agents"], r["safety"], r["steps"]), []).append(r)
-    lines = ["| method | world | N | filter | steps | seeds | collision avoidance % (mean / worst) | deadlocks "
-             "(mean / worst) | input-violating agents (mean / worst) | reach (mean / worst) | success (mean / worst) "
-             "| controller ms/step | us/agent/step | episode wall s |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| method | world | N | filter | steps | seeds | collision avoidance % (mean / worst) | deadlocks "
+        "(mean / worst) | input-violating agents (mean / worst) | reach (mean / worst) | success (mean / worst) "
+        "| controller ms/step | us/agent/step | episode wall s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     order = {"nominal": 0, "macbf": 1, "gcbf": 2}
     for k in sorted(groups, key=lambda k: (order.get(k[0], 9), k[1], k[2], k[3] != "off", k[4])):
         g = groups[k]
@@ -67,12 +87,14 @@ def table(rows: list[dict]) -> str:
             v = np.array([r[name] for r in g], dtype=float)
             return f"{fmt.format(v.mean())} / {fmt.format(worst(v))}"
 
-        lines.append(f"| {k[0]} | {k[1]} | {k[2]} | {k[3]} | {k[4]} | {len(g)} | {mw('collision_avoidance_pct')} | "
-                     f"{mw('deadlocks', max)} | {mw('input_violations', max)} | "
-                     f"{mw('reach_rate', min, '{:.3f}')} | {mw('success_rate', min, '{:.3f}')} | "
-                     f"{np.mean([r['controller_ms_per_step'] for r in g]):.1f} | "
-                     f"{np.mean([r['controller_us_per_agent'] for r in g]):.0f} | "
-                     f"{np.mean([r['wall_s'] for r in g]):.0f} |")
+        lines.append(
+            f"| {k[0]} | {k[1]} | {k[2]} | {k[3]} | {k[4]} | {len(g)} | {mw('collision_avoidance_pct')} | "
+            f"{mw('deadlocks', max)} | {mw('input_violations', max)} | "
+            f"{mw('reach_rate', min, '{:.3f}')} | {mw('success_rate', min, '{:.3f}')} | "
+            f"{np.mean([r['controller_ms_per_step'] for r in g]):.1f} | "
+            f"{np.mean([r['controller_us_per_agent'] for r in g]):.0f} | "
+            f"{np.mean([r['wall_s'] for r in g]):.0f} |"
+        )
     return "\n".join(lines)
 
 
@@ -109,10 +131,13 @@ def main(argv=None) -> int:
                             r = run_one(method, world, n, safety, seed, a.steps, policies)
                             rows.append(r)
                             atomic_write_text(out, json.dumps({"command": " ".join(sys.argv), "rows": rows}, indent=1))
-                            print(f"{method:5s} {world:5s} N={n:5d} {safety:8s} seed={seed} collision-free "
-                                  f"{r['collision_avoidance_pct']:.1f}% violators {r['input_violations']} reach "
-                                  f"{r['reach_rate']:.3f} ctrl {r['controller_ms_per_step']:.1f} ms/step "
-                                  f"({time.perf_counter() - t:.0f} s)", flush=True)
+                            print(
+                                f"{method:5s} {world:5s} N={n:5d} {safety:8s} seed={seed} collision-free "
+                                f"{r['collision_avoidance_pct']:.1f}% violators {r['input_violations']} reach "
+                                f"{r['reach_rate']:.3f} ctrl {r['controller_ms_per_step']:.1f} ms/step "
+                                f"({time.perf_counter() - t:.0f} s)",
+                                flush=True,
+                            )
     print(table(rows))
     return 0
 

@@ -32,8 +32,14 @@ import numpy as np
 from maicbf_env.io import atomic_write_text
 
 OUT = Path(__file__).parent / "results" / "bench_cbf_speed.json"
-PUBLIC_WIDTHS = {"phi_hidden": (2048, 2048), "phi_dim": 256, "gate_hidden": (128, 128), "gamma_hidden": (2048, 2048),
-                 "feat_dim": 1024, "head_hidden": (512, 128, 32)}
+PUBLIC_WIDTHS = {
+    "phi_hidden": (2048, 2048),
+    "phi_dim": 256,
+    "gate_hidden": (128, 128),
+    "gamma_hidden": (2048, 2048),
+    "feat_dim": 1024,
+    "head_hidden": (512, 128, 32),
+}
 
 
 def _timed_filter(fenv, sink: dict):
@@ -47,6 +53,7 @@ def _timed_filter(fenv, sink: dict):
         out = inner(*a, **kw)
         sink["cpu"] = time.thread_time() - t0
         return out
+
     f.filter = filter_
 
 
@@ -89,10 +96,14 @@ def lanes_run(n: int, world: str, steps: int, seed: int) -> tuple[dict, dict]:
     fw, fc = float(np.median(wall["filter"])), float(np.median(cpu["filter"]))
     for k in lanes:
         w, c = np.asarray(wall[k]) * 1e3, np.asarray(cpu[k]) * 1e3
-        row[k] = {"median_ms": float(np.median(w)), "p90_ms": float(np.percentile(w, 90)),
-                  "median_cpu_ms": float(np.median(c)), "ratio_to_filter": float(np.median(w)) / (fw * 1e3),
-                  "cpu_ratio_to_filter": float(np.median(c)) / (fc * 1e3),
-                  "median_refined_agents": float(np.median(refined[k]))}
+        row[k] = {
+            "median_ms": float(np.median(w)),
+            "p90_ms": float(np.percentile(w, 90)),
+            "median_cpu_ms": float(np.median(c)),
+            "ratio_to_filter": float(np.median(w)) / (fw * 1e3),
+            "cpu_ratio_to_filter": float(np.median(c)) / (fc * 1e3),
+            "median_refined_agents": float(np.median(refined[k])),
+        }
     return row, {"states": states}
 
 
@@ -117,10 +128,17 @@ def public_widths(n: int, world: str, states: list, seed: int) -> dict:
         cpu.append(time.thread_time() - c0)
         info.append(dict(pol.last_info))
     env.close()
-    return {"n_agents": n, "world": world, "parameters": n_params, "widths": PUBLIC_WIDTHS, "calls": len(states),
-            "median_ms": 1e3 * float(np.median(wall)), "median_cpu_ms": 1e3 * float(np.median(cpu)),
-            "refined_agents": [i.get("refined_agents", 0) for i in info],
-            "iterations": [i.get("iterations", 0) for i in info]}
+    return {
+        "n_agents": n,
+        "world": world,
+        "parameters": n_params,
+        "widths": PUBLIC_WIDTHS,
+        "calls": len(states),
+        "median_ms": 1e3 * float(np.median(wall)),
+        "median_cpu_ms": 1e3 * float(np.median(cpu)),
+        "refined_agents": [i.get("refined_agents", 0) for i in info],
+        "iterations": [i.get("iterations", 0) for i in info],
+    }
 
 
 def main(argv=None) -> int:
@@ -140,8 +158,12 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(a.threads)
     rows, public = [], []
-    out = {"command": " ".join(["python", "benchmarks/bench_cbf_speed.py", *(argv if argv is not None else sys.argv[1:])]),
-           "threads": a.threads, "rows": rows, "public_widths": public}
+    out = {
+        "command": " ".join(["python", "benchmarks/bench_cbf_speed.py", *(argv if argv is not None else sys.argv[1:])]),
+        "threads": a.threads,
+        "rows": rows,
+        "public_widths": public,
+    }
     for n in a.agents:
         for world in a.worlds:
             row, extra = lanes_run(n, world, a.steps, a.seed)
@@ -150,19 +172,25 @@ def main(argv=None) -> int:
             if a.public_widths:
                 public.append(public_widths(n, world, extra["states"][: a.public_steps], a.seed))
             atomic_write_text(Path(a.out), json.dumps(out, indent=1))
-    print("| N | world | filter ms (wall / CPU) | MA-CBF ms (wall / CPU) | x filter (wall / CPU) | GCBF ms (wall / CPU) "
-          "| x filter (wall / CPU) | median refining agents (MA-CBF / GCBF) | load |")
+    print(
+        "| N | world | filter ms (wall / CPU) | MA-CBF ms (wall / CPU) | x filter (wall / CPU) | GCBF ms (wall / CPU) "
+        "| x filter (wall / CPU) | median refining agents (MA-CBF / GCBF) | load |"
+    )
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         f, m, g = r["filter"], r["macbf"], r["gcbf"]
-        print(f"| {r['n_agents']} | {r['world']} | {f['median_ms']:.1f} / {f['median_cpu_ms']:.1f} "
-              f"| {m['median_ms']:.1f} / {m['median_cpu_ms']:.1f} | {m['ratio_to_filter']:.1f} / {m['cpu_ratio_to_filter']:.1f} "
-              f"| {g['median_ms']:.1f} / {g['median_cpu_ms']:.1f} | {g['ratio_to_filter']:.1f} / {g['cpu_ratio_to_filter']:.1f} "
-              f"| {m['median_refined_agents']:g} / {g['median_refined_agents']:g} | {r['load_avg_1min']:.1f} |")
+        print(
+            f"| {r['n_agents']} | {r['world']} | {f['median_ms']:.1f} / {f['median_cpu_ms']:.1f} "
+            f"| {m['median_ms']:.1f} / {m['median_cpu_ms']:.1f} | {m['ratio_to_filter']:.1f} / {m['cpu_ratio_to_filter']:.1f} "
+            f"| {g['median_ms']:.1f} / {g['median_cpu_ms']:.1f} | {g['ratio_to_filter']:.1f} / {g['cpu_ratio_to_filter']:.1f} "
+            f"| {m['median_refined_agents']:g} / {g['median_refined_agents']:g} | {r['load_avg_1min']:.1f} |"
+        )
     for q in public:
-        print(f"GCBF at the public widths ({q['parameters']:,} parameters), N = {q['n_agents']} {q['world']}: "
-              f"{q['median_ms']:.0f} ms wall / {q['median_cpu_ms']:.0f} ms CPU per step (median of {q['calls']}; "
-              f"refining agents {q['refined_agents']})")
+        print(
+            f"GCBF at the public widths ({q['parameters']:,} parameters), N = {q['n_agents']} {q['world']}: "
+            f"{q['median_ms']:.0f} ms wall / {q['median_cpu_ms']:.0f} ms CPU per step (median of {q['calls']}; "
+            f"refining agents {q['refined_agents']})"
+        )
     return 0
 
 

@@ -40,9 +40,16 @@ LANES = {"keep_right": 0.15}
 
 
 def cell_key(r: dict) -> tuple:
-    return (r["scenario"], r["n_agents"], bool(r["momentum"]), r["seed"], r.get("policy", "nominal"),
-            json.dumps(r.get("policy_kwargs", {}), sort_keys=True), json.dumps(r.get("filter_kwargs", {}), sort_keys=True),
-            r.get("max_steps_arg"))
+    return (
+        r["scenario"],
+        r["n_agents"],
+        bool(r["momentum"]),
+        r["seed"],
+        r.get("policy", "nominal"),
+        json.dumps(r.get("policy_kwargs", {}), sort_keys=True),
+        json.dumps(r.get("filter_kwargs", {}), sort_keys=True),
+        r.get("max_steps_arg"),
+    )
 
 
 def load_rows(path: Path) -> list[dict]:
@@ -63,14 +70,23 @@ def summary_table(rows: list[dict]) -> str:
     """Markdown: one line per (scenario, N, momentum, variant): mean and worst over its seeds."""
     groups: dict = {}
     for r in rows:
-        k = (r["scenario"], r["n_agents"], bool(r["momentum"]), json.dumps(r.get("policy_kwargs", {}), sort_keys=True),
-             json.dumps(r.get("filter_kwargs", {}), sort_keys=True))
+        k = (
+            r["scenario"],
+            r["n_agents"],
+            bool(r["momentum"]),
+            json.dumps(r.get("policy_kwargs", {}), sort_keys=True),
+            json.dumps(r.get("filter_kwargs", {}), sort_keys=True),
+        )
         groups.setdefault(k, []).append(r)
-    head = ("| world | N | momentum | variant | seeds | reach mean | reach worst | deadlocks end (40 steps) mean / worst "
-            "| deadlocks end (authors) mean / worst | ever deadlocked mean | collided (worst) | input violations (worst) "
-            "| min distance (m) | steps mean / max_steps | wall s mean |")
+    head = (
+        "| world | N | momentum | variant | seeds | reach mean | reach worst | deadlocks end (40 steps) mean / worst "
+        "| deadlocks end (authors) mean / worst | ever deadlocked mean | collided (worst) | input violations (worst) "
+        "| min distance (m) | steps mean / max_steps | wall s mean |"
+    )
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
-    for (sc, n, mom, pk, fk), rs in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1], kv[0][3], kv[0][4], kv[0][2])):
+    for (sc, n, mom, pk, fk), rs in sorted(
+        groups.items(), key=lambda kv: (kv[0][0], kv[0][1], kv[0][3], kv[0][4], kv[0][2])
+    ):
         rs = sorted(rs, key=lambda r: r["seed"])
         reach = np.array([r["reach_rate"] for r in rs])
         dl = np.array([r["deadlocks"] for r in rs])
@@ -82,7 +98,8 @@ def summary_table(rows: list[dict]) -> str:
             f"{reach.mean():.3f} | {reach.min():.3f} | {dl.mean():.1f} / {dl.max()} | {da.mean():.1f} / {da.max()} | "
             f"{ev.mean():.1f} | {max(r['n_collided'] for r in rs)} | {max(r['input_violations'] for r in rs)} | "
             f"{min(r['min_agent_distance'] for r in rs):.3f} | {np.mean([r['steps'] for r in rs]):.0f} / "
-            f"{rs[0]['max_steps']} | {np.mean([r['wall_s'] for r in rs]):.0f} |")
+            f"{rs[0]['max_steps']} | {np.mean([r['wall_s'] for r in rs]):.0f} |"
+        )
     return "\n".join(lines)
 
 
@@ -93,27 +110,43 @@ def _kw(js: str) -> str:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--worlds", nargs="+", default=["empty", "maze", "paper_maze"],
-                   help="scenarios: antipodal | empty | maze | paper_maze")
+    p.add_argument(
+        "--worlds",
+        nargs="+",
+        default=["empty", "maze", "paper_maze"],
+        help="scenarios: antipodal | empty | maze | paper_maze",
+    )
     p.add_argument("--agents", nargs="+", type=int, default=[256])
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
     p.add_argument("--momentum", choices=["both", "on", "off"], default="both")
     p.add_argument("--steps", type=int, default=None, help="max_steps (default: the env's default)")
     p.add_argument("--no-early-stop", action="store_true", help="run to max_steps even once every agent arrived")
-    p.add_argument("--policy-kw", nargs="*", default=None,
-                   help="nominal controller options, key=json-value (default: per world, DEFAULT_POLICY_KW: "
-                        "keep-right lanes of 0.15 m, plus the altitude layers in the perfect maze, "
-                        "docs/deadlocks.md; pass --policy-kw alone for the plain nominal)")
+    p.add_argument(
+        "--policy-kw",
+        nargs="*",
+        default=None,
+        help="nominal controller options, key=json-value (default: per world, DEFAULT_POLICY_KW: "
+        "keep-right lanes of 0.15 m, plus the altitude layers in the perfect maze, "
+        "docs/deadlocks.md; pass --policy-kw alone for the plain nominal)",
+    )
     p.add_argument("--filter-kw", nargs="*", default=[], help="FilterConfig options, key=json-value")
     p.add_argument("--out", default=str(RESULTS / "liveness.jsonl"), help="JSON-lines results (appended)")
     p.add_argument("--no-resume", action="store_true", help="rerun cells already in --out")
-    p.add_argument("--summary", metavar="JSONL", nargs="+",
-                   help="print the table of results files and exit (a cell in several files: the last file's row; "
-                        "--worlds/--agents filter only when given)")
+    p.add_argument(
+        "--summary",
+        metavar="JSONL",
+        nargs="+",
+        help="print the table of results files and exit (a cell in several files: the last file's row; "
+        "--worlds/--agents filter only when given)",
+    )
     p.add_argument("--snapshots", metavar="DIR", help="also save each episode's snapshots (stall_timeline format) here")
     p.add_argument("--every", type=int, default=1000, help="steps between snapshots")
-    p.add_argument("--kernels", choices=["numba", "numpy"], default=None,
-                   help="--summary: only rows that ran this code path (rows before the field existed have none)")
+    p.add_argument(
+        "--kernels",
+        choices=["numba", "numpy"],
+        default=None,
+        help="--summary: only rows that ran this code path (rows before the field existed have none)",
+    )
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
     argv_list = sys.argv[1:] if argv is None else list(argv)
@@ -126,9 +159,13 @@ def main(argv=None) -> int:
         for f in args.summary:
             for r in load_rows(Path(f)):
                 cells[cell_key(r)] = r
-        rows = [r for r in cells.values() if (not given("--worlds") or r["scenario"] in args.worlds)
-                and (not given("--agents") or r["n_agents"] in args.agents)
-                and (args.kernels is None or r.get("kernels") == args.kernels)]
+        rows = [
+            r
+            for r in cells.values()
+            if (not given("--worlds") or r["scenario"] in args.worlds)
+            and (not given("--agents") or r["n_agents"] in args.agents)
+            and (args.kernels is None or r.get("kernels") == args.kernels)
+        ]
         print(summary_table(rows))
         return 0
     out = Path(args.out)
@@ -144,21 +181,42 @@ def main(argv=None) -> int:
     bar = tqdm(cells, desc="liveness cells", unit="episode", file=sys.stderr, disable=args.quiet)
     for w, n, mom, s in bar:
         pk = parse_kv(args.policy_kw) if args.policy_kw is not None else DEFAULT_POLICY_KW.get(w, LANES)
-        probe_row = {"scenario": w, "n_agents": n, "momentum": mom, "seed": s, "policy": "nominal",
-                     "policy_kwargs": pk, "filter_kwargs": fk, "max_steps_arg": args.steps}
+        probe_row = {
+            "scenario": w,
+            "n_agents": n,
+            "momentum": mom,
+            "seed": s,
+            "policy": "nominal",
+            "policy_kwargs": pk,
+            "filter_kwargs": fk,
+            "max_steps_arg": args.steps,
+        }
         if cell_key(probe_row) in done:
             continue
-        r = liveness_episode(w, n, mom, s, steps=args.steps, early_stop=not args.no_early_stop, policy_kwargs=pk or None,
-                     filter_kwargs=fk or None, progress=not args.quiet,
-                     snapshot=(str(Path(args.snapshots) / f"{w}_{n}_{'on' if mom else 'off'}_s{s}.npz")
-                               if args.snapshots else None), snapshot_every=args.every)
+        r = liveness_episode(
+            w,
+            n,
+            mom,
+            s,
+            steps=args.steps,
+            early_stop=not args.no_early_stop,
+            policy_kwargs=pk or None,
+            filter_kwargs=fk or None,
+            progress=not args.quiet,
+            snapshot=(
+                str(Path(args.snapshots) / f"{w}_{n}_{'on' if mom else 'off'}_s{s}.npz") if args.snapshots else None
+            ),
+            snapshot_every=args.every,
+        )
         r["max_steps_arg"] = args.steps
         with out.open("a") as f:  # one line per finished episode: an interruption loses at most the current one
             f.write(json.dumps(r) + "\n")
-        tqdm.write(f"{w:10s} N={n:5d} momentum={'on ' if mom else 'off'} seed={s} reach {r['reach_rate']:.3f} "
-                   f"deadlocks {r['deadlocks']} (authors {r['deadlocks_authors']}) collided {r['n_collided']} "
-                   f"violations {r['input_violations']} steps {r['steps']}/{r['max_steps']} ({r['wall_s']:.0f} s)",
-                   file=sys.stderr)
+        tqdm.write(
+            f"{w:10s} N={n:5d} momentum={'on ' if mom else 'off'} seed={s} reach {r['reach_rate']:.3f} "
+            f"deadlocks {r['deadlocks']} (authors {r['deadlocks_authors']}) collided {r['n_collided']} "
+            f"violations {r['input_violations']} steps {r['steps']}/{r['max_steps']} ({r['wall_s']:.0f} s)",
+            file=sys.stderr,
+        )
     rows = [r for r in load_rows(out) if r["n_agents"] in args.agents and r["scenario"] in args.worlds]
     print(summary_table(rows))
     return 0

@@ -45,6 +45,7 @@ import maicbf_env
 try:  # progress over sizes, only if tqdm is installed
     from tqdm import tqdm
 except ImportError:  # pragma: no cover
+
     def tqdm(it, **_):
         return it
 
@@ -84,15 +85,19 @@ def nominal_actions(swarm, obs: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(swarm.model.nominal(-swarm.layout.waypoint_rel(obs).astype(float), swarm.state))
 
 
-def bench_size(n_agents: int, world: str, dynamics: str, steps: int, warmup: int, repeats: int,
-               seed: int, chunk: int = 5) -> dict:
+def bench_size(
+    n_agents: int, world: str, dynamics: str, steps: int, warmup: int, repeats: int, seed: int, chunk: int = 5
+) -> dict:
     """Median step times of the three APIs, each on its own environment (the same seed, so the same
     trajectory), timed interleaved in chunks of ``chunk`` steps (the order rotating every chunk), so
     that a change of the machine's load hits the three alike."""
     kw = dict(n_agents=n_agents, world=world, dynamics=dynamics, max_steps=10**6)
     apis = ("batch", "dict", "dict_before")
-    envs = {"batch": maicbf_env.parallel_env(**kw), "dict": maicbf_env.parallel_env(**kw),
-            "dict_before": LegacyDictEnv(**kw)}
+    envs = {
+        "batch": maicbf_env.parallel_env(**kw),
+        "dict": maicbf_env.parallel_env(**kw),
+        "dict_before": LegacyDictEnv(**kw),
+    }
     names = envs["batch"].possible_agents
     times = {a: [] for a in apis}
 
@@ -123,7 +128,7 @@ def bench_size(n_agents: int, world: str, dynamics: str, steps: int, warmup: int
                 obs[api] = step(api, obs[api], False)
         gc.collect()
         for c, k0 in enumerate(range(0, steps, chunk)):
-            for api in apis[c % 3:] + apis[:c % 3]:
+            for api in apis[c % 3 :] + apis[: c % 3]:
                 for _ in range(min(chunk, steps - k0)):
                     obs[api] = step(api, obs[api], True)
     for e in envs.values():
@@ -153,45 +158,67 @@ def main(argv=None) -> dict:
     p.add_argument("--world", default="maze", choices=["maze", "empty", "paper_maze"])
     p.add_argument("--dynamics", default="quadrotor", choices=["quadrotor", "double_integrator"])
     p.add_argument("--steps", type=int, default=50, help="timed steps per repeat and API")
-    p.add_argument("--warmup", type=int, default=100,
-                   help="untimed steps before timing (per repeat); 100: agents at cruise speed")
+    p.add_argument(
+        "--warmup", type=int, default=100, help="untimed steps before timing (per repeat); 100: agents at cruise speed"
+    )
     p.add_argument("--repeats", type=int, default=1, help="episodes (resets) per size; medians pool all")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "bench_env.json"))
     args = p.parse_args(argv)
 
     load_before = os.getloadavg()
-    rows = [bench_size(n, args.world, args.dynamics, args.steps, args.warmup, args.repeats, args.seed)
-            for n in tqdm(args.sizes, desc="sizes", leave=False)]
+    rows = [
+        bench_size(n, args.world, args.dynamics, args.steps, args.warmup, args.repeats, args.seed)
+        for n in tqdm(args.sizes, desc="sizes", leave=False)
+    ]
     load_after = os.getloadavg()
 
-    print(f"\nworld={args.world} dynamics={args.dynamics} steps={args.steps} warmup={args.warmup} "
-          f"repeats={args.repeats} (load average {load_before[0]:.2f} -> {load_after[0]:.2f}, "
-          f"{os.cpu_count()} CPUs)\n")
-    print("| N | batch step ms (median) | batch us per agent | dict step ms, before | dict/batch, before "
-          "| dict step ms, after | dict/batch, after |")
+    print(
+        f"\nworld={args.world} dynamics={args.dynamics} steps={args.steps} warmup={args.warmup} "
+        f"repeats={args.repeats} (load average {load_before[0]:.2f} -> {load_after[0]:.2f}, "
+        f"{os.cpu_count()} CPUs)\n"
+    )
+    print(
+        "| N | batch step ms (median) | batch us per agent | dict step ms, before | dict/batch, before "
+        "| dict step ms, after | dict/batch, after |"
+    )
     print("|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['n_agents']} | {r['batch_ms']:.3f} | {r['batch_us_per_agent']:.3f} | {r['dict_before_ms']:.3f} "
-              f"| {r['dict_before_over_batch']:.2f} | {r['dict_ms']:.3f} | {r['dict_over_batch']:.2f} |")
+        print(
+            f"| {r['n_agents']} | {r['batch_ms']:.3f} | {r['batch_us_per_agent']:.3f} | {r['dict_before_ms']:.3f} "
+            f"| {r['dict_before_over_batch']:.2f} | {r['dict_ms']:.3f} | {r['dict_over_batch']:.2f} |"
+        )
     # on a loaded machine the median includes waits for a core; the fastest step is the least disturbed
     print("\nFastest step of each (ms):\n")
     print("| N | batch | dict before | dict after | dict/batch before | dict/batch after |")
     print("|---:|---:|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['n_agents']} | {r['batch_ms_min']:.3f} | {r['dict_before_ms_min']:.3f} | {r['dict_ms_min']:.3f} "
-              f"| {r['dict_before_ms_min'] / r['batch_ms_min']:.2f} | {r['dict_ms_min'] / r['batch_ms_min']:.2f} |")
+        print(
+            f"| {r['n_agents']} | {r['batch_ms_min']:.3f} | {r['dict_before_ms_min']:.3f} | {r['dict_ms_min']:.3f} "
+            f"| {r['dict_before_ms_min'] / r['batch_ms_min']:.2f} | {r['dict_ms_min'] / r['batch_ms_min']:.2f} |"
+        )
     by_n = {r["n_agents"]: r for r in rows}
     ratio = None
     if 10000 in by_n and 1024 in by_n:
         ratio = by_n[10000]["batch_us_per_agent"] / by_n[1024]["batch_us_per_agent"]
         print(f"\nper-agent cost ratio, batch, N=10000 vs N=1024: {ratio:.3f}")
     result = {
-        "world": args.world, "dynamics": args.dynamics, "steps": args.steps, "warmup": args.warmup,
-        "repeats": args.repeats, "seed": args.seed, "rows": rows, "per_agent_ratio_10000_vs_1024": ratio,
-        "machine": {"python": platform.python_version(), "numpy": np.__version__,
-                    "processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
-                    "load_average_before": load_before, "load_average_after": load_after},
+        "world": args.world,
+        "dynamics": args.dynamics,
+        "steps": args.steps,
+        "warmup": args.warmup,
+        "repeats": args.repeats,
+        "seed": args.seed,
+        "rows": rows,
+        "per_agent_ratio_10000_vs_1024": ratio,
+        "machine": {
+            "python": platform.python_version(),
+            "numpy": np.__version__,
+            "processor": platform.processor() or platform.machine(),
+            "cpus": os.cpu_count(),
+            "load_average_before": load_before,
+            "load_average_after": load_after,
+        },
     }
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

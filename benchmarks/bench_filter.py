@@ -64,8 +64,7 @@ POLICIES = {"greedy": GoalGreedyPolicy, "nominal": NominalPolicy}
 
 def record(n_agents: int, world: str, dynamics: str, policy: str, warmup: int, steps: int, seed: int):
     """Run the policy through the wrapper; return the env and `steps` snapshots after `warmup`."""
-    env = ICBFSafetyWrapper(maicbf_env.parallel_env(n_agents=n_agents, world=world, dynamics=dynamics,
-                                                    max_steps=10**6))
+    env = ICBFSafetyWrapper(maicbf_env.parallel_env(n_agents=n_agents, world=world, dynamics=dynamics, max_steps=10**6))
     obs_d, _ = env.reset(seed=seed)
     names = env.unwrapped.possible_agents
     obs = np.stack([obs_d[a] for a in names])
@@ -75,8 +74,14 @@ def record(n_agents: int, world: str, dynamics: str, policy: str, warmup: int, s
     for k in range(warmup + steps):
         u = np.asarray(pol(obs), dtype=float)
         if k >= warmup:
-            snaps.append(dict(state=sw.state.copy(), u_des=u.copy(), goals=sw.goals.copy(),
-                              internal=env.safety_filter.agent_state()))
+            snaps.append(
+                dict(
+                    state=sw.state.copy(),
+                    u_des=u.copy(),
+                    goals=sw.goals.copy(),
+                    internal=env.safety_filter.agent_state(),
+                )
+            )
         t0 = time.perf_counter()
         obs = env.step_array(u).obs  # env + filter (default kernels), as a user's loop runs it
         if k >= warmup:
@@ -106,13 +111,23 @@ def prepare(n_agents: int, args) -> dict:
     c = sw.config
 
     def make(mode, kernels="numba", **kw):
-        return SafetyFilter(sw.model, sw.world, c.agent_radius, c.sensing_radius,
-                            FilterConfig(mode=mode, kernels=kernels, **kw), reach_tolerance=c.reach_tolerance)
+        return SafetyFilter(
+            sw.model,
+            sw.world,
+            c.agent_radius,
+            c.sensing_radius,
+            FilterConfig(mode=mode, kernels=kernels, **kw),
+            reach_tolerance=c.reach_tolerance,
+        )
 
     # nn+mpc: the filter's default exact QP (ProxQP through qpsolvers, tight tolerances, DAQP backup),
     # and the fastest exact per-agent QP found here (DAQP called directly, batched bounds)
-    filters = {"mpc-icbf": make("mpc-icbf"), "mpc-icbf numpy": make("mpc-icbf", "numpy"), "nn+mpc": make("nn+mpc"),
-               "nn+mpc daqp": make("nn+mpc", qp_solver="daqp")}
+    filters = {
+        "mpc-icbf": make("mpc-icbf"),
+        "mpc-icbf numpy": make("mpc-icbf", "numpy"),
+        "nn+mpc": make("nn+mpc"),
+        "nn+mpc daqp": make("nn+mpc", qp_solver="daqp"),
+    }
     for f in filters.values():  # first calls (imports, caches) untimed
         time_call(f, snaps[0])
     modes = ["mpc-icbf", "mpc-icbf numpy"]
@@ -123,12 +138,22 @@ def prepare(n_agents: int, args) -> dict:
         if est <= args.nn_budget:
             modes.append(nn)
         elif nn == "nn+mpc":
-            skipped = (f"one nn+mpc call took {w:.2f} s: {len(snaps)} steps x {args.repeats} repeats would take "
-                       f"~{est:.0f} s > --nn-budget {args.nn_budget:g} s")
+            skipped = (
+                f"one nn+mpc call took {w:.2f} s: {len(snaps)} steps x {args.repeats} repeats would take "
+                f"~{est:.0f} s > --nn-budget {args.nn_budget:g} s"
+            )
     env.close()
     res = {m: {"wall": [], "cpu": [], "triggered": [], "exact_qp": [], "rows": [], "sections": []} for m in modes}
-    return dict(n_agents=n_agents, snaps=snaps, filters=filters, modes=modes, res=res, skipped=skipped,
-                t_rec=t_rec, step_s=step_s)
+    return dict(
+        n_agents=n_agents,
+        snaps=snaps,
+        filters=filters,
+        modes=modes,
+        res=res,
+        skipped=skipped,
+        t_rec=t_rec,
+        step_s=step_s,
+    )
 
 
 def time_snapshot(prep: dict, k: int, repeats: int) -> None:
@@ -147,8 +172,14 @@ def time_snapshot(prep: dict, k: int, repeats: int) -> None:
 
 def summarize(prep: dict, args) -> dict:
     n_agents, res, modes, skipped = prep["n_agents"], prep["res"], prep["modes"], prep["skipped"]
-    out = {"n_agents": n_agents, "record_s": prep["t_rec"], "snapshots": len(prep["snaps"]), "repeats": args.repeats,
-           "nn_mpc_skipped": skipped, "wrapper_step_ms": float(np.median(prep["step_s"])) * 1e3}
+    out = {
+        "n_agents": n_agents,
+        "record_s": prep["t_rec"],
+        "snapshots": len(prep["snaps"]),
+        "repeats": args.repeats,
+        "nn_mpc_skipped": skipped,
+        "wrapper_step_ms": float(np.median(prep["step_s"])) * 1e3,
+    }
     for m in modes:
         r = res[m]
         ms = float(np.median(r["wall"])) * 1e3
@@ -178,19 +209,25 @@ def summarize(prep: dict, args) -> dict:
             # walls, trust region, momentum: everything but the solve); only the solve differs.  Even
             # a free mpc-icbf solve leaves the ratio at nn+mpc / shared.
             shared = a["sections_ms"]["total"] - solve_a
-            out["twenty_x"] = {"shared_ms": shared, "solve_mpc_icbf_ms": solve_a, "solve_nn_mpc_daqp_ms": solve_q,
-                               "solve_ratio": solve_q / solve_a if solve_a > 0 else float("nan"),
-                               "ceiling_if_solve_free": q["sections_ms"]["total"] / shared if shared > 0 else float("nan"),
-                               "mpc_icbf_needed_ms": q["sections_ms"]["total"] / 20.0,
-                               "mpc_icbf_ms": a["sections_ms"]["total"]}
+            out["twenty_x"] = {
+                "shared_ms": shared,
+                "solve_mpc_icbf_ms": solve_a,
+                "solve_nn_mpc_daqp_ms": solve_q,
+                "solve_ratio": solve_q / solve_a if solve_a > 0 else float("nan"),
+                "ceiling_if_solve_free": q["sections_ms"]["total"] / shared if shared > 0 else float("nan"),
+                "mpc_icbf_needed_ms": q["sections_ms"]["total"] / 20.0,
+                "mpc_icbf_ms": a["sections_ms"]["total"],
+            }
     return out
 
 
 def jit_times() -> dict:
     """Seconds to import the filter and get every kernel ready in a fresh process: with an empty
     numba cache (the compile, once per install) and again with that cache (every later process)."""
-    code = ("import time; t = time.perf_counter(); from maicbf_env.wrappers.safety import kernels; "
-            "kernels.warm_up(); print(time.perf_counter() - t)")
+    code = (
+        "import time; t = time.perf_counter(); from maicbf_env.wrappers.safety import kernels; "
+        "kernels.warm_up(); print(time.perf_counter() - t)"
+    )
     out = {}
     with tempfile.TemporaryDirectory() as cache:
         env = dict(os.environ, NUMBA_CACHE_DIR=cache)
@@ -201,33 +238,40 @@ def jit_times() -> dict:
 
 
 def markdown(rows: list[dict]) -> str:
-    lines = ["| N | before: numpy path ms (CPU ms) | after: kernels ms (CPU ms) | speed-up wall (CPU) "
-             "| after us/agent | nn+mpc, best per-row QP (DAQP direct) ms | **nn+mpc / mpc-icbf** "
-             "| nn+mpc, ProxQP (default exact QP) ms | its ratio "
-             "| env + filter step ms | triggered agents | exact-QP agents |",
-             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = [
+        "| N | before: numpy path ms (CPU ms) | after: kernels ms (CPU ms) | speed-up wall (CPU) "
+        "| after us/agent | nn+mpc, best per-row QP (DAQP direct) ms | **nn+mpc / mpc-icbf** "
+        "| nn+mpc, ProxQP (default exact QP) ms | its ratio "
+        "| env + filter step ms | triggered agents | exact-QP agents |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
     for r in rows:
         a, b = r["mpc-icbf"], r["mpc-icbf numpy"]
-        nn = (f"{r['nn+mpc daqp']['ms']:.1f} | **{r['speedup_daqp']:.2f}x**" if "nn+mpc daqp" in r
-              else "skipped | -")
+        nn = f"{r['nn+mpc daqp']['ms']:.1f} | **{r['speedup_daqp']:.2f}x**" if "nn+mpc daqp" in r else "skipped | -"
         nn += f" | {r['nn+mpc']['ms']:.1f} | {r['speedup']:.1f}x" if "nn+mpc" in r else " | skipped | -"
-        lines.append(f"| {r['n_agents']} | {b['ms']:.2f} ({b['cpu_ms']:.2f}) | {a['ms']:.2f} ({a['cpu_ms']:.2f}) "
-                     f"| {r['kernel_speedup']:.2f}x ({r['kernel_speedup_cpu']:.2f}x) | {a['us_per_agent']:.2f} | {nn} "
-                     f"| {r['wrapper_step_ms']:.1f} | {a['triggered']:.0f} | {a['exact_qp']:.0f} |")
+        lines.append(
+            f"| {r['n_agents']} | {b['ms']:.2f} ({b['cpu_ms']:.2f}) | {a['ms']:.2f} ({a['cpu_ms']:.2f}) "
+            f"| {r['kernel_speedup']:.2f}x ({r['kernel_speedup_cpu']:.2f}x) | {a['us_per_agent']:.2f} | {nn} "
+            f"| {r['wrapper_step_ms']:.1f} | {a['triggered']:.0f} | {a['exact_qp']:.0f} |"
+        )
     return "\n".join(lines)
 
 
 def twenty_x_table(rows: list[dict]) -> str:
     """Why >= 20x over the best per-row QP is or is not reachable: the sections both modes share."""
-    lines = ["| N | shared sections ms (both modes) | mpc-icbf solve ms | nn+mpc (DAQP) solve ms | solve ratio "
-             "| ratio if the mpc-icbf solve cost 0 | mpc-icbf ms that 20x needs | mpc-icbf ms now (same clock) |",
-             "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = [
+        "| N | shared sections ms (both modes) | mpc-icbf solve ms | nn+mpc (DAQP) solve ms | solve ratio "
+        "| ratio if the mpc-icbf solve cost 0 | mpc-icbf ms that 20x needs | mpc-icbf ms now (same clock) |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
     for r in rows:
         t = r.get("twenty_x")
         if t:
-            lines.append(f"| {r['n_agents']} | {t['shared_ms']:.2f} | {t['solve_mpc_icbf_ms']:.2f} "
-                         f"| {t['solve_nn_mpc_daqp_ms']:.2f} | {t['solve_ratio']:.2f}x | {t['ceiling_if_solve_free']:.2f}x "
-                         f"| {t['mpc_icbf_needed_ms']:.2f} | {t['mpc_icbf_ms']:.2f} |")
+            lines.append(
+                f"| {r['n_agents']} | {t['shared_ms']:.2f} | {t['solve_mpc_icbf_ms']:.2f} "
+                f"| {t['solve_nn_mpc_daqp_ms']:.2f} | {t['solve_ratio']:.2f}x | {t['ceiling_if_solve_free']:.2f}x "
+                f"| {t['mpc_icbf_needed_ms']:.2f} | {t['mpc_icbf_ms']:.2f} |"
+            )
     return "\n".join(lines)
 
 
@@ -237,8 +281,11 @@ def sections_table(rows: list[dict]) -> str:
     for r in rows:
         for m in ("mpc-icbf numpy", "mpc-icbf"):
             sec = r[m]["sections_ms"]
-            lines.append(f"| {r['n_agents']} | {'numpy' if 'numpy' in m else 'kernels'} | "
-                         + " | ".join(f"{sec.get(k, float('nan')):.2f}" for k in keys) + " |")
+            lines.append(
+                f"| {r['n_agents']} | {'numpy' if 'numpy' in m else 'kernels'} | "
+                + " | ".join(f"{sec.get(k, float('nan')):.2f}" for k in keys)
+                + " |"
+            )
     return "\n".join(lines)
 
 
@@ -252,12 +299,20 @@ def main(argv=None) -> dict:
     ap.add_argument("--dynamics", default="quadrotor", choices=["quadrotor", "double_integrator"])
     ap.add_argument("--policy", default="greedy", choices=sorted(POLICIES))
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--nn-budget", type=float, default=20.0,
-                    help="seconds: time nn+mpc only where steps x repeats calls are estimated to fit")
+    ap.add_argument(
+        "--nn-budget",
+        type=float,
+        default=20.0,
+        help="seconds: time nn+mpc only where steps x repeats calls are estimated to fit",
+    )
     ap.add_argument("--no-jit-times", action="store_true", help="skip the compile-time subprocesses")
-    ap.add_argument("--section-clock", choices=["cpu", "wall"], default="cpu",
-                    help="clock of the per-section times: the thread's CPU time (default: what the sections "
-                         "cost, without the time the process waited for a core) or wall time")
+    ap.add_argument(
+        "--section-clock",
+        choices=["cpu", "wall"],
+        default="cpu",
+        help="clock of the per-section times: the thread's CPU time (default: what the sections "
+        "cost, without the time the process waited for a core) or wall time",
+    )
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results" / "bench_filter.json")
     args = ap.parse_args(argv)
     if args.steps < 1 or args.repeats < 1 or args.warmup < 0:
@@ -288,27 +343,39 @@ def main(argv=None) -> dict:
         msg = f"N={n}: mpc-icbf {a['ms']:.2f} ms (numpy path {r['mpc-icbf numpy']['ms']:.2f} ms)"
         if "nn+mpc daqp" in r:
             msg += f", nn+mpc (DAQP direct) {r['nn+mpc daqp']['ms']:.2f} ms = {r['speedup_daqp']:.2f}x"
-        msg += f", nn+mpc (ProxQP) {r['nn+mpc']['ms']:.2f} ms" if "nn+mpc" in r else f", nn+mpc (ProxQP) skipped ({r['nn_mpc_skipped']})"
+        msg += (
+            f", nn+mpc (ProxQP) {r['nn+mpc']['ms']:.2f} ms"
+            if "nn+mpc" in r
+            else f", nn+mpc (ProxQP) skipped ({r['nn_mpc_skipped']})"
+        )
         print(msg, flush=True)
     load_after = os.getloadavg()
     table = markdown(rows)
     print()
-    print(f"Safety filter per step, {args.world} world, {args.dynamics}, {args.policy} policy, "
-          f"{args.steps} snapshots after {args.warmup} warm-up steps, {args.repeats} calls each (median wall "
-          f"time; 1-min load average {load_before[0]:.2f} -> {load_after[0]:.2f} on {os.cpu_count()} CPUs):")
+    print(
+        f"Safety filter per step, {args.world} world, {args.dynamics}, {args.policy} policy, "
+        f"{args.steps} snapshots after {args.warmup} warm-up steps, {args.repeats} calls each (median wall "
+        f"time; 1-min load average {load_before[0]:.2f} -> {load_after[0]:.2f} on {os.cpu_count()} CPUs):"
+    )
     print()
     print(table)
-    print(f"\nSections ({args.section_clock} time, median ms; setup = the command box; rows = the trust region and "
-          "row bounds; tree_trust = "
-          "the pair tree and the trust box; solve = triggers + SQP + exact QPs + final check; after = momentum "
-          "update + report):\n")
+    print(
+        f"\nSections ({args.section_clock} time, median ms; setup = the command box; rows = the trust region and "
+        "row bounds; tree_trust = "
+        "the pair tree and the trust box; solve = triggers + SQP + exact QPs + final check; after = momentum "
+        "update + report):\n"
+    )
     print(sections_table(rows))
-    print(f"\nnn+mpc's honest reference is the best per-row QP found (DAQP called directly, the same rows built by "
-          f"the same kernels); 20x against it (sections in {args.section_clock} time, medians):\n")
+    print(
+        f"\nnn+mpc's honest reference is the best per-row QP found (DAQP called directly, the same rows built by "
+        f"the same kernels); 20x against it (sections in {args.section_clock} time, medians):\n"
+    )
     print(twenty_x_table(rows))
     if jit:
-        print(f"\nkernels ready in a fresh process: {jit['cold_cache_s']:.1f} s with an empty numba cache "
-              f"(compile), {jit['warm_cache_s']:.2f} s from the cache")
+        print(
+            f"\nkernels ready in a fresh process: {jit['cold_cache_s']:.1f} s with an empty numba cache "
+            f"(compile), {jit['warm_cache_s']:.2f} s from the cache"
+        )
     for r in rows:
         if r["nn_mpc_skipped"]:
             print(f"\nN={r['n_agents']}: nn+mpc skipped: {r['nn_mpc_skipped']}")
@@ -322,14 +389,26 @@ def main(argv=None) -> dict:
                 print(f"{m} per-agent cost, {big} vs {small} agents: {v:.2f}x")
     result = {
         "benchmark": "safety filter per step (SafetyFilter.filter), mpc-icbf vs nn+mpc on the same snapshots",
-        "world": args.world, "dynamics": args.dynamics, "policy": args.policy, "seed": args.seed,
-        "steps": args.steps, "warmup": args.warmup, "repeats": args.repeats, "nn_budget_s": args.nn_budget,
+        "world": args.world,
+        "dynamics": args.dynamics,
+        "policy": args.policy,
+        "seed": args.seed,
+        "steps": args.steps,
+        "warmup": args.warmup,
+        "repeats": args.repeats,
+        "nn_budget_s": args.nn_budget,
         "section_clock": args.section_clock,
         "timer": "median wall time (time.perf_counter) per call; cpu_ms = median thread CPU time",
-        "machine": {"python": platform.python_version(), "numpy": np.__version__, "platform": platform.platform(),
-                    "processor": platform.processor() or platform.machine()},
+        "machine": {
+            "python": platform.python_version(),
+            "numpy": np.__version__,
+            "platform": platform.platform(),
+            "processor": platform.processor() or platform.machine(),
+        },
         "per_agent_ratios": ratio,
-        "load_average_before": load_before, "load_average_after": load_after, "cpus": os.cpu_count(),
+        "load_average_before": load_before,
+        "load_average_after": load_after,
+        "cpus": os.cpu_count(),
         "jit": jit,
         "results": rows,
         "table": table,

@@ -54,9 +54,24 @@ def filter_episode(n, world, policy, safety, seed, steps):
     return row
 
 
-KEYS = ["mpc_icbf_triggers", "paper_triggers", "deadlocks", "collision_avoidance_pct", "input_violations", "reach_rate", "success_rate"]
-WORST = {"mpc_icbf_triggers": max, "paper_triggers": max, "deadlocks": max, "collision_avoidance_pct": min, "input_violations": max,
-         "reach_rate": min, "success_rate": min}
+KEYS = [
+    "mpc_icbf_triggers",
+    "paper_triggers",
+    "deadlocks",
+    "collision_avoidance_pct",
+    "input_violations",
+    "reach_rate",
+    "success_rate",
+]
+WORST = {
+    "mpc_icbf_triggers": max,
+    "paper_triggers": max,
+    "deadlocks": max,
+    "collision_avoidance_pct": min,
+    "input_violations": max,
+    "reach_rate": min,
+    "success_rate": min,
+}
 
 
 def _agg(rows, key):
@@ -86,12 +101,18 @@ def part_gen(args, out):
                         r = filter_episode(n, world, pol, safety, s, args.steps)
                         r.update(train_m=m, world=world, method="MA-ICBF" if safety else "learned alone")
                         rows.append(r)
-                        print(f"  {world} m={m} n={n} {r['method']:<13} seed {s}: {time.perf_counter() - t0:.1f} s",
-                              file=sys.stderr)
+                        print(
+                            f"  {world} m={m} n={n} {r['method']:<13} seed {s}: {time.perf_counter() - t0:.1f} s",
+                            file=sys.stderr,
+                        )
     # rows of other (world, m) from an earlier run with the same protocol are kept
-    prev = [r for r in out.get("gen", []) if (r.get("world", "maze"), r["train_m"]) not in
-            {(w, m) for w in args.gen_worlds for m in args.train_m} and r["steps"] == args.steps
-            and r["seed"] in args.seeds]
+    prev = [
+        r
+        for r in out.get("gen", [])
+        if (r.get("world", "maze"), r["train_m"]) not in {(w, m) for w in args.gen_worlds for m in args.train_m}
+        and r["steps"] == args.steps
+        and r["seed"] in args.seeds
+    ]
     rows = prev + rows
     out["gen"] = rows
     for world in sorted({r.get("world", "maze") for r in rows}):
@@ -105,15 +126,28 @@ def part_gen(args, out):
                 for key in KEYS:
                     if method == "learned alone" and key == "mpc_icbf_triggers":
                         continue
-                    cells = [_fmt(*_agg([r for r in wrows if r["train_m"] == m and r["method"] == method
-                                         and r["n_agents"] == n], key), key) for n in args.n]
+                    cells = [
+                        _fmt(
+                            *_agg(
+                                [
+                                    r
+                                    for r in wrows
+                                    if r["train_m"] == m and r["method"] == method and r["n_agents"] == n
+                                ],
+                                key,
+                            ),
+                            key,
+                        )
+                        for n in args.n
+                    ]
                     print(f"| {m} | {method} | {key} | " + " | ".join(cells) + " |")
 
 
 def part_nominal(args, out):
     rows = []
-    names = ["MA-ICBF (m=16)"] + ([f"MA-ICBF ({Path(args.path).parent.name})"] if args.path else []) + \
-        ["nominal + wrapper"]
+    names = (
+        ["MA-ICBF (m=16)"] + ([f"MA-ICBF ({Path(args.path).parent.name})"] if args.path else []) + ["nominal + wrapper"]
+    )
     for world in ("maze", "empty"):
         # the shipped m = 16 checkpoint for this world (load_policy falls back to the maze one)
         pols = [(names[0], load_policy(m=16, world=world))]
@@ -166,18 +200,24 @@ def part_momentum(args, out):
     for n in args.n_nominal:
         for kind in ("geometric", "paper"):
             sel = [r for r in rows if r["n_agents"] == n and r["momentum"] == kind]
-            cells = [f"{np.mean([r[k] for r in sel]):.0f}" if k == "filter_modified" else _fmt(*_agg(sel, k), k)
-                     for k in keys]
+            cells = [
+                f"{np.mean([r[k] for r in sel]):.0f}" if k == "filter_modified" else _fmt(*_agg(sel, k), k)
+                for k in keys
+            ]
             print(f"| {n} | {kind} | " + " | ".join(cells) + " |")
 
 
 def part_cert(args, out):
     res = {str(k): v for k, v in out.get("cert", {}).items() if int(k) not in args.train_m}  # other m kept
     gen = torch.Generator().manual_seed(0)
-    print(f"\n### Certificate quality on held-out rollouts (maze, n={args.cert_n}, unfiltered, "
-          f"{args.steps} steps, seeds {[100 + s for s in args.seeds]}, every 5th step)\n")
-    print("| trained m | pairs | h>=0 pairs truly safe | real unsafe states | of them h<0 | "
-          "beyond-limit inputs with h<0 |")
+    print(
+        f"\n### Certificate quality on held-out rollouts (maze, n={args.cert_n}, unfiltered, "
+        f"{args.steps} steps, seeds {[100 + s for s in args.seeds]}, every 5th step)\n"
+    )
+    print(
+        "| trained m | pairs | h>=0 pairs truly safe | real unsafe states | of them h<0 | "
+        "beyond-limit inputs with h<0 |"
+    )
     print("|---|---|---|---|---|---|")
     for m in args.train_m:
         pol = load_policy(m=m)
@@ -189,8 +229,9 @@ def part_cert(args, out):
                 kept.append(res_.obs.copy())
 
         for s in args.seeds:
-            rollout({"n_agents": args.cert_n, "world": "maze", "max_steps": args.steps}, pol, seed=100 + s,
-                    on_step=grab)
+            rollout(
+                {"n_agents": args.cert_n, "world": "maze", "max_steps": args.steps}, pol, seed=100 + s, on_step=grab
+            )
         obs = torch.from_numpy(np.concatenate(kept))
         with torch.no_grad():
             u = pol.control(obs)
@@ -201,27 +242,42 @@ def part_cert(args, out):
             truly_safe = ~unsafe & ~inadmissible
             h_bad_u = pol.certificate(obs, unsafe_inputs(u, lim, gen))
         pos = h >= 0
-        r = {"pairs": int(len(h)), "h_nonneg": int(pos.sum()),
-             "h_nonneg_truly_safe": float(truly_safe[pos].float().mean()) if pos.any() else float("nan"),
-             "real_unsafe": int((unsafe | inadmissible).sum()),
-             "real_unsafe_h_neg": float((h[unsafe | inadmissible] < 0).float().mean()) if (unsafe | inadmissible).any()
-             else float("nan"),
-             "bad_input_h_neg": float((h_bad_u < 0).float().mean())}
+        r = {
+            "pairs": int(len(h)),
+            "h_nonneg": int(pos.sum()),
+            "h_nonneg_truly_safe": float(truly_safe[pos].float().mean()) if pos.any() else float("nan"),
+            "real_unsafe": int((unsafe | inadmissible).sum()),
+            "real_unsafe_h_neg": float((h[unsafe | inadmissible] < 0).float().mean())
+            if (unsafe | inadmissible).any()
+            else float("nan"),
+            "bad_input_h_neg": float((h_bad_u < 0).float().mean()),
+        }
         res[str(m)] = r
-        print(f"| {m} | {r['pairs']} | {r['h_nonneg_truly_safe']:.4f} | {r['real_unsafe']} | "
-              f"{r['real_unsafe_h_neg']:.3f} | {r['bad_input_h_neg']:.4f} |")
+        print(
+            f"| {m} | {r['pairs']} | {r['h_nonneg_truly_safe']:.4f} | {r['real_unsafe']} | "
+            f"{r['real_unsafe_h_neg']:.3f} | {r['bad_input_h_neg']:.4f} |"
+        )
     out["cert"] = res
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--parts", nargs="+", choices=["gen", "nominal", "momentum", "cert"],
-                   default=["gen", "nominal", "momentum", "cert"])
+    p.add_argument(
+        "--parts",
+        nargs="+",
+        choices=["gen", "nominal", "momentum", "cert"],
+        default=["gen", "nominal", "momentum", "cert"],
+    )
     p.add_argument("--train-m", type=int, nargs="+", default=[4, 8, 16])
     p.add_argument("--n", type=int, nargs="+", default=[256, 512, 1024])
     p.add_argument("--n-nominal", type=int, nargs="+", default=[256, 1024])
-    p.add_argument("--gen-worlds", nargs="+", choices=["maze", "paper_maze"], default=["maze"],
-                   help="worlds of the generalization table")
+    p.add_argument(
+        "--gen-worlds",
+        nargs="+",
+        choices=["maze", "paper_maze"],
+        default=["maze"],
+        help="worlds of the generalization table",
+    )
     p.add_argument("--cert-n", type=int, default=256)
     p.add_argument("--path", default=None, help="nominal part: also run this ma-icbf checkpoint")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1])

@@ -34,8 +34,9 @@ RESULTS = pathlib.Path(__file__).resolve().parent / "results"
 
 def _scene(mode, n, steps):
     area = float(np.sqrt(n / 2.0))  # 2 agents per m^2: every agent has close neighbours
-    env = ICBFSafetyWrapper(maicbf_env.parallel_env(n_agents=n, world="empty", area_size=area, max_steps=steps + 5),
-                            mode=mode)
+    env = ICBFSafetyWrapper(
+        maicbf_env.parallel_env(n_agents=n, world="empty", area_size=area, max_steps=steps + 5), mode=mode
+    )
     return env
 
 
@@ -102,33 +103,55 @@ def main(argv=None):
         for n in map(int, a.sizes.split(",")):
             normal, normal_cpu, trig_n, _ = run_case(mode, n, a.steps, "normal", "wrapper")
             med, med_cpu = float(np.median(normal)), float(np.median(normal_cpu))
-            row = dict(mode=mode, n_agents=n, steps=a.steps, normal_median_ms=1e3 * med,
-                       normal_max_ms=1e3 * float(normal.max()), normal_median_cpu_ms=1e3 * med_cpu,
-                       normal_triggered=trig_n, hostile={})
+            row = dict(
+                mode=mode,
+                n_agents=n,
+                steps=a.steps,
+                normal_median_ms=1e3 * med,
+                normal_max_ms=1e3 * float(normal.max()),
+                normal_median_cpu_ms=1e3 * med_cpu,
+                normal_triggered=trig_n,
+                hostile={},
+            )
             worst = worst_cpu = 0.0
-            for kind, path in (("ram_1e6", "wrapper"), ("max_float", "wrapper"), ("box_edge", "wrapper"),
-                               ("ram_1e6", "raw"), ("max_float", "raw")):
+            for kind, path in (
+                ("ram_1e6", "wrapper"),
+                ("max_float", "wrapper"),
+                ("box_edge", "wrapper"),
+                ("ram_1e6", "raw"),
+                ("max_float", "raw"),
+            ):
                 t, c, trig, clipped = run_case(mode, n, a.steps, kind, path)
-                row["hostile"][f"{kind} ({path})"] = dict(median_ms=1e3 * float(np.median(t)),
-                                                        worst_ms=1e3 * float(t.max()),
-                                                        worst_over_normal_median=float(t.max() / med),
-                                                        worst_cpu_ms=1e3 * float(c.max()),
-                                                        worst_cpu_over_normal_median_cpu=float(c.max() / med_cpu),
-                                                        triggered=trig, action_clipped=clipped)
+                row["hostile"][f"{kind} ({path})"] = dict(
+                    median_ms=1e3 * float(np.median(t)),
+                    worst_ms=1e3 * float(t.max()),
+                    worst_over_normal_median=float(t.max() / med),
+                    worst_cpu_ms=1e3 * float(c.max()),
+                    worst_cpu_over_normal_median_cpu=float(c.max() / med_cpu),
+                    triggered=trig,
+                    action_clipped=clipped,
+                )
                 worst, worst_cpu = max(worst, float(t.max())), max(worst_cpu, float(c.max()))
             row["worst_hostile_ms"] = 1e3 * worst
             row["worst_hostile_over_normal_median"] = worst / med
             row["worst_hostile_cpu_ms"] = 1e3 * worst_cpu
             row["worst_hostile_cpu_over_normal_median_cpu"] = worst_cpu / med_cpu
             rows.append(row)
-            print(f"{mode} N={n}: normal median {1e3 * med:.2f} ms (cpu {1e3 * med_cpu:.2f}), worst hostile "
-                  f"{1e3 * worst:.2f} ms ({worst / med:.1f}x), cpu {1e3 * worst_cpu:.2f} ms "
-                  f"({worst_cpu / med_cpu:.1f}x)", flush=True)
-    out = dict(benchmark=__doc__.splitlines()[0], timer="per filter call: wall time (time.perf_counter) and thread CPU time (time.thread_time; "
-                     "not inflated by other processes on a shared machine)",
-               machine=dict(python=platform.python_version(), numpy=np.__version__, cpus=os.cpu_count(),
-                            load_average=os.getloadavg()),
-               results=rows)
+            print(
+                f"{mode} N={n}: normal median {1e3 * med:.2f} ms (cpu {1e3 * med_cpu:.2f}), worst hostile "
+                f"{1e3 * worst:.2f} ms ({worst / med:.1f}x), cpu {1e3 * worst_cpu:.2f} ms "
+                f"({worst_cpu / med_cpu:.1f}x)",
+                flush=True,
+            )
+    out = dict(
+        benchmark=__doc__.splitlines()[0],
+        timer="per filter call: wall time (time.perf_counter) and thread CPU time (time.thread_time; "
+        "not inflated by other processes on a shared machine)",
+        machine=dict(
+            python=platform.python_version(), numpy=np.__version__, cpus=os.cpu_count(), load_average=os.getloadavg()
+        ),
+        results=rows,
+    )
     pathlib.Path(a.out).write_text(json.dumps(out, indent=2) + "\n")
 
 

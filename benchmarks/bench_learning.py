@@ -51,17 +51,36 @@ def measure(m: int, world: str, env_steps: int, updates: int, seed: int = 0) -> 
     t0 = time.perf_counter()
     for _ in range(updates):
         b = buf.sample(cfg.batch, rng)
-        loss, _ = icbf_loss(pol.controller, pol.certificate, pol.nominal, torch.from_numpy(b["obs"]),
-                            torch.from_numpy(b["u_nb"]), sw.layout, pol.A_c, pol.B_c, pol.agent_radius, cfg.loss, gen)
+        loss, _ = icbf_loss(
+            pol.controller,
+            pol.certificate,
+            pol.nominal,
+            torch.from_numpy(b["obs"]),
+            torch.from_numpy(b["u_nb"]),
+            sw.layout,
+            pol.A_c,
+            pol.B_c,
+            pol.agent_radius,
+            cfg.loss,
+            gen,
+        )
         opt.zero_grad()
         loss.backward()
         opt.step()
     update = (time.perf_counter() - t0) / updates
     per_step = collect + update / cfg.update_every
-    return {"agents": m, "world": world, "collect_ms_per_env_step": collect * 1e3, "update_ms": update * 1e3,
-            "batch": cfg.batch, "update_every": cfg.update_every, "env_steps_per_s": 1.0 / per_step,
-            "agent_samples_per_s": m / per_step, "projected_s_70000": 70000 * per_step,
-            "params": sum(p.numel() for p in pol.parameters())}
+    return {
+        "agents": m,
+        "world": world,
+        "collect_ms_per_env_step": collect * 1e3,
+        "update_ms": update * 1e3,
+        "batch": cfg.batch,
+        "update_every": cfg.update_every,
+        "env_steps_per_s": 1.0 / per_step,
+        "agent_samples_per_s": m / per_step,
+        "projected_s_70000": 70000 * per_step,
+        "params": sum(p.numel() for p in pol.parameters()),
+    }
 
 
 def measure_vector(m: int, world: str, envs: int, steps: int, seed: int = 0) -> dict:
@@ -71,16 +90,31 @@ def measure_vector(m: int, world: str, envs: int, steps: int, seed: int = 0) -> 
 
     from maicbf_env.learning.ma_icbf_vector import train_vector
 
-    cfg = MAICBFConfig(agents=m, world=world, steps=steps, seed=seed, update_every=1, eval_every=steps,
-                       collect_safety="mpc-icbf", zero_init=True)
+    cfg = MAICBFConfig(
+        agents=m,
+        world=world,
+        steps=steps,
+        seed=seed,
+        update_every=1,
+        eval_every=steps,
+        collect_safety="mpc-icbf",
+        zero_init=True,
+    )
     import csv
 
     with tempfile.TemporaryDirectory() as tmp:
         train_vector(cfg, tmp, num_envs=envs, progress=False)
         with open(Path(tmp) / "log.csv") as f:  # the training loop's own clock (set-up and compile excluded)
             wall = float(list(csv.DictReader(f))[-1]["wall_s"])
-    return {"agents": m, "world": world, "envs": envs, "steps": steps, "s_per_step": wall / steps,
-            "agent_samples_per_s": steps * envs * m / wall, "projected_s_70000": 70000 * wall / steps}
+    return {
+        "agents": m,
+        "world": world,
+        "envs": envs,
+        "steps": steps,
+        "s_per_step": wall / steps,
+        "agent_samples_per_s": steps * envs * m / wall,
+        "projected_s_70000": 70000 * wall / steps,
+    }
 
 
 def main(argv=None) -> int:
@@ -90,8 +124,12 @@ def main(argv=None) -> int:
     p.add_argument("--env-steps", type=int, default=600)
     p.add_argument("--updates", type=int, default=60)
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--vector-envs", type=int, default=0,
-                   help="time the vector_env trainer instead (E scenes per training step, --env-steps steps)")
+    p.add_argument(
+        "--vector-envs",
+        type=int,
+        default=0,
+        help="time the vector_env trainer instead (E scenes per training step, --env-steps steps)",
+    )
     p.add_argument("--out", default=str(Path(__file__).parent / "results" / "bench_learning.json"))
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
@@ -105,8 +143,10 @@ def main(argv=None) -> int:
             r = measure_vector(m, a.world, a.vector_envs, a.env_steps)
             r["load_avg_1min"] = load
             rows.append(r)
-            print(f"| {m} | {a.vector_envs} | {a.env_steps} | {r['s_per_step']:.4f} | {r['agent_samples_per_s']:.0f} | "
-                  f"{r['projected_s_70000'] / 60:.1f} min | {load:.1f} |")
+            print(
+                f"| {m} | {a.vector_envs} | {a.env_steps} | {r['s_per_step']:.4f} | {r['agent_samples_per_s']:.0f} | "
+                f"{r['projected_s_70000'] / 60:.1f} min | {load:.1f} |"
+            )
         atomic_write_json(a.out, {"config": vars(a), "machine": platform.platform(), "vector_rows": rows})
         print(f"wrote {a.out}")
         return 0
@@ -120,9 +160,11 @@ def main(argv=None) -> int:
     print("| m | collect ms/env step | update ms (batch) | env steps/s | agent samples/s | 70,000 steps | load avg |")
     print("|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['agents']} | {r['collect_ms_per_env_step']:.2f} | {r['update_ms']:.1f} ({r['batch']}) | "
-              f"{r['env_steps_per_s']:.1f} | {r['agent_samples_per_s']:.0f} | {r['projected_s_70000'] / 60:.1f} min | "
-              f"{r['load_avg_1min']:.1f} |")
+        print(
+            f"| {r['agents']} | {r['collect_ms_per_env_step']:.2f} | {r['update_ms']:.1f} ({r['batch']}) | "
+            f"{r['env_steps_per_s']:.1f} | {r['agent_samples_per_s']:.0f} | {r['projected_s_70000'] / 60:.1f} min | "
+            f"{r['load_avg_1min']:.1f} |"
+        )
     atomic_write_json(a.out, {"config": vars(a), "machine": platform.platform(), "rows": rows})
     print(f"wrote {a.out}")
     return 0

@@ -24,24 +24,46 @@ from maicbf_env.policies import load
 from maicbf_env.runner import rollout
 
 AGENTS = [4, 8, 16, 32, 64, 256, 1024]
-KEYS = ["collision_avoidance_pct", "n_collided", "deadlocks", "input_violations", "reach_rate", "success_rate",
-        "min_agent_distance"]
-WORST = {"collision_avoidance_pct": min, "n_collided": max, "deadlocks": max, "input_violations": max,
-         "reach_rate": min, "success_rate": min, "min_agent_distance": min}
+KEYS = [
+    "collision_avoidance_pct",
+    "n_collided",
+    "deadlocks",
+    "input_violations",
+    "reach_rate",
+    "success_rate",
+    "min_agent_distance",
+]
+WORST = {
+    "collision_avoidance_pct": min,
+    "n_collided": max,
+    "deadlocks": max,
+    "input_violations": max,
+    "reach_rate": min,
+    "success_rate": min,
+    "min_agent_distance": min,
+}
 
 
 def run_one(method: str, policy, world: str, n: int, seed: int, steps: int, safety) -> dict:
-    res = rollout({"n_agents": n, "world": world, "max_steps": steps}, policy, safety=safety, seed=seed,
-                  progress=True, label=f"{method} {world} N={n} seed={seed} {'filtered' if safety else 'off'}")
+    res = rollout(
+        {"n_agents": n, "world": world, "max_steps": steps},
+        policy,
+        safety=safety,
+        seed=seed,
+        progress=True,
+        label=f"{method} {world} N={n} seed={seed} {'filtered' if safety else 'off'}",
+    )
     row = {"method": method, "world": world, **res.row()}
     row["filter_mpc_icbf_triggers"] = res.filter_counters.get("mpc_icbf_triggers", 0) if safety else 0
     return row
 
 
 def table(rows: list[dict]) -> str:
-    out = ["| N | filter | collision avoidance % | agents collided | deadlocks | input violations | reach | success | "
-           "min dist (m) | controller ms/step | us/agent/step | MPC-ICBF triggers |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    out = [
+        "| N | filter | collision avoidance % | agents collided | deadlocks | input violations | reach | success | "
+        "min dist (m) | controller ms/step | us/agent/step | MPC-ICBF triggers |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
         groups.setdefault((r["n_agents"], r["safety"]), []).append(r)
@@ -88,15 +110,23 @@ def main(argv: list[str] | None = None) -> int:
                     for safety in safeties:
                         r = run_one(method, policy, world, n, seed, args.steps, safety)
                         rows.append(r)
-                        print(f"{method:9s} {world:5s} N={n:5d} seed={seed} {r['safety']:8s} "
-                              f"collision-free {r['collision_avoidance_pct']:.1f}% violations {r['input_violations']} "
-                              f"reach {r['reach_rate']:.3f} ({r['wall_s']:.0f} s)", file=sys.stderr, flush=True)
-                        atomic_write_text(out, json.dumps({"steps": args.steps, "seeds": args.seeds, "rows": rows}, indent=1))
+                        print(
+                            f"{method:9s} {world:5s} N={n:5d} seed={seed} {r['safety']:8s} "
+                            f"collision-free {r['collision_avoidance_pct']:.1f}% violations {r['input_violations']} "
+                            f"reach {r['reach_rate']:.3f} ({r['wall_s']:.0f} s)",
+                            file=sys.stderr,
+                            flush=True,
+                        )
+                        atomic_write_text(
+                            out, json.dumps({"steps": args.steps, "seeds": args.seeds, "rows": rows}, indent=1)
+                        )
     for method in args.methods:
         for world in args.worlds:
             sel = [r for r in rows if r["method"] == method and r["world"] == world]
-            print(f"\n### {method}, {world} world: {args.steps} steps, seeds {args.seeds} "
-                  f"(mean over seeds, worst in brackets)\n")
+            print(
+                f"\n### {method}, {world} world: {args.steps} steps, seeds {args.seeds} "
+                f"(mean over seeds, worst in brackets)\n"
+            )
             print(table(sel))
     filtered = [r for r in rows if r["safety"] != "off"]
     if filtered:

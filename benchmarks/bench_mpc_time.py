@@ -37,12 +37,17 @@ def run(n, mode, pol, steps, seed, world):
     res = rollout(env, pol, steps=steps, seed=seed, on_step=lambda t, r: times.append(env.last_filter_time))
     env.close()
     t = np.asarray(times)
-    return {"n_agents": n, "mode": mode, "steps": res.steps, "policy_ms_per_step": res.policy_ms_per_step,
-            "filter_ms_per_step_median": float(np.median(t) * 1e3),
-            "controller_ms_per_agent": (res.policy_ms_per_step + float(np.median(t) * 1e3)) / n,
-            "filter_us_per_agent_per_step": (t * 1e6 / n).tolist(),
-            "mpc_icbf_triggers": res.metrics["mpc_icbf_triggers"],
-            "collision_avoidance_pct": res.metrics["collision_avoidance_pct"]}
+    return {
+        "n_agents": n,
+        "mode": mode,
+        "steps": res.steps,
+        "policy_ms_per_step": res.policy_ms_per_step,
+        "filter_ms_per_step_median": float(np.median(t) * 1e3),
+        "controller_ms_per_agent": (res.policy_ms_per_step + float(np.median(t) * 1e3)) / n,
+        "filter_us_per_agent_per_step": (t * 1e6 / n).tolist(),
+        "mpc_icbf_triggers": res.metrics["mpc_icbf_triggers"],
+        "collision_avoidance_pct": res.metrics["collision_avoidance_pct"],
+    }
 
 
 def main(argv=None) -> int:
@@ -68,13 +73,17 @@ def main(argv=None) -> int:
     print("| n | mode | policy ms/step | filter ms/step | controller ms/agent | triggers | collision-free % |")
     print("|---:|---|---:|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['n_agents']} | {r['mode']} | {r['policy_ms_per_step']:.2f} | {r['filter_ms_per_step_median']:.2f} | "
-              f"{r['controller_ms_per_agent'] * 1e3:.1f} us | {r['mpc_icbf_triggers']} | {r['collision_avoidance_pct']:.1f} |")
+        print(
+            f"| {r['n_agents']} | {r['mode']} | {r['policy_ms_per_step']:.2f} | {r['filter_ms_per_step_median']:.2f} | "
+            f"{r['controller_ms_per_agent'] * 1e3:.1f} us | {r['mpc_icbf_triggers']} | {r['collision_avoidance_pct']:.1f} |"
+        )
     for n in a.sizes:
         mi, nn = [next(r for r in rows if r["n_agents"] == n and r["mode"] == m) for m in ("mpc-icbf", "nn+mpc")]
-        print(f"n={n}: nn+mpc / mpc-icbf controller time per agent = "
-              f"{nn['controller_ms_per_agent'] / mi['controller_ms_per_agent']:.2f}x; filter alone "
-              f"{nn['filter_ms_per_step_median'] / mi['filter_ms_per_step_median']:.2f}x")
+        print(
+            f"n={n}: nn+mpc / mpc-icbf controller time per agent = "
+            f"{nn['controller_ms_per_agent'] / mi['controller_ms_per_agent']:.2f}x; filter alone "
+            f"{nn['filter_ms_per_step_median'] / mi['filter_ms_per_step_median']:.2f}x"
+        )
     atomic_write_json(a.out, {"config": vars(a), "machine": platform.platform(), "rows": rows})
     import io
 
@@ -86,8 +95,10 @@ def main(argv=None) -> int:
     fig, axes = plt.subplots(1, 1 + len(a.sizes), figsize=(4 * (1 + len(a.sizes)), 3.4))
     x = np.arange(len(a.sizes))
     for j, (mode, col) in enumerate((("nn+mpc", "tab:orange"), ("mpc-icbf", "tab:purple"))):
-        vals = [next(r for r in rows if r["n_agents"] == n and r["mode"] == mode)["controller_ms_per_agent"] * 1e3
-                for n in a.sizes]
+        vals = [
+            next(r for r in rows if r["n_agents"] == n and r["mode"] == mode)["controller_ms_per_agent"] * 1e3
+            for n in a.sizes
+        ]
         axes[0].bar(x + (j - 0.5) * 0.38, vals, 0.38, color=col, label="NN+MPC" if mode == "nn+mpc" else "MA-ICBF")
     axes[0].set_xticks(x, [str(n) for n in a.sizes])
     axes[0].set_xlabel("agents")
@@ -96,8 +107,13 @@ def main(argv=None) -> int:
     for ax, n in zip(axes[1:], a.sizes):
         for mode, col in (("nn+mpc", "tab:orange"), ("mpc-icbf", "tab:purple")):
             r = next(r for r in rows if r["n_agents"] == n and r["mode"] == mode)
-            ax.hist(r["filter_us_per_agent_per_step"], bins=30, alpha=0.6, color=col,
-                    label="NN+MPC" if mode == "nn+mpc" else "MA-ICBF")
+            ax.hist(
+                r["filter_us_per_agent_per_step"],
+                bins=30,
+                alpha=0.6,
+                color=col,
+                label="NN+MPC" if mode == "nn+mpc" else "MA-ICBF",
+            )
         ax.set_title(f"n = {n}: filter time per agent per step")
         ax.set_xlabel("us")
         ax.legend()

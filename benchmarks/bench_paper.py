@@ -39,12 +39,35 @@ from maicbf_env.learning.paper_pipeline import PaperConfig, PaperTriggerCounter
 from maicbf_env.runner import rollout
 
 HORIZON = 60
-PAPER_KEYS = ["collision_avoidance_pct", "n_collided_agent", "n_collided_wall", "input_violations", "paper_triggers",
-              "ours_triggers", "reach_rate", "deadlocks", "controller_us_per_agent"]
-ABLATION_KEYS = ["ours_triggers", "paper_triggers", "filter_modified", "filter_correction_sum", "reach_rate", "deadlocks",
-                 "collision_avoidance_pct", "input_violations"]
-MOMENTUM_KEYS = ["momentum_active", "eta_grad_median", "eta_grad_max", "deadlocks", "reach_rate",
-                 "collision_avoidance_pct"]
+PAPER_KEYS = [
+    "collision_avoidance_pct",
+    "n_collided_agent",
+    "n_collided_wall",
+    "input_violations",
+    "paper_triggers",
+    "ours_triggers",
+    "reach_rate",
+    "deadlocks",
+    "controller_us_per_agent",
+]
+ABLATION_KEYS = [
+    "ours_triggers",
+    "paper_triggers",
+    "filter_modified",
+    "filter_correction_sum",
+    "reach_rate",
+    "deadlocks",
+    "collision_avoidance_pct",
+    "input_violations",
+]
+MOMENTUM_KEYS = [
+    "momentum_active",
+    "eta_grad_median",
+    "eta_grad_max",
+    "deadlocks",
+    "reach_rate",
+    "collision_avoidance_pct",
+]
 
 
 def episode(n, world, policy, safety, seed, steps, options=None, env_extra=None):
@@ -70,21 +93,27 @@ def episode(n, world, policy, safety, seed, steps, options=None, env_extra=None)
     pol = policy if paper_mode else counter  # (the paper's pipeline counts its own triggers)
     grad_fn = getattr(policy, "momentum_gradient", None)
     if isinstance(safety, dict) and safety.get("momentum") == "paper" and grad_fn is not None:
+
         def momentum_gradient(obs=None):
             g = grad_fn(obs)
             hook["g"] = g
             return g
+
         counter.momentum_gradient = momentum_gradient  # found before __getattr__
     kw = {"n_agents": n, "world": world, "max_steps": steps, **(env_extra or {})}
     t0 = time.perf_counter()
     res = rollout(kw, pol, safety=safety, seed=seed, on_step=count, options=options)
     row = res.row()
-    row.update(paper_triggers=res.filter_counters.get("paper_triggers") if paper_mode else counter.triggers,
-               filter_modified=acc["modified"], filter_correction_sum=acc["correction"],
-               momentum_active=acc["momentum"], wall=time.perf_counter() - t0,
-               eta_grad_median=float(np.median(acc["grad"])) if acc["grad"] else None,
-               eta_grad_max=float(np.max(acc["grad"])) if acc["grad"] else None,
-               ours_triggers=row.get("mpc_icbf_triggers"))
+    row.update(
+        paper_triggers=res.filter_counters.get("paper_triggers") if paper_mode else counter.triggers,
+        filter_modified=acc["modified"],
+        filter_correction_sum=acc["correction"],
+        momentum_active=acc["momentum"],
+        wall=time.perf_counter() - t0,
+        eta_grad_median=float(np.median(acc["grad"])) if acc["grad"] else None,
+        eta_grad_max=float(np.max(acc["grad"])) if acc["grad"] else None,
+        ours_triggers=row.get("mpc_icbf_triggers"),
+    )
     return row
 
 
@@ -147,14 +176,18 @@ def part_paper(a, out):
         pol = controller(a, world)
         for n in a.n:
             for safety in a.modes:
-                for s in (a.seeds if n <= 256 else a.seeds[:a.big_seeds]):
+                for s in a.seeds if n <= 256 else a.seeds[: a.big_seeds]:
                     r = episode(n, world, pol, SAFETY.get(safety, safety), s, a.steps if n <= 256 else a.big_steps)
                     r.update(world=world, mode=safety)
                     rows.append(r)
                     atomic_write_json(Path(a.out), out)
                     print(f"  paper {world} n={n} {safety} s{s}: {r['wall']:.0f} s", file=sys.stderr, flush=True)
-    table(rows, ["world", "n_agents", "mode", "steps"], PAPER_KEYS,
-          f"The paper's pipeline, MA-ICBF m=16 (paper trigger horizon {HORIZON} steps = 3 s)")
+    table(
+        rows,
+        ["world", "n_agents", "mode", "steps"],
+        PAPER_KEYS,
+        f"The paper's pipeline, MA-ICBF m=16 (paper trigger horizon {HORIZON} steps = 3 s)",
+    )
 
 
 def part_ablation(a, out):
@@ -164,42 +197,66 @@ def part_ablation(a, out):
         for name, p in (("ma-icbf m=16", pol), ("output zeroed", zeroed(pol)), ("k(x)", "nominal")):
             for n in a.n[:1]:
                 for s in a.seeds:
-                    same = [q for q in out.get("paper", []) if name == "ma-icbf m=16" and q["world"] == world
-                            and q["n_agents"] == n and q["seed"] == s and q["steps"] == a.steps
-                            and q["mode"] == "mpc-icbf"]
+                    same = [
+                        q
+                        for q in out.get("paper", [])
+                        if name == "ma-icbf m=16"
+                        and q["world"] == world
+                        and q["n_agents"] == n
+                        and q["seed"] == s
+                        and q["steps"] == a.steps
+                        and q["mode"] == "mpc-icbf"
+                    ]
                     r = dict(same[0]) if same else episode(n, world, p, "mpc-icbf", s, a.steps)  # the paper part's run
                     r.update(world=world, method=name)
                     rows.append(r)
                     atomic_write_json(Path(a.out), out)
                     print(f"  ablation {world} n={n} {name} s{s}: {r['wall']:.0f} s", file=sys.stderr, flush=True)
-    table(rows, ["world", "n_agents", "method", "steps"], ABLATION_KEYS, "The network's work: ablation through the sound filter")
+    table(
+        rows,
+        ["world", "n_agents", "method", "steps"],
+        ABLATION_KEYS,
+        "The network's work: ablation through the sound filter",
+    )
 
 
 def part_momentum(a, out):
     rows = out.setdefault("momentum", [])
     pol = controller(a, "maze")
-    cases = [("swap", "empty", a.swap_n, {"scenario": "antipodal"}, a.swap_steps),
-             ("maze", "maze", a.n[0], None, a.steps)]
+    cases = [
+        ("swap", "empty", a.swap_n, {"scenario": "antipodal"}, a.swap_steps),
+        ("maze", "maze", a.n[0], None, a.steps),
+    ]
     for label, world, n, opts, steps in cases:
         for kind in ("paper", "geometric"):
-            for s in a.seeds[:a.momentum_seeds]:
+            for s in a.seeds[: a.momentum_seeds]:
                 r = episode(n, world, pol, {"mode": "mpc-icbf", "momentum": kind}, s, steps, options=opts)
                 r.update(case=label, momentum=kind)
                 rows.append(r)
                 atomic_write_json(Path(a.out), out)
                 print(f"  momentum {label} n={n} {kind} s{s}: {r['wall']:.0f} s", file=sys.stderr, flush=True)
-    table(rows, ["case", "n_agents", "momentum", "steps"], MOMENTUM_KEYS,
-          "Deadlock momentum: the paper's grad_x c(x; theta) from the m=16 network vs the geometric one")
+    table(
+        rows,
+        ["case", "n_agents", "momentum", "steps"],
+        MOMENTUM_KEYS,
+        "Deadlock momentum: the paper's grad_x c(x; theta) from the m=16 network vs the geometric one",
+    )
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--parts", nargs="+", choices=["paper", "ablation", "momentum"], default=["paper", "ablation",
-                                                                                             "momentum"])
+    p.add_argument(
+        "--parts", nargs="+", choices=["paper", "ablation", "momentum"], default=["paper", "ablation", "momentum"]
+    )
     p.add_argument("--worlds", nargs="+", default=["maze", "empty"])
     p.add_argument("--checkpoint", default=None, help="an ma-icbf checkpoint to measure (default: the shipped m=16)")
-    p.add_argument("--modes", nargs="+", choices=["paper", "paper[learned]", "paper+backstop", "mpc-icbf"],
-                   default=["paper", "paper+backstop", "mpc-icbf"], help="the paper part's safety layers")
+    p.add_argument(
+        "--modes",
+        nargs="+",
+        choices=["paper", "paper[learned]", "paper+backstop", "mpc-icbf"],
+        default=["paper", "paper+backstop", "mpc-icbf"],
+        help="the paper part's safety layers",
+    )
     p.add_argument("--n", type=int, nargs="+", default=[256, 1024])
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     p.add_argument("--steps", type=int, default=300)
@@ -220,7 +277,9 @@ def main(argv=None) -> int:
             for k in rows:
                 rows[k] += d.get(k, [])
         if rows["paper"]:
-            table(rows["paper"], ["world", "n_agents", "mode", "steps"], PAPER_KEYS, "The paper's pipeline, MA-ICBF m=16")
+            table(
+                rows["paper"], ["world", "n_agents", "mode", "steps"], PAPER_KEYS, "The paper's pipeline, MA-ICBF m=16"
+            )
         if rows["ablation"]:
             table(rows["ablation"], ["world", "n_agents", "method", "steps"], ABLATION_KEYS, "Ablation")
         if rows["momentum"]:

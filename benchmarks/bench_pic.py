@@ -26,8 +26,13 @@ from maicbf_env.runner import rollout
 ROOT = Path(__file__).resolve().parent.parent
 
 SUMMARY = [  # (row key, how the worst seed is taken)
-    ("collision_avoidance_pct", min), ("deadlocks", max), ("input_violations", max), ("reach_rate", min),
-    ("success_rate", min), ("controller_ms_per_step", max), ("controller_us_per_agent", max),
+    ("collision_avoidance_pct", min),
+    ("deadlocks", max),
+    ("input_violations", max),
+    ("reach_rate", min),
+    ("success_rate", min),
+    ("controller_ms_per_step", max),
+    ("controller_us_per_agent", max),
 ]
 
 
@@ -84,38 +89,58 @@ def main(argv=None) -> int:
             for safety in a.safety:
                 cell = []
                 for seed in a.seeds:
-                    res = rollout({"n_agents": n, "world": world, "max_steps": a.steps}, policy,
-                                  safety=None if safety == "off" else safety, seed=seed)
+                    res = rollout(
+                        {"n_agents": n, "world": world, "max_steps": a.steps},
+                        policy,
+                        safety=None if safety == "off" else safety,
+                        seed=seed,
+                    )
                     row = res.row()
                     row["world"] = world
                     rows.append(row)
                     cell.append(row)
-                    print(f"  {world} N={n} {safety} seed={seed}: CA {row['collision_avoidance_pct']:.1f}% "
-                          f"viol {row['input_violations']} reach {row['reach_rate']:.2f} "
-                          f"{row['controller_ms_per_step']:.2f} ms/step ({res.wall_s:.0f} s)", file=sys.stderr)
-                summary.append({"world": world, "n_agents": n, "safety": safety, "decision_ms": dec,
-                                **summarize(cell)})
-    head = ("| world | N | filter | collision avoidance % (worst) | deadlocks (worst) | input violations (worst) "
-            "| reach (worst) | success (worst) | controller ms/step | us/agent | decision ms |")
+                    print(
+                        f"  {world} N={n} {safety} seed={seed}: CA {row['collision_avoidance_pct']:.1f}% "
+                        f"viol {row['input_violations']} reach {row['reach_rate']:.2f} "
+                        f"{row['controller_ms_per_step']:.2f} ms/step ({res.wall_s:.0f} s)",
+                        file=sys.stderr,
+                    )
+                summary.append({"world": world, "n_agents": n, "safety": safety, "decision_ms": dec, **summarize(cell)})
+    head = (
+        "| world | N | filter | collision avoidance % (worst) | deadlocks (worst) | input violations (worst) "
+        "| reach (worst) | success (worst) | controller ms/step | us/agent | decision ms |"
+    )
     lines = [head, "|" + "---|" * 11]
     for s in summary:
-        lines.append(f"| {s['world']} | {s['n_agents']} | {s['safety']} | {s['collision_avoidance_pct']:.1f} "
-                     f"({s['worst_collision_avoidance_pct']:.1f}) | {s['deadlocks']:.1f} ({s['worst_deadlocks']:.0f}) "
-                     f"| {s['input_violations']:.1f} ({s['worst_input_violations']:.0f}) | {s['reach_rate']:.3f} "
-                     f"({s['worst_reach_rate']:.3f}) | {s['success_rate']:.3f} ({s['worst_success_rate']:.3f}) "
-                     f"| {s['controller_ms_per_step']:.2f} | {s['controller_us_per_agent']:.1f} "
-                     f"| {s['decision_ms']:.2f} |")
+        lines.append(
+            f"| {s['world']} | {s['n_agents']} | {s['safety']} | {s['collision_avoidance_pct']:.1f} "
+            f"({s['worst_collision_avoidance_pct']:.1f}) | {s['deadlocks']:.1f} ({s['worst_deadlocks']:.0f}) "
+            f"| {s['input_violations']:.1f} ({s['worst_input_violations']:.0f}) | {s['reach_rate']:.3f} "
+            f"({s['worst_reach_rate']:.3f}) | {s['success_rate']:.3f} ({s['worst_success_rate']:.3f}) "
+            f"| {s['controller_ms_per_step']:.2f} | {s['controller_us_per_agent']:.1f} "
+            f"| {s['decision_ms']:.2f} |"
+        )
     table = "\n".join(lines)
     print(table)
-    doc = {"benchmark": "PIC shipped checkpoints, unfiltered and with ICBFSafetyWrapper (mpc-icbf)",
-           "command": "python benchmarks/bench_pic.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-           "episode_steps": a.steps, "dt": 0.05, "seeds": a.seeds,
-           "timing": "controller = policy + filter, median wall time per step (rollout); PIC decides every "
-                     "10th step and holds it: decision_ms = median wall time of a deciding step (actor + "
-                     "velocity loop) for N agents, without the filter",
-           "machine": {"python": platform.python_version(), "platform": platform.platform(),
-                       "torch_threads": torch.get_num_threads()},
-           "wall_s": round(time.perf_counter() - t_all, 1), "summary": summary, "rows": rows, "table": table}
+    doc = {
+        "benchmark": "PIC shipped checkpoints, unfiltered and with ICBFSafetyWrapper (mpc-icbf)",
+        "command": "python benchmarks/bench_pic.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "episode_steps": a.steps,
+        "dt": 0.05,
+        "seeds": a.seeds,
+        "timing": "controller = policy + filter, median wall time per step (rollout); PIC decides every "
+        "10th step and holds it: decision_ms = median wall time of a deciding step (actor + "
+        "velocity loop) for N agents, without the filter",
+        "machine": {
+            "python": platform.python_version(),
+            "platform": platform.platform(),
+            "torch_threads": torch.get_num_threads(),
+        },
+        "wall_s": round(time.perf_counter() - t_all, 1),
+        "summary": summary,
+        "rows": rows,
+        "table": table,
+    }
     atomic_write_text(a.out, json.dumps(doc, indent=1, default=float))
     print(f"wrote {a.out}", file=sys.stderr)
     return 0

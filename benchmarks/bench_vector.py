@@ -119,8 +119,17 @@ def mappo_split(E: int, N: int, world: str, steps: int) -> None:
     from maicbf_env.learning.training import set_torch_threads
 
     set_torch_threads(2)
-    cfg = mappo.MAPPOConfig(n_agents=N, n_envs=E, world=world, episode_steps=steps, total_steps=E * steps,
-                            eval_every=10**12, eval_agents=N, eval_steps=10, eval_seeds=1)
+    cfg = mappo.MAPPOConfig(
+        n_agents=N,
+        n_envs=E,
+        world=world,
+        episode_steps=steps,
+        total_steps=E * steps,
+        eval_every=10**12,
+        eval_agents=N,
+        eval_steps=10,
+        eval_seeds=1,
+    )
     trainer = PPOTrainer("mappo", cfg, mappo.build, progress=False)
     with tempfile.TemporaryDirectory() as out:
         trainer.run(out)
@@ -130,9 +139,11 @@ def mappo_split(E: int, N: int, world: str, steps: int) -> None:
     env_s, net_s = float(row["collect_env_s"]), float(row["collect_net_s"])
     upd_s = float(row["update_s"])
     total = float(row["collect_s"]) + upd_s
-    print(f"MAPPO, one iteration of E = {E} x N = {N} x {steps} steps ({E * N * steps:,} agent-steps): "
-          f"env {env_s:.2f} s, networks in collection {net_s:.2f} s, PPO update {upd_s:.2f} s; "
-          f"networks {100 * (net_s + upd_s) / total:.0f} % of {total:.2f} s")
+    print(
+        f"MAPPO, one iteration of E = {E} x N = {N} x {steps} steps ({E * N * steps:,} agent-steps): "
+        f"env {env_s:.2f} s, networks in collection {net_s:.2f} s, PPO update {upd_s:.2f} s; "
+        f"networks {100 * (net_s + upd_s) / total:.0f} % of {total:.2f} s"
+    )
 
 
 if __name__ == "__main__":

@@ -39,10 +39,12 @@ def table(rows: list[dict]) -> str:
         if r.get("status", "ok") != "ok":
             continue
         groups[(r["method"], r["world"], int(r["n_agents"]), r["filter"], r["steps"])].append(r)
-    out = ["| method | world | N | filter | steps | seeds | collision avoidance % (mean / worst) | deadlocks "
-           "(mean / worst) | input-violating agents (mean / worst) | reach (mean / worst) | success (mean / worst) "
-           "| controller ms/step | us/agent/step | episode wall s |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    out = [
+        "| method | world | N | filter | steps | seeds | collision avoidance % (mean / worst) | deadlocks "
+        "(mean / worst) | input-violating agents (mean / worst) | reach (mean / worst) | success (mean / worst) "
+        "| controller ms/step | us/agent/step | episode wall s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     key = lambda k: (ORDER.get(k[0].split("[")[0], 9), k[0], k[1], k[2], k[3] != "off", k[4])  # noqa: E731
     for k in sorted(groups, key=key):
         rs = groups[k]
@@ -51,9 +53,11 @@ def table(rows: list[dict]) -> str:
         ms = mean(_f(r, "controller_ms_per_step") for r in rs)
         us = mean(_f(r, "controller_us_per_agent") for r in rs)
         wall = mean(_f(r, "cell_wall_s") for r in rs)
-        out.append(f"| {k[0]} | {k[1]} | {k[2]} | {k[3]} | {k[4]} | {len(rs)} | {mean(ca):.1f} / {min(ca):.1f} | "
-                   f"{mean(dl):.1f} / {max(dl):.0f} | {mean(iv):.1f} / {max(iv):.0f} | {mean(re):.3f} / {min(re):.3f} | "
-                   f"{mean(su):.3f} / {min(su):.3f} | {ms:.1f} | {us:.0f} | {wall:.0f} |")
+        out.append(
+            f"| {k[0]} | {k[1]} | {k[2]} | {k[3]} | {k[4]} | {len(rs)} | {mean(ca):.1f} / {min(ca):.1f} | "
+            f"{mean(dl):.1f} / {max(dl):.0f} | {mean(iv):.1f} / {max(iv):.0f} | {mean(re):.3f} / {min(re):.3f} | "
+            f"{mean(su):.3f} / {min(su):.3f} | {ms:.1f} | {us:.0f} | {wall:.0f} |"
+        )
     return "\n".join(out)
 
 
@@ -68,10 +72,12 @@ def cost_table(rows: list[dict]) -> str:
     for r in rows:
         if r.get("status", "ok") == "ok":
             groups[(r["method"], int(r["n_agents"]), r["filter"])].append(r)
-    out = ["| method | N | episodes (off / on) | steps | controller ms/step off / on | us/agent/step off / on | "
-           "wall ms per episode step off / on | episode wall s off / on | default episode (steps) | "
-           "full-length episode at this rate, off / on |",
-           "|---|---|---|---|---|---|---|---|---|---|"]
+    out = [
+        "| method | N | episodes (off / on) | steps | controller ms/step off / on | us/agent/step off / on | "
+        "wall ms per episode step off / on | episode wall s off / on | default episode (steps) | "
+        "full-length episode at this rate, off / on |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     keys = sorted({(m, n) for m, n, _ in groups}, key=lambda k: (ORDER.get(k[0].split("[")[0], 9), k[0], k[1]))
     for m, n in keys:
         off, on = groups.get((m, n, "off"), []), groups.get((m, n, "on"), [])
@@ -85,9 +91,11 @@ def cost_table(rows: list[dict]) -> str:
         full = default_steps(n)
         proj = [p * full for p in per]
         fmt = lambda s: f"{s / 60:.0f} min" if s >= 120 else f"{s:.0f} s"  # noqa: E731
-        out.append(f"| {m} | {n} | {len(off)} / {len(on)} | {'/'.join(map(str, steps))} | {ms[0]:.1f} / {ms[1]:.1f} | "
-                   f"{us[0]:.0f} / {us[1]:.0f} | {1e3 * per[0]:.0f} / {1e3 * per[1]:.0f} | {wall[0]:.0f} / {wall[1]:.0f} | "
-                   f"{full} | {fmt(proj[0])} / {fmt(proj[1])} |")
+        out.append(
+            f"| {m} | {n} | {len(off)} / {len(on)} | {'/'.join(map(str, steps))} | {ms[0]:.1f} / {ms[1]:.1f} | "
+            f"{us[0]:.0f} / {us[1]:.0f} | {1e3 * per[0]:.0f} / {1e3 * per[1]:.0f} | {wall[0]:.0f} / {wall[1]:.0f} | "
+            f"{full} | {fmt(proj[0])} / {fmt(proj[1])} |"
+        )
     return "\n".join(out)
 
 

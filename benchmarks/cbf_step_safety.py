@@ -60,8 +60,9 @@ def run(spec: str, world: str, n: int, steps: int, seed: int, at: list[int], saf
         safe_step_agent.append(1.0 - ca.mean())
         safe_step_all.append(1.0 - (ca | cw).mean())
         if (t + 1) % every == 0:
-            series.append([t + 1, 100.0 * (1.0 - ever.mean()), 100.0 * float(np.mean(safe_step_agent)),
-                           int(ever_viol.sum())])
+            series.append(
+                [t + 1, 100.0 * (1.0 - ever.mean()), 100.0 * float(np.mean(safe_step_agent)), int(ever_viol.sum())]
+            )
         if t + 1 in at:
             marks[t + 1] = {
                 "steps": t + 1,
@@ -73,17 +74,35 @@ def run(spec: str, world: str, n: int, steps: int, seed: int, at: list[int], saf
             }
 
     t0 = time.perf_counter()
-    res = rollout(env, pol, safety=safety, steps=steps, seed=seed, on_step=on_step, progress=True,
-                  label=f"{spec} {world} N={n} seed {seed}")
+    res = rollout(
+        env,
+        pol,
+        safety=safety,
+        steps=steps,
+        seed=seed,
+        on_step=on_step,
+        progress=True,
+        label=f"{spec} {world} N={n} seed {seed}",
+    )
     m = res.metrics
     # the hook and the episode metrics must agree on the full length (same flags, no second check)
     assert abs(m["collision_avoidance_pct"] - 100.0 * (1.0 - ever.mean())) < 1e-9
-    return {"method": spec, "world": world, "n_agents": n, "seed": seed, "filter": "on" if safety else "off",
-            "episode_steps": res.steps, "wall_s": time.perf_counter() - t0,
-            "controller_ms_per_step": res.controller_ms_per_step,
-            "controller_us_per_agent_step": 1e3 * res.controller_ms_per_step / n,
-            "reach_rate": m["reach_rate"], "success_rate": m["success_rate"], "deadlocks": m["deadlocks"],
-            "at": [marks[k] for k in sorted(marks)], "series": series}
+    return {
+        "method": spec,
+        "world": world,
+        "n_agents": n,
+        "seed": seed,
+        "filter": "on" if safety else "off",
+        "episode_steps": res.steps,
+        "wall_s": time.perf_counter() - t0,
+        "controller_ms_per_step": res.controller_ms_per_step,
+        "controller_us_per_agent_step": 1e3 * res.controller_ms_per_step / n,
+        "reach_rate": m["reach_rate"],
+        "success_rate": m["success_rate"],
+        "deadlocks": m["deadlocks"],
+        "at": [marks[k] for k in sorted(marks)],
+        "series": series,
+    }
 
 
 def plot(jsonl: Path, png: Path) -> None:
@@ -144,11 +163,17 @@ def main(argv=None) -> int:
             with a.out.open("a") as f:
                 f.write(json.dumps(row) + "\n")
             for mk in row["at"]:
-                print(f"{spec:>24} seed {seed} t={mk['steps']:>5}: CA(never) {mk['ca_never_collided_pct']:6.2f} %  "
-                      f"MA-CBF safety ratio {mk['macbf_mean_safety_ratio_pct']:6.2f} %  "
-                      f"violators {mk['input_violators']}", flush=True)
-            print(f"{spec} seed {seed}: {row['wall_s']:.0f} s wall, {row['controller_ms_per_step']:.1f} ms/step",
-                  file=sys.stderr, flush=True)
+                print(
+                    f"{spec:>24} seed {seed} t={mk['steps']:>5}: CA(never) {mk['ca_never_collided_pct']:6.2f} %  "
+                    f"MA-CBF safety ratio {mk['macbf_mean_safety_ratio_pct']:6.2f} %  "
+                    f"violators {mk['input_violators']}",
+                    flush=True,
+                )
+            print(
+                f"{spec} seed {seed}: {row['wall_s']:.0f} s wall, {row['controller_ms_per_step']:.1f} ms/step",
+                file=sys.stderr,
+                flush=True,
+            )
     return 0
 
 

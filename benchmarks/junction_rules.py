@@ -3,6 +3,7 @@ junction rules: one episode per (rules, world seed), momentum on, 4,000 steps (d
 
     python benchmarks/junction_rules.py [--world-seeds 0 1 2] [--rules lanes layers ...]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -30,12 +31,24 @@ def main(argv=None) -> int:
         pk, fk = RULES[name]
         for ws in a.world_seeds:
             starts, goals = junction_case(ws)
-            r = liveness_episode("maze", len(starts), True, seed=0, steps=a.steps, policy_kwargs=pk, filter_kwargs=fk,
-                         progress=False, env_overrides={"world_seed": ws}, options={"starts": starts, "goals": goals})
-            print(f"{name:18s} world_seed={ws} reached {round(r['reach_rate'] * len(starts))}/{len(starts)} "
-                  f"deadlocks {r['deadlocks']} all at {r['all_reached_at']} collided {r['n_collided']} "
-                  f"violations {r['input_violations']} min dist {r['min_agent_distance']:.3f} ({r['wall_s']:.0f} s)",
-                  flush=True)
+            r = liveness_episode(
+                "maze",
+                len(starts),
+                True,
+                seed=0,
+                steps=a.steps,
+                policy_kwargs=pk,
+                filter_kwargs=fk,
+                progress=False,
+                env_overrides={"world_seed": ws},
+                options={"starts": starts, "goals": goals},
+            )
+            print(
+                f"{name:18s} world_seed={ws} reached {round(r['reach_rate'] * len(starts))}/{len(starts)} "
+                f"deadlocks {r['deadlocks']} all at {r['all_reached_at']} collided {r['n_collided']} "
+                f"violations {r['input_violations']} min dist {r['min_agent_distance']:.3f} ({r['wall_s']:.0f} s)",
+                flush=True,
+            )
     return 0
 
 

@@ -41,8 +41,16 @@ from maicbf_env.runner import rollout
 
 
 HELD_OUT = (5000, 5001, 5002, 5003, 5004)  # not a training-episode, training-evaluation or grid seed
-METRICS = ("env_return", "collision_avoidance_pct", "reach_rate", "input_violations", "deadlocks",
-           "residual_mean", "residual_p95", "residual_share")
+METRICS = (
+    "env_return",
+    "collision_avoidance_pct",
+    "reach_rate",
+    "input_violations",
+    "deadlocks",
+    "residual_mean",
+    "residual_p95",
+    "residual_share",
+)
 LOWER_IS_WORSE = {"env_return", "collision_avoidance_pct", "reach_rate"}  # the worst seed: min; else max
 
 
@@ -71,16 +79,22 @@ def episode(policy, world: str, n: int, seed: int, steps: int) -> dict:
     env = maicbf_env.parallel_env(n_agents=n, world=world)
     probe = ResidualProbe(policy, env)
     ret = [0.0]
-    res = rollout(env, probe, seed=seed, steps=steps,
-                  on_step=lambda t, r: ret.__setitem__(0, ret[0] + float(np.mean(r.reward))))
+    res = rollout(
+        env, probe, seed=seed, steps=steps, on_step=lambda t, r: ret.__setitem__(0, ret[0] + float(np.mean(r.reward)))
+    )
     env.close()
     dev = np.concatenate(probe.dev)  # (steps * n, m)
     m = res.metrics
-    return {"env_return": ret[0], "collision_avoidance_pct": float(m["collision_avoidance_pct"]),
-            "reach_rate": float(m["reach_rate"]), "input_violations": float(m["input_violations"]),
-            "deadlocks": float(m["deadlocks"]), "residual_mean": float(dev.mean()),
-            "residual_p95": float(np.percentile(dev, 95)),
-            "residual_share": float((dev.max(axis=1) > 0.05).mean())}
+    return {
+        "env_return": ret[0],
+        "collision_avoidance_pct": float(m["collision_avoidance_pct"]),
+        "reach_rate": float(m["reach_rate"]),
+        "input_violations": float(m["input_violations"]),
+        "deadlocks": float(m["deadlocks"]),
+        "residual_mean": float(dev.mean()),
+        "residual_p95": float(np.percentile(dev, 95)),
+        "residual_share": float((dev.max(axis=1) > 0.05).mean()),
+    }
 
 
 def summarize(rows: list[dict]) -> dict:
@@ -118,15 +132,19 @@ def plot(result: dict, path: str) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     for world in sorted({c["world"] for c in result["cells"]}):
         cands = [c for c in result["cells"] if c["world"] == world and c["path"]]
-        steps = [json.loads(Path(c["path"]).with_suffix(".json").read_text())["extra"].get("actor_from_step", 0)
-                 for c in cands]
+        steps = [
+            json.loads(Path(c["path"]).with_suffix(".json").read_text())["extra"].get("actor_from_step", 0)
+            for c in cands
+        ]
         order = np.argsort(steps)
         nom = [c for c in result["cells"] if c["world"] == world and c["method"] == "nominal"]
-        for ax, key, title in ((axes[0], "env_return", "held-out env return / agent"),
-                               (axes[1], "collision_avoidance_pct", "held-out collision avoidance %")):
+        for ax, key, title in (
+            (axes[0], "env_return", "held-out env return / agent"),
+            (axes[1], "collision_avoidance_pct", "held-out collision avoidance %"),
+        ):
             for n in result["agents"]:
                 ys = [cands[i]["per_n"][str(n)]["summary"][key] for i in order]
-                line, = ax.plot(np.array(steps)[order], ys, "o-", label=f"{world} N={n}")
+                (line,) = ax.plot(np.array(steps)[order], ys, "o-", label=f"{world} N={n}")
                 if nom:
                     ax.axhline(nom[0]["per_n"][str(n)]["summary"][key], color=line.get_color(), ls="--", lw=1)
             ax.set_xlabel("training env steps of the snapshot")
@@ -145,9 +163,13 @@ def main(argv=None) -> int:
     p.add_argument("--agents", type=int, nargs="+", default=[8, 32, 64])
     p.add_argument("--seeds", type=int, nargs="+", default=list(HELD_OUT))
     p.add_argument("--steps", type=int, default=600)
-    p.add_argument("--min-step", type=int, default=-1,
-                   help="candidates trained for fewer env steps are measured but not selected (e.g. PIC's "
-                        "actor before its first update)")
+    p.add_argument(
+        "--min-step",
+        type=int,
+        default=-1,
+        help="candidates trained for fewer env steps are measured but not selected (e.g. PIC's "
+        "actor before its first update)",
+    )
     p.add_argument("--no-nominal", action="store_true", help="skip the k(x) reference rows")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default="benchmarks/results/marl_contribution.json")
@@ -168,8 +190,14 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(a.threads)
     t_start = time.perf_counter()
-    result = {"command": "python benchmarks/marl_contribution.py " + " ".join(sys.argv[1:] if argv is None else argv),
-              "agents": a.agents, "seeds": a.seeds, "steps": a.steps, "machine": platform.node(), "cells": []}
+    result = {
+        "command": "python benchmarks/marl_contribution.py " + " ".join(sys.argv[1:] if argv is None else argv),
+        "agents": a.agents,
+        "seeds": a.seeds,
+        "steps": a.steps,
+        "machine": platform.node(),
+        "cells": [],
+    }
     for world in worlds:
         rows_md = []
         entries = [] if a.no_nominal else [("k(x) (nominal)", "nominal", None)]
@@ -193,26 +221,41 @@ def main(argv=None) -> int:
                 eps = [episode(policy, world, n, s, a.steps) for s in a.seeds]
                 per_n[n] = {"summary": summarize(eps), "episodes": eps}
             overall = float(np.mean([per_n[n]["summary"]["env_return"] for n in a.agents]))
-            result["cells"].append({"world": world, "label": label, "method": method, "path": path,
-                                    "mean_env_return": overall, "per_n": {str(k): v for k, v in per_n.items()}})
+            result["cells"].append(
+                {
+                    "world": world,
+                    "label": label,
+                    "method": method,
+                    "path": path,
+                    "mean_env_return": overall,
+                    "per_n": {str(k): v for k, v in per_n.items()},
+                }
+            )
             for n in a.agents:
                 s = per_n[n]["summary"]
-                rows_md.append(f"| {label} | {n} | {s['env_return']:.1f} ({s['worst_env_return']:.1f}) | "
-                               f"{s['collision_avoidance_pct']:.1f} ({s['worst_collision_avoidance_pct']:.1f}) | "
-                               f"{s['reach_rate']:.3f} ({s['worst_reach_rate']:.3f}) | "
-                               f"{s['input_violations']:.1f} ({s['worst_input_violations']:.0f}) | "
-                               f"{s['deadlocks']:.1f} ({s['worst_deadlocks']:.0f}) | "
-                               f"{s['residual_mean']:.4f} | {s['residual_p95']:.4f} | {100 * s['residual_share']:.1f} |")
+                rows_md.append(
+                    f"| {label} | {n} | {s['env_return']:.1f} ({s['worst_env_return']:.1f}) | "
+                    f"{s['collision_avoidance_pct']:.1f} ({s['worst_collision_avoidance_pct']:.1f}) | "
+                    f"{s['reach_rate']:.3f} ({s['worst_reach_rate']:.3f}) | "
+                    f"{s['input_violations']:.1f} ({s['worst_input_violations']:.0f}) | "
+                    f"{s['deadlocks']:.1f} ({s['worst_deadlocks']:.0f}) | "
+                    f"{s['residual_mean']:.4f} | {s['residual_p95']:.4f} | {100 * s['residual_share']:.1f} |"
+                )
             print(f"{world} {label}: mean held-out env return {overall:.2f}", file=sys.stderr, flush=True)
         cands = [c for c in result["cells"] if c["world"] == world and c["method"] != "nominal"]
         eligible = [c for c in cands if _step(c) >= a.min_step]
         if len(methods) == 1 and eligible:  # a choice among one method's checkpoints
             best = max(eligible, key=lambda c: c["mean_env_return"])
-            result.setdefault("selected", {})[world] = {"label": best["label"], "path": best["path"],
-                                                         "mean_env_return": best["mean_env_return"]}
+            result.setdefault("selected", {})[world] = {
+                "label": best["label"],
+                "path": best["path"],
+                "mean_env_return": best["mean_env_return"],
+            }
         print(f"\n#### {world}: {a.steps} steps, unfiltered, held-out seeds {a.seeds} (mean (worst) over seeds)\n")
-        print("| policy | N | env return / agent | collision avoidance % | reach | input violations | deadlocks "
-              "| mean abs(u - k(x)) / limit | p95 | agent-steps > 5 % off k(x) (%) |")
+        print(
+            "| policy | N | env return / agent | collision avoidance % | reach | input violations | deadlocks "
+            "| mean abs(u - k(x)) / limit | p95 | agent-steps > 5 % off k(x) (%) |"
+        )
         print("|---|---|---|---|---|---|---|---|---|---|")
         print("\n".join(rows_md))
         if len(methods) == 1 and eligible:

@@ -74,41 +74,76 @@ def evaluate(pol, world: str, n_agents: int, seeds: list[int], steps: int | None
     u = pol.act(np.stack([obs[a] for a in env.possible_agents]))
     mean_abs_u.append(float(np.mean(np.abs(u) / lim)))
     rows = [r.metrics for r in results]
-    per_seed = [{"seed": s, "reach_rate": r["reach_rate"], "collision_avoidance_pct": r["collision_avoidance_pct"],
-                 "input_violations": r["input_violations"], "deadlocks": r["deadlocks"],
-                 "n_collided_agent": r["n_collided_agent"], "n_collided_wall": r["n_collided_wall"],
-                 "success_rate": r["success_rate"], "steps": r["steps"], "return": float(returns[k])}
-                for k, (s, r) in enumerate(zip(seeds, rows))]
+    per_seed = [
+        {
+            "seed": s,
+            "reach_rate": r["reach_rate"],
+            "collision_avoidance_pct": r["collision_avoidance_pct"],
+            "input_violations": r["input_violations"],
+            "deadlocks": r["deadlocks"],
+            "n_collided_agent": r["n_collided_agent"],
+            "n_collided_wall": r["n_collided_wall"],
+            "success_rate": r["success_rate"],
+            "steps": r["steps"],
+            "return": float(returns[k]),
+        }
+        for k, (s, r) in enumerate(zip(seeds, rows))
+    ]
     reach = np.array([p["reach_rate"] for p in per_seed])
     cav = np.array([p["collision_avoidance_pct"] for p in per_seed])
     viol = np.array([p["input_violations"] for p in per_seed]) / n_agents
-    return {"n_agents": n_agents, "world": world, "seeds": seeds, "steps": rows[0]["steps"],
-            "reach_mean": float(reach.mean()), "reach_worst": float(reach.min()),
-            "collision_avoidance_pct_mean": float(cav.mean()), "collision_avoidance_pct_worst": float(cav.min()),
-            "input_violation_agents_pct_mean": float(100 * viol.mean()),
-            "input_violation_agents_pct_worst": float(100 * viol.max()),
-            "success_mean": float(np.mean([p["success_rate"] for p in per_seed])),
-            "collided_with_agent_pct_mean": float(100 * np.mean([p["n_collided_agent"] for p in per_seed]) / n_agents),
-            "collided_with_wall_pct_mean": float(100 * np.mean([p["n_collided_wall"] for p in per_seed]) / n_agents),
-            "return_mean": float(returns.mean()), "first_step_mean_abs_u_over_limit": mean_abs_u[0],
-            "wall_s": round(wall, 1), "per_seed": per_seed}
+    return {
+        "n_agents": n_agents,
+        "world": world,
+        "seeds": seeds,
+        "steps": rows[0]["steps"],
+        "reach_mean": float(reach.mean()),
+        "reach_worst": float(reach.min()),
+        "collision_avoidance_pct_mean": float(cav.mean()),
+        "collision_avoidance_pct_worst": float(cav.min()),
+        "input_violation_agents_pct_mean": float(100 * viol.mean()),
+        "input_violation_agents_pct_worst": float(100 * viol.max()),
+        "success_mean": float(np.mean([p["success_rate"] for p in per_seed])),
+        "collided_with_agent_pct_mean": float(100 * np.mean([p["n_collided_agent"] for p in per_seed]) / n_agents),
+        "collided_with_wall_pct_mean": float(100 * np.mean([p["n_collided_wall"] for p in per_seed]) / n_agents),
+        "return_mean": float(returns.mean()),
+        "first_step_mean_abs_u_over_limit": mean_abs_u[0],
+        "wall_s": round(wall, 1),
+        "per_seed": per_seed,
+    }
 
 
 def select(method: str, run: Path, world: str, n_agents: int) -> dict:
-    cands = sorted(run.glob("iter_*.pt")) + sorted(run.glob("snap_*.pt")) + [p for p in (run / "best.pt", run / "final.pt") if p.is_file()]
+    cands = (
+        sorted(run.glob("iter_*.pt"))
+        + sorted(run.glob("snap_*.pt"))
+        + [p for p in (run / "best.pt", run / "final.pt") if p.is_file()]
+    )
     if not (run / "final.pt").is_file() and (run / "last.pt").is_file():
         cands.append(run / "last.pt")  # a run stopped before its end: its latest iteration
     rows = []
     for c in cands:
         ev = evaluate(_policy(method, c), world, n_agents, SELECT_SEEDS)
-        rows.append({"candidate": str(c), "reach_mean": ev["reach_mean"], "return_mean": ev["return_mean"],
-                     "collision_avoidance_pct_mean": ev["collision_avoidance_pct_mean"]})
-        print(f"{c.name:20s} reach {ev['reach_mean']:.3f}  return {ev['return_mean']:9.2f}  "
-              f"CA {ev['collision_avoidance_pct_mean']:.1f}%", flush=True)
+        rows.append(
+            {
+                "candidate": str(c),
+                "reach_mean": ev["reach_mean"],
+                "return_mean": ev["return_mean"],
+                "collision_avoidance_pct_mean": ev["collision_avoidance_pct_mean"],
+            }
+        )
+        print(
+            f"{c.name:20s} reach {ev['reach_mean']:.3f}  return {ev['return_mean']:9.2f}  "
+            f"CA {ev['collision_avoidance_pct_mean']:.1f}%",
+            flush=True,
+        )
     best = max(rows, key=lambda r: (r["reach_mean"], r["return_mean"]))
-    return {"rule": "highest mean reach rate on seeds 5000-5004 (N = %d, %s, unfiltered, default episode length); "
-                    "ties: the higher mean env return" % (n_agents, world),
-            "selected": best["candidate"], "candidates": rows}
+    return {
+        "rule": "highest mean reach rate on seeds 5000-5004 (N = %d, %s, unfiltered, default episode length); "
+        "ties: the higher mean env return" % (n_agents, world),
+        "selected": best["candidate"],
+        "candidates": rows,
+    }
 
 
 def measure(method: str, path: Path, world: str, n_agents: int) -> dict:
@@ -116,10 +151,12 @@ def measure(method: str, path: Path, world: str, n_agents: int) -> dict:
     for key, zero in (("trained", False), ("last_layer_zeroed", True)):
         ev = evaluate(_policy(method, path, zero), world, n_agents, MEASURE_SEEDS)
         out[key] = ev
-        print(f"{key:18s} reach {ev['reach_mean']:.3f} (worst {ev['reach_worst']:.3f})  CA "
-              f"{ev['collision_avoidance_pct_mean']:.1f}% (worst {ev['collision_avoidance_pct_worst']:.1f})  "
-              f"violating agents {ev['input_violation_agents_pct_mean']:.1f}%  return {ev['return_mean']:.1f}",
-              flush=True)
+        print(
+            f"{key:18s} reach {ev['reach_mean']:.3f} (worst {ev['reach_worst']:.3f})  CA "
+            f"{ev['collision_avoidance_pct_mean']:.1f}% (worst {ev['collision_avoidance_pct_worst']:.1f})  "
+            f"violating agents {ev['input_violation_agents_pct_mean']:.1f}%  return {ev['return_mean']:.1f}",
+            flush=True,
+        )
     return out
 
 
@@ -130,10 +167,12 @@ def grid(method: str, path: Path, world: str, agents: list[int]) -> dict:
         ev = evaluate(_policy(method, path), world, n, MEASURE_SEEDS[:5])
         ev.pop("per_seed")
         out["rows"].append(ev)
-        print(f"N={n:3d}  reach {ev['reach_mean']:.3f} (worst {ev['reach_worst']:.3f})  CA "
-              f"{ev['collision_avoidance_pct_mean']:.1f}% (agent {ev['collided_with_agent_pct_mean']:.1f}%, wall "
-              f"{ev['collided_with_wall_pct_mean']:.1f}%)  violating agents {ev['input_violation_agents_pct_mean']:.1f}%",
-              flush=True)
+        print(
+            f"N={n:3d}  reach {ev['reach_mean']:.3f} (worst {ev['reach_worst']:.3f})  CA "
+            f"{ev['collision_avoidance_pct_mean']:.1f}% (agent {ev['collided_with_agent_pct_mean']:.1f}%, wall "
+            f"{ev['collided_with_wall_pct_mean']:.1f}%)  violating agents {ev['input_violation_agents_pct_mean']:.1f}%",
+            flush=True,
+        )
     return out
 
 

@@ -50,8 +50,10 @@ def main(argv=None) -> int:
     worlds = sorted({k[0] for k in by})
     methods = [m for m in ("mappo", "pic", "informarl", "nominal") if any(k[1] == m for k in by)]
     seeds = sorted({int(r["seed"]) for r in rows})
-    print(f"{len(rows)} episodes ok, {failed} failed; seeds {seeds}; "
-          f"episode steps {sorted({int(r['steps']) for r in rows})}\n")
+    print(
+        f"{len(rows)} episodes ok, {failed} failed; seeds {seeds}; "
+        f"episode steps {sorted({int(r['steps']) for r in rows})}\n"
+    )
     for world in worlds:
         ns = sorted({k[2] for k in by if k[0] == world})
         for method in methods:
@@ -80,7 +82,8 @@ def main(argv=None) -> int:
                         out.append("-")
                         continue
                     d = np.mean([float(r["collision_avoidance_pct"]) for r in rm]) - np.mean(
-                        [float(r["collision_avoidance_pct"]) for r in rk])
+                        [float(r["collision_avoidance_pct"]) for r in rk]
+                    )
                     out.append(f"{d:+.1f}")
                 print(f"| {method} | " + " | ".join(out) + " |")
             print()
@@ -103,8 +106,10 @@ def main(argv=None) -> int:
     on = sum(1 for r in rows if r["filter"] == "on")
     print(f"filtered episodes: {on}; with any collision or input violation: {len(bad)}")
     for r in bad:
-        print(f"  UNSAFE: {r['method']} {r['world']} N={r['n_agents']} seed {r['seed']}: "
-              f"{r['n_collided']} collided, {r['input_violations']} violations")
+        print(
+            f"  UNSAFE: {r['method']} {r['world']} N={r['n_agents']} seed {r['seed']}: "
+            f"{r['n_collided']} collided, {r['input_violations']} violations"
+        )
     return 1 if bad else 0
 
 

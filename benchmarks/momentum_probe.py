@@ -44,11 +44,31 @@ def main(argv=None) -> int:
         opts = {"scenario": scen} if scen != "random" else None
         r = rollout(env, pol, safety={"mode": "mpc-icbf", "momentum": kind}, seed=0, options=opts, on_step=cb)
         ga = np.array(acc["gall"])
-        print(kind, n, world, scen, "steps", r.steps, "reach", round(r.metrics["reach_rate"], 3),
-              "dl", r.metrics["deadlocks"], "trig", r.metrics["mpc_icbf_triggers"], "modified", acc["mod"],
-              "slow&far", acc["slow"], "slow&far&modified", acc["slowmod"], "momentum_active", acc["active"],
-              "eta|grad c| median %.2e p99 %.2e max %.2e" % (np.median(ga), np.percentile(ga, 99), ga.max()),
-              "%.0fs" % (time.time() - t0), flush=True)
+        print(
+            kind,
+            n,
+            world,
+            scen,
+            "steps",
+            r.steps,
+            "reach",
+            round(r.metrics["reach_rate"], 3),
+            "dl",
+            r.metrics["deadlocks"],
+            "trig",
+            r.metrics["mpc_icbf_triggers"],
+            "modified",
+            acc["mod"],
+            "slow&far",
+            acc["slow"],
+            "slow&far&modified",
+            acc["slowmod"],
+            "momentum_active",
+            acc["active"],
+            "eta|grad c| median %.2e p99 %.2e max %.2e" % (np.median(ga), np.percentile(ga, 99), ga.max()),
+            "%.0fs" % (time.time() - t0),
+            flush=True,
+        )
     return 0
 
 

@@ -53,11 +53,21 @@ def main(argv=None) -> int:
         ph = torch.as_tensor(phi, dtype=torch.float32)
         with torch.no_grad():
             if pol.convention.spread:  # the cruise altitude of the lowest, the middle and the highest goal
-                zs = [pol.convention.cruise_altitude(ph, goal_z=torch.full_like(ph, float(g))).numpy()
-                      for g in (band[0], 0.5 * (band[0] + band[1]), band[1])]
-                line, = ax.plot(np.degrees(phi), zs[1], lw=2, label=f"{Path(path).stem} ({pol.cfg.world}), middle goal")
-                ax.fill_between(np.degrees(phi), zs[0], zs[2], color=line.get_color(), alpha=0.2,
-                                label=f"{Path(path).stem}: lowest to highest goal")
+                zs = [
+                    pol.convention.cruise_altitude(ph, goal_z=torch.full_like(ph, float(g))).numpy()
+                    for g in (band[0], 0.5 * (band[0] + band[1]), band[1])
+                ]
+                (line,) = ax.plot(
+                    np.degrees(phi), zs[1], lw=2, label=f"{Path(path).stem} ({pol.cfg.world}), middle goal"
+                )
+                ax.fill_between(
+                    np.degrees(phi),
+                    zs[0],
+                    zs[2],
+                    color=line.get_color(),
+                    alpha=0.2,
+                    label=f"{Path(path).stem}: lowest to highest goal",
+                )
                 continue
             z = pol.convention.cruise_altitude(ph).numpy()
         ax.plot(np.degrees(phi), z, lw=2, label=f"{Path(path).stem} ({pol.cfg.world})")

@@ -39,8 +39,10 @@ def main(argv=None) -> int:
     col_key = "collision_rate" if "collision_rate" in rows[0] else "train_collided"
     x, y = _col(rows, ret_key)
     thirds = [float(np.mean(c)) for c in np.array_split(y, 3)]
-    print(f"{a.run}: {len(y)} rows, {int(x[-1])} env steps; mean {ret_key} over thirds: "
-          + " -> ".join(f"{t:.1f}" for t in thirds))
+    print(
+        f"{a.run}: {len(y)} rows, {int(x[-1])} env steps; mean {ret_key} over thirds: "
+        + " -> ".join(f"{t:.1f}" for t in thirds)
+    )
     ex, ey = _col(rows, "eval_return")
     if len(ey):
         print("eval_return: " + ", ".join(f"{int(s)}: {v:.1f}" for s, v in zip(ex, ey)))
@@ -56,7 +58,7 @@ def main(argv=None) -> int:
     w = max(1, min(a.window, len(y)))
     ma = np.convolve(y, np.ones(w) / w, mode="valid")
     ax[0].plot(x, y, alpha=0.3, label=f"{ret_key} (per log row)")
-    ax[0].plot(x[w - 1:], ma, lw=2, label=f"moving average ({w})")
+    ax[0].plot(x[w - 1 :], ma, lw=2, label=f"moving average ({w})")
     if len(ey):
         ax[0].plot(ex, ey, "o-", label=f"eval_return ({a.eval_steps} steps)")
     ax[0].set_title("return per agent (env reward)")
@@ -68,7 +70,7 @@ def main(argv=None) -> int:
     kx, ky = _col(rows, col_key)
     ax[2].plot(kx, ky, alpha=0.3)
     if len(ky) >= w:
-        ax[2].plot(kx[w - 1:], np.convolve(ky, np.ones(w) / w, mode="valid"), lw=2)
+        ax[2].plot(kx[w - 1 :], np.convolve(ky, np.ones(w) / w, mode="valid"), lw=2)
     ax[2].set_title(f"training {col_key}")
     for axis in ax:
         axis.set_xlabel("env steps")

@@ -88,10 +88,14 @@ def profile_filter(n: int, warmup: int, steps: int, top: int) -> None:
         prof.disable()
         sections.append(dict(f.last_timing))
         obs = env.step_array(u).obs
-    print(f"\nsafety filter (mpc-icbf, kernels={'numba' if f.use_kernels else 'numpy'}), N={n}, greedy proposals, "
-          f"{steps} steps at cruise speed:")
-    print("  sections, median ms under the profiler: "
-          + ", ".join(f"{k} {np.median([s[k] for s in sections]) * 1e3:.2f}" for k in sections[0]))
+    print(
+        f"\nsafety filter (mpc-icbf, kernels={'numba' if f.use_kernels else 'numpy'}), N={n}, greedy proposals, "
+        f"{steps} steps at cruise speed:"
+    )
+    print(
+        "  sections, median ms under the profiler: "
+        + ", ".join(f"{k} {np.median([s[k] for s in sections]) * 1e3:.2f}" for k in sections[0])
+    )
     print(_top(prof, steps, top))
 
 

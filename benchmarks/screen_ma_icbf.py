@@ -33,8 +33,12 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=600)
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
     p.add_argument("--worlds", nargs="+", choices=["maze", "empty", "paper_maze"], default=["maze", "empty"])
-    p.add_argument("--momentum-memory", type=int, default=0,
-                   help="the filter's momentum_memory (0, the default: a modification counts on its own step only)")
+    p.add_argument(
+        "--momentum-memory",
+        type=int,
+        default=0,
+        help="the filter's momentum_memory (0, the default: a modification counts on its own step only)",
+    )
     a = p.parse_args(argv)
     safety = "mpc-icbf" if a.momentum_memory == 0 else {"mode": "mpc-icbf", "momentum_memory": a.momentum_memory}
     torch.set_num_threads(1)

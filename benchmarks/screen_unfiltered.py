@@ -3,6 +3,7 @@ runs them with the wrapper .
 
     python benchmarks/screen_unfiltered.py --world empty --n 256 --seeds 0 1 2 --paths nominal maicbf_env/checkpoints/ma-icbf_maze_m64.pt
 """
+
 import argparse
 
 from maicbf_env.learning.ma_icbf import load_policy
@@ -19,5 +20,8 @@ for c in a.paths:
     pol = "nominal" if c == "nominal" else load_policy(path=c)
     for s in a.seeds:
         r = filter_episode(a.n, a.world, pol, None, s, a.steps)
-        print(f"{a.world} n={a.n} {c[-40:]:>40} s{s} unfiltered: ca {r['collision_avoidance_pct']:.2f} "
-              f"reach {r['reach_rate']:.3f} dl {r['deadlocks']} iv {r['input_violations']}", flush=True)
+        print(
+            f"{a.world} n={a.n} {c[-40:]:>40} s{s} unfiltered: ca {r['collision_avoidance_pct']:.2f} "
+            f"reach {r['reach_rate']:.3f} dl {r['deadlocks']} iv {r['input_violations']}",
+            flush=True,
+        )

@@ -59,8 +59,9 @@ def make_env(config: dict, seed: Optional[int] = None, device="cpu") -> EnvBase:
 class MAICBFSwarmTask(TaskClass):
     """A BenchMARL ``TaskClass`` for the maicbf_env swarm (one agent group ``"agent"``)."""
 
-    def get_env_fun(self, num_envs: int, continuous_actions: bool, seed: Optional[int],
-                    device) -> Callable[[], EnvBase]:
+    def get_env_fun(
+        self, num_envs: int, continuous_actions: bool, seed: Optional[int], device
+    ) -> Callable[[], EnvBase]:
         if not continuous_actions:
             raise ValueError("the maicbf_env swarm has continuous actions only")
         config = copy.deepcopy(self.config)
@@ -130,19 +131,30 @@ def actor_model(kind: str = "mlp"):
         import torch_geometric
         from benchmarl.models import GnnConfig, SequenceModelConfig
 
-        gnn = GnnConfig(topology="full", self_loops=False, gnn_class=torch_geometric.nn.conv.GraphConv,
-                        gnn_kwargs={"aggr": "add"})
+        gnn = GnnConfig(
+            topology="full", self_loops=False, gnn_class=torch_geometric.nn.conv.GraphConv, gnn_kwargs={"aggr": "add"}
+        )
         return SequenceModelConfig(model_configs=[mlp([32]), gnn, mlp([32])], intermediate_sizes=[32, 32])
     raise ValueError(f"model must be 'mlp' or 'gnn', got {kind!r}")
 
 
-def experiment(algorithm: str = "mappo", n_agents: int = 4, iters: int = 3, safety: bool = False,
-               seed: int = 0, max_steps: int = 50, frames_per_batch: int = 200, world: str = "empty",
-               save_folder: str | None = None, model: str = "mlp"):
+def experiment(
+    algorithm: str = "mappo",
+    n_agents: int = 4,
+    iters: int = 3,
+    safety: bool = False,
+    seed: int = 0,
+    max_steps: int = 50,
+    frames_per_batch: int = 200,
+    world: str = "empty",
+    save_folder: str | None = None,
+    model: str = "mlp",
+):
     """A tiny BenchMARL experiment on the swarm (CPU, no evaluation, CSV logger only); the critic is
     an MLP (MAPPO's on the global state)."""
     from benchmarl.algorithms import IppoConfig, MaddpgConfig, MappoConfig
     from benchmarl.experiment import Experiment, ExperimentConfig
+
     algorithms = {"mappo": MappoConfig, "ippo": IppoConfig, "maddpg": MaddpgConfig}
     if algorithm not in algorithms:
         raise ValueError(f"algorithm must be one of {sorted(algorithms)}, got {algorithm!r}")
@@ -167,10 +179,15 @@ def experiment(algorithm: str = "mappo", n_agents: int = 4, iters: int = 3, safe
     cfg.checkpoint_at_end = False
     if save_folder is not None:
         cfg.save_folder = save_folder
-    task = MAICBFSwarmTask("swarm", {"n_agents": n_agents, "world": world, "max_steps": max_steps,
-                                     _SAFETY_KEY: safety})
-    return Experiment(task=task, algorithm_config=algorithms[algorithm].get_from_yaml(),
-                      model_config=actor_model(model), critic_model_config=actor_model("mlp"), seed=seed, config=cfg)
+    task = MAICBFSwarmTask("swarm", {"n_agents": n_agents, "world": world, "max_steps": max_steps, _SAFETY_KEY: safety})
+    return Experiment(
+        task=task,
+        algorithm_config=algorithms[algorithm].get_from_yaml(),
+        model_config=actor_model(model),
+        critic_model_config=actor_model("mlp"),
+        seed=seed,
+        config=cfg,
+    )
 
 
 def main(argv=None) -> int:
@@ -189,8 +206,9 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None, help="BenchMARL save folder (default: the current directory)")
     a = p.parse_args(argv)
     torch.set_num_threads(1)
-    exp = experiment(a.algorithm, a.agents, a.iters, a.safety, a.seed, a.max_steps, a.frames_per_batch,
-                     a.world, a.out, a.model)
+    exp = experiment(
+        a.algorithm, a.agents, a.iters, a.safety, a.seed, a.max_steps, a.frames_per_batch, a.world, a.out, a.model
+    )
     exp.run()
     print(f"done: {exp.n_iters_performed} iterations, {exp.total_frames} frames, results in {exp.folder_name}")
     return 0

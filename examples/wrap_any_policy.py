@@ -28,14 +28,24 @@ def main() -> int:
     rows = []
     for filtered in (False, True):
         tag = "filtered" if filtered else "unfiltered"
-        m = run_episode(args.n_agents, args.world, args.steps, args.seed, filtered,
-                        out / f"{args.policy}_{args.world}_{tag}.gif", frame_every=10, policy=args.policy)
+        m = run_episode(
+            args.n_agents,
+            args.world,
+            args.steps,
+            args.seed,
+            filtered,
+            out / f"{args.policy}_{args.world}_{tag}.gif",
+            frame_every=10,
+            policy=args.policy,
+        )
         rows.append((tag, m))
     print(f"\n{args.policy} policy, N={args.n_agents}, {args.world}, {args.steps} steps")
     print("| run | agents in collision | input-constraint violations | min distance (m) | reach rate |")
     print("|---|---|---|---|---|")
     for tag, m in rows:
-        print(f"| {tag} | {m['n_collided']} | {m['input_violations']} | {m['min_agent_distance']:.3f} | {m['reach_rate']:.3f} |")
+        print(
+            f"| {tag} | {m['n_collided']} | {m['input_violations']} | {m['min_agent_distance']:.3f} | {m['reach_rate']:.3f} |"
+        )
     print(f"GIFs in {out}/")
     return 0
 

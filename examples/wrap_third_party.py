@@ -47,8 +47,17 @@ def train_sb3(n_agents: int, world: str, steps: int, max_steps: int, seed: int, 
     torch.set_num_threads(1)
     env = maicbf_env.parallel_env(n_agents=n_agents, world=world, max_steps=max_steps)
     vec = sb3_vec_env(env, seed=seed)  # one sub-env per agent (parameter sharing), seedable
-    model = PPO("MlpPolicy", vec, n_steps=256, batch_size=256, n_epochs=5, learning_rate=3e-4, device="cpu",
-                seed=seed, verbose=0)
+    model = PPO(
+        "MlpPolicy",
+        vec,
+        n_steps=256,
+        batch_size=256,
+        n_epochs=5,
+        learning_rate=3e-4,
+        device="cpu",
+        seed=seed,
+        verbose=0,
+    )
     model.learn(steps, progress_bar=False)
     path.parent.mkdir(parents=True, exist_ok=True)
     model.save(path)
@@ -86,14 +95,18 @@ def main(argv: list[str] | None = None) -> int:
         res = rollout(env_kwargs, policy, safety=safety, seed=args.seed, progress=True)
         rows.append(res)
     print(f"\nSB3 PPO, N={args.n_agents}, {args.world} world, {args.steps} steps (dt 0.05 s), seed {args.seed}")
-    print("| filter | collision avoidance % | agents in collision | input violations | deadlocks | reach | "
-          "min distance (m) | controller ms/step |")
+    print(
+        "| filter | collision avoidance % | agents in collision | input violations | deadlocks | reach | "
+        "min distance (m) | controller ms/step |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         m = r.metrics
-        print(f"| {r.safety} | {m['collision_avoidance_pct']:.1f} | {m['n_collided']} | {m['input_violations']} | "
-              f"{m['deadlocks']} | {m['reach_rate']:.3f} | {m['min_agent_distance']:.3f} | "
-              f"{r.controller_ms_per_step:.2f} |")
+        print(
+            f"| {r.safety} | {m['collision_avoidance_pct']:.1f} | {m['n_collided']} | {m['input_violations']} | "
+            f"{m['deadlocks']} | {m['reach_rate']:.3f} | {m['min_agent_distance']:.3f} | "
+            f"{r.controller_ms_per_step:.2f} |"
+        )
     return 0
 
 

@@ -1,11 +1,11 @@
 """maicbf_env: a fast PettingZoo environment for safe multi-agent quadrotor control (MA-ICBF).
 
-    import maicbf_env
-    env = maicbf_env.parallel_env(n_agents=256)          # PettingZoo ParallelEnv
-    aec = maicbf_env.env(n_agents=16)                     # the AEC version
-    swarm = env.unwrapped.swarm                           # batched core: swarm.step(actions (N, m))
-    venv = maicbf_env.vector_env(num_envs=256, n_agents=8)  # 256 scenes in one array step (E, N, ...)
-    maicbf_env.policies, maicbf_env.runner                # loaded on first use (no torch imported)
+import maicbf_env
+env = maicbf_env.parallel_env(n_agents=256)          # PettingZoo ParallelEnv
+aec = maicbf_env.env(n_agents=16)                     # the AEC version
+swarm = env.unwrapped.swarm                           # batched core: swarm.step(actions (N, m))
+venv = maicbf_env.vector_env(num_envs=256, n_agents=8)  # 256 scenes in one array step (E, N, ...)
+maicbf_env.policies, maicbf_env.runner                # loaded on first use (no torch imported)
 """
 
 from .dynamics import DoubleIntegratorModel, LinearModel, QuadrotorModel, make_model
@@ -51,6 +51,19 @@ def _register() -> None:
 _register()
 
 __all__ = [
-    "parallel_env", "vector_env", "env", "raw_env", "MAICBFVectorEnv", "VectorSwarm", "MAICBFParallelEnv", "Swarm", "SwarmConfig", "StepResult",
-    "LinearModel", "QuadrotorModel", "DoubleIntegratorModel", "make_model", "__version__",
+    "parallel_env",
+    "vector_env",
+    "env",
+    "raw_env",
+    "MAICBFVectorEnv",
+    "VectorSwarm",
+    "MAICBFParallelEnv",
+    "Swarm",
+    "SwarmConfig",
+    "StepResult",
+    "LinearModel",
+    "QuadrotorModel",
+    "DoubleIntegratorModel",
+    "make_model",
+    "__version__",
 ]

@@ -23,9 +23,22 @@ from ._kernels_jit import AVAILABLE
 from ._kernels_routes import next_cell_kernel, waypoint_legs_kernel, waypoint_moved_kernel, waypoint_plan_kernel
 from ._kernels_walls import grid_walls, relist, relist_write, wall_picks
 
-__all__ = ["available", "enabled", "assemble_obs", "neighbour_picks", "verlet_lists", "nearest_other", "wall_picks",
-           "relist", "relist_write", "grid_walls", "waypoint_moved_kernel", "waypoint_legs_kernel",
-           "waypoint_plan_kernel", "next_cell_kernel"]
+__all__ = [
+    "available",
+    "enabled",
+    "assemble_obs",
+    "neighbour_picks",
+    "verlet_lists",
+    "nearest_other",
+    "wall_picks",
+    "relist",
+    "relist_write",
+    "grid_walls",
+    "waypoint_moved_kernel",
+    "waypoint_legs_kernel",
+    "waypoint_plan_kernel",
+    "next_cell_kernel",
+]
 
 
 def available() -> bool:

@@ -58,12 +58,21 @@ def assemble_obs(layout, state, goals, pos_idx, wp_rel, d, idx, wd, wpts, xy):
     N = state.shape[0]
     obs = np.empty((N, layout.dim), dtype=np.float32)
     K, Kw = d.shape[1], wd.shape[1]
-    _obs_kernel(np.ascontiguousarray(state, dtype=np.float64), np.ascontiguousarray(goals, dtype=np.float64),
-                np.ascontiguousarray(pos_idx, dtype=np.int64), np.ascontiguousarray(wp_rel, dtype=np.float64),
-                np.ascontiguousarray(d, dtype=np.float64), np.ascontiguousarray(idx, dtype=np.int64),
-                np.ascontiguousarray(wd, dtype=np.float64), np.ascontiguousarray(wpts, dtype=np.float64),
-                np.ascontiguousarray(xy, dtype=np.float64), layout.waypoint.start,
-                layout.neighbours.start if K else 0, layout.walls.start if Kw else 0, obs)
+    _obs_kernel(
+        np.ascontiguousarray(state, dtype=np.float64),
+        np.ascontiguousarray(goals, dtype=np.float64),
+        np.ascontiguousarray(pos_idx, dtype=np.int64),
+        np.ascontiguousarray(wp_rel, dtype=np.float64),
+        np.ascontiguousarray(d, dtype=np.float64),
+        np.ascontiguousarray(idx, dtype=np.int64),
+        np.ascontiguousarray(wd, dtype=np.float64),
+        np.ascontiguousarray(wpts, dtype=np.float64),
+        np.ascontiguousarray(xy, dtype=np.float64),
+        layout.waypoint.start,
+        layout.neighbours.start if K else 0,
+        layout.walls.start if Kw else 0,
+        obs,
+    )
     return obs
 
 
@@ -153,8 +162,20 @@ def neighbour_picks(pos, lst, kk, radius, rebuilt):
     ok = np.empty(N, dtype=np.bool_)
     order = np.empty((L, N) if rebuilt else (1, 1), dtype=np.int64)
     keep = np.empty(N if rebuilt else 1, dtype=np.int64)
-    _picks_kernel(np.ascontiguousarray(pos, dtype=np.float64), np.ascontiguousarray(lst, dtype=np.int64), kk, S,
-                  bits, float(radius), bool(rebuilt), d, idx, ok, order, keep)
+    _picks_kernel(
+        np.ascontiguousarray(pos, dtype=np.float64),
+        np.ascontiguousarray(lst, dtype=np.int64),
+        kk,
+        S,
+        bits,
+        float(radius),
+        bool(rebuilt),
+        d,
+        idx,
+        ok,
+        order,
+        keep,
+    )
     trimmed = None
     if rebuilt:
         width = max(1, int(keep.max(initial=0)))
@@ -230,8 +251,9 @@ def verlet_lists(pos, radius, max_occupancy):
     ncx, ncy = int(span[0]), int(span[1])
     cell, start, order = np.empty(N, np.int64), np.empty(ncx * ncy + 1, np.int64), np.empty(N, np.int64)
     cnt = np.empty(N, np.int64)
-    occ = _verlet_kernel(pos, h, r2, float(lo[0]), float(lo[1]), ncy, False, cell, start, order, cnt,
-                         np.empty((1, 1), np.intp))
+    occ = _verlet_kernel(
+        pos, h, r2, float(lo[0]), float(lo[1]), ncy, False, cell, start, order, cnt, np.empty((1, 1), np.intp)
+    )
     if occ > max_occupancy:
         return None, True
     lst = np.full((int(cnt.max()), N), N, dtype=np.intp)
@@ -323,7 +345,20 @@ def nearest_other(pos, query):
     ncx, ncy = int(ex / h) + 1, int(ey / h) + 1
     Q = len(query)
     out_d, out_j, ok = np.empty(Q), np.empty(Q, np.int64), np.empty(Q, np.bool_)
-    _nearest_other_kernel(pos, query, h, x0, y0, ncx, ncy, np.empty(N, np.int64),
-                          np.empty(ncx * ncy + 1, np.int64), np.empty(N, np.int64), np.empty((N, d)), out_d, out_j,
-                          ok)
+    _nearest_other_kernel(
+        pos,
+        query,
+        h,
+        x0,
+        y0,
+        ncx,
+        ncy,
+        np.empty(N, np.int64),
+        np.empty(ncx * ncy + 1, np.int64),
+        np.empty(N, np.int64),
+        np.empty((N, d)),
+        out_d,
+        out_j,
+        ok,
+    )
     return out_d, out_j, ok

@@ -13,6 +13,7 @@ _compiled: dict = {}
 
 def lazy_jit(fn):
     """A stand-in that compiles ``fn`` with numba on its first call (cached on disk)."""
+
     def call(*args):
         f = _compiled.get(fn.__name__)
         if f is None:

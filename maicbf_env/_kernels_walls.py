@@ -122,9 +122,25 @@ def wall_picks(xy, walls, boxes, kk, radius, pad):
     pts = np.empty((n, kk, 2))
     ok = np.empty(n, dtype=np.bool_)
     c = [np.ascontiguousarray(b, dtype=np.float64) for b in boxes]
-    _wall_picks_kernel(np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1]), c[0], c[1], c[2], c[3],
-                       np.ascontiguousarray(walls, dtype=np.int64), int(kk), int(S), int(bits), float(radius),
-                       float(lim2), np.asarray(pad, dtype=np.float64), d, idx, pts, ok)
+    _wall_picks_kernel(
+        np.ascontiguousarray(xy[:, 0]),
+        np.ascontiguousarray(xy[:, 1]),
+        c[0],
+        c[1],
+        c[2],
+        c[3],
+        np.ascontiguousarray(walls, dtype=np.int64),
+        int(kk),
+        int(S),
+        int(bits),
+        float(radius),
+        float(lim2),
+        np.asarray(pad, dtype=np.float64),
+        d,
+        idx,
+        pts,
+        ok,
+    )
     return d, idx, pts, ok
 
 
@@ -219,8 +235,23 @@ def relist(rxy, g, cs, cell_boxes, grid, kk, radius, skin):
     cnt = np.empty(R, dtype=np.int64)
     reach2 = np.empty(R)
     x0, y0, x1, y1 = cell_boxes
-    _relist_kernel(np.ascontiguousarray(rxy[:, 0]), np.ascontiguousarray(rxy[:, 1]), int(g), float(cs), x0, y0, x1,
-                   y1, grid, int(kk), float(radius), float(skin), cols, cnt, reach2)
+    _relist_kernel(
+        np.ascontiguousarray(rxy[:, 0]),
+        np.ascontiguousarray(rxy[:, 1]),
+        int(g),
+        float(cs),
+        x0,
+        y0,
+        x1,
+        y1,
+        grid,
+        int(kk),
+        float(radius),
+        float(skin),
+        cols,
+        cnt,
+        reach2,
+    )
     return cols, cnt, reach2
 
 
@@ -281,6 +312,15 @@ def grid_walls(xy, cells, grid, walls_padded, kk, radius):
     ``_grid_walls_kernel``)."""
     N = len(xy)
     d, idx, pts = np.empty((N, kk)), np.empty((N, kk), dtype=np.int64), np.empty((N, kk, 2))
-    _grid_walls_kernel(np.ascontiguousarray(xy, dtype=np.float64), np.ascontiguousarray(cells, dtype=np.int64),
-                       grid, walls_padded, int(kk), float(radius), d, idx, pts)
+    _grid_walls_kernel(
+        np.ascontiguousarray(xy, dtype=np.float64),
+        np.ascontiguousarray(cells, dtype=np.int64),
+        grid,
+        walls_padded,
+        int(kk),
+        float(radius),
+        d,
+        idx,
+        pts,
+    )
     return d, pts, idx

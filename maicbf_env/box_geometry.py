@@ -32,7 +32,9 @@ def interval_gap(lo, hi, box_lo, box_hi) -> np.ndarray:
 def point_box_distance_pairs(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     """Distance from points (..., 2) to boxes (..., 4), elementwise with broadcasting (0 inside)."""
     px, py = points[..., 0], points[..., 1]
-    return np.hypot(interval_gap(px, px, boxes[..., 0], boxes[..., 2]), interval_gap(py, py, boxes[..., 1], boxes[..., 3]))
+    return np.hypot(
+        interval_gap(px, px, boxes[..., 0], boxes[..., 2]), interval_gap(py, py, boxes[..., 1], boxes[..., 3])
+    )
 
 
 def box_dist2(x0, x1, y0, y1, px, py):

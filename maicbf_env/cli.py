@@ -20,18 +20,35 @@ from maicbf_env.argtypes import non_negative_int, positive_int
 from maicbf_env.io import atomic_write_json
 
 
-def run_episode(n_agents: int, world: str, steps: int, seed: int, filtered: bool, gif: Path | None,
-                frame_every: int, dynamics: str = "quadrotor", policy: str = "nominal", progress: bool = True,
-                frames_out: list | None = None):
+def run_episode(
+    n_agents: int,
+    world: str,
+    steps: int,
+    seed: int,
+    filtered: bool,
+    gif: Path | None,
+    frame_every: int,
+    dynamics: str = "quadrotor",
+    policy: str = "nominal",
+    progress: bool = True,
+    frames_out: list | None = None,
+):
     """One episode of a named policy through ``maicbf_env.runner.rollout``; returns its metrics
     (and appends the GIF frames to ``frames_out`` when given)."""
     from maicbf_env.runner import rollout
 
     policy_kwargs = {"scale": 2.0} if policy == "greedy" else {}  # twice the limits: violations show
     label = f"{'filtered' if filtered else 'unfiltered':>10} N={n_agents} {world}"
-    res = rollout({"n_agents": n_agents, "world": world, "dynamics": dynamics, "max_steps": steps}, policy,
-                  safety="mpc-icbf" if filtered else None, seed=seed, progress=progress,
-                  frame_every=frame_every if gif else 0, policy_kwargs=policy_kwargs, label=label)
+    res = rollout(
+        {"n_agents": n_agents, "world": world, "dynamics": dynamics, "max_steps": steps},
+        policy,
+        safety="mpc-icbf" if filtered else None,
+        seed=seed,
+        progress=progress,
+        frame_every=frame_every if gif else 0,
+        policy_kwargs=policy_kwargs,
+        label=label,
+    )
     summary = dict(res.metrics)
     summary["filtered"] = filtered
     if filtered:
@@ -71,29 +88,55 @@ def cmd_demo(args) -> int:
     for filtered in (False, True):
         name = "filtered" if filtered else "unfiltered"
         gif = None if args.no_gif else out / f"demo_{args.world}_{args.n_agents}_{name}.gif"
-        results.append(run_episode(args.n_agents, args.world, args.steps, args.seed, filtered, gif,
-                                   args.frame_every, dynamics=args.dynamics, policy=args.policy,
-                                   progress=not args.quiet, frames_out=frames[filtered]))
+        results.append(
+            run_episode(
+                args.n_agents,
+                args.world,
+                args.steps,
+                args.seed,
+                filtered,
+                gif,
+                args.frame_every,
+                dynamics=args.dynamics,
+                policy=args.policy,
+                progress=not args.quiet,
+                frames_out=frames[filtered],
+            )
+        )
     picture = None
     if frames[False] and frames[True]:
-        side = write_side_by_side(frames[False], frames[True], out / f"demo_{args.world}_{args.n_agents}_side_by_side.gif",
-                                  png=True)
+        side = write_side_by_side(
+            frames[False], frames[True], out / f"demo_{args.world}_{args.n_agents}_side_by_side.gif", png=True
+        )
         picture = side.with_suffix(".png")
-    keys = ["collision_avoidance_pct", "n_collided", "input_violations", "deadlocks", "reach_rate",
-            "success_rate", "min_agent_distance", "min_wall_distance", "controller_ms_per_step",
-            "mpc_icbf_triggers"]
-    print(f"\n{args.policy} controller, N={args.n_agents}, {args.world} world, {args.dynamics}, "
-          f"{args.steps} steps (dt 0.05 s), seed {args.seed}")
+    keys = [
+        "collision_avoidance_pct",
+        "n_collided",
+        "input_violations",
+        "deadlocks",
+        "reach_rate",
+        "success_rate",
+        "min_agent_distance",
+        "min_wall_distance",
+        "controller_ms_per_step",
+        "mpc_icbf_triggers",
+    ]
+    print(
+        f"\n{args.policy} controller, N={args.n_agents}, {args.world} world, {args.dynamics}, "
+        f"{args.steps} steps (dt 0.05 s), seed {args.seed}"
+    )
     print(f"| metric | without filter | with ICBFSafetyWrapper |\n|---|---|---|")
     for k in keys:
         a, b = results[0][k], results[1][k]
-        fmt = (lambda v: f"{v:.3f}" if isinstance(v, float) else str(v))
+        fmt = lambda v: f"{v:.3f}" if isinstance(v, float) else str(v)
         print(f"| {k} | {fmt(a)} | {fmt(b)} |")
     atomic_write_json(out / "demo_metrics.json", results)
     print(f"\nwrote {out / 'demo_metrics.json'}" + ("" if args.no_gif else f" and GIFs in {out}/"))
     if picture is not None:
-        print(f"picture: {picture} (the last frame, without the filter | with it; gold rings: commands the "
-              f"filter modified, magenta squares: its backup law, since the frame before)")
+        print(
+            f"picture: {picture} (the last frame, without the filter | with it; gold rings: commands the "
+            f"filter modified, magenta squares: its backup law, since the frame before)"
+        )
     return 0
 
 
@@ -133,18 +176,27 @@ def main(argv: list[str] | None = None) -> int:
         return compare_main(argv[1:], prog="maicbf compare")
     from maicbf_env import __version__
 
-    parser = argparse.ArgumentParser(prog="maicbf", description="maicbf_env command line (also: python -m maicbf_env)",
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="maicbf",
+        description="maicbf_env command line (also: python -m maicbf_env)",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     parser.add_argument("--version", action="version", version=f"maicbf_env {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
-    demo = sub.add_parser("demo", help="a policy with and without the safety filter: metrics, GIFs and a PNG",
-                          formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    demo = sub.add_parser(
+        "demo",
+        help="a policy with and without the safety filter: metrics, GIFs and a PNG",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     demo.add_argument("--n-agents", type=positive_int, default=256, help="swarm size")
     demo.add_argument("--world", choices=["empty", "maze", "paper_maze"], default="maze", help="floor plan")
-    demo.add_argument("--dynamics", choices=["quadrotor", "double_integrator"], default="quadrotor",
-                      help="agent model")
-    demo.add_argument("--policy", choices=["nominal", "greedy", "random"], default="nominal",
-                      help="the proposal the filter checks (greedy: twice the input limits)")
+    demo.add_argument("--dynamics", choices=["quadrotor", "double_integrator"], default="quadrotor", help="agent model")
+    demo.add_argument(
+        "--policy",
+        choices=["nominal", "greedy", "random"],
+        default="nominal",
+        help="the proposal the filter checks (greedy: twice the input limits)",
+    )
     demo.add_argument("--steps", type=positive_int, default=2000, help="episode length in steps (dt = 0.05 s)")
     demo.add_argument("--seed", type=non_negative_int, default=0, help="episode seed (starts, goals, maze)")
     demo.add_argument("--out", default="outputs/demo", help="folder for the GIFs and the metrics JSON")

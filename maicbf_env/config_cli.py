@@ -39,21 +39,55 @@ import typing
 from dataclasses import MISSING, field, fields, is_dataclass
 from typing import Any
 
-__all__ = ["option", "group", "add_config_arguments", "build_config", "to_dict", "from_dict", "flag_of",
-           "describe", "finite", "positive", "non_negative", "positive_int", "non_negative_int", "one_of", "in_range",
-           "require", "config_leaves"]
+__all__ = [
+    "option",
+    "group",
+    "add_config_arguments",
+    "build_config",
+    "to_dict",
+    "from_dict",
+    "flag_of",
+    "describe",
+    "finite",
+    "positive",
+    "non_negative",
+    "positive_int",
+    "non_negative_int",
+    "one_of",
+    "in_range",
+    "require",
+    "config_leaves",
+]
 
 _KEY = "maicbf_cli"
 
 
-def option(default: Any = MISSING, *, help: str = "", flag: str | None = None, aliases: tuple = (),
-           choices: tuple | None = None, values: dict | None = None, metavar: str | None = None,
-           default_factory: Any = MISSING, cli: bool = True):
+def option(
+    default: Any = MISSING,
+    *,
+    help: str = "",
+    flag: str | None = None,
+    aliases: tuple = (),
+    choices: tuple | None = None,
+    values: dict | None = None,
+    metavar: str | None = None,
+    default_factory: Any = MISSING,
+    cli: bool = True,
+):
     """A dataclass field with its command-line description.  ``choices``: shown in the help (the
     dataclass checks them); ``values``: the command line's words for the field's values (e.g.
     ``{"direct": False, "residual": True}``); ``cli=False``: not a command-line option."""
-    md = {_KEY: {"help": help, "flag": flag, "aliases": tuple(aliases), "choices": choices, "values": values,
-                 "metavar": metavar, "cli": cli}}
+    md = {
+        _KEY: {
+            "help": help,
+            "flag": flag,
+            "aliases": tuple(aliases),
+            "choices": choices,
+            "values": values,
+            "metavar": metavar,
+            "cli": cli,
+        }
+    }
     if default_factory is not MISSING:
         return field(default_factory=default_factory, metadata=md)
     return field(default=default, metadata=md)
@@ -215,11 +249,19 @@ def _default(f: dataclasses.Field):
 def _selected(leaf: Leaf, include, exclude) -> bool:
     def hit(keys):
         return any(leaf.key == k or leaf.key.startswith(k + ".") for k in keys)
+
     return (include is None or hit(include)) and not hit(exclude)
 
 
-def add_config_arguments(parser: argparse.ArgumentParser, cls: type, *, defaults: dict | None = None,
-                         include=None, exclude=(), help_defaults: dict | None = None) -> list[Leaf]:
+def add_config_arguments(
+    parser: argparse.ArgumentParser,
+    cls: type,
+    *,
+    defaults: dict | None = None,
+    include=None,
+    exclude=(),
+    help_defaults: dict | None = None,
+) -> list[Leaf]:
     """Add an option per field of ``cls`` (nested groups as argument groups) to ``parser``.
 
     ``defaults``: {"es.sigma": 0.05, ...} command-line defaults other than the dataclass's (None: the
@@ -289,8 +331,9 @@ def _convert(leaf: Leaf, value):
     if values:
         if isinstance(value, str):
             if value not in values:
-                raise ValueError(f"{flag_of(leaf.cls, leaf.field.name)} must be one of {', '.join(values)}, "
-                                 f"got {value!r}")
+                raise ValueError(
+                    f"{flag_of(leaf.cls, leaf.field.name)} must be one of {', '.join(values)}, got {value!r}"
+                )
             return values[value]
         return value
     if value is not None and typing.get_origin(leaf.type) is tuple:
@@ -312,8 +355,9 @@ def _construct(cls: type, values: dict, path: tuple = ()):
     return cls(**kw)
 
 
-def build_config(cls: type, ns: argparse.Namespace, parser: argparse.ArgumentParser | None = None,
-                 overrides: dict | None = None):
+def build_config(
+    cls: type, ns: argparse.Namespace, parser: argparse.ArgumentParser | None = None, overrides: dict | None = None
+):
     """The config of parsed options (``add_config_arguments``'s), ``overrides`` ({"es.sigma": v})
     on top.  A failed check is ``parser.error(message)`` (exit 2) with the dataclass's own message;
     without ``parser`` the ValueError propagates."""

@@ -17,8 +17,15 @@ import numpy as np
 
 from .policies import EnvPolicy
 
-__all__ = ["NominalPolicy", "cruise_band", "heading_layer", "in_transit", "air_band", "fitted_spread_coefficients",
-           "ALTITUDE_RULES"]
+__all__ = [
+    "NominalPolicy",
+    "cruise_band",
+    "heading_layer",
+    "in_transit",
+    "air_band",
+    "fitted_spread_coefficients",
+    "ALTITUDE_RULES",
+]
 
 # the named altitude rules of k(x) (``make("nominal[rule=spread]", env)``); all written by hand, the
 # last one with 10 numbers fitted by evolution strategies (docs/learning.md, "What is written by hand")
@@ -126,9 +133,20 @@ class NominalPolicy(EnvPolicy):
 
     name = "nominal"
 
-    def __init__(self, env, keep_right: float = 0.0, fade: float = 1.0, park_aside: float = 0.0,
-                 park_clear: float = 0.15, park_range: float = 0.6, altitude_layers: bool = False,
-                 layer_until: float = 0.0, rule: str | None = None, until: float = 2.0, world: str = "maze"):
+    def __init__(
+        self,
+        env,
+        keep_right: float = 0.0,
+        fade: float = 1.0,
+        park_aside: float = 0.0,
+        park_clear: float = 0.15,
+        park_range: float = 0.6,
+        altitude_layers: bool = False,
+        layer_until: float = 0.0,
+        rule: str | None = None,
+        until: float = 2.0,
+        world: str = "maze",
+    ):
         super().__init__(env)
         if rule is not None and rule not in ALTITUDE_RULES:
             raise ValueError(f"rule must be None or one of {ALTITUDE_RULES}, got {rule!r}")
@@ -154,8 +172,10 @@ class NominalPolicy(EnvPolicy):
             raise ValueError(f"fade must be a positive number (metres), got {fade!r}")
         tol = env.unwrapped.swarm.config.reach_tolerance
         if not (np.isfinite(park_aside) and 0 <= park_aside < tol):
-            raise ValueError(f"park_aside must be in [0, reach_tolerance = {tol}) metres (a parked agent must "
-                             f"stay at its goal), got {park_aside!r}")
+            raise ValueError(
+                f"park_aside must be in [0, reach_tolerance = {tol}) metres (a parked agent must "
+                f"stay at its goal), got {park_aside!r}"
+            )
         for k, v in (("park_clear", park_clear), ("park_range", park_range)):
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"{k} must be a positive number (metres), got {v!r}")
@@ -174,8 +194,10 @@ class NominalPolicy(EnvPolicy):
                 raise ValueError("altitude_layers needs 3-D agents (quadrotor dynamics)")
             lo, hi = cruise_band(c.z_band, c.arena_height, c.agent_radius)
             if hi - lo < 3 * (2 * c.agent_radius + 0.05):
-                raise ValueError(f"altitude_layers: no room for 4 layers between {lo:.2f} and {hi:.2f} m "
-                                 f"(raise arena_height above the z_band)")
+                raise ValueError(
+                    f"altitude_layers: no room for 4 layers between {lo:.2f} and {hi:.2f} m "
+                    f"(raise arena_height above the z_band)"
+                )
             self.layers = np.linspace(lo, hi, 4)
             self._swarm = sw  # each agent's own goal altitude
 
@@ -231,7 +253,9 @@ class NominalPolicy(EnvPolicy):
             phi = np.arctan2(wp[:, 1], wp[:, 0])
             k = np.arange(1, 5)
             kp = phi[:, None] * k
-            f = np.concatenate([np.ones((len(phi), 1)), np.stack([np.cos(kp), np.sin(kp)], -1).reshape(len(phi), -1)], 1)
+            f = np.concatenate(
+                [np.ones((len(phi), 1)), np.stack([np.cos(kp), np.sin(kp)], -1).reshape(len(phi), -1)], 1
+            )
             w = _sigmoid(10.0 * a[-1])
             frac = (1 - w) * _sigmoid(10.0 * (f @ a[:-1])) + w * s
         goal_err = self.layout.goal_error(obs).astype(float)

@@ -78,9 +78,9 @@ class LinearModel:
     u_limit: np.ndarray = field(init=False)
     pos_idx: np.ndarray = field(init=False, repr=False)
     vel_idx: np.ndarray = field(init=False, repr=False)
-    backup_gain: np.ndarray = field(init=False, repr=False)   # F: u_b = -F x
+    backup_gain: np.ndarray = field(init=False, repr=False)  # F: u_b = -F x
     envelope_matrix: np.ndarray = field(init=False, repr=False)  # E
-    envelope_bound: np.ndarray = field(init=False, repr=False)   # e_max
+    envelope_bound: np.ndarray = field(init=False, repr=False)  # e_max
     nominal_gain: np.ndarray = field(init=False, repr=False)  # LQR gain on [e_sat, non-position states]
 
     # ------------------------------------------------------------------ construction helpers
@@ -191,11 +191,15 @@ class LinearModel:
         xs[:, nonpos] = (corners * e) @ Tinv.T
         nxt = xs @ self.A_cl.T
         if np.any(self.envelope_values(nxt) > 1.0 + 1e-12):
-            raise ValueError(f"{type(self).__name__}: the envelope is not invariant under the backup law at dt={self.dt} "
-                             f"with these limits and rates ({self._options()}); lower dt or the backup rates")
+            raise ValueError(
+                f"{type(self).__name__}: the envelope is not invariant under the backup law at dt={self.dt} "
+                f"with these limits and rates ({self._options()}); lower dt or the backup rates"
+            )
         if np.any(np.abs(self.backup(xs)) > self.u_limit * (1 + 1e-12)):
-            raise ValueError(f"{type(self).__name__}: the backup law leaves the input limits inside the envelope "
-                             f"({self._options()}); lower the backup rates or speed_limit")
+            raise ValueError(
+                f"{type(self).__name__}: the backup law leaves the input limits inside the envelope "
+                f"({self._options()}); lower the backup rates or speed_limit"
+            )
         # envelope coordinates y = E x are invertible on these states: x[envelope_state_idx] = inv @ y
         self.envelope_state_idx, self.envelope_inverse = nonpos, Tinv
         # Per-state magnitude bound inside the envelope
@@ -231,8 +235,10 @@ class LinearModel:
                 break
         else:
             # the bounds are sups over every future step: truncating them would be unsound
-            raise ValueError(f"{type(self).__name__}: the backup does not settle within {max_steps} steps "
-                             f"({self._options()}); raise dt or the backup rates")
+            raise ValueError(
+                f"{type(self).__name__}: the backup does not settle within {max_steps} steps "
+                f"({self._options()}); raise dt or the backup rates"
+            )
         self.disp_env_gain = Wmax
         self.disp_input_gain = Gmax
         self.position_selector = P  # p = P x
@@ -256,8 +262,10 @@ class LinearModel:
             if np.abs(Acl_pow[np.ix_(self.vel_idx, self.vel_idx)]).max() < 1e-14:
                 break
         else:
-            raise ValueError(f"{type(self).__name__}: the backup does not settle within {self._settle_steps()} steps "
-                             f"after step {horizon} ({self._options()}); raise dt or the backup rates")
+            raise ValueError(
+                f"{type(self).__name__}: the backup does not settle within {self._settle_steps()} steps "
+                f"after step {horizon} ({self._options()}); raise dt or the backup rates"
+            )
         return float(np.linalg.norm(worst))
 
     def max_step_motion(self) -> float:
@@ -275,7 +283,9 @@ class LinearModel:
     def max_plan_displacement(self) -> float:
         """Largest distance an agent can travel, at any future step, under 'any command in the
         limits now, then the backup', from any envelope state."""
-        return float(np.linalg.norm(self.disp_env_gain @ self.envelope_bound + self.disp_input_gain @ (2 * self.u_limit)))
+        return float(
+            np.linalg.norm(self.disp_env_gain @ self.envelope_bound + self.disp_input_gain @ (2 * self.u_limit))
+        )
 
     def required_sensing_radius(self, agent_radius: float) -> float:
         """Sensing radius the safety filter's argument needs (docs/safety.md): two agents farther
@@ -322,7 +332,7 @@ def serial_matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         return a @ b
     out = np.empty((n, c), dtype=np.result_type(a, b))
     for s in range(0, n, rows):
-        np.matmul(a[s:s + rows], b, out=out[s:s + rows])
+        np.matmul(a[s : s + rows], b, out=out[s : s + rows])
     return out
 
 
@@ -344,9 +354,15 @@ class QuadrotorModel(LinearModel):
 
     def __post_init__(self) -> None:
         self.name = "quadrotor"
-        for opt, low, high in (("dt", 0.0, MAX_DT), ("tilt_rate_limit", 0.0, 100.0), ("vertical_limit", 0.0, 100.0),
-                               ("speed_limit", 0.0, 100.0), ("backup_rate", 0.0, 100.0),
-                               ("backup_z_rate", 0.0, 100.0), ("nominal_speed", 0.0, 1.0)):
+        for opt, low, high in (
+            ("dt", 0.0, MAX_DT),
+            ("tilt_rate_limit", 0.0, 100.0),
+            ("vertical_limit", 0.0, 100.0),
+            ("speed_limit", 0.0, 100.0),
+            ("backup_rate", 0.0, 100.0),
+            ("backup_z_rate", 0.0, 100.0),
+            ("nominal_speed", 0.0, 1.0),
+        ):
             _check_number("QuadrotorModel", opt, getattr(self, opt), low, high)
         A = np.zeros((8, 8))
         A[0, 3] = A[1, 4] = A[2, 5] = 1.0
@@ -384,9 +400,11 @@ class QuadrotorModel(LinearModel):
         cu_v, cu_z = k_v - k_s * lam, k_s
         z_lim = (self.tilt_rate_limit - abs(cu_v) * V) / abs(cu_z)
         if z_lim <= 0:
-            raise ValueError(f"QuadrotorModel: backup_rate {lam} / backup_z_rate {self.backup_z_rate} are too high for "
-                             f"tilt_rate_limit {self.tilt_rate_limit} at speed_limit {V} (the backup needs more "
-                             f"than the limit to brake at full speed); lower the rates or raise the limit")
+            raise ValueError(
+                f"QuadrotorModel: backup_rate {lam} / backup_z_rate {self.backup_z_rate} are too high for "
+                f"tilt_rate_limit {self.tilt_rate_limit} at speed_limit {V} (the backup needs more "
+                f"than the limit to brake at full speed); lower the rates or raise the limit"
+            )
         Z = 0.999 * min(z_inv, z_lim)
         E = np.zeros((5, 8))
         E[0, 3] = 1.0  # vx
@@ -449,8 +467,12 @@ class DoubleIntegratorModel(LinearModel):
 
     def __post_init__(self) -> None:
         self.name = "double_integrator"
-        for opt, low, high in (("dt", 0.0, MAX_DT), ("accel_limit", 0.0, 100.0), ("speed_limit", 0.0, 100.0),
-                               ("nominal_speed", 0.0, 1.0)):
+        for opt, low, high in (
+            ("dt", 0.0, MAX_DT),
+            ("accel_limit", 0.0, 100.0),
+            ("speed_limit", 0.0, 100.0),
+            ("nominal_speed", 0.0, 1.0),
+        ):
             _check_number("DoubleIntegratorModel", opt, getattr(self, opt), low, high)
         A = np.zeros((4, 4))
         A[0, 2] = A[1, 3] = 1.0

@@ -25,8 +25,12 @@ class MAICBFParallelEnv(ParallelEnv):
     The batched core is ``env.swarm`` (also reachable as ``env.unwrapped.swarm``).
     """
 
-    metadata = {"render_modes": ["human", "rgb_array"], "name": "maicbf_swarm_v0", "is_parallelizable": True,
-                "render_fps": 20}
+    metadata = {
+        "render_modes": ["human", "rgb_array"],
+        "name": "maicbf_swarm_v0",
+        "is_parallelizable": True,
+        "render_fps": 20,
+    }
 
     def __init__(self, render_mode: str | None = None, **kwargs):
         if render_mode not in (None, "human", "rgb_array"):
@@ -102,8 +106,10 @@ class MAICBFParallelEnv(ParallelEnv):
             raise ValueError(f"unknown agent(s) in actions: {unknown[:5]}")
         missing = [a for a in self.agents if a not in actions]
         if missing:
-            raise ValueError(f"missing action(s) for agent(s): {missing[:5]}"
-                             + (f" and {len(missing) - 5} more" if len(missing) > 5 else ""))
+            raise ValueError(
+                f"missing action(s) for agent(s): {missing[:5]}"
+                + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+            )
         arr = np.empty((self.swarm.n, m))
         for a, v in actions.items():
             try:
@@ -206,10 +212,17 @@ class MAICBFParallelEnv(ParallelEnv):
                 self._renderer.close()
             side = self.config.area_size
             # ~32 px per metre (agents of r = 0.1 m about 6 px wide) within 640..1280 px
-            self._renderer = SwarmRenderer(data["area"], data["walls"], self.config.agent_radius,
-                                           size_px=int(np.clip(32 * side, 640, 1280)), legend=True, min_agent_px=5.0,
-                                           title=f"{self.config.world}, N={self.swarm.n}, {self.render_label}",
-                                           header=3, filter_legend=True)
+            self._renderer = SwarmRenderer(
+                data["area"],
+                data["walls"],
+                self.config.agent_radius,
+                size_px=int(np.clip(32 * side, 640, 1280)),
+                legend=True,
+                min_agent_px=5.0,
+                title=f"{self.config.world}, N={self.swarm.n}, {self.render_label}",
+                header=3,
+                filter_legend=True,
+            )
             self._renderer_walls = data["walls"]
         info = self._last_info or {}
         collided = None
@@ -225,9 +238,17 @@ class MAICBFParallelEnv(ParallelEnv):
                 modified, backup = self._filter_marks
                 self._filter_marks = None
             text += f"\nfilter on: {self._filter_tally[0]:,} commands modified, {self._filter_tally[1]:,} backups"
-        frame = self._renderer.frame(data["positions"], data["goals"], collided=collided,
-                                     reached=info.get("reached"), ever_collided=ever, step=self.swarm.t,
-                                     text=text, modified=modified, backup=backup)
+        frame = self._renderer.frame(
+            data["positions"],
+            data["goals"],
+            collided=collided,
+            reached=info.get("reached"),
+            ever_collided=ever,
+            step=self.swarm.t,
+            text=text,
+            modified=modified,
+            backup=backup,
+        )
         if self.render_mode == "rgb_array":
             return frame
         self._show(frame)

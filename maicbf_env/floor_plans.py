@@ -9,17 +9,29 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["boundary_walls", "perfect_maze", "paper_maze_walls", "block_routes", "segments_clear",
-           "PAPER_MAZE_BLOCKS", "PAPER_MAZE_SIDE", "PAPER_MAZE_Z_BAND", "ROUTE_CELLS", "SIGHT_CLEARANCE"]
+__all__ = [
+    "boundary_walls",
+    "perfect_maze",
+    "paper_maze_walls",
+    "block_routes",
+    "segments_clear",
+    "PAPER_MAZE_BLOCKS",
+    "PAPER_MAZE_SIDE",
+    "PAPER_MAZE_Z_BAND",
+    "ROUTE_CELLS",
+    "SIGHT_CLEARANCE",
+]
 
 
 def boundary_walls(size: float, t: float) -> np.ndarray:
-    return np.array([
-        [-t, -t, 0.0, size + t],
-        [size, -t, size + t, size + t],
-        [0.0, -t, size, 0.0],
-        [0.0, size, size, size + t],
-    ])
+    return np.array(
+        [
+            [-t, -t, 0.0, size + t],
+            [size, -t, size + t, size + t],
+            [0.0, -t, size, 0.0],
+            [0.0, size, size, size + t],
+        ]
+    )
 
 
 def perfect_maze(g: int, cell: float, t: float, rng: np.random.Generator) -> tuple[np.ndarray, dict, np.ndarray]:
@@ -39,8 +51,11 @@ def perfect_maze(g: int, cell: float, t: float, rng: np.random.Generator) -> tup
         k = int(rng.integers(len(frontier)))
         c = frontier[k]
         i, j = divmod(c, g)
-        nb = [(i + di) * g + (j + dj) for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1))
-              if 0 <= i + di < g and 0 <= j + dj < g and not visited[(i + di) * g + (j + dj)]]
+        nb = [
+            (i + di) * g + (j + dj)
+            for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1))
+            if 0 <= i + di < g and 0 <= j + dj < g and not visited[(i + di) * g + (j + dj)]
+        ]
         if not nb:
             frontier[k] = frontier[-1]
             frontier.pop()
@@ -100,13 +115,22 @@ def perfect_maze(g: int, cell: float, t: float, rng: np.random.Generator) -> tup
 # corners in metres for a 20 m square (up to 64 agents), scaled by sqrt(max(1, N / 64)) with the
 # square; the blocks are 6 m tall there.  Some corners are listed in either order;
 # ``paper_maze_walls`` sorts them into [xmin, ymin, xmax, ymax].
-PAPER_MAZE_BLOCKS = np.array([
-    [3, 3, 6, 4], [3, 4, 4, 16], [3, 17, 6, 16],
-    [8, 7, 12, 8], [8, 13, 12, 12],
-    [11, 3, 12, 8], [11, 17, 12, 12],
-    [10, 3, 17, 4], [10, 17, 17, 16],
-    [14, 9, 16, 11], [16, 7, 17, 13],
-], dtype=float)
+PAPER_MAZE_BLOCKS = np.array(
+    [
+        [3, 3, 6, 4],
+        [3, 4, 4, 16],
+        [3, 17, 6, 16],
+        [8, 7, 12, 8],
+        [8, 13, 12, 12],
+        [11, 3, 12, 8],
+        [11, 17, 12, 12],
+        [10, 3, 17, 4],
+        [10, 17, 17, 16],
+        [14, 9, 16, 11],
+        [16, 7, 17, 13],
+    ],
+    dtype=float,
+)
 PAPER_MAZE_SIDE = 20.0  # metres at scale 1 (N <= 64)
 PAPER_MAZE_Z_BAND = (1.0, 6.0)  # MA-CBF draws goal heights in 1..6 m, below the 6 m blocks
 ROUTE_CELLS = 40  # routing grid 40 x 40: 0.5 m cells at scale 1; block edges lie on cell edges
@@ -117,8 +141,15 @@ _ROUTE_CACHE: dict = {}
 def paper_maze_walls(size: float) -> np.ndarray:
     """(11, 4) [xmin, ymin, xmax, ymax] blocks of the paper's maze in a square of side ``size``."""
     b = PAPER_MAZE_BLOCKS * (size / PAPER_MAZE_SIDE)
-    return np.stack([np.minimum(b[:, 0], b[:, 2]), np.minimum(b[:, 1], b[:, 3]),
-                     np.maximum(b[:, 0], b[:, 2]), np.maximum(b[:, 1], b[:, 3])], axis=1)
+    return np.stack(
+        [
+            np.minimum(b[:, 0], b[:, 2]),
+            np.minimum(b[:, 1], b[:, 3]),
+            np.maximum(b[:, 0], b[:, 2]),
+            np.maximum(b[:, 1], b[:, 3]),
+        ],
+        axis=1,
+    )
 
 
 def block_routes() -> dict:
@@ -139,8 +170,12 @@ def block_routes() -> dict:
     G = g * g
     centres = (np.stack(np.meshgrid(np.arange(g), np.arange(g), indexing="ij"), -1).reshape(-1, 2) + 0.5) / g
     blocks = paper_maze_walls(1.0)
-    blocked = ((centres[:, None, 0] > blocks[None, :, 0]) & (centres[:, None, 0] < blocks[None, :, 2])
-               & (centres[:, None, 1] > blocks[None, :, 1]) & (centres[:, None, 1] < blocks[None, :, 3])).any(1)
+    blocked = (
+        (centres[:, None, 0] > blocks[None, :, 0])
+        & (centres[:, None, 0] < blocks[None, :, 2])
+        & (centres[:, None, 1] > blocks[None, :, 1])
+        & (centres[:, None, 1] < blocks[None, :, 3])
+    ).any(1)
     ii, jj = np.divmod(np.arange(G), g)
     moves = []  # per direction: target cell (G,), allowed (G,), step length
     for di in (-1, 0, 1):
@@ -186,8 +221,12 @@ def segments_clear(p: np.ndarray, q: np.ndarray, boxes: np.ndarray, margin: floa
     lo = boxes[:, :2] - margin
     hi = boxes[:, 2:] + margin
     smin, smax = np.minimum(p, q), np.maximum(p, q)
-    near = ((smin[:, None, 0] <= hi[None, :, 0]) & (smax[:, None, 0] >= lo[None, :, 0])
-            & (smin[:, None, 1] <= hi[None, :, 1]) & (smax[:, None, 1] >= lo[None, :, 1]))
+    near = (
+        (smin[:, None, 0] <= hi[None, :, 0])
+        & (smax[:, None, 0] >= lo[None, :, 0])
+        & (smin[:, None, 1] <= hi[None, :, 1])
+        & (smax[:, None, 1] >= lo[None, :, 1])
+    )
     clear = np.ones(len(p), dtype=bool)
     i, k = np.nonzero(near)
     if not len(i):

@@ -80,8 +80,11 @@ class MetricConfig:
     def __post_init__(self) -> None:
         if not (math.isfinite(self.stop_speed) and self.stop_speed >= 0):
             raise ValueError(f"stop_speed must be finite and >= 0, got {self.stop_speed!r}")
-        if isinstance(self.deadlock_window, bool) or int(self.deadlock_window) != self.deadlock_window \
-                or self.deadlock_window < 1:
+        if (
+            isinstance(self.deadlock_window, bool)
+            or int(self.deadlock_window) != self.deadlock_window
+            or self.deadlock_window < 1
+        ):
             raise ValueError(f"deadlock_window must be an integer >= 1, got {self.deadlock_window!r}")
         if not (math.isfinite(self.input_tolerance) and self.input_tolerance >= 0):
             raise ValueError(f"input_tolerance must be finite and >= 0, got {self.input_tolerance!r}")
@@ -140,9 +143,17 @@ class EpisodeMetrics:
         self._controller_times: list[float] = []
         self._mpc_icbf_triggers = 0
 
-    def update(self, *, collided_agent: np.ndarray, collided_wall: np.ndarray, input_violation: np.ndarray,
-               reached: np.ndarray, speed: np.ndarray, min_agent_distance: np.ndarray | float | None = None,
-               min_wall_distance: np.ndarray | float | None = None) -> np.ndarray:
+    def update(
+        self,
+        *,
+        collided_agent: np.ndarray,
+        collided_wall: np.ndarray,
+        input_violation: np.ndarray,
+        reached: np.ndarray,
+        speed: np.ndarray,
+        min_agent_distance: np.ndarray | float | None = None,
+        min_wall_distance: np.ndarray | float | None = None,
+    ) -> np.ndarray:
         """Accumulate one step; returns the bool (N,) array ``deadlocked`` for this step.
 
         All per-agent arrays have shape (N,) (bool or float; nonzero means True
@@ -207,15 +218,35 @@ class EpisodeMetrics:
 
     def summary(self) -> dict[str, float | int]:
         """The episode's metrics as plain Python floats/ints (json-serialisable)."""
-        return summarize(ever_collided_agent=self._ever_collided_agent, ever_collided_wall=self._ever_collided_wall,
-                         ever_input_violation=self._ever_input_violation, deadlocked=self._deadlocked,
-                         ever_deadlocked=self._ever_deadlocked, reached=self._reached, steps=self._steps,
-                         min_agent_distance=self._min_agent_distance, min_wall_distance=self._min_wall_distance,
-                         controller_times=self._controller_times, mpc_icbf_triggers=self._mpc_icbf_triggers)
+        return summarize(
+            ever_collided_agent=self._ever_collided_agent,
+            ever_collided_wall=self._ever_collided_wall,
+            ever_input_violation=self._ever_input_violation,
+            deadlocked=self._deadlocked,
+            ever_deadlocked=self._ever_deadlocked,
+            reached=self._reached,
+            steps=self._steps,
+            min_agent_distance=self._min_agent_distance,
+            min_wall_distance=self._min_wall_distance,
+            controller_times=self._controller_times,
+            mpc_icbf_triggers=self._mpc_icbf_triggers,
+        )
 
 
-def summarize(*, ever_collided_agent, ever_collided_wall, ever_input_violation, deadlocked, ever_deadlocked,
-              reached, steps, min_agent_distance, min_wall_distance, controller_times, mpc_icbf_triggers) -> dict:
+def summarize(
+    *,
+    ever_collided_agent,
+    ever_collided_wall,
+    ever_input_violation,
+    deadlocked,
+    ever_deadlocked,
+    reached,
+    steps,
+    min_agent_distance,
+    min_wall_distance,
+    controller_times,
+    mpc_icbf_triggers,
+) -> dict:
     """The metric summary of one episode from its per-agent flags (N,) and scalars: the one
     definition behind ``EpisodeMetrics.summary`` and ``SceneMetrics.summary``."""
     n = len(reached)
@@ -273,17 +304,26 @@ class SceneMetrics:
     def reset(self, scenes: np.ndarray | None = None) -> None:
         """Restart the scenes given (indices or an (E,) mask; all when None)."""
         sel = slice(None) if scenes is None else np.asarray(scenes)
-        for arr in (self._steps, self._ever_collided_agent, self._ever_collided_wall, self._ever_input_violation,
-                    self._stopped_steps, self._deadlocked, self._ever_deadlocked, self._reached,
-                    self._mpc_icbf_triggers):
+        for arr in (
+            self._steps,
+            self._ever_collided_agent,
+            self._ever_collided_wall,
+            self._ever_input_violation,
+            self._stopped_steps,
+            self._deadlocked,
+            self._ever_deadlocked,
+            self._reached,
+            self._mpc_icbf_triggers,
+        ):
             arr[sel] = 0
         self._min_agent_distance[sel] = math.inf
         self._min_wall_distance[sel] = math.inf
         for k in np.arange(self.num_scenes)[sel]:
             self._controller_times[k] = []
 
-    def update(self, *, collided_agent, collided_wall, input_violation, reached, speed, min_agent_distance,
-               min_wall_distance) -> np.ndarray:
+    def update(
+        self, *, collided_agent, collided_wall, input_violation, reached, speed, min_agent_distance, min_wall_distance
+    ) -> np.ndarray:
         """Accumulate one step of every scene ((E, N) arrays); returns ``deadlocked`` (E, N)."""
         self._steps += 1
         self._ever_collided_agent |= collided_agent
@@ -323,11 +363,19 @@ class SceneMetrics:
 
     def summary(self, k: int) -> dict[str, float | int]:
         """Scene k's metric summary (the keys and definitions of ``EpisodeMetrics.summary``)."""
-        return summarize(ever_collided_agent=self._ever_collided_agent[k], ever_collided_wall=self._ever_collided_wall[k],
-                         ever_input_violation=self._ever_input_violation[k], deadlocked=self._deadlocked[k],
-                         ever_deadlocked=self._ever_deadlocked[k], reached=self._reached[k], steps=self._steps[k],
-                         min_agent_distance=self._min_agent_distance[k], min_wall_distance=self._min_wall_distance[k],
-                         controller_times=self._controller_times[k], mpc_icbf_triggers=self._mpc_icbf_triggers[k])
+        return summarize(
+            ever_collided_agent=self._ever_collided_agent[k],
+            ever_collided_wall=self._ever_collided_wall[k],
+            ever_input_violation=self._ever_input_violation[k],
+            deadlocked=self._deadlocked[k],
+            ever_deadlocked=self._ever_deadlocked[k],
+            reached=self._reached[k],
+            steps=self._steps[k],
+            min_agent_distance=self._min_agent_distance[k],
+            min_wall_distance=self._min_wall_distance[k],
+            controller_times=self._controller_times[k],
+            mpc_icbf_triggers=self._mpc_icbf_triggers[k],
+        )
 
 
 def collisions(agent_distance, wall_distance, agent_radius: float) -> tuple[np.ndarray, np.ndarray]:

@@ -42,8 +42,9 @@ class NeighbourSearch:
         workers = 1 if N < 2048 else -1
         tree = None
         skin = 0.1 * radius
-        use_lists = (N >= 128 and 2 <= kk <= 64 and 0.0 < radius <= 0.25 * self.config.area_size
-                     and (np.abs(pos) < 1e100).all())
+        use_lists = (
+            N >= 128 and 2 <= kk <= 64 and 0.0 < radius <= 0.25 * self.config.area_size and (np.abs(pos) < 1e100).all()
+        )
         cache = self.__dict__.get("_verlet") if use_lists else None
         if cache is not None and cache[0] == (kk, radius) and cache[1].shape == pos.shape:
             disp = pos - cache[1]

@@ -57,8 +57,9 @@ class ObsLayout:
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0:
                 raise ValueError(f"ObsLayout.{name} must be a non-negative integer, got {v!r}")
         if self.n_state < 1 or self.pos_dim < 1 or self.pos_dim > self.n_state:
-            raise ValueError(f"ObsLayout needs 1 <= pos_dim <= n_state, got n_state={self.n_state}, "
-                             f"pos_dim={self.pos_dim}")
+            raise ValueError(
+                f"ObsLayout needs 1 <= pos_dim <= n_state, got n_state={self.n_state}, pos_dim={self.pos_dim}"
+            )
         if len(self.pos_idx) != self.pos_dim or not all(0 <= i < self.n_state for i in self.pos_idx):
             raise ValueError(f"ObsLayout.pos_idx must hold pos_dim={self.pos_dim} state indices, got {self.pos_idx}")
 
@@ -101,15 +102,22 @@ class ObsLayout:
 
     def as_dict(self) -> dict[str, int]:
         """The four defining numbers (what a checkpoint stores to check it fits an env)."""
-        return {"n_state": self.n_state, "pos_dim": self.pos_dim, "n_neighbors": self.n_neighbors,
-                "n_wall_obs": self.n_wall_obs, "pos_idx": list(self.pos_idx)}
+        return {
+            "n_state": self.n_state,
+            "pos_dim": self.pos_dim,
+            "n_neighbors": self.n_neighbors,
+            "n_wall_obs": self.n_wall_obs,
+            "pos_idx": list(self.pos_idx),
+        }
 
     # ------------------------------------------------------------------ views (numpy or torch)
     def _check(self, obs) -> None:
         if obs.shape[-1] != self.dim:
-            raise ValueError(f"observation has {obs.shape[-1]} features, the layout expects {self.dim} "
-                             f"(n_state={self.n_state}, pos_dim={self.pos_dim}, K={self.n_neighbors}, "
-                             f"Kw={self.n_wall_obs})")
+            raise ValueError(
+                f"observation has {obs.shape[-1]} features, the layout expects {self.dim} "
+                f"(n_state={self.n_state}, pos_dim={self.pos_dim}, K={self.n_neighbors}, "
+                f"Kw={self.n_wall_obs})"
+            )
 
     def neighbour_block(self, obs):
         """(..., K, n + 1) view of the neighbour block (relative states, then the mask column)."""
@@ -138,9 +146,14 @@ class ObsLayout:
         """All blocks at once, as arrays for set encoders; masks are boolean."""
         nb = self.neighbour_block(obs)
         wb = self.wall_block(obs)
-        return StructuredObs(own=obs[..., self.own], waypoint=obs[..., self.waypoint],
-                             neighbours=nb[..., : self.n_state], neighbour_mask=nb[..., self.n_state] > 0.5,
-                             walls=wb[..., :2], wall_mask=wb[..., 2] > 0.5)
+        return StructuredObs(
+            own=obs[..., self.own],
+            waypoint=obs[..., self.waypoint],
+            neighbours=nb[..., : self.n_state],
+            neighbour_mask=nb[..., self.n_state] > 0.5,
+            walls=wb[..., :2],
+            wall_mask=wb[..., 2] > 0.5,
+        )
 
     def neighbour_positions(self, obs):
         """(..., K, d) relative positions of the neighbours."""

@@ -29,8 +29,19 @@ from typing import Any, Callable, Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["BatchPolicy", "PolicyBase", "EnvPolicy", "CallablePolicy", "SB3Policy", "TorchModulePolicy",
-           "as_policy", "register", "make", "load", "available"]
+__all__ = [
+    "BatchPolicy",
+    "PolicyBase",
+    "EnvPolicy",
+    "CallablePolicy",
+    "SB3Policy",
+    "TorchModulePolicy",
+    "as_policy",
+    "register",
+    "make",
+    "load",
+    "available",
+]
 
 
 @runtime_checkable
@@ -173,8 +184,10 @@ def as_policy(obj: Any, env=None, name: str | None = None) -> BatchPolicy:
     if callable(obj):
         agents = list(env.unwrapped.possible_agents) if env is not None else None
         return CallablePolicy(obj, agents=agents, name=name)
-    raise TypeError(f"cannot make a policy out of {type(obj).__name__}: pass a BatchPolicy, a registered name "
-                    f"({', '.join(available())}), an SB3 model, a torch module or a callable")
+    raise TypeError(
+        f"cannot make a policy out of {type(obj).__name__}: pass a BatchPolicy, a registered name "
+        f"({', '.join(available())}), an SB3 model, a torch module or a callable"
+    )
 
 
 # --------------------------------------------------------------------------- registry
@@ -224,10 +237,11 @@ def _resolve(path: str) -> Callable[..., BatchPolicy]:
     except ImportError as err:
         missing = _missing_learn_dependency(err)
         if missing is not None:
-            raise ImportError(f"policy factory {path!r} needs {missing}, which is not installed: the learned "
-                              f"methods need the [learn] extra: pip install 'maicbf_env[learn]' (for a CPU-only "
-                              f"torch, first: pip install torch --index-url https://download.pytorch.org/whl/cpu)"
-                              ) from None
+            raise ImportError(
+                f"policy factory {path!r} needs {missing}, which is not installed: the learned "
+                f"methods need the [learn] extra: pip install 'maicbf_env[learn]' (for a CPU-only "
+                f"torch, first: pip install torch --index-url https://download.pytorch.org/whl/cpu)"
+            ) from None
         raise ValueError(f"cannot import policy factory {path!r}: {err}") from None
     except AttributeError as err:
         raise ValueError(f"cannot import policy factory {path!r}: {err}") from None
@@ -287,14 +301,18 @@ def make(name: str, env=None, **kwargs) -> BatchPolicy:
     elif isinstance(name, str) and ":" in name:
         factory = name
     else:
-        raise ValueError(f"unknown policy {name!r}; registered: {', '.join(available())} "
-                         f"(or give a 'package.module:factory' import path)")
+        raise ValueError(
+            f"unknown policy {name!r}; registered: {', '.join(available())} "
+            f"(or give a 'package.module:factory' import path)"
+        )
     if isinstance(factory, str):
         factory = _resolve(factory)
     policy = factory(env, **kwargs)
     if not isinstance(policy, BatchPolicy):
-        raise TypeError(f"factory for {name!r} returned {type(policy).__name__}, which is not a BatchPolicy "
-                        f"(needs name, reset(n_agents, seed), act(obs))")
+        raise TypeError(
+            f"factory for {name!r} returned {type(policy).__name__}, which is not a BatchPolicy "
+            f"(needs name, reset(n_agents, seed), act(obs))"
+        )
     return policy
 
 

@@ -179,15 +179,27 @@ class SwarmRenderer:
         # Goals: squares about 75% of the agent diameter, clamped to a visible 3..10 px.
         goal_px = float(np.clip(0.75 * diam_px, 3.0, 10.0))
         self._goals = ax.scatter(
-            empty[:, 0], empty[:, 1], s=_px_to_pt(goal_px) ** 2, marker="s",
-            c=[GOAL_RGBA], edgecolors=[GOAL_EDGE_RGBA], linewidths=0.5 if goal_px >= 5 else 0.0,
-            zorder=3, animated=True,
+            empty[:, 0],
+            empty[:, 1],
+            s=_px_to_pt(goal_px) ** 2,
+            marker="s",
+            c=[GOAL_RGBA],
+            edgecolors=[GOAL_EDGE_RGBA],
+            linewidths=0.5 if goal_px >= 5 else 0.0,
+            zorder=3,
+            animated=True,
         )
         if self._agents_as_markers:
             # Large world: fixed ~3 px dots; edges would hide the colour at this size.
             self._agents = ax.scatter(
-                empty[:, 0], empty[:, 1], s=_px_to_pt(min_agent_px) ** 2, marker="o",
-                c=[AGENT_RGBA], linewidths=0.0, zorder=4, animated=True,
+                empty[:, 0],
+                empty[:, 1],
+                s=_px_to_pt(min_agent_px) ** 2,
+                marker="o",
+                c=[AGENT_RGBA],
+                linewidths=0.0,
+                zorder=4,
+                animated=True,
             )
             self._edge_width = 0.0
             self._reached_edge_width = 0.0
@@ -195,8 +207,17 @@ class SwarmRenderer:
             # Scalar width/height broadcast over any number of offsets, so N may vary per frame.
             d = 2.0 * self.agent_radius
             self._agents = EllipseCollection(
-                d, d, 0.0, units="xy", offsets=empty, offset_transform=ax.transData,
-                facecolors=[AGENT_RGBA], edgecolors=[AGENT_EDGE_RGBA], linewidths=0.5, zorder=4, animated=True,
+                d,
+                d,
+                0.0,
+                units="xy",
+                offsets=empty,
+                offset_transform=ax.transData,
+                facecolors=[AGENT_RGBA],
+                edgecolors=[AGENT_EDGE_RGBA],
+                linewidths=0.5,
+                zorder=4,
+                animated=True,
             )
             ax.add_collection(self._agents)
             self._edge_width = 0.5 if diam_px >= 6 else 0.0
@@ -205,24 +226,57 @@ class SwarmRenderer:
         # The filter's marks (fixed pixel size: visible at any world scale), drawn over the agents.
         ring_px = max(2.0 * diam_px if not self._agents_as_markers else 2.0 * min_agent_px, 9.0)
         self._modified = ax.scatter(
-            empty[:, 0], empty[:, 1], s=_px_to_pt(ring_px) ** 2, marker="o", facecolors="none",
-            edgecolors=[MODIFIED_RGBA], linewidths=1.3, zorder=5, animated=True,
+            empty[:, 0],
+            empty[:, 1],
+            s=_px_to_pt(ring_px) ** 2,
+            marker="o",
+            facecolors="none",
+            edgecolors=[MODIFIED_RGBA],
+            linewidths=1.3,
+            zorder=5,
+            animated=True,
         )
         self._backup = ax.scatter(
-            empty[:, 0], empty[:, 1], s=_px_to_pt(ring_px + 2.0) ** 2, marker="s", facecolors="none",
-            edgecolors=[BACKUP_RGBA], linewidths=1.6, zorder=6, animated=True,
+            empty[:, 0],
+            empty[:, 1],
+            s=_px_to_pt(ring_px + 2.0) ** 2,
+            marker="s",
+            facecolors="none",
+            edgecolors=[BACKUP_RGBA],
+            linewidths=1.6,
+            zorder=6,
+            animated=True,
         )
         self._header_lines = header_lines
         if header_lines:
             # Text above the map, in its own axes: never over the agents.
             hax = self._fig.add_axes((0.0, (strip_px + self._h_px) / total_h, 1.0, header_px / total_h))
             hax.set_axis_off()
-            self._text = hax.text(0.01, 0.5, "", transform=hax.transAxes, ha="left", va="center", fontsize=9,
-                                  family="monospace", zorder=5, animated=True, linespacing=1.15)
+            self._text = hax.text(
+                0.01,
+                0.5,
+                "",
+                transform=hax.transAxes,
+                ha="left",
+                va="center",
+                fontsize=9,
+                family="monospace",
+                zorder=5,
+                animated=True,
+                linespacing=1.15,
+            )
         else:
             self._text = ax.text(
-                0.01, 0.99, "", transform=ax.transAxes, ha="left", va="top", fontsize=9, family="monospace",
-                zorder=7, animated=True,
+                0.01,
+                0.99,
+                "",
+                transform=ax.transAxes,
+                ha="left",
+                va="top",
+                fontsize=9,
+                family="monospace",
+                zorder=7,
+                animated=True,
                 bbox=dict(boxstyle="round,pad=0.2", facecolor="white", edgecolor="none", alpha=0.7),
             )
         self._dynamic = (self._lines, self._goals, self._agents, self._modified, self._backup, self._text)
@@ -240,24 +294,46 @@ class SwarmRenderer:
         lax.set_xlim(0, 1)
         lax.set_ylim(0, 1)
         lax.set_axis_off()
-        entries = [("agent", AGENT_RGBA, AGENT_EDGE_RGBA, "o"), ("reached goal", AGENT_RGBA, REACHED_EDGE_RGBA, "o"),
-                   ("in collision", COLLIDED_RGBA, COLLIDED_RGBA, "o"),
-                   ("collided before", EVER_COLLIDED_RGBA, EVER_COLLIDED_RGBA, "o"), ("goal", GOAL_RGBA, GOAL_EDGE_RGBA, "s")]
+        entries = [
+            ("agent", AGENT_RGBA, AGENT_EDGE_RGBA, "o"),
+            ("reached goal", AGENT_RGBA, REACHED_EDGE_RGBA, "o"),
+            ("in collision", COLLIDED_RGBA, COLLIDED_RGBA, "o"),
+            ("collided before", EVER_COLLIDED_RGBA, EVER_COLLIDED_RGBA, "o"),
+            ("goal", GOAL_RGBA, GOAL_EDGE_RGBA, "s"),
+        ]
         x = 0.015
         fs = 8 if self._w_px >= 500 else 6
         step = 0.98 / len(entries)
         y = 0.72 if filter_legend else 0.5
         for label, face, edge, marker in entries:
-            lax.scatter([x], [y], s=_px_to_pt(9) ** 2, marker=marker, c=[face], edgecolors=[edge],
-                        linewidths=2.0 if label == "reached goal" else 0.5)
+            lax.scatter(
+                [x],
+                [y],
+                s=_px_to_pt(9) ** 2,
+                marker=marker,
+                c=[face],
+                edgecolors=[edge],
+                linewidths=2.0 if label == "reached goal" else 0.5,
+            )
             lax.text(x + 0.018, y, label, va="center", ha="left", fontsize=fs)
             x += step
         if filter_legend:
-            for i, (label, edge, marker) in enumerate([("filter modified its command", MODIFIED_RGBA, "o"),
-                                                       ("filter applied its backup (brake)", BACKUP_RGBA, "s")]):
+            for i, (label, edge, marker) in enumerate(
+                [
+                    ("filter modified its command", MODIFIED_RGBA, "o"),
+                    ("filter applied its backup (brake)", BACKUP_RGBA, "s"),
+                ]
+            ):
                 x = 0.015 + 2 * step * i
-                lax.scatter([x], [0.26], s=_px_to_pt(11) ** 2, marker=marker, facecolors="none", edgecolors=[edge],
-                            linewidths=1.5)
+                lax.scatter(
+                    [x],
+                    [0.26],
+                    s=_px_to_pt(11) ** 2,
+                    marker=marker,
+                    facecolors="none",
+                    edgecolors=[edge],
+                    linewidths=1.5,
+                )
                 lax.text(x + 0.018, 0.26, label, va="center", ha="left", fontsize=fs)
 
     @property
@@ -433,7 +509,9 @@ def ffmpeg_available() -> bool:
     return _ffmpeg_exe() is not None
 
 
-def write_mp4(frames: Sequence[np.ndarray] | np.ndarray, path: str | os.PathLike, fps: float = 10.0) -> pathlib.Path | None:
+def write_mp4(
+    frames: Sequence[np.ndarray] | np.ndarray, path: str | os.PathLike, fps: float = 10.0
+) -> pathlib.Path | None:
     """Write an H.264 (or MPEG-4 fallback) MP4 and return its path.
 
     Returns ``None`` and writes nothing when ffmpeg is not available. Frames are
@@ -451,9 +529,25 @@ def write_mp4(frames: Sequence[np.ndarray] | np.ndarray, path: str | os.PathLike
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     base = [
-        exe, "-y", "-loglevel", "error",
-        "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{w}x{h}", "-r", f"{fps:g}", "-i", "-",
-        "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2", "-pix_fmt", "yuv420p", "-an",
+        exe,
+        "-y",
+        "-loglevel",
+        "error",
+        "-f",
+        "rawvideo",
+        "-pix_fmt",
+        "rgb24",
+        "-s",
+        f"{w}x{h}",
+        "-r",
+        f"{fps:g}",
+        "-i",
+        "-",
+        "-vf",
+        "pad=ceil(iw/2)*2:ceil(ih/2)*2",
+        "-pix_fmt",
+        "yuv420p",
+        "-an",
     ]
     errors = []
     for codec in ("libx264", "mpeg4"):  # some ffmpeg builds lack libx264

@@ -46,12 +46,21 @@ class EpisodeResult:
 
     def row(self) -> dict[str, Any]:
         """A flat dict for CSV / JSON tables: metrics, timings and counters side by side."""
-        out: dict[str, Any] = {"policy": self.policy, "safety": self.safety, "n_agents": self.n_agents,
-                               "seed": self.seed, "steps": self.steps}
+        out: dict[str, Any] = {
+            "policy": self.policy,
+            "safety": self.safety,
+            "n_agents": self.n_agents,
+            "seed": self.seed,
+            "steps": self.steps,
+        }
         out.update({k: v for k, v in self.metrics.items() if np.isscalar(v) or v is None})
-        out.update(policy_ms_per_step=self.policy_ms_per_step, filter_ms_per_step=self.filter_ms_per_step,
-                   controller_ms_per_step=self.controller_ms_per_step,
-                   controller_us_per_agent=self.controller_us_per_agent, wall_s=self.wall_s)
+        out.update(
+            policy_ms_per_step=self.policy_ms_per_step,
+            filter_ms_per_step=self.filter_ms_per_step,
+            controller_ms_per_step=self.controller_ms_per_step,
+            controller_us_per_agent=self.controller_us_per_agent,
+            wall_s=self.wall_s,
+        )
         out.update({f"filter_{k}": v for k, v in self.filter_counters.items()})
         return out
 
@@ -76,8 +85,10 @@ def safety_config(safety):
         return FilterConfig(**safety)
     if safety is True:
         return FilterConfig()
-    raise TypeError(f"safety must be None, 'mpc-icbf', 'nn+mpc', a FilterConfig or a dict of its options, "
-                    f"got {type(safety).__name__}")
+    raise TypeError(
+        f"safety must be None, 'mpc-icbf', 'nn+mpc', a FilterConfig or a dict of its options, "
+        f"got {type(safety).__name__}"
+    )
 
 
 PROGRESS_DELAY_S = 3.0  # progress=None: the bar appears once an episode has run this long
@@ -150,8 +161,10 @@ def _bind_momentum(env, pol, filtered: bool) -> None:
     if filtered and getattr(env.filter_config, "momentum", "geometric") == "paper":
         grad = getattr(pol, "momentum_gradient", None)
         if grad is None:
-            raise ValueError(f"FilterConfig(momentum='paper') needs a policy with momentum_gradient() "
-                             f"(grad_x c of its learned controller); {pol.name!r} has none")
+            raise ValueError(
+                f"FilterConfig(momentum='paper') needs a policy with momentum_gradient() "
+                f"(grad_x c of its learned controller); {pol.name!r} has none"
+            )
         env.set_momentum_gradient(grad)
 
 
@@ -159,11 +172,21 @@ def _hook_set_by_rollout():
     raise RuntimeError("rollout sets the momentum gradient hook from its policy before the first step")
 
 
-def rollout(env_or_kwargs, policy, safety=None, steps: int | None = None, seed: int | None = 0,
-            options: dict | None = None, progress: bool | None = None, frame_every: int = 0,
-            policy_kwargs: dict | None = None, label: str | None = None,
-            on_step: Callable[[int, Any], None] | None = None,
-            num_envs: int | None = None, until_arrived: bool = False) -> EpisodeResult | list[EpisodeResult]:
+def rollout(
+    env_or_kwargs,
+    policy,
+    safety=None,
+    steps: int | None = None,
+    seed: int | None = 0,
+    options: dict | None = None,
+    progress: bool | None = None,
+    frame_every: int = 0,
+    policy_kwargs: dict | None = None,
+    label: str | None = None,
+    on_step: Callable[[int, Any], None] | None = None,
+    num_envs: int | None = None,
+    until_arrived: bool = False,
+) -> EpisodeResult | list[EpisodeResult]:
     """Run one episode and return its metrics (``num_envs=E``: E scenes in one batch, a list back).
 
     env_or_kwargs: a maicbf_env ParallelEnv (wrapped in ``ICBFSafetyWrapper`` or not) or a dict of
@@ -198,8 +221,20 @@ def rollout(env_or_kwargs, policy, safety=None, steps: int | None = None, seed: 
     if num_envs is not None or getattr(getattr(env_or_kwargs, "unwrapped", None), "is_vector_swarm", False):
         if frame_every:
             raise ValueError("frame_every is not available with num_envs (no renderer for a batch of scenes)")
-        return _rollout_scenes(env_or_kwargs, policy, safety, steps, seed, options, progress, policy_kwargs,
-                               label, on_step, num_envs, until_arrived)
+        return _rollout_scenes(
+            env_or_kwargs,
+            policy,
+            safety,
+            steps,
+            seed,
+            options,
+            progress,
+            policy_kwargs,
+            label,
+            on_step,
+            num_envs,
+            until_arrived,
+        )
     if steps is not None and (not isinstance(steps, (int, np.integer)) or steps < 1):
         raise ValueError(f"steps must be a positive integer, got {steps!r}")
     if not isinstance(frame_every, (int, np.integer)) or frame_every < 0:
@@ -210,8 +245,7 @@ def rollout(env_or_kwargs, policy, safety=None, steps: int | None = None, seed: 
     if frame_every and base.render_mode != "rgb_array":
         raise ValueError("frame_every needs an env with render_mode='rgb_array'")
     filtered = hasattr(env, "filter_actions")
-    pol: BatchPolicy = (make(policy, env, **(policy_kwargs or {})) if isinstance(policy, str)
-                        else as_policy(policy, env))
+    pol: BatchPolicy = make(policy, env, **(policy_kwargs or {})) if isinstance(policy, str) else as_policy(policy, env)
     _bind_momentum(env, pol, filtered)
     try:
         obs_d, _ = env.reset(seed=seed, options=options)
@@ -227,8 +261,9 @@ def rollout(env_or_kwargs, policy, safety=None, steps: int | None = None, seed: 
             from tqdm import tqdm
 
             desc = label or f"{pol.name} {'filtered' if filtered else 'unfiltered'} N={swarm.n}"
-            iterator = tqdm(iterator, desc=desc, unit="step", file=sys.stderr, leave=False, delay=delay,
-                            mininterval=0.5)
+            iterator = tqdm(
+                iterator, desc=desc, unit="step", file=sys.stderr, leave=False, delay=delay, mininterval=0.5
+            )
         t_start = time.perf_counter()
         done = 0
         for t in iterator:
@@ -251,12 +286,21 @@ def rollout(env_or_kwargs, policy, safety=None, steps: int | None = None, seed: 
                 break
         wall = time.perf_counter() - t_start
         policy_t, filter_t = policy_t[:done], filter_t[:done]
-        med = (lambda a: float(np.median(a)) * 1e3 if len(a) else float("nan"))
+        med = lambda a: float(np.median(a)) * 1e3 if len(a) else float("nan")
         return EpisodeResult(
-            metrics=env.episode_metrics(), steps=done, n_agents=swarm.n, seed=seed, policy=pol.name,
-            safety=env.filter_config.mode if filtered else "off", policy_ms_per_step=med(policy_t),
-            filter_ms_per_step=med(filter_t) if filtered else 0.0, controller_ms_per_step=med(policy_t + filter_t),
-            filter_counters=dict(env.filter_counters) if filtered else {}, frames=frames, wall_s=wall)
+            metrics=env.episode_metrics(),
+            steps=done,
+            n_agents=swarm.n,
+            seed=seed,
+            policy=pol.name,
+            safety=env.filter_config.mode if filtered else "off",
+            policy_ms_per_step=med(policy_t),
+            filter_ms_per_step=med(filter_t) if filtered else 0.0,
+            controller_ms_per_step=med(policy_t + filter_t),
+            filter_counters=dict(env.filter_counters) if filtered else {},
+            frames=frames,
+            wall_s=wall,
+        )
     finally:
         if built:
             env.close()
@@ -264,8 +308,20 @@ def rollout(env_or_kwargs, policy, safety=None, steps: int | None = None, seed: 
             env.detach()  # the filter this call put on the caller's env: its command slot is free again
 
 
-def _rollout_scenes(env_or_kwargs, policy, safety, steps, seed, options, progress, policy_kwargs, label, on_step,
-                    num_envs, until_arrived=False) -> list[EpisodeResult]:
+def _rollout_scenes(
+    env_or_kwargs,
+    policy,
+    safety,
+    steps,
+    seed,
+    options,
+    progress,
+    policy_kwargs,
+    label,
+    on_step,
+    num_envs,
+    until_arrived=False,
+) -> list[EpisodeResult]:
     """``rollout`` over the E scenes of one ``vector_env`` (auto-reset off: one episode each).  With
     ``until_arrived`` a scene's result is taken at its first all-arrived step (as its own rollout
     would end there) and the batch ends when every scene has arrived."""
@@ -289,8 +345,7 @@ def _rollout_scenes(env_or_kwargs, policy, safety, steps, seed, options, progres
     swarm = base.swarm
     E, N = swarm.num_envs, swarm.n
     filtered = hasattr(env, "filter_actions")
-    pol: BatchPolicy = (make(policy, env, **(policy_kwargs or {})) if isinstance(policy, str)
-                        else as_policy(policy, env))
+    pol: BatchPolicy = make(policy, env, **(policy_kwargs or {})) if isinstance(policy, str) else as_policy(policy, env)
     _bind_momentum(env, pol, filtered)
     obs, _ = env.reset(seed=seed, options=options)
     obs = obs.reshape(E * N, -1)
@@ -303,8 +358,7 @@ def _rollout_scenes(env_or_kwargs, policy, safety, steps, seed, options, progres
         from tqdm import tqdm
 
         desc = label or f"{pol.name} {'filtered' if filtered else 'unfiltered'} {E} x N={N}"
-        iterator = tqdm(iterator, desc=desc, unit="step", file=sys.stderr, leave=False, delay=delay,
-                        mininterval=0.5)
+        iterator = tqdm(iterator, desc=desc, unit="step", file=sys.stderr, leave=False, delay=delay, mininterval=0.5)
     t_start = time.perf_counter()
     done = 0
     ended_at = np.full(E, -1, dtype=np.int64)  # until_arrived: each scene's all-arrived step
@@ -330,16 +384,26 @@ def _rollout_scenes(env_or_kwargs, policy, safety, steps, seed, options, progres
             break
     wall = time.perf_counter() - t_start
     policy_t, filter_t = policy_t[:done] / E, filter_t[:done] / E
-    med = (lambda a: float(np.median(a)) * 1e3 if len(a) else float("nan"))
+    med = lambda a: float(np.median(a)) * 1e3 if len(a) else float("nan")
     mode = env.filter_config.mode if filtered else "off"
     results = []
     for k in range(E):
         m = frozen.get(k) or env.episode_metrics(k)
-        results.append(EpisodeResult(
-            metrics=m, steps=int(ended_at[k]) if ended_at[k] > 0 else done, n_agents=N, seed=None if seed is None else seed + k, policy=pol.name,
-            safety=mode, policy_ms_per_step=med(policy_t), filter_ms_per_step=med(filter_t) if filtered else 0.0,
-            controller_ms_per_step=med(policy_t + filter_t),
-            filter_counters={"mpc_icbf_triggers": m["mpc_icbf_triggers"]} if filtered else {}, wall_s=wall / E))
+        results.append(
+            EpisodeResult(
+                metrics=m,
+                steps=int(ended_at[k]) if ended_at[k] > 0 else done,
+                n_agents=N,
+                seed=None if seed is None else seed + k,
+                policy=pol.name,
+                safety=mode,
+                policy_ms_per_step=med(policy_t),
+                filter_ms_per_step=med(filter_t) if filtered else 0.0,
+                controller_ms_per_step=med(policy_t + filter_t),
+                filter_counters={"mpc_icbf_triggers": m["mpc_icbf_triggers"]} if filtered else {},
+                wall_s=wall / E,
+            )
+        )
     if built:
         env.close()
     elif env is not env_or_kwargs:

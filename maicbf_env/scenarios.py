@@ -15,8 +15,19 @@ import numpy as np
 from .env import parallel_env
 from .runner import make_env, rollout
 
-__all__ = ["AUTHORS_U_EPS", "AUTHORS_WINDOW", "AllReached", "LivenessProbe", "antipodal_kwargs", "scenario_env_kwargs",
-           "liveness_episode", "junction_case", "filter_episode", "screen_line", "parse_kv"]
+__all__ = [
+    "AUTHORS_U_EPS",
+    "AUTHORS_WINDOW",
+    "AllReached",
+    "LivenessProbe",
+    "antipodal_kwargs",
+    "scenario_env_kwargs",
+    "liveness_episode",
+    "junction_case",
+    "filter_episode",
+    "screen_line",
+    "parse_kv",
+]
 
 AUTHORS_U_EPS = 0.01  # ||u_xy|| threshold of the authors' code
 AUTHORS_WINDOW = 6  # consecutive steps
@@ -65,10 +76,23 @@ class LivenessProbe:
                 raise AllReached
 
 
-def liveness_episode(kind: str, n: int, momentum: bool, seed: int, steps: int | None = None, early_stop: bool = True,
-             policy: str = "nominal", policy_kwargs: dict | None = None, filter_kwargs: dict | None = None,
-             progress: bool = True, keep_state: bool = False, env_overrides: dict | None = None,
-             options: dict | None = None, snapshot: str | None = None, snapshot_every: int = 1000) -> dict:
+def liveness_episode(
+    kind: str,
+    n: int,
+    momentum: bool,
+    seed: int,
+    steps: int | None = None,
+    early_stop: bool = True,
+    policy: str = "nominal",
+    policy_kwargs: dict | None = None,
+    filter_kwargs: dict | None = None,
+    progress: bool = True,
+    keep_state: bool = False,
+    env_overrides: dict | None = None,
+    options: dict | None = None,
+    snapshot: str | None = None,
+    snapshot_every: int = 1000,
+) -> dict:
     """One episode of the liveness table (``benchmarks/bench_deadlock.py``); returns its row (and the final swarm state if ``keep_state``).
     ``env_overrides``: more ``parallel_env`` options; ``options``: reset options (starts, goals...);
     ``snapshot``: an .npz path for snapshots every ``snapshot_every`` steps in ``scripts/diagnostics/
@@ -84,47 +108,86 @@ def liveness_episode(kind: str, n: int, momentum: bool, seed: int, steps: int | 
         def on_step(t, res):
             if (t + 1) % snapshot_every == 0:
                 wp, _ = sw0.world.next_waypoint(np.ascontiguousarray(sw0.positions[:, :2]), sw0.goals[:, :2])
-                for k, v in (("t", t + 1), ("pos", sw0.positions[:, :2].astype(np.float32)),
-                             ("vel", sw0.state[:, 3:5].astype(np.float32)), ("wp", wp.astype(np.float32)),
-                             ("reached", np.asarray(res.info["reached"], bool)),
-                             ("dead", np.asarray(sw0.metrics.deadlocked, bool).copy()), ("dead_authors", probe.now.copy())):
+                for k, v in (
+                    ("t", t + 1),
+                    ("pos", sw0.positions[:, :2].astype(np.float32)),
+                    ("vel", sw0.state[:, 3:5].astype(np.float32)),
+                    ("wp", wp.astype(np.float32)),
+                    ("reached", np.asarray(res.info["reached"], bool)),
+                    ("dead", np.asarray(sw0.metrics.deadlocked, bool).copy()),
+                    ("dead_authors", probe.now.copy()),
+                ):
                     snaps[k].append(v)
             probe(t, res)
+
     t0 = time.perf_counter()
     try:
         try:
-            res = rollout(env, policy, seed=seed, progress=progress, on_step=on_step, policy_kwargs=policy_kwargs,
-                          options=options,
-                          label=f"{kind} N={n} momentum={'on' if momentum else 'off'} seed={seed}")
+            res = rollout(
+                env,
+                policy,
+                seed=seed,
+                progress=progress,
+                on_step=on_step,
+                policy_kwargs=policy_kwargs,
+                options=options,
+                label=f"{kind} N={n} momentum={'on' if momentum else 'off'} seed={seed}",
+            )
             m, n_steps = res.metrics, res.steps
         except AllReached:
             m = env.episode_metrics()
             n_steps = m["steps"]
         wall = time.perf_counter() - t0
         sw = env.unwrapped.swarm
-        row = {"scenario": kind, "n_agents": n, "momentum": momentum, "seed": seed, "policy": policy,
-               "policy_kwargs": policy_kwargs or {}, "filter_kwargs": filter_kwargs or {},
-               "max_steps": sw.config.max_steps, "steps": n_steps, "all_reached_at": probe.first_all_reached,
-               "reach_rate": m["reach_rate"], "deadlocks": m["deadlocks"], "ever_deadlocked": m["ever_deadlocked"],
-               "deadlocks_authors": int(probe.now.sum()), "ever_deadlocked_authors": int(probe.ever.sum()),
-               "n_collided": m["n_collided"], "collision_avoidance_pct": m["collision_avoidance_pct"],
-               "input_violations": m["input_violations"], "min_agent_distance": m["min_agent_distance"],
-               "min_wall_distance": m["min_wall_distance"],
-               "mpc_icbf_triggers": env.filter_counters["mpc_icbf_triggers"],
-               "backup_agent_steps": env.filter_counters["backup"],
-               "momentum_agent_steps": env.filter_counters["momentum"], "wall_s": wall,
-               # numba kernels or the numpy code: the same answers to rounding, but a 1024-agent episode
-               # amplifies rounding into different outcomes (docs/deadlocks.md)
-               "kernels": "numba" if env.safety_filter.use_kernels else "numpy"}
+        row = {
+            "scenario": kind,
+            "n_agents": n,
+            "momentum": momentum,
+            "seed": seed,
+            "policy": policy,
+            "policy_kwargs": policy_kwargs or {},
+            "filter_kwargs": filter_kwargs or {},
+            "max_steps": sw.config.max_steps,
+            "steps": n_steps,
+            "all_reached_at": probe.first_all_reached,
+            "reach_rate": m["reach_rate"],
+            "deadlocks": m["deadlocks"],
+            "ever_deadlocked": m["ever_deadlocked"],
+            "deadlocks_authors": int(probe.now.sum()),
+            "ever_deadlocked_authors": int(probe.ever.sum()),
+            "n_collided": m["n_collided"],
+            "collision_avoidance_pct": m["collision_avoidance_pct"],
+            "input_violations": m["input_violations"],
+            "min_agent_distance": m["min_agent_distance"],
+            "min_wall_distance": m["min_wall_distance"],
+            "mpc_icbf_triggers": env.filter_counters["mpc_icbf_triggers"],
+            "backup_agent_steps": env.filter_counters["backup"],
+            "momentum_agent_steps": env.filter_counters["momentum"],
+            "wall_s": wall,
+            # numba kernels or the numpy code: the same answers to rounding, but a 1024-agent episode
+            # amplifies rounding into different outcomes (docs/deadlocks.md)
+            "kernels": "numba" if env.safety_filter.use_kernels else "numpy",
+        }
         if snapshot:
-            np.savez_compressed(snapshot, **{k: np.array(v) for k, v in snaps.items()}, goals=sw.goals[:, :2].copy(),
-                                walls=sw.world.walls.copy(), size=sw.world.size,
-                                row=json.dumps(dict(reach=row["reach_rate"], deadlocks=row["deadlocks"], steps=n_steps)))
+            np.savez_compressed(
+                snapshot,
+                **{k: np.array(v) for k, v in snaps.items()},
+                goals=sw.goals[:, :2].copy(),
+                walls=sw.world.walls.copy(),
+                size=sw.world.size,
+                row=json.dumps(dict(reach=row["reach_rate"], deadlocks=row["deadlocks"], steps=n_steps)),
+            )
         if keep_state:
             wp, _ = sw.world.next_waypoint(np.ascontiguousarray(sw.positions[:, :2]), sw.goals[:, :2])
-            row["_state"] = dict(state=sw.state.copy(), goals=sw.goals.copy(), walls=sw.world.walls.copy(), waypoints=wp,
-                                 size=sw.world.size, deadlocked=np.asarray(sw.metrics.deadlocked),
-                                 deadlocked_authors=probe.now.copy())
+            row["_state"] = dict(
+                state=sw.state.copy(),
+                goals=sw.goals.copy(),
+                walls=sw.world.walls.copy(),
+                waypoints=wp,
+                size=sw.world.size,
+                deadlocked=np.asarray(sw.metrics.deadlocked),
+                deadlocked_authors=probe.now.copy(),
+            )
         return row
     finally:
         env.close()
@@ -140,7 +203,7 @@ def junction_case(world_seed: int = 0, depth: int = 2):
     world = sw.build_world(world_seed)
     slots, _ = world.slots(sw.config.agent_radius)
     cell = world.cell_of(slots)
-    G = world.n_cells_side ** 2
+    G = world.n_cells_side**2
     dist = np.array([[world.tree_distance(np.array([a]), np.array([b]))[0] for b in range(G)] for a in range(G)])
     env.close()
     for j in range(G):
@@ -175,8 +238,14 @@ def filter_episode(n, world, policy, safety, seed, steps, policy_kwargs=None) ->
             acc["modified"] += int(np.count_nonzero(res.info["filter_modified"]))
             acc["correction"] += float(np.sum(res.info["filter_correction"]))
 
-    res = rollout({"n_agents": n, "world": world, "max_steps": steps}, policy, safety=safety, seed=seed,
-                  on_step=count, policy_kwargs=policy_kwargs)
+    res = rollout(
+        {"n_agents": n, "world": world, "max_steps": steps},
+        policy,
+        safety=safety,
+        seed=seed,
+        on_step=count,
+        policy_kwargs=policy_kwargs,
+    )
     row = res.row()
     row["filter_modified"] = acc["modified"] if safety else None
     row["filter_correction_sum"] = acc["correction"] if safety else None
@@ -185,10 +254,12 @@ def filter_episode(n, world, policy, safety, seed, steps, policy_kwargs=None) ->
 
 def screen_line(world: str, n: int, label: str, seed: int, r: dict, seconds: float, width: int = 40) -> str:
     """One screening line (the format of the screening files under ``benchmarks/results/``)."""
-    return (f"{world} n={n} {label:>{width}} s{seed}: trig {r['mpc_icbf_triggers']:6d} "
-            f"mod {r['filter_modified']:6d} corr {r['filter_correction_sum']:8.1f} "
-            f"reach {r['reach_rate']:.3f} dl {r['deadlocks']} ca {r['collision_avoidance_pct']:.2f} "
-            f"iv {r['input_violations']} ({seconds:.0f}s)")
+    return (
+        f"{world} n={n} {label:>{width}} s{seed}: trig {r['mpc_icbf_triggers']:6d} "
+        f"mod {r['filter_modified']:6d} corr {r['filter_correction_sum']:8.1f} "
+        f"reach {r['reach_rate']:.3f} dl {r['deadlocks']} ca {r['collision_avoidance_pct']:.2f} "
+        f"iv {r['input_violations']} ({seconds:.0f}s)"
+    )
 
 
 def parse_kv(items: list[str]) -> dict:

@@ -59,13 +59,12 @@ class StackedMazes(SceneWorlds):
 
     def __init__(self, worlds: list[World], n_agents: int):
         w0 = worlds[0]
-        if any(w.n_cells_side != w0.n_cells_side or w.grid_cell != w0.grid_cell or w.maze_tree is None
-               for w in worlds):
+        if any(w.n_cells_side != w0.n_cells_side or w.grid_cell != w0.grid_cell or w.maze_tree is None for w in worlds):
             raise ValueError("StackedMazes needs mazes of one size and grid")
         self.worlds = worlds
         self.n = n_agents
         E = len(worlds)
-        G = w0.n_cells_side ** 2  # index cells per scene (also the maze's cells: same grid)
+        G = w0.n_cells_side**2  # index cells per scene (also the maze's cells: same grid)
         self.G = G
         self._proto = w0
         # walls: every scene's, then one far box (index -1) as in World.walls_padded
@@ -76,7 +75,7 @@ class StackedMazes(SceneWorlds):
         grid = np.full((E, G, kmax), -1, dtype=np.int64)
         for s, w in enumerate(worlds):
             g = w.wall_grid
-            grid[s, :, :g.shape[1]] = np.where(g >= 0, g + base[s], -1)
+            grid[s, :, : g.shape[1]] = np.where(g >= 0, g + base[s], -1)
         self.wall_grid = grid.reshape(E * G, kmax)
         self.kmax_scene = np.array([w.wall_grid.shape[1] for w in worlds])
         # maze trees: node ids offset by scene (depth, tin, tout are per tree and compared within one)
@@ -90,8 +89,8 @@ class StackedMazes(SceneWorlds):
         up = np.empty((levels, E, G), dtype=np.int64)
         for s, t in enumerate(trees):
             u = t["up"]
-            up[:u.shape[0], s] = u + s * G
-            up[u.shape[0]:, s] = t["root"] + s * G  # a shallower tree: its deeper lifts reach its root
+            up[: u.shape[0], s] = u + s * G
+            up[u.shape[0] :, s] = t["root"] + s * G  # a shallower tree: its deeper lifts reach its root
         self.up = up.reshape(levels, E * G)
         self.centres = np.concatenate([w.cell_centres for w in worlds], axis=0)
         self.cell_size = float(w0.cell_size)
@@ -179,7 +178,8 @@ def scene_worlds(worlds: list[World], n_agents: int) -> SceneWorlds:
     """The batched view of these scenes' worlds: shared when they are one floor plan."""
     w0 = worlds[0]
     same = all(w is w0 for w in worlds) or all(
-        w.kind == w0.kind and len(w.walls) == len(w0.walls) and np.array_equal(w.walls, w0.walls) for w in worlds)
+        w.kind == w0.kind and len(w.walls) == len(w0.walls) and np.array_equal(w.walls, w0.walls) for w in worlds
+    )
     if same or w0.maze_tree is None:
         return SharedWorld(w0, len(worlds))
     return StackedMazes(worlds, n_agents)
@@ -202,7 +202,7 @@ class TiledWalls:
         self.height = w0.height
         self.query_radius = w0.query_radius
         self._proto = w0
-        G = w0.n_cells_side ** 2
+        G = w0.n_cells_side**2
         self.G = G
         counts = np.array([len(w.walls) for w in worlds])
         base = np.concatenate([[0], np.cumsum(counts)[:-1]])
@@ -213,7 +213,7 @@ class TiledWalls:
         grid = np.full((E, G, kmax), -1, dtype=np.int64)
         for s, w in enumerate(worlds):
             g = w.wall_grid
-            grid[s, :, :g.shape[1]] = np.where(g >= 0, g + base[s], -1)
+            grid[s, :, : g.shape[1]] = np.where(g >= 0, g + base[s], -1)
         self.wall_grid = grid.reshape(E * G, kmax)
 
     def scene_of(self, xy: np.ndarray) -> np.ndarray:

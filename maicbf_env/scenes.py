@@ -44,7 +44,12 @@ class VectorSwarm:
         self.model = proto.model
         self.layout = proto.layout
         self.n = N = proto.n
-        self.n_state, self.n_input, self.pos_dim, self.obs_dim = proto.n_state, proto.n_input, proto.pos_dim, proto.obs_dim
+        self.n_state, self.n_input, self.pos_dim, self.obs_dim = (
+            proto.n_state,
+            proto.n_input,
+            proto.pos_dim,
+            proto.obs_dim,
+        )
         # one Swarm per scene draws that scene's worlds, starts and goals at reset (and so keeps the
         # seeding of parallel_env exactly); the steps are batched here
         self.scenes = [proto] + [proto.spawn() for _ in range(E - 1)]
@@ -140,7 +145,9 @@ class VectorSwarm:
             self.goals[r] = sw.goals
             self.reached_once[r] = False
             self._remaining[r] = sw.remaining
-            for arr, key in zip(self._initial, ("collision_agent", "collision_wall", "min_distance", "min_wall_distance")):
+            for arr, key in zip(
+                self._initial, ("collision_agent", "collision_wall", "min_distance", "min_wall_distance")
+            ):
                 arr[r] = info_k[key]
             obs[r] = obs_k
             if info is not None:
@@ -150,7 +157,7 @@ class VectorSwarm:
             info = {key: np.empty((E * N,), dtype=np.asarray(v).dtype) for key, v in fresh[0][3].items()}
             for k, sw, obs_k, info_k in fresh:
                 for key in info:
-                    info[key][k * N:(k + 1) * N] = info_k[key]
+                    info[key][k * N : (k + 1) * N] = info_k[key]
         self.t[ks] = 0
         self._pending[ks] = True
         self.scene_episode[ks] += 1
@@ -213,9 +220,13 @@ class VectorSwarm:
         arrived = reached & ~self.reached_once
         self.reached_once |= reached
         collided = info["collision_agent"] | info["collision_wall"]
-        reward = (c.progress_weight * progress + c.goal_bonus * arrived
-                  - c.collision_penalty * collided - c.violation_penalty * violation
-                  - c.out_of_bounds_penalty * out_of_bounds)
+        reward = (
+            c.progress_weight * progress
+            + c.goal_bonus * arrived
+            - c.collision_penalty * collided
+            - c.violation_penalty * violation
+            - c.out_of_bounds_penalty * out_of_bounds
+        )
         truncated = np.repeat(self.t >= c.max_steps, N)
         terminated = np.zeros(self.rows, dtype=bool)
         self._obs, self._last_info = obs, info
@@ -224,7 +235,9 @@ class VectorSwarm:
     def box_rule(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(E N, m) commands through the env's action Box rule (``step_rules.box_rule``), rows named by scene."""
         N = self.n
-        return box_rule(u, *self.action_bounds(), self.config.out_of_box, who=lambda i: f"scene {i // N}, agent_{i % N}")
+        return box_rule(
+            u, *self.action_bounds(), self.config.out_of_box, who=lambda i: f"scene {i // N}, agent_{i % N}"
+        )
 
     def _contain(self) -> np.ndarray:
         """``step_rules.contain`` on every row (the arena is the same square in every scene)."""
@@ -246,9 +259,14 @@ class VectorSwarm:
             self._pending[:] = False
         shape = (E, N)
         deadlocked = self.metrics.update(
-            collided_agent=col_a_m.reshape(shape), collided_wall=col_w_m.reshape(shape),
-            input_violation=violation.reshape(shape), reached=reached.reshape(shape), speed=speed.reshape(shape),
-            min_agent_distance=nn_m.reshape(shape), min_wall_distance=wd_m.reshape(shape)).reshape(-1)
+            collided_agent=col_a_m.reshape(shape),
+            collided_wall=col_w_m.reshape(shape),
+            input_violation=violation.reshape(shape),
+            reached=reached.reshape(shape),
+            speed=speed.reshape(shape),
+            min_agent_distance=nn_m.reshape(shape),
+            min_wall_distance=wd_m.reshape(shape),
+        ).reshape(-1)
         return {
             "cost": (col_a | col_w | out_of_bounds).astype(np.float64),
             "cost_input": violation.astype(np.float64),
@@ -308,7 +326,7 @@ class VectorSwarm:
 
     def _scene_tree(self, pos) -> cKDTree:
         aug = np.empty((self.rows, self.pos_dim + 1))
-        aug[:, :self.pos_dim] = pos
+        aug[:, : self.pos_dim] = pos
         aug[:, self.pos_dim] = self.scene_of_row * _SCENE_GAP  # adds exactly 0 within a scene
         return cKDTree(aug)
 
@@ -388,7 +406,9 @@ class VectorSwarm:
         else:
             wall = worlds.wall_distance(xy, np.arange(R))
         reach = 2.0 * c.agent_radius
-        nn = d[:, 0] if K > 0 and c.sensing_radius >= reach else self.neighbors(1, max(reach, c.sensing_radius))[0][:, 0]
+        nn = (
+            d[:, 0] if K > 0 and c.sensing_radius >= reach else self.neighbors(1, max(reach, c.sensing_radius))[0][:, 0]
+        )
         far = ~np.isfinite(nn)
         if far.any() and self.n > 1:
             nn = nn.copy()
@@ -404,8 +424,8 @@ class VectorSwarm:
     def global_state(self) -> np.ndarray:
         """(E, N (n + d)) float32: per scene ``Swarm.global_state()`` (states then goals, agent by agent)."""
         out = np.empty((self.rows, self.n_state + self.pos_dim), dtype=np.float32)
-        out[:, :self.n_state] = self.state
-        out[:, self.n_state:] = self.goals
+        out[:, : self.n_state] = self.state
+        out[:, self.n_state :] = self.goals
         return out.reshape(self.num_envs, -1)
 
     def episode_metrics(self, k: int | None = None):
@@ -453,9 +473,13 @@ def _per_scene_points(pts, name: str, E: int, N: int, d: int) -> np.ndarray:
     try:
         arr = np.asarray(pts, dtype=float)
     except (TypeError, ValueError) as err:
-        raise ValueError(f"reset option {name!r} must be a numeric ({E}, {N}, {d}) or ({E}, {N}, 2) array: {err}") from None
+        raise ValueError(
+            f"reset option {name!r} must be a numeric ({E}, {N}, {d}) or ({E}, {N}, 2) array: {err}"
+        ) from None
     shapes = {(E, N, d), (E, N, 2)}
     if arr.shape not in shapes:
-        raise ValueError(f"reset option {name!r} must have shape ({E}, {N}, {d}) or ({E}, {N}, 2) "
-                         f"(num_envs, n_agents, coordinates), got {arr.shape}")
+        raise ValueError(
+            f"reset option {name!r} must have shape ({E}, {N}, {d}) or ({E}, {N}, 2) "
+            f"(num_envs, n_agents, coordinates), got {arr.shape}"
+        )
     return arr

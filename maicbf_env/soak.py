@@ -138,8 +138,12 @@ class Checker:
             lens = np.fromiter(map(len, lists), dtype=np.int64, count=len(lists))
             nb = int(big.sum())
             wi = np.concatenate([np.repeat(small, lens), np.repeat(np.flatnonzero(big), len(xy))])
-            pi = np.concatenate([np.fromiter((i for lst in lists for i in lst), dtype=np.int64, count=int(lens.sum())),
-                                 np.tile(np.arange(len(xy)), nb)])
+            pi = np.concatenate(
+                [
+                    np.fromiter((i for lst in lists for i in lst), dtype=np.int64, count=int(lens.sum())),
+                    np.tile(np.arange(len(xy)), nb),
+                ]
+            )
             if len(pi):
                 b, p = walls[wi], xy[pi]
                 dx = np.maximum(np.maximum(b[:, 0] - p[:, 0], p[:, 0] - b[:, 2]), 0.0)
@@ -226,11 +230,11 @@ class Attacker:
         walls = np.asarray(sw.world.walls, dtype=float).reshape(-1, 4)
         target = pos.copy()
         for s in range(0, len(pos), 1024):
-            p = pos[s:s + 1024, :2]
+            p = pos[s : s + 1024, :2]
             k = _box_distance(p, walls).argmin(axis=1)
             b = walls[k]
-            target[s:s + 1024, 0] = np.clip(p[:, 0], b[:, 0], b[:, 2])
-            target[s:s + 1024, 1] = np.clip(p[:, 1], b[:, 1], b[:, 3])
+            target[s : s + 1024, 0] = np.clip(p[:, 0], b[:, 0], b[:, 2])
+            target[s : s + 1024, 1] = np.clip(p[:, 1], b[:, 1], b[:, 3])
         return self._bang(target - pos)
 
     def _goal(self):
@@ -279,50 +283,125 @@ class DoubleActions(BaseParallelWrapper):
 
 
 # --------------------------------------------------------------------------- families
-def _fam(name, n, steps, episodes, world="empty", dynamics="quadrotor", attack="ram", mode="mpc-icbf",
-         area=None, compose=False, scenes=0, **filter_kwargs):
-    return dict(name=name, n=n, steps=steps, episodes=episodes, world=world, dynamics=dynamics, attack=attack,
-                mode=mode, area=area, compose=compose, filter=filter_kwargs, scenes=scenes)
+def _fam(
+    name,
+    n,
+    steps,
+    episodes,
+    world="empty",
+    dynamics="quadrotor",
+    attack="ram",
+    mode="mpc-icbf",
+    area=None,
+    compose=False,
+    scenes=0,
+    **filter_kwargs,
+):
+    return dict(
+        name=name,
+        n=n,
+        steps=steps,
+        episodes=episodes,
+        world=world,
+        dynamics=dynamics,
+        attack=attack,
+        mode=mode,
+        area=area,
+        compose=compose,
+        filter=filter_kwargs,
+        scenes=scenes,
+    )
 
 
 def families(scale: str = "full") -> list[dict]:
     """The attack families; ``scale="slice"``: a few seconds of them (the default tests)."""
     if scale == "slice":
-        return [_fam("slice_ram_quad_empty", 16, 40, 1, area=3.0),
-                _fam("slice_wall_di_maze", 16, 40, 1, world="maze", dynamics="double_integrator", attack="wall"),
-                _fam("slice_huge_nnmpc_paper_maze", 16, 30, 1, world="paper_maze", attack="max_float", mode="nn+mpc"),
-                _fam("slice_composed_dict_api", 8, 30, 1, area=2.5, attack="random", compose=True),
-                _fam("slice_vector_chase_quad_maze", 8, 30, 1, world="maze", attack="chase", scenes=4)]
+        return [
+            _fam("slice_ram_quad_empty", 16, 40, 1, area=3.0),
+            _fam("slice_wall_di_maze", 16, 40, 1, world="maze", dynamics="double_integrator", attack="wall"),
+            _fam("slice_huge_nnmpc_paper_maze", 16, 30, 1, world="paper_maze", attack="max_float", mode="nn+mpc"),
+            _fam("slice_composed_dict_api", 8, 30, 1, area=2.5, attack="random", compose=True),
+            _fam("slice_vector_chase_quad_maze", 8, 30, 1, world="maze", attack="chase", scenes=4),
+        ]
     fams = []
     for dyn in ("quadrotor", "double_integrator"):
         d = "quad" if dyn == "quadrotor" else "di"
         for world in ("empty", "maze", "paper_maze"):
             for attack in ("ram", "wall", "random", "goal", "mix", "huge"):
                 fams.append(_fam(f"{attack}_{d}_{world}_64", 64, 300, 40, world=world, dynamics=dyn, attack=attack))
-            fams.append(_fam(f"ram_{d}_{world}_4_dense", 4, 400, 40, world=world, dynamics=dyn,
-                             area=1.2 if world != "paper_maze" else None))
+            fams.append(
+                _fam(
+                    f"ram_{d}_{world}_4_dense",
+                    4,
+                    400,
+                    40,
+                    world=world,
+                    dynamics=dyn,
+                    area=1.2 if world != "paper_maze" else None,
+                )
+            )
             fams.append(_fam(f"mix_{d}_{world}_1024", 1024, 300, 12, world=world, dynamics=dyn, attack="mix"))
-            fams.append(_fam(f"max_float_nnmpc_{d}_{world}_32", 32, 200, 10, world=world, dynamics=dyn,
-                             attack="max_float", mode="nn+mpc"))
+            fams.append(
+                _fam(
+                    f"max_float_nnmpc_{d}_{world}_32",
+                    32,
+                    200,
+                    10,
+                    world=world,
+                    dynamics=dyn,
+                    attack="max_float",
+                    mode="nn+mpc",
+                )
+            )
             fams.append(_fam(f"ram_nnmpc_{d}_{world}_256", 256, 200, 6, world=world, dynamics=dyn, mode="nn+mpc"))
-            fams.append(_fam(f"oscillate_icbf_{d}_{world}_128", 128, 300, 8, world=world, dynamics=dyn,
-                             attack="oscillate", input_mode="icbf"))
+            fams.append(
+                _fam(
+                    f"oscillate_icbf_{d}_{world}_128",
+                    128,
+                    300,
+                    8,
+                    world=world,
+                    dynamics=dyn,
+                    attack="oscillate",
+                    input_mode="icbf",
+                )
+            )
             fams.append(_fam(f"long_goal_{d}_{world}_64", 64, 3000, 3, world=world, dynamics=dyn, attack="goal"))
-            fams.append(_fam(f"composed_{d}_{world}_32", 32, 200, 10, world=world, dynamics=dyn, attack="random",
-                             compose=True))
-            fams.append(_fam(f"numpy_kernels_{d}_{world}_64", 64, 200, 6, world=world, dynamics=dyn, attack="ram",
-                             kernels="numpy"))
+            fams.append(
+                _fam(f"composed_{d}_{world}_32", 32, 200, 10, world=world, dynamics=dyn, attack="random", compose=True)
+            )
+            fams.append(
+                _fam(
+                    f"numpy_kernels_{d}_{world}_64",
+                    64,
+                    200,
+                    6,
+                    world=world,
+                    dynamics=dyn,
+                    attack="ram",
+                    kernels="numpy",
+                )
+            )
             # the bulk of the agent-steps: 10,000 agents, long episodes
             fams.append(_fam(f"mix_{d}_{world}_10000", 10000, 400, 10, world=world, dynamics=dyn, attack="mix"))
-        fams.append(_fam(f"up_{d}_empty_256", 256, 300, 6, attack="up") if dyn == "quadrotor" else
-                    _fam(f"ram_{d}_empty_256_dense", 256, 300, 6, area=11.0, dynamics=dyn))
-        fams.append(_fam(f"down_{d}_maze_256", 256, 300, 6, world="maze", attack="down") if dyn == "quadrotor" else
-                    _fam(f"wall_{d}_maze_256", 256, 300, 6, world="maze", attack="wall", dynamics=dyn))
+        fams.append(
+            _fam(f"up_{d}_empty_256", 256, 300, 6, attack="up")
+            if dyn == "quadrotor"
+            else _fam(f"ram_{d}_empty_256_dense", 256, 300, 6, area=11.0, dynamics=dyn)
+        )
+        fams.append(
+            _fam(f"down_{d}_maze_256", 256, 300, 6, world="maze", attack="down")
+            if dyn == "quadrotor"
+            else _fam(f"wall_{d}_maze_256", 256, 300, 6, world="maze", attack="wall", dynamics=dyn)
+        )
         # many scenes in one filter call (vector_env): 64 scenes of 16, random and chasing proposals,
         # through the auto-resets (new mazes mid-run); the claim checked in each scene's coordinates
         for world in ("empty", "maze"):
-            fams.append(_fam(f"vector_chase_{d}_{world}_64x16", 16, 400, 4, world=world, dynamics=dyn,
-                             attack="chase", scenes=64))
+            fams.append(
+                _fam(
+                    f"vector_chase_{d}_{world}_64x16", 16, 400, 4, world=world, dynamics=dyn, attack="chase", scenes=64
+                )
+            )
     return fams
 
 
@@ -373,7 +452,7 @@ def run_vector_chunk(fam: dict, chunk: int) -> dict:
             u = rng.uniform(lo, hi, (E * n, len(lo)))
         else:  # full thrust at the nearest neighbour in the observation (or the nearest wall)
             flat = obs.reshape(E * n, -1)
-            rel = lay.neighbour_block(flat)[:, 0, list(vs.model.pos_idx)][:, :len(lo)].astype(float)
+            rel = lay.neighbour_block(flat)[:, 0, list(vs.model.pos_idx)][:, : len(lo)].astype(float)
             u = np.clip(100.0 * rel, lo, hi)
         obs, _, _, trunc, info = env.step(u.reshape(E, n, -1))
         ended = trunc.all(axis=1)
@@ -388,20 +467,32 @@ def run_vector_chunk(fam: dict, chunk: int) -> dict:
                 continue
             sub = {key: np.asarray(v)[k] for key, v in info.items() if key.startswith(("collision", "input", "filter"))}
             c.check(x_prev[views[k].rows], u[views[k].rows], sub, f"{fam['name']} chunk={chunk} scene={k} step={t + 1}")
-    agg = dict(agent_steps=sum(c.agent_steps for c in checkers), violations=sum(c.violations for c in checkers),
-               unreported_backups=sum(c.unreported_backups for c in checkers),
-               backups_reported=sum(c.backups for c in checkers))
+    agg = dict(
+        agent_steps=sum(c.agent_steps for c in checkers),
+        violations=sum(c.violations for c in checkers),
+        unreported_backups=sum(c.unreported_backups for c in checkers),
+        backups_reported=sum(c.backups for c in checkers),
+    )
     if not refused:
         agg["violations"] += 1
     first = next((c.first_violation for c in checkers if c.first_violation), None)
     if not refused and first is None:
         first = f"{fam['name']}: a second ICBFSafetyWrapper on the vector_env was accepted"
-    return dict(family=fam["name"], chunk=chunk, seed=seed, n=E * n, steps=fam["steps"], **agg,
-                filter_backup_counter=int(env.filter_counters.get("backup", 0)),
-                min_pair_distance=min(c.min_pair for c in checkers), min_wall_distance=min(c.min_wall for c in checkers),
-                min_altitude_margin=min(c.min_alt_margin for c in checkers),
-                max_input_ratio=max(c.max_input_ratio for c in checkers), first_violation=first,
-                wall_s=time.perf_counter() - t0)
+    return dict(
+        family=fam["name"],
+        chunk=chunk,
+        seed=seed,
+        n=E * n,
+        steps=fam["steps"],
+        **agg,
+        filter_backup_counter=int(env.filter_counters.get("backup", 0)),
+        min_pair_distance=min(c.min_pair for c in checkers),
+        min_wall_distance=min(c.min_wall for c in checkers),
+        min_altitude_margin=min(c.min_alt_margin for c in checkers),
+        max_input_ratio=max(c.max_input_ratio for c in checkers),
+        first_violation=first,
+        wall_s=time.perf_counter() - t0,
+    )
 
 
 # --------------------------------------------------------------------------- one chunk
@@ -436,9 +527,16 @@ def run_chunk(fam: dict, chunk: int) -> dict:
         if fam["compose"]:
             acts = {a: u[i].astype(np.float32) for i, a in enumerate(names)}
             _, _, term, trunc, infos = env.step(acts)
-            info = {k: np.array([infos[a][k] for a in names]) for k in
-                    ("collision_agent", "collision_wall", "input_violation", "filter_assumption_violated",
-                     "filter_backup")}
+            info = {
+                k: np.array([infos[a][k] for a in names])
+                for k in (
+                    "collision_agent",
+                    "collision_wall",
+                    "input_violation",
+                    "filter_assumption_violated",
+                    "filter_backup",
+                )
+            }
             prop = 2.0 * u.astype(np.float32).astype(float)  # what the inner transform hands on
             done = all(trunc.values()) or all(term.values())
         else:
@@ -451,12 +549,24 @@ def run_chunk(fam: dict, chunk: int) -> dict:
     if not refused:
         chk._fail(f"{fam['name']}: a second ICBFSafetyWrapper was accepted")
     ctr = env.filter_counters
-    return dict(family=fam["name"], chunk=chunk, seed=seed, n=fam["n"], steps=chk.agent_steps // max(fam["n"], 1),
-                agent_steps=chk.agent_steps, violations=chk.violations, unreported_backups=chk.unreported_backups,
-                backups_reported=chk.backups, filter_backup_counter=int(ctr.get("backup", 0)),
-                min_pair_distance=chk.min_pair, min_wall_distance=chk.min_wall,
-                min_altitude_margin=chk.min_alt_margin, max_input_ratio=chk.max_input_ratio,
-                first_violation=chk.first_violation, wall_s=time.perf_counter() - t0)
+    return dict(
+        family=fam["name"],
+        chunk=chunk,
+        seed=seed,
+        n=fam["n"],
+        steps=chk.agent_steps // max(fam["n"], 1),
+        agent_steps=chk.agent_steps,
+        violations=chk.violations,
+        unreported_backups=chk.unreported_backups,
+        backups_reported=chk.backups,
+        filter_backup_counter=int(ctr.get("backup", 0)),
+        min_pair_distance=chk.min_pair,
+        min_wall_distance=chk.min_wall,
+        min_altitude_margin=chk.min_alt_margin,
+        max_input_ratio=chk.max_input_ratio,
+        first_violation=chk.first_violation,
+        wall_s=time.perf_counter() - t0,
+    )
 
 
 # --------------------------------------------------------------------------- the loop and the journal
@@ -485,40 +595,64 @@ def summarize(fams: list[dict], entries: list[dict]) -> dict:
     for f in fams:
         es = [e for e in entries if e["family"] == f["name"]]
         per[f["name"]] = dict(
-            n_agents=f["n"], world=f["world"], dynamics=f["dynamics"], attack=f["attack"], mode=f["mode"],
-            episode_steps=f["steps"], chunks_planned=f["episodes"], chunks_done=len(es),
-            composed=f["compose"], filter=f["filter"], scenes=f.get("scenes", 0),
-            agent_steps=sum(e["agent_steps"] for e in es), violations=sum(e["violations"] for e in es),
+            n_agents=f["n"],
+            world=f["world"],
+            dynamics=f["dynamics"],
+            attack=f["attack"],
+            mode=f["mode"],
+            episode_steps=f["steps"],
+            chunks_planned=f["episodes"],
+            chunks_done=len(es),
+            composed=f["compose"],
+            filter=f["filter"],
+            scenes=f.get("scenes", 0),
+            agent_steps=sum(e["agent_steps"] for e in es),
+            violations=sum(e["violations"] for e in es),
             unreported_backups=sum(e["unreported_backups"] for e in es),
             backups_reported=sum(e["backups_reported"] for e in es),
             min_pair_distance=_num(min((e["min_pair_distance"] for e in es), default=None)),
-            min_wall_distance=_num(min((e["min_wall_distance"] for e in es), default=None)))
+            min_wall_distance=_num(min((e["min_wall_distance"] for e in es), default=None)),
+        )
+
     def mn(key):
         vals = [e[key] for e in entries if e[key] is not None and math.isfinite(e[key])]
         return min(vals) if vals else None
+
     steps = sum(e["agent_steps"] for e in entries)
     return dict(
         benchmark="soak: adversarial agent-steps through ICBFSafetyWrapper, independent checker (benchmarks/soak.py)",
-        agent_steps=steps, target_agent_steps=TARGET, target_reached=steps >= TARGET,
+        agent_steps=steps,
+        target_agent_steps=TARGET,
+        target_reached=steps >= TARGET,
         violations=sum(e["violations"] for e in entries),
         unreported_backups=sum(e["unreported_backups"] for e in entries),
         errors=[f"{e['family']} #{e['chunk']}: {e['error']}" for e in entries if e.get("error")],
         backups_reported=sum(e["backups_reported"] for e in entries),
-        min_pair_distance=mn("min_pair_distance"), required_pair_distance=0.2,
-        min_wall_distance=mn("min_wall_distance"), required_wall_distance=0.1,
-        min_altitude_margin=mn("min_altitude_margin"), max_input_ratio=max((e["max_input_ratio"] for e in entries),
-                                                                           default=None),
+        min_pair_distance=mn("min_pair_distance"),
+        required_pair_distance=0.2,
+        min_wall_distance=mn("min_wall_distance"),
+        required_wall_distance=0.1,
+        min_altitude_margin=mn("min_altitude_margin"),
+        max_input_ratio=max((e["max_input_ratio"] for e in entries), default=None),
         first_violation=next((e["first_violation"] for e in entries if e["first_violation"]), None),
-        chunks=len(entries), wall_s=sum(e["wall_s"] for e in entries),
-        families_run=sum(1 for v in per.values() if v["chunks_done"]), families_planned=len(fams),
+        chunks=len(entries),
+        wall_s=sum(e["wall_s"] for e in entries),
+        families_run=sum(1 for v in per.values() if v["chunks_done"]),
+        families_planned=len(fams),
         checker="own ZOH (nilpotent series), command recovered from the state, distances at the step and at "
-                "1/3, 2/3 of it, own point-box wall distance, backups matched against -F x clipped",
+        "1/3, 2/3 of it, own point-box wall distance, backups matched against -F x clipped",
         machine=dict(python=platform.python_version(), numpy=np.__version__, cpus=os.cpu_count()),
-        families=per)
+        families=per,
+    )
 
 
-def run(fams: list[dict], journal: pathlib.Path, budget_s: float | None = None, out: pathlib.Path | None = None,
-        verbose: bool = False) -> dict:
+def run(
+    fams: list[dict],
+    journal: pathlib.Path,
+    budget_s: float | None = None,
+    out: pathlib.Path | None = None,
+    verbose: bool = False,
+) -> dict:
     journal = pathlib.Path(journal)
     journal.parent.mkdir(parents=True, exist_ok=True)
     done = {(e["family"], e["chunk"]) for e in _read_journal(journal)}
@@ -537,11 +671,25 @@ def run(fams: list[dict], journal: pathlib.Path, budget_s: float | None = None, 
                 try:
                     e = run_chunk(f, k)
                 except Exception as err:  # recorded, never hidden: the summary counts them as errors
-                    e = dict(family=f["name"], chunk=k, seed=None, n=f["n"], steps=0, agent_steps=0, violations=0,
-                             unreported_backups=0, backups_reported=0, filter_backup_counter=0,
-                             min_pair_distance=None, min_wall_distance=None, min_altitude_margin=None,
-                             max_input_ratio=0.0, first_violation=None, wall_s=0.0,
-                             error=f"{type(err).__name__}: {err}")
+                    e = dict(
+                        family=f["name"],
+                        chunk=k,
+                        seed=None,
+                        n=f["n"],
+                        steps=0,
+                        agent_steps=0,
+                        violations=0,
+                        unreported_backups=0,
+                        backups_reported=0,
+                        filter_backup_counter=0,
+                        min_pair_distance=None,
+                        min_wall_distance=None,
+                        min_altitude_margin=None,
+                        max_input_ratio=0.0,
+                        first_violation=None,
+                        wall_s=0.0,
+                        error=f"{type(err).__name__}: {err}",
+                    )
             with open(journal, "a") as fh:
                 fh.write(json.dumps(e) + "\n")
                 fh.flush()
@@ -550,9 +698,12 @@ def run(fams: list[dict], journal: pathlib.Path, budget_s: float | None = None, 
             if verbose and e.get("error"):
                 print(f"{e['family']} #{k}: ERROR {e['error']}", flush=True)
             elif verbose:
-                print(f"{e['family']} #{k}: {e['agent_steps']} agent-steps, {e['violations']} violations, "
-                      f"{e['unreported_backups']} unreported, min pair {e['min_pair_distance']:.4f}, "
-                      f"{e['wall_s']:.1f} s", flush=True)
+                print(
+                    f"{e['family']} #{k}: {e['agent_steps']} agent-steps, {e['violations']} violations, "
+                    f"{e['unreported_backups']} unreported, min pair {e['min_pair_distance']:.4f}, "
+                    f"{e['wall_s']:.1f} s",
+                    flush=True,
+                )
             if out is not None:  # the summary follows the journal chunk by chunk
                 _write(out, summarize(fams, _read_journal(journal)))
         if stop:

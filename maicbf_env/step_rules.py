@@ -33,8 +33,10 @@ def box_rule(u: np.ndarray, lo: np.ndarray, hi: np.ndarray, out_of_box: str, who
     if clipped.any() and out_of_box == "error":
         i = int(np.argmax(clipped))
         name = who(i) if who is not None else f"agent_{i}"
-        raise ValueError(f"action for {name} {u[i]} is outside the action space [{lo}, {hi}] "
-                         f"(out_of_box='error'; 'clip' clips to the Box)")
+        raise ValueError(
+            f"action for {name} {u[i]} is outside the action space [{lo}, {hi}] "
+            f"(out_of_box='error'; 'clip' clips to the Box)"
+        )
     return np.clip(u, lo, hi), clipped
 
 

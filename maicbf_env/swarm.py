@@ -22,12 +22,28 @@ from .metrics import EpisodeMetrics, MetricConfig, collisions, input_violations
 from .neighbours import NeighbourSearch
 from .obs import ObsLayout
 from .step_rules import box_rule, contain, first_bad_row, goal_distance_and_speed
-from .swarm_config import (RESET_OPTIONS, SwarmConfig, UnknownOptionError, require_int, require_positive,
-                           unknown_option_message)
+from .swarm_config import (
+    RESET_OPTIONS,
+    SwarmConfig,
+    UnknownOptionError,
+    require_int,
+    require_positive,
+    unknown_option_message,
+)
 from .worlds import WORLDS, World, make_world
 
-__all__ = ["SwarmConfig", "Swarm", "StepResult", "UnknownOptionError", "unknown_option_message", "RESET_OPTIONS",
-           "WORLDS", "box_rule", "contain", "goal_distance_and_speed"]
+__all__ = [
+    "SwarmConfig",
+    "Swarm",
+    "StepResult",
+    "UnknownOptionError",
+    "unknown_option_message",
+    "RESET_OPTIONS",
+    "WORLDS",
+    "box_rule",
+    "contain",
+    "goal_distance_and_speed",
+]
 
 
 @dataclass
@@ -54,8 +70,9 @@ class Swarm(NeighbourSearch):
         self.n_state = self.model.state_dim
         self.n_input = self.model.input_dim
         self.pos_dim = self.model.pos_dim
-        self.layout = ObsLayout(self.n_state, self.pos_dim, c.n_neighbors, c.n_wall_obs,
-                                tuple(int(i) for i in self.model.pos_idx))
+        self.layout = ObsLayout(
+            self.n_state, self.pos_dim, c.n_neighbors, c.n_wall_obs, tuple(int(i) for i in self.model.pos_idx)
+        )
         self.obs_dim = self.layout.dim
         self.metrics = EpisodeMetrics(self.n, MetricConfig(stop_speed=c.stop_speed, deadlock_window=c.deadlock_window))
         self.world: World | None = None
@@ -185,7 +202,8 @@ class Swarm(NeighbourSearch):
         if radius > 0.5 * size - 2 * c.agent_radius:
             raise ValueError(
                 f"antipodal swap of {self.n} agents needs a circle of radius {radius:.2f} m, which does not "
-                f"fit in a world of side {size:.2f} m (set area_size >= {2 * radius + 4 * c.agent_radius:.2f})")
+                f"fit in a world of side {size:.2f} m (set area_size >= {2 * radius + 4 * c.agent_radius:.2f})"
+            )
         ang = 2 * np.pi * np.arange(self.n) / self.n
         centre = np.array([size / 2, size / 2])
         s = centre + radius * np.stack([np.cos(ang), np.sin(ang)], 1)
@@ -201,8 +219,9 @@ class Swarm(NeighbourSearch):
         try:
             pts = np.asarray(pts, dtype=float)
         except (TypeError, ValueError) as err:
-            raise ValueError(f"reset option {name!r} must be a numeric {shapes} "
-                             f"array of positions in metres: {err}") from None
+            raise ValueError(
+                f"reset option {name!r} must be a numeric {shapes} array of positions in metres: {err}"
+            ) from None
         if pts.ndim != 2 or pts.shape[0] != self.n or pts.shape[1] not in (2, self.pos_dim):
             raise ValueError(f"{name} must have shape {shapes}, got {pts.shape}")
         if not np.all(np.isfinite(pts)):
@@ -215,8 +234,10 @@ class Swarm(NeighbourSearch):
             bad = (z < c.agent_radius) | (z > c.arena_height - c.agent_radius)
             if bad.any():
                 i = int(np.argmax(bad))
-                raise ValueError(f"{name}[{i}] (agent_{i}) at altitude {z[i]} is outside [r, arena_height - r] = "
-                                 f"[{c.agent_radius}, {c.arena_height - c.agent_radius}]")
+                raise ValueError(
+                    f"{name}[{i}] (agent_{i}) at altitude {z[i]} is outside [r, arena_height - r] = "
+                    f"[{c.agent_radius}, {c.arena_height - c.agent_radius}]"
+                )
         xy = pts[:, :2]
         outside = ~self.world.inside_area(xy)
         if outside.any():
@@ -226,15 +247,19 @@ class Swarm(NeighbourSearch):
         inwall = wd < c.agent_radius
         if inwall.any():
             i = int(np.argmax(inwall))
-            raise ValueError(f"{name}[{i}] (agent_{i}) at {xy[i]} is within the agent radius of a wall "
-                             f"(distance {wd[i]:.3f} < r = {c.agent_radius})")
+            raise ValueError(
+                f"{name}[{i}] (agent_{i}) at {xy[i]} is within the agent radius of a wall "
+                f"(distance {wd[i]:.3f} < r = {c.agent_radius})"
+            )
         # separated means >= 2r (docs/safety.md): query_pairs includes pairs at exactly 2r, drop them
         pairs = cKDTree(pts).query_pairs(2 * c.agent_radius, output_type="ndarray")
         pairs = pairs[np.linalg.norm(pts[pairs[:, 0]] - pts[pairs[:, 1]], axis=1) < 2 * c.agent_radius]
         if len(pairs):
             i, j = pairs[0]
-            raise ValueError(f"{name}: agents agent_{i} and agent_{j} overlap (distance "
-                             f"{np.linalg.norm(pts[i] - pts[j]):.3f} < 2r = {2 * c.agent_radius})")
+            raise ValueError(
+                f"{name}: agents agent_{i} and agent_{j} overlap (distance "
+                f"{np.linalg.norm(pts[i] - pts[j]):.3f} < 2r = {2 * c.agent_radius})"
+            )
         return pts
 
     # ------------------------------------------------------------------ step
@@ -277,9 +302,13 @@ class Swarm(NeighbourSearch):
         arrived = reached & ~self.reached_once
         self.reached_once |= reached
         collided = info["collision_agent"] | info["collision_wall"]
-        reward = (c.progress_weight * progress + c.goal_bonus * arrived
-                  - c.collision_penalty * collided - c.violation_penalty * violation
-                  - c.out_of_bounds_penalty * out_of_bounds)
+        reward = (
+            c.progress_weight * progress
+            + c.goal_bonus * arrived
+            - c.collision_penalty * collided
+            - c.violation_penalty * violation
+            - c.out_of_bounds_penalty * out_of_bounds
+        )
         truncated = np.full(self.n, self.t >= c.max_steps)
         terminated = np.zeros(self.n, dtype=bool)
         return StepResult(obs, reward.astype(np.float32), terminated, truncated, info)
@@ -292,8 +321,14 @@ class Swarm(NeighbourSearch):
         """Agents outside the arena [0, side]^2 (x [0, arena_height]) put back on it (``contain``)."""
         return contain(self.state, self.model, *self.arena_bounds())
 
-    def _info(self, geo: dict, violation: np.ndarray, first: bool = False, out_of_bounds: np.ndarray | None = None,
-              clipped: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    def _info(
+        self,
+        geo: dict,
+        violation: np.ndarray,
+        first: bool = False,
+        out_of_bounds: np.ndarray | None = None,
+        clipped: np.ndarray | None = None,
+    ) -> dict[str, np.ndarray]:
         c = self.config
         nn = geo["nn_dist"]
         wd = geo["wall_dist"]
@@ -313,9 +348,15 @@ class Swarm(NeighbourSearch):
                 nn_m, wd_m = np.minimum(nn, inn), np.minimum(wd, iwd)
             else:
                 col_a_m, col_w_m, nn_m, wd_m = col_a, col_w, nn, wd
-            deadlocked = self.metrics.update(collided_agent=col_a_m, collided_wall=col_w_m, input_violation=violation,
-                                             reached=reached, speed=speed, min_agent_distance=nn_m,
-                                             min_wall_distance=wd_m)
+            deadlocked = self.metrics.update(
+                collided_agent=col_a_m,
+                collided_wall=col_w_m,
+                input_violation=violation,
+                reached=reached,
+                speed=speed,
+                min_agent_distance=nn_m,
+                min_wall_distance=wd_m,
+            )
         oob = np.zeros(self.n, dtype=bool) if out_of_bounds is None else out_of_bounds
         return {
             # safety cost (Safe-RL constraints): a collision or leaving the arena; inputs separately
@@ -338,8 +379,13 @@ class Swarm(NeighbourSearch):
         same (the safety filter's momentum asks for it on the state the env just observed)."""
         pos = self.positions
         cached = self.__dict__.get("_waypoints")
-        if (cached is not None and cached[0] is self.world and cached[1].shape == pos.shape
-                and np.array_equal(cached[1], pos) and np.array_equal(cached[2], self.goals)):
+        if (
+            cached is not None
+            and cached[0] is self.world
+            and cached[1].shape == pos.shape
+            and np.array_equal(cached[1], pos)
+            and np.array_equal(cached[2], self.goals)
+        ):
             return cached[3].copy()
         return self.world.next_waypoint(np.ascontiguousarray(pos[:, :2]), self.goals[:, :2])[0]
 
@@ -389,8 +435,9 @@ class Swarm(NeighbourSearch):
             for r0 in range(0, N, rows):
                 r1 = min(N, r0 + rows)
                 # x_j - x_i in float64, rounded once into obs (the float32 cast of the float64 block)
-                np.subtract(np.take(state, safe[r0:r1], axis=0), state[r0:r1, None, :], out=nb[r0:r1, :, :n],
-                            casting="unsafe")
+                np.subtract(
+                    np.take(state, safe[r0:r1], axis=0), state[r0:r1, None, :], out=nb[r0:r1, :, :n], casting="unsafe"
+                )
             nb[:, :, n] = mask
             rows = np.flatnonzero(~mask[:, -1])  # nearest first: a row with an absent one ends with it
             if len(rows):  # absent neighbours: (x_0 - x_i) * 0, zeros with those signs
@@ -410,7 +457,9 @@ class Swarm(NeighbourSearch):
             wall = world.wall_distance(xy)
         # collisions must not depend on the sensing radius: below 2r, look as far as 2r for them
         reach = 2.0 * c.agent_radius
-        nn = d[:, 0] if K > 0 and c.sensing_radius >= reach else self.neighbors(1, max(reach, c.sensing_radius))[0][:, 0]
+        nn = (
+            d[:, 0] if K > 0 and c.sensing_radius >= reach else self.neighbors(1, max(reach, c.sensing_radius))[0][:, 0]
+        )
         far = ~np.isfinite(nn)
         if far.any() and N > 1:
             # the metrics' nearest distance must not depend on the sensing radius either: agents with
@@ -444,7 +493,7 @@ class Swarm(NeighbourSearch):
         (``[x_0, goal_0, x_1, goal_1, ...]``, length N (n + d)); for centralized critics."""
         out = np.empty((self.n, self.n_state + self.pos_dim), dtype=np.float32)
         out[:, : self.n_state] = self.state
-        out[:, self.n_state:] = self.goals
+        out[:, self.n_state :] = self.goals
         return out.reshape(-1)
 
     def episode_metrics(self) -> dict:
@@ -468,5 +517,9 @@ class Swarm(NeighbourSearch):
 
     # ------------------------------------------------------------------ rendering support
     def render_data(self) -> dict:
-        return {"positions": self.positions, "goals": self.goals, "walls": self.world.walls,
-                "area": (0.0, 0.0, self.config.area_size, self.config.area_size)}
+        return {
+            "positions": self.positions,
+            "goals": self.goals,
+            "walls": self.world.walls,
+            "area": (0.0, 0.0, self.config.area_size, self.config.area_size),
+        }

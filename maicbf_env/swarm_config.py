@@ -12,8 +12,16 @@ import numpy as np
 from .dynamics import LinearModel
 from .worlds import PAPER_MAZE_SIDE, PAPER_MAZE_Z_BAND, WORLDS
 
-__all__ = ["SwarmConfig", "UnknownOptionError", "unknown_option_message", "option_names", "RESET_OPTIONS",
-           "require_positive", "require_int", "is_real"]
+__all__ = [
+    "SwarmConfig",
+    "UnknownOptionError",
+    "unknown_option_message",
+    "option_names",
+    "RESET_OPTIONS",
+    "require_positive",
+    "require_int",
+    "is_real",
+]
 
 
 @dataclass(frozen=True)
@@ -25,7 +33,9 @@ class SwarmConfig:
     dynamics: str = "quadrotor"
     dt: float = 0.05
     max_steps: int | None = None  # default: 4 * side / (v_max dt) steps
-    area_size: float | None = None  # default: 10 m up to 64 agents, then 10 * sqrt(N / 64) (paper_maze: 20 m, 20 * sqrt(N / 64))
+    area_size: float | None = (
+        None  # default: 10 m up to 64 agents, then 10 * sqrt(N / 64) (paper_maze: 20 m, 20 * sqrt(N / 64))
+    )
     agent_radius: float = 0.1
     sensing_radius: float | None = None  # default: what the safety filter's argument needs
     n_neighbors: int = 8
@@ -81,10 +91,16 @@ class SwarmConfig:
         require_positive("wall_sensing_radius", self.wall_sensing_radius, allow_zero=True)
         require_positive("action_scale", self.action_scale)
         if self.action_scale < 1.0:
-            raise ValueError(f"action_scale must be >= 1 (the action Box must hold the input limits), "
-                             f"got {self.action_scale}")
-        for name in ("progress_weight", "goal_bonus", "collision_penalty", "violation_penalty",
-                     "out_of_bounds_penalty"):
+            raise ValueError(
+                f"action_scale must be >= 1 (the action Box must hold the input limits), got {self.action_scale}"
+            )
+        for name in (
+            "progress_weight",
+            "goal_bonus",
+            "collision_penalty",
+            "violation_penalty",
+            "out_of_bounds_penalty",
+        ):
             if not is_real(getattr(self, name)) or not np.isfinite(getattr(self, name)):
                 raise ValueError(f"{name} must be a finite number, got {getattr(self, name)!r}")
         require_int("deadlock_window", self.deadlock_window, 1)
@@ -92,8 +108,11 @@ class SwarmConfig:
         if self.world_seed is not None:
             require_int("world_seed", self.world_seed, 0)
         try:
-            band = self.z_band if self.z_band is not None else (
-                PAPER_MAZE_Z_BAND if self.world == "paper_maze" else (0.5, 1.5))
+            band = (
+                self.z_band
+                if self.z_band is not None
+                else (PAPER_MAZE_Z_BAND if self.world == "paper_maze" else (0.5, 1.5))
+            )
             lo, hi = (float(v) for v in band)
         except (TypeError, ValueError):
             raise ValueError(f"z_band must be two numbers (low, high) in metres, got {self.z_band!r}") from None
@@ -122,11 +141,20 @@ class SwarmConfig:
             raise ValueError(f"arena_height {height} is below the top of z_band {hi}")
         if model.pos_dim == 3 and not (self.agent_radius <= lo and hi <= height - self.agent_radius):
             # starts and goals are agent centres: the whole body must be inside [0, arena_height]
-            raise ValueError(f"z_band must lie within [agent_radius, arena_height - agent_radius] = "
-                             f"[{self.agent_radius}, {height - self.agent_radius}], got {self.z_band!r}")
-        return replace(self, area_size=float(size), sensing_radius=float(sensing), max_steps=int(steps),
-                       reach_tolerance=float(reach), n_agents=int(self.n_agents), arena_height=float(height),
-                       z_band=(lo, hi))
+            raise ValueError(
+                f"z_band must lie within [agent_radius, arena_height - agent_radius] = "
+                f"[{self.agent_radius}, {height - self.agent_radius}], got {self.z_band!r}"
+            )
+        return replace(
+            self,
+            area_size=float(size),
+            sensing_radius=float(sensing),
+            max_steps=int(steps),
+            reach_tolerance=float(reach),
+            n_agents=int(self.n_agents),
+            arena_height=float(height),
+            z_band=(lo, hi),
+        )
 
 
 class UnknownOptionError(ValueError, TypeError):
@@ -149,8 +177,7 @@ def unknown_option_message(unknown, valid, extra=("render_mode",)) -> str:
     for k in unknown:
         close = difflib.get_close_matches(str(k), names, n=1)
         parts.append(f"{k!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
-    return (f"unknown option{'s' if len(unknown) > 1 else ''} {', '.join(parts)}; "
-            f"valid options: {', '.join(names)}")
+    return f"unknown option{'s' if len(unknown) > 1 else ''} {', '.join(parts)}; valid options: {', '.join(names)}"
 
 
 RESET_OPTIONS = ("starts", "goals", "scenario", "world_seed")
@@ -170,4 +197,3 @@ def require_positive(name: str, value, allow_zero: bool = False) -> None:
 def require_int(name: str, value, low: int) -> None:
     if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < low:
         raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-

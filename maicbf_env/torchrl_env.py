@@ -49,35 +49,57 @@ class MAICBFTorchRLEnv(EnvBase):
         m = len(lo)
         group = (E, N)
         self.observation_spec = Composite(
-            agents=Composite(observation=Unbounded(shape=(*group, obs_dim), dtype=torch.float32),
-                             info=Composite({k: Unbounded(shape=group, dtype=torch.float32) for k in self.info_keys},
-                                            shape=group),
-                             shape=group),
-            state=Unbounded(shape=(E, base.swarm.state_dim_global), dtype=torch.float32), shape=(E,))
+            agents=Composite(
+                observation=Unbounded(shape=(*group, obs_dim), dtype=torch.float32),
+                info=Composite({k: Unbounded(shape=group, dtype=torch.float32) for k in self.info_keys}, shape=group),
+                shape=group,
+            ),
+            state=Unbounded(shape=(E, base.swarm.state_dim_global), dtype=torch.float32),
+            shape=(E,),
+        )
         self.action_spec = Composite(
-            agents=Composite(action=Bounded(low=torch.as_tensor(np.tile(lo, (E, N, 1)), dtype=torch.float32),
-                                            high=torch.as_tensor(np.tile(hi, (E, N, 1)), dtype=torch.float32),
-                                            shape=(*group, m), dtype=torch.float32), shape=group), shape=(E,))
-        self.reward_spec = Composite(agents=Composite(reward=Unbounded(shape=(*group, 1), dtype=torch.float32),
-                                                      shape=group), shape=(E,))
+            agents=Composite(
+                action=Bounded(
+                    low=torch.as_tensor(np.tile(lo, (E, N, 1)), dtype=torch.float32),
+                    high=torch.as_tensor(np.tile(hi, (E, N, 1)), dtype=torch.float32),
+                    shape=(*group, m),
+                    dtype=torch.float32,
+                ),
+                shape=group,
+            ),
+            shape=(E,),
+        )
+        self.reward_spec = Composite(
+            agents=Composite(reward=Unbounded(shape=(*group, 1), dtype=torch.float32), shape=group), shape=(E,)
+        )
         flag = {k: Categorical(n=2, shape=(E, 1), dtype=torch.bool) for k in ("done", "terminated", "truncated")}
         self.done_spec = Composite(flag, shape=(E,))
         self._seed = None
 
     def _out(self, obs, info, reward=None, term=None, trunc=None) -> TensorDictBase:
         E, N = self.batch_size[0], self.n_agents
-        agents = {"observation": torch.as_tensor(obs, dtype=torch.float32),
-                  "info": TensorDict({k: torch.as_tensor(np.asarray(info[k], dtype=np.float32))
-                                      for k in self.info_keys}, batch_size=(E, N))}
+        agents = {
+            "observation": torch.as_tensor(obs, dtype=torch.float32),
+            "info": TensorDict(
+                {k: torch.as_tensor(np.asarray(info[k], dtype=np.float32)) for k in self.info_keys}, batch_size=(E, N)
+            ),
+        }
         if reward is not None:
             agents["reward"] = torch.as_tensor(reward, dtype=torch.float32).unsqueeze(-1)
         term = np.zeros((E, N), bool) if term is None else term
         trunc = np.zeros((E, N), bool) if trunc is None else trunc
         t = torch.as_tensor(term.any(axis=1, keepdims=True))
         tr = torch.as_tensor(trunc.any(axis=1, keepdims=True))
-        return TensorDict({"agents": TensorDict(agents, batch_size=(E, N)),
-                           "state": torch.as_tensor(self.venv.unwrapped.state()),
-                           "terminated": t, "truncated": tr, "done": t | tr}, batch_size=(E,))
+        return TensorDict(
+            {
+                "agents": TensorDict(agents, batch_size=(E, N)),
+                "state": torch.as_tensor(self.venv.unwrapped.state()),
+                "terminated": t,
+                "truncated": tr,
+                "done": t | tr,
+            },
+            batch_size=(E,),
+        )
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         options = {}

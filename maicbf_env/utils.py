@@ -1,8 +1,8 @@
 """Glue for the usual MARL clients (their packages are imported only when a helper is called).
 
-    from maicbf_env.utils import sb3_vec_env
-    vec = sb3_vec_env(maicbf_env.parallel_env(n_agents=8), n_envs=2, seed=0)
-    model = stable_baselines3.PPO("MlpPolicy", vec, seed=0)      # parameter-shared PPO
+from maicbf_env.utils import sb3_vec_env
+vec = sb3_vec_env(maicbf_env.parallel_env(n_agents=8), n_envs=2, seed=0)
+model = stable_baselines3.PPO("MlpPolicy", vec, seed=0)      # parameter-shared PPO
 """
 
 from __future__ import annotations

@@ -137,8 +137,7 @@ class MAICBFVectorEnv(gymnasium.vector.VectorEnv):
                 info_out["_final_info"] = ended.copy()
             else:
                 self._done |= ended
-        return (obs_out, res.reward.reshape(E, N), res.terminated.reshape(E, N), res.truncated.reshape(E, N),
-                info_out)
+        return (obs_out, res.reward.reshape(E, N), res.terminated.reshape(E, N), res.truncated.reshape(E, N), info_out)
 
     def episode_metrics(self, k: int | None = None):
         return self.swarm.episode_metrics(k)

@@ -121,7 +121,9 @@ class WallIndex:
         """(N, K) wall indices (padded with -1) containing every wall within query_radius of xy."""
         return self.wall_grid[self.cell_of(xy)]
 
-    def nearest_walls(self, xy: np.ndarray, k: int, radius: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def nearest_walls(
+        self, xy: np.ndarray, k: int, radius: float | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The k nearest walls (within ``radius`` <= query_radius) of each point.
 
         Returns (distance (N, k) with inf padding, closest point (N, k, 2), wall index (N, k), -1 pad).
@@ -145,8 +147,16 @@ class WallIndex:
         n_cand = self.wall_grid.shape[1]
         kk = min(k, n_cand)
         n = len(xy)
-        if (kk >= 1 and n > 0 and isinstance(xy, np.ndarray) and xy.dtype == np.float64 and xy.ndim == 2
-                and xy.shape[1] == 2 and n_cand < (1 << 16) and (np.abs(xy) < 1e8).all()):
+        if (
+            kk >= 1
+            and n > 0
+            and isinstance(xy, np.ndarray)
+            and xy.dtype == np.float64
+            and xy.ndim == 2
+            and xy.shape[1] == 2
+            and n_cand < (1 << 16)
+            and (np.abs(xy) < 1e8).all()
+        ):
             d, idx, pts = self._nearest_fast(xy, kk, radius)
         else:
             xy = np.asarray(xy)
@@ -175,8 +185,12 @@ class WallIndex:
             boxes = wpad[self.wall_grid]  # (G, C, 4); pad columns -> a box infinitely far away
             pad = self.wall_grid < 0
             tabs = self._nearest_tables = _GridTables(
-                self.wall_grid, wpad, tuple(np.where(pad, np.inf, boxes[..., q]) for q in range(4)),
-                tuple(np.ascontiguousarray(wpad[:, q]) for q in (0, 2, 1, 3)), self.wall_grid.ravel())
+                self.wall_grid,
+                wpad,
+                tuple(np.where(pad, np.inf, boxes[..., q]) for q in range(4)),
+                tuple(np.ascontiguousarray(wpad[:, q]) for q in (0, 2, 1, 3)),
+                self.wall_grid.ravel(),
+            )
         return tabs
 
     def _cell_offsets(self, tabs: _GridTables, cells, pts):
@@ -189,8 +203,9 @@ class WallIndex:
         less a rounding allowance: a point that moves less than that stays in the cell."""
         g, cs = self.n_cells_side, self.grid_cell
         ci, cj = np.divmod(cells, g)
-        m = np.minimum(np.where(ci > 0, pts[:, 0] - ci * cs, np.inf),
-                       np.where(ci < g - 1, (ci + 1) * cs - pts[:, 0], np.inf))
+        m = np.minimum(
+            np.where(ci > 0, pts[:, 0] - ci * cs, np.inf), np.where(ci < g - 1, (ci + 1) * cs - pts[:, 0], np.inf)
+        )
         m = np.minimum(m, np.where(cj > 0, pts[:, 1] - cj * cs, np.inf))
         m = np.minimum(m, np.where(cj < g - 1, (cj + 1) * cs - pts[:, 1], np.inf))
         m -= 1e-9 * (1.0 + np.abs(pts).max(axis=1))
@@ -266,8 +281,9 @@ class WallIndex:
         W = walls.shape[0]
         if w > W:  # widen (pad: -1, the far box)
             walls = np.concatenate([walls, np.full((w - W, len(xy)), -1)], 0)
-            boxes = tuple(np.concatenate([c, np.full((w - W, len(xy)), wc[-1])], 0)
-                          for c, wc in zip(boxes, tabs.wall_coords))
+            boxes = tuple(
+                np.concatenate([c, np.full((w - W, len(xy)), wc[-1])], 0) for c, wc in zip(boxes, tabs.wall_coords)
+            )
         else:
             walls, boxes = walls.copy(), tuple(c.copy() for c in boxes)
             if w < W:
@@ -281,14 +297,16 @@ class WallIndex:
         return _ShortLists(origin, reach2, walls, boxes)
 
     def _relist_compiled(self, tabs: _GridTables, lists: _ShortLists, rxy, redo, kk, radius, skin) -> _ShortLists:
-        cols, cnt, reach2_new = _kernels.relist(rxy, self.n_cells_side, self.grid_cell, tabs.cell_boxes,
-                                                self.wall_grid, kk, radius, skin)
+        cols, cnt, reach2_new = _kernels.relist(
+            rxy, self.n_cells_side, self.grid_cell, tabs.cell_boxes, self.wall_grid, kk, radius, skin
+        )
         w = max(1, int(cnt.max(initial=0)))
         W, n = lists.walls.shape
         if w > W:  # widen (pad: -1, the far box)
             walls = np.concatenate([lists.walls, np.full((w - W, n), -1)], 0)
-            boxes = tuple(np.concatenate([c, np.full((w - W, n), wc[-1])], 0)
-                          for c, wc in zip(lists.boxes, tabs.wall_coords))
+            boxes = tuple(
+                np.concatenate([c, np.full((w - W, n), wc[-1])], 0) for c, wc in zip(lists.boxes, tabs.wall_coords)
+            )
         else:
             # in place: copying the (W, n) arrays every step cost more than the re-listing at 10^4
             # rows.  The lists belong to this world, which one env and its filter call in turn
@@ -307,12 +325,12 @@ class WallIndex:
         sel = np.empty((n, S), dtype=np.int64)
         block = 2048  # rows per block, so that the (block, C) temporaries stay in cache
         for s0 in range(0, n, block):
-            _, _, d2 = self._cell_offsets(tabs, cells[s0:s0 + block], xy[s0:s0 + block])
+            _, _, d2 = self._cell_offsets(tabs, cells[s0 : s0 + block], xy[s0 : s0 + block])
             key = d2.view(np.int64)  # non-negative doubles order like their bit patterns
             key &= ~low
             key |= col
             key.sort(axis=1)
-            sel[s0:s0 + block] = key[:, :S]
+            sel[s0 : s0 + block] = key[:, :S]
         sel &= low
         sel = np.ascontiguousarray(sel.T)
         wall = np.take(tabs.grid_flat, sel + cells * width)
@@ -338,8 +356,9 @@ class WallIndex:
         flat += np.arange(n)
         fk = flat[:kk]
         boxes = tuple(np.take(c, fk) for c in (lx0, lx1, ly0, ly1))
-        return _Picks(sel, np.take(lists.walls, flat), np.take(ldx, flat), np.take(ldy, flat), np.take(d2, flat),
-                      boxes, width)
+        return _Picks(
+            sel, np.take(lists.walls, flat), np.take(ldx, flat), np.take(ldy, flat), np.take(d2, flat), boxes, width
+        )
 
     def _finish_picks(self, tabs: _GridTables, picks: _Picks, xy, cells, kk, radius):
         """(distance, wall index, closest point) of the first kk picks; rows whose picks could differ
@@ -360,11 +379,11 @@ class WallIndex:
         tie = ((xh == xl) & (yh == yl)) | ((xh == yl) & (yh == xl))
         tie &= sel[1:] > sel[:-1]
         fine = tie | gap
-        ok = fine[:kk - 1].all(axis=0)
+        ok = fine[: kk - 1].all(axis=0)
         if S < picks.width:  # S == kk + 2: a gap right after pick kk - 1, or a tie then a gap
             ok &= gap[kk - 1] | (tie[kk - 1] & gap[kk])
         else:  # every candidate was picked: nothing to separate from
-            ok &= fine[kk - 1:].all(axis=0)
+            ok &= fine[kk - 1 :].all(axis=0)
         # exact distances of the first kk: the expression of point_box_distance_pairs
         m = min(kk, S)
         h = np.hypot(pdx[:m], pdy[:m])
@@ -392,8 +411,9 @@ class WallIndex:
             pts = np.concatenate([pts, np.broadcast_to(far[:, None, :], (n, r, 2))], 1)
         if not ok.all():
             rows = np.flatnonzero(~ok)
-            d[rows], idx[rows] = self._nearest_exact(xy[rows], self.cell_of(xy[rows]) if cells is None else cells[rows],
-                                                     kk, radius)
+            d[rows], idx[rows] = self._nearest_exact(
+                xy[rows], self.cell_of(xy[rows]) if cells is None else cells[rows], kk, radius
+            )
             pts[rows] = point_box_closest(xy[rows, None, :], self.walls_padded[idx[rows]])
         return d, idx, pts
 

@@ -19,12 +19,32 @@ import numpy as np
 
 from . import _kernels
 from .box_geometry import interval_gap, point_box_closest, point_box_distance_pairs
-from .floor_plans import (PAPER_MAZE_BLOCKS, PAPER_MAZE_SIDE, PAPER_MAZE_Z_BAND, SIGHT_CLEARANCE, block_routes,
-                          boundary_walls, paper_maze_walls, perfect_maze, segments_clear)
+from .floor_plans import (
+    PAPER_MAZE_BLOCKS,
+    PAPER_MAZE_SIDE,
+    PAPER_MAZE_Z_BAND,
+    SIGHT_CLEARANCE,
+    block_routes,
+    boundary_walls,
+    paper_maze_walls,
+    perfect_maze,
+    segments_clear,
+)
 from .wall_index import WallIndex
 
-__all__ = ["World", "BlockWorld", "make_world", "point_box_distance_pairs", "point_box_closest", "interval_gap",
-           "paper_maze_walls", "PAPER_MAZE_BLOCKS", "PAPER_MAZE_SIDE", "PAPER_MAZE_Z_BAND", "WORLDS"]
+__all__ = [
+    "World",
+    "BlockWorld",
+    "make_world",
+    "point_box_distance_pairs",
+    "point_box_closest",
+    "interval_gap",
+    "paper_maze_walls",
+    "PAPER_MAZE_BLOCKS",
+    "PAPER_MAZE_SIDE",
+    "PAPER_MAZE_Z_BAND",
+    "WORLDS",
+]
 
 WORLDS = ("empty", "maze", "paper_maze")
 
@@ -91,20 +111,32 @@ class World(WallIndex):
         if cache.legs is None and cache.origin is not None and _kernels.enabled():
             N = len(cache.cells)
             same, centre, beyond = np.empty(N, dtype=bool), np.empty((N, 2)), np.empty(N)
-            _kernels._waypoint_plan_kernel(np.ascontiguousarray(goal_xy, dtype=np.float64), self.cell_centres,
-                                           cache.cells, cache.goal_cells, cache.next_cells, cache.hops,
-                                           float(self.cell_size), same, centre, beyond)
+            _kernels._waypoint_plan_kernel(
+                np.ascontiguousarray(goal_xy, dtype=np.float64),
+                self.cell_centres,
+                cache.cells,
+                cache.goal_cells,
+                cache.next_cells,
+                cache.hops,
+                float(self.cell_size),
+                same,
+                centre,
+                beyond,
+            )
             cache.legs = (same, centre, beyond)
         if cache.legs is None:
             same = cache.cells == cache.goal_cells
             g = goal_xy - self.cell_centres[cache.goal_cells]
-            beyond = np.where(same, 0.0, cache.hops * self.cell_size + np.sqrt(g[..., 0] * g[..., 0] + g[..., 1] * g[..., 1]))
+            beyond = np.where(
+                same, 0.0, cache.hops * self.cell_size + np.sqrt(g[..., 0] * g[..., 0] + g[..., 1] * g[..., 1])
+            )
             cache.legs = (same, self.cell_centres[cache.next_cells], beyond)
         same, centre, beyond = cache.legs
         if cache.origin is not None and xy.dtype == np.float64 and _kernels.enabled():  # one pass, same values
             wp, rem = np.empty_like(centre), np.empty(len(xy))
-            _kernels._waypoint_legs_kernel(np.ascontiguousarray(xy), np.ascontiguousarray(goal_xy, dtype=np.float64),
-                                           same, centre, beyond, wp, rem)  # (contiguous: one compiled version)
+            _kernels._waypoint_legs_kernel(
+                np.ascontiguousarray(xy), np.ascontiguousarray(goal_xy, dtype=np.float64), same, centre, beyond, wp, rem
+            )  # (contiguous: one compiled version)
             return wp, rem
         wp = np.where(same[:, None], goal_xy, centre)
         v = wp - xy
@@ -118,10 +150,18 @@ class World(WallIndex):
         stays closer to where its cell was computed than that point was to the cell's edges."""
         t, centres = self.maze_tree, self.cell_centres
         cache = self.__dict__.get("_wp_cache")
-        if (cache is not None and isinstance(xy, np.ndarray) and xy.dtype == np.float64 and cache.tree is t
-                and cache.centres is centres and cache.origin.shape == xy.shape and isinstance(goal_xy, np.ndarray)
-                and goal_xy.dtype == cache.goals.dtype and goal_xy.shape == cache.goals.shape
-                and np.array_equal(goal_xy, cache.goals)):
+        if (
+            cache is not None
+            and isinstance(xy, np.ndarray)
+            and xy.dtype == np.float64
+            and cache.tree is t
+            and cache.centres is centres
+            and cache.origin.shape == xy.shape
+            and isinstance(goal_xy, np.ndarray)
+            and goal_xy.dtype == cache.goals.dtype
+            and goal_xy.shape == cache.goals.shape
+            and np.array_equal(goal_xy, cache.goals)
+        ):
             if _kernels.enabled() and xy.ndim == 2 and xy.shape[1] == 2 and np.isfinite(xy).all():
                 return self._waypoint_cache_compiled(cache, np.ascontiguousarray(xy))
             e = xy - cache.origin
@@ -139,8 +179,9 @@ class World(WallIndex):
                     nxt, hops = nxt.copy(), hops.copy()
                     nxt[changed], hops[changed] = self._next_cell(a[changed], cache.goal_cells[changed])
                     legs = None
-                cache = self._wp_cache = _WaypointCache(t, centres, origin, margin2, a, cache.goals,
-                                                        cache.goal_cells, nxt, hops, legs)
+                cache = self._wp_cache = _WaypointCache(
+                    t, centres, origin, margin2, a, cache.goals, cache.goal_cells, nxt, hops, legs
+                )
             return cache
         a = self.cell_of(xy)
         b = self.cell_of(goal_xy)
@@ -158,8 +199,18 @@ class World(WallIndex):
         N = len(xy)
         a, origin, margin2 = np.empty_like(cache.cells), np.empty_like(cache.origin), np.empty_like(cache.margin2)
         changed = np.empty(N, dtype=np.int64)
-        nm, nc = _kernels._waypoint_moved_kernel(xy, cache.origin, cache.margin2, cache.cells, self.n_cells_side,
-                                                 float(self.grid_cell), a, origin, margin2, changed)
+        nm, nc = _kernels._waypoint_moved_kernel(
+            xy,
+            cache.origin,
+            cache.margin2,
+            cache.cells,
+            self.n_cells_side,
+            float(self.grid_cell),
+            a,
+            origin,
+            margin2,
+            changed,
+        )
         if nm == 0:
             return cache
         nxt, hops, legs = cache.next_cells, cache.hops, cache.legs
@@ -168,8 +219,9 @@ class World(WallIndex):
             nxt, hops = nxt.copy(), hops.copy()
             nxt[changed], hops[changed] = self._next_cell(a[changed], cache.goal_cells[changed])
             legs = None
-        cache = self._wp_cache = _WaypointCache(cache.tree, cache.centres, origin, margin2, a, cache.goals,
-                                                cache.goal_cells, nxt, hops, legs)
+        cache = self._wp_cache = _WaypointCache(
+            cache.tree, cache.centres, origin, margin2, a, cache.goals, cache.goal_cells, nxt, hops, legs
+        )
         return cache
 
     def _cell_margin2(self, pts, cells):
@@ -240,7 +292,9 @@ class World(WallIndex):
         jit = np.minimum(0.5 * (spacing - 2 * agent_radius - 0.05), wd[ok] - agent_radius - 0.05)
         return pts[ok], np.maximum(jit, 0.0) / np.sqrt(2.0)
 
-    def sample_starts_goals(self, n: int, agent_radius: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    def sample_starts_goals(
+        self, n: int, agent_radius: float, rng: np.random.Generator
+    ) -> tuple[np.ndarray, np.ndarray]:
         """n starts and n goals (xy), each set pairwise separated and clear of walls.
 
         Sampling without replacement from the slot lattice plus a bounded jitter: O(n) and
@@ -304,15 +358,25 @@ class BlockWorld(World):
             if not todo.any():
                 break
         wp = self.route_centres[wp_cell]
-        rest = r["dist"][wp_cell, b].astype(float) * self.route_cell + np.linalg.norm(goal_xy - self.route_centres[b], axis=-1)
+        rest = r["dist"][wp_cell, b].astype(float) * self.route_cell + np.linalg.norm(
+            goal_xy - self.route_centres[b], axis=-1
+        )
         direct |= wp_cell == b
         wp = np.where(direct[:, None], goal_xy, wp)
         rem = np.linalg.norm(wp - xy, axis=-1) + np.where(direct, 0.0, rest)
         return wp, rem
 
 
-def make_world(kind: str, size: float, rng: np.random.Generator, *, cell_size: float = 1.25,
-               wall_thickness: float = 0.1, query_radius: float = 1.5, height: float | None = None) -> World:
+def make_world(
+    kind: str,
+    size: float,
+    rng: np.random.Generator,
+    *,
+    cell_size: float = 1.25,
+    wall_thickness: float = 0.1,
+    query_radius: float = 1.5,
+    height: float | None = None,
+) -> World:
     """Build the 'empty', 'maze' (perfect maze) or 'paper_maze' (MA-CBF's blocks) world of side
     ``size`` (metres); ``height``: the ceiling of the arena for 3-D agents (floor z = 0), None for
     planar agents."""
@@ -326,16 +390,28 @@ def make_world(kind: str, size: float, rng: np.random.Generator, *, cell_size: f
     cell = size / g  # cells tile the area exactly
     boundary = boundary_walls(size, wall_thickness)
     if kind == "paper_maze":  # fixed layout: rng unused
-        world = BlockWorld("paper_maze", size, np.concatenate([boundary, paper_maze_walls(size)]), cell,
-                           wall_thickness, query_radius, height=height)
-        world.cell_centres = (np.stack(np.meshgrid(np.arange(g), np.arange(g), indexing="ij"), -1).reshape(-1, 2) + 0.5) * cell
+        world = BlockWorld(
+            "paper_maze",
+            size,
+            np.concatenate([boundary, paper_maze_walls(size)]),
+            cell,
+            wall_thickness,
+            query_radius,
+            height=height,
+        )
+        world.cell_centres = (
+            np.stack(np.meshgrid(np.arange(g), np.arange(g), indexing="ij"), -1).reshape(-1, 2) + 0.5
+        ) * cell
         return world
     if kind == "empty":
         world = World("empty", size, boundary, cell, wall_thickness, query_radius, height=height)
-        world.cell_centres = (np.stack(np.meshgrid(np.arange(g), np.arange(g), indexing="ij"), -1).reshape(-1, 2) + 0.5) * cell
+        world.cell_centres = (
+            np.stack(np.meshgrid(np.arange(g), np.arange(g), indexing="ij"), -1).reshape(-1, 2) + 0.5
+        ) * cell
         return world
     inner, tree, centres = perfect_maze(g, cell, wall_thickness, rng)
-    world = World("maze", size, np.concatenate([boundary, inner]), cell, wall_thickness, query_radius, tree,
-                  height=height)
+    world = World(
+        "maze", size, np.concatenate([boundary, inner]), cell, wall_thickness, query_radius, tree, height=height
+    )
     world.cell_centres = centres
     return world

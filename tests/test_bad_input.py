@@ -99,6 +99,7 @@ def _plus(name):
         d = valid_dict(env)
         d[name] = np.zeros(3)
         return env.step(d)
+
     return call
 
 
@@ -107,6 +108,7 @@ def _minus(name):
         d = valid_dict(env)
         del d[name]
         return env.step(d)
+
     return call
 
 
@@ -122,8 +124,11 @@ def test_dict_api_missing_agent():
     check_error_then_recover(lambda env: env.step({}), r"agent_0\b")
 
 
-@pytest.mark.parametrize("bad", [None, [0.0, 0.0, 0.0], np.zeros((N, 3)), "agent_0", 3.0, (np.zeros(3),) * N],
-                         ids=["none", "list", "array", "str", "float", "tuple"])
+@pytest.mark.parametrize(
+    "bad",
+    [None, [0.0, 0.0, 0.0], np.zeros((N, 3)), "agent_0", 3.0, (np.zeros(3),) * N],
+    ids=["none", "list", "array", "str", "float", "tuple"],
+)
 def test_dict_api_non_dict_actions(bad):
     check_error_then_recover(lambda env: env.step(bad), r"dict")
 
@@ -158,6 +163,7 @@ def test_batch_api_nonfinite_names_agent(api, case):
         arr = _valid_array(env)
         arr[3, 1] = {"nan": np.nan, "inf": np.inf, "-inf": -np.inf}[case]
         return _batch(api)(env)(arr)
+
     check_error_then_recover(call, r"agent_3\b")
 
 
@@ -180,6 +186,7 @@ def test_batch_api_ragged_row_raises_value_error():
         rows = [list(r) for r in _valid_array(env)]
         rows[3] = rows[3][:2]
         return env.unwrapped.swarm.step(rows)
+
     check_error_then_recover(call, r".")
 
 
@@ -196,6 +203,7 @@ def test_batch_api_per_agent_bad_row_names_agent(case):
             rows[3] = ["a", 0.0, 0.0]
             bad = rows
         return env.unwrapped.swarm.step(bad)
+
     check_error_then_recover(call, r"agent_3\b" if case != "dict" else r"array")
 
 
@@ -225,21 +233,24 @@ def test_impossible_config_raises_on_reset(world):
     assert "100000" in msg and str(cap) in msg and "10.00" in msg
 
 
-@pytest.mark.parametrize("kw,match", [
-    (dict(world="nope"), "nope"),
-    (dict(world="Maze"), "Maze"),
-    (dict(dynamics="nope"), "nope"),
-    (dict(dynamics="unicycle"), "unicycle"),
-    (dict(scenario="nope"), "nope"),
-    (dict(n_agents=0), "n_agents"),
-    (dict(n_agents=-3), "n_agents"),
-    (dict(n_agents=2.5), "n_agents"),
-    (dict(n_agents="8"), "n_agents"),
-    (dict(agent_radius=0.0), "agent_radius"),
-    (dict(agent_radius=float("nan")), "agent_radius"),
-    (dict(max_steps=0), "max_steps"),
-    (dict(sensing_radius=-1.0), "sensing_radius"),
-])
+@pytest.mark.parametrize(
+    "kw,match",
+    [
+        (dict(world="nope"), "nope"),
+        (dict(world="Maze"), "Maze"),
+        (dict(dynamics="nope"), "nope"),
+        (dict(dynamics="unicycle"), "unicycle"),
+        (dict(scenario="nope"), "nope"),
+        (dict(n_agents=0), "n_agents"),
+        (dict(n_agents=-3), "n_agents"),
+        (dict(n_agents=2.5), "n_agents"),
+        (dict(n_agents="8"), "n_agents"),
+        (dict(agent_radius=0.0), "agent_radius"),
+        (dict(agent_radius=float("nan")), "agent_radius"),
+        (dict(max_steps=0), "max_steps"),
+        (dict(sensing_radius=-1.0), "sensing_radius"),
+    ],
+)
 def test_bad_config_raises(kw, match):
     with pytest.raises(ValueError, match=match):
         maicbf_env.parallel_env(**kw)

@@ -16,10 +16,10 @@ import pytest
 torch = pytest.importorskip("torch")
 torch.set_num_threads(1)  # the 2-core machine is shared: more threads only oversubscribe it
 
-import maicbf_env  # noqa: E402
-from maicbf_env.baselines import gcbf, macbf  # noqa: E402
-from maicbf_env.learning import cbf_refine  # noqa: E402
-from maicbf_env.learning.cbf_common import flatten_members, frozen, reference_action  # noqa: E402
+import maicbf_env
+from maicbf_env.baselines import gcbf, macbf
+from maicbf_env.learning import cbf_refine
+from maicbf_env.learning.cbf_common import flatten_members, frozen, reference_action
 
 REF = Path(__file__).parent / "data" / "cbf_acting_reference.npz"
 KEYS = ["macbf_empty_256_200", "macbf_maze_256_200", "gcbf_empty_256_200", "gcbf_maze_256_200"]
@@ -76,8 +76,12 @@ def test_dropping_finished_agents_changes_nothing(method, monkeypatch):
         else:
             r0 = net.residual_flat(fm, u_ref)
             obj = pol.flat_violation_grad(o, fm, net.barrier_flat(fm.rel, fm), u_ref)
-            run = lambda f: cbf_refine.refine_adam(r0, f, 30, net.cfg.refine_lr, noise=net.cfg.refine_noise,  # noqa: E731
-                                                   generator=torch.Generator().manual_seed(3))
+
+            def run(f):
+                return cbf_refine.refine_adam(
+                    r0, f, 30, net.cfg.refine_lr, noise=net.cfg.refine_noise, generator=torch.Generator().manual_seed(3)
+                )
+
         packed, info_p = run(obj)
         assert packs, "the refinement never dropped an agent"
         kept, info_k = run(_NoSubset(obj))

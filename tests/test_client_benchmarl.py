@@ -13,11 +13,16 @@ from pathlib import Path
 import pytest
 
 torch = pytest.importorskip("torch")
-pytest.importorskip("benchmarl", reason="BenchMARL client tests need benchmarl: pip install -e '.[benchmarl]' (own venv)")
+pytest.importorskip(
+    "benchmarl", reason="BenchMARL client tests need benchmarl: pip install -e '.[benchmarl]' (own venv)"
+)
 pytest.importorskip("torchrl", reason="BenchMARL client tests need torchrl (the benchmarl extra)")
 
-pytestmark = [pytest.mark.filterwarnings("ignore:PettingZoo in TorchRL is tested"),
-              pytest.mark.filterwarnings("ignore::DeprecationWarning"), pytest.mark.usefixtures("torch_one_thread")]
+pytestmark = [
+    pytest.mark.filterwarnings("ignore:PettingZoo in TorchRL is tested"),
+    pytest.mark.filterwarnings("ignore::DeprecationWarning"),
+    pytest.mark.usefixtures("torch_one_thread"),
+]
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "benchmarl_task.py"
 
@@ -52,21 +57,36 @@ def test_task_specs(task_module, safety):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("algorithm,safety,model", [("mappo", False, "mlp"), ("ippo", True, "mlp"), ("maddpg", True, "gnn")],
-                         ids=["mappo-raw-mlp", "ippo-filtered-mlp", "maddpg-filtered-gnn"])
+@pytest.mark.parametrize(
+    "algorithm,safety,model",
+    [("mappo", False, "mlp"), ("ippo", True, "mlp"), ("maddpg", True, "gnn")],
+    ids=["mappo-raw-mlp", "ippo-filtered-mlp", "maddpg-filtered-gnn"],
+)
 def test_benchmarl_experiment_runs(task_module, tmp_path, algorithm, safety, model):
     if model == "gnn":
         pytest.importorskip("torch_geometric", reason="BenchMARL's GNN model needs torch_geometric")
-    exp = task_module.experiment(algorithm, n_agents=4, iters=2, safety=safety, seed=0, max_steps=25,
-                                 frames_per_batch=100, save_folder=str(tmp_path), model=model)
+    exp = task_module.experiment(
+        algorithm,
+        n_agents=4,
+        iters=2,
+        safety=safety,
+        seed=0,
+        max_steps=25,
+        frames_per_batch=100,
+        save_folder=str(tmp_path),
+        model=model,
+    )
     before = [p.detach().clone() for p in exp.policy.parameters()]
     exp.run()
     assert exp.n_iters_performed == 2 and exp.total_frames == 200
     assert any(not torch.equal(a, b) for a, b in zip(before, exp.policy.parameters())), "the policy did not train"
     scalars = {p.stem: p for p in tmp_path.rglob("scalars/*.csv")}
     # BenchMARL logs the per-agent infos itself: the safety signals and (filtered) the filter's report
-    for key in ("collection_agent_info_cost", "collection_agent_info_input_violation",
-                "collection_agent_reward_episode_reward_mean"):
+    for key in (
+        "collection_agent_info_cost",
+        "collection_agent_info_input_violation",
+        "collection_agent_reward_episode_reward_mean",
+    ):
         assert key in scalars, f"{key} not logged; got {sorted(scalars)[:10]}..."
         assert len(scalars[key].read_text().strip().splitlines()) == 2  # one row per iteration
     assert ("collection_agent_info_filter_triggered" in scalars) == safety

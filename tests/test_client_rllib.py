@@ -14,12 +14,12 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("ray.rllib", reason="RLlib client tests need ray[rllib]: pip install -e '.[rllib]' in its own venv")
 
-from ray import cloudpickle  # noqa: E402
-from ray.rllib.callbacks.callbacks import RLlibCallback  # noqa: E402
-from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv  # noqa: E402
+from ray import cloudpickle
+from ray.rllib.callbacks.callbacks import RLlibCallback
+from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
 
-import maicbf_env  # noqa: E402
-from maicbf_env.wrappers import ICBFSafetyWrapper  # noqa: E402
+import maicbf_env
+from maicbf_env.wrappers import ICBFSafetyWrapper
 
 N = 4
 ENV_NAME = "maicbf_swarm"
@@ -82,8 +82,11 @@ def _ppo(safe: bool, iters: int = 2):
         .environment(ENV_NAME, env_config={"n_agents": N, "world": "empty", "max_steps": 25, "safety": safe})
         # one policy for every agent: parameter sharing
         .multi_agent(policies={"shared"}, policy_mapping_fn=lambda agent_id, episode, **kw: "shared")
-        .rl_module(rl_module_spec=MultiRLModuleSpec(
-            rl_module_specs={"shared": RLModuleSpec(model_config={"fcnet_hiddens": [32, 32]})}))
+        .rl_module(
+            rl_module_spec=MultiRLModuleSpec(
+                rl_module_specs={"shared": RLModuleSpec(model_config={"fcnet_hiddens": [32, 32]})}
+            )
+        )
         .env_runners(num_env_runners=1, num_envs_per_env_runner=1, rollout_fragment_length=50)
         .training(train_batch_size_per_learner=200, minibatch_size=100, num_epochs=1)
         .callbacks(SafetyMetrics)

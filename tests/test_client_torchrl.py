@@ -21,22 +21,39 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("torchrl", reason="TorchRL client tests need torchrl: pip install -e '.[torchrl]'")
 pytest.importorskip("tensordict", reason="TorchRL client tests need tensordict (the torchrl extra)")
 
-from tensordict.nn import TensorDictModule  # noqa: E402
-from torchrl.envs.libs.pettingzoo import PettingZooWrapper  # noqa: E402
-from torchrl.envs.utils import check_env_specs  # noqa: E402
+from tensordict.nn import TensorDictModule
+from torchrl.envs.libs.pettingzoo import PettingZooWrapper
+from torchrl.envs.utils import check_env_specs
 
-import maicbf_env  # noqa: E402
-from maicbf_env.policies import make as make_policy  # noqa: E402
-from maicbf_env.wrappers import ICBFSafetyWrapper  # noqa: E402
+import maicbf_env
+from maicbf_env.policies import make as make_policy
+from maicbf_env.wrappers import ICBFSafetyWrapper
 
 N = 4
-ENV_INFO_KEYS = {"cost", "cost_input", "collision_agent", "collision_wall", "input_violation", "reached",
-                 "out_of_bounds", "min_distance"}
-FILTER_INFO_KEYS = {"filter_modified", "filter_triggered", "filter_backup", "filter_correction",
-                    "filter_min_barrier", "filter_n_constraints"}
+ENV_INFO_KEYS = {
+    "cost",
+    "cost_input",
+    "collision_agent",
+    "collision_wall",
+    "input_violation",
+    "reached",
+    "out_of_bounds",
+    "min_distance",
+}
+FILTER_INFO_KEYS = {
+    "filter_modified",
+    "filter_triggered",
+    "filter_backup",
+    "filter_correction",
+    "filter_min_barrier",
+    "filter_n_constraints",
+}
 
 # TorchRL warns that it was tested with PettingZoo 1.24.3 only; the env needs a newer PettingZoo
-pytestmark = [pytest.mark.filterwarnings("ignore:PettingZoo in TorchRL is tested"), pytest.mark.usefixtures("torch_one_thread")]
+pytestmark = [
+    pytest.mark.filterwarnings("ignore:PettingZoo in TorchRL is tested"),
+    pytest.mark.usefixtures("torch_one_thread"),
+]
 
 
 def torchrl_env(safe: bool, **kw):
@@ -78,7 +95,7 @@ def test_specs_state_and_infos_from_reset_on(safe):
     S = td["state"].reshape(N, -1)
     n, d = layout.n_state, layout.pos_dim
     own = layout.structured(td["agent", "observation"]).own
-    torch.testing.assert_close(S[:, :d] - S[:, n:n + d], own[:, :d], atol=1e-5, rtol=0)
+    torch.testing.assert_close(S[:, :d] - S[:, n : n + d], own[:, :d], atol=1e-5, rtol=0)
 
 
 @pytest.mark.parametrize("safe", [False, True], ids=["raw", "filtered"])
@@ -115,6 +132,7 @@ def test_seeded_wrapper_reproduces_the_first_reset():
 def numpy_policy_module(policy):
     """A TensorDictModule around a maicbf_env BatchPolicy (numpy in, numpy out): how a TorchRL user
     brings a non-torch controller to a rollout."""
+
     def act(obs):
         return torch.as_tensor(policy.act(obs.numpy()), dtype=torch.float32)
 
@@ -147,6 +165,7 @@ def _mappo_iterations(safe: bool, iters: int = 2):
     centralised critic on the global state (MAPPO), the single-process collector, GAE, ClipPPOLoss."""
     from tensordict.nn import NormalParamExtractor
     from torch import nn
+
     try:  # TorchRL >= 0.12 calls the single-process collector Collector
         from torchrl.collectors import Collector
     except ImportError:
@@ -156,39 +175,66 @@ def _mappo_iterations(safe: bool, iters: int = 2):
     from torchrl.objectives import ClipPPOLoss, ValueEstimators
 
     torch.manual_seed(0)
-    env = TransformedEnv(torchrl_env(safe, max_steps=25),
-                         RewardSum(in_keys=[("agent", "reward")], out_keys=[("agent", "episode_reward")]))
+    env = TransformedEnv(
+        torchrl_env(safe, max_steps=25),
+        RewardSum(in_keys=[("agent", "reward")], out_keys=[("agent", "episode_reward")]),
+    )
     obs_dim = env.observation_spec["agent", "observation"].shape[-1]
     act_spec = env.full_action_spec["agent", "action"]
     m = act_spec.shape[-1]
     actor_net = nn.Sequential(
-        MultiAgentMLP(n_agent_inputs=obs_dim, n_agent_outputs=2 * m, n_agents=N, centralized=False,
-                      share_params=True, depth=1, num_cells=32, activation_class=nn.Tanh),
-        NormalParamExtractor())
+        MultiAgentMLP(
+            n_agent_inputs=obs_dim,
+            n_agent_outputs=2 * m,
+            n_agents=N,
+            centralized=False,
+            share_params=True,
+            depth=1,
+            num_cells=32,
+            activation_class=nn.Tanh,
+        ),
+        NormalParamExtractor(),
+    )
     actor = ProbabilisticActor(
-        TensorDictModule(actor_net, in_keys=[("agent", "observation")], out_keys=[("agent", "loc"), ("agent", "scale")]),
-        spec=act_spec, in_keys=[("agent", "loc"), ("agent", "scale")], out_keys=[("agent", "action")],
+        TensorDictModule(
+            actor_net, in_keys=[("agent", "observation")], out_keys=[("agent", "loc"), ("agent", "scale")]
+        ),
+        spec=act_spec,
+        in_keys=[("agent", "loc"), ("agent", "scale")],
+        out_keys=[("agent", "action")],
         distribution_class=TanhNormal,
         distribution_kwargs={"low": act_spec.space.low, "high": act_spec.space.high},
-        return_log_prob=True, log_prob_key=("agent", "sample_log_prob"))
+        return_log_prob=True,
+        log_prob_key=("agent", "sample_log_prob"),
+    )
     state_dim = env.observation_spec["state"].shape[-1]
     critic = TensorDictModule(  # one value per agent from the global state
         nn.Sequential(MLP(in_features=state_dim, out_features=N, depth=1, num_cells=32), nn.Unflatten(-1, (N, 1))),
-        in_keys=["state"], out_keys=[("agent", "state_value")])
+        in_keys=["state"],
+        out_keys=[("agent", "state_value")],
+    )
     frames = 50
     collector = Collector(env, actor, frames_per_batch=frames, total_frames=frames * iters, device="cpu")
-    loss = ClipPPOLoss(actor_network=actor, critic_network=critic, clip_epsilon=0.2, entropy_coeff=1e-3,
-                       normalize_advantage=False)
-    loss.set_keys(reward=("agent", "reward"), action=("agent", "action"), value=("agent", "state_value"),
-                  done=("agent", "done"), terminated=("agent", "terminated"),
-                  sample_log_prob=("agent", "sample_log_prob"))
+    loss = ClipPPOLoss(
+        actor_network=actor, critic_network=critic, clip_epsilon=0.2, entropy_coeff=1e-3, normalize_advantage=False
+    )
+    loss.set_keys(
+        reward=("agent", "reward"),
+        action=("agent", "action"),
+        value=("agent", "state_value"),
+        done=("agent", "done"),
+        terminated=("agent", "terminated"),
+        sample_log_prob=("agent", "sample_log_prob"),
+    )
     loss.make_value_estimator(ValueEstimators.GAE, gamma=0.99, lmbda=0.95)
     opt = torch.optim.Adam(loss.parameters(), 3e-4)
     before = [p.detach().clone() for p in loss.parameters()]
     batches = []
     for batch in collector:
         with torch.no_grad():
-            loss.value_estimator(batch, params=loss.critic_network_params, target_params=loss.target_critic_network_params)
+            loss.value_estimator(
+                batch, params=loss.critic_network_params, target_params=loss.target_critic_network_params
+            )
         out = loss(batch.reshape(-1))
         total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
         assert torch.isfinite(total), {k: v.item() for k, v in out.items()}

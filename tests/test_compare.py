@@ -14,8 +14,14 @@ from maicbf_env import policies
 from maicbf_env.compare import TIMING_COLS, Cell, Grid, main, parse_method, read_journal, run_cell, run_sweep
 
 QUIET = dict(progress=False, log=lambda *a, **k: None)
-TINY = dict(methods=("nominal", "greedy[scale=2.0]"), worlds=("empty", "maze"), agents=(4, 8), seeds=(0,), filters=("on", "off"),
-            steps=15)
+TINY = dict(
+    methods=("nominal", "greedy[scale=2.0]"),
+    worlds=("empty", "maze"),
+    agents=(4, 8),
+    seeds=(0,),
+    filters=("on", "off"),
+    steps=15,
+)
 
 
 def read_csv(path):
@@ -25,8 +31,12 @@ def read_csv(path):
 
 def comparable(rows):
     """Rows without the wall-clock columns, keyed by cell."""
-    return {(r["method"], r["world"], r["n_agents"], r["seed"], r["filter"]):
-            {k: v for k, v in r.items() if k not in TIMING_COLS} for r in rows}
+    return {
+        (r["method"], r["world"], r["n_agents"], r["seed"], r["filter"]): {
+            k: v for k, v in r.items() if k not in TIMING_COLS
+        }
+        for r in rows
+    }
 
 
 class Boom(policies.PolicyBase):
@@ -65,13 +75,34 @@ def test_tiny_sweep_writes_every_file_with_a_row_per_cell(tiny_run):
     assert len(cells) == 2 * 2 * 2 * 1 * 2 == len(rows)
     csv_rows = read_csv(out / "results.csv")
     assert len(csv_rows) == len(cells)
-    assert {(r["method"], r["world"], int(r["n_agents"]), int(r["seed"]), r["filter"]) for r in csv_rows} == \
-        {(c.method, c.world, c.n_agents, c.seed, c.filter) for c in cells}
+    assert {(r["method"], r["world"], int(r["n_agents"]), int(r["seed"]), r["filter"]) for r in csv_rows} == {
+        (c.method, c.world, c.n_agents, c.seed, c.filter) for c in cells
+    }
     cols = list(csv_rows[0])
-    for col in ["method", "world", "n_agents", "seed", "filter", "safety", "status", "error", "collision_avoidance_pct",
-                "deadlocks", "input_violations", "reach_rate", "success_rate", "mpc_icbf_triggers",
-                "controller_ms_per_step", "controller_ms_per_agent", "policy_ms_per_step", "filter_ms_per_step",
-                "filter_mpc_icbf_triggers", "filter_backup", "filter_exact_qp", "min_agent_distance"]:
+    for col in [
+        "method",
+        "world",
+        "n_agents",
+        "seed",
+        "filter",
+        "safety",
+        "status",
+        "error",
+        "collision_avoidance_pct",
+        "deadlocks",
+        "input_violations",
+        "reach_rate",
+        "success_rate",
+        "mpc_icbf_triggers",
+        "controller_ms_per_step",
+        "controller_ms_per_agent",
+        "policy_ms_per_step",
+        "filter_ms_per_step",
+        "filter_mpc_icbf_triggers",
+        "filter_backup",
+        "filter_exact_qp",
+        "min_agent_distance",
+    ]:
         assert col in cols, col
     assert all(r["status"] == "ok" for r in csv_rows)
     assert {r["safety"] for r in csv_rows if r["filter"] == "on"} == {"mpc-icbf"}
@@ -162,8 +193,14 @@ def test_resumed_sweep_gives_the_uninterrupted_csv(tmp_path, tiny_run, monkeypat
 
 def test_a_method_that_raises_is_recorded_and_the_sweep_goes_on(tmp_path):
     policies.register("boom-test", boom_factory, overwrite=True)
-    grid = Grid(methods=("boom-test", "nominal", "no_such_module.sub:factory"), worlds=("empty",), agents=(4,),
-                seeds=(0,), filters=("on", "off"), steps=10)
+    grid = Grid(
+        methods=("boom-test", "nominal", "no_such_module.sub:factory"),
+        worlds=("empty",),
+        agents=(4,),
+        seeds=(0,),
+        filters=("on", "off"),
+        steps=10,
+    )
     rows = run_sweep(grid, tmp_path, **QUIET)
     by = {(r["method"], r["filter"]): r for r in rows}
     assert len(rows) == 6
@@ -177,7 +214,7 @@ def test_a_method_that_raises_is_recorded_and_the_sweep_goes_on(tmp_path):
     # errors are retried on the next start (they are usually a missing module, since installed) ...
     rec = read_journal(tmp_path / "cells.jsonl")
     assert sum(r["row"]["status"] == "error" for r in rec.values()) == 4
-    policies.register("boom-test", lambda env, **kw: Boom(env, after=10 ** 6), overwrite=True)
+    policies.register("boom-test", lambda env, **kw: Boom(env, after=10**6), overwrite=True)
     rows = run_sweep(grid, tmp_path, **QUIET)
     assert {(r["method"], r["status"]) for r in rows if r["method"] == "boom-test"} == {("boom-test", "ok")}
 
@@ -210,16 +247,29 @@ def test_method_specs_and_duplicates():
     assert row["status"] == "error" or json.loads(row["policy_kwargs"])["world"] == "maze"
 
 
-@pytest.mark.parametrize("argv, msg", [
-    (["--agents", "0"], "positive integer"), (["--agents", "4..x"], "positive integer"),
-    (["--agents", "64..4"], "backwards"), (["--seeds", "0"], "positive integer"), (["--seeds", "2.5"], "positive integer"),
-    (["--episode-steps", "-1"], "positive integer"), (["--workers", "0"], "positive integer"),
-    (["--first-seed", "-1"], "non-negative"), (["--filter", "maybe"], "on, off"), (["--worlds", "moon"], "unknown world"),
-    (["--methods", "nope"], "unknown method"), (["--gif", "nominal/maze/4"], "METHOD/WORLD/N/SEED"),
-    (["--gif", "nominal/maze/4/0/half"], "on or off"), (["--register", "x"], "NAME=package.module:factory"),
-    (["--address", "auto"], "needs --backend ray"), (["--backend", "spark"], "invalid choice"),
-    (["--ray-runtime-env", "{bad", "--backend", "ray"], "JSON"), (["--generalization", "four"], "positive integer"),
-])
+@pytest.mark.parametrize(
+    "argv, msg",
+    [
+        (["--agents", "0"], "positive integer"),
+        (["--agents", "4..x"], "positive integer"),
+        (["--agents", "64..4"], "backwards"),
+        (["--seeds", "0"], "positive integer"),
+        (["--seeds", "2.5"], "positive integer"),
+        (["--episode-steps", "-1"], "positive integer"),
+        (["--workers", "0"], "positive integer"),
+        (["--first-seed", "-1"], "non-negative"),
+        (["--filter", "maybe"], "on, off"),
+        (["--worlds", "moon"], "unknown world"),
+        (["--methods", "nope"], "unknown method"),
+        (["--gif", "nominal/maze/4"], "METHOD/WORLD/N/SEED"),
+        (["--gif", "nominal/maze/4/0/half"], "on or off"),
+        (["--register", "x"], "NAME=package.module:factory"),
+        (["--address", "auto"], "needs --backend ray"),
+        (["--backend", "spark"], "invalid choice"),
+        (["--ray-runtime-env", "{bad", "--backend", "ray"], "JSON"),
+        (["--generalization", "four"], "positive integer"),
+    ],
+)
 def test_cli_rejects_bad_values_with_one_line(argv, msg, capsys):
     with pytest.raises(SystemExit) as e:
         main(argv + ["--dry-run"])
@@ -242,18 +292,39 @@ def test_cli_dry_run_and_quick_grid(capsys):
 
 
 def test_cli_end_to_end_with_a_gif(tmp_path, capsys):
-    code = main(["--methods", "nominal", "--worlds", "paper_maze", "--agents", "4", "--seeds", "1", "--filter", "on",
-                 "--episode-steps", "12", "--out", str(tmp_path), "--no-progress", "--gif", "nominal/paper_maze/4/0/on"])
+    code = main(
+        [
+            "--methods",
+            "nominal",
+            "--worlds",
+            "paper_maze",
+            "--agents",
+            "4",
+            "--seeds",
+            "1",
+            "--filter",
+            "on",
+            "--episode-steps",
+            "12",
+            "--out",
+            str(tmp_path),
+            "--no-progress",
+            "--gif",
+            "nominal/paper_maze/4/0/on",
+        ]
+    )
     assert code == 0
     assert (tmp_path / "gif_nominal__paper_maze__4__0__on__12.gif").stat().st_size > 1000
     assert "Collision avoidance %" in capsys.readouterr().out
 
 
 def test_importing_and_running_simple_methods_does_not_import_torch():
-    code = ("import sys, maicbf_env.compare as c\n"
-            "cell = c.Grid(methods=('nominal',), worlds=('maze',), agents=(4,), seeds=(0,), steps=5).cells()[0]\n"
-            "assert c.run_cell(cell)['row']['status'] == 'ok'\n"
-            "print('torch' in sys.modules)\n")
+    code = (
+        "import sys, maicbf_env.compare as c\n"
+        "cell = c.Grid(methods=('nominal',), worlds=('maze',), agents=(4,), seeds=(0,), steps=5).cells()[0]\n"
+        "assert c.run_cell(cell)['row']['status'] == 'ok'\n"
+        "print('torch' in sys.modules)\n"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
@@ -292,4 +363,4 @@ def test_figure_offsets_keep_equal_lines_apart():
     shift = x_offsets(list(compare.DEFAULT_METHODS))
     xs = sorted(shift.values())
     assert len(set(xs)) == 2 * len(compare.DEFAULT_METHODS)  # every (method, filter) line at its own x
-    assert 2 ** -0.3 < xs[0] and xs[-1] < 2 ** 0.3  # within a third of an octave of N: ticks still read
+    assert 2**-0.3 < xs[0] and xs[-1] < 2**0.3  # within a third of an octave of N: ticks still read

@@ -21,8 +21,18 @@ import pytest
 import maicbf_env
 from maicbf_env.runner import rollout
 
-KEYS = ("reach_rate", "success_rate", "deadlocks", "ever_deadlocked", "n_reached", "n_collided",
-        "input_violations", "min_agent_distance", "min_wall_distance", "steps")
+KEYS = (
+    "reach_rate",
+    "success_rate",
+    "deadlocks",
+    "ever_deadlocked",
+    "n_reached",
+    "n_collided",
+    "input_violations",
+    "min_agent_distance",
+    "min_wall_distance",
+    "steps",
+)
 
 
 def run_swap(n, momentum, max_steps=3000):
@@ -38,12 +48,19 @@ def run_swap(n, momentum, max_steps=3000):
             counts["all_reached_at"] = t + 1
 
     t0 = time.perf_counter()
-    res = rollout(dict(n_agents=n, world="empty", dynamics="quadrotor", scenario="antipodal", max_steps=max_steps),
-                  "nominal", safety={"deadlock_momentum": momentum}, seed=0, on_step=check)
+    res = rollout(
+        dict(n_agents=n, world="empty", dynamics="quadrotor", scenario="antipodal", max_steps=max_steps),
+        "nominal",
+        safety={"deadlock_momentum": momentum},
+        seed=0,
+        on_step=check,
+    )
     out = {k: res.metrics[k] for k in KEYS}
     out.update(counts, momentum_steps=res.filter_counters["momentum"], seconds=round(time.perf_counter() - t0, 2))
-    print(f"\nantipodal N={n} momentum={'on' if momentum else 'off'}: "
-          + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in out.items()))
+    print(
+        f"\nantipodal N={n} momentum={'on' if momentum else 'off'}: "
+        + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in out.items())
+    )
     return out, maicbf_env.parallel_env(n_agents=n).config.agent_radius
 
 

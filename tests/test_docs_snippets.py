@@ -43,13 +43,14 @@ def extract_blocks(path: Path) -> list[dict]:
         j = i + 1
         while j < len(lines) and not re.match(r"^\s*```\s*$", lines[j]):
             j += 1
-        body = "\n".join(ln[indent:] if ln[:indent].isspace() else ln for ln in lines[start + 1:j])
+        body = "\n".join(ln[indent:] if ln[:indent].isspace() else ln for ln in lines[start + 1 : j])
         k = start - 1
         while k >= 0 and not lines[k].strip():  # the marker may be separated by blank lines
             k -= 1
         mm = MARKER.match(lines[k]) if k >= 0 else None
-        blocks.append({"lang": lang, "line": start + 2, "code": body,
-                       "marker": mm.group("body") if mm else None, "file": path})
+        blocks.append(
+            {"lang": lang, "line": start + 2, "code": body, "marker": mm.group("body") if mm else None, "file": path}
+        )
         i = j + 1
     return blocks
 
@@ -62,7 +63,7 @@ def parse_marker(marker: str | None) -> dict:
     nr = re.search(r"not run:\s*(.+)$", marker)
     if nr:
         out["not_run"] = nr.group(1).strip()
-        marker = marker[:nr.start()]
+        marker = marker[: nr.start()]
     parts = [p.strip() for p in marker.split(",") if p.strip()]
     in_needs = False  # "needs a, b": the names after "needs" up to the next keyword
     for p in parts:
@@ -138,16 +139,18 @@ def test_markers_sit_on_python_blocks():
                 k = n + 1
                 while k < len(lines) and not lines[k].strip():
                     k += 1
-                assert k < len(lines) and FENCE.match(lines[k]) and FENCE.match(lines[k]).group("lang") == "python", \
+                assert k < len(lines) and FENCE.match(lines[k]) and FENCE.match(lines[k]).group("lang") == "python", (
                     f"{path.name}:{n + 1}: a snippet marker must sit just above a ```python block"
+                )
 
 
 def test_there_are_snippets_and_the_default_set_runs_most():
     blocks = [b for p in DOC_FILES for b in extract_blocks(p) if b["lang"] == "python"]
     assert len(blocks) >= 5
     readme = [b for b in extract_blocks(ROOT / "README.md") if b["lang"] == "python"]
-    assert readme and all(parse_marker(b["marker"])["not_run"] is None for b in readme), \
+    assert readme and all(parse_marker(b["marker"])["not_run"] is None for b in readme), (
         "every README python block runs"
+    )
 
 
 def test_parse_marker():

@@ -80,8 +80,14 @@ def test_step_matches_solve_ivp(model):
     u = rng.normal(size=(5, model.input_dim))
     got = model.step(x, u)
     for i in range(5):
-        sol = solve_ivp(lambda t, s: model.f(s[None], u[i:i + 1])[0], (0.0, model.dt), x[i],
-                        rtol=1e-11, atol=1e-13, method="DOP853")
+        sol = solve_ivp(
+            lambda t, s: model.f(s[None], u[i : i + 1])[0],
+            (0.0, model.dt),
+            x[i],
+            rtol=1e-11,
+            atol=1e-13,
+            method="DOP853",
+        )
         assert np.max(np.abs(sol.y[:, -1] - got[i])) < 1e-9
 
 
@@ -222,7 +228,7 @@ def test_envelope_input_box_contains_backup_and_is_safe(model):
         assert np.all(model.in_envelope(nxt, tol=1e-9))
         assert not np.any(input_violations(u, model.u_limit))
     # the vertices of the box too
-    for sel in range(2 ** model.input_dim):
+    for sel in range(2**model.input_dim):
         bits = np.array([(sel >> k) & 1 for k in range(model.input_dim)], bool)
         u = np.where(bits, hi, lo)
         assert np.all(model.in_envelope(model.step(x, u), tol=1e-9))
@@ -236,8 +242,10 @@ def test_envelope_input_box_is_tight(model):
     eps = 1e-4
     checked = 0
     for k in range(model.input_dim):
-        for edge, sign, inner in ((hi, 1.0, hi[:, k] < model.u_limit[k] - 1e-6),
-                                  (lo, -1.0, lo[:, k] > -model.u_limit[k] + 1e-6)):
+        for edge, sign, inner in (
+            (hi, 1.0, hi[:, k] < model.u_limit[k] - 1e-6),
+            (lo, -1.0, lo[:, k] > -model.u_limit[k] + 1e-6),
+        ):
             if not inner.any():
                 continue
             u = np.clip(model.backup(x[inner]), lo[inner], hi[inner])

@@ -14,8 +14,13 @@ from maicbf_env.metrics import EpisodeMetrics
 WORLDS = ["empty", "maze"]
 DYNAMICS = ["quadrotor", "double_integrator"]
 INFO_TYPES = {
-    "cost": float, "collision_agent": bool, "collision_wall": bool, "input_violation": bool,
-    "reached": bool, "deadlocked": bool, "min_distance": float,
+    "cost": float,
+    "collision_agent": bool,
+    "collision_wall": bool,
+    "input_violation": bool,
+    "reached": bool,
+    "deadlocked": bool,
+    "min_distance": float,
 }
 
 
@@ -119,8 +124,9 @@ def test_default_sensing_radius_covers_filter_requirement(dynamics, r):
     assert maicbf_env.parallel_env(n_agents=4, sensing_radius=3.3).unwrapped.config.sensing_radius == 3.3
 
 
-@pytest.mark.parametrize("n,side", [(1, 10.0), (8, 10.0), (64, 10.0), (65, 10.0 * np.sqrt(65 / 64)),
-                                    (256, 20.0), (1024, 40.0)])
+@pytest.mark.parametrize(
+    "n,side", [(1, 10.0), (8, 10.0), (64, 10.0), (65, 10.0 * np.sqrt(65 / 64)), (256, 20.0), (1024, 40.0)]
+)
 def test_default_area_size(n, side):
     env = maicbf_env.parallel_env(n_agents=n)
     assert env.unwrapped.config.area_size == pytest.approx(side, rel=1e-12)
@@ -171,26 +177,33 @@ def test_action_space_is_three_times_limits(dynamics):
 
 def test_observation_layout_values():
     """Own state relative to goal, waypoint, neighbours nearest first with mask, walls with mask."""
-    env = maicbf_env.parallel_env(n_agents=4, world="empty", dynamics="double_integrator", n_neighbors=2,
-                                  n_wall_obs=2, sensing_radius=2.4, wall_sensing_radius=1.5)
+    env = maicbf_env.parallel_env(
+        n_agents=4,
+        world="empty",
+        dynamics="double_integrator",
+        n_neighbors=2,
+        n_wall_obs=2,
+        sensing_radius=2.4,
+        wall_sensing_radius=1.5,
+    )
     starts = np.array([[2.0, 2.0], [2.0, 3.0], [2.0, 4.5], [0.5, 8.0]])
     goals = np.array([[8.0, 8.0], [8.0, 2.0], [5.0, 5.0], [3.0, 3.0]])
     obs, _ = env.reset(seed=0, options={"starts": starts, "goals": goals})
     o = obs["agent_0"]
     n, d, K, Kw = 4, 2, 2, 2
     np.testing.assert_allclose(o[:n], [2 - 8, 2 - 8, 0, 0])
-    np.testing.assert_allclose(o[n:n + d], goals[0] - starts[0])  # empty world: waypoint = goal
-    nb = o[n + d:n + d + K * (n + 1)].reshape(K, n + 1)
+    np.testing.assert_allclose(o[n : n + d], goals[0] - starts[0])  # empty world: waypoint = goal
+    nb = o[n + d : n + d + K * (n + 1)].reshape(K, n + 1)
     np.testing.assert_allclose(nb[0], [0.0, 1.0, 0, 0, 1.0])  # agent 1 at distance 1
     np.testing.assert_allclose(nb[1], 0.0)  # agent 2 at 2.5 > 2.4: absent
-    walls = o[n + d + K * (n + 1):].reshape(Kw, 3)
+    walls = o[n + d + K * (n + 1) :].reshape(Kw, 3)
     np.testing.assert_allclose(walls, 0.0)  # walls are 2 m away > 1.5
     o1 = obs["agent_1"].reshape(-1)
-    nb1 = o1[n + d:n + d + K * (n + 1)].reshape(K, n + 1)
+    nb1 = o1[n + d : n + d + K * (n + 1)].reshape(K, n + 1)
     np.testing.assert_allclose(nb1[0], [0.0, -1.0, 0, 0, 1.0])  # nearest first
     np.testing.assert_allclose(nb1[1], [0.0, 1.5, 0, 0, 1.0])
     o3 = obs["agent_3"]
-    w3 = o3[n + d + K * (n + 1):].reshape(Kw, 3)
+    w3 = o3[n + d + K * (n + 1) :].reshape(Kw, 3)
     np.testing.assert_allclose(w3[0], [-0.5, 0.0, 1.0])
     np.testing.assert_allclose(w3[1], 0.0)
 
@@ -281,8 +294,7 @@ def test_batch_api_matches_dict_api(world):
             np.testing.assert_array_equal(e1.unwrapped.swarm.state, e2.unwrapped.swarm.state)
             np.testing.assert_array_equal(np.stack([o1[a] for a in e1.possible_agents]), res.obs)
             np.testing.assert_array_equal(np.array([r1[a] for a in e1.possible_agents], np.float32), res.reward)
-            np.testing.assert_array_equal([i1[a]["min_distance"] for a in e1.possible_agents],
-                                          res.info["min_distance"])
+            np.testing.assert_array_equal([i1[a]["min_distance"] for a in e1.possible_agents], res.info["min_distance"])
         np.testing.assert_array_equal(e1.unwrapped.swarm.state, e3.unwrapped.swarm.state)
     assert e1.unwrapped.swarm.t == e2.unwrapped.swarm.t == 6
 
@@ -294,8 +306,16 @@ def test_episode_metrics():
         env.step(zero_actions(env))
     m = env.unwrapped.episode_metrics()
     assert isinstance(m, dict)
-    for k in ("collision_avoidance_pct", "deadlocks", "input_violations", "reach_rate", "success_rate",
-              "min_agent_distance", "min_wall_distance", "n_agents"):
+    for k in (
+        "collision_avoidance_pct",
+        "deadlocks",
+        "input_violations",
+        "reach_rate",
+        "success_rate",
+        "min_agent_distance",
+        "min_wall_distance",
+        "n_agents",
+    ):
         assert k in m
     assert m["n_agents"] == 6
     assert m["collision_avoidance_pct"] == 100.0  # sampled starts are separated; zero input never moves
@@ -308,8 +328,9 @@ def test_metrics_step_count_and_deadlock_window_match_offline():
     """The env's online metrics equal EpisodeMetrics fed with the per-step flags recomputed here
     from the recorded positions (brute-force distances)."""
     W = 3
-    env = maicbf_env.parallel_env(n_agents=4, world="empty", dynamics="double_integrator", max_steps=20,
-                                  deadlock_window=W, area_size=1.2)
+    env = maicbf_env.parallel_env(
+        n_agents=4, world="empty", dynamics="double_integrator", max_steps=20, deadlock_window=W, area_size=1.2
+    )
     env.reset(seed=0)
     sw = env.unwrapped.swarm
     r = sw.config.agent_radius
@@ -319,8 +340,15 @@ def test_metrics_step_count_and_deadlock_window_match_offline():
     def distances(pos):
         dist = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
         np.fill_diagonal(dist, np.inf)
-        wd = np.array([min(float(np.hypot(max(b[0] - p[0], 0, p[0] - b[2]), max(b[1] - p[1], 0, p[1] - b[3])))
-                           for b in sw.world.walls) for p in pos])
+        wd = np.array(
+            [
+                min(
+                    float(np.hypot(max(b[0] - p[0], 0, p[0] - b[2]), max(b[1] - p[1], 0, p[1] - b[3])))
+                    for b in sw.world.walls
+                )
+                for p in pos
+            ]
+        )
         return dist.min(axis=1), wd
 
     nn0, wd0 = distances(sw.positions)  # the start counts with the first step
@@ -332,16 +360,28 @@ def test_metrics_step_count_and_deadlock_window_match_offline():
         nn, wd = distances(pos)
         if t == 1:
             nn, wd = np.minimum(nn, nn0), np.minimum(wd, wd0)
-        offline.update(collided_agent=nn < 2 * r, collided_wall=wd < r,
-                       input_violation=(np.abs(u) > sw.model.u_limit).any(axis=1),
-                       reached=np.linalg.norm(pos - sw.goals, axis=1) <= sw.config.reach_tolerance,
-                       speed=np.linalg.norm(sw.velocities, axis=1), min_agent_distance=nn, min_wall_distance=wd)
+        offline.update(
+            collided_agent=nn < 2 * r,
+            collided_wall=wd < r,
+            input_violation=(np.abs(u) > sw.model.u_limit).any(axis=1),
+            reached=np.linalg.norm(pos - sw.goals, axis=1) <= sw.config.reach_tolerance,
+            speed=np.linalg.norm(sw.velocities, axis=1),
+            min_agent_distance=nn,
+            min_wall_distance=wd,
+        )
         if first_deadlock is None and infos["agent_0"]["deadlocked"]:
             first_deadlock = t
     online = env.unwrapped.episode_metrics()
     expected = offline.summary()
-    for key in ("steps", "n_collided_agent", "n_collided_wall", "input_violations", "deadlocks", "ever_deadlocked",
-                "n_reached"):
+    for key in (
+        "steps",
+        "n_collided_agent",
+        "n_collided_wall",
+        "input_violations",
+        "deadlocks",
+        "ever_deadlocked",
+        "n_reached",
+    ):
         assert online[key] == expected[key], key
     for key in ("min_agent_distance", "min_wall_distance"):
         assert online[key] == pytest.approx(expected[key], rel=1e-12), key

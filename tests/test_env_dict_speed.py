@@ -46,9 +46,14 @@ def test_infos_are_plain_dicts_of_python_scalars():
             assert infos[a][k] == v[i] and type(infos[a][k]) is type(v[i].item())
 
 
-@pytest.mark.parametrize("bad,match", [(np.array([0.0, np.nan, 0.0]), "action for agent_5 is not finite"),
-                                       (np.zeros(4), r"action for agent_5 must have shape \(3,\)"),
-                                       ("fast", "action for agent_5 must be a numeric vector")])
+@pytest.mark.parametrize(
+    "bad,match",
+    [
+        (np.array([0.0, np.nan, 0.0]), "action for agent_5 is not finite"),
+        (np.zeros(4), r"action for agent_5 must have shape \(3,\)"),
+        ("fast", "action for agent_5 must be a numeric vector"),
+    ],
+)
 def test_fast_path_keeps_the_per_agent_messages(bad, match):
     env = maicbf_env.parallel_env(n_agents=8, world="empty", max_steps=20)
     env.reset(seed=0)

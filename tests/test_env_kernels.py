@@ -12,9 +12,15 @@ from maicbf_env import _kernels
 pytestmark = pytest.mark.skipif(not _kernels.available(), reason="numba is not installed")
 
 
-@pytest.mark.parametrize("kw", [dict(n_agents=300, world="maze"), dict(n_agents=64, world="empty"),
-                                dict(n_agents=200, world="maze", dynamics="double_integrator"),
-                                dict(n_agents=40, world="maze", sensing_radius=0.8)])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(n_agents=300, world="maze"),
+        dict(n_agents=64, world="empty"),
+        dict(n_agents=200, world="maze", dynamics="double_integrator"),
+        dict(n_agents=40, world="maze", sensing_radius=0.8),
+    ],
+)
 def test_compiled_obs_match_numpy(kw, monkeypatch):
     envs = [maicbf_env.parallel_env(max_steps=10**6, **kw) for _ in range(2)]
     rng = np.random.default_rng(0)
@@ -201,7 +207,7 @@ def test_next_cell_kernel_matches_numpy(n_agents, monkeypatch):
     env.reset(seed=1)
     w = env.unwrapped.swarm.world
     rng = np.random.default_rng(0)
-    G = w.n_cells_side ** 2
+    G = w.n_cells_side**2
     a, b = rng.integers(0, G, 4000), rng.integers(0, G, 4000)
     b[:100] = a[:100]
     b[100:200] = w.maze_tree["parent"][a[100:200]]

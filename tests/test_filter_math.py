@@ -27,8 +27,9 @@ def _qp(d, A, b, lo, hi, solver):
     m = len(d)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return qpsolvers.solve_qp(np.eye(m), -np.asarray(d, float), G=-np.atleast_2d(A), h=-np.atleast_1d(b),
-                                  lb=lo, ub=hi, solver=solver)
+        return qpsolvers.solve_qp(
+            np.eye(m), -np.asarray(d, float), G=-np.atleast_2d(A), h=-np.atleast_1d(b), lb=lo, ub=hi, solver=solver
+        )
 
 
 def _box_max(a, lo, hi):
@@ -48,8 +49,8 @@ def _halfspace_instances(n, m, seed):
     lo = -rng.uniform(0.05, 2.0, (5 * n, m))
     hi = rng.uniform(0.05, 2.0, (5 * n, m))
     shift = rng.normal(0, 0.5, (5 * n, m))
-    lo[:4 * n] += shift[:4 * n]
-    hi[:4 * n] += shift[:4 * n]
+    lo[: 4 * n] += shift[: 4 * n]
+    hi[: 4 * n] += shift[: 4 * n]
     a = rng.normal(0, 1.0, (5 * n, m))
     kind = np.repeat(np.arange(5), n)
     # kind 2: zero components (all of a zero in a tenth of them)
@@ -176,8 +177,9 @@ def test_log_sum_exp_gradient_is_convex_combination():
     w /= w.sum()
     grad = w @ A
     eps = 1e-6
-    num = np.array([(_softmin(A @ (x + eps * e) - b, beta) - _softmin(A @ (x - eps * e) - b, beta)) / (2 * eps)
-                    for e in np.eye(3)])
+    num = np.array(
+        [(_softmin(A @ (x + eps * e) - b, beta) - _softmin(A @ (x - eps * e) - b, beta)) / (2 * eps) for e in np.eye(3)]
+    )
     np.testing.assert_allclose(grad, num, atol=1e-6)
     assert np.all(w >= 0) and abs(w.sum() - 1) < 1e-12
 
@@ -240,9 +242,11 @@ def test_solve_qp_exact_proxqp_and_daqp_against_quadprog():
         else:
             err_prox.append(np.abs(xp - ref).max())
     err_prox, err_daqp = np.array(err_prox), np.array(err_daqp)
-    print(f"\n{len(insts)} QPs, {n_feasible} feasible; proxqp: {len(err_prox)} answered, {prox_none} None, "
-          f"({prox_none_filter_like} of them filter-like b <= 0 QPs), max err {err_prox.max():.2e}; daqp max err {err_daqp.max():.2e}; "
-          f"proxqp answers on infeasible problems: {prox_infeasible_answer}; quadprog failures on feasible: {quadprog_fail}")
+    print(
+        f"\n{len(insts)} QPs, {n_feasible} feasible; proxqp: {len(err_prox)} answered, {prox_none} None, "
+        f"({prox_none_filter_like} of them filter-like b <= 0 QPs), max err {err_prox.max():.2e}; daqp max err {err_daqp.max():.2e}; "
+        f"proxqp answers on infeasible problems: {prox_infeasible_answer}; quadprog failures on feasible: {quadprog_fail}"
+    )
     assert n_feasible > 350 and quadprog_fail < 0.05 * len(insts)
     # ProxQP at these tolerances does not converge on a fraction of the problems (measured: ~4% of
     # the filter-like ones, ~17% of those with several rows active at the optimum); solve_qp_exact
@@ -280,9 +284,17 @@ def test_mpc_icbf_and_nn_mpc_agree_on_real_states():
     sw = env.swarm
     cfg = sw.config
     pol = GoalGreedyPolicy(env, scale=3.0)
-    filters = {mode: SafetyFilter(sw.model, sw.world, cfg.agent_radius, cfg.sensing_radius,
-                                  FilterConfig(mode=mode), reach_tolerance=cfg.reach_tolerance)
-               for mode in ("mpc-icbf", "nn+mpc")}
+    filters = {
+        mode: SafetyFilter(
+            sw.model,
+            sw.world,
+            cfg.agent_radius,
+            cfg.sensing_radius,
+            FilterConfig(mode=mode),
+            reach_tolerance=cfg.reach_tolerance,
+        )
+        for mode in ("mpc-icbf", "nn+mpc")
+    }
     for f in filters.values():
         f.reset(sw.world, sw.n)
     lim = sw.model.u_limit
@@ -316,17 +328,22 @@ def test_mpc_icbf_and_nn_mpc_agree_on_real_states():
             assert np.all(delta[rep["backup"]] == 0.0), where
         ra_, rb_ = outs["mpc-icbf"][1], outs["nn+mpc"][1]
         np.testing.assert_array_equal(ra_["backup"], rb_["backup"], err_msg=f"backup sets differ at step {step}")
-        np.testing.assert_array_equal(ra_["triggered"], rb_["triggered"], err_msg=f"triggered sets differ at step {step}")
+        np.testing.assert_array_equal(
+            ra_["triggered"], rb_["triggered"], err_msg=f"triggered sets differ at step {step}"
+        )
         # the backup is reported wherever it is applied: braked, trust scale 0, or a solve that lands
         # on delta = 0
         landed = ra_["modified"] & (np.abs(outs["mpc-icbf"][0] - u_b_safe) <= 1e-9 * lim).all(axis=1)
-        np.testing.assert_array_equal(ra_["backup"], (brake & (np.bincount(ra, minlength=sw.n) > 0))
-                                      | (scale == 0) | landed)
+        np.testing.assert_array_equal(
+            ra_["backup"], (brake & (np.bincount(ra, minlength=sw.n) > 0)) | (scale == 0) | landed
+        )
         n_triggered += int(ra_["triggered"].sum())
         max_diff = max(max_diff, float(np.abs(outs["mpc-icbf"][0] - outs["nn+mpc"][0]).max()))
         res = env.step_array(u_des)
         o = res.obs
         assert not (res.info["collision_agent"].any() or res.info["collision_wall"].any())
-    print(f"\n50 steps: {n_rows} constraint rows, {n_triggered} triggered agent-steps, "
-          f"max |u_mpc-icbf - u_nn+mpc| = {max_diff:.3e}")
+    print(
+        f"\n50 steps: {n_rows} constraint rows, {n_triggered} triggered agent-steps, "
+        f"max |u_mpc-icbf - u_nn+mpc| = {max_diff:.3e}"
+    )
     assert n_triggered > 0 and n_rows > 0  # the comparison exercised the solvers

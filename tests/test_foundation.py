@@ -72,7 +72,7 @@ def test_global_state_shape_and_content():
     assert st.shape == env.state_space.shape == (6 * (sw.n_state + sw.pos_dim),) and st.dtype == np.float32
     per = st.reshape(6, -1)
     np.testing.assert_array_equal(per[:, : sw.n_state], sw.state.astype(np.float32))
-    np.testing.assert_array_equal(per[:, sw.n_state:], sw.goals.astype(np.float32))
+    np.testing.assert_array_equal(per[:, sw.n_state :], sw.goals.astype(np.float32))
     assert env.state_space.contains(st)
 
 
@@ -175,7 +175,11 @@ def test_registry_and_errors():
 
 def test_rollout_frames_and_callback():
     seen = []
-    res = rollout(dict(n_agents=4, world="empty", max_steps=10), "nominal", frame_every=5,
-                  on_step=lambda t, r: seen.append((t, r.obs.shape)))
+    res = rollout(
+        dict(n_agents=4, world="empty", max_steps=10),
+        "nominal",
+        frame_every=5,
+        on_step=lambda t, r: seen.append((t, r.obs.shape)),
+    )
     assert len(res.frames) == 2 and res.frames[0].ndim == 3
     assert [t for t, _ in seen] == list(range(10))

@@ -10,11 +10,11 @@ import pytest
 torch = pytest.importorskip("torch")
 torch.set_num_threads(1)  # the 2-core machine is shared: more threads only oversubscribe it
 
-import maicbf_env  # noqa: E402
-from maicbf_env.baselines import gcbf  # noqa: E402
-from maicbf_env.learning.cbf_common import reference_action  # noqa: E402
-from maicbf_env.learning.checkpoint import CheckpointError  # noqa: E402
-from cbf_snapshots import snapshots  # noqa: E402
+import maicbf_env
+from maicbf_env.baselines import gcbf
+from maicbf_env.learning.cbf_common import reference_action
+from maicbf_env.learning.checkpoint import CheckpointError
+from cbf_snapshots import snapshots
 
 
 def _net(env, **kw):
@@ -41,8 +41,18 @@ def test_training_iterations_move_the_loss():
 
 
 def test_train_writes_resumable_checkpoint_log_and_curve(tmp_path):
-    cfg = gcbf.GcbfConfig(n_agents=6, area_size=3.0, episode_steps=50, steps=60, update_every=30, inner_iter=2,
-                          batch_snapshots=8, log_every=30, eval_every=0, buffer_size=200)
+    cfg = gcbf.GcbfConfig(
+        n_agents=6,
+        area_size=3.0,
+        episode_steps=50,
+        steps=60,
+        update_every=30,
+        inner_iter=2,
+        batch_snapshots=8,
+        log_every=30,
+        eval_every=0,
+        buffer_size=200,
+    )
     path = gcbf.train(cfg, out=tmp_path, progress=False)
     assert path.is_file() and (tmp_path / "log.csv").is_file() and (tmp_path / "curve.png").is_file()
     assert path.stat().st_size < 1_000_000
@@ -135,7 +145,7 @@ class _Shapes:
         class Mode(TorchDispatchMode):
             def __torch_dispatch__(self, func, types, args=(), kwargs=None):
                 out = func(*args, **(kwargs or {}))
-                for t in (out if isinstance(out, (tuple, list)) else (out,)):
+                for t in out if isinstance(out, (tuple, list)) else (out,):
                     if isinstance(t, torch.Tensor):
                         seen.append((str(func), tuple(t.shape)))
                 return out
@@ -144,8 +154,7 @@ class _Shapes:
 
     def dense(self, n: int, bound: int) -> list:
         """Ops whose output has two axes >= n, or more than ``bound`` elements."""
-        return [(f, s) for f, s in self.seen
-                if sum(d >= n for d in s) >= 2 or int(np.prod(s, dtype=np.int64)) > bound]
+        return [(f, s) for f, s in self.seen if sum(d >= n for d in s) >= 2 or int(np.prod(s, dtype=np.int64)) > bound]
 
 
 @pytest.mark.parametrize("world", ["empty", "maze"])
@@ -190,8 +199,9 @@ def test_labels_from_distances():
     env = maicbf_env.parallel_env(n_agents=3, world="empty", max_steps=10)
     sw = env.unwrapped.swarm
     # agents 0, 1 at 0.3 m (inside 4r, outside 2r), at rest; agent 2 alone
-    sw.reset(seed=0, options={"starts": [[3.0, 3.0], [3.3, 3.0], [7.0, 7.0]],
-                              "goals": [[1.0, 1.0], [2.0, 1.0], [8.0, 8.0]]})
+    sw.reset(
+        seed=0, options={"starts": [[3.0, 3.0], [3.3, 3.0], [7.0, 7.0]], "goals": [[1.0, 1.0], [2.0, 1.0], [8.0, 8.0]]}
+    )
     net = _net(env)
     obs = torch.from_numpy(sw.observe()[0])
     unsafe, safe = net.labels(obs, net.graph(obs))
@@ -212,7 +222,7 @@ def test_action_units_scale_the_residual_penalty():
     net.cfg = gcbf.GcbfConfig(action_units="physical")
     _, phy = gcbf.gcbf_loss(net, o_t, i_t, ref)
     ratio = phy["l_action"] / lim["l_action"]
-    u2 = net.model.u_limit ** 2
+    u2 = net.model.u_limit**2
     assert lim["l_action"] > 0 and u2.min() * 0.99 <= ratio <= u2.max() * 1.01
     with pytest.raises(ValueError, match="action_units"):
         gcbf.GcbfConfig(action_units="newtons").validate()
@@ -240,9 +250,21 @@ def test_init_from_starts_from_the_given_weights(tmp_path):
     # continued training (the empty-world fine-tune): with no update inside the budget, the result
     # carries the source checkpoint's weights exactly; a bad exploration start is rejected
     src = gcbf.load_policy(world="maze").net
-    cfg = gcbf.GcbfConfig(n_agents=6, world="empty", area_size=3.0, episode_steps=50, steps=20, update_every=1000,
-                          inner_iter=1, batch_snapshots=4, log_every=20, eval_every=0, buffer_size=100,
-                          init_from=str(gcbf.shipped_checkpoint("gcbf", "maze")), explore_start=0.5)
+    cfg = gcbf.GcbfConfig(
+        n_agents=6,
+        world="empty",
+        area_size=3.0,
+        episode_steps=50,
+        steps=20,
+        update_every=1000,
+        inner_iter=1,
+        batch_snapshots=4,
+        log_every=20,
+        eval_every=0,
+        buffer_size=100,
+        init_from=str(gcbf.shipped_checkpoint("gcbf", "maze")),
+        explore_start=0.5,
+    )
     got = gcbf.load_policy(path=gcbf.train(cfg, out=tmp_path, progress=False)).net
     a, b = gcbf._weights(src), gcbf._weights(got)
     assert all(torch.equal(a[p][k], b[p][k]) for p in a for k in a[p])
@@ -272,13 +294,31 @@ def test_flat_acting_path_equals_the_padded_one():
         res = net.residual(g, u_ref)
         torch.testing.assert_close(net.residual_flat(fm, u_ref), res, rtol=1e-5, atol=1e-6)
         r_try = res + 0.3 * torch.randn(res.shape, generator=torch.Generator().manual_seed(0))
-        torch.testing.assert_close(pol.flat_violation(o, fm, h, u_ref)(r_try),
-                                   net.h_dot_violation(o, g, h, net.action(u_ref, r_try)), rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(
+            pol.flat_violation(o, fm, h, u_ref)(r_try),
+            net.h_dot_violation(o, g, h, net.action(u_ref, r_try)),
+            rtol=1e-4,
+            atol=1e-4,
+        )
 
 
 def test_train_on_vector_env_scenes(tmp_path):
     # n_envs = 2: two scenes per array step, each a snapshot in the buffer; the run completes
-    p = gcbf.train(gcbf.GcbfConfig(n_agents=6, n_envs=2, area_size=3.0, episode_steps=20, steps=80, update_every=20,
-                                   inner_iter=1, batch_snapshots=4, buffer_size=100, log_every=40, eval_every=0),
-                   out=tmp_path / "r", progress=False)
+    p = gcbf.train(
+        gcbf.GcbfConfig(
+            n_agents=6,
+            n_envs=2,
+            area_size=3.0,
+            episode_steps=20,
+            steps=80,
+            update_every=20,
+            inner_iter=1,
+            batch_snapshots=4,
+            buffer_size=100,
+            log_every=40,
+            eval_every=0,
+        ),
+        out=tmp_path / "r",
+        progress=False,
+    )
     assert p.is_file() and gcbf.load_policy(path=p).net.cfg.n_envs == 2

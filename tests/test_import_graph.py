@@ -14,8 +14,11 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-SOURCES = {"maicbf_env": ROOT / "maicbf_env", "maicbf_env.wrappers": ROOT / "wrappers",
-           "maicbf_env.baselines": ROOT / "baselines"}
+SOURCES = {
+    "maicbf_env": ROOT / "maicbf_env",
+    "maicbf_env.wrappers": ROOT / "wrappers",
+    "maicbf_env.baselines": ROOT / "baselines",
+}
 
 # Cycles known to exist outside the safety filter and the kernels, each as the sorted set of its
 # modules (a strongly connected component of the graph); empty: none.
@@ -35,7 +38,8 @@ def modules() -> dict[str, Path]:
 
 def _is_type_checking(test: ast.expr) -> bool:
     return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
-        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
+        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING"
+    )
 
 
 def module_level_imports(body: list) -> list:
@@ -68,7 +72,7 @@ def graph() -> dict[str, set]:
             else:
                 base = node.module or ""
                 if node.level:
-                    base = ".".join(package[:len(package) - node.level + 1] + ([base] if base else []))
+                    base = ".".join(package[: len(package) - node.level + 1] + ([base] if base else []))
                 targets = [f"{base}.{a.name}" if f"{base}.{a.name}" in mods else base for a in node.names]
             for t in targets:
                 # the longest project module the name lies in (`import maicbf_env.wrappers.safety.rows`)
@@ -111,8 +115,13 @@ def cycles(edges: dict[str, set]) -> list[frozenset]:
 
 def test_the_graph_covers_the_filter_and_the_kernels():
     edges = graph()
-    for m in ("maicbf_env.wrappers.safety.filter", "maicbf_env.wrappers.safety.numba_backend",
-              "maicbf_env.wrappers.safety.kernels", "maicbf_env._kernels", "maicbf_env.baselines.simple_policies"):
+    for m in (
+        "maicbf_env.wrappers.safety.filter",
+        "maicbf_env.wrappers.safety.numba_backend",
+        "maicbf_env.wrappers.safety.kernels",
+        "maicbf_env._kernels",
+        "maicbf_env.baselines.simple_policies",
+    ):
         assert m in edges, m
     # the edges the parser must see: a relative import of a module, of a name, and an absolute one
     assert "maicbf_env.wrappers.safety.kernels" in edges["maicbf_env.wrappers.safety.numba_backend"]

@@ -21,22 +21,54 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 # where each package's source lives in a checkout (maicbf_env/wrappers and maicbf_env/baselines are
 # symlinks to the top-level folders: each file is read once, from its folder)
-SOURCES = {"maicbf_env": ROOT / "maicbf_env", "maicbf_env.wrappers": ROOT / "wrappers",
-           "maicbf_env.baselines": ROOT / "baselines"}
+SOURCES = {
+    "maicbf_env": ROOT / "maicbf_env",
+    "maicbf_env.wrappers": ROOT / "wrappers",
+    "maicbf_env.baselines": ROOT / "baselines",
+}
 
 # the layers, lowest first; a module is in the layer of its longest listed prefix
 LAYERS = [
     # 0: the model of the world; small leaf helpers
-    ["maicbf_env.dynamics", "maicbf_env.worlds", "maicbf_env.wall_index", "maicbf_env.floor_plans",
-     "maicbf_env.box_geometry", "maicbf_env._kernels", "maicbf_env.utils", "maicbf_env.io", "maicbf_env.argtypes",
-     "maicbf_env.config_cli",
-     "maicbf_env._kernels_jit", "maicbf_env._kernels_agents", "maicbf_env._kernels_walls", "maicbf_env._kernels_routes"],
+    [
+        "maicbf_env.dynamics",
+        "maicbf_env.worlds",
+        "maicbf_env.wall_index",
+        "maicbf_env.floor_plans",
+        "maicbf_env.box_geometry",
+        "maicbf_env._kernels",
+        "maicbf_env.utils",
+        "maicbf_env.io",
+        "maicbf_env.argtypes",
+        "maicbf_env.config_cli",
+        "maicbf_env._kernels_jit",
+        "maicbf_env._kernels_agents",
+        "maicbf_env._kernels_walls",
+        "maicbf_env._kernels_routes",
+    ],
     # 1: observations, metrics, the batched core, pictures
-    ["maicbf_env.obs", "maicbf_env.metrics", "maicbf_env.swarm", "maicbf_env.swarm_config", "maicbf_env.step_rules",
-     "maicbf_env.neighbours", "maicbf_env.scene_worlds", "maicbf_env.scenes", "maicbf_env.render"],
+    [
+        "maicbf_env.obs",
+        "maicbf_env.metrics",
+        "maicbf_env.swarm",
+        "maicbf_env.swarm_config",
+        "maicbf_env.step_rules",
+        "maicbf_env.neighbours",
+        "maicbf_env.scene_worlds",
+        "maicbf_env.scenes",
+        "maicbf_env.render",
+    ],
     # 2: the PettingZoo / vector edges, the episode loop, the policy protocol and the reference k(x)
-    ["maicbf_env.env", "maicbf_env.vector_env", "maicbf_env.sb3_vec", "maicbf_env.torchrl_env", "maicbf_env.runner", "maicbf_env.policies",
-     "maicbf_env.controllers", "maicbf_env.scenarios"],
+    [
+        "maicbf_env.env",
+        "maicbf_env.vector_env",
+        "maicbf_env.sb3_vec",
+        "maicbf_env.torchrl_env",
+        "maicbf_env.runner",
+        "maicbf_env.policies",
+        "maicbf_env.controllers",
+        "maicbf_env.scenarios",
+    ],
     # 3: the safety filter; the learning machinery
     ["maicbf_env.wrappers", "maicbf_env.learning"],
     # 4: the baselines (one file per method)
@@ -88,7 +120,7 @@ def imports_of(module: str, path: Path) -> list[tuple[str, bool, int]]:
         elif isinstance(node, ast.ImportFrom):
             target = node.module or ""
             if node.level:
-                prefix = ".".join(base[:len(base) - node.level + 1])
+                prefix = ".".join(base[: len(base) - node.level + 1])
                 target = prefix + ("." + target if target else "")
             names = [f"{target}.{a.name}" for a in node.names]  # a submodule, or else a name of `target`
         else:
@@ -154,7 +186,7 @@ def test_no_import_cycles_between_layers_or_subpackages():
         state[n] = 1
         for m in sorted(graph.get(n, ())):
             if state.get(m) == 1:
-                cycle.extend(stack[stack.index(m):] + [m] if m in stack else [n, m])
+                cycle.extend(stack[stack.index(m) :] + [m] if m in stack else [n, m])
                 return True
             if state.get(m) is None and visit(m, stack + [m]):
                 return True
@@ -171,8 +203,11 @@ def test_the_reference_controller_is_not_a_baseline():
     """k(x) lives in maicbf_env.controllers; the learning code does not import the baselines at module level."""
     mods, edges = project_edges()
     assert "maicbf_env.controllers" in mods
-    up = [(a, b, line) for a, b, ml, line in edges
-          if ml and a.startswith("maicbf_env.learning") and b.startswith("maicbf_env.baselines")]
+    up = [
+        (a, b, line)
+        for a, b, ml, line in edges
+        if ml and a.startswith("maicbf_env.learning") and b.startswith("maicbf_env.baselines")
+    ]
     assert not up, up
     from maicbf_env.baselines.simple_policies import NominalPolicy as Old
     from maicbf_env.controllers import NominalPolicy
@@ -180,8 +215,15 @@ def test_the_reference_controller_is_not_a_baseline():
     assert Old is NominalPolicy
 
 
-@pytest.mark.parametrize("stmt", ["import maicbf_env", "import maicbf_env.controllers, maicbf_env.scenarios",
-                                  "import maicbf_env.compare", "import maicbf_env.cli"])
+@pytest.mark.parametrize(
+    "stmt",
+    [
+        "import maicbf_env",
+        "import maicbf_env.controllers, maicbf_env.scenarios",
+        "import maicbf_env.compare",
+        "import maicbf_env.cli",
+    ],
+)
 def test_importing_the_package_does_not_import_torch(stmt):
     code = f"import sys\n{stmt}\nprint('torch' in sys.modules)\n"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
@@ -210,14 +252,18 @@ def test_a_plain_checkout_imports_the_subpackages(tmp_path):
         assert link.is_symlink() and Path(link.readlink()) == Path("..") / name, link
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     env["PYTHONPATH"] = str(ROOT)
-    out = subprocess.run([sys.executable, "-c", PLAIN_IMPORT], cwd=tmp_path, env=env, capture_output=True,
-                         text=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-c", PLAIN_IMPORT], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120
+    )
     assert out.returncode == 0, out.stderr
     rows = {line.split()[0]: line.split()[1:] for line in out.stdout.splitlines()}
     pkg = ROOT / "maicbf_env"
-    expect = {"maicbf_env": (pkg, pkg), "maicbf_env.wrappers": (pkg / "wrappers", ROOT / "wrappers"),
-              "maicbf_env.wrappers.safety": (pkg / "wrappers" / "safety", ROOT / "wrappers" / "safety"),
-              "maicbf_env.baselines": (pkg / "baselines", ROOT / "baselines")}
+    expect = {
+        "maicbf_env": (pkg, pkg),
+        "maicbf_env.wrappers": (pkg / "wrappers", ROOT / "wrappers"),
+        "maicbf_env.wrappers.safety": (pkg / "wrappers" / "safety", ROOT / "wrappers" / "safety"),
+        "maicbf_env.baselines": (pkg / "baselines", ROOT / "baselines"),
+    }
     for name, (where, real) in expect.items():
         file, resolved = rows[name]
         assert Path(file) == where / "__init__.py", (name, file)

@@ -10,10 +10,10 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-import maicbf_env  # noqa: E402
-from maicbf_env.baselines import informarl  # noqa: E402
-from maicbf_env.learning.ppo import PPOTrainer  # noqa: E402
-from maicbf_env.runner import rollout  # noqa: E402
+import maicbf_env
+from maicbf_env.baselines import informarl
+from maicbf_env.learning.ppo import PPOTrainer
+from maicbf_env.runner import rollout
 
 
 def make_obs(n_agents=24, world="maze", seed=0, options=None):
@@ -41,8 +41,9 @@ def test_attention_ignores_absent_entities_and_neighbour_order():
         # garbage in absent neighbour / wall slots changes nothing (the mask column says absent)
         junk = obs.clone()
         nb = layout.neighbour_block(junk)
-        nb[..., : layout.n_state] = torch.where(s.neighbour_mask.unsqueeze(-1), nb[..., : layout.n_state],
-                                                torch.full_like(nb[..., : layout.n_state], 7.0))
+        nb[..., : layout.n_state] = torch.where(
+            s.neighbour_mask.unsqueeze(-1), nb[..., : layout.n_state], torch.full_like(nb[..., : layout.n_state], 7.0)
+        )
         wb = layout.wall_block(junk)
         wb[..., :2] = torch.where(s.wall_mask.unsqueeze(-1), wb[..., :2], torch.full_like(wb[..., :2], -5.0))
         junk = torch.cat([junk[:, : layout.neighbours.start], nb.reshape(len(obs), -1), wb.reshape(len(obs), -1)], 1)
@@ -71,8 +72,18 @@ def test_agent_with_nothing_sensed_still_acts():
 
 
 def test_critic_input_is_the_whole_env_and_pools_over_agents(tmp_path, monkeypatch):
-    cfg = informarl.InforMARLConfig(n_agents=5, world="maze", n_envs=2, episode_steps=8, total_steps=16,
-                                    eval_agents=5, eval_steps=5, eval_seeds=1, epochs=1, eval_every=10**6)
+    cfg = informarl.InforMARLConfig(
+        n_agents=5,
+        world="maze",
+        n_envs=2,
+        episode_steps=8,
+        total_steps=16,
+        eval_agents=5,
+        eval_steps=5,
+        eval_seeds=1,
+        epochs=1,
+        eval_every=10**6,
+    )
     trainer = PPOTrainer("informarl", cfg, informarl.build, progress=False)
     obs = torch.from_numpy(trainer._reset_envs())
     cin = trainer.critic.critic_input(obs, torch.from_numpy(trainer._states()))

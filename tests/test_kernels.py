@@ -23,8 +23,17 @@ TOL = 1e-12
 
 def _filters(sw, **cfg):
     c = sw.config
-    return [SafetyFilter(sw.model, sw.world, c.agent_radius, c.sensing_radius, FilterConfig(kernels=k, **cfg),
-                         reach_tolerance=c.reach_tolerance) for k in ("numpy", "numba")]
+    return [
+        SafetyFilter(
+            sw.model,
+            sw.world,
+            c.agent_radius,
+            c.sensing_radius,
+            FilterConfig(kernels=k, **cfg),
+            reach_tolerance=c.reach_tolerance,
+        )
+        for k in ("numpy", "numba")
+    ]
 
 
 def _compare_run(env_kwargs, steps, seed=0, **cfg):
@@ -185,8 +194,10 @@ def test_compiled_margins_match_plan_margins():
     agents, samples = np.repeat(np.arange(sw.n), S), np.tile(np.arange(S), sw.n)
     sc = TRUST_SCALES[:, None]
     k = agents * S + samples
-    at = np.minimum(mg.mz.ravel()[k] + mg.md.ravel()[k] * sc,
-                    np.minimum(mg.gap_all[samples], mg.gs.ravel()[k] + mg.gd.ravel()[k] * sc))
+    at = np.minimum(
+        mg.mz.ravel()[k] + mg.md.ravel()[k] * sc,
+        np.minimum(mg.gap_all[samples], mg.gs.ravel()[k] + mg.gd.ravel()[k] * sc),
+    )
     np.testing.assert_allclose(at, ref.at(agents, samples), rtol=0, atol=TOL)
     # the per-agent reductions the row builders read (the numpy path's expressions)
     np.testing.assert_array_equal(mg.widest, mg.full.max(axis=1))  # exactly, from the same margins

@@ -25,9 +25,11 @@ PARKED_SLIDE = {"momentum_parked_turn": False}
 
 def _check_resolved(row, stuck: int = 0):
     """Safe, and every agent but ``stuck`` at its goal with at most ``stuck`` deadlocked at the end."""
-    print(f"\n{row['scenario']} N={row['n_agents']}: reach {row['reach_rate']} deadlocks {row['deadlocks']} "
-          f"(authors {row['deadlocks_authors']}) all reached at {row['all_reached_at']} / {row['max_steps']}, "
-          f"{row['wall_s']:.1f} s")
+    print(
+        f"\n{row['scenario']} N={row['n_agents']}: reach {row['reach_rate']} deadlocks {row['deadlocks']} "
+        f"(authors {row['deadlocks_authors']}) all reached at {row['all_reached_at']} / {row['max_steps']}, "
+        f"{row['wall_s']:.1f} s"
+    )
     assert row["n_collided"] == 0 and row["input_violations"] == 0
     assert row["min_agent_distance"] >= 0.2
     assert round(row["reach_rate"] * row["n_agents"]) >= row["n_agents"] - stuck
@@ -43,8 +45,9 @@ def _check_resolved(row, stuck: int = 0):
 # default path, and for the whole swap on the numpy path.
 @pytest.mark.parametrize("n", [64, pytest.param(256, marks=pytest.mark.slow)])
 def test_antipodal_swap_resolves(n):
-    row = run_cell("antipodal", n, True, seed=0, steps=6000 if n == 64 else 12000, policy_kwargs=KEEP_RIGHT,
-                   progress=False)
+    row = run_cell(
+        "antipodal", n, True, seed=0, steps=6000 if n == 64 else 12000, policy_kwargs=KEEP_RIGHT, progress=False
+    )
     _check_resolved(row, stuck=1 if n == 64 else 0)  # 256 resolves with the kernels here (all at step 8,006)
 
 
@@ -53,8 +56,16 @@ def test_antipodal_swap_of_64_resolves_on_the_numpy_path():
     2.4.6) it leaves one agent of 64 deadlocked, where docs/deadlocks.md recorded the whole swap
     resolving at step 2,867 (what changed was not isolated); the whole swap resolving is the slow
     momentum_memory test below."""
-    row = run_cell("antipodal", 64, True, seed=0, steps=6000, policy_kwargs=KEEP_RIGHT,
-                   filter_kwargs={"kernels": "numpy"}, progress=False)
+    row = run_cell(
+        "antipodal",
+        64,
+        True,
+        seed=0,
+        steps=6000,
+        policy_kwargs=KEEP_RIGHT,
+        filter_kwargs={"kernels": "numpy"},
+        progress=False,
+    )
     _check_resolved(row, stuck=1)
 
 
@@ -62,8 +73,16 @@ def test_antipodal_swap_of_64_resolves_on_the_numpy_path():
 def test_antipodal_swap_of_64_resolves_completely_with_momentum_memory():
     """The default path's one stuck agent above is the limit cycle momentum_memory catches (seventh
     pass: all 64 arrived at step 2,716 with the kernels, momentum_memory=10)."""
-    row = run_cell("antipodal", 64, True, seed=0, steps=6000, policy_kwargs=KEEP_RIGHT,
-                   filter_kwargs={"momentum_memory": 10}, progress=False)
+    row = run_cell(
+        "antipodal",
+        64,
+        True,
+        seed=0,
+        steps=6000,
+        policy_kwargs=KEEP_RIGHT,
+        filter_kwargs={"momentum_memory": 10},
+        progress=False,
+    )
     _check_resolved(row)
 
 
@@ -77,7 +96,7 @@ def corridor_case(world_seed: int = 3, hops: int = 5):
     r = sw.config.agent_radius
     slots, _ = world.slots(r)
     cell = world.cell_of(slots)
-    G = world.n_cells_side ** 2
+    G = world.n_cells_side**2
     dist = np.array([[world.tree_distance(np.array([a]), np.array([b]))[0] for b in range(G)] for a in range(G)])
     # the first pair of cells (a, b) `hops` apart whose end cells each have a neighbour on the route
     # away from the other end (so that 8 agents fit at each end)
@@ -87,7 +106,11 @@ def corridor_case(world_seed: int = 3, hops: int = 5):
                 continue
             a2 = [c for c in range(G) if dist[a, c] == 1 and dist[c, b] == hops + 1]
             b2 = [c for c in range(G) if dist[b, c] == 1 and dist[c, a] == hops + 1]
-            if a2 and b2 and (cell == a).sum() == (cell == b).sum() == (cell == a2[0]).sum() == (cell == b2[0]).sum() == 4:
+            if (
+                a2
+                and b2
+                and (cell == a).sum() == (cell == b).sum() == (cell == a2[0]).sum() == (cell == b2[0]).sum() == 4
+            ):
                 end_a = slots[np.isin(cell, [a, a2[0]])]
                 end_b = slots[np.isin(cell, [b, b2[0]])]
                 xy_s = np.concatenate([end_a, end_b])
@@ -100,8 +123,16 @@ def corridor_case(world_seed: int = 3, hops: int = 5):
 
 def test_dense_maze_corridor_resolves():
     starts, goals = corridor_case()
-    row = run_cell("maze", 16, True, seed=0, policy_kwargs=KEEP_RIGHT, progress=False,
-                   env_overrides={"world_seed": 3}, options={"starts": starts, "goals": goals})
+    row = run_cell(
+        "maze",
+        16,
+        True,
+        seed=0,
+        policy_kwargs=KEEP_RIGHT,
+        progress=False,
+        env_overrides={"world_seed": 3},
+        options={"starts": starts, "goals": goals},
+    )
     _check_resolved(row)
 
 
@@ -112,8 +143,18 @@ def test_dense_junction_resolves(rules):
     all 24 by step ~900-1,000; with parking + sliding past parked agents all 24 by ~2,000-2,700."""
     starts, goals = junction_case()
     pk, fk = (LAYERS, None) if rules == "layers" else (PARK, PARKED_SLIDE)
-    row = run_cell("maze", 24, True, seed=0, steps=4000, policy_kwargs=pk, filter_kwargs=fk,
-                   progress=False, env_overrides={"world_seed": 0}, options={"starts": starts, "goals": goals})
+    row = run_cell(
+        "maze",
+        24,
+        True,
+        seed=0,
+        steps=4000,
+        policy_kwargs=pk,
+        filter_kwargs=fk,
+        progress=False,
+        env_overrides={"world_seed": 0},
+        options={"starts": starts, "goals": goals},
+    )
     _check_resolved(row)
 
 
@@ -205,7 +246,7 @@ def test_park_aside_holds_inside_reach_disc():
     o = np.stack([obs[a] for a in env.agents])
     aim = park._park(o, park.layout.waypoint_rel(o).astype(float))[:, :2]  # relative to the goal (= own position)
     s = park.layout.structured(o)
-    d2 = np.where(s.wall_mask, (s.walls ** 2).sum(-1), np.inf)
+    d2 = np.where(s.wall_mask, (s.walls**2).sum(-1), np.inf)
     wall = s.walls[np.arange(16), d2.argmin(1)]
     shift = np.linalg.norm(aim, axis=1)
     assert np.all(shift <= 0.12 + 1e-9) and shift.max() > 0.05
@@ -223,8 +264,9 @@ def test_momentum_memory_catches_an_agent_braked_every_seventh_step(memory, star
     modified momentum_window = 5 steps running, so its momentum never starts; with 10 it does."""
     from maicbf_env.wrappers import FilterConfig, ICBFSafetyWrapper
 
-    env = ICBFSafetyWrapper(maicbf_env.parallel_env(n_agents=16, world="empty"),
-                            config=FilterConfig(momentum_memory=memory))
+    env = ICBFSafetyWrapper(
+        maicbf_env.parallel_env(n_agents=16, world="empty"), config=FilterConfig(momentum_memory=memory)
+    )
     env.reset(seed=0)
     sw, f = env.unwrapped.swarm, env.safety_filter
     x = sw.state.copy()

@@ -5,18 +5,34 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-import maicbf_env  # noqa: E402
-from maicbf_env.dynamics import make_model  # noqa: E402
-from maicbf_env.learning.buffer import RingBuffer  # noqa: E402
-from maicbf_env.learning.checkpoint import CheckpointError  # noqa: E402
-from maicbf_env.learning.losses import (ICBFLossConfig, box_inputs, derivative_hinge, derivative_terms,  # noqa: E402
-                                        icbf_loss, input_bound_term, place_unsafe_states, safe_hinge,
-                                        state_labels, unsafe_hinge, unsafe_inputs)
-from maicbf_env.learning.ma_icbf import (CHECKPOINT_DIR, MAICBFConfig, MAICBFPolicy, _neighbour_inputs,  # noqa: E402
-                                         load_policy, train)
-from maicbf_env.learning.torch_dynamics import TorchNominal, model_matrices, obs_derivative  # noqa: E402
-from maicbf_env.obs import ObsLayout  # noqa: E402
-from maicbf_env.runner import rollout  # noqa: E402
+import maicbf_env
+from maicbf_env.dynamics import make_model
+from maicbf_env.learning.buffer import RingBuffer
+from maicbf_env.learning.checkpoint import CheckpointError
+from maicbf_env.learning.losses import (
+    ICBFLossConfig,
+    box_inputs,
+    derivative_hinge,
+    derivative_terms,
+    icbf_loss,
+    input_bound_term,
+    place_unsafe_states,
+    safe_hinge,
+    state_labels,
+    unsafe_hinge,
+    unsafe_inputs,
+)
+from maicbf_env.learning.ma_icbf import (
+    CHECKPOINT_DIR,
+    MAICBFConfig,
+    MAICBFPolicy,
+    _neighbour_inputs,
+    load_policy,
+    train,
+)
+from maicbf_env.learning.torch_dynamics import TorchNominal, model_matrices, obs_derivative
+from maicbf_env.obs import ObsLayout
+from maicbf_env.runner import rollout
 
 torch.set_num_threads(1)
 R = 0.1  # the env's default agent radius
@@ -59,8 +75,9 @@ def test_torch_nominal_on_obs_equals_nominal_policy():
 def test_obs_derivative_matches_one_env_step():
     # two agents near each other in the empty world: the neighbour slot keeps its identity for a step
     env = maicbf_env.parallel_env(n_agents=2, world="empty", max_steps=10)
-    o, _ = env.reset(seed=0, options={"starts": [[5.0, 5.0, 1.0], [5.5, 5.2, 1.0]],
-                                      "goals": [[1.0, 1.0, 1.0], [9.0, 9.0, 1.0]]})
+    o, _ = env.reset(
+        seed=0, options={"starts": [[5.0, 5.0, 1.0], [5.5, 5.2, 1.0]], "goals": [[1.0, 1.0, 1.0], [9.0, 9.0, 1.0]]}
+    )
     base, sw = env.unwrapped, env.unwrapped.swarm
     sw.state[:, 3:5] = [[0.1, -0.05], [-0.12, 0.02]]  # moving, so the relative state changes
     sw.state[:, 6:8] = [[0.02, 0.0], [0.0, -0.03]]
@@ -68,8 +85,9 @@ def test_obs_derivative_matches_one_env_step():
     u = np.array([[0.1, -0.05, 0.1], [-0.08, 0.1, -0.1]])
     u_nb = _neighbour_inputs(sw, u)
     A_c, B_c = model_matrices(sw.model)
-    rate = obs_derivative(torch.from_numpy(obs0), torch.tensor(u, dtype=torch.float32), torch.from_numpy(u_nb),
-                          sw.layout, A_c, B_c).numpy()
+    rate = obs_derivative(
+        torch.from_numpy(obs0), torch.tensor(u, dtype=torch.float32), torch.from_numpy(u_nb), sw.layout, A_c, B_c
+    ).numpy()
     obs1 = base.step_array(u).obs
     fd = (obs1.astype(float) - obs0) / sw.config.dt
     lay = sw.layout
@@ -118,7 +136,9 @@ class _ZeroCtrl(torch.nn.Module):
 def _pair_obs(rel_v):
     """Two-agent obs: neighbour 0.5 m ahead in x, relative velocity ``rel_v`` (m/s) along x."""
     env = maicbf_env.parallel_env(n_agents=2, world="empty", max_steps=10)
-    env.reset(seed=0, options={"starts": [[5.0, 5.0, 1.0], [5.5, 5.0, 1.0]], "goals": [[5.0, 5.0, 1.0], [5.5, 5.0, 1.0]]})
+    env.reset(
+        seed=0, options={"starts": [[5.0, 5.0, 1.0], [5.5, 5.0, 1.0]], "goals": [[5.0, 5.0, 1.0], [5.5, 5.0, 1.0]]}
+    )
     sw = env.unwrapped.swarm
     sw.state[1, 3] = rel_v
     return sw, sw.observe()[0][:1]
@@ -129,8 +149,17 @@ def test_derivative_hinge_sign_on_a_hand_made_certificate(rel_v, violated):
     sw, obs = _pair_obs(rel_v)  # h = 0.3; closing at 0.4 m/s: h_dot + h < 0; opening: holds
     lay, model = sw.layout, sw.model
     A_c, B_c = model_matrices(model)
-    t = derivative_terms(_ZeroCtrl(model.u_limit), _DistanceCert(lay, model.u_limit), TorchNominal(model),
-                         torch.from_numpy(obs), torch.zeros(1, lay.n_neighbors, 3), lay, A_c, B_c, alpha=1.0)
+    t = derivative_terms(
+        _ZeroCtrl(model.u_limit),
+        _DistanceCert(lay, model.u_limit),
+        TorchNominal(model),
+        torch.from_numpy(obs),
+        torch.zeros(1, lay.n_neighbors, 3),
+        lay,
+        A_c,
+        B_c,
+        alpha=1.0,
+    )
     # at rest the nominal holds still (goal = start), so h_dot = relative speed along the line
     assert t["h_dot"].item() == pytest.approx(rel_v, abs=1e-4)
     hinge = derivative_hinge(t["p_v"], t["q"]).item()
@@ -148,8 +177,17 @@ def test_constant_positive_certificate_has_no_derivative_penalty():
         def forward(self, obs, u):
             return 0.3 + 0.0 * u.sum(-1) + 0.0 * obs.sum(-1)
 
-    t = derivative_terms(_ZeroCtrl(sw.model.u_limit), Const(), TorchNominal(sw.model), torch.from_numpy(obs),
-                         None, sw.layout, A_c, B_c, alpha=1.0)
+    t = derivative_terms(
+        _ZeroCtrl(sw.model.u_limit),
+        Const(),
+        TorchNominal(sw.model),
+        torch.from_numpy(obs),
+        None,
+        sw.layout,
+        A_c,
+        B_c,
+        alpha=1.0,
+    )
     assert torch.all(t["p"] == 0) and torch.allclose(t["q"], torch.full((4,), -0.3))
     assert torch.all(derivative_hinge(t["p_v"], t["q"]) == 0)
 
@@ -182,8 +220,19 @@ def test_full_loss_penalises_a_certificate_that_calls_everything_safe():
 
     ctrl = _ZeroCtrl(model.u_limit)
     cfg = ICBFLossConfig()
-    _, st = icbf_loss(ctrl, Always(), TorchNominal(model), torch.from_numpy(obs), None, lay, A_c, B_c, R, cfg,
-                      torch.Generator().manual_seed(0))
+    _, st = icbf_loss(
+        ctrl,
+        Always(),
+        TorchNominal(model),
+        torch.from_numpy(obs),
+        None,
+        lay,
+        A_c,
+        B_c,
+        R,
+        cfg,
+        torch.Generator().manual_seed(0),
+    )
     assert st["loss_safe"] == 0.0 and st["loss_deriv"] == 0.0
     assert st["loss_unsafe"] == pytest.approx(1.0 + cfg.margin_unsafe)  # unsafe states and inputs all penalised
     assert st["loss_goal"] == 0.0 and st["acc_unsafe"] == 0.0
@@ -236,8 +285,20 @@ def test_ring_buffer_keeps_the_newest():
 def test_tiny_training_lowers_the_loss_and_resumes(tmp_path):
     from maicbf_env.learning.training import TrainLog
 
-    cfg = MAICBFConfig(agents=4, world="empty", area_size=3.0, steps=240, episode_steps=120, eval_every=120,
-                       eval_steps=20, eval_seeds=1, batch=32, update_every=2, point_hidden=(8, 16), hidden=(16,))
+    cfg = MAICBFConfig(
+        agents=4,
+        world="empty",
+        area_size=3.0,
+        steps=240,
+        episode_steps=120,
+        eval_every=120,
+        eval_steps=20,
+        eval_seeds=1,
+        batch=32,
+        update_every=2,
+        point_hidden=(8, 16),
+        hidden=(16,),
+    )
     train(cfg, tmp_path, progress=False)
     rows = TrainLog(tmp_path, resume=True).rows
     assert [r["step"] for r in rows] == [0, 120, 240]
@@ -249,9 +310,21 @@ def test_tiny_training_lowers_the_loss_and_resumes(tmp_path):
 
 @pytest.mark.slow
 def test_short_training_lowers_loss_and_raises_reach(tmp_path):
-    cfg = MAICBFConfig(agents=4, world="empty", area_size=3.0, steps=1200, episode_steps=300, eval_every=400,
-                       eval_steps=300, eval_seeds=2, batch=64, update_every=2, point_hidden=(8, 16), hidden=(32,),
-                       explore_noise=0.05)
+    cfg = MAICBFConfig(
+        agents=4,
+        world="empty",
+        area_size=3.0,
+        steps=1200,
+        episode_steps=300,
+        eval_every=400,
+        eval_steps=300,
+        eval_seeds=2,
+        batch=64,
+        update_every=2,
+        point_hidden=(8, 16),
+        hidden=(32,),
+        explore_noise=0.05,
+    )
     train(cfg, tmp_path, progress=False)
     from maicbf_env.learning.training import TrainLog
 
@@ -359,6 +432,7 @@ def test_momentum_gradient_is_grad_of_c_wrt_own_position():
     wb[0, :, 0] -= eps * wb[0, :, 2]
     o2[:, lay.neighbours] = nb.reshape(16, -1)
     o2[:, lay.walls] = wb.reshape(16, -1)
+
     def c(o):
         with torch.no_grad():
             return float((pol.controller(torch.from_numpy(o))[0] ** 2).sum())
@@ -372,6 +446,10 @@ def test_paper_momentum_runs_through_rollout_and_needs_a_gradient():
     with pytest.raises(ValueError, match="momentum"):
         rollout({"n_agents": 8, "world": "maze", "max_steps": 5}, "nominal", safety={"momentum": "sideways"})
     if SHIPPED:
-        res = rollout({"n_agents": 32, "world": "maze", "max_steps": 40}, load_policy(m=max(SHIPPED)),
-                      safety={"momentum": "paper"}, seed=0)
+        res = rollout(
+            {"n_agents": 32, "world": "maze", "max_steps": 40},
+            load_policy(m=max(SHIPPED)),
+            safety={"momentum": "paper"},
+            seed=0,
+        )
         assert res.metrics["collision_avoidance_pct"] == 100.0

@@ -8,14 +8,22 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-import maicbf_env  # noqa: E402
-from maicbf_env.learning.checkpoint import CheckpointError  # noqa: E402
-from maicbf_env.learning.convention import AltitudeConvention, air_limits, band_limits  # noqa: E402
-from maicbf_env.learning.ma_icbf import (CHECKPOINT_DIR, ConventionConfig, ESConfig, MAICBFConfig, MAICBFPolicy, convention_limits,  # noqa: E402
-                                         load_policy, train_cli)
-from maicbf_env.learning.ma_icbf_es import es_parameters, train_es  # noqa: E402
-from maicbf_env.policies import as_policy  # noqa: E402
-from maicbf_env.runner import rollout  # noqa: E402
+import maicbf_env
+from maicbf_env.learning.checkpoint import CheckpointError
+from maicbf_env.learning.convention import AltitudeConvention, air_limits, band_limits
+from maicbf_env.learning.ma_icbf import (
+    CHECKPOINT_DIR,
+    ConventionConfig,
+    ESConfig,
+    MAICBFConfig,
+    MAICBFPolicy,
+    convention_limits,
+    load_policy,
+    train_cli,
+)
+from maicbf_env.learning.ma_icbf_es import es_parameters, train_es
+from maicbf_env.policies import as_policy
+from maicbf_env.runner import rollout
 
 torch.set_num_threads(1)
 SMALL = dict(point_hidden=(8, 16), hidden=(16,))
@@ -24,8 +32,13 @@ SMALL = dict(point_hidden=(8, 16), hidden=(16,))
 def _policy(env, convention="altitude", **kw):
     sw = env.unwrapped.swarm
     c = sw.config
-    cfg = MAICBFConfig(convention=ConventionConfig(kind=convention, bounds=convention_limits(
-                           convention, c.z_band, c.arena_height, c.agent_radius), **kw), objective="es", **SMALL)
+    cfg = MAICBFConfig(
+        convention=ConventionConfig(
+            kind=convention, bounds=convention_limits(convention, c.z_band, c.arena_height, c.agent_radius), **kw
+        ),
+        objective="es",
+        **SMALL,
+    )
     pol = MAICBFPolicy(sw.layout, sw.model, cfg, c.agent_radius)
     pol.load_initial_weights(zero_last_layer=True)  # delta = 0: only the convention changes k(x)'s aim
     return pol
@@ -125,18 +138,32 @@ def test_es_parameters_of_the_convention():
 
 
 def test_a_tiny_convention_es_run_moves_only_the_convention_and_acts_safely_at_scale(tmp_path):
-    cfg = MAICBFConfig(agents=8, world="empty", steps=2 * 2 * 1 * 20 * 2, eval_every=10 ** 6, eval_steps=10,
-                       eval_seeds=1, objective="es", es=ESConfig(params="convention", pairs=2, seeds=1, horizon=20,
-                                                                 progress="horizontal"),
-                       convention=ConventionConfig(kind="altitude"), seed=0, **SMALL)
+    cfg = MAICBFConfig(
+        agents=8,
+        world="empty",
+        steps=2 * 2 * 1 * 20 * 2,
+        eval_every=10**6,
+        eval_steps=10,
+        eval_seeds=1,
+        objective="es",
+        es=ESConfig(params="convention", pairs=2, seeds=1, horizon=20, progress="horizontal"),
+        convention=ConventionConfig(kind="altitude"),
+        seed=0,
+        **SMALL,
+    )
     pol = train_es(cfg, tmp_path, progress=False)
     start = MAICBFPolicy.from_checkpoint(tmp_path / "step_0.pt")
     assert float(start.controller.head[-1].weight.abs().sum()) == 0.0  # delta stays 0 ...
     assert float(pol.controller.head[-1].weight.abs().sum()) == 0.0
     assert not torch.equal(start.convention.coef, pol.convention.coef)  # ... the convention moved
     assert "convention" in (tmp_path / "log.csv").read_text()
-    m = rollout({"n_agents": 256, "world": "empty"}, load_policy(path=tmp_path / "final.pt"), safety="mpc-icbf",
-                steps=60, seed=3).metrics
+    m = rollout(
+        {"n_agents": 256, "world": "empty"},
+        load_policy(path=tmp_path / "final.pt"),
+        safety="mpc-icbf",
+        steps=60,
+        seed=3,
+    ).metrics
     assert m["n_collided"] == 0 and m["input_violations"] == 0
 
 
@@ -182,8 +209,7 @@ def test_the_goal_heading_series_adds_2k_coefficients_and_reads_the_goal_directi
 
 
 # ----------------------------------------------------------------------------- the shipped convention controller
-SHIPPED_CONVENTION = [w for w in ("empty", "maze")
-                      if (CHECKPOINT_DIR / f"ma-icbf_{w}_m64.pt").is_file()]
+SHIPPED_CONVENTION = [w for w in ("empty", "maze") if (CHECKPOINT_DIR / f"ma-icbf_{w}_m64.pt").is_file()]
 
 
 @pytest.mark.skipif(not SHIPPED_CONVENTION, reason="no shipped convention checkpoint")
@@ -192,7 +218,7 @@ def test_the_shipped_convention_controller_loads_by_name_is_small_and_acts_safel
     from maicbf_env import policies
 
     path = CHECKPOINT_DIR / f"ma-icbf_{world}_m64.pt"
-    assert path.stat().st_size < 5 * 2 ** 20
+    assert path.stat().st_size < 5 * 2**20
     with pytest.raises(ValueError, match="not a learned MA-ICBF"):  # no longer presented as MA-ICBF
         policies.load("ma-icbf", m=64, world=world)
     pol = load_policy(path=path)  # the file itself still loads, under an honest name
@@ -206,8 +232,13 @@ def test_the_shipped_convention_controller_loads_by_name_is_small_and_acts_safel
 @pytest.mark.skipif(not SHIPPED_CONVENTION, reason="no shipped convention checkpoint")
 @pytest.mark.parametrize("world", SHIPPED_CONVENTION)
 def test_the_shipped_convention_controller_acts_safely_at_1024_through_the_wrapper(world):
-    res = rollout({"n_agents": 1024, "world": world}, f"nominal[rule=fitted-spread,world={world}]", safety="mpc-icbf",
-                  steps=300, seed=1)
+    res = rollout(
+        {"n_agents": 1024, "world": world},
+        f"nominal[rule=fitted-spread,world={world}]",
+        safety="mpc-icbf",
+        steps=300,
+        seed=1,
+    )
     assert res.metrics["collision_avoidance_pct"] == 100.0 and res.metrics["n_collided"] == 0
     assert res.metrics["input_violations"] == 0
 
@@ -240,9 +271,12 @@ def test_air_limits_and_the_spread_convention_checks():
     env = maicbf_env.parallel_env(n_agents=4, world="maze")
     sw = env.unwrapped.swarm
     with pytest.raises(ValueError, match="convention.band"):
-        MAICBFPolicy(sw.layout, sw.model, MAICBFConfig(convention=ConventionConfig(kind="spread", bounds=(0.3, 2.78)),
-                                                       objective="es", **SMALL),
-                     sw.config.agent_radius)
+        MAICBFPolicy(
+            sw.layout,
+            sw.model,
+            MAICBFConfig(convention=ConventionConfig(kind="spread", bounds=(0.3, 2.78)), objective="es", **SMALL),
+            sw.config.agent_radius,
+        )
 
 
 def test_the_spread_weight_mixes_the_headings_layer_with_the_agents_own_place_in_the_band():
@@ -253,16 +287,21 @@ def test_the_spread_weight_mixes_the_headings_layer_with_the_agents_own_place_in
     with torch.no_grad():
         conv.coef[1] = 1e3  # cos(phi) saturated: +x's layer at the top, -x's at the bottom
         conv.coef[-1] = -1e3  # w = 0: layers only (the altitude form over the whole air)
-    np.testing.assert_allclose(conv.cruise_altitude(phi, goal_z=goal_z).detach().numpy(), [2.78, 2.78, 0.3, 0.3],
-                               atol=1e-5)
+    np.testing.assert_allclose(
+        conv.cruise_altitude(phi, goal_z=goal_z).detach().numpy(), [2.78, 2.78, 0.3, 0.3], atol=1e-5
+    )
     with torch.no_grad():
         conv.coef[-1] = 1e3  # w = 1: each agent at its own place, the heading no longer counts
-    np.testing.assert_allclose(conv.cruise_altitude(phi, goal_z=goal_z).detach().numpy(), [0.3, 2.78, 0.3, 2.78],
-                               atol=1e-5)
+    np.testing.assert_allclose(
+        conv.cruise_altitude(phi, goal_z=goal_z).detach().numpy(), [0.3, 2.78, 0.3, 2.78], atol=1e-5
+    )
     with torch.no_grad():
         conv.coef[-1] = 0.0  # w = 1/2: half the air by heading, half by place
-    np.testing.assert_allclose(conv.cruise_altitude(phi, goal_z=goal_z).detach().numpy(),
-                               0.3 + 2.48 * np.array([0.5, 1.0, 0.0, 0.5]), atol=1e-5)
+    np.testing.assert_allclose(
+        conv.cruise_altitude(phi, goal_z=goal_z).detach().numpy(),
+        0.3 + 2.48 * np.array([0.5, 1.0, 0.0, 0.5]),
+        atol=1e-5,
+    )
     assert float(conv.spread_weight()) == pytest.approx(0.5) and "spread weight w 0.500" in conv.describe()
     # the aim: transit agents go to their altitude, the last leg to the goal
     wp = torch.tensor([[5.0, 0.0, 0.0], [1.0, 0.0, 0.0]])

@@ -5,11 +5,16 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-import maicbf_env  # noqa: E402
-from maicbf_env.learning.ma_icbf import ESConfig, MAICBFConfig, MAICBFPolicy, train_cli  # noqa: E402
-from maicbf_env.learning.ma_icbf_es import (centred_ranks, es_gradient, es_parameters, swarm_fitness,  # noqa: E402
-                                            train_es)
-from maicbf_env.wrappers import ICBFSafetyWrapper  # noqa: E402
+import maicbf_env
+from maicbf_env.learning.ma_icbf import ESConfig, MAICBFConfig, MAICBFPolicy, train_cli
+from maicbf_env.learning.ma_icbf_es import (
+    centred_ranks,
+    es_gradient,
+    es_parameters,
+    swarm_fitness,
+    train_es,
+)
+from maicbf_env.wrappers import ICBFSafetyWrapper
 
 torch.set_num_threads(1)
 
@@ -38,7 +43,8 @@ def test_es_parameters_selects_the_layers_and_rejects_unknown_names():
     last = es_parameters(pol.controller, "last")
     assert [tuple(p.shape) for p in last] == [(3, 16), (3,)]
     assert sum(p.numel() for p in es_parameters(pol.controller, "head")) < sum(
-        p.numel() for p in es_parameters(pol.controller, "all"))
+        p.numel() for p in es_parameters(pol.controller, "all")
+    )
     with pytest.raises(ValueError, match="es_params"):
         es_parameters(pol.controller, "first")
 
@@ -58,9 +64,19 @@ def test_swarm_fitness_is_progress_minus_the_trigger_cost_and_repeats_on_the_sam
 
 
 def test_a_tiny_es_run_starts_at_k_of_x_moves_theta_and_writes_a_loadable_checkpoint(tmp_path):
-    cfg = MAICBFConfig(agents=8, world="maze", steps=2 * 2 * 1 * 20 * 2, eval_every=10 ** 6, eval_steps=10,
-                       eval_seeds=1, point_hidden=(8, 16), hidden=(16,), objective="es",
-                       es=ESConfig(pairs=2, seeds=1, horizon=20), seed=0)
+    cfg = MAICBFConfig(
+        agents=8,
+        world="maze",
+        steps=2 * 2 * 1 * 20 * 2,
+        eval_every=10**6,
+        eval_steps=10,
+        eval_seeds=1,
+        point_hidden=(8, 16),
+        hidden=(16,),
+        objective="es",
+        es=ESConfig(pairs=2, seeds=1, horizon=20),
+        seed=0,
+    )
     pol = train_es(cfg, tmp_path, progress=False)
     text = (tmp_path / "log.csv").read_text()
     assert "fitness_mean" in text and "eval_mpc_icbf_triggers" in text
@@ -101,10 +117,19 @@ def test_against_a_reference_only_the_excess_filter_work_costs():
 
 
 def test_a_tiny_es_run_against_k_of_x_logs_the_gain_over_it(tmp_path):
-    cfg = MAICBFConfig(agents=8, world="maze", steps=(2 * 2 + 1) * 20, eval_every=10 ** 6, eval_steps=10,
-                       eval_seeds=1, point_hidden=(8, 16), hidden=(16,), objective="es",
-                       es=ESConfig(pairs=2, seeds=1, horizon=20, reference="nominal", w_trigger=10.0, w_modified=10.0),
-                       seed=0)
+    cfg = MAICBFConfig(
+        agents=8,
+        world="maze",
+        steps=(2 * 2 + 1) * 20,
+        eval_every=10**6,
+        eval_steps=10,
+        eval_seeds=1,
+        point_hidden=(8, 16),
+        hidden=(16,),
+        objective="es",
+        es=ESConfig(pairs=2, seeds=1, horizon=20, reference="nominal", w_trigger=10.0, w_modified=10.0),
+        seed=0,
+    )
     train_es(cfg, tmp_path, progress=False)
     head, row = (tmp_path / "log.csv").read_text().splitlines()[:3:2]
     cols = dict(zip(head.split(","), row.split(",")))

@@ -5,9 +5,9 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from maicbf_env.learning.losses import ICBFLossConfig, filter_term, icbf_loss  # noqa: E402
-from maicbf_env.learning.ma_icbf import MAICBFConfig, MAICBFPolicy, train, train_cli  # noqa: E402
-from maicbf_env.learning.training import TrainLog  # noqa: E402
+from maicbf_env.learning.losses import ICBFLossConfig, filter_term, icbf_loss
+from maicbf_env.learning.ma_icbf import MAICBFConfig, MAICBFPolicy, train, train_cli
+from maicbf_env.learning.training import TrainLog
 
 torch.set_num_threads(1)
 
@@ -46,8 +46,20 @@ def test_filter_term_in_the_loss_and_its_gradient_moves_the_proposal_towards_the
     opt = torch.optim.SGD(pol.controller.parameters(), lr=0.05)
     first = None
     for _ in range(30):
-        loss, st = icbf_loss(pol.controller, pol.certificate, pol.nominal, obs, u_nb, sw.layout, pol.A_c, pol.B_c,
-                             0.1, cfg, u_filtered=uf, modified=mod)
+        loss, st = icbf_loss(
+            pol.controller,
+            pol.certificate,
+            pol.nominal,
+            obs,
+            u_nb,
+            sw.layout,
+            pol.A_c,
+            pol.B_c,
+            0.1,
+            cfg,
+            u_filtered=uf,
+            modified=mod,
+        )
         first = st["loss_filter"] if first is None else first
         opt.zero_grad()
         loss.backward()
@@ -56,9 +68,23 @@ def test_filter_term_in_the_loss_and_its_gradient_moves_the_proposal_towards_the
 
 
 def test_training_with_the_filter_in_the_loop_logs_filtered_evaluations(tmp_path):
-    cfg = MAICBFConfig(agents=6, world="empty", area_size=3.0, steps=60, episode_steps=60, eval_every=60,
-                       eval_steps=15, eval_seeds=1, batch=32, update_every=4, point_hidden=(8, 16), hidden=(16,),
-                       collect_safety="mpc-icbf", zero_init=True, loss=ICBFLossConfig(w_filter=1.0))
+    cfg = MAICBFConfig(
+        agents=6,
+        world="empty",
+        area_size=3.0,
+        steps=60,
+        episode_steps=60,
+        eval_every=60,
+        eval_steps=15,
+        eval_seeds=1,
+        batch=32,
+        update_every=4,
+        point_hidden=(8, 16),
+        hidden=(16,),
+        collect_safety="mpc-icbf",
+        zero_init=True,
+        loss=ICBFLossConfig(w_filter=1.0),
+    )
     pol = train(cfg, tmp_path, progress=False)
     rows = TrainLog(tmp_path, resume=True).rows
     assert [r["step"] for r in rows] == [0, 60]
@@ -72,8 +98,20 @@ def test_training_with_the_filter_in_the_loop_logs_filtered_evaluations(tmp_path
 
 
 def test_zero_init_starts_at_the_nominal(tmp_path):
-    cfg = MAICBFConfig(agents=4, world="empty", area_size=3.0, steps=1, episode_steps=10, eval_every=1,
-                       eval_steps=5, eval_seeds=1, batch=512, point_hidden=(8, 16), hidden=(16,), zero_init=True)
+    cfg = MAICBFConfig(
+        agents=4,
+        world="empty",
+        area_size=3.0,
+        steps=1,
+        episode_steps=10,
+        eval_every=1,
+        eval_steps=5,
+        eval_seeds=1,
+        batch=512,
+        point_hidden=(8, 16),
+        hidden=(16,),
+        zero_init=True,
+    )
     pol = train(cfg, tmp_path, progress=False)  # batch > samples: no update, the controller stays at zero
     _, obs, _ = _small_policy(4)
     with torch.no_grad():
@@ -135,19 +173,55 @@ def test_progress_term_in_the_loss_skips_modified_samples_and_needs_its_gain():
     with torch.no_grad():  # make the learned part brake hard against every agent's route
         pol.controller.head[-1].weight.zero_()
         pol.controller.head[-1].bias.copy_(torch.tensor([-1.0, -1.0, -1.0]))
-    _, free = icbf_loss(pol.controller, pol.certificate, pol.nominal, obs, u_nb, sw.layout, pol.A_c, pol.B_c,
-                        0.1, cfg, modified=torch.zeros(obs.shape[0], dtype=torch.bool), **kw)
-    _, mod = icbf_loss(pol.controller, pol.certificate, pol.nominal, obs, u_nb, sw.layout, pol.A_c, pol.B_c,
-                       0.1, cfg, modified=torch.ones(obs.shape[0], dtype=torch.bool), **kw)
+    _, free = icbf_loss(
+        pol.controller,
+        pol.certificate,
+        pol.nominal,
+        obs,
+        u_nb,
+        sw.layout,
+        pol.A_c,
+        pol.B_c,
+        0.1,
+        cfg,
+        modified=torch.zeros(obs.shape[0], dtype=torch.bool),
+        **kw,
+    )
+    _, mod = icbf_loss(
+        pol.controller,
+        pol.certificate,
+        pol.nominal,
+        obs,
+        u_nb,
+        sw.layout,
+        pol.A_c,
+        pol.B_c,
+        0.1,
+        cfg,
+        modified=torch.ones(obs.shape[0], dtype=torch.bool),
+        **kw,
+    )
     assert free["loss_progress"] > 0.0 and mod["loss_progress"] == 0.0
 
 
 def test_init_from_continues_both_networks(tmp_path):
-    base = MAICBFConfig(agents=4, world="empty", area_size=3.0, steps=1, episode_steps=10, eval_every=1,
-                        eval_steps=5, eval_seeds=1, batch=512, point_hidden=(8, 16), hidden=(16,))
+    base = MAICBFConfig(
+        agents=4,
+        world="empty",
+        area_size=3.0,
+        steps=1,
+        episode_steps=10,
+        eval_every=1,
+        eval_steps=5,
+        eval_seeds=1,
+        batch=512,
+        point_hidden=(8, 16),
+        hidden=(16,),
+    )
     src = train(base, tmp_path / "a", progress=False)
-    cont = train(MAICBFConfig(**{**base.__dict__, "init_from": str(tmp_path / "a" / "final.pt")}),
-                 tmp_path / "b", progress=False)  # batch > samples: no update, the nets are the source's
+    cont = train(
+        MAICBFConfig(**{**base.__dict__, "init_from": str(tmp_path / "a" / "final.pt")}), tmp_path / "b", progress=False
+    )  # batch > samples: no update, the nets are the source's
     for a, b in ((src.controller, cont.controller), (src.certificate, cont.certificate)):
         for (ka, va), (kb, vb) in zip(a.state_dict().items(), b.state_dict().items()):
             assert ka == kb and torch.equal(va, vb)

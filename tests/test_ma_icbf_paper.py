@@ -7,8 +7,13 @@ import pytest
 import maicbf_env
 from maicbf_env import policies
 from maicbf_env.dynamics import make_model
-from maicbf_env.learning.paper_pipeline import (PaperConfig, PaperMPCICBF, PaperTriggerCounter, policy_rollout,
-                                                predict_collisions)
+from maicbf_env.learning.paper_pipeline import (
+    PaperConfig,
+    PaperMPCICBF,
+    PaperTriggerCounter,
+    policy_rollout,
+    predict_collisions,
+)
 from maicbf_env.runner import rollout
 
 R = 0.1
@@ -68,8 +73,9 @@ def test_mpc_icbf_leaves_a_safe_proposal_alone_and_keeps_the_input_box():
     # closing fast on a near neighbour: the answer changes, and stays within the limits
     x[0, 3] = 0.2
     nb[0, 0, 0], nb[0, 0, 3] = 1.0, -0.2
-    u, hc, req = mpc.solve(x, np.array([[0.2, 0.0, 0.0]]), np.zeros((1, 3)), nb, np.ones((1, 1), bool),
-                           np.zeros((1, 1, 3)))
+    u, hc, req = mpc.solve(
+        x, np.array([[0.2, 0.0, 0.0]]), np.zeros((1, 3)), nb, np.ones((1, 1), bool), np.zeros((1, 1, 3))
+    )
     assert u[0, 0] < 0.2 and np.all(np.abs(u) <= model.u_limit + 1e-15)
 
 
@@ -89,7 +95,9 @@ def test_paper_pipeline_on_a_head_on_pair_triggers_before_the_pair_is_closer_tha
     seen = []  # (triggered on this step, the pair's distance after it)
 
     def record(t, r):
-        seen.append((bool(r.info["filter_paper_triggered"].any()), float(np.linalg.norm(np.diff(sw.positions, axis=0)))))
+        seen.append(
+            (bool(r.info["filter_paper_triggered"].any()), float(np.linalg.norm(np.diff(sw.positions, axis=0))))
+        )
 
     res = rollout(env, "nominal", safety="paper", seed=0, options={"starts": starts, "goals": goals}, on_step=record)
     trig = [i for i, (f, _) in enumerate(seen) if f]
@@ -208,8 +216,14 @@ def test_paper_pipeline_with_the_learned_constraint_runs_and_counts_its_triggers
         seen.append((int(flag.sum()), bool(r.info["input_violation"][flag].any())))
 
     starts = np.array([[4.2, 5.0, 1.0], [5.8, 5.0, 1.0]])  # a head-on pair 1.6 m apart: the predictor fires
-    res = rollout({"n_agents": 2, "world": "empty", "max_steps": 150}, pol, safety=PaperConfig(constraints="learned"),
-                  seed=0, options={"starts": starts, "goals": starts[::-1].copy()}, on_step=record)
+    res = rollout(
+        {"n_agents": 2, "world": "empty", "max_steps": 150},
+        pol,
+        safety=PaperConfig(constraints="learned"),
+        seed=0,
+        options={"starts": starts, "goals": starts[::-1].copy()},
+        on_step=record,
+    )
     assert res.filter_counters["steps"] == 150
     assert res.filter_counters["paper_triggers"] == sum(k for k, _ in seen) > 0
     assert not any(bad for _, bad in seen)

@@ -5,11 +5,16 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-import maicbf_env  # noqa: E402
-from maicbf_env.baselines.simple_policies import NominalPolicy  # noqa: E402
-from maicbf_env.learning.ma_icbf import FilteredProgressConfig, MAICBFConfig, MAICBFPolicy, train_cli  # noqa: E402
-from maicbf_env.learning.ma_icbf_progress import (awr_weights, exploration_residual, horizon_returns,  # noqa: E402
-                                                  segment_noise, train_progress)
+import maicbf_env
+from maicbf_env.baselines.simple_policies import NominalPolicy
+from maicbf_env.learning.ma_icbf import FilteredProgressConfig, MAICBFConfig, MAICBFPolicy, train_cli
+from maicbf_env.learning.ma_icbf_progress import (
+    awr_weights,
+    exploration_residual,
+    horizon_returns,
+    segment_noise,
+    train_progress,
+)
 
 torch.set_num_threads(1)
 
@@ -74,9 +79,20 @@ def test_awr_weights_favour_higher_advantage_and_are_clipped():
 
 
 def test_a_tiny_filtered_progress_run_writes_a_loadable_checkpoint_and_its_log(tmp_path):
-    cfg = MAICBFConfig(agents=8, world="maze", steps=60, episode_steps=30, eval_every=30, eval_steps=10,
-                       eval_seeds=1, point_hidden=(8, 16), hidden=(16,), objective="filtered-progress",
-                       filtered_progress=FilteredProgressConfig(horizon=10, fit_steps=3), seed=0)
+    cfg = MAICBFConfig(
+        agents=8,
+        world="maze",
+        steps=60,
+        episode_steps=30,
+        eval_every=30,
+        eval_steps=10,
+        eval_seeds=1,
+        point_hidden=(8, 16),
+        hidden=(16,),
+        objective="filtered-progress",
+        filtered_progress=FilteredProgressConfig(horizon=10, fit_steps=3),
+        seed=0,
+    )
     pol = train_progress(cfg, tmp_path, progress=False)
     assert (tmp_path / "final.pt").is_file() and (tmp_path / "log.csv").is_file()
     loaded = MAICBFPolicy.from_checkpoint(tmp_path / "final.pt")
@@ -127,10 +143,20 @@ def test_a_swarm_snapshot_is_independent_and_continues_identically():
 
 
 def test_a_tiny_paired_run_learns_from_mirrored_branches(tmp_path):
-    cfg = MAICBFConfig(agents=10, world="maze", steps=80, episode_steps=40, eval_every=80, eval_steps=10,
-                       eval_seeds=1, point_hidden=(8, 16), hidden=(16,), objective="filtered-progress",
-                       filtered_progress=FilteredProgressConfig(horizon=10, fit_steps=3, paired=True, probe_frac=0.3),
-                       seed=1)
+    cfg = MAICBFConfig(
+        agents=10,
+        world="maze",
+        steps=80,
+        episode_steps=40,
+        eval_every=80,
+        eval_steps=10,
+        eval_seeds=1,
+        point_hidden=(8, 16),
+        hidden=(16,),
+        objective="filtered-progress",
+        filtered_progress=FilteredProgressConfig(horizon=10, fit_steps=3, paired=True, probe_frac=0.3),
+        seed=1,
+    )
     train_progress(cfg, tmp_path, progress=False)
     rows = (tmp_path / "log.csv").read_text().splitlines()
     head = rows[0].split(",")

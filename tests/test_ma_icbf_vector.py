@@ -5,9 +5,9 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from maicbf_env.learning.checkpoint import CheckpointError  # noqa: E402
-from maicbf_env.learning.ma_icbf import MAICBFConfig, load_policy  # noqa: E402
-from maicbf_env.learning.ma_icbf_vector import _neighbour_inputs, main, train_vector  # noqa: E402
+from maicbf_env.learning.checkpoint import CheckpointError
+from maicbf_env.learning.ma_icbf import MAICBFConfig, load_policy
+from maicbf_env.learning.ma_icbf_vector import _neighbour_inputs, main, train_vector
 
 torch.set_num_threads(1)
 
@@ -21,8 +21,19 @@ def test_neighbour_inputs_pad_absent_rows_with_zeros():
 
 
 def test_a_tiny_vector_run_trains_both_networks_and_writes_a_loadable_checkpoint(tmp_path):
-    cfg = MAICBFConfig(agents=4, world="empty", steps=30, batch=32, update_every=1, eval_every=15, episode_steps=20,
-                       collect_safety="mpc-icbf", point_hidden=(8, 16), hidden=(16,), area_size=4.0)
+    cfg = MAICBFConfig(
+        agents=4,
+        world="empty",
+        steps=30,
+        batch=32,
+        update_every=1,
+        eval_every=15,
+        episode_steps=20,
+        collect_safety="mpc-icbf",
+        point_hidden=(8, 16),
+        hidden=(16,),
+        area_size=4.0,
+    )
     pol = train_vector(cfg, tmp_path, num_envs=3, progress=False)
     rows = (tmp_path / "log.csv").read_text().splitlines()
     assert len(rows) == 3 and "loss_deriv" in rows[0] and "frac_filter_modified" in rows[0]
@@ -44,9 +55,20 @@ def test_the_controller_activation_is_an_option_stored_in_the_checkpoint(tmp_pat
     """activation="tanh" builds Tanh hidden layers (same parameter layout as relu), the log reports
     how many of the last hidden units respond, and the checkpoint restores the activation; an
     unknown activation is refused by the config, from Python and from the command line alike."""
-    cfg = MAICBFConfig(agents=4, world="empty", steps=20, batch=32, update_every=1, eval_every=10, episode_steps=20,
-                       collect_safety="mpc-icbf", point_hidden=(8, 16), hidden=(16, 16), area_size=4.0,
-                       activation="tanh")
+    cfg = MAICBFConfig(
+        agents=4,
+        world="empty",
+        steps=20,
+        batch=32,
+        update_every=1,
+        eval_every=10,
+        episode_steps=20,
+        collect_safety="mpc-icbf",
+        point_hidden=(8, 16),
+        hidden=(16, 16),
+        area_size=4.0,
+        activation="tanh",
+    )
     pol = train_vector(cfg, tmp_path, num_envs=2, progress=False)
     assert any(isinstance(m, torch.nn.Tanh) for m in pol.controller.head)
     header, *rows = (tmp_path / "log.csv").read_text().splitlines()

@@ -9,12 +9,16 @@ import pytest
 torch = pytest.importorskip("torch")
 torch.set_num_threads(1)  # the 2-core machine is shared: more threads only oversubscribe it
 
-import maicbf_env  # noqa: E402
-from maicbf_env.baselines import macbf  # noqa: E402
-from maicbf_env.learning.cbf_common import (members_from_obs, reference_action,  # noqa: E402
-                                            refine_actions, step_members)
-from maicbf_env.learning.checkpoint import CheckpointError  # noqa: E402
-from cbf_snapshots import snapshots  # noqa: E402
+import maicbf_env
+from maicbf_env.baselines import macbf
+from maicbf_env.learning.cbf_common import (
+    members_from_obs,
+    reference_action,
+    refine_actions,
+    step_members,
+)
+from maicbf_env.learning.checkpoint import CheckpointError
+from cbf_snapshots import snapshots
 
 
 def _net(env, **kw):
@@ -41,8 +45,9 @@ def test_training_iterations_move_the_loss():
 
 
 def test_train_writes_resumable_checkpoint_log_and_curve(tmp_path):
-    cfg = macbf.MacbfConfig(n_agents=6, area_size=3.0, episode_steps=50, steps=40, accum_steps=10, log_every=20,
-                            eval_every=0)
+    cfg = macbf.MacbfConfig(
+        n_agents=6, area_size=3.0, episode_steps=50, steps=40, accum_steps=10, log_every=20, eval_every=0
+    )
     path = macbf.train(cfg, out=tmp_path, progress=False)
     assert path.is_file() and (tmp_path / "log.csv").is_file() and (tmp_path / "curve.png").is_file()
     assert path.stat().st_size < 1_000_000
@@ -86,8 +91,9 @@ def _head_on(gap=0.3, speed=0.15):
     """Two agents closing head on, `gap` apart, each at `speed`."""
     env = maicbf_env.parallel_env(n_agents=2, world="empty", max_steps=10)
     sw = env.unwrapped.swarm
-    sw.reset(seed=0, options={"starts": [[5.0 - gap / 2, 5.0], [5.0 + gap / 2, 5.0]],
-                              "goals": [[8.0, 5.0], [2.0, 5.0]]})
+    sw.reset(
+        seed=0, options={"starts": [[5.0 - gap / 2, 5.0], [5.0 + gap / 2, 5.0]], "goals": [[8.0, 5.0], [2.0, 5.0]]}
+    )
     sw.state[0, 3], sw.state[1, 3] = speed, -speed
     return env, sw.observe()[0]
 
@@ -115,8 +121,9 @@ def test_refinement_never_increases_violation_hand_made_barrier():
         nxt = step_members(layout, A, B, o, m, u)
         return torch.relu(-(h_of(nxt) - h0 + model.dt * h0) * m.mask).sum(-1)
 
-    u0 = torch.from_numpy(model.nominal(-layout.waypoint_rel(obs).astype(float), layout.own_state(obs).astype(float))
-                          ).float()
+    u0 = torch.from_numpy(
+        model.nominal(-layout.waypoint_rel(obs).astype(float), layout.own_state(obs).astype(float))
+    ).float()
     v0 = violation(u0).detach()
     assert float(v0.sum()) > 0  # the case does violate
     gen = torch.Generator().manual_seed(0)
@@ -183,7 +190,7 @@ def test_action_units_scale_the_action_hinge():
     _, phy = macbf.macbf_loss(net, o_t, i_t, ref)
     assert lim["l_action"] > 0
     ratio = phy["l_action"] / lim["l_action"]
-    u2 = net.model.u_limit ** 2
+    u2 = net.model.u_limit**2
     assert u2.min() * 0.99 <= ratio <= u2.max() * 1.01
 
 
@@ -210,7 +217,7 @@ class _Shapes:
         class Mode(TorchDispatchMode):
             def __torch_dispatch__(self, func, types, args=(), kwargs=None):
                 out = func(*args, **(kwargs or {}))
-                for t in (out if isinstance(out, (tuple, list)) else (out,)):
+                for t in out if isinstance(out, (tuple, list)) else (out,):
                     if isinstance(t, torch.Tensor):
                         seen.append((str(func), tuple(t.shape)))
                 return out
@@ -219,8 +226,7 @@ class _Shapes:
 
     def dense(self, n: int, bound: int) -> list:
         """Ops whose output has two axes >= n, or more than ``bound`` elements."""
-        return [(f, s) for f, s in self.seen
-                if sum(d >= n for d in s) >= 2 or int(np.prod(s, dtype=np.int64)) > bound]
+        return [(f, s) for f, s in self.seen if sum(d >= n for d in s) >= 2 or int(np.prod(s, dtype=np.int64)) > bound]
 
 
 @pytest.mark.parametrize("world", ["empty", "maze"])
@@ -280,8 +286,9 @@ def test_flat_acting_path_equals_the_padded_one():
         torch.testing.assert_close(net.action_flat(o, fm, u_ref), u_pad, rtol=1e-5, atol=1e-6)
         torch.testing.assert_close(net.barrier_flat(fm.rel, fm.dist, fm.is_wall), fm.take(h), rtol=1e-5, atol=1e-6)
         u_try = u_pad + 0.05 * torch.randn(u_pad.shape, generator=torch.Generator().manual_seed(0))
-        torch.testing.assert_close(pol.flat_violation(o, fm, fm.take(h))(u_try), pol.violation(o, m, h)(u_try),
-                                   rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(
+            pol.flat_violation(o, fm, fm.take(h))(u_try), pol.violation(o, m, h)(u_try), rtol=1e-4, atol=1e-5
+        )
 
 
 def test_explicit_gradient_matches_autograd():
@@ -333,6 +340,11 @@ def test_vector_env_training_scene_indices_match_the_observation(tmp_path):
                 assert bool(s.neighbour_mask[e, i, k]) == (j >= 0)
                 if j >= 0:
                     np.testing.assert_allclose(s.neighbours[e, i, k, :3], pos[e, j] - pos[e, i], atol=1e-5)
-    p = macbf.train(macbf.MacbfConfig(n_agents=6, n_envs=2, area_size=3.0, episode_steps=20, steps=80,
-                                      accum_steps=10, log_every=40, eval_every=0), out=tmp_path / "r", progress=False)
+    p = macbf.train(
+        macbf.MacbfConfig(
+            n_agents=6, n_envs=2, area_size=3.0, episode_steps=20, steps=80, accum_steps=10, log_every=40, eval_every=0
+        ),
+        out=tmp_path / "r",
+        progress=False,
+    )
     assert p.is_file() and macbf.load_policy(path=p).net.cfg.n_envs == 2

@@ -9,11 +9,11 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-import maicbf_env  # noqa: E402
-from maicbf_env.learning.checkpoint import CheckpointError  # noqa: E402
-from maicbf_env.learning.ppo import PPOTrainer, RunningNorm, ValueNorm, compute_gae  # noqa: E402
-from maicbf_env.policies import BatchPolicy  # noqa: E402
-from maicbf_env.runner import rollout  # noqa: E402
+import maicbf_env
+from maicbf_env.learning.checkpoint import CheckpointError
+from maicbf_env.learning.ppo import PPOTrainer, RunningNorm, ValueNorm, compute_gae
+from maicbf_env.policies import BatchPolicy
+from maicbf_env.runner import rollout
 
 METHODS = ["mappo", "informarl"]
 
@@ -25,8 +25,19 @@ def module(method):
 def tiny_config(method, **kw):
     mod = module(method)
     cls = mod.InforMARLConfig if method == "informarl" else mod.MAPPOConfig
-    base = dict(n_agents=4, world="empty", n_envs=2, episode_steps=16, total_steps=2 * 16 * 3, eval_agents=4,
-                eval_steps=10, eval_seeds=1, epochs=2, minibatches=2, eval_every=10**6)  # evaluate (and plot) once, at the end
+    base = dict(
+        n_agents=4,
+        world="empty",
+        n_envs=2,
+        episode_steps=16,
+        total_steps=2 * 16 * 3,
+        eval_agents=4,
+        eval_steps=10,
+        eval_seeds=1,
+        epochs=2,
+        minibatches=2,
+        eval_every=10**6,
+    )  # evaluate (and plot) once, at the end
     base.update(kw)
     return cls(**base)
 
@@ -134,16 +145,40 @@ def test_resume_continues_the_run(method, tmp_path):
     assert t2.step == 64 and t2.iteration == 2
     assert len((out / "log.csv").read_text().splitlines()) == 1 + 2
     with pytest.raises(CheckpointError, match="n_agents"):
-        PPOTrainer(method, tiny_config(method, n_agents=3, total_steps=96), mod.build, progress=False).run(out, resume=True)
+        PPOTrainer(method, tiny_config(method, n_agents=3, total_steps=96), mod.build, progress=False).run(
+            out, resume=True
+        )
 
 
 @pytest.mark.parametrize("method", METHODS)
 def test_train_cli_writes_and_ships(method, tmp_path):
     mod = module(method)
     ship = tmp_path / "ship" / f"{method}_empty.pt"
-    rc = mod.train_cli(["--agents", "3", "--world", "empty", "--steps", "20", "--envs", "2", "--episode-steps", "10",
-                        "--eval-steps", "5", "--eval-seeds", "1", "--epochs", "1", "--out", str(tmp_path / "cli"),
-                        "--quiet", "--ship", str(ship)])
+    rc = mod.train_cli(
+        [
+            "--agents",
+            "3",
+            "--world",
+            "empty",
+            "--steps",
+            "20",
+            "--envs",
+            "2",
+            "--episode-steps",
+            "10",
+            "--eval-steps",
+            "5",
+            "--eval-seeds",
+            "1",
+            "--epochs",
+            "1",
+            "--out",
+            str(tmp_path / "cli"),
+            "--quiet",
+            "--ship",
+            str(ship),
+        ]
+    )
     assert rc == 0 and ship.is_file() and ship.with_suffix(".json").is_file()
     import json
 
@@ -170,8 +205,9 @@ def test_shipped_checkpoint_acts_at_4_and_256_agents(method, world):
     pol = maicbf_env.policies.load(method, world=world)
     for n in (4, 256):
         seen = []
-        res = rollout({"n_agents": n, "world": world, "max_steps": 5}, pol, seed=0,
-                      on_step=lambda t, r: seen.append(r.obs.shape))
+        res = rollout(
+            {"n_agents": n, "world": world, "max_steps": 5}, pol, seed=0, on_step=lambda t, r: seen.append(r.obs.shape)
+        )
         assert res.steps == 5 and res.n_agents == n and seen[0] == (n, 95)
     env = maicbf_env.parallel_env(n_agents=256, world=world)
     obs, _ = env.reset(seed=1)
@@ -200,11 +236,12 @@ def test_mappo_critic_input_size_and_never_needed_at_evaluation(tmp_path, monkey
     # the summary is each agent's view of all the others: brute force for agent 0 of env 0
     per = states[0].reshape(6, -1)
     rel = torch.cat([per[1:, :8] - per[0, :8], per[1:, 8:] - per[0, :3]], dim=1)
-    torch.testing.assert_close(cin[0, 0, layout.dim:], torch.cat([rel.mean(0), rel.max(0).values]))
+    torch.testing.assert_close(cin[0, 0, layout.dim :], torch.cat([rel.mean(0), rel.max(0).values]))
     # evaluation: the loaded policy holds only the actor and acts from local observations alone
     path = trainer.run(tmp_path / "run")
     pol = mod.load_policy(path=path)
     assert not any(isinstance(m, mod.Critic) for m in pol.actor.modules())
+
     def no_critic(*args, **kwargs):
         raise AssertionError("critic used at evaluation")
 
@@ -226,8 +263,10 @@ def test_mappo_actor_is_local_and_size_free():
     torch.testing.assert_close(actor(x2)[:5], a_all[:5])
 
 
-@pytest.mark.parametrize("bad", [{"n_envs": 0}, {"episode_steps": -1}, {"gamma": 1.5}, {"clip": 0.0},
-                                 {"lr": float("nan")}, {"world": "forest"}])
+@pytest.mark.parametrize(
+    "bad",
+    [{"n_envs": 0}, {"episode_steps": -1}, {"gamma": 1.5}, {"clip": 0.0}, {"lr": float("nan")}, {"world": "forest"}],
+)
 def test_bad_training_config(bad):
     with pytest.raises(ValueError, match=next(iter(bad))):
         PPOTrainer("mappo", tiny_config("mappo", **bad), module("mappo").build, progress=False)

@@ -11,12 +11,12 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-import maicbf_env  # noqa: E402
-from maicbf_env import policies  # noqa: E402
-from maicbf_env.learning.checkpoint import CheckpointError  # noqa: E402
-from maicbf_env.learning.ppo import PPOConfig, PPOPolicy, PPOTrainer, reference_action  # noqa: E402
-from maicbf_env.learning.train_reward import TaskReward  # noqa: E402
-from maicbf_env.runner import rollout  # noqa: E402
+import maicbf_env
+from maicbf_env import policies
+from maicbf_env.learning.checkpoint import CheckpointError
+from maicbf_env.learning.ppo import PPOConfig, PPOPolicy, PPOTrainer, reference_action
+from maicbf_env.learning.train_reward import TaskReward
+from maicbf_env.runner import rollout
 
 METHODS = ["mappo", "informarl"]
 CKPT = maicbf_env.__path__[0] + "/checkpoints"
@@ -66,7 +66,7 @@ def test_command_depends_only_on_the_agents_own_observation(method):
     base = pol.act(obs)
     assert np.abs(base).max() > 0
     for i in range(len(obs)):
-        np.testing.assert_allclose(pol.act(obs[i:i + 1])[0], base[i], rtol=1e-5, atol=1e-7)  # alone
+        np.testing.assert_allclose(pol.act(obs[i : i + 1])[0], base[i], rtol=1e-5, atol=1e-7)  # alone
         other = obs.copy()
         other[np.arange(len(obs)) != i] = obs[::-1][np.arange(len(obs)) != i] + 0.3  # everyone else changes
         np.testing.assert_allclose(pol.act(other)[i], base[i], rtol=1e-5, atol=1e-7)
@@ -123,8 +123,9 @@ def test_task_reward_is_informarls():
     import types
 
     env = maicbf_env.parallel_env(n_agents=3, world="empty")
-    env.reset(seed=0, options={"starts": [[1, 1, 1], [1.3, 1, 1], [5, 5, 1]],
-                               "goals": [[8, 8, 1], [2, 8, 1], [5.05, 5, 1]]})
+    env.reset(
+        seed=0, options={"starts": [[1, 1, 1], [1.3, 1, 1], [5, 5, 1]], "goals": [[8, 8, 1], [2, 8, 1], [5.05, 5, 1]]}
+    )
     tr = TaskReward(env)
     base = env.unwrapped.swarm
     res = base.step(np.zeros((3, 3)))
@@ -163,8 +164,19 @@ def test_short_training_on_vector_env_improves_the_return(tmp_path):
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # on a loaded 2-core machine 2 threads made it 5x slower
     mod = module("mappo")
-    cfg = config("mappo", n_agents=4, world="empty", n_envs=64, episode_steps=100, total_steps=64 * 100 * 24,
-                 eval_agents=4, eval_steps=10, eval_seeds=1, eval_every=10**7, seed=3)
+    cfg = config(
+        "mappo",
+        n_agents=4,
+        world="empty",
+        n_envs=64,
+        episode_steps=100,
+        total_steps=64 * 100 * 24,
+        eval_agents=4,
+        eval_steps=10,
+        eval_seeds=1,
+        eval_every=10**7,
+        seed=3,
+    )
     trainer = PPOTrainer("mappo", cfg, mod.build, progress=False)
     before = _det_returns(trainer.policy(), seed=77, steps=100)
     trainer.run(tmp_path / "run")

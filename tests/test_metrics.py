@@ -18,9 +18,22 @@ DT = 0.05
 LIMITS = np.array([0.2, 0.2])
 
 SUMMARY_KEYS = {
-    "n_agents", "steps", "collision_avoidance_pct", "n_collided", "n_collided_agent", "n_collided_wall",
-    "deadlocks", "ever_deadlocked", "input_violations", "reach_rate", "success_rate", "n_reached",
-    "min_agent_distance", "min_wall_distance", "controller_ms_per_step", "controller_ms_per_agent_step",
+    "n_agents",
+    "steps",
+    "collision_avoidance_pct",
+    "n_collided",
+    "n_collided_agent",
+    "n_collided_wall",
+    "deadlocks",
+    "ever_deadlocked",
+    "input_violations",
+    "reach_rate",
+    "success_rate",
+    "n_reached",
+    "min_agent_distance",
+    "min_wall_distance",
+    "controller_ms_per_step",
+    "controller_ms_per_agent_step",
     "mpc_icbf_triggers",
 }
 
@@ -54,8 +67,13 @@ def hold(start, n_steps):
 
 
 def step_flags(n, **over):
-    flags = dict(collided_agent=np.zeros(n, bool), collided_wall=np.zeros(n, bool),
-                 input_violation=np.zeros(n, bool), reached=np.zeros(n, bool), speed=np.ones(n))
+    flags = dict(
+        collided_agent=np.zeros(n, bool),
+        collided_wall=np.zeros(n, bool),
+        input_violation=np.zeros(n, bool),
+        reached=np.zeros(n, bool),
+        speed=np.ones(n),
+    )
     flags.update(over)
     return flags
 
@@ -89,9 +107,7 @@ def test_pass_at_025_no_collision():
 
 def test_collision_at_initial_state_counts():
     # Overlapping at t=0 (distance 0.1 < 0.2), then far apart.
-    pos = np.array([[[0.0, 0.0], [0.1, 0.0]],
-                    [[-1.0, 0.0], [1.0, 0.0]],
-                    [[-2.0, 0.0], [2.0, 0.0]]])
+    pos = np.array([[[0.0, 0.0], [0.1, 0.0]], [[-1.0, 0.0], [1.0, 0.0]], [[-2.0, 0.0], [2.0, 0.0]]])
     out = summarize(pos)
     assert out["n_collided_agent"] == 2
     assert out["min_agent_distance"] == pytest.approx(0.1)
@@ -211,8 +227,8 @@ def test_input_violation_tolerance():
     pos[:, :, 1] = [0.0, 1.0, 2.0]
     pos[:, :, 0] = np.arange(3)[:, None] * 0.1
     commands = np.zeros((2, 3, 2))
-    commands[1, 0, 1] = 0.2000001   # over the limit -> violation
-    commands[:, 1, 0] = 0.2         # exactly at the limit -> fine
+    commands[1, 0, 1] = 0.2000001  # over the limit -> violation
+    commands[:, 1, 0] = 0.2  # exactly at the limit -> fine
     commands[:, 1, 1] = -0.2
     commands[0, 2, 0] = -0.2000001  # negative side over the limit -> violation
     out = summarize(pos, commands=commands)
@@ -229,11 +245,24 @@ def test_input_violation_tolerance():
 def test_reach_and_success_rates_online():
     m = EpisodeMetrics(4)
     # Step 1: agent 0 collides with an agent, agent 1 with a wall.
-    m.update(**step_flags(4, collided_agent=np.array([1, 0, 0, 0]), collided_wall=np.array([0, 1, 0, 0]),
-                          min_agent_distance=np.array([0.15, 0.4, 0.4, 0.5]), min_wall_distance=0.05))
+    m.update(
+        **step_flags(
+            4,
+            collided_agent=np.array([1, 0, 0, 0]),
+            collided_wall=np.array([0, 1, 0, 0]),
+            min_agent_distance=np.array([0.15, 0.4, 0.4, 0.5]),
+            min_wall_distance=0.05,
+        )
+    )
     # Step 2 (end): agents 0 and 2 are at their goals.
-    m.update(**step_flags(4, reached=np.array([True, False, True, False]),
-                          min_agent_distance=np.array([0.3, 0.3, np.nan, np.inf]), min_wall_distance=None))
+    m.update(
+        **step_flags(
+            4,
+            reached=np.array([True, False, True, False]),
+            min_agent_distance=np.array([0.3, 0.3, np.nan, np.inf]),
+            min_wall_distance=None,
+        )
+    )
     s = m.summary()
     assert s["n_collided"] == 2 and s["n_collided_agent"] == 1 and s["n_collided_wall"] == 1
     np.testing.assert_array_equal(m.ever_collided, [True, True, False, False])
@@ -317,9 +346,14 @@ def test_online_matches_offline():
     nn = nearest_distance(pos)
     for t in range(1, pos.shape[0]):
         nn_t = np.minimum(nn[t], nn[0]) if t == 1 else nn[t]
-        m.update(collided_agent=nn_t < 2 * R, collided_wall=np.zeros(2, bool), input_violation=np.zeros(2, bool),
-                 reached=np.linalg.norm(pos[t] - pos[-1], axis=-1) <= 2 * R,
-                 speed=np.linalg.norm(pos[t] - pos[t - 1], axis=-1) / DT, min_agent_distance=nn_t)
+        m.update(
+            collided_agent=nn_t < 2 * R,
+            collided_wall=np.zeros(2, bool),
+            input_violation=np.zeros(2, bool),
+            reached=np.linalg.norm(pos[t] - pos[-1], axis=-1) <= 2 * R,
+            speed=np.linalg.norm(pos[t] - pos[t - 1], axis=-1) / DT,
+            min_agent_distance=nn_t,
+        )
     assert m.summary() == offline
 
 

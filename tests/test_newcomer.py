@@ -25,8 +25,14 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _run(code: str, *args, env=None, timeout=300) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, *( ["-c", code] if code else []), *args], capture_output=True,
-                          text=True, timeout=timeout, cwd=ROOT, env=env)
+    return subprocess.run(
+        [sys.executable, *(["-c", code] if code else []), *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=ROOT,
+        env=env,
+    )
 
 
 def _pyproject() -> dict:
@@ -48,11 +54,13 @@ def test_cli_version(capsys):
 
 
 def test_python_dash_m_is_the_cli():
-    out = subprocess.run([sys.executable, "-m", "maicbf_env", "--version"], capture_output=True, text=True,
-                         cwd=ROOT, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-m", "maicbf_env", "--version"], capture_output=True, text=True, cwd=ROOT, timeout=120
+    )
     assert out.returncode == 0 and out.stdout.strip() == f"maicbf_env {maicbf_env.__version__}"
-    helped = subprocess.run([sys.executable, "-m", "maicbf_env", "--help"], capture_output=True, text=True,
-                            cwd=ROOT, timeout=120)
+    helped = subprocess.run(
+        [sys.executable, "-m", "maicbf_env", "--help"], capture_output=True, text=True, cwd=ROOT, timeout=120
+    )
     assert helped.returncode == 0
     assert "demo" in helped.stdout and "train" in helped.stdout and "python -m maicbf_env" in helped.stdout
 
@@ -92,12 +100,14 @@ def test_py_typed_is_shipped():
 
 
 def test_submodules_reachable_after_a_bare_import_without_torch():
-    code = ("import sys, maicbf_env\n"
-            "p, r = maicbf_env.policies, maicbf_env.runner\n"
-            "assert callable(p.make) and callable(r.rollout)\n"
-            "assert 'policies' in dir(maicbf_env)\n"
-            "assert 'torch' not in sys.modules, 'torch imported'\n"
-            "print('ok')")
+    code = (
+        "import sys, maicbf_env\n"
+        "p, r = maicbf_env.policies, maicbf_env.runner\n"
+        "assert callable(p.make) and callable(r.rollout)\n"
+        "assert 'policies' in dir(maicbf_env)\n"
+        "assert 'torch' not in sys.modules, 'torch imported'\n"
+        "print('ok')"
+    )
     out = _run(code)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "ok"
@@ -109,12 +119,14 @@ def test_unknown_attribute_is_still_an_attribute_error():
 
 
 def test_missing_torch_names_the_learn_extra():
-    code = ("import sys; sys.modules['torch'] = None\n"  # import torch now fails as if not installed
-            "from maicbf_env import policies\n"
-            "try:\n"
-            "    policies.load('ma-icbf')\n"
-            "except ImportError as e:\n"
-            "    print(e)\n")
+    code = (
+        "import sys; sys.modules['torch'] = None\n"  # import torch now fails as if not installed
+        "from maicbf_env import policies\n"
+        "try:\n"
+        "    policies.load('ma-icbf')\n"
+        "except ImportError as e:\n"
+        "    print(e)\n"
+    )
     out = _run(code)
     assert out.returncode == 0, out.stderr
     msg = out.stdout.strip()
@@ -295,22 +307,47 @@ def test_title_is_kept_off_the_map():
     from maicbf_env.render import SwarmRenderer
 
     plain = SwarmRenderer((0, 0, 10, 10), np.zeros((0, 4)), 0.1, size_px=200)
-    r = SwarmRenderer((0, 0, 10, 10), np.zeros((0, 4)), 0.1, size_px=200, title="a long title " * 3, header=3,
-                      legend=True, filter_legend=True)
+    r = SwarmRenderer(
+        (0, 0, 10, 10),
+        np.zeros((0, 4)),
+        0.1,
+        size_px=200,
+        title="a long title " * 3,
+        header=3,
+        legend=True,
+        filter_legend=True,
+    )
     far = np.array([[9.0, 1.0]])
     base = plain.frame(far, far)  # an empty map of the same size
     img = r.frame(far, far, step=5, text="t = 0.2 s\nfilter off")
     header_px = img.shape[0] - 200 - 44
     assert header_px > 0
-    np.testing.assert_array_equal(img[header_px:header_px + 200], base)  # the map: not one pixel of text
+    np.testing.assert_array_equal(img[header_px : header_px + 200], base)  # the map: not one pixel of text
     assert (img[:header_px] < 128).any()  # the text is in the header
     plain.close()
     r.close()
 
 
 def test_cli_demo_writes_the_picture(tmp_path, capsys):
-    assert cli.main(["demo", "--n-agents", "4", "--world", "empty", "--steps", "30", "--frame-every", "10",
-                     "--out", str(tmp_path), "--quiet"]) == 0
+    assert (
+        cli.main(
+            [
+                "demo",
+                "--n-agents",
+                "4",
+                "--world",
+                "empty",
+                "--steps",
+                "30",
+                "--frame-every",
+                "10",
+                "--out",
+                str(tmp_path),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     png = tmp_path / "demo_empty_4_side_by_side.png"
     assert png.is_file() and f"picture: {png}" in out
@@ -323,9 +360,9 @@ def test_cli_demo_writes_the_picture(tmp_path, capsys):
 
 SETUP_COMMANDS = (
     'python3 -m venv .venv && . .venv/bin/activate && pip install torch==2.13.0 && pip install -e ".[test]" '
-    '&& python examples/compare_baselines.py --quick',
+    "&& python examples/compare_baselines.py --quick",
     'python3 -m venv .venv && . .venv/bin/activate && pip install torch==2.13.0 && pip install -e ".[test]" '
-    '&& python -m pytest -q',
+    "&& python -m pytest -q",
 )
 
 
@@ -372,8 +409,9 @@ def test_quickstart_in_a_fresh_venv(tmp_path):
     assert commands[0].startswith("python3 -m venv .venv") and commands[1].startswith("maicbf demo")
     venv = tmp_path / ".venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=300)
-    pip = subprocess.run([str(venv / "bin" / "pip"), "install", "-q", "-e", str(ROOT)], capture_output=True,
-                         text=True, timeout=900)
+    pip = subprocess.run(
+        [str(venv / "bin" / "pip"), "install", "-q", "-e", str(ROOT)], capture_output=True, text=True, timeout=900
+    )
     assert pip.returncode == 0, pip.stderr[-2000:]
     env = {k: v for k, v in os.environ.items() if k != "VIRTUAL_ENV"}
     env["PATH"] = f"{venv / 'bin'}{os.pathsep}{env.get('PATH', '')}"

@@ -8,16 +8,26 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-import maicbf_env  # noqa: E402
-from maicbf_env import policies  # noqa: E402
-from maicbf_env.baselines import pic  # noqa: E402
-from maicbf_env.learning.checkpoint import CheckpointError, load_checkpoint  # noqa: E402
-from maicbf_env.runner import rollout  # noqa: E402
+import maicbf_env
+from maicbf_env import policies
+from maicbf_env.baselines import pic
+from maicbf_env.learning.checkpoint import CheckpointError, load_checkpoint
+from maicbf_env.runner import rollout
 
 
 def tiny(tmp_path, **kw):
-    base = dict(n_agents=4, n_envs=4, episode_steps=40, total_steps=400, batch_size=64, hidden=32, eval_every=200,
-                eval_agents=4, eval_steps=20, eval_seeds=1)
+    base = dict(
+        n_agents=4,
+        n_envs=4,
+        episode_steps=40,
+        total_steps=400,
+        batch_size=64,
+        hidden=32,
+        eval_every=200,
+        eval_agents=4,
+        eval_steps=20,
+        eval_seeds=1,
+    )
     base.update(kw)
     return pic.PICConfig(**base)
 
@@ -42,8 +52,14 @@ def test_defaults_are_pics():
     c = pic.PICConfig()
     assert (c.tau, c.hidden, c.actor_lr, c.critic_lr, c.batch_size) == (0.01, 128, 1e-2, 1e-2, 1024)
     assert (c.update_every, c.actor_updates, c.critic_updates, c.noise_scale, c.grad_clip, c.action_reg) == (
-        100, 8, 8, 0.3, 0.5, 1e-3)
-    assert c.gamma == pytest.approx(0.95 ** 0.5, abs=1e-3)  # PIC's 0.95 per 0.1 s, at dt = 0.05 s
+        100,
+        8,
+        8,
+        0.3,
+        0.5,
+        1e-3,
+    )
+    assert c.gamma == pytest.approx(0.95**0.5, abs=1e-3)  # PIC's 0.95 per 0.1 s, at dt = 0.05 s
     assert (c.task_dist_weight, c.task_goal_reward, c.task_collision_penalty) == (1.0, 5.0, 5.0)
     for bad in (dict(pool="sum"), dict(noise="pink"), dict(gamma=1.0), dict(batch_size=0), dict(actor_lr=-1.0)):
         with pytest.raises(ValueError):
@@ -56,7 +72,7 @@ def test_command_depends_only_on_the_agents_own_observation(tmp_path):
     base = pol.act(obs)
     assert np.abs(base).max() > 0 and np.all(np.abs(base) <= pol.act_high + 1e-9)
     for i in range(len(obs)):
-        np.testing.assert_allclose(pol.act(obs[i:i + 1])[0], base[i], rtol=1e-5, atol=1e-7)  # alone
+        np.testing.assert_allclose(pol.act(obs[i : i + 1])[0], base[i], rtol=1e-5, atol=1e-7)  # alone
         other = obs.copy()
         others = np.arange(len(obs)) != i
         other[others] = obs[::-1][others] + 0.3  # everyone else changes
@@ -153,8 +169,16 @@ def test_short_training_on_vector_env_improves_the_return(tmp_path):
     -3060 -> -1640).  2.5-5 minutes on one core (308 s beside other jobs)."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
-    cfg = pic.PICConfig(n_agents=8, n_envs=16, episode_steps=400, total_steps=50_000, batch_size=256,
-                        eval_every=10_000, lr_decay=False, snapshot_every=0)
+    cfg = pic.PICConfig(
+        n_agents=8,
+        n_envs=16,
+        episode_steps=400,
+        total_steps=50_000,
+        batch_size=256,
+        eval_every=10_000,
+        lr_decay=False,
+        snapshot_every=0,
+    )
     run = pic.PICRun(cfg, tmp_path / "run", progress=False)
     run.run()
     torch.set_num_threads(threads)

@@ -7,17 +7,29 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-import maicbf_env  # noqa: E402
-from maicbf_env.baselines import pic_residual as pic  # noqa: E402
-from maicbf_env.learning.checkpoint import CheckpointError, load_checkpoint  # noqa: E402
-from maicbf_env.policies import BatchPolicy, load  # noqa: E402
-from maicbf_env.runner import rollout  # noqa: E402
+import maicbf_env
+from maicbf_env.baselines import pic_residual as pic
+from maicbf_env.learning.checkpoint import CheckpointError, load_checkpoint
+from maicbf_env.policies import BatchPolicy, load
+from maicbf_env.runner import rollout
 
 
 def tiny_config(tmp_path, **kw):
-    base = dict(n_agents=4, world="maze", max_steps=40, total_steps=160, batch_size=32, update_every=20, action_repeat=2,
-                actor_updates=2, critic_updates=2, hidden=32, eval_every=80, eval_seeds=(5,),
-                out=str(tmp_path / "run"))
+    base = dict(
+        n_agents=4,
+        world="maze",
+        max_steps=40,
+        total_steps=160,
+        batch_size=32,
+        update_every=20,
+        action_repeat=2,
+        actor_updates=2,
+        critic_updates=2,
+        hidden=32,
+        eval_every=80,
+        eval_seeds=(5,),
+        out=str(tmp_path / "run"),
+    )
     base.update(kw)
     return pic.PICConfig(**base)
 
@@ -39,8 +51,16 @@ def fill_replay(cfg, env, steps=36, seed=0):
         a = rng.uniform(-1, 1, (n, sw.n_input))
         res = env.step_array(a * sw.action_bounds()[1])
         nxt = env.state().reshape(n, -1)
-        rep.add(obs=obs, state=state, act=a, rew=res.reward, next_obs=res.obs, next_state=nxt,
-                nom=np.zeros((n, sw.n_input)), next_nom=np.zeros((n, sw.n_input)))
+        rep.add(
+            obs=obs,
+            state=state,
+            act=a,
+            rew=res.reward,
+            next_obs=res.obs,
+            next_state=nxt,
+            nom=np.zeros((n, sw.n_input)),
+            next_nom=np.zeros((n, sw.n_input)),
+        )
         obs, state = res.obs, nxt
     return rep
 
@@ -149,8 +169,10 @@ def test_shipped_checkpoint_acts_at_4_and_256(world):
         high = env.unwrapped.swarm.action_bounds()[1]
         assert u.shape == (n, 3) and np.all(np.abs(u) <= high + 1e-6)
     meta = json.loads(pic.CHECKPOINT_DIR.joinpath(f"pic-residual_{world}.json").read_text())
-    assert meta["config"]["train"]["n_agents"] == 8 and "critic" not in load_checkpoint(
-        pic.CHECKPOINT_DIR / f"pic-residual_{world}.pt")["state"]
+    assert (
+        meta["config"]["train"]["n_agents"] == 8
+        and "critic" not in load_checkpoint(pic.CHECKPOINT_DIR / f"pic-residual_{world}.pt")["state"]
+    )
 
 
 @pytest.mark.parametrize("dynamics", ["quadrotor", "double_integrator"])
@@ -234,8 +256,19 @@ def test_pic_collects_scenes_side_by_side(tmp_path):
     """n_envs > 1: the scenes of one vector_env batch; every scene's decisions reach the replay."""
     from maicbf_env.baselines import pic_residual as pic
 
-    cfg = pic.PICConfig(n_agents=3, world="maze", max_steps=20, total_steps=120, batch_size=8, update_every=20,
-                        actor_updates=1, critic_updates=1, eval_seeds=(1000,), out=str(tmp_path), n_envs=3)
+    cfg = pic.PICConfig(
+        n_agents=3,
+        world="maze",
+        max_steps=20,
+        total_steps=120,
+        batch_size=8,
+        update_every=20,
+        actor_updates=1,
+        critic_updates=1,
+        eval_seeds=(1000,),
+        out=str(tmp_path),
+        n_envs=3,
+    )
     path = pic.train(cfg, progress=False)
     assert path.is_file()
     import csv
@@ -251,8 +284,18 @@ def test_pic_resumes_on_the_shared_loop(tmp_path):
 
     from maicbf_env.baselines import pic_residual as pic
 
-    kw = dict(n_agents=3, world="maze", max_steps=20, batch_size=8, update_every=20, actor_updates=1,
-              critic_updates=1, eval_seeds=(1000,), eval_every=40, out=str(tmp_path))
+    kw = dict(
+        n_agents=3,
+        world="maze",
+        max_steps=20,
+        batch_size=8,
+        update_every=20,
+        actor_updates=1,
+        critic_updates=1,
+        eval_seeds=(1000,),
+        eval_every=40,
+        out=str(tmp_path),
+    )
     pic.train(pic.PICConfig(total_steps=80, **kw), progress=False)
     assert (tmp_path / "last.pt").is_file() and (tmp_path / "replay.npz").is_file()
     pic.train(pic.PICConfig(total_steps=160, **kw), progress=False, resume=True)

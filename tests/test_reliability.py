@@ -26,15 +26,45 @@ from test_safety_attacks import AltitudeSeekerPolicy, ChaserPolicy, OscillatorPo
 
 # --------------------------------------------------------------------------- options
 BAD_FILTER_OPTIONS = [
-    ("feasibility_tolerance", 0.05), ("feasibility_tolerance", 1.0), ("feasibility_tolerance", math.nan),
-    ("feasibility_tolerance", -1e-9), ("momentum_gamma", math.nan), ("momentum_gamma", math.inf),
-    ("momentum_gamma", -0.1), ("momentum_gamma", 1.5), ("momentum_eta", math.nan), ("momentum_eta", math.inf),
-    ("momentum_eta", -0.01), ("momentum_eps", math.nan), ("momentum_eps", -1.0), ("momentum_window", 0),
-    ("momentum_window", 2.5), ("momentum_memory", -1), ("momentum_memory", 2.5), ("beta", math.nan), ("beta", math.inf), ("beta", 0.0), ("beta", -50.0),
-    ("beta", 1e7), ("horizon", 0), ("horizon", -5), ("horizon", 2.5), ("sqp_iterations", 0),
-    ("sqp_iterations", 1.5), ("tail_tolerance", 0.0), ("tail_tolerance", math.nan), ("icbf_alpha", math.nan),
-    ("icbf_alpha", 0.0), ("icbf_alpha", 1.5), ("collision_prediction", "yes"), ("deadlock_momentum", None),
-    ("momentum_route", "yes"), ("momentum_parked_turn", "no"), ("allow_short_sensing", 1), ("beta", "50"), ("qp_solver", "no_such_solver"),
+    ("feasibility_tolerance", 0.05),
+    ("feasibility_tolerance", 1.0),
+    ("feasibility_tolerance", math.nan),
+    ("feasibility_tolerance", -1e-9),
+    ("momentum_gamma", math.nan),
+    ("momentum_gamma", math.inf),
+    ("momentum_gamma", -0.1),
+    ("momentum_gamma", 1.5),
+    ("momentum_eta", math.nan),
+    ("momentum_eta", math.inf),
+    ("momentum_eta", -0.01),
+    ("momentum_eps", math.nan),
+    ("momentum_eps", -1.0),
+    ("momentum_window", 0),
+    ("momentum_window", 2.5),
+    ("momentum_memory", -1),
+    ("momentum_memory", 2.5),
+    ("beta", math.nan),
+    ("beta", math.inf),
+    ("beta", 0.0),
+    ("beta", -50.0),
+    ("beta", 1e7),
+    ("horizon", 0),
+    ("horizon", -5),
+    ("horizon", 2.5),
+    ("sqp_iterations", 0),
+    ("sqp_iterations", 1.5),
+    ("tail_tolerance", 0.0),
+    ("tail_tolerance", math.nan),
+    ("icbf_alpha", math.nan),
+    ("icbf_alpha", 0.0),
+    ("icbf_alpha", 1.5),
+    ("collision_prediction", "yes"),
+    ("deadlock_momentum", None),
+    ("momentum_route", "yes"),
+    ("momentum_parked_turn", "no"),
+    ("allow_short_sensing", 1),
+    ("beta", "50"),
+    ("qp_solver", "no_such_solver"),
 ]
 
 
@@ -44,25 +74,50 @@ def test_filter_config_names_option_value_and_range(option, value):
         FilterConfig(**{option: value})
     msg = str(err.value)
     assert option in msg and repr(value) in msg, msg
-    if option not in ("collision_prediction", "deadlock_momentum", "momentum_route", "momentum_parked_turn",
-                      "allow_short_sensing", "qp_solver"):
+    if option not in (
+        "collision_prediction",
+        "deadlock_momentum",
+        "momentum_route",
+        "momentum_parked_turn",
+        "allow_short_sensing",
+        "qp_solver",
+    ):
         assert "[" in msg or "(" in msg, msg  # the valid range
 
 
 def test_filter_config_accepts_its_documented_ranges():
     FilterConfig(feasibility_tolerance=0.0)
-    FilterConfig(feasibility_tolerance=0.01, momentum_gamma=1.0, momentum_eta=0.0, momentum_eps=0.0,
-                 momentum_window=1, beta=1e6, horizon=1, sqp_iterations=1, icbf_alpha=1.0, tail_tolerance=1.0)
+    FilterConfig(
+        feasibility_tolerance=0.01,
+        momentum_gamma=1.0,
+        momentum_eta=0.0,
+        momentum_eps=0.0,
+        momentum_window=1,
+        beta=1e6,
+        horizon=1,
+        sqp_iterations=1,
+        icbf_alpha=1.0,
+        tail_tolerance=1.0,
+    )
 
 
 BAD_MODEL_OPTIONS = [
-    (QuadrotorModel, "dt", 0.0), (QuadrotorModel, "dt", math.nan), (QuadrotorModel, "dt", math.inf),
-    (QuadrotorModel, "dt", -0.05), (QuadrotorModel, "dt", 1.0), (QuadrotorModel, "speed_limit", -0.2),
-    (QuadrotorModel, "speed_limit", 0.0), (QuadrotorModel, "tilt_rate_limit", math.nan),
-    (QuadrotorModel, "vertical_limit", 0.0), (QuadrotorModel, "backup_rate", 0.0),
-    (QuadrotorModel, "backup_z_rate", -1.0), (QuadrotorModel, "nominal_speed", 1.5),
-    (DoubleIntegratorModel, "speed_limit", 0.0), (DoubleIntegratorModel, "accel_limit", math.nan),
-    (DoubleIntegratorModel, "dt", 0.0), (DoubleIntegratorModel, "nominal_speed", 0.0),
+    (QuadrotorModel, "dt", 0.0),
+    (QuadrotorModel, "dt", math.nan),
+    (QuadrotorModel, "dt", math.inf),
+    (QuadrotorModel, "dt", -0.05),
+    (QuadrotorModel, "dt", 1.0),
+    (QuadrotorModel, "speed_limit", -0.2),
+    (QuadrotorModel, "speed_limit", 0.0),
+    (QuadrotorModel, "tilt_rate_limit", math.nan),
+    (QuadrotorModel, "vertical_limit", 0.0),
+    (QuadrotorModel, "backup_rate", 0.0),
+    (QuadrotorModel, "backup_z_rate", -1.0),
+    (QuadrotorModel, "nominal_speed", 1.5),
+    (DoubleIntegratorModel, "speed_limit", 0.0),
+    (DoubleIntegratorModel, "accel_limit", math.nan),
+    (DoubleIntegratorModel, "dt", 0.0),
+    (DoubleIntegratorModel, "nominal_speed", 0.0),
 ]
 
 
@@ -87,9 +142,19 @@ def test_model_combinations_that_cannot_be_built_say_why():
 
 # the env options of the issue: each error names the option (SwarmConfig.resolved, on main)
 BAD_ENV_OPTIONS = [
-    ("dt", 0.0), ("dt", math.nan), ("dt", math.inf), ("dt", -0.05), ("n_neighbors", -1), ("n_neighbors", 2.5),
-    ("n_wall_obs", -1), ("wall_sensing_radius", math.nan), ("wall_sensing_radius", -1.0),
-    ("reach_tolerance", -1.0), ("action_scale", 0.0), ("sensing_radius", math.nan), ("z_band", (0.0, 1.0)),
+    ("dt", 0.0),
+    ("dt", math.nan),
+    ("dt", math.inf),
+    ("dt", -0.05),
+    ("n_neighbors", -1),
+    ("n_neighbors", 2.5),
+    ("n_wall_obs", -1),
+    ("wall_sensing_radius", math.nan),
+    ("wall_sensing_radius", -1.0),
+    ("reach_tolerance", -1.0),
+    ("action_scale", 0.0),
+    ("sensing_radius", math.nan),
+    ("z_band", (0.0, 1.0)),
     ("arena_height", 1.55),
 ]
 
@@ -107,8 +172,14 @@ def test_collisions_and_metrics_never_depend_on_the_sensing_radius(gap):
     small sensing radius, gap 3.0 with opposite pushes)."""
     results = []
     for sensing in (0.01, None, 5.0):
-        env = maicbf_env.parallel_env(n_agents=2, world="empty", dynamics="double_integrator",
-                                      sensing_radius=sensing, max_steps=200, area_size=5.0)
+        env = maicbf_env.parallel_env(
+            n_agents=2,
+            world="empty",
+            dynamics="double_integrator",
+            sensing_radius=sensing,
+            max_steps=200,
+            area_size=5.0,
+        )
         env.reset(seed=0, options={"starts": [[1.0, 2.5], [1.0 + gap, 2.5]], "goals": [[2.0, 2.5], [0.5, 2.5]]})
         a = env.swarm.model.u_limit[0] * (1.0 if gap < 1 else -1.0)
         hits = 0
@@ -136,8 +207,10 @@ def _monitored_steps(env, policy, steps, where, dict_api=False):
             if obs is None:
                 obs = {a: o[i] for i, a in enumerate(env.possible_agents)}
             obs, _, _, _, infos = env.step(policy(obs))
-            info = {k: np.array([infos[a][k] for a in env.possible_agents])
-                    for k in ("collision_agent", "collision_wall", "input_violation", "filter_assumption_violated")}
+            info = {
+                k: np.array([infos[a][k] for a in env.possible_agents])
+                for k in ("collision_agent", "collision_wall", "input_violation", "filter_assumption_violated")
+            }
         else:
             res = env.step_array(policy(o))
             o, info = res.obs, res.info
@@ -262,13 +335,21 @@ def test_every_backup_application_is_reported(monkeypatch):
     assert f.counters["backup"] == int(rep["backup"].sum()) >= 1
 
 
-@pytest.mark.parametrize("dynamics, input_mode, policy", [
-    ("quadrotor", "box", "max_input"), ("quadrotor", "icbf", "oscillator"), ("double_integrator", "box", "random"),
-    ("quadrotor", "box", "altitude_down")])
+@pytest.mark.parametrize(
+    "dynamics, input_mode, policy",
+    [
+        ("quadrotor", "box", "max_input"),
+        ("quadrotor", "icbf", "oscillator"),
+        ("double_integrator", "box", "random"),
+        ("quadrotor", "box", "altitude_down"),
+    ],
+)
 def test_applied_commands_are_within_the_limits_bit_exactly(dynamics, input_mode, policy):
     """|u_k| <= u_limit_k for every command the swarm receives, compared WITHOUT tolerance."""
-    env = ICBFSafetyWrapper(maicbf_env.parallel_env(n_agents=32, world="maze", dynamics=dynamics, max_steps=120,
-                                                    area_size=5.0), input_mode=input_mode)
+    env = ICBFSafetyWrapper(
+        maicbf_env.parallel_env(n_agents=32, world="maze", dynamics=dynamics, max_steps=120, area_size=5.0),
+        input_mode=input_mode,
+    )
     env.reset(seed=4)
     sw = env.swarm
     sent = []
@@ -279,10 +360,12 @@ def test_applied_commands_are_within_the_limits_bit_exactly(dynamics, input_mode
         return real_step(u)
 
     sw.step = recording_step
-    pol = {"max_input": lambda: MaxInputPolicy(env, scale=3.0, seed=1),
-           "oscillator": lambda: OscillatorPolicy(env, seed=1),
-           "random": lambda: RandomPolicy(env, scale=3.0, seed=1),
-           "altitude_down": lambda: AltitudeSeekerPolicy(env, -1.0, seed=1)}[policy]()
+    pol = {
+        "max_input": lambda: MaxInputPolicy(env, scale=3.0, seed=1),
+        "oscillator": lambda: OscillatorPolicy(env, seed=1),
+        "random": lambda: RandomPolicy(env, scale=3.0, seed=1),
+        "altitude_down": lambda: AltitudeSeekerPolicy(env, -1.0, seed=1),
+    }[policy]()
     o = sw.observe()[0]
     for _ in range(120):
         res = env.step_array(pol(o))
@@ -303,28 +386,50 @@ def configurations(draw):
     speed = draw(st.floats(0.1, 0.4))
     model = {"speed_limit": speed, "nominal_speed": draw(st.floats(0.3, 1.0))}
     if dynamics == "quadrotor":
-        model.update(tilt_rate_limit=draw(st.floats(0.1, 0.6)), vertical_limit=draw(st.floats(0.1, 0.6)),
-                     backup_rate=draw(st.floats(0.2, 1.0)), backup_z_rate=draw(st.floats(0.2, 1.0)))
+        model.update(
+            tilt_rate_limit=draw(st.floats(0.1, 0.6)),
+            vertical_limit=draw(st.floats(0.1, 0.6)),
+            backup_rate=draw(st.floats(0.2, 1.0)),
+            backup_z_rate=draw(st.floats(0.2, 1.0)),
+        )
     else:
         model.update(accel_limit=draw(st.floats(0.1, 0.6)))
-    env = dict(n_agents=draw(st.integers(2, 16)), world=draw(st.sampled_from(["empty", "maze"])), dynamics=dynamics,
-               dt=draw(st.floats(0.02, 0.1)), agent_radius=r, area_size=draw(st.sampled_from([None, 3.0, 4.0, 6.0])),
-               n_neighbors=draw(st.integers(0, 8)), n_wall_obs=draw(st.integers(0, 4)),
-               wall_sensing_radius=draw(st.floats(0.0, 3.0)), clip_actions=draw(st.booleans()),
-               action_scale=draw(st.floats(1.0, 4.0)), model_kwargs=model)
+    env = dict(
+        n_agents=draw(st.integers(2, 16)),
+        world=draw(st.sampled_from(["empty", "maze"])),
+        dynamics=dynamics,
+        dt=draw(st.floats(0.02, 0.1)),
+        agent_radius=r,
+        area_size=draw(st.sampled_from([None, 3.0, 4.0, 6.0])),
+        n_neighbors=draw(st.integers(0, 8)),
+        n_wall_obs=draw(st.integers(0, 4)),
+        wall_sensing_radius=draw(st.floats(0.0, 3.0)),
+        clip_actions=draw(st.booleans()),
+        action_scale=draw(st.floats(1.0, 4.0)),
+        model_kwargs=model,
+    )
     if dynamics == "quadrotor":
         lo = draw(st.floats(r, 1.0))
         hi = draw(st.floats(lo, lo + 1.0))
         env.update(z_band=(lo, hi), arena_height=draw(st.floats(hi + r, hi + 2.0)))
     sensing = draw(st.sampled_from(["default", "wide", "short"]))
-    filt = dict(mode=draw(st.sampled_from(["mpc-icbf", "nn+mpc"])), beta=draw(st.floats(1.0, 1e4)),
-                sqp_iterations=draw(st.integers(1, 8)), collision_prediction=draw(st.booleans()),
-                input_mode=draw(st.sampled_from(["box", "icbf"])), icbf_alpha=draw(st.floats(0.05, 1.0)),
-                deadlock_momentum=draw(st.booleans()), momentum_gamma=draw(st.floats(0.0, 1.0)),
-                momentum_eta=draw(st.floats(0.0, 0.2)), momentum_eps=draw(st.floats(0.0, 0.1)),
-                momentum_window=draw(st.integers(1, 20)), momentum_route=draw(st.booleans()),
-                horizon=draw(st.one_of(st.none(), st.integers(1, 300))), tail_tolerance=draw(st.floats(1e-3, 0.1)),
-                feasibility_tolerance=draw(st.sampled_from([0.0, 1e-9, 1e-6, 1e-3, 0.01])))
+    filt = dict(
+        mode=draw(st.sampled_from(["mpc-icbf", "nn+mpc"])),
+        beta=draw(st.floats(1.0, 1e4)),
+        sqp_iterations=draw(st.integers(1, 8)),
+        collision_prediction=draw(st.booleans()),
+        input_mode=draw(st.sampled_from(["box", "icbf"])),
+        icbf_alpha=draw(st.floats(0.05, 1.0)),
+        deadlock_momentum=draw(st.booleans()),
+        momentum_gamma=draw(st.floats(0.0, 1.0)),
+        momentum_eta=draw(st.floats(0.0, 0.2)),
+        momentum_eps=draw(st.floats(0.0, 0.1)),
+        momentum_window=draw(st.integers(1, 20)),
+        momentum_route=draw(st.booleans()),
+        horizon=draw(st.one_of(st.none(), st.integers(1, 300))),
+        tail_tolerance=draw(st.floats(1e-3, 0.1)),
+        feasibility_tolerance=draw(st.sampled_from([0.0, 1e-9, 1e-6, 1e-3, 0.01])),
+    )
     policy = draw(st.sampled_from(["max_input", "random", "chaser", "wall_chaser", "altitude_up", "altitude_down"]))
     seed = draw(st.integers(0, 2**31 - 1))
     filt["momentum_parked_turn"] = draw(st.booleans())  # drawn last: the earlier draws stay as they were
@@ -335,8 +440,9 @@ def configurations(draw):
 def _run_configuration(env_kwargs, sensing, filt, policy, seed, steps=40):
     env_kwargs = dict(env_kwargs)
     try:
-        need = make_model(env_kwargs["dynamics"], dt=env_kwargs["dt"], **env_kwargs["model_kwargs"]) \
-            .required_sensing_radius(env_kwargs["agent_radius"])
+        need = make_model(
+            env_kwargs["dynamics"], dt=env_kwargs["dt"], **env_kwargs["model_kwargs"]
+        ).required_sensing_radius(env_kwargs["agent_radius"])
     except ValueError:
         reject()  # a model combination the constructor refuses (with its message): not accepted
     if sensing == "wide":
@@ -359,34 +465,54 @@ def _run_configuration(env_kwargs, sensing, filt, policy, seed, steps=40):
             env.step_array(RandomPolicy(env, scale=3.0, seed=seed)(env.swarm.observe()[0]))
         return None
     assert not any("does NOT hold" in str(w.message) for w in caught)
-    pols = {"max_input": lambda: MaxInputPolicy(env, scale=3.0, seed=seed),
-            "random": lambda: RandomPolicy(env, scale=3.0, seed=seed), "chaser": lambda: ChaserPolicy(env, scale=3.0),
-            "wall_chaser": lambda: WallChaserPolicy(env),
-            "altitude_up": lambda: AltitudeSeekerPolicy(env, +1.0, seed=seed),
-            "altitude_down": lambda: AltitudeSeekerPolicy(env, -1.0, seed=seed)}
+    pols = {
+        "max_input": lambda: MaxInputPolicy(env, scale=3.0, seed=seed),
+        "random": lambda: RandomPolicy(env, scale=3.0, seed=seed),
+        "chaser": lambda: ChaserPolicy(env, scale=3.0),
+        "wall_chaser": lambda: WallChaserPolicy(env),
+        "altitude_up": lambda: AltitudeSeekerPolicy(env, +1.0, seed=seed),
+        "altitude_down": lambda: AltitudeSeekerPolicy(env, -1.0, seed=seed),
+    }
     if env.swarm.pos_dim == 2 and policy.startswith("altitude"):
         policy = "max_input"
     return _monitored_steps(env, pols[policy](), steps, f"{env_kwargs} {filt} {policy} seed={seed}")
 
 
 # no shrinking: one example is a whole episode; the failure message names the configuration
-@settings(max_examples=6, deadline=None, derandomize=True, phases=[Phase.explicit, Phase.reuse, Phase.generate],
-          suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+@settings(
+    max_examples=6,
+    deadline=None,
+    derandomize=True,
+    phases=[Phase.explicit, Phase.reuse, Phase.generate],
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much],
+)
 @given(configurations())
 def test_accepted_configurations_keep_the_claim_or_say_no_claim(cfg):
     _run_configuration(*cfg)
 
 
 @pytest.mark.slow
-@settings(max_examples=80, deadline=None, phases=[Phase.explicit, Phase.reuse, Phase.generate],
-          suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+@settings(
+    max_examples=80,
+    deadline=None,
+    phases=[Phase.explicit, Phase.reuse, Phase.generate],
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much],
+)
 @given(configurations())
 def test_accepted_configurations_keep_the_claim_or_say_no_claim_slow(cfg):
     _run_configuration(*cfg, steps=100)
 
 
-@pytest.mark.parametrize("kw", [dict(agent_radius=math.nan), dict(agent_radius=0.0), dict(sensing_radius=math.nan),
-                                dict(sensing_radius=-1.0), dict(reach_tolerance=math.nan)])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(agent_radius=math.nan),
+        dict(agent_radius=0.0),
+        dict(sensing_radius=math.nan),
+        dict(sensing_radius=-1.0),
+        dict(reach_tolerance=math.nan),
+    ],
+)
 def test_standalone_filter_rejects_bad_radii(kw):
     from maicbf_env.wrappers import SafetyFilter
 
@@ -396,8 +522,9 @@ def test_standalone_filter_rejects_bad_radii(kw):
     args = dict(agent_radius=0.1, sensing_radius=sw.config.sensing_radius, **{})
     args.update({k: v for k, v in kw.items() if k != "reach_tolerance"})
     with pytest.raises(ValueError, match=next(iter(kw))):
-        SafetyFilter(sw.model, sw.world, args["agent_radius"], args["sensing_radius"],
-                     reach_tolerance=kw.get("reach_tolerance"))
+        SafetyFilter(
+            sw.model, sw.world, args["agent_radius"], args["sensing_radius"], reach_tolerance=kw.get("reach_tolerance")
+        )
 
 
 def test_a_non_finite_solver_answer_becomes_the_reported_backup(monkeypatch):

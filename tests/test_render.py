@@ -121,9 +121,7 @@ def test_large_world_many_agents():
 
 def test_write_gif_roundtrip(tmp_path, small_renderer):
     iio = pytest.importorskip("imageio.v3")
-    frames = [
-        small_renderer.frame(np.array([[1.0 + i, 5.0]]), np.array([[9.0, 5.0]]), step=i) for i in range(5)
-    ]
+    frames = [small_renderer.frame(np.array([[1.0 + i, 5.0]]), np.array([[9.0, 5.0]]), step=i) for i in range(5)]
     out = write_gif(frames, tmp_path / "sub" / "anim.gif", fps=5)
     assert out.exists() and out.stat().st_size > 0
     back = iio.imread(out, index=None)

@@ -30,12 +30,18 @@ from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
 import maicbf_env
-from maicbf_env.baselines.simple_policies import (ChaserPolicy, GoalGreedyPolicy, MaxInputPolicy, NominalPolicy,
-                                                  RandomPolicy)
+from maicbf_env.baselines.simple_policies import (
+    ChaserPolicy,
+    GoalGreedyPolicy,
+    MaxInputPolicy,
+    NominalPolicy,
+    RandomPolicy,
+)
 from maicbf_env.policies import EnvPolicy
 from maicbf_env.dynamics import make_model
 from maicbf_env.worlds import point_box_distance_pairs
 from maicbf_env.wrappers import FilterConfig, ICBFSafetyWrapper, SafetyFilter
+
 
 class WallChaserPolicy(EnvPolicy):
     """Full authority (scale x the limits) at the nearest sensed wall point; at the goal if none."""
@@ -108,10 +114,26 @@ EXTRA_POLICIES = {
 }
 
 
-def make_env(n, world="empty", dynamics="quadrotor", max_steps=150, area_size=None, scenario="random",
-             config=None, env_kwargs=None, **filter_kwargs):
-    base = maicbf_env.parallel_env(n_agents=n, world=world, dynamics=dynamics, max_steps=max_steps,
-                                   area_size=area_size, scenario=scenario, **(env_kwargs or {}))
+def make_env(
+    n,
+    world="empty",
+    dynamics="quadrotor",
+    max_steps=150,
+    area_size=None,
+    scenario="random",
+    config=None,
+    env_kwargs=None,
+    **filter_kwargs,
+):
+    base = maicbf_env.parallel_env(
+        n_agents=n,
+        world=world,
+        dynamics=dynamics,
+        max_steps=max_steps,
+        area_size=area_size,
+        scenario=scenario,
+        **(env_kwargs or {}),
+    )
     return ICBFSafetyWrapper(base, config=config, **filter_kwargs)
 
 
@@ -129,7 +151,9 @@ class SafetyMonitor:
         self.model = sw.model
         self.r = sw.config.agent_radius
         self.Bpinv = np.linalg.pinv(self.model.B)
-        self.sub = _sub_model(sw.config.dynamics, sw.config.dt / substeps, tuple(sorted(sw.config.model_kwargs.items())))
+        self.sub = _sub_model(
+            sw.config.dynamics, sw.config.dt / substeps, tuple(sorted(sw.config.model_kwargs.items()))
+        )
         self.substeps = substeps
         self.min_dist = np.inf
         self.min_wall = np.inf
@@ -143,7 +167,9 @@ class SafetyMonitor:
             dd, jj = cKDTree(pos).query(pos, k=2)
             i = int(np.argmin(dd[:, 1]))
             dmin = float(dd[i, 1])
-            assert dmin >= 2 * r - 1e-9, f"{where}: agents {i} and {int(jj[i, 1])} at distance {dmin:.6f} < 2r = {2 * r}"
+            assert dmin >= 2 * r - 1e-9, (
+                f"{where}: agents {i} and {int(jj[i, 1])} at distance {dmin:.6f} < 2r = {2 * r}"
+            )
             self.min_dist = min(self.min_dist, dmin)
         world = self.sw.world
         wd = world.wall_distance(pos[:, :2])
@@ -185,7 +211,9 @@ class SafetyMonitor:
         xs = x_prev
         for j in range(1, self.substeps):
             xs = self.sub.step(xs, u)
-            self._positions_ok(self.sub.position(xs), f"{where} (at {j}/{self.substeps} of the step)", brute_force=False)
+            self._positions_ok(
+                self.sub.position(xs), f"{where} (at {j}/{self.substeps} of the step)", brute_force=False
+            )
         self.steps += 1
 
 
@@ -208,8 +236,10 @@ def run_attack(env, policy_name, seed, dict_api=False, label=""):
         if dict_api:
             acts = policy(obs)
             obs, rew, term, trunc, infos = env.step(acts)
-            info = {k: np.array([infos[a][k] for a in env.possible_agents])
-                    for k in ("collision_agent", "collision_wall", "input_violation", "filter_assumption_violated")}
+            info = {
+                k: np.array([infos[a][k] for a in env.possible_agents])
+                for k in ("collision_agent", "collision_wall", "input_violation", "filter_assumption_violated")
+            }
             done = all(trunc.values()) or all(term.values())
         else:
             res = env.step_array(policy(o))
@@ -217,13 +247,21 @@ def run_attack(env, policy_name, seed, dict_api=False, label=""):
             done = bool(res.truncated.all() or res.terminated.all())
         mon.check(x_prev, info, where)
     assert mon.steps == c.max_steps
-    return {"steps": mon.steps, "min_dist": mon.min_dist, "min_wall": mon.min_wall, "min_z": mon.min_z,
-            "max_z": mon.max_z, "max_input_ratio": mon.max_input_ratio, **env.filter_counters}
+    return {
+        "steps": mon.steps,
+        "min_dist": mon.min_dist,
+        "min_wall": mon.min_wall,
+        "min_z": mon.min_z,
+        "max_z": mon.max_z,
+        "max_input_ratio": mon.max_input_ratio,
+        **env.filter_counters,
+    }
 
 
 def _report(summary, label):
-    print(f"\n{label}: " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
-                                     for k, v in summary.items()))
+    print(
+        f"\n{label}: " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items())
+    )
 
 
 # --------------------------------------------------------------------------- the policy matrix
@@ -250,8 +288,15 @@ def test_attack_swarm_sizes(n, world):
     _report(s, f"N={n} {world} {policy}")
 
 
-@pytest.mark.parametrize("policy, dynamics", [("random", "quadrotor"), ("chaser", "quadrotor"),
-                                              ("goal_greedy", "double_integrator"), ("max_input", "double_integrator")])
+@pytest.mark.parametrize(
+    "policy, dynamics",
+    [
+        ("random", "quadrotor"),
+        ("chaser", "quadrotor"),
+        ("goal_greedy", "double_integrator"),
+        ("max_input", "double_integrator"),
+    ],
+)
 def test_attack_dense_packing(policy, dynamics):
     """128 agents in 8 m x 8 m (144 slots: nearly full), maze."""
     env = make_env(128, world="maze", dynamics=dynamics, max_steps=100, area_size=8.0)
@@ -289,8 +334,9 @@ def test_attack_wall_chaser_without_wall_observations():
     assert s["mpc_icbf_triggers"] > 0
 
 
-@pytest.mark.parametrize("dynamics, spacing, policy", [("quadrotor", 0.2 + 1e-9, "chaser"),
-                                                       ("quadrotor", 0.25, "max_input")])
+@pytest.mark.parametrize(
+    "dynamics, spacing, policy", [("quadrotor", 0.2 + 1e-9, "chaser"), ("quadrotor", 0.25, "max_input")]
+)
 def test_attack_tight_initial_packing(dynamics, spacing, policy):
     """Safe but tight starts (given through reset options): a 6 x 7 lattice at ``spacing`` (2r + 1 nm
     is the tightest separated start) and a row of 7 agents at r + 1 nm from the boundary wall."""
@@ -312,8 +358,10 @@ def test_attack_tight_initial_packing(dynamics, spacing, policy):
         res = env.step_array(pol(o))
         o = res.obs
         mon.check(x_prev, res.info, f"tight packing spacing={spacing} {dynamics} {policy} step={t + 1}")
-    print(f"\ntight packing {spacing} {dynamics} {policy}: min_dist={mon.min_dist:.9f} min_wall={mon.min_wall:.9f} "
-          f"{env.filter_counters}")
+    print(
+        f"\ntight packing {spacing} {dynamics} {policy}: min_dist={mon.min_dist:.9f} min_wall={mon.min_wall:.9f} "
+        f"{env.filter_counters}"
+    )
 
 
 @pytest.mark.parametrize("world", ["empty", "maze"])
@@ -335,8 +383,9 @@ def test_attack_altitude(policy, world):
 
 def test_attack_altitude_with_low_ceiling():
     """A ceiling just above the start band (z_band (0.5, 0.7), arena_height 0.9): both rows at once."""
-    env = make_env(16, world="empty", max_steps=200, area_size=4.0,
-                   env_kwargs=dict(z_band=(0.5, 0.7), arena_height=0.9))
+    env = make_env(
+        16, world="empty", max_steps=200, area_size=4.0, env_kwargs=dict(z_band=(0.5, 0.7), arena_height=0.9)
+    )
     for policy in ("altitude_up", "altitude_down", "random"):
         s = run_attack(env, policy, seed=5)
         _report(s, f"{policy} low ceiling")
@@ -346,8 +395,7 @@ def test_attack_altitude_with_low_ceiling():
 def test_attack_largest_feasibility_tolerance(policy):
     """feasibility_tolerance at its largest accepted value (1 cm; 0.05 used to give real collisions):
     folded into the requirements, it costs no clearance."""
-    env = make_env(48, world="maze", max_steps=120, area_size=5.0,
-                   config=FilterConfig(feasibility_tolerance=0.01))
+    env = make_env(48, world="maze", max_steps=120, area_size=5.0, config=FilterConfig(feasibility_tolerance=0.01))
     s = run_attack(env, policy, seed=17)
     _report(s, f"feasibility_tolerance=0.01 {policy}")
 
@@ -376,8 +424,13 @@ def test_wrapper_accepts_faster_model_without_tuning_wall_sensing():
 
 
 def test_attack_faster_model_with_wide_wall_index():
-    env = make_env(48, world="maze", max_steps=100, area_size=6.0,
-                   env_kwargs=dict(model_kwargs=dict(speed_limit=0.5), wall_sensing_radius=2.4))
+    env = make_env(
+        48,
+        world="maze",
+        max_steps=100,
+        area_size=6.0,
+        env_kwargs=dict(model_kwargs=dict(speed_limit=0.5), wall_sensing_radius=2.4),
+    )
     s = run_attack(env, "chaser", seed=1)
     _report(s, "speed_limit=0.5 chaser 48 maze")
 
@@ -391,16 +444,27 @@ def test_attack_dict_api():
     assert all("filter_assumption_violated" in infos[a] for a in env.possible_agents)
     _, _, _, _, infos = env.step(MaxInputPolicy(env, scale=3.0, seed=0)(obs))
     for a in env.possible_agents:
-        for k in ("filter_assumption_violated", "filter_backup", "filter_triggered", "filter_min_barrier",
-                  "collision_agent", "input_violation"):
+        for k in (
+            "filter_assumption_violated",
+            "filter_backup",
+            "filter_triggered",
+            "filter_min_barrier",
+            "collision_agent",
+            "input_violation",
+        ):
             assert k in infos[a]
         assert infos[a]["filter_assumption_violated"] is False
 
 
 @settings(max_examples=6, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
-@given(seed=st.integers(0, 2**31 - 1), n=st.integers(2, 48), policy=st.sampled_from(list(POLICIES)),
-       world=st.sampled_from(["empty", "maze"]), dynamics=st.sampled_from(["quadrotor", "double_integrator"]),
-       dense=st.booleans())
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.integers(2, 48),
+    policy=st.sampled_from(list(POLICIES)),
+    world=st.sampled_from(["empty", "maze"]),
+    dynamics=st.sampled_from(["quadrotor", "double_integrator"]),
+    dense=st.booleans(),
+)
 def test_attack_hypothesis(seed, n, policy, world, dynamics, dense):
     area = 5.0 if (dense and n <= 64) else None
     env = make_env(n, world=world, dynamics=dynamics, max_steps=60, area_size=area)
@@ -448,15 +512,18 @@ def test_unfiltered_policies_are_unsafe(policy_cls):
     """Without the wrapper the same attacks do collide and leave the limits, so the checks above
     can see unsafety (and the monitor flags the same runs)."""
     coll, inp, true_coll = _unfiltered_violations(policy_cls)
-    print(f"\nunfiltered {policy_cls.__name__}: {coll} collision flags, {true_coll} colliding pairs, "
-          f"{inp} input violations")
+    print(
+        f"\nunfiltered {policy_cls.__name__}: {coll} collision flags, {true_coll} colliding pairs, "
+        f"{inp} input violations"
+    )
     assert coll > 0 and true_coll > 0
     assert inp > 0
 
 
 def test_monitor_detects_unfiltered_collision():
-    env = ICBFSafetyWrapper(maicbf_env.parallel_env(n_agents=64, world="empty", max_steps=150, area_size=5.0),
-                            mode="off")
+    env = ICBFSafetyWrapper(
+        maicbf_env.parallel_env(n_agents=64, world="empty", max_steps=150, area_size=5.0), mode="off"
+    )
     with pytest.raises(AssertionError, match="beyond the limits|< 2r|from a wall|info"):
         run_attack(env, "chaser", seed=0)
 
@@ -515,8 +582,9 @@ def test_short_sensing_radius_is_refused_or_warned():
     with pytest.raises(ValueError, match="sensing_radius 1.000"):  # when the wrapper is built
         ICBFSafetyWrapper(base)
     with pytest.warns(UserWarning, match="sensing_radius 1.000 m is below"):
-        env = ICBFSafetyWrapper(maicbf_env.parallel_env(n_agents=8, world="empty", sensing_radius=1.0),
-                                allow_short_sensing=True)
+        env = ICBFSafetyWrapper(
+            maicbf_env.parallel_env(n_agents=8, world="empty", sensing_radius=1.0), allow_short_sensing=True
+        )
     env.reset(seed=0)
     assert env.safety_filter.short_sensing
     # exactly the required radius is accepted silently
@@ -616,8 +684,9 @@ def test_filter_standalone_on_the_wrapper_states_matches_wrapper():
     env = make_env(16, world="maze", max_steps=30, area_size=5.0)
     obs0, _ = env.reset(seed=2)
     sw, c = env.swarm, env.swarm.config
-    f = SafetyFilter(sw.model, sw.world, c.agent_radius, c.sensing_radius, FilterConfig(),
-                     reach_tolerance=c.reach_tolerance)
+    f = SafetyFilter(
+        sw.model, sw.world, c.agent_radius, c.sensing_radius, FilterConfig(), reach_tolerance=c.reach_tolerance
+    )
     f.reset(sw.world, sw.n)
     pol = ChaserPolicy(env, scale=3.0)
     o = np.stack([obs0[a] for a in env.possible_agents])

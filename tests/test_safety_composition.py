@@ -104,8 +104,7 @@ def test_out_of_box_clip_sets_action_clipped_and_clips_before_the_filter():
 
 # --------------------------------------------------------------------------- bounded in time
 def _dense_chase(mode, magnitude, steps=30, n=32):
-    env = ICBFSafetyWrapper(maicbf_env.parallel_env(n_agents=n, world="empty", max_steps=500, area_size=4.0),
-                            mode=mode)
+    env = ICBFSafetyWrapper(maicbf_env.parallel_env(n_agents=n, world="empty", max_steps=500, area_size=4.0), mode=mode)
     env.reset(seed=0)
     sw = env.swarm
     f = SafetyFilter(sw.model, sw.world, sw.config.agent_radius, sw.config.sensing_radius, FilterConfig(mode=mode))
@@ -205,8 +204,10 @@ def test_short_sensing_is_refused_when_built_and_reported_when_allowed():
     with pytest.warns(UserWarning, match="does NOT hold"):
         env = ICBFSafetyWrapper(base, allow_short_sensing=True)
     # far apart (beyond the radius the claim needs): no assumption is broken yet
-    env.reset(seed=0, options={"starts": [[1.0, 1.0], [1.0 + need + 0.5, 1.0]],
-                               "goals": [[1.0, 2.0], [1.0 + need + 0.5, 2.0]]})
+    env.reset(
+        seed=0,
+        options={"starts": [[1.0, 1.0], [1.0 + need + 0.5, 1.0]], "goals": [[1.0, 2.0], [1.0 + need + 0.5, 2.0]]},
+    )
     res = env.step_array(np.zeros((2, 3)))
     assert not res.info["filter_assumption_violated"].any()
     # within the needed radius but beyond the sensed one: reported from this step

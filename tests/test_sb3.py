@@ -17,9 +17,9 @@ ss = pytest.importorskip("supersuit")
 sb3 = pytest.importorskip("stable_baselines3")
 torch = pytest.importorskip("torch")
 
-import maicbf_env  # noqa: E402
-from maicbf_env.utils import sb3_vec_env  # noqa: E402
-from maicbf_env.wrappers import ICBFSafetyWrapper  # noqa: E402
+import maicbf_env
+from maicbf_env.utils import sb3_vec_env
+from maicbf_env.wrappers import ICBFSafetyWrapper
 
 
 def make_env(safe: bool, n_agents=4, max_steps=50):

@@ -12,8 +12,13 @@ from maicbf_env.policies import make
 
 def _info(n, col=None, reached=None):
     z = np.zeros(n, dtype=bool)
-    return {"collision_agent": z.copy() if col is None else col, "collision_wall": z.copy(), "input_violation": z.copy(),
-            "out_of_bounds": z.copy(), "reached": z.copy() if reached is None else reached}
+    return {
+        "collision_agent": z.copy() if col is None else col,
+        "collision_wall": z.copy(),
+        "input_violation": z.copy(),
+        "out_of_bounds": z.copy(),
+        "reached": z.copy() if reached is None else reached,
+    }
 
 
 def test_collision_penalty_and_progress_cap_on_a_synthetic_step():

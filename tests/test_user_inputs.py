@@ -101,23 +101,43 @@ def test_filtered_agents_never_reach_the_arena_boundary_in_xy():
     assert res.metrics["collision_avoidance_pct"] == 100.0
 
 
-@pytest.mark.parametrize("option,value,match", [
-    ("dt", 0.0, "dt must be a positive"), ("dt", math.nan, "dt must be"), ("dt", -0.05, "dt must be"),
-    ("n_neighbors", -1, "n_neighbors must be an integer >= 0"), ("n_neighbors", 2.5, "n_neighbors must be an integer"),
-    ("n_wall_obs", -1, "n_wall_obs must be"), ("wall_sensing_radius", math.nan, "wall_sensing_radius"),
-    ("wall_sensing_radius", -1.0, "wall_sensing_radius"), ("reach_tolerance", -1.0, "reach_tolerance"),
-    ("action_scale", 0.0, "action_scale"), ("action_scale", 0.5, "action_scale must be >= 1"),
-    ("sensing_radius", math.nan, "sensing_radius"), ("sensing_radius", math.inf, "sensing_radius"),
-    ("max_steps", 0, "max_steps"), ("area_size", -3.0, "area_size"), ("agent_radius", math.nan, "agent_radius"),
-    ("z_band", (2.0, 1.0), "z_band"), ("z_band", "ab", "z_band"), ("deadlock_window", 0, "deadlock_window"),
-    ("stop_speed", 0.0, "stop_speed"), ("goal_bonus", math.inf, "goal_bonus"), ("out_of_box", "wrap", "out_of_box"),
-    ("world", "moon", "unknown world"), ("arena_height", 0.5, "arena_height"), ("world_seed", -1, "world_seed"),
-    ("n_agents", 0, "n_agents"), ("n_agents", True, "n_agents"),
-])
+@pytest.mark.parametrize(
+    "option,value,match",
+    [
+        ("dt", 0.0, "dt must be a positive"),
+        ("dt", math.nan, "dt must be"),
+        ("dt", -0.05, "dt must be"),
+        ("n_neighbors", -1, "n_neighbors must be an integer >= 0"),
+        ("n_neighbors", 2.5, "n_neighbors must be an integer"),
+        ("n_wall_obs", -1, "n_wall_obs must be"),
+        ("wall_sensing_radius", math.nan, "wall_sensing_radius"),
+        ("wall_sensing_radius", -1.0, "wall_sensing_radius"),
+        ("reach_tolerance", -1.0, "reach_tolerance"),
+        ("action_scale", 0.0, "action_scale"),
+        ("action_scale", 0.5, "action_scale must be >= 1"),
+        ("sensing_radius", math.nan, "sensing_radius"),
+        ("sensing_radius", math.inf, "sensing_radius"),
+        ("max_steps", 0, "max_steps"),
+        ("area_size", -3.0, "area_size"),
+        ("agent_radius", math.nan, "agent_radius"),
+        ("z_band", (2.0, 1.0), "z_band"),
+        ("z_band", "ab", "z_band"),
+        ("deadlock_window", 0, "deadlock_window"),
+        ("stop_speed", 0.0, "stop_speed"),
+        ("goal_bonus", math.inf, "goal_bonus"),
+        ("out_of_box", "wrap", "out_of_box"),
+        ("world", "moon", "unknown world"),
+        ("arena_height", 0.5, "arena_height"),
+        ("world_seed", -1, "world_seed"),
+        ("n_agents", 0, "n_agents"),
+        ("n_agents", True, "n_agents"),
+    ],
+)
 def test_every_env_option_is_validated_with_a_message_naming_it(option, value, match):
     with pytest.raises(ValueError, match=match):
-        maicbf_env.parallel_env(n_agents=4, **{option: value}) if option != "n_agents" else \
-            maicbf_env.parallel_env(n_agents=value)
+        maicbf_env.parallel_env(n_agents=4, **{option: value}) if option != "n_agents" else maicbf_env.parallel_env(
+            n_agents=value
+        )
 
 
 def test_collision_detection_does_not_depend_on_the_sensing_radius():
@@ -174,8 +194,10 @@ def test_starts_exactly_2r_apart_are_accepted_as_separated():
     starts = np.array([[5.0, 5.0, 1.0], [5.0 + 2 * r, 5.0, 1.0]])
     env.reset(seed=0, options={"starts": starts, "goals": starts + [[0, 2.0, 0], [0, -2.0, 0]]})
     with pytest.raises(ValueError, match="overlap"):
-        env.reset(seed=0, options={"starts": starts - [[0, 0, 0], [1e-9, 0, 0]],
-                                   "goals": starts + [[0, 2.0, 0], [0, -2.0, 0]]})
+        env.reset(
+            seed=0,
+            options={"starts": starts - [[0, 0, 0], [1e-9, 0, 0]], "goals": starts + [[0, 2.0, 0], [0, -2.0, 0]]},
+        )
 
 
 def test_out_of_bounds_flags_exactly_the_agents_that_left_and_are_put_back():

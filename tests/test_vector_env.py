@@ -16,8 +16,15 @@ def _random_actions(rng, env, scale=0.5):
     return rng.uniform(lo, hi, (env.num_envs, env.n_agents, len(lo))) * scale
 
 
-@pytest.mark.parametrize("world,dynamics,n", [("maze", "quadrotor", 8), ("paper_maze", "quadrotor", 6),
-                                              ("empty", "double_integrator", 5), ("maze", "quadrotor", 70)])
+@pytest.mark.parametrize(
+    "world,dynamics,n",
+    [
+        ("maze", "quadrotor", 8),
+        ("paper_maze", "quadrotor", 6),
+        ("empty", "double_integrator", 5),
+        ("maze", "quadrotor", 70),
+    ],
+)
 def test_scene_is_bit_identical_to_parallel_env(world, dynamics, n):
     """Scene k with reset(seed=s) is parallel_env reset(seed=s + k), step for step, across an auto-reset."""
     E, seed, T = 3, 11, 25
@@ -149,7 +156,7 @@ def _chase(venv, obs, gain=50.0):
     nb = lay.neighbour_block(obs.reshape(-1, obs.shape[-1]))
     rel = nb[:, 0, list(venv.swarm.model.pos_idx)]
     lo, hi = venv.swarm.action_bounds()
-    u = np.clip(gain * rel[:, :len(lo)], lo, hi)
+    u = np.clip(gain * rel[:, : len(lo)], lo, hi)
     return u.reshape(venv.num_envs, venv.n_agents, -1)
 
 
@@ -202,11 +209,11 @@ def test_rollout_num_envs_matches_single_scene_rollouts():
     for k, r in enumerate(batch):
         one = rollout(opts, "nominal", seed=4 + k)
         drop = ("controller_ms_per_step", "controller_ms_per_agent_step")
-        assert {a: v for a, v in r.metrics.items() if a not in drop} == \
-            {a: v for a, v in one.metrics.items() if a not in drop}
+        assert {a: v for a, v in r.metrics.items() if a not in drop} == {
+            a: v for a, v in one.metrics.items() if a not in drop
+        }
     filtered = rollout(opts, "greedy", safety="mpc-icbf", seed=0, num_envs=3, policy_kwargs={"scale": 3.0})
-    assert all(r.metrics["collision_avoidance_pct"] == 100.0 and r.metrics["input_violations"] == 0
-               for r in filtered)
+    assert all(r.metrics["collision_avoidance_pct"] == 100.0 and r.metrics["input_violations"] == 0 for r in filtered)
 
 
 def test_sb3_vecenv_view_trains_ppo():

@@ -10,9 +10,9 @@ try:  # torchrl >= 0.15 names it Collector
     from torchrl.collectors import Collector as SyncDataCollector
 except ImportError:
     from torchrl.collectors import SyncDataCollector
-from torchrl.envs.utils import check_env_specs  # noqa: E402
+from torchrl.envs.utils import check_env_specs
 
-from maicbf_env.torchrl_env import MAICBFTorchRLEnv  # noqa: E402
+from maicbf_env.torchrl_env import MAICBFTorchRLEnv
 
 
 def test_specs_and_rollout():

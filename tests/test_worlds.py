@@ -62,8 +62,12 @@ def test_boundary_walls_enclose_area(kind, size):
     assert np.all(world.walls[:, 2] >= world.walls[:, 0]) and np.all(world.walls[:, 3] >= world.walls[:, 1])
     t = world.wall_thickness
     s = np.linspace(0.0, size, 57)
-    for pts in (np.stack([np.full_like(s, -t / 2), s], 1), np.stack([np.full_like(s, size + t / 2), s], 1),
-                np.stack([s, np.full_like(s, -t / 2)], 1), np.stack([s, np.full_like(s, size + t / 2)], 1)):
+    for pts in (
+        np.stack([np.full_like(s, -t / 2), s], 1),
+        np.stack([np.full_like(s, size + t / 2), s], 1),
+        np.stack([s, np.full_like(s, -t / 2)], 1),
+        np.stack([s, np.full_like(s, size + t / 2)], 1),
+    ):
         assert np.all(inside_any_wall(world, pts)), "gap in the boundary wall"
     # nothing leaves: the four corners outside are covered too
     corners = np.array([[-t / 2, -t / 2], [size + t / 2, -t / 2], [-t / 2, size + t / 2], [size + t / 2, size + t / 2]])
@@ -245,8 +249,12 @@ def test_nearest_walls_match_brute_force(kind, k, radius):
     rows, cols = np.nonzero(finite)
     w = world.walls[idx[rows, cols]]
     p = pts[rows, cols]
-    assert np.all((p[:, 0] >= w[:, 0] - 1e-12) & (p[:, 0] <= w[:, 2] + 1e-12)
-                  & (p[:, 1] >= w[:, 1] - 1e-12) & (p[:, 1] <= w[:, 3] + 1e-12))
+    assert np.all(
+        (p[:, 0] >= w[:, 0] - 1e-12)
+        & (p[:, 0] <= w[:, 2] + 1e-12)
+        & (p[:, 1] >= w[:, 1] - 1e-12)
+        & (p[:, 1] <= w[:, 3] + 1e-12)
+    )
     np.testing.assert_allclose(np.linalg.norm(p - xy[rows], axis=1), d[rows, cols], atol=1e-12)
     np.testing.assert_allclose(point_box_distance_pairs(xy[rows], w), d[rows, cols], atol=1e-12)
     # distinct walls per row

@@ -14,10 +14,22 @@ R = 0.1
 
 # MIT-REALM/macbf, drones/core.py, class Maze: the 11 blocks [x1, y1, x2, y2] of the 20 m square,
 # rewritten here as [xmin, ymin, xmax, ymax] by hand (an independent check of the sorting).
-CITED = np.array([
-    [3, 3, 6, 4], [3, 4, 4, 16], [3, 16, 6, 17], [8, 7, 12, 8], [8, 12, 12, 13], [11, 3, 12, 8],
-    [11, 12, 12, 17], [10, 3, 17, 4], [10, 16, 17, 17], [14, 9, 16, 11], [16, 7, 17, 13],
-], dtype=float)
+CITED = np.array(
+    [
+        [3, 3, 6, 4],
+        [3, 4, 4, 16],
+        [3, 16, 6, 17],
+        [8, 7, 12, 8],
+        [8, 12, 12, 13],
+        [11, 3, 12, 8],
+        [11, 12, 12, 17],
+        [10, 3, 17, 4],
+        [10, 16, 17, 17],
+        [14, 9, 16, 11],
+        [16, 7, 17, 13],
+    ],
+    dtype=float,
+)
 
 
 def brute_wall_distance(walls, xy):

@@ -23,8 +23,18 @@ def wall_distance(xy: np.ndarray, walls: np.ndarray) -> np.ndarray:
     return point_box_distance_pairs(np.asarray(xy, dtype=float)[..., None, :], np.asarray(walls, float)).min(axis=-1)
 
 
-def feed_trajectory(positions, goals, commands, limits, agent_radius, *, walls=None, dt=0.05,
-                    reach_tolerance=None, config: MetricConfig = MetricConfig()) -> dict:
+def feed_trajectory(
+    positions,
+    goals,
+    commands,
+    limits,
+    agent_radius,
+    *,
+    walls=None,
+    dt=0.05,
+    reach_tolerance=None,
+    config: MetricConfig = MetricConfig(),
+) -> dict:
     """positions (T+1, N, d) (positions[0] the start), goals (N, d), commands (T, N, m): step t is
     positions[t-1] -> positions[t] under commands[t-1]; collisions at the start count in step 1."""
     positions = np.asarray(positions, dtype=float)
@@ -45,6 +55,13 @@ def feed_trajectory(positions, goals, commands, limits, agent_radius, *, walls=N
     speed = np.linalg.norm(np.diff(positions, axis=0), axis=-1) / dt
     acc = EpisodeMetrics(n, config)
     for t in range(1, t1):
-        acc.update(collided_agent=col_a[t], collided_wall=col_w[t], input_violation=viol[t - 1], reached=reached[t],
-                   speed=speed[t - 1], min_agent_distance=nn[t], min_wall_distance=None if wd is None else wd[t])
+        acc.update(
+            collided_agent=col_a[t],
+            collided_wall=col_w[t],
+            input_violation=viol[t - 1],
+            reached=reached[t],
+            speed=speed[t - 1],
+            min_agent_distance=nn[t],
+            min_wall_distance=None if wd is None else wd[t],
+        )
     return acc.summary()

@@ -3,5 +3,12 @@
 from .icbf_wrapper import ICBFSafetyWrapper
 from .safety import REPORT_KEYS, FilterConfig, FilterModel, FilterWorld, SafetyFilter, project_halfspace_box
 
-__all__ = ["ICBFSafetyWrapper", "SafetyFilter", "FilterConfig", "REPORT_KEYS", "FilterModel", "FilterWorld",
-           "project_halfspace_box"]
+__all__ = [
+    "ICBFSafetyWrapper",
+    "SafetyFilter",
+    "FilterConfig",
+    "REPORT_KEYS",
+    "FilterModel",
+    "FilterWorld",
+    "project_halfspace_box",
+]

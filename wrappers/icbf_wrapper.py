@@ -52,21 +52,29 @@ class ICBFSafetyWrapper(BaseParallelWrapper):
 
     def __init__(self, env, config: FilterConfig | None = None, momentum_gradient=None, **kwargs):
         if isinstance(env, AECEnv):
-            raise TypeError("ICBFSafetyWrapper filters a ParallelEnv; got an AEC env: wrap "
-                            "maicbf_env.parallel_env(...) (not maicbf_env.env() / raw_env())")
+            raise TypeError(
+                "ICBFSafetyWrapper filters a ParallelEnv; got an AEC env: wrap "
+                "maicbf_env.parallel_env(...) (not maicbf_env.env() / raw_env())"
+            )
         base = getattr(env, "unwrapped", None)
         if not hasattr(base, "swarm") or not hasattr(base, "command_filter"):
-            raise TypeError("ICBFSafetyWrapper needs a maicbf_env ParallelEnv (env.unwrapped.swarm), "
-                            f"got {type(env).__name__}")
+            raise TypeError(
+                f"ICBFSafetyWrapper needs a maicbf_env ParallelEnv (env.unwrapped.swarm), got {type(env).__name__}"
+            )
         existing = base.command_filter
         if existing is not None:
             # a second filter would silently take over the command slot of the first
             owner = getattr(existing, "__self__", None)
-            name = (f"{type(owner).__name__}(mode={owner.filter_config.mode!r}) at {id(owner):#x}"
-                    if isinstance(owner, ICBFSafetyWrapper) else repr(existing))
-            raise ValueError(f"this env already has a safety filter in its command slot: {name}; a second "
-                             f"ICBFSafetyWrapper would replace it. Wrap a fresh env, or call detach() on the "
-                             f"existing wrapper first")
+            name = (
+                f"{type(owner).__name__}(mode={owner.filter_config.mode!r}) at {id(owner):#x}"
+                if isinstance(owner, ICBFSafetyWrapper)
+                else repr(existing)
+            )
+            raise ValueError(
+                f"this env already has a safety filter in its command slot: {name}; a second "
+                f"ICBFSafetyWrapper would replace it. Wrap a fresh env, or call detach() on the "
+                f"existing wrapper first"
+            )
         cfg = filter_options(config, kwargs, momentum_gradient)
         super().__init__(env)
         self.filter_config = cfg
@@ -75,8 +83,9 @@ class ICBFSafetyWrapper(BaseParallelWrapper):
         c = sw.config
         # built here (its world comes at reset): a sensing radius the claim cannot use, and every
         # other option the filter checks, is refused now, not at the first reset
-        self.safety_filter: SafetyFilter = SafetyFilter(sw.model, None, c.agent_radius, c.sensing_radius, cfg,
-                                                        reach_tolerance=c.reach_tolerance)
+        self.safety_filter: SafetyFilter = SafetyFilter(
+            sw.model, None, c.agent_radius, c.sensing_radius, cfg, reach_tolerance=c.reach_tolerance
+        )
         base.render_label = f"filtered ({cfg.mode})"  # frames say which run they show
         self._episode = None  # the swarm episode the filter is bound to
         self.last_filter_time = float("nan")
@@ -99,8 +108,10 @@ class ICBFSafetyWrapper(BaseParallelWrapper):
         if fn is not None and not callable(fn):
             raise TypeError("set_momentum_gradient needs a callable () -> (N, d) array, or None")
         if fn is None and self.filter_config.needs_momentum_gradient:
-            raise ValueError("FilterConfig.momentum='paper' needs its gradient hook: "
-                             "set_momentum_gradient(None) would leave it without one")
+            raise ValueError(
+                "FilterConfig.momentum='paper' needs its gradient hook: "
+                "set_momentum_gradient(None) would leave it without one"
+            )
         self._momentum_gradient = fn
         if self.safety_filter is not None:
             self.safety_filter.momentum.gradient = fn
@@ -199,10 +210,14 @@ def filter_options(config: FilterConfig | None, kwargs: dict, momentum_gradient,
         raise TypeError(f"config must be a FilterConfig, got {type(config).__name__}")
     cfg = config or FilterConfig(**kwargs)
     if momentum_gradient is not None and not callable(momentum_gradient):
-        raise TypeError(f"momentum_gradient must be a callable () -> ({rows}, d) array, or None, got "
-                        f"{type(momentum_gradient).__name__}")
+        raise TypeError(
+            f"momentum_gradient must be a callable () -> ({rows}, d) array, or None, got "
+            f"{type(momentum_gradient).__name__}"
+        )
     if cfg.needs_momentum_gradient and momentum_gradient is None:
-        raise ValueError("FilterConfig.momentum='paper' needs its gradient hook: pass "
-                         f"ICBFSafetyWrapper(env, momentum_gradient=fn) (fn() -> ({rows}, d) grad_x c, e.g. "
-                         "MAICBFPolicy.momentum_gradient), or use momentum='geometric'")
+        raise ValueError(
+            "FilterConfig.momentum='paper' needs its gradient hook: pass "
+            f"ICBFSafetyWrapper(env, momentum_gradient=fn) (fn() -> ({rows}, d) grad_x c, e.g. "
+            "MAICBFPolicy.momentum_gradient), or use momentum='geometric'"
+        )
     return cfg

@@ -31,11 +31,16 @@ class VectorICBFSafetyWrapper:
             raise TypeError(f"VectorICBFSafetyWrapper needs a maicbf_env vector_env, got {type(env).__name__}")
         if base.command_filter is not None:
             owner = getattr(base.command_filter, "wrapper", base.command_filter)
-            name = (f"{type(owner).__name__}(mode={owner.filter_config.mode!r}) at {id(owner):#x}"
-                    if isinstance(owner, VectorICBFSafetyWrapper) else repr(owner))
-            raise ValueError(f"this vector_env already has a safety filter in its command slot: {name}; a second "
-                             f"ICBFSafetyWrapper would replace it. Wrap a fresh env, or call detach() on the "
-                             f"existing wrapper first")
+            name = (
+                f"{type(owner).__name__}(mode={owner.filter_config.mode!r}) at {id(owner):#x}"
+                if isinstance(owner, VectorICBFSafetyWrapper)
+                else repr(owner)
+            )
+            raise ValueError(
+                f"this vector_env already has a safety filter in its command slot: {name}; a second "
+                f"ICBFSafetyWrapper would replace it. Wrap a fresh env, or call detach() on the "
+                f"existing wrapper first"
+            )
         cfg = filter_options(config, kwargs, momentum_gradient, rows="E N")
         self.env = env
         self._base = base
@@ -45,8 +50,9 @@ class VectorICBFSafetyWrapper:
         # tiles far enough apart that no sensing disc, wall query or backup plan reaches the next one
         reach = max(c.sensing_radius, c.wall_sensing_radius, sw.model.wall_reach(c.agent_radius), 1.5)
         self._pitch = c.area_size + 4.0 * reach + 1.0
-        self.safety_filter = SafetyFilter(sw.model, None, c.agent_radius, c.sensing_radius, self.filter_config,
-                                          reach_tolerance=c.reach_tolerance)
+        self.safety_filter = SafetyFilter(
+            sw.model, None, c.agent_radius, c.sensing_radius, self.filter_config, reach_tolerance=c.reach_tolerance
+        )
         self._tiles = None
         self._worlds = None
         self._scene_episode = None
@@ -85,8 +91,10 @@ class VectorICBFSafetyWrapper:
         if fn is not None and not callable(fn):
             raise TypeError("set_momentum_gradient needs a callable () -> (E N, d) array, or None")
         if fn is None and self.filter_config.needs_momentum_gradient:
-            raise ValueError("FilterConfig.momentum='paper' needs its gradient hook: "
-                             "set_momentum_gradient(None) would leave it without one")
+            raise ValueError(
+                "FilterConfig.momentum='paper' needs its gradient hook: "
+                "set_momentum_gradient(None) would leave it without one"
+            )
         self._momentum_gradient = fn
         self.safety_filter.momentum.gradient = fn
 
@@ -104,8 +112,9 @@ class VectorICBFSafetyWrapper:
             raise RuntimeError("call reset() before step()")
         f = self.safety_filter
         worlds = sw.world_list
-        new_scenes = np.ones(sw.num_envs, dtype=bool) if self._scene_episode is None else \
-            sw.scene_episode != self._scene_episode
+        new_scenes = (
+            np.ones(sw.num_envs, dtype=bool) if self._scene_episode is None else sw.scene_episode != self._scene_episode
+        )
         keep = None
         if self._scene_episode is not None and not new_scenes.all():
             keep = f.agent_state()

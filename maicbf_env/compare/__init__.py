@@ -28,19 +28,77 @@ backends call ``maicbf_env.compare.cell.run_cell`` when each cell runs (patch it
 from .cell import ID_COLS, METRIC_COLS, TIMING_COLS, run_cell
 from .cli import QUICK, build_parser, grid_from_args, main, probe_generalization
 from .figures import FIGURES, write_figures
-from .grid import (CHECKPOINT_WORLD, DEFAULT_AGENTS, DEFAULT_METHODS, DEFAULT_WORLDS, FILTER_MODES, LEARNED, METHODS,
-                   Cell, Grid, MethodSpec, parse_method)
+from .grid import (
+    CHECKPOINT_WORLD,
+    DEFAULT_AGENTS,
+    DEFAULT_METHODS,
+    DEFAULT_WORLDS,
+    FILTER_MODES,
+    LEARNED,
+    METHODS,
+    Cell,
+    Grid,
+    MethodSpec,
+    parse_method,
+)
 from .journal import append_line, read_journal
 from .page import load_run, results_page, write_report
 from .paper import PAPER, PAPER_GENERALIZATION, PAPER_NOTE, PAPER_TIME_BARS
-from .report import (HEADLINE, TABLE_METRICS, generalization_markdown, grid_of_rows, headline_markdown, headline_values,
-                     rows_from_csv, rows_to_csv, summary_markdown)
+from .report import (
+    HEADLINE,
+    TABLE_METRICS,
+    generalization_markdown,
+    grid_of_rows,
+    headline_markdown,
+    headline_values,
+    rows_from_csv,
+    rows_to_csv,
+    summary_markdown,
+)
 from .sweep import run_sweep, write_gif, write_outputs
 
-__all__ = ["METHODS", "DEFAULT_METHODS", "DEFAULT_WORLDS", "DEFAULT_AGENTS", "FILTER_MODES", "LEARNED",
-           "CHECKPOINT_WORLD", "MethodSpec", "Cell", "Grid", "parse_method", "run_cell", "ID_COLS", "METRIC_COLS",
-           "TIMING_COLS", "run_sweep", "read_journal", "append_line", "write_outputs", "write_gif", "rows_to_csv",
-           "summary_markdown", "generalization_markdown", "TABLE_METRICS", "PAPER", "PAPER_NOTE", "FIGURES",
-           "PAPER_GENERALIZATION", "PAPER_TIME_BARS", "HEADLINE", "headline_values", "headline_markdown",
-           "rows_from_csv", "grid_of_rows", "load_run", "results_page", "write_report",
-           "write_figures", "QUICK", "build_parser", "grid_from_args", "probe_generalization", "main"]
+__all__ = [
+    "METHODS",
+    "DEFAULT_METHODS",
+    "DEFAULT_WORLDS",
+    "DEFAULT_AGENTS",
+    "FILTER_MODES",
+    "LEARNED",
+    "CHECKPOINT_WORLD",
+    "MethodSpec",
+    "Cell",
+    "Grid",
+    "parse_method",
+    "run_cell",
+    "ID_COLS",
+    "METRIC_COLS",
+    "TIMING_COLS",
+    "run_sweep",
+    "read_journal",
+    "append_line",
+    "write_outputs",
+    "write_gif",
+    "rows_to_csv",
+    "summary_markdown",
+    "generalization_markdown",
+    "TABLE_METRICS",
+    "PAPER",
+    "PAPER_NOTE",
+    "FIGURES",
+    "PAPER_GENERALIZATION",
+    "PAPER_TIME_BARS",
+    "HEADLINE",
+    "headline_values",
+    "headline_markdown",
+    "rows_from_csv",
+    "grid_of_rows",
+    "load_run",
+    "results_page",
+    "write_report",
+    "write_figures",
+    "QUICK",
+    "build_parser",
+    "grid_from_args",
+    "probe_generalization",
+    "main",
+]

@@ -22,8 +22,13 @@ class Progress:
             from tqdm import tqdm
 
             # the bar counts estimated work (cells differ 100-fold in cost), so its ETA means something
-            self.bar = tqdm(total=sum(c.cost for c in cells), file=sys.stderr, dynamic_ncols=True, smoothing=0.05,
-                            bar_format="{desc} {percentage:3.0f}%|{bar}| [{elapsed}<{remaining}]{postfix}")
+            self.bar = tqdm(
+                total=sum(c.cost for c in cells),
+                file=sys.stderr,
+                dynamic_ncols=True,
+                smoothing=0.05,
+                bar_format="{desc} {percentage:3.0f}%|{bar}| [{elapsed}<{remaining}]{postfix}",
+            )
             self._desc()
 
     def _desc(self):
@@ -35,9 +40,14 @@ class Progress:
         if self.bar is not None:
             self.bar.update(cell.cost)
             self._desc()
-            tag = "ERROR" if row.get("status") == "error" else f"{row.get('collision_avoidance_pct', float('nan')):.0f}% safe"
-            self.bar.set_postfix_str(f"{cell.method} {cell.world} N={cell.n_agents} s{cell.seed} {cell.filter}: {tag}",
-                                     refresh=True)
+            tag = (
+                "ERROR"
+                if row.get("status") == "error"
+                else f"{row.get('collision_avoidance_pct', float('nan')):.0f}% safe"
+            )
+            self.bar.set_postfix_str(
+                f"{cell.method} {cell.world} N={cell.n_agents} s{cell.seed} {cell.filter}: {tag}", refresh=True
+            )
 
     def close(self):
         if self.bar is not None:
@@ -95,9 +105,13 @@ def _run_pool(jobs: list[list[Cell]], workers: int, on_done: Callable[[Cell, dic
     pool.shutdown(wait=True)
 
 
-
-def run_ray(cells: list[Cell], workers: int, address: str | None, runtime_env: dict | None,
-             on_done: Callable[[Cell, dict], None]) -> None:
+def run_ray(
+    cells: list[Cell],
+    workers: int,
+    address: str | None,
+    runtime_env: dict | None,
+    on_done: Callable[[Cell, dict], None],
+) -> None:
     try:
         import ray
     except ImportError:

@@ -16,15 +16,41 @@ from .grid import CHECKPOINT_WORLD, Cell
 
 # --------------------------------------------------------------------------- one cell
 ID_COLS = ["method", "world", "n_agents", "seed", "filter", "safety", "episode_steps", "status", "error"]
-METRIC_COLS = ["collision_avoidance_pct", "deadlocks", "input_violations", "reach_rate", "success_rate",
-               "mpc_icbf_triggers", "controller_ms_per_step", "controller_ms_per_agent",
-               "policy_ms_per_step", "filter_ms_per_step", "step_ms_p95", "step_ms_max",
-               "n_collided", "n_collided_agent", "n_collided_wall", "ever_deadlocked", "n_reached",
-               "min_agent_distance", "min_wall_distance", "steps"]
+METRIC_COLS = [
+    "collision_avoidance_pct",
+    "deadlocks",
+    "input_violations",
+    "reach_rate",
+    "success_rate",
+    "mpc_icbf_triggers",
+    "controller_ms_per_step",
+    "controller_ms_per_agent",
+    "policy_ms_per_step",
+    "filter_ms_per_step",
+    "step_ms_p95",
+    "step_ms_max",
+    "n_collided",
+    "n_collided_agent",
+    "n_collided_wall",
+    "ever_deadlocked",
+    "n_reached",
+    "min_agent_distance",
+    "min_wall_distance",
+    "steps",
+]
 # columns that are wall-clock measurements: everything else is deterministic per cell
-TIMING_COLS = {"controller_ms_per_step", "controller_ms_per_agent", "controller_us_per_agent",
-               "controller_ms_per_agent_step", "policy_ms_per_step", "filter_ms_per_step", "step_ms_p95",
-               "step_ms_max", "wall_s", "cell_wall_s"}
+TIMING_COLS = {
+    "controller_ms_per_step",
+    "controller_ms_per_agent",
+    "controller_us_per_agent",
+    "controller_ms_per_agent_step",
+    "policy_ms_per_step",
+    "filter_ms_per_step",
+    "step_ms_p95",
+    "step_ms_max",
+    "wall_s",
+    "cell_wall_s",
+}
 
 
 class _TimedPolicy:
@@ -84,10 +110,17 @@ def run_cell(cell: Cell | dict, frame_every: int = 0) -> dict:
         cell = Cell.from_dict(cell)
     t_start = time.perf_counter()
     safety = cell.filter_mode if cell.filter == "on" else "off"
-    row: dict[str, Any] = dict(method=cell.method, world=cell.world, n_agents=cell.n_agents, seed=cell.seed,
-                               filter=cell.filter, safety=safety,
-                               episode_steps=cell.steps if cell.steps is not None else "default",
-                               status="ok", error="")
+    row: dict[str, Any] = dict(
+        method=cell.method,
+        world=cell.world,
+        n_agents=cell.n_agents,
+        seed=cell.seed,
+        filter=cell.filter,
+        safety=safety,
+        episode_steps=cell.steps if cell.steps is not None else "default",
+        status="ok",
+        error="",
+    )
     kwargs = dict(cell.policy_kwargs)
     if cell.learned:
         kwargs.setdefault("world", CHECKPOINT_WORLD.get(cell.world, cell.world))
@@ -105,11 +138,12 @@ def run_cell(cell: Cell | dict, frame_every: int = 0) -> dict:
         _single_thread()  # a learned method may have just imported torch
         filter_s: list[float] = []
         on_step = (lambda t, res: filter_s.append(env.last_filter_time)) if safety != "off" else None
-        res = rollout(env, policy, seed=cell.seed, on_step=on_step, frame_every=frame_every,
-                      until_arrived=cell.until_arrived)
-        step_ms = 1e3 * np.asarray(policy.times[:res.steps], dtype=float)
+        res = rollout(
+            env, policy, seed=cell.seed, on_step=on_step, frame_every=frame_every, until_arrived=cell.until_arrived
+        )
+        step_ms = 1e3 * np.asarray(policy.times[: res.steps], dtype=float)
         if filter_s:
-            step_ms = step_ms + 1e3 * np.asarray(filter_s[:res.steps], dtype=float)
+            step_ms = step_ms + 1e3 * np.asarray(filter_s[: res.steps], dtype=float)
         out = res.row()
         out["policy_name"] = out.pop("policy")
         out.pop("safety", None)
@@ -136,11 +170,20 @@ def run_cell(cell: Cell | dict, frame_every: int = 0) -> dict:
     return record
 
 
-
 def batch_key(cell: Cell) -> tuple:
     """Cells with the same key (all but the seed) can run as the scenes of one vector_env."""
-    return (cell.method, cell.world, cell.n_agents, cell.filter, cell.filter_mode, cell.steps, cell.policy,
-            cell.policy_kwargs, cell.learned, cell.until_arrived)
+    return (
+        cell.method,
+        cell.world,
+        cell.n_agents,
+        cell.filter,
+        cell.filter_mode,
+        cell.steps,
+        cell.policy,
+        cell.policy_kwargs,
+        cell.learned,
+        cell.until_arrived,
+    )
 
 
 def group_cells(cells: list[Cell], max_agents: int) -> list[list[Cell]]:
@@ -203,14 +246,21 @@ def run_cells(cells: list[Cell | dict]) -> list[dict]:
     E = len(cells)
     step_ms = 1e3 * np.asarray(policy.times, dtype=float) / E  # the batch's steps, each scene's share
     if filter_s:
-        step_ms = step_ms + 1e3 * np.asarray(filter_s[:len(step_ms)], dtype=float) / E
+        step_ms = step_ms + 1e3 * np.asarray(filter_s[: len(step_ms)], dtype=float) / E
     wall = (time.perf_counter() - t_start) / E
     records = []
     for cell, res in zip(cells, results):
-        row: dict[str, Any] = dict(method=cell.method, world=cell.world, n_agents=cell.n_agents, seed=cell.seed,
-                                   filter=cell.filter, safety=safety,
-                                   episode_steps=cell.steps if cell.steps is not None else "default",
-                                   status="ok", error="")
+        row: dict[str, Any] = dict(
+            method=cell.method,
+            world=cell.world,
+            n_agents=cell.n_agents,
+            seed=cell.seed,
+            filter=cell.filter,
+            safety=safety,
+            episode_steps=cell.steps if cell.steps is not None else "default",
+            status="ok",
+            error="",
+        )
         if kwargs:
             row["policy_kwargs"] = json.dumps(kwargs, sort_keys=True)
         out = res.row()
@@ -225,14 +275,22 @@ def run_cells(cells: list[Cell | dict]) -> list[dict]:
         if cell.learned:
             row["checkpoint_world"] = ckpt_world
         row["cell_wall_s"] = wall
-        records.append({"key": cell.key, "cell": cell.as_dict(), "row": row,
-                        "step_ms": [round(float(v), 4) for v in step_ms]})
+        records.append(
+            {"key": cell.key, "cell": cell.as_dict(), "row": row, "step_ms": [round(float(v), 4) for v in step_ms]}
+        )
     return records
 
 
 def crash_record(cell: Cell, err: BaseException) -> dict:
-    row = dict(method=cell.method, world=cell.world, n_agents=cell.n_agents, seed=cell.seed, filter=cell.filter,
-               safety=cell.filter_mode if cell.filter == "on" else "off",
-               episode_steps=cell.steps if cell.steps is not None else "default", status="error",
-               error=f"worker failed: {type(err).__name__}: {err}".replace("\n", " ")[:500])
+    row = dict(
+        method=cell.method,
+        world=cell.world,
+        n_agents=cell.n_agents,
+        seed=cell.seed,
+        filter=cell.filter,
+        safety=cell.filter_mode if cell.filter == "on" else "off",
+        episode_steps=cell.steps if cell.steps is not None else "default",
+        status="error",
+        error=f"worker failed: {type(err).__name__}: {err}".replace("\n", " ")[:500],
+    )
     return {"key": cell.key, "cell": cell.as_dict(), "row": row, "step_ms": None}

@@ -64,7 +64,9 @@ def _world_list(text: str) -> tuple:
     out = tuple(dict.fromkeys(_split_top(text)))
     bad = [w for w in out if w not in DEFAULT_WORLDS]
     if bad or not out:
-        raise argparse.ArgumentTypeError(f"unknown world {', '.join(bad) or repr(text)}; choose from {','.join(DEFAULT_WORLDS)}")
+        raise argparse.ArgumentTypeError(
+            f"unknown world {', '.join(bad) or repr(text)}; choose from {','.join(DEFAULT_WORLDS)}"
+        )
     return out
 
 
@@ -78,7 +80,9 @@ def _filter_list(text: str) -> tuple:
 def _gif_cell(text: str) -> tuple:
     parts = text.split("/")
     if len(parts) != 5:
-        raise argparse.ArgumentTypeError(f"--gif takes METHOD/WORLD/N/SEED/on|off (e.g. nominal/maze/64/0/on), got {text!r}")
+        raise argparse.ArgumentTypeError(
+            f"--gif takes METHOD/WORLD/N/SEED/on|off (e.g. nominal/maze/64/0/on), got {text!r}"
+        )
     method, world, n, seed, f = parts
     if world not in DEFAULT_WORLDS:
         raise argparse.ArgumentTypeError(f"--gif: unknown world {world!r}; choose from {','.join(DEFAULT_WORLDS)}")
@@ -117,57 +121,117 @@ def build_parser(prog: str = "compare_baselines.py") -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog=prog,
         description="Every method x world x agent count x seed x safety filter on/off, from the shipped "
-                    "checkpoints; tidy CSV/JSON, the paper's figures, a Markdown summary. Resumable.")
-    p.add_argument("--methods", type=_split_top, default=None,
-                   help=f"comma list (default: {','.join(DEFAULT_METHODS)}); NAME[key=value,...] passes options "
-                        "(ma-icbf[m=4]; safety=nn+mpc, paper or paper+backstop picks the filter mode); a registered name or package.module:factory")
+        "checkpoints; tidy CSV/JSON, the paper's figures, a Markdown summary. Resumable.",
+    )
+    p.add_argument(
+        "--methods",
+        type=_split_top,
+        default=None,
+        help=f"comma list (default: {','.join(DEFAULT_METHODS)}); NAME[key=value,...] passes options "
+        "(ma-icbf[m=4]; safety=nn+mpc, paper or paper+backstop picks the filter mode); a registered name or package.module:factory",
+    )
     p.add_argument("--worlds", type=_world_list, default=None, help=f"comma list (default: {','.join(DEFAULT_WORLDS)})")
-    p.add_argument("--agents", type=_agent_list, default=None, help="agent counts: 4,16,64 or 4..1024 (powers of two; default 4..1024)")
+    p.add_argument(
+        "--agents",
+        type=_agent_list,
+        default=None,
+        help="agent counts: 4,16,64 or 4..1024 (powers of two; default 4..1024)",
+    )
     p.add_argument("--seeds", type=positive_int, default=None, help="number of seeds per cell (default 5)")
     p.add_argument("--first-seed", type=non_negative_int, default=0, help="seeds are first-seed .. first-seed+seeds-1")
     p.add_argument("--filter", type=_filter_list, default=None, help="on, off or on,off (default on,off)")
-    p.add_argument("--episode-steps", type=positive_int, default=None,
-                   help="steps per episode (default: the env's max_steps, 4 x side / (v_max dt))")
-    p.add_argument("--quick", action="store_true",
-                   help=f"a small grid (~5 min on 2 cores): every method and world, N={','.join(map(str, QUICK['agents']))}, "
-                        f"{QUICK['seeds']} seeds, {QUICK['steps']} steps, filter on,off, 2 workers; options given override it")
-    p.add_argument("--protocol", choices=["paper"], default=None,
-                   help="the paper's protocol: every method x world x N=4..1024 x 5 seeds x filter on,off at the "
-                        f"default episode length, cells ending once all agents arrived, into {PROTOCOL_OUT} "
-                        "(resumable: run it again to continue); options given override it")
-    p.add_argument("--until-arrived", action="store_true",
-                   help="end each cell at the first step on which every agent is at its goal")
-    p.add_argument("--out", type=Path, default=None, help="output folder (resumes from its cells.jsonl; default "
-                                                          "compare_out, or the protocol's folder)")
+    p.add_argument(
+        "--episode-steps",
+        type=positive_int,
+        default=None,
+        help="steps per episode (default: the env's max_steps, 4 x side / (v_max dt))",
+    )
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help=f"a small grid (~5 min on 2 cores): every method and world, N={','.join(map(str, QUICK['agents']))}, "
+        f"{QUICK['seeds']} seeds, {QUICK['steps']} steps, filter on,off, 2 workers; options given override it",
+    )
+    p.add_argument(
+        "--protocol",
+        choices=["paper"],
+        default=None,
+        help="the paper's protocol: every method x world x N=4..1024 x 5 seeds x filter on,off at the "
+        f"default episode length, cells ending once all agents arrived, into {PROTOCOL_OUT} "
+        "(resumable: run it again to continue); options given override it",
+    )
+    p.add_argument(
+        "--until-arrived",
+        action="store_true",
+        help="end each cell at the first step on which every agent is at its goal",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="output folder (resumes from its cells.jsonl; default compare_out, or the protocol's folder)",
+    )
     p.add_argument("--workers", type=positive_int, default=None, help="parallel cells (default 1; --quick: 2)")
     p.add_argument("--backend", choices=["local", "ray"], default="local", help="local processes or Ray tasks")
-    p.add_argument("--address", default=None,
-                   help="Ray cluster: 'auto' (the cluster of this node) or ray://HOST:10001; default: a local Ray instance")
-    p.add_argument("--ray-runtime-env", type=_runtime_env, default=None,
-                   help='Ray runtime_env JSON for the workers, e.g. \'{"pip": ["maicbf_env[learn] @ file:///shared/x.whl"]}\'')
-    p.add_argument("--register", type=_register_pair, action="append", default=[],
-                   help="NAME=package.module:factory: a method by name (repeatable)")
-    p.add_argument("--gif", type=_gif_cell, default=None, help="also write a GIF of one cell: METHOD/WORLD/N/SEED/on|off")
-    p.add_argument("--generalization", default="auto",
-                   help="ma-icbf trained-with-m checkpoints for the generalization table (maze, filter on, N >= 256): "
-                        "auto (4,8,16 where they load), off, or a list such as 4,8,16")
+    p.add_argument(
+        "--address",
+        default=None,
+        help="Ray cluster: 'auto' (the cluster of this node) or ray://HOST:10001; default: a local Ray instance",
+    )
+    p.add_argument(
+        "--ray-runtime-env",
+        type=_runtime_env,
+        default=None,
+        help='Ray runtime_env JSON for the workers, e.g. \'{"pip": ["maicbf_env[learn] @ file:///shared/x.whl"]}\'',
+    )
+    p.add_argument(
+        "--register",
+        type=_register_pair,
+        action="append",
+        default=[],
+        help="NAME=package.module:factory: a method by name (repeatable)",
+    )
+    p.add_argument(
+        "--gif", type=_gif_cell, default=None, help="also write a GIF of one cell: METHOD/WORLD/N/SEED/on|off"
+    )
+    p.add_argument(
+        "--generalization",
+        default="auto",
+        help="ma-icbf trained-with-m checkpoints for the generalization table (maze, filter on, N >= 256): "
+        "auto (4,8,16 where they load), off, or a list such as 4,8,16",
+    )
     p.add_argument("--keep-errors", action="store_true", help="do not retry cells that failed in an earlier run")
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--batch-agents", type=non_negative_int, default=32,
-                   help="cells of at most this many agents that differ only in their seed run as the scenes of one "
-                        "vector_env batch (local backend; 0: every cell alone; default 32)")
+    p.add_argument(
+        "--batch-agents",
+        type=non_negative_int,
+        default=32,
+        help="cells of at most this many agents that differ only in their seed run as the scenes of one "
+        "vector_env batch (local backend; 0: every cell alone; default 32)",
+    )
     p.add_argument("--dry-run", action="store_true", help="list the cells and exit")
-    p.add_argument("--report", action="store_true",
-                   help="run no cell: rewrite --out's results.csv/.json, summary.md and figures from its journal "
-                        "(or its results.csv alone), and the results page / README block if asked for "
-                        f"(--protocol paper --report: {PROTOCOL_OUT} -> {PROTOCOL_PAGE})")
-    p.add_argument("--results-page", type=Path, default=None,
-                   help="also write the results page (Markdown: provenance, headline table, figures, every table) "
-                        f"here; default with --protocol paper: {PROTOCOL_PAGE} when that folder exists")
-    p.add_argument("--readme", type=Path, default=None,
-                   help="also rewrite the results block of this README (between its results-block markers); "
-                        "default with --protocol paper: README.md when it has the markers")
+    p.add_argument(
+        "--report",
+        action="store_true",
+        help="run no cell: rewrite --out's results.csv/.json, summary.md and figures from its journal "
+        "(or its results.csv alone), and the results page / README block if asked for "
+        f"(--protocol paper --report: {PROTOCOL_OUT} -> {PROTOCOL_PAGE})",
+    )
+    p.add_argument(
+        "--results-page",
+        type=Path,
+        default=None,
+        help="also write the results page (Markdown: provenance, headline table, figures, every table) "
+        f"here; default with --protocol paper: {PROTOCOL_PAGE} when that folder exists",
+    )
+    p.add_argument(
+        "--readme",
+        type=Path,
+        default=None,
+        help="also rewrite the results block of this README (between its results-block markers); "
+        "default with --protocol paper: README.md when it has the markers",
+    )
     return p
 
 
@@ -181,10 +245,16 @@ def grid_from_args(args) -> Grid:
     protocol = getattr(args, "protocol", None) == "paper"
     if quick and protocol:
         raise ValueError("--quick and --protocol paper are two different grids: pick one")
-    grid = Grid(methods=methods, worlds=tuple(worlds), agents=tuple(agents),
-                seeds=tuple(range(args.first_seed, args.first_seed + n_seeds)), filters=tuple(args.filter or ("on", "off")),
-                steps=steps, registered=dict(args.register),
-                until_arrived=bool(getattr(args, "until_arrived", False) or protocol))
+    grid = Grid(
+        methods=methods,
+        worlds=tuple(worlds),
+        agents=tuple(agents),
+        seeds=tuple(range(args.first_seed, args.first_seed + n_seeds)),
+        filters=tuple(args.filter or ("on", "off")),
+        steps=steps,
+        registered=dict(args.register),
+        until_arrived=bool(getattr(args, "until_arrived", False) or protocol),
+    )
     gen = args.generalization
     wanted = "ma-icbf" in methods and "maze" in grid.worlds and "on" in grid.filters and max(grid.agents) >= 256
     if gen == "off" or not wanted:
@@ -252,20 +322,43 @@ def main(argv: list[str] | None = None, prog: str = "compare_baselines.py") -> i
         return 0
     launcher = "maicbf compare" if prog == "maicbf compare" else "python examples/compare_baselines.py"
     command = launcher + " " + " ".join(sys.argv[1:] if argv is None else argv)
-    rows = run_sweep(grid, args.out, backend=args.backend, workers=workers, address=args.address,
-                     runtime_env=args.ray_runtime_env, progress=not args.no_progress,
-                     retry_errors=not args.keep_errors, command=command.strip(), figures=not args.no_figures,
-                     batch_agents=args.batch_agents if args.backend == "local" else 0)
+    rows = run_sweep(
+        grid,
+        args.out,
+        backend=args.backend,
+        workers=workers,
+        address=args.address,
+        runtime_env=args.ray_runtime_env,
+        progress=not args.no_progress,
+        retry_errors=not args.keep_errors,
+        command=command.strip(),
+        figures=not args.no_figures,
+        batch_agents=args.batch_agents if args.backend == "local" else 0,
+    )
     if args.gif:
         method, world, n, seed, f = args.gif
         spec = parse_method(method, grid.registered)
-        write_gif(args.out, Cell(spec.label, world, n, seed, f, grid.steps, spec.policy, spec.filter_mode,
-                                 tuple(sorted(spec.kwargs.items())), spec.learned))
+        write_gif(
+            args.out,
+            Cell(
+                spec.label,
+                world,
+                n,
+                seed,
+                f,
+                grid.steps,
+                spec.policy,
+                spec.filter_mode,
+                tuple(sorted(spec.kwargs.items())),
+                spec.learned,
+            ),
+        )
     if args.results_page or args.readme:
         from .page import write_report
 
-        write_report(args.out, page=args.results_page, readme=args.readme, figures=False,
-                     command=_report_command(args, prog))
+        write_report(
+            args.out, page=args.results_page, readme=args.readme, figures=False, command=_report_command(args, prog)
+        )
     n_err = sum(r.get("status") != "ok" for r in rows)
     return 0 if rows and n_err < len(rows) else 1
 
@@ -303,8 +396,13 @@ def _report(args, parser, prog: str) -> int:
     if args.dry_run:
         parser.error("--report runs no cell: --dry-run has nothing to list")
     try:
-        write_report(args.out, page=args.results_page, readme=args.readme, figures=not args.no_figures,
-                     command=_report_command(args, prog))
+        write_report(
+            args.out,
+            page=args.results_page,
+            readme=args.readme,
+            figures=not args.no_figures,
+            command=_report_command(args, prog),
+        )
     except FileNotFoundError as err:
         what = "maicbf compare --protocol paper" if args.protocol == "paper" else "the sweep"
         parser.error(f"--report: {err} ({what} writes it)")

@@ -73,8 +73,14 @@ def write_figures(out: Path, rows: list[dict], grid: Grid) -> list[Path]:
                 mean = np.array([np.nanmean(v) if np.isfinite(v).any() else np.nan for v in vals])
                 lo = np.array([np.nanmin(v) if np.isfinite(v).any() else np.nan for v in vals])
                 hi = np.array([np.nanmax(v) if np.isfinite(v).any() else np.nan for v in vals])
-                style = dict(color=colours[m], marker=markers[m], ms=5, ls="-" if f == "on" else "--", lw=1.5,
-                             mfc=colours[m] if f == "on" else "none")
+                style = dict(
+                    color=colours[m],
+                    marker=markers[m],
+                    ms=5,
+                    ls="-" if f == "on" else "--",
+                    lw=1.5,
+                    mfc=colours[m] if f == "on" else "none",
+                )
                 xs = np.asarray(ns, dtype=float) * shift[(m, f)]
                 ax.plot(xs, mean, label=f"{m} ({'filter ' + s if f == 'on' else 'no filter'})", **style)
                 ax.fill_between(xs, lo, hi, color=colours[m], alpha=0.12, lw=0)
@@ -82,8 +88,17 @@ def write_figures(out: Path, rows: list[dict], grid: Grid) -> list[Path]:
             for m, by_n in PAPER.get((world, metric), {}).items():  # the paper's numbers, within our range of N
                 pn = sorted(n for n in by_n if min(ours) <= n <= max(ours))
                 if m in colours and pn:
-                    ax.plot(np.asarray(pn, dtype=float) * shift[(m, "on")], [by_n[n] for n in pn], color=colours[m],
-                            marker="x", ms=4, ls=":", lw=1.0, alpha=0.8, label=f"paper: {m}")
+                    ax.plot(
+                        np.asarray(pn, dtype=float) * shift[(m, "on")],
+                        [by_n[n] for n in pn],
+                        color=colours[m],
+                        marker="x",
+                        ms=4,
+                        ls=":",
+                        lw=1.0,
+                        alpha=0.8,
+                        label=f"paper: {m}",
+                    )
             ax.set_xscale("log", base=2)
             ax.set_xticks(sorted({n for k, v in groups.items() if k[0] == world for n in v}))
             ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
@@ -108,9 +123,12 @@ def write_figures(out: Path, rows: list[dict], grid: Grid) -> list[Path]:
         handles, labels = list(legend.values()), list(legend)
         fig.legend(handles, labels, loc="lower center", ncol=min(4, max(1, len(labels))), fontsize=8, frameon=False)
         paper = any(m in colours for w in worlds for m in PAPER.get((w, metric), {}))
-        fig.suptitle(f"{label} vs N (mean over {n_seeds} seed{'s' if n_seeds != 1 else ''}; band: range; "
-                     f"methods offset in N)" + ("\ndotted: the paper's reported numbers (its empty world, its maze "
-                                                "= our paper_maze)" if paper else ""), fontsize=9)
+        fig.suptitle(
+            f"{label} vs N (mean over {n_seeds} seed{'s' if n_seeds != 1 else ''}; band: range; "
+            f"methods offset in N)"
+            + ("\ndotted: the paper's reported numbers (its empty world, its maze = our paper_maze)" if paper else ""),
+            fontsize=9,
+        )
         legend_rows = -(-len(labels) // min(4, max(1, len(labels))))  # the legend's rows, below the panels
         legend_h = 0.2 + 0.17 * legend_rows  # inches
         fig.set_size_inches(fig.get_size_inches()[0], 3.4 + legend_h)
@@ -144,7 +162,9 @@ def _time_histogram(out: Path, rows: list[dict], plt, matplotlib):
         if not (a and b):  # the same policy under both filter modes (e.g. nominal and nominal[safety=nn+mpc])
             by_policy: dict = {}
             for r in rs:
-                by_policy.setdefault((r.get("policy_name"), r.get("policy_kwargs", "")), {}).setdefault(r["safety"], []).append(r)
+                by_policy.setdefault((r.get("policy_name"), r.get("policy_kwargs", "")), {}).setdefault(
+                    r["safety"], []
+                ).append(r)
             for modes in by_policy.values():
                 if "mpc-icbf" in modes and "nn+mpc" in modes:
                     a, b = modes["mpc-icbf"], modes["nn+mpc"]
@@ -173,17 +193,24 @@ def _time_histogram(out: Path, rows: list[dict], plt, matplotlib):
         allv = allv[allv > 0]
         bins = np.logspace(np.log10(allv.min()), np.log10(allv.max() * 1.0001), 40) if len(allv) else 40
         for r0, v, colour in series:
-            ax.hist(v, bins=bins, alpha=0.6, color=colour,
-                    label=f"{r0['method']} ({r0['safety']}): median {np.median(v):.3g} ms, {len(v)} steps")
+            ax.hist(
+                v,
+                bins=bins,
+                alpha=0.6,
+                color=colour,
+                label=f"{r0['method']} ({r0['safety']}): median {np.median(v):.3g} ms, {len(v)} steps",
+            )
         ax.set_xscale("log")
         if len(allv) and allv.max() > 10 * allv.min():  # more than a decade: label the decades only
             ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_xlabel("controller time per agent per step (ms)")
         ax.set_ylabel("steps")
         bars = PAPER_TIME_BARS.get(n)
-        ax.set_title(f"{world}, N={n}" + ("" if bars is None else
-                                          f" (paper, its maze: MA-ICBF {bars[0]:g}, NN+MPC {bars[1]:g} ms/agent)"),
-                     fontsize=9)
+        ax.set_title(
+            f"{world}, N={n}"
+            + ("" if bars is None else f" (paper, its maze: MA-ICBF {bars[0]:g}, NN+MPC {bars[1]:g} ms/agent)"),
+            fontsize=9,
+        )
         ax.legend(fontsize=7)
     fig.suptitle("MPC-ICBF vs NN+MPC filter: controller time per step", fontsize=10)
     fig.tight_layout()

@@ -118,8 +118,9 @@ def parse_method(label: str, registered: dict[str, str] | None = None) -> Method
         base = METHODS[name]
         if base.off_duplicate_of:
             dup = with_rest(base.off_duplicate_of)
-        spec = MethodSpec(label.strip(), base.policy, mode or base.filter_mode, {**base.kwargs, **kwargs},
-                          base.learned, dup)
+        spec = MethodSpec(
+            label.strip(), base.policy, mode or base.filter_mode, {**base.kwargs, **kwargs}, base.learned, dup
+        )
     elif name in registered:
         spec = MethodSpec(label.strip(), registered[name], mode or "mpc-icbf", kwargs, off_duplicate_of=dup)
     elif name in available():
@@ -129,8 +130,10 @@ def parse_method(label: str, registered: dict[str, str] | None = None) -> Method
         spec = MethodSpec(label.strip(), name, mode or "mpc-icbf", kwargs, off_duplicate_of=dup)
     else:
         known = sorted(set(METHODS) | set(available()) | set(registered))
-        raise ValueError(f"unknown method {name!r}; known: {', '.join(known)} "
-                         f"(or a 'package.module:factory' import path, or register one with --register NAME=PATH)")
+        raise ValueError(
+            f"unknown method {name!r}; known: {', '.join(known)} "
+            f"(or a 'package.module:factory' import path, or register one with --register NAME=PATH)"
+        )
     return spec
 
 
@@ -214,9 +217,12 @@ class Grid:
         labels = set(self.methods)
         for s in self.specs():
             if s.off_duplicate_of and "off" in self.filters:
-                out.append(f"`{s.label}` with the filter off is the bare `{s.off_duplicate_of}` controller: its "
-                           f"filter-off cells are `{s.off_duplicate_of}`'s"
-                           + ("" if s.off_duplicate_of in labels else " (not in this grid)") + " and are not run twice.")
+                out.append(
+                    f"`{s.label}` with the filter off is the bare `{s.off_duplicate_of}` controller: its "
+                    f"filter-off cells are `{s.off_duplicate_of}`'s"
+                    + ("" if s.off_duplicate_of in labels else " (not in this grid)")
+                    + " and are not run twice."
+                )
         return out
 
     def cells(self) -> list[Cell]:
@@ -229,17 +235,46 @@ class Grid:
                         for f in self.filters:
                             if f == "off" and spec.off_duplicate_of:
                                 continue
-                            out.append(Cell(spec.label, world, int(n), int(seed), f, self.steps, spec.policy,
-                                            spec.filter_mode, kw, spec.learned, self.until_arrived))
+                            out.append(
+                                Cell(
+                                    spec.label,
+                                    world,
+                                    int(n),
+                                    int(seed),
+                                    f,
+                                    self.steps,
+                                    spec.policy,
+                                    spec.filter_mode,
+                                    kw,
+                                    spec.learned,
+                                    self.until_arrived,
+                                )
+                            )
         if self.generalization and "maze" in self.worlds and "on" in self.filters:
             for m in self.generalization:
                 for mode in GENERALIZATION_MODES:
-                    spec = parse_method(f"ma-icbf[m={int(m)}]" if mode == "mpc-icbf" else f"ma-icbf[m={int(m)},safety={mode}]")
+                    spec = parse_method(
+                        f"ma-icbf[m={int(m)}]" if mode == "mpc-icbf" else f"ma-icbf[m={int(m)},safety={mode}]"
+                    )
                     kw = tuple(sorted(spec.kwargs.items()))
                     for n in self.agents:
                         if n >= 256:
-                            out.extend(Cell(spec.label, "maze", int(n), int(seed), "on", self.steps, spec.policy,
-                                            spec.filter_mode, kw, True, self.until_arrived) for seed in self.seeds)
+                            out.extend(
+                                Cell(
+                                    spec.label,
+                                    "maze",
+                                    int(n),
+                                    int(seed),
+                                    "on",
+                                    self.steps,
+                                    spec.policy,
+                                    spec.filter_mode,
+                                    kw,
+                                    True,
+                                    self.until_arrived,
+                                )
+                                for seed in self.seeds
+                            )
         out = list({c.key: c for c in out}.values())  # a generalization cell may also be in --methods
         order = {m: i for i, m in enumerate(self.methods)}
         out.sort(key=lambda c: (c.n_agents, c.world, order.get(c.method, 0), c.filter, c.seed))

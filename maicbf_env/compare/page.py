@@ -55,9 +55,15 @@ def load_run(out: Path) -> tuple[list[dict], Grid, dict]:
 
 def is_protocol(grid: Grid) -> bool:
     """Whether the grid is the paper's protocol (``--protocol paper``, its options not overridden)."""
-    return (tuple(grid.methods) == DEFAULT_METHODS and tuple(grid.worlds) == DEFAULT_WORLDS
-            and tuple(grid.agents) == DEFAULT_AGENTS and len(grid.seeds) == 5 and set(grid.filters) == {"on", "off"}
-            and grid.steps is None and bool(grid.until_arrived))
+    return (
+        tuple(grid.methods) == DEFAULT_METHODS
+        and tuple(grid.worlds) == DEFAULT_WORLDS
+        and tuple(grid.agents) == DEFAULT_AGENTS
+        and len(grid.seeds) == 5
+        and set(grid.filters) == {"on", "off"}
+        and grid.steps is None
+        and bool(grid.until_arrived)
+    )
 
 
 def _runs(config: dict) -> list[dict]:
@@ -91,20 +97,27 @@ def _provenance(rows: list[dict], grid: Grid, config: dict) -> list[str]:
             compute += f" ({len(runs) - timed} more without a recorded time)"
     compute += f"; {cells_s:.0f} s summed over the cells (each cell's set-up and episode)"
     steps = "the env's default" if grid.steps is None else str(grid.steps)
-    out = ["| | |", "|---|---|",
-           "| sweep command | " + ("; ".join(f"`{c}`" for c in commands) or "not recorded") + " |",
-           "| code commit | " + (", ".join(f"`{c}`" for c in commits) if runs else "not recorded") + " |",
-           f"| compute time | {compute} |",
-           f"| cells | {len(rows)} of the grid's {n_grid} finished, {ok} ok |",
-           f"| grid | {len(grid.methods)} methods x {', '.join(grid.worlds)} x N = {', '.join(map(str, grid.agents))} "
-           f"x {len(grid.seeds)} seeds x filter {', '.join(grid.filters)}; episode steps: {steps}"
-           + ("; each cell ends once every agent has arrived" if grid.until_arrived else "") + " |"]
+    out = [
+        "| | |",
+        "|---|---|",
+        "| sweep command | " + ("; ".join(f"`{c}`" for c in commands) or "not recorded") + " |",
+        "| code commit | " + (", ".join(f"`{c}`" for c in commits) if runs else "not recorded") + " |",
+        f"| compute time | {compute} |",
+        f"| cells | {len(rows)} of the grid's {n_grid} finished, {ok} ok |",
+        f"| grid | {len(grid.methods)} methods x {', '.join(grid.worlds)} x N = {', '.join(map(str, grid.agents))} "
+        f"x {len(grid.seeds)} seeds x filter {', '.join(grid.filters)}; episode steps: {steps}"
+        + ("; each cell ends once every agent has arrived" if grid.until_arrived else "")
+        + " |",
+    ]
     if started:
         out.append(f"| run | {started[0]}" + (f" to {started[-1]}" if len(started) > 1 else "") + " (starts) |")
     if versions:
-        out.append(f"| machine | {versions.get('platform', '?')}, {versions.get('cpus', '?')} CPUs, "
-                   f"Python {versions.get('python', '?')}, numpy {versions.get('numpy', '?')}"
-                   + (f", torch {versions['torch']}" if versions.get("torch") else "") + " |")
+        out.append(
+            f"| machine | {versions.get('platform', '?')}, {versions.get('cpus', '?')} CPUs, "
+            f"Python {versions.get('python', '?')}, numpy {versions.get('numpy', '?')}"
+            + (f", torch {versions['torch']}" if versions.get("torch") else "")
+            + " |"
+        )
     return out
 
 
@@ -115,32 +128,44 @@ def _rel(path: Path, start: Path) -> str:
 def _protocol_note(grid: Grid) -> list[str]:
     if is_protocol(grid):
         return []
-    return ["This run is not the paper's protocol (its grid is smaller). The paper's evaluation is "
-            "`maicbf compare --protocol paper` (every method x world x N = 4 ... 1,024 x 5 seeds x filter on/off "
-            "at full length, resumable, into `benchmarks/results/paper_protocol/`); "
-            "`maicbf compare --protocol paper --report` then writes this page from it.", ""]
+    return [
+        "This run is not the paper's protocol (its grid is smaller). The paper's evaluation is "
+        "`maicbf compare --protocol paper` (every method x world x N = 4 ... 1,024 x 5 seeds x filter on/off "
+        "at full length, resumable, into `benchmarks/results/paper_protocol/`); "
+        "`maicbf compare --protocol paper --report` then writes this page from it.",
+        "",
+    ]
 
 
-TIME_HIST_MISSING = ("The MPC-ICBF vs NN+MPC time histogram is not drawn: it needs filtered cells of `ma-icbf` and "
-                     "`nn+mpc` (or of one policy in both filter modes) at a common N, with their per-step times in "
-                     "the run's `step_ms/*.npy` (`results.csv` holds per-cell medians and p95 only).")
+TIME_HIST_MISSING = (
+    "The MPC-ICBF vs NN+MPC time histogram is not drawn: it needs filtered cells of `ma-icbf` and "
+    "`nn+mpc` (or of one policy in both filter modes) at a common N, with their per-step times in "
+    "the run's `step_ms/*.npy` (`results.csv` holds per-cell medians and p95 only)."
+)
 
 
-GENERALIZATION_MISSING = ("The generalization table (MA-ICBF trained with m agents, tested with n) is not in this run: it "
-                          "needs `ma-icbf[m=M]` cells, maze, filter on, N >= 256 (`--generalization auto`, the default, "
-                          "adds them to a grid that reaches 256 agents).")
+GENERALIZATION_MISSING = (
+    "The generalization table (MA-ICBF trained with m agents, tested with n) is not in this run: it "
+    "needs `ma-icbf[m=M]` cells, maze, filter on, N >= 256 (`--generalization auto`, the default, "
+    "adds them to a grid that reaches 256 agents)."
+)
 
 
 def results_page(rows: list[dict], grid: Grid, config: dict, out: Path, page: Path, command: str) -> str:
     """The text of the results page for the sweep in ``out``, to be written at ``page``."""
     out, page = Path(out), Path(page)
     where = _rel(out, page.parent)
-    lines = [f"<!-- generated by `{command}` from {out.as_posix()}/; do not edit by hand: run the command again -->",
-             "# Results", "",
-             f"Generated by `{command}` from the sweep in `{out.as_posix()}/` ("
-             + ("its journal `cells.jsonl`" if (out / "cells.jsonl").is_file() else "its `results.csv`")
-             + (" and `config.json`" if config else "") + "); no cell is run to write it. Do not edit this file: "
-             "run the command again.", ""]
+    lines = [
+        f"<!-- generated by `{command}` from {out.as_posix()}/; do not edit by hand: run the command again -->",
+        "# Results",
+        "",
+        f"Generated by `{command}` from the sweep in `{out.as_posix()}/` ("
+        + ("its journal `cells.jsonl`" if (out / "cells.jsonl").is_file() else "its `results.csv`")
+        + (" and `config.json`" if config else "")
+        + "); no cell is run to write it. Do not edit this file: "
+        "run the command again.",
+        "",
+    ]
     lines += _provenance(rows, grid, config) + [""]
     lines += _protocol_note(grid)
     notes = _skipped(grid) + list(grid.notes)
@@ -148,14 +173,26 @@ def results_page(rows: list[dict], grid: Grid, config: dict, out: Path, page: Pa
         lines += [f"- {n}" for n in notes] + [""]
     head = headline_markdown(rows, grid)
     if head:
-        lines += ["## Headline", "",
-                  "Per method, filter on | off: **mean (worst)** over every cell (every world, N and seed); "
-                  "the per-world, per-N tables are below.", ""] + head + [""]
+        lines += (
+            [
+                "## Headline",
+                "",
+                "Per method, filter on | off: **mean (worst)** over every cell (every world, N and seed); "
+                "the per-world, per-N tables are below.",
+                "",
+            ]
+            + head
+            + [""]
+        )
     figs = [(m, label) for m, (label, _) in FIGURES.items() if (out / f"compare_{m}.png").is_file()]
     if figs or (out / "compare_time_hist.png").is_file():
-        lines += ["## Figures", "",
-                  "Each metric vs N (log axis), a panel per world, a line per method (filter on solid, off dashed; "
-                  "the band is the range over seeds); the paper's reported numbers dotted, where it gives them.", ""]
+        lines += [
+            "## Figures",
+            "",
+            "Each metric vs N (log axis), a panel per world, a line per method (filter on solid, off dashed; "
+            "the band is the range over seeds); the paper's reported numbers dotted, where it gives them.",
+            "",
+        ]
         for m, label in figs:
             lines += [f"![{label} vs N]({where}/compare_{m}.png)", ""]
     if (out / "compare_time_hist.png").is_file():
@@ -163,7 +200,7 @@ def results_page(rows: list[dict], grid: Grid, config: dict, out: Path, page: Pa
     else:
         lines += [TIME_HIST_MISSING, ""]
     summary = summary_markdown(rows, grid, None, None).splitlines()
-    body = summary[summary.index("## Headline: every world and N") + 1:] if head else summary[1:]
+    body = summary[summary.index("## Headline: every world and N") + 1 :] if head else summary[1:]
     while body and not body[0].startswith("## "):  # the headline again: shown above
         body = body[1:]
     if not generalization_markdown(rows):
@@ -172,20 +209,27 @@ def results_page(rows: list[dict], grid: Grid, config: dict, out: Path, page: Pa
     return "\n".join(lines).rstrip() + "\n"
 
 
-def readme_block(rows: list[dict], grid: Grid, config: dict, out: Path, readme: Path, page: Path,
-                 command: str) -> str:
+def readme_block(rows: list[dict], grid: Grid, config: dict, out: Path, readme: Path, page: Path, command: str) -> str:
     """The README's results block: the headline figure, the headline table, where they come from."""
     out = Path(out)
     runs = _runs(config)
     sweep = next((r["command"] for r in reversed(runs) if r.get("command")), None)
-    commit = next(((r.get("versions") or {}).get("git_commit") for r in reversed(runs)
-                   if (r.get("versions") or {}).get("git_commit")), None)
+    commit = next(
+        (
+            (r.get("versions") or {}).get("git_commit")
+            for r in reversed(runs)
+            if (r.get("versions") or {}).get("git_commit")
+        ),
+        None,
+    )
     wall = sweep_wall_s(config)
     src = f"`{sweep}`" if sweep else f"the sweep in `{out.as_posix()}/`"
     meta = ", ".join(x for x in (f"commit {commit[:10]}" if commit else "", f"{wall:.0f} s" if wall else "") if x)
-    lines = [README_BEGIN.format(command=command),
-             f"From {src}" + (f" ({meta})" if meta else "") + ": per method, filter on | off, mean (worst) over "
-             f"every cell; all tables and figures: [{_rel(page, readme.parent)}]({_rel(page, readme.parent)})."]
+    lines = [
+        README_BEGIN.format(command=command),
+        f"From {src}" + (f" ({meta})" if meta else "") + ": per method, filter on | off, mean (worst) over "
+        f"every cell; all tables and figures: [{_rel(page, readme.parent)}]({_rel(page, readme.parent)}).",
+    ]
     if not is_protocol(grid):
         lines += ["The paper's protocol is `maicbf compare --protocol paper`; `--report` then puts its table here."]
     lines += [""] + headline_markdown(rows, grid) + [""]
@@ -200,13 +244,22 @@ def replace_readme_block(text: str, block: str) -> str:
     begin = _BEGIN_RE.search(text)
     end = text.find(README_END)
     if begin is None or end < begin.start():
-        raise ValueError(f"the README has no results block (a line '{README_BEGIN.format(command='...')}' and a "
-                         f"line '{README_END}' after it)")
-    return text[:begin.start()] + block + text[end + len(README_END):]
+        raise ValueError(
+            f"the README has no results block (a line '{README_BEGIN.format(command='...')}' and a "
+            f"line '{README_END}' after it)"
+        )
+    return text[: begin.start()] + block + text[end + len(README_END) :]
 
 
-def write_report(out: Path, *, page: Path | None = None, readme: Path | None = None, figures: bool = True,
-                 command: str = "maicbf compare --report", log: Callable[[str], None] = print) -> list[Path]:
+def write_report(
+    out: Path,
+    *,
+    page: Path | None = None,
+    readme: Path | None = None,
+    figures: bool = True,
+    command: str = "maicbf compare --report",
+    log: Callable[[str], None] = print,
+) -> list[Path]:
     """Rewrite a sweep's outputs from its folder without running a cell: ``results.csv`` /
     ``results.json``, ``summary.md`` and the figures, then the results page at ``page`` and the
     README's results block in ``readme`` (when given)."""
@@ -216,8 +269,7 @@ def write_report(out: Path, *, page: Path | None = None, readme: Path | None = N
     rows, grid, config = load_run(out)
     runs = _runs(config)
     sweep = next((r["command"] for r in reversed(runs) if r.get("command")), None)
-    write_outputs(out, rows, grid, wall_s=sweep_wall_s(config), figures=figures, command=sweep,
-                  log=lambda s: None)
+    write_outputs(out, rows, grid, wall_s=sweep_wall_s(config), figures=figures, command=sweep, log=lambda s: None)
     written = [out / "results.csv", out / "results.json", out / "summary.md"]
     if page is not None:
         page = Path(page)

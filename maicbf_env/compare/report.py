@@ -55,7 +55,11 @@ TABLE_METRICS = {
     "deadlocks": ("Deadlocks at the end (agents)", max, "{:.0f}"),
     "input_violations": ("Input-constraint violations (agents)", max, "{:.0f}"),
     "reach_rate": ("Reach rate (at the goal at the end)", min, "{:.2f}"),
-    "controller_ms_per_agent": ("Controller time per agent per step (ms; policy + filter, median over steps)", max, "{:.3g}"),
+    "controller_ms_per_agent": (
+        "Controller time per agent per step (ms; policy + filter, median over steps)",
+        max,
+        "{:.3g}",
+    ),
     "mpc_icbf_triggers": ("MPC-ICBF triggers (agent-steps)", max, "{:.0f}"),
 }
 
@@ -66,7 +70,9 @@ def _groups(rows: list[dict]):
     for r in rows:
         if r.get("status") != "ok":
             continue
-        g.setdefault((r["world"], r["method"], r["filter"], r["safety"]), {}).setdefault(int(r["n_agents"]), []).append(r)
+        g.setdefault((r["world"], r["method"], r["filter"], r["safety"]), {}).setdefault(int(r["n_agents"]), []).append(
+            r
+        )
     return g
 
 
@@ -89,11 +95,14 @@ def summary_markdown(rows: list[dict], grid: Grid, wall_s: float | None = None, 
     steps = "the env's default (4 x side / (v_max dt))" if grid.steps is None else f"{grid.steps}"
     if grid.until_arrived:
         steps += ", each cell ending once every agent has arrived"
-    lines += [f"{len(rows)} cells ({len(ok)} ok, {len(errors)} failed); episode steps: {steps}; "
-              f"entries are **mean (worst)** over the seeds {seeds} ({len(seeds)} seed{'s' if len(seeds) != 1 else ''}; "
-              f"fewer where a cell failed, n given as `/k`)." + (f" Sweep wall time: {wall_s:.0f} s." if wall_s else ""),
-              "Filter `on` = the method's actions through `ICBFSafetyWrapper` (mode in the `safety` column), "
-              "`off` = the bare method.", ""]
+    lines += [
+        f"{len(rows)} cells ({len(ok)} ok, {len(errors)} failed); episode steps: {steps}; "
+        f"entries are **mean (worst)** over the seeds {seeds} ({len(seeds)} seed{'s' if len(seeds) != 1 else ''}; "
+        f"fewer where a cell failed, n given as `/k`)." + (f" Sweep wall time: {wall_s:.0f} s." if wall_s else ""),
+        "Filter `on` = the method's actions through `ICBFSafetyWrapper` (mode in the `safety` column), "
+        "`off` = the bare method.",
+        "",
+    ]
     skipped = _skipped(grid)
     for s in skipped + list(grid.notes):
         lines += [f"- {s}"]
@@ -101,8 +110,12 @@ def summary_markdown(rows: list[dict], grid: Grid, wall_s: float | None = None, 
         lines.append("")
     head = headline_markdown(rows, grid)
     if head:
-        lines += ["## Headline: every world and N", "",
-                  "Per method, filter on | off: **mean (worst)** over every cell (every world, N and seed).", ""]
+        lines += [
+            "## Headline: every world and N",
+            "",
+            "Per method, filter on | off: **mean (worst)** over every cell (every world, N and seed).",
+            "",
+        ]
         lines += head + [""]
     groups = _groups(rows)
     ns = sorted({int(r["n_agents"]) for r in rows})
@@ -115,8 +128,12 @@ def summary_markdown(rows: list[dict], grid: Grid, wall_s: float | None = None, 
         keys.sort(key=lambda k: (order.get(k[1], 99), k[2] != "on"))
         lines += [f"## World `{world}`", ""]
         for metric, (title, worst, fmt) in TABLE_METRICS.items():
-            lines += [f"### {title}", "", "| method | filter | " + " | ".join(f"N={n}" for n in ns) + " |",
-                      "|---|---|" + "---|" * len(ns)]
+            lines += [
+                f"### {title}",
+                "",
+                "| method | filter | " + " | ".join(f"N={n}" for n in ns) + " |",
+                "|---|---|" + "---|" * len(ns),
+            ]
             for k in keys:
                 cells = []
                 for n in ns:
@@ -163,32 +180,58 @@ def generalization_markdown(rows: list[dict]) -> list[str]:
     sel = [r for r in rows if r.get("status") == "ok" and r.get("filter") == "on" and pat.match(str(r["method"]))]
     if not sel:
         return []
-    kinds = (("mpc-icbf", "MA-ICBF + MPC-ICBF filter: triggers / deadlocks", ("mpc_icbf_triggers", "deadlocks")),
-             ("paper+backstop", "the paper's pipeline + the filter: paper triggers / filter triggers / deadlocks",
-              ("filter_paper_triggers", "mpc_icbf_triggers", "deadlocks")))
+    kinds = (
+        ("mpc-icbf", "MA-ICBF + MPC-ICBF filter: triggers / deadlocks", ("mpc_icbf_triggers", "deadlocks")),
+        (
+            "paper+backstop",
+            "the paper's pipeline + the filter: paper triggers / filter triggers / deadlocks",
+            ("filter_paper_triggers", "mpc_icbf_triggers", "deadlocks"),
+        ),
+    )
     lines = []
     for world in sorted({r["world"] for r in sel}):
         rs = [r for r in sel if r["world"] == world]
         ms = sorted({int(pat.match(r["method"]).group(1)) for r in rs})
         ns = sorted({int(r["n_agents"]) for r in rs})
-        lines += [f"## Generalization (`{world}`, trained with m agents, tested with n), mean over seeds", "",
-                  "| m | pipeline | " + " | ".join(f"n={n}" for n in ns) + " |", "|---|---|" + "---|" * len(ns)]
+        lines += [
+            f"## Generalization (`{world}`, trained with m agents, tested with n), mean over seeds",
+            "",
+            "| m | pipeline | " + " | ".join(f"n={n}" for n in ns) + " |",
+            "|---|---|" + "---|" * len(ns),
+        ]
         for m in ms:
             for safety, title, cols in kinds:
                 cells, any_run = [], False
                 for n in ns:
-                    v = [r for r in rs if int(pat.match(r["method"]).group(1)) == m and int(r["n_agents"]) == n
-                         and r.get("safety") == safety]
+                    v = [
+                        r
+                        for r in rs
+                        if int(pat.match(r["method"]).group(1)) == m
+                        and int(r["n_agents"]) == n
+                        and r.get("safety") == safety
+                    ]
                     any_run = any_run or bool(v)
-                    cells.append("-" if not v else " / ".join(
-                        (f"{np.mean([_num(r.get(c)) for r in v]):.1f}" if c == "deadlocks"
-                         else f"{np.mean([_num(r.get(c)) for r in v]):.0f}") for c in cols))
+                    cells.append(
+                        "-"
+                        if not v
+                        else " / ".join(
+                            (
+                                f"{np.mean([_num(r.get(c)) for r in v]):.1f}"
+                                if c == "deadlocks"
+                                else f"{np.mean([_num(r.get(c)) for r in v]):.0f}"
+                            )
+                            for c in cols
+                        )
+                    )
                 if any_run:
                     lines.append(f"| {m} | {title} | " + " | ".join(cells) + " |")
             reported = PAPER_GENERALIZATION.get(m, {}) if world == "maze" else {}
             if any(n in reported for n in ns):
-                lines.append(f"| {m} | paper (reported): triggers / deadlocks | "
-                             + " | ".join("-" if n not in reported else "{} / {}".format(*reported[n]) for n in ns) + " |")
+                lines.append(
+                    f"| {m} | paper (reported): triggers / deadlocks | "
+                    + " | ".join("-" if n not in reported else "{} / {}".format(*reported[n]) for n in ns)
+                    + " |"
+                )
         lines.append("")
     return lines
 
@@ -245,8 +288,10 @@ def headline_markdown(rows: list[dict], grid: Grid) -> list[str]:
 def rows_from_csv(text: str) -> list[dict]:
     """The rows of ``results.csv`` (strings; the tables read them with ``float``).  Empty cells of
     columns a row does not have are dropped, as if the row never had them."""
-    return [{k: v for k, v in r.items() if v != ""} | {"error": r.get("error", "")}
-            for r in csv.DictReader(io.StringIO(text))]
+    return [
+        {k: v for k, v in r.items() if v != ""} | {"error": r.get("error", "")}
+        for r in csv.DictReader(io.StringIO(text))
+    ]
 
 
 def grid_of_rows(rows: list[dict]) -> Grid:
@@ -255,14 +300,22 @@ def grid_of_rows(rows: list[dict]) -> Grid:
     generalization's)."""
     pat = re.compile(r"^ma-icbf\[(?:.*,)?m=(\d+)(?:,.*)?\]$")
     labels = list(dict.fromkeys(r["method"] for r in rows))
-    gen = [m for m in labels if pat.match(m) and all(r["world"] == "maze" and r["filter"] == "on"
-                                                     and int(r["n_agents"]) >= 256 for r in rows if r["method"] == m)]
+    gen = [
+        m
+        for m in labels
+        if pat.match(m)
+        and all(
+            r["world"] == "maze" and r["filter"] == "on" and int(r["n_agents"]) >= 256 for r in rows if r["method"] == m
+        )
+    ]
     worlds = {r["world"] for r in rows}
     steps = {str(r.get("episode_steps", "default")) for r in rows}
-    return Grid(methods=tuple(m for m in labels if m not in gen),
-                worlds=tuple(w for w in DEFAULT_WORLDS if w in worlds) + tuple(sorted(worlds - set(DEFAULT_WORLDS))),
-                agents=tuple(sorted({int(r["n_agents"]) for r in rows})),
-                seeds=tuple(sorted({int(r["seed"]) for r in rows})),
-                filters=tuple(f for f in ("on", "off") if any(r["filter"] == f for r in rows)),
-                steps=int(next(iter(steps))) if len(steps) == 1 and steps != {"default"} else None,
-                generalization=tuple(sorted({int(pat.match(m).group(1)) for m in gen})))
+    return Grid(
+        methods=tuple(m for m in labels if m not in gen),
+        worlds=tuple(w for w in DEFAULT_WORLDS if w in worlds) + tuple(sorted(worlds - set(DEFAULT_WORLDS))),
+        agents=tuple(sorted({int(r["n_agents"]) for r in rows})),
+        seeds=tuple(sorted({int(r["seed"]) for r in rows})),
+        filters=tuple(f for f in ("on", "off") if any(r["filter"] == f for r in rows)),
+        steps=int(next(iter(steps))) if len(steps) == 1 and steps != {"default"} else None,
+        generalization=tuple(sorted({int(pat.match(m).group(1)) for m in gen})),
+    )

@@ -24,8 +24,12 @@ from .report import rows_to_csv, summary_markdown
 
 
 def _versions() -> dict:
-    out = {"python": platform.python_version(), "platform": platform.platform(), "machine": platform.machine(),
-           "cpus": os.cpu_count()}
+    out = {
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+        "cpus": os.cpu_count(),
+    }
     for mod in ("numpy", "scipy", "gymnasium", "pettingzoo", "torch", "ray"):
         m = sys.modules.get(mod)
         if m is not None:
@@ -33,8 +37,16 @@ def _versions() -> dict:
     try:
         import subprocess
 
-        out["git_commit"] = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                                           cwd=Path(__file__).resolve().parent, timeout=5).stdout.strip() or None
+        out["git_commit"] = (
+            subprocess.run(
+                ["git", "rev-parse", "HEAD"],
+                capture_output=True,
+                text=True,
+                cwd=Path(__file__).resolve().parent,
+                timeout=5,
+            ).stdout.strip()
+            or None
+        )
     except Exception:
         out["git_commit"] = None
     return out
@@ -51,10 +63,21 @@ def _npy_bytes(a: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def run_sweep(grid: Grid, out: str | os.PathLike, *, backend: str = "local", workers: int = 1,
-              address: str | None = None, runtime_env: dict | None = None, progress: bool = True,
-              retry_errors: bool = True, command: str | None = None, figures: bool = True,
-              log: Callable[[str], None] = print, batch_agents: int = 0) -> list[dict]:
+def run_sweep(
+    grid: Grid,
+    out: str | os.PathLike,
+    *,
+    backend: str = "local",
+    workers: int = 1,
+    address: str | None = None,
+    runtime_env: dict | None = None,
+    progress: bool = True,
+    retry_errors: bool = True,
+    command: str | None = None,
+    figures: bool = True,
+    log: Callable[[str], None] = print,
+    batch_agents: int = 0,
+) -> list[dict]:
     """Run the grid's unfinished cells and write every output; returns the rows (grid order).
     ``batch_agents`` > 0 (local backend): cells of at most that many agents that differ only in
     consecutive seeds run as the scenes of one ``vector_env`` batch."""
@@ -73,18 +96,32 @@ def run_sweep(grid: Grid, out: str | os.PathLike, *, backend: str = "local", wor
     keys = {c.key for c in cells}
     finished = {k for k, r in done.items() if k in keys and (r["row"].get("status") == "ok" or not retry_errors)}
     pending = [c for c in cells if c.key not in finished]
-    log(f"{len(cells)} cells: {len(finished)} finished in {journal}, {len(pending)} to run "
-        f"({backend} backend, {workers} worker{'s' if workers != 1 else ''})")
+    log(
+        f"{len(cells)} cells: {len(finished)} finished in {journal}, {len(pending)} to run "
+        f"({backend} backend, {workers} worker{'s' if workers != 1 else ''})"
+    )
     # provenance: every run into this folder (a resumed sweep's rows may come from several commits)
     runs = []
     try:
         runs = list(json.loads((out / "config.json").read_text()).get("runs", []))
     except (OSError, ValueError, AttributeError):
         pass
-    runs.append(dict(started=time.strftime("%Y-%m-%d %H:%M:%S %Z"), command=command, backend=backend,
-                     workers=workers, address=address, cells_to_run=len(pending), versions=_versions()))
-    config = dict(grid={k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(grid).items()},
-                  skipped=grid.skipped(), runs=runs)
+    runs.append(
+        dict(
+            started=time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+            command=command,
+            backend=backend,
+            workers=workers,
+            address=address,
+            cells_to_run=len(pending),
+            versions=_versions(),
+        )
+    )
+    config = dict(
+        grid={k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(grid).items()},
+        skipped=grid.skipped(),
+        runs=runs,
+    )
     atomic_write_text(out / "config.json", json.dumps(config, indent=2, default=_json_default) + "\n")
     bar = Progress(pending, progress, len(finished), len(cells))
     failed_methods: set = set()
@@ -98,7 +135,8 @@ def run_sweep(grid: Grid, out: str | os.PathLike, *, backend: str = "local", wor
         if rec["row"].get("status") == "error" and cell.method not in failed_methods:
             failed_methods.add(cell.method)  # once per method: the summary lists them all
             (bar.bar.write if bar.bar is not None else log)(
-                f"cell {cell.key} failed: {rec['row']['error']} (further failures of {cell.method}: see the summary)")
+                f"cell {cell.key} failed: {rec['row']['error']} (further failures of {cell.method}: see the summary)"
+            )
 
     try:
         if backend == "local":
@@ -115,20 +153,33 @@ def run_sweep(grid: Grid, out: str | os.PathLike, *, backend: str = "local", wor
     return rows
 
 
-
-def write_outputs(out: Path, rows: list[dict], grid: Grid, *, wall_s: float | None = None, figures: bool = True,
-                  command: str | None = None, log: Callable[[str], None] = print) -> None:
+def write_outputs(
+    out: Path,
+    rows: list[dict],
+    grid: Grid,
+    *,
+    wall_s: float | None = None,
+    figures: bool = True,
+    command: str | None = None,
+    log: Callable[[str], None] = print,
+) -> None:
     out = Path(out)
     atomic_write_text(out / "results.csv", rows_to_csv(rows))
-    atomic_write_text(out / "results.json",
-                      json.dumps([{k: _clean(v) for k, v in r.items()} for r in rows], indent=1,
-                                 default=_json_default, allow_nan=False) + "\n")
+    atomic_write_text(
+        out / "results.json",
+        json.dumps(
+            [{k: _clean(v) for k, v in r.items()} for r in rows], indent=1, default=_json_default, allow_nan=False
+        )
+        + "\n",
+    )
     md = summary_markdown(rows, grid, wall_s, command)
     atomic_write_text(out / "summary.md", md + "\n")
     written = write_figures(out, rows, grid) if figures else []
     log(md)
-    log(f"\nwrote {out / 'results.csv'}, {out / 'results.json'}, {out / 'summary.md'}"
-        + (f" and {len(written)} figures ({', '.join(p.name for p in written)})" if written else ""))
+    log(
+        f"\nwrote {out / 'results.csv'}, {out / 'results.json'}, {out / 'summary.md'}"
+        + (f" and {len(written)} figures ({', '.join(p.name for p in written)})" if written else "")
+    )
 
 
 def write_gif(out: Path, cell: Cell, max_frames: int = 200, log: Callable[[str], None] = print) -> Path | None:

@@ -37,13 +37,14 @@ class RingBuffer:
             raise ValueError(f"RingBuffer.add fields have different lengths: {n}")
         n = n.pop()
         if n > self.capacity:  # keep the newest
-            rows = {k: v[-self.capacity:] for k, v in rows.items()}
+            rows = {k: v[-self.capacity :] for k, v in rows.items()}
             n = self.capacity
         idx = (self.pos + np.arange(n)) % self.capacity
         for k, v in rows.items():
             if v.shape[1:] != self.data[k].shape[1:]:
-                raise ValueError(f"RingBuffer field {k!r} rows have shape {v.shape[1:]}, expected "
-                                 f"{self.data[k].shape[1:]}")
+                raise ValueError(
+                    f"RingBuffer field {k!r} rows have shape {v.shape[1:]}, expected {self.data[k].shape[1:]}"
+                )
             self.data[k][idx] = v
         self.pos = int((self.pos + n) % self.capacity)
         self.size = min(self.capacity, self.size + n)

@@ -34,12 +34,35 @@ from maicbf_env.obs import ObsLayout
 from .buffer import RingBuffer
 from .cbf_refine import linear_layers, mlp_backward, mlp_forward, refine_actions, refine_adam, refine_sgd
 
-__all__ = ["Members", "members_from_obs", "step_members", "member_labels", "gather_neighbour_actions",
-           "FlatMembers", "flatten_members", "FlatStep", "segment_sum", "segment_softmax", "frozen",
-           "state_scale", "sparse_apply", "SnapshotBuffer", "neighbour_indices", "refine_actions", "reference_action",
-           "optimizer_state", "load_optimizer_state", "shipped_checkpoint", "check_env_fits",
-           "scene_neighbour_indices", "refine_sgd", "refine_adam", "linear_layers", "mlp_forward",
-           "mlp_backward"]
+__all__ = [
+    "Members",
+    "members_from_obs",
+    "step_members",
+    "member_labels",
+    "gather_neighbour_actions",
+    "FlatMembers",
+    "flatten_members",
+    "FlatStep",
+    "segment_sum",
+    "segment_softmax",
+    "frozen",
+    "state_scale",
+    "sparse_apply",
+    "SnapshotBuffer",
+    "neighbour_indices",
+    "refine_actions",
+    "reference_action",
+    "optimizer_state",
+    "load_optimizer_state",
+    "shipped_checkpoint",
+    "check_env_fits",
+    "scene_neighbour_indices",
+    "refine_sgd",
+    "refine_adam",
+    "linear_layers",
+    "mlp_forward",
+    "mlp_backward",
+]
 
 
 @dataclass
@@ -60,8 +83,9 @@ def _dist(layout: ObsLayout, rel: torch.Tensor) -> torch.Tensor:
     return torch.linalg.vector_norm(rel[..., list(layout.pos_idx)], dim=-1)
 
 
-def members_from_obs(layout: ObsLayout, obs: torch.Tensor, radius: float, walls: bool = True,
-                     wall_radius: float | None = None) -> Members:
+def members_from_obs(
+    layout: ObsLayout, obs: torch.Tensor, radius: float, walls: bool = True, wall_radius: float | None = None
+) -> Members:
     """Members of each agent from its observation: neighbours within ``radius`` (the K nearest the
     env sensed), wall points within ``wall_radius`` (default ``radius``) as static agents."""
     s = layout.structured(obs)
@@ -91,8 +115,15 @@ def members_from_obs(layout: ObsLayout, obs: torch.Tensor, radius: float, walls:
     return Members(rel=rel, mask=mask, is_wall=torch.cat(kinds), dist=dist)
 
 
-def step_members(layout: ObsLayout, A: torch.Tensor, B: torch.Tensor, obs: torch.Tensor, members: Members,
-                 u_i: torch.Tensor, u_nb: torch.Tensor | None = None) -> Members:
+def step_members(
+    layout: ObsLayout,
+    A: torch.Tensor,
+    B: torch.Tensor,
+    obs: torch.Tensor,
+    members: Members,
+    u_i: torch.Tensor,
+    u_nb: torch.Tensor | None = None,
+) -> Members:
     """The members' relative states one step later, the graph's links kept (both papers do this).
 
     Agents: ``x_j' - x_i' = A (x_j - x_i) + B (u_j - u_i)``; ``u_nb`` (..., K, m) are the neighbours'
@@ -140,15 +171,27 @@ class FlatMembers:
         row order; also returns the boolean selector of those members' flat rows (P,)."""
         sel = active[self.owner]
         remap = torch.cumsum(active.long(), 0) - 1
-        return FlatMembers(rel=self.rel[sel], dist=self.dist[sel], is_wall=self.is_wall[sel], owner=remap[self.owner[sel]],
-                           slot=self.slot[sel], n_rows=int(active.sum())), sel
+        return FlatMembers(
+            rel=self.rel[sel],
+            dist=self.dist[sel],
+            is_wall=self.is_wall[sel],
+            owner=remap[self.owner[sel]],
+            slot=self.slot[sel],
+            n_rows=int(active.sum()),
+        ), sel
 
 
 def flatten_members(m: Members) -> FlatMembers:
     """Members (R, M, ...) -> their present rows (one ``nonzero``, done once per refinement)."""
     owner, slot = torch.nonzero(m.mask, as_tuple=True)
-    return FlatMembers(rel=m.rel[owner, slot], dist=m.dist[owner, slot], is_wall=m.is_wall[slot], owner=owner,
-                       slot=slot, n_rows=int(m.mask.shape[0]))
+    return FlatMembers(
+        rel=m.rel[owner, slot],
+        dist=m.dist[owner, slot],
+        is_wall=m.is_wall[slot],
+        owner=owner,
+        slot=slot,
+        n_rows=int(m.mask.shape[0]),
+    )
 
 
 class FlatStep:
@@ -213,8 +256,9 @@ class frozen:
         return False
 
 
-def member_labels(members: Members, agent: tuple[float, float], wall: tuple[float, float]
-                  ) -> tuple[torch.Tensor, torch.Tensor]:
+def member_labels(
+    members: Members, agent: tuple[float, float], wall: tuple[float, float]
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(danger, safe) per member from distances: danger below the first threshold of its kind,
     safe beyond the second (absent members are neither)."""
     lo = torch.where(members.is_wall, torch.tensor(wall[0]), torch.tensor(agent[0]))
@@ -224,8 +268,9 @@ def member_labels(members: Members, agent: tuple[float, float], wall: tuple[floa
     return danger, safe
 
 
-def sparse_apply(fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor, mask: torch.Tensor, out_dim: int,
-                 fill: float = 0.0) -> torch.Tensor:
+def sparse_apply(
+    fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor, mask: torch.Tensor, out_dim: int, fill: float = 0.0
+) -> torch.Tensor:
     """``fn`` on the present members only: x (..., M, d), mask (..., M) -> (..., M, out_dim), ``fill``
     at absent slots.  At constant density most of the K + Kw slots are empty (about 2 agents and 2
     wall points within 1 m in the maze), so this is the same result for ~1/3 of the work."""
@@ -299,8 +344,9 @@ class SnapshotBuffer:
         ages = ages[ages < self.size]
         return (self.ring.pos - 1 - ages) % self.capacity
 
-    def sample(self, n: int, balanced: bool = True, newest: int | None = None,
-               skip_newest: int = 0) -> dict[str, torch.Tensor]:
+    def sample(
+        self, n: int, balanced: bool = True, newest: int | None = None, skip_newest: int = 0
+    ) -> dict[str, torch.Tensor]:
         """n snapshots from the ``newest`` entries (default all) minus the ``skip_newest`` latest
         (GCBF: the current data and the older memory are sampled separately)."""
         live = self._slots(newest, skip_newest)
@@ -374,8 +420,8 @@ def shipped_checkpoint(method: str, world: str) -> Path:
 # checkpoint serves the empty world")
 SERVED_BY_OTHER_WORLD = {
     ("gcbf", "empty"): "no gcbf_empty.pt ships: on held-out seeds (3-5; N = 16, 64, 256; empty world) the maze "
-                       "checkpoint avoided collisions at least as well at every N as each GCBF trained or "
-                       "fine-tuned in the empty world, and better at N = 64 and 256",
+    "checkpoint avoided collisions at least as well at every N as each GCBF trained or "
+    "fine-tuned in the empty world, and better at N = 64 and 256",
 }
 
 
@@ -398,5 +444,7 @@ def check_env_fits(path, extra: dict, env, dynamics: str, dt: float) -> None:
         raise TypeError(f"load_policy needs a maicbf_env environment, got {type(env).__name__}")
     check_layout(path, extra["layout"], swarm.layout)
     if swarm.config.dynamics != dynamics or abs(swarm.model.dt - dt) > 1e-12:
-        raise CheckpointError(f"checkpoint {path} was trained on {dynamics} dynamics with dt {dt}; the env has "
-                              f"{swarm.config.dynamics} with dt {swarm.model.dt}")
+        raise CheckpointError(
+            f"checkpoint {path} was trained on {dynamics} dynamics with dt {dt}; the env has "
+            f"{swarm.config.dynamics} with dt {swarm.model.dt}"
+        )

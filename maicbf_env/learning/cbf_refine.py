@@ -26,8 +26,16 @@ from typing import Callable
 import numpy as np
 import torch
 
-__all__ = ["refine_actions", "refine_sgd", "refine_adam", "linear_layers", "mlp_forward", "mlp_backward",
-           "mlp_apply", "Workspace"]
+__all__ = [
+    "refine_actions",
+    "refine_sgd",
+    "refine_adam",
+    "linear_layers",
+    "mlp_forward",
+    "mlp_backward",
+    "mlp_apply",
+    "Workspace",
+]
 
 
 def _check(steps: int, lr: float) -> None:
@@ -35,9 +43,16 @@ def _check(steps: int, lr: float) -> None:
         raise ValueError(f"refinement needs steps >= 0 and lr > 0, got steps={steps}, lr={lr}")
 
 
-def refine_actions(u0: torch.Tensor, violation: Callable[[torch.Tensor], torch.Tensor], steps: int, lr: float,
-                   optimizer: str = "sgd", noise: float = 0.0, active: torch.Tensor | None = None,
-                   generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
+def refine_actions(
+    u0: torch.Tensor,
+    violation: Callable[[torch.Tensor], torch.Tensor],
+    steps: int,
+    lr: float,
+    optimizer: str = "sgd",
+    noise: float = 0.0,
+    active: torch.Tensor | None = None,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, dict]:
     """Test-time refinement of the actions by gradient steps on the barrier condition, by autograd.
 
     ``violation(u) -> (N,)`` non-negative, per agent and depending only on that agent's own row of
@@ -58,11 +73,12 @@ def refine_actions(u0: torch.Tensor, violation: Callable[[torch.Tensor], torch.T
     if steps == 0 or not bool(todo.any()):
         return best_u, {**info, "violation_before": v0, "violation_after": best_v}
     res = torch.zeros_like(u0, requires_grad=True)
-    opt = (torch.optim.Adam([res], lr=lr) if optimizer == "adam" else torch.optim.SGD([res], lr=lr))
+    opt = torch.optim.Adam([res], lr=lr) if optimizer == "adam" else torch.optim.SGD([res], lr=lr)
     rowmask = todo.unsqueeze(-1).to(u0.dtype)
     with torch.enable_grad():  # callers often act under no_grad; the refinement needs its gradients
-        best_u, best_v = _descend(u0, violation, steps, lr, opt, res, rowmask, todo, best_u, best_v, noise,
-                                  generator, info)
+        best_u, best_v = _descend(
+            u0, violation, steps, lr, opt, res, rowmask, todo, best_u, best_v, noise, generator, info
+        )
     with torch.no_grad():  # the last step's point too
         u = u0 + res.detach() * rowmask
         v = violation(u)
@@ -166,15 +182,28 @@ def _adam_step(res, grad, m1, m2, step_t, t: int, lr: float, b1: float, b2: floa
     if _FUSED_ADAM[0]:
         try:
             step_t += 1
-            torch._fused_adam_([res], [grad], [m1], [m2], [], [step_t], lr=lr, beta1=b1, beta2=b2,
-                               weight_decay=0.0, eps=eps, amsgrad=False, maximize=False)
+            torch._fused_adam_(
+                [res],
+                [grad],
+                [m1],
+                [m2],
+                [],
+                [step_t],
+                lr=lr,
+                beta1=b1,
+                beta2=b2,
+                weight_decay=0.0,
+                eps=eps,
+                amsgrad=False,
+                maximize=False,
+            )
             return res, m1, m2
         except (AttributeError, RuntimeError, NotImplementedError):
             _FUSED_ADAM[0] = False
     m1 = m1 * b1 + grad * (1 - b1)
     m2 = m2 * b2 + grad * grad * (1 - b2)
-    denom = (m2.sqrt() / math.sqrt(1 - b2 ** t)) + eps
-    return res - (lr / (1 - b1 ** t)) * m1 / denom, m1, m2
+    denom = (m2.sqrt() / math.sqrt(1 - b2**t)) + eps
+    return res - (lr / (1 - b1**t)) * m1 / denom, m1, m2
 
 
 _FUSED_ADAM = [hasattr(torch, "_fused_adam_")]
@@ -241,9 +270,17 @@ def refine_sgd(u0: torch.Tensor, objective, steps: int, lr: float, shrink: float
     return best_u, {**info, "violation_before": v0, "violation_after": best_v}
 
 
-def refine_adam(u0: torch.Tensor, objective, steps: int, lr: float, noise: float = 0.0,
-                generator: torch.Generator | None = None, betas: tuple[float, float] = (0.9, 0.999),
-                eps: float = 1e-8, shrink: float = 0.75) -> tuple[torch.Tensor, dict]:
+def refine_adam(
+    u0: torch.Tensor,
+    objective,
+    steps: int,
+    lr: float,
+    noise: float = 0.0,
+    generator: torch.Generator | None = None,
+    betas: tuple[float, float] = (0.9, 0.999),
+    eps: float = 1e-8,
+    shrink: float = 0.75,
+) -> tuple[torch.Tensor, dict]:
     """``refine_actions(..., optimizer="adam", noise=...)`` for an objective that returns its own
     gradient: torch's Adam update written out (one step counter for all agents; an agent's gradient
     is zeroed once it has met its condition), then GCBF's gradient noise ``- noise lr z dv/du`` with
@@ -260,8 +297,12 @@ def refine_adam(u0: torch.Tensor, objective, steps: int, lr: float, noise: float
         info = {"refined_agents": int(todo.sum()), "iterations": 0}
         if steps > 0 and info["refined_agents"]:
             zero = torch.zeros_like(u0)
-            b = _Batch(objective, torch.nonzero(todo).squeeze(-1), len(u0),
-                       {"u0": u0, "v": v0, "g": g0, "res": zero, "m1": zero, "m2": zero})
+            b = _Batch(
+                objective,
+                torch.nonzero(todo).squeeze(-1),
+                len(u0),
+                {"u0": u0, "v": v0, "g": g0, "res": zero, "m1": zero, "m2": zero},
+            )
             st = b.state
             live = todo.index_select(0, b.rows)  # not yet at violation 0
             u_start, v, g, res, m1, m2 = (st[k] for k in ("u0", "v", "g", "res", "m1", "m2"))

@@ -24,8 +24,16 @@ import torch
 
 from maicbf_env.io import atomic_write_bytes, atomic_write_text
 
-__all__ = ["CheckpointError", "FORMAT", "atomic_write_bytes", "atomic_write_text", "save_checkpoint",
-           "load_checkpoint", "load_state", "check_layout"]
+__all__ = [
+    "CheckpointError",
+    "FORMAT",
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "save_checkpoint",
+    "load_checkpoint",
+    "load_state",
+    "check_layout",
+]
 
 FORMAT = "maicbf_env-checkpoint-v1"
 
@@ -45,17 +53,24 @@ def _plain(value: Any, where: str) -> Any:
     raise TypeError(f"checkpoint {where} holds a {type(value).__name__}; only plain values are stored")
 
 
-def save_checkpoint(path: str | os.PathLike, *, method: str, config: dict, state: dict[str, dict],
-                    extra: dict | None = None) -> Path:
+def save_checkpoint(
+    path: str | os.PathLike, *, method: str, config: dict, state: dict[str, dict], extra: dict | None = None
+) -> Path:
     """Save ``state`` (name -> state_dict of tensors) with the method's ``config`` (plain values)."""
-    payload = {"format": FORMAT, "method": method, "config": _plain(config, "config"),
-               "extra": _plain(extra or {}, "extra"),
-               "state": {k: {p: t.detach().cpu() for p, t in sd.items()} for k, sd in state.items()}}
+    payload = {
+        "format": FORMAT,
+        "method": method,
+        "config": _plain(config, "config"),
+        "extra": _plain(extra or {}, "extra"),
+        "state": {k: {p: t.detach().cpu() for p, t in sd.items()} for k, sd in state.items()},
+    }
     buf = io.BytesIO()
     torch.save(payload, buf)
     path = atomic_write_bytes(path, buf.getvalue())
-    atomic_write_text(path.with_suffix(".json"),
-                      json.dumps({"method": method, "config": payload["config"], "extra": payload["extra"]}, indent=2))
+    atomic_write_text(
+        path.with_suffix(".json"),
+        json.dumps({"method": method, "config": payload["config"], "extra": payload["extra"]}, indent=2),
+    )
     return path
 
 
@@ -67,8 +82,10 @@ def load_checkpoint(path: str | os.PathLike, method: str | None = None) -> dict:
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # truncated zip, garbage bytes, a pickle with objects: all unusable
-        raise CheckpointError(f"checkpoint {path} is corrupt or not a weights-only checkpoint: "
-                              f"{type(err).__name__}: {str(err).splitlines()[0][:200]}") from None
+        raise CheckpointError(
+            f"checkpoint {path} is corrupt or not a weights-only checkpoint: "
+            f"{type(err).__name__}: {str(err).splitlines()[0][:200]}"
+        ) from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"checkpoint {path} is not a {FORMAT} file")
     if method is not None and payload.get("method") != method:
@@ -86,18 +103,31 @@ def load_state(module: torch.nn.Module, state: dict | None, path, name: str) -> 
     own = module.state_dict()
     missing = sorted(set(own) - set(state))
     unexpected = sorted(set(state) - set(own))
-    shapes = [f"{k}: checkpoint {tuple(state[k].shape)} vs network {tuple(own[k].shape)}"
-              for k in own if k in state and tuple(state[k].shape) != tuple(own[k].shape)]
+    shapes = [
+        f"{k}: checkpoint {tuple(state[k].shape)} vs network {tuple(own[k].shape)}"
+        for k in own
+        if k in state and tuple(state[k].shape) != tuple(own[k].shape)
+    ]
     if missing or unexpected or shapes:
-        raise CheckpointError(f"checkpoint {path} does not fit the {name!r} network: "
-                              + "; ".join(filter(None, [f"missing {missing[:4]}" if missing else "",
-                                                        f"unexpected {unexpected[:4]}" if unexpected else "",
-                                                        *shapes[:4]])))
+        raise CheckpointError(
+            f"checkpoint {path} does not fit the {name!r} network: "
+            + "; ".join(
+                filter(
+                    None,
+                    [
+                        f"missing {missing[:4]}" if missing else "",
+                        f"unexpected {unexpected[:4]}" if unexpected else "",
+                        *shapes[:4],
+                    ],
+                )
+            )
+        )
     module.load_state_dict(state)
 
 
 def check_layout(path, stored: dict, layout) -> None:
     """The env's observation layout must be the one the checkpoint was trained on."""
     if stored != layout.as_dict():
-        raise CheckpointError(f"checkpoint {path} was trained on observation layout {stored}, the env has "
-                              f"{layout.as_dict()}")
+        raise CheckpointError(
+            f"checkpoint {path} was trained on observation layout {stored}, the env has {layout.as_dict()}"
+        )

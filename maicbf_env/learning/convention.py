@@ -56,8 +56,10 @@ def band_limits(z_band: tuple[float, float], arena_height: float, agent_radius: 
     """(lo, hi) of the cruise altitudes: the hand layers' band (``cruise_band``), checked non-empty."""
     lo, hi = cruise_band(z_band, arena_height, agent_radius)
     if not hi > lo:
-        raise ValueError(f"altitude convention: no free air between the top of z_band {z_band[1]} and the "
-                         f"ceiling {arena_height} (raise arena_height)")
+        raise ValueError(
+            f"altitude convention: no free air between the top of z_band {z_band[1]} and the "
+            f"ceiling {arena_height} (raise arena_height)"
+        )
     return lo, hi
 
 
@@ -74,9 +76,18 @@ class AltitudeConvention(nn.Module):
     """z_c(phi), the learned cruise altitude by heading (with ``spread_band``: mixed with each agent's
     own place in that band of goal altitudes), and the aim it gives k(x) (module notes)."""
 
-    def __init__(self, lo: float, hi: float, harmonics: int = 4, until: float = 2.0, gain: float = 10.0,
-                 init_std: float = 0.0, seed: int = 0, goal_heading: bool = False,
-                 spread_band: tuple[float, float] | None = None):
+    def __init__(
+        self,
+        lo: float,
+        hi: float,
+        harmonics: int = 4,
+        until: float = 2.0,
+        gain: float = 10.0,
+        init_std: float = 0.0,
+        seed: int = 0,
+        goal_heading: bool = False,
+        spread_band: tuple[float, float] | None = None,
+    ):
         super().__init__()
         if not (np.isfinite(lo) and np.isfinite(hi) and hi > lo):
             raise ValueError(f"AltitudeConvention needs finite lo < hi, got {lo}, {hi}")
@@ -89,8 +100,9 @@ class AltitudeConvention(nn.Module):
         if self.spread and not (np.all(np.isfinite(spread_band)) and spread_band[1] > spread_band[0]):
             raise ValueError(f"spread_band must be a finite (lo, hi) with lo < hi, got {spread_band!r}")
         # the band of goal altitudes an agent's place s in [0, 1] is read from (spread convention)
-        self.register_buffer("band", torch.tensor(spread_band if self.spread else (0.0, 1.0), dtype=torch.float32),
-                             persistent=False)  # from the config (altitude-form checkpoints have none)
+        self.register_buffer(
+            "band", torch.tensor(spread_band if self.spread else (0.0, 1.0), dtype=torch.float32), persistent=False
+        )  # from the config (altitude-form checkpoints have none)
         self.register_buffer("bounds", torch.tensor([lo, hi], dtype=torch.float32))
         self.register_buffer("gains", torch.tensor([gain, until], dtype=torch.float32))
         g = torch.Generator().manual_seed(int(seed))
@@ -110,8 +122,9 @@ class AltitudeConvention(nn.Module):
         """w in [0, 1]: the share of the air spread by the agents' own goal altitudes (spread convention)."""
         return torch.sigmoid(self.gains[0] * self.coef[-1]) if self.spread else torch.zeros(())
 
-    def cruise_altitude(self, phi: torch.Tensor, phi_goal: torch.Tensor | None = None,
-                        goal_z: torch.Tensor | None = None) -> torch.Tensor:
+    def cruise_altitude(
+        self, phi: torch.Tensor, phi_goal: torch.Tensor | None = None, goal_z: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """z_c at waypoint heading ``phi`` (and goal heading ``phi_goal``: default the same, as in the
         empty world, where the waypoint is the goal).  Spread convention: ``goal_z`` (each agent's own
         goal altitude; default the middle of the band) places the agent inside its heading's layer."""
@@ -153,6 +166,5 @@ class AltitudeConvention(nn.Module):
             z = self.cruise_altitude(phi)
             text = ", ".join(f"{math.degrees(p):.0f} deg: {v:.2f} m" for p, v in zip(phi.tolist(), z.tolist()))
             if self.spread:
-                text = (f"spread weight w {float(self.spread_weight()):.3f}; at the middle of the band of goals: "
-                        + text)
+                text = f"spread weight w {float(self.spread_weight()):.3f}; at the middle of the band of goals: " + text
             return text + f"; transit while the goal is >= {float(self.transit_distance()):.2f} m away"

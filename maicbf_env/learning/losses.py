@@ -33,9 +33,24 @@ from maicbf_env.obs import ObsLayout
 
 from .torch_dynamics import obs_derivative
 
-__all__ = ["ICBFLossConfig", "state_labels", "place_unsafe_states", "unsafe_inputs", "box_inputs",
-           "derivative_terms", "derivative_hinge", "safe_hinge", "unsafe_hinge", "goal_term",
-           "input_bound_term", "filter_term", "progress_term", "lateral_filter_term", "velocity_gain", "icbf_loss"]
+__all__ = [
+    "ICBFLossConfig",
+    "state_labels",
+    "place_unsafe_states",
+    "unsafe_inputs",
+    "box_inputs",
+    "derivative_terms",
+    "derivative_hinge",
+    "safe_hinge",
+    "unsafe_hinge",
+    "goal_term",
+    "input_bound_term",
+    "filter_term",
+    "progress_term",
+    "lateral_filter_term",
+    "velocity_gain",
+    "icbf_loss",
+]
 
 
 FILTER_MODES = ("full", "lateral")
@@ -62,34 +77,55 @@ class ICBFLossConfig:
     w_filter: float = option(0.0, help="weight of the filter term (needs --collect-safety)")
     # and where the filter let the proposal pass: an extra goal term there (stay at k(x), which
     # keeps the speed towards the goal, where no correction is needed)
-    w_goal_free: float = option(0.0, help="extra goal-term weight where the filter let the proposal pass "
-                                          "(needs --collect-safety)")
+    w_goal_free: float = option(
+        0.0, help="extra goal-term weight where the filter let the proposal pass (needs --collect-safety)"
+    )
     # progress term (ours): one-sided, the along-route velocity the learned part removes, relative to
     # k(x) after ``progress_horizon`` seconds of constant input, on the samples where the filter let
     # the proposal pass (all samples without the filter in the loop); 0 = off
-    w_progress: float = option(0.0, help="weight of the progress term: the learned part must not slow the agent "
-                                         "along its route where the filter lets the proposal pass")
-    progress_horizon: float = option(1.0, help="seconds of constant input over which the progress term measures "
-                                               "the velocity change")
+    w_progress: float = option(
+        0.0,
+        help="weight of the progress term: the learned part must not slow the agent "
+        "along its route where the filter lets the proposal pass",
+    )
+    progress_horizon: float = option(
+        1.0, help="seconds of constant input over which the progress term measures the velocity change"
+    )
     # "full": the filter term pulls the whole proposal to the filtered action; "lateral": only the part
     # of the correction that steers (across the route) or speeds up along it, not the braking, in
     # velocity-change units after progress_horizon (needs progress_gain / progress_speed)
-    filter_mode: str = option("full", choices=FILTER_MODES,
-                              help="filter term on the whole correction, or only on its steering / speeding-up part")
+    filter_mode: str = option(
+        "full",
+        choices=FILTER_MODES,
+        help="filter term on the whole correction, or only on its steering / speeding-up part",
+    )
     unsafe_frac: float = option(0.5, help="placed-unsafe states and unsafe inputs, each this fraction of the batch")
     # "mean": the derivative hinge averaged over all safe samples; "active": over the violating ones
     # only (the paper's sum, normalised by the count, so rare violations are not diluted)
-    deriv_reduction: str = option("mean", choices=DERIV_REDUCTIONS,
-                                  help="derivative hinge averaged over all safe samples (mean) or over the "
-                                       "violating ones (active)")
+    deriv_reduction: str = option(
+        "mean",
+        choices=DERIV_REDUCTIONS,
+        help="derivative hinge averaged over all safe samples (mean) or over the violating ones (active)",
+    )
 
     def __post_init__(self):
         one_of(self, "deriv_reduction", DERIV_REDUCTIONS)
         one_of(self, "filter_mode", FILTER_MODES)
         positive(self, "alpha", "progress_horizon")
         finite(self, "margin_deriv")
-        non_negative(self, "margin_safe", "margin_unsafe", "w_deriv", "w_safe", "w_unsafe", "w_goal", "w_input",
-                     "w_filter", "w_goal_free", "w_progress")
+        non_negative(
+            self,
+            "margin_safe",
+            "margin_unsafe",
+            "w_deriv",
+            "w_safe",
+            "w_unsafe",
+            "w_goal",
+            "w_input",
+            "w_filter",
+            "w_goal_free",
+            "w_progress",
+        )
         in_range(self, "unsafe_frac", 0.0, 1.0, lo_open=True)
 
     def as_dict(self) -> dict:
@@ -113,15 +149,19 @@ def state_labels(obs: torch.Tensor, layout: ObsLayout, agent_radius: float):
     return (dn < 2 * agent_radius) | (dw < agent_radius), dn, dw
 
 
-def place_unsafe_states(obs: torch.Tensor, layout: ObsLayout, agent_radius: float,
-                        gen: torch.Generator | None = None) -> torch.Tensor:
+def place_unsafe_states(
+    obs: torch.Tensor, layout: ObsLayout, agent_radius: float, gen: torch.Generator | None = None
+) -> torch.Tensor:
     """Copies of ``obs`` made unsafe on purpose: half get an agent within 2r (the first neighbour
     slot), half a wall point within r (the first wall slot), at random directions and depths."""
     out = obs.detach().clone()
     B = out.shape[0]
     n, d = layout.n_state, layout.pos_dim
-    which = torch.rand(B, generator=gen) < 0.5 if layout.n_wall_obs and layout.n_neighbors else \
-        torch.full((B,), bool(layout.n_neighbors))
+    which = (
+        torch.rand(B, generator=gen) < 0.5
+        if layout.n_wall_obs and layout.n_neighbors
+        else torch.full((B,), bool(layout.n_neighbors))
+    )
     if layout.n_neighbors:
         rows = torch.nonzero(which).squeeze(-1)
         nb = out[:, layout.neighbours].reshape(B, layout.n_neighbors, n + 1)
@@ -168,8 +208,17 @@ def _grad(out, inputs, grad_outputs=None):
     return [torch.zeros_like(x) if g is None else g for g, x in zip(gs, inputs)]
 
 
-def derivative_terms(ctrl, cert, nominal, obs: torch.Tensor, u_nb: torch.Tensor | None, layout: ObsLayout,
-                     A_c: torch.Tensor, B_c: torch.Tensor, alpha: float) -> dict[str, torch.Tensor]:
+def derivative_terms(
+    ctrl,
+    cert,
+    nominal,
+    obs: torch.Tensor,
+    u_nb: torch.Tensor | None,
+    layout: ObsLayout,
+    A_c: torch.Tensor,
+    B_c: torch.Tensor,
+    alpha: float,
+) -> dict[str, torch.Tensor]:
     """h, p, q, p^T phi, p^T v and h_dot at (x, pi(x)), pi = k + delta, with graphs kept for training.
 
     x enters h and the controller as two separate leaves so that grad_x h is the partial derivative
@@ -188,8 +237,7 @@ def derivative_terms(ctrl, cert, nominal, obs: torch.Tensor, u_nb: torch.Tensor 
     p_phi = (jk * f).sum(-1)  # grad_u h phi
     p_v = (jd * f).sum(-1)  # p^T v
     q = -(lf + p_phi + alpha * h)
-    return {"h": h, "u": u, "delta": delta, "p": p, "q": q, "p_phi": p_phi, "p_v": p_v,
-            "h_dot": lf + p_phi + p_v}
+    return {"h": h, "u": u, "delta": delta, "p": p, "q": q, "p_phi": p_phi, "p_v": p_v, "h_dot": lf + p_phi + p_v}
 
 
 def derivative_hinge(p_v: torch.Tensor, q: torch.Tensor, margin: float = 0.0) -> torch.Tensor:
@@ -209,8 +257,9 @@ def goal_term(delta: torch.Tensor, u_limit: torch.Tensor) -> torch.Tensor:
     return ((delta / u_limit) ** 2).sum(-1)
 
 
-def filter_term(u: torch.Tensor, u_filtered: torch.Tensor, modified: torch.Tensor,
-                u_limit: torch.Tensor) -> torch.Tensor:
+def filter_term(
+    u: torch.Tensor, u_filtered: torch.Tensor, modified: torch.Tensor, u_limit: torch.Tensor
+) -> torch.Tensor:
     """||(pi(x) - u_f) / u_max||^2 where the filter modified the proposal, 0 elsewhere (per sample):
     the proposal is pulled into the set the filter certifies, so the filter needs fewer corrections."""
     return (((u - u_filtered) / u_limit) ** 2).sum(-1) * modified.to(u.dtype)
@@ -230,8 +279,7 @@ def velocity_gain(A_c, B_c, vel_idx, horizon: float) -> torch.Tensor:
     return torch.as_tensor(gamma[np.asarray(vel_idx)], dtype=torch.float32)
 
 
-def progress_term(delta: torch.Tensor, waypoint: torch.Tensor, gain: torch.Tensor,
-                  speed: float) -> torch.Tensor:
+def progress_term(delta: torch.Tensor, waypoint: torch.Tensor, gain: torch.Tensor, speed: float) -> torch.Tensor:
     """(-w_hat . G delta / V)_+ per sample: how much the learned part delta slows the agent along the
     direction to its next waypoint (relative to k(x), after the gain's horizon, in units of the speed
     envelope V). One-sided: speeding up along the route or steering sideways costs nothing here."""
@@ -240,8 +288,14 @@ def progress_term(delta: torch.Tensor, waypoint: torch.Tensor, gain: torch.Tenso
     return torch.relu(-(w_hat * dv).sum(-1) / float(speed))
 
 
-def lateral_filter_term(u: torch.Tensor, u_filtered: torch.Tensor, modified: torch.Tensor,
-                        waypoint: torch.Tensor, gain: torch.Tensor, speed: float) -> torch.Tensor:
+def lateral_filter_term(
+    u: torch.Tensor,
+    u_filtered: torch.Tensor,
+    modified: torch.Tensor,
+    waypoint: torch.Tensor,
+    gain: torch.Tensor,
+    speed: float,
+) -> torch.Tensor:
     """The filter term without the braking: with e = G (pi(x) - u_f) / V (the velocity the proposal
     adds over the filtered action after the gain's horizon) and w_hat the unit vector to the next
     waypoint, |e - (e.w_hat) w_hat|^2 + ((-e.w_hat)_+)^2 where the filter modified the proposal: imitate
@@ -250,7 +304,7 @@ def lateral_filter_term(u: torch.Tensor, u_filtered: torch.Tensor, modified: tor
     e = (u - u_filtered) @ gain.T / float(speed)
     along = (e * w_hat).sum(-1)
     perp = e - along[:, None] * w_hat
-    return ((perp ** 2).sum(-1) + torch.relu(-along) ** 2) * modified.to(u.dtype)
+    return ((perp**2).sum(-1) + torch.relu(-along) ** 2) * modified.to(u.dtype)
 
 
 def input_bound_term(u: torch.Tensor, u_limit: torch.Tensor) -> torch.Tensor:
@@ -262,11 +316,23 @@ def _mean(x: torch.Tensor) -> torch.Tensor:
     return x.mean() if x.numel() else x.sum()  # an empty set contributes 0 (with a graph)
 
 
-def icbf_loss(ctrl, cert, nominal, obs: torch.Tensor, u_nb: torch.Tensor | None, layout: ObsLayout,
-              A_c: torch.Tensor, B_c: torch.Tensor, agent_radius: float, cfg: ICBFLossConfig,
-              gen: torch.Generator | None = None, u_filtered: torch.Tensor | None = None,
-              modified: torch.Tensor | None = None, progress_gain: torch.Tensor | None = None,
-              progress_speed: float | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+def icbf_loss(
+    ctrl,
+    cert,
+    nominal,
+    obs: torch.Tensor,
+    u_nb: torch.Tensor | None,
+    layout: ObsLayout,
+    A_c: torch.Tensor,
+    B_c: torch.Tensor,
+    agent_radius: float,
+    cfg: ICBFLossConfig,
+    gen: torch.Generator | None = None,
+    u_filtered: torch.Tensor | None = None,
+    modified: torch.Tensor | None = None,
+    progress_gain: torch.Tensor | None = None,
+    progress_speed: float | None = None,
+) -> tuple[torch.Tensor, dict[str, float]]:
     """Total loss on a batch of real samples (obs (B, D), neighbours' inputs (B, K, m)) and its terms.
 
     ``u_filtered`` (B, m) and ``modified`` (B,) bool: the action the safety filter applied at the
@@ -287,8 +353,9 @@ def icbf_loss(ctrl, cert, nominal, obs: torch.Tensor, u_nb: torch.Tensor | None,
     # safe set: the controller's own pairs (when admissible) and uniform admissible inputs
     B = obs.shape[0]
     h_box = cert(obs, box_inputs(B, u_lim, gen))
-    l_safe = _mean(torch.cat([safe_hinge(h[safe & admissible], cfg.margin_safe),
-                              safe_hinge(h_box[safe], cfg.margin_safe)]))
+    l_safe = _mean(
+        torch.cat([safe_hinge(h[safe & admissible], cfg.margin_safe), safe_hinge(h_box[safe], cfg.margin_safe)])
+    )
     # unsafe set: real unsafe states, placed unsafe states, and inputs beyond the limits (u detached:
     # these pairs train the certificate, not the controller)
     nu = max(1, int(cfg.unsafe_frac * B))
@@ -298,22 +365,33 @@ def icbf_loss(ctrl, cert, nominal, obs: torch.Tensor, u_nb: torch.Tensor | None,
     idx2 = torch.randint(0, B, (nu,), generator=gen)
     h_us_input = cert(obs[idx2], unsafe_inputs(u.detach()[idx2], u_lim, gen))
     h_real_us = cert(obs[unsafe], u.detach()[unsafe])
-    l_unsafe = _mean(torch.cat([unsafe_hinge(h_real_us, cfg.margin_unsafe),
-                                unsafe_hinge(h_us_state, cfg.margin_unsafe),
-                                unsafe_hinge(h_us_input, cfg.margin_unsafe)]))
+    l_unsafe = _mean(
+        torch.cat(
+            [
+                unsafe_hinge(h_real_us, cfg.margin_unsafe),
+                unsafe_hinge(h_us_state, cfg.margin_unsafe),
+                unsafe_hinge(h_us_input, cfg.margin_unsafe),
+            ]
+        )
+    )
     l_goal = _mean(goal_term(t["delta"], u_lim))
     l_input = _mean(input_bound_term(u, u_lim))
     if cfg.w_filter > 0:
         if u_filtered is None or modified is None:
             raise ValueError("w_filter > 0 needs u_filtered and modified (collect with the filter in the loop)")
         if u_filtered.shape != u.shape or modified.shape != u.shape[:1]:
-            raise ValueError(f"u_filtered must be {tuple(u.shape)} and modified {tuple(u.shape[:1])}, got "
-                             f"{tuple(u_filtered.shape)} and {tuple(modified.shape)}")
+            raise ValueError(
+                f"u_filtered must be {tuple(u.shape)} and modified {tuple(u.shape[:1])}, got "
+                f"{tuple(u_filtered.shape)} and {tuple(modified.shape)}"
+            )
         if cfg.filter_mode == "lateral":
             if progress_gain is None or progress_speed is None:
                 raise ValueError("filter_mode='lateral' needs progress_gain and progress_speed")
-            l_filter = _mean(lateral_filter_term(u, u_filtered, modified.bool(), obs[:, layout.waypoint],
-                                                 progress_gain, progress_speed))
+            l_filter = _mean(
+                lateral_filter_term(
+                    u, u_filtered, modified.bool(), obs[:, layout.waypoint], progress_gain, progress_speed
+                )
+            )
         else:
             l_filter = _mean(filter_term(u, u_filtered, modified.bool(), u_lim))
         l_free = _mean(goal_term(t["delta"], u_lim) * (~modified.bool()).to(u.dtype))
@@ -326,17 +404,30 @@ def icbf_loss(ctrl, cert, nominal, obs: torch.Tensor, u_nb: torch.Tensor | None,
         l_progress = _mean(prog * (~modified.bool()).to(u.dtype)) if modified is not None else _mean(prog)
     else:
         l_progress = torch.zeros((), dtype=u.dtype)
-    total = (cfg.w_deriv * l_deriv + cfg.w_safe * l_safe + cfg.w_unsafe * l_unsafe + cfg.w_goal * l_goal
-             + cfg.w_input * l_input + cfg.w_filter * l_filter + cfg.w_goal_free * l_free
-             + cfg.w_progress * l_progress)
+    total = (
+        cfg.w_deriv * l_deriv
+        + cfg.w_safe * l_safe
+        + cfg.w_unsafe * l_unsafe
+        + cfg.w_goal * l_goal
+        + cfg.w_input * l_input
+        + cfg.w_filter * l_filter
+        + cfg.w_goal_free * l_free
+        + cfg.w_progress * l_progress
+    )
     with torch.no_grad():
         hs = h[safe]
-        stats = {"loss": float(total), "loss_deriv": float(l_deriv), "loss_safe": float(l_safe),
-                 "loss_unsafe": float(l_unsafe), "loss_goal": float(l_goal), "loss_input": float(l_input),
-                 "loss_filter": float(l_filter), "loss_progress": float(l_progress),
-                 "frac_real_unsafe": float(unsafe.float().mean()),
-                 "acc_safe": float((hs >= 0).float().mean()) if hs.numel() else float("nan"),
-                 "acc_unsafe": float(torch.cat([h_us_state, h_us_input]).lt(0).float().mean()),
-                 "acc_deriv": float((t["h_dot"][safe] + cfg.alpha * hs >= 0).float().mean())
-                 if hs.numel() else float("nan")}
+        stats = {
+            "loss": float(total),
+            "loss_deriv": float(l_deriv),
+            "loss_safe": float(l_safe),
+            "loss_unsafe": float(l_unsafe),
+            "loss_goal": float(l_goal),
+            "loss_input": float(l_input),
+            "loss_filter": float(l_filter),
+            "loss_progress": float(l_progress),
+            "frac_real_unsafe": float(unsafe.float().mean()),
+            "acc_safe": float((hs >= 0).float().mean()) if hs.numel() else float("nan"),
+            "acc_unsafe": float(torch.cat([h_us_state, h_us_input]).lt(0).float().mean()),
+            "acc_deriv": float((t["h_dot"][safe] + cfg.alpha * hs >= 0).float().mean()) if hs.numel() else float("nan"),
+        }
     return total, stats

@@ -30,21 +30,43 @@ from .buffer import RingBuffer
 from .checkpoint import CheckpointError, check_layout, load_checkpoint, load_state, save_checkpoint
 from .convention import AltitudeConvention
 from .losses import icbf_loss, velocity_gain
-from .ma_icbf_config import (CONVENTIONS, ConventionConfig, ESConfig, FilteredProgressConfig, MAICBFConfig,
-                             convention_limits)
+from .ma_icbf_config import (
+    CONVENTIONS,
+    ConventionConfig,
+    ESConfig,
+    FilteredProgressConfig,
+    MAICBFConfig,
+    convention_limits,
+)
 from .nets import CertificateNet, ControllerNet, obs_scale
 from .torch_dynamics import TorchNominal, model_matrices
 from .training import TrainLog, evaluate
 
-__all__ = ["MAICBFConfig", "FilteredProgressConfig", "ESConfig", "ConventionConfig", "CONVENTIONS",
-           "convention_limits", "MAICBFPolicy", "train", "train_cli", "load_policy", "CHECKPOINT_DIR"]
+__all__ = [
+    "MAICBFConfig",
+    "FilteredProgressConfig",
+    "ESConfig",
+    "ConventionConfig",
+    "CONVENTIONS",
+    "convention_limits",
+    "MAICBFPolicy",
+    "train",
+    "train_cli",
+    "load_policy",
+    "CHECKPOINT_DIR",
+]
 
 METHOD = "ma-icbf"
 CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "checkpoints"
 
+
 def _env_kwargs(cfg: MAICBFConfig, n_agents: int | None = None, max_steps: int | None = None) -> dict:
-    kw = {"n_agents": n_agents or cfg.agents, "world": cfg.world, "dynamics": cfg.dynamics,
-          "max_steps": max_steps or cfg.episode_steps}
+    kw = {
+        "n_agents": n_agents or cfg.agents,
+        "world": cfg.world,
+        "dynamics": cfg.dynamics,
+        "max_steps": max_steps or cfg.episode_steps,
+    }
     if cfg.area_size is not None:
         kw["area_size"] = cfg.area_size
     return kw
@@ -80,10 +102,16 @@ class MAICBFPolicy(PolicyBase):
             if cv.kind == "spread" and cv.band is None:
                 raise ValueError("the spread convention needs convention.band (the env's z_band of goal altitudes)")
             lo, hi = cv.bounds
-            self.convention = AltitudeConvention(lo, hi, harmonics=int(cv.harmonics), until=float(cv.until),
-                                                 init_std=float(cv.init_std), seed=cfg.seed,
-                                                 goal_heading=bool(cv.goal_heading),
-                                                 spread_band=cv.band if cv.kind == "spread" else None)
+            self.convention = AltitudeConvention(
+                lo,
+                hi,
+                harmonics=int(cv.harmonics),
+                until=float(cv.until),
+                init_std=float(cv.init_std),
+                seed=cfg.seed,
+                goal_heading=bool(cv.goal_heading),
+                spread_band=cv.band if cv.kind == "spread" else None,
+            )
 
     def parameters(self):
         nets = [self.controller, self.certificate] + ([self.convention] if self.convention is not None else [])
@@ -112,12 +140,16 @@ class MAICBFPolicy(PolicyBase):
 
     def _goal_z(self, n: int) -> torch.Tensor:
         if self._swarm is None:
-            raise RuntimeError("this ma-icbf controller has a learned altitude convention, which needs each agent's "
-                               "goal altitude: bind it to its env first (policy.bind(env), or load it with env=...)")
+            raise RuntimeError(
+                "this ma-icbf controller has a learned altitude convention, which needs each agent's "
+                "goal altitude: bind it to its env first (policy.bind(env), or load it with env=...)"
+            )
         goals = self._swarm.goals
         if len(goals) != n:
-            raise ValueError(f"ma-icbf: {n} observations for a bound env of {len(goals)} agents (bind the env "
-                             f"these observations come from)")
+            raise ValueError(
+                f"ma-icbf: {n} observations for a bound env of {len(goals)} agents (bind the env "
+                f"these observations come from)"
+            )
         return torch.as_tensor(goals[:, 2], dtype=torch.float32)
 
     def aim(self, obs: torch.Tensor) -> torch.Tensor:
@@ -164,7 +196,7 @@ class MAICBFPolicy(PolicyBase):
         pos = list(lay.pos_idx)
         grad = g[:, pos] - g[:, lay.waypoint]
         if lay.n_neighbors:
-            nb = lay.neighbour_block(g)[..., pos] * lay.neighbour_block(o)[..., lay.n_state:]
+            nb = lay.neighbour_block(g)[..., pos] * lay.neighbour_block(o)[..., lay.n_state :]
             grad = grad - nb.sum(1)
         if lay.n_wall_obs:
             wb = lay.wall_block(g)[..., :2] * lay.wall_block(o)[..., 2:]
@@ -174,16 +206,23 @@ class MAICBFPolicy(PolicyBase):
     @torch.no_grad()
     def h(self, obs: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The learned certificate h(x, u) per agent (>= 0: certified safe state-input pair)."""
-        return self.certificate(torch.as_tensor(np.asarray(obs, dtype=np.float32)),
-                                torch.as_tensor(np.asarray(u, dtype=np.float32))).double().numpy()
+        return (
+            self.certificate(
+                torch.as_tensor(np.asarray(obs, dtype=np.float32)), torch.as_tensor(np.asarray(u, dtype=np.float32))
+            )
+            .double()
+            .numpy()
+        )
 
     # ------------------------------------------------------------------ checkpoints
     def load_initial_weights(self, zero_last_layer: bool) -> None:
         """A run's starting weights: both networks from ``cfg.init_from``, the certificate from
         ``cfg.init_certificate``, then (``zero_last_layer``) the controller's output layer zeroed, so
         it starts at delta = 0, u = k(x) (on loaded features when ``init_from`` is given)."""
-        for src, nets in ((self.cfg.init_from, ("controller", "certificate")),
-                          (self.cfg.init_certificate, ("certificate",))):
+        for src, nets in (
+            (self.cfg.init_from, ("controller", "certificate")),
+            (self.cfg.init_certificate, ("certificate",)),
+        ):
             if src:
                 ck = load_checkpoint(src, method=METHOD)
                 check_layout(src, ck["config"]["layout"], self.layout)
@@ -203,8 +242,12 @@ class MAICBFPolicy(PolicyBase):
         return st
 
     def save(self, path, extra: dict | None = None) -> Path:
-        config = {"train": self.cfg.as_dict(), "layout": self.layout.as_dict(), "dynamics": self.dynamics,
-                  "agent_radius": self.agent_radius}
+        config = {
+            "train": self.cfg.as_dict(),
+            "layout": self.layout.as_dict(),
+            "dynamics": self.dynamics,
+            "agent_radius": self.agent_radius,
+        }
         return save_checkpoint(path, method=METHOD, config=config, state=self.state(), extra=extra)
 
     @classmethod
@@ -225,8 +268,9 @@ class MAICBFPolicy(PolicyBase):
                 raise TypeError(f"ma-icbf needs a maicbf_env environment, got {type(env).__name__}")
             check_layout(path, conf["layout"], swarm.layout)
             if swarm.model.name != dynamics:
-                raise CheckpointError(f"checkpoint {path} was trained on {dynamics!r} dynamics, the env has "
-                                      f"{swarm.model.name!r}")
+                raise CheckpointError(
+                    f"checkpoint {path} was trained on {dynamics!r} dynamics, the env has {swarm.model.name!r}"
+                )
             model = swarm.model
         else:
             model = make_model(dynamics)
@@ -258,16 +302,20 @@ def load_policy(env=None, *, m: int = 16, world: str = "maze", path=None, **kw) 
         raise ValueError(f"world must be 'maze' or 'empty', got {world!r}")
     if path is None:
         if m == 64:
-            raise ValueError("ma-icbf m=64 is not a learned MA-ICBF: its network's output layer is zero and it is "
-                             "k(x) plus a 10-coefficient altitude rule fitted by evolution strategies. Load that rule "
-                             f"as nominal[rule=fitted-spread,world={world}] (or the hand rule nominal[rule=spread]); "
-                             "the learned MA-ICBF ships for m = 4, 8, 16")
+            raise ValueError(
+                "ma-icbf m=64 is not a learned MA-ICBF: its network's output layer is zero and it is "
+                "k(x) plus a 10-coefficient altitude rule fitted by evolution strategies. Load that rule "
+                f"as nominal[rule=fitted-spread,world={world}] (or the hand rule nominal[rule=spread]); "
+                "the learned MA-ICBF ships for m = 4, 8, 16"
+            )
         shipped = sorted(CHECKPOINT_DIR.glob(f"{METHOD}_*.pt"))
         cands = [CHECKPOINT_DIR / f"{METHOD}_{world}_m{m}.pt", CHECKPOINT_DIR / f"{METHOD}_maze_m{m}.pt"]
         path = next((p for p in cands if p.is_file() and not p.name.endswith("_m64.pt")), None)
         if path is None:
-            raise FileNotFoundError(f"no shipped ma-icbf checkpoint for m={m}; shipped: "
-                                    f"{[p.name for p in shipped] or 'none'} (or pass path=...)")
+            raise FileNotFoundError(
+                f"no shipped ma-icbf checkpoint for m={m}; shipped: "
+                f"{[p.name for p in shipped] or 'none'} (or pass path=...)"
+            )
     pol = MAICBFPolicy.from_checkpoint(path, env)
     if pol.convention is not None:
         pol.name = "nominal+fitted-spread" if pol.convention.spread else "nominal+fitted-altitude"
@@ -306,8 +354,9 @@ def _neighbour_inputs_at(swarm, u: np.ndarray, idx: np.ndarray) -> np.ndarray:
     return upad[np.minimum(idx, swarm.n)].astype(np.float32)
 
 
-def train(cfg: MAICBFConfig, out: str | Path, resume: bool = False, progress: bool = True,
-          command: str | None = None) -> MAICBFPolicy:
+def train(
+    cfg: MAICBFConfig, out: str | Path, resume: bool = False, progress: bool = True, command: str | None = None
+) -> MAICBFPolicy:
     """Online training: run the current controller, keep recent samples, Adam on the loss, repeat."""
     from maicbf_env.env import parallel_env
 
@@ -369,15 +418,28 @@ def train(cfg: MAICBFConfig, out: str | Path, resume: bool = False, progress: bo
     t0 = time.perf_counter()
 
     def save(name: str) -> Path:
-        extra = {"step": step_done, "wall_s": wall0 + time.perf_counter() - t0, "command": command or "",
-                 "env_steps": step_done, "agent_samples": step_done * sw.n}
+        extra = {
+            "step": step_done,
+            "wall_s": wall0 + time.perf_counter() - t0,
+            "command": command or "",
+            "env_steps": step_done,
+            "agent_samples": step_done * sw.n,
+        }
         state = policy.state()
         if name == "last.pt":
             state["optimizer"] = _flat_adam(opt)
-        return save_checkpoint(out / name, method=METHOD,
-                               config={"train": cfg.as_dict(), "layout": lay.as_dict(), "dynamics": sw.model.name,
-                                       "agent_radius": policy.agent_radius},
-                               state=state, extra=extra)
+        return save_checkpoint(
+            out / name,
+            method=METHOD,
+            config={
+                "train": cfg.as_dict(),
+                "layout": lay.as_dict(),
+                "dynamics": sw.model.name,
+                "agent_radius": policy.agent_radius,
+            },
+            state=state,
+            extra=extra,
+        )
 
     def do_eval() -> None:
         row = {"step": step_done, "wall_s": round(wall0 + time.perf_counter() - t0, 1)}
@@ -385,26 +447,38 @@ def train(cfg: MAICBFConfig, out: str | Path, resume: bool = False, progress: bo
         stats_acc.clear()
         row.update(evaluate(policy, eval_kwargs, seeds=eval_seeds))
         if cfg.collect_safety:  # the controller as it is used: under the filter
-            ev = evaluate(policy, eval_kwargs, seeds=eval_seeds, safety=cfg.collect_safety,
-                          extra_keys=("mpc_icbf_triggers",))
+            ev = evaluate(
+                policy, eval_kwargs, seeds=eval_seeds, safety=cfg.collect_safety, extra_keys=("mpc_icbf_triggers",)
+            )
             row.update({k.replace("eval_", "evalf_", 1): v for k, v in ev.items()})
         log.append(**row)
-        log.plot(["loss", "loss_deriv", "loss_safe", "loss_unsafe", "eval_reach_rate",
-                  "eval_collision_avoidance_pct"] + (["loss_filter", "evalf_mpc_icbf_triggers", "evalf_reach_rate"]
-                                                     if cfg.collect_safety else []), title=f"ma-icbf, {cfg.agents} agents, {cfg.world}")
+        log.plot(
+            ["loss", "loss_deriv", "loss_safe", "loss_unsafe", "eval_reach_rate", "eval_collision_avoidance_pct"]
+            + (["loss_filter", "evalf_mpc_icbf_triggers", "evalf_reach_rate"] if cfg.collect_safety else []),
+            title=f"ma-icbf, {cfg.agents} agents, {cfg.world}",
+        )
         save("last.pt")
         save(f"step_{step_done}.pt")  # every evaluated controller (weights only, ~150 KB): for selection
         if bar is not None:
-            bar.write(f"step {step_done}: loss {row.get('loss', float('nan')):.4f} "
-                      f"reach {row['eval_reach_rate']:.3f} safe% {row['eval_collision_avoidance_pct']:.1f}")
+            bar.write(
+                f"step {step_done}: loss {row.get('loss', float('nan')):.4f} "
+                f"reach {row['eval_reach_rate']:.3f} safe% {row['eval_collision_avoidance_pct']:.1f}"
+            )
 
     bar = None
     iterator = range(start, cfg.steps)
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(iterator, desc=f"ma-icbf m={cfg.agents} {cfg.world}", unit="step", file=sys.stderr,
-                   initial=start, total=cfg.steps, mininterval=2.0)
+        bar = tqdm(
+            iterator,
+            desc=f"ma-icbf m={cfg.agents} {cfg.world}",
+            unit="step",
+            file=sys.stderr,
+            initial=start,
+            total=cfg.steps,
+            mininterval=2.0,
+        )
         iterator = bar
     step_done = start
     if start == 0:
@@ -416,8 +490,12 @@ def train(cfg: MAICBFConfig, out: str | Path, resume: bool = False, progress: bo
         res = base.step_array(u)
         if cfg.collect_safety:  # the neighbours' APPLIED inputs are the filtered ones
             u_app = applied["u"]
-            buf.add(obs=o_prev, u_nb=_neighbour_inputs_at(sw, u_app, nb_idx), u_f=u_app,
-                    modified=applied["modified"].astype(np.float32))
+            buf.add(
+                obs=o_prev,
+                u_nb=_neighbour_inputs_at(sw, u_app, nb_idx),
+                u_f=u_app,
+                modified=applied["modified"].astype(np.float32),
+            )
             stats_acc.setdefault("frac_filter_modified", []).append(float(applied["modified"].mean()))
         else:
             buf.add(obs=o_prev, u_nb=_neighbour_inputs_at(sw, u, nb_idx))
@@ -429,12 +507,23 @@ def train(cfg: MAICBFConfig, out: str | Path, resume: bool = False, progress: bo
         step_done = step + 1
         if step % cfg.update_every == 0 and len(buf) >= cfg.batch:
             b = buf.sample(cfg.batch, rng)
-            loss, st = icbf_loss(policy.controller, policy.certificate, policy.nominal,
-                                 torch.from_numpy(b["obs"]), torch.from_numpy(b["u_nb"]), lay,
-                                 policy.A_c, policy.B_c, policy.agent_radius, cfg.loss, gen,
-                                 u_filtered=torch.from_numpy(b["u_f"]) if "u_f" in b else None,
-                                 modified=torch.from_numpy(b["modified"]) > 0.5 if "modified" in b else None,
-                                 progress_gain=policy.progress_gain, progress_speed=policy.progress_speed)
+            loss, st = icbf_loss(
+                policy.controller,
+                policy.certificate,
+                policy.nominal,
+                torch.from_numpy(b["obs"]),
+                torch.from_numpy(b["u_nb"]),
+                lay,
+                policy.A_c,
+                policy.B_c,
+                policy.agent_radius,
+                cfg.loss,
+                gen,
+                u_filtered=torch.from_numpy(b["u_f"]) if "u_f" in b else None,
+                modified=torch.from_numpy(b["modified"]) > 0.5 if "modified" in b else None,
+                progress_gain=policy.progress_gain,
+                progress_speed=policy.progress_speed,
+            )
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)

@@ -26,8 +26,10 @@ METHOD = "ma-icbf"
 def _train(cfg: MAICBFConfig, out, resume: bool, progress: bool, command: str | None):
     """Train by the config's objective: the paper's loss, filtered progress, or evolution strategies."""
     if cfg.convention.kind is not None and cfg.objective != "es":  # a config changed after construction
-        raise ValueError("a learned convention (--convention) is trained by --objective es only: its rule is shared "
-                         "by every agent, so its credit is the whole swarm's")
+        raise ValueError(
+            "a learned convention (--convention) is trained by --objective es only: its rule is shared "
+            "by every agent, so its credit is the whole swarm's"
+        )
     if cfg.objective == "es":
         from .ma_icbf_es import train_es
 
@@ -43,20 +45,24 @@ def _train(cfg: MAICBFConfig, out, resume: bool, progress: bool, command: str | 
 
 def parser():
     p = run_parser(METHOD, "train MA-ICBF (controller + neural ICBF) on maicbf_env")
-    add_config_arguments(p, MAICBFConfig, defaults={"eval_every": None},
-                         help_defaults={"eval_every": "a 14th of --steps"})
+    add_config_arguments(
+        p, MAICBFConfig, defaults={"eval_every": None}, help_defaults={"eval_every": "a 14th of --steps"}
+    )
     return p
 
 
 def train_cli(argv: list[str]) -> int:
     p = parser()
     a = p.parse_args(argv)
-    cfg = build_config(MAICBFConfig, a, p,
-                       overrides={"eval_every": max(1, a.steps // 14) if a.eval_every is None else a.eval_every})
+    cfg = build_config(
+        MAICBFConfig, a, p, overrides={"eval_every": max(1, a.steps // 14) if a.eval_every is None else a.eval_every}
+    )
     set_torch_threads(a.threads)
     command = "maicbf train ma-icbf " + " ".join(shlex.quote(x) for x in argv)
     t0 = time.perf_counter()
     _train(cfg, a.out, resume=a.resume, progress=not a.quiet, command=command)
-    print(f"done: {cfg.steps} env steps (this call {time.perf_counter() - t0:.0f} s); wrote {Path(a.out) / 'final.pt'}, "
-          f"{Path(a.out) / 'log.csv'}, {Path(a.out) / 'curve.png'}")
+    print(
+        f"done: {cfg.steps} env steps (this call {time.perf_counter() - t0:.0f} s); wrote {Path(a.out) / 'final.pt'}, "
+        f"{Path(a.out) / 'log.csv'}, {Path(a.out) / 'curve.png'}"
+    )
     return 0

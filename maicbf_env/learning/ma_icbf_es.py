@@ -107,8 +107,17 @@ def _remaining(sw, progress: str) -> np.ndarray:
     raise ValueError(f"es_progress must be 'route' or 'horizontal', got {progress!r}")
 
 
-def swarm_fitness(env, policy, seeds, horizon: int, w_trigger: float, w_modified: float = 0.0,
-                  reference: dict | None = None, progress: str = "route", w_correction: float = 0.0) -> dict[str, float]:
+def swarm_fitness(
+    env,
+    policy,
+    seeds,
+    horizon: int,
+    w_trigger: float,
+    w_modified: float = 0.0,
+    reference: dict | None = None,
+    progress: str = "route",
+    w_correction: float = 0.0,
+) -> dict[str, float]:
     """Run ``policy`` through the wrapped ``env`` for ``horizon`` steps from each seed; the swarm's
     progress (fraction of the envelope speed, per agent-second), trigger rate, modified rate (the
     fraction of agent-steps whose proposal the filter changed) and fitness = progress - w_trigger
@@ -148,8 +157,14 @@ def swarm_fitness(env, policy, seeds, horizon: int, w_trigger: float, w_modified
     if reference is not None:
         ct, cm = max(0.0, t - reference["trigger_rate"]), max(0.0, m - reference["modified_rate"])
         cc = max(0.0, c - reference["correction_rate"])
-    return {"progress": p, "trigger_rate": t, "modified_rate": m, "correction_rate": c,
-            "reach": float(np.mean(reach)), "fitness": p - w_trigger * ct - w_modified * cm - w_correction * cc}
+    return {
+        "progress": p,
+        "trigger_rate": t,
+        "modified_rate": m,
+        "correction_rate": c,
+        "reach": float(np.mean(reach)),
+        "fitness": p - w_trigger * ct - w_modified * cm - w_correction * cc,
+    }
 
 
 def train_es(cfg, out, resume: bool = False, progress: bool = True, command: str | None = None):
@@ -166,8 +181,10 @@ def train_es(cfg, out, resume: bool = False, progress: bool = True, command: str
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    env = ICBFSafetyWrapper(parallel_env(**_env_kwargs(cfg, max_steps=cfg.es.horizon + 1)),
-                            config=FilterConfig(mode=cfg.collect_safety or "mpc-icbf"))
+    env = ICBFSafetyWrapper(
+        parallel_env(**_env_kwargs(cfg, max_steps=cfg.es.horizon + 1)),
+        config=FilterConfig(mode=cfg.collect_safety or "mpc-icbf"),
+    )
     sw = env.unwrapped.swarm
     lay, model = sw.layout, sw.model
     if cfg.convention.kind is not None and cfg.convention.bounds is None:
@@ -206,18 +223,36 @@ def train_es(cfg, out, resume: bool = False, progress: bool = True, command: str
     step_done, gen = 0, 0
 
     def save(name: str):
-        return policy.save(out / name, extra={"step": step_done, "wall_s": time.perf_counter() - t0,
-                                              "command": command or "", "env_steps": step_done,
-                                              "agent_samples": step_done * sw.n, "generation": gen})
+        return policy.save(
+            out / name,
+            extra={
+                "step": step_done,
+                "wall_s": time.perf_counter() - t0,
+                "command": command or "",
+                "env_steps": step_done,
+                "agent_samples": step_done * sw.n,
+                "generation": gen,
+            },
+        )
 
     def do_eval(row):
         set_theta(theta)
-        row.update(evaluate(policy, eval_kwargs, seeds=eval_seeds, safety="mpc-icbf",
-                            extra_keys=("mpc_icbf_triggers",)))
+        row.update(
+            evaluate(policy, eval_kwargs, seeds=eval_seeds, safety="mpc-icbf", extra_keys=("mpc_icbf_triggers",))
+        )
         policy.bind(env)  # rollout bound it to the evaluation env: back to the training swarm
         log.append(**row)
-        log.plot(["fitness_mean", "fitness_best", "progress_mean", "trigger_rate_mean", "eval_reach_rate",
-                  "eval_mpc_icbf_triggers"], title=f"ma-icbf es, {cfg.agents} agents, {cfg.world}")
+        log.plot(
+            [
+                "fitness_mean",
+                "fitness_best",
+                "progress_mean",
+                "trigger_rate_mean",
+                "eval_reach_rate",
+                "eval_mpc_icbf_triggers",
+            ],
+            title=f"ma-icbf es, {cfg.agents} agents, {cfg.world}",
+        )
         save("last.pt")
         save(f"step_{step_done}.pt")
 
@@ -225,8 +260,13 @@ def train_es(cfg, out, resume: bool = False, progress: bool = True, command: str
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=n_gen * per_gen, desc=f"ma-icbf es m={cfg.agents} {cfg.world}", unit="step",
-                   file=sys.stderr, mininterval=2.0)
+        bar = tqdm(
+            total=n_gen * per_gen,
+            desc=f"ma-icbf es m={cfg.agents} {cfg.world}",
+            unit="step",
+            file=sys.stderr,
+            mininterval=2.0,
+        )
     eval_every_gen = max(1, math.ceil(cfg.eval_every / per_gen))
     do_eval({"step": 0, "generation": 0, "wall_s": 0.0})
     for gen in range(1, n_gen + 1):
@@ -243,8 +283,17 @@ def train_es(cfg, out, resume: bool = False, progress: bool = True, command: str
         for i in range(P):
             for sign in (+1, -1):
                 set_theta(theta + sign * cfg.es.sigma * eps[i])
-                f = swarm_fitness(env, policy, seeds, cfg.es.horizon, cfg.es.w_trigger, cfg.es.w_modified, ref,
-                                  progress=cfg.es.progress, w_correction=cfg.es.w_correction)
+                f = swarm_fitness(
+                    env,
+                    policy,
+                    seeds,
+                    cfg.es.horizon,
+                    cfg.es.w_trigger,
+                    cfg.es.w_modified,
+                    ref,
+                    progress=cfg.es.progress,
+                    w_correction=cfg.es.w_correction,
+                )
                 fits[sign].append(f["fitness"])
                 stats.append(f)
                 step_done += cfg.es.seeds * cfg.es.horizon
@@ -254,24 +303,33 @@ def train_es(cfg, out, resume: bool = False, progress: bool = True, command: str
         g = es_gradient(eps, fp, fm, cfg.es.sigma) - cfg.es.weight_decay * theta
         adam_m = b1 * adam_m + (1 - b1) * g
         adam_v = b2 * adam_v + (1 - b2) * g * g
-        theta = theta + cfg.es.lr * (adam_m / (1 - b1 ** gen)) / (np.sqrt(adam_v / (1 - b2 ** gen)) + 1e-8)
+        theta = theta + cfg.es.lr * (adam_m / (1 - b1**gen)) / (np.sqrt(adam_v / (1 - b2**gen)) + 1e-8)
         set_theta(theta)
         allf = np.concatenate([fp, fm])
-        row = {"step": step_done, "generation": gen, "wall_s": round(time.perf_counter() - t0, 1),
-               "fitness_mean": float(allf.mean()), "fitness_best": float(allf.max()),
-               "fitness_spread": float(np.mean(np.abs(fp - fm))),
-               "progress_mean": float(np.mean([s["progress"] for s in stats])),
-               "trigger_rate_mean": float(np.mean([s["trigger_rate"] for s in stats])),
-               "modified_rate_mean": float(np.mean([s["modified_rate"] for s in stats])),
-               "correction_rate_mean": float(np.mean([s["correction_rate"] for s in stats])),
-               "reach_mean": float(np.mean([s["reach"] for s in stats])),
-               "theta_norm": float(np.linalg.norm(theta)), "grad_norm": float(np.linalg.norm(g))}
+        row = {
+            "step": step_done,
+            "generation": gen,
+            "wall_s": round(time.perf_counter() - t0, 1),
+            "fitness_mean": float(allf.mean()),
+            "fitness_best": float(allf.max()),
+            "fitness_spread": float(np.mean(np.abs(fp - fm))),
+            "progress_mean": float(np.mean([s["progress"] for s in stats])),
+            "trigger_rate_mean": float(np.mean([s["trigger_rate"] for s in stats])),
+            "modified_rate_mean": float(np.mean([s["modified_rate"] for s in stats])),
+            "correction_rate_mean": float(np.mean([s["correction_rate"] for s in stats])),
+            "reach_mean": float(np.mean([s["reach"] for s in stats])),
+            "theta_norm": float(np.linalg.norm(theta)),
+            "grad_norm": float(np.linalg.norm(g)),
+        }
         if ref is not None:  # comparable across generations: the candidates against k(x) on the same starts
-            row.update(ref_progress=ref["progress"], ref_trigger_rate=ref["trigger_rate"],
-                       ref_modified_rate=ref["modified_rate"],
-                       progress_gain=row["progress_mean"] - ref["progress"],
-                       trigger_excess=row["trigger_rate_mean"] - ref["trigger_rate"],
-                       modified_excess=row["modified_rate_mean"] - ref["modified_rate"])
+            row.update(
+                ref_progress=ref["progress"],
+                ref_trigger_rate=ref["trigger_rate"],
+                ref_modified_rate=ref["modified_rate"],
+                progress_gain=row["progress_mean"] - ref["progress"],
+                trigger_excess=row["trigger_rate_mean"] - ref["trigger_rate"],
+                modified_excess=row["modified_rate_mean"] - ref["modified_rate"],
+            )
         if policy.convention is not None:  # the learned rule in words: cruise altitude by heading
             row["convention"] = policy.convention.describe()
         if gen % eval_every_gen == 0 or gen == n_gen:
@@ -279,10 +337,12 @@ def train_es(cfg, out, resume: bool = False, progress: bool = True, command: str
         else:
             log.append(**row)
         if bar is not None:
-            bar.write(f"gen {gen}: fitness {row['fitness_mean']:.4f} (best {row['fitness_best']:.4f}) "
-                      f"progress {row['progress_mean']:.4f} trig {row['trigger_rate_mean']:.4f} "
-                      f"mod {row['modified_rate_mean']:.4f} "
-                      f"|theta| {row['theta_norm']:.3f} eval reach {row.get('eval_reach_rate', float('nan')):.3f}")
+            bar.write(
+                f"gen {gen}: fitness {row['fitness_mean']:.4f} (best {row['fitness_best']:.4f}) "
+                f"progress {row['progress_mean']:.4f} trig {row['trigger_rate_mean']:.4f} "
+                f"mod {row['modified_rate_mean']:.4f} "
+                f"|theta| {row['theta_norm']:.3f} eval reach {row.get('eval_reach_rate', float('nan')):.3f}"
+            )
     if bar is not None:
         bar.close()
     env.close()

@@ -53,15 +53,17 @@ from .training import TrainLog, evaluate
 __all__ = ["exploration_residual", "segment_noise", "horizon_returns", "awr_weights", "train_progress"]
 
 
-def exploration_residual(model, layout, obs: np.ndarray, lat: np.ndarray, speed: np.ndarray,
-                         fade: float = 1.0) -> np.ndarray:
+def exploration_residual(
+    model, layout, obs: np.ndarray, lat: np.ndarray, speed: np.ndarray, fade: float = 1.0
+) -> np.ndarray:
     """(N, m) e = k_speed(x; waypoint shifted ``lat`` m to the right of travel) - k(x) for the
     quadrotor's saturated LQR (``model.nominal``): ``speed`` scales its saturation radius, i.e. its
     cruise speed.  On the last leg (the waypoint is the goal) the shift fades out between 2 ``fade``
     and ``fade`` metres from the goal, as ``NominalPolicy(keep_right=...)`` does."""
     if model.name != "quadrotor":
-        raise ValueError(f"the filtered-progress objective's exploration is written for the quadrotor, "
-                         f"not {model.name!r}")
+        raise ValueError(
+            f"the filtered-progress objective's exploration is written for the quadrotor, not {model.name!r}"
+        )
     x = layout.own_state(obs).astype(float)
     wp = layout.waypoint_rel(obs).astype(float)
     xy = wp[:, :2]
@@ -87,8 +89,15 @@ def exploration_residual(model, layout, obs: np.ndarray, lat: np.ndarray, speed:
 class segment_noise:
     """Per-agent exploration parameters, piecewise constant over random segments."""
 
-    def __init__(self, n: int, rng: np.random.Generator, lat: float, speed: tuple[float, float],
-                 seg: tuple[int, int] = (20, 60), quiet: float = 0.25):
+    def __init__(
+        self,
+        n: int,
+        rng: np.random.Generator,
+        lat: float,
+        speed: tuple[float, float],
+        seg: tuple[int, int] = (20, 60),
+        quiet: float = 0.25,
+    ):
         self.n, self.rng, self.lat_max, self.speed_rng, self.seg, self.quiet = n, rng, lat, speed, seg, quiet
         self.lat, self.speed = np.zeros(n), np.ones(n)
         self.left = np.zeros(n, dtype=np.int64)
@@ -120,8 +129,17 @@ def awr_weights(adv: np.ndarray, beta: float, clip: float = 20.0) -> np.ndarray:
     return w / w.mean()
 
 
-def _fit(net, inputs: torch.Tensor, target: torch.Tensor, weight: torch.Tensor, steps: int, batch: int,
-         lr: float, gen: torch.Generator, scale: torch.Tensor) -> float:
+def _fit(
+    net,
+    inputs: torch.Tensor,
+    target: torch.Tensor,
+    weight: torch.Tensor,
+    steps: int,
+    batch: int,
+    lr: float,
+    gen: torch.Generator,
+    scale: torch.Tensor,
+) -> float:
     opt = torch.optim.Adam(net.parameters(), lr=lr)
     n = len(inputs)
     last = float("nan")
@@ -205,8 +223,14 @@ def collect_paired(env, policy, rng, cfg, T: int, carry: dict):
         n_mod += nm + npl
         used += 2 * H
     carry["obs"] = obs
-    return (np.concatenate(Xs), np.concatenate(Ys), np.concatenate(As), float(np.mean(rets)),
-            n_mod / max(1, used * sw.n), used)
+    return (
+        np.concatenate(Xs),
+        np.concatenate(Ys),
+        np.concatenate(As),
+        float(np.mean(rets)),
+        n_mod / max(1, used * sw.n),
+        used,
+    )
 
 
 def train_progress(cfg, out, resume: bool = False, progress: bool = True, command: str | None = None):
@@ -219,14 +243,18 @@ def train_progress(cfg, out, resume: bool = False, progress: bool = True, comman
     from .ma_icbf import MAICBFPolicy, _env_kwargs
 
     if resume:
-        raise ValueError("--resume is not supported with --objective filtered-progress (rounds are short: "
-                         "continue with --init-from OUT/last.pt)")
+        raise ValueError(
+            "--resume is not supported with --objective filtered-progress (rounds are short: "
+            "continue with --init-from OUT/last.pt)"
+        )
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
-    env = ICBFSafetyWrapper(parallel_env(**_env_kwargs(cfg)), config=FilterConfig(mode=cfg.collect_safety or "mpc-icbf"))
+    env = ICBFSafetyWrapper(
+        parallel_env(**_env_kwargs(cfg)), config=FilterConfig(mode=cfg.collect_safety or "mpc-icbf")
+    )
     base = env.unwrapped
     sw = base.swarm
     lay, model = sw.layout, sw.model
@@ -243,17 +271,35 @@ def train_progress(cfg, out, resume: bool = False, progress: bool = True, comman
     n_rounds = max(1, math.ceil(cfg.steps / cfg.episode_steps))
 
     def save(name: str):
-        return policy.save(out / name, extra={"step": step_done, "wall_s": time.perf_counter() - t0,
-                                              "command": command or "", "env_steps": step_done,
-                                              "agent_samples": step_done * sw.n, "round": rnd})
+        return policy.save(
+            out / name,
+            extra={
+                "step": step_done,
+                "wall_s": time.perf_counter() - t0,
+                "command": command or "",
+                "env_steps": step_done,
+                "agent_samples": step_done * sw.n,
+                "round": rnd,
+            },
+        )
 
     def do_eval(row):
-        row.update(evaluate(policy, eval_kwargs, seeds=eval_seeds, safety="mpc-icbf",
-                            extra_keys=("mpc_icbf_triggers",)))
+        row.update(
+            evaluate(policy, eval_kwargs, seeds=eval_seeds, safety="mpc-icbf", extra_keys=("mpc_icbf_triggers",))
+        )
         log.append(**row)
-        log.plot(["ret_mean", "adv_weight_max", "loss_policy", "loss_value", "eval_reach_rate",
-                  "eval_mpc_icbf_triggers", "frac_modified"], title=f"ma-icbf filtered-progress, {cfg.agents} agents, "
-                 f"{cfg.world}")
+        log.plot(
+            [
+                "ret_mean",
+                "adv_weight_max",
+                "loss_policy",
+                "loss_value",
+                "eval_reach_rate",
+                "eval_mpc_icbf_triggers",
+                "frac_modified",
+            ],
+            title=f"ma-icbf filtered-progress, {cfg.agents} agents, {cfg.world}",
+        )
         save("last.pt")
         save(f"step_{step_done}.pt")
 
@@ -261,8 +307,14 @@ def train_progress(cfg, out, resume: bool = False, progress: bool = True, comman
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=cfg.steps, desc=f"ma-icbf fp m={cfg.agents} {cfg.world}", unit="step", file=sys.stderr,
-                   mininterval=2.0)
+        bar = tqdm(
+            total=cfg.steps,
+            desc=f"ma-icbf fp m={cfg.agents} {cfg.world}",
+            unit="step",
+            file=sys.stderr,
+            mininterval=2.0,
+        )
+
     def end_round(row, head: str):
         """Evaluate every eval_every env steps (and at the end), log the round, show it."""
         if rnd % max(1, cfg.eval_every // cfg.episode_steps) == 0 or step_done >= cfg.steps:
@@ -270,8 +322,10 @@ def train_progress(cfg, out, resume: bool = False, progress: bool = True, comman
         else:
             log.append(**row)
         if bar is not None:
-            bar.write(f"round {rnd}: {head} modified {row['frac_modified']:.3f} "
-                      f"reach {row.get('eval_reach_rate', float('nan')):.3f}")
+            bar.write(
+                f"round {rnd}: {head} modified {row['frac_modified']:.3f} "
+                f"reach {row.get('eval_reach_rate', float('nan')):.3f}"
+            )
 
     do_eval({"step": 0, "wall_s": 0.0})
     carry: dict = {}
@@ -285,11 +339,28 @@ def train_progress(cfg, out, resume: bool = False, progress: bool = True, comman
             if bar is not None:
                 bar.update(used)
             w = awr_weights(A, cfg.filtered_progress.beta)
-            lp = _fit(policy.controller, torch.from_numpy(X), torch.from_numpy(Y),
-                      torch.from_numpy(w.astype(np.float32)), cfg.filtered_progress.fit_steps, 1024, cfg.lr, gen, umax)
-            row = {"step": step_done, "round": rnd, "wall_s": round(time.perf_counter() - t0, 1), "samples": len(X),
-                   "ret_mean": ret, "adv_abs_mean": float(np.abs(A).mean()), "adv_weight_max": float(w.max()),
-                   "loss_policy": lp, "frac_modified": frac_mod}
+            lp = _fit(
+                policy.controller,
+                torch.from_numpy(X),
+                torch.from_numpy(Y),
+                torch.from_numpy(w.astype(np.float32)),
+                cfg.filtered_progress.fit_steps,
+                1024,
+                cfg.lr,
+                gen,
+                umax,
+            )
+            row = {
+                "step": step_done,
+                "round": rnd,
+                "wall_s": round(time.perf_counter() - t0, 1),
+                "samples": len(X),
+                "ret_mean": ret,
+                "adv_abs_mean": float(np.abs(A).mean()),
+                "adv_weight_max": float(w.max()),
+                "loss_policy": lp,
+                "frac_modified": frac_mod,
+            }
             end_round(row, f"branch return {ret:.4f} |A| {row['adv_abs_mean']:.4f}")
             continue
         noise = segment_noise(sw.n, rng, cfg.filtered_progress.lat, cfg.filtered_progress.speed)
@@ -333,17 +404,45 @@ def train_progress(cfg, out, resume: bool = False, progress: bool = True, comman
         Xt = torch.from_numpy(X)
         Rtt = torch.from_numpy(Rt.astype(np.float32))[:, None]
         ones = torch.ones(len(X))
-        lv = _fit(value, Xt, Rtt, ones, cfg.filtered_progress.fit_steps, 1024, 1e-3, gen, torch.ones(1) * float(Rt.std() or 1.0))
+        lv = _fit(
+            value,
+            Xt,
+            Rtt,
+            ones,
+            cfg.filtered_progress.fit_steps,
+            1024,
+            1e-3,
+            gen,
+            torch.ones(1) * float(Rt.std() or 1.0),
+        )
         with torch.no_grad():
-            V = torch.cat([value(Xt[i:i + 8192]) for i in range(0, len(Xt), 8192)]).squeeze(-1).numpy()
+            V = torch.cat([value(Xt[i : i + 8192]) for i in range(0, len(Xt), 8192)]).squeeze(-1).numpy()
         adv = Rt - V
         w = awr_weights(adv, cfg.filtered_progress.beta)
-        lp = _fit(policy.controller, Xt, torch.from_numpy(Y), torch.from_numpy(w.astype(np.float32)),
-                  cfg.filtered_progress.fit_steps, 1024, cfg.lr, gen, umax)
-        row = {"step": step_done, "round": rnd, "wall_s": round(time.perf_counter() - t0, 1),
-               "samples": len(X), "ret_mean": float(Rt.mean()), "ret_std": float(Rt.std()),
-               "value_r2": float(1 - np.var(adv) / max(np.var(Rt), 1e-12)), "adv_weight_max": float(w.max()),
-               "loss_value": lv, "loss_policy": lp, "frac_modified": n_mod / (T * sw.n)}
+        lp = _fit(
+            policy.controller,
+            Xt,
+            torch.from_numpy(Y),
+            torch.from_numpy(w.astype(np.float32)),
+            cfg.filtered_progress.fit_steps,
+            1024,
+            cfg.lr,
+            gen,
+            umax,
+        )
+        row = {
+            "step": step_done,
+            "round": rnd,
+            "wall_s": round(time.perf_counter() - t0, 1),
+            "samples": len(X),
+            "ret_mean": float(Rt.mean()),
+            "ret_std": float(Rt.std()),
+            "value_r2": float(1 - np.var(adv) / max(np.var(Rt), 1e-12)),
+            "adv_weight_max": float(w.max()),
+            "loss_value": lv,
+            "loss_policy": lp,
+            "frac_modified": n_mod / (T * sw.n),
+        }
         end_round(row, f"return {row['ret_mean']:.4f} (V r2 {row['value_r2']:.2f})")
     if bar is not None:
         bar.close()

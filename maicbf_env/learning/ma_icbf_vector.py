@@ -114,12 +114,23 @@ def train_vector(cfg: MAICBFConfig, out, num_envs: int = 8, progress: bool = Tru
     if progress:
         from tqdm import tqdm
 
-        bar = it = tqdm(it, desc=f"ma-icbf vector {num_envs} x {cfg.agents} {cfg.world}", unit="step", file=sys.stderr,
-                        mininterval=2.0)
+        bar = it = tqdm(
+            it,
+            desc=f"ma-icbf vector {num_envs} x {cfg.agents} {cfg.world}",
+            unit="step",
+            file=sys.stderr,
+            mininterval=2.0,
+        )
 
     def save(name, step):
-        extra = {"step": step, "wall_s": time.perf_counter() - t0, "command": command, "env_steps": step,
-                 "scenes": num_envs, "agent_samples": step * R}
+        extra = {
+            "step": step,
+            "wall_s": time.perf_counter() - t0,
+            "command": command,
+            "env_steps": step,
+            "scenes": num_envs,
+            "agent_samples": step * R,
+        }
         policy.save(out / name, extra=extra)
 
     for step in it:
@@ -128,8 +139,12 @@ def train_vector(cfg: MAICBFConfig, out, num_envs: int = 8, progress: bool = Tru
         o_prev = obs
         obs, rew, term, trunc, info = venv.step(u.reshape(num_envs, cfg.agents, -1))
         obs = np.asarray(obs).reshape(R, -1)
-        buf.add(obs=o_prev, u_nb=_neighbour_inputs(R, cap.u, nb_idx), u_f=cap.u.astype(np.float32),
-                modified=cap.modified.astype(np.float32))
+        buf.add(
+            obs=o_prev,
+            u_nb=_neighbour_inputs(R, cap.u, nb_idx),
+            u_f=cap.u.astype(np.float32),
+            modified=cap.modified.astype(np.float32),
+        )
         trig = info.get("filter_triggered")
         if trig is not None:
             stats.setdefault("frac_filter_triggered", []).append(float(np.mean(trig)))
@@ -139,11 +154,23 @@ def train_vector(cfg: MAICBFConfig, out, num_envs: int = 8, progress: bool = Tru
             stats.setdefault("frac_collided", []).append(float(np.mean(coll)))
         if step % cfg.update_every == 0 and len(buf) >= cfg.batch:
             b = buf.sample(cfg.batch, rng)
-            loss, st = icbf_loss(policy.controller, policy.certificate, policy.nominal, torch.from_numpy(b["obs"]),
-                                 torch.from_numpy(b["u_nb"]), lay, policy.A_c, policy.B_c, policy.agent_radius,
-                                 cfg.loss, gen, u_filtered=torch.from_numpy(b["u_f"]),
-                                 modified=torch.from_numpy(b["modified"]) > 0.5,
-                                 progress_gain=policy.progress_gain, progress_speed=policy.progress_speed)
+            loss, st = icbf_loss(
+                policy.controller,
+                policy.certificate,
+                policy.nominal,
+                torch.from_numpy(b["obs"]),
+                torch.from_numpy(b["u_nb"]),
+                lay,
+                policy.A_c,
+                policy.B_c,
+                policy.agent_radius,
+                cfg.loss,
+                gen,
+                u_filtered=torch.from_numpy(b["u_f"]),
+                modified=torch.from_numpy(b["modified"]) > 0.5,
+                progress_gain=policy.progress_gain,
+                progress_speed=policy.progress_speed,
+            )
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
@@ -171,16 +198,46 @@ def train_vector(cfg: MAICBFConfig, out, num_envs: int = 8, progress: bool = Tru
 
 # the options of MAICBFConfig this trainer reads, and its own defaults (filter in the loop, the
 # filter term on, an update every batch step)
-OPTIONS_USED = ("agents", "world", "dynamics", "steps", "seed", "lr", "batch", "buffer", "update_every", "episode_steps",
-                "explore_noise", "eval_every", "grad_clip", "point_hidden", "hidden", "activation", "pos_scale", "area_size",
-                "collect_safety", "zero_init", "init_certificate", "init_from", "loss")
-DEFAULTS = {"update_every": 1, "buffer": 50_000, "eval_every": 1000, "explore_noise": 0.0, "collect_safety": "mpc-icbf",
-            "loss.w_filter": 1.0, "loss.w_goal_free": 1.0}
+OPTIONS_USED = (
+    "agents",
+    "world",
+    "dynamics",
+    "steps",
+    "seed",
+    "lr",
+    "batch",
+    "buffer",
+    "update_every",
+    "episode_steps",
+    "explore_noise",
+    "eval_every",
+    "grad_clip",
+    "point_hidden",
+    "hidden",
+    "activation",
+    "pos_scale",
+    "area_size",
+    "collect_safety",
+    "zero_init",
+    "init_certificate",
+    "init_from",
+    "loss",
+)
+DEFAULTS = {
+    "update_every": 1,
+    "buffer": 50_000,
+    "eval_every": 1000,
+    "explore_noise": 0.0,
+    "collect_safety": "mpc-icbf",
+    "loss.w_filter": 1.0,
+    "loss.w_goal_free": 1.0,
+}
 
 
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m maicbf_env.learning.ma_icbf_vector",
-                                description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python -m maicbf_env.learning.ma_icbf_vector", description=__doc__.split("\n\n")[0]
+    )
     p.add_argument("--envs", type=positive_int, default=8, help="scenes per batch step")
     p.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads")
     p.add_argument("--out", required=True, help="folder for the checkpoints and log.csv")

@@ -33,8 +33,9 @@ def obs_scale(layout: ObsLayout, model, pos_scale: float = 1.0) -> np.ndarray:
     bound[bound <= 0] = 1.0
     nb = np.concatenate([bound, [1.0]])
     wall = np.array([pos_scale, pos_scale, 1.0])
-    s = np.concatenate([bound, np.full(layout.pos_dim, pos_scale), np.tile(nb, layout.n_neighbors),
-                        np.tile(wall, layout.n_wall_obs)])
+    s = np.concatenate(
+        [bound, np.full(layout.pos_dim, pos_scale), np.tile(nb, layout.n_neighbors), np.tile(wall, layout.n_wall_obs)]
+    )
     assert s.shape == (layout.dim,) and WALL_WIDTH == 3
     return s
 
@@ -57,8 +58,9 @@ class ControllerNet(_ScaledObs):
     """delta(x) in physical units (u = k(x) + delta(x)): own + waypoint + PointNet(nb) + PointNet(walls)
     -> MLP -> m outputs times the input limits."""
 
-    def __init__(self, layout: ObsLayout, scale, u_limit, point_hidden=(64, 128), hidden=(128, 64),
-                 activation: str = "relu"):
+    def __init__(
+        self, layout: ObsLayout, scale, u_limit, point_hidden=(64, 128), hidden=(128, 64), activation: str = "relu"
+    ):
         super().__init__(layout, scale, u_limit)
         n, d = layout.n_state, layout.pos_dim
         self.nb = PointNet(n, tuple(point_hidden)) if layout.n_neighbors else None

@@ -61,8 +61,18 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["PaperConfig", "predict_collisions", "policy_rollout", "PaperMPCICBF", "LearnedICBF", "PaperSafetyWrapper",
-           "PaperTriggerCounter", "aims", "certificate_terms", "PAPER_MODES"]
+__all__ = [
+    "PaperConfig",
+    "predict_collisions",
+    "policy_rollout",
+    "PaperMPCICBF",
+    "LearnedICBF",
+    "PaperSafetyWrapper",
+    "PaperTriggerCounter",
+    "aims",
+    "certificate_terms",
+    "PAPER_MODES",
+]
 
 PAPER_MODES = ("paper", "paper+backstop")
 
@@ -108,8 +118,9 @@ def aims(swarm) -> np.ndarray:
     return wp
 
 
-def policy_rollout(model, state: np.ndarray, u0: np.ndarray, aim: np.ndarray, horizon: int,
-                   mode: str = "closed-loop") -> np.ndarray:
+def policy_rollout(
+    model, state: np.ndarray, u0: np.ndarray, aim: np.ndarray, horizon: int, mode: str = "closed-loop"
+) -> np.ndarray:
     """(horizon + 1, N, d) predicted positions (index 0: now) of every agent under its policy rolled
     forward: ``mode="closed-loop"`` applies k(x_t; aim) + (u0 - k(x_0; aim)) at each predicted state
     (clipped to the input limits), ``"hold"`` applies u0 at every step."""
@@ -129,9 +140,18 @@ def policy_rollout(model, state: np.ndarray, u0: np.ndarray, aim: np.ndarray, ho
     return pos
 
 
-def predict_collisions(model, state: np.ndarray, u0: np.ndarray, aim: np.ndarray, agent_radius: float,
-                       horizon: int, mode: str = "closed-loop", sensing_radius: float = np.inf, world=None,
-                       wall_every: int = 5) -> tuple[np.ndarray, np.ndarray]:
+def predict_collisions(
+    model,
+    state: np.ndarray,
+    u0: np.ndarray,
+    aim: np.ndarray,
+    agent_radius: float,
+    horizon: int,
+    mode: str = "closed-loop",
+    sensing_radius: float = np.inf,
+    world=None,
+    wall_every: int = 5,
+) -> tuple[np.ndarray, np.ndarray]:
     """The paper's trigger: (N,) bool, agent i's rollout comes closer than 2r to a neighbour's (one
     within ``sensing_radius`` now) at some step 0..horizon, or (``world`` given) closer than r to a
     wall at one of every ``wall_every``-th predicted steps and the last (the paper's neighbours are
@@ -233,8 +253,7 @@ class PaperMPCICBF:
         rel = x_i[:, None, :] - x_nb  # (A, K, n)
         # next step: Mx A (x_i - x_j) - G u_j + G u ; now: Mx (x_i - x_j) + Mu (u_prev_i - u_j)
         c = np.einsum("sdn,akn->aksd", self.MxA, rel) - np.einsum("sde,ake->aksd", self.G, u_nb)
-        v0 = (np.einsum("sdn,akn->aksd", self.Mx, rel)
-              + np.einsum("sde,ake->aksd", self.Mu, u_prev_i[:, None, :] - u_nb))
+        v0 = np.einsum("sdn,akn->aksd", self.Mx, rel) + np.einsum("sde,ake->aksd", self.Mu, u_prev_i[:, None, :] - u_nb)
         K = x_nb.shape[1]
         ok = np.broadcast_to(nb_ok[:, :, None], (A_, K, S)).reshape(A_, -1)
         d = c.shape[-1]
@@ -242,11 +261,13 @@ class PaperMPCICBF:
         if walls is not None and walls.shape[1]:
             Kw = walls.shape[1]
             cw = np.einsum("sdn,an->asd", self.MxA[:, :2], x_i)[:, None] - walls[:, :, None, :]
-            v0w = (np.einsum("sdn,an->asd", self.Mx[:, :2], x_i)
-                   + np.einsum("sde,ae->asd", self.Mu[:, :2], u_prev_i))[:, None] - walls[:, :, None, :]
+            v0w = (np.einsum("sdn,an->asd", self.Mx[:, :2], x_i) + np.einsum("sde,ae->asd", self.Mu[:, :2], u_prev_i))[
+                :, None
+            ] - walls[:, :, None, :]
             okw = np.broadcast_to(wall_ok[:, :, None], (A_, Kw, S)).reshape(A_, -1)
-            rows.append((cw.reshape(A_, -1, 2), v0w.reshape(A_, -1, 2), np.tile(self.G[:, :2], (Kw, 1, 1)),
-                         self.r, okw))
+            rows.append(
+                (cw.reshape(A_, -1, 2), v0w.reshape(A_, -1, 2), np.tile(self.G[:, :2], (Kw, 1, 1)), self.r, okw)
+            )
         return rows
 
     def _combine(self, hs, grads=None):
@@ -263,8 +284,9 @@ class PaperMPCICBF:
     def _input_rows(self, u):
         hu = np.concatenate([1 - u / self.u_limit, 1 + u / self.u_limit], axis=1)  # the input ICBF rows
         eye = np.eye(len(self.u_limit)) / self.u_limit
-        gu = np.concatenate([-np.broadcast_to(eye, (len(u),) + eye.shape), np.broadcast_to(eye, (len(u),) + eye.shape)],
-                            axis=1)
+        gu = np.concatenate(
+            [-np.broadcast_to(eye, (len(u),) + eye.shape), np.broadcast_to(eye, (len(u),) + eye.shape)], axis=1
+        )
         return hu, gu
 
     def h_c(self, rows, u):
@@ -316,8 +338,14 @@ def certificate_terms(policy, obs: np.ndarray, u0: np.ndarray, u_nb: np.ndarray)
         h = policy.certificate(o, u)
         gx, gu = torch.autograd.grad(h.sum(), (o, u))
     with torch.no_grad():
-        f = obs_derivative(o.detach(), u.detach(), torch.as_tensor(np.asarray(u_nb, dtype=np.float32)),
-                           policy.layout, policy.A_c, policy.B_c)
+        f = obs_derivative(
+            o.detach(),
+            u.detach(),
+            torch.as_tensor(np.asarray(u_nb, dtype=np.float32)),
+            policy.layout,
+            policy.A_c,
+            policy.B_c,
+        )
         lf = (gx * f).sum(-1)
     return h.detach().double().numpy(), gu.double().numpy(), lf.double().numpy()
 
@@ -329,8 +357,10 @@ class LearnedICBF:
     def __init__(self, policy, model):
         for name in ("certificate", "layout", "A_c", "B_c", "cfg"):
             if not hasattr(policy, name):
-                raise ValueError(f"PaperConfig(constraints='learned') needs an MA-ICBF policy with a learned "
-                                 f"certificate; {getattr(policy, 'name', type(policy).__name__)!r} has no {name}")
+                raise ValueError(
+                    f"PaperConfig(constraints='learned') needs an MA-ICBF policy with a learned "
+                    f"certificate; {getattr(policy, 'name', type(policy).__name__)!r} has no {name}"
+                )
         self.policy, self.dt = policy, float(model.dt)
         self.alpha = float(policy.cfg.loss.alpha)  # the certificate's class-K gain in training
         self.u_limit = np.asarray(model.u_limit, dtype=float)
@@ -363,8 +393,10 @@ class PaperSafetyWrapper:
         if not hasattr(base, "swarm") or not hasattr(base, "command_filter"):
             raise TypeError("PaperSafetyWrapper needs a maicbf_env ParallelEnv")
         if base.command_filter is not None:  # one filter per env, as ICBFSafetyWrapper has it
-            raise ValueError(f"this env already has a safety filter in its command slot: {base.command_filter!r}; "
-                             "wrap a fresh env, or detach() the existing wrapper first")
+            raise ValueError(
+                f"this env already has a safety filter in its command slot: {base.command_filter!r}; "
+                "wrap a fresh env, or detach() the existing wrapper first"
+            )
         self.backstop = None
         if self.filter_config.mode == "paper+backstop":
             from maicbf_env.wrappers import ICBFSafetyWrapper
@@ -402,8 +434,7 @@ class PaperSafetyWrapper:
         self.learned = LearnedICBF(policy, self.swarm.model)
 
     def _remember(self, obs):
-        self._obs = (np.stack([obs[a] for a in self._base.possible_agents]) if isinstance(obs, dict)
-                     else np.asarray(obs))
+        self._obs = np.stack([obs[a] for a in self._base.possible_agents]) if isinstance(obs, dict) else np.asarray(obs)
 
     def detach(self) -> None:
         """Free the base env's command slot (and the backstop's): the env is unfiltered again."""
@@ -434,8 +465,17 @@ class PaperSafetyWrapper:
         u = np.asarray(sw.validate_actions(actions), dtype=float)
         if self._u_prev is None or self._u_prev.shape != u.shape:
             self._u_prev = np.zeros_like(u)
-        flag, _ = predict_collisions(sw.model, sw.state, u, aims(sw), sw.config.agent_radius, cfg.horizon,
-                                     cfg.predict, sw.config.sensing_radius, sw.world if cfg.walls else None)
+        flag, _ = predict_collisions(
+            sw.model,
+            sw.state,
+            u,
+            aims(sw),
+            sw.config.agent_radius,
+            cfg.horizon,
+            cfg.predict,
+            sw.config.sensing_radius,
+            sw.world if cfg.walls else None,
+        )
         out = u.copy()
         idx = np.flatnonzero(flag)
         if len(idx):
@@ -447,19 +487,24 @@ class PaperSafetyWrapper:
             u_nb = self._u_prev[safe]
             walls = wall_ok = None
             if cfg.walls and sw.config.n_wall_obs:
-                wd, wpts, _ = sw.world.nearest_walls(np.ascontiguousarray(sw.positions[idx, :2]),
-                                                     sw.config.n_wall_obs, sw.config.wall_sensing_radius)
+                wd, wpts, _ = sw.world.nearest_walls(
+                    np.ascontiguousarray(sw.positions[idx, :2]), sw.config.n_wall_obs, sw.config.wall_sensing_radius
+                )
                 wall_ok = np.isfinite(wd)
                 walls = np.where(wall_ok[..., None], wpts, 0.0)
             if cfg.constraints == "learned":
                 if self.learned is None or self._obs is None:
-                    raise RuntimeError("PaperConfig(constraints='learned') needs the policy's certificate: "
-                                       "call set_certificate(policy) (rollout does) and reset() first")
-                out[idx], _ = self.learned.solve(self._obs[idx], u[idx], self._u_prev[idx],
-                                                 np.where(ok[..., None], u_nb, 0.0))
+                    raise RuntimeError(
+                        "PaperConfig(constraints='learned') needs the policy's certificate: "
+                        "call set_certificate(policy) (rollout does) and reset() first"
+                    )
+                out[idx], _ = self.learned.solve(
+                    self._obs[idx], u[idx], self._u_prev[idx], np.where(ok[..., None], u_nb, 0.0)
+                )
             else:
-                out[idx], _, _ = self.mpc.solve(sw.state[idx], u[idx], self._u_prev[idx], x_nb, ok, u_nb, walls,
-                                                wall_ok)
+                out[idx], _, _ = self.mpc.solve(
+                    sw.state[idx], u[idx], self._u_prev[idx], x_nb, ok, u_nb, walls, wall_ok
+                )
         self.counters["paper_triggers"] += int(flag.sum())
         self.counters["steps"] += 1
         return out, flag
@@ -518,8 +563,17 @@ class PaperTriggerCounter:
         sw = self._swarm
         if sw is None:
             raise RuntimeError("PaperTriggerCounter: bind(env) first (rollout does)")
-        flag, _ = predict_collisions(sw.model, sw.state, u, aims(sw), sw.config.agent_radius, self.horizon,
-                                     self.mode, sw.config.sensing_radius, sw.world if self.walls else None)
+        flag, _ = predict_collisions(
+            sw.model,
+            sw.state,
+            u,
+            aims(sw),
+            sw.config.agent_radius,
+            self.horizon,
+            self.mode,
+            sw.config.sensing_radius,
+            sw.world if self.walls else None,
+        )
         self.triggers += int(flag.sum())
         return u
 

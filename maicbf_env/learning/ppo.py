@@ -34,9 +34,19 @@ from .ppo_config import PPOConfig
 from .train_reward import TaskReward, TrainReward
 from .training import TrainingRun, evaluate
 
-__all__ = ["RunningNorm", "ObsScale", "ValueNorm", "PPOConfig", "compute_gae", "ppo_update", "PPOTrainer", "PPOPolicy",
-           "load_ppo_checkpoint",
-           "load_ppo_policy", "run_cli"]
+__all__ = [
+    "RunningNorm",
+    "ObsScale",
+    "ValueNorm",
+    "PPOConfig",
+    "compute_gae",
+    "ppo_update",
+    "PPOTrainer",
+    "PPOPolicy",
+    "load_ppo_checkpoint",
+    "load_ppo_policy",
+    "run_cli",
+]
 
 
 # --------------------------------------------------------------------------- normalizers
@@ -64,7 +74,7 @@ class RunningNorm(nn.Module):
         b_mean, b_var, b_n = x.mean(0), x.var(0, unbiased=False), x.shape[0]
         delta, tot = b_mean - self.mean, self.count + b_n
         self.mean += delta * b_n / tot
-        self.var.copy_((self.var * self.count + b_var * b_n + delta ** 2 * self.count * b_n / tot) / tot)
+        self.var.copy_((self.var * self.count + b_var * b_n + delta**2 * self.count * b_n / tot) / tot)
         self.count.copy_(tot)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -81,8 +91,9 @@ class ObsScale(nn.Module):
     any N: positions relative to the goal / waypoint 2 m (clipped at 10 m), relative positions of
     neighbours and walls 1 m, velocities the speed envelope, other states (tilt) 0.1, masks 1."""
 
-    def __init__(self, layout: ObsLayout, model, clip: float = 5.0, goal_m: float = 2.0, rel_m: float = 1.0,
-                 other: float = 0.1):
+    def __init__(
+        self, layout: ObsLayout, model, clip: float = 5.0, goal_m: float = 2.0, rel_m: float = 1.0, other: float = 0.1
+    ):
         super().__init__()
         n = layout.n_state
         state = np.full(n, float(other))
@@ -120,14 +131,14 @@ class ValueNorm(nn.Module):
     def _stats(self):
         debias = self.debiasing_term.clamp(min=self.eps)
         mean = self.running_mean / debias
-        var = (self.running_mean_sq / debias - mean ** 2).clamp(min=1e-2)
+        var = (self.running_mean_sq / debias - mean**2).clamp(min=1e-2)
         return mean, var
 
     @torch.no_grad()
     def update(self, x: torch.Tensor) -> None:
         w = self.beta
         self.running_mean.mul_(w).add_(x.mean() * (1 - w))
-        self.running_mean_sq.mul_(w).add_((x ** 2).mean() * (1 - w))
+        self.running_mean_sq.mul_(w).add_((x**2).mean() * (1 - w))
         self.debiasing_term.mul_(w).add_(1 - w)
 
     def normalize(self, x: torch.Tensor) -> torch.Tensor:
@@ -140,8 +151,9 @@ class ValueNorm(nn.Module):
 
 
 # --------------------------------------------------------------------------- math
-def compute_gae(rewards: torch.Tensor, values: torch.Tensor, next_values: torch.Tensor, ends: torch.Tensor,
-                gamma: float, lam: float) -> tuple[torch.Tensor, torch.Tensor]:
+def compute_gae(
+    rewards: torch.Tensor, values: torch.Tensor, next_values: torch.Tensor, ends: torch.Tensor, gamma: float, lam: float
+) -> tuple[torch.Tensor, torch.Tensor]:
     """GAE over a (T, B) rollout.  ``next_values[t]`` is V(s_{t+1}) of the same episode (at a
     truncation: the value of the final observation, so time-limit ends are bootstrapped, not treated
     as terminal); ``ends[t]`` marks the last step of an episode (stops the advantage recursion)."""
@@ -157,11 +169,18 @@ def compute_gae(rewards: torch.Tensor, values: torch.Tensor, next_values: torch.
 
 def _huber(err: torch.Tensor, delta: float) -> torch.Tensor:
     a = err.abs()
-    return torch.where(a <= delta, 0.5 * err ** 2, delta * (a - 0.5 * delta))
+    return torch.where(a <= delta, 0.5 * err**2, delta * (a - 0.5 * delta))
 
 
-def ppo_update(actor: nn.Module, critic: nn.Module, optimizer: torch.optim.Optimizer, batch: dict,
-               cfg: PPOConfig, value_norm: ValueNorm | None, rng: torch.Generator) -> dict[str, float]:
+def ppo_update(
+    actor: nn.Module,
+    critic: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    batch: dict,
+    cfg: PPOConfig,
+    value_norm: ValueNorm | None,
+    rng: torch.Generator,
+) -> dict[str, float]:
     """Clipped-surrogate PPO with a clipped Huber value loss (MAPPO's r_mappo.py), over minibatches
     of whole envs' samples: ``batch`` holds obs (S, N, obs_dim), critic inputs, actions (S, N, m),
     logp, values (normalized), returns, advantages — S = T x E env-steps."""
@@ -180,7 +199,7 @@ def ppo_update(actor: nn.Module, critic: nn.Module, optimizer: torch.optim.Optim
     for _ in range(cfg.epochs):
         perm = torch.randperm(S, generator=rng)
         for start in range(0, S - mb + 1, mb):
-            idx = perm[start:start + mb]
+            idx = perm[start : start + mb]
             dist = actor.dist(batch["obs"][idx], batch["offset"][idx] if "offset" in batch else None)
             logp = dist.log_prob(batch["act"][idx]).sum(-1)
             ratio = torch.exp(logp - batch["logp"][idx])
@@ -219,8 +238,16 @@ class PPOPolicy(PolicyBase):
     clipped to the env's action Box (+-``action_scale`` x the input limits, as SB3 clips).
     Only the actor is kept: the centralized critic is a training device and never needed here."""
 
-    def __init__(self, actor: nn.Module, model, layout, name: str, action_scale: float = 3.0,
-                 deterministic: bool = True, residual: bool = False):
+    def __init__(
+        self,
+        actor: nn.Module,
+        model,
+        layout,
+        name: str,
+        action_scale: float = 3.0,
+        deterministic: bool = True,
+        residual: bool = False,
+    ):
         self.actor = actor.eval()
         self.model = model
         self.residual = bool(residual)
@@ -242,14 +269,18 @@ class PPOPolicy(PolicyBase):
         offset = torch.from_numpy(reference_action(self.model, self.layout, obs)) if self.residual else None
         with torch.no_grad():
             dist = self.actor.dist(torch.from_numpy(obs), offset)
-            a = dist.mean if self.deterministic else dist.mean + dist.stddev * torch.randn(
-                dist.mean.shape, generator=self._gen)
+            a = (
+                dist.mean
+                if self.deterministic
+                else dist.mean + dist.stddev * torch.randn(dist.mean.shape, generator=self._gen)
+            )
         a = a.double().numpy()
         return np.clip(a, -self.action_scale, self.action_scale) * self.u_limit
 
 
-def load_ppo_checkpoint(path, method: str, build: Callable[[dict, Any], tuple[nn.Module, nn.Module]],
-                        env=None) -> tuple[nn.Module, dict]:
+def load_ppo_checkpoint(
+    path, method: str, build: Callable[[dict, Any], tuple[nn.Module, nn.Module]], env=None
+) -> tuple[nn.Module, dict]:
     """Read a PPO checkpoint weights-only and rebuild its actor (the critic is not loaded).
     ``build(config, layout) -> (actor, critic)``; with ``env``, the layout must match the stored one."""
     ckpt = load_checkpoint(path, method=method)
@@ -273,8 +304,14 @@ class PPOTrainer(TrainingRun):
     ``world``, ``dynamics``, ``n_envs``, ``episode_steps``, ``total_steps`` (env steps: one step of one
     env of N agents), ``seed``, ``eval_every``, ``eval_agents``, ``eval_steps``, ``eval_seeds``."""
 
-    def __init__(self, method: str, cfg, build: Callable[[dict, Any], tuple[nn.Module, nn.Module]],
-                 progress: bool = True, command: str = ""):
+    def __init__(
+        self,
+        method: str,
+        cfg,
+        build: Callable[[dict, Any], tuple[nn.Module, nn.Module]],
+        progress: bool = True,
+        command: str = "",
+    ):
         from maicbf_env.vector_env import vector_env
 
         self.method, self.cfg, self.build = method, cfg, build
@@ -283,17 +320,25 @@ class PPOTrainer(TrainingRun):
             cfg.__post_init__()
         torch.manual_seed(cfg.seed)
         # the E training scenes stepped as one batch (each scene is the parallel_env of its seed)
-        self.venv = vector_env(cfg.n_envs, n_agents=cfg.n_agents, world=cfg.world, dynamics=cfg.dynamics,
-                               max_steps=cfg.episode_steps, autoreset=False)
+        self.venv = vector_env(
+            cfg.n_envs,
+            n_agents=cfg.n_agents,
+            world=cfg.world,
+            dynamics=cfg.dynamics,
+            max_steps=cfg.episode_steps,
+            autoreset=False,
+        )
         # the training reward: the env's with the training-only changes of the config (per row)
         if getattr(cfg, "reward", "env") == "task":
             tr = cfg.task_reward
-            self.train_reward = TaskReward(self.venv, float(tr.dist_weight), float(tr.goal_reward),
-                                           float(tr.collision_penalty))
+            self.train_reward = TaskReward(
+                self.venv, float(tr.dist_weight), float(tr.goal_reward), float(tr.collision_penalty)
+            )
         else:
             er = cfg.env_reward
-            self.train_reward = TrainReward(self.venv, float(er.collision_penalty), bool(er.cap_progress),
-                                            float(er.collision_margin))
+            self.train_reward = TrainReward(
+                self.venv, float(er.collision_penalty), bool(er.cap_progress), float(er.collision_margin)
+            )
         base = self.venv.unwrapped
         self.layout = base.layout
         self.model = base.swarm.model
@@ -301,8 +346,9 @@ class PPOTrainer(TrainingRun):
         self.scale = float(base.swarm.config.action_scale)
         self.actor, self.critic = build(asdict(cfg), self.layout)
         self.value_norm = ValueNorm() if cfg.value_norm else None
-        self.opt = torch.optim.Adam(list(self.actor.parameters()) + list(self.critic.parameters()),
-                                    lr=cfg.lr, eps=cfg.adam_eps)
+        self.opt = torch.optim.Adam(
+            list(self.actor.parameters()) + list(self.critic.parameters()), lr=cfg.lr, eps=cfg.adam_eps
+        )
         self.rng = torch.Generator().manual_seed(cfg.seed)
         self.step = 0  # env steps so far
         self.iteration = 0
@@ -377,17 +423,25 @@ class PPOTrainer(TrainingRun):
         vn = self.value_norm
         den = (lambda x: vn.denormalize(x)) if vn is not None else (lambda x: x)
         with torch.no_grad():
-            adv, ret = compute_gae(data["rewards"], den(data["values"]), den(data["next_values"]), data["ends"],
-                                   cfg.gamma, cfg.gae_lambda)
-        flat = {k: data[k].reshape(steps * E, *data[k].shape[2:])
-                for k in ("obs", "critic_in", "act", "logp", "values", "offset") if k in data}
+            adv, ret = compute_gae(
+                data["rewards"], den(data["values"]), den(data["next_values"]), data["ends"], cfg.gamma, cfg.gae_lambda
+            )
+        flat = {
+            k: data[k].reshape(steps * E, *data[k].shape[2:])
+            for k in ("obs", "critic_in", "act", "logp", "values", "offset")
+            if k in data
+        }
         flat["adv"] = adv.reshape(steps * E, N)
         flat["returns"] = ret.reshape(steps * E, N)
         self.step += steps * E
-        roll = {"episode_return": float(env_ret.mean()), "train_return": float(ep_ret.mean()),
-                "collision_rate": info_sums["collision"] / steps,
-                "violation_rate": info_sums["violation"] / steps, "train_reach_rate": float(reached),
-                "action_std": float(self.actor.log_std.detach().exp().mean())}
+        roll = {
+            "episode_return": float(env_ret.mean()),
+            "train_return": float(ep_ret.mean()),
+            "collision_rate": info_sums["collision"] / steps,
+            "violation_rate": info_sums["violation"] / steps,
+            "train_reach_rate": float(reached),
+            "action_std": float(self.actor.log_std.detach().exp().mean()),
+        }
         return flat, roll
 
     # ---- checkpoints
@@ -395,24 +449,40 @@ class PPOTrainer(TrainingRun):
         return asdict(self.cfg)
 
     def save(self, path: Path, **extra) -> Path:
-        state = {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
-                 "optimizer_state": _flat_optimizer(self.opt)}
+        state = {
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "optimizer_state": _flat_optimizer(self.opt),
+        }
         if self.value_norm is not None:
             state["value_norm"] = self.value_norm.state_dict()
-        return save_checkpoint(path, method=self.method, config=self._config(), state=state,
-                               extra={"layout": self.layout.as_dict(), "env_steps": self.step,
-                                      "agent_steps": self.step * self.cfg.n_agents, "iteration": self.iteration,
-                                      "episodes": self.episodes, "wall_s": round(self.wall, 1),
-                                      "rng": int(torch.randint(0, 2**31 - 1, (1,), generator=self.rng)),
-                                      "command": self.command, **extra})
+        return save_checkpoint(
+            path,
+            method=self.method,
+            config=self._config(),
+            state=state,
+            extra={
+                "layout": self.layout.as_dict(),
+                "env_steps": self.step,
+                "agent_steps": self.step * self.cfg.n_agents,
+                "iteration": self.iteration,
+                "episodes": self.episodes,
+                "wall_s": round(self.wall, 1),
+                "rng": int(torch.randint(0, 2**31 - 1, (1,), generator=self.rng)),
+                "command": self.command,
+                **extra,
+            },
+        )
 
     def restore(self, path: Path) -> None:
         ckpt = load_checkpoint(path, method=self.method)
         check_layout(path, ckpt["extra"].get("layout"), self.layout)
         for k in ("n_agents", "world", "dynamics", "n_envs", "episode_steps"):
             if ckpt["config"].get(k) != getattr(self.cfg, k):
-                raise CheckpointError(f"cannot resume from {path}: it was trained with {k}={ckpt['config'].get(k)!r}, "
-                                      f"this run has {k}={getattr(self.cfg, k)!r}")
+                raise CheckpointError(
+                    f"cannot resume from {path}: it was trained with {k}={ckpt['config'].get(k)!r}, "
+                    f"this run has {k}={getattr(self.cfg, k)!r}"
+                )
         load_state(self.actor, ckpt["state"].get("actor"), path, "actor")
         load_state(self.critic, ckpt["state"].get("critic"), path, "critic")
         if self.value_norm is not None:
@@ -438,9 +508,19 @@ class PPOTrainer(TrainingRun):
         per_iter = cfg.n_envs * cfg.episode_steps
         self.eval_every = int(cfg.eval_every or max(per_iter, cfg.total_steps // 10))
         self.save_every = "iteration"
-        self.desc, self.title = f"{self.method} {cfg.world} N={cfg.n_agents}", f"{self.method} {cfg.world} N={cfg.n_agents}"
-        self.plot_keys = ("episode_return", "train_return", "eval_return", "eval_reach_rate",
-                          "eval_collision_avoidance_pct", "collision_rate", "action_std")
+        self.desc, self.title = (
+            f"{self.method} {cfg.world} N={cfg.n_agents}",
+            f"{self.method} {cfg.world} N={cfg.n_agents}",
+        )
+        self.plot_keys = (
+            "episode_return",
+            "train_return",
+            "eval_return",
+            "eval_reach_rate",
+            "eval_collision_avoidance_pct",
+            "collision_rate",
+            "action_std",
+        )
         TrainingRun.run(self, resume=resume)
         final = Path(final_path) if final_path else self.out / "final.pt"
         return self.save(final, best_score=self.best)
@@ -462,15 +542,24 @@ class PPOTrainer(TrainingRun):
         self.critic.update_norm(batch["critic_in"])
         self.iteration += 1
         self._roll = roll
-        return {"iteration": self.iteration, **{k: round(v, 5) for k, v in roll.items()},
-                **{k: round(v, 5) for k, v in stats.items()}, "lr": round(self.opt.param_groups[0]["lr"], 7),
-                "collect_s": round(t1 - t0, 2), "update_s": round(time.perf_counter() - t1, 2),
-                "collect_env_s": round(self.timing["env_s"], 2), "collect_net_s": round(self.timing["net_s"], 2)}
+        return {
+            "iteration": self.iteration,
+            **{k: round(v, 5) for k, v in roll.items()},
+            **{k: round(v, 5) for k, v in stats.items()},
+            "lr": round(self.opt.param_groups[0]["lr"], 7),
+            "collect_s": round(t1 - t0, 2),
+            "update_s": round(time.perf_counter() - t1, 2),
+            "collect_env_s": round(self.timing["env_s"], 2),
+            "collect_net_s": round(self.timing["net_s"], 2),
+        }
 
     def evaluate(self) -> dict:
         cfg = self.cfg
-        ev = evaluate(self.policy(), {"n_agents": cfg.eval_agents, "world": cfg.world, "dynamics": cfg.dynamics,
-                                      "max_steps": cfg.eval_steps}, seeds=[10_000 + s for s in range(cfg.eval_seeds)])
+        ev = evaluate(
+            self.policy(),
+            {"n_agents": cfg.eval_agents, "world": cfg.world, "dynamics": cfg.dynamics, "max_steps": cfg.eval_steps},
+            seeds=[10_000 + s for s in range(cfg.eval_seeds)],
+        )
         score = ev["eval_reach_rate"] + 0.01 * ev["eval_collision_avoidance_pct"] / 100.0
         return {**{k: round(v, 4) for k, v in ev.items()}, "eval_score": score}
 
@@ -494,8 +583,9 @@ class PPOTrainer(TrainingRun):
     def policy(self) -> PPOPolicy:
         actor, _ = self.build(self._config(), self.layout)
         actor.load_state_dict(self.actor.state_dict())
-        return PPOPolicy(actor, self.model, self.layout, self.method, action_scale=self.scale,
-                         residual=self.cfg.residual)
+        return PPOPolicy(
+            actor, self.model, self.layout, self.method, action_scale=self.scale, residual=self.cfg.residual
+        )
 
 
 def _flat_optimizer(opt: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
@@ -516,8 +606,9 @@ def _load_flat_optimizer(opt: torch.optim.Optimizer, flat: dict[str, torch.Tenso
 
 
 # --------------------------------------------------------------------------- loading and CLI
-def load_ppo_policy(method: str, build_fn, env, world: str, path, deterministic: bool = True,
-                    variant: str | None = None) -> PPOPolicy:
+def load_ppo_policy(
+    method: str, build_fn, env, world: str, path, deterministic: bool = True, variant: str | None = None
+) -> PPOPolicy:
     """The shipped ``<method>_<world>.pt`` (``variant="residual"``: ``<method>-residual_<world>.pt``,
     this project's k(x)-plus-residual version), or the checkpoint at ``path``, as a ``PPOPolicy``
     (actor only)."""
@@ -529,14 +620,22 @@ def load_ppo_policy(method: str, build_fn, env, world: str, path, deterministic:
         stem = method if variant is None else f"{method}-{variant}"
         path = Path(str(importlib.resources.files("maicbf_env") / "checkpoints")) / f"{stem}_{world}.pt"
         if not path.is_file():
-            raise FileNotFoundError(f"no shipped {stem} checkpoint for the {world} world at {path}; "
-                                    f"train one with `maicbf train {method} --world {world}` and pass path=")
+            raise FileNotFoundError(
+                f"no shipped {stem} checkpoint for the {world} world at {path}; "
+                f"train one with `maicbf train {method} --world {world}` and pass path="
+            )
     actor, ckpt = load_ppo_checkpoint(path, method, build_fn, env=env)
     from maicbf_env.dynamics import make_model
 
     model = make_model(ckpt["config"]["dynamics"])
-    return PPOPolicy(actor, model, ObsLayout(**ckpt["extra"]["layout"]), method, deterministic=deterministic,
-                     residual=bool(ckpt["config"].get("residual", False)))
+    return PPOPolicy(
+        actor,
+        model,
+        ObsLayout(**ckpt["extra"]["layout"]),
+        method,
+        deterministic=deterministic,
+        residual=bool(ckpt["config"].get("residual", False)),
+    )
 
 
 # the command line lives in ppo_cli.py (re-exported here)

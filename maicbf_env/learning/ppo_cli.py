@@ -20,8 +20,7 @@ def parser(method: str, cls, default_steps: int | None = None):
     defaults = {"eval_agents": None}
     if default_steps is not None:
         defaults["total_steps"] = int(default_steps)
-    add_config_arguments(p, cls, defaults=defaults,
-                         help_defaults={"eval_agents": "--agents"})
+    add_config_arguments(p, cls, defaults=defaults, help_defaults={"eval_agents": "--agents"})
     return p
 
 

@@ -11,8 +11,20 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from maicbf_env.config_cli import (finite, from_dict, group, in_range, non_negative, non_negative_int, one_of, option,
-                                   positive, positive_int, require, to_dict)
+from maicbf_env.config_cli import (
+    finite,
+    from_dict,
+    group,
+    in_range,
+    non_negative,
+    non_negative_int,
+    one_of,
+    option,
+    positive,
+    positive_int,
+    require,
+    to_dict,
+)
 
 __all__ = ["PPOConfig", "TaskRewardConfig", "EnvRewardConfig", "REWARDS"]
 
@@ -44,8 +56,7 @@ class EnvRewardConfig:
     cli_prefix = ""
     collision_penalty: float = option(1.0, help="penalty per agent-step in collision (the env's is 1)")
     cap_progress: bool = option(False, help="progress capped at the distance flown (no reward for wall tunnelling)")
-    collision_margin: float = option(0.0, help="metres outside a collision where the collision penalty already "
-                                               "applies")
+    collision_margin: float = option(0.0, help="metres outside a collision where the collision penalty already applies")
 
     def __post_init__(self):
         non_negative(self, "collision_penalty", "collision_margin")
@@ -75,24 +86,32 @@ class PPOConfig:
     # tilt-rate commands learned from scratch.  residual=True is this project's variant
     # ("mappo-residual", "informarl-residual"): the mean is the env's reference controller k(x)
     # (saturated LQR to the next waypoint) plus the network, MA-CBF's controller structure.
-    residual: bool = option(False, flag="--action", values={"direct": False, "residual": True},
-                            help="direct: the network alone (the published method); residual: Gaussian centred on "
-                                 "k(x) + network (this project's variant)")
+    residual: bool = option(
+        False,
+        flag="--action",
+        values={"direct": False, "residual": True},
+        help="direct: the network alone (the published method); residual: Gaussian centred on "
+        "k(x) + network (this project's variant)",
+    )
     # the training reward: "task" = InforMARL's navigation reward (train_reward.TaskReward: -distance
     # to goal, +goal_reward within the reach tolerance, -collision_penalty per collision step; the
     # faithful methods); "env" = the env's reward with the training-only changes of ``env_reward``
     # (the residual variants)
-    reward: str = option("task", choices=REWARDS,
-                         help="task: InforMARL's navigation reward (--task-*); env: the env's reward with the "
-                              "training-only changes (--collision-penalty, --cap-progress, --collision-margin)")
+    reward: str = option(
+        "task",
+        choices=REWARDS,
+        help="task: InforMARL's navigation reward (--task-*); env: the env's reward with the "
+        "training-only changes (--collision-penalty, --cap-progress, --collision-margin)",
+    )
     task_reward: TaskRewardConfig = group(TaskRewardConfig, "reward task: InforMARL's navigation reward")
     env_reward: EnvRewardConfig = group(EnvRewardConfig, "reward env: the env's reward, changed for training only")
     # MAPPO's use_linear_lr_decay: lr linearly to 0 over the run (a curve that settles, not one that
     # keeps moving at full step size)
     lr_decay: bool = option(False, help="linear learning-rate decay to 0 over the run (MAPPO's use_linear_lr_decay)")
     # keep out/iter_<k>.pt every this many iterations (0: none): the candidates of a held-out selection
-    snapshot_every: int = option(0, help="keep OUT/iter_<k>.pt every this many iterations (selection candidates; "
-                                         "0: none)")
+    snapshot_every: int = option(
+        0, help="keep OUT/iter_<k>.pt every this many iterations (selection candidates; 0: none)"
+    )
 
     def __post_init__(self):
         positive(self, "lr", "max_grad_norm", "huber_delta", "adam_eps")
@@ -107,8 +126,10 @@ class PPOConfig:
         for name in ("value_norm", "residual", "lr_decay"):
             one_of(self, name, (False, True))
         for name, cls in (("task_reward", TaskRewardConfig), ("env_reward", EnvRewardConfig)):
-            require(isinstance(getattr(self, name), cls),
-                    f"{type(self).__name__}.{name} must be a {cls.__name__}, got {type(getattr(self, name)).__name__}")
+            require(
+                isinstance(getattr(self, name), cls),
+                f"{type(self).__name__}.{name} must be a {cls.__name__}, got {type(getattr(self, name)).__name__}",
+            )
 
     def as_dict(self) -> dict:
         return to_dict(self)
@@ -120,7 +141,11 @@ class PPOConfig:
 
 
 # the flat keys of older checkpoints -> their place in the groups
-LEGACY_KEYS = {"task_dist_weight": "task_reward.dist_weight", "task_goal_reward": "task_reward.goal_reward",
-               "task_collision_penalty": "task_reward.collision_penalty",
-               "train_collision_penalty": "env_reward.collision_penalty", "cap_progress": "env_reward.cap_progress",
-               "collision_margin": "env_reward.collision_margin"}
+LEGACY_KEYS = {
+    "task_dist_weight": "task_reward.dist_weight",
+    "task_goal_reward": "task_reward.goal_reward",
+    "task_collision_penalty": "task_reward.collision_penalty",
+    "train_collision_penalty": "env_reward.collision_penalty",
+    "cap_progress": "env_reward.cap_progress",
+    "collision_margin": "env_reward.collision_margin",
+}

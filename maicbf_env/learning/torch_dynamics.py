@@ -63,8 +63,14 @@ class TorchNominal(nn.Module):
         return self(-layout.waypoint_rel(obs), layout.own_state(obs))
 
 
-def obs_derivative(obs: torch.Tensor, u: torch.Tensor, u_nb: torch.Tensor | None, layout: ObsLayout,
-                   A_c: torch.Tensor, B_c: torch.Tensor) -> torch.Tensor:
+def obs_derivative(
+    obs: torch.Tensor,
+    u: torch.Tensor,
+    u_nb: torch.Tensor | None,
+    layout: ObsLayout,
+    A_c: torch.Tensor,
+    B_c: torch.Tensor,
+) -> torch.Tensor:
     """d/dt of the flat observation under x_dot = A_c x + B_c u (every slot, same shape as obs).
 
     own        A_c x + B_c u (the goal is fixed, so p - goal moves with p)
@@ -99,5 +105,7 @@ def obs_derivative(obs: torch.Tensor, u: torch.Tensor, u_nb: torch.Tensor | None
 
 def model_matrices(model) -> tuple[torch.Tensor, torch.Tensor]:
     """(A_c, B_c) of a numpy model as float32 tensors."""
-    return (torch.as_tensor(np.asarray(model.A_c), dtype=torch.float32),
-            torch.as_tensor(np.asarray(model.B_c), dtype=torch.float32))
+    return (
+        torch.as_tensor(np.asarray(model.A_c), dtype=torch.float32),
+        torch.as_tensor(np.asarray(model.B_c), dtype=torch.float32),
+    )

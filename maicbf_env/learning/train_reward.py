@@ -89,17 +89,23 @@ class TrainReward:
         # collision distances + margin (a real collision always counts)
         near = col.astype(bool)
         if self.margin > 0:
-            near = near | (np.asarray(info["min_distance"]) < 2 * c.agent_radius + self.margin) \
+            near = (
+                near
+                | (np.asarray(info["min_distance"]) < 2 * c.agent_radius + self.margin)
                 | (np.asarray(info["min_wall_distance"]) < c.agent_radius + self.margin)
+            )
         train = r + c.collision_penalty * col - self.collision_penalty * near
         if self.cap_progress and c.progress_weight > 0:
             reached = np.asarray(info["reached"], dtype=bool)
             arrived = reached & ~self._reached
             # the env's reward, term by term (swarm.py): recover the progress term
-            progress = (r - c.goal_bonus * arrived + c.collision_penalty * col
-                        + c.violation_penalty * np.asarray(info["input_violation"], dtype=np.float64)
-                        + c.out_of_bounds_penalty * np.asarray(info["out_of_bounds"], dtype=np.float64)
-                        ) / c.progress_weight
+            progress = (
+                r
+                - c.goal_bonus * arrived
+                + c.collision_penalty * col
+                + c.violation_penalty * np.asarray(info["input_violation"], dtype=np.float64)
+                + c.out_of_bounds_penalty * np.asarray(info["out_of_bounds"], dtype=np.float64)
+            ) / c.progress_weight
             # in the env's path metric: horizontal length + |dz| (remaining = xy path + |z - goal_z|)
             dp = pos - self._prev
             flown = np.linalg.norm(dp[:, :2], axis=1) + np.abs(dp[:, 2:]).sum(axis=1)

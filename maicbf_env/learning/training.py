@@ -23,11 +23,25 @@ from maicbf_env.runner import rollout
 from maicbf_env.argtypes import positive_float, positive_int  # noqa: F401 (re-exported for the trainers)
 from maicbf_env.io import atomic_write_bytes, atomic_write_text
 
-__all__ = ["TrainLog", "TrainingRun", "evaluate", "base_parser", "run_parser", "positive_int", "positive_float",
-           "set_torch_threads"]
+__all__ = [
+    "TrainLog",
+    "TrainingRun",
+    "evaluate",
+    "base_parser",
+    "run_parser",
+    "positive_int",
+    "positive_float",
+    "set_torch_threads",
+]
 
-EVAL_KEYS = ("collision_avoidance_pct", "reach_rate", "success_rate", "deadlocks", "input_violations",
-             "min_agent_distance")
+EVAL_KEYS = (
+    "collision_avoidance_pct",
+    "reach_rate",
+    "success_rate",
+    "deadlocks",
+    "input_violations",
+    "min_agent_distance",
+)
 
 
 class TrainLog:
@@ -101,8 +115,9 @@ class TrainingRun:
     title = ""
     plot_keys: tuple = ()
 
-    def __init__(self, out: str | Path, total_steps: int, eval_every: int, progress: bool = True,
-                 save_every: str = "iteration"):
+    def __init__(
+        self, out: str | Path, total_steps: int, eval_every: int, progress: bool = True, save_every: str = "iteration"
+    ):
         if save_every not in ("iteration", "evaluation"):
             raise ValueError(f"save_every must be 'iteration' or 'evaluation', got {save_every!r}")
         self.out = Path(out)
@@ -146,8 +161,15 @@ class TrainingRun:
         if self.progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=self.total_steps, initial=min(self.step, self.total_steps), unit="step", desc=self.desc,
-                       file=sys.stderr, dynamic_ncols=True, smoothing=0.05)
+            bar = tqdm(
+                total=self.total_steps,
+                initial=min(self.step, self.total_steps),
+                unit="step",
+                desc=self.desc,
+                file=sys.stderr,
+                dynamic_ncols=True,
+                smoothing=0.05,
+            )
         self.next_eval = next_eval = (self.step // self.eval_every + 1) * self.eval_every
         try:
             while self.step < self.total_steps:
@@ -178,8 +200,10 @@ class TrainingRun:
                     if post:
                         bar.set_postfix(**post)
         except KeyboardInterrupt:
-            print(f"\n{self.desc}: interrupted at step {self.step}; saving {self.out / 'last.pt'} (resume with --resume)",
-                  file=sys.stderr)
+            print(
+                f"\n{self.desc}: interrupted at step {self.step}; saving {self.out / 'last.pt'} (resume with --resume)",
+                file=sys.stderr,
+            )
             self.save_last()
             raise
         finally:
@@ -202,16 +226,25 @@ def _finite(v) -> bool:
         return False
 
 
-def evaluate(policy, env_kwargs: dict, seeds=(0,), safety=None, steps: int | None = None,
-             extra_keys: tuple = ()) -> dict[str, float]:
+def evaluate(
+    policy, env_kwargs: dict, seeds=(0,), safety=None, steps: int | None = None, extra_keys: tuple = ()
+) -> dict[str, float]:
     """Mean (and worst) of the experiments' metrics over seeds, through ``rollout``; ``eval_return``
     is the episode return per agent (the env's reward summed over steps, averaged over agents).
     ``extra_keys``: more metrics to average (e.g. ``mpc_icbf_triggers`` under a filter)."""
     rows, returns = [], []
     for s in seeds:
         ret = [0.0]
-        rows.append(rollout(env_kwargs, policy, safety=safety, seed=int(s), steps=steps,
-                            on_step=lambda t, res: ret.__setitem__(0, ret[0] + float(np.mean(res.reward)))).metrics)
+        rows.append(
+            rollout(
+                env_kwargs,
+                policy,
+                safety=safety,
+                seed=int(s),
+                steps=steps,
+                on_step=lambda t, res: ret.__setitem__(0, ret[0] + float(np.mean(res.reward))),
+            ).metrics
+        )
         returns.append(ret[0])
     out: dict[str, float] = {}
     for k in (*EVAL_KEYS, *extra_keys):
@@ -241,7 +274,9 @@ def base_parser(method: str, default_steps: int, default_agents: int = 8) -> arg
 def run_parser(method: str, description: str | None = None) -> argparse.ArgumentParser:
     """The options of a training run that are not the method's config: where it writes, whether it
     resumes, threads and the progress bar (``config_cli.add_config_arguments`` adds the config's)."""
-    p = argparse.ArgumentParser(prog=f"maicbf train {method}", description=description or f"train {method} on maicbf_env")
+    p = argparse.ArgumentParser(
+        prog=f"maicbf train {method}", description=description or f"train {method} on maicbf_env"
+    )
     p.add_argument("--out", default=f"runs/{method}", help="folder for checkpoints, log.csv and curve.png")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads")

@@ -32,8 +32,11 @@ def run(pol, tag, n, world, area, steps):
         iv.append(m["input_violations"])
         rr.append(m["reach_rate"])
         t.append(r.controller_ms_per_step)
-    print(f"{tag:14s} CA {np.mean(ca):6.2f} (worst {min(ca):6.2f})  inviol {np.mean(iv):5.1f}  "
-          f"reach {np.mean(rr):.3f}  ms {np.mean(t):.1f}", flush=True)
+    print(
+        f"{tag:14s} CA {np.mean(ca):6.2f} (worst {min(ca):6.2f})  inviol {np.mean(iv):5.1f}  "
+        f"reach {np.mean(rr):.3f}  ms {np.mean(t):.1f}",
+        flush=True,
+    )
 
 
 def diagnose(path, world, n, area):
@@ -69,19 +72,23 @@ def diagnose(path, world, n, area):
         near = ~(~m.mask | safe).all(-1)
         deriv, _ = net.derivative(O, m, h, u, gather_neighbour_actions(u, I))
         medium = m.mask & ~danger & ~safe
-    print(f"residual |u-k|/u_limit near {float(du[near].mean()):.4f} far {float(du[~near].mean()):.4f}; "
-          f"derivative condition met: dangerous {float((deriv[danger] >= 0).float().mean()):.3f} medium "
-          f"{float((deriv[medium] >= 0).float().mean()):.3f} safe {float((deriv[safe] >= 0).float().mean()):.3f}")
+    print(
+        f"residual |u-k|/u_limit near {float(du[near].mean()):.4f} far {float(du[~near].mean()):.4f}; "
+        f"derivative condition met: dangerous {float((deriv[danger] >= 0).float().mean()):.3f} medium "
+        f"{float((deriv[medium] >= 0).float().mean()):.3f} safe {float((deriv[safe] >= 0).float().mean()):.3f}"
+    )
     cfg = net.cfg
     norms = {}
     for name, keep in (("derivative hinges", (2, 3, 4)), ("action hinge", (5,))):
-        net.cfg = M.MacbfConfig.from_dict({**M.asdict(cfg),
-                                           "weights": tuple(w if i in keep else 0.0 for i, w in enumerate(cfg.weights))})
+        net.cfg = M.MacbfConfig.from_dict(
+            {**M.asdict(cfg), "weights": tuple(w if i in keep else 0.0 for i, w in enumerate(cfg.weights))}
+        )
         net.zero_grad()
         loss, _ = M.macbf_loss(net, O, I, R)
         loss.backward()
-        norms[name] = round(float(torch.sqrt(sum((p.grad ** 2).sum() for p in net.actor.parameters()
-                                                 if p.grad is not None))), 4)
+        norms[name] = round(
+            float(torch.sqrt(sum((p.grad**2).sum() for p in net.actor.parameters() if p.grad is not None))), 4
+        )
     net.cfg = cfg
     print("actor gradient norm per term:", norms)
 

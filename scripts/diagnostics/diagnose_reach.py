@@ -94,8 +94,9 @@ class RowTap:
             tap.brake_kind = np.zeros((len(x), 3), bool)
             out = tap.orig_build(builder, x, L, U, tree)
             lens = [(k, n) for k, n in tap._seen if n]
-            tap.kind_of_row = (np.repeat([k for k, _ in lens], [n for _, n in lens]).astype(np.int8)
-                               if lens else np.zeros(0, np.int8))
+            tap.kind_of_row = (
+                np.repeat([k for k, _ in lens], [n for _, n in lens]).astype(np.int8) if lens else np.zeros(0, np.int8)
+            )
             assert len(tap.kind_of_row) == len(out.rows.agent), "row tagging out of step with the builder"
             return out
 
@@ -205,6 +206,7 @@ def run(n, world, policy, variant, seed, steps):
                 rec_viol[t] = tap.viol
                 tap.viol = None
             rec_brake[t] = tap.brake_kind
+
     t0 = time.perf_counter()
     try:
         r = rollout(env, policy, steps=steps, seed=seed, on_step=on_step)
@@ -213,9 +215,16 @@ def run(n, world, policy, variant, seed, steps):
             tap.uninstall()
         env.close()
     done = r.steps
-    out = {"variant": variant, "seed": seed, "steps": done, "wall_s": time.perf_counter() - t0,
-           "reach_rate": r.metrics["reach_rate"], "collision_avoidance_pct": r.metrics["collision_avoidance_pct"],
-           "deadlocks": r.metrics["deadlocks"], "triggers": r.metrics.get("mpc_icbf_triggers", 0)}
+    out = {
+        "variant": variant,
+        "seed": seed,
+        "steps": done,
+        "wall_s": time.perf_counter() - t0,
+        "reach_rate": r.metrics["reach_rate"],
+        "collision_avoidance_pct": r.metrics["collision_avoidance_pct"],
+        "deadlocks": r.metrics["deadlocks"],
+        "triggers": r.metrics.get("mpc_icbf_triggers", 0),
+    }
     active = ~recb["reached"][:done]
     active[0] = False  # step 0 has no progress reference
     sp = rec["speed"][:done][active]
@@ -226,14 +235,21 @@ def run(n, world, policy, variant, seed, steps):
     out["speed_hist"] = np.histogram(sp, bins=[0, 0.02, 0.05, 0.1, 0.15, 0.18, 0.2, 1.0])[0].tolist()
     pl = rec_place[:done][active]
     fla = rec_flow[:done][active]
-    out["flow"] = {f: {"frac": float((fla == k).mean()),
-                       "progress_per_s": float(pr[fla == k].mean() / sw.model.dt) if (fla == k).any() else None}
-                   for k, f in enumerate(("none", "oncoming", "same_way", "slow_or_crossing"))}
+    out["flow"] = {
+        f: {
+            "frac": float((fla == k).mean()),
+            "progress_per_s": float(pr[fla == k].mean() / sw.model.dt) if (fla == k).any() else None,
+        }
+        for k, f in enumerate(("none", "oncoming", "same_way", "slow_or_crossing"))
+    }
     out["place"] = {}
     for k, name in enumerate(PLACES):
         sel = pl == k
-        d = {"frac": float(sel.mean()), "progress_per_s": float(pr[sel].mean() / sw.model.dt) if sel.any() else None,
-             "speed": float(sp[sel].mean()) if sel.any() else None}
+        d = {
+            "frac": float(sel.mean()),
+            "progress_per_s": float(pr[sel].mean() / sw.model.dt) if sel.any() else None,
+            "speed": float(sp[sel].mean()) if sel.any() else None,
+        }
         if tap is not None:
             d["triggered_frac"] = float(recb["triggered"][:done][active][sel].mean()) if sel.any() else None
         out["place"][name] = d
@@ -250,15 +266,26 @@ def run(n, world, policy, variant, seed, steps):
         }
         br = recb["backup"][:done] & active
         bk = rec_brake[:done][br]
-        out["backup"] = {"agent_steps": int(br.sum()), "by_pair": int(bk[:, 0].sum()), "by_wall": int(bk[:, 1].sum()),
-                         "by_plane": int(bk[:, 2].sum()), "other": int((~bk.any(1)).sum())}
+        out["backup"] = {
+            "agent_steps": int(br.sum()),
+            "by_pair": int(bk[:, 0].sum()),
+            "by_wall": int(bk[:, 1].sum()),
+            "by_plane": int(bk[:, 2].sum()),
+            "other": int((~bk.any(1)).sum()),
+        }
         mod = recb["modified"][:done] & active
-        out["modified"] = {"agent_steps": int(mod.sum()), "triggered": int((mod & trig).sum()),
-                           "backup": int((mod & br & ~trig).sum()),
-                           "box_only": int((mod & ~trig & ~br).sum())}
+        out["modified"] = {
+            "agent_steps": int(mod.sum()),
+            "triggered": int((mod & trig).sum()),
+            "backup": int((mod & br & ~trig).sum()),
+            "box_only": int((mod & ~trig & ~br).sum()),
+        }
         corr = rec_corr[:done]
-        out["correction_sum"] = {"triggered": float(corr[trig].sum()), "backup": float(corr[br & ~trig].sum()),
-                                 "box_only": float(corr[mod & ~trig & ~br].sum())}
+        out["correction_sum"] = {
+            "triggered": float(corr[trig].sum()),
+            "backup": float(corr[br & ~trig].sum()),
+            "box_only": float(corr[mod & ~trig & ~br].sum()),
+        }
         flows = ("none", "oncoming", "same_way", "slow_or_crossing")
         fl = rec_flow[:done]
         out["trigger_flow"] = {f: int((trig & (fl == k)).sum()) for k, f in enumerate(flows)}
@@ -276,8 +303,12 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
     p.add_argument("--world", default="maze", choices=["maze", "empty", "paper_maze"])
-    p.add_argument("--variants", nargs="+", default=["alone", "full", "walls", "pairs"],
-                   choices=["alone", "full", "walls", "pairs"])
+    p.add_argument(
+        "--variants",
+        nargs="+",
+        default=["alone", "full", "walls", "pairs"],
+        choices=["alone", "full", "walls", "pairs"],
+    )
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     import torch

@@ -26,7 +26,7 @@ import numpy as np
 import maicbf_env
 from maicbf_env.wrappers import FilterConfig, ICBFSafetyWrapper
 
-BIG = 10 ** 6  # max_steps: no episode ends inside a scenario
+BIG = 10**6  # max_steps: no episode ends inside a scenario
 
 
 def _update(h, *arrays) -> None:
@@ -42,8 +42,9 @@ def _report(h, info: dict) -> None:
 
 
 def parallel(n_agents: int, world: str, steps: int, seed: int, env_kw: dict, cfg_kw: dict) -> str:
-    env = ICBFSafetyWrapper(maicbf_env.parallel_env(n_agents=n_agents, world=world, max_steps=BIG, **env_kw),
-                            config=FilterConfig(**cfg_kw))
+    env = ICBFSafetyWrapper(
+        maicbf_env.parallel_env(n_agents=n_agents, world=world, max_steps=BIG, **env_kw), config=FilterConfig(**cfg_kw)
+    )
     env.reset(seed=seed)
     sw = env.swarm
     rng = np.random.default_rng(seed)
@@ -58,8 +59,10 @@ def parallel(n_agents: int, world: str, steps: int, seed: int, env_kw: dict, cfg
 
 
 def vector(num_envs: int, n_agents: int, world: str, steps: int, seed: int, cfg_kw: dict) -> str:
-    env = ICBFSafetyWrapper(maicbf_env.vector_env(num_envs=num_envs, n_agents=n_agents, world=world, max_steps=40),
-                            config=FilterConfig(**cfg_kw))
+    env = ICBFSafetyWrapper(
+        maicbf_env.vector_env(num_envs=num_envs, n_agents=n_agents, world=world, max_steps=40),
+        config=FilterConfig(**cfg_kw),
+    )
     env.reset(seed=seed)  # max_steps=40: the autoreset of finished scenes is part of the run
     sw = env.swarm
     rng = np.random.default_rng(seed)
@@ -82,11 +85,14 @@ def scenarios() -> dict:
         # so its digests depend on the timing), the input ICBF, no collision prediction, no momentum,
         # the planar double integrator (no altitude rows)
         out[f"maze32_nnmpc_icbf_60_{k}"] = lambda k=k: parallel(
-            32, "maze", 60, 3, {}, dict(kernels=k, mode="nn+mpc", qp_solver="daqp", input_mode="icbf"))
+            32, "maze", 60, 3, {}, dict(kernels=k, mode="nn+mpc", qp_solver="daqp", input_mode="icbf")
+        )
         out[f"maze32_nopredict_nomomentum_60_{k}"] = lambda k=k: parallel(
-            32, "maze", 60, 4, {}, dict(kernels=k, collision_prediction=False, deadlock_momentum=False))
+            32, "maze", 60, 4, {}, dict(kernels=k, collision_prediction=False, deadlock_momentum=False)
+        )
         out[f"maze32_double_integrator_60_{k}"] = lambda k=k: parallel(
-            32, "maze", 60, 5, dict(dynamics="double_integrator"), dict(kernels=k))
+            32, "maze", 60, 5, dict(dynamics="double_integrator"), dict(kernels=k)
+        )
     return out
 
 

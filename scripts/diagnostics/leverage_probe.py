@@ -38,9 +38,13 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     torch.set_num_threads(1)
-    cfg = MAICBFConfig(agents=a.n, world="maze", objective="filtered-progress",
-                       filtered_progress=FilteredProgressConfig(paired=True, horizon=a.horizon, probe_frac=0.15),
-                       episode_steps=2000)
+    cfg = MAICBFConfig(
+        agents=a.n,
+        world="maze",
+        objective="filtered-progress",
+        filtered_progress=FilteredProgressConfig(paired=True, horizon=a.horizon, probe_frac=0.15),
+        episode_steps=2000,
+    )
     env = ICBFSafetyWrapper(maicbf_env.parallel_env(n_agents=a.n, world="maze", max_steps=2000), config=FilterConfig())
     sw = env.unwrapped.swarm
     pol = MAICBFPolicy(sw.layout, sw.model, cfg, sw.config.agent_radius)
@@ -69,12 +73,22 @@ def main(argv=None) -> int:
     dC = np.concatenate([q[3] - m[3] for q, m in zip(plus, minus)])
     P = np.concatenate([q[2] for q in plus])
     X = np.stack([np.ones_like(lat), spd - 1, np.abs(lat)], 1)
-    out = {"n": a.n, "horizon_steps": a.horizon, "pairs": int(len(dP)), "mean_branch_progress_m": float(P.mean()),
-           "free_flight_progress_per_unit_speed_m": 2 * 0.18 * a.horizon * sw.model.dt}
+    out = {
+        "n": a.n,
+        "horizon_steps": a.horizon,
+        "pairs": int(len(dP)),
+        "mean_branch_progress_m": float(P.mean()),
+        "free_flight_progress_per_unit_speed_m": 2 * 0.18 * a.horizon * sw.model.dt,
+    }
     for name, y in (("dprogress_m", dP), ("dcorrection", dC)):
         coef, *_ = np.linalg.lstsq(X, y, rcond=None)
-        out[name] = {"mean_abs": float(np.abs(y).mean()), "coef_const": float(coef[0]), "coef_speed": float(coef[1]),
-                     "coef_abs_lat": float(coef[2]), "r2": float(1 - np.var(y - X @ coef) / np.var(y))}
+        out[name] = {
+            "mean_abs": float(np.abs(y).mean()),
+            "coef_const": float(coef[0]),
+            "coef_speed": float(coef[1]),
+            "coef_abs_lat": float(coef[2]),
+            "r2": float(1 - np.var(y - X @ coef) / np.var(y)),
+        }
     print(json.dumps(out, indent=1))
     if a.out:
         Path(a.out).write_text(json.dumps(out, indent=1) + "\n")

@@ -4,6 +4,7 @@ maze there is one route between two cells, so this is the traffic every controll
 
     python scripts/diagnostics/maze_load.py --agents 1024 --seeds 0 1 2 3 4
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,8 +32,10 @@ def edge_loads(n_agents: int, seed: int, top: int = 3):
     g = w.n_cells_side
     _, route_len = w.next_waypoint(np.ascontiguousarray(sw.positions[:, :2]), sw.goals[:, :2])
     env.close()
-    return [(int(v // g), int(v % g), int(t["parent"][v] // g), int(t["parent"][v] % g), int(up[v]), int(down[v]))
-            for v in order], route_len
+    return [
+        (int(v // g), int(v % g), int(t["parent"][v] // g), int(t["parent"][v] % g), int(up[v]), int(down[v]))
+        for v in order
+    ], route_len
 
 
 def main(argv=None) -> int:
@@ -40,14 +43,19 @@ def main(argv=None) -> int:
     p.add_argument("--agents", type=int, default=1024)
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
     a = p.parse_args(argv)
-    print("| seed | busiest corridors: cell -> parent cell, agents crossing each way | route length (m) median / 95th pct / max "
-          "| steps for the 95th pct at the 0.18 m/s cruise |")
+    print(
+        "| seed | busiest corridors: cell -> parent cell, agents crossing each way | route length (m) median / 95th pct / max "
+        "| steps for the 95th pct at the 0.18 m/s cruise |"
+    )
     print("|---|---|---|---|")
     for s in a.seeds:
         rows, length = edge_loads(a.agents, s)
         q = np.percentile(length, [50, 95, 100])
-        print(f"| {s} | " + "; ".join(f"({i},{j})-({pi},{pj}): {u} + {d} = {u + d}" for i, j, pi, pj, u, d in rows)
-              + f" | {q[0]:.0f} / {q[1]:.0f} / {q[2]:.0f} | {q[1] / 0.18 / 0.05:.0f} |")
+        print(
+            f"| {s} | "
+            + "; ".join(f"({i},{j})-({pi},{pj}): {u} + {d} = {u + d}" for i, j, pi, pj, u, d in rows)
+            + f" | {q[0]:.0f} / {q[1]:.0f} / {q[2]:.0f} | {q[1] / 0.18 / 0.05:.0f} |"
+        )
     return 0
 
 

@@ -3,6 +3,7 @@ on the densest group of deadlocked agents (right), with each agent's next waypoi
 
     python scripts/diagnostics/plot_stall.py snapshot.npz docs/img/stall.png [--title TEXT]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -54,8 +55,16 @@ def main(argv=None) -> int:
             wp = z["waypoints"][inside] if "waypoints" in z else world.next_waypoint(pos[inside], goals[inside, :2])[0]
             v = wp - pos[inside]
             v = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-9) * 0.35
-            ax.quiver(*pos[inside].T, *v.T, angles="xy", scale_units="xy", scale=1, width=0.004, color="k",
-                      label="direction to next waypoint")
+            ax.quiver(
+                *pos[inside].T,
+                *v.T,
+                angles="xy",
+                scale_units="xy",
+                scale=1,
+                width=0.004,
+                color="k",
+                label="direction to next waypoint",
+            )
             for q in pos[inside]:
                 ax.add_patch(plt_circle(q, 0.1))
         ax.set_xlim(lo[0], hi[0])
@@ -63,9 +72,15 @@ def main(argv=None) -> int:
         ax.set_aspect("equal")
     axes[0].add_patch(Rectangle(c - a.zoom / 2, a.zoom, a.zoom, fill=False, ec="r", lw=1.5))
     axes[1].legend(loc="upper right", fontsize=8, framealpha=0.9)
-    fig.suptitle(a.title or (f"{row['scenario']} N={row['n_agents']} seed {row['seed']} momentum "
-                             f"{'on' if row['momentum'] else 'off'}: step {row['steps']}, reach {row['reach_rate']:.3f}, "
-                             f"{row['deadlocks']} deadlocked"), fontsize=11)
+    fig.suptitle(
+        a.title
+        or (
+            f"{row['scenario']} N={row['n_agents']} seed {row['seed']} momentum "
+            f"{'on' if row['momentum'] else 'off'}: step {row['steps']}, reach {row['reach_rate']:.3f}, "
+            f"{row['deadlocks']} deadlocked"
+        ),
+        fontsize=11,
+    )
     fig.tight_layout()
     fig.savefig(a.out)
     print(f"wrote {a.out}")

@@ -4,6 +4,7 @@ dotted line to the goal and an arrow towards the next waypoint; grey crosses: go
 
     python scripts/diagnostics/plot_state.py out.png --centre 1.9 3.8 --half 2.4 a.npz "title a" b.npz "title b"
 """
+
 from __future__ import annotations
 
 import argparse

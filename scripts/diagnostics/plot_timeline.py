@@ -4,6 +4,7 @@ waypoint) and the reach / slow-agent curve of the whole episode.
 
     python scripts/diagnostics/plot_timeline.py timeline.npz out.png --steps 3000 6000 --centre 26.9 33.1 --half 2.5
 """
+
 from __future__ import annotations
 
 import argparse
@@ -48,8 +49,10 @@ def main(argv=None) -> int:
         ax.set_xlim(cx - h, cx + h)
         ax.set_ylim(cy - h, cy + h)
         ax.set_aspect("equal")
-        ax.set_title(f"step {step}: reach {re.mean():.3f}, {int((~re & slow).sum())} slow, {int(dead.sum())} deadlocked",
-                     fontsize=10)
+        ax.set_title(
+            f"step {step}: reach {re.mean():.3f}, {int((~re & slow).sum())} slow, {int(dead.sum())} deadlocked",
+            fontsize=10,
+        )
     ax = axes[-1]
     re = z["reached"].mean(1)
     slow = ((np.linalg.norm(z["vel"], axis=2) < 0.03) & ~z["reached"]).sum(1)

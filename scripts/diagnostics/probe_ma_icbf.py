@@ -45,16 +45,24 @@ def main(argv=None) -> int:
             for s in a.seeds:
                 t0 = time.perf_counter()
                 r = filter_episode(a.n, "maze", pol, None, s, a.steps)
-                print(f"{c[-40:]:>40} alone s{s}: reach {r['reach_rate']:.3f} ca {r['collision_avoidance_pct']:.2f} "
-                      f"collided {r['n_collided']} dl {r['deadlocks']} ({time.perf_counter() - t0:.0f}s)", flush=True)
+                print(
+                    f"{c[-40:]:>40} alone s{s}: reach {r['reach_rate']:.3f} ca {r['collision_avoidance_pct']:.2f} "
+                    f"collided {r['n_collided']} dl {r['deadlocks']} ({time.perf_counter() - t0:.0f}s)",
+                    flush=True,
+                )
         return 0
     if a.what == "work":
         return _work(a)
     if "nominal" in a.paths:
         p.error("delta: 'nominal' has no learned part")
     kept = []
-    rollout({"n_agents": 256, "world": "maze", "max_steps": 400}, "nominal", safety="mpc-icbf", seed=7,
-            on_step=lambda t, r: kept.append(r.obs.copy()) if t % 10 == 0 else None)
+    rollout(
+        {"n_agents": 256, "world": "maze", "max_steps": 400},
+        "nominal",
+        safety="mpc-icbf",
+        seed=7,
+        on_step=lambda t, r: kept.append(r.obs.copy()) if t % 10 == 0 else None,
+    )
     obs = torch.from_numpy(np.concatenate(kept))
     for c in a.paths:
         pol = load_policy(path=c)
@@ -64,8 +72,10 @@ def main(argv=None) -> int:
             w = obs[:, pol.layout.waypoint]
             w = w / w.norm(dim=-1, keepdim=True).clamp(min=1e-6)
             dv = ((delta @ pol.progress_gain.T) / pol.progress_speed * w).sum(-1)
-        print(f"{c}: mean |delta|/u_max {d.mean():.4f}, 99th pct {d.max(-1).values.quantile(0.99):.4f}, "
-              f"along-route dv/V after 1 s: mean {dv.mean():+.4f}, 1st pct {dv.quantile(0.01):+.4f} ({len(obs)} states)")
+        print(
+            f"{c}: mean |delta|/u_max {d.mean():.4f}, 99th pct {d.max(-1).values.quantile(0.99):.4f}, "
+            f"along-route dv/V after 1 s: mean {dv.mean():+.4f}, 1st pct {dv.quantile(0.01):+.4f} ({len(obs)} states)"
+        )
     return 0
 
 
@@ -98,8 +108,12 @@ def _work(a) -> int:
                 obs = res.obs
                 if res.truncated.any():
                     break
-            print(f"{a.world} n={a.n} {c[-40:]:>40} s{s}: " + " ".join(f"{k} {v}" for k, v in n.items())
-                  + f" mean max-axis speed {np.mean(speed):.4f} m/s", flush=True)
+            print(
+                f"{a.world} n={a.n} {c[-40:]:>40} s{s}: "
+                + " ".join(f"{k} {v}" for k, v in n.items())
+                + f" mean max-axis speed {np.mean(speed):.4f} m/s",
+                flush=True,
+            )
     return 0
 
 

@@ -113,9 +113,13 @@ def cases(steps: int, seeds) -> dict[str, str]:
         for seed in seeds:
             out[f"parallel_env {world} seed={seed} N=16"] = parallel_case(world, seed, steps, 16, None)
             out[f"vector_env E=3 {world} seed={seed} N=8"] = vector_case(world, seed, steps, 8, 3)
-        out[f"parallel_env+mpc-icbf {world} seed={seeds[0]} N=16"] = parallel_case(world, seeds[0], steps, 16, "mpc-icbf")
+        out[f"parallel_env+mpc-icbf {world} seed={seeds[0]} N=16"] = parallel_case(
+            world, seeds[0], steps, 16, "mpc-icbf"
+        )
         out[f"vector_env E=1 {world} seed={seeds[0]} N=16"] = vector_case(world, seeds[0], steps, 16, 1)
-        out[f"vector_env+mpc-icbf E=3 {world} seed={seeds[0]} N=8"] = vector_case(world, seeds[0], steps, 8, 3, "mpc-icbf")
+        out[f"vector_env+mpc-icbf E=3 {world} seed={seeds[0]} N=8"] = vector_case(
+            world, seeds[0], steps, 8, 3, "mpc-icbf"
+        )
     out[f"parallel_env maze seed={seeds[0]} N=160"] = parallel_case("maze", seeds[0], steps, 160, None)
     return out
 

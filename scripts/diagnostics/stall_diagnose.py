@@ -3,6 +3,7 @@ swarm in a snapshot's state and run one filter step on the nominal proposals.
 
     python scripts/diagnostics/stall_diagnose.py snapshot.npz [--policy-kw keep_right=0.25]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -24,7 +25,9 @@ def main(argv=None) -> int:
     from maicbf_env.runner import make_env
     from maicbf_env.wrappers.safety.plan import TRUST_SCALES
 
-    env, _ = make_env(scenario_env_kwargs(row["scenario"], row["n_agents"], row["max_steps"]), {"deadlock_momentum": row["momentum"]})
+    env, _ = make_env(
+        scenario_env_kwargs(row["scenario"], row["n_agents"], row["max_steps"]), {"deadlock_momentum": row["momentum"]}
+    )
     env.reset(seed=row["seed"])
     sw = env.unwrapped.swarm
     assert np.allclose(sw.world.walls, z["walls"]), "not the snapshot's world"

@@ -3,6 +3,7 @@ reached, deadlocked): where and when a jam forms (docs/deadlocks.md).
 
     python scripts/diagnostics/stall_timeline.py maze 1024 3 out.npz [--every 1000] [--policy-kw k=v ...] [--filter-kw k=v ...]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,7 +28,10 @@ def main(argv=None) -> int:
     p.add_argument("--policy-kw", nargs="*", default=["keep_right=0.15"])
     p.add_argument("--filter-kw", nargs="*", default=[])
     a = p.parse_args(argv)
-    env, _ = make_env(scenario_env_kwargs(a.world, a.agents, a.steps), {"deadlock_momentum": a.momentum == "on", **parse_kv(a.filter_kw)})
+    env, _ = make_env(
+        scenario_env_kwargs(a.world, a.agents, a.steps),
+        {"deadlock_momentum": a.momentum == "on", **parse_kv(a.filter_kw)},
+    )
     probe = LivenessProbe(env, True)
     sw = env.unwrapped.swarm
     snaps: dict[str, list] = {k: [] for k in ("t", "pos", "vel", "wp", "reached", "dead", "dead_authors")}
@@ -52,10 +56,22 @@ def main(argv=None) -> int:
         m = res.metrics
     except AllReached:
         m = env.episode_metrics()
-    row = dict(reach=m["reach_rate"], deadlocks=m["deadlocks"], collided=m["n_collided"],
-               violations=m["input_violations"], steps=m["steps"], wall=time.perf_counter() - t0)
-    np.savez_compressed(a.out, **{k: np.array(v) for k, v in snaps.items()}, goals=sw.goals[:, :2].copy(),
-                        walls=sw.world.walls.copy(), size=sw.world.size, row=json.dumps(row))
+    row = dict(
+        reach=m["reach_rate"],
+        deadlocks=m["deadlocks"],
+        collided=m["n_collided"],
+        violations=m["input_violations"],
+        steps=m["steps"],
+        wall=time.perf_counter() - t0,
+    )
+    np.savez_compressed(
+        a.out,
+        **{k: np.array(v) for k, v in snaps.items()},
+        goals=sw.goals[:, :2].copy(),
+        walls=sw.world.walls.copy(),
+        size=sw.world.size,
+        row=json.dumps(row),
+    )
     print(json.dumps(row))
     env.close()
     return 0

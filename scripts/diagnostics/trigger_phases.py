@@ -47,9 +47,14 @@ def main(argv=None) -> int:
             d_goal = np.linalg.norm((p - sw.goals)[:, :2], axis=1)
             last = np.linalg.norm(sw.route_waypoints()[:, :2] - sw.goals[:, :2], axis=1) < 1e-4
             reached = d_goal < sw.config.reach_tolerance
-            phases = {"reached": reached, "last leg < 1 m": ~reached & last & (d_goal < 1.0),
-                      "last leg >= 1 m": ~reached & last & (d_goal >= 1.0), "transit": ~last & ~reached,
-                      "climbing": np.abs(v[:, 2]) > 0.15, "high (> 1.6 m)": p[:, 2] > 1.6}
+            phases = {
+                "reached": reached,
+                "last leg < 1 m": ~reached & last & (d_goal < 1.0),
+                "last leg >= 1 m": ~reached & last & (d_goal >= 1.0),
+                "transit": ~last & ~reached,
+                "climbing": np.abs(v[:, 2]) > 0.15,
+                "high (> 1.6 m)": p[:, 2] > 1.6,
+            }
             for name, m in phases.items():
                 count[name] = count.get(name, 0) + int(m.sum())
                 count[name + ":trig"] = count.get(name + ":trig", 0) + int((m & trig).sum())
@@ -57,8 +62,10 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         r = rollout(env, pol, steps=a.steps, seed=a.seed, on_step=on_step, policy_kwargs=kw).row()
         env.close()
-        print(f"== {a.world} n={a.n} {spec} seed {a.seed}: {r['mpc_icbf_triggers']} triggers, reach "
-              f"{r['reach_rate']:.3f} ({time.perf_counter() - t0:.0f} s)")
+        print(
+            f"== {a.world} n={a.n} {spec} seed {a.seed}: {r['mpc_icbf_triggers']} triggers, reach "
+            f"{r['reach_rate']:.3f} ({time.perf_counter() - t0:.0f} s)"
+        )
         for name in ("reached", "last leg < 1 m", "last leg >= 1 m", "transit", "climbing", "high (> 1.6 m)"):
             n, tr = count[name], count[name + ":trig"]
             print(f"   {name:16s} agent-steps {n:8d}  triggered {tr:7d}  ({tr / max(n, 1):.3f} per agent-step)")

@@ -20,5 +20,13 @@ from .plan import default_samples
 from .protocols import FilterModel, FilterWorld
 from .solvers import project_halfspace_box, solve_qp_exact
 
-__all__ = ["SafetyFilter", "FilterConfig", "REPORT_KEYS", "FilterModel", "FilterWorld", "project_halfspace_box",
-           "solve_qp_exact", "default_samples"]
+__all__ = [
+    "SafetyFilter",
+    "FilterConfig",
+    "REPORT_KEYS",
+    "FilterModel",
+    "FilterWorld",
+    "project_halfspace_box",
+    "solve_qp_exact",
+    "default_samples",
+]

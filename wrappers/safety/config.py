@@ -8,8 +8,17 @@ import numpy as np
 
 __all__ = ["FilterConfig", "REPORT_KEYS"]
 
-REPORT_KEYS = ("modified", "triggered", "momentum_active", "exact_qp", "backup", "assumption_violated",
-               "min_barrier", "correction", "n_constraints")
+REPORT_KEYS = (
+    "modified",
+    "triggered",
+    "momentum_active",
+    "exact_qp",
+    "backup",
+    "assumption_violated",
+    "min_barrier",
+    "correction",
+    "n_constraints",
+)
 
 
 @dataclass(frozen=True)
@@ -71,8 +80,13 @@ class FilterConfig:
             raise ValueError(f"kernels must be 'auto', 'numba' or 'numpy', got {self.kernels!r}")
         if self.input_mode not in ("box", "icbf"):
             raise ValueError(f"input_mode must be 'box' or 'icbf', got {self.input_mode!r}")
-        for name in ("collision_prediction", "deadlock_momentum", "momentum_route", "momentum_parked_turn",
-                     "allow_short_sensing"):
+        for name in (
+            "collision_prediction",
+            "deadlock_momentum",
+            "momentum_route",
+            "momentum_parked_turn",
+            "allow_short_sensing",
+        ):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         # (name, low, high, low inclusive, high inclusive): the valid range of each number
@@ -93,8 +107,9 @@ class FilterConfig:
         for opt in ("qp_solver", "fallback_qp_solver"):
             name = getattr(self, opt)
             if name not in qpsolvers.available_solvers:
-                raise ValueError(f"{opt}: QP solver {name!r} is not available; installed: "
-                                 f"{qpsolvers.available_solvers}")
+                raise ValueError(
+                    f"{opt}: QP solver {name!r} is not available; installed: {qpsolvers.available_solvers}"
+                )
 
 
 MAX_BETA = 1e6  # beyond this exp(-beta g) underflows for every row but the smallest: no aggregate left

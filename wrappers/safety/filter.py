@@ -49,9 +49,15 @@ class SafetyFilter:
     episode start (the model-dependent precomputation is kept; only the world's tables change).
     """
 
-    def __init__(self, model: FilterModel, world: FilterWorld | None, agent_radius: float,
-                 sensing_radius: float, config: FilterConfig | None = None,
-                 reach_tolerance: float | None = None):
+    def __init__(
+        self,
+        model: FilterModel,
+        world: FilterWorld | None,
+        agent_radius: float,
+        sensing_radius: float,
+        config: FilterConfig | None = None,
+        reach_tolerance: float | None = None,
+    ):
         self.model = model
         self.agent_radius = float(agent_radius)
         self.sensing_radius = float(sensing_radius)
@@ -67,19 +73,36 @@ class SafetyFilter:
         self.plan = BackupPlan(model, horizon)
         need = model.required_sensing_radius(self.agent_radius)
         if not self.sensing_radius >= need:
-            msg = (f"sensing_radius {self.sensing_radius:.3f} m is below the {need:.3f} m the safety argument "
-                   f"needs for this model and agent radius (docs/safety.md)")
+            msg = (
+                f"sensing_radius {self.sensing_radius:.3f} m is below the {need:.3f} m the safety argument "
+                f"needs for this model and agent radius (docs/safety.md)"
+            )
             if not cfg.allow_short_sensing:
                 raise ValueError(msg + "; raise it or pass FilterConfig(allow_short_sensing=True)")
             warnings.warn(msg + ": the no-collision guarantee does NOT hold", stacklevel=2)
         self.short_sensing = self.sensing_radius < need
         self.required_sensing_radius = float(need)
         self.backend: FilterBackend = make_backend(cfg.kernels, model, self.plan)
-        self.rows = ConstraintBuilder(model, self.plan, self.backend, self.agent_radius, self.sensing_radius,
-                                      cfg.collision_prediction, cfg.feasibility_tolerance)
-        self.momentum = DeadlockMomentum(model, cfg.momentum_gamma, cfg.momentum_eta, cfg.momentum_eps,
-                                         cfg.momentum_window, self.reach_tolerance, kind=cfg.momentum,
-                                         parked_turn=cfg.momentum_parked_turn, memory=cfg.momentum_memory)
+        self.rows = ConstraintBuilder(
+            model,
+            self.plan,
+            self.backend,
+            self.agent_radius,
+            self.sensing_radius,
+            cfg.collision_prediction,
+            cfg.feasibility_tolerance,
+        )
+        self.momentum = DeadlockMomentum(
+            model,
+            cfg.momentum_gamma,
+            cfg.momentum_eta,
+            cfg.momentum_eps,
+            cfg.momentum_window,
+            self.reach_tolerance,
+            kind=cfg.momentum,
+            parked_turn=cfg.momentum_parked_turn,
+            memory=cfg.momentum_memory,
+        )
         self.world = None
         self.reset(world, 0)
 
@@ -111,8 +134,12 @@ class SafetyFilter:
 
     def agent_state(self) -> dict:
         """Copies of the per-agent state carried between steps (for snapshots and benchmarks)."""
-        return {"u_prev": self._u_prev.copy(), "momentum": self.momentum.w.copy(),
-                "stuck_steps": self.momentum.stuck_steps.copy(), "since_modified": self.momentum.since_modified.copy()}
+        return {
+            "u_prev": self._u_prev.copy(),
+            "momentum": self.momentum.w.copy(),
+            "stuck_steps": self.momentum.stuck_steps.copy(),
+            "since_modified": self.momentum.since_modified.copy(),
+        }
 
     def set_agent_state(self, state: dict) -> None:
         self._u_prev = state["u_prev"].copy()
@@ -122,8 +149,9 @@ class SafetyFilter:
             self.momentum.since_modified = state["since_modified"].copy()
 
     # ------------------------------------------------------------------ main entry
-    def filter(self, state: np.ndarray, u_des: np.ndarray, goals: np.ndarray | None = None,
-               tree: cKDTree | None = None):
+    def filter(
+        self, state: np.ndarray, u_des: np.ndarray, goals: np.ndarray | None = None, tree: cKDTree | None = None
+    ):
         """Safe commands for every agent.  state (N, n), u_des (N, m) finite; goals (N, d) optional
         (used by deadlock momentum to tell stuck agents from agents resting at their goal);
         ``tree``: a cKDTree of the current positions when the caller has one (else built here)."""
@@ -150,8 +178,9 @@ class SafetyFilter:
             return u_des.copy(), rep
 
         backend = self.backend
-        lo, hi, bad_env, u_b_safe, L, U, delta_des = backend.command_box(x, u_des, self._u_prev,
-                                                                         cfg.input_mode == "icbf", cfg.icbf_alpha)
+        lo, hi, bad_env, u_b_safe, L, U, delta_des = backend.command_box(
+            x, u_des, self._u_prev, cfg.input_mode == "icbf", cfg.icbf_alpha
+        )
         if cfg.deadlock_momentum:
             delta_des = delta_des + self.momentum.offset(x)
 
@@ -176,21 +205,31 @@ class SafetyFilter:
             trig = self._violated(rows, delta) & ~brake
             if trig.any():
                 if cfg.mode == "mpc-icbf":
-                    delta, exact = solve_aggregated(delta, delta_des, L, U, rows, trig, beta=cfg.beta,
-                                                    iterations=cfg.sqp_iterations,
-                                                    tolerance=cfg.feasibility_tolerance,
-                                                    fallback_solver=cfg.fallback_qp_solver,
-                                                    sqp=backend.aggregated_sqp)
+                    delta, exact = solve_aggregated(
+                        delta,
+                        delta_des,
+                        L,
+                        U,
+                        rows,
+                        trig,
+                        beta=cfg.beta,
+                        iterations=cfg.sqp_iterations,
+                        tolerance=cfg.feasibility_tolerance,
+                        fallback_solver=cfg.fallback_qp_solver,
+                        sqp=backend.aggregated_sqp,
+                    )
                 else:
-                    delta, exact = solve_exact(delta, delta_des, L, U, rows, trig, cfg.qp_solver,
-                                               cfg.feasibility_tolerance)
+                    delta, exact = solve_exact(
+                        delta, delta_des, L, U, rows, trig, cfg.qp_solver, cfg.feasibility_tolerance
+                    )
         # final exact check of every row (belt and braces): any failure, or a non-finite answer
         # (the rows' comparisons are False for nan), -> backup.  Then clip last: the box [lo, hi]
         # lies within the limits, and rounding in u_b + delta must not step out of it (the limits
         # are promised bit-exactly; the rows absorb one ulp: their requirements carry the
         # feasibility tolerance)
-        u, delta, brake, corr, modified = backend.finish(delta, brake, rows, cfg.feasibility_tolerance, L, U, lo, hi,
-                                                         u_b_safe, u_des)
+        u, delta, brake, corr, modified = backend.finish(
+            delta, brake, rows, cfg.feasibility_tolerance, L, U, lo, hi, u_b_safe, u_des
+        )
         t3 = time.perf_counter()
 
         self._u_prev = u.copy()
@@ -212,8 +251,13 @@ class SafetyFilter:
         c["backup"] += int(rep["backup"].sum())
         c["momentum"] += int(rep["momentum_active"].sum())
         c["assumption_violated"] += int(rep["assumption_violated"].sum())
-        self.last_timing = {"setup": t1 - t0, "constraints": t2 - t1, "solve": t3 - t2,
-                            "total": time.perf_counter() - t0, **con.section_times}
+        self.last_timing = {
+            "setup": t1 - t0,
+            "constraints": t2 - t1,
+            "solve": t3 - t2,
+            "total": time.perf_counter() - t0,
+            **con.section_times,
+        }
         return u, rep
 
     def _unsensed_within_reach(self, x) -> np.ndarray:

@@ -34,9 +34,27 @@ from .sqp_kernels import agent_major_rows, sqp_aggregated
 from .step_kernels import LinearBox, filter_finish, filter_setup, rows_violated, trust_box, trust_region
 from .wall_kernels import plane_rows, wall_rows
 
-__all__ = ["KERNEL_CHOICES", "available", "resolve", "margins", "sparse_columns", "grid_pairs", "pair_rows",
-           "wall_rows", "plane_rows", "trust_region", "LinearBox", "filter_setup", "trust_box", "rows_violated",
-           "filter_finish", "agent_major_rows", "sqp_aggregated", "nearest_other", "warm_up"]
+__all__ = [
+    "KERNEL_CHOICES",
+    "available",
+    "resolve",
+    "margins",
+    "sparse_columns",
+    "grid_pairs",
+    "pair_rows",
+    "wall_rows",
+    "plane_rows",
+    "trust_region",
+    "LinearBox",
+    "filter_setup",
+    "trust_box",
+    "rows_violated",
+    "filter_finish",
+    "agent_major_rows",
+    "sqp_aggregated",
+    "nearest_other",
+    "warm_up",
+]
 
 
 def nearest_other(pos, query):
@@ -69,9 +87,29 @@ def warm_up() -> None:
         grid_pairs(np.array([[0.0, 0, 0], [0.1, 0, 0], [5, 5, 0]]), 0.5, rw, 0.2)
     nearest_other(np.array([[0.0, 0, 0], [0.1, 0, 0], [5, 5, 0]]), np.array([0, 2]))
     for predict in (True, False):
-        pair_rows(np.array([0], np.int64), np.array([1], np.int64), np.zeros((N, d)), np.zeros((N, 8)),
-                  np.zeros((N, m)), np.ones(N), np.ones(N), _M, predict, 0.1, 0.0, 0.0, pos, z, z, z - 1, np.ones(N),
-                  g, np.zeros(N, bool), np.zeros(N, bool), np.full(N, np.inf))
+        pair_rows(
+            np.array([0], np.int64),
+            np.array([1], np.int64),
+            np.zeros((N, d)),
+            np.zeros((N, 8)),
+            np.zeros((N, m)),
+            np.ones(N),
+            np.ones(N),
+            _M,
+            predict,
+            0.1,
+            0.0,
+            0.0,
+            pos,
+            z,
+            z,
+            z - 1,
+            np.ones(N),
+            g,
+            np.zeros(N, bool),
+            np.zeros(N, bool),
+            np.full(N, np.inf),
+        )
 
     class _T:
         grid = np.array([[0, -1]], np.int64)
@@ -80,15 +118,58 @@ def warm_up() -> None:
         x1 = np.array([[1.0, np.inf]])
         y1 = np.array([[1.0, np.inf]])
 
-    wall_rows(np.zeros(N), np.zeros(N), np.zeros(N, np.int64), _T, np.ones(N), np.ones((N, 2)), True, 0.1, 0.0,
-              0.0, pos, z, z, z - 1, np.ones(N), g, np.zeros(N, bool), np.zeros(N, bool), np.full(N, np.inf))
+    wall_rows(
+        np.zeros(N),
+        np.zeros(N),
+        np.zeros(N, np.int64),
+        _T,
+        np.ones(N),
+        np.ones((N, 2)),
+        True,
+        0.1,
+        0.0,
+        0.0,
+        pos,
+        z,
+        z,
+        z - 1,
+        np.ones(N),
+        g,
+        np.zeros(N, bool),
+        np.zeros(N, bool),
+        np.full(N, np.inf),
+    )
     for sign in (1.0, -1.0):
-        plane_rows(np.arange(N, dtype=np.int64), pos, 2, 1.0, sign, z, z, z - 1, np.ones(N), g, 0.1, 0.1,
-                   np.zeros(N, bool), np.full(N, np.inf))
-    trust_region(np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros(1), z, z, z, z, z, np.zeros(S),
-                 np.array([1.0, 0.0]))
-    sqp_aggregated(np.ones((1, m)), np.array([-0.5]), np.array([0, 1], np.int64), -np.ones((1, m)),
-                   -np.ones((1, m)), np.ones((1, m)), np.zeros((1, m)), 50.0, 2)
+        plane_rows(
+            np.arange(N, dtype=np.int64),
+            pos,
+            2,
+            1.0,
+            sign,
+            z,
+            z,
+            z - 1,
+            np.ones(N),
+            g,
+            0.1,
+            0.1,
+            np.zeros(N, bool),
+            np.full(N, np.inf),
+        )
+    trust_region(
+        np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros(1), z, z, z, z, z, np.zeros(S), np.array([1.0, 0.0])
+    )
+    sqp_aggregated(
+        np.ones((1, m)),
+        np.array([-0.5]),
+        np.array([0, 1], np.int64),
+        -np.ones((1, m)),
+        -np.ones((1, m)),
+        np.ones((1, m)),
+        np.zeros((1, m)),
+        50.0,
+        2,
+    )
     crow = SimpleNamespace(agent=np.zeros(1, np.int64), normal=np.ones((1, m)), bound=np.zeros(1))
     rows_violated(crow, np.zeros((N, m)), 0.0)
     ones, zN = np.ones((N, m)), np.zeros(N)
@@ -103,8 +184,19 @@ def warm_up() -> None:
     filter_finish(ones, zN > 0, crow, 0.0, L, U, -ones, ones, np.ones(m), ones * 0, ones)
     agent_major_rows(crow, np.array([0], np.int64), N)
     q = 2
-    margins(np.ones((N, 8)), np.ones((N, m)), sparse_columns(np.ones((8, d * S + S * q + q))),
-            sparse_columns(np.ones((m, S * q + (S - 1) * d))), sparse_columns(np.ones((q, d))),
-            sparse_columns(np.ones((q, (S - 1) * d))), np.ones(S - 1), np.ones(S), np.ones((d, q)), np.ones((d, m)),
-            d, S, q)
+    margins(
+        np.ones((N, 8)),
+        np.ones((N, m)),
+        sparse_columns(np.ones((8, d * S + S * q + q))),
+        sparse_columns(np.ones((m, S * q + (S - 1) * d))),
+        sparse_columns(np.ones((q, d))),
+        sparse_columns(np.ones((q, (S - 1) * d))),
+        np.ones(S - 1),
+        np.ones(S),
+        np.ones((d, q)),
+        np.ones((d, m)),
+        d,
+        S,
+        q,
+    )
     _WARM = True

@@ -42,8 +42,40 @@ def _spcols(vT, ptr, rows, vals, c0, c1, out, nb):
 
 
 @jit
-def _margins_kernel(x, du, xp, xr, xv, dp, dr, dv, ep, er, ev, gp, gr, gv, gap_motion, gain_norm, W, G, d, S, q,
-                    pos, full, zero, mz_out, md_out, gs_out, gd_out, widest, neg_reach, row_slack, reach):
+def _margins_kernel(
+    x,
+    du,
+    xp,
+    xr,
+    xv,
+    dp,
+    dr,
+    dv,
+    ep,
+    er,
+    ev,
+    gp,
+    gr,
+    gv,
+    gap_motion,
+    gain_norm,
+    W,
+    G,
+    d,
+    S,
+    q,
+    pos,
+    full,
+    zero,
+    mz_out,
+    md_out,
+    gs_out,
+    gd_out,
+    widest,
+    neg_reach,
+    row_slack,
+    reach,
+):
     """The margins of ``BackupPlan.margins`` straight from x (N, n) and du (N, m), a block of agents
     at a time: the columns of x [P_axis | E_env | E^T] and du [|E A^(tau-1) B| | gap deviation gain]
     (sparse, ``sparse_columns``; no (N, 117) product is written and read back), per sample the
@@ -194,9 +226,25 @@ def margins(x, du, Mx, Md, EG, GSG, gap_motion, gain_norm, W, G, d, S, q, out=No
     as much as the kernel itself)."""
     N = x.shape[0]
     if out is None or out[0].shape != (N, d * S):
-        out = ([np.empty((N, d * S))] + [np.empty((N, S)) for _ in range(6)]
-               + [np.empty(N), np.empty((N, S)), np.empty(N), np.empty(N)])
-    _margins_kernel(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(du, dtype=np.float64), *Mx, *Md,
-                    *EG, *GSG, gap_motion, gain_norm, W, G, d, S, q, *out)
+        out = (
+            [np.empty((N, d * S))]
+            + [np.empty((N, S)) for _ in range(6)]
+            + [np.empty(N), np.empty((N, S)), np.empty(N), np.empty(N)]
+        )
+    _margins_kernel(
+        np.ascontiguousarray(x, dtype=np.float64),
+        np.ascontiguousarray(du, dtype=np.float64),
+        *Mx,
+        *Md,
+        *EG,
+        *GSG,
+        gap_motion,
+        gain_norm,
+        W,
+        G,
+        d,
+        S,
+        q,
+        *out,
+    )
     return tuple(out)
-

@@ -12,7 +12,7 @@ from .protocols import FilterModel, FilterWorld
 
 __all__ = ["DeadlockMomentum"]
 
-NEVER = 2 ** 40  # steps since the last modification of an agent never modified
+NEVER = 2**40  # steps since the last modification of an agent never modified
 AGENT_BLOCK_RANGE = 0.6  # metres: 2.5x the closest certified pair distance (2r + 2 m_c = 0.236 m)
 
 
@@ -27,8 +27,18 @@ class DeadlockMomentum:
     symmetric deadlocks).
     """
 
-    def __init__(self, model: FilterModel, gamma: float, eta: float, eps: float, window: int,
-                 reach_tolerance: float, kind: str = "geometric", parked_turn: bool = True, memory: int = 0):
+    def __init__(
+        self,
+        model: FilterModel,
+        gamma: float,
+        eta: float,
+        eps: float,
+        window: int,
+        reach_tolerance: float,
+        kind: str = "geometric",
+        parked_turn: bool = True,
+        memory: int = 0,
+    ):
         if kind not in ("geometric", "paper"):
             raise ValueError(f"momentum must be 'geometric' or 'paper', got {kind!r}")
         self.model = model
@@ -59,8 +69,9 @@ class DeadlockMomentum:
         v_ref = -self.w
         return self.model.velocity_command(v_ref, x) - self.model.velocity_command(np.zeros_like(v_ref), x)
 
-    def update(self, x: np.ndarray, modified: np.ndarray, goals: np.ndarray | None, world: FilterWorld,
-               tree: cKDTree | None) -> np.ndarray:
+    def update(
+        self, x: np.ndarray, modified: np.ndarray, goals: np.ndarray | None, world: FilterWorld, tree: cKDTree | None
+    ) -> np.ndarray:
         """Advance w for states x (N, n); ``tree``: a cKDTree of the positions (built if None).
         Returns the agents whose momentum is active (N,) bool."""
         model = self.model
@@ -79,21 +90,25 @@ class DeadlockMomentum:
         self.w *= self.gamma
         if active.any() and self.kind == "paper":
             if self.gradient is None:
-                raise ValueError("momentum='paper' needs grad_x c from the policy: "
-                                 "ICBFSafetyWrapper.set_momentum_gradient(fn) (rollout sets it from a policy "
-                                 "with momentum_gradient())")
+                raise ValueError(
+                    "momentum='paper' needs grad_x c from the policy: "
+                    "ICBFSafetyWrapper.set_momentum_gradient(fn) (rollout sets it from a policy "
+                    "with momentum_gradient())"
+                )
             g = np.asarray(self.gradient(), dtype=float)
             if g.shape != (N, d) or not np.all(np.isfinite(g)):
-                raise ValueError(f"the momentum gradient hook must return a finite ({N}, {d}) array, got "
-                                 f"shape {g.shape}")
+                raise ValueError(
+                    f"the momentum gradient hook must return a finite ({N}, {d}) array, got shape {g.shape}"
+                )
             self.w[active] += self.eta * g[active]  # paper eq. deadlock_resolve, as written
         elif active.any() and goals is not None:
             target = goals
             if self.route is not None:
                 wp = np.asarray(self.route(), dtype=float)
                 if wp.shape != (N, 2) or not np.all(np.isfinite(wp)):
-                    raise ValueError(f"the momentum route hook must return a finite ({N}, 2) array, got "
-                                     f"shape {wp.shape}")
+                    raise ValueError(
+                        f"the momentum route hook must return a finite ({N}, 2) array, got shape {wp.shape}"
+                    )
                 target = np.array(goals, dtype=float, copy=True)
                 target[:, :2] = wp
             goal_dir = target - pos

@@ -71,13 +71,28 @@ def agent_major_margins(maps: PlanMaps, x: np.ndarray, du_full: np.ndarray, reus
     sums are grouped differently), from one kernel on the sparse maps, without the transposes to
     (S, N); with the per-agent reductions the row builders need.  ``reuse``: write into the arrays
     of the previous reusing call (the build's own scratch: nothing it returns refers to them)."""
-    out = kernels.margins(x, du_full, maps.Mx, maps.Md, maps.EG, maps.GSG, maps.gap_motion, maps.gain_norm, maps.W,
-                          maps.G, maps.d, maps.S, maps.q, out=maps.buffers if reuse else None)
+    out = kernels.margins(
+        x,
+        du_full,
+        maps.Mx,
+        maps.Md,
+        maps.EG,
+        maps.GSG,
+        maps.gap_motion,
+        maps.gain_norm,
+        maps.W,
+        maps.G,
+        maps.d,
+        maps.S,
+        maps.q,
+        out=maps.buffers if reuse else None,
+    )
     if reuse:
         maps.buffers = out
     pos, full, zero, mz, md, gs, gd, widest, neg_reach, row_slack, reach = out
-    return AgentMajorMargins(pos, full, zero, mz, md, gs, gd, maps.gap_all, widest, neg_reach, row_slack,
-                             reach if maps.reach_here else None)
+    return AgentMajorMargins(
+        pos, full, zero, mz, md, gs, gd, maps.gap_all, widest, neg_reach, row_slack, reach if maps.reach_here else None
+    )
 
 
 class NumbaBackend(NumpyBackend):
@@ -144,9 +159,28 @@ class NumbaBackend(NumpyBackend):
         if not len(i):
             return []
         return kernels.pair_rows(
-            i, j, np.ascontiguousarray(pos, dtype=float), np.ascontiguousarray(x, dtype=float), du_full,
-            reach_w, mg.widest, self.model, predict, r, mc, tol, mg.pos, mg.zero, mg.full,
-            mg.neg_reach, mg.row_slack, self.gain, out.brake, out.unsafe_now, out.min_barrier)
+            i,
+            j,
+            np.ascontiguousarray(pos, dtype=float),
+            np.ascontiguousarray(x, dtype=float),
+            du_full,
+            reach_w,
+            mg.widest,
+            self.model,
+            predict,
+            r,
+            mc,
+            tol,
+            mg.pos,
+            mg.zero,
+            mg.full,
+            mg.neg_reach,
+            mg.row_slack,
+            self.gain,
+            out.brake,
+            out.unsafe_now,
+            out.min_barrier,
+        )
 
     def wall_rows(self, builder, pos, reach, mg: AgentMajorMargins, out: Constraints) -> list:
         r, mc, tol = builder.agent_radius, builder.step_motion, builder.tolerance
@@ -154,10 +188,29 @@ class NumbaBackend(NumpyBackend):
         thr = (reach + (r + mc + mg.widest)) * (1.0 + 1e-9) + 1e-12
         near_lim = np.stack([reach, r + mc + mg.widest], axis=1)
         px, py = np.ascontiguousarray(pos[:, 0]), np.ascontiguousarray(pos[:, 1])
-        return [kernels.wall_rows(
-            px, py, np.ascontiguousarray(cells, dtype=np.int64), builder.walls, thr, near_lim,
-            bool(builder.collision_prediction), r, mc, tol, mg.pos, mg.zero, mg.full, mg.neg_reach, mg.row_slack,
-            self.gain, out.brake, out.unsafe_now, out.min_barrier)]
+        return [
+            kernels.wall_rows(
+                px,
+                py,
+                np.ascontiguousarray(cells, dtype=np.int64),
+                builder.walls,
+                thr,
+                near_lim,
+                bool(builder.collision_prediction),
+                r,
+                mc,
+                tol,
+                mg.pos,
+                mg.zero,
+                mg.full,
+                mg.neg_reach,
+                mg.row_slack,
+                self.gain,
+                out.brake,
+                out.unsafe_now,
+                out.min_barrier,
+            )
+        ]
 
     def altitude_rows(self, builder, pos, reach, mg: AgentMajorMargins, out: Constraints) -> list:
         r, mc, tol, H = builder.agent_radius, builder.step_motion, builder.tolerance, builder.height
@@ -165,11 +218,28 @@ class NumbaBackend(NumpyBackend):
         out.unsafe_now |= (z < r) | (z > H - r)
         parts = []
         for sign, gap in ((1.0, z), (-1.0, H - z)):  # floor, ceiling
-            ai = np.flatnonzero(gap - reach <= r + mc + mg.widest) if builder.collision_prediction else np.arange(len(z))
+            ai = (
+                np.flatnonzero(gap - reach <= r + mc + mg.widest) if builder.collision_prediction else np.arange(len(z))
+            )
             if len(ai):
-                parts.append(kernels.plane_rows(ai.astype(np.int64), mg.pos, 2, H, sign, mg.zero, mg.full,
-                                                mg.neg_reach, mg.row_slack, self.gain, r + mc, r + mc + tol, out.brake,
-                                                out.min_barrier))
+                parts.append(
+                    kernels.plane_rows(
+                        ai.astype(np.int64),
+                        mg.pos,
+                        2,
+                        H,
+                        sign,
+                        mg.zero,
+                        mg.full,
+                        mg.neg_reach,
+                        mg.row_slack,
+                        self.gain,
+                        r + mc,
+                        r + mc + tol,
+                        out.brake,
+                        out.min_barrier,
+                    )
+                )
         return parts
 
     def trust_region(self, parts: list, mg: AgentMajorMargins, N: int):
@@ -180,6 +250,7 @@ class NumbaBackend(NumpyBackend):
         sample = np.concatenate([p[1] for p in parts])
         normal = np.concatenate([p[2] for p in parts])
         half = np.concatenate([p[3] for p in parts])
-        bound, scale_idx = kernels.trust_region(agent, sample, half, mg.full, mg.mz, mg.md, mg.gs, mg.gd, mg.gap_all,
-                                                TRUST_SCALES)
+        bound, scale_idx = kernels.trust_region(
+            agent, sample, half, mg.full, mg.mz, mg.md, mg.gs, mg.gd, mg.gap_all, TRUST_SCALES
+        )
         return ConstraintRows(agent, normal, bound), scale_idx

@@ -224,8 +224,10 @@ class NumpyBackend:
             i, j, dist0 = i[pre], j[pre], dist0[pre]
             # relative motion bound: the pair's relative plan is linear in (x_i - x_j, delta_i - delta_j)
             model = self.model
-            rel = (np.abs(serial_matmul(x[i] - x[j], model.envelope_matrix.T)) @ model.disp_env_gain.T
-                   + (du_full[i] + du_full[j]) @ model.disp_input_gain.T)
+            rel = (
+                np.abs(serial_matmul(x[i] - x[j], model.envelope_matrix.T)) @ model.disp_env_gain.T
+                + (du_full[i] + du_full[j]) @ model.disp_input_gain.T
+            )
             rel_bound = group_norms(rel, rel.shape[1])[:, 0]
             keep = np.flatnonzero(dist0 - rel_bound <= 2 * r + 2 * mc + widest_margin[i] + widest_margin[j])
             i, j = i[keep], j[keep]

@@ -14,8 +14,9 @@ __all__ = ["grid_pairs", "pair_rows"]
 
 
 @jit
-def _grid_pairs_kernel(px, py, pz, radius, h, x0, y0, ncx, ncy, cell, start, order, sx, sy, sz, out_i, out_j, cand,
-                       reach_w, r2mc, prune):
+def _grid_pairs_kernel(
+    px, py, pz, radius, h, x0, y0, ncx, ncy, cell, start, order, sx, sy, sz, out_i, out_j, cand, reach_w, r2mc, prune
+):
     """Every pair (i, j), i < j, with |p_i - p_j|^2 <= radius^2 (the squared distance summed over
     x, y, z in that order, as cKDTree does), sorted by i then j; cells of side h >= radius in xy,
     so a pair lies in 3 x 3 neighbouring cells, and the positions are copied in cell order (the
@@ -123,16 +124,74 @@ def grid_pairs(pos, radius, reach_w=None, r2mc=0.0):
     rw = np.ascontiguousarray(reach_w, dtype=np.float64) if prune else np.zeros(1)
     while True:
         out_i, out_j, cand = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(ccap, np.int64)
-        k = _grid_pairs_kernel(px, py, pz, float(radius), h, x0, y0, ncx, ncy, cell, start, order, sx, sy, sz, out_i,
-                               out_j, cand, rw, float(r2mc), prune)
+        k = _grid_pairs_kernel(
+            px,
+            py,
+            pz,
+            float(radius),
+            h,
+            x0,
+            y0,
+            ncx,
+            ncy,
+            cell,
+            start,
+            order,
+            sx,
+            sy,
+            sz,
+            out_i,
+            out_j,
+            cand,
+            rw,
+            float(r2mc),
+            prune,
+        )
         if k >= 0:
             return out_i[:k], out_j[:k]
         cap, ccap = cap * 4, min(ccap * 4, N)
 
 
 @jit
-def _pair_kernel(ii, jj, pnow, x, du, reach_w, widest, Ep, Er, Ev, Wp, Wr, Wv, Gp, Gr, Gv, predict, r, r2mc, pos,
-                 zero, full, neg_reach, row_slack, gain, c0, brake, unsafe, min_barrier, ra, rs, rn, rh, na, ns, nn, nh):
+def _pair_kernel(
+    ii,
+    jj,
+    pnow,
+    x,
+    du,
+    reach_w,
+    widest,
+    Ep,
+    Er,
+    Ev,
+    Wp,
+    Wr,
+    Wv,
+    Gp,
+    Gr,
+    Gv,
+    predict,
+    r,
+    r2mc,
+    pos,
+    zero,
+    full,
+    neg_reach,
+    row_slack,
+    gain,
+    c0,
+    brake,
+    unsafe,
+    min_barrier,
+    ra,
+    rs,
+    rn,
+    rh,
+    na,
+    ns,
+    nn,
+    nh,
+):
     """Rows of the candidate pairs (ii[p], jj[p]) (``NumpyBackend.pair_rows`` from the pair
     list on); ``pnow`` (N, d) positions now; agent-major plan arrays: ``pos`` (N, d S) sample
     positions (axis-major columns), ``zero`` / ``full`` / ``neg_reach`` (N, S); ``gain`` (d, S, m).
@@ -250,8 +309,29 @@ def _pair_kernel(ii, jj, pnow, x, du, reach_w, widest, Ep, Er, Ev, Wp, Wr, Wv, G
     return ki, kj
 
 
-def pair_rows(i, j, pnow, x, du, reach_w, widest, model, predict, r, mc, tol, positions, zero, full, neg_reach,
-              row_slack, gain, brake, unsafe, min_barrier):
+def pair_rows(
+    i,
+    j,
+    pnow,
+    x,
+    du,
+    reach_w,
+    widest,
+    model,
+    predict,
+    r,
+    mc,
+    tol,
+    positions,
+    zero,
+    full,
+    neg_reach,
+    row_slack,
+    gain,
+    brake,
+    unsafe,
+    min_barrier,
+):
     """Pair rows for the candidate pairs (i, j): updates ``brake``, ``unsafe`` and ``min_barrier``
     in place and returns the two row parts (agent i's, then agent j's), each (agent, sample,
     normal, half), in the numpy path's order (pair-major, sample-minor)."""
@@ -261,10 +341,35 @@ def pair_rows(i, j, pnow, x, du, reach_w, widest, model, predict, r, mc, tol, po
     cap = P * S
     bufs = [(np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty((cap, m)), np.empty(cap)) for _ in range(2)]
     # rows of E, Wenv, Ginp as sparse triples (the transposes' columns)
-    E, W, G = (sparse_columns(np.asarray(v, dtype=np.float64).T) for v in (model.envelope_matrix, model.disp_env_gain,
-                                                                            model.disp_input_gain))
-    ki, kj = _pair_kernel(i, j, pnow, x, du, reach_w, widest, *E, *W, *G, predict, r, 2 * r + 2 * mc, positions, zero,
-                          full, neg_reach,
-                          row_slack, gain, r + mc + tol, brake, unsafe, min_barrier, *bufs[0], *bufs[1])
+    E, W, G = (
+        sparse_columns(np.asarray(v, dtype=np.float64).T)
+        for v in (model.envelope_matrix, model.disp_env_gain, model.disp_input_gain)
+    )
+    ki, kj = _pair_kernel(
+        i,
+        j,
+        pnow,
+        x,
+        du,
+        reach_w,
+        widest,
+        *E,
+        *W,
+        *G,
+        predict,
+        r,
+        2 * r + 2 * mc,
+        positions,
+        zero,
+        full,
+        neg_reach,
+        row_slack,
+        gain,
+        r + mc + tol,
+        brake,
+        unsafe,
+        min_barrier,
+        *bufs[0],
+        *bufs[1],
+    )
     return [tuple(b[:k] for b in buf) for buf, k in zip(bufs, (ki, kj))]
-

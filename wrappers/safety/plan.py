@@ -144,7 +144,7 @@ class BackupPlan:
         # Agent blocks: every quantity here is per agent, and a block's temporaries stay in cache
         # (whole-swarm temporaries are megabytes at a few thousand agents).
         for s0 in range(0, N, self.BLOCK):
-            xb, db = x[s0:s0 + self.BLOCK], du_full[s0:s0 + self.BLOCK]
+            xb, db = x[s0 : s0 + self.BLOCK], du_full[s0 : s0 + self.BLOCK]
             nb, blk = len(xb), slice(s0, s0 + self.BLOCK)
             positions[:, blk] = serial_matmul(xb, self.pos_from_state_axis).T
             env_now = np.abs(serial_matmul(xb, self.env_from_state)).reshape(nb * S, q)
@@ -161,15 +161,16 @@ class BackupPlan:
             m0 = mz.copy()
             m0[:, :-1] = np.minimum(m0[:, :-1], np.minimum(gap_motion[None, :], gs))
             zero_scale[:, blk] = m0.T
-        axis_positions = [positions[k * S:(k + 1) * S] for k in range(d)]
+        axis_positions = [positions[k * S : (k + 1) * S] for k in range(d)]
         gap_motion_all = np.append(gap_motion, np.inf)  # the last sample has no gap
 
         def at(agents, samples):
             k = agents * S + samples
             sc = TRUST_SCALES[:, None]
             mm = np.take(motion_zero, k) + np.take(motion_dev, k) * sc
-            np.minimum(mm, np.minimum(gap_motion_all[samples], np.take(gap_state, k) + np.take(gap_dev, k) * sc),
-                       out=mm)
+            np.minimum(
+                mm, np.minimum(gap_motion_all[samples], np.take(gap_state, k) + np.take(gap_dev, k) * sc), out=mm
+            )
             return mm
 
         return PlanMargins(axis_positions, full_scale, zero_scale, at)

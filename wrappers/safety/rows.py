@@ -85,8 +85,16 @@ class ConstraintBuilder:
     """Builds the rows, the brake set and the trust region of one step (see the module notes): the
     sections in order, each computed by the ``backend`` (``NumpyBackend`` or ``NumbaBackend``)."""
 
-    def __init__(self, model: FilterModel, plan: BackupPlan, backend, agent_radius: float, sensing_radius: float,
-                 collision_prediction: bool = True, tolerance: float = 0.0):
+    def __init__(
+        self,
+        model: FilterModel,
+        plan: BackupPlan,
+        backend,
+        agent_radius: float,
+        sensing_radius: float,
+        collision_prediction: bool = True,
+        tolerance: float = 0.0,
+    ):
         self.model, self.plan = model, plan
         self.backend = backend
         self.agent_radius = float(agent_radius)
@@ -107,8 +115,10 @@ class ConstraintBuilder:
         height = getattr(world, "height", None)
         if self.model.pos_dim >= 3:
             if height is None or not np.isfinite(height) or height < 2 * self.agent_radius:
-                raise ValueError(f"a world for 3-D agents must give its arena height (world.height, the "
-                                 f"ceiling over the floor z = 0) >= 2r = {2 * self.agent_radius}, got {height!r}")
+                raise ValueError(
+                    f"a world for 3-D agents must give its arena height (world.height, the "
+                    f"ceiling over the floor z = 0) >= 2r = {2 * self.agent_radius}, got {height!r}"
+                )
             self.height = float(height)
 
     def build(self, x: np.ndarray, L: np.ndarray, U: np.ndarray, tree: cKDTree | None = None) -> Constraints:

@@ -22,7 +22,14 @@ import numpy as np
 from .numerics import sum_lanes
 from .rows import ConstraintRows
 
-__all__ = ["project_halfspace_box", "aggregated_sqp", "solve_aggregated", "solve_exact", "solve_qp_exact", "PROXQP_SETTINGS"]
+__all__ = [
+    "project_halfspace_box",
+    "aggregated_sqp",
+    "solve_aggregated",
+    "solve_exact",
+    "solve_qp_exact",
+    "PROXQP_SETTINGS",
+]
 
 
 # --------------------------------------------------------------------------- closed form
@@ -37,8 +44,9 @@ def project_halfspace_box(d: np.ndarray, a: np.ndarray, b: np.ndarray, lo: np.nd
     d, a, lo, hi = (np.asarray(v, dtype=float) for v in (d, a, lo, hi))
     b = np.asarray(b, dtype=float)
     if not (d.ndim == 2 and a.shape == lo.shape == hi.shape == d.shape and b.shape == d.shape[:1]):
-        raise ValueError(f"d, a, lo, hi must be (N, m) and b (N,); got {d.shape}, {a.shape}, {b.shape}, "
-                         f"{lo.shape}, {hi.shape}")
+        raise ValueError(
+            f"d, a, lo, hi must be (N, m) and b (N,); got {d.shape}, {a.shape}, {b.shape}, {lo.shape}, {hi.shape}"
+        )
     box = _ComponentBox(d, lo, hi)
     xT, feasible = box.project(np.ascontiguousarray(a.T), b)
     return np.ascontiguousarray(xT.T), feasible
@@ -142,18 +150,32 @@ def aggregated_sqp(rows: ConstraintRows, agents, n_total: int, delta_des, L, U, 
     return xk.T, np.minimum.reduceat(row_values(xk), starts)
 
 
-def solve_aggregated(delta, delta_des, L, U, rows: ConstraintRows, which, *, beta: float, iterations: int,
-                     tolerance: float, fallback_solver: str, sqp=aggregated_sqp):
+def solve_aggregated(
+    delta,
+    delta_des,
+    L,
+    U,
+    rows: ConstraintRows,
+    which,
+    *,
+    beta: float,
+    iterations: int,
+    tolerance: float,
+    fallback_solver: str,
+    sqp=aggregated_sqp,
+):
     """Closed-form MPC-ICBF on the log-sum-exp aggregate for the agents in ``which``, then the
     exact check; the few that still violate an original row get the exact QP.  ``sqp``: the SQP
     (``aggregated_sqp``'s arguments and answer; the filter passes its backend's, which for the
     compiled kernels runs agent by agent in ``kernels.sqp_aggregated``, the same arithmetic).
     Returns (delta, exact (N,) bool)."""
     agents = np.nonzero(which)[0]
-    x, smallest = sqp(rows, agents, len(delta), delta_des[agents], L[agents], U[agents], delta[agents], beta,
-                      iterations)
-    return _finish_aggregated(delta, delta_des, L, U, rows, agents, x, smallest < -tolerance, fallback_solver,
-                              tolerance)
+    x, smallest = sqp(
+        rows, agents, len(delta), delta_des[agents], L[agents], U[agents], delta[agents], beta, iterations
+    )
+    return _finish_aggregated(
+        delta, delta_des, L, U, rows, agents, x, smallest < -tolerance, fallback_solver, tolerance
+    )
 
 
 def _finish_aggregated(delta, delta_des, L, U, rows, agents, x, fail, fallback_solver, tolerance):
@@ -208,7 +230,7 @@ def solve_exact(delta, delta_des, L, U, rows: ConstraintRows, which, solver: str
         offl, stl = off.tolist(), starts.tolist()  # Python ints: cheaper slicing in the loop
         for t in range(T):
             o0, o1 = offl[t], offl[t + 1]
-            x, _, flag, _ = solve(H, f[t], A[stl[t]:stl[t + 1]], bu[o0:o1], bl[o0:o1], sense[:o1 - o0])
+            x, _, flag, _ = solve(H, f[t], A[stl[t] : stl[t + 1]], bu[o0:o1], bl[o0:o1], sense[: o1 - o0])
             if flag == 1:
                 X[t] = x
     ok = np.isfinite(X).all(axis=1)
@@ -250,8 +272,14 @@ def _scale_to_feasible(x, A, b):
 # max_iter: the iteration cap (ProxQP needs a few tens on these problems; on huge proposals, e.g.
 # 1e6 x the limits, it never converges at these tolerances, and 100000 iterations took seconds per
 # agent); beyond it DAQP answers
-PROXQP_SETTINGS = dict(eps_abs=1e-11, eps_rel=0.0, check_duality_gap=True, eps_duality_gap_abs=1e-11,
-                       eps_duality_gap_rel=0.0, max_iter=1000)
+PROXQP_SETTINGS = dict(
+    eps_abs=1e-11,
+    eps_rel=0.0,
+    check_duality_gap=True,
+    eps_duality_gap_abs=1e-11,
+    eps_duality_gap_rel=0.0,
+    max_iter=1000,
+)
 # seconds of exact-QP solving per filter call with the requested solver; the rest go to DAQP (the
 # same QP, ~40x faster per call): keeps a step with every agent triggered (hostile proposals) within
 # ~10x a normal step (benchmarks/bench_hostile_step.py)
@@ -294,6 +322,7 @@ def _daqp_direct(f, A, b, lo, hi):
     bu = np.concatenate([hi, np.full(len(b), 1e30)])
     bl = np.concatenate([lo, b])
     sense = np.zeros(len(bu), dtype=np.int32)
-    x, _, flag, _ = daqp.solve(H, np.ascontiguousarray(f, dtype=float), np.ascontiguousarray(A, dtype=float),
-                               bu, bl, sense)
+    x, _, flag, _ = daqp.solve(
+        H, np.ascontiguousarray(f, dtype=float), np.ascontiguousarray(A, dtype=float), bu, bl, sense
+    )
     return np.asarray(x) if flag == 1 else None

@@ -179,9 +179,16 @@ def sqp_aggregated(normal, bound, starts, dd, lo, hi, x0, beta, iterations):
     """(x (T, m), smallest row value per agent) of the aggregated SQP; inputs agent-major."""
     x = np.array(x0, dtype=float, order="C")
     gfin = np.empty(len(x))
-    _sqp_kernel(np.ascontiguousarray(normal, dtype=float), np.ascontiguousarray(bound, dtype=float),
-                np.ascontiguousarray(starts, dtype=np.int64), np.ascontiguousarray(dd, dtype=float),
-                np.ascontiguousarray(lo, dtype=float), np.ascontiguousarray(hi, dtype=float), x, float(beta),
-                int(iterations), gfin)
+    _sqp_kernel(
+        np.ascontiguousarray(normal, dtype=float),
+        np.ascontiguousarray(bound, dtype=float),
+        np.ascontiguousarray(starts, dtype=np.int64),
+        np.ascontiguousarray(dd, dtype=float),
+        np.ascontiguousarray(lo, dtype=float),
+        np.ascontiguousarray(hi, dtype=float),
+        x,
+        float(beta),
+        int(iterations),
+        gfin,
+    )
     return x, gfin
-

@@ -55,7 +55,6 @@ def trust_region(agent, sample, half, full, mz, md, gs, gd, gap_all, scales):
     return bound, scale_idx
 
 
-
 @jit
 def _violated_kernel(agent, normal, bound, delta, tol, out):
     m = normal.shape[1]
@@ -72,10 +71,10 @@ def rows_violated(rows, delta, tolerance):
     """``ConstraintRows.violated``: (N,) bool, agents with a row a . delta - b < -tolerance (the
     same products and sums, in the same order, as its einsum)."""
     out = np.zeros(len(delta), dtype=bool)
-    _violated_kernel(rows.agent, rows.normal, rows.bound, np.ascontiguousarray(delta, dtype=np.float64),
-                     float(tolerance), out)
+    _violated_kernel(
+        rows.agent, rows.normal, rows.bound, np.ascontiguousarray(delta, dtype=np.float64), float(tolerance), out
+    )
     return out
-
 
 
 class LinearBox:
@@ -168,9 +167,27 @@ def filter_setup(box, x, u_des, u_prev, icbf, alpha):
     N, m = u_des.shape
     lo, hi, ubs, L, U, dd = (np.empty((N, m)) for _ in range(6))
     bad = np.empty(N, dtype=np.bool_)
-    _setup_kernel(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(u_des, dtype=np.float64),
-                  np.ascontiguousarray(u_prev, dtype=np.float64), box.F, box.E, box.EA, box.bound, box.index, box.gain,
-                  box.u_limit, bool(icbf), float(alpha), lo, hi, ubs, L, U, dd, bad)
+    _setup_kernel(
+        np.ascontiguousarray(x, dtype=np.float64),
+        np.ascontiguousarray(u_des, dtype=np.float64),
+        np.ascontiguousarray(u_prev, dtype=np.float64),
+        box.F,
+        box.E,
+        box.EA,
+        box.bound,
+        box.index,
+        box.gain,
+        box.u_limit,
+        bool(icbf),
+        float(alpha),
+        lo,
+        hi,
+        ubs,
+        L,
+        U,
+        dd,
+        bad,
+    )
     return lo, hi, bad, ubs, L, U, dd
 
 
@@ -195,8 +212,9 @@ def trust_box(L, U, scale, delta_des):
     """(L, U, delta) after the trust region (new arrays)."""
     L, U = np.array(L, dtype=np.float64), np.array(U, dtype=np.float64)
     delta = np.empty_like(L)
-    _trust_box_kernel(L, U, np.ascontiguousarray(scale, dtype=np.float64),
-                      np.ascontiguousarray(delta_des, dtype=np.float64), delta)
+    _trust_box_kernel(
+        L, U, np.ascontiguousarray(scale, dtype=np.float64), np.ascontiguousarray(delta_des, dtype=np.float64), delta
+    )
     return L, U, delta
 
 
@@ -247,7 +265,22 @@ def filter_finish(delta, brake, rows, tol, L, U, lo, hi, u_limit, u_b_safe, u_de
     brake = np.array(brake, dtype=np.bool_)
     N, m = delta.shape
     u, corr, modified = np.empty((N, m)), np.empty(N), np.empty(N, dtype=np.bool_)
-    _finish_kernel(delta, brake, rows.agent, rows.normal, rows.bound, float(tol), L, U, lo, hi, u_limit, u_b_safe,
-                   np.ascontiguousarray(u_des, dtype=np.float64), u, corr, modified)
+    _finish_kernel(
+        delta,
+        brake,
+        rows.agent,
+        rows.normal,
+        rows.bound,
+        float(tol),
+        L,
+        U,
+        lo,
+        hi,
+        u_limit,
+        u_b_safe,
+        np.ascontiguousarray(u_des, dtype=np.float64),
+        u,
+        corr,
+        modified,
+    )
     return u, delta, brake, corr, modified
-

@@ -13,8 +13,9 @@ __all__ = ["wall_rows", "plane_rows"]
 
 
 @jit
-def _wall_near_kernel(px, py, cells, grid, x0, y0, x1, y1, thr, near_lim, predict, r, unsafe, cstart, corder, nstart,
-                      ncount, nbox):
+def _wall_near_kernel(
+    px, py, cells, grid, x0, y0, x1, y1, thr, near_lim, predict, r, unsafe, cstart, corder, nstart, ncount, nbox
+):
     """First pass of the wall rows: per agent, its candidate walls that pass the axis-gap superset
     test, the exact point-box distance (``unsafe``) and the reach test, in candidate order, as boxes
     appended to ``nbox`` (nstart / ncount per agent).  The agents are visited in grid-cell order
@@ -77,8 +78,9 @@ def _wall_near_kernel(px, py, cells, grid, x0, y0, x1, y1, thr, near_lim, predic
 
 
 @jit
-def _wall_kernel(nstart, ncount, nbox, pos, zero, full, neg_reach, row_slack, gain, rmc, c0, brake, min_barrier,
-                 ra, rs, rn, rh):
+def _wall_kernel(
+    nstart, ncount, nbox, pos, zero, full, neg_reach, row_slack, gain, rmc, c0, brake, min_barrier, ra, rs, rn, rh
+):
     """Second pass, agent by agent in index order: per near wall (first pass) and sample the
     clearance to the box, the certified barrier and the rows (half = c0 - distance)."""
     N = len(nstart)
@@ -132,8 +134,27 @@ def _wall_kernel(nstart, ncount, nbox, pos, zero, full, neg_reach, row_slack, ga
     return kr, N
 
 
-def wall_rows(px, py, cells, tabs, thr, near_lim, predict, r, mc, tol, positions, zero, full, neg_reach,
-              row_slack, gain, brake, unsafe, min_barrier):
+def wall_rows(
+    px,
+    py,
+    cells,
+    tabs,
+    thr,
+    near_lim,
+    predict,
+    r,
+    mc,
+    tol,
+    positions,
+    zero,
+    full,
+    neg_reach,
+    row_slack,
+    gain,
+    brake,
+    unsafe,
+    min_barrier,
+):
     """Wall rows for every agent: updates brake / unsafe / min_barrier in place, returns the row
     part (agent, sample, normal, half) in the numpy path's order (agent-major, wall, sample)."""
     N, S, m = len(px), zero.shape[1], gain.shape[2]
@@ -143,8 +164,26 @@ def wall_rows(px, py, cells, tabs, thr, near_lim, predict, r, mc, tol, positions
     ncap = 4 * N + 64
     while True:
         nbox = np.empty((ncap, 4))
-        k = _wall_near_kernel(px, py, cells, tabs.grid, tabs.x0, tabs.y0, tabs.x1, tabs.y1, thr, near_lim, predict,
-                              r, unsafe, cstart, corder, nstart, ncount, nbox)
+        k = _wall_near_kernel(
+            px,
+            py,
+            cells,
+            tabs.grid,
+            tabs.x0,
+            tabs.y0,
+            tabs.x1,
+            tabs.y1,
+            thr,
+            near_lim,
+            predict,
+            r,
+            unsafe,
+            cstart,
+            corder,
+            nstart,
+            ncount,
+            nbox,
+        )
         if k >= 0:
             break
         ncap = min(ncap * 4, N * tabs.grid.shape[1] + 1)
@@ -154,8 +193,25 @@ def wall_rows(px, py, cells, tabs, thr, near_lim, predict, r, mc, tol, positions
         rn = np.empty((cap, m))
         # work on copies of the flags: a call stopped by a full buffer is redone from scratch
         b, mb = brake.copy(), min_barrier.copy()
-        kr, stop = _wall_kernel(nstart, ncount, nbox, positions, zero, full, neg_reach, row_slack, gain, r + mc,
-                                r + mc + tol, b, mb, ra, rs, rn, rh)
+        kr, stop = _wall_kernel(
+            nstart,
+            ncount,
+            nbox,
+            positions,
+            zero,
+            full,
+            neg_reach,
+            row_slack,
+            gain,
+            r + mc,
+            r + mc + tol,
+            b,
+            mb,
+            ra,
+            rs,
+            rn,
+            rh,
+        )
         if stop == N:
             brake[:], min_barrier[:] = b, mb
             return ra[:kr], rs[:kr], rn[:kr], rh[:kr]
@@ -163,8 +219,9 @@ def wall_rows(px, py, cells, tabs, thr, near_lim, predict, r, mc, tol, positions
 
 
 @jit
-def _plane_kernel(ai, pos, axis, height, sign, zero, full, neg_reach, row_slack, gain, rmc, c0, brake, min_barrier,
-                  ra, rs, rn, rh):
+def _plane_kernel(
+    ai, pos, axis, height, sign, zero, full, neg_reach, row_slack, gain, rmc, c0, brake, min_barrier, ra, rs, rn, rh
+):
     """Rows for the plane z = 0 (sign +1: distance = z(s)) or z = height (sign -1: height - z(s))
     for the agents ``ai`` (``NumpyBackend.altitude_rows`` / ``RowCollector.add_plane``)."""
     S = zero.shape[1]
@@ -203,12 +260,28 @@ def _plane_kernel(ai, pos, axis, height, sign, zero, full, neg_reach, row_slack,
     return kr
 
 
-def plane_rows(ai, positions, axis, height, sign, zero, full, neg_reach, row_slack, gain, rmc, c0, brake,
-               min_barrier):
+def plane_rows(ai, positions, axis, height, sign, zero, full, neg_reach, row_slack, gain, rmc, c0, brake, min_barrier):
     """Floor (sign +1) or ceiling (sign -1) rows of the agents ``ai``: (agent, sample, normal, half)."""
     cap, m = len(ai) * zero.shape[1], gain.shape[2]
     ra, rs, rh, rn = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap), np.empty((cap, m))
-    k = _plane_kernel(ai, positions, axis, float(height), float(sign), zero, full, neg_reach, row_slack, gain, rmc, c0,
-                      brake, min_barrier, ra, rs, rn, rh)
+    k = _plane_kernel(
+        ai,
+        positions,
+        axis,
+        float(height),
+        float(sign),
+        zero,
+        full,
+        neg_reach,
+        row_slack,
+        gain,
+        rmc,
+        c0,
+        brake,
+        min_barrier,
+        ra,
+        rs,
+        rn,
+        rh,
+    )
     return ra[:k], rs[:k], rn[:k], rh[:k]
-
