@@ -43,7 +43,6 @@ import json
 import os
 import shlex
 import sys
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -64,12 +63,11 @@ from maicbf_env.config_cli import (
 )
 from maicbf_env.learning.buffer import RingBuffer
 from maicbf_env.learning.checkpoint import CheckpointError, check_layout, load_checkpoint, load_state, save_checkpoint
-from maicbf_env.learning.encoders import mlp
-from maicbf_env.learning.ppo import ObsScale
 from maicbf_env.learning.train_reward import TaskReward
 from maicbf_env.learning.training import TrainingRun, evaluate, run_parser
 from maicbf_env.obs import ObsLayout
 from maicbf_env.policies import PolicyBase
+from .pic_parts import Actor, Critic, flat_optim, load_optim, load_replay, save_replay, soft_update
 
 __all__ = [
     "PICConfig",
@@ -166,59 +164,6 @@ class PICConfig:
         non_negative_int(self, "eval_every", "snapshot_every")
 
 
-# --------------------------------------------------------------------------- networks
-class Actor(nn.Module):
-    """Own observation -> action in [-1, 1]^m (times the Box half-width: the physical command)."""
-
-    def __init__(self, layout: ObsLayout, model, m: int, hidden: int = 128):
-        super().__init__()
-        self.norm = ObsScale(layout, model)
-        self.body = mlp([layout.dim, hidden, hidden], last_activation=True)
-        self.mu = nn.Linear(hidden, m)
-        with torch.no_grad():  # PIC's Actor: a small initial output layer
-            self.mu.weight.mul_(0.1)
-            self.mu.bias.mul_(0.1)
-
-    def logits(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.mu(self.body(self.norm(obs)))
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self.logits(obs))
-
-
-class GraphConv(nn.Module):
-    """One PIC graph layer: relu(A W h) + relu(V h), A the (N, N) adjacency."""
-
-    def __init__(self, in_dim: int, out_dim: int):
-        super().__init__()
-        self.w = nn.Linear(in_dim, out_dim)
-        self.v = nn.Linear(in_dim, out_dim)
-
-    def forward(self, h: torch.Tensor, adj: torch.Tensor) -> torch.Tensor:
-        return torch.relu(adj @ self.w(h)) + torch.relu(self.v(h))
-
-
-class Critic(nn.Module):
-    """PIC's permutation-invariant critic: (obs (B, N, dim), act (B, N, m)) -> team Q (B,)."""
-
-    def __init__(self, layout: ObsLayout, model, m: int, hidden: int = 128, pool: str = "mean"):
-        super().__init__()
-        self.norm, self.pool = ObsScale(layout, model), pool
-        self.gc1 = GraphConv(layout.dim + m, hidden)
-        self.gc2 = GraphConv(hidden, hidden)
-        self.q = nn.Linear(hidden, 1)
-        with torch.no_grad():
-            self.q.weight.mul_(0.1)
-            self.q.bias.mul_(0.1)
-
-    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        n = obs.shape[1]
-        adj = (torch.ones(n, n, dtype=obs.dtype) - torch.eye(n, dtype=obs.dtype)) / n  # fully connected
-        h = self.gc2(self.gc1(torch.cat([self.norm(obs), act], dim=-1), adj), adj)
-        pooled = h.mean(dim=1) if self.pool == "mean" else h.max(dim=1).values
-        return self.q(pooled).squeeze(-1)
-
-
 # --------------------------------------------------------------------------- policy
 class PICPolicy(PolicyBase):
     """The actor as a ``BatchPolicy``: (N, obs_dim) -> (N, m) physical inputs in the action Box."""
@@ -304,32 +249,6 @@ def load_policy(env=None, *, world: str = "empty", path=None, **kwargs) -> PICPo
 def load(path: str | os.PathLike, env=None) -> PICPolicy:
     """The policy in the checkpoint at ``path`` (weights only; the actor alone)."""
     return load_policy(env, path=path)
-
-
-# --------------------------------------------------------------------------- training pieces
-def _soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
-    with torch.no_grad():
-        for t, s in zip(target.parameters(), source.parameters()):
-            t.mul_(1.0 - tau).add_(s, alpha=tau)
-
-
-def _flat_optim(opt: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
-    """Adam's moments as a flat dict of tensors (what a weights-only checkpoint holds)."""
-    return {
-        f"{i}.{k}": (v if torch.is_tensor(v) else torch.tensor(v))
-        for i, st in opt.state_dict()["state"].items()
-        for k, v in st.items()
-    }
-
-
-def _load_optim(opt: torch.optim.Optimizer, flat: dict[str, torch.Tensor]) -> None:
-    sd = opt.state_dict()
-    state: dict[int, dict] = {}
-    for key, v in flat.items():
-        i, k = key.split(".", 1)
-        state.setdefault(int(i), {})[k] = v
-    sd["state"] = state
-    opt.load_state_dict(sd)
 
 
 class PICRun(TrainingRun):
@@ -463,8 +382,8 @@ class PICRun(TrainingRun):
         loss.backward()
         nn.utils.clip_grad_norm_(self.actor.parameters(), c.grad_clip)
         self.actor_opt.step()
-        _soft_update(self.actor_target, self.actor, c.tau)
-        _soft_update(self.critic_target, self.critic, c.tau)
+        soft_update(self.actor_target, self.actor, c.tau)
+        soft_update(self.critic_target, self.critic, c.tau)
         return loss.item(), q.mean().item()
 
     def update_critic(self, b: dict) -> float:
@@ -476,7 +395,7 @@ class PICRun(TrainingRun):
         loss.backward()
         nn.utils.clip_grad_norm_(self.critic.parameters(), c.grad_clip)
         self.critic_opt.step()
-        _soft_update(self.critic_target, self.critic, c.tau)
+        soft_update(self.critic_target, self.critic, c.tau)
         return loss.item()
 
     def iterate(self) -> dict:
@@ -560,8 +479,8 @@ class PICRun(TrainingRun):
             "actor_target": self.actor_target.state_dict(),
             "critic": self.critic.state_dict(),
             "critic_target": self.critic_target.state_dict(),
-            "actor_opt": _flat_optim(self.actor_opt),
-            "critic_opt": _flat_optim(self.critic_opt),
+            "actor_opt": flat_optim(self.actor_opt),
+            "critic_opt": flat_optim(self.critic_opt),
             "torch_rng": {"state": torch.get_rng_state()},
         }
         save_checkpoint(
@@ -580,7 +499,7 @@ class PICRun(TrainingRun):
                 "rng": json.dumps(self.rng.bit_generator.state),
             },
         )
-        _save_replay(self.replay, self.out / "replay.npz")
+        save_replay(self.replay, self.out / "replay.npz")
 
     def restore_last(self) -> None:
         last = self.out / "last.pt"
@@ -597,8 +516,8 @@ class PICRun(TrainingRun):
         for name in ("actor", "actor_target", "critic", "critic_target"):
             load_state(getattr(self, name), st.get(name), last, name)
         try:
-            _load_optim(self.actor_opt, st["actor_opt"])
-            _load_optim(self.critic_opt, st["critic_opt"])
+            load_optim(self.actor_opt, st["actor_opt"])
+            load_optim(self.critic_opt, st["critic_opt"])
             torch.set_rng_state(st["torch_rng"]["state"])
             ex = ck["extra"]
             self.step, self.episode, self.updates = int(ex["step"]), int(ex["episode"]), int(ex["updates"])
@@ -606,7 +525,7 @@ class PICRun(TrainingRun):
             self.rng.bit_generator.state = json.loads(ex["rng"])
         except (KeyError, ValueError, RuntimeError, TypeError) as err:
             raise CheckpointError(f"checkpoint {last} has unusable training state: {err}") from None
-        if not _load_replay(self.replay, self.out / "replay.npz"):
+        if not load_replay(self.replay, self.out / "replay.npz"):
             print(
                 f"pic: {self.out / 'replay.npz'} missing or unusable: the replay buffer starts empty", file=sys.stderr
             )
@@ -615,32 +534,6 @@ class PICRun(TrainingRun):
     def postfix(self, row: dict) -> dict:
         ret = self.recent["train_return"][-1] if self.recent["train_return"] else row.get("train_return")
         return {} if ret is None else {"ret": f"{ret:.1f}"}
-
-
-def _save_replay(buf: RingBuffer, path: Path) -> None:
-    """The kept rows as plain numpy arrays (np.load(allow_pickle=False) reads them), written atomically."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, size=buf.size, pos=buf.pos, **{k: v[: buf.size] for k, v in buf.data.items()})
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def _load_replay(buf: RingBuffer, path: Path) -> bool:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            size, pos = int(z["size"]), int(z["pos"])
-            if size > buf.capacity or any(z[k].shape[1:] != v.shape[1:] for k, v in buf.data.items()):
-                return False
-            for k, v in buf.data.items():
-                v[:size] = z[k]
-    except (OSError, ValueError, KeyError):
-        return False
-    buf.size, buf.pos = size, pos % buf.capacity
-    return True
 
 
 def train(

@@ -25,12 +25,7 @@ __all__ = [
 
 def boundary_walls(size: float, t: float) -> np.ndarray:
     return np.array(
-        [
-            [-t, -t, 0.0, size + t],
-            [size, -t, size + t, size + t],
-            [0.0, -t, size, 0.0],
-            [0.0, size, size, size + t],
-        ]
+        [[-t, -t, 0.0, size + t], [size, -t, size + t, size + t], [0.0, -t, size, 0.0], [0.0, size, size, size + t]]
     )
 
 

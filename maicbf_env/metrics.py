@@ -59,14 +59,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = [
-    "collisions",
-    "MetricConfig",
-    "EpisodeMetrics",
-    "SceneMetrics",
-    "summarize",
-    "input_violations",
-]
+__all__ = ["collisions", "MetricConfig", "EpisodeMetrics", "SceneMetrics", "summarize", "input_violations"]
 
 
 @dataclass(frozen=True)

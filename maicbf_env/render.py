@@ -162,8 +162,7 @@ class SwarmRenderer:
         if len(walls):
             x0, y0, x1, y1 = walls.T
             verts = np.stack(
-                [np.stack([x0, y0], -1), np.stack([x1, y0], -1), np.stack([x1, y1], -1), np.stack([x0, y1], -1)],
-                axis=1,
+                [np.stack([x0, y0], -1), np.stack([x1, y0], -1), np.stack([x1, y1], -1), np.stack([x0, y1], -1)], axis=1
             )  # (W, 4, 2)
             ax.add_collection(
                 PolyCollection(verts, facecolors=[WALL_RGBA], edgecolors="none", antialiased=False, zorder=1)

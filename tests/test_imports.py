@@ -74,7 +74,7 @@ LAYERS = [
     # 4: the baselines (one file per method)
     ["maicbf_env.baselines"],
     # 5: the top: the package's front door, the comparison, the command line
-    ["maicbf_env.compare", "maicbf_env.soak", "maicbf_env.cli", "maicbf_env.__main__"],
+    ["maicbf_env.compare", "maicbf_env.soak", "maicbf_env.soak_checker", "maicbf_env.cli", "maicbf_env.__main__"],
 ]
 ROOT_PACKAGE_LAYER = 2  # `import maicbf_env` runs maicbf_env/__init__.py: dynamics, env, swarm
 

@@ -7,13 +7,7 @@ torch = pytest.importorskip("torch")
 
 import maicbf_env
 from maicbf_env.learning.ma_icbf import ESConfig, MAICBFConfig, MAICBFPolicy, train_cli
-from maicbf_env.learning.ma_icbf_es import (
-    centred_ranks,
-    es_gradient,
-    es_parameters,
-    swarm_fitness,
-    train_es,
-)
+from maicbf_env.learning.ma_icbf_es import centred_ranks, es_gradient, es_parameters, swarm_fitness, train_es
 from maicbf_env.wrappers import ICBFSafetyWrapper
 
 torch.set_num_threads(1)

@@ -11,12 +11,7 @@ torch.set_num_threads(1)  # the 2-core machine is shared: more threads only over
 
 import maicbf_env
 from maicbf_env.baselines import macbf
-from maicbf_env.learning.cbf_common import (
-    members_from_obs,
-    reference_action,
-    refine_actions,
-    step_members,
-)
+from maicbf_env.learning.cbf_common import members_from_obs, reference_action, refine_actions, step_members
 from maicbf_env.learning.checkpoint import CheckpointError
 from cbf_snapshots import snapshots
 

@@ -421,7 +421,7 @@ def shipped_checkpoint(method: str, world: str) -> Path:
 SERVED_BY_OTHER_WORLD = {
     ("gcbf", "empty"): "no gcbf_empty.pt ships: on held-out seeds (3-5; N = 16, 64, 256; empty world) the maze "
     "checkpoint avoided collisions at least as well at every N as each GCBF trained or "
-    "fine-tuned in the empty world, and better at N = 64 and 256",
+    "fine-tuned in the empty world, and better at N = 64 and 256"
 }
 
 
