@@ -54,7 +54,7 @@ def _obs_kernel(state, goals, pos_idx, wp_rel, d, idx, wd, wpts, xy, o_wp, o_nb,
 
 
 def assemble_obs(layout, state, goals, pos_idx, wp_rel, d, idx, wd, wpts, xy):
-    """The (N, obs_dim) float32 observation (``Swarm._observe``'s blocks) in one pass."""
+    """The (N, obs_dim) float32 observation (``Swarm._observe``'s blocks) in one kernel call."""
     N = state.shape[0]
     obs = np.empty((N, layout.dim), dtype=np.float32)
     K, Kw = d.shape[1], wd.shape[1]

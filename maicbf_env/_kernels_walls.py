@@ -15,7 +15,7 @@ __all__ = ["wall_picks", "relist", "relist_write", "grid_walls"]
 
 @lazy_jit
 def _wall_picks_kernel(px, py, lx0, lx1, ly0, ly1, walls, kk, S, bits, radius, lim2, pad, d, idx, pts, ok):
-    """``World._picks_from_lists`` then ``_finish_picks`` in one pass per point: the per-axis gaps
+    """``World._picks_from_lists`` then ``_finish_picks`` in one loop per point: the per-axis gaps
     and squared distances to its listed walls (``interval_gap``'s expression), the S smallest keys
     (squared distance with the list row in its lowest ``bits`` bits, as the numpy code sorts them),
     the ambiguity test, and the first kk picks' distance (hypot, inf beyond radius), wall index

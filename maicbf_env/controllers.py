@@ -125,8 +125,9 @@ class NominalPolicy(EnvPolicy):
     * ``"fitted-spread"``: the same form mixed with a heading term, 10 numbers fitted by evolution
       strategies with 64 agents (``world`` picks the maze's or the empty world's fit):
       z = lo + (hi - lo) ((1 - w) sigmoid(10 (a_0 + sum_k a_k cos k phi + b_k sin k phi)) + w s),
-      w = sigmoid(10 beta), phi the heading of the aim.  It was shipped before as "ma-icbf, m = 64";
-      its network's output layer is all zero, and it measures within 1-3 % of ``"spread"``.
+      w = sigmoid(10 beta), phi the heading of the aim.  Its numbers are read from
+      ``checkpoints/ma-icbf_*_m64.pt`` (whose network's output layer is all zero); it measures within
+      1-3 % of ``"spread"``.
 
     Only the proposal changes: the safety filter's claim holds for any proposal.
     """

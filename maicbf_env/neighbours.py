@@ -84,7 +84,7 @@ class NeighbourSearch:
                 cache = ((kk, radius), pos.copy(), lst)
             lst = cache[2]
             L = lst.shape[0]
-        if use_lists and _kernels.enabled():  # the picks below in one kernel pass (same answers)
+        if use_lists and _kernels.enabled():  # the picks below in one kernel call (same answers)
             d, idx, ok, trimmed = _kernels.neighbour_picks(pos, lst, kk, radius, rebuilt)
             if rebuilt:
                 self._verlet = ((kk, radius), cache[1], trimmed)

@@ -419,7 +419,7 @@ class Swarm(NeighbourSearch):
         else:
             wp_rel = wp - pos
         fused = _kernels.enabled() and K > 0 and Kw > 0
-        if fused:  # one kernel pass writes every block (the same values as the numpy code below)
+        if fused:  # one kernel call writes every block (the same values as the numpy code below)
             wd, wpts, _ = world.nearest_walls(xy, Kw, c.wall_sensing_radius)
             obs = _kernels.assemble_obs(layout, state, goals, self.model.pos_idx, wp_rel, d, idx, wd, wpts, xy)
         else:

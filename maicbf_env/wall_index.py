@@ -216,7 +216,7 @@ class WallIndex:
         lists, cells = self._short_lists(tabs, xy, kk, radius)
         if lists is None:
             picks = self._picks_from_grid(tabs, xy, cells, kk)
-        elif _kernels.enabled():  # picks and finish in one kernel pass (the same answers, bit for bit)
+        elif _kernels.enabled():  # picks and finish in one kernel call (the same answers, bit for bit)
             pad = tuple(float(c[-1]) for c in tabs.wall_coords)
             d, idx, pts, ok = _kernels.wall_picks(xy, lists.walls, lists.boxes, kk, radius, pad)
             if not ok.all():
@@ -265,7 +265,7 @@ class WallIndex:
         """New lists with the rows ``redo`` listed again from their cells' candidates (new arrays,
         not in-place updates: a concurrent caller may be reading the old ones)."""
         rxy = xy[redo]
-        if _kernels.enabled():  # the same lists in two kernel passes (bit for bit)
+        if _kernels.enabled():  # the same lists from two kernel calls (bit for bit)
             return self._relist_compiled(tabs, lists, rxy, redo, kk, radius, skin)
         rc = self.cell_of(rxy)
         _, _, d2 = self._cell_offsets(tabs, rc, rxy)

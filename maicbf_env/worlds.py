@@ -132,7 +132,7 @@ class World(WallIndex):
             )
             cache.legs = (same, self.cell_centres[cache.next_cells], beyond)
         same, centre, beyond = cache.legs
-        if cache.origin is not None and xy.dtype == np.float64 and _kernels.enabled():  # one pass, same values
+        if cache.origin is not None and xy.dtype == np.float64 and _kernels.enabled():  # one kernel call, same values
             wp, rem = np.empty_like(centre), np.empty(len(xy))
             _kernels._waypoint_legs_kernel(
                 np.ascontiguousarray(xy), np.ascontiguousarray(goal_xy, dtype=np.float64), same, centre, beyond, wp, rem
@@ -194,7 +194,7 @@ class World(WallIndex):
         return fresh
 
     def _waypoint_cache_compiled(self, cache: _WaypointCache, xy) -> _WaypointCache:
-        """The cache-hit branch of ``_waypoint_cache`` with its per-row work in one kernel pass (the
+        """The cache-hit branch of ``_waypoint_cache`` with its per-row work in one kernel call (the
         same cells, origins and margins; new arrays, as there)."""
         N = len(xy)
         a, origin, margin2 = np.empty_like(cache.cells), np.empty_like(cache.origin), np.empty_like(cache.margin2)

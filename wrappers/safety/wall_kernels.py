@@ -16,7 +16,7 @@ __all__ = ["wall_rows", "plane_rows"]
 def _wall_near_kernel(
     px, py, cells, grid, x0, y0, x1, y1, thr, near_lim, predict, r, unsafe, cstart, corder, nstart, ncount, nbox
 ):
-    """First pass of the wall rows: per agent, its candidate walls that pass the axis-gap superset
+    """The wall rows' candidate stage: per agent, its candidate walls that meet the axis-gap superset
     test, the exact point-box distance (``unsafe``) and the reach test, in candidate order, as boxes
     appended to ``nbox`` (nstart / ncount per agent).  The agents are visited in grid-cell order
     (a counting sort), so that the per-cell candidate tables, larger than the caches at 10^4 agents,
@@ -81,8 +81,9 @@ def _wall_near_kernel(
 def _wall_kernel(
     nstart, ncount, nbox, pos, zero, full, neg_reach, row_slack, gain, rmc, c0, brake, min_barrier, ra, rs, rn, rh
 ):
-    """Second pass, agent by agent in index order: per near wall (first pass) and sample the
-    clearance to the box, the certified barrier and the rows (half = c0 - distance)."""
+    """The wall rows' row stage, agent by agent in index order: per near wall (from the candidate
+    stage) and sample the clearance to the box, the certified barrier and the rows (half = c0 -
+    distance)."""
     N = len(nstart)
     S = zero.shape[1]
     m = gain.shape[2]
