@@ -205,6 +205,12 @@ def brake_gain(model) -> np.ndarray:
     return F
 
 
+def _onto_halfspace(u_ref: np.ndarray, g: np.ndarray, slack: np.ndarray) -> np.ndarray:
+    """Per row, the closest point to ``u_ref`` with g^T (u - u_ref) >= -slack (``u_ref`` where slack >= 0)."""
+    step = np.where(slack < 0, -slack / np.maximum(np.einsum("ae,ae->a", g, g), 1e-12), 0.0)
+    return u_ref + step[:, None] * g
+
+
 class PaperMPCICBF:
     """The paper's MPC-ICBF on one combined constraint h_c (module notes), for a set of agents.
 
@@ -316,10 +322,7 @@ class PaperMPCICBF:
         for _ in range(self.cfg.sqp_iterations):
             hc, g = self.h_c(rows, u)
             # h_c(u) + g (v - u) >= req: project u_ref onto that half-space, then onto the box
-            slack = hc + np.einsum("ae,ae->a", g, u_ref - u) - req
-            gg = np.einsum("ae,ae->a", g, g)
-            step = np.where(slack < 0, -slack / np.maximum(gg, 1e-12), 0.0)
-            u = np.clip(u_ref + step[:, None] * g, -lim, lim)
+            u = np.clip(_onto_halfspace(u_ref, g, hc + np.einsum("ae,ae->a", g, u_ref - u) - req), -lim, lim)
         hc, _ = self.h_c(rows, u)
         return u, hc, req
 
@@ -370,10 +373,8 @@ class LearnedICBF:
         h0, p, lf = certificate_terms(self.policy, obs, u_prev, u_nb)
         need = np.einsum("ae,ae->a", p, u_prev) - self.dt * (lf + self.alpha * h0)  # p^T u >= need
         u_ref = np.clip(u_nn, -self.u_limit, self.u_limit)
-        slack = np.einsum("ae,ae->a", p, u_ref) - need
-        pp = np.einsum("ae,ae->a", p, p)
-        step = np.where(slack < 0, -slack / np.maximum(pp, 1e-12), 0.0)
-        return np.clip(u_ref + step[:, None] * p, -self.u_limit, self.u_limit), h0
+        u = _onto_halfspace(u_ref, p, np.einsum("ae,ae->a", p, u_ref) - need)
+        return np.clip(u, -self.u_limit, self.u_limit), h0
 
 
 # --------------------------------------------------------------------------- the env wrapper
