@@ -5,9 +5,9 @@ side in the same run, the MEDIAN wall time (``time.perf_counter``) of
 
 * the batch API ``env.unwrapped.swarm.step(actions)`` with an (N, m) array,
 * the dict API ``env.step(actions_dict)``, and
-* "before": the dict API as it was before its whole-swarm fast paths (``LegacyDictEnv`` below:
-  the previous per-agent action conversion and per-agent info comprehension, verbatim), on the
-  same core, so that the dict API's gain is measured side by side in the same run.
+* ``dict_before``: a per-agent reference implementation of the dict API (``LegacyDictEnv`` below:
+  per-agent action conversion and per-agent info comprehension, without the whole-swarm fast
+  paths), on the same core, so that the fast paths' gain is measured side by side in the same run.
 
 Each API steps its own environment; per repeat the three are reset with the same seed (so they
 follow the same trajectory), stepped ``--warmup`` untimed steps and then ``--steps`` timed ones,
@@ -51,8 +51,8 @@ except ImportError:  # pragma: no cover
 
 
 class LegacyDictEnv(maicbf_env.MAICBFParallelEnv):
-    """The dict API before its fast paths (commit 83bb8bf's ``actions_to_array`` and ``_dicts``),
-    kept here only as the benchmark's "before"."""
+    """The dict API without its whole-swarm fast paths (per-agent ``actions_to_array`` and
+    ``_dicts``, as in commit 83bb8bf): the benchmark's per-agent reference, ``dict_before``."""
 
     def actions_to_array(self, actions: dict) -> np.ndarray:
         unknown = [a for a in actions if a not in self._agent_index]
