@@ -175,7 +175,7 @@ def test_learned_icbf_step_keeps_a_satisfied_proposal_and_otherwise_meets_its_co
     """LearnedICBF.solve: where p^T (u_NN - u_prev) >= -dt (grad_x h f + alpha h) it returns u_NN
     (in the box); elsewhere the returned u meets the linear constraint (up to the box clip, which
     the test avoids by small proposals) and is the closest such u to u_NN (it moves along p)."""
-    torch = pytest.importorskip("torch")
+    pytest.importorskip("torch")
     from maicbf_env.learning.ma_icbf import load_policy
     from maicbf_env.learning.paper_pipeline import LearnedICBF, certificate_terms
 
@@ -202,7 +202,6 @@ def test_learned_icbf_step_keeps_a_satisfied_proposal_and_otherwise_meets_its_co
     move = u[inside] - u_nn[inside]
     cos = np.einsum("ae,ae->a", move, p[inside]) / (np.linalg.norm(move, axis=1) * np.linalg.norm(p[inside], axis=1))
     assert np.allclose(cos, 1.0, atol=1e-6)
-    assert torch is not None
 
 
 def test_paper_pipeline_with_the_learned_constraint_runs_and_counts_its_triggers():
