@@ -26,7 +26,7 @@ is the network alone (``residual=False``).  ``informarl-residual`` is this proje
 network variant (its checkpoints ``informarl-residual_<world>.pt``, the older 2-head layout).
 
     # the shipped informarl_empty.pt (budget, curve and selection: docs/baselines_marl.md)
-    maicbf train informarl --agents 8 --world empty --steps 768000 --envs 32 --episode-steps 400 \
+    maicbf train informarl --agents 8 --world empty --steps 2304000 --envs 32 --episode-steps 400 \
         --snapshot-every 10 --eval-steps 1500 --threads 1 --out outputs/runs/informarl_empty
     policy = maicbf_env.policies.load("informarl", world="empty")
 """
