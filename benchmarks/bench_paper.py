@@ -14,7 +14,7 @@ ablation  MA-ICBF m = 16 against the same controller with its network's output l
           (u = k(x)) and plain k(x), all through the sound filter: both trigger counts, the filter's
           modified agent-steps and summed correction, reach.
 momentum  ``FilterConfig(momentum="paper")`` (grad_x c(x; theta), c = ||u(x; theta_c) - k(x)||^2 from
-          the m = 16 network) against the geometric momentum, on antipodal swaps (empty world) and
+          the m = 16 network) against the geometric momentum and no momentum, on antipodal swaps (empty world) and
           the maze: agent-steps the momentum was active, the size of eta * grad_x c where it was,
           deadlocks and reach.
 
@@ -228,9 +228,10 @@ def part_momentum(a, out):
         ("maze", "maze", a.n[0], None, a.steps),
     ]
     for label, world, n, opts, steps in cases:
-        for kind in ("paper", "geometric"):
+        for kind in ("paper", "geometric", "off"):  # off: no momentum, what the others are measured against
+            safety = {"mode": "mpc-icbf", **({"deadlock_momentum": False} if kind == "off" else {"momentum": kind})}
             for s in a.seeds[: a.momentum_seeds]:
-                r = episode(n, world, pol, {"mode": "mpc-icbf", "momentum": kind}, s, steps, options=opts)
+                r = episode(n, world, pol, safety, s, steps, options=opts)
                 r.update(case=label, momentum=kind)
                 rows.append(r)
                 atomic_write_json(Path(a.out), out)
