@@ -104,6 +104,14 @@ def test_shipped_checkpoints_weights_only_and_named_variants(method, tmp_path):
     for world in ("empty", "maze"):
         res = policies.load(f"{method}-residual", world=world)
         assert isinstance(res, PPOPolicy) and res.residual
+    maze = pathlib.Path(CKPT) / f"{method}_maze.pt"
+    if maze.is_file():  # a faithful maze checkpoint: trained in the maze, the actor alone
+        pm = policies.load(method, world="maze")
+        assert isinstance(pm, PPOPolicy) and not pm.residual
+        assert torch.load(maze, weights_only=True)["config"]["world"] == "maze"
+    else:
+        with pytest.raises(FileNotFoundError):
+            policies.load(method, world="maze")
     env, obs = batch_obs(n=4)
     u = pol.act(obs)
     assert u.shape == (4, 3) and np.all(np.isfinite(u))
