@@ -292,7 +292,8 @@ def main(argv=None) -> int:
         import json
 
         prev = json.loads(path.read_text())
-        out = {**{k: v for k, v in prev.items() if k in ("gen", "nominal", "momentum", "cert")}, **out}
+        kept = {k: v for k, v in prev.items() if k.removeprefix("config_") in ("gen", "nominal", "momentum", "cert")}
+        out = {**kept, **out}  # each part with the options it ran with (config_<part>)
     t0 = time.perf_counter()
     for part in a.parts:
         {"gen": part_gen, "nominal": part_nominal, "momentum": part_momentum, "cert": part_cert}[part](a, out)
