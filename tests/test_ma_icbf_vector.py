@@ -1,5 +1,7 @@
 """MA-ICBF's joint training on vector_env (E scenes per training step, filtered in one call)."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -76,8 +78,10 @@ def test_the_controller_activation_is_an_option_stored_in_the_checkpoint(tmp_pat
     assert all(0.0 <= float(r.split(",")[col]) <= 1.0 for r in rows)
     back = load_policy(path=tmp_path / "final.pt")
     assert back.cfg.activation == "tanh" and any(isinstance(m, torch.nn.Tanh) for m in back.controller.head)
-    assert load_policy(m=8).cfg.activation == "relu"  # checkpoints from before the option: relu
-    assert load_policy(m=16).cfg.activation == "tanh"  # the shipped m = 16 (70,000 vector-env steps)
+    archived = Path(__file__).resolve().parents[1] / "benchmarks/results/archive/checkpoints/ma-icbf_maze_m8_9k.pt"
+    assert load_policy(path=archived).cfg.activation == "relu"  # checkpoints from before the option: relu
+    for m in (4, 8, 16):  # the shipped ones (70,000 vector-env steps)
+        assert load_policy(m=m).cfg.activation == "tanh"
     with pytest.raises(ValueError, match="activation"):
         MAICBFConfig(activation="sigmoid")
     with pytest.raises(SystemExit):
