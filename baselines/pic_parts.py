@@ -12,6 +12,7 @@ import torch
 from torch import nn
 
 from maicbf_env.learning.buffer import RingBuffer
+from maicbf_env.learning.checkpoint import load_optimizer_state, optimizer_state
 from maicbf_env.learning.encoders import mlp
 from maicbf_env.learning.ppo import ObsScale
 from maicbf_env.obs import ObsLayout
@@ -50,23 +51,9 @@ def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
             t.mul_(1.0 - tau).add_(s, alpha=tau)
 
 
-def flat_optim(opt: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
-    """Adam's moments as a flat dict of tensors (what a weights-only checkpoint holds)."""
-    return {
-        f"{i}.{k}": (v if torch.is_tensor(v) else torch.tensor(v))
-        for i, st in opt.state_dict()["state"].items()
-        for k, v in st.items()
-    }
-
-
-def load_optim(opt: torch.optim.Optimizer, flat: dict[str, torch.Tensor]) -> None:
-    sd = opt.state_dict()
-    state: dict[int, dict] = {}
-    for key, v in flat.items():
-        i, k = key.split(".", 1)
-        state.setdefault(int(i), {})[k] = v
-    sd["state"] = state
-    opt.load_state_dict(sd)
+# PIC's names for the shared flat optimizer-state helpers
+flat_optim = optimizer_state
+load_optim = load_optimizer_state
 
 
 # --------------------------------------------------------------------------- networks

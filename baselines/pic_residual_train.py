@@ -13,12 +13,20 @@ import numpy as np
 import torch
 from torch import nn
 
-from maicbf_env.learning.checkpoint import CheckpointError, load_checkpoint, load_state, save_checkpoint
+from maicbf_env.learning.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    load_optimizer_state,
+    load_state,
+    optimizer_state,
+    save_checkpoint,
+)
 from maicbf_env.learning.training import TrainingRun, evaluate
 from maicbf_env.learning.train_reward import TrainReward
 from maicbf_env.obs import ObsLayout
 
 from .pic_residual import METHOD, RESIDUAL_MODES, VELOCITY_MODES, PICConfig, PICPolicy, _cfg_dict
+from .pic_parts import soft_update
 from .pic_residual_nets import ObsFeatures, PICActor, PICCritic, critic_nodes
 
 __all__ = ["Replay", "PICLearner", "PICRun", "train", "export"]
@@ -77,31 +85,6 @@ class Replay:
             return False
         self.size, self.ptr = size, ptr % self.capacity
         return True
-
-
-def _soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
-    with torch.no_grad():
-        for t, s in zip(target.parameters(), source.parameters()):
-            t.mul_(1.0 - tau).add_(s, alpha=tau)
-
-
-def _optim_state(opt: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
-    """Adam's moments as a flat dict of tensors (what a weights-only checkpoint holds)."""
-    out = {}
-    for idx, st in opt.state_dict()["state"].items():
-        for k, v in st.items():
-            out[f"{idx}.{k}"] = v if torch.is_tensor(v) else torch.tensor(v)
-    return out
-
-
-def _load_optim(opt: torch.optim.Optimizer, flat: dict[str, torch.Tensor]) -> None:
-    sd = opt.state_dict()
-    state: dict[int, dict] = {}
-    for key, v in flat.items():
-        idx, k = key.split(".", 1)
-        state.setdefault(int(idx), {})[k] = v
-    sd["state"] = state
-    opt.load_state_dict(sd)
 
 
 class PICLearner:
@@ -164,7 +147,7 @@ class PICLearner:
         loss.backward()
         nn.utils.clip_grad_norm_(self.critic.parameters(), c.grad_clip)
         self.critic_opt.step()
-        _soft_update(self.critic_target, self.critic, c.tau)
+        soft_update(self.critic_target, self.critic, c.tau)
         return loss.item()
 
     def update_actor(self, b: dict) -> tuple[float, float]:
@@ -187,8 +170,8 @@ class PICLearner:
         loss.backward()
         nn.utils.clip_grad_norm_(self.actor.parameters(), c.grad_clip)
         self.actor_opt.step()
-        _soft_update(self.actor_target, self.actor, c.tau)
-        _soft_update(self.critic_target, self.critic, c.tau)
+        soft_update(self.actor_target, self.actor, c.tau)
+        soft_update(self.critic_target, self.critic, c.tau)
         return loss.item(), q.mean().item()
 
     def critic_action(self, a: torch.Tensor, nom: torch.Tensor) -> torch.Tensor:
@@ -214,16 +197,16 @@ class PICLearner:
             "actor_target": self.actor_target.state_dict(),
             "critic": self.critic.state_dict(),
             "critic_target": self.critic_target.state_dict(),
-            "actor_opt": _optim_state(self.actor_opt),
-            "critic_opt": _optim_state(self.critic_opt),
+            "actor_opt": optimizer_state(self.actor_opt),
+            "critic_opt": optimizer_state(self.critic_opt),
         }
 
     def load(self, state: dict, path) -> None:
         for name in ("actor", "actor_target", "critic", "critic_target"):
             load_state(getattr(self, name), state.get(name), path, name)
         try:
-            _load_optim(self.actor_opt, state["actor_opt"])
-            _load_optim(self.critic_opt, state["critic_opt"])
+            load_optimizer_state(self.actor_opt, state["actor_opt"])
+            load_optimizer_state(self.critic_opt, state["critic_opt"])
         except (KeyError, ValueError, RuntimeError) as err:
             raise CheckpointError(f"checkpoint {path} has unusable optimizer state: {err}") from None
 

@@ -32,6 +32,7 @@ import torch
 from maicbf_env.obs import ObsLayout
 
 from .buffer import RingBuffer
+from .checkpoint import load_optimizer_state, optimizer_state
 from .cbf_refine import linear_layers, mlp_backward, mlp_forward, refine_actions, refine_adam, refine_sgd
 
 __all__ = [
@@ -383,27 +384,6 @@ def scene_neighbour_indices(swarm) -> np.ndarray:
     d, idx = swarm.neighbors()
     local = idx - np.repeat(np.arange(E) * N, N)[:, None]
     return np.where(np.isfinite(d), local, -1).astype(np.int64).reshape(E, N, -1)
-
-
-def optimizer_state(opt: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
-    """An optimizer's per-parameter state as a flat {name: tensor} dict (weights-only loadable)."""
-    out: dict[str, torch.Tensor] = {}
-    sd = opt.state_dict()
-    for pid, st in sd["state"].items():
-        for k, v in st.items():
-            out[f"{pid}.{k}"] = v if torch.is_tensor(v) else torch.tensor(v)
-    return out
-
-
-def load_optimizer_state(opt: torch.optim.Optimizer, flat: dict[str, torch.Tensor]) -> None:
-    """Inverse of ``optimizer_state`` (hyper-parameters stay those of ``opt``)."""
-    sd = opt.state_dict()
-    state: dict[int, dict] = {}
-    for key, v in flat.items():
-        pid, _, k = key.partition(".")
-        state.setdefault(int(pid), {})[k] = v
-    sd["state"] = state
-    opt.load_state_dict(sd)
 
 
 def shipped_checkpoint(method: str, world: str) -> Path:

@@ -33,6 +33,8 @@ __all__ = [
     "load_checkpoint",
     "load_state",
     "check_layout",
+    "optimizer_state",
+    "load_optimizer_state",
 ]
 
 FORMAT = "maicbf_env-checkpoint-v1"
@@ -131,3 +133,24 @@ def check_layout(path, stored: dict, layout) -> None:
         raise CheckpointError(
             f"checkpoint {path} was trained on observation layout {stored}, the env has {layout.as_dict()}"
         )
+
+
+def optimizer_state(opt: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
+    """An optimizer's per-parameter state as a flat {"<param index>.<name>": tensor} dict: what a
+    weights-only checkpoint can hold (tensors, not objects)."""
+    out: dict[str, torch.Tensor] = {}
+    for pid, st in opt.state_dict()["state"].items():
+        for k, v in st.items():
+            out[f"{pid}.{k}"] = v if torch.is_tensor(v) else torch.tensor(v)
+    return out
+
+
+def load_optimizer_state(opt: torch.optim.Optimizer, flat: dict[str, torch.Tensor]) -> None:
+    """Inverse of ``optimizer_state`` (hyper-parameters stay those of ``opt``)."""
+    sd = opt.state_dict()
+    state: dict[int, dict] = {}
+    for key, v in flat.items():
+        pid, _, k = key.partition(".")
+        state.setdefault(int(pid), {})[k] = v
+    sd["state"] = state
+    opt.load_state_dict(sd)

@@ -29,7 +29,15 @@ from torch import nn
 from maicbf_env.obs import ObsLayout
 from maicbf_env.policies import PolicyBase
 
-from .checkpoint import CheckpointError, check_layout, load_checkpoint, load_state, save_checkpoint
+from .checkpoint import (
+    CheckpointError,
+    check_layout,
+    load_checkpoint,
+    load_optimizer_state,
+    load_state,
+    optimizer_state,
+    save_checkpoint,
+)
 from .ppo_config import PPOConfig
 from .ppo_math import ObsScale, RunningNorm, ValueNorm, compute_gae, ppo_update
 from .train_reward import TaskReward, TrainReward
@@ -277,7 +285,7 @@ class PPOTrainer(TrainingRun):
         state = {
             "actor": self.actor.state_dict(),
             "critic": self.critic.state_dict(),
-            "optimizer_state": _flat_optimizer(self.opt),
+            "optimizer_state": optimizer_state(self.opt),
         }
         if self.value_norm is not None:
             state["value_norm"] = self.value_norm.state_dict()
@@ -312,7 +320,7 @@ class PPOTrainer(TrainingRun):
         load_state(self.critic, ckpt["state"].get("critic"), path, "critic")
         if self.value_norm is not None:
             load_state(self.value_norm, ckpt["state"].get("value_norm"), path, "value_norm")
-        _load_flat_optimizer(self.opt, ckpt["state"].get("optimizer_state", {}))
+        load_optimizer_state(self.opt, ckpt["state"].get("optimizer_state", {}))
         ex = ckpt["extra"]
         self.step, self.iteration = int(ex["env_steps"]), int(ex["iteration"])
         self.episodes, self.wall = int(ex["episodes"]), float(ex["wall_s"])
@@ -411,23 +419,6 @@ class PPOTrainer(TrainingRun):
         return PPOPolicy(
             actor, self.model, self.layout, self.method, action_scale=self.scale, residual=self.cfg.residual
         )
-
-
-def _flat_optimizer(opt: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
-    """Adam state as a flat name -> tensor dict (weights-only checkpoints hold tensors, not objects)."""
-    out = {}
-    for i, p in enumerate(p for g in opt.param_groups for p in g["params"]):
-        st = opt.state.get(p, {})
-        for k, v in st.items():
-            out[f"{i}.{k}"] = v if torch.is_tensor(v) else torch.tensor(v)
-    return out
-
-
-def _load_flat_optimizer(opt: torch.optim.Optimizer, flat: dict[str, torch.Tensor]) -> None:
-    for i, p in enumerate(p for g in opt.param_groups for p in g["params"]):
-        st = {k.split(".", 1)[1]: v.clone() for k, v in flat.items() if k.split(".", 1)[0] == str(i)}
-        if st:
-            opt.state[p] = st
 
 
 # --------------------------------------------------------------------------- loading and CLI
