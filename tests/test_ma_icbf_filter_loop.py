@@ -97,8 +97,9 @@ def test_training_with_the_filter_in_the_loop_logs_filtered_evaluations(tmp_path
     assert isinstance(pol, MAICBFPolicy)
 
 
-def test_zero_init_starts_at_the_nominal(tmp_path):
-    cfg = MAICBFConfig(
+def _one_step_config(**kw) -> MAICBFConfig:
+    """A 1-step run of 4 agents whose batch (512) exceeds its samples: no Adam update happens."""
+    return MAICBFConfig(
         agents=4,
         world="empty",
         area_size=3.0,
@@ -110,8 +111,12 @@ def test_zero_init_starts_at_the_nominal(tmp_path):
         batch=512,
         point_hidden=(8, 16),
         hidden=(16,),
-        zero_init=True,
+        **kw,
     )
+
+
+def test_zero_init_starts_at_the_nominal(tmp_path):
+    cfg = _one_step_config(zero_init=True)
     pol = train(cfg, tmp_path, progress=False)  # batch > samples: no update, the controller stays at zero
     _, obs, _ = _small_policy(4)
     with torch.no_grad():
@@ -205,19 +210,7 @@ def test_progress_term_in_the_loss_skips_modified_samples_and_needs_its_gain():
 
 
 def test_init_from_continues_both_networks(tmp_path):
-    base = MAICBFConfig(
-        agents=4,
-        world="empty",
-        area_size=3.0,
-        steps=1,
-        episode_steps=10,
-        eval_every=1,
-        eval_steps=5,
-        eval_seeds=1,
-        batch=512,
-        point_hidden=(8, 16),
-        hidden=(16,),
-    )
+    base = _one_step_config()
     src = train(base, tmp_path / "a", progress=False)
     cont = train(
         MAICBFConfig(**{**base.__dict__, "init_from": str(tmp_path / "a" / "final.pt")}), tmp_path / "b", progress=False
