@@ -4,10 +4,14 @@ written out (``GcbfObjective``).  The method: ``baselines.gcbf``."""
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import torch
+from torch import nn
+from torch.nn.utils import parametrize
 
-from maicbf_env.learning.cbf_common import FlatMembers, FlatStep, flatten_members, frozen, reference_action
+from maicbf_env.learning.cbf_common import FlatMembers, FlatStep, flatten_members, reference_action
 from maicbf_env.learning.cbf_refine import Workspace, linear_layers, refine_adam
 from maicbf_env.policies import PolicyBase
 
@@ -134,6 +138,25 @@ class GcbfObjective:
         return torch.relu(arg), torch.where(raw.abs() <= self.lim, g_u, 0.0)
 
 
+def _plain_copy(net: GcbfModel) -> GcbfModel:
+    """The acting copy of ``net``: each spectral-normalised Linear replaced by a plain one holding
+    the normalised weight, computed once, no gradients.  Re-normalising each weight on every call
+    (``parametrize``) costs more Python per step than the small layers' arithmetic, and the net is
+    fixed while it acts.  (Not ``remove_parametrizations`` on a deep copy: that deletes the weight
+    property from the parametrized class the original shares.)"""
+    plain = copy.deepcopy(net).eval()
+    with torch.no_grad():
+        for parent in list(plain.modules()):
+            for name, child in list(parent.named_children()):
+                if isinstance(child, nn.Linear) and parametrize.is_parametrized(child):
+                    flat = nn.Linear(child.in_features, child.out_features, bias=child.bias is not None)
+                    flat.weight.copy_(child.weight)
+                    if child.bias is not None:
+                        flat.bias.copy_(child.bias)
+                    setattr(parent, name, flat)
+    return plain.requires_grad_(False)
+
+
 def _prepared(layers):
     return [(W, W.T, b) for W, b in layers]
 
@@ -156,12 +179,15 @@ def _backward(layers, acts, g: torch.Tensor) -> torch.Tensor:
 
 
 class GcbfPolicy(PolicyBase):
-    """The trained GCBF controller with its test-time refinement, on (N, obs_dim) observations."""
+    """The trained GCBF controller with its test-time refinement, on (N, obs_dim) observations.
+    It acts with a plain-weight copy of ``net`` made here (``acting_net``): a later change to
+    ``net``'s weights needs a new policy."""
 
     name = "gcbf"
 
     def __init__(self, net: GcbfModel, refine: bool = True, refine_iters: int | None = None, seed: int = 0):
         self.net = net.eval()
+        self.acting_net = _plain_copy(self.net)
         self.layout, self.model = net.layout, net.model
         self.refine = bool(refine)
         self.refine_iters = net.cfg.refine_iters if refine_iters is None else int(refine_iters)
@@ -176,7 +202,7 @@ class GcbfPolicy(PolicyBase):
     def flat_violation(self, obs_t: torch.Tensor, fm: FlatMembers, h: torch.Tensor, u_ref: torch.Tensor):
         """residual -> relu(-h_dot - alpha h) per agent on flat edges (``FlatStep``: the one-step
         prediction is affine in the agent's own input, built once): ``h_dot_violation`` up to rounding."""
-        net = self.net
+        net = self.acting_net
         step = FlatStep(self.layout, net.A, net.B, self.layout.own_state(obs_t), fm)
 
         def fn(r: torch.Tensor) -> torch.Tensor:
@@ -191,7 +217,7 @@ class GcbfPolicy(PolicyBase):
     ) -> GcbfObjective:
         """``flat_violation`` with its gradient by an explicit backward pass: residual (R, m) ->
         (violation (R,), gradient (R, m)), no autograd graph (``GcbfObjective``)."""
-        return GcbfObjective(self.net, obs_t, fm, h, u_ref)
+        return GcbfObjective(self.acting_net, obs_t, fm, h, u_ref)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Batched over all agents on flat edges (no per-agent Python, no N x N object): agents whose
@@ -201,9 +227,9 @@ class GcbfPolicy(PolicyBase):
         obs = np.asarray(obs, dtype=np.float32)
         obs_t = torch.from_numpy(obs)
         u_ref = torch.from_numpy(reference_action(self.model, self.layout, obs).astype(np.float32))
-        net = self.net
+        net = self.acting_net
         self.last_info = {"refined_agents": 0, "iterations": 0}
-        with frozen(net), torch.inference_mode():
+        with torch.inference_mode():
             fm = flatten_members(net.graph(obs_t))
             if not self.refine or self.refine_iters <= 0:
                 return self._limit(net.action(u_ref, net.residual_flat(fm, u_ref)))
@@ -232,7 +258,7 @@ class GcbfPolicy(PolicyBase):
         lim = self.model.u_limit
         return np.clip(u.double().numpy(), -lim, lim)
 
-    def save(self, path):
+    def save(self, path):  # the net as trained (its spectral-norm parametrization kept)
         from .gcbf import _save
 
         return _save(path, self.net, extra={})

@@ -12,7 +12,7 @@ torch.set_num_threads(1)  # the 2-core machine is shared: more threads only over
 
 import maicbf_env
 from maicbf_env.baselines import gcbf
-from maicbf_env.learning.cbf_common import reference_action
+from maicbf_env.learning.cbf_common import flatten_members, reference_action
 from maicbf_env.learning.checkpoint import CheckpointError
 from cbf_snapshots import snapshots
 
@@ -322,3 +322,22 @@ def test_train_on_vector_env_scenes(tmp_path):
         progress=False,
     )
     assert p.is_file() and gcbf.load_policy(path=p).net.cfg.n_envs == 2
+
+
+def test_acting_copy_has_the_trained_nets_weights_and_leaves_it_intact():
+    # the policy acts with plain weights computed once from the spectral-normalised ones: the same
+    # barrier as the trained net, which keeps its parametrization (and saves as before)
+    from torch.nn.utils import parametrize
+
+    env = maicbf_env.parallel_env(n_agents=32, world="maze", max_steps=3)
+    pol = maicbf_env.policies.load("gcbf", env, world="maze")
+    obs, _ = env.unwrapped.swarm.reset(seed=4)
+    o = torch.from_numpy(obs)
+    with torch.no_grad():
+        fm = flatten_members(pol.net.graph(o))
+        h_trained = pol.net.barrier_flat(fm.rel, fm)
+        h_acting = pol.acting_net.barrier_flat(fm.rel, fm)
+    torch.testing.assert_close(h_acting, h_trained, rtol=0, atol=1e-6)
+    assert not any(parametrize.is_parametrized(m) for m in pol.acting_net.modules())
+    assert any(parametrize.is_parametrized(m) for m in pol.net.modules())
+    assert not any(p.requires_grad for p in pol.acting_net.parameters())
