@@ -3,12 +3,10 @@
 One file in the CleanRL manner.  Checked against the public code (IouJenLiu/PIC: ``maddpg/main_vec.py``,
 ``ddpg_vec.py``, ``models/graph_net.py``), read for its structure and defaults; none of it is copied.
 
-* **Actor** (deterministic, one network shared by the homogeneous agents, as PIC's code): an MLP
-  128-128 with ReLU on the agent's OWN observation, a linear output layer ``mu`` initialized at 0.1x
-  (PIC's ``Actor``) and ``tanh`` times the env's action Box half-width: physical tilt-rate / vertical
-  inputs, nothing hand-written underneath.  With ``mu`` zeroed the command is exactly zero.  The
-  observation enters through fixed physical scales (``ObsScale``, shared with MAPPO), so a policy
-  trained with 8 agents acts at 1024.
+* **Actor** (deterministic, shared by the homogeneous agents, as PIC's code): an MLP 128-128 with
+  ReLU on the agent's OWN observation through fixed physical scales (``ObsScale``), a linear output
+  ``mu`` initialized at 0.1x (PIC's ``Actor``), ``tanh`` (or ``--head softmax``, PIC's MPE action
+  form: ``pic_parts.Actor``) times the env's action Box half-width; nothing hand-written underneath.
 * **Critic** (training only): PIC's graph-convolution critic over all agents.  Node i = [agent i's
   observation (scaled), its action in [-1, 1]]; two layers ``relu(A W h) + relu(V h)`` on the fully
   connected agent graph (``A = (1 - I) / N``); mean pooling over agents (``gcn_mean``; ``max`` is
@@ -23,13 +21,10 @@ One file in the CleanRL manner.  Checked against the public code (IouJenLiu/PIC:
   goal, +5 at the goal, -5 per collision step, no input-limit term); the critic learns the team's
   (the agents' mean), as PIC's tasks share one reward.  Evaluation uses the env's own reward.
 
-Departures from the PIC code, each for this env: gamma 0.975 (PIC's 0.95 per 0.1 s MPE step is the
-same 2 s horizon at dt = 0.05 s); the TD target uses the target actor (MADDPG; PIC's code uses the
-online one); no extra ``/ N`` after each graph layer (``A`` already averages; for a positive factor
-it is a reparametrization that only slows the fit of returns in the hundreds); a replay buffer of
-200k joint transitions instead of 1M (8 agents x 95-number observations); E scenes stepped side by
-side as one ``vector_env`` batch (every scene's transitions stored).  docs/baselines_marl.md has the
-budget, the curve, the selection and the measurements.
+Departures from the PIC code, each for this env (docs/baselines_marl.md says why, with the budget,
+curve, selection and measurements): gamma 0.975 (PIC's 0.95 per 0.1 s MPE step at dt = 0.05 s);
+the TD target from the target actor (MADDPG); no extra ``/ N`` after each graph layer; a replay of
+200k joint transitions, not 1M; E scenes stepped as one ``vector_env`` batch.
 
     # the shipped pic_empty.pt's run (resumed twice: docs/baselines_marl.md, "PIC"); batch 256, not PIC's 1024
     maicbf train pic --agents 8 --world empty --steps 700000 --envs 16 --episode-steps 400 \
@@ -120,6 +115,12 @@ class PICConfig:
     grad_clip: float = option(0.5, help="gradient-norm clip of actor and critic")
     action_reg: float = option(1e-3, help="penalty on the actor's pre-tanh output squared")
     pool: str = option("mean", choices=("mean", "max"), help="the critic's pooling over agents")
+    head: str = option(
+        "tanh",
+        choices=("tanh", "softmax"),
+        help="actor output: tanh, or PIC's MPE form (softmax over stay/+-each input, Gumbel exploration; "
+        "--noise and --noise-scale then unused)",
+    )
     lr_decay: bool = option(
         True, help="learning rates linear to 0 over the second half (--no-lr-decay: PIC's --fixed_lr)"
     )
@@ -139,6 +140,7 @@ class PICConfig:
         one_of(self, "dynamics", ("quadrotor", "double_integrator"))
         one_of(self, "noise", ("gaussian", "ou"))
         one_of(self, "pool", ("mean", "max"))
+        one_of(self, "head", ("tanh", "softmax"))
         positive_int(
             self,
             "n_agents",
@@ -192,7 +194,7 @@ class PICPolicy(PolicyBase):
 
 def _actor_meta(layout: ObsLayout, cfg: PICConfig, m: int, act_high) -> dict:
     return {
-        "arch": "pic-mlp-tanh",
+        "arch": f"pic-mlp-{cfg.head}",
         "layout": layout.as_dict(),
         "dynamics": cfg.dynamics,
         "hidden": int(cfg.hidden),
@@ -207,14 +209,15 @@ def policy_from_checkpoint(path, env=None) -> PICPolicy:
 
     ckpt = load_checkpoint(path, method=METHOD)
     meta = ckpt["config"].get("actor")
-    if not isinstance(meta, dict) or meta.get("arch") != "pic-mlp-tanh":
+    if not isinstance(meta, dict) or meta.get("arch") not in ("pic-mlp-tanh", "pic-mlp-softmax"):
         raise CheckpointError(
             f"checkpoint {path} holds no PIC actor (a 'pic-residual' checkpoint loads with "
             f"policies.load('pic-residual', path=...))"
         )
     try:
         layout = ObsLayout(**meta["layout"])
-        actor = Actor(layout, make_model(meta["dynamics"]), int(meta["m"]), int(meta["hidden"]))
+        head = meta["arch"].rsplit("-", 1)[1]
+        actor = Actor(layout, make_model(meta["dynamics"]), int(meta["m"]), int(meta["hidden"]), head)
         high = np.asarray(meta["act_high"], dtype=np.float64)
     except (KeyError, TypeError, ValueError) as err:
         raise CheckpointError(f"checkpoint {path} has an unusable PIC actor description: {err}") from None
@@ -287,7 +290,7 @@ class PICRun(TrainingRun):
         self.layout, self.m = layout, m = swarm.layout, swarm.n_input
         self.act_high = swarm.action_bounds()[1].astype(np.float64)
         model = make_model(cfg.dynamics)
-        self.actor, self.actor_target = Actor(layout, model, m, cfg.hidden), Actor(layout, model, m, cfg.hidden)
+        self.actor, self.actor_target = (Actor(layout, model, m, cfg.hidden, cfg.head) for _ in range(2))
         self.critic = Critic(layout, model, m, cfg.hidden, cfg.pool)
         self.critic_target = Critic(layout, model, m, cfg.hidden, cfg.pool)
         self.actor_target.load_state_dict(self.actor.state_dict())
@@ -335,8 +338,12 @@ class PICRun(TrainingRun):
     def _collect_step(self) -> None:
         E, n = self.E, self.n
         with torch.no_grad():
-            a = self.actor(torch.from_numpy(self.obs)).double().numpy()
-        a = np.clip(a + self._noise(), -1.0, 1.0)
+            logits = self.actor.logits(torch.from_numpy(self.obs))
+            if self.cfg.head == "softmax":  # PIC's exploration: Gumbel noise on the logits
+                gumbel = -np.log(-np.log(self.rng.uniform(1e-12, 1.0, logits.shape)))
+                a = self.actor.squash(logits + torch.from_numpy(gumbel).float()).double().numpy()
+            else:
+                a = np.clip(torch.tanh(logits).double().numpy() + self._noise(), -1.0, 1.0)
         res = self.swarm.step(a * self.act_high)  # every scene in one array step
         r_train, r_env = self.reward(res)
         nxt = res.obs.astype(np.float32)
@@ -376,7 +383,7 @@ class PICRun(TrainingRun):
     def update_actor(self, b: dict) -> tuple[float, float]:
         c = self.cfg
         logits = self.actor.logits(b["obs"])
-        q = self.critic(b["obs"], torch.tanh(logits))  # every agent's action from the actor
+        q = self.critic(b["obs"], self.actor.squash(logits))  # every agent's action from the actor
         loss = -q.mean() + c.action_reg * (logits**2).mean()
         self.actor_opt.zero_grad()
         loss.backward()
@@ -506,8 +513,8 @@ class PICRun(TrainingRun):
         if not last.is_file():
             raise FileNotFoundError(f"--resume: no {last} to continue from")
         ck = load_checkpoint(last, method=METHOD)
-        saved = ck["config"].get("train", {})
-        for key in ("n_agents", "world", "dynamics", "n_envs", "episode_steps", "hidden", "pool"):
+        saved = {"head": "tanh", **ck["config"].get("train", {})}  # runs before --head were tanh
+        for key in ("n_agents", "world", "dynamics", "n_envs", "episode_steps", "hidden", "pool", "head"):
             if saved.get(key) != getattr(self.cfg, key):
                 raise CheckpointError(
                     f"{last} was trained with {key}={saved.get(key)!r}, this run has {getattr(self.cfg, key)!r}"

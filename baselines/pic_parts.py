@@ -58,13 +58,21 @@ load_optim = load_optimizer_state
 
 # --------------------------------------------------------------------------- networks
 class Actor(nn.Module):
-    """Own observation -> action in [-1, 1]^m (times the Box half-width: the physical command)."""
+    """Own observation -> action in [-1, 1]^m (times the Box half-width: the physical command).
 
-    def __init__(self, layout: ObsLayout, model, m: int, hidden: int = 128):
+    ``head="tanh"``: tanh of m outputs.  ``head="softmax"``: PIC's own action form on MPE, a softmax
+    over 2m + 1 choices [stay, +e_1, -e_1, ..., +e_m, -e_m] whose action is p[+e_k] - p[-e_k] (MPE's
+    force from its 5 discrete actions), explored by Gumbel noise on the logits.  Either way a zeroed
+    output layer commands exactly 0."""
+
+    def __init__(self, layout: ObsLayout, model, m: int, hidden: int = 128, head: str = "tanh"):
         super().__init__()
+        if head not in ("tanh", "softmax"):
+            raise ValueError(f"head must be 'tanh' or 'softmax', got {head!r}")
+        self.head = head
         self.norm = ObsScale(layout, model)
         self.body = mlp([layout.dim, hidden, hidden], last_activation=True)
-        self.mu = nn.Linear(hidden, m)
+        self.mu = nn.Linear(hidden, m if head == "tanh" else 2 * m + 1)
         with torch.no_grad():  # PIC's Actor: a small initial output layer
             self.mu.weight.mul_(0.1)
             self.mu.bias.mul_(0.1)
@@ -72,8 +80,14 @@ class Actor(nn.Module):
     def logits(self, obs: torch.Tensor) -> torch.Tensor:
         return self.mu(self.body(self.norm(obs)))
 
+    def squash(self, logits: torch.Tensor) -> torch.Tensor:
+        if self.head == "tanh":
+            return torch.tanh(logits)
+        p = torch.softmax(logits, dim=-1)
+        return p[..., 1::2] - p[..., 2::2]
+
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self.logits(obs))
+        return self.squash(self.logits(obs))
 
 
 class GraphConv(nn.Module):

@@ -185,3 +185,25 @@ def test_short_training_on_vector_env_improves_the_return(tmp_path):
     rows = [r for r in run.log.rows if "eval_return" in r]
     assert [r["step"] for r in rows] == [10_000, 20_000, 30_000, 40_000, 50_000]
     assert rows[-1]["eval_return"] > rows[0]["eval_return"] + 500.0, [r["eval_return"] for r in rows]
+
+
+def test_softmax_head_is_pics_mpe_action_form_and_round_trips(tmp_path):
+    # --head softmax: 2m + 1 logits [stay, +e_1, -e_1, ...], the action p[+e_k] - p[-e_k] in [-1, 1];
+    # zeroed output layer -> exactly 0; a short run with Gumbel exploration trains and its actor loads back
+    cfg = tiny(tmp_path, head="softmax", total_steps=240, eval_every=120)
+    path = pic.train(cfg, tmp_path / "soft", progress=False)
+    pol = pic.load(path)
+    assert pol.actor.head == "softmax" and pol.actor.mu.out_features == 2 * 3 + 1
+    _, obs = batch_obs(n=5)
+    u = pol.act(obs)
+    assert u.shape == (5, 3) and (np.abs(u) <= pol.act_high + 1e-9).all()
+    logits = torch.tensor([[0.0, 2.0, -1.0, 0.5, 0.5, -3.0, 1.0]])
+    p = torch.softmax(logits, -1)[0]
+    expected = torch.stack([p[1] - p[2], p[3] - p[4], p[5] - p[6]])
+    torch.testing.assert_close(pol.actor.squash(logits)[0], expected)
+    with torch.no_grad():
+        pol.actor.mu.weight.zero_()
+        pol.actor.mu.bias.zero_()
+    np.testing.assert_array_equal(pol.act(obs), 0.0)
+    with pytest.raises(ValueError, match="head"):
+        pic.PICConfig(head="relu")
