@@ -364,3 +364,33 @@ def test_figure_offsets_keep_equal_lines_apart():
     xs = sorted(shift.values())
     assert len(set(xs)) == 2 * len(compare.DEFAULT_METHODS)  # every (method, filter) line at its own x
     assert 2**-0.3 < xs[0] and xs[-1] < 2**0.3  # within a third of an octave of N: ticks still read
+
+
+def test_a_changed_checkpoint_reruns_its_finished_cells(tmp_path, monkeypatch):
+    # the journal records each learned cell's checkpoint fingerprint; a cell whose checkpoint file
+    # has changed since (retrained, or a world's checkpoint added) is run again, the others are not
+    ckpt = tmp_path / "ckpts"
+    ckpt.mkdir()
+    for name in ("macbf_empty.pt", "macbf_maze.pt"):
+        (ckpt / name).write_bytes(b"weights-v1 " + name.encode())
+    monkeypatch.setattr(compare.cell, "CHECKPOINTS", ckpt)  # what is fingerprinted (the policy loads the shipped one)
+    grid = Grid(
+        methods=("macbf", "nominal"), worlds=("empty", "maze"), agents=(4,), seeds=(0,), filters=("off",), steps=5
+    )
+    calls = []
+    real = compare.cell.run_cell
+    monkeypatch.setattr(compare.cell, "run_cell", lambda cell, **kw: (calls.append(cell.key), real(cell, **kw))[1])
+    rows = run_sweep(grid, tmp_path / "out", figures=False, **QUIET)
+    assert len(calls) == 4 and all(r["status"] == "ok" for r in rows)
+    assert {r["method"]: bool(r.get("checkpoint_sha256")) for r in rows} == {"macbf": True, "nominal": False}
+    calls.clear()
+    run_sweep(grid, tmp_path / "out", figures=False, **QUIET)
+    assert calls == []
+    (ckpt / "macbf_maze.pt").write_bytes(b"weights-v2")  # the maze checkpoint retrained
+    run_sweep(grid, tmp_path / "out", figures=False, **QUIET)
+    assert [k.split("|")[:2] for k in calls] == [["macbf", "maze"]]
+    calls.clear()
+    (ckpt / "macbf_maze_extra.pt").write_bytes(b"")  # another file the maze cells could load
+    run_sweep(grid, tmp_path / "out", figures=False, **QUIET)
+    assert [k.split("|")[:2] for k in calls] == [["macbf", "maze"]]
+    assert compare.cell.checkpoint_sha256(next(c for c in grid.cells() if c.method == "nominal")) == ""

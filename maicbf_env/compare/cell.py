@@ -3,10 +3,12 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import sys
 import time
 import traceback
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -72,6 +74,26 @@ class _TimedPolicy:
         return out
 
 
+CHECKPOINTS = Path(__file__).resolve().parent.parent / "checkpoints"
+
+
+def checkpoint_sha256(cell: Cell) -> str:
+    """A fingerprint (16 hex digits of SHA-256) of the checkpoint files a learned cell can load: the
+    file of a ``path=`` option, else the shipped ``<policy>_<world>*.pt`` of the world it loads
+    (``ma-icbf_maze*.pt`` covers every m), "" where there is none.  The sweep reruns a journal's
+    cell whose fingerprint is no longer the current one (a checkpoint was retrained or added)."""
+    if not cell.learned:
+        return ""
+    kwargs = dict(cell.policy_kwargs)
+    world = kwargs.get("world", CHECKPOINT_WORLD.get(cell.world, cell.world))
+    files = [Path(kwargs["path"])] if "path" in kwargs else sorted(CHECKPOINTS.glob(f"{cell.policy}_{world}*.pt"))
+    h = hashlib.sha256()
+    for f in files:
+        if f.is_file():
+            h.update(f.name.encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()[:16] if files else ""
+
+
 def _make_policy(cell: Cell, env, kwargs: dict):
     """The cell's policy, and the world its checkpoint was trained in.  A learned method with no
     checkpoint for this world (MAPPO and InforMARL as published ship the empty world's only) runs
@@ -135,6 +157,7 @@ def run_cell(cell: Cell | dict, frame_every: int = 0) -> dict:
         policy = _TimedPolicy(pol)
         if cell.learned:
             row["checkpoint_world"] = ckpt_world
+            row["checkpoint_sha256"] = checkpoint_sha256(cell)
         _single_thread()  # a learned method may have just imported torch
         filter_s: list[float] = []
         on_step = (lambda t, res: filter_s.append(env.last_filter_time)) if safety != "off" else None
@@ -274,6 +297,7 @@ def run_cells(cells: list[Cell | dict]) -> list[dict]:
         row["batched_scenes"] = E
         if cell.learned:
             row["checkpoint_world"] = ckpt_world
+            row["checkpoint_sha256"] = checkpoint_sha256(cell)
         row["cell_wall_s"] = wall
         records.append(
             {"key": cell.key, "cell": cell.as_dict(), "row": row, "step_ms": [round(float(v), 4) for v in step_ms]}

@@ -63,6 +63,23 @@ def _npy_bytes(a: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
+def _stale_checkpoints(cells: list, done: dict, finished: set) -> set:
+    """Keys of finished learned cells whose checkpoint fingerprint (``cell.checkpoint_sha256``) is not
+    the current one, a record without one included."""
+    from .cell import checkpoint_sha256
+
+    current: dict = {}
+    stale = set()
+    for c in cells:
+        if c.learned and c.key in finished:
+            ident = (c.policy, c.world, c.policy_kwargs)
+            if ident not in current:
+                current[ident] = checkpoint_sha256(c)
+            if done[c.key]["row"].get("checkpoint_sha256") != current[ident]:
+                stale.add(c.key)
+    return stale
+
+
 def run_sweep(
     grid: Grid,
     out: str | os.PathLike,
@@ -95,7 +112,11 @@ def run_sweep(
     _end_torn_line(journal)
     keys = {c.key for c in cells}
     finished = {k for k, r in done.items() if k in keys and (r["row"].get("status") == "ok" or not retry_errors)}
+    stale = _stale_checkpoints(cells, done, finished)
+    finished -= stale
     pending = [c for c in cells if c.key not in finished]
+    if stale:
+        log(f"{len(stale)} finished cells ran with checkpoints that have changed since: they run again")
     log(
         f"{len(cells)} cells: {len(finished)} finished in {journal}, {len(pending)} to run "
         f"({backend} backend, {workers} worker{'s' if workers != 1 else ''})"
