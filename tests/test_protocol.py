@@ -23,12 +23,14 @@ def test_protocol_paper_grid(capsys):
     args = compare.build_parser().parse_args(["--protocol", "paper", "--generalization", "off"])
     grid = compare.grid_from_args(args)
     cells = grid.cells()
-    # 8 methods x 3 worlds x 9 sizes x 5 seeds x filter on/off, NN+MPC only filtered
-    assert len(cells) == 2025
+    # 9 methods x 3 worlds x 9 sizes x 5 seeds x filter on/off; NN+MPC and the paper's pipeline only
+    # filtered (unfiltered, both are ma-icbf's network alone)
+    assert len(cells) == 2160
+    assert {c.method for c in cells if c.filter_mode == "paper"} == {"ma-icbf[safety=paper]"}
     assert all(c.until_arrived and c.steps is None for c in cells)
     assert {c.n_agents for c in cells} == {4, 8, 16, 32, 64, 128, 256, 512, 1024}
     assert compare.main(["--protocol", "paper", "--generalization", "off", "--dry-run"]) == 0
-    assert capsys.readouterr().out.strip().splitlines()[-1] == "2025 cells"
+    assert capsys.readouterr().out.strip().splitlines()[-1] == "2160 cells"
 
 
 # --------------------------------------------------------------------------- the report from a sweep's folder

@@ -9,7 +9,16 @@ from pathlib import Path
 from typing import Iterable
 
 from ..argtypes import non_negative_int, positive_int
-from .grid import _IMPORT_PATH_RE, DEFAULT_AGENTS, DEFAULT_METHODS, DEFAULT_WORLDS, Cell, Grid, parse_method
+from .grid import (
+    _IMPORT_PATH_RE,
+    DEFAULT_AGENTS,
+    DEFAULT_METHODS,
+    DEFAULT_WORLDS,
+    PROTOCOL_METHODS,
+    Cell,
+    Grid,
+    parse_method,
+)
 from .sweep import run_sweep, write_gif
 
 
@@ -156,7 +165,8 @@ def build_parser(prog: str = "compare_baselines.py") -> argparse.ArgumentParser:
         "--protocol",
         choices=["paper"],
         default=None,
-        help="the paper's protocol: every method x world x N=4..1024 x 5 seeds x filter on,off at the "
+        help="the paper's protocol: every method (the defaults and ma-icbf[safety=paper], the paper's own "
+        "pipeline) x world x N=4..1024 x 5 seeds x filter on,off at the "
         f"default episode length, cells ending once all agents arrived, into {PROTOCOL_OUT} "
         "(resumable: run it again to continue); options given override it",
     )
@@ -237,12 +247,12 @@ def build_parser(prog: str = "compare_baselines.py") -> argparse.ArgumentParser:
 
 def grid_from_args(args) -> Grid:
     quick = args.quick
-    methods = tuple(args.methods) if args.methods else DEFAULT_METHODS
+    protocol = getattr(args, "protocol", None) == "paper"
+    methods = tuple(args.methods) if args.methods else (PROTOCOL_METHODS if protocol else DEFAULT_METHODS)
     worlds = args.worlds or DEFAULT_WORLDS
     agents = args.agents or (QUICK["agents"] if quick else DEFAULT_AGENTS)
     n_seeds = args.seeds or (QUICK["seeds"] if quick else 5)
     steps = args.episode_steps or (QUICK["steps"] if quick else None)
-    protocol = getattr(args, "protocol", None) == "paper"
     if quick and protocol:
         raise ValueError("--quick and --protocol paper are two different grids: pick one")
     grid = Grid(

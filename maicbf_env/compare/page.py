@@ -13,7 +13,7 @@ from typing import Callable
 
 from ..io import atomic_write_text
 from .figures import FIGURES
-from .grid import DEFAULT_AGENTS, DEFAULT_METHODS, DEFAULT_WORLDS, Grid
+from .grid import DEFAULT_AGENTS, DEFAULT_WORLDS, PROTOCOL_METHODS, Grid
 from .journal import read_journal
 from .report import _skipped, generalization_markdown, grid_of_rows, headline_markdown, rows_from_csv, summary_markdown
 
@@ -56,7 +56,7 @@ def load_run(out: Path) -> tuple[list[dict], Grid, dict]:
 def is_protocol(grid: Grid) -> bool:
     """Whether the grid is the paper's protocol (``--protocol paper``, its options not overridden)."""
     return (
-        tuple(grid.methods) == DEFAULT_METHODS
+        tuple(grid.methods) == PROTOCOL_METHODS
         and tuple(grid.worlds) == DEFAULT_WORLDS
         and tuple(grid.agents) == DEFAULT_AGENTS
         and len(grid.seeds) == 5
