@@ -1,22 +1,23 @@
 """PIC: MADDPG with a Permutation Invariant Critic (Liu, Yeh & Schwing, CoRL 2019), as published.
 
-One file in the CleanRL manner.  Checked against the public code (IouJenLiu/PIC: ``maddpg/main_vec.py``,
-``ddpg_vec.py``, ``models/graph_net.py``), read for its structure and defaults; none of it is copied.
+One file in the CleanRL manner, checked against the public code (IouJenLiu/PIC: ``maddpg/main_vec.py``,
+``ddpg_vec.py``, ``models/graph_net.py``) for structure and defaults; none of it is copied.
 
 * **Actor** (deterministic, shared by the homogeneous agents, as PIC's code): an MLP 128-128 with
   ReLU on the agent's OWN observation through fixed physical scales (``ObsScale``), a linear output
-  ``mu`` initialized at 0.1x (PIC's ``Actor``), ``tanh`` (or ``--head softmax``, PIC's MPE action
-  form: ``pic_parts.Actor``) times the env's action Box half-width; nothing hand-written underneath.
+  ``mu`` initialized at 0.1x (PIC's ``Actor``), PIC's own MPE action form (a softmax over stay and
+  +- each input, the action p[+] - p[-], explored by Gumbel noise on the logits; ``--head tanh``:
+  tanh and Gaussian noise instead; ``pic_parts.Actor``) times the env's action Box half-width;
+  nothing hand-written underneath.
 * **Critic** (training only): PIC's graph-convolution critic over all agents.  Node i = [agent i's
   observation (scaled), its action in [-1, 1]]; two layers ``relu(A W h) + relu(V h)`` on the fully
   connected agent graph (``A = (1 - I) / N``); mean pooling over agents (``gcn_mean``; ``max`` is
   PIC's other choice); a linear head (0.1x init) -> one Q of the team.  Permuting the agents leaves
   Q unchanged, and the graph is built for whatever N comes in.
-* **MADDPG**: a replay buffer of joint transitions, target actor and critic with Polyak averaging
-  (tau), white Gaussian exploration noise (or OU, PIC's ``--ou_noise``), every ``update_every`` env
-  steps ``actor_updates`` actor updates then ``critic_updates`` critic updates (PIC's order), both
-  clipped at grad norm 0.5, the actor's loss ``-Q + 1e-3 * mu**2`` with every agent's action from the
-  actor, learning rates linear to zero over the second half (PIC's ``lambda1``).
+* **MADDPG**: a replay of joint transitions, target actor and critic with Polyak averaging (tau),
+  every ``update_every`` env steps ``actor_updates`` actor then ``critic_updates`` critic updates
+  (PIC's order), both clipped at grad norm 0.5, the actor's loss ``-Q + 1e-3 * logits**2`` with every
+  agent's action from the actor, learning rates linear to zero over the second half (``lambda1``).
 * **Reward**: the faithful MAPPO's navigation task reward (``train_reward.TaskReward``: -distance to
   goal, +5 at the goal, -5 per collision step, no input-limit term); the critic learns the team's
   (the agents' mean), as PIC's tasks share one reward.  Evaluation uses the env's own reward.
@@ -26,9 +27,9 @@ curve, selection and measurements): gamma 0.975 (PIC's 0.95 per 0.1 s MPE step a
 the TD target from the target actor (MADDPG); no extra ``/ N`` after each graph layer; a replay of
 200k joint transitions, not 1M; E scenes stepped as one ``vector_env`` batch.
 
-    # the shipped pic_empty.pt's run (resumed twice: docs/baselines_marl.md, "PIC"); batch 256, not PIC's 1024
-    maicbf train pic --agents 8 --world empty --steps 700000 --envs 16 --episode-steps 400 \
-        --batch-size 256 --eval-every 20000 --threads 1 --out outputs/runs/pic_empty
+    # the shipped pic_empty.pt's run (then resumed with --steps 1500000: docs/baselines_marl.md, "PIC")
+    maicbf train pic --agents 8 --world empty --steps 1000000 --envs 16 --episode-steps 400 \
+        --batch-size 256 --eval-every 25000 --threads 1 --head softmax --out outputs/runs/pic_softmax_empty
     policy = maicbf_env.policies.load("pic", world="empty")
 """
 
@@ -116,10 +117,10 @@ class PICConfig:
     action_reg: float = option(1e-3, help="penalty on the actor's pre-tanh output squared")
     pool: str = option("mean", choices=("mean", "max"), help="the critic's pooling over agents")
     head: str = option(
-        "tanh",
+        "softmax",
         choices=("tanh", "softmax"),
-        help="actor output: tanh, or PIC's MPE form (softmax over stay/+-each input, Gumbel exploration; "
-        "--noise and --noise-scale then unused)",
+        help="actor output: PIC's MPE form (softmax over stay/+-each input, Gumbel exploration), or tanh "
+        "(explored by --noise / --noise-scale, which the softmax head does not use)",
     )
     lr_decay: bool = option(
         True, help="learning rates linear to 0 over the second half (--no-lr-decay: PIC's --fixed_lr)"

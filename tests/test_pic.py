@@ -60,6 +60,7 @@ def test_defaults_are_pics():
         1e-3,
     )
     assert c.gamma == pytest.approx(0.95**0.5, abs=1e-3)  # PIC's 0.95 per 0.1 s, at dt = 0.05 s
+    assert c.head == "softmax"  # PIC's own action form (its MPE actions), Gumbel exploration
     assert (c.task_dist_weight, c.task_goal_reward, c.task_collision_penalty) == (1.0, 5.0, 5.0)
     for bad in (dict(pool="sum"), dict(noise="pink"), dict(gamma=1.0), dict(batch_size=0), dict(actor_lr=-1.0)):
         with pytest.raises(ValueError):
