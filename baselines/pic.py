@@ -18,9 +18,8 @@ One file in the CleanRL manner, checked against the public code (IouJenLiu/PIC: 
   every ``update_every`` env steps ``actor_updates`` actor then ``critic_updates`` critic updates
   (PIC's order), both clipped at grad norm 0.5, the actor's loss ``-Q + 1e-3 * logits**2`` with every
   agent's action from the actor, learning rates linear to zero over the second half (``lambda1``).
-* **Reward**: the faithful MAPPO's navigation task reward (``train_reward.TaskReward``: -distance to
-  goal, +5 at the goal, -5 per collision step, no input-limit term); the critic learns the team's
-  (the agents' mean), as PIC's tasks share one reward.  Evaluation uses the env's own reward.
+* **Reward**: the faithful MAPPO's task reward (``TaskReward``: -distance to goal, +5 at it, -5 per
+  collision step); the critic learns the team's mean, as PIC's tasks share one reward.
 
 Departures from the PIC code, each for this env (docs/baselines_marl.md says why, with the budget,
 curve, selection and measurements): gamma 0.975 (PIC's 0.95 per 0.1 s MPE step at dt = 0.05 s);
