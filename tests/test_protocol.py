@@ -1,5 +1,7 @@
 """The paper's protocol: cells that end once every agent has arrived, and the --protocol paper grid."""
 
+import dataclasses
+
 from maicbf_env import compare
 from maicbf_env.runner import rollout
 
@@ -230,3 +232,27 @@ def test_docs_results_page_and_readme_block_are_the_generated_ones():
         rows, grid, config, Path(m.group(2)), Path("README.md"), Path("docs/results.md"), command
     )
     assert block in readme, stale
+
+
+def test_time_histogram_finds_the_protocols_step_times(tmp_path):
+    # the protocol's cells end when every agent has arrived and their step_ms files carry that mark
+    # in the name; the rows do not record it: the MA-ICBF vs NN+MPC histogram must still find them
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from maicbf_env.compare import figures
+
+    rows = []
+    (tmp_path / "step_ms").mkdir()
+    for method, safety in (("ma-icbf", "mpc-icbf"), ("nn+mpc", "nn+mpc")):
+        row = dict(
+            method=method, world="maze", n_agents=64, seed=0, filter="on", safety=safety,
+            episode_steps="default", status="ok", policy_name="ma-icbf",
+        )  # fmt: skip
+        cell = dataclasses.replace(figures._cell_of_row(row), until_arrived=True)
+        np.save(tmp_path / "step_ms" / f"{cell.slug}.npy", np.full(50, 2.0 if method == "ma-icbf" else 4.0))
+        rows.append(row)
+    path = figures._time_histogram(tmp_path, rows, plt, matplotlib)
+    assert path is not None and path.is_file()

@@ -3,6 +3,8 @@ vs NN+MPC controller-time histogram."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import io
 from pathlib import Path
 
@@ -180,7 +182,7 @@ def _time_histogram(out: Path, rows: list[dict], plt, matplotlib):
     for world, n, ra, rb in pairs:
         series = []
         for rs, colour in ((ra, "tab:blue"), (rb, "tab:orange")):
-            ms = [np.load(p) for p in (out / "step_ms" / f"{_cell_of_row(r).slug}.npy" for r in rs) if p.exists()]
+            ms = [np.load(p) for p in (_step_ms_file(out, r) for r in rs) if p is not None]
             if ms:
                 series.append((rs[0], np.concatenate(ms) / n, colour))
         if series:
@@ -218,6 +220,17 @@ def _time_histogram(out: Path, rows: list[dict], plt, matplotlib):
     _save_fig(fig, path)
     plt.close(fig)
     return path
+
+
+def _step_ms_file(out: Path, r: dict) -> Path | None:
+    """The row's per-step times on disk: its cell's slug, with or without the until-arrived mark (the
+    row does not record it; the protocol's cells have it)."""
+    cell = _cell_of_row(r)
+    for until in (False, True):
+        p = out / "step_ms" / f"{dataclasses.replace(cell, until_arrived=until).slug}.npy"
+        if p.exists():
+            return p
+    return None
 
 
 def _cell_of_row(r: dict) -> Cell:
