@@ -436,9 +436,12 @@ def test_old_checkpoints_load_and_act(tmp_path):
     import maicbf_env
     from maicbf_env.learning.ma_icbf import MAICBFPolicy
 
-    paths = sorted((ROOT / "maicbf_env" / "checkpoints").glob("ma-icbf_*.pt")) + sorted(
-        (ROOT / "benchmarks" / "results" / "archive").rglob("*.pt")
-    )
+    archived = sorted((ROOT / "benchmarks" / "results" / "archive").rglob("*.pt"))
+    paths = sorted((ROOT / "maicbf_env" / "checkpoints").glob("ma-icbf_*.pt")) + [
+        p
+        for p in archived
+        if not p.name.startswith("pic_")  # the archived PIC one: tests/test_pic.py
+    ]
     assert len(paths) >= 6
     for p in paths:
         env = maicbf_env.parallel_env(n_agents=4, world="empty" if "empty" in p.name else "maze", max_steps=20)

@@ -3,6 +3,8 @@ zeroed commands exactly zero, the critic is invariant to permuting the agents, c
 weights-only (corrupt files and the variant's files get a clear CheckpointError), training resumes,
 and a short training run on vector_env improves the return on a fixed seed."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -208,3 +210,14 @@ def test_softmax_head_is_pics_mpe_action_form_and_round_trips(tmp_path):
     np.testing.assert_array_equal(pol.act(obs), 0.0)
     with pytest.raises(ValueError, match="head"):
         pic.PICConfig(head="relu")
+
+
+def test_archived_tanh_checkpoint_still_loads_and_acts():
+    # the tanh form's checkpoint (pic_empty.pt before the softmax form replaced it) has no head in its
+    # description beyond its arch: it loads as the tanh head and acts within the action Box
+    path = Path(__file__).resolve().parent.parent / "benchmarks/results/archive/checkpoints/pic_empty_tanh_420k.pt"
+    env, obs = batch_obs(n=6)
+    pol = pic.load_policy(env, path=path)
+    assert pol.actor.head == "tanh" and pol.actor.mu.out_features == 3
+    u = pol.act(obs)
+    assert u.shape == (6, 3) and (np.abs(u) <= pol.act_high + 1e-9).all()
