@@ -27,7 +27,15 @@ from maicbf_env.obs import ObsLayout
 from maicbf_env.policies import PolicyBase
 
 from .buffer import RingBuffer
-from .checkpoint import CheckpointError, check_layout, load_checkpoint, load_state, save_checkpoint
+from .checkpoint import (
+    CheckpointError,
+    check_layout,
+    load_checkpoint,
+    load_optimizer_state,
+    load_state,
+    optimizer_state,
+    save_checkpoint,
+)
 from .convention import AltitudeConvention
 from .losses import icbf_loss, velocity_gain
 from .ma_icbf_config import (
@@ -322,25 +330,6 @@ def load_policy(env=None, *, m: int = 16, world: str = "maze", path=None, **kw) 
     return pol
 
 
-# ---------------------------------------------------------------------- optimizer state (weights-only)
-def _flat_adam(opt: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
-    out = {}
-    for i, st in opt.state_dict()["state"].items():
-        for k, v in st.items():
-            out[f"{i}.{k}"] = v if torch.is_tensor(v) else torch.tensor(v)
-    return out
-
-
-def _unflat_adam(opt: torch.optim.Optimizer, flat: dict[str, torch.Tensor]) -> None:
-    sd = opt.state_dict()
-    state: dict[int, dict] = {}
-    for key, v in flat.items():
-        i, k = key.split(".", 1)
-        state.setdefault(int(i), {})[k] = v
-    sd["state"] = state
-    opt.load_state_dict(sd)
-
-
 # ---------------------------------------------------------------------- training
 def _neighbour_inputs(swarm, u: np.ndarray) -> np.ndarray:
     """(N, K, m) inputs applied by each agent's observed neighbours, in the observation's slot order
@@ -383,7 +372,7 @@ def train(
         load_state(policy.controller, ckpt["state"].get("controller"), last, "controller")
         load_state(policy.certificate, ckpt["state"].get("certificate"), last, "certificate")
         if "optimizer" in ckpt["state"]:
-            _unflat_adam(opt, ckpt["state"]["optimizer"])
+            load_optimizer_state(opt, ckpt["state"]["optimizer"])
         start = int(ckpt["extra"].get("step", 0))
         wall0 = float(ckpt["extra"].get("wall_s", 0.0))
         log.rows = [r for r in log.rows if int(r.get("step", 0)) <= start]
@@ -427,7 +416,7 @@ def train(
         }
         state = policy.state()
         if name == "last.pt":
-            state["optimizer"] = _flat_adam(opt)
+            state["optimizer"] = optimizer_state(opt)
         return save_checkpoint(
             out / name,
             method=METHOD,
