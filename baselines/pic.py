@@ -113,7 +113,7 @@ class PICConfig:
     )
     noise_scale: float = option(0.3, help="exploration noise, x Box half-width")
     grad_clip: float = option(0.5, help="gradient-norm clip of actor and critic")
-    action_reg: float = option(1e-3, help="penalty on the actor's pre-tanh output squared")
+    action_reg: float = option(1e-3, help="penalty on the actor's logits (pre-tanh / pre-softmax) squared")
     pool: str = option("mean", choices=("mean", "max"), help="the critic's pooling over agents")
     head: str = option(
         "softmax",

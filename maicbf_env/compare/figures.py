@@ -4,7 +4,6 @@ vs NN+MPC controller-time histogram."""
 from __future__ import annotations
 
 import dataclasses
-
 import io
 from pathlib import Path
 

@@ -46,17 +46,7 @@ METHODS: dict[str, MethodSpec] = {
 }
 DEFAULT_METHODS = ("ma-icbf", "nn+mpc", "macbf", "gcbf", "informarl", "mappo", "pic", "nominal")
 # --protocol paper adds the paper's own pipeline (its "off" cells are ma-icbf's, not run twice)
-PROTOCOL_METHODS = (
-    "ma-icbf",
-    "nn+mpc",
-    "ma-icbf[safety=paper]",
-    "macbf",
-    "gcbf",
-    "informarl",
-    "mappo",
-    "pic",
-    "nominal",
-)
+PROTOCOL_METHODS = (*DEFAULT_METHODS[:2], "ma-icbf[safety=paper]", *DEFAULT_METHODS[2:])
 DEFAULT_WORLDS = ("empty", "maze", "paper_maze")
 DEFAULT_AGENTS = (4, 8, 16, 32, 64, 128, 256, 512, 1024)
 # the sound filter's modes, then the paper's own pipeline without and with the sound filter behind it
